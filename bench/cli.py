@@ -12,6 +12,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 DEFAULT_RESULTS = Path("results") / "runs"
+INTERRUPTED = 130  # the exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT)
 
 if TYPE_CHECKING:
     from bench.data import Dataset
@@ -56,6 +57,16 @@ def _add_protocol(parser: argparse.ArgumentParser) -> None:
 def _add_jobs(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=1,
                         help="worker processes, one case each at a time (default: 1; 2 uses both cores here)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted run into --out: only the missing method × case cells run")
+    parser.add_argument("--force", action="store_true",
+                        help="replace the run already in --out (it stays intact until the new one is complete)")
+    parser.add_argument("--timeout", type=float, default=600.0,
+                        help="seconds one method may take on one case before it is recorded as 'timeout' "
+                             "(default: 600; 0: no limit)")
+    parser.add_argument("--memory-limit", default="auto",
+                        help="GiB one method may allocate on one case before it is recorded as failed "
+                             "(default: auto, 80%% of the available memory shared by the jobs; 0: no limit)")
 
 
 def _add_report_options(parser: argparse.ArgumentParser) -> None:
@@ -73,6 +84,15 @@ class Session:
     protocol: "Protocol"
     out: Path
     started: float
+
+    def fingerprint(self) -> dict:
+        """What makes two runs the same experiment: data, robot, protocol (a resumed run must match)."""
+        data = self.dataset.describe()
+        robot = self.dataset.robot
+        return {"data": {k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm")},
+                "robot": {"name": robot.name, "a": list(robot.a), "d": list(robot.d), "alpha": list(robot.alpha),
+                          "theta_offset": list(robot.theta_offset)},
+                "protocol": self.protocol.describe()}
 
     def env(self, argv: list[str], **extra) -> dict:
         from bench.environment import environment
@@ -109,7 +129,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
                         seed=args.seed, stop=stop)
     dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed)
-    protocol.check(len(dataset))
+    protocol.check(len(dataset), parameters=4 * dataset.robot.n_joints + 3)
     for note in dataset.warnings:
         print(f"warning: {note}", file=sys.stderr)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
@@ -117,11 +137,11 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     return Session(dataset, protocol, Path(out), started)
 
 
-def _progress(args: argparse.Namespace, total: int, desc: str):
+def _progress(args: argparse.Namespace, total: int, desc: str, initial: int = 0):
     """A progress bar on stderr and the ``on_step(name, case)`` callback that advances it."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, unit="run", disable=args.quiet, file=sys.stderr, desc=desc)
+    bar = tqdm(total=total, initial=initial, unit="run", disable=args.quiet, file=sys.stderr, desc=desc)
 
     def step(name: str, case: int) -> None:
         bar.set_postfix_str(f"{name} case {case}")
@@ -130,43 +150,125 @@ def _progress(args: argparse.Namespace, total: int, desc: str):
     return bar, step
 
 
-def _run(args: argparse.Namespace, methods: list[str]) -> Path:
+def _limits(args: argparse.Namespace):
+    """The per-cell limits of ``--timeout`` and ``--memory-limit`` (``auto``: 80 % of the memory
+    available now, shared by the ``--jobs`` worker processes)."""
+    from optimizers.run import CellLimits
+
+    timeout = None if args.timeout == 0 else args.timeout
+    if args.memory_limit == "auto":
+        available = _available_memory()
+        memory = None if available is None else int(0.8 * available / max(1, getattr(args, "jobs", 1)))
+    else:
+        try:
+            gib = float(args.memory_limit)
+        except ValueError:
+            raise ValueError(f"--memory-limit takes a number of GiB or 'auto', got {args.memory_limit!r}") from None
+        if not math.isfinite(gib) or gib < 0:
+            raise ValueError(f"--memory-limit must be a finite number of GiB ≥ 0, got {args.memory_limit!r}")
+        memory = None if gib == 0 else int(gib * 2**30)
+    return CellLimits(timeout=timeout, memory_bytes=memory)
+
+
+def _available_memory() -> int | None:
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _resume_command(args: argparse.Namespace, out: Path) -> str:
+    import shlex
+
+    argv = list(args.argv)
+    if args.out is None:
+        argv += ["--out", str(out)]
+    if "--resume" not in argv:
+        argv.append("--resume")
+    return shlex.join(["calbench", *argv])
+
+
+def _run(args: argparse.Namespace, methods: list[str], derive=None) -> Path | None:
+    """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
+    derived files before the folder is swapped into place. ``None`` when interrupted."""
     from bench.harness import run_experiment
-    from bench.rundir import write_run
+    from bench.rundir import Plan, RunFolder
+    from optimizers.run import RunInterrupted, stop_on_signals
 
     session = _session(args)
-    bar, step = _progress(args, session.protocol.cases * len(methods), session.dataset.name)
-    records = run_experiment(session.dataset, methods, session.protocol, on_step=step, jobs=args.jobs)
-    bar.close()
-    write_run(session.out, records, session.env(args.argv, methods=methods, jobs=args.jobs))
-    return session.out
+    limits = _limits(args)
+    plan = Plan(tuple(methods), tuple(range(session.protocol.cases)), session.fingerprint())
+    with RunFolder(session.out) as folder:
+        folder.open(plan, force=args.force, resume=args.resume)
+        if folder.already_complete:
+            print(f"{session.out} holds this run complete already; nothing to resume", file=sys.stderr)
+            return session.out
+        done_before = folder.store.count(methods, plan.cases)
+        if folder.resumed_cells:
+            print(f"resuming: {folder.resumed_cells} of {len(plan.cells)} cells are done", file=sys.stderr)
+        bar, step = _progress(args, session.protocol.cases * len(methods), session.dataset.name, done_before)
+        try:
+            with stop_on_signals():
+                run_experiment(session.dataset, methods, session.protocol, on_step=step, jobs=args.jobs,
+                               limits=limits, sink=folder.store)
+        except RunInterrupted as signal_name:
+            bar.close()
+            kept = folder.store.count((*methods, "before"), plan.cases)
+            print(f"calbench: interrupted ({signal_name}); {kept} of {len(plan.cells)} cells are kept in "
+                  f"{folder.staging}; continue with:\n  {_resume_command(args, session.out)}", file=sys.stderr)
+            return None
+        bar.close()
+        env = session.env(args.argv, methods=methods, jobs=args.jobs, resumed_cells=folder.resumed_cells,
+                          limits={"timeout_s": limits.timeout, "memory_bytes": limits.memory_bytes})
+        return folder.commit(plan, env, derive)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from bench.summary import write_table6
+    from bench.summary import summary_text, write_table6
 
-    run_dir = _run(args, _methods(args.methods))
-    print(write_table6(run_dir))
+    run_dir = _run(args, _methods(args.methods), derive=write_table6)
+    if run_dir is None:
+        return INTERRUPTED
+    print(summary_text(run_dir))
     print(f"run folder: {run_dir}")
     return 0
 
 
 def cmd_table(args: argparse.Namespace) -> int:
     from bench.report import build_report
+    from bench.summary import write_table6
 
-    run_dir = _run(args, _methods(args.methods))
-    report = build_report(run_dir, reference=args.reference, table5_method=args.table5_method)
+    def derive(folder: Path) -> None:
+        write_table6(folder)
+        build_report(folder, reference=args.reference, table5_method=args.table5_method)
+
+    run_dir = _run(args, _methods(args.methods), derive=derive)
+    if run_dir is None:
+        return INTERRUPTED
     print((run_dir / "table6.md").read_text())
-    print(f"report: {report}")
+    print(f"report: {run_dir / 'report.md'}")
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     from bench.report import build_report
+    from bench.rundir import RunFolder, validate_run
 
-    report = build_report(args.run_dir, reference=args.reference, table5_method=args.table5_method,
-                          log_y=not args.linear_y)
-    print(f"report: {report}")
+    problems = validate_run(args.run_dir)
+    if problems and not args.allow_partial:
+        listed = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
+        raise ValueError(f"{args.run_dir} fails validation: {listed}. Nothing was written; --allow-partial "
+                         f"reports what is there and lists what is wrong")
+    with RunFolder(args.run_dir) as folder:
+        folder.rebuild(lambda work: build_report(work, reference=args.reference, table5_method=args.table5_method,
+                                                 log_y=not args.linear_y, problems=problems))
+    for problem in problems:
+        print(f"warning: {problem}", file=sys.stderr)
+    print(f"report: {Path(args.run_dir) / 'report.md'}")
     return 0
 
 
@@ -305,6 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("run_dir", type=Path, help="a run folder written by 'calbench run' or 'calbench table'")
     _add_report_options(report)
     report.add_argument("--linear-y", action="store_true", help="linear RMSE axis in Fig. 4 (default: log)")
+    report.add_argument("--allow-partial", action="store_true",
+                        help="report a folder that fails validation (missing cells, changed files); the report "
+                             "lists what is wrong")
     report.set_defaults(handler=cmd_report)
     peers = sub.add_parser("peers", help="our methods against library solvers (scipy, pyswarms, pycma, filterpy)",
                            description="Solve the same cases with the libraries a user would pick instead "
@@ -359,6 +464,13 @@ def main(argv: list[str] | None = None) -> int:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"calbench: error: {message}", file=sys.stderr)
         return 2
+    except OSError as err:  # the disk: full, read-only, gone
+        print(f"calbench: error: {err.filename or ''}: {err.strerror or err}; finished cells are kept, "
+              f"--resume continues", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # also optimizers.run.RunInterrupted, outside the cells
+        print("calbench: interrupted", file=sys.stderr)
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -7,27 +7,33 @@ nominal model; that start is the ``before`` row. Each method runs on each case f
 that start, with the same seeded generator per case for every method (common random
 numbers, so paired tests compare methods, not seeds).
 
-What a run writes (the run folder, every report is built from it): ``records.csv``
-(one row per method × case), ``params.csv``, ``traces.csv``, ``residuals.csv``,
-``cases.csv``, ``env.json``. See :mod:`bench.records` for the columns.
+The unit of work is a *cell*: one method (or the ``before`` baseline) on one case. Each
+cell is built from scratch (:func:`setup_case` per cell: fresh data, start and bounds),
+run through :func:`optimizers.run.run_one` (isolation, time and memory limits, checked
+result) and returned as a typed :class:`~bench.records.Cell`; a :class:`CellSink` may
+store each cell the moment it is finished (the run folder's checkpoints,
+:mod:`bench.rundir`), and cells already stored are not computed again (``--resume``).
+The records of a cell depend only on the data, the protocol, the case and the spec,
+never on which other cells ran, in which process or in which order.
 """
 
 from __future__ import annotations
 
 import math
-import time
-import traceback
+import os
+import signal
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Protocol as TypingProtocol
 
 import torch
 
 from bench.data import Dataset
+from bench.records import (
+    BEFORE, REFERENCE, CaseRecord, Cell, MethodRecord, ParamsRecord, ResidualRecord, TraceRecord, failed_record,
+)
 from kinematics import ANGLE, LENGTH, CableModel, positions
-from optimizers import FAILED, Problem, StopRule, make, spec_name
-
-BEFORE = "before"
-REFERENCE_STATUS = "reference"
+from optimizers import FAILED, EvaluationCounts, Problem, StopRule, make, spec_name
+from optimizers.run import CellLimits, Outcome, run_one
 
 
 @dataclass(frozen=True)
@@ -44,15 +50,27 @@ class Protocol:
     def n_train(self) -> int:
         return round(self.train_fraction * self.case_size)
 
-    def check(self, rows: int) -> None:
+    def check(self, rows: int, parameters: int | None = None) -> None:
+        """Refuses a protocol that ``rows`` data rows cannot serve, or whose training share is
+        too small to identify ``parameters`` free parameters (a case needs more training rows)."""
         if self.cases < 1:
             raise ValueError(f"--cases must be at least 1, got {self.cases}")
-        if not 0 < self.n_train < self.case_size:
+        if not math.isfinite(self.train_fraction) or not 0 < self.n_train < self.case_size:
             raise ValueError(f"a case of {self.case_size} samples with train fraction {self.train_fraction} "
                              f"leaves no training or no validation samples")
         if rows < self.case_size:
             raise ValueError(f"the data set has {rows} samples; a case needs {self.case_size} "
                              f"(set --case-size to at most {rows})")
+        if parameters is not None and self.n_train <= parameters:
+            raise ValueError(f"a case of {self.case_size} samples trains on {self.n_train} rows, too few for "
+                             f"{parameters} free parameters (a case needs more training rows than parameters: "
+                             f"--case-size at least {math.ceil((parameters + 1) / self.train_fraction)})")
+
+    def describe(self) -> dict:
+        """The protocol as plain data (the run manifest; a resumed run must match it)."""
+        return {"cases": self.cases, "case_size": self.case_size, "train_fraction": self.train_fraction,
+                "seed": self.seed, "stop": {"tol": self.stop.tol, "max_iter": self.stop.max_iter,
+                                            "patience": self.stop.patience}}
 
 
 @dataclass(frozen=True)
@@ -95,17 +113,6 @@ def setup_case(dataset: Dataset, case: Case) -> CaseSetup:
     return CaseSetup(case, problem, train, validation)
 
 
-@dataclass
-class RunRecords:
-    """Raw records as lists of dicts, one list per output file."""
-
-    records: list[dict] = field(default_factory=list)
-    params: list[dict] = field(default_factory=list)
-    traces: list[dict] = field(default_factory=list)
-    residuals: list[dict] = field(default_factory=list)
-    cases: list[dict] = field(default_factory=list)
-
-
 def residual_metrics(r: torch.Tensor) -> dict:
     """Validation metrics of residuals ``r: (m,)`` mm (paper eq. 32; ``mae`` is its "STD")."""
     r = r.detach()
@@ -118,7 +125,7 @@ def residual_metrics(r: torch.Tensor) -> dict:
 
 
 def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
-    """Errors against a known truth (synthetic data only).
+    """Errors against a known truth (synthetic data only; ``{}`` otherwise).
 
     ``noise_free_rmse_mm``: the cable lengths the identified model predicts at the validation
     poses against the true, noise-free ones: the accuracy that matters, without the noise.
@@ -131,7 +138,7 @@ def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
         return {}
     kinds = setup.problem.kinds
     err = x - dataset.truth.x
-    by_kind = lambda kind: float(err[[k == kind for k in kinds]].square().mean().sqrt())
+    by_kind = lambda kind: float(err[[k == kind for k in kinds]].square().mean().sqrt())  # noqa: E731
     poses = setup.validation.poses
     p_true = positions(poses, dataset.truth.x[None])[0]
     p_est = positions(poses, x[None])[0]
@@ -145,115 +152,144 @@ def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
     }
 
 
-def _record_solution(out: RunRecords, dataset: Dataset, setup: CaseSetup, method: str, paper_id: str,
-                     x: torch.Tensor, base: dict) -> None:
-    r = setup.validation.residuals(x[None])[0]
+def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, x: torch.Tensor,
+                   base: dict, traces: tuple[TraceRecord, ...] = (), cases: tuple[CaseRecord, ...] = ()) -> Cell:
+    """The cell of parameters ``x: (p,)``: validation metrics, params and residuals."""
+    index = setup.case.index
+    r = setup.validation.residuals(x[None])[0]  # (m,)
     train_rmse = float(setup.train.residuals(x[None])[0].square().mean().sqrt())
-    out.records.append({"method": method, "paper_id": paper_id, "case": setup.case.index, **base,
-                        **residual_metrics(r), "train_rmse": train_rmse, **truth_metrics(dataset, setup, x)})
+    record = MethodRecord(method=method, paper_id=paper_id, case=index, **base, **residual_metrics(r),
+                          train_rmse=train_rmse, **truth_metrics(dataset, setup, x))
     layout = setup.train.layout
-    out.params.append({"method": method, "case": setup.case.index,
-                       **dict(zip(layout.names, layout.to_display(x).tolist()))})
-    out.residuals += [{"method": method, "case": setup.case.index, "sample": int(s), "residual": float(v)}
-                      for s, v in zip(setup.case.validation.tolist(), r.tolist())]
+    params = ParamsRecord(method, index, dict(zip(layout.names, layout.to_display(x).tolist())))
+    residuals = tuple(ResidualRecord(method, index, int(s), float(v))
+                      for s, v in zip(setup.case.validation.tolist(), r.tolist()))
+    return Cell(record, params, traces, residuals, cases)
 
 
-def run_method(out: RunRecords, dataset: Dataset, setup: CaseSetup, spec: str, protocol: Protocol) -> None:
-    """Runs one method on one case and appends its records; a failure is recorded, not raised."""
-    case = setup.case
-    method = spec.strip()  # the label: the spec as given, so "lm" and "lm:mu0=1" stay apart
-    paper_id = ""
-    problem = setup.problem.fresh()
-    generator = torch.Generator().manual_seed(case_seed(protocol, case))
-    start = time.perf_counter()
+def before_cell(dataset: Dataset, case: Case) -> Cell:
+    """The baseline of a case (nominal DH, anchor fitted on the training set) and its split."""
+    setup = setup_case(dataset, case)
+    split = tuple(CaseRecord(case.index, int(s), role)
+                  for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
+    base = {"status": REFERENCE, "message": "nominal DH, anchor fitted on the training set", "seconds": 0.0,
+            "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
+    return _solution_cell(dataset, setup, BEFORE, "", setup.problem.x0, base, cases=split)
+
+
+def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
+                limits: CellLimits = CellLimits()) -> Cell:
+    """One method on one case, from a setup built for this cell alone; a failure is recorded, not raised.
+
+    The record is labelled with the spec as given (stripped), so ``lm`` and ``lm:mu0=1`` stay apart;
+    ``paper_id`` is set when the spec is a paper method with its default settings."""
+    method = spec.strip()
     try:
         optimizer = make(spec)  # the CLI checks specs before the run; a library caller may not
-        if method == spec_name(optimizer):
-            paper_id = getattr(optimizer, "paper_id", None) or ""
-        result = optimizer.minimize(problem, problem.x0, protocol.stop, generator)
-        seconds = time.perf_counter() - start
-        if result.status == FAILED:
-            raise RuntimeError(result.message)
-        if not bool(torch.isfinite(result.x).all()):
-            raise RuntimeError("returned non-finite parameters")
-        if result.x.shape != problem.x0.shape:
-            raise RuntimeError(f"returned parameters of shape {tuple(result.x.shape)}, expected {tuple(problem.x0.shape)}")
-    except Exception as err:
-        seconds = time.perf_counter() - start
-        where = traceback.extract_tb(err.__traceback__)[-1]
-        out.records.append({
-            "method": method, "paper_id": paper_id, "case": case.index, "status": FAILED,
-            "message": f"{type(err).__name__}: {err} (at {where.filename}:{where.lineno})",
-            "seconds": seconds, "iterations": 0, "residual_evals": problem.counts.residuals,
-            "jacobian_evals": problem.counts.jacobians, "pose_evals": problem.counts.poses,
-            "rmse": math.nan, "mae": math.nan, "std": math.nan, "max": math.nan, "train_rmse": math.nan,
-        })
-        return
-    base = {"status": result.status, "message": result.message, "seconds": seconds,
+    except (ValueError, KeyError, TypeError) as err:
+        return Cell(failed_record(method, "", case.index, FAILED, f"bad method spec: {err}", 0.0,
+                                  EvaluationCounts()))
+    paper_id = (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
+    setup = setup_case(dataset, case)
+    outcome = run_one(optimizer, setup.problem, protocol.stop, case_seed(protocol, case), limits)
+    return outcome_cell(dataset, setup, method, paper_id, outcome)
+
+
+def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, outcome: Outcome) -> Cell:
+    """The cell of an :class:`~optimizers.run.Outcome`: full records when it has a result (also
+    ``out_of_bounds``, whose metrics are kept but left out of the tables), else the failure alone."""
+    counts = outcome.counts
+    if outcome.result is None:
+        return Cell(failed_record(method, paper_id, setup.case.index, outcome.status, outcome.message,
+                                  outcome.seconds, counts))
+    result = outcome.result
+    base = {"status": outcome.status, "message": outcome.message, "seconds": outcome.seconds,
             "iterations": result.iterations, "residual_evals": result.residual_evals,
-            "jacobian_evals": result.jacobian_evals, "pose_evals": problem.counts.poses}
-    _record_solution(out, dataset, setup, method, paper_id, result.x, base)
+            "jacobian_evals": result.jacobian_evals, "pose_evals": counts.poses}
     val_rmse = setup.validation.residuals(result.trace).square().mean(dim=1).sqrt()  # (T,)
     stage_of = [1] + [s + 1 for s, n in enumerate(result.stages or (result.iterations,)) for _ in range(n)]
-    out.traces += [
-        {"method": method, "case": case.index, "iteration": k, "stage": stage_of[min(k, len(stage_of) - 1)],
-         "train_loss": float(result.loss_trace[k]), "val_rmse": float(val_rmse[k])}
-        for k in range(len(val_rmse))
-    ]
+    traces = tuple(TraceRecord(method, setup.case.index, k, stage_of[min(k, len(stage_of) - 1)],
+                               float(result.loss_trace[k]), float(val_rmse[k])) for k in range(len(val_rmse)))
+    return _solution_cell(dataset, setup, method, paper_id, result.x, base, traces)
 
 
-def run_case(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol,
-             on_step: Callable[[str, int], None] | None = None) -> RunRecords:
-    """The ``before`` row and every method on one case."""
-    out = RunRecords()
-    setup = setup_case(dataset, case)
-    out.cases += [{"case": case.index, "sample": int(s), "role": role}
-                  for role, rows in (("train", case.train), ("validation", case.validation))
-                  for s in rows.tolist()]
-    base = {"status": REFERENCE_STATUS, "message": "nominal DH, anchor fitted on the training set",
-            "seconds": 0.0, "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
-    _record_solution(out, dataset, setup, BEFORE, "", setup.problem.x0, base)
-    for spec in methods:
-        run_method(out, dataset, setup, spec, protocol)
-        if on_step is not None:
-            on_step(spec, case.index)
-    return out
+class CellSink(TypingProtocol):
+    """Where finished cells go (the run folder's checkpoints); must pickle for worker processes."""
+
+    def done(self, case: int, method: str) -> bool: ...
+
+    def put(self, cell: Cell) -> None: ...
 
 
-def _run_case_in_worker(args) -> RunRecords:
-    dataset, case, methods, protocol, threads = args
+def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol, limits: CellLimits,
+               sink: CellSink | None = None, on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
+    """The ``before`` cell and every method's cell of one case that ``sink`` does not hold yet
+    (each handed to ``sink`` as soon as it is finished)."""
+    cells = []
+    for method in [BEFORE, *methods]:
+        if sink is not None and sink.done(case.index, method.strip()):
+            continue
+        cell = before_cell(dataset, case) if method == BEFORE else method_cell(dataset, case, method, protocol, limits)
+        if sink is not None:
+            sink.put(cell)
+        cells.append(cell)
+        if on_step is not None and method != BEFORE:
+            on_step(method, case.index)
+    return cells
+
+
+def _worker_start(threads: int) -> None:
+    """Worker process set-up: the parent decides on SIGINT; die with the parent (Linux)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     torch.set_num_threads(threads)
-    return run_case(dataset, case, methods, protocol)
+    if os.uname().sysname == "Linux":
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+
+
+def _case_in_worker(args) -> list[Cell]:
+    dataset, case, methods, protocol, limits, sink = args
+    return case_cells(dataset, case, methods, protocol, limits, sink)
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
-                   on_step: Callable[[str, int], None] | None = None, jobs: int = 1) -> RunRecords:
-    """Every method on every case. ``on_step(method, case)`` is called after each run (progress bars).
+                   on_step: Callable[[str, int], None] | None = None, jobs: int = 1,
+                   limits: CellLimits = CellLimits(), sink: CellSink | None = None) -> list[Cell]:
+    """Every method on every case; returns the cells computed now (case by case, ``before`` first,
+    then the methods in order), each also handed to ``sink``. ``on_step(method, case)`` is called
+    after each method's cell (progress bars; with ``jobs > 1`` after each case).
 
     ``jobs > 1`` runs cases in that many worker processes (each with this process's torch
-    thread count); the records are the same as with one job, in the same order, except
-    for the wall times. Plug-ins registered at run time (not through an entry point or
-    an importable module) are not seen by the workers.
+    thread count); the records are the same as with one job, except for the wall times.
+    Workers ignore SIGINT (the parent stops them) and die with the parent. Plug-ins
+    registered at run time (not through an entry point or an importable module) are not
+    seen by the workers.
     """
     cases = make_cases(len(dataset), protocol)
     if jobs <= 1:
-        parts = [run_case(dataset, case, methods, protocol, on_step) for case in cases]
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        return [cell for case in cases for cell in case_cells(dataset, case, methods, protocol, limits, sink, on_step)]
+    import multiprocessing
 
-        context = multiprocessing.get_context("spawn")  # no fork after torch has started its threads
-        work = [(dataset, case, methods, protocol, torch.get_num_threads()) for case in cases]
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-            futures = [pool.submit(_run_case_in_worker, item) for item in work]
-            parts = []
-            for case, future in zip(cases, futures):
-                parts.append(future.result())
-                if on_step is not None:
-                    for spec in methods:
-                        on_step(spec, case.index)
-    out = RunRecords()
-    for part in parts:
-        for name in ("records", "params", "traces", "residuals", "cases"):
-            getattr(out, name).extend(getattr(part, name))
-    return out
+    context = multiprocessing.get_context("spawn")  # no fork after torch has started its threads
+    work = [(dataset, case, methods, protocol, limits, sink) for case in cases]
+    pool = context.Pool(processes=jobs, initializer=_worker_start, initargs=(torch.get_num_threads(),))
+    try:
+        cells = []
+        for case, part in zip(cases, pool.imap(_case_in_worker, work)):
+            cells += part
+            if on_step is not None:
+                for method in methods:
+                    on_step(method, case.index)
+        pool.close()
+    except BaseException:
+        pool.terminate()  # an interrupt: end the workers now; the cells they finished are in the sink
+        raise
+    finally:
+        pool.join()
+    return cells

@@ -57,29 +57,40 @@ FIGURES = {  # file stem → (alt text, caption)
 
 
 def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None,
-                 log_y: bool = True) -> Path:
+                 log_y: bool = True, problems: list[str] | tuple[str, ...] = ()) -> Path:
     """Writes every table, figure and ``report.md`` into ``run_dir``; returns the path of ``report.md``.
 
     ``reference``: the method Table 7 compares against every other; ``table5_method``:
     the method whose DH table is shown (default: the best by mean validation RMSE);
-    ``log_y``: logarithmic RMSE axis in Fig. 4.
+    ``log_y``: logarithmic RMSE axis in Fig. 4; ``problems``: what :func:`bench.rundir.validate_run`
+    found wrong with the folder (a report built with ``--allow-partial`` lists them up front).
     """
     run = load_run(run_dir)
     tables = build_tables(run, reference, table5_method)
     write_tables(tables, run.path)
     write_figures(run, run.path, log_y)
     path = run.path / "report.md"
-    path.write_text(report_markdown(run, tables))
+    path.write_text(report_markdown(run, tables, problems))
     return path
 
 
-def report_markdown(run: Run, tables: Tables) -> str:
+def validation_section(problems: list[str] | tuple[str, ...]) -> str:
+    if not problems:
+        return ("The raw files match their checksums in `run.json`, which lists every expected method × case "
+                "record; statuses, metrics and the companion files were checked (`bench.rundir.validate_run`).")
+    return ("**This report was built with `--allow-partial` from a folder that fails validation**; its numbers "
+            "cover only what is there:\n\n" + "\n".join(f"- {problem}" for problem in problems))
+
+
+def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, ...] = ()) -> str:
     records, names = run.records, labels(run.records)
     sections = [
         "# Calibration benchmark report",
         "Built by `bench.report` from the raw records of this folder (`records.csv`, `params.csv`, `traces.csv`, "
         "`residuals.csv`, `cases.csv`, `env.json`); every measured number below is recomputable from them. "
         "Lengths in mm, angles in degrees, times in seconds of wall time per case.",
+        "## Validation of the run folder",
+        validation_section(problems),
         "## Protocol",
         protocol(run),
     ]

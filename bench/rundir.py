@@ -1,41 +1,489 @@
-"""The run folder: raw records written once, read back by every report.
+"""The run folder: written atomically, checkpointed cell by cell, resumable, validated on read.
 
-Files (all CSV with a header; lengths mm, angles degrees):
+A run folder ``OUT`` is only ever replaced whole. A run writes into the staging folder
+``.OUT.partial`` beside it; each finished cell (one method, or the ``before`` baseline, on
+one case; :class:`~bench.records.Cell`) is checkpointed there at once as
+``cells/<case>-<digest of the method>.json``. When every cell is done, the raw files, the
+derived tables and the manifest ``run.json`` are written into the staging folder, which
+then takes ``OUT``'s place in one ``rename`` (Linux ``renameat2(RENAME_EXCHANGE)`` when
+``OUT`` already holds a run, so at every instant ``OUT`` is either the previous complete run
+or the new complete run). ``.OUT.lock`` (``flock``) keeps a second writer out.
 
-* ``records.csv``: one row per method × case: ``method, paper_id, case, status, message,
-  seconds, iterations, residual_evals, jacobian_evals, pose_evals, rmse, mae, std, max,
-  train_rmse`` (validation metrics; ``mae`` is the paper's eq. 32 "STD", ``std`` the true
-  standard deviation) and, for synthetic data, ``param_err_length_mm,
-  param_err_angle_deg, pos_err_rmse_mm`` against the known truth.
-* ``params.csv``: the final parameters per method × case (DH deviations, anchor absolute).
-* ``traces.csv``: per method × case × iteration the best-so-far training loss (mm²) and
-  its validation RMSE (mm), with the cascade stage.
-* ``residuals.csv``: the validation residuals of every method × case × sample.
-* ``cases.csv``: which data rows train and validate each case.
-* ``env.json``: protocol, data (path, sha256, rows), versions, threads, seed, commit, command.
+Files of a complete folder (CSV with a header; lengths mm, angles degrees; columns from
+the record types of :mod:`bench.records`): ``records.csv``, ``params.csv``, ``traces.csv``,
+``residuals.csv``, ``cases.csv``, ``env.json`` (protocol, data, versions, threads, seed,
+commit, command) and ``run.json``: the expected methods × cases, the protocol fingerprint
+a resumed run must match, and the sha256, size and row count of every file.
+
+:func:`validate_run` checks a folder against its manifest (checksums, one record per
+expected method × case, statuses from the fixed vocabulary, finite non-negative metrics,
+params/traces/residuals/cases rows that go with the records); ``report`` refuses a folder
+that fails unless told to report what is there.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import fcntl
+import hashlib
 import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Iterable
 
+import numpy as np
 import pandas as pd
 
-from bench.harness import RunRecords
+from bench.records import BEFORE, RECORD_KINDS, RECORD_STATUSES, REPORTED_STATUSES, Cell, frames
 
-RAW_FILES = ("records", "params", "traces", "residuals", "cases")
-RECORD_COLUMNS = ["method", "paper_id", "case", "status", "message", "seconds", "iterations", "residual_evals",
-                  "jacobian_evals", "pose_evals", "rmse", "mae", "std", "max", "train_rmse"]
+MANIFEST = "run.json"
+FORMAT = 1
+RAW_FILES = tuple(f"{name}.csv" for name in RECORD_KINDS) + ("env.json",)
+CELLS = "cells"
+MIN_FREE_BYTES = 64 * 2**20  # refuse to start a run with less free space than this beside --out
+NON_NEGATIVE = ("seconds", "iterations", "residual_evals", "jacobian_evals", "pose_evals",
+                "rmse", "mae", "std", "max", "train_rmse")
+METRICS = ("rmse", "mae", "std", "max", "train_rmse")
 
 
-def write_run(run_dir: Path, records: RunRecords, env: dict) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
+class RunFolderError(ValueError):
+    """A run folder that cannot be written or read as asked, with where and why."""
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+FILE_MODE = 0o666 & ~_umask()  # what open() would have given the file
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """``path`` holds either its old content or ``data``, never a part (temp file, fsync, rename)."""
+    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(handle, FILE_MODE)
+        with os.fdopen(handle, "wb") as out:
+            out.write(data)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+def _method_digest(method: str) -> str:
+    return hashlib.sha256(method.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class CellStore:
+    """The checkpoints of a run: one JSON file per finished cell (picklable, so worker
+    processes write their cells themselves and a killed run keeps every finished one).
+    JSON keeps float64 exactly (``repr`` round-trips), so a resumed run assembles the same
+    records as an uninterrupted one."""
+
+    directory: Path
+
+    def path(self, case: int, method: str) -> Path:
+        return self.directory / f"case{case:05d}-{_method_digest(method)}.json"
+
+    def done(self, case: int, method: str) -> bool:
+        return self.path(case, method).is_file()
+
+    def put(self, cell: Cell) -> None:
+        doc = {"method": cell.record.method, "case": cell.record.case, "cell": cell.to_json()}
+        _write_atomically(self.path(cell.record.case, cell.record.method), json.dumps(doc).encode())
+
+    def get(self, case: int, method: str) -> Cell:
+        path = self.path(case, method)
+        try:
+            doc = json.loads(path.read_text())
+            if doc["method"] != method or doc["case"] != case:
+                raise ValueError(f"holds {doc['method']!r} case {doc['case']}")
+            return Cell.from_json(doc["cell"])
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise RunFolderError(f"{path}: unreadable checkpoint of {method} case {case} ({err}); "
+                                 f"delete it and --resume to compute that cell again") from None
+
+    def count(self, methods: Iterable[str], cases: Iterable[int]) -> int:
+        return sum(self.done(case, method) for case in cases for method in methods)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a run is to compute: the methods (labels as given, ``before`` not included), the
+    case indices, and the fingerprint (data, robot, protocol) a resumed run must match."""
+
+    methods: tuple[str, ...]
+    cases: tuple[int, ...]
+    fingerprint: dict
+
+    @property
+    def cells(self) -> list[tuple[int, str]]:
+        return [(case, method) for case in self.cases for method in (BEFORE, *self.methods)]
+
+    def to_json(self) -> dict:
+        return {"methods": list(self.methods), "cases": list(self.cases), "fingerprint": self.fingerprint}
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    notes = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            notes += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            notes.append(f"{prefix}{key}: {a!r} then, {b!r} now")
+    return notes
+
+
+def _is_run_folder(path: Path) -> bool:
+    return (path / MANIFEST).is_file() or ((path / "records.csv").is_file() and (path / "env.json").is_file())
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swaps two directories in one step (Linux ``renameat2``); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+class RunFolder:
+    """One run folder being written: staging, lock, checkpoints, the final swap.
+
+    Use: ``open(plan)`` (checks, lock, staging), run the cells into :attr:`store`, then
+    ``commit(env, derive)``; ``close()`` releases the lock (a context manager does both)."""
+
+    def __init__(self, target: Path) -> None:
+        self.target = Path(target)
+        self.staging = self.target.parent / f".{self.target.name}.partial"
+        self.lock_path = self.target.parent / f".{self.target.name}.lock"
+        self.store = CellStore(self.staging / CELLS)
+        self._lock: int | None = None
+        self.resumed_cells = 0
+        self.already_complete = False
+
+    def __enter__(self) -> "RunFolder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- opening ---------------------------------------------------------------------------
+
+    def lock(self) -> None:
+        """Takes the writer's lock (before any other check, so two writers cannot both pass them)."""
+        if self.target.exists() and not self.target.is_dir():
+            raise RunFolderError(f"--out {self.target} is a file, not a folder; choose another --out")
+        try:
+            self.target.parent.mkdir(parents=True, exist_ok=True)
+            handle = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise RunFolderError(f"cannot write beside --out {self.target}: {err.strerror or err}") from None
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(handle)
+            raise RunFolderError(f"another calbench process is writing {self.target} (lock {self.lock_path}); "
+                                 f"wait for it or choose another --out") from None
+        self._lock = handle
+
+    def open(self, plan: Plan, force: bool = False, resume: bool = False) -> None:
+        """Checks and prepares the staging folder for ``plan``; raises :class:`RunFolderError`
+        before any computation if the folder cannot or must not be written."""
+        self.lock()
+        if self.target.is_dir() and any(self.target.iterdir()):
+            if not _is_run_folder(self.target):
+                raise RunFolderError(f"--out {self.target} holds files that are not a calbench run; "
+                                     f"choose another --out (--force replaces run folders only)")
+            if resume and self._complete_run_matches(plan):
+                self.already_complete = True
+                return
+            if not force:
+                raise RunFolderError(f"--out {self.target} holds a run already; pass --force to replace it "
+                                     f"(it stays intact until the new run is complete) or choose another --out")
+        if self.staging.exists():
+            if resume and self._staged_run_complete(plan):  # killed between its last write and the swap
+                self.swap_in()
+                self.already_complete = True
+                return
+            if resume:
+                self._check_resumable(plan)
+                self.resumed_cells = self.store.count(plan.methods + (BEFORE,), plan.cases)
+            elif force:
+                shutil.rmtree(self.staging)
+            else:
+                raise RunFolderError(f"an interrupted run into {self.target} is kept in {self.staging}; continue it "
+                                     f"with --resume (the same command) or discard it with --force")
+        self._check_free_space()
+        try:
+            (self.staging / CELLS).mkdir(parents=True, exist_ok=True)
+            _write_atomically(self.staging / MANIFEST, _json({"format": FORMAT, "complete": False,
+                                                              **plan.to_json()}))
+        except OSError as err:
+            raise RunFolderError(f"cannot write the run folder {self.staging}: {err.strerror or err}") from None
+
+    def _complete_run_matches(self, plan: Plan) -> bool:
+        try:
+            manifest = json.loads((self.target / MANIFEST).read_text())
+        except (OSError, ValueError):
+            return False
+        return manifest.get("complete") is True and {k: manifest.get(k) for k in plan.to_json()} == plan.to_json()
+
+    def _staged_run_complete(self, plan: Plan) -> bool:
+        try:
+            manifest = json.loads((self.staging / MANIFEST).read_text())
+        except (OSError, ValueError):
+            return False
+        return manifest.get("complete") is True and {k: manifest.get(k) for k in plan.to_json()} == plan.to_json()
+
+    def _check_resumable(self, plan: Plan) -> None:
+        try:
+            manifest = json.loads((self.staging / MANIFEST).read_text())
+        except (OSError, ValueError) as err:
+            raise RunFolderError(f"{self.staging}: no readable {MANIFEST} ({err}); discard it with --force") from None
+        old = {k: manifest.get(k) for k in plan.to_json()}
+        notes = _differences(old, plan.to_json())
+        if notes:
+            raise RunFolderError(f"--resume: the interrupted run in {self.staging} was started with other settings "
+                                 f"({'; '.join(notes[:4])}); run the same command, or discard it with --force")
+
+    def _check_free_space(self) -> None:
+        try:
+            stats = os.statvfs(self.target.parent)
+        except OSError:
+            return
+        free = stats.f_bavail * stats.f_frsize
+        if free < MIN_FREE_BYTES:
+            raise RunFolderError(f"only {free / 2**20:.0f} MiB free beside --out {self.target}; a run needs at least "
+                                 f"{MIN_FREE_BYTES / 2**20:.0f} MiB")
+
+    # --- committing ------------------------------------------------------------------------
+
+    def commit(self, plan: Plan, env: dict, derive: Callable[[Path], None] | None = None) -> Path:
+        """Assembles the checkpoints of ``plan`` into the raw files, lets ``derive(staging)`` write
+        the derived files (tables, figures), writes ``run.json`` and swaps the folder into place."""
+        missing = [(case, method) for case, method in plan.cells if not self.store.done(case, method)]
+        if missing:
+            raise RunFolderError(f"{len(missing)} cells are not computed yet (first: {missing[0][1]} case "
+                                 f"{missing[0][0]}); --resume computes them")
+        cells = [self.store.get(case, method) for case, method in plan.cells]
+        write_raw(self.staging, cells, env)
+        write_manifest(self.staging, plan, complete=False)
+        problems = validate_run(self.staging, require_complete=False)
+        if problems:  # the run's own records: a bug in calbench, never to be reported as a result
+            raise RunFolderError(f"the assembled records fail validation ({'; '.join(problems[:3])}); the cells "
+                                 f"are kept in {self.staging / CELLS}")
+        if derive is not None:
+            derive(self.staging)
+        write_manifest(self.staging, plan)
+        shutil.rmtree(self.staging / CELLS)
+        return self.swap_in()
+
+    def swap_in(self, source: Path | None = None) -> Path:
+        """Puts the complete folder ``source`` (default: the staging folder) in the target's place;
+        the previous run, if any, is removed. Without ``renameat2`` (not Linux) the old run is moved
+        aside first, so a kill between the two renames leaves it in ``.OUT.old``."""
+        source = self.staging if source is None else source
+        if self.target.exists():
+            if not _exchange(source, self.target):
+                old = self.target.parent / f".{self.target.name}.old"
+                shutil.rmtree(old, ignore_errors=True)
+                os.rename(self.target, old)
+                os.rename(source, self.target)
+                shutil.rmtree(old)
+                return self.target
+            shutil.rmtree(source)
+        else:
+            os.rename(source, self.target)
+        return self.target
+
+    def rebuild(self, derive: Callable[[Path], None]) -> Path:
+        """Rewrites the derived files of the complete run in the target: a copy of the folder gets
+        ``derive(copy)`` and takes the target's place in one swap, so a kill leaves the old files.
+        ``run.json`` keeps its raw-file checksums as written by the run (a changed raw file is not
+        blessed by a rebuild) and gains those of the derived files."""
+        self.lock()
+        work = self.target.parent / f".{self.target.name}.rebuild"
+        shutil.rmtree(work, ignore_errors=True)
+        try:
+            shutil.copytree(self.target, work)
+            derive(work)
+            manifest_path = work / MANIFEST
+            if manifest_path.is_file():
+                manifest = json.loads(manifest_path.read_text())
+                files = manifest.get("files", {})
+                for path in sorted(p for p in work.iterdir() if p.is_file() and p.name != MANIFEST):
+                    if path.name not in RAW_FILES:
+                        files[path.name] = {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": _rows(path)}
+                _write_atomically(manifest_path, _json({**manifest, "files": files}))
+        except BaseException:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+        return self.swap_in(work)
+
+    def close(self) -> None:
+        if self._lock is not None:
+            os.close(self._lock)
+            self._lock = None
+
+
+def _json(doc: dict) -> bytes:
+    return (json.dumps(doc, indent=2, default=str) + "\n").encode()
+
+
+def write_raw(folder: Path, cells: list[Cell], env: dict) -> None:
+    """The five raw CSV files of ``cells`` (in the given order) and ``env.json``."""
+    for name, frame in frames(cells).items():
+        _write_atomically(folder / f"{name}.csv", frame.to_csv(index=False).encode())
+    _write_atomically(folder / "env.json", _json(env))
+
+
+def _rows(path: Path) -> int | None:
+    if path.suffix != ".csv":
+        return None
+    with open(path, "rb") as handle:
+        return max(sum(1 for _ in handle) - 1, 0)
+
+
+def write_manifest(folder: Path, plan: Plan, complete: bool = True) -> None:
+    """``run.json``: the plan and the sha256, size and data rows of every file in ``folder``;
+    ``complete`` only once the derived files are written too (a resume swaps such a folder in)."""
+    files = {}
+    for path in sorted(p for p in folder.iterdir() if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")):
+        files[path.name] = {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": _rows(path)}
+    _write_atomically(folder / MANIFEST, _json({"format": FORMAT, "complete": complete, **plan.to_json(),
+                                                "cells": len(plan.cells), "files": files}))
+
+
+def read_plan(folder: Path) -> Plan:
+    manifest = json.loads((Path(folder) / MANIFEST).read_text())
+    return Plan(tuple(manifest["methods"]), tuple(manifest["cases"]), manifest["fingerprint"])
+
+
+# --- validation --------------------------------------------------------------------------------
+
+
+def validate_run(folder: str | Path, require_complete: bool = True) -> list[str]:
+    """What is wrong with a run folder, one sentence each (``[]``: it is complete and consistent).
+
+    Raises :class:`RunFolderError` when there is nothing to validate (no folder, no raw files)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise RunFolderError(f"{folder}: not a complete run folder (no such folder)")
+    missing = [name for name in RAW_FILES if not (folder / name).is_file()]
+    if missing:
+        raise RunFolderError(f"{folder}: not a complete run folder, missing {', '.join(missing)}")
+    problems: list[str] = []
+    try:
+        manifest = json.loads((folder / MANIFEST).read_text())
+    except FileNotFoundError:
+        return [f"no {MANIFEST}: the folder was not written by a complete calbench run, so nothing says which "
+                f"methods and cases it should hold"]
+    except ValueError as err:
+        return [f"{MANIFEST} is not valid JSON ({err})"]
+    if require_complete and manifest.get("complete") is not True:
+        problems.append(f"{MANIFEST} says the run is not complete")
     for name in RAW_FILES:
-        frame = pd.DataFrame(getattr(records, name))
-        if name == "records":
-            extra = [c for c in frame.columns if c not in RECORD_COLUMNS]
-            frame = frame.reindex(columns=RECORD_COLUMNS + extra)
-        frame.to_csv(run_dir / f"{name}.csv", index=False)
-    (run_dir / "env.json").write_text(json.dumps(env, indent=2, default=str) + "\n")
+        expected = manifest.get("files", {}).get(name)
+        if expected is None:
+            problems.append(f"{name} is not listed in {MANIFEST}")
+        elif sha256(folder / name) != expected.get("sha256"):
+            problems.append(f"{name} differs from its checksum in {MANIFEST} (changed or cut after the run: "
+                            f"{(folder / name).stat().st_size} bytes, {expected.get('bytes')} written)")
+    try:
+        plan = read_plan(folder)
+        tables = {name: pd.read_csv(folder / f"{name}.csv") for name in RECORD_KINDS}
+    except (KeyError, ValueError, pd.errors.ParserError) as err:
+        return problems + [f"the raw files cannot be read ({type(err).__name__}: {err})"]
+    return problems + _record_problems(plan, tables)
 
+
+def _record_problems(plan: Plan, tables: dict[str, pd.DataFrame]) -> list[str]:
+    records = tables["records"]
+    problems = []
+    needed = {"method", "case", "status", *NON_NEGATIVE}
+    absent = sorted(needed - set(records.columns))
+    if absent:
+        return [f"records.csv lacks the column(s) {', '.join(absent)}"]
+    keys = list(zip(records["method"].astype(str), pd.to_numeric(records["case"], errors="coerce")))
+    expected = {(method, case) for case, method in plan.cells}
+    seen = pd.Series(keys).value_counts()
+    lacking = sorted(expected - set(keys), key=str)
+    if lacking:
+        problems.append(f"records.csv lacks {len(lacking)} of the {len(expected)} expected method × case records "
+                        f"(first: {', '.join(f'{m} case {c}' for m, c in lacking[:3])})")
+    extra = [k for k in seen.index if k not in expected]
+    if extra:
+        problems.append(f"records.csv holds {len(extra)} records that {MANIFEST} does not list (first: {extra[0]})")
+    repeated = [k for k, n in seen.items() if n > 1]
+    if repeated:
+        problems.append(f"records.csv repeats {len(repeated)} method × case records (first: {repeated[0]})")
+    bad_status = sorted(set(records["status"].astype(str)) - set(RECORD_STATUSES))
+    if bad_status:
+        problems.append(f"records.csv has unknown status(es) {', '.join(bad_status)}")
+    reported = records[records["status"].isin(REPORTED_STATUSES)]
+    for column in NON_NEGATIVE:
+        values = pd.to_numeric(reported[column], errors="coerce").to_numpy(dtype=float)
+        bad = ~np.isfinite(values) | (values < 0)
+        if bad.any():
+            row = reported.iloc[int(np.argmax(bad))]
+            problems.append(f"records.csv: {column} must be a finite number ≥ 0 for a reported record, "
+                            f"got {row[column]!r} for {row['method']} case {row['case']} ({int(bad.sum())} such)")
+    usable = set(zip(reported["method"].astype(str), reported["case"]))
+    problems += _companion_problems(tables, usable, reported)
+    return problems
+
+
+def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: pd.DataFrame) -> list[str]:
+    """params, traces, residuals and cases rows that go with the reported records."""
+    problems = []
+    params = tables["params"]
+    have = set(zip(params["method"].astype(str), params["case"])) if len(params) else set()
+    if usable - have:
+        problems.append(f"params.csv lacks the parameters of {len(usable - have)} reported records")
+    cases = tables["cases"]
+    split = cases.groupby("case")["role"].value_counts().unstack(fill_value=0) if len(cases) else pd.DataFrame()
+    residuals = tables["residuals"]
+    counts = residuals.groupby(["method", "case"]).size() if len(residuals) else pd.Series(dtype=int)
+    short = [key for key in usable
+             if "validation" in split.columns and key[1] in split.index
+             and counts.get(key, 0) != split.loc[key[1], "validation"]]
+    if short:
+        problems.append(f"residuals.csv does not hold one residual per validation sample for {len(short)} "
+                        f"reported records (first: {short[0][0]} case {short[0][1]})")
+    traced = reported[reported["method"] != BEFORE]
+    traces = tables["traces"]
+    lengths = traces.groupby(["method", "case"]).size() if len(traces) else pd.Series(dtype=int)
+    untraced = [(r.method, r.case) for r in traced.itertuples() if lengths.get((r.method, r.case), 0) != r.iterations + 1]
+    if untraced:
+        problems.append(f"traces.csv does not hold iterations + 1 rows for {len(untraced)} reported records "
+                        f"(first: {untraced[0][0]} case {untraced[0][1]})")
+    missing_cases = sorted(set(reported["case"]) - set(split.index))
+    if missing_cases:
+        problems.append(f"cases.csv lacks the split of case(s) {', '.join(map(str, missing_cases[:5]))}")
+    return problems

@@ -8,8 +8,8 @@ for reading; written by :func:`markdown_table`, no ``tabulate`` dependency).
 
 Conventions shared by every table:
 
-- A record is *failed* when its status is ``"failed"`` or its validation RMSE is not
-  finite; failed records are excluded from every mean, spread and test and are
+- A record is *failed* when its status is ``"failed"``, ``"timeout"`` or ``"out_of_bounds"``
+  or its validation RMSE is not finite; failed records are excluded from every mean, spread and test and are
   counted in the ``failed`` column (the report lists them with their messages).
 - Spread over cases is the sample standard deviation (``ddof = 1``); with a single
   successful case it is undefined (NaN, printed as the mean alone).
@@ -31,8 +31,9 @@ import numpy as np
 import pandas as pd
 
 from bench import stats
+from bench.records import REPORTED_STATUSES
 
-BEFORE, FAILED = "before", "failed"
+BEFORE = "before"
 SPREAD = ("rmse", "mae", "std", "max", "train_rmse", "seconds")  # mean and sd over cases in Table 6
 COUNTS = ("iterations", "residual_evals", "jacobian_evals", "pose_evals")  # mean over cases
 TRUTH = ("noise_free_rmse_mm", "param_err_length_mm", "param_err_angle_deg", "pos_err_rmse_mm")
@@ -76,8 +77,9 @@ def load_run(run_dir: str | Path) -> Run:
 
 
 def failed_mask(records: pd.DataFrame) -> pd.Series:
-    """True for the records that count as failed (status "failed" or no finite RMSE)."""
-    return (records["status"] == FAILED) | ~np.isfinite(records["rmse"].astype(float))
+    """True for the records left out of the tables: status ``failed``, ``timeout`` or ``out_of_bounds``
+    (anything but a method's own stop or the baseline), or no finite RMSE."""
+    return ~records["status"].isin(REPORTED_STATUSES) | ~np.isfinite(records["rmse"].astype(float))
 
 
 def successful(records: pd.DataFrame) -> pd.DataFrame:

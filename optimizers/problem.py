@@ -144,8 +144,10 @@ class Problem:
                    getattr(model, "linearize", None))
 
     def fresh(self) -> "Problem":
-        """The same problem with zeroed counters."""
-        return replace(self, counts=EvaluationCounts())
+        """The same problem with zeroed counters and its own copies of ``x0`` and the bounds, so
+        a method that edits them in place cannot reach the next one (:func:`optimizers.run.run_one`)."""
+        return replace(self, x0=self.x0.clone(), lower=self.lower.clone(), upper=self.upper.clone(),
+                       counts=EvaluationCounts())
 
 
 @dataclass(frozen=True)
@@ -172,8 +174,8 @@ class StopRule:
     def __post_init__(self) -> None:
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be at least 1, got {self.max_iter}")
-        if self.tol < 0 or self.patience < 1:
-            raise ValueError(f"tol must be ≥ 0 and patience ≥ 1, got tol={self.tol}, patience={self.patience}")
+        if not math.isfinite(self.tol) or self.tol < 0 or self.patience < 1:
+            raise ValueError(f"tol must be a finite number ≥ 0 and patience ≥ 1, got tol={self.tol}, patience={self.patience}")
 
     def with_max_iter(self, max_iter: int) -> "StopRule":
         return replace(self, max_iter=max_iter)

@@ -9,7 +9,8 @@ import torch
 
 from bench.data import load_table, synthetic_dataset
 from bench.harness import Protocol, make_cases, run_experiment, setup_case
-from bench.rundir import write_run
+from bench.records import frames
+from bench.rundir import write_raw
 from optimizers import register
 
 
@@ -62,9 +63,9 @@ class ReturnsNaN:
 def synthetic_run(tmp_path_factory):
     data = synthetic_dataset()
     protocol = Protocol(cases=3, seed=1)
-    records = run_experiment(data, ["lm", "test-explodes", "test-nan"], protocol)
+    cells = run_experiment(data, ["lm", "test-explodes", "test-nan"], protocol)
     run_dir = tmp_path_factory.mktemp("run")
-    write_run(run_dir, records, {"seed": 1})
+    write_raw(run_dir, cells, {"seed": 1})
     return data, protocol, run_dir
 
 
@@ -126,7 +127,7 @@ def test_every_reported_number_is_recomputable(synthetic_run):
 def test_robotcali_paper_protocol(robotcali_new):
     """The core issue's bar: before near 2.7 mm, lm clearly below it."""
     data = load_table(robotcali_new)
-    records = pd.DataFrame(run_experiment(data, ["lm"], Protocol()).records)
+    records = frames(run_experiment(data, ["lm"], Protocol()))["records"]
     mean = records.groupby("method")["rmse"].mean()
     assert 2.3 < mean["before"] < 3.0
     assert mean["lm"] < 0.9 * mean["before"]

@@ -1,0 +1,164 @@
+"""The typed records of a run: one frozen dataclass per record kind, one CSV file each.
+
+The CSV columns are derived from the dataclass fields (:func:`columns`), never kept as a
+hand-written list. Lengths in mm, angles in degrees, times in seconds.
+
+* :class:`MethodRecord` → ``records.csv``: one row per method × case (and the ``before``
+  baseline per case): status, message, cost, validation metrics (``mae`` is the paper's
+  eq. 32 "STD", ``std`` the true standard deviation), training RMSE and, where a truth is
+  known (synthetic data), the errors against it (NaN otherwise).
+* :class:`ParamsRecord` → ``params.csv``: the final parameters per method × case, one
+  column per parameter name (DH deviations in mm/degrees, the anchor absolute in mm).
+* :class:`TraceRecord` → ``traces.csv``: per method × case × iteration the best-so-far
+  training loss (mm²), its validation RMSE (mm) and the cascade stage.
+* :class:`ResidualRecord` → ``residuals.csv``: the validation residuals per method × case × sample.
+* :class:`CaseRecord` → ``cases.csv``: which data rows train and validate each case.
+
+A :class:`Cell` is everything one method (or the baseline) wrote for one case; it is the
+unit that a run checkpoints, resumes and assembles (:mod:`bench.rundir`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import pandas as pd
+
+from optimizers.run import FAILED, OUTCOME_STATUSES, USABLE_STATUSES
+
+BEFORE = "before"
+REFERENCE = "reference"  # the status of the before row
+RECORD_STATUSES = OUTCOME_STATUSES + (REFERENCE,)
+REPORTED_STATUSES = USABLE_STATUSES + (REFERENCE,)  # records whose metrics enter the tables
+NAN = math.nan
+
+
+@dataclass(frozen=True)
+class MethodRecord:
+    method: str
+    paper_id: str
+    case: int
+    status: str
+    message: str
+    seconds: float
+    iterations: int
+    residual_evals: int
+    jacobian_evals: int
+    pose_evals: int
+    rmse: float = NAN
+    mae: float = NAN
+    std: float = NAN
+    max: float = NAN
+    train_rmse: float = NAN
+    noise_free_rmse_mm: float = NAN
+    param_err_length_mm: float = NAN
+    param_err_angle_deg: float = NAN
+    pos_err_rmse_mm: float = NAN
+
+
+@dataclass(frozen=True)
+class ParamsRecord:
+    method: str
+    case: int
+    values: dict[str, float]  # parameter name → value in display units; one CSV column each
+
+    def row(self) -> dict[str, Any]:
+        return {"method": self.method, "case": self.case, **self.values}
+
+
+@dataclass(frozen=True)
+class TraceRecord:
+    method: str
+    case: int
+    iteration: int
+    stage: int
+    train_loss: float
+    val_rmse: float
+
+
+@dataclass(frozen=True)
+class ResidualRecord:
+    method: str
+    case: int
+    sample: int
+    residual: float
+
+
+@dataclass(frozen=True)
+class CaseRecord:
+    case: int
+    sample: int
+    role: str  # "train" or "validation"
+
+
+RECORD_KINDS: dict[str, type] = {
+    "records": MethodRecord, "params": ParamsRecord, "traces": TraceRecord,
+    "residuals": ResidualRecord, "cases": CaseRecord,
+}
+"""Raw file stem → record type, in the order the files are written."""
+
+
+def columns(kind: type) -> list[str]:
+    """The CSV columns of a record type (``ParamsRecord``: only the leading ones)."""
+    return [f.name for f in fields(kind) if f.name != "values"]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """What one method (or ``before``) produced on one case: its record and the rows that go
+    with it. ``cases`` is filled only in the ``before`` cell (one per case)."""
+
+    record: MethodRecord
+    params: ParamsRecord | None = None
+    traces: tuple[TraceRecord, ...] = ()
+    residuals: tuple[ResidualRecord, ...] = ()
+    cases: tuple[CaseRecord, ...] = field(default=())
+
+    def to_json(self) -> dict:
+        return {"record": asdict(self.record), "params": None if self.params is None else asdict(self.params),
+                "traces": [asdict(t) for t in self.traces], "residuals": [asdict(r) for r in self.residuals],
+                "cases": [asdict(c) for c in self.cases]}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "Cell":
+        return cls(
+            record=MethodRecord(**doc["record"]),
+            params=None if doc["params"] is None else ParamsRecord(**doc["params"]),
+            traces=tuple(TraceRecord(**t) for t in doc["traces"]),
+            residuals=tuple(ResidualRecord(**r) for r in doc["residuals"]),
+            cases=tuple(CaseRecord(**c) for c in doc["cases"]),
+        )
+
+
+def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
+    """The five raw tables of ``cells`` (in the given order), columns from the record types."""
+    rows: dict[str, list] = {name: [] for name in RECORD_KINDS}
+    for cell in cells:
+        rows["records"].append(asdict(cell.record))
+        if cell.params is not None:
+            rows["params"].append(cell.params.row())
+        rows["traces"] += [asdict(t) for t in cell.traces]
+        rows["residuals"] += [asdict(r) for r in cell.residuals]
+        rows["cases"] += [asdict(c) for c in cell.cases]
+    out = {}
+    for name, kind in RECORD_KINDS.items():
+        frame = pd.DataFrame(rows[name])
+        leading = columns(kind)
+        out[name] = frame.reindex(columns=leading + [c for c in frame.columns if c not in leading])
+    return out
+
+
+def failed_record(method: str, paper_id: str, case: int, status: str, message: str, seconds: float,
+                  counts) -> MethodRecord:
+    """The record of a cell without a usable result (``status``: failed, timeout, out_of_bounds)."""
+    assert status != REFERENCE and status in RECORD_STATUSES, status
+    return MethodRecord(method, paper_id, case, status, message, seconds, 0, counts.residuals, counts.jacobians,
+                        counts.poses)
+
+
+__all__ = [
+    "BEFORE", "FAILED", "REFERENCE", "RECORD_STATUSES", "REPORTED_STATUSES", "MethodRecord", "ParamsRecord",
+    "TraceRecord", "ResidualRecord", "CaseRecord", "Cell", "RECORD_KINDS", "columns", "frames", "failed_record",
+]

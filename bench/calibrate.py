@@ -9,6 +9,7 @@ model with the anchor pre-fitted, and returns the calibrated :class:`DHTable`, w
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -16,7 +17,8 @@ import torch
 from bench.data import Dataset
 from bench.harness import residual_metrics
 from kinematics import CableModel, DHTable, ParameterLayout
-from optimizers import FAILED, Problem, Result, StopRule, make
+from optimizers import Problem, Result, StopRule, make
+from optimizers.run import CellLimits, run_one
 
 
 @dataclass(frozen=True)
@@ -41,9 +43,11 @@ class Calibration:
                 "message": self.result.message, "iterations": self.result.iterations, "parameters": params}
 
 
-def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0) -> Calibration:
-    """Fits ``spec`` on ``1 − holdout`` of the rows (seeded draw) and reports on the rest."""
-    if not 0.0 <= holdout < 1.0:
+def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
+              limits: CellLimits = CellLimits()) -> Calibration:
+    """Fits ``spec`` on ``1 − holdout`` of the rows (seeded draw) and reports on the rest; the fit
+    runs as every cell of a run does (:func:`optimizers.run.run_one`, within ``limits``)."""
+    if not math.isfinite(holdout) or not 0.0 <= holdout < 1.0:
         raise ValueError(f"--holdout must be in [0, 1), got {holdout}")
     optimizer = make(spec)
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))
@@ -57,9 +61,10 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     train = CableModel(poses.subset(train_rows), dataset.lengths[train_rows])
     check = CableModel(poses.subset(holdout_rows), dataset.lengths[holdout_rows]) if n_holdout else train
     problem = Problem.from_model(train, train.layout.x0(train.fit_anchor()))
-    result = optimizer.minimize(problem, problem.x0, stop, torch.Generator().manual_seed(seed))
-    if result.status == FAILED or not bool(torch.isfinite(result.x).all()):
-        raise ValueError(f"{spec} failed: {result.message}")
+    outcome = run_one(optimizer, problem, stop, seed, limits)
+    if not outcome.usable or outcome.result is None:
+        raise ValueError(f"{spec} {outcome.status}: {outcome.message}")
+    result = outcome.result
     n_dh = train.layout.n_dh
     return Calibration(
         robot=dataset.robot.calibrated(result.x, name=f"{dataset.robot.name} calibrated by {spec}"),

@@ -43,6 +43,7 @@ from bench.data import Dataset
 from bench.harness import CaseSetup, Protocol, case_seed, make_cases, setup_case
 from bench.tables import markdown_table
 from optimizers import FAILED, Problem, Result, StopRule, available, make
+from optimizers.run import Outcome, run_one
 
 OK, SKIPPED = "ok", "skipped"
 
@@ -313,28 +314,22 @@ def _failure(err: Exception) -> str:
     return f"{type(err).__name__}: {err}"
 
 
-def _run_ours(spec: str, setup: CaseSetup, seed: int, stop: StopRule) -> tuple:
-    """``(optimizer, result or the exception it raised, seconds)``, run as the harness runs it."""
+def _run_ours(spec: str, setup: CaseSetup, seed: int, stop: StopRule) -> tuple[object, Outcome]:
+    """``(optimizer, outcome)``, run as the harness runs it (:func:`optimizers.run.run_one`)."""
     optimizer = make(spec)
-    problem = setup.problem.fresh()
-    generator = torch.Generator().manual_seed(seed)
-    start = time.perf_counter()
-    try:
-        result = optimizer.minimize(problem, problem.x0, stop, generator)
-    except Exception as err:
-        result = err
-    return optimizer, result, time.perf_counter() - start
+    return optimizer, run_one(optimizer, setup.problem, stop, seed)
 
 
 def _compare(pair: Pair, library: ModuleType, setup: CaseSetup, seed: int, stop: StopRule, ours_runs: dict) -> dict:
     """One row: ours (from ``ours_runs``, a cache by spec, or run now) then the peer on one case."""
     if pair.ours not in ours_runs:
         ours_runs[pair.ours] = _run_ours(pair.ours, setup, seed, stop)
-    optimizer, result, seconds = ours_runs[pair.ours]
+    optimizer, outcome = ours_runs[pair.ours]
     row = {"pair": pair.name, "case": setup.case.index, "ours": pair.ours, "peer": pair.peer, "status": OK,
-           "note": "", "before_rmse": _rmse(setup, setup.problem.x0), "ours_seconds": seconds}
-    if isinstance(result, Exception) or result.status == FAILED:
-        return {**row, "status": FAILED, "note": f"ours failed: {_failure(result) if isinstance(result, Exception) else result.message}"}
+           "note": "", "before_rmse": _rmse(setup, setup.problem.x0), "ours_seconds": outcome.seconds}
+    if not outcome.usable:
+        return {**row, "status": FAILED, "note": f"ours {outcome.status}: {outcome.message}"}
+    result = outcome.result
     row.update(ours_rmse=_rmse(setup, result.x), ours_train_loss=_train_loss(setup, result.x),
                ours_iterations=result.iterations, ours_residual_evals=result.residual_evals,
                ours_jacobian_evals=result.jacobian_evals)

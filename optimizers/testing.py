@@ -26,7 +26,8 @@ from kinematics.measurement import CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import random_joint_angles, random_truth, simulate_cable_lengths
 from optimizers.problem import STATUSES, Problem, StopRule
-from optimizers.registry import make
+from optimizers import make
+from optimizers.run import check_result, run_one
 
 # Wider than RobotCali's ranges, so the noise-free problem is well conditioned.
 WIDE_RANGES_DEG = ((-150, 150), (-60, 80), (-120, 60), (-150, 150), (-110, 110), (-180, 180))
@@ -77,9 +78,25 @@ class ConformanceChecks:
         return make(self.spec)
 
     @pytest.fixture(scope="class")
-    def result(self, optimizer, case):
-        problem, _, _ = case
-        return optimizer.minimize(problem.fresh(), problem.x0, self.stop, torch.Generator().manual_seed(0))
+    def outcome(self, optimizer, case):
+        """The method run as the harness runs every cell (:func:`optimizers.run.run_one`, seed 0)."""
+        return run_one(optimizer, case[0], self.stop, seed=0)
+
+    @pytest.fixture(scope="class")
+    def result(self, outcome):
+        assert outcome.usable, f"{outcome.status}: {outcome.message}"
+        return outcome.result
+
+    def test_result_passes_the_harness_checks(self, outcome, case):
+        """Shapes, finite values, a known status, counts within the budget, ``x`` inside the bounds."""
+        assert check_result(outcome.result, case[0], self.stop) == (outcome.result.status, outcome.result.message)
+
+    def test_leaves_its_inputs_alone(self, optimizer, case):
+        """``x0`` and the bounds are the caller's: a method must not edit them in place."""
+        problem = case[0].fresh()
+        before = [t.clone() for t in (problem.x0, problem.lower, problem.upper)]
+        optimizer.minimize(problem, problem.x0, StopRule(max_iter=3), torch.Generator().manual_seed(0))
+        assert all(torch.equal(a, b) for a, b in zip(before, (problem.x0, problem.lower, problem.upper)))
 
     def test_shapes_and_dtype(self, result, case):
         problem, _, _ = case

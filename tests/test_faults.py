@@ -1,0 +1,381 @@
+"""Fault injection: nothing a kill, an interrupt, a second writer or a hostile plug-in does loses a
+result or makes a wrong one look right (issue "Nothing lost, nothing silently wrong")."""
+
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from bench.cli import main
+from bench.rundir import RunFolder, validate_run
+from optimizers import Progress, register
+
+ROOT = Path(__file__).resolve().parents[1]
+RAW = ("records", "params", "traces", "residuals", "cases")
+SMALL = ["--methods", "lm,pso", "--cases", "3", "--quiet"]
+
+
+def raw_frames(folder: Path) -> dict[str, pd.DataFrame]:
+    """The raw tables of a run without the wall times (the one thing a rerun may change)."""
+    return {name: pd.read_csv(folder / f"{name}.csv").drop(columns=["seconds"], errors="ignore") for name in RAW}
+
+
+def assert_same_records(a: Path, b: Path) -> None:
+    for name, frame in raw_frames(a).items():
+        pd.testing.assert_frame_equal(frame, raw_frames(b)[name], check_exact=True, obj=name)
+
+
+def checksums(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def calbench(*argv: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "bench", *argv], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def complete_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("complete") / "run"
+    assert main(["run", *SMALL, "--out", str(out)]) == 0
+    return out
+
+
+# --- the run folder ------------------------------------------------------------------------------
+
+
+KILL_AT_WRITE = textwrap.dedent('''
+    import os, signal, sys
+    import bench.rundir as rundir
+    kill_at, calls = int(sys.argv[1]), [0]
+    write, exchange = rundir._write_atomically, rundir._exchange
+    def write_then_die(path, data):
+        calls[0] += 1
+        if calls[0] == kill_at:  # SIGKILL halfway through this file
+            with open(str(path) + ".part", "wb") as f:
+                f.write(data[: len(data) // 2])
+            os.kill(os.getpid(), signal.SIGKILL)
+        write(path, data)
+    def die_before_exchange(a, b):
+        if kill_at == 0:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return exchange(a, b)
+    rundir._write_atomically, rundir._exchange = write_then_die, die_before_exchange
+    from bench.cli import main
+    sys.exit(main(sys.argv[2:]))
+''')
+
+
+@pytest.mark.parametrize("kill_at", [1, 4, 11, 16, 17, 0], ids=lambda k: f"write{k}" if k else "swap")
+def test_sigkill_while_writing_leaves_the_previous_run_intact(complete_run, tmp_path, kill_at):
+    """The writes of a 3-case run of two methods: 1 the staging run.json, 2-10 the cell checkpoints,
+    11-15 the raw CSV files, 16 env.json, 17-18 run.json; 0 kills just before the swap. Killed at
+    any of them, the folder still holds the previous complete run, and report reads it."""
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(complete_run), str(out)], check=True)
+    before = checksums(out)
+    done = subprocess.run([sys.executable, "-c", KILL_AT_WRITE, str(kill_at), "run", *SMALL, "--out", str(out),
+                           "--force", "--methods", "lm,ekf"], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == -signal.SIGKILL, done.stderr
+    assert checksums(out) == before
+    assert validate_run(out) == []
+    assert main(["report", str(out), "--reference", "lm"]) == 0
+
+
+def test_sigint_then_resume_gives_the_records_of_an_uninterrupted_run(complete_run, tmp_path):
+    out = tmp_path / "run"
+    argv = ["run", *SMALL, "--out", str(out)]
+    process = calbench(*argv)
+    cells = out.parent / f".{out.name}.partial" / "cells"
+    deadline = time.monotonic() + 120
+    while len(list(cells.glob("*.json"))) < 3 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert "interrupted (SIGINT)" in err and "--resume" in err and "Traceback" not in err
+    assert not out.exists()  # nothing half-written in the run's place
+    kept = len(list(cells.glob("*.json")))
+    assert 3 <= kept < 3 * 3
+    assert main([*argv, "--resume"]) == 0
+    assert_same_records(out, complete_run)
+    assert json.loads((out / "env.json").read_text())["resumed_cells"] == kept
+
+
+def _children(pid: int) -> set[int]:
+    found = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found |= {int(c) for c in (task / "children").read_text().split()}
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
+def test_stopping_a_two_job_run_ends_its_workers(tmp_path, how):
+    out = tmp_path / "run"
+    process = calbench("run", "--methods", "bipso,pso", "--cases", "6", "--jobs", "2", "--quiet", "--out", str(out))
+    cells = out.parent / f".{out.name}.partial" / "cells"
+    deadline = time.monotonic() + 120
+    while not list(cells.glob("*.json")) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    workers = _children(process.pid)
+    assert workers, "the run should have started its worker processes"
+    process.send_signal(how)
+    process.communicate(timeout=60)
+    deadline = time.monotonic() + 20
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers)
+    if how == signal.SIGINT:
+        assert process.returncode == 130
+    assert list(cells.glob("*.json")), "finished cells are kept"
+
+
+def test_a_second_writer_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    holder = RunFolder(out)
+    holder.lock()
+    try:
+        assert main(["run", *SMALL, "--out", str(out)]) == 2
+    finally:
+        holder.close()
+    assert "another calbench process is writing" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_an_existing_run_is_kept_unless_forced(complete_run, tmp_path, capsys):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(complete_run), str(out)], check=True)
+    assert main(["run", *SMALL, "--out", str(out)]) == 2
+    assert "holds a run already; pass --force" in capsys.readouterr().err
+    assert main(["run", "--methods", "lm", "--cases", "2", "--quiet", "--out", str(out), "--force"]) == 0
+    assert set(pd.read_csv(out / "records.csv")["method"]) == {"before", "lm"}
+    assert validate_run(out) == []
+    assert not (tmp_path / ".run.partial").exists()
+
+
+@pytest.mark.parametrize("where", ["file", "under-a-file", "foreign-folder"])
+def test_an_unusable_out_is_refused_before_any_computation(tmp_path, capsys, where):
+    target = tmp_path / "taken"
+    if where == "file":
+        target.write_text("not a folder")
+    elif where == "under-a-file":
+        (tmp_path / "file").write_text("x")
+        target = tmp_path / "file" / "run"
+    else:
+        target.mkdir()
+        (target / "thesis.tex").write_text("keep me")
+    started = time.perf_counter()
+    assert main(["run", *SMALL, "--out", str(target), "--force"]) == 2
+    err = capsys.readouterr().err
+    assert "calbench: error:" in err and "Traceback" not in err and str(target) in err
+    assert time.perf_counter() - started < 30  # refused up front, not after the run (a generous bound)
+    if where == "foreign-folder":
+        assert (target / "thesis.tex").read_text() == "keep me"
+
+
+# --- report validates --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("damage", ["cut-records", "negative-rmse", "deleted-row", "cut-traces", "no-manifest"])
+def test_report_refuses_a_damaged_folder(complete_run, tmp_path, capsys, damage):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(complete_run), str(out)], check=True)
+    records = out / "records.csv"
+    if damage == "cut-records":
+        records.write_bytes(records.read_bytes()[: len(records.read_bytes()) // 2])
+    elif damage == "negative-rmse":
+        frame = pd.read_csv(records)
+        frame.loc[1, "rmse"] = -frame.loc[1, "rmse"]
+        frame.to_csv(records, index=False)
+    elif damage == "deleted-row":
+        pd.read_csv(records).drop(index=2).to_csv(records, index=False)
+    elif damage == "cut-traces":
+        traces = out / "traces.csv"
+        traces.write_bytes(traces.read_bytes()[:500])
+    else:
+        (out / "run.json").unlink()
+    report_before = (out / "table6.md").read_bytes()
+    assert main(["report", str(out), "--reference", "lm"]) == 2
+    err = capsys.readouterr().err
+    assert "fails validation" in err and "--allow-partial" in err and "Traceback" not in err
+    assert (out / "table6.md").read_bytes() == report_before and not (out / "report.md").exists()
+    assert main(["report", str(out), "--reference", "lm", "--allow-partial"]) == 0
+    assert "built with `--allow-partial`" in (out / "report.md").read_text()
+
+
+def test_validation_names_what_is_wrong(complete_run, tmp_path):
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(complete_run), str(out)], check=True)
+    frame = pd.read_csv(out / "records.csv")
+    frame = frame[~((frame.method == "pso") & (frame.case == 1))]
+    frame.loc[frame.index[0], "status"] = "fine"
+    frame.to_csv(out / "records.csv", index=False)
+    problems = " | ".join(validate_run(out))
+    assert "records.csv differs from its checksum" in problems
+    assert "lacks 1 of the 9 expected method × case records (first: pso case 1)" in problems
+    assert "unknown status(es) fine" in problems
+
+
+# --- isolated plug-ins ---------------------------------------------------------------------------
+
+
+@register("test-vandal")
+@dataclasses.dataclass(frozen=True)
+class Vandal:
+    """Edits the start and the bounds in place, then raises."""
+
+    def minimize(self, problem, x0, stop, generator):
+        x0 += 10.0
+        problem.lower.sub_(10.0)
+        problem.upper.add_(10.0)
+        raise RuntimeError("vandalised")
+
+
+@register("test-sleeper")
+@dataclasses.dataclass(frozen=True)
+class Sleeper:
+    """Never returns (and swallows ordinary exceptions)."""
+
+    def minimize(self, problem, x0, stop, generator):
+        while True:
+            try:
+                time.sleep(0.05)
+            except Exception:
+                pass
+
+
+@register("test-exits")
+@dataclasses.dataclass(frozen=True)
+class Exits:
+    """Calls sys.exit."""
+
+    code: int = 3
+
+    def minimize(self, problem, x0, stop, generator):
+        sys.exit(self.code)
+
+
+@register("test-interrupts")
+@dataclasses.dataclass(frozen=True)
+class RaisesKeyboardInterrupt:
+    """Raises KeyboardInterrupt itself."""
+
+    def minimize(self, problem, x0, stop, generator):
+        raise KeyboardInterrupt
+
+
+@register("test-escapes")
+@dataclasses.dataclass(frozen=True)
+class Escapes:
+    """Returns a point outside the box with the status 'converged'."""
+
+    def minimize(self, problem, x0, stop, generator):
+        progress = Progress(problem, stop, x0)
+        outside = x0.clone()
+        outside[0] = problem.upper[0] + 9.9
+        progress.record(outside, 0.0)
+        return progress.result()
+
+
+@register("test-bad-status")
+@dataclasses.dataclass(frozen=True)
+class InventsAStatus:
+    """Returns a status outside the vocabulary."""
+
+    def minimize(self, problem, x0, stop, generator):
+        return dataclasses.replace(Progress(problem, stop, x0).result(), status="great")
+
+
+def records_of(out: Path) -> pd.DataFrame:
+    return pd.read_csv(out / "records.csv").set_index(["method", "case"])
+
+
+def test_a_plugin_that_edits_its_inputs_and_raises_cannot_reach_the_next_method(complete_run, tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", "--methods", "test-vandal,lm,pso", "--cases", "3", "--quiet", "--out", str(out)]) == 0
+    records = records_of(out)
+    assert (records.loc["test-vandal", "status"] == "failed").all()
+    assert records.loc["test-vandal", "message"].str.contains("RuntimeError: vandalised").all()
+    clean = raw_frames(complete_run)
+    for name, frame in raw_frames(out).items():
+        if "method" in frame.columns:
+            frame = frame[frame["method"] != "test-vandal"].reset_index(drop=True)
+        pd.testing.assert_frame_equal(frame, clean[name], check_exact=True, obj=name)
+
+
+def test_a_hanging_plugin_is_recorded_as_timeout_and_the_run_completes(tmp_path):
+    out = tmp_path / "run"
+    started = time.perf_counter()
+    assert main(["run", "--methods", "test-sleeper,lm", "--cases", "2", "--timeout", "0.5", "--quiet",
+                 "--out", str(out)]) == 0
+    records = records_of(out)
+    assert (records.loc["test-sleeper", "status"] == "timeout").all()
+    assert records.loc["test-sleeper", "message"].str.contains("time limit of 0.5 s").all()
+    assert (records.loc["lm", "status"] != "timeout").all() and records.loc["lm", "rmse"].notna().all()
+    assert records.loc["test-sleeper", "seconds"].between(0.5, 30).all()
+    assert time.perf_counter() - started < 120
+    assert validate_run(out) == []
+
+
+@pytest.mark.parametrize("spec, status, message", [
+    ("test-exits", "failed", "the method called sys.exit(3)"),
+    ("test-interrupts", "failed", "the method raised KeyboardInterrupt"),
+    ("test-escapes", "out_of_bounds", "da1 = 14.9 mm above its upper bound 5 mm"),
+    ("test-bad-status", "failed", "returned status 'great', not one of"),
+])
+def test_misbehaving_plugins_are_recorded_not_fatal(tmp_path, spec, status, message):
+    out = tmp_path / "run"
+    assert main(["run", "--methods", f"{spec},lm", "--cases", "1", "--quiet", "--out", str(out)]) == 0
+    records = records_of(out)
+    assert records.loc[(spec, 0), "status"] == status
+    assert message in records.loc[(spec, 0), "message"]
+    assert records.loc[("lm", 0), "status"] in ("converged", "max_iter")
+    table = (out / "table6.md").read_text()
+    assert f"| {spec} | 0 (1) |" in table  # left out of the means, counted as failed
+
+
+def test_a_swarm_too_large_for_memory_fails_its_cell_not_the_machine(tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", "--methods", "pso:swarm_size=100000000,lm", "--cases", "1", "--memory-limit", "2",
+                 "--quiet", "--out", str(out)]) == 0
+    record = records_of(out).loc[("pso:swarm_size=100000000", 0)]
+    assert record["status"] == "failed" and "out of memory" in record["message"] and "2.0 GiB" in record["message"]
+
+
+def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monkeypatch, capsys):
+    import bench.rundir as rundir
+
+    write, calls = rundir._write_atomically, []
+
+    def fails_on_the_fourth(path, data):
+        calls.append(path)
+        if len(calls) == 4:
+            raise OSError(28, "No space left on device", str(path))
+        write(path, data)
+
+    monkeypatch.setattr(rundir, "_write_atomically", fails_on_the_fourth)
+    out = tmp_path / "run"
+    assert main(["run", *SMALL, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "--resume" in err and "Traceback" not in err
+    monkeypatch.setattr(rundir, "_write_atomically", write)
+    kept = list((tmp_path / ".run.partial" / "cells").glob("*.json"))
+    assert len(kept) == 2
+    assert main(["run", *SMALL, "--out", str(out), "--resume"]) == 0
+    assert validate_run(out) == []
+

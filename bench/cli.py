@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 DEFAULT_RESULTS = Path("results") / "runs"
 INTERRUPTED = 130  # the exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT)
@@ -20,18 +21,9 @@ if TYPE_CHECKING:
 
 
 def _methods(spec: str) -> list[str]:
-    from optimizers import available, make, paper_methods
+    from optimizers import parse_methods
 
-    if spec == "paper":
-        names = paper_methods()
-        return names if names else sorted(available())
-    if spec == "all":
-        paper = paper_methods()
-        return paper + sorted(set(available()) - set(paper))
-    names = [s.strip() for s in spec.split(",") if s.strip()]
-    for name in names:  # fail before any run starts: unknown names and bad settings
-        make(name)
-    return names
+    return parse_methods(spec)
 
 
 def _add_protocol(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +31,7 @@ def _add_protocol(parser: argparse.ArgumentParser) -> None:
                         help="'synthetic' (the embedded default, with a known truth) or a RobotCali .xlsx/.csv path")
     parser.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file (default: all non-empty)")
     parser.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
+    _add_data_arguments(parser)
     parser.add_argument("--cases", type=int, default=10, help="number of random cases (default: 10)")
     parser.add_argument("--case-size", type=int, default=120, help="samples per case (default: 120)")
     parser.add_argument("--train-fraction", type=float, default=0.8, help="training share of a case (default: 0.8)")
@@ -52,6 +45,40 @@ def _add_protocol(parser: argparse.ArgumentParser) -> None:
                              "threads mostly add contention)")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: results/runs/<data>-<time>)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of :class:`bench.data.DataOptions` (here, so that ``--help`` imports no torch)."""
+    parser.add_argument("--angle-unit", choices=("deg", "rad"), default="deg",
+                        help="unit of the joint angles q1..qn in the data file (default: deg, as RobotCali); "
+                             "a file whose angles look like radians is refused unless this says rad")
+    parser.add_argument("--length-unit", choices=("mm", "m"), default="mm",
+                        help="unit of L and x, y, z in the data file (default: mm, as RobotCali; m is converted); "
+                             "a file whose lengths look like metres is refused unless this says m")
+    parser.add_argument("--allow-duplicates", action="store_true",
+                        help="accept a data file in which many rows repeat an earlier row exactly (same q and L), "
+                             "e.g. genuine repeated measurements (default: refuse it, since a case would put "
+                             "copies in training and validation)")
+
+
+def _load(args: argparse.Namespace) -> Dataset:
+    """The data set of ``--data`` with ``--robot``, ``--sheet`` and the unit flags; warnings printed once."""
+    from bench.data import DataOptions, load_dataset
+    from kinematics import robot_from_spec
+
+    options = DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
+                          allow_duplicates=args.allow_duplicates)
+    dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed,
+                           options=options)
+    for note in dataset.warnings:
+        print(f"warning: {note}", file=sys.stderr)
+    return dataset
+
+
+def _check_threads(args: argparse.Namespace) -> None:
+    jobs = getattr(args, "jobs", 1)
+    if args.threads < 1 or jobs < 1:
+        raise ValueError(f"--threads and --jobs must be at least 1, got {args.threads} and {jobs}")
 
 
 def _add_jobs(parser: argparse.ArgumentParser) -> None:
@@ -80,16 +107,18 @@ def _add_report_options(parser: argparse.ArgumentParser) -> None:
 class Session:
     """What every command that runs cases shares: the data, the protocol, the folder, the start."""
 
-    dataset: "Dataset"
-    protocol: "Protocol"
+    dataset: Dataset
+    protocol: Protocol
     out: Path
     started: float
+    options: dict  # how the data file was read (units, duplicates, sheet)
 
     def fingerprint(self) -> dict:
         """What makes two runs the same experiment: data, robot, protocol (a resumed run must match)."""
         data = self.dataset.describe()
         robot = self.dataset.robot
-        return {"data": {k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm")},
+        return {"data": {**{k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm")},
+                         "options": self.options},
                 "robot": {"name": robot.name, "a": list(robot.a), "d": list(robot.d), "alpha": list(robot.alpha),
                           "theta_offset": list(robot.theta_offset)},
                 "protocol": self.protocol.describe()}
@@ -115,26 +144,22 @@ class Session:
 def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
-    from bench.data import load_dataset
     from bench.harness import Protocol
-    from kinematics import robot_from_spec
     from optimizers import StopRule
 
-    jobs = getattr(args, "jobs", 1)
-    if args.threads < 1 or jobs < 1:
-        raise ValueError(f"--threads and --jobs must be at least 1, got {args.threads} and {jobs}")
+    _check_threads(args)
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     stop = StopRule(tol=args.tol, max_iter=args.max_iter, patience=args.patience)
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
                         seed=args.seed, stop=stop)
-    dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed)
+    dataset = _load(args)
     protocol.check(len(dataset), parameters=4 * dataset.robot.n_joints + 3)
-    for note in dataset.warnings:
-        print(f"warning: {note}", file=sys.stderr)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = args.out or DEFAULT_RESULTS / f"{folder_prefix}{dataset.name}-{stamp}"
-    return Session(dataset, protocol, Path(out), started)
+    options = {"angle_unit": args.angle_unit, "length_unit": args.length_unit,
+               "allow_duplicates": args.allow_duplicates, "sheet": args.sheet}
+    return Session(dataset, protocol, Path(out), started, options)
 
 
 def _progress(args: argparse.Namespace, total: int, desc: str, initial: int = 0):
@@ -340,23 +365,29 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     import torch
 
     from bench.calibrate import calibrate
-    from bench.data import load_dataset
-    from kinematics import robot_from_spec
+    from bench.rundir import RunFolderError, write_atomically
+    from kinematics.robot import robot_toml
     from optimizers import StopRule
 
+    _check_threads(args)
+    if args.out.exists() and not args.out.is_dir():
+        raise RunFolderError(f"--out {args.out} is a file, not a folder")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunFolderError(f"cannot create --out {args.out}: {err.strerror or err}") from None
+    if not os.access(args.out, os.W_OK):
+        raise RunFolderError(f"--out {args.out} is not writable")
     torch.set_num_threads(args.threads)
-    dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed)
-    for note in dataset.warnings:
-        print(f"warning: {note}", file=sys.stderr)
+    dataset = _load(args)
     stop = StopRule(tol=args.tol, max_iter=args.max_iter, patience=args.patience)
-    result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed)
+    result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=_limits(args))
     summary = result.summary()
-    args.out.mkdir(parents=True, exist_ok=True)
     anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
-    (args.out / "calibrated.toml").write_text(
-        f"# {args.method} on {dataset.name} ({summary['train_rows']} rows); cable-encoder port "
-        f"P_E = ({anchor}) mm\n" + result.robot.to_toml())
-    (args.out / "calibration.json").write_text(json.dumps(summary, indent=2) + "\n")
+    comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
+               f"cable-encoder port P_E = ({anchor}) mm")
+    write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
+    write_atomically(args.out / "calibration.json", (json.dumps(summary, indent=2) + "\n").encode())
     where = summary["evaluated_on"]
     print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
@@ -437,6 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--data", default="synthetic", help="'synthetic' or a RobotCali .xlsx/.csv path")
     calibrate.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file")
     calibrate.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
+    _add_data_arguments(calibrate)
     calibrate.add_argument("--method", default="ukf-vslm", help="a method name or spec (default: ukf-vslm)")
     calibrate.add_argument("--holdout", type=float, default=0.2,
                            help="share of rows held out to report on (default: 0.2; 0 fits every row)")
@@ -445,6 +477,10 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--max-iter", type=int, default=60, help="iteration budget (default: 60)")
     calibrate.add_argument("--patience", type=int, default=1, help="stop rule window (default: 1)")
     calibrate.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
+    calibrate.add_argument("--timeout", type=float, default=600.0,
+                           help="seconds the fit may take (default: 600; 0: no limit)")
+    calibrate.add_argument("--memory-limit", default="auto",
+                           help="GiB the fit may allocate (default: auto, 80%% of the available memory; 0: no limit)")
     calibrate.add_argument("--out", type=Path, default=Path("results") / "calibration",
                            help="output folder (default: results/calibration)")
     calibrate.set_defaults(handler=cmd_calibrate)

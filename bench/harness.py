@@ -22,14 +22,23 @@ from __future__ import annotations
 import math
 import os
 import signal
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Protocol as TypingProtocol
+from typing import Protocol as TypingProtocol
 
 import torch
 
 from bench.data import Dataset
 from bench.records import (
-    BEFORE, REFERENCE, CaseRecord, Cell, MethodRecord, ParamsRecord, ResidualRecord, TraceRecord, failed_record,
+    BEFORE,
+    REFERENCE,
+    CaseRecord,
+    Cell,
+    MethodRecord,
+    ParamsRecord,
+    ResidualRecord,
+    TraceRecord,
+    failed_record,
 )
 from kinematics import ANGLE, LENGTH, CableModel, positions
 from optimizers import FAILED, EvaluationCounts, Problem, StopRule, make, spec_name

@@ -122,7 +122,7 @@ class Cell:
                 "cases": [asdict(c) for c in self.cases]}
 
     @classmethod
-    def from_json(cls, doc: dict) -> "Cell":
+    def from_json(cls, doc: dict) -> Cell:
         return cls(
             record=MethodRecord(**doc["record"]),
             params=None if doc["params"] is None else ParamsRecord(**doc["params"]),

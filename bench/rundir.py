@@ -31,9 +31,9 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 import pandas as pd
@@ -71,7 +71,7 @@ def _umask() -> int:
 FILE_MODE = 0o666 & ~_umask()  # what open() would have given the file
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
+def write_atomically(path: Path, data: bytes) -> None:
     """``path`` holds either its old content or ``data``, never a part (temp file, fsync, rename)."""
     handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -107,7 +107,7 @@ class CellStore:
 
     def put(self, cell: Cell) -> None:
         doc = {"method": cell.record.method, "case": cell.record.case, "cell": cell.to_json()}
-        _write_atomically(self.path(cell.record.case, cell.record.method), json.dumps(doc).encode())
+        write_atomically(self.path(cell.record.case, cell.record.method), json.dumps(doc).encode())
 
     def get(self, case: int, method: str) -> Cell:
         path = self.path(case, method)
@@ -187,7 +187,7 @@ class RunFolder:
         self.resumed_cells = 0
         self.already_complete = False
 
-    def __enter__(self) -> "RunFolder":
+    def __enter__(self) -> RunFolder:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -242,7 +242,7 @@ class RunFolder:
         self._check_free_space()
         try:
             (self.staging / CELLS).mkdir(parents=True, exist_ok=True)
-            _write_atomically(self.staging / MANIFEST, _json({"format": FORMAT, "complete": False,
+            write_atomically(self.staging / MANIFEST, _json({"format": FORMAT, "complete": False,
                                                               **plan.to_json()}))
         except OSError as err:
             raise RunFolderError(f"cannot write the run folder {self.staging}: {err.strerror or err}") from None
@@ -340,7 +340,7 @@ class RunFolder:
                 for path in sorted(p for p in work.iterdir() if p.is_file() and p.name != MANIFEST):
                     if path.name not in RAW_FILES:
                         files[path.name] = {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": _rows(path)}
-                _write_atomically(manifest_path, _json({**manifest, "files": files}))
+                write_atomically(manifest_path, _json({**manifest, "files": files}))
         except BaseException:
             shutil.rmtree(work, ignore_errors=True)
             raise
@@ -359,8 +359,8 @@ def _json(doc: dict) -> bytes:
 def write_raw(folder: Path, cells: list[Cell], env: dict) -> None:
     """The five raw CSV files of ``cells`` (in the given order) and ``env.json``."""
     for name, frame in frames(cells).items():
-        _write_atomically(folder / f"{name}.csv", frame.to_csv(index=False).encode())
-    _write_atomically(folder / "env.json", _json(env))
+        write_atomically(folder / f"{name}.csv", frame.to_csv(index=False).encode())
+    write_atomically(folder / "env.json", _json(env))
 
 
 def _rows(path: Path) -> int | None:
@@ -376,7 +376,7 @@ def write_manifest(folder: Path, plan: Plan, complete: bool = True) -> None:
     files = {}
     for path in sorted(p for p in folder.iterdir() if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")):
         files[path.name] = {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": _rows(path)}
-    _write_atomically(folder / MANIFEST, _json({"format": FORMAT, "complete": complete, **plan.to_json(),
+    write_atomically(folder / MANIFEST, _json({"format": FORMAT, "complete": complete, **plan.to_json(),
                                                 "cells": len(plan.cells), "files": files}))
 
 

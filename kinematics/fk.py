@@ -24,8 +24,9 @@ of the chain (the classical geometric Jacobian of the DH parameters).
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import torch
 
@@ -53,7 +54,7 @@ class PoseSet:
     sin_theta: torch.Tensor
 
     @classmethod
-    def from_angles(cls, robot: DHTable, q: torch.Tensor) -> "PoseSet":
+    def from_angles(cls, robot: DHTable, q: torch.Tensor) -> PoseSet:
         """``q: (N, n)`` radians."""
         q = torch.as_tensor(q, dtype=torch.float64)
         if q.ndim != 2 or q.shape[1] != robot.n_joints:
@@ -66,7 +67,7 @@ class PoseSet:
     def __len__(self) -> int:
         return self.q.shape[0]
 
-    def subset(self, index) -> "PoseSet":
+    def subset(self, index) -> PoseSet:
         """The poses ``index`` (an index tensor, a list or a slice) of this set."""
         return PoseSet(
             self.robot, self.q[index], self.cos_theta[:, index].contiguous(), self.sin_theta[:, index].contiguous()
@@ -88,7 +89,7 @@ class CandidateTerms(NamedTuple):
     sin_dtheta: torch.Tensor
 
     @classmethod
-    def of(cls, robot: DHTable, x: torch.Tensor) -> "CandidateTerms":
+    def of(cls, robot: DHTable, x: torch.Tensor) -> CandidateTerms:
         """``x: (B, ≥4n)``, DH deviations ``δa, δd, δα, δθ`` first (extra columns ignored)."""
         n = robot.n_joints
         actual = x[:, : 4 * n] + _deviation_base(robot, x.dtype)  # (B, 4n): a, d, α, δθ

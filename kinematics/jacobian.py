@@ -7,7 +7,7 @@ Jacobians of :mod:`kinematics.measurement`.
 from __future__ import annotations
 
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch.func import jacfwd, vmap

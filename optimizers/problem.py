@@ -9,8 +9,9 @@ is what every method returns.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import torch
 
@@ -119,7 +120,7 @@ class Problem:
         per_kind = {"length": length, "angle": math.radians(angle_deg), "anchor": length if anchor is None else anchor}
         return torch.tensor([per_kind[k] for k in self.kinds], dtype=self.x0.dtype)
 
-    def restricted(self, rows: Tensor) -> "Problem":
+    def restricted(self, rows: Tensor) -> Problem:
         """The same problem on a subset of the residual rows, ``rows: (k,)``; shares the counters."""
         if self.restrict_fn is None:
             full_fn = self.residual_fn
@@ -130,7 +131,7 @@ class Problem:
                        restrict_fn=None)
 
     @classmethod
-    def from_model(cls, model, x0: Tensor) -> "Problem":
+    def from_model(cls, model, x0: Tensor) -> Problem:
         """A problem from a measurement model (``layout``, ``residuals``, ``jacobian``, ``subset``,
         as in ``kinematics.measurement``), starting at ``x0: (p,)`` with the layout's default
         bounds around it (DESIGN.md: ±5 mm, ±8°, anchor ±5 mm)."""
@@ -143,7 +144,7 @@ class Problem:
         return cls(model.layout.names, model.layout.kinds, lower, upper, x0, model.residuals, model.jacobian, restrict,
                    getattr(model, "linearize", None))
 
-    def fresh(self) -> "Problem":
+    def fresh(self) -> Problem:
         """The same problem with zeroed counters and its own copies of ``x0`` and the bounds, so
         a method that edits them in place cannot reach the next one (:func:`optimizers.run.run_one`)."""
         return replace(self, x0=self.x0.clone(), lower=self.lower.clone(), upper=self.upper.clone(),
@@ -177,7 +178,7 @@ class StopRule:
         if not math.isfinite(self.tol) or self.tol < 0 or self.patience < 1:
             raise ValueError(f"tol must be a finite number ≥ 0 and patience ≥ 1, got tol={self.tol}, patience={self.patience}")
 
-    def with_max_iter(self, max_iter: int) -> "StopRule":
+    def with_max_iter(self, max_iter: int) -> StopRule:
         return replace(self, max_iter=max_iter)
 
     def reason(self, objective: list[float], patience: int | None = None) -> str | None:

@@ -25,8 +25,8 @@ from kinematics.fk import PoseSet
 from kinematics.measurement import CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import random_joint_angles, random_truth, simulate_cable_lengths
-from optimizers.problem import STATUSES, Problem, StopRule
 from optimizers import make
+from optimizers.problem import STATUSES, Problem, StopRule
 from optimizers.run import check_result, run_one
 
 # Wider than RobotCali's ranges, so the noise-free problem is well conditioned.

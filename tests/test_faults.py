@@ -55,7 +55,7 @@ KILL_AT_WRITE = textwrap.dedent('''
     import os, signal, sys
     import bench.rundir as rundir
     kill_at, calls = int(sys.argv[1]), [0]
-    write, exchange = rundir._write_atomically, rundir._exchange
+    write, exchange = rundir.write_atomically, rundir._exchange
     def write_then_die(path, data):
         calls[0] += 1
         if calls[0] == kill_at:  # SIGKILL halfway through this file
@@ -67,7 +67,7 @@ KILL_AT_WRITE = textwrap.dedent('''
         if kill_at == 0:
             os.kill(os.getpid(), signal.SIGKILL)
         return exchange(a, b)
-    rundir._write_atomically, rundir._exchange = write_then_die, die_before_exchange
+    rundir.write_atomically, rundir._exchange = write_then_die, die_before_exchange
     from bench.cli import main
     sys.exit(main(sys.argv[2:]))
 ''')
@@ -360,7 +360,7 @@ def test_a_swarm_too_large_for_memory_fails_its_cell_not_the_machine(tmp_path):
 def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monkeypatch, capsys):
     import bench.rundir as rundir
 
-    write, calls = rundir._write_atomically, []
+    write, calls = rundir.write_atomically, []
 
     def fails_on_the_fourth(path, data):
         calls.append(path)
@@ -368,12 +368,12 @@ def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monke
             raise OSError(28, "No space left on device", str(path))
         write(path, data)
 
-    monkeypatch.setattr(rundir, "_write_atomically", fails_on_the_fourth)
+    monkeypatch.setattr(rundir, "write_atomically", fails_on_the_fourth)
     out = tmp_path / "run"
     assert main(["run", *SMALL, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "No space left on device" in err and "--resume" in err and "Traceback" not in err
-    monkeypatch.setattr(rundir, "_write_atomically", write)
+    monkeypatch.setattr(rundir, "write_atomically", write)
     kept = list((tmp_path / ".run.partial" / "cells").glob("*.json"))
     assert len(kept) == 2
     assert main(["run", *SMALL, "--out", str(out), "--resume"]) == 0

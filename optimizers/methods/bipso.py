@@ -11,7 +11,6 @@ from optimizers.methods.pso import ParticleSwarm
 from optimizers.problem import Problem
 from optimizers.registry import register
 
-
 CHORDS = ("dimension", "particle")
 
 

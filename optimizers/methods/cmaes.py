@@ -41,7 +41,7 @@ class CMAConstants:
     chi_n: float
 
     @classmethod
-    def default(cls, n: int, population: int | None = None) -> "CMAConstants":
+    def default(cls, n: int, population: int | None = None) -> CMAConstants:
         lam = population if population is not None else 4 + math.floor(3 * math.log(n))
         mu = lam // 2
         raw = math.log((lam + 1) / 2) - torch.log(torch.arange(1, mu + 1, dtype=torch.float64))  # (μ,)
@@ -89,7 +89,7 @@ class CMAState:
     generation: int = 0
 
     @classmethod
-    def start(cls, mean: torch.Tensor, sigma: float) -> "CMAState":
+    def start(cls, mean: torch.Tensor, sigma: float) -> CMAState:
         n = mean.shape[0]
         eye = torch.eye(n, dtype=mean.dtype)
         zeros = torch.zeros(n, dtype=mean.dtype)

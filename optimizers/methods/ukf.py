@@ -26,7 +26,7 @@ class SigmaWeights:
     cov: torch.Tensor
 
     @classmethod
-    def scaled(cls, n: int, alpha: float = 1e-3, beta: float = 2.0, kappa: float = 0.0) -> "SigmaWeights":
+    def scaled(cls, n: int, alpha: float = 1e-3, beta: float = 2.0, kappa: float = 0.0) -> SigmaWeights:
         spread = alpha**2 * (n + kappa)  # n + λ, computed without the cancellation of λ = α²(n+κ) − n
         lam = spread - n
         mean = torch.full((2 * n + 1,), 0.5 / spread, dtype=torch.float64)

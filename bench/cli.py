@@ -289,8 +289,11 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.run_dir} fails validation: {listed}. Nothing was written; --allow-partial "
                          f"reports what is there and lists what is wrong")
     with RunFolder(args.run_dir) as folder:
-        folder.rebuild(lambda work: build_report(work, reference=args.reference, table5_method=args.table5_method,
-                                                 log_y=not args.linear_y, problems=problems))
+        def derive(work: Path) -> None:
+            build_report(work, reference=args.reference, table5_method=args.table5_method, log_y=not args.linear_y,
+                         problems=problems)
+
+        folder.rebuild(derive)
     for problem in problems:
         print(f"warning: {problem}", file=sys.stderr)
     print(f"report: {Path(args.run_dir) / 'report.md'}")
@@ -402,7 +405,7 @@ def cmd_methods(args: argparse.Namespace) -> int:
     names = paper_methods() + sorted(set(available()) - set(paper_methods()))
     width = max(len(n) for n in names)
     for name in names:
-        paper_id = available()[name].paper_id or ""
+        paper_id = getattr(available()[name], "paper_id", None) or ""
         print(f"{name:<{width}}  {paper_id:<3}  {describe(name)}")
     print("\ncombine any two as 'first>second' (e.g. --methods 'lm>bipso', quoted for the shell); "
           "set hyper-parameters as 'name:key=value,...'")

@@ -320,7 +320,11 @@ def _run_ours(spec: str, setup: CaseSetup, seed: int, stop: StopRule) -> tuple[o
     return optimizer, run_one(optimizer, setup.problem, stop, seed)
 
 
-def _compare(pair: Pair, library: ModuleType, setup: CaseSetup, seed: int, stop: StopRule, ours_runs: dict) -> dict:
+OursRuns = dict[str, tuple[object, Outcome]]  # our method's run per spec on one case, shared by its pairs
+
+
+def _compare(pair: Pair, library: ModuleType, setup: CaseSetup, seed: int, stop: StopRule,
+             ours_runs: OursRuns) -> dict:
     """One row: ours (from ``ours_runs``, a cache by spec, or run now) then the peer on one case."""
     if pair.ours not in ours_runs:
         ours_runs[pair.ours] = _run_ours(pair.ours, setup, seed, stop)
@@ -330,6 +334,7 @@ def _compare(pair: Pair, library: ModuleType, setup: CaseSetup, seed: int, stop:
     if not outcome.usable:
         return {**row, "status": FAILED, "note": f"ours {outcome.status}: {outcome.message}"}
     result = outcome.result
+    assert result is not None  # usable
     row.update(ours_rmse=_rmse(setup, result.x), ours_train_loss=_train_loss(setup, result.x),
                ours_iterations=result.iterations, ours_residual_evals=result.residual_evals,
                ours_jacobian_evals=result.jacobian_evals)
@@ -377,11 +382,11 @@ def run_peers(dataset: Dataset, protocol: Protocol, pairs: list[str | Pair] | No
             rows.append(_skipped(pair, f"{pair.library} is not installed ({err}); pip install 'calbench[peers]'"))
     cases = make_cases(len(dataset), protocol)
     if runnable:
-        warm_up, warm_runs = setup_case(dataset, cases[0]), {}
+        warm_up, warm_runs = setup_case(dataset, cases[0]), OursRuns()
         for pair, library in runnable:
             _compare(pair, library, warm_up, case_seed(protocol, cases[0]), protocol.stop.with_max_iter(1), warm_runs)
     for case in cases:
-        setup, ours_runs = setup_case(dataset, case), {}
+        setup, ours_runs = setup_case(dataset, case), OursRuns()
         for pair, library in runnable:
             rows.append(_compare(pair, library, setup, case_seed(protocol, case), protocol.stop, ours_runs))
             if on_step is not None:

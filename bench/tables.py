@@ -292,7 +292,7 @@ def table5(params: pd.DataFrame, records: pd.DataFrame, env: dict, method: str) 
     if rows.empty:
         raise ValueError(f"no successful parameters of method {method!r} in params.csv")
     nominal_dh = env["nominal_dh"]
-    out = []
+    out: list[tuple[str, str, float, float]] = []
     for symbol in DH_SYMBOLS:
         for joint, nominal in enumerate(nominal_dh[NOMINAL_KEYS[symbol]], start=1):
             out.append((f"d{symbol}{joint}", symbol, joint, float(nominal)))

@@ -219,10 +219,10 @@ def _flange_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor) -> t
     rz_rx = torch.stack(  # Rz(θ) Rx(α), row-major  (n, B, N, 3, 3)
         [ct, -st * ca, st * sa, st, ct * ca, -ct * sa, torch.zeros_like(ct), sa, ca], dim=-1
     ).unflatten(-1, (3, 3))
-    frames = [rz_rx[0]]  # R_1 .. R_n  (B, N, 3, 3)
+    chain = [rz_rx[0]]  # R_1 .. R_n  (B, N, 3, 3)
     for i in range(1, robot.n_joints):
-        frames.append(frames[-1] @ rz_rx[i])
-    frames = torch.stack(frames)  # (n, B, N, 3, 3)
+        chain.append(chain[-1] @ rz_rx[i])
+    frames = torch.stack(chain)  # (n, B, N, 3, 3)
     previous = torch.cat([torch.eye(3, dtype=x.dtype).expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
     link = torch.stack([terms.a * ct, terms.a * st, terms.d.expand_as(ct)], dim=-1)  # in frame i-1  (n, B, N, 3)
     steps = (previous @ link[..., None])[..., 0]  # o_i − o_{i−1}  (n, B, N, 3)

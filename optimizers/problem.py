@@ -289,6 +289,7 @@ class Progress:
     def result(self) -> Result:
         if self.status is None:
             self.finish(MAX_ITER, f"stopped after {self.iteration} iterations")
+        assert self.status is not None
         counts = self.problem.counts
         return Result(
             x=self.best_x,

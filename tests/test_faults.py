@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 from bench.cli import main
 from bench.rundir import RunFolder, validate_run
@@ -379,3 +380,44 @@ def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monke
     assert main(["run", *SMALL, "--out", str(out), "--resume"]) == 0
     assert validate_run(out) == []
 
+
+
+# --- scale -------------------------------------------------------------------------------------
+
+
+PEAK_MEMORY = textwrap.dedent('''
+    import resource, sys
+    from bench.cli import main
+    code = main(sys.argv[1:])
+    print("peak_rss_kib", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    sys.exit(code)
+''')
+
+
+def test_a_million_rows_warn_once_and_stay_under_a_gigabyte(tmp_path):
+    """1,000,000 rows with 1,000 suspicious x, y, z: one warning line, a small env.json, < 1 GiB peak."""
+    import numpy as np
+
+    from kinematics import IRB120, PoseSet, nominal_positions
+    from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
+
+    generator = torch.Generator().manual_seed(5)
+    q = random_joint_angles(1_000_000, ROBOTCALI_JOINT_RANGES_DEG, generator)
+    lengths = simulate_cable_lengths(IRB120, q, random_truth(IRB120, generator), 0.05, generator)
+    xyz = nominal_positions(PoseSet.from_angles(IRB120, q))
+    xyz[::1000] += 10.0
+    frame = pd.DataFrame(np.degrees(q.numpy()).round(4), columns=[f"q{i + 1}" for i in range(6)])
+    frame["L"] = lengths.numpy().round(4)
+    frame[["x", "y", "z"]] = xyz.numpy().round(3)
+    data = tmp_path / "million.csv"
+    frame.to_csv(data, index=False)
+    del frame, q, lengths, xyz
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-c", PEAK_MEMORY, "run", "--data", str(data), "--methods", "lm",
+                           "--cases", "2", "--quiet", "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    warnings = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "1000 row(s)" in warnings[0]
+    assert (out / "env.json").stat().st_size < 20_000
+    peak_kib = int(done.stdout.split("peak_rss_kib")[-1])
+    assert peak_kib < 2**20, f"peak RSS {peak_kib / 2**10:.0f} MiB"

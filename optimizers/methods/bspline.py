@@ -74,8 +74,9 @@ def basis_functions(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.
     span = torch.searchsorted(knots, u.contiguous(), right=True) - 1  # (P, Q)
     span = span.clamp(degree, n_basis - 1)
     # left[j] = u − t_{span+1−j}, right[j] = t_{span+j} − u, j = 1..degree
-    left = [None] + [u - knots.gather(1, span + 1 - j) for j in range(1, degree + 1)]  # (P, Q) each
-    right = [None] + [knots.gather(1, span + j) - u for j in range(1, degree + 1)]  # (P, Q) each
+    unused = torch.empty(0, dtype=u.dtype)  # index 0 is never read (j runs from 1)
+    left = [unused] + [u - knots.gather(1, span + 1 - j) for j in range(1, degree + 1)]  # (P, Q) each
+    right = [unused] + [knots.gather(1, span + j) - u for j in range(1, degree + 1)]  # (P, Q) each
     values = [torch.ones_like(u)]  # order 0: the span's indicator
     for order in range(1, degree + 1):
         carry = torch.zeros_like(u)

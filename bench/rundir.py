@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 
 from bench.records import BEFORE, RECORD_KINDS, RECORD_STATUSES, REPORTED_STATUSES, Cell, frames
+from bench.tables import read_raw
 
 MANIFEST = "run.json"
 FORMAT = 1
@@ -417,9 +418,13 @@ def validate_run(folder: str | Path, require_complete: bool = True) -> list[str]
                             f"{(folder / name).stat().st_size} bytes, {expected.get('bytes')} written)")
     try:
         plan = read_plan(folder)
-        tables = {name: pd.read_csv(folder / f"{name}.csv") for name in RECORD_KINDS}
+        tables = {name: read_raw(folder / f"{name}.csv", ()) for name in RECORD_KINDS}
+        env = json.loads((folder / "env.json").read_text())
     except (KeyError, ValueError, pd.errors.ParserError) as err:
         return problems + [f"the raw files cannot be read ({type(err).__name__}: {err})"]
+    if env.get("methods") != list(plan.methods) or env.get("cases") != len(plan.cases):
+        problems.append(f"env.json (methods {env.get('methods')}, {env.get('cases')} cases) disagrees with {MANIFEST} "
+                        f"(methods {list(plan.methods)}, {len(plan.cases)} cases)")
     return problems + _record_problems(plan, tables)
 
 
@@ -443,7 +448,7 @@ def _record_problems(plan: Plan, tables: dict[str, pd.DataFrame]) -> list[str]:
     repeated = [k for k, n in seen.items() if n > 1]
     if repeated:
         problems.append(f"records.csv repeats {len(repeated)} method × case records (first: {repeated[0]})")
-    bad_status = sorted(set(records["status"].astype(str)) - set(RECORD_STATUSES))
+    bad_status = sorted(set(records["status"].fillna("(empty)").astype(str)) - set(RECORD_STATUSES))
     if bad_status:
         problems.append(f"records.csv has unknown status(es) {', '.join(bad_status)}")
     reported = records[records["status"].isin(REPORTED_STATUSES)]

@@ -21,6 +21,7 @@ Conventions shared by every table:
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import re
@@ -56,6 +57,19 @@ class Run:
     cases: pd.DataFrame
 
 
+def read_raw(path: Path, keys: tuple[str, ...], dtype: dict | None = None) -> pd.DataFrame:
+    """A raw CSV file as written, or what is left of it: a last line cut short (a file cut by a
+    kill or a full disk) is dropped, and so are rows without their ``keys``. A complete file
+    (validated against ``run.json`` by :func:`bench.rundir.validate_run`) reads unchanged."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        data = data[: data.rfind(b"\n") + 1]
+    if not data:
+        raise ValueError(f"{path}: empty")
+    frame = pd.read_csv(io.BytesIO(data), dtype=dtype)
+    return frame.dropna(subset=[k for k in keys if k in frame.columns]).reset_index(drop=True)
+
+
 def load_run(run_dir: str | Path) -> Run:
     """Reads a run folder; ``paper_id`` and ``message`` become strings ("" when empty)."""
     path = Path(run_dir)
@@ -63,16 +77,18 @@ def load_run(run_dir: str | Path) -> Run:
                if not (path / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{path}: not a complete run folder, missing {', '.join(missing)}")
-    records = pd.read_csv(path / "records.csv", dtype={"method": str, "paper_id": str, "status": str, "message": str})
+    keyed = ("method", "case")
+    records = read_raw(path / "records.csv", (*keyed, "status"),
+                       {"method": str, "paper_id": str, "status": str, "message": str})
     records[["paper_id", "message"]] = records[["paper_id", "message"]].fillna("")
     return Run(
         path=path,
         env=json.loads((path / "env.json").read_text()),
         records=records,
-        params=pd.read_csv(path / "params.csv", dtype={"method": str}),
-        traces=pd.read_csv(path / "traces.csv", dtype={"method": str}),
-        residuals=pd.read_csv(path / "residuals.csv", dtype={"method": str}),
-        cases=pd.read_csv(path / "cases.csv"),
+        params=read_raw(path / "params.csv", keyed, {"method": str}),
+        traces=read_raw(path / "traces.csv", (*keyed, "iteration", "val_rmse"), {"method": str}),
+        residuals=read_raw(path / "residuals.csv", (*keyed, "sample", "residual"), {"method": str}),
+        cases=read_raw(path / "cases.csv", ("case", "sample", "role")),
     )
 
 

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -90,3 +91,66 @@ def test_peers_command(tmp_path, capsys):
     assert json.loads((out / "env.json").read_text())["pairs"] == ["scipy-lm", "scipy-trf"]
     assert main(["peers", "--pairs", "nope", "--out", str(out), "--quiet"]) == 2
     assert "unknown pair(s) nope" in capsys.readouterr().err
+
+
+def _robotcali_like(tmp_path, transform=None, name="data.csv"):
+    """A small RobotCali-style CSV of the synthetic set (degrees, mm), optionally transformed."""
+    import numpy as np
+
+    from bench.data import synthetic_dataset
+
+    data = synthetic_dataset(rows=200)
+    frame = pd.DataFrame(np.degrees(data.q.numpy()), columns=[f"q{i + 1}" for i in range(6)])
+    frame["L"] = data.lengths.numpy()
+    if transform is not None:
+        frame = transform(frame)
+    path = tmp_path / name
+    frame.to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--methods", ""], "names no method"),
+    (["--methods", "lm,lm"], "'lm' is given twice"),
+    (["--methods", "lm:mu0=inf"], "setting mu0 must be a finite number"),
+    (["--tol", "nan"], "tol must be a finite number"),
+    (["--case-size", "5"], "too few for 27 free parameters"),
+    (["--threads", "0"], "--threads and --jobs must be at least 1"),
+    (["--timeout", "-1"], "timeout must be a positive number"),
+    (["--memory-limit", "lots"], "--memory-limit takes a number of GiB"),
+])
+def test_bad_settings_give_one_line_errors(argv, message, capsys, tmp_path):
+    out = tmp_path / "r"
+    assert main(["run", *argv, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not out.exists() and not (tmp_path / ".r.partial").exists()  # nothing half-written
+
+
+@pytest.mark.parametrize("transform, extra, message", [
+    (lambda f: f.assign(**{f"q{i}": np.radians(f[f"q{i}"]) for i in range(1, 7)}), [], "look like radians"),
+    (lambda f: f.assign(L=f["L"] / 1000), [], "look like metres"),
+    (lambda f: pd.concat([f, f]), [], "duplicate"),
+    (lambda f: f.drop(columns=["q6"]), [], "q6"),
+    (lambda f: f.assign(q7=0.0), [], "q7"),
+], ids=["radians", "metres", "duplicates", "missing-joint", "extra-joint"])
+def test_bad_data_gives_one_line_errors(transform, extra, message, capsys, tmp_path):
+    path = _robotcali_like(tmp_path, transform)
+    assert main(["run", "--data", str(path), "--methods", "lm", "--cases", "1", *extra, "--out",
+                 str(tmp_path / "r"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(path) in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("transform, flag", [
+    (lambda f: f.assign(**{f"q{i}": np.radians(f[f"q{i}"]) for i in range(1, 7)}), ["--angle-unit", "rad"]),
+    (lambda f: f.assign(L=f["L"] / 1000), ["--length-unit", "m"]),
+    (lambda f: pd.concat([f, f]), ["--allow-duplicates"]),
+], ids=["radians", "metres", "duplicates"])
+def test_the_override_flags_read_what_the_user_means(transform, flag, tmp_path):
+    path = _robotcali_like(tmp_path, transform)
+    out = tmp_path / "r"
+    assert main(["run", "--data", str(path), "--methods", "lm", "--cases", "1", *flag, "--out", str(out),
+                 "--quiet"]) == 0
+    records = pd.read_csv(out / "records.csv").set_index("method")
+    assert records.loc["lm", "rmse"] < 0.2 < records.loc["before", "rmse"]

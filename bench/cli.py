@@ -36,7 +36,8 @@ def _add_protocol(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--case-size", type=int, default=120, help="samples per case (default: 120)")
     parser.add_argument("--train-fraction", type=float, default=0.8, help="training share of a case (default: 0.8)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the case draws and the methods (default: 0)")
-    parser.add_argument("--tol", type=float, default=1e-3, help="stop when the objective falls by less (mm², default: 1e-3)")
+    parser.add_argument("--tol", type=float, default=1e-3,
+                        help="stop when the objective falls by less (mm², default: 1e-3)")
     parser.add_argument("--max-iter", type=int, default=60, help="iteration budget (cascades split it; default: 60)")
     parser.add_argument("--patience", type=int, default=1,
                         help="iterations over which the fall is measured (default: 1, the paper's rule)")
@@ -61,15 +62,21 @@ def _add_data_arguments(parser: argparse.ArgumentParser) -> None:
                              "copies in training and validation)")
 
 
+def data_options(args: argparse.Namespace):
+    """The :class:`bench.data.DataOptions` of the flags :func:`_add_data_arguments` added."""
+    from bench.data import DataOptions
+
+    return DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
+                       allow_duplicates=args.allow_duplicates)
+
+
 def _load(args: argparse.Namespace) -> Dataset:
     """The data set of ``--data`` with ``--robot``, ``--sheet`` and the unit flags; warnings printed once."""
-    from bench.data import DataOptions, load_dataset
+    from bench.data import load_dataset
     from kinematics import robot_from_spec
 
-    options = DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
-                          allow_duplicates=args.allow_duplicates)
     dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed,
-                           options=options)
+                           options=data_options(args))
     for note in dataset.warnings:
         print(f"warning: {note}", file=sys.stderr)
     return dataset
@@ -395,7 +402,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
           f"({summary['iterations']} iterations, {summary['status']})")
-    print(f"calibrated robot: {args.out / 'calibrated.toml'} (use with --robot); details: {args.out / 'calibration.json'}")
+    print(f"calibrated robot: {args.out / 'calibrated.toml'} (use with --robot); "
+          f"details: {args.out / 'calibration.json'}")
     return 0
 
 
@@ -460,7 +468,8 @@ def build_parser() -> argparse.ArgumentParser:
                             help="parameter sets per call (swarm sizes), comma list (default: 1,10,100,200,1000)")
     throughput.add_argument("--poses", type=_int_list, default=[96, 1042],
                             help="poses per call, comma list (default: 96,1042)")
-    throughput.add_argument("--threads", type=_int_list, default=[1, 2], help="torch threads, comma list (default: 1,2)")
+    throughput.add_argument("--threads", type=_int_list, default=[1, 2],
+                            help="torch threads, comma list (default: 1,2)")
     throughput.add_argument("--compiled", action="store_true", help="time the torch.compile kernel (default: eager)")
     throughput.add_argument("--out", type=Path, default=None, help="also write throughput.md and throughput.json here")
     throughput.set_defaults(handler=cmd_throughput)

@@ -115,9 +115,9 @@ class CaseSetup:
 
 
 def setup_case(dataset: Dataset, case: Case) -> CaseSetup:
-    poses = dataset.poses()
-    train = CableModel(poses.subset(case.train), dataset.lengths[case.train])
-    validation = CableModel(poses.subset(case.validation), dataset.lengths[case.validation])
+    """The case's training and validation models and its problem, built from the data afresh."""
+    train = CableModel(dataset.poses(case.train), dataset.lengths[case.train])
+    validation = CableModel(dataset.poses(case.validation), dataset.lengths[case.validation])
     problem = Problem.from_model(train, train.layout.x0(train.fit_anchor()))
     return CaseSetup(case, problem, train, validation)
 

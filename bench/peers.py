@@ -233,7 +233,8 @@ def _solve_filterpy_ekf(filterpy: ModuleType, problem: Problem, optimizer, ours:
         noise = np.array([[max(optimizer.measurement_sigma**2, loss)]])
         for residual, jacobian in rows:
             ekf.predict()
-            ekf.update(zero, lambda x: jacobian(x[:, 0]), lambda x: residual(x[:, 0])[:, None], R=noise)  # (1, p), (1, 1)
+            ekf.update(zero, lambda x: jacobian(x[:, 0]), lambda x: residual(x[:, 0])[:, None],
+                       R=noise)  # (1, p), (1, 1)
             ekf.x = np.clip(ekf.x, lower, upper)
         return ekf.x[:, 0]
 
@@ -343,7 +344,8 @@ def _compare(pair: Pair, library: ModuleType, setup: CaseSetup, seed: int, stop:
     try:
         peer = pair.solve(library, problem, optimizer, result, seed, stop)
     except Exception as err:
-        return {**row, "status": FAILED, "note": f"peer raised {_failure(err)}", "peer_seconds": time.perf_counter() - start}
+        return {**row, "status": FAILED, "note": f"peer raised {_failure(err)}",
+                "peer_seconds": time.perf_counter() - start}
     seconds = time.perf_counter() - start
     x = peer.x.to(torch.float64)
     if not bool(torch.isfinite(x).all()):

@@ -296,7 +296,8 @@ def time_sentences(t6: pd.DataFrame, ref: str, ref_label: str, names: dict[str, 
     lines = [f"Fastest method: measured {names[fastest]} ({number(seconds[fastest], 3)} s per case), slowest "
              f"{names[slowest]} ({number(seconds[slowest], 3)} s); paper: fastest {paper_seconds.idxmin()} "
              f"({number(paper_seconds.min(), 3)} s), slowest {paper_seconds.idxmax()} "
-             f"({number(paper_seconds.max(), 3)} s). The paper's times are its \"total execution time\" and may not be per case; compare ratios."]
+             f"({number(paper_seconds.max(), 3)} s). The paper's times are its \"total execution time\" "
+             "and may not be per case; compare ratios."]
     ratios = []
     for method, value in seconds.drop(index=ref).items():
         pid = t6.loc[method, "paper_id"]

@@ -375,7 +375,8 @@ def write_manifest(folder: Path, plan: Plan, complete: bool = True) -> None:
     """``run.json``: the plan and the sha256, size and data rows of every file in ``folder``;
     ``complete`` only once the derived files are written too (a resume swaps such a folder in)."""
     files = {}
-    for path in sorted(p for p in folder.iterdir() if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")):
+    for path in sorted(p for p in folder.iterdir()
+                       if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")):
         files[path.name] = {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": _rows(path)}
     write_atomically(folder / MANIFEST, _json({"format": FORMAT, "complete": complete, **plan.to_json(),
                                                 "cells": len(plan.cells), "files": files}))
@@ -484,7 +485,8 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
     traced = reported[reported["method"] != BEFORE]
     traces = tables["traces"]
     lengths = traces.groupby(["method", "case"]).size() if len(traces) else pd.Series(dtype=int)
-    untraced = [(r.method, r.case) for r in traced.itertuples() if lengths.get((r.method, r.case), 0) != r.iterations + 1]
+    untraced = [(r.method, r.case) for r in traced.itertuples()
+                if lengths.get((r.method, r.case), 0) != r.iterations + 1]
     if untraced:
         problems.append(f"traces.csv does not hold iterations + 1 rows for {len(untraced)} reported records "
                         f"(first: {untraced[0][0]} case {untraced[0][1]})")

@@ -23,7 +23,13 @@ import torch
 
 from kinematics.compiled import COMPILE_MODES, LazyCompiled
 from kinematics.fk import (
-    CandidateTerms, PoseSet, flange_components, flange_jacobian, flange_kernel, map_chunks, nominal_positions,
+    CandidateTerms,
+    PoseSet,
+    flange_components,
+    flange_jacobian,
+    flange_kernel,
+    map_chunks,
+    nominal_positions,
 )
 from kinematics.robot import ParameterLayout
 
@@ -44,6 +50,10 @@ def cable_kernel(
 
 CABLE_RESIDUALS = LazyCompiled(cable_kernel)
 """The cable residual kernel as :class:`CableModel` runs it (``CALBENCH_COMPILE``)."""
+
+PLANAR_SPREAD_RATIO = 1e-9
+"""Flange positions whose smallest spread (singular value about the centroid) is at most this
+share of the largest lie in a plane to rounding: the port's sphere fit is singular there."""
 
 
 def _normal_solve(design: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -69,7 +79,9 @@ class CableModel:
         if self.lengths.shape != (len(self.poses),):
             raise ValueError(f"need one cable length per pose: {tuple(self.lengths.shape)} vs {len(self.poses)} poses")
         if self.compile_mode not in (None, *COMPILE_MODES):
-            raise ValueError(f"compile_mode must be None or one of {', '.join(COMPILE_MODES)}, got {self.compile_mode!r}")
+            raise ValueError(
+                f"compile_mode must be None or one of {', '.join(COMPILE_MODES)}, got {self.compile_mode!r}"
+            )
         object.__setattr__(self, "layout", ParameterLayout(self.poses.robot.n_joints, with_anchor=True))
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
@@ -109,7 +121,7 @@ class CableModel:
               + dp[..., 2, :] * direction[..., 2:3])  # (B, N, n_dh)
         return distance[..., 0] - self.lengths, torch.cat([dh, -direction], dim=-1)
 
-    def subset(self, rows) -> "CableModel":
+    def subset(self, rows) -> CableModel:
         """The model of a subset of the poses (``rows``: index or slice)."""
         return CableModel(self.poses.subset(rows), self.lengths[rows], self.compile_mode)
 
@@ -121,10 +133,15 @@ class CableModel:
         their (4×4, 3×3) normal equations with ``torch.linalg.solve``: ``torch.linalg.lstsq``'s
         default CPU driver (gelsy) returns results that differ in the last bits from one
         process to the next, which would make seeded runs irreproducible across processes.
+
+        Raises ``ValueError`` when the port is not identifiable: fewer than 4 poses, or flange
+        positions in a plane or on a line (a 1-joint robot, a planar arm, poses that move one
+        joint only), which cable lengths cannot tell from their mirror image.
         """
         p = nominal_positions(self.poses)  # (N, 3)
         centroid = p.mean(dim=0)
         pc = p - centroid  # (N, 3)
+        self._check_anchor_identifiable(pc)
         design = torch.cat([2 * pc, -torch.ones(len(p), 1, dtype=p.dtype)], dim=1)  # (N, 4)
         target = (pc * pc).sum(1) - self.lengths**2
         anchor = centroid + _normal_solve(design, target)[:3]
@@ -138,6 +155,20 @@ class CableModel:
             if step.norm() < 1e-10:
                 break
         return anchor
+
+    def _check_anchor_identifiable(self, centred: torch.Tensor) -> None:
+        """``centred: (N, 3)`` nominal flange positions about their centroid must span 3-D space."""
+        robot, n_poses = self.poses.robot, len(self.poses)
+        if n_poses < 4:
+            raise ValueError(f"fitting the cable-encoder port needs at least 4 poses, got {n_poses}")
+        spread = torch.linalg.svdvals(centred)  # (3,) descending
+        if float(spread[2]) <= PLANAR_SPREAD_RATIO * float(spread[0]):
+            raise ValueError(
+                f"the cable-encoder port cannot be fitted: the {n_poses} flange positions of robot {robot.name!r} "
+                f"({robot.n_joints} joint{'s' if robot.n_joints != 1 else ''}) lie in a plane or on a line, and cable "
+                f"lengths cannot tell the port from its mirror image; cable calibration needs a robot whose flange "
+                f"moves in 3-D (at least 2 joints with non-parallel axes) and poses that span that space"
+            )
 
 
 @dataclass(frozen=True)
@@ -164,6 +195,6 @@ class PositionModel:
         _, dp = flange_jacobian(self.poses, x)  # (B, N, 3, p)
         return dp.reshape(x.shape[0], -1, dp.shape[-1])
 
-    def subset(self, rows) -> "PositionModel":
+    def subset(self, rows) -> PositionModel:
         """The model of a subset of the poses (``rows``: index or slice)."""
         return PositionModel(self.poses.subset(rows), self.measured[rows])

@@ -13,11 +13,17 @@ position ``PEx, PEy, PEz`` in the base frame. Lengths in mm, angles in radians.
 from __future__ import annotations
 
 import math
-import tomllib
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import tomli_w
 import torch
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
 
 LENGTH, ANGLE, ANCHOR = "length", "angle", "anchor"
 
@@ -51,12 +57,17 @@ class DHTable:
     def n_joints(self) -> int:
         return len(self.a)
 
+    @property
+    def reach(self) -> float:
+        """``Σ|a| + Σ|d|``, mm: a bound on the flange's distance from the base origin."""
+        return sum(abs(v) for v in self.a) + sum(abs(v) for v in self.d)
+
     def nominal(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         """Returns the nominal table as a ``(4, n)`` tensor, rows ``a, d, α, θ-offset``."""
         return torch.tensor([self.a, self.d, self.alpha, self.theta_offset], dtype=dtype)
 
     @classmethod
-    def from_degrees(cls, name: str, a, d, alpha_deg, theta_offset_deg) -> "DHTable":
+    def from_degrees(cls, name: str, a, d, alpha_deg, theta_offset_deg) -> DHTable:
         return cls(
             name=name,
             a=tuple(float(v) for v in a),
@@ -65,7 +76,7 @@ class DHTable:
             theta_offset=tuple(math.radians(v) for v in theta_offset_deg),
         )
 
-    def calibrated(self, deviations: torch.Tensor, name: str | None = None) -> "DHTable":
+    def calibrated(self, deviations: torch.Tensor, name: str | None = None) -> DHTable:
         """The table with DH deviations added: ``deviations: (≥4n,)`` ordered ``δa, δd, δα, δθ``
         (radians; extra entries such as the anchor are ignored). ``δθ`` joins the offset."""
         n = self.n_joints
@@ -75,14 +86,16 @@ class DHTable:
                        column(self.alpha, 2), column(self.theta_offset, 3))
 
     def to_toml(self) -> str:
-        """The table in the format :meth:`from_toml` reads (lengths mm, angles degrees, full precision)."""
-        row = lambda values: "[" + ", ".join(repr(float(v)) for v in values) + "]"
-        return (f"name = {self.name!r}\n".replace("'", '"') + f"a = {row(self.a)}\nd = {row(self.d)}\n"
-                f"alpha = {row(math.degrees(v) for v in self.alpha)}\n"
-                f"theta_offset = {row(math.degrees(v) for v in self.theta_offset)}\n")
+        """The table in the format :meth:`from_toml` reads (lengths mm, angles degrees, full
+        precision), written by a TOML writer: any name reads back as it was."""
+        return tomli_w.dumps({
+            "name": self.name, "a": [float(v) for v in self.a], "d": [float(v) for v in self.d],
+            "alpha": [math.degrees(v) for v in self.alpha],
+            "theta_offset": [math.degrees(v) for v in self.theta_offset],
+        })
 
     @classmethod
-    def from_toml(cls, path: str | Path) -> "DHTable":
+    def from_toml(cls, path: str | Path) -> DHTable:
         """Reads a robot from a TOML file.
 
         Format (lengths in mm, angles in degrees)::
@@ -94,14 +107,21 @@ class DHTable:
             theta_offset = [0, -90, 0, 0, 0, 0]
 
         ``name`` is optional (the file's stem). Every error is a ``ValueError`` naming the
-        file and the key: a missing or unknown key (a typo is not silently ignored), a
-        value that is not a list of finite numbers, columns of different lengths.
+        file and, where there is one, the key: a directory, a file that is not UTF-8 text or
+        not TOML, a missing or unknown key (a typo is not silently ignored), a value that is
+        not a list of finite numbers, columns of different lengths.
         """
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"{path}: is a directory, not a robot file (give a DH table .toml file)")
         try:
-            doc = tomllib.loads(path.read_text())
+            doc = tomllib.loads(path.read_bytes().decode("utf-8-sig"))
         except FileNotFoundError:
             raise ValueError(f"{path}: robot file not found") from None
+        except OSError as err:
+            raise ValueError(f"{path}: cannot read the robot file ({err.strerror})") from None
+        except UnicodeDecodeError as err:
+            raise ValueError(f"{path}: not UTF-8 text (byte {err.start}); a robot file is UTF-8 TOML") from None
         except tomllib.TOMLDecodeError as err:
             raise ValueError(f"{path}: not valid TOML ({err})") from None
         columns = ("a", "d", "alpha", "theta_offset")
@@ -123,6 +143,24 @@ class DHTable:
             return cls.from_degrees(doc.get("name", path.stem), *(doc[k] for k in columns))
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
+
+
+def robot_toml(robot: DHTable, comment: str) -> str:
+    """A robot file: ``comment`` as a header of ``#`` lines, then :meth:`DHTable.to_toml`.
+
+    Every line of ``comment`` (split at any line break, ``\\r`` and ``\\u2028`` included)
+    becomes one comment line, and the other control characters, which a TOML comment may
+    not hold, are written as their escapes (``\\x00``): no text, such as a data file name
+    with a line break, can end the comment early or make the file unreadable.
+    """
+    lines = ("".join(ch.encode("unicode_escape").decode("ascii") if _control(ch) else ch for ch in line)
+             for line in comment.splitlines() or [""])
+    return "".join(f"# {line}".rstrip() + "\n" for line in lines) + robot.to_toml()
+
+
+def _control(ch: str) -> bool:
+    """A control character other than tab (not allowed in a TOML comment)."""
+    return ch != "\t" and unicodedata.category(ch) == "Cc"
 
 
 IRB120 = DHTable.from_degrees(

@@ -2,12 +2,38 @@
 
 from optimizers.cascade import Cascade
 from optimizers.problem import (
-    CONVERGED, FAILED, MAX_ITER, STALLED, EvaluationCounts, Optimizer, Problem, Progress, Result, StopRule,
+    CONVERGED,
+    FAILED,
+    MAX_ITER,
+    STALLED,
+    EvaluationCounts,
+    Optimizer,
+    Problem,
+    Progress,
+    Result,
+    StopRule,
 )
-from optimizers.registry import available, describe, lookup, make, paper_methods, register, spec_name
+from optimizers.registry import available, describe, lookup, paper_methods, register
+from optimizers.spec import make, parse_methods, spec_name
 
 __all__ = [
-    "Cascade", "Problem", "StopRule", "Result", "Progress", "Optimizer", "EvaluationCounts",
-    "CONVERGED", "FAILED", "MAX_ITER", "STALLED",
-    "register", "available", "describe", "lookup", "make", "paper_methods", "spec_name",
+    "CONVERGED",
+    "FAILED",
+    "MAX_ITER",
+    "STALLED",
+    "Cascade",
+    "EvaluationCounts",
+    "Optimizer",
+    "Problem",
+    "Progress",
+    "Result",
+    "StopRule",
+    "available",
+    "describe",
+    "lookup",
+    "make",
+    "paper_methods",
+    "parse_methods",
+    "register",
+    "spec_name",
 ]

@@ -33,16 +33,20 @@ class Cascade:
             raise ValueError(f"cascade split must be in (0, 1), got {self.split}")
 
     @property
-    def name(self) -> str:  # overridden by the registered subclasses' class attribute
-        from optimizers.registry import spec_name
-
-        return spec_name(self)
+    def name(self) -> str:
+        """``first>second`` from the stages' names (a registered subclass such as
+        ``amlm-bipso`` has its registered name as a class attribute instead); a stage that
+        is not registered goes by its class name."""
+        first, second = (getattr(stage, "name", type(stage).__name__) for stage in (self.first, self.second))
+        return f"{first}>{second}"
 
     @property
     def capabilities(self) -> frozenset[str]:
-        """Stochastic if either stage is; exact if the second stage is."""
-        both = self.first.capabilities | self.second.capabilities
-        return (both - {"exact"}) | (self.second.capabilities & {"exact"})
+        """Stochastic if either stage is; exact if the second stage is (a stage that declares
+        none has none)."""
+        first: frozenset[str] = getattr(self.first, "capabilities", frozenset())
+        second: frozenset[str] = getattr(self.second, "capabilities", frozenset())
+        return ((first | second) - {"exact"}) | (second & {"exact"})
 
     def budgets(self, stop: StopRule) -> tuple[int, int]:
         """The iterations of each stage: ``round(split · max_iter)``, at least one each."""

@@ -176,7 +176,8 @@ class StopRule:
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be at least 1, got {self.max_iter}")
         if not math.isfinite(self.tol) or self.tol < 0 or self.patience < 1:
-            raise ValueError(f"tol must be a finite number ≥ 0 and patience ≥ 1, got tol={self.tol}, patience={self.patience}")
+            raise ValueError("tol must be a finite number ≥ 0 and patience ≥ 1, "
+                             f"got tol={self.tol}, patience={self.patience}")
 
     def with_max_iter(self, max_iter: int) -> StopRule:
         return replace(self, max_iter=max_iter)

@@ -8,7 +8,12 @@ from scipy.interpolate import BSpline, make_interp_spline
 from optimizers import Problem, StopRule, lookup, make
 from optimizers.methods import bipso
 from optimizers.methods.bspline import (
-    basis_functions, chord_parameters, evaluate_spline, fit_interpolating_spline, not_a_knot_knots, resample,
+    basis_functions,
+    chord_parameters,
+    evaluate_spline,
+    fit_interpolating_spline,
+    not_a_knot_knots,
+    resample,
 )
 from optimizers.testing import rmse, synthetic_problem
 
@@ -208,6 +213,7 @@ def test_particle_chord_shares_one_parameterisation_across_dimensions():
     assert not torch.allclose(per_dimension, per_dimension[:1].expand_as(per_dimension))
     candidates = interpolated_candidates(problem, swarm, 40, 3, 0.01, chord="particle")
     assert candidates.shape == (40, problem.p)
-    assert torch.allclose(candidates[0], problem.clip(swarm[0])) and torch.allclose(candidates[-1], problem.clip(swarm[-1]))
+    assert (torch.allclose(candidates[0], problem.clip(swarm[0]))
+            and torch.allclose(candidates[-1], problem.clip(swarm[-1])))
     with pytest.raises(ValueError, match="chord must be one of"):
         make("bipso:chord=vector")

@@ -32,7 +32,7 @@ def test_run_writes_the_run_folder(tmp_path, capsys):
 def test_methods_lists_registered_with_descriptions(capsys):
     assert main(["methods"]) == 0
     printed = capsys.readouterr().out
-    line = next(l for l in printed.splitlines() if l.startswith("lm "))
+    line = next(line for line in printed.splitlines() if line.startswith("lm "))
     assert "M2" in line and "Levenberg" in line
 
 

@@ -81,7 +81,7 @@ def test_covariance_stays_symmetric_positive_definite_and_learns_an_ellipsoid():
     # C approaches the inverse Hessian: variances fall along the axes as the weights rise
     variances = state.cov.diagonal()
     assert float(variances[0] / variances[-1]) > 1e2
-    assert float(((state.mean.square() * weights).sum())) < 1e-6
+    assert float((state.mean.square() * weights).sum()) < 1e-6
 
 
 def test_length_limit_shortens_only_long_steps():

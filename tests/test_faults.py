@@ -399,7 +399,12 @@ def test_a_million_rows_warn_once_and_stay_under_a_gigabyte(tmp_path):
     import numpy as np
 
     from kinematics import IRB120, PoseSet, nominal_positions
-    from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
+    from kinematics.simulate import (
+        ROBOTCALI_JOINT_RANGES_DEG,
+        random_joint_angles,
+        random_truth,
+        simulate_cable_lengths,
+    )
 
     generator = torch.Generator().manual_seed(5)
     q = random_joint_angles(1_000_000, ROBOTCALI_JOINT_RANGES_DEG, generator)

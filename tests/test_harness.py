@@ -116,7 +116,8 @@ def test_every_reported_number_is_recomputable(synthetic_run):
         x[i] = math.radians(row[name]) if kind == "angle" else row[name]
     validation = cases[(cases.case == 0) & (cases.role == "validation")]["sample"].tolist()
     model = CableModel(data.poses().subset(torch.tensor(validation)), data.lengths[validation])
-    assert math.isclose(float(model.residuals(x[None]).square().mean().sqrt()), records.loc[("lm", 0), "rmse"], rel_tol=1e-9)
+    assert math.isclose(float(model.residuals(x[None]).square().mean().sqrt()), records.loc[("lm", 0), "rmse"],
+                        rel_tol=1e-9)
     # the last trace row is the reported result
     last = traces[traces.method == "lm"].sort_values("iteration").groupby("case").tail(1).set_index("case")
     for case, t in last.iterrows():

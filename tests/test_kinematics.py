@@ -17,13 +17,28 @@ import torch
 import kinematics.compiled as compiled
 import kinematics.fk as fk
 from kinematics import (
-    ANCHOR, ANGLE, IRB120, LENGTH, CableModel, DHTable, ParameterLayout, PoseSet, PositionModel,
-    batched_jacobian, nominal_positions, positions, robot_from_spec,
+    ANCHOR,
+    ANGLE,
+    IRB120,
+    LENGTH,
+    CableModel,
+    DHTable,
+    ParameterLayout,
+    PoseSet,
+    PositionModel,
+    batched_jacobian,
+    nominal_positions,
+    positions,
+    robot_from_spec,
 )
 from kinematics.fk import flange_jacobian
 from kinematics.measurement import cable_kernel
 from kinematics.simulate import (
-    ROBOTCALI_ANCHOR_MM, ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths,
+    ROBOTCALI_ANCHOR_MM,
+    ROBOTCALI_JOINT_RANGES_DEG,
+    random_joint_angles,
+    random_truth,
+    simulate_cable_lengths,
 )
 
 ROBOTS = Path(__file__).parent / "robots"
@@ -132,10 +147,12 @@ def pk_chain(robot: DHTable, x: np.ndarray):
         return pk.Transform3d(matrix=torch.tensor(matrix, dtype=torch.float64), dtype=torch.float64)
 
     def rot_z(t: float) -> np.ndarray:
-        return np.array([[math.cos(t), -math.sin(t), 0, 0], [math.sin(t), math.cos(t), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+        return np.array([[math.cos(t), -math.sin(t), 0, 0], [math.sin(t), math.cos(t), 0, 0],
+                         [0, 0, 1, 0], [0, 0, 0, 1]])
 
     def rot_x(t: float) -> np.ndarray:
-        return np.array([[1, 0, 0, 0], [0, math.cos(t), -math.sin(t), 0], [0, math.sin(t), math.cos(t), 0], [0, 0, 0, 1]])
+        return np.array([[1, 0, 0, 0], [0, math.cos(t), -math.sin(t), 0],
+                         [0, math.sin(t), math.cos(t), 0], [0, 0, 0, 1]])
 
     root = pk.Frame("link0", link=pk.Link("link0"), joint=pk.Joint("base", dtype=torch.float64))
     parent = root
@@ -145,7 +162,8 @@ def pk_chain(robot: DHTable, x: np.ndarray):
         slide = np.eye(4)
         slide[0, 3], slide[2, 3] = a, d
         turn = pk.Frame(f"turn{i + 1}", link=pk.Link(f"turn{i + 1}"), joint=pk.Joint(
-            f"q{i + 1}", offset=transform(rot_z(offset)), joint_type="revolute", axis=(0.0, 0.0, 1.0), dtype=torch.float64))
+            f"q{i + 1}", offset=transform(rot_z(offset)), joint_type="revolute", axis=(0.0, 0.0, 1.0),
+            dtype=torch.float64))
         link = pk.Frame(f"link{i + 1}", link=pk.Link(f"link{i + 1}"), joint=pk.Joint(
             f"dh{i + 1}", offset=transform(slide @ rot_x(alpha)), joint_type="fixed", dtype=torch.float64))
         parent.add_child(turn)
@@ -227,7 +245,8 @@ def cable_model(robot: DHTable, n_poses: int, seed: int) -> CableModel:
 def position_model(robot: DHTable, n_poses: int, seed: int) -> PositionModel:
     gen = torch.Generator().manual_seed(seed)
     q = random_joint_angles(n_poses, WIDE_DEG[: robot.n_joints], gen)
-    measured = nominal_positions(PoseSet.from_angles(robot, q)) + torch.randn(n_poses, 3, generator=gen, dtype=torch.float64)
+    measured = (nominal_positions(PoseSet.from_angles(robot, q))
+                + torch.randn(n_poses, 3, generator=gen, dtype=torch.float64))
     return PositionModel(PoseSet.from_angles(robot, q), measured)
 
 

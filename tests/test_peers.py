@@ -138,8 +138,10 @@ def test_table_ratios_are_recomputable_from_its_own_columns(run, tmp_path):
         cells = dict(zip(header, (c.strip() for c in line.strip("|").split("|"))))
         if cells["cases"] == "0":
             continue
-        for ratio, peer, ours in (("time_ratio", "peer_seconds", "ours_seconds"), ("rmse_ratio", "peer_rmse", "ours_rmse")):
-            assert float(cells[ratio]) == pytest.approx(float(cells[peer]) / float(cells[ours]), rel=2e-3), (line, ratio)
+        for ratio, peer, ours in (("time_ratio", "peer_seconds", "ours_seconds"),
+                                  ("rmse_ratio", "peer_rmse", "ours_rmse")):
+            assert float(cells[ratio]) == pytest.approx(float(cells[peer]) / float(cells[ours]),
+                                                        rel=2e-3), (line, ratio)
 
 
 def test_a_missing_library_gives_a_skipped_row(dataset, monkeypatch, tmp_path):

@@ -7,6 +7,7 @@ import pytest
 
 import optimizers.registry as registry
 from bench.cli import main
+from optimizers import make, spec_name
 
 
 @pytest.fixture
@@ -79,17 +80,17 @@ def test_register_rejects_non_frozen():
 
 def test_unknown_name_lists_known():
     with pytest.raises(KeyError, match="known methods: .*lm"):
-        registry.make("no-such-method")
+        make("no-such-method")
 
 
 def test_cascade_spec_from_registered_parts():
     from optimizers import Cascade
 
-    cascade = registry.make("lm>lm:mu0=1")
+    cascade = make("lm>lm:mu0=1")
     assert isinstance(cascade, Cascade) and cascade.second.mu0 == 1
-    assert registry.spec_name(cascade) == "lm>lm"
+    assert spec_name(cascade) == "lm>lm"
     with pytest.raises(ValueError, match="must be 'first>second'"):
-        registry.make("lm>")
+        make("lm>")
 
 
 @pytest.mark.parametrize("spec, message", [
@@ -99,9 +100,9 @@ def test_cascade_spec_from_registered_parts():
 ])
 def test_settings_are_type_checked(spec, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        registry.make(spec)
+        make(spec)
 
 
 def test_settings_convert_ints_for_floats():
-    assert registry.make("pso:inertia=1").inertia == 1.0 and type(registry.make("pso:inertia=1").inertia) is float
-    assert registry.make("bipso:chord=particle").chord == "particle"
+    assert make("pso:inertia=1").inertia == 1.0 and type(make("pso:inertia=1").inertia) is float
+    assert make("bipso:chord=particle").chord == "particle"

@@ -7,9 +7,10 @@ import pandas as pd
 import pytest
 
 from bench.report import build_report
+from bench.rundir import validate_run
 
 REFERENCE = Path(__file__).resolve().parents[1] / "results" / "reference"
-RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "env.json")
+RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "env.json", "run.json")
 
 
 @pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic"])
@@ -17,6 +18,7 @@ def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
     committed = REFERENCE / name
     for raw in RAW:
         shutil.copy(committed / raw, tmp_path / raw)
+    assert validate_run(tmp_path) == []
     build_report(tmp_path)
     for derived in ("report.md", "table5.md", "table6.md", "table7.md", "friedman.md", "table6.csv", "table7.csv"):
         assert (tmp_path / derived).read_text() == (committed / derived).read_text(), derived

@@ -7,7 +7,11 @@ import torch
 
 from optimizers.methods.lm import damped_step
 from optimizers.methods.ukf import (
-    SigmaWeights, UnscentedKalmanFilter, project_in_metric, sigma_points, unscented_update,
+    SigmaWeights,
+    UnscentedKalmanFilter,
+    project_in_metric,
+    sigma_points,
+    unscented_update,
 )
 from optimizers.methods.vslm import VariableStepLM
 from optimizers.problem import Problem, StopRule

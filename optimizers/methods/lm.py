@@ -73,7 +73,8 @@ class LevenbergMarquardt:
 
     def __post_init__(self) -> None:
         if not self.mu0 > 0 or self.max_retries < 1:
-            raise ValueError(f"lm: mu0 must be > 0 and max_retries ≥ 1, got mu0={self.mu0}, max_retries={self.max_retries}")
+            raise ValueError("lm: mu0 must be > 0 and max_retries ≥ 1, "
+                             f"got mu0={self.mu0}, max_retries={self.max_retries}")
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
         x = problem.clip(x0)

@@ -74,7 +74,8 @@ class VariableStepLM:
                     break
             else:
                 progress.finish(
-                    STALLED, f"no step size lowers the objective after {self.max_retries} damping increases (μ = {mu:.3g})"
+                    STALLED,
+                    f"no step size lowers the objective after {self.max_retries} damping increases (μ = {mu:.3g})"
                 )
                 break
             if progress.record(x, float(r.square().mean())):

@@ -221,14 +221,14 @@ class RunFolder:
             if not _is_run_folder(self.target):
                 raise RunFolderError(f"--out {self.target} holds files that are not a calbench run; "
                                      f"choose another --out (--force replaces run folders only)")
-            if resume and self._complete_run_matches(plan):
+            if resume and self._holds_complete(self.target, plan):
                 self.already_complete = True
                 return
             if not force:
                 raise RunFolderError(f"--out {self.target} holds a run already; pass --force to replace it "
                                      f"(it stays intact until the new run is complete) or choose another --out")
         if self.staging.exists():
-            if resume and self._staged_run_complete(plan):  # killed between its last write and the swap
+            if resume and self._holds_complete(self.staging, plan):  # killed between its last write and the swap
                 self.swap_in()
                 self.already_complete = True
                 return
@@ -248,16 +248,11 @@ class RunFolder:
         except OSError as err:
             raise RunFolderError(f"cannot write the run folder {self.staging}: {err.strerror or err}") from None
 
-    def _complete_run_matches(self, plan: Plan) -> bool:
+    @staticmethod
+    def _holds_complete(folder: Path, plan: Plan) -> bool:
+        """``folder`` holds a complete run of ``plan`` (by its ``run.json``)."""
         try:
-            manifest = json.loads((self.target / MANIFEST).read_text())
-        except (OSError, ValueError):
-            return False
-        return manifest.get("complete") is True and {k: manifest.get(k) for k in plan.to_json()} == plan.to_json()
-
-    def _staged_run_complete(self, plan: Plan) -> bool:
-        try:
-            manifest = json.loads((self.staging / MANIFEST).read_text())
+            manifest = json.loads((folder / MANIFEST).read_text())
         except (OSError, ValueError):
             return False
         return manifest.get("complete") is True and {k: manifest.get(k) for k in plan.to_json()} == plan.to_json()
@@ -266,6 +261,9 @@ class RunFolder:
         try:
             manifest = json.loads((self.staging / MANIFEST).read_text())
         except (OSError, ValueError) as err:
+            if not any((self.staging / CELLS).glob("*.json")):  # killed while starting: nothing to keep
+                shutil.rmtree(self.staging)
+                return
             raise RunFolderError(f"{self.staging}: no readable {MANIFEST} ({err}); discard it with --force") from None
         old = {k: manifest.get(k) for k in plan.to_json()}
         notes = _differences(old, plan.to_json())

@@ -88,6 +88,10 @@ def test_sigkill_while_writing_leaves_the_previous_run_intact(complete_run, tmp_
     assert checksums(out) == before
     assert validate_run(out) == []
     assert main(["report", str(out), "--reference", "lm"]) == 0
+    # and the interrupted rerun still completes from what it had written
+    assert main(["run", *SMALL, "--out", str(out), "--force", "--methods", "lm,ekf", "--resume"]) == 0
+    assert set(pd.read_csv(out / "records.csv")["method"]) == {"before", "lm", "ekf"}
+    assert validate_run(out) == []
 
 
 def test_sigint_then_resume_gives_the_records_of_an_uninterrupted_run(complete_run, tmp_path):

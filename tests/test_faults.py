@@ -162,6 +162,22 @@ def test_a_second_writer_is_refused(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_a_second_process_cannot_write_into_a_running_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    first = calbench("run", "--methods", "bipso,pso", "--cases", "6", "--quiet", "--out", str(out))
+    cells = out.parent / f".{out.name}.partial" / "cells"
+    deadline = time.monotonic() + 120
+    while not list(cells.glob("*.json")) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    try:
+        assert main(["run", *SMALL, "--out", str(out), "--force"]) == 2
+        assert main(["run", *SMALL, "--out", str(out), "--resume"]) == 2
+    finally:
+        first.kill()
+        first.communicate()
+    assert capsys.readouterr().err.count("another calbench process is writing") == 2
+
+
 def test_an_existing_run_is_kept_unless_forced(complete_run, tmp_path, capsys):
     out = tmp_path / "run"
     subprocess.run(["cp", "-r", str(complete_run), str(out)], check=True)

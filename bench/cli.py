@@ -36,16 +36,46 @@ def _add_protocol(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--case-size", type=int, default=120, help="samples per case (default: 120)")
     parser.add_argument("--train-fraction", type=float, default=0.8, help="training share of a case (default: 0.8)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the case draws and the methods (default: 0)")
-    parser.add_argument("--tol", type=float, default=1e-3,
-                        help="stop when the objective falls by less (mm², default: 1e-3)")
-    parser.add_argument("--max-iter", type=int, default=60, help="iteration budget (cascades split it; default: 60)")
-    parser.add_argument("--patience", type=int, default=1,
-                        help="iterations over which the fall is measured (default: 1, the paper's rule)")
+    _add_stop_arguments(parser)
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default: 1; the tensors of one case are small, so more "
                              "threads mostly add contention)")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: results/runs/<data>-<time>)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_stop_arguments(parser: argparse.ArgumentParser, default: str = "paper") -> None:
+    parser.add_argument("--stop", choices=("paper", "relative", "budget"), default=default,
+                        help=f"stop rule, the same for every method (default: {default}): 'paper' (the objective "
+                             "falls by less than --tol mm² between iterations, or --max-iter), 'relative' (falls by "
+                             "less than --rtol of itself over --window iterations) or 'budget' (--budget pose "
+                             "evaluations per method and case)")
+    parser.add_argument("--tol", type=float, default=1e-3, help="paper rule: absolute fall, mm² (default: 1e-3)")
+    parser.add_argument("--max-iter", type=int, default=None,
+                        help="iteration cap (cascades split it; default: 60 for the paper rule, 400 for the "
+                             "relative rule, 100000 for the budget rule)")
+    parser.add_argument("--patience", type=int, default=1,
+                        help="paper rule: iterations over which the fall is measured (default: 1, the paper's)")
+    parser.add_argument("--rtol", type=float, default=1e-4,
+                        help="relative rule: relative fall over the window (default: 1e-4)")
+    parser.add_argument("--window", type=int, default=5, help="relative rule: iterations (default: 5)")
+    parser.add_argument("--budget", type=int, default=50_000,
+                        help="budget rule: pose evaluations (residual and Jacobian rows) per method and case "
+                             "(default: 50000)")
+
+
+def stop_rule(args: argparse.Namespace, rule: str | None = None):
+    """The :class:`optimizers.StopRule` of the flags (``rule`` overrides ``--stop``; the
+    iteration cap is the rule's default unless ``--max-iter`` is given)."""
+    from optimizers import StopRule
+
+    rule = rule or args.stop
+    cap = {"paper": 60, "relative": 400, "budget": 100_000}[rule] if args.max_iter is None else args.max_iter
+    if rule == "paper":
+        return StopRule(tol=args.tol, max_iter=cap, patience=args.patience)
+    if rule == "relative":
+        return StopRule.relative(rtol=args.rtol, window=args.window, max_iter=cap)
+    return StopRule.fixed_budget(budget=args.budget, max_iter=cap)
 
 
 def _add_data_arguments(parser: argparse.ArgumentParser) -> None:
@@ -141,7 +171,7 @@ class Session:
             "nominal_dh": {"a": list(robot.a), "d": list(robot.d),
                            "alpha_deg": [math.degrees(v) for v in robot.alpha],
                            "theta_offset_deg": [math.degrees(v) for v in robot.theta_offset]},
-            "stop": {"tol": stop.tol, "max_iter": stop.max_iter, "patience": stop.patience},
+            "stop": stop.describe(), "rankings": [rule.describe() for rule in protocol.rankings],
             "split": {"case_size": protocol.case_size, "train": protocol.n_train,
                       "validation": protocol.case_size - protocol.n_train},
             **extra,
@@ -152,14 +182,17 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
     from bench.harness import Protocol
-    from optimizers import StopRule
 
     _check_threads(args)
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    stop = StopRule(tol=args.tol, max_iter=args.max_iter, patience=args.patience)
+    rankings = getattr(args, "rankings", "")
+    others = [r.strip() for r in rankings.split(",") if r.strip() and r.strip() != args.stop]
+    unknown = sorted(set(others) - {"paper", "relative", "budget"})
+    if unknown:
+        raise ValueError(f"--rankings takes stop rules out of paper, relative, budget; got {', '.join(unknown)}")
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
-                        seed=args.seed, stop=stop)
+                        seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others))
     dataset = _load(args)
     protocol.check(len(dataset), parameters=4 * dataset.robot.n_joints + 3)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
@@ -233,23 +266,25 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None) -> Path | No
 
     session = _session(args)
     limits = _limits(args)
-    plan = Plan(tuple(methods), tuple(range(session.protocol.cases)), session.fingerprint())
+    plan = Plan(tuple(methods), tuple(range(session.protocol.cases)), session.fingerprint(),
+                tuple(rule.rule for rule in session.protocol.stops))
     with RunFolder(session.out) as folder:
         folder.open(plan, force=args.force, resume=args.resume)
         if folder.already_complete:
             print(f"{session.out} holds this run complete already; nothing to resume", file=sys.stderr)
             return session.out
-        done_before = folder.store.count(methods, plan.cases)
+        done_before = sum(folder.store.done(*cell) for cell in plan.cells if cell[1] != "before")
         if folder.resumed_cells:
             print(f"resuming: {folder.resumed_cells} of {len(plan.cells)} cells are done", file=sys.stderr)
-        bar, step = _progress(args, session.protocol.cases * len(methods), session.dataset.name, done_before)
+        total = session.protocol.cases * len(methods) * len(session.protocol.stops)
+        bar, step = _progress(args, total, session.dataset.name, done_before)
         try:
             with stop_on_signals():
                 run_experiment(session.dataset, methods, session.protocol, on_step=step, jobs=args.jobs,
                                limits=limits, sink=folder.store)
         except RunInterrupted as signal_name:
             bar.close()
-            kept = folder.store.count((*methods, "before"), plan.cases)
+            kept = folder.store.count(plan)
             print(f"calbench: interrupted ({signal_name}); {kept} of {len(plan.cells)} cells are kept in "
                   f"{folder.staging}; continue with:\n  {_resume_command(args, session.out)}", file=sys.stderr)
             return None
@@ -377,7 +412,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from bench.calibrate import calibrate
     from bench.rundir import RunFolderError, write_atomically
     from kinematics.robot import robot_toml
-    from optimizers import StopRule
 
     _check_threads(args)
     if args.out.exists() and not args.out.is_dir():
@@ -390,7 +424,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise RunFolderError(f"--out {args.out} is not writable")
     torch.set_num_threads(args.threads)
     dataset = _load(args)
-    stop = StopRule(tol=args.tol, max_iter=args.max_iter, patience=args.patience)
+    stop = stop_rule(args)
     result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=_limits(args))
     summary = result.summary()
     anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
@@ -441,6 +475,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_protocol(table)
     _add_jobs(table)
     table.add_argument("--methods", default="paper", help="as for 'run' (default: paper, M1-M9)")
+    table.add_argument("--rankings", default="relative,budget",
+                       help="further stop rules every method also runs under, for the rankings beside the "
+                            "main table (default: relative,budget; '' for none)")
     _add_report_options(table)
     table.set_defaults(handler=cmd_table)
     report = sub.add_parser("report", help="rebuild the tables, figures and report.md of a run folder",
@@ -485,9 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--holdout", type=float, default=0.2,
                            help="share of rows held out to report on (default: 0.2; 0 fits every row)")
     calibrate.add_argument("--seed", type=int, default=0, help="seed of the hold-out draw and the method (default: 0)")
-    calibrate.add_argument("--tol", type=float, default=1e-3, help="stop rule tolerance, mm² (default: 1e-3)")
-    calibrate.add_argument("--max-iter", type=int, default=60, help="iteration budget (default: 60)")
-    calibrate.add_argument("--patience", type=int, default=1, help="stop rule window (default: 1)")
+    _add_stop_arguments(calibrate, default="relative")
     calibrate.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
     calibrate.add_argument("--timeout", type=float, default=600.0,
                            help="seconds the fit may take (default: 600; 0: no limit)")

@@ -1,4 +1,5 @@
-"""The paper's Figs. 3–5 from a run folder's raw records, drawn by seaborn into PNG and SVG.
+"""The paper's Figs. 3–5 and Figs. 6–8 beyond it, from a run folder's raw records, drawn by
+seaborn into PNG and SVG.
 
 - Fig. 3: bars of validation RMSE, MAE (the paper's "Std", eq. 32), Max and time per
   method (four panels); bar = mean over the successful cases, error bar = their
@@ -11,6 +12,11 @@
   uncalibrated baseline first: box (quartiles, whiskers 1.5 IQR) with every residual
   as a dot; panel (a) baseline and methods on one scale, panel (b) the calibrated
   methods alone so their spread stays readable.
+
+- Fig. 6: validation RMSE against the pose evaluations spent (the work, which an
+  iteration measures differently per method), median over cases, log-log.
+- Fig. 7: ECDF over cases of the optimality gap ``f / f* − 1`` (COCO-style).
+- Fig. 8: critical-difference diagram (Friedman + Nemenyi post-hoc, scikit-posthocs).
 
 Figures are built on :class:`matplotlib.figure.Figure` objects (no pyplot state, the
 Agg renderer for PNG), styled inside seaborn context managers so nothing global changes.
@@ -157,10 +163,114 @@ def figure5(residuals: pd.DataFrame, records: pd.DataFrame) -> Figure:
     return fig
 
 
+def work_curves(traces: pd.DataFrame, records: pd.DataFrame) -> pd.DataFrame:
+    """Validation RMSE of the best-so-far parameters against the pose evaluations spent, per
+    method: the median over the successful cases on a common log-spaced grid of spends (each
+    case held at its last value past its end, and at its start before its first iteration).
+    Returns ``method, cost, val_rmse``; methods that kept no cost trace are left out."""
+    if "cost" not in traces.columns:  # a folder written before the cost trace existed
+        return pd.DataFrame(columns=["method", "cost", "val_rmse"])
+    ok = successful(records)[["method", "case"]]
+    traces = traces.merge(ok, on=["method", "case"]).dropna(subset=["cost"])
+    traces = traces[traces["cost"] > 0]
+    if traces.empty:
+        return pd.DataFrame(columns=["method", "cost", "val_rmse"])
+    grid = np.geomspace(traces["cost"].min(), traces["cost"].max(), 60)
+    curves = []
+    for method, trace in traces.groupby("method", sort=False):
+        per_case = []
+        for _, one in trace.groupby("case"):
+            one = one.sort_values("cost")
+            at = np.searchsorted(one["cost"].to_numpy(), grid, side="right") - 1
+            per_case.append(one["val_rmse"].to_numpy()[np.clip(at, 0, None)])
+        curves.append(pd.DataFrame({"method": method, "cost": grid, "val_rmse": np.median(per_case, axis=0)}))
+    return pd.concat(curves, ignore_index=True)
+
+
+def figure_work(traces: pd.DataFrame, records: pd.DataFrame) -> Figure:
+    """Fig. 6: convergence against the work done (pose evaluations), not iterations."""
+    names, colors = labels(records), palette(records)
+    curves = work_curves(traces, records).assign(label=lambda f: f["method"].map(names))
+    order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(9, 5.2), layout="constrained")
+        ax = fig.subplots()
+        if len(curves):
+            sns.lineplot(data=curves, x="cost", y="val_rmse", hue="label", hue_order=order, palette=colors,
+                         linewidth=1.8, ax=ax)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+        ax.set(xlabel="pose evaluations spent (residual and Jacobian rows)", ylabel="validation RMSE (mm)",
+               title="Fig. 6. Validation RMSE against the work done (median over cases)")
+        if len(curves):
+            ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    return fig
+
+
+GAP_FLOOR = 1e-9  # objective ratios within this of 1 are drawn at it (a log axis has no 0)
+
+
+def figure_gap_ecdf(records: pd.DataFrame) -> Figure:
+    """Fig. 7: the COCO-style ECDF over cases of each method's optimality gap ``f / f* − 1``."""
+    names, colors = labels(records), palette(records)
+    ok = successful(records)
+    ok = ok[ok["method"] != BEFORE].dropna(subset=["objective_ratio"])
+    data = ok.assign(gap=(ok["objective_ratio"] - 1).clip(lower=GAP_FLOOR), label=ok["method"].map(names))
+    order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(data["label"])]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(9, 5.2), layout="constrained")
+        ax = fig.subplots()
+        if len(data):
+            sns.ecdfplot(data=data, x="gap", hue="label", hue_order=order, palette=colors, log_scale=True,
+                         linewidth=1.8, ax=ax)
+            legend = ax.get_legend()
+            if legend is not None:
+                legend.set_title("method")
+                legend.set_bbox_to_anchor((1.01, 1.0))
+                legend.set_loc("upper left")
+                legend.set_frame_on(False)
+        ax.set(xlabel=f"optimality gap f / f* − 1 (training objective over the best known; ≤ {GAP_FLOOR:g} drawn "
+                      f"at {GAP_FLOOR:g})", ylabel="share of cases",
+               title="Fig. 7. ECDF of the optimality gap over cases")
+    return fig
+
+
+def figure_critical_difference(records: pd.DataFrame) -> Figure:
+    """Fig. 8: critical-difference diagram of the calibrated methods' average ranks by validation
+    RMSE (cases where all succeeded), bars joining methods the Nemenyi post-hoc test of the Friedman
+    test does not tell apart at α = 0.05 (scikit-posthocs)."""
+    import scikit_posthocs as sp
+
+    names = labels(records)
+    methods = [m for m in method_order(records) if m != BEFORE]
+    table = successful(records).pivot(index="case", columns="method", values="rmse").reindex(columns=methods)
+    table = table.dropna().rename(columns=names)
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(9, 3.6), layout="constrained")
+        ax = fig.subplots()
+        if table.shape[0] >= 2 and table.shape[1] >= 3:
+            ranks = table.rank(axis=1).mean()
+            p_values = sp.posthoc_nemenyi_friedman(table.to_numpy())
+            p_values.index = p_values.columns = table.columns
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sp.critical_difference_diagram(ranks, p_values, ax=ax)
+        else:
+            ax.text(0.5, 0.5, "needs at least three methods and two cases where all succeeded", ha="center")
+            ax.set_axis_off()
+        ax.set_title("Fig. 8. Critical difference: average rank by validation RMSE (1 = best); "
+                     "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
+    return fig
+
+
 def write_figures(run: Run, out_dir: str | Path, log_y: bool = True) -> list[Path]:
-    """Writes ``fig3``, ``fig4`` and ``fig5`` as PNG and SVG into ``out_dir``; returns the paths."""
+    """Writes Figs. 3–8 as PNG and SVG into ``out_dir``; returns the paths."""
     out_dir = Path(out_dir)
     figures = {"fig3": figure3(run.records), "fig4": figure4(run.traces, run.records, log_y),
-               "fig5": figure5(run.residuals, run.records)}
+               "fig5": figure5(run.residuals, run.records), "fig6": figure_work(run.traces, run.records),
+               "fig7": figure_gap_ecdf(run.records), "fig8": figure_critical_difference(run.records)}
     return [path for name, fig in figures.items() for path in save(fig, out_dir / name)]
 

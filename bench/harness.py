@@ -19,6 +19,7 @@ never on which other cells ran, in which process or in which order.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -29,6 +30,7 @@ from typing import Protocol as TypingProtocol
 import torch
 
 from bench.data import Dataset
+from bench.optimum import reference_optimum
 from bench.records import (
     BEFORE,
     REFERENCE,
@@ -41,7 +43,7 @@ from bench.records import (
     failed_record,
 )
 from kinematics import ANGLE, LENGTH, CableModel, positions
-from optimizers import FAILED, EvaluationCounts, Problem, StopRule, make, spec_name
+from optimizers import FAILED, EvaluationCounts, Problem, Result, StopRule, make, spec_name
 from optimizers.run import CellLimits, Outcome, run_one
 
 
@@ -54,6 +56,17 @@ class Protocol:
     train_fraction: float = 0.8
     seed: int = 0
     stop: StopRule = field(default_factory=StopRule)
+    rankings: tuple[StopRule, ...] = ()  # further stop rules every method also runs under (rankings only)
+
+    def __post_init__(self) -> None:
+        kinds = [rule.rule for rule in self.stops]
+        if len(set(kinds)) != len(kinds):
+            raise ValueError(f"each stop rule may appear once, got {', '.join(kinds)}")
+
+    @property
+    def stops(self) -> tuple[StopRule, ...]:
+        """The stop rules of the run: the primary one (Tables 5–7) first."""
+        return (self.stop, *self.rankings)
 
     @property
     def n_train(self) -> int:
@@ -78,8 +91,8 @@ class Protocol:
     def describe(self) -> dict:
         """The protocol as plain data (the run manifest; a resumed run must match it)."""
         return {"cases": self.cases, "case_size": self.case_size, "train_fraction": self.train_fraction,
-                "seed": self.seed, "stop": {"tol": self.stop.tol, "max_iter": self.stop.max_iter,
-                                            "patience": self.stop.patience}}
+                "seed": self.seed, "stop": self.stop.describe(),
+                "rankings": [rule.describe() for rule in self.rankings]}
 
 
 @dataclass(frozen=True)
@@ -161,84 +174,108 @@ def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
     }
 
 
-def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, x: torch.Tensor,
+def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str, x: torch.Tensor,
                    base: dict, traces: tuple[TraceRecord, ...] = (), cases: tuple[CaseRecord, ...] = ()) -> Cell:
     """The cell of parameters ``x: (p,)``: validation metrics, params and residuals."""
     index = setup.case.index
     r = setup.validation.residuals(x[None])[0]  # (m,)
     train_rmse = float(setup.train.residuals(x[None])[0].square().mean().sqrt())
-    record = MethodRecord(method=method, paper_id=paper_id, case=index, **base, **residual_metrics(r),
-                          train_rmse=train_rmse, **truth_metrics(dataset, setup, x))
+    record = MethodRecord(method=method, paper_id=paper_id, case=index, stop_rule=rule, **base,
+                          **residual_metrics(r), train_rmse=train_rmse, **truth_metrics(dataset, setup, x))
     layout = setup.train.layout
-    params = ParamsRecord(method, index, dict(zip(layout.names, layout.to_display(x).tolist())))
-    residuals = tuple(ResidualRecord(method, index, int(s), float(v))
+    params = ParamsRecord(method, index, rule, dict(zip(layout.names, layout.to_display(x).tolist())))
+    residuals = tuple(ResidualRecord(method, index, rule, int(s), float(v))
                       for s, v in zip(setup.case.validation.tolist(), r.tolist()))
     return Cell(record, params, traces, residuals, cases)
 
 
-def before_cell(dataset: Dataset, case: Case) -> Cell:
-    """The baseline of a case (nominal DH, anchor fitted on the training set) and its split."""
+def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
+    """The baseline of a case (nominal DH, anchor fitted on the training set) and its split,
+    labelled with the primary stop rule."""
     setup = setup_case(dataset, case)
     split = tuple(CaseRecord(case.index, int(s), role)
                   for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
     base = {"status": REFERENCE, "message": "nominal DH, anchor fitted on the training set", "seconds": 0.0,
             "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
-    return _solution_cell(dataset, setup, BEFORE, "", setup.problem.x0, base, cases=split)
+    cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, setup.problem.x0, base, cases=split)
+    identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
+    optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
+    return dataclasses.replace(cell, optimum=optimum)
 
 
 def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
-                limits: CellLimits = CellLimits()) -> Cell:
-    """One method on one case, from a setup built for this cell alone; a failure is recorded, not raised.
+                limits: CellLimits = CellLimits(), stop: StopRule | None = None) -> Cell:
+    """One method on one case under ``stop`` (default: the protocol's primary rule), from a setup
+    built for this cell alone; a failure is recorded, not raised.
 
     The record is labelled with the spec as given (stripped), so ``lm`` and ``lm:mu0=1`` stay apart;
     ``paper_id`` is set when the spec is a paper method with its default settings."""
     method = spec.strip()
+    stop = protocol.stop if stop is None else stop
     try:
         optimizer = make(spec)  # the CLI checks specs before the run; a library caller may not
     except (ValueError, KeyError, TypeError) as err:
-        return Cell(failed_record(method, "", case.index, FAILED, f"bad method spec: {err}", 0.0,
+        return Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
                                   EvaluationCounts()))
     paper_id = (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
     setup = setup_case(dataset, case)
-    outcome = run_one(optimizer, setup.problem, protocol.stop, case_seed(protocol, case), limits)
-    return outcome_cell(dataset, setup, method, paper_id, outcome)
+    outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case), limits)
+    return outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
 
 
-def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, outcome: Outcome) -> Cell:
+def stage2_gain(result: Result) -> float:
+    """The relative fall of the training objective in the second stage of a two-stage result,
+    ``(f₁ − f₂) / f₁`` with ``f₁`` the objective the first stage handed over; NaN otherwise."""
+    if len(result.stages) != 2:
+        return math.nan
+    handed_over, final = float(result.loss_trace[result.stages[0]]), float(result.loss_trace[-1])
+    return (handed_over - final) / handed_over if handed_over > 0 else 0.0
+
+
+def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str,
+                 outcome: Outcome) -> Cell:
     """The cell of an :class:`~optimizers.run.Outcome`: full records when it has a result (also
     ``out_of_bounds``, whose metrics are kept but left out of the tables), else the failure alone."""
     counts = outcome.counts
+    index = setup.case.index
     if outcome.result is None:
-        return Cell(failed_record(method, paper_id, setup.case.index, outcome.status, outcome.message,
+        return Cell(failed_record(method, paper_id, index, rule, outcome.status, outcome.message,
                                   outcome.seconds, counts))
     result = outcome.result
     base = {"status": outcome.status, "message": outcome.message, "seconds": outcome.seconds,
             "iterations": result.iterations, "residual_evals": result.residual_evals,
-            "jacobian_evals": result.jacobian_evals, "pose_evals": counts.poses}
+            "jacobian_evals": result.jacobian_evals, "pose_evals": counts.poses, "stage2_gain": stage2_gain(result)}
     val_rmse = setup.validation.residuals(result.trace).square().mean(dim=1).sqrt()  # (T,)
     stage_of = [1] + [s + 1 for s, n in enumerate(result.stages or (result.iterations,)) for _ in range(n)]
-    traces = tuple(TraceRecord(method, setup.case.index, k, stage_of[min(k, len(stage_of) - 1)],
-                               float(result.loss_trace[k]), float(val_rmse[k])) for k in range(len(val_rmse)))
-    return _solution_cell(dataset, setup, method, paper_id, result.x, base, traces)
+    costs = result.costs or (math.nan,) * len(val_rmse)
+    times = result.times or (math.nan,) * len(val_rmse)
+    traces = tuple(TraceRecord(method, index, rule, k, stage_of[min(k, len(stage_of) - 1)],
+                               float(result.loss_trace[k]), float(val_rmse[k]), float(costs[k]), float(times[k]))
+                   for k in range(len(val_rmse)))
+    return _solution_cell(dataset, setup, method, paper_id, rule, result.x, base, traces)
 
 
 class CellSink(TypingProtocol):
     """Where finished cells go (the run folder's checkpoints); must pickle for worker processes."""
 
-    def done(self, case: int, method: str) -> bool: ...
+    def done(self, case: int, method: str, rule: str) -> bool: ...
 
     def put(self, cell: Cell) -> None: ...
 
 
 def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol, limits: CellLimits,
                sink: CellSink | None = None, on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
-    """The ``before`` cell and every method's cell of one case that ``sink`` does not hold yet
-    (each handed to ``sink`` as soon as it is finished)."""
+    """The ``before`` cell and every method's cell under every stop rule of one case that ``sink``
+    does not hold yet (each handed to ``sink`` as soon as it is finished)."""
     cells = []
-    for method in [BEFORE, *methods]:
-        if sink is not None and sink.done(case.index, method.strip()):
+    work = [(BEFORE, protocol.stop)] + [(method, stop) for stop in protocol.stops for method in methods]
+    for method, stop in work:
+        if sink is not None and sink.done(case.index, method.strip(), stop.rule):
             continue
-        cell = before_cell(dataset, case) if method == BEFORE else method_cell(dataset, case, method, protocol, limits)
+        if method == BEFORE:
+            cell = before_cell(dataset, case, protocol)
+        else:
+            cell = method_cell(dataset, case, method, protocol, limits, stop)
         if sink is not None:
             sink.put(cell)
         cells.append(cell)
@@ -293,7 +330,7 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
         for case, part in zip(cases, pool.imap(_case_in_worker, work)):
             cells += part
             if on_step is not None:
-                for method in methods:
+                for method in methods * len(protocol.stops):
                     on_step(method, case.index)
         pool.close()
     except BaseException:

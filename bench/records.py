@@ -13,6 +13,7 @@ hand-written list. Lengths in mm, angles in degrees, times in seconds.
   training loss (mm²), its validation RMSE (mm) and the cascade stage.
 * :class:`ResidualRecord` → ``residuals.csv``: the validation residuals per method × case × sample.
 * :class:`CaseRecord` → ``cases.csv``: which data rows train and validate each case.
+* :class:`OptimumRecord` → ``optimum.csv``: the reference optimum of each case (:mod:`bench.optimum`).
 
 A :class:`Cell` is everything one method (or the baseline) wrote for one case; it is the
 unit that a run checkpoints, resumes and assembles (:mod:`bench.rundir`).
@@ -40,6 +41,7 @@ class MethodRecord:
     method: str
     paper_id: str
     case: int
+    stop_rule: str  # the protocol's stop rule the cell ran under (``StopRule.rule``)
     status: str
     message: str
     seconds: float
@@ -56,34 +58,55 @@ class MethodRecord:
     param_err_length_mm: float = NAN
     param_err_angle_deg: float = NAN
     pos_err_rmse_mm: float = NAN
+    stage2_gain: float = NAN  # two-stage methods: relative fall of the training objective in stage 2
 
 
 @dataclass(frozen=True)
 class ParamsRecord:
     method: str
     case: int
+    stop_rule: str
     values: dict[str, float]  # parameter name → value in display units; one CSV column each
 
     def row(self) -> dict[str, Any]:
-        return {"method": self.method, "case": self.case, **self.values}
+        return {"method": self.method, "case": self.case, "stop_rule": self.stop_rule, **self.values}
 
 
 @dataclass(frozen=True)
 class TraceRecord:
     method: str
     case: int
+    stop_rule: str
     iteration: int
     stage: int
     train_loss: float
     val_rmse: float
+    cost: float  # pose evaluations spent up to this iteration (residual and Jacobian rows); NaN if unknown
+    seconds: float  # wall time up to this iteration; NaN if unknown
 
 
 @dataclass(frozen=True)
 class ResidualRecord:
     method: str
     case: int
+    stop_rule: str
     sample: int
     residual: float
+
+
+@dataclass(frozen=True)
+class OptimumRecord:
+    """The reference optimum of a case (:mod:`bench.optimum`): training objective ``loss`` (mm²)
+    and RMSE, the validation RMSE of that solution, how many starts, which won, the seconds."""
+
+    case: int
+    loss: float
+    train_rmse: float
+    rmse: float
+    starts: int
+    best_start: int
+    seconds: float
+    cached: bool
 
 
 @dataclass(frozen=True)
@@ -95,7 +118,7 @@ class CaseRecord:
 
 RECORD_KINDS: dict[str, type] = {
     "records": MethodRecord, "params": ParamsRecord, "traces": TraceRecord,
-    "residuals": ResidualRecord, "cases": CaseRecord,
+    "residuals": ResidualRecord, "cases": CaseRecord, "optimum": OptimumRecord,
 }
 """Raw file stem → record type, in the order the files are written."""
 
@@ -108,18 +131,20 @@ def columns(kind: type) -> list[str]:
 @dataclass(frozen=True)
 class Cell:
     """What one method (or ``before``) produced on one case: its record and the rows that go
-    with it. ``cases`` is filled only in the ``before`` cell (one per case)."""
+    with it. ``cases`` and ``optimum`` are filled only in the ``before`` cell (one per case)."""
 
     record: MethodRecord
     params: ParamsRecord | None = None
     traces: tuple[TraceRecord, ...] = ()
     residuals: tuple[ResidualRecord, ...] = ()
     cases: tuple[CaseRecord, ...] = field(default=())
+    optimum: OptimumRecord | None = None
 
     def to_json(self) -> dict:
         return {"record": asdict(self.record), "params": None if self.params is None else asdict(self.params),
                 "traces": [asdict(t) for t in self.traces], "residuals": [asdict(r) for r in self.residuals],
-                "cases": [asdict(c) for c in self.cases]}
+                "cases": [asdict(c) for c in self.cases],
+                "optimum": None if self.optimum is None else asdict(self.optimum)}
 
     @classmethod
     def from_json(cls, doc: dict) -> Cell:
@@ -129,6 +154,7 @@ class Cell:
             traces=tuple(TraceRecord(**t) for t in doc["traces"]),
             residuals=tuple(ResidualRecord(**r) for r in doc["residuals"]),
             cases=tuple(CaseRecord(**c) for c in doc["cases"]),
+            optimum=None if doc.get("optimum") is None else OptimumRecord(**doc["optimum"]),
         )
 
 
@@ -142,6 +168,8 @@ def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
         rows["traces"] += [asdict(t) for t in cell.traces]
         rows["residuals"] += [asdict(r) for r in cell.residuals]
         rows["cases"] += [asdict(c) for c in cell.cases]
+        if cell.optimum is not None:
+            rows["optimum"].append(asdict(cell.optimum))
     out = {}
     for name, kind in RECORD_KINDS.items():
         frame = pd.DataFrame(rows[name])
@@ -150,12 +178,12 @@ def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
     return out
 
 
-def failed_record(method: str, paper_id: str, case: int, status: str, message: str, seconds: float,
-                  counts) -> MethodRecord:
+def failed_record(method: str, paper_id: str, case: int, stop_rule: str, status: str, message: str,
+                  seconds: float, counts) -> MethodRecord:
     """The record of a cell without a usable result (``status``: failed, timeout, out_of_bounds)."""
     assert status != REFERENCE and status in RECORD_STATUSES, status
-    return MethodRecord(method, paper_id, case, status, message, seconds, 0, counts.residuals, counts.jacobians,
-                        counts.poses)
+    return MethodRecord(method, paper_id, case, stop_rule, status, message, seconds, 0, counts.residuals,
+                        counts.jacobians, counts.poses)
 
 
 __all__ = [

@@ -53,6 +53,15 @@ FIGURES = {  # file stem → (alt text, caption)
              "successful cases (a case that stopped early holds its final value)."),
     "fig5": ("Fig. 5: validation residuals",
              "Fig. 5. Validation residuals ΔL of every successful case, before calibration and after each method."),
+    "fig6": ("Fig. 6: convergence against work",
+             "Fig. 6. Validation RMSE of the best-so-far parameters against the pose evaluations spent (residual and "
+             "Jacobian rows): the work, which an iteration measures differently per method. Median over cases."),
+    "fig7": ("Fig. 7: ECDF of the optimality gap",
+             "Fig. 7. Share of cases in which each method stopped within a given optimality gap f / f* − 1 of the "
+             "best known training objective inside the box (COCO-style ECDF)."),
+    "fig8": ("Fig. 8: critical-difference diagram",
+             "Fig. 8. Average rank by validation RMSE (cases where every method succeeded); a bar joins methods the "
+             "Nemenyi post-hoc test of the Friedman test does not tell apart at α = 0.05 (scikit-posthocs)."),
 }
 
 
@@ -113,6 +122,12 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         table7_beside_paper(tables),
         "## Friedman test",
         tables.markdown["friedman"],
+        "## Optimality gap",
+        optimality_section(run),
+        "## Stop rules: does the ranking survive?",
+        stop_rule_section(run, tables),
+        "## Second stages of the two-stage methods",
+        second_stage_section(run),
         "## Calibrated DH table (Table 5)",
         tables.markdown["table5"],
         "### Beside the paper's Table 5",
@@ -125,7 +140,103 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
     return "\n\n".join(sections) + "\n"
 
 
+# --- beyond the paper: optimality, stop rules, second stages -------------------------------------
+
+
+def optimality_section(run: Run) -> str:
+    records, names = run.records, labels(run.records)
+    optimum = run.optimum
+    if not len(optimum):
+        return "This folder has no `optimum.csv` (written by an older calbench): no optimality gap."
+    ok = successful(records)
+    ok = ok[ok["method"] != BEFORE]
+    per_method = ok.groupby("method", sort=False).agg(
+        ratio=("objective_ratio", "mean"), worst=("objective_ratio", "max"), rmse=("rmse", "mean"),
+        optimal=("objective_ratio", lambda r: int((r <= 1 + 1e-6).sum())), cases=("case", "size"))
+    order = [m for m in labels(records) if m in per_method.index]
+    frame = pd.DataFrame({
+        "Method": [names[m] for m in order],
+        "objective / best known (mean)": [number(per_method.loc[m, "ratio"], 4) for m in order],
+        "worst case": [number(per_method.loc[m, "worst"], 4) for m in order],
+        "cases within 1e-6": [f"{per_method.loc[m, 'optimal']}/{per_method.loc[m, 'cases']}" for m in order],
+        "validation RMSE (mm)": [number(per_method.loc[m, "rmse"], 3) for m in order],
+    })
+    solved = optimum["train_rmse"].astype(float)
+    beaten = sum(1 for case, loss in optimum.set_index("case")["loss"].items()
+                 if (run.all_records[run.all_records["case"] == case]["train_rmse"] ** 2 < loss * (1 - 1e-12)).any())
+    return (f"The reference optimum of each case is the best of {int(optimum['starts'].iloc[0])} bound-constrained "
+            f"Levenberg–Marquardt solves to tight convergence inside the box (`optimum.csv`, `bench.optimum`): "
+            f"training RMSE {solved.mean():.4f} mm on average, validation RMSE "
+            f"{optimum['rmse'].astype(float).mean():.3f} mm. The best known objective f* of a case is the smaller "
+            f"of it and every method's own result under any stop rule; a method beat the reference in {beaten} "
+            f"of {len(optimum)} cases.\n\n"
+            f"{markdown_table(frame)}")
+
+
+def stop_rule_section(run: Run, tables: Tables) -> str:
+    from bench.comparison import rank_agreement, rankings, verdicts
+
+    env, names = run.env, labels(run.all_records)
+    rules = [env.get("stop", {}).get("rule", "paper")] + [r["rule"] for r in env.get("rankings", [])]
+    if len(rules) < 2:
+        return ("This run used one stop rule only; `calbench table` also runs every method under the relative and "
+                "the fixed-budget rule (`--rankings`).")
+    methods = [m for m in labels(run.records) if m != BEFORE]
+    table = rankings(run.all_records, rules, methods)
+    shown = pd.DataFrame({"Method": [names[m] for m in table["method"]]})
+    for rule in rules:
+        shown[f"{rule}: RMSE (mm)"] = table[f"{rule}_rmse"].map(lambda v: number(v, 3))
+        shown[f"{rule}: rank"] = table[f"{rule}_rank"].map(lambda v: number(v, 2))
+        shown[f"{rule}: f / f*"] = table[f"{rule}_ratio"].map(lambda v: number(v, 4))
+    described = {r["rule"]: r for r in [env.get("stop", {}), *env.get("rankings", [])]}
+    lines = [f"- **{rule}**: " + ", ".join(f"{k} {v}" for k, v in described.get(rule, {}).items() if k != "rule")
+             for rule in rules]
+    primary = rules[0]
+    agreement = [f"Kendall's τ of the average ranks under the {rule} rule against the {primary} rule: "
+                 f"{rank_agreement(table, primary, rule):.2f}" for rule in rules[1:]]
+    verdict = verdicts(run.all_records, rules, tables.reference, methods)
+    changed = verdict[verdict[rules[1:]].ne(verdict[primary], axis=0).any(axis=1)]
+    verdict_frame = verdict.assign(other=verdict["other"].map(names)).rename(columns={"other": "Method"})
+    survive = ("Every Wilcoxon verdict of the primary rule survives under the other rules."
+               if changed.empty else
+               f"{len(changed)} of {len(verdict)} Wilcoxon verdicts change with the stop rule: "
+               + ", ".join(names[m] for m in changed["other"]) + ".")
+    return ("Every method ran on the same cases under each stop rule (one rule for all methods):\n\n"
+            + "\n".join(lines) + "\n\n" + markdown_table(shown) + "\n\n"
+            + "\n".join(f"- {line}" for line in agreement)
+            + f"\n\nWilcoxon verdicts of {names[tables.reference]} against each method (Holm-adjusted p < 0.05: "
+              "`better` means the reference is better):\n\n" + markdown_table(verdict_frame) + "\n\n" + survive)
+
+
+def second_stage_section(run: Run) -> str:
+    from bench.comparison import second_stages
+
+    names = labels(run.records)
+    frame = second_stages(run.records)
+    if frame.empty:
+        return "No two-stage method ran."
+    shown = pd.DataFrame({
+        "Method": frame["method"].map(names),
+        "cases where stage 2 changed the answer": [f"{c}/{n}" for c, n in zip(frame["changed"], frame["cases"])],
+        "mean relative fall in stage 2": frame["mean_gain"].map(lambda v: f"{100 * v:.3f} %"),
+        "largest": frame["max_gain"].map(lambda v: f"{100 * v:.3f} %"),
+    })
+    return ("`stage2_gain` in `records.csv`: the relative fall of the training objective in the second stage, "
+            "from the point the first stage handed over.\n\n" + markdown_table(shown))
+
+
 # --- protocol and failures -----------------------------------------------------------------------
+
+
+def _rule_sentence(stop: dict) -> str:
+    rule = stop.get("rule", "paper")
+    if rule == "relative":
+        return (f"relative rule: the objective falls by less than {stop.get('rtol')} of itself over "
+                f"{stop.get('window')} iterations, or {stop.get('max_iter')} iterations")
+    if rule == "budget":
+        return f"budget rule: {stop.get('budget')} pose evaluations per method and case"
+    return (f"paper rule: objective falls by less than {stop.get('tol', '?')} mm² over {stop.get('patience', '?')} "
+            f"iteration(s), or {stop.get('max_iter', '?')} iterations")
 
 
 def protocol(run: Run) -> str:
@@ -144,8 +255,7 @@ def protocol(run: Run) -> str:
         f"Cases: {env.get('cases', records['case'].nunique())}, each {split.get('case_size', '?')} samples drawn "
         f"without replacement, {split.get('train', '?')} for training and {split.get('validation', '?')} for "
         f"validation (`cases.csv`)",
-        f"Stop rule: objective falls by less than {stop.get('tol', '?')} mm² over {stop.get('patience', '?')} "
-        f"iteration(s), or {stop.get('max_iter', '?')} iterations",
+        f"Stop rule (Tables 5–7): {_rule_sentence(stop)}",
         f"Methods: {', '.join(methods)}; baseline \"Before\": nominal DH with the anchor fitted on the training set",
         f"Seed {env.get('seed', '?')}; {env.get('threads', '?')} thread(s) on {env.get('platform', '?')}; "
         f"commit `{env.get('commit', '?')}`; "

@@ -31,7 +31,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,46 +100,53 @@ class CellStore:
 
     directory: Path
 
-    def path(self, case: int, method: str) -> Path:
-        return self.directory / f"case{case:05d}-{_method_digest(method)}.json"
+    def path(self, case: int, method: str, rule: str) -> Path:
+        return self.directory / f"case{case:05d}-{rule}-{_method_digest(method)}.json"
 
-    def done(self, case: int, method: str) -> bool:
-        return self.path(case, method).is_file()
+    def done(self, case: int, method: str, rule: str) -> bool:
+        return self.path(case, method, rule).is_file()
 
     def put(self, cell: Cell) -> None:
-        doc = {"method": cell.record.method, "case": cell.record.case, "cell": cell.to_json()}
-        write_atomically(self.path(cell.record.case, cell.record.method), json.dumps(doc).encode())
+        record = cell.record
+        doc = {"method": record.method, "case": record.case, "stop_rule": record.stop_rule, "cell": cell.to_json()}
+        write_atomically(self.path(record.case, record.method, record.stop_rule), json.dumps(doc).encode())
 
-    def get(self, case: int, method: str) -> Cell:
-        path = self.path(case, method)
+    def get(self, case: int, method: str, rule: str) -> Cell:
+        path = self.path(case, method, rule)
         try:
             doc = json.loads(path.read_text())
-            if doc["method"] != method or doc["case"] != case:
-                raise ValueError(f"holds {doc['method']!r} case {doc['case']}")
+            if (doc["method"], doc["case"], doc["stop_rule"]) != (method, case, rule):
+                raise ValueError(f"holds {doc['method']!r} case {doc['case']} under {doc['stop_rule']}")
             return Cell.from_json(doc["cell"])
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise RunFolderError(f"{path}: unreadable checkpoint of {method} case {case} ({err}); "
                                  f"delete it and --resume to compute that cell again") from None
 
-    def count(self, methods: Iterable[str], cases: Iterable[int]) -> int:
-        return sum(self.done(case, method) for case in cases for method in methods)
+    def count(self, plan: Plan) -> int:
+        return sum(self.done(*cell) for cell in plan.cells)
 
 
 @dataclass(frozen=True)
 class Plan:
     """What a run is to compute: the methods (labels as given, ``before`` not included), the
-    case indices, and the fingerprint (data, robot, protocol) a resumed run must match."""
+    case indices, the stop rules (the primary one first) and the fingerprint (data, robot,
+    protocol) a resumed run must match."""
 
     methods: tuple[str, ...]
     cases: tuple[int, ...]
     fingerprint: dict
+    rules: tuple[str, ...] = ("paper",)
 
     @property
-    def cells(self) -> list[tuple[int, str]]:
-        return [(case, method) for case in self.cases for method in (BEFORE, *self.methods)]
+    def cells(self) -> list[tuple[int, str, str]]:
+        """``(case, method, stop rule)`` of every cell, in the order the raw files list them."""
+        return [cell for case in self.cases
+                for cell in [(case, BEFORE, self.rules[0])]
+                + [(case, method, rule) for rule in self.rules for method in self.methods]]
 
     def to_json(self) -> dict:
-        return {"methods": list(self.methods), "cases": list(self.cases), "fingerprint": self.fingerprint}
+        return {"methods": list(self.methods), "cases": list(self.cases), "rules": list(self.rules),
+                "fingerprint": self.fingerprint}
 
 
 def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
@@ -234,7 +241,7 @@ class RunFolder:
                 return
             if resume:
                 self._check_resumable(plan)
-                self.resumed_cells = self.store.count(plan.methods + (BEFORE,), plan.cases)
+                self.resumed_cells = self.store.count(plan)
             elif force:
                 shutil.rmtree(self.staging)
             else:
@@ -286,11 +293,11 @@ class RunFolder:
     def commit(self, plan: Plan, env: dict, derive: Callable[[Path], None] | None = None) -> Path:
         """Assembles the checkpoints of ``plan`` into the raw files, lets ``derive(staging)`` write
         the derived files (tables, figures), writes ``run.json`` and swaps the folder into place."""
-        missing = [(case, method) for case, method in plan.cells if not self.store.done(case, method)]
+        missing = [cell for cell in plan.cells if not self.store.done(*cell)]
         if missing:
             raise RunFolderError(f"{len(missing)} cells are not computed yet (first: {missing[0][1]} case "
                                  f"{missing[0][0]}); --resume computes them")
-        cells = [self.store.get(case, method) for case, method in plan.cells]
+        cells = [self.store.get(*cell) for cell in plan.cells]
         write_raw(self.staging, cells, env)
         write_manifest(self.staging, plan, complete=False)
         problems = validate_run(self.staging, require_complete=False)
@@ -382,7 +389,8 @@ def write_manifest(folder: Path, plan: Plan, complete: bool = True) -> None:
 
 def read_plan(folder: Path) -> Plan:
     manifest = json.loads((Path(folder) / MANIFEST).read_text())
-    return Plan(tuple(manifest["methods"]), tuple(manifest["cases"]), manifest["fingerprint"])
+    return Plan(tuple(manifest["methods"]), tuple(manifest["cases"]), manifest["fingerprint"],
+                tuple(manifest.get("rules", ("paper",))))
 
 
 # --- validation --------------------------------------------------------------------------------
@@ -430,17 +438,18 @@ def validate_run(folder: str | Path, require_complete: bool = True) -> list[str]
 def _record_problems(plan: Plan, tables: dict[str, pd.DataFrame]) -> list[str]:
     records = tables["records"]
     problems = []
-    needed = {"method", "case", "status", *NON_NEGATIVE}
+    needed = {"method", "case", "stop_rule", "status", *NON_NEGATIVE}
     absent = sorted(needed - set(records.columns))
     if absent:
         return [f"records.csv lacks the column(s) {', '.join(absent)}"]
-    keys = list(zip(records["method"].astype(str), pd.to_numeric(records["case"], errors="coerce")))
-    expected = {(method, case) for case, method in plan.cells}
+    keys = list(zip(records["method"].astype(str), pd.to_numeric(records["case"], errors="coerce"),
+                    records["stop_rule"].astype(str)))
+    expected = {(method, case, rule) for case, method, rule in plan.cells}
     seen = pd.Series(keys).value_counts()
     lacking = sorted(expected - set(keys), key=str)
     if lacking:
         problems.append(f"records.csv lacks {len(lacking)} of the {len(expected)} expected method × case records "
-                        f"(first: {', '.join(f'{m} case {c}' for m, c in lacking[:3])})")
+                        f"(first: {', '.join(f'{m} case {c} ({r} rule)' for m, c, r in lacking[:3])})")
     extra = [k for k in seen.index if k not in expected]
     if extra:
         problems.append(f"records.csv holds {len(extra)} records that {MANIFEST} does not list (first: {extra[0]})")
@@ -458,7 +467,7 @@ def _record_problems(plan: Plan, tables: dict[str, pd.DataFrame]) -> list[str]:
             row = reported.iloc[int(np.argmax(bad))]
             problems.append(f"records.csv: {column} must be a finite number ≥ 0 for a reported record, "
                             f"got {row[column]!r} for {row['method']} case {row['case']} ({int(bad.sum())} such)")
-    usable = set(zip(reported["method"].astype(str), reported["case"]))
+    usable = set(zip(reported["method"].astype(str), reported["case"], reported["stop_rule"].astype(str)))
     problems += _companion_problems(tables, usable, reported)
     return problems
 
@@ -467,13 +476,15 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
     """params, traces, residuals and cases rows that go with the reported records."""
     problems = []
     params = tables["params"]
-    have = set(zip(params["method"].astype(str), params["case"])) if len(params) else set()
+    key = ["method", "case", "stop_rule"]
+    have = set(zip(params["method"].astype(str), params["case"], params["stop_rule"].astype(str))) \
+        if len(params) else set()
     if usable - have:
         problems.append(f"params.csv lacks the parameters of {len(usable - have)} reported records")
     cases = tables["cases"]
     split = cases.groupby("case")["role"].value_counts().unstack(fill_value=0) if len(cases) else pd.DataFrame()
     residuals = tables["residuals"]
-    counts = residuals.groupby(["method", "case"]).size() if len(residuals) else pd.Series(dtype=int)
+    counts = residuals.groupby(key).size() if len(residuals) else pd.Series(dtype=int)
     short = [key for key in usable
              if "validation" in split.columns and key[1] in split.index
              and counts.get(key, 0) != split.loc[key[1], "validation"]]
@@ -482,13 +493,18 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
                         f"reported records (first: {short[0][0]} case {short[0][1]})")
     traced = reported[reported["method"] != BEFORE]
     traces = tables["traces"]
-    lengths = traces.groupby(["method", "case"]).size() if len(traces) else pd.Series(dtype=int)
+    lengths = traces.groupby(key).size() if len(traces) else pd.Series(dtype=int)
     untraced = [(r.method, r.case) for r in traced.itertuples()
-                if lengths.get((r.method, r.case), 0) != r.iterations + 1]
+                if lengths.get((r.method, r.case, r.stop_rule), 0) != r.iterations + 1]
     if untraced:
         problems.append(f"traces.csv does not hold iterations + 1 rows for {len(untraced)} reported records "
                         f"(first: {untraced[0][0]} case {untraced[0][1]})")
     missing_cases = sorted(set(reported["case"]) - set(split.index))
     if missing_cases:
         problems.append(f"cases.csv lacks the split of case(s) {', '.join(map(str, missing_cases[:5]))}")
+    optimum = tables["optimum"]
+    solved = set(optimum["case"]) if "case" in optimum.columns else set()
+    unsolved = sorted(set(reported["case"]) - solved)
+    if unsolved:
+        problems.append(f"optimum.csv lacks the reference optimum of case(s) {', '.join(map(str, unsolved[:5]))}")
     return problems

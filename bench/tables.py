@@ -32,9 +32,11 @@ import numpy as np
 import pandas as pd
 
 from bench import stats
+from bench.comparison import best_known, with_objective_ratio
 from bench.records import REPORTED_STATUSES
 
 BEFORE = "before"
+PAPER_RULE = "paper"
 SPREAD = ("rmse", "mae", "std", "max", "train_rmse", "seconds")  # mean and sd over cases in Table 6
 COUNTS = ("iterations", "residual_evals", "jacobian_evals", "pose_evals")  # mean over cases
 TRUTH = ("noise_free_rmse_mm", "param_err_length_mm", "param_err_angle_deg", "pos_err_rmse_mm")
@@ -46,7 +48,9 @@ DASH = "—"
 
 @dataclass(frozen=True)
 class Run:
-    """The raw records of one run folder."""
+    """The raw records of one run folder. ``records``, ``params``, ``traces`` and ``residuals`` hold
+    the cells of the primary stop rule (every table and figure of the paper is built from them);
+    ``all_records`` and ``all_traces`` those of every rule the run used (the rankings)."""
 
     path: Path
     env: dict
@@ -55,6 +59,9 @@ class Run:
     traces: pd.DataFrame
     residuals: pd.DataFrame
     cases: pd.DataFrame
+    optimum: pd.DataFrame  # the reference optimum per case (optimum.csv; empty in older folders)
+    all_records: pd.DataFrame  # every stop rule's records (``records``: the primary rule's only)
+    all_traces: pd.DataFrame
 
 
 def read_raw(path: Path, keys: tuple[str, ...], dtype: dict | None = None) -> pd.DataFrame:
@@ -79,16 +86,29 @@ def load_run(run_dir: str | Path) -> Run:
         raise FileNotFoundError(f"{path}: not a complete run folder, missing {', '.join(missing)}")
     keyed = ("method", "case")
     records = read_raw(path / "records.csv", (*keyed, "status"),
-                       {"method": str, "paper_id": str, "status": str, "message": str})
+                       {"method": str, "paper_id": str, "status": str, "message": str, "stop_rule": str})
     records[["paper_id", "message"]] = records[["paper_id", "message"]].fillna("")
+    env = json.loads((path / "env.json").read_text())
+    primary = env.get("stop", {}).get("rule", PAPER_RULE)
+    frames = {name: read_raw(path / f"{name}.csv", keys, {"method": str, "stop_rule": str})
+              for name, keys in (("params", keyed), ("traces", (*keyed, "iteration", "val_rmse")),
+                                 ("residuals", (*keyed, "sample", "residual")))}
+    under = lambda frame: frame[frame["stop_rule"] == primary].reset_index(drop=True) \
+        if "stop_rule" in frame.columns else frame
+    optimum = read_raw(path / "optimum.csv", ("case", "loss")) if (path / "optimum.csv").is_file() \
+        else pd.DataFrame(columns=["case", "loss", "train_rmse", "rmse"])
+    records = with_objective_ratio(records, best_known(records, optimum))
     return Run(
         path=path,
-        env=json.loads((path / "env.json").read_text()),
-        records=records,
-        params=read_raw(path / "params.csv", keyed, {"method": str}),
-        traces=read_raw(path / "traces.csv", (*keyed, "iteration", "val_rmse"), {"method": str}),
-        residuals=read_raw(path / "residuals.csv", (*keyed, "sample", "residual"), {"method": str}),
+        env=env,
+        records=under(records),
+        params=under(frames["params"]),
+        traces=under(frames["traces"]),
+        residuals=under(frames["residuals"]),
         cases=read_raw(path / "cases.csv", ("case", "sample", "role")),
+        optimum=optimum,
+        all_records=records,
+        all_traces=frames["traces"],
     )
 
 
@@ -181,7 +201,9 @@ def table6(records: pd.DataFrame) -> pd.DataFrame:
     frame["label"] = pd.Series(labels(records))
     frame["cases"] = grouped.size().reindex(order).fillna(0).astype(int)
     frame["failed"] = records[failed_mask(records)].groupby("method").size().reindex(order).fillna(0).astype(int)
-    for column in (*SPREAD, *present_truth_columns(records)):
+    gap = ["objective_ratio"] if "objective_ratio" in records.columns and records["objective_ratio"].notna().any() \
+        else []
+    for column in (*SPREAD, *gap, *present_truth_columns(records)):
         frame[f"{column}_mean"] = grouped[column].mean()
         frame[f"{column}_sd"] = grouped[column].std(ddof=1)
     for column in COUNTS:
@@ -198,6 +220,7 @@ ACCURACY_COLUMNS = {  # column → (header, decimals): the paper's Table 6 colum
 }
 DETAIL_COLUMNS = {
     "train_rmse": ("train RMSE (mm)", 3),
+    "objective_ratio": ("objective / best known", 4),
     "noise_free_rmse_mm": ("noise-free length RMSE (mm)", 3),
     "param_err_length_mm": ("length parameter error (mm)", 3),
     "param_err_angle_deg": ("angle parameter error (°)", 4),

@@ -48,19 +48,22 @@ class Cascade:
         second: frozenset[str] = getattr(self.second, "capabilities", frozenset())
         return ((first | second) - {"exact"}) | (second & {"exact"})
 
+    def stage_rules(self, stop: StopRule) -> tuple[StopRule, StopRule]:
+        """Each stage's rule: ``round(split · max_iter)`` iterations (at least one each) and, under
+        the budget rule, the same share of the pose evaluations (:meth:`StopRule.split`)."""
+        return stop.split(self.split)
+
     def budgets(self, stop: StopRule) -> tuple[int, int]:
-        """The iterations of each stage: ``round(split · max_iter)``, at least one each."""
-        if stop.max_iter < 2:
-            raise ValueError(f"a cascade needs a budget of at least 2 iterations, got {stop.max_iter}")
-        first = min(max(1, round(self.split * stop.max_iter)), stop.max_iter - 1)
-        return first, stop.max_iter - first
+        """The iterations of each stage."""
+        first, second = self.stage_rules(stop)
+        return first.max_iter, second.max_iter
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        first_budget, second_budget = self.budgets(stop)
-        first = self.first.minimize(problem, x0, stop.with_max_iter(first_budget), generator)
+        first_rule, second_rule = self.stage_rules(stop)
+        first = self.first.minimize(problem, x0, first_rule, generator)
         if first.status == FAILED:
             return first
-        second = self.second.minimize(problem, first.x, stop.with_max_iter(second_budget), generator)
+        second = self.second.minimize(problem, first.x, second_rule, generator)
         return Result(
             x=second.x,
             trace=torch.cat([first.trace, second.trace[1:]]),
@@ -71,4 +74,14 @@ class Cascade:
             status=second.status,
             message=f"stage 1: {first.message}; stage 2: {second.message}",
             stages=first.stages + second.stages,
+            costs=_joined(first.costs, second.costs),
+            times=_joined(first.times, second.times),
         )
+
+
+def _joined(first: tuple, second: tuple) -> tuple:
+    """A per-iteration running total over two stages (the second's start appears once); empty
+    when either stage did not keep it."""
+    if not first or not second:
+        return ()
+    return first + tuple(first[-1] + v for v in second[1:])

@@ -9,6 +9,7 @@ is what every method returns.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Protocol, runtime_checkable
@@ -33,6 +34,13 @@ class EvaluationCounts:
     residuals: int = 0
     jacobians: int = 0
     poses: int = 0  # residual rows computed (B × m): a cost measure that is fair to row-wise filters
+    jacobian_rows: int = 0  # Jacobian rows computed (B × m)
+
+    @property
+    def cost(self) -> int:
+        """Pose evaluations spent: residual rows plus Jacobian rows (the budget rule's currency;
+        an analytic Jacobian row of the cable model costs about one residual row here)."""
+        return self.poses + self.jacobian_rows
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,10 +102,10 @@ class Problem:
     def jacobian(self, x: Tensor) -> Tensor:
         """``x: (B, p)`` → ``(B, m, p)``."""
         self._check(x)
+        jac = self.jacobian_fn(x) if self.jacobian_fn is not None else batched_jacobian(self.residual_fn, x)
         self.counts.jacobians += x.shape[0]
-        if self.jacobian_fn is not None:
-            return self.jacobian_fn(x)
-        return batched_jacobian(self.residual_fn, x)
+        self.counts.jacobian_rows += jac.shape[0] * jac.shape[1]
+        return jac
 
     def linearize(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Residuals and Jacobian at ``x: (B, p)``: ``(B, m)``, ``(B, m, p)`` (counted as both)."""
@@ -108,6 +116,7 @@ class Problem:
         self.counts.residuals += x.shape[0]
         self.counts.poses += r.numel()
         self.counts.jacobians += x.shape[0]
+        self.counts.jacobian_rows += r.numel()
         return r, jac
 
     def clip(self, x: Tensor) -> Tensor:
@@ -151,13 +160,27 @@ class Problem:
                        counts=EvaluationCounts())
 
 
+PAPER, RELATIVE, BUDGET = "paper", "relative", "budget"
+STOP_RULES = (PAPER, RELATIVE, BUDGET)
+
+
 @dataclass(frozen=True)
 class StopRule:
-    """The paper's stop rule ("Experimental verifications").
+    """When a method stops: a protocol choice, the same for every method (``rule``).
 
-    Stop when the objective (training mean squared residual, mm²) fell by less than
-    ``tol`` over the last ``patience`` iterations, or after ``max_iter`` iterations.
-    ``patience = 1`` is the paper's rule (consecutive iterations).
+    * ``"paper"`` ("Experimental verifications"; the default): stop when the objective
+      (training mean squared residual, mm²) fell by less than ``tol`` over the last
+      ``patience`` iterations, or after ``max_iter`` iterations. ``patience = 1`` is the
+      paper's rule (consecutive iterations); a method may measure the fall over a longer
+      window of its own (CMA-ES: 10 generations).
+    * ``"relative"``: stop when the objective fell by less than ``rtol`` of its value over
+      the last ``window`` iterations, one window for every method (a method's own
+      patience is not used), or after ``max_iter``. Scale-free: the same rule on data with
+      0.01 mm noise and on data with 2 mm misfit.
+    * ``"budget"``: stop when the method has spent ``budget`` pose evaluations (the COCO
+      way: a residual row and a Jacobian row count one each, :attr:`EvaluationCounts.cost`),
+      or after ``max_iter`` iterations (a safety cap). The last iteration may overshoot
+      the budget by its own cost; the spend is recorded.
 
     "The objective" is the best so far for a single-point method. A population's best
     may rest for several iterations while the population still closes in on it, and
@@ -171,27 +194,88 @@ class StopRule:
     tol: float = 1e-3
     max_iter: int = 60
     patience: int = 1
+    rule: str = PAPER
+    rtol: float = 1e-4
+    window: int = 5
+    budget: int = 0
 
     def __post_init__(self) -> None:
+        if self.rule not in STOP_RULES:
+            raise ValueError(f"stop rule must be one of {', '.join(STOP_RULES)}, got {self.rule!r}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be at least 1, got {self.max_iter}")
         if not math.isfinite(self.tol) or self.tol < 0 or self.patience < 1:
             raise ValueError("tol must be a finite number ≥ 0 and patience ≥ 1, "
                              f"got tol={self.tol}, patience={self.patience}")
+        if not math.isfinite(self.rtol) or not 0 <= self.rtol < 1 or self.window < 1:
+            raise ValueError(f"rtol must be in [0, 1) and window ≥ 1, got rtol={self.rtol}, window={self.window}")
+        if self.rule == BUDGET and self.budget < 1:
+            raise ValueError(f"the budget rule needs a budget of at least 1 pose evaluation, got {self.budget}")
+
+    @classmethod
+    def relative(cls, rtol: float = 1e-4, window: int = 5, max_iter: int = 400) -> StopRule:
+        """The relative rule with its defaults: 0.01 % over 5 iterations, at most 400 iterations."""
+        return cls(rule=RELATIVE, rtol=rtol, window=window, max_iter=max_iter)
+
+    @classmethod
+    def fixed_budget(cls, budget: int = 50_000, max_iter: int = 100_000) -> StopRule:
+        """The budget rule: ``budget`` pose evaluations per method and case (default 5·10⁴: five
+        iterations of a 100-particle swarm on 96 poses, about 130 LM iterations or 260 EKF passes)."""
+        return cls(rule=BUDGET, budget=budget, max_iter=max_iter)
 
     def with_max_iter(self, max_iter: int) -> StopRule:
         return replace(self, max_iter=max_iter)
 
-    def reason(self, objective: list[float], patience: int | None = None) -> str | None:
+    def split(self, share: float) -> tuple[StopRule, StopRule]:
+        """The rules of two stages that share this one (a cascade): the iteration budget, and
+        under the budget rule the pose evaluations too, split ``share : 1 − share`` (at least
+        one each)."""
+        if self.max_iter < 2:
+            raise ValueError(f"a cascade needs a budget of at least 2 iterations, got {self.max_iter}")
+        first = min(max(1, round(share * self.max_iter)), self.max_iter - 1)
+        stages = [replace(self, max_iter=first), replace(self, max_iter=self.max_iter - first)]
+        if self.rule == BUDGET:
+            if self.budget < 2:
+                raise ValueError(f"a cascade needs a budget of at least 2 pose evaluations, got {self.budget}")
+            spend = min(max(1, round(share * self.budget)), self.budget - 1)
+            stages = [replace(stages[0], budget=spend), replace(stages[1], budget=self.budget - spend)]
+        return stages[0], stages[1]
+
+    def reason(self, objective: list[float], patience: int | None = None, spent: int = 0) -> str | None:
         """``objective[k]`` is the objective after ``k`` iterations (``[0]`` at the start);
-        ``patience``: a method's own longer window, if it declares one (``Progress``)."""
+        ``patience``: a method's own longer window, if it declares one (``Progress``; paper
+        rule only); ``spent``: the pose evaluations spent so far (budget rule)."""
         k = len(objective) - 1
-        window = max(self.patience, patience or 1)
-        if k >= window and objective[k - window] - objective[k] < self.tol:
-            return CONVERGED
+        if self.rule == PAPER:
+            window = max(self.patience, patience or 1)
+            if k >= window and objective[k - window] - objective[k] < self.tol:
+                return CONVERGED
+        elif self.rule == RELATIVE:
+            if k >= self.window and objective[k - self.window] - objective[k] <= self.rtol * objective[k - self.window]:
+                return CONVERGED
+        elif spent >= self.budget:
+            return MAX_ITER
         if k >= self.max_iter:
             return MAX_ITER
         return None
+
+    def describe(self) -> dict:
+        """The rule as plain data (records, manifests): only the settings that apply to it."""
+        if self.rule == PAPER:
+            return {"rule": PAPER, "tol": self.tol, "max_iter": self.max_iter, "patience": self.patience}
+        if self.rule == RELATIVE:
+            return {"rule": RELATIVE, "rtol": self.rtol, "window": self.window, "max_iter": self.max_iter}
+        return {"rule": BUDGET, "budget": self.budget, "max_iter": self.max_iter}
+
+    def sentence(self) -> str:
+        """The rule in words (reports)."""
+        if self.rule == PAPER:
+            return (f"paper rule: the objective falls by less than {self.tol:g} mm² over {self.patience} "
+                    f"iteration(s), or {self.max_iter} iterations")
+        if self.rule == RELATIVE:
+            return (f"relative rule: the objective falls by less than {self.rtol:g} of itself over {self.window} "
+                    f"iterations, or {self.max_iter} iterations")
+        return f"budget rule: {self.budget:,} pose evaluations per method and case (cap {self.max_iter} iterations)"
 
 
 @dataclass(frozen=True)
@@ -202,7 +286,10 @@ class Result:
     parameters after each iteration, row 0 the start; ``loss_trace: (iterations + 1,)``
     their training objective (mm²); evaluation counts as in :class:`EvaluationCounts`;
     ``status`` one of ``STATUSES``; ``message`` says why it stopped or failed;
-    ``stages`` the iterations spent in each stage (one entry unless a cascade).
+    ``stages`` the iterations spent in each stage (one entry unless a cascade);
+    ``costs`` and ``times`` (``iterations + 1`` entries, or empty when a method does not
+    keep them; :class:`Progress` does) the pose evaluations spent and the seconds elapsed
+    up to each iteration, for convergence curves against work rather than iterations.
     """
 
     x: Tensor
@@ -214,6 +301,8 @@ class Result:
     status: str
     message: str
     stages: tuple[int, ...] = ()
+    costs: tuple[int, ...] = ()
+    times: tuple[float, ...] = ()
 
 
 class Progress:
@@ -232,11 +321,14 @@ class Progress:
                  patience: int | None = None) -> None:
         self.problem, self.stop, self.patience = problem, stop, max(stop.patience, patience or 1)
         self._start_counts = replace(problem.counts)
+        self._started = time.perf_counter()
         if loss0 is None:
             loss0 = float(problem.loss(x0[None])[0])
         self.xs: list[Tensor] = [x0.detach().clone()]
         self.losses: list[float] = [float(loss0)]
         self.criteria: list[float] = [float(loss0)]
+        self.costs: list[int] = [self._spent()]
+        self.times: list[float] = [time.perf_counter() - self._started]
         self.status: str | None = None
         self.message = ""
 
@@ -270,18 +362,30 @@ class Progress:
             self.xs.append(self.xs[-1])
             self.losses.append(self.losses[-1])
         self.criteria.append(self.losses[-1] if criterion is None else float(criterion))
-        reason = self.stop.reason(self.criteria, self.patience)
+        self.costs.append(self._spent())
+        self.times.append(time.perf_counter() - self._started)
+        reason = self.stop.reason(self.criteria, self.patience, self.costs[-1])
         if reason is not None:
             self.finish(reason, self._describe(reason))
             return True
         return False
 
+    def _spent(self) -> int:
+        """Pose evaluations since this object was made (:attr:`EvaluationCounts.cost`)."""
+        return self.problem.counts.cost - self._start_counts.cost
+
     def _describe(self, reason: str) -> str:
+        stop = self.stop
         if reason == CONVERGED:
             what = "objective" if self.criteria[1:] == self.losses[1:] else "stop criterion"
-            return (f"{what} fell by less than {self.stop.tol:g} mm² over {self.patience} "
+            if stop.rule == RELATIVE:
+                return (f"{what} fell by less than {stop.rtol:g} of itself over {stop.window} iterations at "
+                        f"iteration {self.iteration}")
+            return (f"{what} fell by less than {stop.tol:g} mm² over {self.patience} "
                     f"iteration(s) at iteration {self.iteration}")
-        return f"reached the budget of {self.stop.max_iter} iterations"
+        if stop.rule == BUDGET and self.iteration < stop.max_iter:
+            return f"spent {self._spent():,} of its {stop.budget:,} pose evaluations at iteration {self.iteration}"
+        return f"reached the budget of {stop.max_iter} iterations"
 
     def finish(self, status: str, message: str) -> None:
         if self.status is None:
@@ -302,6 +406,8 @@ class Progress:
             status=self.status,
             message=self.message,
             stages=(self.iteration,),
+            costs=tuple(self.costs),
+            times=tuple(self.times),
         )
 
 

@@ -139,6 +139,8 @@ def check_result(result: object, problem: Problem, stop: StopRule) -> tuple[str,
                         f"do not match {result.iterations} iterations of {p} parameters")
     if not (bool(torch.isfinite(result.trace).all()) and bool(torch.isfinite(result.loss_trace).all())):
         return FAILED, "returned a non-finite trace"
+    if any(len(trace) not in (0, rows) for trace in (result.costs, result.times)):
+        return FAILED, f"cost or time trace of a length other than {rows} (iterations + 1)"
     if result.stages and sum(result.stages) != result.iterations:
         return FAILED, f"stages {result.stages} do not add up to {result.iterations} iterations"
     if min(result.residual_evals, result.jacobian_evals) < 0:

@@ -53,8 +53,8 @@ def problem_from_model(model: CableModel, anchor: torch.Tensor) -> Problem:
 def first_stage_alone(cascade, problem: Problem, stop: StopRule):
     """The first stage of a two-stage method run on its own share of ``stop``'s budget, seed 0:
     the point a :class:`~optimizers.cascade.Cascade` hands to its second stage."""
-    budget, _ = cascade.budgets(stop)
-    return cascade.first.minimize(problem.fresh(), problem.x0, stop.with_max_iter(budget),
+    rule, _ = cascade.stage_rules(stop)
+    return cascade.first.minimize(problem.fresh(), problem.x0, rule,
                                   torch.Generator().manual_seed(0))
 
 

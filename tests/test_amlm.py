@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
+from optimizers.bounded import damped_step
 from optimizers.methods.amlm import AdaptiveMomentumLM, error_reduction_ratio, momentum_coefficient
-from optimizers.methods.lm import damped_step
 from optimizers.problem import Problem, StopRule
 from optimizers.testing import synthetic_problem
 

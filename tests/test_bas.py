@@ -38,11 +38,44 @@ def test_first_move_has_length_delta_in_per_kind_units_and_goes_downhill():
         assert float(result.loss_trace[1]) < float(result.loss_trace[0])
 
 
-def test_the_result_is_elitist_when_every_probe_is_worse():
-    problem = quadratic([0.0, 0.0, 0.0], ["length", "angle", "anchor"])  # the start is the optimum
-    result = BeetleAntennaeSearch().minimize(problem, problem.x0, StopRule(tol=0.0, max_iter=10), torch.Generator())
-    assert torch.equal(result.x, problem.x0)
-    assert bool((result.loss_trace == 0).all())
+def recording(problem: Problem, seen: list) -> Problem:
+    """``problem`` whose residual calls append their ``(B, p)`` batch to ``seen``."""
+    return Problem(problem.names, problem.kinds, problem.lower, problem.upper, problem.x0,
+                   lambda x: seen.append(x.detach().clone()) or problem.residual_fn(x), problem.jacobian_fn)
+
+
+def test_the_result_is_the_best_point_evaluated_while_the_beetle_goes_uphill():
+    """Steps larger than the distance to the optimum: the beetle overshoots and climbs, the
+    result is the lowest point it evaluated (antennae included), below the start."""
+    problem = quadratic([0.6, -0.3, 0.2], ["length", "length", "anchor"])
+    seen = []
+    result = BeetleAntennaeSearch().minimize(recording(problem, seen), problem.x0, StopRule(tol=0.0, max_iter=10),
+                                             torch.Generator().manual_seed(0))
+    evaluated = torch.cat(seen)
+    losses = problem.loss(evaluated)
+    assert float(result.loss_trace[-1]) == float(losses.min()) < float(result.loss_trace[0])
+    assert torch.equal(result.x, evaluated[int(losses.argmin())])
+    assert bool((losses[-4:] > losses.min()).all())  # the last probes are away from the best point
+
+
+def test_covariance_steps_are_standard_deviations_of_the_local_fit():
+    """``start_scale="covariance"``: the first move is ``covariance_factor`` standard deviations of
+    the least-squares estimate at the start, in the metric of its covariance."""
+    gen = torch.Generator().manual_seed(2)
+    scales = torch.tensor([1.0, 30.0, 0.2], dtype=torch.float64)
+    design = torch.randn(30, 3, generator=gen, dtype=torch.float64) * scales
+    target = torch.randn(30, generator=gen, dtype=torch.float64)
+    wide = torch.full((3,), 1e3, dtype=torch.float64)
+    problem = Problem(("a", "b", "c"), ("length", "angle", "length"), -wide, wide, torch.zeros(3, dtype=torch.float64),
+                      lambda x: x @ design.T - target, lambda x: design.expand(x.shape[0], -1, -1))
+    seen = []
+    bas = BeetleAntennaeSearch(start_scale="covariance", covariance_factor=0.5)
+    result = bas.minimize(recording(problem, seen), problem.x0, StopRule(tol=0.0, max_iter=1), torch.Generator())
+    assert result.jacobian_evals == 1
+    sigma2 = float(target.square().sum()) / (30 - 3)  # σ̂² at the start x = 0
+    precision = design.T @ design / sigma2  # Σ⁻¹
+    move = seen[-1][2] - problem.x0  # x − δ·b: the third row of the first probe batch
+    assert abs(float(move @ precision @ move) ** 0.5 - 0.5) < 1e-9
 
 
 def test_antennae_and_moves_of_all_directions_are_one_batch_per_iteration():

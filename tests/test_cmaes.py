@@ -124,12 +124,62 @@ def test_repair_converges_onto_an_active_bound():
     assert float((res.x - 1.0).abs().max()) < 1e-3
 
 
-def test_elitist_run_never_loses_a_good_start():
-    """Started at the optimum, no sample improves; the injected best keeps the result there."""
-    problem = quadratic_problem([1.0, 10.0, 100.0], start=0.0)
-    stop = StopRule(tol=0.0, max_iter=5)
-    res = ImprovedCMAES().minimize(problem, problem.x0, stop, torch.Generator().manual_seed(0))
-    assert torch.equal(res.x, problem.x0) and float(res.loss_trace[-1]) == 0.0
+def test_elitist_run_returns_the_best_point_it_evaluated():
+    """Started near the optimum, most samples are worse than the start; the result is the best
+    point evaluated (the start included) and lower than the start."""
+    base = quadratic_problem([1.0, 10.0, 100.0], start=0.1)
+    seen = []
+    problem = Problem(base.names, base.kinds, base.lower, base.upper, base.x0,
+                      lambda x: seen.append(x.detach().clone()) or base.residual_fn(x))
+    res = ImprovedCMAES().minimize(problem, problem.x0, StopRule(tol=0.0, max_iter=5), torch.Generator().manual_seed(0))
+    evaluated = torch.cat(seen)
+    losses = base.loss(evaluated)
+    assert float(res.loss_trace[-1]) == float(losses.min()) < float(res.loss_trace[0])
+    assert torch.equal(res.x, evaluated[int(losses.argmin())])
+
+
+def correlated_problem(n: int = 6, m: int = 40, seed: int = 0) -> Problem:
+    """A linear least-squares problem with strongly correlated, badly scaled parameters and
+    noise, started three standard deviations from its optimum along the worst-determined
+    direction (where a first stage stopped by a tolerance leaves its error)."""
+    gen = torch.Generator().manual_seed(seed)
+    base = torch.randn(m, 1, generator=gen, dtype=torch.float64)
+    design = (base + 1e-2 * torch.randn(m, n, generator=gen, dtype=torch.float64)) * torch.logspace(0, 2, n)
+    target = torch.randn(m, generator=gen, dtype=torch.float64)
+    optimum = torch.linalg.lstsq(design, target[:, None]).solution[:, 0]
+    sigma = float((design @ optimum - target).norm()) / (m - n) ** 0.5
+    _, singular, vh = torch.linalg.svd(design)
+    start = optimum + 3 * sigma / float(singular[-1]) * vh[-1]
+    bound = torch.full((n,), 1e3, dtype=torch.float64)
+    return Problem(tuple(f"x{i}" for i in range(n)), ("length",) * n, -bound, bound, start,
+                   lambda x: x @ design.T - target, lambda x: design.expand(x.shape[0], -1, -1))
+
+
+def test_covariance_start_refines_where_a_fixed_scale_cannot():
+    """From a point near the optimum of a correlated problem, the search distribution of the
+    local covariance finds lower points within a few generations; fixed per-kind steps (the
+    stand-alone default) sample far outside the valley and find none."""
+    problem = correlated_problem()
+    stop = StopRule(tol=0.0, max_iter=8)
+
+    def fall(spec: str) -> float:
+        res = ImprovedCMAES(start_scale=spec).minimize(problem.fresh(), problem.x0, stop,
+                                                       torch.Generator().manual_seed(0))
+        return 1.0 - float(res.loss_trace[-1] / res.loss_trace[0])
+
+    assert fall("fixed") == 0.0
+    assert fall("covariance") > 1e-3
+
+
+def test_covariance_start_counts_its_linearisation_and_searches_the_identifiable_span():
+    problem = quadratic_problem([1.0, 4.0, 9.0, 0.0])  # x3 has no effect: rank 3
+    res = ImprovedCMAES(start_scale="covariance").minimize(problem, problem.x0, StopRule(tol=0.0, max_iter=3),
+                                                           torch.Generator().manual_seed(0))
+    assert res.jacobian_evals == 1
+    assert res.residual_evals == 1 + 1 + 2 * 3 + 3 * (CMAConstants.default(3).population - 1)
+    assert bool((res.trace[:, 3] == problem.x0[3]).all())
+    with pytest.raises(ValueError, match="start_scale"):
+        ImprovedCMAES(start_scale="wide")
 
 
 def test_sphere_run_matches_the_cma_package():

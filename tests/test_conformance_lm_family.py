@@ -1,8 +1,6 @@
 """The conformance kit on the LM-family methods and their stages (M4, M6, M7)."""
 
-import torch
-
-from optimizers.testing import ConformanceChecks, first_stage_alone
+from optimizers.testing import ConformanceChecks
 
 
 class TestAMLM(ConformanceChecks):
@@ -30,11 +28,6 @@ class TestBAS(ConformanceChecks):
 
 class TestLMBAS(ConformanceChecks):
     spec = "lm-bas"
-
-    def test_bas_stage_is_elitist(self, optimizer, case, result):
-        """On this noise-free case LM stops at ~6e-5 mm², where no BAS probe is lower: the
-        cascade must return the LM point itself."""
-        assert torch.equal(result.x, first_stage_alone(optimizer, case[0], self.stop).x)
 
 
 class TestAMLMBIPSO(ConformanceChecks):

@@ -93,7 +93,7 @@ def test_covariance_stays_symmetric_positive_definite_over_passes():
         eigenvalues = torch.linalg.eigvalsh(cov)
         assert float(eigenvalues.min()) > 0
         smallest.append(float(eigenvalues.min()))
-    # the data make it more certain pass after pass (down from the prior's (1.7 mm)² and (2.7°)²)
+    # the data make it more certain pass after pass (down from the prior's (0.83 mm)² and (1.3°)²)
     assert smallest[-1] < smallest[0] < float(ekf.initial_covariance(problem).diagonal().min())
 
 
@@ -101,9 +101,9 @@ def test_prior_and_process_noise_follow_the_bounds_and_kinds():
     problem, _, _ = synthetic_problem(n_train=8, n_val=2)
     ekf = ExtendedKalmanFilter()
     prior_sd = ekf.initial_covariance(problem).diagonal().sqrt()
-    torch.testing.assert_close(prior_sd, problem.by_kind(5.0 / 3.0, 8.0 / 3.0))
+    torch.testing.assert_close(prior_sd, problem.by_kind(5.0 / 6.0, 8.0 / 6.0))  # the box is the ±6σ region
     process_sd = ekf.process_covariance(problem).diagonal().sqrt()
-    torch.testing.assert_close(process_sd, problem.by_kind(1e-3, 1e-4))
+    torch.testing.assert_close(process_sd, problem.by_kind(ekf.process_sigma_length, ekf.process_sigma_angle_deg))
 
 
 def test_filter_converges_on_a_noise_free_problem_and_ignores_the_generator():

@@ -248,7 +248,7 @@ def test_validation_names_what_is_wrong(complete_run, tmp_path):
     frame.to_csv(out / "records.csv", index=False)
     problems = " | ".join(validate_run(out))
     assert "records.csv differs from its checksum" in problems
-    assert "lacks 1 of the 9 expected method × case records (first: pso case 1)" in problems
+    assert "lacks 1 of the 9 expected method × case records (first: pso case 1 (paper rule))" in problems
     assert "unknown status(es) fine" in problems
 
 

@@ -111,13 +111,23 @@ def test_converges_on_a_quadratic_outside_the_initial_box():
     assert float((res.x - target).abs().max()) < 0.01
 
 
-def test_never_worse_than_a_good_start():
+def test_global_best_is_the_best_point_evaluated_and_never_worse_than_the_start():
+    """Started near the optimum, most of the ±1 mm swarm is worse than the start; the result is
+    the lowest point evaluated, the start included."""
     problem, _, truth = synthetic_problem()
-    res = make("pso").minimize(problem.fresh(), truth.x, StopRule(tol=0.0, max_iter=5),
-                               torch.Generator().manual_seed(0))
-    # the noise-free truth is the optimum: no particle beats it, so the result is the start itself
-    assert torch.equal(res.x, truth.x)
-    assert float(res.loss_trace[-1]) < 1e-20
+    seen = []
+
+    def recording(x):
+        seen.append(x.detach().clone())
+        return problem.residual_fn(x)
+
+    start = truth.x + problem.by_kind(0.05, 0.005)
+    watched = Problem(problem.names, problem.kinds, problem.lower, problem.upper, start, recording)
+    res = make("pso").minimize(watched, start, StopRule(tol=0.0, max_iter=5), torch.Generator().manual_seed(0))
+    evaluated = torch.cat(seen)
+    losses = problem.loss(evaluated)
+    assert float(res.loss_trace[-1]) == float(losses.min()) <= float(res.loss_trace[0])
+    assert torch.equal(res.x, evaluated[int(losses.argmin())])
 
 
 def test_recorded_losses_are_the_objective_of_the_trace():

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.methods.lm import damped_step, gain_ratio, nielsen_damping
+from optimizers.bounded import bounded_step, gain_ratio, nielsen_damping, with_stationarity
 from optimizers.problem import STALLED, Problem, Progress, Result, StopRule
 from optimizers.registry import register
 
@@ -36,10 +36,10 @@ def momentum_step(gamma: float, previous_step: torch.Tensor, lm_step: torch.Tens
 class AdaptiveMomentumLM:
     """Levenberg–Marquardt with adaptive momentum (AMLM), paper eq. 9–13, μ=5, α=0.6, γmax=0.95.
 
-    Per iteration ``k``: the LM step ``Δx_k`` of eq. 9 at ``x_k`` (``damped_step`` of M2),
-    ``ρ_k`` of eq. 12, ``γ_k`` of eq. 11, the corrected step ``Δx'_k`` of eq. 10 and
-    ``x_{k+1} = x_k + Δx'_k`` (eq. 13). Interpretations (the paper gives the equations and
-    the pseudocode of Table 3, nothing more):
+    Per iteration ``k``: the LM step ``Δx_k`` of eq. 9 at ``x_k`` (inside the box: M2's
+    :func:`~optimizers.bounded.bounded_step`), ``ρ_k`` of eq. 12, ``γ_k`` of eq. 11, the corrected
+    step ``Δx'_k`` of eq. 10 and ``x_{k+1} = P(x_k + Δx'_k)`` (eq. 13, ``P`` the projection onto the
+    box). Interpretations (the paper gives the equations and the pseudocode of Table 3, nothing more):
 
     * ``f`` in eq. 12 is the training objective of eq. 8 (mean squared residual), and
       ``ρ_k`` compares the last two *accepted* iterates ``x_{k−1}, x_k``.
@@ -59,8 +59,15 @@ class AdaptiveMomentumLM:
       momentum is dropped (``Δx_{k−1} ← 0``, so the retry is ``(1 − γ_k)·Δx_k``), μ is
       raised as in M2 (``μ ← μν``, ``ν ← 2ν``) and the step is retried, at most
       ``max_retries`` times; then the method stops as ``stalled``.
-    * Bounds: every trial point is projected onto the box.
-    * One **iteration** = one Jacobian and one accepted step (with its retries).
+    * Bounds are a constraint, as in M2: ``Δx_k`` is the minimiser of eq. 9's damped model over
+      the steps that stay in the box (eq. 9 itself while eq. 9 stays inside; on a bound that the
+      gradient pushes against, eq. 9 on the free parameters). ``x_k + Δx'_k`` is the convex
+      combination ``γ_k (x_k + Δx_{k−1}) + (1 − γ_k)(x_k + Δx_k)`` of a feasible point and one that
+      may leave the box (the momentum keeps pushing a parameter that the last step took onto its
+      bound), so it is projected onto the box; the gain ratio is that of the projected step.
+    * One **iteration** = one accepted step (with its retries), then the Jacobian at the new point.
+    * The message ends with the projected gradient ``‖P(x − Jᵀr) − x‖∞`` at the returned point
+      (first-order stationarity inside the box) and the number of parameters on a bound.
     """
 
     mu0: float = 5.0
@@ -73,14 +80,15 @@ class AdaptiveMomentumLM:
         r = problem.residuals(x[None])[0]  # (m,)
         loss = float(r.square().mean())
         progress = Progress(problem, stop, x, loss)
+        jac = problem.jacobian(x[None])[0]  # (m, p)
         mu, nu = self.mu0, 2.0
         previous_step, previous_loss = torch.zeros_like(x), loss  # Δx_0 = 0, x_{−1} = x_0
         while True:
-            jac = problem.jacobian(x[None])[0]  # (m, p)
             gamma = momentum_coefficient(error_reduction_ratio(previous_loss, loss), self.alpha, self.gamma_max)
             momentum = previous_step
             for _ in range(self.max_retries):
-                x_new = problem.clip(x + momentum_step(gamma, momentum, damped_step(jac, r, mu)))
+                lm_step = bounded_step(jac, r, x, problem.lower, problem.upper, mu)
+                x_new = problem.clip(x + momentum_step(gamma, momentum, lm_step))
                 r_new = problem.residuals(x_new[None])[0]  # (m,)
                 if r_new.square().sum() < r.square().sum():  # accepted: damped by its gain ratio
                     gain = gain_ratio(r, r_new, jac, x_new - x)
@@ -94,6 +102,7 @@ class AdaptiveMomentumLM:
                 break
             previous_step, previous_loss = x_new - x, loss
             x, r, loss = x_new, r_new, float(r_new.square().mean())
+            jac = problem.jacobian(x[None])[0]
             if progress.record(x, loss):
                 break
-        return progress.result()
+        return with_stationarity(progress.result(), problem, jac, r)

@@ -44,8 +44,9 @@ class BSplinePSO(ParticleSwarm):
     the swarm (eq. 29–30). Batched over the ``p`` dimensions (``optimizers.methods.bspline``:
     a ``(p, N, N)`` Cox–de Boor basis and one batched solve). Shared with ``pso``: the
     settings ``ω = 0.8, c1 = 1.2, c2 = 1.5, N = 100`` and eq. 14 start (±1 mm, ±1° around
-    ``x0``; the cascade M9 starts it at the AMLM result), zero initial velocity, the
-    ``±0.05·(ub − lb)`` velocity clamp, projection onto the bounds, the global best
+    ``x0``; the cascade M9 starts it at the AMLM result, with a spread from that result's
+    covariance, ``start_scale = "covariance"``), zero initial velocity, the
+    ``±0.01·(ub − lb)`` velocity clamp, projection onto the bounds, the global best
     starting at ``x0`` and the stop rule on the mean personal best — see
     :class:`optimizers.methods.pso.ParticleSwarm`. Interpretations:
 
@@ -80,8 +81,10 @@ class BSplinePSO(ParticleSwarm):
       parameter), so the momentum of the particle that held slot ``i`` before the sort
       does not belong to it. Kept slot-wise instead (``keep_velocity=True``), the
       mismatched velocities act as noise that ``ω`` keeps alive, the swarm drifts at the
-      velocity clamp and finds less (measured on the conformance problem, see
-      ``tests/test_bipso.py``). With zero velocities ``ω`` has no effect in the default mode.
+      velocity clamp and finds less: on the synthetic tuning set (:mod:`bench.tuning`,
+      training RMSE, the paper's stop rule) 2.58 with reset velocities, 2.79 kept
+      (``tests/test_bipso.py`` checks it). With zero velocities ``ω`` has no effect in the
+      default mode.
     * The PSO-moved positions of eq. 18 are not evaluated themselves (as in Table 3, which
       evaluates only the interpolated points).
     * ``interpolated_points ≥ swarm_size`` is required (eq. 30 keeps the best ``N`` of ``M``).

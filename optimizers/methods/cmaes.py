@@ -10,6 +10,7 @@ import torch
 
 from optimizers.problem import Problem, Progress, Result, StopRule
 from optimizers.registry import register
+from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
 
 
 @dataclass(frozen=True)
@@ -146,30 +147,51 @@ def cma_update(state: CMAState, constants: CMAConstants, selected: torch.Tensor)
 @register("icmaes", capabilities={"stochastic"})
 @dataclass(frozen=True)
 class ImprovedCMAES:
-    """Improved CMA-ES: Hansen's default CMA-ES, scaled per kind, elitist by injection, bounded by repair.
+    """Improved CMA-ES: Hansen's default CMA-ES, scaled coordinates, elitist by injection, bounded by repair.
 
     The core is the (μ/μ_w, λ)-CMA-ES of Hansen's tutorial (2016) with its default
-    settings (:class:`CMAConstants`: λ = 13, μ = 6 for the 27 cable-model parameters).
-    The paper's M5 text (its ref. 21) is not available; "improved" here is two
-    well-established additions that fit a bounded, ill-conditioned least-squares problem
-    in mixed units:
+    settings (:class:`CMAConstants` for the search dimension ``k``: λ = 13, μ = 6 for the
+    27 cable-model parameters). The paper's M5 text (its ref. 21) is not available;
+    "improved" here is two well-established additions that fit a bounded,
+    ill-conditioned least-squares problem in mixed units:
 
-    * **Scaled coordinates.** The search runs in ``u = x / s`` with ``s`` per kind
-      (``sigma_length`` mm for lengths and the anchor, ``sigma_angle_deg`` for angles),
-      ``σ0 = 1`` and ``C0 = I``: mm and radians become comparable, which the covariance
-      could otherwise learn only in hundreds of generations (``1/(c_1 + c_μ) ≈ 130`` at
-      n = 27), more than the 30–60 it gets. Defaults 0.5 mm and 0.05° (the same size
-      at the flange through a 570 mm arm): about half the DH deviations expected of an
-      industrial arm (~1 mm, ~0.1°), so the optimum lies within a few ``σ0`` of a
-      nominal start, as Hansen advises.
+    * **Scaled coordinates.** The search runs in coordinates ``u: (k,)`` with
+      ``x = x0 + basis @ u`` (:class:`~optimizers.scale.Frame`), ``m0 = 0``, ``σ0 = 1``,
+      ``C0 = I``, so that mm and radians are comparable from the first generation; the
+      covariance could otherwise learn their ratio only in hundreds of generations
+      (``1/(c_1 + c_μ) ≈ 130`` at n = 27), more than the 30–60 it gets. ``start_scale``:
+
+      - ``"fixed"`` (stand-alone, the default): ``k = p``, one coordinate per parameter,
+        ``sigma_length`` mm for lengths and the anchor, ``sigma_angle_deg`` for angles.
+        0.03 mm and 0.003° (the same size at the flange through a 570 mm arm, the ratio kept
+        throughout), tuned on the synthetic tuning set (:mod:`bench.tuning`, training RMSE,
+        the paper's stop rule) over σ0 ∈ {0.01, 0.03, 0.1, 0.3, 0.5, 1} mm: scores 2.08,
+        **1.92**, 1.94, 1.97, 2.18, 2.44 (the former 0.5 mm was set from the deviations
+        expected of an industrial arm). Small steps lose little: cumulative step-size
+        adaptation grows σ by up to ``exp(c_σ/d_σ · (||p_σ||/χ_n − 1))`` per generation
+        while the search is far from the optimum.
+      - ``"covariance"`` (the second stage of M5): the frame of the least-squares covariance
+        at the start, ``basis = covariance_factor · Σ^{1/2}`` with ``Σ = σ̂²(JᵀJ)⁺``
+        (:meth:`~optimizers.scale.Frame.covariance`: ``k = rank J`` coordinates, the
+        unobservable directions and the parameters the box holds left alone, long
+        directions capped at the box and checked against the objective). A CMA-ES started
+        from another method's estimate then samples the region where that estimate's
+        statistical error says the optimum is, with the correlations of the parameters in
+        ``C0``. Fixed per-kind steps are blind to those correlations and, per parameter, far
+        larger than that error (the former 0.1 mm against conditional deviations
+        ``σ̂/||J_j||`` of 0.2–30 µm at an AMLM estimate of a synthetic case with 0.05 mm
+        noise), so every sample was worse than the start. ``covariance_factor = 0.1`` tuned
+        as ``ekf>icmaes:start_scale=covariance`` on the tuning set (training RMSE) over
+        {0.03, 0.1, 0.3, 1}: 0.9120, **0.9094**, 0.9103, 0.9182 (EKF alone 0.9204). The
+        linearisation costs one counted Jacobian and ``2k + 1`` residual evaluations before
+        the first generation.
     * **Elitism by injection** (``elitist``): each generation draws ``λ − 1`` samples
       and injects the best solution found so far as the ``λ``-th, with its known loss,
-      under Hansen's rule for injected solutions (2011): its step ``(x_best − m)/σ`` is
+      under Hansen's rule for injected solutions (2011): its step ``(u_best − m)/σ`` is
       shortened to Mahalanobis length ``c_y = √n + 2n/(n + 2)``. The mean is then never
-      pulled far from the best point while ``σ`` adapts, which matters when the start
-      is already good (the EKF estimate in M5). Measured from the EKF estimates of
-      RobotCali cases 0 and 1, 30 generations, six seeds: training loss −0.61 and
-      −0.85 % with elitism, −0.15 and −0.26 % without.
+      pulled far from the best point while ``σ`` adapts. On the tuning set (training
+      RMSE): stand-alone 1.916 with elitism, 1.984 without; as M5's second stage 0.9094
+      against 0.9092, a tie, so one setting serves both.
 
     Interpretations:
 
@@ -185,41 +207,52 @@ class ImprovedCMAES:
       objective such as PSO's mean personal best: the loss at the mean is not
       monotone and ended every run at generation 1 when tried.)
     * Bounds by projection and repair: a sample outside the box is projected onto it
-      and evaluated there, and the update uses the projected point's step, injected
-      under the same length rule. Every evaluated point respects the bounds, and the
-      new mean is a convex combination of points in the box, so it does too.
+      and evaluated there, and the update uses the step to the projected point's
+      coordinates (``Frame.to_u``), injected under the same length rule. Every evaluated
+      point respects the bounds.
     * Positive recombination weights only (no active CMA), as in ``purecmaes.m``.
     * No restarts: with a budget of 30–60 generations there is no room for one.
     * ``population`` overrides λ (``None``: Hansen's default); μ stays ``⌊λ/2⌋``.
     """
 
-    sigma_length: float = 0.5
-    sigma_angle_deg: float = 0.05
+    sigma_length: float = 0.03
+    sigma_angle_deg: float = 0.003
     population: int | None = None
     elitist: bool = True
     stop_patience: int = 10
+    start_scale: str = FIXED
+    covariance_factor: float = 0.1
+
+    def __post_init__(self) -> None:
+        check_start_scale("icmaes", self.start_scale, self.covariance_factor)
+
+    def frame(self, problem: Problem, x: torch.Tensor) -> Frame:
+        """The search coordinates at the start ``x: (p,)``: per-kind σ0 or the local covariance."""
+        if self.start_scale == COVARIANCE:
+            return Frame.covariance(problem, x, self.covariance_factor)
+        return Frame.diagonal(x, problem.by_kind(self.sigma_length, self.sigma_angle_deg))
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        constants = CMAConstants.default(problem.p, self.population)
-        scale = problem.by_kind(self.sigma_length, self.sigma_angle_deg)  # (p,)
         x = problem.clip(x0)
         progress = Progress(problem, stop, x, patience=self.stop_patience)
-        state = CMAState.start(x / scale, sigma=1.0)
+        frame = self.frame(problem, x)
+        constants = CMAConstants.default(frame.k, self.population)
+        state = CMAState.start(torch.zeros(frame.k, dtype=x.dtype), sigma=1.0)
         drawn = constants.population - 1 if self.elitist else constants.population
         while True:
-            z = torch.randn(drawn, problem.p, generator=generator, dtype=torch.float64)  # (k, p)
-            y = state.steps(z)  # (k, p)
-            wanted = scale * (state.mean + state.sigma * y)  # (k, p)
-            candidates = problem.clip(wanted)  # (k, p)
-            losses = problem.loss(candidates)  # (k,)
+            z = torch.randn(drawn, frame.k, generator=generator, dtype=torch.float64)  # (d, k)
+            y = state.steps(z)  # (d, k)
+            wanted = frame.to_x(state.mean + state.sigma * y)  # (d, p)
+            candidates = problem.clip(wanted)  # (d, p)
+            losses = problem.loss(candidates)  # (d,)
             best = int(torch.argmin(losses))
             best_x, best_loss = candidates[best], float(losses[best])
-            repaired = (candidates != wanted).any(dim=1)  # (k,)
-            repaired_steps = (candidates / scale - state.mean) / state.sigma  # (k, p)
+            repaired = (candidates != wanted).any(dim=1)  # (d,)
+            repaired_steps = (frame.to_u(candidates) - state.mean) / state.sigma  # (d, k)
             y = torch.where(repaired[:, None], limit_length(state, repaired_steps, constants.injection_limit), y)
             if self.elitist:
-                elite_step = (progress.best_x / scale - state.mean) / state.sigma  # (p,)
-                y = torch.cat([y, limit_length(state, elite_step[None], constants.injection_limit)])  # (λ, p)
+                elite_step = (frame.to_u(progress.best_x) - state.mean) / state.sigma  # (k,)
+                y = torch.cat([y, limit_length(state, elite_step[None], constants.injection_limit)])  # (λ, k)
                 losses = torch.cat([losses, losses.new_tensor([progress.best_loss])])  # (λ,)
             order = torch.argsort(losses, stable=True)[: constants.parents]
             state = cma_update(state, constants, y[order])

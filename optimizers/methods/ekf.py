@@ -79,41 +79,42 @@ class ExtendedKalmanFilter:
       generator). State and covariance carry over from pass to pass; the training loss
       after each pass (one :meth:`Problem.loss` call) is what :class:`Progress` records.
     * Prior ``P0 = diag((prior_fraction · half-width)²)`` from the bounds: with the
-      default 1/3 the box is the ±3σ region of the prior (σ = 1.7 mm on lengths and the
-      anchor, 2.7° on angles). It is deliberately weak next to the data, and it is what
-      keeps the rank-deficient directions (``δα6`` does not move the flange) finite.
-    * ``R`` by covariance matching, once per pass: the mean squared training residual
-      at the start of the pass, floored at ``measurement_sigma²``. A measurement's
-      noise, for the filter, is everything the model does not explain: on RobotCali the
-      calibrated model still misses the cable lengths by ~2 mm RMS, and a filter told
-      ``R = (0.3 mm)²`` trusts every row too much. Its first updates overshoot, and the
-      training loss of a RobotCali-new case (120 rows drawn with seed 0) rises from 6.4
-      to 103 mm² in the first pass (matched: 4.1 mm²). The floor is the instrument's
-      level, 0.3 mm: joint angles are stored to 0.1°, a uniform rounding error of
-      σ = 0.029° = 5·10⁻⁴ rad that reaches the flange through 300–600 mm lever arms
-      (0.15–0.3 mm per joint along the cable), plus the encoder's own ~0.1 mm (the data
-      README finds 0.4 mm RMS between the controller's positions and the nominal model
-      from the rounding alone). A noise-free problem runs on the floor after its first
-      pass.
+      default 1/6 the box is the ±6σ region of the prior (σ = 0.83 mm on lengths and the
+      anchor, 1.3° on angles). It keeps the rank-deficient directions (``δα6`` does not
+      move the flange) finite.
+    * ``R`` by covariance matching (Mehra 1972, "Approaches to adaptive filtering";
+      ``adaptive_noise``), once per pass: the mean squared training residual at the start
+      of the pass, floored at ``measurement_sigma²``. A measurement's noise, for the
+      filter, is everything the model does not explain, which no constant knows in
+      advance: a fixed ``R`` too small trusts every row too much and its first updates
+      overshoot; one too large crawls.
     * ``Q = diag(process_sigma²)`` per update, from ``process_sigma_length`` mm (lengths
       and the anchor) and ``process_sigma_angle_deg``. The parameters are constant, so
       ``Q`` is not a physical drift: passing over the same rows again counts their
-      information again, and without ``Q`` the gain would decay like ``1/pass``: the
-      filter would grow more and more certain of an estimate that re-used the same
-      rows. ``Q`` sets a floor under the gain: on the kit's synthetic problem the mean
-      per-row leverage ``H P Hᵀ / R`` levels off near 0.035 after ten passes (0.021
-      after twelve without ``Q``, still falling like ``1/pass``), a memory of about ten
-      passes, while 96 × 60 updates add only 0.006 mm² to the variance of a direction
-      the data do not see (against P0 = 2.8 mm²). Defaults: 10⁻³ mm and 10⁻⁴° (1.7 µrad,
-      ~1 µm at the flange) per update.
+      information again, and without ``Q`` the gain would decay like ``1/pass``; ``Q``
+      sets a floor under it.
+    * The values, tuned on the synthetic tuning set (:mod:`bench.tuning`, validation RMSE in
+      units of the noise, the paper's stop rule; one setting at a time: the floor with the
+      others at the former defaults, then ``Q`` and the prior, each with the new floor and
+      the other at its former value, then all together): the floor ``measurement_sigma = 0.03`` mm over
+      {0.03, 0.1, 0.3, 1}: 1.0500, 1.0505, 1.0939, 1.2315 with covariance matching against
+      1.1432, 1.1173, 1.1140, 1.2318 (and 1.3616 at 3 mm) with ``R`` fixed at the value; the
+      process noise ``10⁻⁴`` mm and ``10⁻⁵``° over ``10⁻⁶ … 10⁻²`` mm (the angle a tenth in
+      degrees): 1.0464, 1.0464, **1.0463**, 1.0500, 1.1195; ``prior_fraction = 1/6`` over
+      {1/12, 1/6, 1/3, 2/3}: 1.0591, **1.0430**, 1.0500, 1.0625. Together 1.0402 (the
+      former 0.3 mm, 10⁻³ mm, 1/3: 1.0939; with a 0.1 mm floor 1.0579, with a prior of 1/3
+      1.0463, with ``R`` fixed 1.1325). On the tuning set's noise levels (0.05 and 1 mm)
+      a 0.03 mm floor is not reached; it is a guard for noise-free data, which run on it
+      after their first pass.
     * Bounds: after each update the state is projected onto the box (the covariance is
       left as it is, the usual practice for a projected Kalman filter).
     """
 
-    prior_fraction: float = 1.0 / 3.0
-    measurement_sigma: float = 0.3
-    process_sigma_length: float = 1e-3
-    process_sigma_angle_deg: float = 1e-4
+    prior_fraction: float = 1.0 / 6.0
+    measurement_sigma: float = 0.03
+    adaptive_noise: bool = True
+    process_sigma_length: float = 1e-4
+    process_sigma_angle_deg: float = 1e-5
 
     def initial_covariance(self, problem: Problem) -> torch.Tensor:
         """``(p, p)`` prior covariance from the half-widths of the bounds."""
@@ -133,7 +134,7 @@ class ExtendedKalmanFilter:
         process_cov = self.process_covariance(problem)
         loss = progress.best_loss
         while True:
-            noise_var = max(self.measurement_sigma**2, loss)
+            noise_var = max(self.measurement_sigma**2, loss) if self.adaptive_noise else self.measurement_sigma**2
             x, cov = filter_pass(rows, x, cov, process_cov, noise_var, problem.clip)
             loss = float(problem.loss(x[None])[0])
             if progress.record(x, loss):

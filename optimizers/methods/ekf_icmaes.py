@@ -9,11 +9,12 @@ from optimizers.methods.cmaes import ImprovedCMAES
 from optimizers.methods.ekf import ExtendedKalmanFilter
 from optimizers.problem import Optimizer
 from optimizers.registry import register
+from optimizers.scale import COVARIANCE
 
 
 def refining_cmaes() -> ImprovedCMAES:
-    """The CMA-ES stage of M5, with steps sized for refining an estimate (0.1 mm, 0.01°)."""
-    return ImprovedCMAES(sigma_length=0.1, sigma_angle_deg=0.01)
+    """The CMA-ES stage of M5: its search distribution from the covariance at the EKF estimate."""
+    return ImprovedCMAES(start_scale=COVARIANCE)
 
 
 @register("ekf-icmaes", paper_id="M5")
@@ -25,16 +26,16 @@ class EKFICMAES(Cascade):
 
     * The cascade of :class:`~optimizers.cascade.Cascade`: the budget is split evenly
       (30 + 30 under the paper's 60), each stage applies the stop rule on its own, and
-      the CMA-ES mean starts at the EKF's best estimate. Only the estimate is handed
-      over, not the filter's covariance (the plug-in contract passes ``x``).
-    * The CMA-ES stage starts with ``σ0`` = 0.1 mm / 0.01° rather than the stand-alone
-      0.5 mm / 0.05°: the EKF estimate is already within its statistical error of the
-      least-squares optimum (a few tenths of a mm per well-identified parameter on
-      RobotCali), so 0.5 mm samples are all worse than the start. Measured on RobotCali
-      cases 0 and 1 (six seeds each): with 0.5 mm / 0.05° no first generation improved
-      on the EKF estimate and the paper's stop rule ended the stage at generation 1;
-      with 0.1 mm / 0.01° the stage ran 2.2 and 3.3 generations on average and lowered
-      the training loss by 0.22 and 0.65 % (0.6 and 1.0 % in 30 full generations).
+      the CMA-ES mean starts at the EKF's best estimate.
+    * The CMA-ES stage searches at the scale of the EKF estimate's remaining error:
+      ``start_scale = "covariance"``, ``C0`` and ``σ0`` from the least-squares covariance
+      ``σ̂²(JᵀJ)⁺`` at the estimate, times ``covariance_factor = 0.1``
+      (:class:`~optimizers.methods.cmaes.ImprovedCMAES`, :class:`~optimizers.scale.Frame`).
+      The plug-in contract hands over only the estimate, so the stage measures that
+      covariance itself at its start rather than taking the filter's own ``P`` (which
+      the filter's inflated ``R`` and process noise make a poor error estimate). With the
+      former fixed ``σ0`` of 0.1 mm / 0.01° every sample was worse than the EKF estimate
+      and M5 returned the EKF's parameters bit for bit in 10 of 10 synthetic cases.
     """
 
     first: Optimizer = field(default_factory=ExtendedKalmanFilter)

@@ -1,4 +1,4 @@
-"""M2: Levenberg–Marquardt with gain-ratio damping (paper eq. 9)."""
+"""M2: Levenberg–Marquardt with gain-ratio damping (paper eq. 9), bounded by the box."""
 
 from __future__ import annotations
 
@@ -6,49 +6,11 @@ from dataclasses import dataclass
 
 import torch
 
+from optimizers.bounded import damped_step, lm_trial, nielsen_damping, with_stationarity
 from optimizers.problem import STALLED, Problem, Progress, Result, StopRule
 from optimizers.registry import register
 
-
-def damped_step(jac: torch.Tensor, r: torch.Tensor, mu: float) -> torch.Tensor:
-    """Paper eq. 9: ``Δx = −(JᵀJ + μI)⁻¹ Jᵀ f``; ``jac: (m, p)``, ``r: (m,)`` → ``(p,)``.
-
-    ``μ > 0`` keeps the system positive definite even though the DH Jacobian is
-    rank-deficient (``δα6`` does not move the flange centre).
-    """
-    jtj = jac.T @ jac  # (p, p)
-    eye = torch.eye(jtj.shape[0], dtype=jtj.dtype)
-    return -torch.linalg.solve(jtj + mu * eye, jac.T @ r)
-
-
-def gain_ratio(r: torch.Tensor, r_new: torch.Tensor, jac: torch.Tensor, h: torch.Tensor) -> float:
-    """Actual over predicted fall of ``||r||²`` for the step ``h: (p,)`` taken from residuals
-    ``r: (m,)`` to ``r_new: (m,)``; the prediction is the linear model's, ``||r||² − ||r + J h||²``
-    with ``jac: (m, p)``. −1 when the model predicts no fall."""
-    predicted = r.square().sum() - (r + jac @ h).square().sum()
-    return float((r.square().sum() - r_new.square().sum()) / predicted) if predicted > 0 else -1.0
-
-
-def nielsen_damping(mu: float, nu: float, gain: float) -> tuple[float, float]:
-    """Nielsen's (1999) damping update: ``(μ, ν)`` after a step of gain ratio ``gain``.
-
-    Accepted (``gain > 0``): ``μ ← μ·max(1/3, 1 − (2·gain − 1)³)``, ``ν ← 2``;
-    rejected: ``μ ← μ·ν``, ``ν ← 2ν``.
-    """
-    if gain > 0:
-        return mu * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 2.0
-    return mu * nu, nu * 2.0
-
-
-def lm_trial(problem: Problem, x: torch.Tensor, r: torch.Tensor, jac: torch.Tensor, mu: float):
-    """One bounded LM trial step from ``x: (p,)``.
-
-    Returns ``(x_new (p,), r_new (m,), gain ratio)``: the step is projected onto the bounds and
-    judged by :func:`gain_ratio` of the projected step.
-    """
-    x_new = problem.clip(x + damped_step(jac, r, mu))
-    r_new = problem.residuals(x_new[None])[0]
-    return x_new, r_new, gain_ratio(r, r_new, jac, x_new - x)
+__all__ = ["LevenbergMarquardt", "damped_step"]  # damped_step: M2's eq. 9, kept importable from here
 
 
 @register("lm", paper_id="M2", capabilities={"exact"})
@@ -63,9 +25,16 @@ class LevenbergMarquardt:
     * Damping update of Nielsen (1999) / Madsen–Nielsen–Tingleff: on an accepted step
       (ρ > 0) ``μ ← μ·max(1/3, 1 − (2ρ − 1)³)``, ``ν ← 2``; on a rejected one
       ``μ ← μ·ν``, ``ν ← 2ν``.
-    * One **iteration** = one Jacobian and at most ``max_retries`` trial steps until one
-      lowers the objective; when none does the method stops as ``stalled``.
-    * Bounds: every trial point is projected onto the box.
+    * Bounds are a constraint (:mod:`optimizers.bounded`): eq. 9's step is the minimiser of the
+      damped model ``‖f + JΔx‖² + μ‖Δx‖²``, and the step taken is that model's minimiser over the
+      steps that stay in the box (:func:`~optimizers.bounded.bounded_step`). It is eq. 9 itself
+      while eq. 9 stays inside; otherwise eq. 9's damped normal equations solved on the free
+      parameters with the held ones on their bounds. The gain ratio ρ is that of the step taken.
+    * One **iteration** = at most ``max_retries`` trial steps until one lowers the objective
+      (when none does the method stops as ``stalled``), then the Jacobian at the new point.
+    * The message ends with the first-order stationarity measure at the returned point, the
+      projected gradient ``‖P(x − Jᵀr) − x‖∞`` (0 at a KKT point of the box-constrained problem),
+      and the number of parameters on a bound.
     """
 
     mu0: float = 5.0
@@ -80,9 +49,9 @@ class LevenbergMarquardt:
         x = problem.clip(x0)
         r = problem.residuals(x[None])[0]  # (m,)
         progress = Progress(problem, stop, x, float(r.square().mean()))
+        jac = problem.jacobian(x[None])[0]  # (m, p)
         mu, nu = self.mu0, 2.0
         while True:
-            jac = problem.jacobian(x[None])[0]  # (m, p)
             for _ in range(self.max_retries):
                 x_new, r_new, gain = lm_trial(problem, x, r, jac, mu)
                 mu, nu = nielsen_damping(mu, nu, gain)
@@ -92,6 +61,7 @@ class LevenbergMarquardt:
             else:
                 progress.finish(STALLED, f"no descent after {self.max_retries} damping increases (μ = {mu:.3g})")
                 break
+            jac = problem.jacobian(x[None])[0]
             if progress.record(x, float(r.square().mean())):
                 break
-        return progress.result()
+        return with_stationarity(progress.result(), problem, jac, r)

@@ -9,6 +9,12 @@ from optimizers.methods.bas import BeetleAntennaeSearch
 from optimizers.methods.lm import LevenbergMarquardt
 from optimizers.problem import Optimizer
 from optimizers.registry import register
+from optimizers.scale import COVARIANCE
+
+
+def refining_bas() -> BeetleAntennaeSearch:
+    """The BAS stage of M6: its steps from the covariance at the LM solution."""
+    return BeetleAntennaeSearch(start_scale=COVARIANCE)
 
 
 @register("lm-bas", paper_id="M6", capabilities={"stochastic", "exact"})
@@ -17,14 +23,16 @@ class LMBAS(Cascade):
     """M6: Levenberg–Marquardt (30 iterations), then beetle antennae search from its solution (30).
 
     The LM-BASA paper (the paper's reference 22) is not at hand: the stages are M2 and the plain
-    elitist BAS of :class:`~optimizers.methods.bas.BeetleAntennaeSearch` (Jiang & Li, per-kind
-    steps 0.5 mm / 0.05°, δ ← 0.95δ, d = δ/5). The budget split is the paper's 30 + 30. BAS
-    only returns a point it evaluated below the LM solution, so M6 is never worse than its LM stage;
-    hence "exact" is declared here (a cascade otherwise takes it from its second stage only).
-    Measured: next to a converged LM solution the 0.5 mm / 0.05° probes seldom find a lower
-    point (none on the noise-free conformance case; a few iterations' worth on RobotCali), so
-    under the paper's stop rule the BAS stage often ends after one iteration.
+    elitist BAS of :class:`~optimizers.methods.bas.BeetleAntennaeSearch` (Jiang & Li, δ ← 0.95δ,
+    d = δ/5). The budget split is the paper's 30 + 30. The BAS stage searches at the scale of
+    the LM solution's remaining error: ``start_scale = "covariance"``, its unit step
+    ``covariance_factor = 0.3`` standard deviations of the least-squares estimate at the LM
+    solution, in the frame of that covariance (:class:`~optimizers.scale.Frame`), which the
+    stage measures itself at its start (the plug-in contract hands over only the point).
+    BAS only returns a point it evaluated below the LM solution, so M6 is never worse than its
+    LM stage; hence "exact" is declared here (a cascade otherwise takes it from its second stage
+    only).
     """
 
     first: Optimizer = field(default_factory=LevenbergMarquardt)
-    second: Optimizer = field(default_factory=BeetleAntennaeSearch)
+    second: Optimizer = field(default_factory=refining_bas)

@@ -8,6 +8,7 @@ import torch
 
 from optimizers.problem import Problem, Progress, Result, StopRule
 from optimizers.registry import register
+from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
 
 
 def initial_swarm(problem: Problem, center: torch.Tensor, size: int, radius: torch.Tensor,
@@ -66,17 +67,35 @@ class ParticleSwarm:
       lengths and the anchor and ±``init_radius_deg`` on angles. Eq. 14 writes
       ``(ub − lb)``, but the text under it gives the range as ±1 mm and ±1°, so ``r`` is
       read as that half-width (the full box ``ub − lb`` would scatter the swarm over
-      ±10 mm / ±16°, beyond the bounds). Particles are projected onto the bounds.
+      ±10 mm / ±16°, beyond the bounds). Particles are projected onto the bounds. That is
+      ``start_scale = "fixed"``, the default. A swarm that refines another method's estimate
+      (M9's second stage) takes ``start_scale = "covariance"``: ``r`` is ``covariance_factor``
+      times each parameter's conditional standard deviation ``σ̂/||J_j||`` in the
+      least-squares fit at ``x0`` (:meth:`optimizers.scale.Frame.axis_steps`; 0 for a
+      parameter the data do not see, which then stays put), so that the initial particles
+      are as far from ``x0`` as the estimate's own statistical error. The conditional rather
+      than the marginal deviation, because eq. 14 draws each dimension independently: the
+      marginal ones of correlated parameters scatter the swarm along directions the data
+      pin down (tried on the tuning set with the former clamp of 0.05: the stage improved on
+      its start in 3 of 20 cases with the marginal deviations, 19 of 20 with the conditional).
+      ``covariance_factor = 1`` tuned as ``amlm>bipso:start_scale=covariance`` on the
+      synthetic tuning set (:mod:`bench.tuning`, training RMSE, the paper's stop rule) over
+      {0.1, 0.3, 1, 3}: 1.0252, 1.0190, **1.0106**, 1.0108 (AMLM alone 1.0302). The linearisation costs one
+      counted Jacobian and ``2k + 1`` residual evaluations before eq. 14.
     * The global best starts at ``x0`` itself, then is the best of it and the evaluated
       initial swarm: a swarm started at a good point (the cascade) never returns worse
       than its start, and the best agrees with the recorded trace.
     * Initial velocity zero (eq. 18 needs a ``V_0``; the paper gives none), so the first
       move is the social pull alone (every personal best is the particle itself).
-    * Velocity clamp ``±max_speed_share·(ub − lb)`` per dimension, 0.05: ±0.5 mm on lengths
-      and the anchor, ±0.8° on angles under the default bounds, the order of eq. 14's
-      initial spread; the paper names none. Without a clamp ``ω = 0.8, c1 + c2 = 2.7``
-      lets particles fly across the box; on the conformance problem (5 seeds, 60
-      iterations) 0.05 gave a lower validation RMSE than 0.1 or 0.2, for M8 markedly.
+    * Velocity clamp ``±max_speed_share·(ub − lb)`` per dimension; the paper names none.
+      Without a clamp ``ω = 0.8, c1 + c2 = 2.7`` lets particles fly across the box.
+      ``max_speed_share = 0.01`` (±0.1 mm on lengths and the anchor, ±0.16° on angles under
+      the default bounds), tuned on the synthetic tuning set (training RMSE, the paper's stop
+      rule) over {0.005, 0.01, 0.02, 0.05, 0.1, 0.2} for M3 and M8 together (one value, so
+      that they differ only by the interpolation): M3 1.88, 1.87, 2.02, 2.07, 2.12, 2.20;
+      M8 2.73, 2.58, 2.49, 2.85, 2.98, 3.26; the geometric mean of the two 2.27, **2.20**,
+      2.24, 2.43, 2.52, 2.68. (The former 0.05 had been chosen on the conformance kit's
+      noise-free problem.)
     * ``r1, r2`` are drawn per particle and per dimension.
     * Positions are projected onto the bounds after each move; the velocity is kept.
     * Personal bests replace on strict improvement (eq. 16); the global best is elitist,
@@ -97,13 +116,22 @@ class ParticleSwarm:
     social: float = 1.5
     init_radius_mm: float = 1.0
     init_radius_deg: float = 1.0
-    max_speed_share: float = 0.05
+    max_speed_share: float = 0.01
+    start_scale: str = FIXED
+    covariance_factor: float = 1.0
 
     def __post_init__(self) -> None:
+        check_start_scale("pso", self.start_scale, self.covariance_factor)
         if self.swarm_size < 1:
             raise ValueError(f"swarm_size must be at least 1, got {self.swarm_size}")
         if self.max_speed_share <= 0:
             raise ValueError(f"max_speed_share must be positive, got {self.max_speed_share}")
+
+    def radius(self, problem: Problem, x: torch.Tensor) -> torch.Tensor:
+        """``(p,)`` half-widths of eq. 14's initial spread around ``x: (p,)``."""
+        if self.start_scale == COVARIANCE:
+            return Frame.covariance(problem, x, self.covariance_factor).axis_steps()
+        return problem.by_kind(self.init_radius_mm, self.init_radius_deg)
 
     def reposition(self, problem: Problem, moved: torch.Tensor, velocity: torch.Tensor):
         """The swarm after the move of eq. 18: ``moved, velocity: (N, p)`` → ``(x (N, p), loss (N,),
@@ -113,7 +141,7 @@ class ParticleSwarm:
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
         start = problem.clip(x0)
         progress = Progress(problem, stop, start)
-        radius = problem.by_kind(self.init_radius_mm, self.init_radius_deg)  # (p,)
+        radius = self.radius(problem, start)  # (p,)
         max_speed = self.max_speed_share * (problem.upper - problem.lower)  # (p,)
         x = initial_swarm(problem, start, self.swarm_size, radius, generator)  # (N, p)  eq. 14
         loss = problem.loss(x)  # (N,)  eq. 15

@@ -121,17 +121,24 @@ class UnscentedKalmanFilter:
       training set (an iterated filter: each pass relinearises and tightens the posterior),
       then one evaluation of the new mean for the record.
     * Prior ``P_0 = diag(σ_0²)``: ``prior_length`` mm for lengths and the anchor,
-      ``prior_angle_deg`` for angles, the size of real DH deviations (the synthetic truth
-      draws 0.8 mm, 0.2°); it regularises the directions the data do not see (``δα6``).
+      ``prior_angle_deg`` for angles; it regularises the directions the data do not see
+      (``δα6``). 1 mm and 0.2°, tuned on the synthetic tuning set (:mod:`bench.tuning`,
+      validation RMSE in units of the noise, the paper's stop rule) over {0.3, 1, 3} mm ×
+      {0.06, 0.2, 0.6}°: 1.0714, 1.0701, 1.0798 / 1.0340, **1.0309**, 1.0374 / 1.0371,
+      1.0332, 1.0419 (rows by length; the former values had been read off the synthetic
+      evaluation set's truth, which draws 0.8 mm and 0.2°).
     * Process noise ``Q = (process_fraction·σ_0)²`` on the diagonal: the random walk keeps the
-      posterior from collapsing over the passes (with 1e-2 the filter stalls near 2e-7 mm² on
-      the noise-free synthetic case, with 1e-1 it converges).
+      posterior from collapsing over the passes. ``process_fraction = 0.1``: on the tuning set
+      {0.01, 0.03, 0.1, 0.3} score 1.0295, 1.0294, 1.0309, 1.0351, within 0.15 % for
+      0.01–0.1; of those only 0.1 converges on noise-free data (0.01 and 0.03 stall near
+      2·10⁻⁷ mm² on the conformance kit's case, 0.1 reaches 10⁻¹⁶), so 0.1 is kept.
     * Measurement noise ``R = σ̂² I`` with ``σ̂²`` the mean squared residual at the current
-      estimate (the residual-variance estimate of an adaptive filter), at least
-      ``noise_floor²`` (a guard against a zero residual). A fixed R has to guess the misfit of
-      the data set: 0.1 mm (ten times the robot's repeatability) makes the first updates
-      near-undamped Gauss–Newton steps that throw ten parameters onto their bounds on
-      RobotCali; 2 mm (RobotCali's misfit) makes the noise-free synthetic case crawl.
+      estimate (the residual-variance estimate of an adaptive filter, covariance matching
+      as in Mehra 1972), at least ``noise_floor²`` (a numerical guard against a zero
+      residual, not a tuned setting). A fixed R has to guess the misfit of the data set,
+      which on real data is mostly model error rather than noise; the EKF's fixed-R variant
+      scored worse than covariance matching at every value on the tuning set
+      (:class:`~optimizers.methods.ekf.ExtendedKalmanFilter`).
     * Bounds: the sigma points are projected onto the box before evaluation and their
       statistics use the projected points; the updated mean is projected in the metric of
       the posterior covariance (:func:`project_in_metric`), so a parameter stopped at a

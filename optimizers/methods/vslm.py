@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.methods.lm import damped_step, gain_ratio, nielsen_damping
+from optimizers.bounded import bounded_step, gain_ratio, nielsen_damping, with_stationarity
 from optimizers.problem import STALLED, Problem, Progress, Result, StopRule
 from optimizers.registry import register
 
@@ -17,11 +17,11 @@ class VariableStepLM:
     """Levenberg–Marquardt with a variable step size: a batched line search along the LM step.
 
     Li et al.'s VSLM (the paper's reference 6) is not at hand; this is a standard variable-step
-    LM. Per iteration, the direction is the LM step ``Δx`` of eq. 9 and the new iterate is
-    ``x + s·Δx`` with the step size ``s`` chosen per iteration from the grid
-    ``s = step_factor^j, j = −step_extent … step_extent`` (default 1/4, 1/2, 1, 2, 4):
-    all candidates are projected onto the box and evaluated in one batch, and the one with
-    the lowest objective is taken if it lowers the objective. Interpretations:
+    LM. Per iteration, the direction is the LM step ``Δx`` of eq. 9 inside the box (M2's
+    :func:`~optimizers.bounded.bounded_step`) and the new iterate is ``P(x + s·Δx)`` with the step
+    size ``s`` chosen per iteration from the grid ``s = step_factor^j, j = −step_extent …
+    step_extent`` (default 1/4, 1/2, 1, 2, 4): all candidates are evaluated in one batch, and the
+    one with the lowest objective is taken if it lowers the objective. Interpretations:
 
     * ``s < 1`` shortens a step that overshoots (the LM model is too optimistic), ``s > 1``
       lengthens one that the damping made too timid (flat valleys of this rank-deficient
@@ -31,8 +31,14 @@ class VariableStepLM:
       ``μ ← μν, ν ← 2ν``; starting at ``mu0 = 5`` as M2 and M7.
     * When no step size lowers the objective, the step is recomputed with the raised μ, at
       most ``max_retries`` times; then the method stops as ``stalled``.
-    * One **iteration** = one Jacobian and one accepted step (each try is one batch of
-      ``2·step_extent + 1`` residual evaluations).
+    * Bounds are a constraint, as in M2: ``Δx`` minimises eq. 9's damped model over the steps
+      that stay in the box (eq. 9 itself while eq. 9 stays inside), so every ``s ≤ 1`` is
+      feasible; a longer step ``s > 1`` may leave the box and is projected onto it (``P``), which
+      moves a parameter onto the bound it was heading for. The gain ratio is that of ``P(x + Δx)``.
+    * One **iteration** = one accepted step (each try is one batch of ``2·step_extent + 1``
+      residual evaluations), then the Jacobian at the new point.
+    * The message ends with the projected gradient ``‖P(x − Jᵀr) − x‖∞`` at the returned point
+      (first-order stationarity inside the box) and the number of parameters on a bound.
     """
 
     mu0: float = 5.0
@@ -58,12 +64,13 @@ class VariableStepLM:
         x = problem.clip(x0)
         r = problem.residuals(x[None])[0]  # (m,)
         progress = Progress(problem, stop, x, float(r.square().mean()))
+        jac = problem.jacobian(x[None])[0]  # (m, p)
         mu, nu = self.mu0, 2.0
         while True:
-            jac = problem.jacobian(x[None])[0]  # (m, p)
             sq = r.square().sum()
             for _ in range(self.max_retries):
-                candidates = problem.clip(x + sizes * damped_step(jac, r, mu))  # (k, p)
+                step = bounded_step(jac, r, x, problem.lower, problem.upper, mu)  # (p,)
+                candidates = problem.clip(x + sizes * step)  # (k, p)
                 r_candidates = problem.residuals(candidates)  # (k, m)
                 sq_candidates = r_candidates.square().sum(dim=1)  # (k,)
                 gain = gain_ratio(r, r_candidates[unit], jac, candidates[unit] - x)
@@ -78,6 +85,7 @@ class VariableStepLM:
                     f"no step size lowers the objective after {self.max_retries} damping increases (μ = {mu:.3g})"
                 )
                 break
+            jac = problem.jacobian(x[None])[0]
             if progress.record(x, float(r.square().mean())):
                 break
-        return progress.result()
+        return with_stationarity(progress.result(), problem, jac, r)

@@ -1,0 +1,106 @@
+"""The stop rules as a protocol choice: paper, relative, budget; the same for every method."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from optimizers import Cascade, StopRule, make
+from optimizers.problem import BUDGET, CONVERGED, MAX_ITER, RELATIVE
+from optimizers.run import run_one
+from optimizers.testing import synthetic_problem
+
+
+def test_the_paper_rule_is_absolute_so_its_verdict_depends_on_the_scale():
+    falls = [10.0, 9.9995, 9.999]  # a fall of 5e-4 mm² per iteration
+    assert StopRule().reason(falls) == CONVERGED
+    scaled = [v * 1e-4 for v in falls]  # the same run on data 100 times more precise
+    assert StopRule().reason(scaled[:2]) == CONVERGED  # stops on its first iteration whatever it achieved
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1.0, 1e6])
+def test_the_relative_rule_gives_the_same_verdict_at_any_scale(scale):
+    rule = StopRule.relative(rtol=1e-3, window=2)
+    slow = [scale * v for v in (1.0, 0.9995, 0.9991, 0.9989)]  # falls 1.1e-3 over the last two
+    fast = [scale * v for v in (1.0, 0.5, 0.25, 0.125)]
+    assert rule.reason(slow[:3]) == CONVERGED  # 0.09 % over two iterations
+    assert rule.reason(fast) is None
+    assert StopRule.relative(rtol=1e-3, window=2, max_iter=3).reason(fast) == MAX_ITER
+
+
+def test_the_relative_rule_ignores_a_methods_own_patience():
+    rule = StopRule.relative(rtol=1e-2, window=1)
+    assert rule.reason([1.0, 0.9999], patience=10) == CONVERGED
+    assert StopRule(tol=1e-2).reason([1.0, 0.9999], patience=10) is None  # the paper rule honours it
+
+
+def test_the_budget_rule_stops_on_the_spend_not_the_objective():
+    rule = StopRule.fixed_budget(budget=1000)
+    assert rule.reason([1.0, 1.0, 1.0], spent=999) is None
+    assert rule.reason([1.0, 1.0], spent=1000) == MAX_ITER
+
+
+@pytest.mark.parametrize("spec", ["lm", "pso", "ekf", "lm>bipso"])
+def test_every_method_spends_about_its_budget(spec):
+    problem, _, _ = synthetic_problem(noise=0.05)
+    budget = 20_000
+    outcome = run_one(make(spec), problem, StopRule.fixed_budget(budget=budget), seed=0)
+    assert outcome.usable, outcome.message
+    spent = outcome.counts.cost
+    assert budget <= spent or outcome.result.status != MAX_ITER  # stalled early (lm) is allowed
+    last = outcome.result.costs[-1] - outcome.result.costs[-2]
+    assert spent <= budget + last + 10 * problem.p * 96  # at most one iteration past the budget
+    assert outcome.result.costs[-1] <= spent
+
+
+def test_a_cascade_splits_iterations_and_pose_budget():
+    first, second = Cascade(make("lm"), make("pso")).stage_rules(StopRule.fixed_budget(budget=10_000, max_iter=60))
+    assert (first.budget, second.budget) == (5_000, 5_000) and (first.max_iter, second.max_iter) == (30, 30)
+    first, second = StopRule.relative(max_iter=400).split(0.25)
+    assert (first.max_iter, second.max_iter, first.rule) == (100, 300, RELATIVE)
+
+
+def test_cost_and_time_traces_run_with_the_iterations():
+    problem, _, _ = synthetic_problem()
+    result = make("lm>pso").minimize(problem.fresh(), problem.x0, StopRule(max_iter=8), torch.Generator())
+    assert len(result.costs) == len(result.times) == result.iterations + 1
+    assert list(result.costs) == sorted(result.costs) and list(result.times) == sorted(result.times)
+
+
+def test_the_relative_rule_lets_lm_reach_the_noise_floor_where_the_paper_rule_stops_early():
+    """Data with 0.01 mm noise: the paper's 1e-3 mm² is far above the final objective (1e-4 mm²)."""
+    problem, val, truth = synthetic_problem(noise=0.01, seed=3)
+    floor = run_one(make("lm"), problem, StopRule(tol=0.0, max_iter=200), seed=0).result
+    paper = run_one(make("lm"), problem, StopRule(), seed=0).result
+    relative = run_one(make("lm"), problem, StopRule.relative(), seed=0).result
+    loss = lambda r: float(r.loss_trace[-1])  # noqa: E731
+    assert loss(relative) <= 1.01 * loss(floor)
+    assert paper.iterations < relative.iterations
+
+
+def test_bad_rules_are_refused():
+    with pytest.raises(ValueError, match="stop rule must be one of"):
+        StopRule(rule="sometimes")
+    with pytest.raises(ValueError, match="budget of at least 1"):
+        StopRule(rule=BUDGET)
+    with pytest.raises(ValueError, match="rtol must be in"):
+        StopRule.relative(rtol=float("nan"))
+    assert dataclasses.replace(StopRule(), tol=0.5).tol == 0.5
+
+
+def test_under_the_relative_rule_every_lm_family_method_reaches_the_noise_floor():
+    """The issue's bar on the synthetic default: within 10 % of the validation RMSE that LM reaches
+    with an unlimited budget (here: tol 0, 200 iterations), on the same cases."""
+    from bench.data import synthetic_dataset
+    from bench.harness import Protocol, run_experiment
+    from bench.records import frames
+
+    data = synthetic_dataset()
+    lm_family = ["lm", "amlm", "ukf-vslm", "lm-bas", "amlm-bipso"]
+    relative = frames(run_experiment(data, lm_family, Protocol(cases=4, stop=StopRule.relative())))["records"]
+    unlimited = frames(run_experiment(data, ["lm"], Protocol(cases=4, stop=StopRule(tol=0.0, max_iter=200))))
+    floor = unlimited["records"].query("method == 'lm'")["rmse"].mean()
+    means = relative.groupby("method")["rmse"].mean()
+    for method in lm_family:
+        assert means[method] <= 1.10 * floor, (method, means[method], floor)
+    assert means["before"] > 10 * floor

@@ -5,12 +5,13 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 from bench.report import build_report
 from bench.rundir import validate_run
 
 REFERENCE = Path(__file__).resolve().parents[1] / "results" / "reference"
-RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "env.json", "run.json")
+RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "optimum.csv", "env.json", "run.json")
 
 
 @pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic"])
@@ -27,9 +28,35 @@ def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
 def test_robotcali_new_table6_is_the_mean_of_the_records():
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")
-    assert len(records) == 10 * 10 and (records["status"] != "failed").all()  # before + nine methods, ten cases
+    assert len(records) == 10 * (1 + 9 * 3) and (records["status"] != "failed").all()  # nine methods, three rules
+    records = records[records["stop_rule"] == "paper"]
     table6 = pd.read_csv(run / "table6.csv").set_index("method")
     means = records.groupby("method")[["rmse", "mae", "max", "seconds"]].mean()
     for column in means.columns:
         pd.testing.assert_series_equal(table6.loc[means.index, f"{column}_mean"], means[column], check_names=False)
     assert (means.drop("before")["rmse"] < means.loc["before", "rmse"]).all()
+
+
+def test_robotcali_new_lm_stops_within_one_percent_of_the_best_known_optimum():
+    """The fair-comparison issue's bar: lm's mean training objective under the paper's rule is at most
+    1.01 times the best known inside the box, and the reference optimum is no worse than scipy trf."""
+    from scipy.optimize import least_squares
+
+    from bench.data import load_table
+    from bench.harness import Protocol, make_cases, setup_case
+
+    run = REFERENCE / "robotcali-new"
+    records = pd.read_csv(run / "records.csv")
+    optimum = pd.read_csv(run / "optimum.csv").set_index("case")
+    lm = records[(records["method"] == "lm") & (records["stop_rule"] == "paper")].set_index("case")
+    best = pd.concat([optimum["loss"], (records["train_rmse"] ** 2).groupby(records["case"]).min()], axis=1).min(axis=1)
+    assert (lm["train_rmse"] ** 2).mean() <= 1.01 * best.mean()
+    assert (lm["train_rmse"] ** 2 / best).max() < 1.01
+    # scipy trf inside the same box from the same start, its default budget, on case 0
+    data = load_table(Path(__file__).resolve().parents[2] / "shared" / "data" / "robotcali" / "RobotCali-new.xlsx")
+    problem = setup_case(data, make_cases(len(data), Protocol())[0]).problem
+    fun = lambda x: problem.residuals(torch.from_numpy(x)[None])[0].numpy()  # noqa: E731
+    jac = lambda x: problem.jacobian(torch.from_numpy(x)[None])[0].numpy()  # noqa: E731
+    fit = least_squares(fun, problem.x0.numpy(), jac=jac, bounds=(problem.lower.numpy(), problem.upper.numpy()),
+                        method="trf")
+    assert optimum.loc[0, "loss"] <= float((fit.fun**2).mean()) * (1 + 1e-12)

@@ -13,8 +13,8 @@ seaborn into PNG and SVG.
   as a dot; panel (a) baseline and methods on one scale, panel (b) the calibrated
   methods alone so their spread stays readable.
 
-- Fig. 6: validation RMSE against the pose evaluations spent (the work, which an
-  iteration measures differently per method), median over cases, log-log.
+- Fig. 6: validation RMSE against the pose evaluations spent and against the seconds
+  (the work, which an iteration measures differently per method), median over cases, log-log.
 - Fig. 7: ECDF over cases of the optimality gap ``f / f* − 1`` (COCO-style).
 - Fig. 8: critical-difference diagram (Friedman + Nemenyi post-hoc, scikit-posthocs).
 
@@ -163,48 +163,53 @@ def figure5(residuals: pd.DataFrame, records: pd.DataFrame) -> Figure:
     return fig
 
 
-def work_curves(traces: pd.DataFrame, records: pd.DataFrame) -> pd.DataFrame:
-    """Validation RMSE of the best-so-far parameters against the pose evaluations spent, per
-    method: the median over the successful cases on a common log-spaced grid of spends (each
-    case held at its last value past its end, and at its start before its first iteration).
-    Returns ``method, cost, val_rmse``; methods that kept no cost trace are left out."""
-    if "cost" not in traces.columns:  # a folder written before the cost trace existed
-        return pd.DataFrame(columns=["method", "cost", "val_rmse"])
+def work_curves(traces: pd.DataFrame, records: pd.DataFrame, work: str = "cost") -> pd.DataFrame:
+    """Validation RMSE of the best-so-far parameters against the work done, per method: ``work``
+    is ``"cost"`` (pose evaluations spent) or ``"seconds"`` (wall time). The median over the
+    successful cases on a common log-spaced grid (each case held at its last value past its end,
+    and at its start before its first iteration). Returns ``method, <work>, val_rmse``; methods
+    that kept no such trace are left out."""
+    empty = pd.DataFrame(columns=["method", work, "val_rmse"])
+    if work not in traces.columns:  # a folder written before the work traces existed
+        return empty
     ok = successful(records)[["method", "case"]]
-    traces = traces.merge(ok, on=["method", "case"]).dropna(subset=["cost"])
-    traces = traces[traces["cost"] > 0]
+    traces = traces.merge(ok, on=["method", "case"]).dropna(subset=[work])
+    traces = traces[traces[work] > 0]
     if traces.empty:
-        return pd.DataFrame(columns=["method", "cost", "val_rmse"])
-    grid = np.geomspace(traces["cost"].min(), traces["cost"].max(), 60)
+        return empty
+    grid = np.geomspace(traces[work].min(), traces[work].max(), 60)
     curves = []
     for method, trace in traces.groupby("method", sort=False):
         per_case = []
         for _, one in trace.groupby("case"):
-            one = one.sort_values("cost")
-            at = np.searchsorted(one["cost"].to_numpy(), grid, side="right") - 1
+            one = one.sort_values(work)
+            at = np.searchsorted(one[work].to_numpy(), grid, side="right") - 1
             per_case.append(one["val_rmse"].to_numpy()[np.clip(at, 0, None)])
-        curves.append(pd.DataFrame({"method": method, "cost": grid, "val_rmse": np.median(per_case, axis=0)}))
+        curves.append(pd.DataFrame({"method": method, work: grid, "val_rmse": np.median(per_case, axis=0)}))
     return pd.concat(curves, ignore_index=True)
 
 
 def figure_work(traces: pd.DataFrame, records: pd.DataFrame) -> Figure:
-    """Fig. 6: convergence against the work done (pose evaluations), not iterations."""
+    """Fig. 6: convergence against the work done, (a) pose evaluations and (b) seconds, not iterations."""
     names, colors = labels(records), palette(records)
-    curves = work_curves(traces, records).assign(label=lambda f: f["method"].map(names))
-    order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
     style, context = _style()
     with style, context:
-        fig = Figure(figsize=(9, 5.2), layout="constrained")
-        ax = fig.subplots()
-        if len(curves):
-            sns.lineplot(data=curves, x="cost", y="val_rmse", hue="label", hue_order=order, palette=colors,
-                         linewidth=1.8, ax=ax)
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-        ax.set(xlabel="pose evaluations spent (residual and Jacobian rows)", ylabel="validation RMSE (mm)",
-               title="Fig. 6. Validation RMSE against the work done (median over cases)")
-        if len(curves):
-            ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+        fig = Figure(figsize=(13, 5.2), layout="constrained")
+        axes = fig.subplots(1, 2, sharey=True)
+        panels = (("cost", "(a) pose evaluations spent (residual and Jacobian rows)"),
+                  ("seconds", "(b) wall time (s)"))
+        for ax, (work, xlabel) in zip(axes, panels):
+            curves = work_curves(traces, records, work).assign(label=lambda f: f["method"].map(names))
+            order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
+            if len(curves):
+                sns.lineplot(data=curves, x=work, y="val_rmse", hue="label", hue_order=order, palette=colors,
+                             linewidth=1.8, ax=ax, legend=work == "seconds")
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+            ax.set(xlabel=xlabel, ylabel="validation RMSE (mm)")
+            if work == "seconds" and len(curves):
+                ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+        fig.suptitle("Fig. 6. Validation RMSE of the best-so-far parameters against the work done (median over cases)")
     return fig
 
 
@@ -243,7 +248,7 @@ def figure_critical_difference(records: pd.DataFrame) -> Figure:
     test does not tell apart at α = 0.05 (scikit-posthocs)."""
     import scikit_posthocs as sp
 
-    names = labels(records)
+    names, colors = labels(records), palette(records)
     methods = [m for m in method_order(records) if m != BEFORE]
     table = successful(records).pivot(index="case", columns="method", values="rmse").reindex(columns=methods)
     table = table.dropna().rename(columns=names)
@@ -257,11 +262,13 @@ def figure_critical_difference(records: pd.DataFrame) -> Figure:
             p_values.index = p_values.columns = table.columns
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                sp.critical_difference_diagram(ranks, p_values, ax=ax)
+                sp.critical_difference_diagram(ranks, p_values, ax=ax, label_fmt_left="{label} ({rank:.2f})",
+                                               label_fmt_right="({rank:.2f}) {label}",
+                                               color_palette={label: colors[label] for label in table.columns})
         else:
             ax.text(0.5, 0.5, "needs at least three methods and two cases where all succeeded", ha="center")
             ax.set_axis_off()
-        ax.set_title("Fig. 8. Critical difference: average rank by validation RMSE (1 = best); "
+        ax.set_title("Fig. 8. Critical difference: average rank by validation RMSE (1 = best);\n"
                      "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
     return fig
 

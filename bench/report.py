@@ -54,8 +54,9 @@ FIGURES = {  # file stem → (alt text, caption)
     "fig5": ("Fig. 5: validation residuals",
              "Fig. 5. Validation residuals ΔL of every successful case, before calibration and after each method."),
     "fig6": ("Fig. 6: convergence against work",
-             "Fig. 6. Validation RMSE of the best-so-far parameters against the pose evaluations spent (residual and "
-             "Jacobian rows): the work, which an iteration measures differently per method. Median over cases."),
+             "Fig. 6. Validation RMSE of the best-so-far parameters against (a) the pose evaluations spent (residual "
+             "and Jacobian rows) and (b) the seconds: the work, which an iteration measures differently per method. "
+             "Median over cases."),
     "fig7": ("Fig. 7: ECDF of the optimality gap",
              "Fig. 7. Share of cases in which each method stopped within a given optimality gap f / f* − 1 of the "
              "best known training objective inside the box (COCO-style ECDF)."),

@@ -53,7 +53,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))
     n_holdout = round(holdout * len(dataset))
     train_rows, holdout_rows = order[n_holdout:], order[:n_holdout]
-    parameters = 4 * dataset.robot.n_joints + 3
+    parameters = ParameterLayout(dataset.robot.n_joints).size
     if len(train_rows) < 2 * parameters:
         raise ValueError(f"{len(train_rows)} training rows are too few for {parameters} parameters "
                          f"(at least {2 * parameters}); lower --holdout or measure more poses")

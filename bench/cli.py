@@ -14,6 +14,9 @@ from typing import TYPE_CHECKING
 
 DEFAULT_RESULTS = Path("results") / "runs"
 INTERRUPTED = 130  # the exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT)
+STOP_CAPS = {"paper": 60, "relative": 400, "budget": 100_000}
+"""The stop rules (``optimizers.problem.STOP_RULES``, named here so that ``--help`` imports no torch) and
+their default iteration caps."""
 
 if TYPE_CHECKING:
     from bench.data import Dataset
@@ -45,7 +48,7 @@ def _add_protocol(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_stop_arguments(parser: argparse.ArgumentParser, default: str = "paper") -> None:
-    parser.add_argument("--stop", choices=("paper", "relative", "budget"), default=default,
+    parser.add_argument("--stop", choices=tuple(STOP_CAPS), default=default,
                         help=f"stop rule, the same for every method (default: {default}): 'paper' (the objective "
                              "falls by less than --tol mm² between iterations, or --max-iter), 'relative' (falls by "
                              "less than --rtol of itself over --window iterations) or 'budget' (--budget pose "
@@ -70,7 +73,7 @@ def stop_rule(args: argparse.Namespace, rule: str | None = None):
     from optimizers import StopRule
 
     rule = rule or args.stop
-    cap = {"paper": 60, "relative": 400, "budget": 100_000}[rule] if args.max_iter is None else args.max_iter
+    cap = STOP_CAPS[rule] if args.max_iter is None else args.max_iter
     if rule == "paper":
         return StopRule(tol=args.tol, max_iter=cap, patience=args.patience)
     if rule == "relative":
@@ -125,12 +128,16 @@ def _add_jobs(parser: argparse.ArgumentParser) -> None:
                         help="continue an interrupted run into --out: only the missing method × case cells run")
     parser.add_argument("--force", action="store_true",
                         help="replace the run already in --out (it stays intact until the new one is complete)")
+    _add_limit_arguments(parser, "one method may take on one case before it is recorded as 'timeout'",
+                         "one method may allocate on one case before it is recorded as failed", " shared by the jobs")
+
+
+def _add_limit_arguments(parser: argparse.ArgumentParser, time_use: str, memory_use: str, shared: str = "") -> None:
+    """``--timeout`` and ``--memory-limit`` (read by :func:`_limits`), described for the command."""
     parser.add_argument("--timeout", type=float, default=600.0,
-                        help="seconds one method may take on one case before it is recorded as 'timeout' "
-                             "(default: 600; 0: no limit)")
+                        help=f"seconds {time_use} (default: 600; 0: no limit)")
     parser.add_argument("--memory-limit", default="auto",
-                        help="GiB one method may allocate on one case before it is recorded as failed "
-                             "(default: auto, 80%% of the available memory shared by the jobs; 0: no limit)")
+                        help=f"GiB {memory_use} (default: auto, 80%% of the available memory{shared}; 0: no limit)")
 
 
 def _add_report_options(parser: argparse.ArgumentParser) -> None:
@@ -148,14 +155,15 @@ class Session:
     protocol: Protocol
     out: Path
     started: float
-    options: dict  # how the data file was read (units, duplicates, sheet)
+    sheet: str | None  # the --sheet the data were read from (None: every non-empty sheet)
 
     def fingerprint(self) -> dict:
-        """What makes two runs the same experiment: data, robot, protocol (a resumed run must match)."""
+        """What makes two runs the same experiment: data (as read: units, duplicates, sheet), robot,
+        protocol (a resumed run must match)."""
         data = self.dataset.describe()
         robot = self.dataset.robot
-        return {"data": {**{k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm")},
-                         "options": self.options},
+        return {"data": {**{k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm", "options")},
+                         "sheet": self.sheet},
                 "robot": {"name": robot.name, "a": list(robot.a), "d": list(robot.d), "alpha": list(robot.alpha),
                           "theta_offset": list(robot.theta_offset)},
                 "protocol": self.protocol.describe()}
@@ -182,24 +190,23 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
     from bench.harness import Protocol
+    from kinematics import ParameterLayout
 
     _check_threads(args)
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     rankings = getattr(args, "rankings", "")
     others = [r.strip() for r in rankings.split(",") if r.strip() and r.strip() != args.stop]
-    unknown = sorted(set(others) - {"paper", "relative", "budget"})
+    unknown = sorted(set(others) - set(STOP_CAPS))
     if unknown:
-        raise ValueError(f"--rankings takes stop rules out of paper, relative, budget; got {', '.join(unknown)}")
+        raise ValueError(f"--rankings takes stop rules out of {', '.join(STOP_CAPS)}; got {', '.join(unknown)}")
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
                         seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others))
     dataset = _load(args)
-    protocol.check(len(dataset), parameters=4 * dataset.robot.n_joints + 3)
+    protocol.check(len(dataset), parameters=ParameterLayout(dataset.robot.n_joints).size)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = args.out or DEFAULT_RESULTS / f"{folder_prefix}{dataset.name}-{stamp}"
-    options = {"angle_unit": args.angle_unit, "length_unit": args.length_unit,
-               "allow_duplicates": args.allow_duplicates, "sheet": args.sheet}
-    return Session(dataset, protocol, Path(out), started, options)
+    return Session(dataset, protocol, Path(out), started, args.sheet)
 
 
 def _progress(args: argparse.Namespace, total: int, desc: str, initial: int = 0):
@@ -524,10 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--seed", type=int, default=0, help="seed of the hold-out draw and the method (default: 0)")
     _add_stop_arguments(calibrate, default="relative")
     calibrate.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
-    calibrate.add_argument("--timeout", type=float, default=600.0,
-                           help="seconds the fit may take (default: 600; 0: no limit)")
-    calibrate.add_argument("--memory-limit", default="auto",
-                           help="GiB the fit may allocate (default: auto, 80%% of the available memory; 0: no limit)")
+    _add_limit_arguments(calibrate, "the fit may take", "the fit may allocate")
     calibrate.add_argument("--out", type=Path, default=Path("results") / "calibration",
                            help="output folder (default: results/calibration)")
     calibrate.set_defaults(handler=cmd_calibrate)

@@ -23,14 +23,13 @@ import pandas as pd
 from scipy import stats as sps
 
 from bench import stats
-from bench.records import BEFORE, REPORTED_STATUSES
+from bench.records import BEFORE, REPORTED_STATUSES, reported_mask
 
 ALPHA = 0.05
 
 
 def _usable(records: pd.DataFrame) -> pd.DataFrame:
-    ok = records["status"].isin(REPORTED_STATUSES) & np.isfinite(records["rmse"].astype(float))
-    return records[ok]
+    return records[reported_mask(records)]
 
 
 def best_known(records: pd.DataFrame, optimum: pd.DataFrame) -> pd.Series:

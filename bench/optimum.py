@@ -22,11 +22,13 @@ import json
 import math
 import os
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
 from bench.records import OptimumRecord
+from bench.rundir import write_atomically
 
 EXTRA_STARTS = 4
 FTOL, MAX_ITER = 1e-12, 500
@@ -79,9 +81,7 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> OptimumRecord:
     if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            doc = {k: v for k, v in record.__dict__.items() if k not in ("case", "cached")}
-            from bench.rundir import write_atomically
-
+            doc = {k: v for k, v in asdict(record).items() if k not in ("case", "cached")}
             write_atomically(path, json.dumps(doc).encode())
         except OSError:
             pass  # no cache where the home folder is read-only

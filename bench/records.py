@@ -25,6 +25,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from optimizers.run import FAILED, OUTCOME_STATUSES, USABLE_STATUSES
@@ -178,6 +179,11 @@ def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
     return out
 
 
+def reported_mask(records: pd.DataFrame) -> pd.Series:
+    """True for the records whose metrics enter the tables: a reported status and a finite RMSE."""
+    return records["status"].isin(REPORTED_STATUSES) & np.isfinite(records["rmse"].astype(float))
+
+
 def failed_record(method: str, paper_id: str, case: int, stop_rule: str, status: str, message: str,
                   seconds: float, counts) -> MethodRecord:
     """The record of a cell without a usable result (``status``: failed, timeout, out_of_bounds)."""
@@ -189,4 +195,5 @@ def failed_record(method: str, paper_id: str, case: int, stop_rule: str, status:
 __all__ = [
     "BEFORE", "FAILED", "REFERENCE", "RECORD_STATUSES", "REPORTED_STATUSES", "MethodRecord", "ParamsRecord",
     "TraceRecord", "ResidualRecord", "CaseRecord", "Cell", "RECORD_KINDS", "columns", "frames", "failed_record",
+    "reported_mask",
 ]

@@ -37,10 +37,12 @@ from bench.tables import (
     number,
     p_value,
     present_truth_columns,
+    stop_rules,
     successful,
     theta_cell,
     write_tables,
 )
+from optimizers import StopRule
 
 SIGNIFICANCE = 0.05
 CONSISTENCY_TOLERANCE_MM = 1e-6
@@ -178,7 +180,8 @@ def stop_rule_section(run: Run, tables: Tables) -> str:
     from bench.comparison import rank_agreement, rankings, verdicts
 
     env, names = run.env, labels(run.all_records)
-    rules = [env.get("stop", {}).get("rule", "paper")] + [r["rule"] for r in env.get("rankings", [])]
+    described = {rule["rule"]: rule for rule in stop_rules(env)}
+    rules = list(described)
     if len(rules) < 2:
         return ("This run used one stop rule only; `calbench table` also runs every method under the relative and "
                 "the fixed-budget rule (`--rankings`).")
@@ -189,8 +192,7 @@ def stop_rule_section(run: Run, tables: Tables) -> str:
         shown[f"{rule}: RMSE (mm)"] = table[f"{rule}_rmse"].map(lambda v: number(v, 3))
         shown[f"{rule}: rank"] = table[f"{rule}_rank"].map(lambda v: number(v, 2))
         shown[f"{rule}: f / f*"] = table[f"{rule}_ratio"].map(lambda v: number(v, 4))
-    described = {r["rule"]: r for r in [env.get("stop", {}), *env.get("rankings", [])]}
-    lines = [f"- **{rule}**: " + ", ".join(f"{k} {v}" for k, v in described.get(rule, {}).items() if k != "rule")
+    lines = [f"- **{rule}**: " + ", ".join(f"{k} {v}" for k, v in described[rule].items() if k != "rule")
              for rule in rules]
     primary = rules[0]
     agreement = [f"Kendall's τ of the average ranks under the {rule} rule against the {primary} rule: "
@@ -230,14 +232,8 @@ def second_stage_section(run: Run) -> str:
 
 
 def _rule_sentence(stop: dict) -> str:
-    rule = stop.get("rule", "paper")
-    if rule == "relative":
-        return (f"relative rule: the objective falls by less than {stop.get('rtol')} of itself over "
-                f"{stop.get('window')} iterations, or {stop.get('max_iter')} iterations")
-    if rule == "budget":
-        return f"budget rule: {stop.get('budget')} pose evaluations per method and case"
-    return (f"paper rule: objective falls by less than {stop.get('tol', '?')} mm² over {stop.get('patience', '?')} "
-            f"iteration(s), or {stop.get('max_iter', '?')} iterations")
+    """The rule env.json records, in :meth:`optimizers.StopRule.sentence`'s words."""
+    return StopRule(**stop).sentence() if stop else "not recorded"
 
 
 def protocol(run: Run) -> str:

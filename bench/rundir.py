@@ -160,6 +160,11 @@ def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
     return notes
 
 
+def _planned(manifest: dict, plan: Plan) -> dict:
+    """The entries of a manifest that describe a plan (compared with ``plan.to_json()``)."""
+    return {key: manifest.get(key) for key in plan.to_json()}
+
+
 def _is_run_folder(path: Path) -> bool:
     return (path / MANIFEST).is_file() or ((path / "records.csv").is_file() and (path / "env.json").is_file())
 
@@ -262,7 +267,7 @@ class RunFolder:
             manifest = json.loads((folder / MANIFEST).read_text())
         except (OSError, ValueError):
             return False
-        return manifest.get("complete") is True and {k: manifest.get(k) for k in plan.to_json()} == plan.to_json()
+        return manifest.get("complete") is True and _planned(manifest, plan) == plan.to_json()
 
     def _check_resumable(self, plan: Plan) -> None:
         try:
@@ -272,8 +277,7 @@ class RunFolder:
                 shutil.rmtree(self.staging)
                 return
             raise RunFolderError(f"{self.staging}: no readable {MANIFEST} ({err}); discard it with --force") from None
-        old = {k: manifest.get(k) for k in plan.to_json()}
-        notes = _differences(old, plan.to_json())
+        notes = _differences(_planned(manifest, plan), plan.to_json())
         if notes:
             raise RunFolderError(f"--resume: the interrupted run in {self.staging} was started with other settings "
                                  f"({'; '.join(notes[:4])}); run the same command, or discard it with --force")
@@ -345,7 +349,7 @@ class RunFolder:
                 files = manifest.get("files", {})
                 for path in sorted(p for p in work.iterdir() if p.is_file() and p.name != MANIFEST):
                     if path.name not in RAW_FILES:
-                        files[path.name] = {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": _rows(path)}
+                        files[path.name] = _file_entry(path)
                 write_atomically(manifest_path, _json({**manifest, "files": files}))
         except BaseException:
             shutil.rmtree(work, ignore_errors=True)
@@ -369,20 +373,20 @@ def write_raw(folder: Path, cells: list[Cell], env: dict) -> None:
     write_atomically(folder / "env.json", _json(env))
 
 
-def _rows(path: Path) -> int | None:
-    if path.suffix != ".csv":
-        return None
-    with open(path, "rb") as handle:
-        return max(sum(1 for _ in handle) - 1, 0)
+def _file_entry(path: Path) -> dict:
+    """What ``run.json`` says of a file: sha256, size and, for a CSV file, its data rows."""
+    rows = None
+    if path.suffix == ".csv":
+        with open(path, "rb") as handle:
+            rows = max(sum(1 for _ in handle) - 1, 0)
+    return {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": rows}
 
 
 def write_manifest(folder: Path, plan: Plan, complete: bool = True) -> None:
     """``run.json``: the plan and the sha256, size and data rows of every file in ``folder``;
     ``complete`` only once the derived files are written too (a resume swaps such a folder in)."""
-    files = {}
-    for path in sorted(p for p in folder.iterdir()
-                       if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")):
-        files[path.name] = {"sha256": sha256(path), "bytes": path.stat().st_size, "rows": _rows(path)}
+    files = {path.name: _file_entry(path) for path in sorted(folder.iterdir())
+             if path.is_file() and path.name != MANIFEST and not path.name.startswith(".")}
     write_atomically(folder / MANIFEST, _json({"format": FORMAT, "complete": complete, **plan.to_json(),
                                                 "cells": len(plan.cells), "files": files}))
 

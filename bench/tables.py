@@ -33,7 +33,7 @@ import pandas as pd
 
 from bench import stats
 from bench.comparison import best_known, with_objective_ratio
-from bench.records import REPORTED_STATUSES
+from bench.records import reported_mask
 
 BEFORE = "before"
 PAPER_RULE = "paper"
@@ -77,6 +77,12 @@ def read_raw(path: Path, keys: tuple[str, ...], dtype: dict | None = None) -> pd
     return frame.dropna(subset=[k for k in keys if k in frame.columns]).reset_index(drop=True)
 
 
+def stop_rules(env: dict) -> list[dict]:
+    """The stop rules a run used, as env.json describes them: the primary one (Tables 5–7) first,
+    then the rankings' (a folder from before the rules were recorded: the paper rule)."""
+    return [{"rule": PAPER_RULE, **env.get("stop", {})}, *env.get("rankings", [])]
+
+
 def load_run(run_dir: str | Path) -> Run:
     """Reads a run folder; ``paper_id`` and ``message`` become strings ("" when empty)."""
     path = Path(run_dir)
@@ -89,7 +95,7 @@ def load_run(run_dir: str | Path) -> Run:
                        {"method": str, "paper_id": str, "status": str, "message": str, "stop_rule": str})
     records[["paper_id", "message"]] = records[["paper_id", "message"]].fillna("")
     env = json.loads((path / "env.json").read_text())
-    primary = env.get("stop", {}).get("rule", PAPER_RULE)
+    primary = stop_rules(env)[0]["rule"]
     frames = {name: read_raw(path / f"{name}.csv", keys, {"method": str, "stop_rule": str})
               for name, keys in (("params", keyed), ("traces", (*keyed, "iteration", "val_rmse")),
                                  ("residuals", (*keyed, "sample", "residual")))}
@@ -115,7 +121,7 @@ def load_run(run_dir: str | Path) -> Run:
 def failed_mask(records: pd.DataFrame) -> pd.Series:
     """True for the records left out of the tables: status ``failed``, ``timeout`` or ``out_of_bounds``
     (anything but a method's own stop or the baseline), or no finite RMSE."""
-    return ~records["status"].isin(REPORTED_STATUSES) | ~np.isfinite(records["rmse"].astype(float))
+    return ~reported_mask(records)
 
 
 def successful(records: pd.DataFrame) -> pd.DataFrame:

@@ -35,6 +35,7 @@ import torch
 from bench.data import SYNTHETIC_NOISE_MM, synthetic_dataset
 from bench.harness import CaseSetup, Protocol, case_seed, make_cases, setup_case
 from optimizers import StopRule, make
+from optimizers.run import run_one
 
 TUNING_SEEDS = (1000, 1001, 1002, 1003, 1004)
 TUNING_NOISE_MM = (SYNTHETIC_NOISE_MM, 1.0)
@@ -74,8 +75,10 @@ def case_scores(spec: str, metric: str = "validation", stop: StopRule | None = N
     stop = stop or TUNING_PROTOCOL.stop
     scores = []
     for case in cases or tuning_cases():
-        problem = case.setup.problem.fresh()
-        result = optimizer.minimize(problem, problem.x0, stop, torch.Generator().manual_seed(case.seed))
+        outcome = run_one(optimizer, case.setup.problem, stop, case.seed)
+        if outcome.result is None or not outcome.usable:
+            raise ValueError(f"{spec} {outcome.status} on a tuning case: {outcome.message}")
+        result = outcome.result
         model = case.setup.validation if metric == "validation" else case.setup.train
         rmse = float(model.residuals(result.x[None])[0].square().mean().sqrt())
         scores.append(rmse / case.noise_mm)

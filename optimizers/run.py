@@ -27,6 +27,7 @@ all go through it, so a plug-in is treated the same everywhere:
 from __future__ import annotations
 
 import math
+import os
 import resource
 import signal
 import threading
@@ -199,8 +200,6 @@ def _time_limit(seconds: float | None) -> Iterator[None]:
 
 def _address_space() -> int:
     """Bytes of virtual address space this process holds now (Linux ``/proc/self/statm``)."""
-    import os
-
     with open("/proc/self/statm") as statm:
         return int(statm.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
 

@@ -104,3 +104,10 @@ def test_under_the_relative_rule_every_lm_family_method_reaches_the_noise_floor(
     for method in lm_family:
         assert means[method] <= 1.10 * floor, (method, means[method], floor)
     assert means["before"] > 10 * floor
+
+
+def test_the_cli_names_every_stop_rule():
+    from bench.cli import STOP_CAPS
+    from optimizers.problem import STOP_RULES
+
+    assert tuple(STOP_CAPS) == STOP_RULES

@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 import torch
 
-from optimizers.methods.lm import damped_step
+from optimizers.bounded import damped_step
 from optimizers.methods.ukf import (
     SigmaWeights,
     UnscentedKalmanFilter,

@@ -6,11 +6,9 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.bounded import damped_step, lm_trial, nielsen_damping, with_stationarity
+from optimizers.bounded import lm_trial, nielsen_damping, with_stationarity
 from optimizers.problem import STALLED, Problem, Progress, Result, StopRule
 from optimizers.registry import register
-
-__all__ = ["LevenbergMarquardt", "damped_step"]  # damped_step: M2's eq. 9, kept importable from here
 
 
 @register("lm", paper_id="M2", capabilities={"exact"})

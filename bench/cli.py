@@ -89,6 +89,9 @@ def _add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--length-unit", choices=("mm", "m"), default="mm",
                         help="unit of L and x, y, z in the data file (default: mm, as RobotCali; m is converted); "
                              "a file whose lengths look like metres is refused unless this says m")
+    parser.add_argument("--truth", type=Path, default=None,
+                        help="a truth file (TOML or JSON: the true DH table a, d, alpha, theta_offset and port = "
+                             "[x, y, z] mm) beside a data file, to score the calibration against it (README)")
     parser.add_argument("--allow-duplicates", action="store_true",
                         help="accept a data file in which many rows repeat an earlier row exactly (same q and L), "
                              "e.g. genuine repeated measurements (default: refuse it, since a case would put "
@@ -109,7 +112,7 @@ def _load(args: argparse.Namespace) -> Dataset:
     from kinematics import robot_from_spec
 
     dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed,
-                           options=data_options(args))
+                           options=data_options(args), truth=args.truth)
     for note in dataset.warnings:
         print(f"warning: {note}", file=sys.stderr)
     return dataset
@@ -162,7 +165,7 @@ class Session:
         protocol (a resumed run must match)."""
         data = self.dataset.describe()
         robot = self.dataset.robot
-        return {"data": {**{k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm", "options")},
+        return {"data": {**{k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm", "options", "truth")},
                          "sheet": self.sheet},
                 "robot": {"name": robot.name, "a": list(robot.a), "d": list(robot.d), "alpha": list(robot.alpha),
                           "theta_offset": list(robot.theta_offset)},
@@ -201,12 +204,35 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     if unknown:
         raise ValueError(f"--rankings takes stop rules out of {', '.join(STOP_CAPS)}; got {', '.join(unknown)}")
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
-                        seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others))
+                        seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others),
+                        params=parameter_selection(args))
     dataset = _load(args)
-    protocol.check(len(dataset), parameters=ParameterLayout(dataset.robot.n_joints).size)
+    layout = ParameterLayout(dataset.robot.n_joints)
+    protocol.params.check(layout.names)
+    protocol.check(len(dataset), parameters=layout.size)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = args.out or DEFAULT_RESULTS / f"{folder_prefix}{dataset.name}-{stamp}"
     return Session(dataset, protocol, Path(out), started, args.sheet)
+
+
+def _add_selection_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of :class:`bench.selection.ParameterSelection`."""
+    parser.add_argument("--params", choices=("all", "base"), default="all",
+                        help="which parameters the methods estimate: 'all' (default) or 'base', the identifiable "
+                             "set of each case (QR with column pivoting of its training Jacobian; the others held "
+                             "at their start values; see 'calbench identify')")
+    parser.add_argument("--fix", default="", help="parameters held at their start values, comma list "
+                                                  "(e.g. dalpha6,dtheta6)")
+    parser.add_argument("--free", default="", help="estimate only these parameters, comma list (the rest fixed)")
+
+
+def parameter_selection(args: argparse.Namespace):
+    """The :class:`bench.selection.ParameterSelection` of ``--params``, ``--fix``, ``--free`` (all
+    parameters for a command without them)."""
+    from bench.selection import ParameterSelection
+
+    return ParameterSelection.parse(getattr(args, "params", "all"), getattr(args, "fix", ""),
+                                    getattr(args, "free", ""))
 
 
 def _progress(args: argparse.Namespace, total: int, desc: str, initial: int = 0):
@@ -471,6 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run every method on every case; writes records.csv, params.csv, traces.csv, "
                                      "residuals.csv, cases.csv, env.json and table6.md into the run folder.")
     _add_protocol(run)
+    _add_selection_arguments(run)
     _add_jobs(run)
     run.add_argument("--methods", default="paper",
                      help="'paper' (M1-M9, default), 'all' (every registered method), or a comma list of "
@@ -480,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
                            description="Run the methods on the cases, then write Tables 5, 6, 7, the Friedman test, "
                                        "Figs. 3-5 (PNG and SVG) and report.md into the run folder.")
     _add_protocol(table)
+    _add_selection_arguments(table)
     _add_jobs(table)
     table.add_argument("--methods", default="paper", help="as for 'run' (default: paper, M1-M9)")
     table.add_argument("--rankings", default="relative,budget",

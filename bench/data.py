@@ -131,6 +131,7 @@ class Dataset:
         """What a run folder records of the data (bounded in size: the warnings are summaries)."""
         return {"name": self.name, "path": self.path, "sha256": self.sha256, "rows": len(self),
                 "noise_mm": self.noise_mm, "options": asdict(self.options) if self.options else None,
+                "truth": None if self.truth is None else self.truth.x.tolist(),
                 "warnings": list(self.warnings)}
 
 
@@ -504,12 +505,20 @@ def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float
 
 
 def load_dataset(spec: str, robot: DHTable = IRB120, sheet: str | None = None, seed: int = 0,
-                 min_rows: int = 1, options: DataOptions = DataOptions()) -> Dataset:
-    """``"synthetic"`` or a path to an ``.xlsx``/``.csv`` file (:func:`load_table`).
+                 min_rows: int = 1, options: DataOptions = DataOptions(), truth: str | Path | None = None) -> Dataset:
+    """``"synthetic"`` or a path to an ``.xlsx``/``.csv`` file (:func:`load_table`), with the known
+    truth of a ``truth`` file if given (:func:`bench.truth.load_truth`).
 
-    The synthetic set has no file, so a sheet or units other than the defaults are an error there."""
+    The synthetic set has no file and its own truth, so a sheet, units other than the defaults or
+    a truth file are an error there."""
     if spec == "synthetic":
-        if sheet is not None or (options.angle_unit, options.length_unit) != ("deg", "mm"):
-            raise DataError("--sheet, --angle-unit and --length-unit apply to data files, not to the synthetic set")
+        if sheet is not None or (options.angle_unit, options.length_unit) != ("deg", "mm") or truth is not None:
+            raise DataError("--sheet, --angle-unit, --length-unit and --truth apply to data files, not to the "
+                            "synthetic set (which has its own truth)")
         return synthetic_dataset(seed=seed, robot=robot)
-    return load_table(spec, robot=robot, sheet=sheet, min_rows=min_rows, options=options)
+    dataset = load_table(spec, robot=robot, sheet=sheet, min_rows=min_rows, options=options)
+    if truth is None:
+        return dataset
+    from bench.truth import load_truth
+
+    return replace(dataset, truth=load_truth(truth, robot))

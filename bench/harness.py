@@ -31,6 +31,8 @@ import torch
 
 from bench.data import Dataset
 from bench.optimum import reference_optimum
+from bench.selection import ParameterSelection, fixed_names
+from bench.truth import truth_reference
 from bench.records import (
     BEFORE,
     REFERENCE,
@@ -42,8 +44,8 @@ from bench.records import (
     TraceRecord,
     failed_record,
 )
-from kinematics import ANGLE, LENGTH, CableModel, positions
-from optimizers import FAILED, EvaluationCounts, Problem, Result, StopRule, make, spec_name
+from kinematics import CableModel
+from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
 from optimizers.run import CellLimits, Outcome, run_one
 
 
@@ -57,6 +59,7 @@ class Protocol:
     seed: int = 0
     stop: StopRule = field(default_factory=StopRule)
     rankings: tuple[StopRule, ...] = ()  # further stop rules every method also runs under (rankings only)
+    params: ParameterSelection = field(default_factory=ParameterSelection)  # which parameters are estimated
 
     def __post_init__(self) -> None:
         kinds = [rule.rule for rule in self.stops]
@@ -92,7 +95,7 @@ class Protocol:
         """The protocol as plain data (the run manifest; a resumed run must match it)."""
         return {"cases": self.cases, "case_size": self.case_size, "train_fraction": self.train_fraction,
                 "seed": self.seed, "stop": self.stop.describe(),
-                "rankings": [rule.describe() for rule in self.rankings]}
+                "rankings": [rule.describe() for rule in self.rankings], "params": self.params.describe()}
 
 
 @dataclass(frozen=True)
@@ -119,20 +122,33 @@ def case_seed(protocol: Protocol, case: Case) -> int:
 
 @dataclass(frozen=True)
 class CaseSetup:
-    """What every method of one case shares."""
+    """What every method of one case shares. ``problem`` is over the free parameters of ``mask``
+    (all of them unless ``--params``, ``--fix`` or ``--free`` say otherwise); :meth:`full` maps
+    its points back to the whole vector, which the models and the records use."""
 
     case: Case
     problem: Problem
     train: CableModel
     validation: CableModel
+    mask: ParameterMask
+
+    def full(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (..., k)`` of the problem → ``(..., p)`` of the models."""
+        return self.mask.embed(x)
+
+    @property
+    def fixed(self) -> str:
+        return fixed_names(self.train.layout.names, self.mask)
 
 
-def setup_case(dataset: Dataset, case: Case) -> CaseSetup:
+def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = ParameterSelection()) -> CaseSetup:
     """The case's training and validation models and its problem, built from the data afresh."""
     train = CableModel(dataset.poses(case.train), dataset.lengths[case.train])
     validation = CableModel(dataset.poses(case.validation), dataset.lengths[case.validation])
-    problem = Problem.from_model(train, train.layout.x0(train.fit_anchor()))
-    return CaseSetup(case, problem, train, validation)
+    x0 = train.layout.x0(train.fit_anchor())
+    problem = Problem.from_model(train, x0)
+    mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
+    return CaseSetup(case, problem if mask.is_full else problem.masked(mask), train, validation, mask)
 
 
 def residual_metrics(r: torch.Tensor) -> dict:
@@ -147,43 +163,27 @@ def residual_metrics(r: torch.Tensor) -> dict:
 
 
 def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
-    """Errors against a known truth (synthetic data only; ``{}`` otherwise).
-
-    ``noise_free_rmse_mm``: the cable lengths the identified model predicts at the validation
-    poses against the true, noise-free ones: the accuracy that matters, without the noise.
-    ``param_err_*``: RMS deviation error by kind, and ``pos_err_rmse_mm`` the flange-position
-    error. Cable data leave some directions unobservable (``δα6``; a rotation of the whole
-    arm about the base z axis together with the anchor; couplings of ``δd1`` and the anchor
-    height), so these two can stay large while the lengths are right: they measure
-    identifiability as much as the method."""
+    """Errors of ``x: (p,)`` against a known truth (synthetic data, or ``--truth``; ``{}`` otherwise):
+    raw and gauge-free (:mod:`bench.truth`), and ``noise_free_rmse_mm``, the cable lengths the
+    identified model predicts at the validation poses against the true, noise-free ones."""
     if dataset.truth is None:
         return {}
-    kinds = setup.problem.kinds
-    err = x - dataset.truth.x
-    by_kind = lambda kind: float(err[[k == kind for k in kinds]].square().mean().sqrt())  # noqa: E731
-    poses = setup.validation.poses
-    p_true = positions(poses, dataset.truth.x[None])[0]
-    p_est = positions(poses, x[None])[0]
     both = torch.stack([x, dataset.truth.x])  # (2, p)
     true_lengths = setup.validation.residuals(both) + setup.validation.lengths  # (2, m) noise-free lengths
-    return {
-        "param_err_length_mm": by_kind(LENGTH),
-        "param_err_angle_deg": math.degrees(by_kind(ANGLE)),
-        "pos_err_rmse_mm": float((p_est - p_true).norm(dim=1).square().mean().sqrt()),
-        "noise_free_rmse_mm": float((true_lengths[0] - true_lengths[1]).square().mean().sqrt()),
-    }
+    return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x),
+            "noise_free_rmse_mm": float((true_lengths[0] - true_lengths[1]).square().mean().sqrt())}
 
 
 def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str, x: torch.Tensor,
                    base: dict, traces: tuple[TraceRecord, ...] = (), cases: tuple[CaseRecord, ...] = ()) -> Cell:
-    """The cell of parameters ``x: (p,)``: validation metrics, params and residuals."""
+    """The cell of parameters ``x: (p,)`` (the whole vector): validation metrics, params and residuals."""
     index = setup.case.index
     r = setup.validation.residuals(x[None])[0]  # (m,)
     train_rmse = float(setup.train.residuals(x[None])[0].square().mean().sqrt())
     record = MethodRecord(method=method, paper_id=paper_id, case=index, stop_rule=rule, **base,
                           **residual_metrics(r), train_rmse=train_rmse, **truth_metrics(dataset, setup, x))
     layout = setup.train.layout
-    params = ParamsRecord(method, index, rule, dict(zip(layout.names, layout.to_display(x).tolist())))
+    params = ParamsRecord(method, index, rule, setup.fixed, dict(zip(layout.names, layout.to_display(x).tolist())))
     residuals = tuple(ResidualRecord(method, index, rule, int(s), float(v))
                       for s, v in zip(setup.case.validation.tolist(), r.tolist()))
     return Cell(record, params, traces, residuals, cases)
@@ -192,12 +192,13 @@ def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: st
 def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     """The baseline of a case (nominal DH, anchor fitted on the training set) and its split,
     labelled with the primary stop rule."""
-    setup = setup_case(dataset, case)
+    setup = setup_case(dataset, case, protocol.params)
     split = tuple(CaseRecord(case.index, int(s), role)
                   for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
     base = {"status": REFERENCE, "message": "nominal DH, anchor fitted on the training set", "seconds": 0.0,
             "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
-    cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, setup.problem.x0, base, cases=split)
+    cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, setup.full(setup.problem.x0), base,
+                          cases=split)
     identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
     optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
     return dataclasses.replace(cell, optimum=optimum)
@@ -218,7 +219,7 @@ def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
         return Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
                                   EvaluationCounts()))
     paper_id = (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
-    setup = setup_case(dataset, case)
+    setup = setup_case(dataset, case, protocol.params)
     outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case), limits)
     return outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
 
@@ -245,14 +246,14 @@ def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str,
     base = {"status": outcome.status, "message": outcome.message, "seconds": outcome.seconds,
             "iterations": result.iterations, "residual_evals": result.residual_evals,
             "jacobian_evals": result.jacobian_evals, "pose_evals": counts.poses, "stage2_gain": stage2_gain(result)}
-    val_rmse = setup.validation.residuals(result.trace).square().mean(dim=1).sqrt()  # (T,)
+    val_rmse = setup.validation.residuals(setup.full(result.trace)).square().mean(dim=1).sqrt()  # (T,)
     stage_of = [1] + [s + 1 for s, n in enumerate(result.stages or (result.iterations,)) for _ in range(n)]
     costs = result.costs or (math.nan,) * len(val_rmse)
     times = result.times or (math.nan,) * len(val_rmse)
     traces = tuple(TraceRecord(method, index, rule, k, stage_of[min(k, len(stage_of) - 1)],
                                float(result.loss_trace[k]), float(val_rmse[k]), float(costs[k]), float(times[k]))
                    for k in range(len(val_rmse)))
-    return _solution_cell(dataset, setup, method, paper_id, rule, result.x, base, traces)
+    return _solution_cell(dataset, setup, method, paper_id, rule, setup.full(result.x), base, traces)
 
 
 class CellSink(TypingProtocol):

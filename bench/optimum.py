@@ -58,7 +58,8 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> OptimumRecord:
     from optimizers.bounded import solve_bounded
 
     problem = setup.problem
-    identity = {"data": data_identity, "train": setup.case.train.tolist(), "x0": problem.x0.tolist(),
+    identity = {"data": data_identity, "train": setup.case.train.tolist(), "names": list(problem.names),
+                "fixed": setup.full(problem.x0).tolist(), "x0": problem.x0.tolist(),
                 "lower": problem.lower.tolist(), "upper": problem.upper.tolist(), "solver": SOLVER, "seed": seed}
     directory = cache_directory()
     path = None if directory is None else directory / "optimum" / f"{_key(identity)}.json"
@@ -74,7 +75,7 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> OptimumRecord:
         x, loss = solve_bounded(problem.fresh(), x0, ftol=FTOL, max_iter=MAX_ITER)
         if loss < best_loss:
             best_x, best_loss, best_start = x, loss, k
-    validation = setup.validation.residuals(best_x[None])[0]
+    validation = setup.validation.residuals(setup.full(best_x)[None])[0]
     record = OptimumRecord(case=setup.case.index, loss=best_loss, train_rmse=math.sqrt(best_loss),
                            rmse=float(validation.square().mean().sqrt()), starts=1 + EXTRA_STARTS,
                            best_start=best_start, seconds=time.perf_counter() - started, cached=False)

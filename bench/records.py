@@ -8,7 +8,8 @@ hand-written list. Lengths in mm, angles in degrees, times in seconds.
   eq. 32 "STD", ``std`` the true standard deviation), training RMSE and, where a truth is
   known (synthetic data), the errors against it (NaN otherwise).
 * :class:`ParamsRecord` → ``params.csv``: the final parameters per method × case, one
-  column per parameter name (DH deviations in mm/degrees, the anchor absolute in mm).
+  column per parameter name (DH deviations in mm/degrees, the anchor absolute in mm), and
+  ``fixed``, the parameters held at their start values (``--params base``, ``--fix``, ``--free``).
 * :class:`TraceRecord` → ``traces.csv``: per method × case × iteration the best-so-far
   training loss (mm²), its validation RMSE (mm) and the cascade stage.
 * :class:`ResidualRecord` → ``residuals.csv``: the validation residuals per method × case × sample.
@@ -58,7 +59,11 @@ class MethodRecord:
     noise_free_rmse_mm: float = NAN
     param_err_length_mm: float = NAN
     param_err_angle_deg: float = NAN
-    pos_err_rmse_mm: float = NAN
+    pos_err_rmse_mm: float = NAN  # truth metrics: bench.truth
+    pos_err_aligned_mm: float = NAN
+    dist_err_workspace_mm: float = NAN
+    param_err_ident_length_mm: float = NAN
+    param_err_ident_angle_deg: float = NAN
     stage2_gain: float = NAN  # two-stage methods: relative fall of the training objective in stage 2
 
 
@@ -67,10 +72,11 @@ class ParamsRecord:
     method: str
     case: int
     stop_rule: str
+    fixed: str  # the parameters held at their start values (space-separated; "" when all are estimated)
     values: dict[str, float]  # parameter name → value in display units; one CSV column each
 
     def row(self) -> dict[str, Any]:
-        return {"method": self.method, "case": self.case, "stop_rule": self.stop_rule, **self.values}
+        return {**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "values"}, **self.values}
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,8 @@ BEFORE = "before"
 PAPER_RULE = "paper"
 SPREAD = ("rmse", "mae", "std", "max", "train_rmse", "seconds")  # mean and sd over cases in Table 6
 COUNTS = ("iterations", "residual_evals", "jacobian_evals", "pose_evals")  # mean over cases
-TRUTH = ("noise_free_rmse_mm", "param_err_length_mm", "param_err_angle_deg", "pos_err_rmse_mm")
+TRUTH = ("noise_free_rmse_mm", "dist_err_workspace_mm", "pos_err_rmse_mm", "pos_err_aligned_mm",
+         "param_err_length_mm", "param_err_ident_length_mm", "param_err_angle_deg", "param_err_ident_angle_deg")
 DH_SYMBOLS = ("a", "d", "alpha", "theta")
 ANCHOR = ("PEx", "PEy", "PEz")
 NOMINAL_KEYS = {"a": "a", "d": "d", "alpha": "alpha_deg", "theta": "theta_offset_deg"}
@@ -227,18 +228,25 @@ ACCURACY_COLUMNS = {  # column → (header, decimals): the paper's Table 6 colum
 DETAIL_COLUMNS = {
     "train_rmse": ("train RMSE (mm)", 3),
     "objective_ratio": ("objective / best known", 4),
-    "noise_free_rmse_mm": ("noise-free length RMSE (mm)", 3),
-    "param_err_length_mm": ("length parameter error (mm)", 3),
-    "param_err_angle_deg": ("angle parameter error (°)", 4),
-    "pos_err_rmse_mm": ("position error vs truth (mm)", 3),
+}
+TRUTH_COLUMNS = {  # bench.truth: raw and gauge-free errors against a known truth
+    "noise_free_rmse_mm": ("noise-free length RMSE, validation (mm)", 3),
+    "dist_err_workspace_mm": ("distance error, workspace (mm)", 3),
+    "pos_err_rmse_mm": ("position error, raw (mm)", 3),
+    "pos_err_aligned_mm": ("position error, rigidly aligned (mm)", 3),
+    "param_err_length_mm": ("length param. error, raw (mm)", 3),
+    "param_err_ident_length_mm": ("length param. error, identifiable (mm)", 3),
+    "param_err_angle_deg": ("angle param. error, raw (°)", 4),
+    "param_err_ident_angle_deg": ("angle param. error, identifiable (°)", 4),
 }
 COUNT_HEADERS = {"iterations": "iterations", "residual_evals": "residual evals",
                  "jacobian_evals": "Jacobian evals", "pose_evals": "pose evals"}
 
 
 def table6_markdown(frame: pd.DataFrame) -> str:
-    """Table 6 as two Markdown tables (the paper's columns; then training, cost and truth), mean ± sd."""
-    accuracy, detail = [], []
+    """Table 6 as Markdown tables, mean ± sd: the paper's columns; training and cost; and, where a
+    truth is known, the errors against it (raw and gauge-free, :mod:`bench.truth`)."""
+    accuracy, detail, truth = [], [], []
     for row in frame.itertuples(index=False):
         row = row._asdict()
         baseline = row["method"] == BEFORE
@@ -254,7 +262,13 @@ def table6_markdown(frame: pd.DataFrame) -> str:
         for column, header in COUNT_HEADERS.items():
             cells[header] = DASH if baseline else number(row[f"{column}_mean"], 1 if column == "iterations" else 0)
         detail.append(cells)
-    return markdown_table(pd.DataFrame(accuracy)) + "\n\n" + markdown_table(pd.DataFrame(detail))
+        cells = {"Method": row["label"]}
+        for column, (header, decimals) in TRUTH_COLUMNS.items():
+            if f"{column}_mean" in row:
+                cells[header] = mean_sd(row[f"{column}_mean"], row[f"{column}_sd"], decimals)
+        truth.append(cells)
+    tables = [accuracy, detail] + ([truth] if len(truth[0]) > 1 else [])
+    return "\n\n".join(markdown_table(pd.DataFrame(rows)) for rows in tables)
 
 
 # --- Table 7 and Friedman ------------------------------------------------------------------------

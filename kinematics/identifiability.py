@@ -68,7 +68,8 @@ class Identifiability:
     descending; ``base`` and ``dependent`` parameter indices (ascending); ``beta: (r, p − r)``
     the physical combination coefficients (rows: ``base``, columns: ``dependent``);
     ``covariance: (p, p)`` physical units (mm, rad); ``sigma`` the residual noise (mm) behind it,
-    ``sigma_estimated`` whether it was estimated from residuals (else 1 mm).
+    ``sigma_estimated`` whether it was estimated from residuals (else 1 mm); ``row_basis: (p, r)``
+    an orthonormal basis of the scaled Jacobian's row space (the directions the data see).
     """
 
     names: tuple[str, ...]
@@ -84,6 +85,7 @@ class Identifiability:
     sigma: float
     sigma_estimated: bool
     base_singular_values: np.ndarray
+    row_basis: np.ndarray
 
     @property
     def p(self) -> int:
@@ -245,7 +247,8 @@ def analyse(jacobian: torch.Tensor, names: tuple[str, ...], kinds: tuple[str, ..
     v_r = vt[:rank].T / sv[:rank]  # (p, r)
     covariance = sigma**2 * (v_r @ v_r.T) * np.outer(s, s)  # (p, p), physical units
     return Identifiability(tuple(names), tuple(kinds), m, s, full_sv, tuple(int(i) for i in independent),
-                           tuple(int(j) for j in dependent), beta, beta_scaled, covariance, sigma, estimated, base_sv)
+                           tuple(int(j) for j in dependent), beta, beta_scaled, covariance, sigma, estimated, base_sv,
+                           vt[:rank].T.copy())
 
 
 def model_identifiability(model, x: torch.Tensor, scale: torch.Tensor | None = None,

@@ -12,6 +12,7 @@ position ``PEx, PEy, PEz`` in the base frame. Lengths in mm, angles in radians.
 
 from __future__ import annotations
 
+import json
 import math
 import unicodedata
 from dataclasses import dataclass, field
@@ -112,37 +113,63 @@ class DHTable:
         not a list of finite numbers, columns of different lengths.
         """
         path = Path(path)
-        if path.is_dir():
-            raise ValueError(f"{path}: is a directory, not a robot file (give a DH table .toml file)")
-        try:
-            doc = tomllib.loads(path.read_bytes().decode("utf-8-sig"))
-        except FileNotFoundError:
-            raise ValueError(f"{path}: robot file not found") from None
-        except OSError as err:
-            raise ValueError(f"{path}: cannot read the robot file ({err.strerror})") from None
-        except UnicodeDecodeError as err:
-            raise ValueError(f"{path}: not UTF-8 text (byte {err.start}); a robot file is UTF-8 TOML") from None
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"{path}: not valid TOML ({err})") from None
+        return cls.from_document(read_document(path, "robot file"), path)
+
+    @classmethod
+    def from_document(cls, doc: dict, path: Path, extra: tuple[str, ...] = ()) -> DHTable:
+        """The table of a parsed robot file ``doc`` (read from ``path``, named in errors); keys
+        beyond the table's are refused unless listed in ``extra`` (they are the caller's)."""
         columns = ("a", "d", "alpha", "theta_offset")
         missing = [k for k in columns if k not in doc]
         if missing:
             raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
-        unknown = sorted(set(doc) - set(columns) - {"name"})
+        unknown = sorted(set(doc) - set(columns) - {"name", *extra})
         if unknown:
-            raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)} (expected name, {', '.join(columns)})")
+            expected = ", ".join(("name", *columns, *extra))
+            raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)} (expected {expected})")
         if not isinstance(doc.get("name", ""), str):
             raise ValueError(f"{path}: key 'name' must be a string")
         for key in columns:
-            values = doc[key]
-            if not isinstance(values, list) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values
-            ):
-                raise ValueError(f"{path}: key {key!r} must be a list of finite numbers")
+            finite_list(doc[key], path, key)
         try:
             return cls.from_degrees(doc.get("name", path.stem), *(doc[k] for k in columns))
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
+
+
+def read_document(path: Path, what: str) -> dict:
+    """A TOML file (or JSON, by its ``.json`` suffix) as a dict; every failure a ``ValueError``
+    naming the file: a directory, missing, unreadable, not UTF-8, not TOML/JSON, not a table."""
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory, not a {what} (give a .toml file)")
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+        doc = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: {what} not found") from None
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read the {what} ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text (byte {err.start}); a {what} is UTF-8 TOML or JSON") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML ({err})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: a {what} holds a table of keys, not {type(doc).__name__}")
+    return doc
+
+
+def finite_list(values, path: Path, key: str, length: int | None = None) -> list[float]:
+    """``values`` as a list of finite numbers (of ``length`` entries when given), else a ``ValueError``
+    naming the file and the key."""
+    if not isinstance(values, list) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values
+    ):
+        raise ValueError(f"{path}: key {key!r} must be a list of finite numbers")
+    if length is not None and len(values) != length:
+        raise ValueError(f"{path}: key {key!r} must hold {length} numbers, got {len(values)}")
+    return [float(v) for v in values]
 
 
 def robot_toml(robot: DHTable, comment: str) -> str:

@@ -153,11 +153,89 @@ class Problem:
         return cls(model.layout.names, model.layout.kinds, lower, upper, x0, model.residuals, model.jacobian, restrict,
                    getattr(model, "linearize", None))
 
+    def masked(self, mask: ParameterMask) -> Problem:
+        """The problem over the free parameters of ``mask`` alone, the fixed ones held at their
+        values in ``mask``: a method sees ``p = mask.free_count`` through the same interface, and
+        :meth:`ParameterMask.embed` maps its result back. Shares the counters."""
+        if mask.size != self.p:
+            raise ValueError(f"a mask of {mask.size} parameters does not fit a problem of {self.p}")
+        free = list(mask.free_indices)
+        embed = mask.embed
+
+        def functions(residual_fn, jacobian_fn, linearize_fn):
+            def residuals(x):
+                return residual_fn(embed(x))
+
+            def jacobian(x):
+                full = jacobian_fn(embed(x)) if jacobian_fn is not None else batched_jacobian(residual_fn, embed(x))
+                return full[..., free]
+
+            def linearize(x):
+                r, jac = linearize_fn(embed(x))
+                return r, jac[..., free]
+
+            return residuals, jacobian, None if linearize_fn is None else linearize
+
+        restrict = None
+        if self.restrict_fn is not None:
+            parent_restrict = self.restrict_fn
+
+            def restrict(rows):
+                return functions(*parent_restrict(rows))
+
+        residual_fn, jacobian_fn, linearize_fn = functions(self.residual_fn, self.jacobian_fn, self.linearize_fn)
+        return Problem(tuple(self.names[i] for i in free), tuple(self.kinds[i] for i in free), self.lower[free],
+                       self.upper[free], self.x0[free], residual_fn, jacobian_fn, restrict, linearize_fn, self.counts)
+
     def fresh(self) -> Problem:
         """The same problem with zeroed counters and its own copies of ``x0`` and the bounds, so
         a method that edits them in place cannot reach the next one (:func:`optimizers.run.run_one`)."""
         return replace(self, x0=self.x0.clone(), lower=self.lower.clone(), upper=self.upper.clone(),
                        counts=EvaluationCounts())
+
+
+@dataclass(frozen=True, eq=False)
+class ParameterMask:
+    """Which parameters a method estimates (``free: (p,)`` bool) and the values of the fixed ones
+    (``values: (p,)``, usually the start ``x0``): the parameter masks of ``--fix``, ``--free`` and
+    ``--params base`` (:meth:`Problem.masked`)."""
+
+    free: tuple[bool, ...]
+    values: Tensor
+
+    def __post_init__(self) -> None:
+        if self.values.shape != (len(self.free),):
+            raise ValueError(f"a mask of {len(self.free)} parameters needs {len(self.free)} values")
+        if not any(self.free):
+            raise ValueError("every parameter is fixed: nothing is left to estimate")
+
+    @classmethod
+    def everything(cls, values: Tensor) -> ParameterMask:
+        return cls((True,) * values.shape[0], values)
+
+    @property
+    def size(self) -> int:
+        return len(self.free)
+
+    @property
+    def free_indices(self) -> tuple[int, ...]:
+        return tuple(i for i, f in enumerate(self.free) if f)
+
+    @property
+    def free_count(self) -> int:
+        return sum(self.free)
+
+    @property
+    def is_full(self) -> bool:
+        return all(self.free)
+
+    def embed(self, x: Tensor) -> Tensor:
+        """``x: (..., k)`` free parameters → ``(..., p)`` with the fixed ones at their values."""
+        if self.is_full:
+            return x
+        full = self.values.to(x.dtype).expand(*x.shape[:-1], self.size).clone()  # (..., p)
+        full[..., list(self.free_indices)] = x
+        return full
 
 
 PAPER, RELATIVE, BUDGET = "paper", "relative", "budget"

@@ -507,7 +507,7 @@ def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float
 def load_dataset(spec: str, robot: DHTable = IRB120, sheet: str | None = None, seed: int = 0,
                  min_rows: int = 1, options: DataOptions = DataOptions(), truth: str | Path | None = None) -> Dataset:
     """``"synthetic"`` or a path to an ``.xlsx``/``.csv`` file (:func:`load_table`), with the known
-    truth of a ``truth`` file if given (:func:`bench.truth.load_truth`).
+    truth of a ``truth`` file if given (:func:`kinematics.truth.load_truth`).
 
     The synthetic set has no file and its own truth, so a sheet, units other than the defaults or
     a truth file are an error there."""
@@ -519,6 +519,6 @@ def load_dataset(spec: str, robot: DHTable = IRB120, sheet: str | None = None, s
     dataset = load_table(spec, robot=robot, sheet=sheet, min_rows=min_rows, options=options)
     if truth is None:
         return dataset
-    from bench.truth import load_truth
+    from kinematics.truth import load_truth
 
     return replace(dataset, truth=load_truth(truth, robot))

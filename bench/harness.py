@@ -30,9 +30,8 @@ from typing import Protocol as TypingProtocol
 import torch
 
 from bench.data import Dataset
+from bench.identify import identify_records
 from bench.optimum import reference_optimum
-from bench.selection import ParameterSelection, fixed_names
-from bench.truth import truth_reference
 from bench.records import (
     BEFORE,
     REFERENCE,
@@ -44,7 +43,10 @@ from bench.records import (
     TraceRecord,
     failed_record,
 )
+from bench.selection import ParameterSelection, fixed_names
 from kinematics import CableModel
+from kinematics.identifiability import model_identifiability
+from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
 from optimizers.run import CellLimits, Outcome, run_one
 
@@ -164,7 +166,7 @@ def residual_metrics(r: torch.Tensor) -> dict:
 
 def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
     """Errors of ``x: (p,)`` against a known truth (synthetic data, or ``--truth``; ``{}`` otherwise):
-    raw and gauge-free (:mod:`bench.truth`), and ``noise_free_rmse_mm``, the cable lengths the
+    raw and gauge-free (:mod:`kinematics.truth`), and ``noise_free_rmse_mm``, the cable lengths the
     identified model predicts at the validation poses against the true, noise-free ones."""
     if dataset.truth is None:
         return {}
@@ -200,8 +202,11 @@ def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, setup.full(setup.problem.x0), base,
                           cases=split)
     identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
-    optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
-    return dataclasses.replace(cell, optimum=optimum)
+    optimum, x_optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
+    identify = (identify_records(case.index, "start", model_identifiability(setup.train, setup.full(setup.problem.x0)))
+                + identify_records(case.index, "optimum", model_identifiability(setup.train, setup.full(x_optimum),
+                                                                                 with_residuals=True)))
+    return dataclasses.replace(cell, optimum=optimum, identify=identify)
 
 
 def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,

@@ -32,7 +32,7 @@ from bench.rundir import write_atomically
 
 EXTRA_STARTS = 4
 FTOL, MAX_ITER = 1e-12, 500
-SOLVER = {"name": "bounded-lm", "ftol": FTOL, "max_iter": MAX_ITER, "extra_starts": EXTRA_STARTS, "version": 1}
+SOLVER = {"name": "bounded-lm", "ftol": FTOL, "max_iter": MAX_ITER, "extra_starts": EXTRA_STARTS, "version": 2}
 
 
 def cache_directory() -> Path | None:
@@ -53,8 +53,9 @@ def starts(problem, seed: int) -> torch.Tensor:
     return torch.cat([problem.x0[None], problem.lower + u * (problem.upper - problem.lower)])
 
 
-def reference_optimum(setup, data_identity: dict, seed: int) -> OptimumRecord:
-    """The best of the multi-start bounded solves on ``setup``'s training problem (cached)."""
+def reference_optimum(setup, data_identity: dict, seed: int) -> tuple[OptimumRecord, torch.Tensor]:
+    """The best of the multi-start bounded solves on ``setup``'s training problem (cached), and its
+    point ``(p,)`` (in the problem's parameters)."""
     from optimizers.bounded import solve_bounded
 
     problem = setup.problem
@@ -66,8 +67,11 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> OptimumRecord:
     if path is not None and path.is_file():
         try:
             doc = json.loads(path.read_text())
-            return OptimumRecord(**{**doc, "case": setup.case.index, "cached": True})
-        except (OSError, ValueError, TypeError):
+            x = torch.tensor(doc.pop("x"), dtype=problem.x0.dtype)
+            if x.shape != problem.x0.shape:
+                raise ValueError("a cached optimum of another size")
+            return OptimumRecord(**{**doc, "case": setup.case.index, "cached": True}), x
+        except (OSError, ValueError, TypeError, KeyError):
             pass  # a broken cache entry is recomputed
     started = time.perf_counter()
     best_x, best_loss, best_start = problem.x0, math.inf, 0
@@ -82,8 +86,8 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> OptimumRecord:
     if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            doc = {k: v for k, v in asdict(record).items() if k not in ("case", "cached")}
+            doc = {**{k: v for k, v in asdict(record).items() if k not in ("case", "cached")}, "x": best_x.tolist()}
             write_atomically(path, json.dumps(doc).encode())
         except OSError:
             pass  # no cache where the home folder is read-only
-    return record
+    return record, best_x

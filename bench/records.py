@@ -15,6 +15,9 @@ hand-written list. Lengths in mm, angles in degrees, times in seconds.
 * :class:`ResidualRecord` → ``residuals.csv``: the validation residuals per method × case × sample.
 * :class:`CaseRecord` → ``cases.csv``: which data rows train and validate each case.
 * :class:`OptimumRecord` → ``optimum.csv``: the reference optimum of each case (:mod:`bench.optimum`).
+* :class:`IdentifyRecord` → ``identify.csv``: per case, at its start and at its reference optimum,
+  each parameter's role (base, combination, unidentifiable), standard deviation and strongest
+  correlation, with the rank and observability (:mod:`bench.identify`).
 
 A :class:`Cell` is everything one method (or the baseline) wrote for one case; it is the
 unit that a run checkpoints, resumes and assembles (:mod:`bench.rundir`).
@@ -59,7 +62,7 @@ class MethodRecord:
     noise_free_rmse_mm: float = NAN
     param_err_length_mm: float = NAN
     param_err_angle_deg: float = NAN
-    pos_err_rmse_mm: float = NAN  # truth metrics: bench.truth
+    pos_err_rmse_mm: float = NAN  # truth metrics: kinematics.truth
     pos_err_aligned_mm: float = NAN
     dist_err_workspace_mm: float = NAN
     param_err_ident_length_mm: float = NAN
@@ -117,6 +120,31 @@ class OptimumRecord:
 
 
 @dataclass(frozen=True)
+class IdentifyRecord:
+    """The identifiability of a case's training set for one parameter (:mod:`bench.identify`), at
+    ``point`` ``"start"`` (nominal DH, pre-fitted port; ``std`` per mm of noise) or ``"optimum"``
+    (the reference optimum; ``std`` with the noise σ̂ of its residuals). ``role`` is one of
+    :data:`kinematics.identifiability.ROLES`; ``combination`` what a base parameter stands for;
+    ``std`` in mm or degrees; ``max_corr`` the strongest correlation with another base parameter
+    (``max_corr_with``). ``rank``, ``condition``, ``o1``, ``o3`` and ``sigma_mm`` belong to the
+    case and point and repeat on each of its rows."""
+
+    case: int
+    point: str
+    parameter: str
+    role: str
+    combination: str
+    std: float
+    max_corr: float
+    max_corr_with: str
+    rank: int
+    condition: float
+    o1: float
+    o3: float
+    sigma_mm: float
+
+
+@dataclass(frozen=True)
 class CaseRecord:
     case: int
     sample: int
@@ -125,7 +153,7 @@ class CaseRecord:
 
 RECORD_KINDS: dict[str, type] = {
     "records": MethodRecord, "params": ParamsRecord, "traces": TraceRecord,
-    "residuals": ResidualRecord, "cases": CaseRecord, "optimum": OptimumRecord,
+    "residuals": ResidualRecord, "cases": CaseRecord, "optimum": OptimumRecord, "identify": IdentifyRecord,
 }
 """Raw file stem → record type, in the order the files are written."""
 
@@ -138,7 +166,7 @@ def columns(kind: type) -> list[str]:
 @dataclass(frozen=True)
 class Cell:
     """What one method (or ``before``) produced on one case: its record and the rows that go
-    with it. ``cases`` and ``optimum`` are filled only in the ``before`` cell (one per case)."""
+    with it. ``cases``, ``optimum`` and ``identify`` are filled only in the ``before`` cell (one per case)."""
 
     record: MethodRecord
     params: ParamsRecord | None = None
@@ -146,12 +174,14 @@ class Cell:
     residuals: tuple[ResidualRecord, ...] = ()
     cases: tuple[CaseRecord, ...] = field(default=())
     optimum: OptimumRecord | None = None
+    identify: tuple[IdentifyRecord, ...] = ()
 
     def to_json(self) -> dict:
         return {"record": asdict(self.record), "params": None if self.params is None else asdict(self.params),
                 "traces": [asdict(t) for t in self.traces], "residuals": [asdict(r) for r in self.residuals],
                 "cases": [asdict(c) for c in self.cases],
-                "optimum": None if self.optimum is None else asdict(self.optimum)}
+                "optimum": None if self.optimum is None else asdict(self.optimum),
+                "identify": [asdict(i) for i in self.identify]}
 
     @classmethod
     def from_json(cls, doc: dict) -> Cell:
@@ -162,11 +192,12 @@ class Cell:
             residuals=tuple(ResidualRecord(**r) for r in doc["residuals"]),
             cases=tuple(CaseRecord(**c) for c in doc["cases"]),
             optimum=None if doc.get("optimum") is None else OptimumRecord(**doc["optimum"]),
+            identify=tuple(IdentifyRecord(**i) for i in doc.get("identify", ())),
         )
 
 
 def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
-    """The five raw tables of ``cells`` (in the given order), columns from the record types."""
+    """The raw tables of ``cells`` (in the given order), columns from the record types."""
     rows: dict[str, list] = {name: [] for name in RECORD_KINDS}
     for cell in cells:
         rows["records"].append(asdict(cell.record))
@@ -177,6 +208,7 @@ def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
         rows["cases"] += [asdict(c) for c in cell.cases]
         if cell.optimum is not None:
             rows["optimum"].append(asdict(cell.optimum))
+        rows["identify"] += [asdict(i) for i in cell.identify]
     out = {}
     for name, kind in RECORD_KINDS.items():
         frame = pd.DataFrame(rows[name])
@@ -200,6 +232,6 @@ def failed_record(method: str, paper_id: str, case: int, stop_rule: str, status:
 
 __all__ = [
     "BEFORE", "FAILED", "REFERENCE", "RECORD_STATUSES", "REPORTED_STATUSES", "MethodRecord", "ParamsRecord",
-    "TraceRecord", "ResidualRecord", "CaseRecord", "Cell", "RECORD_KINDS", "columns", "frames", "failed_record",
-    "reported_mask",
+    "TraceRecord", "ResidualRecord", "CaseRecord", "IdentifyRecord", "Cell", "RECORD_KINDS", "columns", "frames",
+    "failed_record", "reported_mask",
 ]

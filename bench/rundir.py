@@ -511,4 +511,10 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
     unsolved = sorted(set(reported["case"]) - solved)
     if unsolved:
         problems.append(f"optimum.csv lacks the reference optimum of case(s) {', '.join(map(str, unsolved[:5]))}")
+    identify = tables["identify"]
+    analysed = identify.groupby("case")["point"].nunique() if len(identify) else pd.Series(dtype=int)
+    unanalysed = sorted(c for c in set(reported["case"]) if analysed.get(c, 0) != 2)
+    if unanalysed:
+        problems.append(f"identify.csv lacks the start and optimum analysis of case(s) "
+                        f"{', '.join(map(str, unanalysed[:5]))}")
     return problems

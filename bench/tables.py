@@ -61,6 +61,7 @@ class Run:
     residuals: pd.DataFrame
     cases: pd.DataFrame
     optimum: pd.DataFrame  # the reference optimum per case (optimum.csv; empty in older folders)
+    identify: pd.DataFrame  # identifiability per case, point and parameter (identify.csv; empty in older folders)
     all_records: pd.DataFrame  # every stop rule's records (``records``: the primary rule's only)
     all_traces: pd.DataFrame
 
@@ -104,6 +105,9 @@ def load_run(run_dir: str | Path) -> Run:
         if "stop_rule" in frame.columns else frame
     optimum = read_raw(path / "optimum.csv", ("case", "loss")) if (path / "optimum.csv").is_file() \
         else pd.DataFrame(columns=["case", "loss", "train_rmse", "rmse"])
+    identify = read_raw(path / "identify.csv", ("case", "point", "parameter"),
+                        {"role": str, "combination": str, "max_corr_with": str}).fillna(
+        {"combination": "", "max_corr_with": ""}) if (path / "identify.csv").is_file() else pd.DataFrame()
     records = with_objective_ratio(records, best_known(records, optimum))
     return Run(
         path=path,
@@ -114,6 +118,7 @@ def load_run(run_dir: str | Path) -> Run:
         residuals=under(frames["residuals"]),
         cases=read_raw(path / "cases.csv", ("case", "sample", "role")),
         optimum=optimum,
+        identify=identify,
         all_records=records,
         all_traces=frames["traces"],
     )
@@ -229,7 +234,7 @@ DETAIL_COLUMNS = {
     "train_rmse": ("train RMSE (mm)", 3),
     "objective_ratio": ("objective / best known", 4),
 }
-TRUTH_COLUMNS = {  # bench.truth: raw and gauge-free errors against a known truth
+TRUTH_COLUMNS = {  # kinematics.truth: raw and gauge-free errors against a known truth
     "noise_free_rmse_mm": ("noise-free length RMSE, validation (mm)", 3),
     "dist_err_workspace_mm": ("distance error, workspace (mm)", 3),
     "pos_err_rmse_mm": ("position error, raw (mm)", 3),
@@ -245,7 +250,7 @@ COUNT_HEADERS = {"iterations": "iterations", "residual_evals": "residual evals",
 
 def table6_markdown(frame: pd.DataFrame) -> str:
     """Table 6 as Markdown tables, mean ± sd: the paper's columns; training and cost; and, where a
-    truth is known, the errors against it (raw and gauge-free, :mod:`bench.truth`)."""
+    truth is known, the errors against it (raw and gauge-free, :mod:`kinematics.truth`)."""
     accuracy, detail, truth = [], [], []
     for row in frame.itertuples(index=False):
         row = row._asdict()

@@ -199,7 +199,7 @@ class Identifiability:
         if combos:
             lines.append("estimable only as combinations (base parameter = what the data determine):")
             lines += [f"  {name} := {combo}" for name, combo in combos.items()]
-        unit = "mm of noise σ̂ = {:.4g} mm".format(self.sigma) if self.sigma_estimated else "mm of measurement noise"
+        unit = f"mm of noise σ̂ = {self.sigma:.4g} mm" if self.sigma_estimated else "mm of measurement noise"
         lines.append(f"per parameter (std = σ̂·sqrt(diag((JᵀJ)⁺)), mm or degrees, per {unit}):")
         std = self.std
         for i, (name, kind, role) in enumerate(zip(self.names, self.kinds, roles)):

@@ -16,7 +16,6 @@ exact recovery only for ``"exact"`` ones (the rest must still cut the error by t
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import pytest
 import torch
@@ -25,8 +24,9 @@ from kinematics.fk import PoseSet
 from kinematics.measurement import CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import random_joint_angles, random_truth, simulate_cable_lengths
+from kinematics.truth import truth_reference
 from optimizers import make
-from optimizers.problem import STATUSES, Problem, StopRule
+from optimizers.problem import STATUSES, ParameterMask, Problem, StopRule
 from optimizers.run import check_result, run_one
 
 # Wider than RobotCali's ranges, so the noise-free problem is well conditioned.
@@ -187,6 +187,23 @@ class ConformanceChecks:
         precise = StopRule(tol=1e-14, max_iter=self.stop.max_iter)
         result = optimizer.minimize(problem.fresh(), problem.x0, precise, torch.Generator().manual_seed(0))
         assert rmse(val, result.x) < 1e-3, "noise-free validation RMSE must vanish (mm)"
-        # a well-identified parameter: the upper-arm length a2 must come back to within 1 µm
-        i = problem.names.index("da2")
-        assert math.isclose(float(result.x[i]), float(truth.x[i]), abs_tol=1e-3)
+        # recovered, gauge-free (kinematics.truth): the flange positions over the workspace after the
+        # rigid motion a distance sensor cannot see, and the parameters in the identifiable subspace
+        reference = truth_reference(IRB120, truth, torch.deg2rad(torch.tensor(WIDE_RANGES_DEG, dtype=torch.float64).T))
+        metrics = reference.metrics(result.x)
+        assert metrics["pos_err_aligned_mm"] < 1e-2, metrics
+        assert metrics["param_err_ident_length_mm"] < 1e-2 and metrics["param_err_ident_angle_deg"] < 1e-3, metrics
+
+    def test_runs_on_a_masked_problem(self, optimizer, case):
+        """A method sees a reduced problem (``--fix``, ``--params base``) through the same interface:
+        the parameters that cable data cannot see fixed, it still returns a point of the reduced size
+        inside the bounds, and the error falls."""
+        problem, val, _ = case
+        fixed = ("dalpha6", "dtheta6")
+        mask = ParameterMask(tuple(n not in fixed for n in problem.names), problem.x0)
+        reduced = problem.fresh().masked(mask)
+        res = optimizer.minimize(reduced, reduced.x0, StopRule(max_iter=8), torch.Generator().manual_seed(0))
+        assert res.x.shape == (problem.p - len(fixed),) and tuple(reduced.names) == tuple(
+            n for n in problem.names if n not in fixed)
+        assert bool(((res.x >= reduced.lower) & (res.x <= reduced.upper)).all())
+        assert rmse(val, mask.embed(res.x)) < rmse(val, problem.x0)

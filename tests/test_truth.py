@@ -1,7 +1,8 @@
-"""Gauge-free truth metrics and truth files (bench.truth)."""
+"""Gauge-free truth metrics and truth files (kinematics.truth)."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -10,10 +11,10 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bench.data import load_dataset, synthetic_dataset
-from bench.harness import Protocol, make_cases, run_experiment
+from bench.harness import Protocol, run_experiment
 from bench.records import frames
-from bench.truth import aligned_rmse, load_truth, truth_reference
 from kinematics import IRB120, DHTable
+from kinematics.truth import aligned_rmse, load_truth, truth_reference
 
 
 def test_alignment_removes_a_rigid_motion_and_keeps_a_scale_error():
@@ -88,9 +89,10 @@ def test_a_truth_file_reproduces_the_synthetic_truth(tmp_path):
     loaded = load_truth(path, IRB120)
     assert torch.allclose(loaded.x, data.truth.x, atol=1e-12)
     json_path = tmp_path / "truth.json"
-    json_path.write_text('{"a": %s, "d": %s, "alpha": %s, "theta_offset": %s, "port": %s}' % (
-        list(true_robot.a), list(true_robot.d), [math.degrees(v) for v in true_robot.alpha],
-        [math.degrees(v) for v in true_robot.theta_offset], data.truth.x[-3:].tolist()))
+    json_path.write_text(json.dumps({"a": list(true_robot.a), "d": list(true_robot.d),
+                                     "alpha": [math.degrees(v) for v in true_robot.alpha],
+                                     "theta_offset": [math.degrees(v) for v in true_robot.theta_offset],
+                                     "port": data.truth.x[-3:].tolist()}))
     assert torch.allclose(load_truth(json_path, IRB120).x, data.truth.x, atol=1e-12)
 
 

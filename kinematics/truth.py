@@ -21,7 +21,8 @@ An error that lives in those directions is not a calibration error. So wherever 
   data could have seen at all;
 * ``noise_free_rmse_mm`` (validation poses) and the raw ``param_err_*`` as before.
 
-"Recovered" claims (the conformance kit, results/README.md) use only the gauge-free ones.
+"Recovered" claims (the conformance kit, results/README.md) use only the gauge-free ones. The
+bench attaches these metrics to every record (:func:`bench.harness.truth_metrics`).
 
 Truth files (``--truth``, TOML or JSON): a robot file's keys (:meth:`DHTable.from_toml`: ``a``,
 ``d``, ``alpha``, ``theta_offset`` of the *true* arm, mm and degrees, ``name`` optional) and
@@ -39,9 +40,10 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from kinematics import ANGLE, LENGTH, CableModel, DHTable, ParameterLayout, PoseSet, positions
+from kinematics.fk import PoseSet, positions
 from kinematics.identifiability import analyse
-from kinematics.robot import finite_list, read_document
+from kinematics.measurement import CableModel
+from kinematics.robot import ANGLE, LENGTH, DHTable, ParameterLayout, finite_list, read_document
 from kinematics.simulate import Truth
 
 WORKSPACE_POSES = 2000

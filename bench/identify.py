@@ -1,0 +1,154 @@
+"""Identifiability for users: ``calbench identify``, the run's ``identify.csv`` and the warnings an
+engineer needs before entering a calibrated table into a controller.
+
+The analysis itself is :mod:`kinematics.identifiability` (rank, base parameters, observability,
+uncertainty); this module applies it to data sets and cases, turns it into records, text and
+JSON, and reads a solution for what it means:
+
+* **on a bound**: within ``BOUND_SHARE`` of the box's width from a bound. The fit wanted to go
+  further; the value is what the box allowed, and it probably absorbs an error the model lacks.
+* **not significant**: a base parameter whose σ (σ̂·sqrt(diag((JᵀJ)⁺))) exceeds its estimate's
+  distance from the start; the data cannot tell it from zero deviation.
+* **correlated**: base parameters whose estimates correlate beyond ``CORRELATION_LIMIT``.
+* **not identifiable / only combined**: parameters without effect, or determined only with others.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bench.records import IdentifyRecord
+from kinematics import ANGLE, CableModel
+from kinematics.identifiability import COMBINED, DEPENDENT, UNIDENTIFIABLE, Identifiability, model_identifiability
+
+BOUND_SHARE = 1e-3
+"""A parameter within this share of its box's width from a bound is on the bound."""
+CORRELATION_LIMIT = 0.95
+
+
+def identify_records(case: int, point: str, ident: Identifiability) -> tuple[IdentifyRecord, ...]:
+    """One :class:`IdentifyRecord` per parameter of ``ident``."""
+    corr = ident.correlation
+    base = list(ident.base)
+    obs = ident.observability
+    combos = ident.combinations()
+    out = []
+    for i, (name, kind, role) in enumerate(zip(ident.names, ident.kinds, ident.roles())):
+        partners = [j for j in base if j != i and np.isfinite(corr[i, j])] if i in base else []
+        j = max(partners, key=lambda k: abs(corr[i, k])) if partners else -1
+        std = float(ident.std[i])
+        out.append(IdentifyRecord(
+            case=case, point=point, parameter=name, role=role, combination=combos.get(name, ""),
+            std=math.degrees(std) if kind == ANGLE else std,
+            max_corr=float(corr[i, j]) if j >= 0 else math.nan, max_corr_with=ident.names[j] if j >= 0 else "",
+            rank=ident.rank, condition=ident.condition, o1=obs["O1"], o3=obs["O3"], sigma_mm=ident.sigma))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One finding about a solution: ``kind`` (``bound``, ``insignificant``, ``correlated``,
+    ``unidentifiable``, ``combination``), the parameters, and the sentence for the engineer."""
+
+    kind: str
+    parameters: tuple[str, ...]
+    text: str
+
+
+MEANING = {
+    "bound": "the fit pushed them to the box (±5 mm, ±8°): their values are what the bounds allowed, not what the "
+             "arm has, and they probably absorb an error the model lacks (compliance, an encoder offset, the sensor); "
+             "do not enter them one by one in a controller, and check the model before trusting them",
+    "insignificant": "their estimates are smaller than their uncertainty: the data cannot tell them from the nominal; "
+                     "entering them adds noise, fixing them (--fix) loses nothing",
+    "correlated": "their estimates move together: only their combination is determined, so the calibrated table "
+                  "reproduces the measurements as a whole, but a single value of it means little and must not be "
+                  "changed alone",
+    "unidentifiable": "they have no effect on these measurements: their values are the start's (nominal), not "
+                      "calibrated",
+    "combination": "they enter only together with others (listed); the table holds one arbitrary split of that "
+                   "combination, right for the measured quantity, not for the parameters one by one",
+}
+
+
+def solution_warnings(ident: Identifiability, x: torch.Tensor, x0: torch.Tensor, lower: torch.Tensor,
+                      upper: torch.Tensor) -> list[Finding]:
+    """What an engineer must know of the solution ``x: (p,)`` (started at ``x0``, box ``lower, upper``)
+    given ``ident``, the identifiability at ``x`` with the noise of its residuals."""
+    names, roles = ident.names, ident.roles()
+    width = (upper - lower).clamp_min(1e-300)
+    on_bound = ((x - lower) <= BOUND_SHARE * width) | ((upper - x) <= BOUND_SHARE * width)
+    found = []
+    bound = tuple(n for n, b in zip(names, on_bound.tolist()) if b)
+    if bound:
+        found.append(Finding("bound", bound, f"{len(bound)} of {len(names)} parameters on a bound "
+                                             f"({', '.join(bound)}): {MEANING['bound']}"))
+    change = (x - x0).abs().numpy()
+    weak = tuple(n for i, n in enumerate(names) if roles[i] not in (UNIDENTIFIABLE, DEPENDENT)
+                 and ident.std[i] > change[i])
+    if weak:
+        found.append(Finding("insignificant", weak, f"σ exceeds the estimate for {', '.join(weak)}: "
+                                                    f"{MEANING['insignificant']}"))
+    pairs = ident.correlated_pairs(CORRELATION_LIMIT)
+    if pairs:
+        shown = ", ".join(f"{a}~{b} {c:+.3f}" for a, b, c in pairs[:8]) + (
+            f" and {len(pairs) - 8} more" if len(pairs) > 8 else "")
+        found.append(Finding("correlated", tuple(sorted({n for a, b, _ in pairs for n in (a, b)})),
+                             f"correlations above {CORRELATION_LIMIT} ({shown}): {MEANING['correlated']}"))
+    lost = tuple(n for n, r in zip(names, roles) if r == UNIDENTIFIABLE)
+    if lost:
+        found.append(Finding("unidentifiable", lost, f"not identifiable: {', '.join(lost)}: "
+                                                     f"{MEANING['unidentifiable']}"))
+    combos = ident.combinations()
+    if combos:
+        combined = tuple(n for n, r in zip(names, roles) if r in (COMBINED, DEPENDENT))
+        found.append(Finding("combination", combined, "only as combinations: " + "; ".join(
+            f"{k} := {v}" for k, v in combos.items()) + f": {MEANING['combination']}"))
+    return found
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """``calbench identify``: the identifiability at the start and at a solution of one pose set."""
+
+    rows: int
+    start: Identifiability
+    solution: Identifiability
+    x: torch.Tensor
+    warnings: tuple[Finding, ...]
+    method: str
+    status: str
+
+    def describe(self) -> dict:
+        return {"rows": self.rows, "method": self.method, "status": self.status, "start": self.start.describe(),
+                "solution": self.solution.describe(),
+                "warnings": [{"kind": w.kind, "parameters": list(w.parameters), "text": w.text}
+                             for w in self.warnings]}
+
+    def text(self, title: str) -> str:
+        parts = [self.start.text(f"{title}: at the start (nominal DH, port fitted)"), "",
+                 self.solution.text(f"{title}: at the solution of {self.method} ({self.status})")]
+        if self.warnings:
+            parts += ["", "warnings:"] + [f"- {w.text}" for w in self.warnings]
+        return "\n".join(parts)
+
+
+def analyse_poses(model: CableModel, spec: str, stop, seed: int, limits) -> Analysis:
+    """Fits ``spec`` on ``model`` from the nominal start (as a case does) and analyses both points."""
+    from optimizers import Problem, make
+    from optimizers.run import run_one
+
+    x0 = model.layout.x0(model.fit_anchor())
+    problem = Problem.from_model(model, x0)
+    outcome = run_one(make(spec), problem, stop, seed, limits)
+    if not outcome.usable or outcome.result is None:
+        raise ValueError(f"{spec} {outcome.status}: {outcome.message}")
+    x = outcome.result.x
+    at_solution = model_identifiability(model, x, with_residuals=True)
+    found = solution_warnings(at_solution, x, x0, problem.lower, problem.upper)
+    return Analysis(len(model.lengths), model_identifiability(model, x0), at_solution, x, tuple(found), spec,
+                    outcome.status)

@@ -16,19 +16,28 @@ import torch
 
 from bench.data import Dataset
 from bench.harness import residual_metrics
+from bench.identify import Finding, solution_warnings
+from bench.selection import ParameterSelection, fixed_names
 from kinematics import CableModel, DHTable, ParameterLayout
-from optimizers import Problem, Result, StopRule, make
+from kinematics.identifiability import Identifiability, model_identifiability
+from optimizers import ParameterMask, Problem, Result, StopRule, make
 from optimizers.run import CellLimits, run_one
 
 
 @dataclass(frozen=True)
 class Calibration:
-    """The outcome: the calibrated robot, the anchor (mm), the method's result, and metrics (mm)."""
+    """The outcome: the calibrated robot, the anchor (mm), the method's result (over the free
+    parameters of ``mask``), ``x`` the whole calibrated vector, metrics (mm), the identifiability at
+    the solution (with the noise of its training residuals) and the findings for the engineer."""
 
     robot: DHTable
     anchor: tuple[float, float, float]
     result: Result
     problem: Problem
+    mask: ParameterMask
+    x: torch.Tensor
+    identifiability: Identifiability
+    findings: tuple[Finding, ...]
     train_rows: int
     holdout_rows: int
     before: dict  # holdout (or training, without a holdout) metrics of the nominal model
@@ -36,17 +45,23 @@ class Calibration:
 
     def summary(self) -> dict:
         layout = ParameterLayout(self.robot.n_joints)
-        params = dict(zip(layout.names, layout.to_display(self.result.x).tolist()))
+        params = dict(zip(layout.names, layout.to_display(self.x).tolist()))
         return {"robot": self.robot.name, "anchor_mm": list(self.anchor), "train_rows": self.train_rows,
                 "holdout_rows": self.holdout_rows, "evaluated_on": "holdout" if self.holdout_rows else "training",
                 "before": self.before, "after": self.after, "status": self.result.status,
-                "message": self.result.message, "iterations": self.result.iterations, "parameters": params}
+                "message": self.result.message, "iterations": self.result.iterations, "parameters": params,
+                "fixed": fixed_names(layout.names, self.mask).split(),
+                "warnings": [{"kind": f.kind, "parameters": list(f.parameters), "text": f.text}
+                             for f in self.findings],
+                "identifiability": self.identifiability.describe()}
 
 
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
-              limits: CellLimits = CellLimits()) -> Calibration:
+              limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection()) -> Calibration:
     """Fits ``spec`` on ``1 − holdout`` of the rows (seeded draw) and reports on the rest; the fit
-    runs as every cell of a run does (:func:`optimizers.run.run_one`, within ``limits``)."""
+    runs as every cell of a run does (:func:`optimizers.run.run_one`, within ``limits``), over the
+    parameters ``params`` selects (:mod:`bench.selection`). The identifiability at the solution and
+    :func:`bench.identify.solution_warnings` say what the table is worth on a controller."""
     if not math.isfinite(holdout) or not 0.0 <= holdout < 1.0:
         raise ValueError(f"--holdout must be in [0, 1), got {holdout}")
     optimizer = make(spec)
@@ -60,16 +75,22 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     poses = dataset.poses()
     train = CableModel(poses.subset(train_rows), dataset.lengths[train_rows])
     check = CableModel(poses.subset(holdout_rows), dataset.lengths[holdout_rows]) if n_holdout else train
-    problem = Problem.from_model(train, train.layout.x0(train.fit_anchor()))
+    x0 = train.layout.x0(train.fit_anchor())
+    full = Problem.from_model(train, x0)
+    mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
+    problem = full if mask.is_full else full.masked(mask)
     outcome = run_one(optimizer, problem, stop, seed, limits)
     if not outcome.usable or outcome.result is None:
         raise ValueError(f"{spec} {outcome.status}: {outcome.message}")
     result = outcome.result
+    x = mask.embed(result.x)
+    ident = model_identifiability(train, x, with_residuals=True)
     n_dh = train.layout.n_dh
     return Calibration(
-        robot=dataset.robot.calibrated(result.x, name=f"{dataset.robot.name} calibrated by {spec}"),
-        anchor=tuple(result.x[n_dh:].tolist()), result=result, problem=problem,
+        robot=dataset.robot.calibrated(x, name=f"{dataset.robot.name} calibrated by {spec}"),
+        anchor=tuple(x[n_dh:].tolist()), result=result, problem=problem, mask=mask, x=x,
+        identifiability=ident, findings=tuple(solution_warnings(ident, x, x0, full.lower, full.upper)),
         train_rows=len(train_rows), holdout_rows=n_holdout,
-        before=residual_metrics(check.residuals(problem.x0[None])[0]),
-        after=residual_metrics(check.residuals(result.x[None])[0]),
+        before=residual_metrics(check.residuals(x0[None])[0]),
+        after=residual_metrics(check.residuals(x[None])[0]),
     )

@@ -183,6 +183,7 @@ class Session:
                            "alpha_deg": [math.degrees(v) for v in robot.alpha],
                            "theta_offset_deg": [math.degrees(v) for v in robot.theta_offset]},
             "stop": stop.describe(), "rankings": [rule.describe() for rule in protocol.rankings],
+            "params": protocol.params.describe(),
             "split": {"case_size": protocol.case_size, "train": protocol.n_train,
                       "validation": protocol.case_size - protocol.n_train},
             **extra,
@@ -443,7 +444,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     import torch
 
     from bench.calibrate import calibrate
+    from bench.figures import figure_correlation, save
     from bench.rundir import RunFolderError, write_atomically
+    from kinematics import ParameterLayout
     from kinematics.robot import robot_toml
 
     _check_threads(args)
@@ -458,19 +461,67 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     dataset = _load(args)
     stop = stop_rule(args)
-    result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=_limits(args))
+    selection = parameter_selection(args)
+    selection.check(ParameterLayout(dataset.robot.n_joints).names)
+    result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=_limits(args),
+                       params=selection)
     summary = result.summary()
     anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
     comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
                f"cable-encoder port P_E = ({anchor}) mm")
     write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
     write_atomically(args.out / "calibration.json", (json.dumps(summary, indent=2) + "\n").encode())
+    save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
+         args.out / "correlation")
     where = summary["evaluated_on"]
     print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
           f"({summary['iterations']} iterations, {summary['status']})")
     print(f"calibrated robot: {args.out / 'calibrated.toml'} (use with --robot); "
-          f"details: {args.out / 'calibration.json'}")
+          f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
+    for finding in result.findings:
+        print(f"warning: {finding.text}", file=sys.stderr)
+    if result.findings:
+        print("warning: see 'calbench identify' for the full analysis; '--params base' estimates the "
+              "identifiable set only", file=sys.stderr)
+    return 0
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from bench.harness import Protocol, make_cases
+    from bench.identify import analyse_poses
+    from kinematics import CableModel
+
+    _check_threads(args)
+    torch.set_num_threads(args.threads)
+    dataset = _load(args)
+    if args.case is None:
+        rows, where = torch.arange(len(dataset)), f"{dataset.name}, all {len(dataset)} rows"
+    else:
+        protocol = Protocol(cases=args.case + 1, case_size=args.case_size, train_fraction=args.train_fraction,
+                            seed=args.seed)
+        if args.case < 0:
+            raise ValueError(f"--case must be ≥ 0, got {args.case}")
+        rows = make_cases(len(dataset), protocol)[args.case].train
+        where = f"{dataset.name}, training rows of case {args.case} ({len(rows)} of {len(dataset)}, seed {args.seed})"
+    model = CableModel(dataset.poses(rows), dataset.lengths[rows])
+    analysis = analyse_poses(model, args.method, stop_rule(args), args.seed, _limits(args))
+    doc = {"data": dataset.describe(), "robot": dataset.robot.name, "rows": where, **analysis.describe()}
+    if args.out is not None:
+        from bench.figures import figure_correlation, save
+        from bench.rundir import write_atomically
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_atomically(args.out / "identify.json", (json.dumps(doc, indent=2) + "\n").encode())
+        save(figure_correlation(analysis.solution, f"Correlation of the estimates at the {args.method} solution\n"
+                                                   f"({where})"), args.out / "correlation")
+    print(json.dumps(doc, indent=2) if args.json else analysis.text(where))
+    if args.out is not None and not args.json:
+        print(f"\nwritten: {args.out / 'identify.json'}, {args.out / 'correlation.png'} (and .svg)")
     return 0
 
 
@@ -558,11 +609,35 @@ def build_parser() -> argparse.ArgumentParser:
                            help="share of rows held out to report on (default: 0.2; 0 fits every row)")
     calibrate.add_argument("--seed", type=int, default=0, help="seed of the hold-out draw and the method (default: 0)")
     _add_stop_arguments(calibrate, default="relative")
+    _add_selection_arguments(calibrate)
     calibrate.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
     _add_limit_arguments(calibrate, "the fit may take", "the fit may allocate")
     calibrate.add_argument("--out", type=Path, default=Path("results") / "calibration",
                            help="output folder (default: results/calibration)")
     calibrate.set_defaults(handler=cmd_calibrate)
+    identify = sub.add_parser(
+        "identify", help="what the measurements can identify: rank, base parameters, observability, uncertainty",
+        description="Analyse the Jacobian of the cable model at the nominal parameters and at a solution: singular "
+                    "values and rank, the base parameters (QR with column pivoting) with the combinations the data "
+                    "determine, the condition number and observability indices O1-O4, the standard deviation of "
+                    "each parameter and their correlations, and the warnings an engineer needs.")
+    identify.add_argument("--data", default="synthetic", help="'synthetic' or a RobotCali .xlsx/.csv path")
+    identify.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file")
+    identify.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
+    _add_data_arguments(identify)
+    identify.add_argument("--case", type=int, default=None,
+                          help="analyse the training rows of this case of the protocol (default: every row)")
+    identify.add_argument("--case-size", type=int, default=120, help="samples per case (default: 120)")
+    identify.add_argument("--train-fraction", type=float, default=0.8, help="training share of a case (default: 0.8)")
+    identify.add_argument("--seed", type=int, default=0, help="seed of the case draws and the method (default: 0)")
+    identify.add_argument("--method", default="lm", help="the method that finds the solution (default: lm)")
+    _add_stop_arguments(identify, default="relative")
+    identify.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
+    _add_limit_arguments(identify, "the fit may take", "the fit may allocate")
+    identify.add_argument("--json", action="store_true", help="print the analysis as JSON (for scripts)")
+    identify.add_argument("--out", type=Path, default=None,
+                          help="also write identify.json and the correlation heat map (correlation.png/.svg) here")
+    identify.set_defaults(handler=cmd_identify)
     methods = sub.add_parser("methods", help="list the registered methods")
     methods.set_defaults(handler=cmd_methods)
     return parser

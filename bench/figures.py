@@ -18,6 +18,9 @@ seaborn into PNG and SVG.
 - Fig. 7: ECDF over cases of the optimality gap ``f / f* − 1`` (COCO-style).
 - Fig. 8: critical-difference diagram (Friedman + Nemenyi post-hoc, scikit-posthocs).
 
+``calbench identify`` and ``calbench calibrate`` draw the correlation matrix of the estimates as a
+heat map (:func:`figure_correlation`).
+
 Figures are built on :class:`matplotlib.figure.Figure` objects (no pyplot state, the
 Agg renderer for PNG), styled inside seaborn context managers so nothing global changes.
 """
@@ -270,6 +273,23 @@ def figure_critical_difference(records: pd.DataFrame) -> Figure:
             ax.set_axis_off()
         ax.set_title("Fig. 8. Critical difference: average rank by validation RMSE (1 = best);\n"
                      "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
+    return fig
+
+
+def figure_correlation(ident, title: str) -> Figure:
+    """The correlation matrix of the estimates (``ident``: a
+    :class:`kinematics.identifiability.Identifiability`) as a heat map, −1 blue to +1 red;
+    unidentifiable parameters (no variance) left blank."""
+    corr = pd.DataFrame(ident.correlation, index=list(ident.names), columns=list(ident.names))
+    with sns.axes_style("white"), sns.plotting_context("notebook", font_scale=0.85):
+        size = 3.0 + 0.28 * ident.p
+        fig = Figure(figsize=(size + 1.0, size), layout="constrained")
+        ax = fig.subplots()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PendingDeprecationWarning)  # seaborn's cmap.set_bad
+            sns.heatmap(corr, ax=ax, vmin=-1.0, vmax=1.0, center=0.0, cmap="vlag", square=True, mask=corr.isna(),
+                        cbar_kws={"label": "correlation", "shrink": 0.7}, xticklabels=True, yticklabels=True)
+        ax.set_title(title)
     return fig
 
 

@@ -25,6 +25,8 @@ from bench.records import IdentifyRecord
 from kinematics import ANGLE, CableModel
 from kinematics.identifiability import COMBINED, DEPENDENT, UNIDENTIFIABLE, Identifiability, model_identifiability
 
+SHOWN = 8
+"""At most this many names or combinations in one finding's sentence (the JSON lists them all)."""
 BOUND_SHARE = 1e-3
 """A parameter within this share of its box's width from a bound is on the bound."""
 CORRELATION_LIMIT = 0.95
@@ -42,7 +44,7 @@ def identify_records(case: int, point: str, ident: Identifiability) -> tuple[Ide
         j = max(partners, key=lambda k: abs(corr[i, k])) if partners else -1
         std = float(ident.std[i])
         out.append(IdentifyRecord(
-            case=case, point=point, parameter=name, role=role, combination=combos.get(name, ""),
+            case=case, point=point, parameter=name, kind=kind, role=role, combination=combos.get(name, ""),
             std=math.degrees(std) if kind == ANGLE else std,
             max_corr=float(corr[i, j]) if j >= 0 else math.nan, max_corr_with=ident.names[j] if j >= 0 else "",
             rank=ident.rank, condition=ident.condition, o1=obs["O1"], o3=obs["O3"], sigma_mm=ident.sigma))
@@ -64,7 +66,7 @@ MEANING = {
              "arm has, and they probably absorb an error the model lacks (compliance, an encoder offset, the sensor); "
              "do not enter them one by one in a controller, and check the model before trusting them",
     "insignificant": "their estimates are smaller than their uncertainty: the data cannot tell them from the nominal; "
-                     "entering them adds noise, fixing them (--fix) loses nothing",
+                     "entering them adds noise, and fixing them (--fix) costs little accuracy",
     "correlated": "their estimates move together: only their combination is determined, so the calibrated table "
                   "reproduces the measurements as a whole, but a single value of it means little and must not be "
                   "changed alone",
@@ -86,29 +88,36 @@ def solution_warnings(ident: Identifiability, x: torch.Tensor, x0: torch.Tensor,
     bound = tuple(n for n, b in zip(names, on_bound.tolist()) if b)
     if bound:
         found.append(Finding("bound", bound, f"{len(bound)} of {len(names)} parameters on a bound "
-                                             f"({', '.join(bound)}): {MEANING['bound']}"))
+                                             f"({listing(bound)}): {MEANING['bound']}"))
     change = (x - x0).abs().numpy()
     weak = tuple(n for i, n in enumerate(names) if roles[i] not in (UNIDENTIFIABLE, DEPENDENT)
                  and ident.std[i] > change[i])
     if weak:
-        found.append(Finding("insignificant", weak, f"σ exceeds the estimate for {', '.join(weak)}: "
-                                                    f"{MEANING['insignificant']}"))
+        found.append(Finding("insignificant", weak, f"σ exceeds the estimate for {len(weak)} parameters "
+                                                    f"({listing(weak)}): {MEANING['insignificant']}"))
     pairs = ident.correlated_pairs(CORRELATION_LIMIT)
     if pairs:
-        shown = ", ".join(f"{a}~{b} {c:+.3f}" for a, b, c in pairs[:8]) + (
-            f" and {len(pairs) - 8} more" if len(pairs) > 8 else "")
+        shown = listing([f"{a}~{b} {c:+.3f}" for a, b, c in pairs])
         found.append(Finding("correlated", tuple(sorted({n for a, b, _ in pairs for n in (a, b)})),
                              f"correlations above {CORRELATION_LIMIT} ({shown}): {MEANING['correlated']}"))
     lost = tuple(n for n, r in zip(names, roles) if r == UNIDENTIFIABLE)
     if lost:
-        found.append(Finding("unidentifiable", lost, f"not identifiable: {', '.join(lost)}: "
+        found.append(Finding("unidentifiable", lost, f"not identifiable: {listing(lost)}: "
                                                      f"{MEANING['unidentifiable']}"))
     combos = ident.combinations()
     if combos:
         combined = tuple(n for n, r in zip(names, roles) if r in (COMBINED, DEPENDENT))
-        found.append(Finding("combination", combined, "only as combinations: " + "; ".join(
-            f"{k} := {v}" for k, v in combos.items()) + f": {MEANING['combination']}"))
+        shortest = sorted(combos.items(), key=lambda item: len(item[1]))
+        found.append(Finding("combination", combined, f"{len(combined)} parameters only as combinations ("
+                             + listing([f"{k} := {v}" for k, v in shortest], "; ") + f"): {MEANING['combination']}"))
     return found
+
+
+def listing(items, separator: str = ", ") -> str:
+    """The first :data:`SHOWN` of ``items`` and how many more."""
+    items = list(items)
+    more = f"{separator}and {len(items) - SHOWN} more" if len(items) > SHOWN else ""
+    return separator.join(items[:SHOWN]) + more
 
 
 @dataclass(frozen=True)

@@ -132,6 +132,7 @@ class IdentifyRecord:
     case: int
     point: str
     parameter: str
+    kind: str  # length, angle or anchor (kinematics.robot)
     role: str
     combination: str
     std: float

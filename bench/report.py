@@ -23,6 +23,7 @@ from scipy import stats as sps
 
 from bench import paper
 from bench.figures import write_figures
+from bench.selection import ParameterSelection
 from bench.stats import signed_rank_p_from_sums
 from bench.tables import (
     BEFORE,
@@ -131,6 +132,8 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         stop_rule_section(run, tables),
         "## Second stages of the two-stage methods",
         second_stage_section(run),
+        "## Identifiability",
+        identifiability_section(run),
         "## Calibrated DH table (Table 5)",
         tables.markdown["table5"],
         "### Beside the paper's Table 5",
@@ -231,6 +234,58 @@ def second_stage_section(run: Run) -> str:
 # --- protocol and failures -----------------------------------------------------------------------
 
 
+def identifiability_section(run: Run) -> str:
+    """What the cases' training data can identify (``identify.csv``, :mod:`bench.identify`): rank,
+    condition and observability at the start and at the reference optimum, and per parameter its
+    role, its standard deviation at the optimum and its strongest correlation."""
+    ident = run.identify
+    if not len(ident):
+        return "This folder has no `identify.csv` (written by an older calbench): no identifiability analysis."
+    by_point = {point: frame for point, frame in ident.groupby("point")}
+    start, optimum = by_point.get("start", ident.iloc[:0]), by_point.get("optimum", ident.iloc[:0])
+    cases = ident["case"].nunique()
+
+    def spread(frame: pd.DataFrame, column: str, fmt: str) -> str:
+        values = frame.groupby("case")[column].first().astype(float)
+        if values.min() == values.max():
+            return format(values.iloc[0], fmt)
+        return f"{format(values.median(), fmt)} (median; {format(values.min(), fmt)}–{format(values.max(), fmt)})"
+
+    parameters = list(dict.fromkeys(ident["parameter"]))
+    lines = [f"The cable model's Jacobian on each case's training rows (`identify.csv`; QR with column pivoting, "
+             f"columns scaled by the bounds, `kinematics.identifiability`): at the start (nominal DH, fitted port) "
+             f"rank {spread(start, 'rank', 'g')} of {len(parameters)} parameters, condition number "
+             f"{spread(start, 'condition', '.3g')}, O1 {spread(start, 'o1', '.3g')}, O3 {spread(start, 'o3', '.3g')} "
+             f"mm; at the reference optimum rank {spread(optimum, 'rank', 'g')}, condition number "
+             f"{spread(optimum, 'condition', '.3g')}, residual noise σ̂ {spread(optimum, 'sigma_mm', '.3f')} mm "
+             f"({cases} cases). The standard deviations below are σ̂·sqrt(diag((JᵀJ)⁺)) at the optimum, median "
+             f"over the cases; a role that differs between cases shows how many cases have it."]
+    rows = []
+    for name in parameters:
+        at_start = start[start["parameter"] == name]
+        roles = at_start["role"].value_counts()
+        role = roles.index[0] + ("" if roles.iloc[0] == len(at_start) else f" ({roles.iloc[0]} of {len(at_start)})")
+        combos = at_start["combination"][at_start["combination"] != ""]
+        at_optimum = optimum[optimum["parameter"] == name]
+        partners = at_optimum["max_corr_with"][at_optimum["max_corr_with"] != ""]
+        partner = partners.value_counts().index[0] if len(partners) else ""
+        corr = at_optimum["max_corr"][at_optimum["max_corr_with"] == partner].astype(float).median() if partner \
+            else float("nan")
+        rows.append({"parameter": name, "role at the start": role,
+                     "combination (first case)": combos.iloc[0] if len(combos) else "",
+                     "std at the optimum": f"{at_optimum['std'].astype(float).median():.4g}"
+                                           + ("°" if (at_optimum["kind"] == "angle").any() else " mm"),
+                     "strongest correlation": f"{partner} {corr:+.3f}" if partner else ""})
+    lines += ["", markdown_table(pd.DataFrame(rows)), "",
+              "A parameter without effect keeps its start value, and the members of a combination split it "
+              "arbitrarily: raw parameter errors against a truth measure this as much as the method, so the "
+              "truth columns of Table 6 also give gauge-free errors (after the best rigid alignment, and in the "
+              "identifiable subspace). `--params base` runs the methods on the base set alone; `calbench identify` "
+              "analyses any data file, `calbench calibrate` warns of parameters on a bound, insignificant or "
+              "strongly correlated."]
+    return "\n".join(lines)
+
+
 def _rule_sentence(stop: dict) -> str:
     """The rule env.json records, in :meth:`optimizers.StopRule.sentence`'s words."""
     return StopRule(**stop).sentence() if stop else "not recorded"
@@ -239,6 +294,7 @@ def _rule_sentence(stop: dict) -> str:
 def protocol(run: Run) -> str:
     env, records = run.env, run.records
     data, split, stop = env.get("data", {}), env.get("split", {}), env.get("stop", {})
+    selection = ParameterSelection.from_description(env.get("params", {}))
     versions = ", ".join(f"{k} {v}" for k, v in env.get("versions", {}).items()) or "not recorded"
     methods = [m for m in labels(records).values() if m != "Before"]
     lines = [
@@ -253,6 +309,8 @@ def protocol(run: Run) -> str:
         f"without replacement, {split.get('train', '?')} for training and {split.get('validation', '?')} for "
         f"validation (`cases.csv`)",
         f"Stop rule (Tables 5–7): {_rule_sentence(stop)}",
+        f"Parameters: {selection.sentence()}" + ("" if selection.is_all else
+                                                 " (the `fixed` column of params.csv lists them per case)"),
         f"Methods: {', '.join(methods)}; baseline \"Before\": nominal DH with the anchor fitted on the training set",
         f"Seed {env.get('seed', '?')}; {env.get('threads', '?')} thread(s) on {env.get('platform', '?')}; "
         f"commit `{env.get('commit', '?')}`; "

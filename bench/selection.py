@@ -46,6 +46,11 @@ class ParameterSelection:
         split = lambda text: tuple(n.strip() for n in (text or "").split(",") if n.strip())  # noqa: E731
         return cls(params, split(fix), split(free))
 
+    @classmethod
+    def from_description(cls, doc: dict) -> ParameterSelection:
+        """Inverse of :meth:`describe` (``{}``, as in an older env.json: every parameter)."""
+        return cls(doc.get("params", ALL), tuple(doc.get("fix", ())), tuple(doc.get("free", ())))
+
     @property
     def is_all(self) -> bool:
         return self.params == ALL and not self.fix and not self.free

@@ -132,7 +132,8 @@ def test_a_missing_reference_falls_back_to_the_best_method_with_a_note(tmp_path)
 def test_real_data_records_have_no_truth_columns(tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(FIXTURE, run_dir)
-    records = pd.read_csv(run_dir / "records.csv").drop(columns=list(tables.TRUTH))
+    records = pd.read_csv(run_dir / "records.csv")
+    records = records.drop(columns=[c for c in tables.TRUTH if c in records.columns])
     records.to_csv(run_dir / "records.csv", index=False)
     run = tables.load_run(run_dir)
     built_tables = tables.build_tables(run)

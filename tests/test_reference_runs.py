@@ -11,10 +11,11 @@ from bench.report import build_report
 from bench.rundir import validate_run
 
 REFERENCE = Path(__file__).resolve().parents[1] / "results" / "reference"
-RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "optimum.csv", "env.json", "run.json")
+RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "optimum.csv", "identify.csv", "env.json",
+       "run.json")
 
 
-@pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic"])
+@pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base"])
 def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
     committed = REFERENCE / name
     for raw in RAW:

@@ -17,8 +17,10 @@ import torch
 from bench.data import Dataset
 from bench.harness import residual_metrics
 from bench.identify import Finding, solution_warnings
+from bench.models import case_models, unseen_sessions
 from bench.selection import ParameterSelection, fixed_names
-from kinematics import CableModel, DHTable, ParameterLayout
+from kinematics import DHTable, ParameterLayout
+from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import Identifiability, model_identifiability
 from optimizers import ParameterMask, Problem, Result, StopRule, make
 from optimizers.run import CellLimits, run_one
@@ -38,13 +40,16 @@ class Calibration:
     x: torch.Tensor
     identifiability: Identifiability
     findings: tuple[Finding, ...]
+    layout: ParameterLayout
+    model: str
+    unseen_session_rows: int
     train_rows: int
     holdout_rows: int
     before: dict  # holdout (or training, without a holdout) metrics of the nominal model
     after: dict  # the same for the calibrated model
 
     def summary(self) -> dict:
-        layout = ParameterLayout(self.robot.n_joints)
+        layout = self.layout
         params = dict(zip(layout.names, layout.to_display(self.x).tolist()))
         return {"robot": self.robot.name, "anchor_mm": list(self.anchor), "train_rows": self.train_rows,
                 "holdout_rows": self.holdout_rows, "evaluated_on": "holdout" if self.holdout_rows else "training",
@@ -53,28 +58,30 @@ class Calibration:
                 "fixed": fixed_names(layout.names, self.mask).split(),
                 "warnings": [{"kind": f.kind, "parameters": list(f.parameters), "text": f.text}
                              for f in self.findings],
+                "model": self.model, "unseen_session_rows": self.unseen_session_rows,
                 "identifiability": self.identifiability.describe()}
 
 
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
-              limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection()) -> Calibration:
+              limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection(),
+              model: str = BASE_MODEL) -> Calibration:
     """Fits ``spec`` on ``1 − holdout`` of the rows (seeded draw) and reports on the rest; the fit
     runs as every cell of a run does (:func:`optimizers.run.run_one`, within ``limits``), over the
     parameters ``params`` selects (:mod:`bench.selection`). The identifiability at the solution and
-    :func:`bench.identify.solution_warnings` say what the table is worth on a controller."""
+    :func:`bench.identify.solution_warnings` say what the table is worth on a controller. ``model``
+    is the measurement model (:mod:`bench.models`); its extra parameters are in ``parameters`` and
+    calibration.json, and the port and the DH table are the calibrated robot's."""
     if not math.isfinite(holdout) or not 0.0 <= holdout < 1.0:
         raise ValueError(f"--holdout must be in [0, 1), got {holdout}")
     optimizer = make(spec)
     order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))
     n_holdout = round(holdout * len(dataset))
     train_rows, holdout_rows = order[n_holdout:], order[:n_holdout]
-    parameters = ParameterLayout(dataset.robot.n_joints).size
+    train, check = case_models(dataset, train_rows, holdout_rows if n_holdout else train_rows, model)
+    parameters = train.layout.size
     if len(train_rows) < 2 * parameters:
         raise ValueError(f"{len(train_rows)} training rows are too few for {parameters} parameters "
                          f"(at least {2 * parameters}); lower --holdout or measure more poses")
-    poses = dataset.poses()
-    train = CableModel(poses.subset(train_rows), dataset.lengths[train_rows])
-    check = CableModel(poses.subset(holdout_rows), dataset.lengths[holdout_rows]) if n_holdout else train
     x0 = train.layout.x0(train.fit_anchor())
     full = Problem.from_model(train, x0)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
@@ -88,7 +95,8 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     n_dh = train.layout.n_dh
     return Calibration(
         robot=dataset.robot.calibrated(x, name=f"{dataset.robot.name} calibrated by {spec}"),
-        anchor=tuple(x[n_dh:].tolist()), result=result, problem=problem, mask=mask, x=x,
+        anchor=tuple(x[n_dh:n_dh + 3].tolist()), result=result, problem=problem, mask=mask, x=x,
+        layout=train.layout, model=model, unseen_session_rows=unseen_sessions(dataset, train_rows, holdout_rows),
         identifiability=ident, findings=tuple(solution_warnings(ident, x, x0, full.lower, full.upper)),
         train_rows=len(train_rows), holdout_rows=n_holdout,
         before=residual_metrics(check.residuals(x0[None])[0]),

@@ -183,7 +183,7 @@ class Session:
                            "alpha_deg": [math.degrees(v) for v in robot.alpha],
                            "theta_offset_deg": [math.degrees(v) for v in robot.theta_offset]},
             "stop": stop.describe(), "rankings": [rule.describe() for rule in protocol.rankings],
-            "params": protocol.params.describe(),
+            "params": protocol.params.describe(), "model": protocol.model,
             "split": {"case_size": protocol.case_size, "train": protocol.n_train,
                       "validation": protocol.case_size - protocol.n_train},
             **extra,
@@ -206,7 +206,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
         raise ValueError(f"--rankings takes stop rules out of {', '.join(STOP_CAPS)}; got {', '.join(unknown)}")
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
                         seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others),
-                        params=parameter_selection(args))
+                        params=parameter_selection(args), model=getattr(args, "model", "cable"))
     dataset = _load(args)
     layout = ParameterLayout(dataset.robot.n_joints)
     protocol.params.check(layout.names)
@@ -225,6 +225,13 @@ def _add_selection_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fix", default="", help="parameters held at their start values, comma list "
                                                   "(e.g. dalpha6,dtheta6)")
     parser.add_argument("--free", default="", help="estimate only these parameters, comma list (the rest fixed)")
+
+
+def _add_model_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default="cable",
+                        help="the measurement model: 'cable' (default, paper eq. 1) or 'cable+<extension>[+...]' "
+                             "with extensions tool, group (an encoder zero per session), drift, scale, compliance; "
+                             "'calbench diagnose' says which the data need")
 
 
 def parameter_selection(args: argparse.Namespace):
@@ -339,11 +346,44 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
+    """The files ``--diagnosis`` and ``--baseline`` put into the run folder (source, name), checked
+    before the run: a diagnose.json, and a complete run folder of the same data and cases."""
+    from bench.report import BASELINE_FILE, DIAGNOSIS_FILE
+    from bench.rundir import validate_run
+
+    copies = []
+    if args.diagnosis is not None:
+        if not args.diagnosis.is_file():
+            raise ValueError(f"--diagnosis {args.diagnosis}: not a file (give the diagnose.json of calbench diagnose)")
+        copies.append((args.diagnosis, DIAGNOSIS_FILE))
+    if args.baseline is not None:
+        problems = validate_run(args.baseline)
+        if problems:
+            raise ValueError(f"--baseline {args.baseline}: not a complete run folder ({problems[0]})")
+        import json
+
+        env = json.loads((args.baseline / "env.json").read_text())
+        mine = {"cases": args.cases, "seed": args.seed, "case_size": args.case_size}
+        theirs = {"cases": env.get("cases"), "seed": env.get("seed"),
+                  "case_size": env.get("split", {}).get("case_size")}
+        if mine != theirs:
+            raise ValueError(f"--baseline {args.baseline} ran other cases ({theirs}) than this run ({mine})")
+        copies.append((args.baseline / "records.csv", BASELINE_FILE))
+    return copies
+
+
 def cmd_table(args: argparse.Namespace) -> int:
+    import shutil
+
     from bench.report import build_report
     from bench.summary import write_table6
 
+    copies = _adequacy_inputs(args)
+
     def derive(folder: Path) -> None:
+        for source, name in copies:
+            shutil.copyfile(source, folder / name)
         write_table6(folder)
         build_report(folder, reference=args.reference, table5_method=args.table5_method)
 
@@ -464,11 +504,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     selection = parameter_selection(args)
     selection.check(ParameterLayout(dataset.robot.n_joints).names)
     result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=_limits(args),
-                       params=selection)
+                       params=selection, model=args.model)
     summary = result.summary()
     anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
     comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
                f"cable-encoder port P_E = ({anchor}) mm")
+    if args.model != "cable":
+        extra = [n for n in result.layout.names[result.layout.n_base:]]
+        comment += (f"\nmeasurement model {args.model}: its {len(extra)} further parameters ({', '.join(extra[:6])}"
+                    f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
     write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
     write_atomically(args.out / "calibration.json", (json.dumps(summary, indent=2) + "\n").encode())
     save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
@@ -525,6 +569,44 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from bench.diagnose import CANDIDATES, diagnose
+    from bench.figures import figure_residual_joints, figure_residual_order, save
+    from bench.rundir import write_atomically
+
+    _check_threads(args)
+    torch.set_num_threads(args.threads)
+    dataset = _load(args)
+    candidates = CANDIDATES if args.candidates == "default" else tuple(
+        c.strip() for c in args.candidates.split(",") if c.strip())
+    from kinematics.extensions import parse_model
+
+    for candidate in candidates:
+        parse_model(candidate)
+    bar, step = _progress(args, len(candidates), f"diagnose {dataset.name}")
+    found = diagnose(dataset, folds=args.folds, seed=args.seed, candidates=candidates,
+                     on_step=lambda model: step(model, 0))
+    bar.close()
+    args.out.mkdir(parents=True, exist_ok=True)
+    doc = {"data": dataset.describe(), "robot": dataset.robot.name, **found.describe()}
+    write_atomically(args.out / "diagnose.json", (json.dumps(doc, indent=2) + "\n").encode())
+    text = found.markdown(dataset.name)
+    write_atomically(args.out / "diagnose.md", text.encode())
+    save(figure_residual_order(found.residuals, found.session_labels,
+                               f"{dataset.name}: residuals of the paper's model against the sample order"),
+         args.out / "diagnose-order")
+    save(figure_residual_joints(found.residuals, torch.rad2deg(dataset.q).numpy(), dataset.lengths.numpy(),
+                                f"{dataset.name}: residuals against each joint and the length"),
+         args.out / "diagnose-joints")
+    print(text)
+    print(f"written: {args.out / 'diagnose.md'}, {args.out / 'diagnose.json'} and the figures")
+    return 0
+
+
 def cmd_methods(args: argparse.Namespace) -> int:
     from optimizers import available, describe, paper_methods
 
@@ -548,6 +630,7 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run every method on every case; writes records.csv, params.csv, traces.csv, "
                                      "residuals.csv, cases.csv, env.json and table6.md into the run folder.")
     _add_protocol(run)
+    _add_model_argument(run)
     _add_selection_arguments(run)
     _add_jobs(run)
     run.add_argument("--methods", default="paper",
@@ -558,6 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
                            description="Run the methods on the cases, then write Tables 5, 6, 7, the Friedman test, "
                                        "Figs. 3-5 (PNG and SVG) and report.md into the run folder.")
     _add_protocol(table)
+    _add_model_argument(table)
     _add_selection_arguments(table)
     _add_jobs(table)
     table.add_argument("--methods", default="paper", help="as for 'run' (default: paper, M1-M9)")
@@ -565,6 +649,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="further stop rules every method also runs under, for the rankings beside the "
                             "main table (default: relative,budget; '' for none)")
     _add_report_options(table)
+    table.add_argument("--diagnosis", type=Path, default=None,
+                       help="the diagnose.json of 'calbench diagnose' on these data, for report.md's Model adequacy "
+                            "section (copied into the run folder)")
+    table.add_argument("--baseline", type=Path, default=None,
+                       help="a run folder of the same cases with the plain model, whose Table 6 report.md puts "
+                            "beside this run's (its records.csv is copied in)")
     table.set_defaults(handler=cmd_table)
     report = sub.add_parser("report", help="rebuild the tables, figures and report.md of a run folder",
                             description="Rebuild every table, figure and report.md from a run folder's raw records "
@@ -609,6 +699,7 @@ def build_parser() -> argparse.ArgumentParser:
                            help="share of rows held out to report on (default: 0.2; 0 fits every row)")
     calibrate.add_argument("--seed", type=int, default=0, help="seed of the hold-out draw and the method (default: 0)")
     _add_stop_arguments(calibrate, default="relative")
+    _add_model_argument(calibrate)
     _add_selection_arguments(calibrate)
     calibrate.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
     _add_limit_arguments(calibrate, "the fit may take", "the fit may allocate")
@@ -638,6 +729,26 @@ def build_parser() -> argparse.ArgumentParser:
     identify.add_argument("--out", type=Path, default=None,
                           help="also write identify.json and the correlation heat map (correlation.png/.svg) here")
     identify.set_defaults(handler=cmd_identify)
+    diagnose = sub.add_parser(
+        "diagnose", help="model adequacy: structure in the residuals, and which model extension removes it",
+        description="Fit the paper's cable model on every row, test its residuals for structure (sample order, "
+                    "joint angles, length, sessions) and rank the measurement-model extensions (tool, group, drift, "
+                    "scale, compliance) by cross-validated RMSE, AIC and BIC; writes diagnose.md, diagnose.json "
+                    "and figures.")
+    diagnose.add_argument("--data", default="synthetic", help="'synthetic' or a RobotCali .xlsx/.csv path")
+    diagnose.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file")
+    diagnose.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
+    _add_data_arguments(diagnose)
+    diagnose.add_argument("--folds", type=int, default=5, help="cross-validation folds (default: 5)")
+    diagnose.add_argument("--seed", type=int, default=0, help="seed of the folds (default: 0)")
+    diagnose.add_argument("--candidates", default="default",
+                          help="comma list of models to rank (default: cable and each extension, cable+tool+group "
+                               "and all together)")
+    diagnose.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
+    diagnose.add_argument("--quiet", action="store_true", help="no progress bar")
+    diagnose.add_argument("--out", type=Path, default=Path("results") / "diagnose",
+                          help="output folder (default: results/diagnose)")
+    diagnose.set_defaults(handler=cmd_diagnose)
     methods = sub.add_parser("methods", help="list the registered methods")
     methods.set_defaults(handler=cmd_methods)
     return parser

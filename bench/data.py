@@ -71,6 +71,11 @@ BLOCK_ROWS = 100_000
 """Rows parsed (CSV) and checked against the nominal FK at a time, so that buffers stay small."""
 
 _JOINT_COLUMN = re.compile(r"q(\d+)")
+GROUP_COLUMNS = ("session", "group")
+"""An optional column that names each row's measurement session (any text)."""
+MIN_DETECTED_GROUP = 3
+"""Runs of rows that share their wrist joints count as sessions only if the median run has at
+least this many rows (random poses make every row a run of its own)."""
 _ZIP_SIGNATURE = b"PK\x03\x04"
 _OLE2_SIGNATURE = b"\xd0\xcf\x11\xe0\xa1\xb1\x1a\xe1"
 _WORKBOOK_PART = "xl/workbook.xml"
@@ -118,6 +123,8 @@ class Dataset:
     truth: Truth | None = None
     noise_mm: float | None = None
     options: DataOptions | None = None  # how a file was read (None: synthetic)
+    groups: tuple[str, ...] = ()  # each row's session (file column or detected runs); () for none
+    group_source: str = "none"  # where the sessions come from: a column name, "detected" or "none"
 
     def __len__(self) -> int:
         return len(self.lengths)
@@ -132,6 +139,7 @@ class Dataset:
         return {"name": self.name, "path": self.path, "sha256": self.sha256, "rows": len(self),
                 "noise_mm": self.noise_mm, "options": asdict(self.options) if self.options else None,
                 "truth": None if self.truth is None else self.truth.x.tolist(),
+                "sessions": {"source": self.group_source, "count": len(set(self.groups))},
                 "warnings": list(self.warnings)}
 
 
@@ -155,14 +163,17 @@ class _Rows:
     q: np.ndarray  # (N, n)
     lengths: np.ndarray  # (N,)
     xyz: np.ndarray | None  # (N, 3)
+    groups: list[str] | None = None  # the file's session/group column, as text
 
     @classmethod
     def joined(cls, parts: list[_Rows]) -> _Rows:
-        """The rows of ``parts`` one after the other (``xyz`` only if every part has it)."""
+        """The rows of ``parts`` one after the other (``xyz`` and groups only if every part has them)."""
         has_xyz = all(part.xyz is not None for part in parts)
+        has_groups = all(part.groups is not None for part in parts)
         return cls([label for part in parts for label in part.labels], np.concatenate([part.q for part in parts]),
                    np.concatenate([part.lengths for part in parts]),
-                   np.concatenate([part.xyz for part in parts]) if has_xyz else None)
+                   np.concatenate([part.xyz for part in parts]) if has_xyz else None,
+                   [g for part in parts for g in (part.groups or [])] if has_groups else None)
 
 
 def _check_file(path: Path, sheet: str | None) -> None:
@@ -246,7 +257,10 @@ def _columns(header: list, where: str, robot: DHTable) -> dict[str, int]:
         raise DataError(f"{where}: joint column(s) {', '.join(foreign)}, but robot {robot.name!r} has {robot.n_joints} "
                         f"joints (q1..q{robot.n_joints}); give the robot the data was measured on (--robot)")
     used = needed + (["x", "y", "z"] if all(c in positions for c in ("x", "y", "z")) else [])
-    return {name: positions[name][0] for name in used}
+    group = [c for c in GROUP_COLUMNS if c in positions]
+    if len(group) > 1:
+        raise DataError(f"{where}: both a 'session' and a 'group' column; keep the one that names the sessions")
+    return {name: positions[name][0] for name in used + group}
 
 
 def _cell_text(cell: object) -> str:
@@ -293,7 +307,23 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
                         f"plausible cable length (L > 1e6 mm)")
     xyz = _numeric(frame, ["x", "y", "z"], where, raw_column) if "x" in columns else None
     prefix = f"{sheet} row " if sheet else "row "
-    return _Rows([prefix + str(row) for row in rows.tolist()], q, lengths, xyz)
+    group = next((c for c in GROUP_COLUMNS if c in columns), None)
+    groups = None
+    if group is not None:
+        cells = frame[group]
+        empty = cells.map(_blank).to_numpy()
+        if empty.any():
+            row = frame.index[int(np.argmax(empty))]
+            raise DataError(f"{where}, row {row}, column {group!r}: an empty cell (every row needs its {group})")
+        groups = [_group_text(cell) for cell in cells.tolist()]
+    return _Rows([prefix + str(row) for row in rows.tolist()], q, lengths, xyz, groups)
+
+
+def _group_text(cell: object) -> str:
+    """A session/group cell as a label (``3.0`` read from a spreadsheet is ``"3"``)."""
+    if isinstance(cell, float) and cell.is_integer():
+        return str(int(cell))
+    return str(cell).strip()
 
 
 _CSV_READ = {"keep_default_na": False, "skipinitialspace": True, "skip_blank_lines": False}
@@ -483,7 +513,27 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
         xyz=torch.from_numpy(rows.xyz * to_mm) if rows.xyz is not None else None,
         path=str(path), sha256=_sha256(path), row_labels=tuple(rows.labels), options=options,
     )
-    return replace(dataset, warnings=tuple(notes + _position_notes(dataset)))
+    if rows.groups is not None:
+        groups, source = tuple(rows.groups), "column"
+    else:
+        detected = detect_sessions(rows.q)
+        groups, source = (detected, "detected") if detected else ((), "none")
+    return replace(dataset, warnings=tuple(notes + _position_notes(dataset)), groups=groups, group_source=source)
+
+
+def detect_sessions(q: np.ndarray) -> tuple[str, ...]:
+    """Sessions of a file without a session column: runs of consecutive rows that share the
+    values of every joint after the third (the wrist held still while the arm moves, as in
+    RobotCali), named ``"run 1"``, ``"run 2"``, …; ``()`` when the robot has at most three
+    joints or the median run is shorter than :data:`MIN_DETECTED_GROUP` rows."""
+    if q.shape[1] <= 3 or len(q) == 0:
+        return ()
+    wrist = q[:, 3:]
+    starts = np.concatenate([[True], (wrist[1:] != wrist[:-1]).any(axis=1)])  # (N,)
+    run = np.cumsum(starts)  # 1-based run number per row
+    if np.median(np.bincount(run)[1:]) < MIN_DETECTED_GROUP:
+        return ()
+    return tuple(f"run {k}" for k in run.tolist())
 
 
 def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float = SYNTHETIC_NOISE_MM,

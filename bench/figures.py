@@ -19,7 +19,8 @@ seaborn into PNG and SVG.
 - Fig. 8: critical-difference diagram (Friedman + Nemenyi post-hoc, scikit-posthocs).
 
 ``calbench identify`` and ``calbench calibrate`` draw the correlation matrix of the estimates as a
-heat map (:func:`figure_correlation`).
+heat map (:func:`figure_correlation`); ``calbench diagnose`` the residuals against the sample order
+and against each joint (:func:`figure_residual_order`, :func:`figure_residual_joints`).
 
 Figures are built on :class:`matplotlib.figure.Figure` objects (no pyplot state, the
 Agg renderer for PNG), styled inside seaborn context managers so nothing global changes.
@@ -290,6 +291,37 @@ def figure_correlation(ident, title: str) -> Figure:
             sns.heatmap(corr, ax=ax, vmin=-1.0, vmax=1.0, center=0.0, cmap="vlag", square=True, mask=corr.isna(),
                         cbar_kws={"label": "correlation", "shrink": 0.7}, xticklabels=True, yticklabels=True)
         ax.set_title(title)
+    return fig
+
+
+def figure_residual_order(residuals: np.ndarray, sessions: tuple[str, ...], title: str) -> Figure:
+    """``calbench diagnose``: residuals against the sample order, coloured by session."""
+    frame = pd.DataFrame({"row": np.arange(len(residuals)), "residual (mm)": residuals,
+                          "session": list(sessions) if sessions else "all"})
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(10, 3.8), layout="constrained")
+        ax = fig.subplots()
+        count = frame["session"].nunique()
+        sns.scatterplot(frame, x="row", y="residual (mm)", hue="session", ax=ax, s=10, linewidth=0, legend=False,
+                        palette=sns.color_palette("husl", count))
+        ax.axhline(0.0, color="0.3", linewidth=0.8)
+        ax.set_title(title)
+    return fig
+
+
+def figure_residual_joints(residuals: np.ndarray, angles_deg: np.ndarray, lengths: np.ndarray, title: str) -> Figure:
+    """``calbench diagnose``: residuals against each joint angle and the measured length."""
+    columns = [(f"q{j + 1} (°)", angles_deg[:, j]) for j in range(angles_deg.shape[1])] + [("L (mm)", lengths)]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(3.0 * len(columns), 3.0), layout="constrained")
+        axes = fig.subplots(1, len(columns), sharey=True)
+        for ax, (label, values) in zip(axes, columns):
+            sns.scatterplot(x=values, y=residuals, ax=ax, s=6, linewidth=0, color="tab:blue", alpha=0.6)
+            ax.set_xlabel(label)
+        axes[0].set_ylabel("residual (mm)")
+        fig.suptitle(title)
     return fig
 
 

@@ -31,6 +31,7 @@ import torch
 
 from bench.data import Dataset
 from bench.identify import identify_records
+from bench.models import Model, case_models
 from bench.optimum import reference_optimum
 from bench.records import (
     BEFORE,
@@ -45,6 +46,7 @@ from bench.records import (
 )
 from bench.selection import ParameterSelection, fixed_names
 from kinematics import CableModel
+from kinematics.extensions import BASE_MODEL, parse_model
 from kinematics.identifiability import model_identifiability
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
@@ -62,8 +64,10 @@ class Protocol:
     stop: StopRule = field(default_factory=StopRule)
     rankings: tuple[StopRule, ...] = ()  # further stop rules every method also runs under (rankings only)
     params: ParameterSelection = field(default_factory=ParameterSelection)  # which parameters are estimated
+    model: str = BASE_MODEL  # the measurement model: "cable" or "cable+<extension>[+...]" (bench.models)
 
     def __post_init__(self) -> None:
+        parse_model(self.model)
         kinds = [rule.rule for rule in self.stops]
         if len(set(kinds)) != len(kinds):
             raise ValueError(f"each stop rule may appear once, got {', '.join(kinds)}")
@@ -97,7 +101,8 @@ class Protocol:
         """The protocol as plain data (the run manifest; a resumed run must match it)."""
         return {"cases": self.cases, "case_size": self.case_size, "train_fraction": self.train_fraction,
                 "seed": self.seed, "stop": self.stop.describe(),
-                "rankings": [rule.describe() for rule in self.rankings], "params": self.params.describe()}
+                "rankings": [rule.describe() for rule in self.rankings], "params": self.params.describe(),
+                "model": self.model}
 
 
 @dataclass(frozen=True)
@@ -130,8 +135,8 @@ class CaseSetup:
 
     case: Case
     problem: Problem
-    train: CableModel
-    validation: CableModel
+    train: Model
+    validation: Model
     mask: ParameterMask
 
     def full(self, x: torch.Tensor) -> torch.Tensor:
@@ -143,10 +148,11 @@ class CaseSetup:
         return fixed_names(self.train.layout.names, self.mask)
 
 
-def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = ParameterSelection()) -> CaseSetup:
-    """The case's training and validation models and its problem, built from the data afresh."""
-    train = CableModel(dataset.poses(case.train), dataset.lengths[case.train])
-    validation = CableModel(dataset.poses(case.validation), dataset.lengths[case.validation])
+def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = ParameterSelection(),
+               model: str = BASE_MODEL) -> CaseSetup:
+    """The case's training and validation models (``model``, :mod:`bench.models`) and its problem,
+    built from the data afresh."""
+    train, validation = case_models(dataset, case.train, case.validation, model)
     x0 = train.layout.x0(train.fit_anchor())
     problem = Problem.from_model(train, x0)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
@@ -170,10 +176,12 @@ def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
     identified model predicts at the validation poses against the true, noise-free ones."""
     if dataset.truth is None:
         return {}
-    both = torch.stack([x, dataset.truth.x])  # (2, p)
-    true_lengths = setup.validation.residuals(both) + setup.validation.lengths  # (2, m) noise-free lengths
-    return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x),
-            "noise_free_rmse_mm": float((true_lengths[0] - true_lengths[1]).square().mean().sqrt())}
+    validation = setup.validation
+    plain = CableModel(validation.poses, validation.lengths)  # the truth has no extensions
+    predicted = validation.residuals(x[None])[0] + validation.lengths  # (m,)
+    true_lengths = plain.residuals(dataset.truth.x[None])[0] + validation.lengths  # (m,) noise-free
+    return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x[: dataset.truth.x.numel()]),
+            "noise_free_rmse_mm": float((predicted - true_lengths).square().mean().sqrt())}
 
 
 def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str, x: torch.Tensor,
@@ -194,8 +202,8 @@ def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: st
 def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     """The baseline of a case (nominal DH, anchor fitted on the training set) and its split,
     labelled with the primary stop rule."""
-    setup = setup_case(dataset, case, protocol.params)
-    split = tuple(CaseRecord(case.index, int(s), role)
+    setup = setup_case(dataset, case, protocol.params, protocol.model)
+    split = tuple(CaseRecord(case.index, int(s), role, dataset.groups[int(s)] if dataset.groups else "")
                   for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
     base = {"status": REFERENCE, "message": "nominal DH, anchor fitted on the training set", "seconds": 0.0,
             "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
@@ -224,7 +232,7 @@ def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
         return Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
                                   EvaluationCounts()))
     paper_id = (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
-    setup = setup_case(dataset, case, protocol.params)
+    setup = setup_case(dataset, case, protocol.params, protocol.model)
     outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case), limits)
     return outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
 

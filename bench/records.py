@@ -150,6 +150,7 @@ class CaseRecord:
     case: int
     sample: int
     role: str  # "train" or "validation"
+    session: str = ""  # the row's measurement session (Dataset.groups; "" when the data set has none)
 
 
 RECORD_KINDS: dict[str, type] = {

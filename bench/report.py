@@ -15,6 +15,7 @@ method by mean validation RMSE, and the report says so).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,7 @@ from bench.tables import (
     present_truth_columns,
     stop_rules,
     successful,
+    table6,
     theta_cell,
     write_tables,
 )
@@ -132,6 +134,8 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         stop_rule_section(run, tables),
         "## Second stages of the two-stage methods",
         second_stage_section(run),
+        "## Model adequacy",
+        model_adequacy_section(run, tables),
         "## Identifiability",
         identifiability_section(run),
         "## Calibrated DH table (Table 5)",
@@ -232,6 +236,66 @@ def second_stage_section(run: Run) -> str:
 
 
 # --- protocol and failures -----------------------------------------------------------------------
+
+
+DIAGNOSIS_FILE = "diagnose.json"
+BASELINE_FILE = "baseline-records.csv"
+"""Files ``calbench table --diagnosis/--baseline`` copy into a run folder for the Model adequacy section."""
+
+
+def model_adequacy_section(run: Run, tables: Tables) -> str:
+    """The measurement model of the run, the sessions its validation rows miss, and, when the folder
+    holds them, the diagnosis of the plain model (``diagnose.json``) and the plain model's records
+    (``baseline-records.csv``), whose Table 6 RMSE stands beside this run's and the paper's."""
+    model = run.env.get("model", "cable")
+    lines = [f"Measurement model: `{model}`" + (" (paper eq. 1)." if model == "cable" else
+                                                " (the paper's eq. 1 with the extensions of `kinematics.extensions`).")]
+    cases = run.cases
+    if "group" in model.split("+") and "session" in cases.columns:
+        sessions = cases.fillna({"session": ""})
+        unseen = total = 0
+        for _, rows in sessions.groupby("case"):
+            seen = set(rows.loc[rows["role"] == "train", "session"])
+            validation = rows[rows["role"] == "validation"]
+            unseen += int((~validation["session"].isin(seen)).sum())
+            total += len(validation)
+        lines.append(f"{unseen} of {total} validation rows over the cases belong to a session without training "
+                     f"rows; the model predicts them with the mean of the sessions' offsets.")
+    diagnosis_path = run.path / DIAGNOSIS_FILE
+    if diagnosis_path.is_file():
+        doc = json.loads(diagnosis_path.read_text())
+        found = [t for t in doc["tests"] if t["finds_structure"]]
+        lines.append(f"`calbench diagnose` of the plain model on all {doc['rows']} rows (`{DIAGNOSIS_FILE}`): RMSE "
+                     f"{doc['baseline_rmse']:.3f} mm; structure at p < {doc['alpha']} in "
+                     + (", ".join(f"{t['against']} ({t['test']} {t['statistic']:.3g}, p = {t['p_value']:.2g})"
+                                  for t in found) or "nothing")
+                     + f". It ranks the models by {doc['folds']}-fold cross-validated RMSE and chooses "
+                       f"`{doc['chosen']}`:")
+        ranked = sorted(doc["candidates"], key=lambda c: c["cv_rmse"])
+        lines += ["", markdown_table(pd.DataFrame([{
+            "model": c["model"], "parameters": c["parameters"], "CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}",
+            "CV RMSE, session folds (mm)": f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked])),
+                  ""]
+    baseline_path = run.path / BASELINE_FILE
+    if baseline_path.is_file():
+        baseline = pd.read_csv(baseline_path, dtype={"method": str, "paper_id": str, "status": str,
+                                                     "stop_rule": str})
+        baseline = baseline[baseline["stop_rule"] == run.records["stop_rule"].iloc[0]]
+        plain = table6(baseline).set_index("method")["rmse_mean"]
+        published = paper.table6()["rmse"]
+        rows = []
+        for row in tables.table6.itertuples(index=False):
+            item = "Before" if row.method == BEFORE else row.paper_id
+            rows.append({"Method": row.label,
+                         "paper RMSE (mm)": number(float(published.get(item, float("nan"))), 3),
+                         "plain model (mm)": number(float(plain.get(row.method, float("nan"))), 3),
+                         f"{model} (mm)": number(row.rmse_mean, 3)})
+        lines += [f"Validation RMSE, mean over the cases, beside the plain model's run (`{BASELINE_FILE}`, the same "
+                  f"protocol with `--model cable`) and the paper's Table 6:", "", markdown_table(pd.DataFrame(rows))]
+    elif model != "cable":
+        lines.append("(`calbench table --baseline DIR` with a run of the plain model puts its Table 6 beside "
+                     "this one.)")
+    return "\n\n".join(lines) if len(lines) < 3 else "\n".join(lines)
 
 
 def identifiability_section(run: Run) -> str:

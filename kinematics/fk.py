@@ -143,6 +143,30 @@ def flange_kernel(
     return px, py, pz
 
 
+def point_kernel(
+    terms: CandidateTerms, cos_q: torch.Tensor, sin_q: torch.Tensor, point: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A point fixed in the flange frame, in the base frame: ``p = T1(T2(...Tn(point)))``.
+
+    As :func:`flange_kernel` (which is the case ``point = 0``, one joint cheaper), with
+    ``point: (B, 3)`` mm, e.g. a tool offset. The ``terms`` may carry per-pose joint-angle
+    deviations (``cos_dtheta, sin_dtheta: (n, B, N)``, e.g. joint compliance). Three ``(B, N)``.
+    """
+    a, d, ca, sa = terms.a, terms.d, terms.cos_alpha, terms.sin_alpha  # (n, B, 1)
+    cd, sd = terms.cos_dtheta, terms.sin_dtheta  # (n, B, 1) or (n, B, N)
+    shape = (point.shape[0], cos_q.shape[1])
+    px, py, pz = (point[:, k : k + 1].expand(shape) for k in range(3))  # (B, N)
+    for i in reversed(range(cos_q.shape[0])):
+        ct, st = add_angles(cos_q[i], sin_q[i], cd[i], sd[i])  # (B, N)
+        u_y = py * ca[i] - pz * sa[i]  # Rx(α)  (B, N)
+        u_z = py * sa[i] + pz * ca[i]
+        w_x = px + a[i]  # Tx(a)
+        px = ct * w_x - st * u_y  # Rz(θ)
+        py = st * w_x + ct * u_y
+        pz = u_z + d[i]  # Tz(d)
+    return px, py, pz
+
+
 def row_chunks(x: torch.Tensor, row_cost: int, budget: int | None = None) -> tuple[torch.Tensor, ...]:
     """``x: (B, p)`` cut into blocks of rows costing at most ``budget`` elements in all
     (``row_cost`` elements per row; at least one row per block; default budget

@@ -214,6 +214,10 @@ class ParameterLayout:
     Bounds (paper, "Experimental verifications"; DESIGN.md): ±``length_bound`` mm on
     length deviations, ±``angle_bound_deg`` on angle deviations and, when the anchor
     is part of the vector, ±``anchor_bound`` mm around its pre-fitted value.
+
+    ``extra``: named parameters appended after the anchor (measurement-model extensions,
+    :mod:`kinematics.extensions`), each ``(name, kind, half_width)`` with the half-width of
+    its bounds around the start in internal units (mm, rad) and a start of zero.
     """
 
     n_joints: int
@@ -221,6 +225,7 @@ class ParameterLayout:
     length_bound: float = 5.0
     angle_bound_deg: float = 8.0
     anchor_bound: float = 5.0
+    extra: tuple[tuple[str, str, float], ...] = ()
     names: tuple[str, ...] = field(init=False)
     kinds: tuple[str, ...] = field(init=False)
 
@@ -233,6 +238,10 @@ class ParameterLayout:
         if self.with_anchor:
             names += ["PEx", "PEy", "PEz"]
             kinds += [ANCHOR] * 3
+        names += [name for name, _, _ in self.extra]
+        kinds += [kind for _, kind, _ in self.extra]
+        if len(set(names)) != len(names):
+            raise ValueError(f"parameter names repeat: {', '.join(sorted({n for n in names if names.count(n) > 1}))}")
         object.__setattr__(self, "names", tuple(names))
         object.__setattr__(self, "kinds", tuple(kinds))
 
@@ -244,6 +253,11 @@ class ParameterLayout:
     def n_dh(self) -> int:
         return 4 * self.n_joints
 
+    @property
+    def n_base(self) -> int:
+        """The DH deviations and the anchor: the entries before the extensions'."""
+        return self.size - len(self.extra)
+
     def kind_mask(self, kind: str) -> torch.Tensor:
         """``(p,)`` bool mask of the parameters of one kind."""
         return torch.tensor([k == kind for k in self.kinds])
@@ -254,18 +268,14 @@ class ParameterLayout:
         if self.with_anchor:
             if anchor is None:
                 raise ValueError("the cable model needs an anchor (encoder port) to start from")
-            x[self.n_dh :] = torch.as_tensor(anchor, dtype=torch.float64)
+            x[self.n_dh : self.n_dh + 3] = torch.as_tensor(anchor, dtype=torch.float64)
         return x
 
     def bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(p,), (p,)`` lower and upper bounds around ``center`` (usually x0)."""
-        half = torch.tensor(
-            [
-                {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}[k]
-                for k in self.kinds
-            ],
-            dtype=torch.float64,
-        )
+        by_kind = {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}
+        half = torch.tensor([by_kind[k] for k in self.kinds[: self.n_base]] + [w for _, _, w in self.extra],
+                            dtype=torch.float64)
         return center - half, center + half
 
     def to_display(self, x: torch.Tensor) -> torch.Tensor:

@@ -11,8 +11,8 @@ from bench.report import build_report
 from bench.rundir import validate_run
 
 REFERENCE = Path(__file__).resolve().parents[1] / "results" / "reference"
-RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "optimum.csv", "identify.csv", "env.json",
-       "run.json")
+RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "optimum.csv", "identify.csv",
+       "env.json", "run.json")
 
 
 @pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base"])

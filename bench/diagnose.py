@@ -1,0 +1,240 @@
+"""Model adequacy: what the residuals of the fitted cable model hold, and which extension removes it.
+
+``calbench diagnose`` fits the paper's model (24 DH deviations + port, paper eq. 1) on every row
+inside the default box with the reference solver (:func:`optimizers.bounded.solve_bounded`, the
+bounded LM to tight convergence) and tests its residuals for structure:
+
+* **sample order**: the lag-1 autocorrelation, the Ljung–Box ``Q`` over lags 1–10 (``χ²₁₀``) and
+  the Wald–Wolfowitz runs test of the residuals' signs about their median (normal approximation);
+* **joint angles and length**: Spearman's rank correlation of the residual with each ``q_i`` and
+  with ``L`` (``scipy.stats.spearmanr``);
+* **sessions** (``Dataset.groups``: a ``session``/``group`` column, or the runs of consecutive
+  rows that share their wrist joints): Kruskal–Wallis ``H`` and one-way ANOVA ``F``
+  (``scipy.stats``), and ``η²``, the share of the residual variance the session means explain.
+
+A test *finds structure* at ``p < ALPHA`` (0.01; about 0.002 after Bonferroni over the ~10 tests,
+which the reported p-values clear by far where they matter).
+
+It then ranks the measurement-model extensions (:mod:`kinematics.extensions`) by ``k``-fold
+cross-validated RMSE (each fold's rows predicted by the model fitted on the others): on random
+folds (seeded), the case of the paper's protocol, whose random draws put most sessions in
+training and validation alike; and on grouped folds (whole sessions held out, whose offsets are
+then the mean: how the model transfers to a new session). AIC and BIC of the fit on all rows
+(``n·ln(RSS/n) + 2k`` and ``+ k·ln n``) are shown beside. The choice: the candidate with the
+lowest random-fold CV RMSE, if it improves on the plain model's by at least ``MIN_GAIN`` (5 %);
+else the plain model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import torch
+from scipy import stats
+
+from bench.data import Dataset
+from bench.models import case_models
+from kinematics.extensions import BASE_MODEL
+from optimizers import Problem
+from optimizers.bounded import solve_bounded
+
+ALPHA = 0.01
+MIN_GAIN = 0.05
+LJUNG_BOX_LAGS = 10
+CANDIDATES = ("cable", "cable+tool", "cable+group", "cable+drift", "cable+scale", "cable+compliance",
+              "cable+tool+group", "cable+tool+group+scale+compliance")
+FTOL, MAX_ITER = 1e-10, 200
+
+
+@dataclass(frozen=True)
+class StructureTest:
+    """One test of the residuals: what it looks at, its statistic and p-value, and a reading."""
+
+    against: str
+    test: str
+    statistic: float
+    p_value: float
+    detail: str
+
+    @property
+    def finds_structure(self) -> bool:
+        return self.p_value < ALPHA
+
+
+@dataclass(frozen=True)
+class CandidateScore:
+    """One model: parameters, RMSE on all rows (fitted on all), CV RMSE on random and on grouped folds."""
+
+    model: str
+    parameters: int
+    rmse: float
+    cv_rmse: float
+    cv_rmse_grouped: float
+    aic: float
+    bic: float
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    rows: int
+    sessions: int
+    session_source: str
+    residuals: np.ndarray  # (N,) of the plain model fitted on all rows
+    session_labels: tuple[str, ...]
+    tests: tuple[StructureTest, ...]
+    candidates: tuple[CandidateScore, ...]
+    chosen: str
+    folds: int
+    seed: int
+
+    def describe(self) -> dict:
+        return {"rows": self.rows, "sessions": {"count": self.sessions, "source": self.session_source},
+                "alpha": ALPHA, "folds": self.folds, "seed": self.seed, "chosen": self.chosen,
+                "baseline_rmse": self.candidates[0].rmse,
+                "tests": [{**t.__dict__, "finds_structure": t.finds_structure} for t in self.tests],
+                "candidates": [c.__dict__ for c in self.candidates]}
+
+    def markdown(self, name: str) -> str:
+        found = [t for t in self.tests if t.finds_structure]
+        tests = pd.DataFrame([{"against": t.against, "test": t.test, "statistic": f"{t.statistic:.4g}",
+                               "p": f"{t.p_value:.3g}", "structure": "yes" if t.finds_structure else "no",
+                               "reading": t.detail} for t in self.tests])
+        ranked = sorted(self.candidates, key=lambda c: c.cv_rmse)
+        base = self.candidates[0]
+        scores = pd.DataFrame([{"model": c.model, "parameters": c.parameters, "RMSE, all rows (mm)": f"{c.rmse:.3f}",
+                                f"CV RMSE, {self.folds} random folds (mm)": f"{c.cv_rmse:.3f}",
+                                "change": f"{100 * (c.cv_rmse / base.cv_rmse - 1):+.1f} %",
+                                f"CV RMSE, {self.folds} session folds (mm)": f"{c.cv_rmse_grouped:.3f}",
+                                "AIC": f"{c.aic:.1f}", "BIC": f"{c.bic:.1f}"} for c in ranked])
+        from bench.tables import markdown_table
+
+        lines = [f"# Model adequacy: {name}", "",
+                 f"The paper's cable model (24 DH deviations and the port) fitted on all {self.rows} rows inside the "
+                 f"default box leaves {base.rmse:.3f} mm RMS. Sessions: {self.sessions} "
+                 f"({self.session_source}). Tests of its residuals (structure at p < {ALPHA}):", "",
+                 markdown_table(tests), "",
+                 "Structure found: " + ("; ".join(f"{t.against} ({t.test}, p = {t.p_value:.2g})" for t in found)
+                                        if found else "none") + ".", "",
+                 "Candidate models, by cross-validated RMSE (random folds: the paper's protocol, whose random "
+                 "cases put most sessions in training and validation alike; session folds: whole sessions held "
+                 "out, predicted with the mean session offset):", "", markdown_table(scores), "",
+                 f"**Chosen: `{self.chosen}`** (lowest random-fold CV RMSE, at least {100 * MIN_GAIN:.0f} % below "
+                 f"the plain model's, else the plain model). Use it with `--model {self.chosen}`.", "",
+                 "![residuals against sample order](diagnose-order.png)", "",
+                 "![residuals against each joint and the length](diagnose-joints.png)", ""]
+        return "\n".join(lines)
+
+
+def fit(model) -> tuple[torch.Tensor, float]:
+    """The bounded LM to tight convergence from the model's start (nominal, fitted port, zero extensions)."""
+    x0 = model.layout.x0(model.fit_anchor())
+    return solve_bounded(Problem.from_model(model, x0), x0, ftol=FTOL, max_iter=MAX_ITER)
+
+
+def ljung_box(r: np.ndarray, lags: int = LJUNG_BOX_LAGS) -> tuple[float, float, float]:
+    """``(Q, p, ρ₁)`` of the Ljung–Box test on ``r: (N,)``."""
+    x = r - r.mean()
+    denominator = float(x @ x)
+    n = len(x)
+    rho = np.array([float(x[k:] @ x[:-k]) / denominator for k in range(1, lags + 1)])
+    q = n * (n + 2) * float(np.sum(rho**2 / (n - np.arange(1, lags + 1))))
+    return q, float(stats.chi2.sf(q, lags)), float(rho[0])
+
+
+def runs_test(r: np.ndarray) -> tuple[float, float, int]:
+    """``(z, p, runs)`` of the Wald–Wolfowitz runs test on the signs of ``r`` about its median."""
+    signs = r > np.median(r)
+    n1, n2 = int(signs.sum()), int((~signs).sum())
+    runs = 1 + int((signs[1:] != signs[:-1]).sum())
+    n = n1 + n2
+    mean = 2 * n1 * n2 / n + 1
+    var = 2 * n1 * n2 * (2 * n1 * n2 - n) / (n**2 * (n - 1))
+    z = (runs - mean) / math.sqrt(var) if var > 0 else 0.0
+    return z, float(2 * stats.norm.sf(abs(z))), runs
+
+
+def structure_tests(dataset: Dataset, r: np.ndarray) -> list[StructureTest]:
+    """The tests of the module docstring on residuals ``r: (N,)`` in file order."""
+    ljung = ljung_box(r)
+    out = [StructureTest("sample order", f"Ljung–Box Q({LJUNG_BOX_LAGS})", ljung[0], ljung[1],
+                         f"lag-1 autocorrelation {ljung[2]:+.3f}")]
+    z, p, runs = runs_test(r)
+    out.append(StructureTest("sample order", "runs test z", z, p, f"{runs} runs of signs"))
+    angles = np.degrees(dataset.q.numpy())
+    for j in range(angles.shape[1]):
+        rho, p = stats.spearmanr(angles[:, j], r)
+        out.append(StructureTest(f"q{j + 1}", "Spearman ρ", float(rho), float(p), ""))
+    rho, p = stats.spearmanr(dataset.lengths.numpy(), r)
+    out.append(StructureTest("L", "Spearman ρ", float(rho), float(p), ""))
+    if dataset.groups:
+        frame = pd.DataFrame({"r": r, "session": dataset.groups})
+        groups = [g["r"].to_numpy() for _, g in frame.groupby("session", sort=False) if len(g) > 1]
+        if len(groups) > 1:
+            h, p = stats.kruskal(*groups)
+            means = frame.groupby("session")["r"].transform("mean").to_numpy()
+            eta = float(np.square(means - r.mean()).sum() / np.square(r - r.mean()).sum())
+            out.append(StructureTest("session", "Kruskal–Wallis H", float(h), float(p),
+                                     f"session means explain {100 * eta:.0f} % of the variance (η²)"))
+            f, p = stats.f_oneway(*groups)
+            out.append(StructureTest("session", "one-way ANOVA F", float(f), float(p), ""))
+    return out
+
+
+def fold_rows(dataset: Dataset, folds: int, seed: int, grouped: bool) -> list[torch.Tensor]:
+    """The held-out rows of each fold: a seeded permutation cut in ``folds`` parts, or (``grouped``)
+    the sessions shuffled and dealt round-robin (one session's rows stay together)."""
+    generator = torch.Generator().manual_seed(seed)
+    n = len(dataset)
+    if not grouped or not dataset.groups:
+        order = torch.randperm(n, generator=generator)
+        return [part.sort().values for part in order.chunk(folds)]
+    sessions = list(dict.fromkeys(dataset.groups))
+    shuffled = [sessions[i] for i in torch.randperm(len(sessions), generator=generator).tolist()]
+    fold_of = {s: k % folds for k, s in enumerate(shuffled)}
+    labels = np.array([fold_of[g] for g in dataset.groups])
+    return [torch.from_numpy(np.nonzero(labels == k)[0]) for k in range(folds)]
+
+
+def cross_validated_rmse(dataset: Dataset, spec: str, held_out: list[torch.Tensor]) -> float:
+    """RMSE over all rows of the predictions of models fitted without their fold."""
+    everything = torch.arange(len(dataset))
+    squared = 0.0
+    for test in held_out:
+        keep = torch.ones(len(dataset), dtype=torch.bool)
+        keep[test] = False
+        train, check = case_models(dataset, everything[keep], test, spec)
+        x, _ = fit(train)
+        squared += float(check.residuals(x[None])[0].square().sum())
+    return math.sqrt(squared / len(dataset))
+
+
+def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[str, ...] = CANDIDATES,
+             on_step=None) -> Diagnosis:
+    """The diagnosis of ``dataset`` (module docstring); ``on_step(model)`` after each candidate."""
+    if folds < 2:
+        raise ValueError(f"--folds must be at least 2, got {folds}")
+    candidates = (BASE_MODEL, *[c for c in candidates if c != BASE_MODEL])
+    everything = torch.arange(len(dataset))
+    random_folds = fold_rows(dataset, folds, seed, grouped=False)
+    session_folds = fold_rows(dataset, folds, seed, grouped=True)
+    scores, residuals = [], np.zeros(0)
+    n = len(dataset)
+    for spec in candidates:
+        model, _ = case_models(dataset, everything, everything[:1], spec)
+        x, loss = fit(model)
+        if spec == BASE_MODEL:
+            residuals = model.residuals(x[None])[0].numpy()
+        k = model.layout.size
+        rss = loss * n
+        scores.append(CandidateScore(spec, k, math.sqrt(loss), cross_validated_rmse(dataset, spec, random_folds),
+                                     cross_validated_rmse(dataset, spec, session_folds),
+                                     n * math.log(rss / n) + 2 * k, n * math.log(rss / n) + k * math.log(n)))
+        if on_step is not None:
+            on_step(spec)
+    best = min(scores, key=lambda c: c.cv_rmse)
+    chosen = best.model if best.cv_rmse <= (1 - MIN_GAIN) * scores[0].cv_rmse else BASE_MODEL
+    return Diagnosis(n, len(set(dataset.groups)) if dataset.groups else 0, dataset.group_source, residuals,
+                     dataset.groups, tuple(structure_tests(dataset, residuals)), tuple(scores), chosen, folds, seed)

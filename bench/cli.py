@@ -29,12 +29,17 @@ def _methods(spec: str) -> list[str]:
     return parse_methods(spec)
 
 
-def _add_protocol(parser: argparse.ArgumentParser) -> None:
+def _add_data_source(parser: argparse.ArgumentParser) -> None:
+    """``--data``, ``--sheet``, ``--robot`` and the flags of :func:`_add_data_arguments` (read by :func:`_load`)."""
     parser.add_argument("--data", default="synthetic",
                         help="'synthetic' (the embedded default, with a known truth) or a RobotCali .xlsx/.csv path")
     parser.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file (default: all non-empty)")
     parser.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
     _add_data_arguments(parser)
+
+
+def _add_protocol(parser: argparse.ArgumentParser) -> None:
+    _add_data_source(parser)
     parser.add_argument("--cases", type=int, default=10, help="number of random cases (default: 10)")
     parser.add_argument("--case-size", type=int, default=120, help="samples per case (default: 120)")
     parser.add_argument("--train-fraction", type=float, default=0.8, help="training share of a case (default: 0.8)")
@@ -690,10 +695,7 @@ def build_parser() -> argparse.ArgumentParser:
                                description="Fit one method on a data set (a seeded share held out to check it) and "
                                            "write calibrated.toml (the DH table, readable by --robot) and "
                                            "calibration.json (parameters, anchor, metrics).")
-    calibrate.add_argument("--data", default="synthetic", help="'synthetic' or a RobotCali .xlsx/.csv path")
-    calibrate.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file")
-    calibrate.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
-    _add_data_arguments(calibrate)
+    _add_data_source(calibrate)
     calibrate.add_argument("--method", default="ukf-vslm", help="a method name or spec (default: ukf-vslm)")
     calibrate.add_argument("--holdout", type=float, default=0.2,
                            help="share of rows held out to report on (default: 0.2; 0 fits every row)")
@@ -712,10 +714,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "values and rank, the base parameters (QR with column pivoting) with the combinations the data "
                     "determine, the condition number and observability indices O1-O4, the standard deviation of "
                     "each parameter and their correlations, and the warnings an engineer needs.")
-    identify.add_argument("--data", default="synthetic", help="'synthetic' or a RobotCali .xlsx/.csv path")
-    identify.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file")
-    identify.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
-    _add_data_arguments(identify)
+    _add_data_source(identify)
     identify.add_argument("--case", type=int, default=None,
                           help="analyse the training rows of this case of the protocol (default: every row)")
     identify.add_argument("--case-size", type=int, default=120, help="samples per case (default: 120)")
@@ -735,10 +734,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "joint angles, length, sessions) and rank the measurement-model extensions (tool, group, drift, "
                     "scale, compliance) by cross-validated RMSE, AIC and BIC; writes diagnose.md, diagnose.json "
                     "and figures.")
-    diagnose.add_argument("--data", default="synthetic", help="'synthetic' or a RobotCali .xlsx/.csv path")
-    diagnose.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file")
-    diagnose.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
-    _add_data_arguments(diagnose)
+    _add_data_source(diagnose)
     diagnose.add_argument("--folds", type=int, default=5, help="cross-validation folds (default: 5)")
     diagnose.add_argument("--seed", type=int, default=0, help="seed of the folds (default: 0)")
     diagnose.add_argument("--candidates", default="default",

@@ -20,9 +20,17 @@ cross-validated RMSE (each fold's rows predicted by the model fitted on the othe
 folds (seeded), the case of the paper's protocol, whose random draws put most sessions in
 training and validation alike; and on grouped folds (whole sessions held out, whose offsets are
 then the mean: how the model transfers to a new session). AIC and BIC of the fit on all rows
-(``n·ln(RSS/n) + 2k`` and ``+ k·ln n``) are shown beside. The choice: the candidate with the
-lowest random-fold CV RMSE, if it improves on the plain model's by at least ``MIN_GAIN`` (5 %);
-else the plain model.
+(``n·ln(RSS/n) + 2k`` and ``+ k·ln n``) are shown beside. Because a model with many parameters
+that pays on all rows may not on the paper's small cases, each candidate is also scored on the
+paper's protocol itself: the mean validation RMSE over ``PROTOCOL_CASES`` seeded cases of 120
+rows (96 train, 24 validate), each fitted by the same solver.
+
+Two choices, each by the one-standard-error rule (Hastie, Tibshirani & Friedman, *The Elements of
+Statistical Learning*, §7.10): the candidate with the fewest parameters whose score is within one
+standard error (over the folds or cases) of the best score, provided it improves on the plain
+model's by at least ``MIN_GAIN`` (5 %), else the plain model. For a calibration on the file's rows
+(``calbench calibrate --model``) the score is the random-fold CV RMSE, for the paper's experiment
+(``calbench table --model``) the protocol score.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ from optimizers import Problem
 from optimizers.bounded import solve_bounded
 
 ALPHA = 0.01
+PROTOCOL_CASES = 10
 MIN_GAIN = 0.05
 LJUNG_BOX_LAGS = 10
 CANDIDATES = ("cable", "cable+tool", "cable+group", "cable+drift", "cable+scale", "cable+compliance",
@@ -72,7 +81,10 @@ class CandidateScore:
     parameters: int
     rmse: float
     cv_rmse: float
+    cv_rmse_se: float
     cv_rmse_grouped: float
+    protocol_rmse: float
+    protocol_rmse_se: float
     aic: float
     bic: float
 
@@ -87,12 +99,14 @@ class Diagnosis:
     tests: tuple[StructureTest, ...]
     candidates: tuple[CandidateScore, ...]
     chosen: str
+    chosen_for_protocol: str
     folds: int
     seed: int
 
     def describe(self) -> dict:
         return {"rows": self.rows, "sessions": {"count": self.sessions, "source": self.session_source},
                 "alpha": ALPHA, "folds": self.folds, "seed": self.seed, "chosen": self.chosen,
+                "chosen_for_protocol": self.chosen_for_protocol, "protocol_cases": PROTOCOL_CASES,
                 "baseline_rmse": self.candidates[0].rmse,
                 "tests": [{**t.__dict__, "finds_structure": t.finds_structure} for t in self.tests],
                 "candidates": [c.__dict__ for c in self.candidates]}
@@ -102,12 +116,14 @@ class Diagnosis:
         tests = pd.DataFrame([{"against": t.against, "test": t.test, "statistic": f"{t.statistic:.4g}",
                                "p": f"{t.p_value:.3g}", "structure": "yes" if t.finds_structure else "no",
                                "reading": t.detail} for t in self.tests])
-        ranked = sorted(self.candidates, key=lambda c: c.cv_rmse)
+        ranked = sorted(self.candidates, key=lambda c: c.protocol_rmse)
         base = self.candidates[0]
         scores = pd.DataFrame([{"model": c.model, "parameters": c.parameters, "RMSE, all rows (mm)": f"{c.rmse:.3f}",
-                                f"CV RMSE, {self.folds} random folds (mm)": f"{c.cv_rmse:.3f}",
+                                f"CV RMSE, {self.folds} random folds (mm)": f"{c.cv_rmse:.3f} ± {c.cv_rmse_se:.3f}",
                                 "change": f"{100 * (c.cv_rmse / base.cv_rmse - 1):+.1f} %",
                                 f"CV RMSE, {self.folds} session folds (mm)": f"{c.cv_rmse_grouped:.3f}",
+                                f"paper's protocol, {PROTOCOL_CASES} cases (mm)":
+                                    f"{c.protocol_rmse:.3f} ± {c.protocol_rmse_se:.3f}",
                                 "AIC": f"{c.aic:.1f}", "BIC": f"{c.bic:.1f}"} for c in ranked])
         from bench.tables import markdown_table
 
@@ -118,11 +134,16 @@ class Diagnosis:
                  markdown_table(tests), "",
                  "Structure found: " + ("; ".join(f"{t.against} ({t.test}, p = {t.p_value:.2g})" for t in found)
                                         if found else "none") + ".", "",
-                 "Candidate models, by cross-validated RMSE (random folds: the paper's protocol, whose random "
-                 "cases put most sessions in training and validation alike; session folds: whole sessions held "
-                 "out, predicted with the mean session offset):", "", markdown_table(scores), "",
-                 f"**Chosen: `{self.chosen}`** (lowest random-fold CV RMSE, at least {100 * MIN_GAIN:.0f} % below "
-                 f"the plain model's, else the plain model). Use it with `--model {self.chosen}`.", "",
+                 "Candidate models, best first on the paper's protocol (the mean validation RMSE ± its standard "
+                 "error over its cases), with the cross-validated RMSE (random folds: every session in training "
+                 "and validation alike; session folds: whole sessions held out, predicted with the mean session "
+                 "offset) and AIC and BIC of the fit on all rows:", "", markdown_table(scores), "",
+                 f"**Chosen for a calibration on these rows: `{self.chosen}`** (by the random-fold CV RMSE; "
+                 f"`calbench calibrate --model {self.chosen}`). **Chosen for the paper's experiment: "
+                 f"`{self.chosen_for_protocol}`** (by the mean validation RMSE on {PROTOCOL_CASES} cases of the "
+                 f"paper's protocol; `calbench table --model {self.chosen_for_protocol}`). Each choice is the model "
+                 f"with the fewest parameters within one standard error (±) of the best score, if it beats the plain "
+                 f"model by at least {100 * MIN_GAIN:.0f} %; else the plain model.", "",
                  "![residuals against sample order](diagnose-order.png)", "",
                  "![residuals against each joint and the length](diagnose-joints.png)", ""]
         return "\n".join(lines)
@@ -198,17 +219,39 @@ def fold_rows(dataset: Dataset, folds: int, seed: int, grouped: bool) -> list[to
     return [torch.from_numpy(np.nonzero(labels == k)[0]) for k in range(folds)]
 
 
-def cross_validated_rmse(dataset: Dataset, spec: str, held_out: list[torch.Tensor]) -> float:
-    """RMSE over all rows of the predictions of models fitted without their fold."""
+def cross_validated_rmse(dataset: Dataset, spec: str, held_out: list[torch.Tensor]) -> tuple[float, float]:
+    """RMSE over all rows of the predictions of models fitted without their fold, and the standard
+    error of the folds' RMSEs."""
     everything = torch.arange(len(dataset))
-    squared = 0.0
+    squared, per_fold = 0.0, []
     for test in held_out:
         keep = torch.ones(len(dataset), dtype=torch.bool)
         keep[test] = False
         train, check = case_models(dataset, everything[keep], test, spec)
         x, _ = fit(train)
-        squared += float(check.residuals(x[None])[0].square().sum())
-    return math.sqrt(squared / len(dataset))
+        fold = check.residuals(x[None])[0].square()
+        squared += float(fold.sum())
+        per_fold.append(math.sqrt(float(fold.mean())))
+    return math.sqrt(squared / len(dataset)), standard_error(per_fold)
+
+
+def standard_error(values: list[float]) -> float:
+    return float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
+
+
+def protocol_rmse(dataset: Dataset, spec: str, seed: int) -> tuple[float, float]:
+    """Mean validation RMSE over :data:`PROTOCOL_CASES` cases of the paper's protocol (or of cases
+    of all rows but a fifth, on a data set smaller than a case)."""
+    from bench.harness import Protocol, make_cases
+
+    size = min(120, len(dataset))
+    protocol = Protocol(cases=PROTOCOL_CASES, case_size=size, seed=seed)
+    values = []
+    for case in make_cases(len(dataset), protocol):
+        train, check = case_models(dataset, case.train, case.validation, spec)
+        x, _ = fit(train)
+        values.append(float(check.residuals(x[None])[0].square().mean().sqrt()))
+    return float(np.mean(values)), standard_error(values)
 
 
 def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[str, ...] = CANDIDATES,
@@ -229,12 +272,21 @@ def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[
             residuals = model.residuals(x[None])[0].numpy()
         k = model.layout.size
         rss = loss * n
-        scores.append(CandidateScore(spec, k, math.sqrt(loss), cross_validated_rmse(dataset, spec, random_folds),
-                                     cross_validated_rmse(dataset, spec, session_folds),
-                                     n * math.log(rss / n) + 2 * k, n * math.log(rss / n) + k * math.log(n)))
+        cv, cv_se = cross_validated_rmse(dataset, spec, random_folds)
+        on_protocol, on_protocol_se = protocol_rmse(dataset, spec, seed)
+        scores.append(CandidateScore(spec, k, math.sqrt(loss), cv, cv_se,
+                                     cross_validated_rmse(dataset, spec, session_folds)[0], on_protocol,
+                                     on_protocol_se, n * math.log(rss / n) + 2 * k,
+                                     n * math.log(rss / n) + k * math.log(n)))
         if on_step is not None:
             on_step(spec)
-    best = min(scores, key=lambda c: c.cv_rmse)
-    chosen = best.model if best.cv_rmse <= (1 - MIN_GAIN) * scores[0].cv_rmse else BASE_MODEL
+    def choose(score, error) -> str:
+        best = min(scores, key=score)
+        near = [c for c in scores if score(c) <= score(best) + error(best)]
+        simplest = min(near, key=lambda c: (c.parameters, score(c)))
+        return simplest.model if score(simplest) <= (1 - MIN_GAIN) * score(scores[0]) else BASE_MODEL
+
     return Diagnosis(n, len(set(dataset.groups)) if dataset.groups else 0, dataset.group_source, residuals,
-                     dataset.groups, tuple(structure_tests(dataset, residuals)), tuple(scores), chosen, folds, seed)
+                     dataset.groups, tuple(structure_tests(dataset, residuals)), tuple(scores),
+                     choose(lambda c: c.cv_rmse, lambda c: c.cv_rmse_se),
+                     choose(lambda c: c.protocol_rmse, lambda c: c.protocol_rmse_se), folds, seed)

@@ -269,13 +269,14 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
                      f"{doc['baseline_rmse']:.3f} mm; structure at p < {doc['alpha']} in "
                      + (", ".join(f"{t['against']} ({t['test']} {t['statistic']:.3g}, p = {t['p_value']:.2g})"
                                   for t in found) or "nothing")
-                     + f". It ranks the models by {doc['folds']}-fold cross-validated RMSE and chooses "
-                       f"`{doc['chosen']}`:")
-        ranked = sorted(doc["candidates"], key=lambda c: c["cv_rmse"])
+                     + f". It chooses `{doc['chosen_for_protocol']}` for the paper's experiment (the lowest mean "
+                       f"validation RMSE on {doc['protocol_cases']} cases of the protocol) and `{doc['chosen']}` for a "
+                       f"calibration on all rows (the lowest {doc['folds']}-fold cross-validated RMSE):")
+        ranked = sorted(doc["candidates"], key=lambda c: c["protocol_rmse"])
         lines += ["", markdown_table(pd.DataFrame([{
-            "model": c["model"], "parameters": c["parameters"], "CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}",
-            "CV RMSE, session folds (mm)": f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked])),
-                  ""]
+            "model": c["model"], "parameters": c["parameters"], "paper's protocol (mm)": f"{c['protocol_rmse']:.3f}",
+            "CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}", "CV RMSE, session folds (mm)":
+            f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked])), ""]
     baseline_path = run.path / BASELINE_FILE
     if baseline_path.is_file():
         baseline = pd.read_csv(baseline_path, dtype={"method": str, "paper_id": str, "status": str,

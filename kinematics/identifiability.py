@@ -192,6 +192,7 @@ class Identifiability:
                      f"(QR with column pivoting, |R_kk| > {QR_TOLERANCE:g}·|R_00|, columns scaled by the bounds)")
         lines.append(f"condition number {self.condition:.4g}; O1 {obs['O1']:.4g}, O2 {obs['O2']:.4g}, "
                      f"O3 {obs['O3']:.4g} mm, O4 {obs['O4']:.4g} mm")
+        lines.append("singular values (scaled, mm): " + " ".join(f"{v:.3g}" for v in self.singular_values))
         roles = self.roles()
         lost = [n for n, r in zip(self.names, roles) if r == UNIDENTIFIABLE]
         lines.append(f"unidentifiable (no effect on the measurements): {', '.join(lost) or 'none'}")

@@ -184,7 +184,7 @@ def test_diagnose_finds_a_planted_session_offset_without_a_session_column(tmp_pa
     found = diagnose(data, folds=3, candidates=("cable", "cable+group", "cable+scale"))
     session = [t for t in found.tests if t.against == "session"]
     assert session and all(t.finds_structure for t in session)
-    assert found.chosen == "cable+group"
+    assert found.chosen == "cable+group" and found.chosen_for_protocol == "cable+group"
     by_model = {c.model: c for c in found.candidates}
     assert by_model["cable+group"].cv_rmse < 0.1 < by_model["cable"].cv_rmse
 
@@ -196,7 +196,7 @@ def test_diagnose_command_writes_its_report(tmp_path, capsys):
     assert main(["diagnose", "--data", str(path), "--folds", "3", "--candidates", "cable,cable+group",
                  "--out", str(out), "--quiet"]) == 0
     text = (out / "diagnose.md").read_text()
-    assert "Kruskal–Wallis" in text and "Chosen: `cable+group`" in text
+    assert "Kruskal–Wallis" in text and "Chosen for the paper's experiment: `cable+group`" in text
     for name in ("diagnose.json", "diagnose-order.png", "diagnose-joints.png"):
         assert (out / name).stat().st_size > 0
 

@@ -207,3 +207,18 @@ def test_session_detection_needs_runs():
     assert detect_sessions(q) == tuple(f"run {k}" for k in (1,) * 4 + (2,) * 4 + (3,) * 4)
     q[:, 3] = np.arange(12)  # every row its own run: no sessions
     assert detect_sessions(q) == ()
+
+
+def test_session_offsets_cut_the_robotcali_new_holdout_error(robotcali_new):
+    """The model-adequacy issue's bar: on RobotCali-new, calibrate with the per-session encoder zero
+    (diagnose's choice for the paper's experiment) predicts the same hold-out rows at least 40 % better."""
+    from bench.calibrate import calibrate
+    from optimizers import StopRule
+
+    data = load_dataset(str(robotcali_new))
+    assert data.group_source == "detected" and len(set(data.groups)) == 51
+    plain = calibrate(data, "lm", StopRule.relative())
+    sessions = calibrate(data, "lm", StopRule.relative(), model="cable+group")
+    assert sessions.after["rmse"] <= 0.6 * plain.after["rmse"], (plain.after, sessions.after)
+    assert sessions.before["rmse"] == pytest.approx(plain.before["rmse"], rel=1e-12)  # the same hold-out rows
+    assert any(name.startswith("offset[") for name in sessions.summary()["parameters"])

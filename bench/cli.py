@@ -543,7 +543,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
     from bench.harness import Protocol, make_cases
     from bench.identify import analyse_poses
-    from kinematics import CableModel
+    from bench.models import case_models
 
     _check_threads(args)
     torch.set_num_threads(args.threads)
@@ -557,7 +557,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
             raise ValueError(f"--case must be ≥ 0, got {args.case}")
         rows = make_cases(len(dataset), protocol)[args.case].train
         where = f"{dataset.name}, training rows of case {args.case} ({len(rows)} of {len(dataset)}, seed {args.seed})"
-    model = CableModel(dataset.poses(rows), dataset.lengths[rows])
+    model, _ = case_models(dataset, rows, rows[:1], args.model)
     analysis = analyse_poses(model, args.method, stop_rule(args), args.seed, _limits(args))
     doc = {"data": dataset.describe(), "robot": dataset.robot.name, "rows": where, **analysis.describe()}
     if args.out is not None:
@@ -721,6 +721,7 @@ def build_parser() -> argparse.ArgumentParser:
     identify.add_argument("--train-fraction", type=float, default=0.8, help="training share of a case (default: 0.8)")
     identify.add_argument("--seed", type=int, default=0, help="seed of the case draws and the method (default: 0)")
     identify.add_argument("--method", default="lm", help="the method that finds the solution (default: lm)")
+    _add_model_argument(identify)
     _add_stop_arguments(identify, default="relative")
     identify.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
     _add_limit_arguments(identify, "the fit may take", "the fit may allocate")

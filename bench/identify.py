@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from bench.records import IdentifyRecord
-from kinematics import ANGLE, CableModel
+from kinematics import ANGLE
 from kinematics.identifiability import COMBINED, DEPENDENT, UNIDENTIFIABLE, Identifiability, model_identifiability
 
 SHOWN = 8
@@ -146,8 +146,9 @@ class Analysis:
         return "\n".join(parts)
 
 
-def analyse_poses(model: CableModel, spec: str, stop, seed: int, limits) -> Analysis:
-    """Fits ``spec`` on ``model`` from the nominal start (as a case does) and analyses both points."""
+def analyse_poses(model, spec: str, stop, seed: int, limits) -> Analysis:
+    """Fits ``spec`` on ``model`` (a measurement model: :class:`~kinematics.CableModel` or one with
+    extensions) from the nominal start (as a case does) and analyses both points."""
     from optimizers import Problem, make
     from optimizers.run import run_one
 

@@ -273,10 +273,10 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
                        f"validation RMSE on {doc['protocol_cases']} cases of the protocol) and `{doc['chosen']}` for a "
                        f"calibration on all rows (the lowest {doc['folds']}-fold cross-validated RMSE):")
         ranked = sorted(doc["candidates"], key=lambda c: c["protocol_rmse"])
-        lines += ["", markdown_table(pd.DataFrame([{
+        lines += [markdown_table(pd.DataFrame([{
             "model": c["model"], "parameters": c["parameters"], "paper's protocol (mm)": f"{c['protocol_rmse']:.3f}",
             "CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}", "CV RMSE, session folds (mm)":
-            f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked])), ""]
+            f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked]))]
     baseline_path = run.path / BASELINE_FILE
     if baseline_path.is_file():
         baseline = pd.read_csv(baseline_path, dtype={"method": str, "paper_id": str, "status": str,
@@ -292,11 +292,11 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
                          "plain model (mm)": number(float(plain.get(row.method, float("nan"))), 3),
                          f"{model} (mm)": number(row.rmse_mean, 3)})
         lines += [f"Validation RMSE, mean over the cases, beside the plain model's run (`{BASELINE_FILE}`, the same "
-                  f"protocol with `--model cable`) and the paper's Table 6:", "", markdown_table(pd.DataFrame(rows))]
+                  f"protocol with `--model cable`) and the paper's Table 6:", markdown_table(pd.DataFrame(rows))]
     elif model != "cable":
         lines.append("(`calbench table --baseline DIR` with a run of the plain model puts its Table 6 beside "
                      "this one.)")
-    return "\n\n".join(lines) if len(lines) < 3 else "\n".join(lines)
+    return "\n\n".join(lines)
 
 
 def identifiability_section(run: Run) -> str:

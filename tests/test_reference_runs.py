@@ -15,10 +15,14 @@ RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", 
        "env.json", "run.json")
 
 
-@pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base"])
+ADEQUACY = ("diagnose.json", "baseline-records.csv")  # what `table --diagnosis/--baseline` copied in
+
+
+@pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base",
+                                  "robotcali-new-group"])
 def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
     committed = REFERENCE / name
-    for raw in RAW:
+    for raw in RAW + tuple(a for a in ADEQUACY if (committed / a).is_file()):
         shutil.copy(committed / raw, tmp_path / raw)
     assert validate_run(tmp_path) == []
     build_report(tmp_path)

@@ -84,6 +84,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
                          f"(at least {2 * parameters}); lower --holdout or measure more poses")
     x0 = train.layout.x0(train.fit_anchor())
     full = Problem.from_model(train, x0)
+    params.check(train.layout.names)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
     problem = full if mask.is_full else full.masked(mask)
     outcome = run_one(optimizer, problem, stop, seed, limits)
@@ -91,13 +92,15 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
         raise ValueError(f"{spec} {outcome.status}: {outcome.message}")
     result = outcome.result
     x = mask.embed(result.x)
-    ident = model_identifiability(train, x, with_residuals=True)
+    free = list(mask.free_indices)
+    ident = model_identifiability(train, x, with_residuals=True, free=mask.free)  # the estimated parameters
     n_dh = train.layout.n_dh
     return Calibration(
         robot=dataset.robot.calibrated(x, name=f"{dataset.robot.name} calibrated by {spec}"),
         anchor=tuple(x[n_dh:n_dh + 3].tolist()), result=result, problem=problem, mask=mask, x=x,
         layout=train.layout, model=model, unseen_session_rows=unseen_sessions(dataset, train_rows, holdout_rows),
-        identifiability=ident, findings=tuple(solution_warnings(ident, x, x0, full.lower, full.upper)),
+        identifiability=ident, findings=tuple(solution_warnings(ident, x[free], x0[free], full.lower[free],
+                                                                full.upper[free])),
         train_rows=len(train_rows), holdout_rows=n_holdout,
         before=residual_metrics(check.residuals(x0[None])[0]),
         after=residual_metrics(check.residuals(x[None])[0]),

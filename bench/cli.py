@@ -199,7 +199,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
     from bench.harness import Protocol
-    from kinematics import ParameterLayout
+    from bench.models import case_models
 
     _check_threads(args)
     torch.set_num_threads(args.threads)
@@ -213,7 +213,8 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
                         seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others),
                         params=parameter_selection(args), model=getattr(args, "model", "cable"))
     dataset = _load(args)
-    layout = ParameterLayout(dataset.robot.n_joints)
+    everything = torch.arange(len(dataset))
+    layout = case_models(dataset, everything, everything[:1], protocol.model)[0].layout  # the model on every row
     protocol.params.check(layout.names)
     protocol.check(len(dataset), parameters=layout.size)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
@@ -491,7 +492,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from bench.calibrate import calibrate
     from bench.figures import figure_correlation, save
     from bench.rundir import RunFolderError, write_atomically
-    from kinematics import ParameterLayout
     from kinematics.robot import robot_toml
 
     _check_threads(args)
@@ -507,7 +507,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     dataset = _load(args)
     stop = stop_rule(args)
     selection = parameter_selection(args)
-    selection.check(ParameterLayout(dataset.robot.n_joints).names)
     result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=_limits(args),
                        params=selection, model=args.model)
     summary = result.summary()

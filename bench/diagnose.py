@@ -20,7 +20,8 @@ cross-validated RMSE (each fold's rows predicted by the model fitted on the othe
 folds (seeded), the case of the paper's protocol, whose random draws put most sessions in
 training and validation alike; and on grouped folds (whole sessions held out, whose offsets are
 then the mean: how the model transfers to a new session). AIC and BIC of the fit on all rows
-(``n·ln(RSS/n) + 2k`` and ``+ k·ln n``) are shown beside. Because a model with many parameters
+(``n·ln(RSS/n) + 2k`` and ``+ k·ln n``, with ``k`` the rank of the model's Jacobian at that fit:
+the parameters the data can separate) are shown beside. Because a model with many parameters
 that pays on all rows may not on the paper's small cases, each candidate is also scored on the
 paper's protocol itself: the mean validation RMSE over ``PROTOCOL_CASES`` seeded cases of 120
 rows (96 train, 24 validate), each fitted by the same solver.
@@ -28,7 +29,8 @@ rows (96 train, 24 validate), each fitted by the same solver.
 Two choices, each by the one-standard-error rule (Hastie, Tibshirani & Friedman, *The Elements of
 Statistical Learning*, §7.10): the candidate with the fewest parameters whose score is within one
 standard error (over the folds or cases) of the best score, provided it improves on the plain
-model's by at least ``MIN_GAIN`` (5 %), else the plain model. For a calibration on the file's rows
+model's by at least ``MIN_GAIN`` (5 %), else the plain model; "parameters" counts the rank, as
+for AIC. For a calibration on the file's rows
 (``calbench calibrate --model``) the score is the random-fold CV RMSE, for the paper's experiment
 (``calbench table --model``) the protocol score.
 """
@@ -46,6 +48,7 @@ from scipy import stats
 from bench.data import Dataset
 from bench.models import case_models
 from kinematics.extensions import BASE_MODEL
+from kinematics.identifiability import model_identifiability
 from optimizers import Problem
 from optimizers.bounded import solve_bounded
 
@@ -75,10 +78,13 @@ class StructureTest:
 
 @dataclass(frozen=True)
 class CandidateScore:
-    """One model: parameters, RMSE on all rows (fitted on all), CV RMSE on random and on grouped folds."""
+    """One model: parameters (all, and ``effective``: the rank of its Jacobian at the fit on all rows,
+    which AIC, BIC and the one-standard-error rule count), RMSE on all rows (fitted on all), CV RMSE
+    on random and on grouped folds, the paper's protocol score."""
 
     model: str
     parameters: int
+    effective: int
     rmse: float
     cv_rmse: float
     cv_rmse_se: float
@@ -118,7 +124,8 @@ class Diagnosis:
                                "reading": t.detail} for t in self.tests])
         ranked = sorted(self.candidates, key=lambda c: c.protocol_rmse)
         base = self.candidates[0]
-        scores = pd.DataFrame([{"model": c.model, "parameters": c.parameters, "RMSE, all rows (mm)": f"{c.rmse:.3f}",
+        scores = pd.DataFrame([{"model": c.model, "parameters (effective)": f"{c.parameters} ({c.effective})",
+                                "RMSE, all rows (mm)": f"{c.rmse:.3f}",
                                 f"CV RMSE, {self.folds} random folds (mm)": f"{c.cv_rmse:.3f} ± {c.cv_rmse_se:.3f}",
                                 "change": f"{100 * (c.cv_rmse / base.cv_rmse - 1):+.1f} %",
                                 f"CV RMSE, {self.folds} session folds (mm)": f"{c.cv_rmse_grouped:.3f}",
@@ -166,8 +173,10 @@ def ljung_box(r: np.ndarray, lags: int = LJUNG_BOX_LAGS) -> tuple[float, float, 
 
 
 def runs_test(r: np.ndarray) -> tuple[float, float, int]:
-    """``(z, p, runs)`` of the Wald–Wolfowitz runs test on the signs of ``r`` about its median."""
-    signs = r > np.median(r)
+    """``(z, p, runs)`` of the Wald–Wolfowitz runs test on the signs of ``r`` about its median
+    (values equal to the median are dropped, the usual practice for ties)."""
+    median = np.median(r)
+    signs = r[r != median] > median
     n1, n2 = int(signs.sum()), int((~signs).sum())
     runs = 1 + int((signs[1:] != signs[:-1]).sum())
     n = n1 + n2
@@ -206,13 +215,17 @@ def structure_tests(dataset: Dataset, r: np.ndarray) -> list[StructureTest]:
 
 def fold_rows(dataset: Dataset, folds: int, seed: int, grouped: bool) -> list[torch.Tensor]:
     """The held-out rows of each fold: a seeded permutation cut in ``folds`` parts, or (``grouped``)
-    the sessions shuffled and dealt round-robin (one session's rows stay together)."""
+    the sessions shuffled and dealt round-robin (one session's rows stay together) into at most as
+    many folds as there are sessions; ``[]`` when there are fewer than two sessions."""
     generator = torch.Generator().manual_seed(seed)
     n = len(dataset)
-    if not grouped or not dataset.groups:
+    if not grouped:
         order = torch.randperm(n, generator=generator)
         return [part.sort().values for part in order.chunk(folds)]
-    sessions = list(dict.fromkeys(dataset.groups))
+    sessions = list(dict.fromkeys(dataset.groups))  # () without sessions
+    if len(sessions) < 2:
+        return []
+    folds = min(folds, len(sessions))
     shuffled = [sessions[i] for i in torch.randperm(len(sessions), generator=generator).tolist()]
     fold_of = {s: k % folds for k, s in enumerate(shuffled)}
     labels = np.array([fold_of[g] for g in dataset.groups])
@@ -221,7 +234,9 @@ def fold_rows(dataset: Dataset, folds: int, seed: int, grouped: bool) -> list[to
 
 def cross_validated_rmse(dataset: Dataset, spec: str, held_out: list[torch.Tensor]) -> tuple[float, float]:
     """RMSE over all rows of the predictions of models fitted without their fold, and the standard
-    error of the folds' RMSEs."""
+    error of the folds' RMSEs (NaN for no folds)."""
+    if not held_out:
+        return math.nan, math.nan
     everything = torch.arange(len(dataset))
     squared, per_fold = 0.0, []
     for test in held_out:
@@ -270,11 +285,11 @@ def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[
         x, loss = fit(model)
         if spec == BASE_MODEL:
             residuals = model.residuals(x[None])[0].numpy()
-        k = model.layout.size
-        rss = loss * n
+        k = model_identifiability(model, x).rank  # what the data can separate: a scale or a tool offset that
+        rss = loss * n  # trades with the DH lengths is not a parameter more
         cv, cv_se = cross_validated_rmse(dataset, spec, random_folds)
         on_protocol, on_protocol_se = protocol_rmse(dataset, spec, seed)
-        scores.append(CandidateScore(spec, k, math.sqrt(loss), cv, cv_se,
+        scores.append(CandidateScore(spec, model.layout.size, k, math.sqrt(loss), cv, cv_se,
                                      cross_validated_rmse(dataset, spec, session_folds)[0], on_protocol,
                                      on_protocol_se, n * math.log(rss / n) + 2 * k,
                                      n * math.log(rss / n) + k * math.log(n)))
@@ -283,7 +298,7 @@ def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[
     def choose(score, error) -> str:
         best = min(scores, key=score)
         near = [c for c in scores if score(c) <= score(best) + error(best)]
-        simplest = min(near, key=lambda c: (c.parameters, score(c)))
+        simplest = min(near, key=lambda c: (c.effective, score(c)))
         return simplest.model if score(simplest) <= (1 - MIN_GAIN) * score(scores[0]) else BASE_MODEL
 
     return Diagnosis(n, len(set(dataset.groups)) if dataset.groups else 0, dataset.group_source, residuals,

@@ -53,6 +53,12 @@ def starts(problem, seed: int) -> torch.Tensor:
     return torch.cat([problem.x0[None], problem.lower + u * (problem.upper - problem.lower)])
 
 
+def display(setup, x: torch.Tensor) -> dict[str, float]:
+    """The whole parameter vector of the problem's point ``x``, by name in display units (mm, degrees)."""
+    layout = setup.train.layout
+    return dict(zip(layout.names, layout.to_display(setup.full(x)).tolist()))
+
+
 def reference_optimum(setup, data_identity: dict, seed: int) -> tuple[OptimumRecord, torch.Tensor]:
     """The best of the multi-start bounded solves on ``setup``'s training problem (cached), and its
     point ``(p,)`` (in the problem's parameters)."""
@@ -70,7 +76,7 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> tuple[OptimumRec
             x = torch.tensor(doc.pop("x"), dtype=problem.x0.dtype)
             if x.shape != problem.x0.shape:
                 raise ValueError("a cached optimum of another size")
-            return OptimumRecord(**{**doc, "case": setup.case.index, "cached": True}), x
+            return OptimumRecord(**{**doc, "case": setup.case.index, "cached": True, "values": display(setup, x)}), x
         except (OSError, ValueError, TypeError, KeyError):
             pass  # a broken cache entry is recomputed
     started = time.perf_counter()
@@ -82,11 +88,13 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> tuple[OptimumRec
     validation = setup.validation.residuals(setup.full(best_x)[None])[0]
     record = OptimumRecord(case=setup.case.index, loss=best_loss, train_rmse=math.sqrt(best_loss),
                            rmse=float(validation.square().mean().sqrt()), starts=1 + EXTRA_STARTS,
-                           best_start=best_start, seconds=time.perf_counter() - started, cached=False)
+                           best_start=best_start, seconds=time.perf_counter() - started, cached=False,
+                           values=display(setup, best_x))
     if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            doc = {**{k: v for k, v in asdict(record).items() if k not in ("case", "cached")}, "x": best_x.tolist()}
+            doc = {**{k: v for k, v in asdict(record).items() if k not in ("case", "cached", "values")},
+                   "x": best_x.tolist()}
             write_atomically(path, json.dumps(doc).encode())
         except OSError:
             pass  # no cache where the home folder is read-only

@@ -107,7 +107,9 @@ class ResidualRecord:
 @dataclass(frozen=True)
 class OptimumRecord:
     """The reference optimum of a case (:mod:`bench.optimum`): training objective ``loss`` (mm²)
-    and RMSE, the validation RMSE of that solution, how many starts, which won, the seconds."""
+    and RMSE, the validation RMSE of that solution, how many starts, which won, the seconds, and
+    the point (one column per parameter, display units; the ``optimum`` rows of identify.csv are
+    computed there)."""
 
     case: int
     loss: float
@@ -117,6 +119,10 @@ class OptimumRecord:
     best_start: int
     seconds: float
     cached: bool
+    values: dict[str, float] = field(default_factory=dict)  # the optimum itself, as in params.csv (identify.csv)
+
+    def row(self) -> dict[str, Any]:
+        return {**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "values"}, **self.values}
 
 
 @dataclass(frozen=True)
@@ -161,7 +167,7 @@ RECORD_KINDS: dict[str, type] = {
 
 
 def columns(kind: type) -> list[str]:
-    """The CSV columns of a record type (``ParamsRecord``: only the leading ones)."""
+    """The CSV columns of a record type (``ParamsRecord``, ``OptimumRecord``: only the leading ones)."""
     return [f.name for f in fields(kind) if f.name != "values"]
 
 
@@ -209,7 +215,7 @@ def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
         rows["residuals"] += [asdict(r) for r in cell.residuals]
         rows["cases"] += [asdict(c) for c in cell.cases]
         if cell.optimum is not None:
-            rows["optimum"].append(asdict(cell.optimum))
+            rows["optimum"].append(cell.optimum.row())
         rows["identify"] += [asdict(i) for i in cell.identify]
     out = {}
     for name, kind in RECORD_KINDS.items():

@@ -274,7 +274,8 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
                        f"calibration on all rows (the lowest {doc['folds']}-fold cross-validated RMSE):")
         ranked = sorted(doc["candidates"], key=lambda c: c["protocol_rmse"])
         lines += [markdown_table(pd.DataFrame([{
-            "model": c["model"], "parameters": c["parameters"], "paper's protocol (mm)": f"{c['protocol_rmse']:.3f}",
+            "model": c["model"], "parameters (effective)": f"{c['parameters']} ({c.get('effective', c['parameters'])})",
+            "paper's protocol (mm)": f"{c['protocol_rmse']:.3f}",
             "CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}", "CV RMSE, session folds (mm)":
             f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked]))]
     baseline_path = run.path / BASELINE_FILE
@@ -337,7 +338,7 @@ def identifiability_section(run: Run) -> str:
         corr = at_optimum["max_corr"][at_optimum["max_corr_with"] == partner].astype(float).median() if partner \
             else float("nan")
         rows.append({"parameter": name, "role at the start": role,
-                     "combination (first case)": combos.iloc[0] if len(combos) else "",
+                     "combination (in a case that has one)": combos.iloc[0] if len(combos) else "",
                      "std at the optimum": f"{at_optimum['std'].astype(float).median():.4g}"
                                            + ("°" if (at_optimum["kind"] == "angle").any() else " mm"),
                      "strongest correlation": f"{partner} {corr:+.3f}" if partner else ""})

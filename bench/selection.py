@@ -68,24 +68,22 @@ class ParameterSelection:
             raise ValueError("--fix fixes every parameter: nothing is left to estimate")
 
     def user_free(self, names: tuple[str, ...]) -> list[bool]:
-        """The parameters ``--fix``/``--free`` leave free (before ``--params base``)."""
-        self.check(names)
+        """The parameters ``--fix``/``--free`` leave free (before ``--params base``). Names are checked
+        once for the whole data set (:meth:`check`); a per-session parameter that a case lacks is
+        simply not there to fix."""
         if self.free:
             return [n in self.free for n in names]
         return [n not in self.fix for n in names]
 
     def mask(self, model, x0: torch.Tensor) -> ParameterMask:
         """The mask of this selection for ``model`` (a measurement model) starting at ``x0: (p,)``."""
-        from kinematics.identifiability import analyse
+        from kinematics.identifiability import model_identifiability
 
         names = model.layout.names
         free = self.user_free(names)
         if self.params == BASE:
             columns = [i for i, f in enumerate(free) if f]
-            lower, upper = model.layout.bounds(x0)
-            jac = model.jacobian(x0[None])[0][:, columns]  # (m, k)
-            ident = analyse(jac, tuple(names[i] for i in columns), tuple(model.layout.kinds[i] for i in columns),
-                            ((upper - lower) / 2)[columns])
+            ident = model_identifiability(model, x0, free=tuple(free))
             free = [False] * len(names)
             for i in ident.base:
                 free[columns[i]] = True

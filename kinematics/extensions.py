@@ -184,6 +184,9 @@ class Compliance:
     joints = (1, 2)  # 0-based: joints 2 and 3
 
     def parameters(self, context: RowContext) -> tuple[tuple[str, str, float], ...]:
+        if context.lever.shape[0] < 3:
+            raise ValueError(f"the compliance extension models joints 2 and 3; this robot has "
+                             f"{context.lever.shape[0]} joint(s)")
         return tuple((f"compliance{j + 1}", ANGLE, math.radians(2.0)) for j in self.joints)
 
 
@@ -282,10 +285,11 @@ class ExtendedCableModel:
         if self.moves_the_point:
             index = torch.tensor(geometry)
 
-            def distance_of(xg: torch.Tensor) -> torch.Tensor:
-                return self.distance(x.detach().index_copy(1, index, xg))
+            def row_jacobian(row: torch.Tensor) -> torch.Tensor:  # (1, p) -> (1, N, k)
+                return batched_jacobian(lambda xg: self.distance(row.detach().index_copy(1, index, xg)), row[:, index])
 
-            reading, jac_geometry = self.distance(x), batched_jacobian(distance_of, x[:, index])  # (B, N, k)
+            reading = self.distance(x)
+            jac_geometry = torch.cat([row_jacobian(x[b : b + 1]) for b in range(x.shape[0])])  # (B, N, k)
         else:
             r, jac_geometry = self.base.linearize(x[:, : self.layout.n_base])  # (B, N), (B, N, 27)
             reading = r + self.lengths

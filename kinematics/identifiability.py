@@ -152,11 +152,6 @@ class Identifiability:
                 out[self.names[i]] = " ".join(terms)
         return out
 
-    def estimable(self) -> tuple[bool, ...]:
-        """``(p,)`` whether each parameter is in the base set (the ``--params base`` selection)."""
-        base = set(self.base)
-        return tuple(i in base for i in range(self.p))
-
     def correlated_pairs(self, threshold: float = 0.95) -> list[tuple[str, str, float]]:
         """Pairs of base parameters whose estimates correlate beyond ``threshold`` (absolute value),
         strongest first. Members of exact combinations are not listed: :meth:`combinations` says it."""
@@ -253,13 +248,18 @@ def analyse(jacobian: torch.Tensor, names: tuple[str, ...], kinds: tuple[str, ..
 
 
 def model_identifiability(model, x: torch.Tensor, scale: torch.Tensor | None = None,
-                          with_residuals: bool = False) -> Identifiability:
+                          with_residuals: bool = False, free: tuple[bool, ...] | None = None) -> Identifiability:
     """:func:`analyse` of a measurement model (``layout``, ``jacobian``, ``residuals``) at ``x: (p,)``;
     ``scale`` defaults to the half-widths of the layout's bounds; ``with_residuals`` estimates the
-    noise from the residuals at ``x`` (do so at a solution, not at the nominal)."""
+    noise from the residuals at ``x`` (do so at a solution, not at the nominal); ``free: (p,)``
+    analyses only those columns (the parameters a masked problem estimates)."""
     if scale is None:
         lower, upper = model.layout.bounds(x)
         scale = (upper - lower) / 2
     jac = model.jacobian(x[None])[0]  # (m, p)
     residuals = model.residuals(x[None])[0] if with_residuals else None
-    return analyse(jac, model.layout.names, model.layout.kinds, scale, residuals)
+    if free is None:
+        return analyse(jac, model.layout.names, model.layout.kinds, scale, residuals)
+    columns = [i for i, f in enumerate(free) if f]
+    return analyse(jac[:, columns], tuple(model.layout.names[i] for i in columns),
+                   tuple(model.layout.kinds[i] for i in columns), scale[columns], residuals)

@@ -18,7 +18,7 @@ from bench.cli import main
 from bench.data import Dataset, detect_sessions, load_dataset
 from bench.diagnose import diagnose, fit
 from bench.models import case_models
-from kinematics import IRB120
+from kinematics import IRB120, DHTable, PoseSet
 from kinematics.extensions import ExtendedCableModel, RowContext, parse_model
 from kinematics.fk import CandidateTerms, point_kernel
 from kinematics.jacobian import batched_jacobian
@@ -222,3 +222,16 @@ def test_session_offsets_cut_the_robotcali_new_holdout_error(robotcali_new):
     assert sessions.after["rmse"] <= 0.6 * plain.after["rmse"], (plain.after, sessions.after)
     assert sessions.before["rmse"] == pytest.approx(plain.before["rmse"], rel=1e-12)  # the same hold-out rows
     assert any(name.startswith("offset[") for name in sessions.summary()["parameters"])
+
+
+def test_diagnose_without_sessions_and_compliance_on_a_short_arm():
+    """One session: no session folds (NaN), no crash; compliance needs joints 2 and 3."""
+    data, _ = planted((), {}, sessions=False)
+    found = diagnose(data, folds=3, candidates=("cable", "cable+drift"))
+    assert all(math.isnan(c.cv_rmse_grouped) for c in found.candidates)
+    assert not [t for t in found.tests if t.against == "session"]
+    short = DHTable.from_degrees("2R", a=(300, 200), d=(0, 50), alpha_deg=(90, 0), theta_offset_deg=(0, 0))
+    poses = PoseSet.from_angles(short, torch.zeros(5, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="joints 2 and 3"):
+        ExtendedCableModel(poses, torch.ones(5, dtype=torch.float64), ("compliance",),
+                           RowContext.of(poses, (), torch.arange(5), 5))

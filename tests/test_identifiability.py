@@ -112,3 +112,30 @@ def test_bad_input_is_refused():
         analyse(torch.ones(4, 2, dtype=torch.float64), ("a",), ("length",), torch.ones(2))
     with pytest.raises(ValueError, match="non-finite"):
         analyse(torch.full((4, 1), math.nan), ("a",), ("length",), torch.ones(1))
+
+
+def test_identify_records_are_recomputable_from_the_run_folder(tmp_path):
+    """identify.csv's optimum rows follow from optimum.csv's point and cases.csv's training rows."""
+    import pandas as pd
+
+    from bench.cli import main
+    from bench.data import synthetic_dataset
+
+    out = tmp_path / "run"
+    assert main(["run", "--methods", "lm", "--cases", "2", "--out", str(out), "--quiet"]) == 0
+    optimum = pd.read_csv(out / "optimum.csv").set_index("case")
+    cases = pd.read_csv(out / "cases.csv")
+    identify = pd.read_csv(out / "identify.csv", keep_default_na=False, na_values=[""])
+    data = synthetic_dataset()
+    for case in (0, 1):
+        rows = torch.tensor(cases[(cases.case == case) & (cases.role == "train")]["sample"].to_numpy())
+        model = CableModel(data.poses(rows), data.lengths[rows])
+        x = model.layout.from_display(torch.tensor(optimum.loc[case, list(model.layout.names)].to_numpy(float)))
+        ident = model_identifiability(model, x, with_residuals=True)
+        written = identify[(identify.case == case) & (identify.point == "optimum")].set_index("parameter")
+        assert int(written["rank"].iloc[0]) == ident.rank
+        std = [math.degrees(s) if k == "angle" else s for s, k in zip(ident.std, model.layout.kinds)]
+        a = written.loc[list(model.layout.names), "std"].to_numpy(float)
+        # the pseudo-inverse in near-null directions carries rounding of order eps·cond² (cond ~1e7 here)
+        bad = ~np.isclose(a, std, rtol=1e-3, atol=1e-6)
+        assert not bad.any(), (case, [(n, u, v) for n, u, v, b in zip(model.layout.names, a, std, bad) if b])

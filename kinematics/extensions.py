@@ -26,7 +26,7 @@ The cable model predicts the reading ``L = ||P(q) − P_E||``. An extension adds
 Extensions compose (``cable+tool+group``): the point first, then the joint angles, then the
 length steps in the order given. :class:`ExtendedCableModel` is the model of such a spec; it has
 the interface of :class:`kinematics.measurement.CableModel` (``layout``, ``residuals``,
-``jacobian``: closed form where it can be, else forward-mode autodiff; ``subset``, ``fit_anchor``),
+``jacobian``: closed form but with compliance, which uses forward-mode autodiff; ``subset``, ``fit_anchor``),
 so every method and every analysis sees it through the same :class:`optimizers.Problem`. Third parties add extensions
 through the entry-point group ``calbench.extensions`` (a module that registers with
 :func:`register_extension`).
@@ -40,7 +40,7 @@ from importlib.metadata import entry_points
 
 import torch
 
-from kinematics.fk import CandidateTerms, PoseSet, add_angles, flange_jacobian, point_kernel
+from kinematics.fk import CandidateTerms, PoseSet, add_angles, flange_jacobian, point_jacobian, point_kernel
 from kinematics.jacobian import batched_jacobian
 from kinematics.measurement import CableModel
 from kinematics.robot import ANGLE, LENGTH, ParameterLayout
@@ -282,7 +282,10 @@ class ExtendedCableModel:
         autodiff over the geometry's columns only (:func:`batched_jacobian`); the length steps'
         columns in closed form, chained through each step's factor."""
         geometry = self.geometry_columns()
-        if self.moves_the_point:
+        compliant = any(isinstance(part, Compliance) for part in self.parts)
+        if self.moves_the_point and not compliant:  # a tool point: closed form too
+            reading, jac_geometry = self._tool_linearize(x)
+        elif self.moves_the_point:
             index = torch.tensor(geometry)
 
             def row_jacobian(row: torch.Tensor) -> torch.Tensor:  # (1, p) -> (1, N, k)
@@ -302,6 +305,18 @@ class ExtendedCableModel:
                 jac[..., where] = own
                 reading = part.length(reading, x[:, where], self.context)
         return jac
+
+    def _tool_linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The distance to the tool point and its Jacobian in the geometry columns (DH, port, tool),
+        closed form (:func:`kinematics.fk.point_jacobian`): ``(B, N)``, ``(B, N, 4n + 6)``."""
+        where = next(w for part, w in zip(self.parts, self._slices()) if isinstance(part, ToolOffset))
+        n_dh = self.layout.n_dh
+        tip, dp, dt = point_jacobian(self.poses, x, x[:, where])  # (B, N, 3), (B, N, 3, 4n), (B, N, 3, 3)
+        offset = tip - x[:, None, n_dh : n_dh + 3]  # (B, N, 3)
+        distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (B, N, 1)
+        u = offset / distance  # (B, N, 3)
+        along = lambda d: (d * u[..., None]).sum(dim=-2)  # noqa: E731  uᵀ ∂P  (B, N, k)
+        return distance[..., 0], torch.cat([along(dp), -u, along(dt)], dim=-1)
 
     def subset(self, rows) -> ExtendedCableModel:
         return ExtendedCableModel(self.poses.subset(rows), self.lengths[rows], self.names, self.context.subset(rows))

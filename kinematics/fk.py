@@ -209,6 +209,49 @@ def nominal_positions(poses: PoseSet) -> torch.Tensor:
     return positions(poses, zero)[0]
 
 
+def point_jacobian(poses: PoseSet, x: torch.Tensor,
+                   point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A point fixed in the flange frame (``point: (B, 3)`` mm, a tool offset), in the base frame, and
+    its closed-form Jacobians: ``P: (B, N, 3)``, ``∂P/∂(δa, δd, δα, δθ): (B, N, 3, 4n)`` and
+    ``∂P/∂point: (B, N, 3, 3)`` (the flange frame's axes as columns). The formulas of
+    :func:`flange_jacobian` with ``P = o_n + R_n·point``."""
+    robot = poses.robot
+    row_cost = len(poses) * robot.n_joints * 3 * 4 * 3
+    return map_chunks(lambda xc: _point_jacobian_block(robot, poses, xc[:, :-3], xc[:, -3:]),
+                      torch.cat([x[:, : 4 * robot.n_joints], point], dim=1), row_cost, JACOBIAN_CHUNK_ELEMENTS)
+
+
+def _point_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor,
+                          point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    origins, steps, frames, previous = _chain_frames(robot, poses, x)
+    tip = origins[-1] + (frames[-1] @ point[:, None, :, None])[..., 0]  # (B, N, 3)
+    x_axes, z_prev = frames[..., 0], previous[..., 2]  # (n, B, N, 3)
+    d_alpha = torch.linalg.cross(x_axes, tip - origins, dim=-1)
+    d_theta = torch.linalg.cross(z_prev, tip - (origins - steps), dim=-1)
+    dp = torch.cat([x_axes, z_prev, d_alpha, d_theta]).permute(1, 2, 3, 0)  # (B, N, 3, 4n)
+    return tip, dp, frames[-1]
+
+
+def _chain_frames(robot: DHTable, poses: PoseSet, x: torch.Tensor):
+    """The origins ``o_1..o_n``, the steps ``o_i − o_{i−1}``, the rotations ``R_1..R_n`` and
+    ``R_0..R_{n−1}`` of the chain, each ``(n, B, N, 3[, 3])``."""
+    terms = CandidateTerms.of(robot, x)
+    cq, sq = poses.cos_theta[:, None, :], poses.sin_theta[:, None, :]  # (n, 1, N)
+    ct, st = add_angles(cq, sq, terms.cos_dtheta, terms.sin_dtheta)  # (n, B, N)
+    ca, sa = terms.cos_alpha.expand_as(ct), terms.sin_alpha.expand_as(ct)
+    rz_rx = torch.stack(  # Rz(θ) Rx(α), row-major  (n, B, N, 3, 3)
+        [ct, -st * ca, st * sa, st, ct * ca, -ct * sa, torch.zeros_like(ct), sa, ca], dim=-1
+    ).unflatten(-1, (3, 3))
+    chain = [rz_rx[0]]  # R_1 .. R_n  (B, N, 3, 3)
+    for i in range(1, robot.n_joints):
+        chain.append(chain[-1] @ rz_rx[i])
+    frames = torch.stack(chain)  # (n, B, N, 3, 3)
+    previous = torch.cat([torch.eye(3, dtype=x.dtype).expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
+    link = torch.stack([terms.a * ct, terms.a * st, terms.d.expand_as(ct)], dim=-1)  # in frame i-1  (n, B, N, 3)
+    steps = (previous @ link[..., None])[..., 0]  # o_i − o_{i−1}  (n, B, N, 3)
+    return steps.cumsum(0), steps, frames, previous
+
+
 def flange_jacobian(poses: PoseSet, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Flange positions and their closed-form Jacobian in the DH deviations.
 
@@ -236,21 +279,7 @@ def _flange_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor) -> t
     """:func:`flange_jacobian` of one block of rows: ``(B, N, 3)`` and ``(B, 4n, N, 3)``, the
     latter a view of a parameter-major ``(4n, B, N, 3)`` tensor (batch first so that
     blocks concatenate along dim 0)."""
-    terms = CandidateTerms.of(robot, x)
-    cq, sq = poses.cos_theta[:, None, :], poses.sin_theta[:, None, :]  # (n, 1, N)
-    ct, st = add_angles(cq, sq, terms.cos_dtheta, terms.sin_dtheta)  # (n, B, N)
-    ca, sa = terms.cos_alpha.expand_as(ct), terms.sin_alpha.expand_as(ct)
-    rz_rx = torch.stack(  # Rz(θ) Rx(α), row-major  (n, B, N, 3, 3)
-        [ct, -st * ca, st * sa, st, ct * ca, -ct * sa, torch.zeros_like(ct), sa, ca], dim=-1
-    ).unflatten(-1, (3, 3))
-    chain = [rz_rx[0]]  # R_1 .. R_n  (B, N, 3, 3)
-    for i in range(1, robot.n_joints):
-        chain.append(chain[-1] @ rz_rx[i])
-    frames = torch.stack(chain)  # (n, B, N, 3, 3)
-    previous = torch.cat([torch.eye(3, dtype=x.dtype).expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
-    link = torch.stack([terms.a * ct, terms.a * st, terms.d.expand_as(ct)], dim=-1)  # in frame i-1  (n, B, N, 3)
-    steps = (previous @ link[..., None])[..., 0]  # o_i − o_{i−1}  (n, B, N, 3)
-    origins = steps.cumsum(0)  # o_1 .. o_n
+    origins, steps, frames, previous = _chain_frames(robot, poses, x)  # o_1 .. o_n, ...
     flange = origins[-1]  # (B, N, 3)
     x_axes, z_prev = frames[..., 0], previous[..., 2]  # x_i, z_{i−1}  (n, B, N, 3)
     d_alpha = torch.linalg.cross(x_axes, flange - origins, dim=-1)

@@ -126,14 +126,16 @@ def test_an_absent_effect_leaves_the_plain_fit_unchanged(extension):
                                                          extra.tolist()))
 
 
-def test_closed_form_jacobians_match_autodiff():
-    data, truth = planted(("tool", "group", "drift", "scale", "compliance"),
-                          {**EFFECTS["group"], **EFFECTS["scale"], **EFFECTS["tool"]})
-    train, check = case_models(data, torch.arange(0, ROWS, 2), torch.arange(1, ROWS, 7),
-                               "cable+scale+group+drift")
-    x = (truth[: train.layout.size] if truth.numel() >= train.layout.size else truth)[None]
-    x = torch.cat([x[:, :27], torch.full((1, train.layout.size - 27), 0.1, dtype=torch.float64)], dim=1)
-    for model in (train, check):  # check: rows of sessions seen in training and a mean for the others
+@pytest.mark.parametrize("spec", ["cable+scale+group+drift", "cable+tool+group", "cable+compliance+scale"])
+def test_jacobians_match_autodiff(spec):
+    """Closed form (length steps, a tool point) or autodiff over the geometry (compliance), for two
+    points at once, on training rows and on rows of sessions without training rows (the mean)."""
+    data, _ = planted((), {})
+    train, check = case_models(data, torch.arange(0, 120, 2), torch.arange(1, ROWS, 7), spec)
+    start = train.layout.x0(train.fit_anchor())
+    x = torch.stack([start, start]) + 0.1 * torch.rand(2, train.layout.size, generator=torch.Generator().manual_seed(2),
+                                                       dtype=torch.float64)
+    for model in (train, check):
         assert torch.allclose(model.jacobian(x), batched_jacobian(model.residuals, x), rtol=0, atol=1e-9)
 
 

@@ -19,7 +19,7 @@ ADEQUACY = ("diagnose.json", "baseline-records.csv")  # what `table --diagnosis/
 
 
 @pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base",
-                                  "robotcali-new-group"])
+                                  "robotcali-new-group", "robotcali-new-toolgroup"])
 def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
     committed = REFERENCE / name
     for raw in RAW + tuple(a for a in ADEQUACY if (committed / a).is_file()):

@@ -22,11 +22,15 @@ import numpy as np
 import torch
 
 from bench.records import IdentifyRecord
-from kinematics import ANGLE
+from kinematics import ANCHOR, ANGLE, LENGTH, ParameterLayout
 from kinematics.identifiability import COMBINED, DEPENDENT, UNIDENTIFIABLE, Identifiability, model_identifiability
 
 SHOWN = 8
 """At most this many names or combinations in one finding's sentence (the JSON lists them all)."""
+_BOX = ParameterLayout(1)
+BOUND_HALF_WIDTH = {LENGTH: _BOX.length_bound, ANGLE: _BOX.angle_bound_deg, ANCHOR: _BOX.anchor_bound}
+"""The default box of :class:`kinematics.ParameterLayout` by kind in display units (mm, degrees),
+for reports that read the parameters from params.csv."""
 BOUND_SHARE = 1e-3
 """A parameter within this share of its box's width from a bound is on the bound."""
 CORRELATION_LIMIT = 0.95

@@ -24,6 +24,7 @@ from scipy import stats as sps
 
 from bench import paper
 from bench.figures import write_figures
+from bench.identify import BOUND_HALF_WIDTH, BOUND_SHARE, CORRELATION_LIMIT, MEANING
 from bench.selection import ParameterSelection
 from bench.stats import signed_rank_p_from_sums
 from bench.tables import (
@@ -138,6 +139,7 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         model_adequacy_section(run, tables),
         "## Identifiability",
         identifiability_section(run),
+        solution_flags(run, tables.table5_method),
         "## Calibrated DH table (Table 5)",
         tables.markdown["table5"],
         "### Beside the paper's Table 5",
@@ -298,6 +300,52 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
         lines.append("(`calbench table --baseline DIR` with a run of the plain model puts its Table 6 beside "
                      "this one.)")
     return "\n\n".join(lines)
+
+
+def solution_flags(run: Run, method: str) -> str:
+    """What an engineer must know of ``method``'s solutions (the Table 5 method, paper rule) before
+    using them on a controller, from params.csv and identify.csv: DH and port parameters on a bound
+    of the default box (±5 mm, ±8°, the port ±5 mm around its pre-fit, :class:`ParameterLayout`),
+    parameters whose σ at the reference optimum exceeds their estimate (its change from the start),
+    and pairs correlated beyond 0.95 there (:mod:`bench.identify`)."""
+    ident = run.identify
+    params = run.params
+    if not len(ident) or method not in set(params["method"]):
+        return ""
+    optimum = ident[ident["point"] == "optimum"]
+    names = [n for n in dict.fromkeys(optimum["parameter"]) if n in params.columns]
+    kinds = optimum.groupby("parameter")["kind"].first()
+    starts = params[params["method"] == BEFORE].set_index("case")
+    mine = params[params["method"] == method].set_index("case")
+    reported = set(successful(run.records).query("method == @method")["case"])
+    on_bound: dict[str, int] = {}
+    weak: dict[str, int] = {}
+    for case in sorted(reported & set(starts.index) & set(mine.index)):
+        std = optimum[optimum["case"] == case].set_index("parameter")["std"].astype(float)
+        for name in names:
+            if kinds.get(name) not in BOUND_HALF_WIDTH:
+                continue
+            change = abs(float(mine.loc[case, name]) - float(starts.loc[case, name]))
+            if change >= (1 - BOUND_SHARE) * BOUND_HALF_WIDTH[kinds[name]]:
+                on_bound[name] = on_bound.get(name, 0) + 1
+            role = optimum[(optimum["case"] == case) & (optimum["parameter"] == name)]["role"]
+            if len(role) and role.iloc[0] in ("base", "base (combination)") and std.get(name, 0.0) > change:
+                weak[name] = weak.get(name, 0) + 1
+    pairs = optimum[optimum["max_corr"].abs() > CORRELATION_LIMIT]
+    correlated = sorted({tuple(sorted((r.parameter, r.max_corr_with))) for r in pairs.itertuples()})
+    cases = len(reported)
+    listed = lambda counts: ", ".join(  # noqa: E731
+        f"{n} ({k}/{cases})" for n, k in sorted(counts.items(), key=lambda i: -i[1]))
+    pair_text = ", ".join(f"{a}~{b}" for a, b in correlated[:12]) + (
+        f" and {len(correlated) - 12} more" if len(correlated) > 12 else "")
+    findings = (("on a bound of the box (±5 mm, ±8°, port ±5 mm), in how many cases", listed(on_bound), "bound"),
+                ("σ at the reference optimum exceeds the estimate", listed(weak), "insignificant"),
+                (f"correlated beyond {CORRELATION_LIMIT} at the reference optimum (in some case)", pair_text,
+                 "correlated"))
+    lines = [f"**Before using {labels(run.records)[method]}'s table on a controller** (its {cases} cases, the "
+             f"Table 5 method):"]
+    lines += [f"- {what}: " + (f"{found}; {MEANING[kind]}." if found else "none.") for what, found, kind in findings]
+    return "\n".join(lines)
 
 
 def identifiability_section(run: Run) -> str:

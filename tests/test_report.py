@@ -194,3 +194,14 @@ def test_consistent_records_pass_every_check(built):
     report = (built / "report.md").read_text()
     assert "for 15 of 15 successful runs" in report and "for 11 of 11 traced" in report
     assert "MISMATCH" not in report
+
+
+def test_the_report_flags_what_an_engineer_must_know():
+    """report.md flags the Table 5 method's parameters on a bound, insignificant or correlated (the
+    identifiability issue's warnings), from params.csv and identify.csv."""
+    report = (Path(__file__).resolve().parents[1] / "results" / "reference" / "robotcali-new" / "report.md").read_text()
+    flags = report[report.index("table on a controller**"):]
+    bound_line = next(line for line in flags.splitlines() if line.startswith("- on a bound"))
+    assert "dtheta4 (10/10)" in bound_line and "what the bounds allowed" in bound_line
+    assert "σ at the reference optimum exceeds the estimate: da1" in flags
+    assert "correlated beyond 0.95" in flags and "dd2~dd3" in flags

@@ -465,15 +465,21 @@ def cmd_throughput(args: argparse.Namespace) -> int:
     frame = pd.DataFrame(rows)
     shown = frame.assign(residual_ms=frame.residual_ms.map("{:.3f}".format),
                          poses_per_second=frame.poses_per_second.map(lambda v: f"{v / 1e6:.1f} M"),
+                         ceiling_poses_per_second=frame.ceiling_poses_per_second.map(lambda v: f"{v / 1e6:.1f} M"),
+                         fraction_of_ceiling=frame.fraction_of_ceiling.map(lambda v: f"{100 * v:.1f} %"),
                          first_call_seconds=frame.first_call_seconds.map("{:.3f}".format),
                          peak_rss_mib=frame.peak_rss_mib.map("{:.0f}".format))
     kernel = "compiled" if args.compiled else "eager"
     text = (f"Cable residuals, {kernel}, B = 200 x N = 96, {headline['threads']} thread(s): "
             f"{headline['poses_per_second'] / 1e6:.1f} M pose evaluations/s (median; best round "
-            f"{headline['poses_per_second_best'] / 1e6:.1f} M/s). Jacobian B = 1, N = 96: closed form "
+            f"{headline['poses_per_second_best'] / 1e6:.1f} M/s); the C reference of the same formulation "
+            f"({headline['ceiling_note']}): {headline['ceiling_poses_per_second'] / 1e6:.1f} M/s, so the kernel "
+            f"runs at {100 * headline['fraction_of_ceiling']:.1f} % of that ceiling (results agree to "
+            f"{headline['ceiling_max_difference_mm']:.1e} mm). Jacobian B = 1, N = 96: closed form "
             f"{1e3 * headline['jacobian_analytic_seconds']:.3f} ms, torch.func "
             f"{1e3 * headline['jacobian_autodiff_seconds']:.3f} ms ({headline['jacobian_speedup']:.0f}x).\n\n"
-            f"Scaling (median residual time per call; peak RSS of the process so far):\n\n"
+            f"Scaling (median residual time per call; the C ceiling is one thread; peak RSS of the process so "
+            f"far):\n\n"
             f"{markdown_table(shown)}\n")
     print(text)
     if args.out:

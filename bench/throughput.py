@@ -3,11 +3,13 @@
 ``measure_throughput()`` builds a synthetic IRB 120 cable problem (RobotCali-like joint
 ranges), times ``CableModel.residuals`` on ``batch`` parameter sets × ``poses`` poses
 and, optionally, the ``B = 1`` Jacobian in closed form and with ``torch.func``, and
-returns the figures as a dict (for the CLI and the reports).
+returns the figures as a dict (for the CLI and the reports), with the C reference of
+:mod:`bench.ceiling` timed beside it (the machine's ceiling for this formulation).
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from collections.abc import Callable
@@ -46,6 +48,7 @@ def measure_throughput(
     jacobian: bool = True,
     seed: int = 0,
     min_seconds: float = 0.02,
+    ceiling: bool = True,
 ) -> dict:
     """Measures the cable-residual throughput and, with ``jacobian``, the Jacobian timings.
 
@@ -59,7 +62,10 @@ def measure_throughput(
     compilation when compiled), ``residual_seconds, residual_seconds_best,
     poses_per_second, poses_per_second_best`` and, with ``jacobian``,
     ``jacobian_analytic_seconds, jacobian_autodiff_seconds, jacobian_speedup``
-    (``B = 1``, the same poses), ``max_abs_jacobian_difference`` and ``torch``.
+    (``B = 1``, the same poses), ``max_abs_jacobian_difference`` and ``torch``. With ``ceiling``,
+    the C reference of :mod:`bench.ceiling` timed on the same data in the same way:
+    ``ceiling_poses_per_second``, ``fraction_of_ceiling`` (the kernel's median speed over the
+    reference's) and ``ceiling_max_difference_mm``, or NaN and ``ceiling_note`` saying why not.
     """
     previous_threads = torch.get_num_threads()
     if threads is not None:
@@ -90,6 +96,8 @@ def measure_throughput(
             "poses_per_second_best": batch * poses / best,
             "torch": torch.__version__,
         }
+        if ceiling:
+            out.update(_ceiling(model, x, median, repeats, min_seconds))
         if jacobian:
             x1 = x[:1]
             analytic, _ = _timings(lambda: model.jacobian(x1), repeats, min_seconds)
@@ -106,11 +114,28 @@ def measure_throughput(
         torch.set_num_threads(previous_threads)
 
 
+def _ceiling(model: CableModel, x: torch.Tensor, kernel_seconds: float, repeats: int, min_seconds: float) -> dict:
+    """The C reference's speed on ``model`` and ``x`` and the kernel's fraction of it."""
+    from bench.ceiling import reference_kernel
+
+    reference, note = reference_kernel(model.poses, model.lengths)
+    if reference is None:
+        return {"ceiling_poses_per_second": math.nan, "fraction_of_ceiling": math.nan,
+                "ceiling_max_difference_mm": math.nan, "ceiling_note": note}
+    seconds, _ = _timings(lambda: reference(x), repeats, min_seconds)
+    median = statistics.median(seconds)
+    difference = float((reference(x) - model.residuals(x)).abs().max())
+    return {"ceiling_poses_per_second": x.shape[0] * len(model.poses) / median,
+            "fraction_of_ceiling": median / kernel_seconds, "ceiling_max_difference_mm": difference,
+            "ceiling_note": "C, one thread, -O3 -march=native -ffast-math"}
+
+
 def scaling_table(batches: list[int], poses: list[int], threads: list[int], compiled: bool,
                   repeats: int = 7) -> list[dict]:
     """:func:`measure_throughput` over a grid, one row per ``batch × poses × threads``:
-    the residual time (ms, median), poses per second and the process's peak resident
-    memory so far (MiB; it only grows, so read it along the grid in increasing size)."""
+    the residual time (ms, median), poses per second, the C reference's (one thread) and the
+    kernel's fraction of it, and the process's peak resident memory so far (MiB; it only grows,
+    so read it along the grid in increasing size)."""
     import resource
 
     rows = []
@@ -122,6 +147,8 @@ def scaling_table(batches: list[int], poses: list[int], threads: list[int], comp
                 rows.append({
                     "batch": n_batch, "poses": n_poses, "threads": m["threads"], "compiled": compiled,
                     "residual_ms": 1e3 * m["residual_seconds"], "poses_per_second": m["poses_per_second"],
+                    "ceiling_poses_per_second": m["ceiling_poses_per_second"],
+                    "fraction_of_ceiling": m["fraction_of_ceiling"],
                     "first_call_seconds": m["first_call_seconds"],
                     "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 })

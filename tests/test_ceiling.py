@@ -1,0 +1,27 @@
+"""The C reference of the cable kernel (bench.ceiling): the same formulation, the same numbers."""
+
+import torch
+
+from bench.ceiling import reference_kernel
+from bench.throughput import measure_throughput
+from kinematics import IRB120, CableModel, PoseSet
+from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth
+
+
+def test_the_c_reference_computes_the_cable_residuals():
+    generator = torch.Generator().manual_seed(4)
+    truth = random_truth(IRB120, generator)
+    q = random_joint_angles(37, ROBOTCALI_JOINT_RANGES_DEG, generator)
+    model = CableModel(PoseSet.from_angles(IRB120, q), 500 + torch.rand(37, generator=generator, dtype=torch.float64))
+    x = truth.x + 0.01 * torch.randn(5, truth.x.numel(), generator=generator, dtype=torch.float64)
+    reference, note = reference_kernel(model.poses, model.lengths)
+    assert reference is not None, note  # this machine has a C compiler, as the build needs
+    torch.testing.assert_close(reference(x), model.residuals(x), atol=1e-9, rtol=0)
+
+
+def test_throughput_reports_the_fraction_of_the_ceiling():
+    m = measure_throughput(20, 30, repeats=2, compiled=False, threads=1, jacobian=False, min_seconds=0.001)
+    assert m["ceiling_max_difference_mm"] < 1e-9
+    assert m["fraction_of_ceiling"] > 0
+    speeds = m["poses_per_second"] / m["ceiling_poses_per_second"]
+    assert abs(speeds - m["fraction_of_ceiling"]) < 1e-12 * max(1.0, speeds)

@@ -96,10 +96,13 @@ def _library() -> ctypes.CDLL | None:
     from bench.optimum import cache_directory
 
     key = hashlib.sha256((SOURCE + " ".join(FLAGS) + compiler).encode()).hexdigest()[:16]
-    folder = cache_directory() or Path(tempfile.gettempdir())
-    target = folder / "ceiling" / f"cable-{key}.so"
-    if not target.is_file():
+    target = (cache_directory() or Path(tempfile.gettempdir())) / "ceiling" / f"cable-{key}.so"
+    try:
         target.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only home: build where temporary files go
+        target = Path(tempfile.gettempdir()) / "calbench-ceiling" / f"cable-{key}.so"
+        target.parent.mkdir(parents=True, exist_ok=True)
+    if not target.is_file():
         with tempfile.TemporaryDirectory() as work:
             source = Path(work) / "cable.c"
             source.write_text(SOURCE)

@@ -1,13 +1,18 @@
 """The C reference of the cable kernel (bench.ceiling): the same formulation, the same numbers."""
 
+import pytest
 import torch
 
-from bench.ceiling import reference_kernel
+from bench.ceiling import _compiler, reference_kernel
 from bench.throughput import measure_throughput
 from kinematics import IRB120, CableModel, PoseSet
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth
 
 
+needs_cc = pytest.mark.skipif(_compiler() is None, reason="no C compiler on this machine (the ceiling needs one)")
+
+
+@needs_cc
 def test_the_c_reference_computes_the_cable_residuals():
     generator = torch.Generator().manual_seed(4)
     truth = random_truth(IRB120, generator)
@@ -15,10 +20,11 @@ def test_the_c_reference_computes_the_cable_residuals():
     model = CableModel(PoseSet.from_angles(IRB120, q), 500 + torch.rand(37, generator=generator, dtype=torch.float64))
     x = truth.x + 0.01 * torch.randn(5, truth.x.numel(), generator=generator, dtype=torch.float64)
     reference, note = reference_kernel(model.poses, model.lengths)
-    assert reference is not None, note  # this machine has a C compiler, as the build needs
+    assert reference is not None, note
     torch.testing.assert_close(reference(x), model.residuals(x), atol=1e-9, rtol=0)
 
 
+@needs_cc
 def test_throughput_reports_the_fraction_of_the_ceiling():
     m = measure_throughput(20, 30, repeats=2, compiled=False, threads=1, jacobian=False, min_seconds=0.001)
     assert m["ceiling_max_difference_mm"] < 1e-9

@@ -8,7 +8,6 @@ from bench.throughput import measure_throughput
 from kinematics import IRB120, CableModel, PoseSet
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth
 
-
 needs_cc = pytest.mark.skipif(_compiler() is None, reason="no C compiler on this machine (the ceiling needs one)")
 
 

@@ -95,3 +95,24 @@ def test_measure_throughput_reports_consistent_figures():
     assert out["poses_per_second"] == pytest.approx(20 * 24 / out["residual_seconds"])
     assert out["max_abs_jacobian_difference"] < 1e-9
     assert out["jacobian_speedup"] == pytest.approx(out["jacobian_autodiff_seconds"] / out["jacobian_analytic_seconds"])
+
+
+@pytest.mark.parametrize("batch, poses", [(200, 96), (1000, 1042)])
+@pytest.mark.benchmark(group="cable residuals, one thread, against the C ceiling")
+def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses):
+    """The speed issue's two sizes on one thread: the eager kernel (timed) and the C reference of
+    the same formulation (bench.ceiling, timed by ``calbench throughput``), which must agree."""
+    from bench.ceiling import reference_kernel
+
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(7)
+    truth = random_truth(IRB120, gen)
+    q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
+    model = CableModel(PoseSet.from_angles(IRB120, q), simulate_cable_lengths(IRB120, q, truth, 0.02, gen),
+                       compile_mode="off")
+    x = truth.x + 0.01 * torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64)
+    r = benchmark(model.residuals, x)
+    reference, note = reference_kernel(model.poses, model.lengths)
+    if reference is not None:
+        torch.testing.assert_close(reference(x), r, atol=1e-9, rtol=0)
+    benchmark.extra_info.update(batch=batch, poses=poses, ceiling=note or "C, one thread")

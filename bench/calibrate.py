@@ -82,7 +82,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     if len(train_rows) < 2 * parameters:
         raise ValueError(f"{len(train_rows)} training rows are too few for {parameters} parameters "
                          f"(at least {2 * parameters}); lower --holdout or measure more poses")
-    x0 = train.layout.x0(train.fit_anchor())
+    x0 = train.start()
     full = Problem.from_model(train, x0)
     params.check(train.layout.names)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)

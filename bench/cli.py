@@ -596,7 +596,10 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     from kinematics.extensions import parse_model
 
     for candidate in candidates:
-        parse_model(candidate)
+        try:
+            parse_model(candidate)
+        except ValueError as err:
+            raise ValueError(f"--candidates: {err}".replace("--model must", "a model must")) from None
     bar, step = _progress(args, len(candidates), f"diagnose {dataset.name}")
     found = diagnose(dataset, folds=args.folds, seed=args.seed, candidates=candidates,
                      on_step=lambda model: step(model, 0))

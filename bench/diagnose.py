@@ -158,7 +158,7 @@ class Diagnosis:
 
 def fit(model) -> tuple[torch.Tensor, float]:
     """The bounded LM to tight convergence from the model's start (nominal, fitted port, zero extensions)."""
-    x0 = model.layout.x0(model.fit_anchor())
+    x0 = model.start()
     return solve_bounded(Problem.from_model(model, x0), x0, ftol=FTOL, max_iter=MAX_ITER)
 
 

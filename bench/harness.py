@@ -153,7 +153,7 @@ def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = Parame
     """The case's training and validation models (``model``, :mod:`bench.models`) and its problem,
     built from the data afresh."""
     train, validation = case_models(dataset, case.train, case.validation, model)
-    x0 = train.layout.x0(train.fit_anchor())
+    x0 = train.start()
     problem = Problem.from_model(train, x0)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
     return CaseSetup(case, problem if mask.is_full else problem.masked(mask), train, validation, mask)
@@ -207,11 +207,11 @@ def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
                   for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
     base = {"status": REFERENCE, "message": "nominal DH, anchor fitted on the training set", "seconds": 0.0,
             "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
-    cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, setup.full(setup.problem.x0), base,
-                          cases=split)
+    start = setup.full(setup.problem.x0)  # (p,)
+    cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, start, base, cases=split)
     identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
     optimum, x_optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
-    identify = (identify_records(case.index, "start", model_identifiability(setup.train, setup.full(setup.problem.x0)))
+    identify = (identify_records(case.index, "start", model_identifiability(setup.train, start))
                 + identify_records(case.index, "optimum", model_identifiability(setup.train, setup.full(x_optimum),
                                                                                  with_residuals=True)))
     return dataclasses.replace(cell, optimum=optimum, identify=identify)

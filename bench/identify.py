@@ -156,7 +156,7 @@ def analyse_poses(model, spec: str, stop, seed: int, limits) -> Analysis:
     from optimizers import Problem, make
     from optimizers.run import run_one
 
-    x0 = model.layout.x0(model.fit_anchor())
+    x0 = model.start()
     problem = Problem.from_model(model, x0)
     outcome = run_one(make(spec), problem, stop, seed, limits)
     if not outcome.usable or outcome.result is None:

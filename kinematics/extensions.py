@@ -206,13 +206,17 @@ class ExtendedCableModel:
     context: RowContext
     layout: ParameterLayout = field(init=False)
     parts: tuple = field(init=False)
+    slices: tuple[slice, ...] = field(init=False)  # each part's columns in the parameter vector
 
     def __post_init__(self) -> None:
         known = extensions()
         parts = tuple(known[name]() for name in self.names)
-        extra = tuple(p for part in parts for p in part.parameters(self.context))
+        groups = [part.parameters(self.context) for part in parts]
+        layout = ParameterLayout(self.poses.robot.n_joints, with_anchor=True, extra=tuple(p for g in groups for p in g))
+        ends = [layout.n_base + sum(len(g) for g in groups[: k + 1]) for k in range(len(groups))]
         object.__setattr__(self, "parts", parts)
-        object.__setattr__(self, "layout", ParameterLayout(self.poses.robot.n_joints, with_anchor=True, extra=extra))
+        object.__setattr__(self, "layout", layout)
+        object.__setattr__(self, "slices", tuple(slice(end - len(g), end) for end, g in zip(ends, groups)))
         if self.lengths.shape != (len(self.poses),):
             raise ValueError(f"need one cable length per pose: {tuple(self.lengths.shape)} vs {len(self.poses)} poses")
 
@@ -221,18 +225,10 @@ class ExtendedCableModel:
         """The plain cable model of the same rows."""
         return CableModel(self.poses, self.lengths)
 
-    def _slices(self) -> list[slice]:
-        start, out = self.layout.n_base, []
-        for part in self.parts:
-            width = len(part.parameters(self.context))
-            out.append(slice(start, start + width))
-            start += width
-        return out
-
     def predicted(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → the predicted readings ``(B, N)`` mm."""
         reading = self.distance(x)
-        for part, where in zip(self.parts, self._slices()):
+        for part, where in zip(self.parts, self.slices):
             if hasattr(part, "length"):
                 reading = part.length(reading, x[:, where], self.context)
         return reading
@@ -245,7 +241,7 @@ class ExtendedCableModel:
     def geometry_columns(self) -> list[int]:
         """The parameters the distance depends on: the DH deviations, the port, tool and compliance."""
         columns = list(range(self.layout.n_base))
-        for part, where in zip(self.parts, self._slices()):
+        for part, where in zip(self.parts, self.slices):
             if not hasattr(part, "length"):
                 columns += list(range(where.start, where.stop))
         return columns
@@ -255,8 +251,7 @@ class ExtendedCableModel:
         robot, n = self.poses.robot, self.poses.robot.n_joints
         terms = CandidateTerms.of(robot, x)
         point = x.new_zeros(x.shape[0], 3)
-        slices = self._slices()
-        for part, where in zip(self.parts, slices):
+        for part, where in zip(self.parts, self.slices):
             if isinstance(part, ToolOffset):
                 point = point + x[:, where]
             elif isinstance(part, Compliance):
@@ -278,9 +273,9 @@ class ExtendedCableModel:
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, N, p)``. The distance's columns in closed form
-        (:meth:`CableModel.linearize`) when no extension moves the point, else by forward-mode
-        autodiff over the geometry's columns only (:func:`batched_jacobian`); the length steps'
-        columns in closed form, chained through each step's factor."""
+        (:meth:`CableModel.linearize`, or :meth:`_tool_linearize` with a tool point), by forward-mode
+        autodiff over the geometry's columns only with compliance (:func:`batched_jacobian`); the
+        length steps' columns in closed form, chained through each step's factor."""
         geometry = self.geometry_columns()
         compliant = any(isinstance(part, Compliance) for part in self.parts)
         if self.moves_the_point and not compliant:  # a tool point: closed form too
@@ -298,7 +293,7 @@ class ExtendedCableModel:
             reading = r + self.lengths
         jac = x.new_zeros(x.shape[0], len(self.poses), self.layout.size)
         jac[..., geometry] = jac_geometry
-        for part, where in zip(self.parts, self._slices()):
+        for part, where in zip(self.parts, self.slices):
             if hasattr(part, "length"):
                 factor, own = part.length_jacobian(reading, x[:, where], self.context)
                 jac = jac * factor
@@ -309,7 +304,7 @@ class ExtendedCableModel:
     def _tool_linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The distance to the tool point and its Jacobian in the geometry columns (DH, port, tool),
         closed form (:func:`kinematics.fk.point_jacobian`): ``(B, N)``, ``(B, N, 4n + 6)``."""
-        where = next(w for part, w in zip(self.parts, self._slices()) if isinstance(part, ToolOffset))
+        where = next(w for part, w in zip(self.parts, self.slices) if isinstance(part, ToolOffset))
         n_dh = self.layout.n_dh
         tip, dp, dt = point_jacobian(self.poses, x, x[:, where])  # (B, N, 3), (B, N, 3, 4n), (B, N, 3, 3)
         offset = tip - x[:, None, n_dh : n_dh + 3]  # (B, N, 3)
@@ -324,3 +319,7 @@ class ExtendedCableModel:
     def fit_anchor(self, iterations: int = 20) -> torch.Tensor:
         """The port of the plain model's fit (:meth:`CableModel.fit_anchor`): the extensions start at zero."""
         return self.base.fit_anchor(iterations)
+
+    def start(self) -> torch.Tensor:
+        """``(p,)`` the start of a calibration: :meth:`CableModel.start`, the extensions at zero."""
+        return self.layout.x0(self.fit_anchor())

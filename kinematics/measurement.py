@@ -156,6 +156,11 @@ class CableModel:
                 break
         return anchor
 
+    def start(self) -> torch.Tensor:
+        """``(p,)`` the start of a calibration (the paper's "before"): zero DH deviation and the
+        port fitted with the nominal robot (:meth:`fit_anchor`)."""
+        return self.layout.x0(self.fit_anchor())
+
     def _check_anchor_identifiable(self, centred: torch.Tensor) -> None:
         """``centred: (N, 3)`` nominal flange positions about their centroid must span 3-D space."""
         robot, n_poses = self.poses.robot, len(self.poses)

@@ -43,6 +43,9 @@ def test_methods_lists_registered_with_descriptions(capsys):
     (["run", "--cases", "0"], "--cases must be at least 1"),
     (["run", "--case-size", "5000"], "a case needs 5000"),
     (["run", "--robot", "/no/robot.toml"], "robot file not found"),
+    (["run", "--model", "cable+wobble"], "unknown model extension(s) 'wobble'; known: compliance"),
+    (["run", "--fix", "dalpha7"], "--fix: no parameter named dalpha7"),
+    (["diagnose", "--candidates", "cable,nope"], "--candidates: a model must start with 'cable'"),
 ])
 def test_bad_input_gives_a_message_not_a_traceback(argv, message, capsys, tmp_path):
     assert main(argv + ["--out", str(tmp_path / "r"), "--quiet"]) == 2

@@ -99,7 +99,7 @@ def test_a_length_scale_is_the_arm_scaled_and_recovered_when_the_lengths_are_kno
     roles = dict(zip(extended.layout.names, model_identifiability(extended, truth).roles()))
     assert roles["length_scale"] != "base"
     lengths_known = tuple(not n.startswith(("da", "dd")) for n in extended.layout.names)
-    start = torch.cat([truth[:24], extended.layout.x0(extended.fit_anchor())[24:]])
+    start = torch.cat([truth[:24], extended.start()[24:]])
     problem = Problem.from_model(extended, start).masked(ParameterMask(lengths_known, start))
     x, loss = solve_bounded(problem, problem.x0, ftol=1e-14, max_iter=300)
     assert math.sqrt(loss) < 1e-6
@@ -132,7 +132,7 @@ def test_jacobians_match_autodiff(spec):
     points at once, on training rows and on rows of sessions without training rows (the mean)."""
     data, _ = planted((), {})
     train, check = case_models(data, torch.arange(0, 120, 2), torch.arange(1, ROWS, 7), spec)
-    start = train.layout.x0(train.fit_anchor())
+    start = train.start()
     x = torch.stack([start, start]) + 0.1 * torch.rand(2, train.layout.size, generator=torch.Generator().manual_seed(2),
                                                        dtype=torch.float64)
     for model in (train, check):

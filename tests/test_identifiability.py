@@ -90,7 +90,7 @@ def test_irb120_cable_rank_and_known_dependencies(robotcali_new):
     effect; δd1 trades with the port height, δd2 with δd3 (parallel z axes), δθ1 with the port
     turned about the base z axis."""
     model = CableModel(dataset.poses(), dataset.lengths)
-    ident = model_identifiability(model, model.layout.x0(model.fit_anchor()))
+    ident = model_identifiability(model, model.start())
     roles = dict(zip(model.layout.names, ident.roles()))
     assert ident.rank == 20
     assert {n for n, r in roles.items() if r == UNIDENTIFIABLE} == {"dalpha6", "dtheta6"}

@@ -81,21 +81,29 @@ MEANING = {
 }
 
 
+def on_a_bound(x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """``(p,)`` bool: within :data:`BOUND_SHARE` of the box's width from a bound."""
+    width = (upper - lower).clamp_min(1e-300)
+    return ((x - lower) <= BOUND_SHARE * width) | ((upper - x) <= BOUND_SHARE * width)
+
+
+def insignificant(role: str, std: float, change: float) -> bool:
+    """A parameter the data do estimate (a base one) whose σ exceeds its change from the start."""
+    return role not in (UNIDENTIFIABLE, DEPENDENT) and std > change
+
+
 def solution_warnings(ident: Identifiability, x: torch.Tensor, x0: torch.Tensor, lower: torch.Tensor,
                       upper: torch.Tensor) -> list[Finding]:
     """What an engineer must know of the solution ``x: (p,)`` (started at ``x0``, box ``lower, upper``)
     given ``ident``, the identifiability at ``x`` with the noise of its residuals."""
     names, roles = ident.names, ident.roles()
-    width = (upper - lower).clamp_min(1e-300)
-    on_bound = ((x - lower) <= BOUND_SHARE * width) | ((upper - x) <= BOUND_SHARE * width)
     found = []
-    bound = tuple(n for n, b in zip(names, on_bound.tolist()) if b)
+    bound = tuple(n for n, b in zip(names, on_a_bound(x, lower, upper).tolist()) if b)
     if bound:
         found.append(Finding("bound", bound, f"{len(bound)} of {len(names)} parameters on a bound "
                                              f"({listing(bound)}): {MEANING['bound']}"))
     change = (x - x0).abs().numpy()
-    weak = tuple(n for i, n in enumerate(names) if roles[i] not in (UNIDENTIFIABLE, DEPENDENT)
-                 and ident.std[i] > change[i])
+    weak = tuple(n for i, n in enumerate(names) if insignificant(roles[i], float(ident.std[i]), float(change[i])))
     if weak:
         found.append(Finding("insignificant", weak, f"σ exceeds the estimate for {len(weak)} parameters "
                                                     f"({listing(weak)}): {MEANING['insignificant']}"))

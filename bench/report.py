@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 from scipy import stats as sps
 
 from bench import paper
 from bench.figures import write_figures
-from bench.identify import BOUND_HALF_WIDTH, BOUND_SHARE, CORRELATION_LIMIT, MEANING
+from bench.identify import BOUND_HALF_WIDTH, CORRELATION_LIMIT, MEANING, insignificant, on_a_bound
 from bench.selection import ParameterSelection
 from bench.stats import signed_rank_p_from_sums
 from bench.tables import (
@@ -46,6 +47,7 @@ from bench.tables import (
     theta_cell,
     write_tables,
 )
+from kinematics import ParameterLayout
 from optimizers import StopRule
 
 SIGNIFICANCE = 0.05
@@ -320,16 +322,18 @@ def solution_flags(run: Run, method: str) -> str:
     reported = set(successful(run.records).query("method == @method")["case"])
     on_bound: dict[str, int] = {}
     weak: dict[str, int] = {}
+    base = set(ParameterLayout(len(run.env["nominal_dh"]["a"])).names)  # the extensions have boxes of their own
+    boxed = [n for n in names if n in base]  # DH deviations and the port
+    half = torch.tensor([BOUND_HALF_WIDTH[kinds[n]] for n in boxed], dtype=torch.float64)
     for case in sorted(reported & set(starts.index) & set(mine.index)):
-        std = optimum[optimum["case"] == case].set_index("parameter")["std"].astype(float)
-        for name in names:
-            if kinds.get(name) not in BOUND_HALF_WIDTH:
-                continue
-            change = abs(float(mine.loc[case, name]) - float(starts.loc[case, name]))
-            if change >= (1 - BOUND_SHARE) * BOUND_HALF_WIDTH[kinds[name]]:
+        at = optimum[optimum["case"] == case].set_index("parameter")
+        start = torch.tensor(starts.loc[case, boxed].to_numpy(float))
+        value = torch.tensor(mine.loc[case, boxed].to_numpy(float))
+        for name, bound, change in zip(boxed, on_a_bound(value, start - half, start + half).tolist(),
+                                       (value - start).abs().tolist()):
+            if bound:
                 on_bound[name] = on_bound.get(name, 0) + 1
-            role = optimum[(optimum["case"] == case) & (optimum["parameter"] == name)]["role"]
-            if len(role) and role.iloc[0] in ("base", "base (combination)") and std.get(name, 0.0) > change:
+            if name in at.index and insignificant(at.loc[name, "role"], float(at.loc[name, "std"]), change):
                 weak[name] = weak.get(name, 0) + 1
     pairs = optimum[optimum["max_corr"].abs() > CORRELATION_LIMIT]
     correlated = sorted({tuple(sorted((r.parameter, r.max_corr_with))) for r in pairs.itertuples()})

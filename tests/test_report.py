@@ -205,3 +205,11 @@ def test_the_report_flags_what_an_engineer_must_know():
     assert "dtheta4 (10/10)" in bound_line and "what the bounds allowed" in bound_line
     assert "σ at the reference optimum exceeds the estimate: da1" in flags
     assert "correlated beyond 0.95" in flags and "dd2~dd3" in flags
+
+
+def test_the_flags_leave_extension_parameters_to_their_own_boxes():
+    """Per-session offsets (±20 mm) and the tool point (±50 mm) are not judged by the DH box."""
+    report = (Path(__file__).resolve().parents[1] / "results" / "reference" / "robotcali-new-toolgroup"
+              / "report.md").read_text()
+    bound_line = next(line for line in report.splitlines() if line.startswith("- on a bound"))
+    assert "PEy" in bound_line and "offset[" not in bound_line and "tool_" not in bound_line

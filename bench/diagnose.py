@@ -242,12 +242,17 @@ def cross_validated_rmse(dataset: Dataset, spec: str, held_out: list[torch.Tenso
     for test in held_out:
         keep = torch.ones(len(dataset), dtype=torch.bool)
         keep[test] = False
-        train, check = case_models(dataset, everything[keep], test, spec)
-        x, _ = fit(train)
-        fold = check.residuals(x[None])[0].square()
+        fold = held_out_squares(dataset, spec, everything[keep], test)
         squared += float(fold.sum())
         per_fold.append(math.sqrt(float(fold.mean())))
     return math.sqrt(squared / len(dataset)), standard_error(per_fold)
+
+
+def held_out_squares(dataset: Dataset, spec: str, train_rows: torch.Tensor, test_rows: torch.Tensor) -> torch.Tensor:
+    """``(k,)`` squared residuals of ``test_rows`` predicted by ``spec`` fitted on ``train_rows``."""
+    train, check = case_models(dataset, train_rows, test_rows, spec)
+    x, _ = fit(train)
+    return check.residuals(x[None])[0].square()
 
 
 def standard_error(values: list[float]) -> float:
@@ -255,17 +260,15 @@ def standard_error(values: list[float]) -> float:
 
 
 def protocol_rmse(dataset: Dataset, spec: str, seed: int) -> tuple[float, float]:
-    """Mean validation RMSE over :data:`PROTOCOL_CASES` cases of the paper's protocol (or of cases
-    of all rows but a fifth, on a data set smaller than a case)."""
+    """Mean validation RMSE over :data:`PROTOCOL_CASES` cases of the paper's protocol, and its standard
+    error (on a data set smaller than a case, each case draws all its rows)."""
     from bench.harness import Protocol, make_cases
 
     size = min(120, len(dataset))
     protocol = Protocol(cases=PROTOCOL_CASES, case_size=size, seed=seed)
     values = []
     for case in make_cases(len(dataset), protocol):
-        train, check = case_models(dataset, case.train, case.validation, spec)
-        x, _ = fit(train)
-        values.append(float(check.residuals(x[None])[0].square().mean().sqrt()))
+        values.append(float(held_out_squares(dataset, spec, case.train, case.validation).mean().sqrt()))
     return float(np.mean(values)), standard_error(values)
 
 
@@ -295,6 +298,7 @@ def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[
                                      n * math.log(rss / n) + k * math.log(n)))
         if on_step is not None:
             on_step(spec)
+
     def choose(score, error) -> str:
         best = min(scores, key=score)
         near = [c for c in scores if score(c) <= score(best) + error(best)]

@@ -620,6 +620,41 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from bench.store import SweepStore
+    from bench.sweep import load_sweep, plan_cells
+    from bench.sweep_runner import dry_run_text, robot_of, run_sweep
+
+    if args.jobs < 1 or args.threads < 1:
+        raise ValueError(f"--jobs and --threads must be at least 1, got {args.jobs} and {args.threads}")
+    spec = load_sweep(args.sweep_file)
+    out = args.out or Path("results") / "sweeps" / spec.name
+    if args.dry_run:
+        done = SweepStore(out).done_ids() if out.is_dir() else set()
+        print(dry_run_text(spec, plan_cells(spec, robot_of(spec)), done, args.jobs, probe=not args.no_probe))
+        return 0
+    limits = _limits(args)
+    outcome = run_sweep(spec, out, args.argv, backend=args.backend, workers=args.jobs, threads=args.threads,
+                        address=args.address, quiet=args.quiet, timeout=limits.timeout, memory_bytes=limits.memory_bytes
+                        if args.backend == "local" else None)
+    if outcome.interrupted:
+        import shlex
+
+        print(f"calbench: interrupted; {outcome.done_before + outcome.computed} of {outcome.planned} cells are kept "
+              f"in {out}; continue with:\n  {shlex.join(['calbench', *args.argv])}", file=sys.stderr)
+        return INTERRUPTED
+    print(f"sweep {spec.name}: {outcome.planned} cells, {outcome.done_before} done before, {outcome.computed} "
+          f"computed ({outcome.failed} failed) in {outcome.seconds:.1f} s on {args.backend} with {args.jobs} "
+          f"worker(s)")
+    if not args.no_report:
+        from bench.sweep_report import build_sweep_report
+
+        report = build_sweep_report(out)
+        print(f"report: {report}")
+    print(f"sweep folder: {out}")
+    return 0
+
+
 def cmd_methods(args: argparse.Namespace) -> int:
     from optimizers import available, describe, paper_methods
 
@@ -754,6 +789,31 @@ def build_parser() -> argparse.ArgumentParser:
     diagnose.add_argument("--out", type=Path, default=Path("results") / "diagnose",
                           help="output folder (default: results/diagnose)")
     diagnose.set_defaults(handler=cmd_diagnose)
+    sweep = sub.add_parser(
+        "sweep", help="run a grid of cells (data, methods with hyper-parameters, protocols, seeds) from a TOML file",
+        description="Run every cell of a sweep file (one method on one case of one data set under one protocol "
+                    "point) that is not done yet, locally or on Ray, into a sweep folder: a checkpoint per finished "
+                    "cell, then one Parquet store (store/<kind>.parquet) and report.md with figures. The same "
+                    "command resumes a sweep stopped at any point. The file format: README, 'Sweeps'.")
+    sweep.add_argument("sweep_file", type=Path, help="the sweep file (TOML)")
+    sweep.add_argument("--out", type=Path, default=None, help="sweep folder (default: results/sweeps/<name>)")
+    sweep.add_argument("--backend", choices=("local", "ray"), default="local",
+                       help="local processes (default) or Ray (pip install -e '.[ray]')")
+    sweep.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                       help=f"workers: local processes, or the CPUs of a local Ray (default: {os.cpu_count() or 1}, "
+                            f"the cores here)")
+    sweep.add_argument("--address", default=None,
+                       help="with --backend ray: the address of a running Ray cluster (default: start a local one)")
+    sweep.add_argument("--threads", type=int, default=1, help="torch threads per worker (default: 1)")
+    sweep.add_argument("--dry-run", action="store_true",
+                       help="print the cell count and an estimate of the time (times one case of each method here); "
+                            "runs nothing")
+    sweep.add_argument("--no-probe", action="store_true", help="with --dry-run: the cell count alone, no timing")
+    sweep.add_argument("--no-report", action="store_true", help="do not build report.md and the figures at the end")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_limit_arguments(sweep, "one cell may take before it is recorded as 'timeout'", "one cell may allocate before it is recorded as failed (local "
+                                "backend)", " shared by the jobs")
+    sweep.set_defaults(handler=cmd_sweep)
     methods = sub.add_parser("methods", help="list the registered methods")
     methods.set_defaults(handler=cmd_methods)
     return parser

@@ -204,25 +204,32 @@ class Cell:
         )
 
 
+def cell_rows(cell: Cell) -> dict[str, list[dict[str, Any]]]:
+    """The rows ``cell`` adds to each raw table (:data:`RECORD_KINDS` order; a kind it has none of: ``[]``)."""
+    return {"records": [asdict(cell.record)],
+            "params": [] if cell.params is None else [cell.params.row()],
+            "traces": [asdict(t) for t in cell.traces],
+            "residuals": [asdict(r) for r in cell.residuals],
+            "cases": [asdict(c) for c in cell.cases],
+            "optimum": [] if cell.optimum is None else [cell.optimum.row()],
+            "identify": [asdict(i) for i in cell.identify]}
+
+
+def frame_of(kind: type, rows: list[dict[str, Any]], leading: tuple[str, ...] = ()) -> pd.DataFrame:
+    """The table of ``rows`` of record type ``kind``: ``leading`` columns, then the type's, then any others
+    (parameter names)."""
+    frame = pd.DataFrame(rows)
+    first = [*leading, *(c for c in columns(kind) if c not in leading)]
+    return frame.reindex(columns=first + [c for c in frame.columns if c not in first])
+
+
 def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
     """The raw tables of ``cells`` (in the given order), columns from the record types."""
     rows: dict[str, list] = {name: [] for name in RECORD_KINDS}
     for cell in cells:
-        rows["records"].append(asdict(cell.record))
-        if cell.params is not None:
-            rows["params"].append(cell.params.row())
-        rows["traces"] += [asdict(t) for t in cell.traces]
-        rows["residuals"] += [asdict(r) for r in cell.residuals]
-        rows["cases"] += [asdict(c) for c in cell.cases]
-        if cell.optimum is not None:
-            rows["optimum"].append(cell.optimum.row())
-        rows["identify"] += [asdict(i) for i in cell.identify]
-    out = {}
-    for name, kind in RECORD_KINDS.items():
-        frame = pd.DataFrame(rows[name])
-        leading = columns(kind)
-        out[name] = frame.reindex(columns=leading + [c for c in frame.columns if c not in leading])
-    return out
+        for name, part in cell_rows(cell).items():
+            rows[name] += part
+    return {name: frame_of(kind, rows[name]) for name, kind in RECORD_KINDS.items()}
 
 
 def reported_mask(records: pd.DataFrame) -> pd.Series:
@@ -240,6 +247,7 @@ def failed_record(method: str, paper_id: str, case: int, stop_rule: str, status:
 
 __all__ = [
     "BEFORE", "FAILED", "REFERENCE", "RECORD_STATUSES", "REPORTED_STATUSES", "MethodRecord", "ParamsRecord",
-    "TraceRecord", "ResidualRecord", "CaseRecord", "IdentifyRecord", "Cell", "RECORD_KINDS", "columns", "frames",
+    "TraceRecord", "ResidualRecord", "CaseRecord", "IdentifyRecord", "Cell", "RECORD_KINDS", "cell_rows", "columns",
+    "frame_of", "frames",
     "failed_record", "reported_mask",
 ]

@@ -1,0 +1,169 @@
+"""Where a sweep's cells run: this process, a local process pool (the default), or Ray.
+
+Every executor takes the cells to compute (:class:`bench.sweep.CellTask`) and hands each finished
+one to ``on_done(key, cell)`` in the calling process, as soon as it is back; the caller
+checkpoints it there (:meth:`bench.store.SweepStore.put`). A cell's records depend only on its
+task (:func:`bench.sweep.run_cell`: fresh data, a seeded generator, one torch thread unless told
+otherwise), so they are the same whichever executor, worker count or order computed them.
+
+* ``local`` with one worker runs the cells in this process.
+* ``local`` with ``workers > 1``: a ``spawn`` process pool (:class:`concurrent.futures.ProcessPoolExecutor`).
+  Workers ignore SIGINT (the parent decides) and die with the parent (``PR_SET_PDEATHSIG``). A worker
+  that dies (a segfault, the OOM killer) breaks the pool: the cells in flight are retried once in a
+  fresh pool, and a cell that breaks it again is recorded as failed.
+* ``ray``: one Ray task per cell (``num_cpus=1``) on the cluster at ``address``, or on a local Ray
+  started here with ``workers`` CPUs; file data sets go through the object store once, so the nodes
+  need calbench installed but not the files. A task whose worker dies is retried by Ray
+  (``max_retries``), then recorded as failed. The memory guard is left to Ray's own monitor.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import replace
+
+from bench.records import Cell, failed_record
+from bench.sweep import CellKey, CellTask, run_cell
+
+BACKENDS = ("local", "ray")
+RAY_RETRIES = 2
+OnDone = Callable[[CellKey, Cell], None]
+
+
+def _crashed(task: CellTask, why: str) -> Cell:
+    from optimizers import FAILED, EvaluationCounts
+
+    key = task.key
+    return Cell(failed_record(key.method, "", key.case, key.stop_rule, FAILED, why, 0.0, EvaluationCounts()))
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _pool_worker_start(threads: int) -> None:
+    from bench.harness import _worker_start
+
+    _worker_start(threads)
+
+
+def _pool_cell(task: CellTask) -> tuple[CellKey, Cell]:
+    return run_cell(task)
+
+
+def run_here(tasks: list[CellTask], on_done: OnDone, threads: int = 1) -> None:
+    _set_threads(threads)
+    for task in tasks:
+        on_done(*run_cell(task))
+
+
+def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int = 1) -> None:
+    """The cells on ``workers`` local processes (in this process when ``workers`` is 1)."""
+    if workers <= 1:
+        run_here(tasks, on_done, threads)
+        return
+    import multiprocessing
+
+    queue = list(reversed(tasks))  # popped from the end: the plan's order
+    attempts: dict[str, int] = {}
+    while queue:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_pool_worker_start, initargs=(threads,))
+        running: dict[Future, CellTask] = {}
+        broken = False
+        try:
+            while queue or running:
+                while queue and len(running) < 2 * workers and not broken:
+                    task = queue.pop()
+                    running[pool.submit(_pool_cell, task)] = task
+                if not running:
+                    break
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    task = running.pop(future)
+                    try:
+                        on_done(*future.result())
+                    except BrokenProcessPool:
+                        broken = True
+                        attempts[task.key.cell] = attempts.get(task.key.cell, 0) + 1
+                        if attempts[task.key.cell] >= 2:
+                            on_done(task.key, _crashed(task, "the worker process died running this cell twice "
+                                                             "(a crash or the out-of-memory killer)"))
+                        else:
+                            queue.append(task)
+                if broken and not running:
+                    break
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
+            raise
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _ray_cell(task: CellTask, dataset, threads: int) -> tuple[CellKey, Cell]:
+    _set_threads(threads)
+    return run_cell(task, dataset)
+
+
+def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int = 1, address: str | None = None) -> None:
+    """The cells as Ray tasks on the cluster at ``address`` (``ray.init(address=...)``), or on a local Ray
+    with ``workers`` CPUs started here (and shut down after)."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--backend ray needs Ray: pip install -e '.[ray]' (or pip install 'calbench[ray]')") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        options = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING,
+                   "configure_logging": True}
+        if address:
+            ray.init(address=address, **options)
+        else:
+            ray.init(num_cpus=workers, **options)
+    pending: dict = {}
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(_ray_cell)
+        datasets: dict[str, object] = {}
+        for task in tasks:
+            ref = None
+            if not task.source.is_synthetic:
+                from bench.sweep import cell_dataset
+
+                if task.source.sha256 not in datasets:
+                    datasets[task.source.sha256] = ray.put(cell_dataset(task.source, task.robot, 0, 0.0))
+                ref = datasets[task.source.sha256]
+            pending[remote.remote(replace(task, memory_bytes=None), ref, threads)] = task
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=min(len(pending), 8), timeout=0.5)
+            for ref in ready:
+                task = pending.pop(ref)
+                try:
+                    on_done(*ray.get(ref))
+                except (ray.exceptions.WorkerCrashedError, ray.exceptions.RayTaskError,
+                        ray.exceptions.NodeDiedError) as err:
+                    on_done(task.key, _crashed(task, f"the Ray task failed {RAY_RETRIES + 1} times: "
+                                                     f"{type(err).__name__}: {str(err).splitlines()[0]}"))
+    except BaseException:
+        for ref in list(pending):
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def run_cells(tasks: list[CellTask], on_done: OnDone, backend: str = "local", workers: int = 1, threads: int = 1,
+              address: str | None = None) -> None:
+    """The cells on ``backend`` (:data:`BACKENDS`)."""
+    if backend == "local":
+        run_local(tasks, on_done, workers, threads)
+    elif backend == "ray":
+        run_ray(tasks, on_done, workers, threads, address)
+    else:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")

@@ -1,0 +1,449 @@
+"""Sweeps: a grid of cells described in a TOML file, each cell content-addressed.
+
+A *cell* is one method (or the ``before`` baseline with its reference optimum) on one case of
+one data set under one protocol point. A sweep file spans a grid of them::
+
+    name = "size-noise"
+    robot = "irb120"                   # or a DH table TOML file (relative to the sweep file)
+    data = ["synthetic"]               # "synthetic" and/or data files (relative to the sweep file)
+    methods = ["paper", {name = "lm", mu0 = [0.01, 1.0]}]   # --methods lists; a table is a grid
+    seeds = 20                         # n: seeds 0..n-1; or a list of seeds
+    cases = 1                          # cases drawn per seed (default 1)
+    case_size = [40, 60, 120, 500]     # default 120
+    train_fraction = 0.8               # one value or a list
+    noise_mm = [0.01, 0.05, 0.2]       # synthetic data only (default 0.05)
+    stop = ["paper", {rule = "relative", rtol = 1e-5}]      # rules with the CLI's defaults, or tables
+    model = "cable"                    # measurement models (bench.models), one or a list
+
+Every axis takes one value or a list; the grid is their product (``noise_mm`` applies to the
+synthetic data alone: a file's cells do not multiply by it). Interpretations, as for
+``calbench table``: the seed draws the cases and seeds the methods, and on synthetic data it
+also draws the robot instance (its true deviations and poses; :func:`bench.data.synthetic_dataset`),
+so seeds are instances as in COCO. Case ``k`` of a seed is the ``k``-th draw of
+:func:`bench.harness.make_cases` whatever ``cases`` is, so adding cases or seeds keeps the cells done.
+
+A cell's id (:attr:`CellKey.cell`) is the sha256 of everything its records depend on: the data
+(the file's checksum, or the synthetic seed, noise and rows), the robot's DH table, the method
+spec, the protocol point (case size, train fraction, stop rule with its settings, model), the
+seed and the case, and :data:`CELL_FORMAT`. The same cell in two sweeps, on two backends or in
+a rerun is the same id and is computed once (:mod:`bench.store`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import sys
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field, fields
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+CELL_FORMAT = 1
+"""Raised when what a cell computes changes for the same inputs, so old cells are not reused."""
+BEFORE = "before"
+DEFAULT_NOISE_MM = 0.05  # bench.data.SYNTHETIC_NOISE_MM (named here so that --help imports no torch)
+SYNTHETIC = "synthetic"
+STOP_DEFAULTS = {"paper": {"tol": 1e-3, "max_iter": 60, "patience": 1},
+                 "relative": {"rtol": 1e-4, "window": 5, "max_iter": 400},
+                 "budget": {"budget": 50_000, "max_iter": 100_000}}
+"""The stop rules a sweep file names, with the CLI's defaults (``calbench table --help``)."""
+KEYS = {"name", "robot", "data", "methods", "seeds", "cases", "case_size", "train_fraction", "noise_mm", "stop",
+        "model"}
+
+
+class SweepError(ValueError):
+    """A sweep file that cannot be run as written, with the file and the key."""
+
+
+@dataclass(frozen=True)
+class CellKey:
+    """What a cell is: its grid coordinates (the leading columns of every table of the store) and
+    its content id ``cell``. ``scenario`` labels the data set the cell runs on (the data, the
+    synthetic noise, a model other than the plain cable one); ``noise_mm`` is NaN for a file."""
+
+    cell: str
+    scenario: str
+    data: str
+    data_sha256: str
+    noise_mm: float
+    robot: str
+    model: str
+    method: str
+    case_size: int
+    train_fraction: float
+    stop_rule: str
+    seed: int
+    case: int
+
+
+KEY_COLUMNS = tuple(f.name for f in fields(CellKey))
+PROBLEM_COLUMNS = ("scenario", "model", "case_size", "train_fraction", "stop_rule", "seed", "case")
+"""The columns that name one problem (one case of one scenario under one protocol point): the unit over
+which methods are ranked."""
+
+
+@dataclass(frozen=True)
+class DataSource:
+    """A data set of the sweep: ``synthetic`` (``noise_mm``; an instance per seed) or a file (``path``,
+    ``sha256``, ``rows``)."""
+
+    name: str
+    path: str | None = None
+    sha256: str = ""
+    rows: int = 0
+    noise_mm: float = math.nan
+
+    @property
+    def is_synthetic(self) -> bool:
+        return self.path is None
+
+
+@dataclass(frozen=True)
+class CellTask:
+    """What a worker needs to compute a cell: its key, the robot, where the data come from, the stop
+    rule's settings, and the per-cell limits (``--timeout`` seconds and ``--memory-limit`` bytes, ``None`` for
+    none; not part of the cell's id)."""
+
+    key: CellKey
+    robot: Any  # kinematics.DHTable (not imported here, so that --help imports no torch)
+    source: DataSource
+    stop: dict
+    timeout: float | None = None
+    memory_bytes: int | None = None
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep file: every axis as a tuple (the grid is their product)."""
+
+    name: str
+    robot: str
+    robot_path: str | None
+    data: tuple[DataSource, ...]
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    cases: int
+    case_sizes: tuple[int, ...]
+    train_fractions: tuple[float, ...]
+    noise_levels: tuple[float, ...]
+    stops: tuple[dict, ...]
+    models: tuple[str, ...]
+    text: str = field(default="", compare=False)  # the sweep file as written
+
+    def describe(self) -> dict:
+        """The spec as plain data (``sweep.json``)."""
+        return {k: v for k, v in asdict(self).items() if k != "text"}
+
+
+def _where(path: Path, key: str) -> str:
+    return f"{path}: {key}"
+
+
+def _list(doc: dict, key: str, default: list, path: Path) -> list:
+    value = doc.get(key, default)
+    values = list(value) if isinstance(value, list) else [value]
+    if not values:
+        raise SweepError(f"{_where(path, key)} is an empty list; give at least one value")
+    return values
+
+
+def _typed(values: list, kind: type, path: Path, key: str, positive: bool = True) -> tuple:
+    out = []
+    for value in values:
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise SweepError(f"{_where(path, key)} takes {kind.__name__} values, got {value!r}")
+        if kind is float and not math.isfinite(value):
+            raise SweepError(f"{_where(path, key)} takes finite numbers, got {value!r}")
+        if positive and value <= 0:
+            raise SweepError(f"{_where(path, key)} takes positive values, got {value!r}")
+        out.append(value)
+    if len(set(out)) != len(out):
+        raise SweepError(f"{_where(path, key)} repeats a value ({out})")
+    return tuple(out)
+
+
+def _method_grid(entry: dict, path: Path) -> list[str]:
+    """The specs of a method table: ``{name = "lm", mu0 = [0.01, 1.0]}`` → ``lm:mu0=0.01``, ``lm:mu0=1.0``."""
+    if not isinstance(entry.get("name"), str):
+        raise SweepError(f"{_where(path, 'methods')}: a method table needs name = \"<method>\", got {entry!r}")
+    settings = {k: v if isinstance(v, list) else [v] for k, v in entry.items() if k != "name"}
+    keys = sorted(settings)
+    specs = []
+    for combination in itertools.product(*(settings[k] for k in keys)):
+        pairs = ",".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in zip(keys, combination))
+        specs.append(f"{entry['name']}:{pairs}" if pairs else entry["name"])
+    return specs
+
+
+def _methods(values: list, path: Path) -> tuple[str, ...]:
+    from optimizers import parse_methods
+
+    specs: list[str] = []
+    for entry in values:
+        if isinstance(entry, str):
+            specs.append(entry)
+        elif isinstance(entry, dict):
+            specs += _method_grid(entry, path)
+        else:
+            raise SweepError(f"{_where(path, 'methods')} takes method lists and method tables, got {entry!r}")
+    expanded = []
+    for spec in specs:
+        try:
+            expanded += parse_methods(spec)
+        except (ValueError, KeyError) as err:
+            raise SweepError(f"{_where(path, 'methods')}: {err.args[0] if err.args else err}") from None
+    if BEFORE in expanded:
+        raise SweepError(f"{_where(path, 'methods')}: 'before' is the baseline every case has; do not list it")
+    try:
+        return tuple(parse_methods(",".join(expanded)))  # one check for repeats across the entries
+    except ValueError as err:
+        raise SweepError(f"{_where(path, 'methods')}: {err}") from None
+
+
+def _stops(values: list, path: Path) -> tuple[dict, ...]:
+    from optimizers import StopRule
+
+    stops = []
+    for entry in values:
+        settings = {"rule": entry} if isinstance(entry, str) else dict(entry) if isinstance(entry, dict) else None
+        if settings is None or settings.get("rule") not in STOP_DEFAULTS:
+            raise SweepError(f"{_where(path, 'stop')} takes rules out of {', '.join(STOP_DEFAULTS)} or tables "
+                             f"{{rule = ..., <setting> = ...}}, got {entry!r}")
+        rule = settings.pop("rule")
+        unknown = sorted(set(settings) - set(STOP_DEFAULTS[rule]))
+        if unknown:
+            raise SweepError(f"{_where(path, 'stop')}: the {rule} rule has no setting {', '.join(unknown)} "
+                             f"(it takes {', '.join(STOP_DEFAULTS[rule])})")
+        full = {"rule": rule, **STOP_DEFAULTS[rule], **settings}
+        try:
+            stop_rule(full)
+        except (ValueError, TypeError) as err:
+            raise SweepError(f"{_where(path, 'stop')}: {err}") from None
+        stops.append(StopRule(**full).describe())
+    rules = [s["rule"] for s in stops]
+    if len(set(rules)) != len(rules):
+        raise SweepError(f"{_where(path, 'stop')} names a rule twice ({', '.join(rules)}); the records tell cells "
+                         f"apart by the rule's name, so run a second setting of one rule as its own sweep")
+    return tuple(stops)
+
+
+def stop_rule(settings: dict):
+    """The :class:`optimizers.StopRule` of a stop entry (``StopRule.describe()`` form)."""
+    from optimizers import StopRule
+
+    return StopRule(**settings)
+
+
+def _data_source(entry: Any, base: Path, path: Path, robot) -> list[DataSource]:
+    if not isinstance(entry, str):
+        raise SweepError(f"{_where(path, 'data')} takes 'synthetic' or data file paths, got {entry!r}")
+    if entry == SYNTHETIC:
+        return [DataSource(SYNTHETIC)]
+    from bench.data import DataError, load_dataset
+
+    file = (base / entry).resolve()
+    try:
+        dataset = load_dataset(str(file), robot=robot)
+    except (DataError, FileNotFoundError, ValueError) as err:
+        raise SweepError(f"{_where(path, 'data')}: {err}") from None
+    return [DataSource(dataset.name, str(file), dataset.sha256 or "", len(dataset))]
+
+
+def load_sweep(path: str | Path) -> SweepSpec:
+    """Reads and checks a sweep file; raises :class:`SweepError` naming the file and key of what is wrong."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+        doc = tomllib.loads(text)
+    except OSError as err:
+        raise SweepError(f"{path}: cannot read the sweep file ({err.strerror or err})") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SweepError(f"{path}: not valid TOML ({err})") from None
+    unknown = sorted(set(doc) - KEYS)
+    if unknown:
+        raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)}; a sweep file takes {', '.join(sorted(KEYS))}")
+    base = path.parent
+    from kinematics import robot_from_spec
+
+    robot_spec = doc.get("robot", "irb120")
+    if not isinstance(robot_spec, str):
+        raise SweepError(f"{_where(path, 'robot')} takes 'irb120' or a DH table file, got {robot_spec!r}")
+    robot_path = None
+    if robot_spec.lower().replace("-", "") not in ("irb120", "abbirb120"):
+        robot_path = str((base / robot_spec).resolve())
+    try:
+        robot = robot_from_spec(robot_path or robot_spec)
+    except (OSError, ValueError, KeyError) as err:
+        raise SweepError(f"{_where(path, 'robot')}: {err}") from None
+    data = tuple(s for entry in _list(doc, "data", [SYNTHETIC], path) for s in _data_source(entry, base, path, robot))
+    if len({(s.name, s.sha256) for s in data}) != len(data):
+        raise SweepError(f"{_where(path, 'data')} names a data set twice")
+    seeds_doc = doc.get("seeds", 10)
+    if isinstance(seeds_doc, int) and not isinstance(seeds_doc, bool):
+        if seeds_doc < 1:
+            raise SweepError(f"{_where(path, 'seeds')} must be at least 1, got {seeds_doc}")
+        seeds = tuple(range(seeds_doc))
+    else:
+        seeds = _typed(_list(doc, "seeds", [], path), int, path, "seeds", positive=False)
+        if min(seeds) < 0:
+            raise SweepError(f"{_where(path, 'seeds')} takes seeds ≥ 0, got {min(seeds)}")
+    cases = doc.get("cases", 1)
+    if not isinstance(cases, int) or isinstance(cases, bool) or cases < 1:
+        raise SweepError(f"{_where(path, 'cases')} takes a number of cases per seed ≥ 1, got {cases!r}")
+    models = tuple(_list(doc, "model", ["cable"], path))
+    from kinematics.extensions import parse_model
+
+    for model in models:
+        try:
+            parse_model(model)
+        except (ValueError, KeyError, TypeError) as err:
+            raise SweepError(f"{_where(path, 'model')}: {err.args[0] if err.args else err}") from None
+    name = doc.get("name", path.stem)
+    if not isinstance(name, str) or not name.strip():
+        raise SweepError(f"{_where(path, 'name')} takes a text label, got {name!r}")
+    spec = SweepSpec(
+        name=name.strip(), robot=robot.name, robot_path=robot_path, data=data,
+        methods=_methods(_list(doc, "methods", ["paper"], path), path), seeds=seeds, cases=cases,
+        case_sizes=_typed(_list(doc, "case_size", [120], path), int, path, "case_size"),
+        train_fractions=_typed(_list(doc, "train_fraction", [0.8], path), float, path, "train_fraction"),
+        noise_levels=_typed(_list(doc, "noise_mm", [DEFAULT_NOISE_MM], path), float, path, "noise_mm",
+                            positive=False),
+        stops=_stops(_list(doc, "stop", ["paper"], path), path), models=models, text=text)
+    if min(spec.noise_levels) < 0:
+        raise SweepError(f"{_where(path, 'noise_mm')} takes noise levels ≥ 0 mm, got {min(spec.noise_levels)}")
+    check_protocols(spec, robot, path)
+    return spec
+
+
+def check_protocols(spec: SweepSpec, robot, path: Path) -> None:
+    """Refuses a grid point that some data set or model cannot serve (too few rows, too few training
+    rows for the parameters) before any cell runs."""
+    import torch
+
+    from bench.harness import Protocol
+    from bench.models import case_models
+
+    for source, model, size, fraction in itertools.product(spec.data, spec.models, spec.case_sizes,
+                                                           spec.train_fractions):
+        dataset = cell_dataset(source, robot, spec.seeds[0], spec.noise_levels[0])
+        everything = torch.arange(len(dataset))
+        parameters = case_models(dataset, everything, everything[:1], model)[0].layout.size
+        try:
+            Protocol(cases=spec.cases, case_size=size, train_fraction=fraction, model=model).check(
+                len(dataset), parameters=parameters)
+        except ValueError as err:
+            message = str(err).replace("--case-size", "case_size")
+            raise SweepError(f"{path}: case_size {size}, train_fraction {fraction} on {source.name} "
+                             f"({model}): {message}") from None
+
+
+def _robot_identity(robot) -> dict:
+    return {"name": robot.name, "a": list(robot.a), "d": list(robot.d), "alpha": list(robot.alpha),
+            "theta_offset": list(robot.theta_offset)}
+
+
+def content_id(parts: dict) -> str:
+    """The sha256 of ``parts`` as canonical JSON (sorted keys; floats as ``repr``, which round-trips)."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def scenario_label(source: DataSource, noise_mm: float, model: str) -> str:
+    label = f"{source.name} σ={noise_mm:g} mm" if source.is_synthetic else source.name
+    return label if model == "cable" else f"{label} [{model}]"
+
+
+def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
+    """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
+    seed, case; ``before`` first, then the methods)."""
+    from bench.data import SYNTHETIC_ROWS
+
+    tasks = []
+    robot_id = _robot_identity(robot)
+    for source, model in itertools.product(spec.data, spec.models):
+        for noise in spec.noise_levels if source.is_synthetic else (math.nan,):
+            for size, fraction, stop, seed, case in itertools.product(
+                    spec.case_sizes, spec.train_fractions, spec.stops, spec.seeds, range(spec.cases)):
+                data_id = ({"synthetic": {"seed": seed, "noise_mm": noise, "rows": SYNTHETIC_ROWS}}
+                           if source.is_synthetic else {"file": source.name, "sha256": source.sha256})
+                for method in (BEFORE, *spec.methods):
+                    parts = {"format": CELL_FORMAT, "data": data_id, "robot": robot_id, "method": method,
+                             "protocol": {"case_size": size, "train_fraction": fraction, "stop": stop,
+                                          "model": model, "params": "all", "seed": seed}, "case": case}
+                    key = CellKey(cell=content_id(parts), scenario=scenario_label(source, noise, model),
+                                  data=source.name, data_sha256=source.sha256, noise_mm=noise, robot=robot.name,
+                                  model=model, method=method, case_size=size, train_fraction=fraction,
+                                  stop_rule=stop["rule"], seed=seed, case=case)
+                    tasks.append(CellTask(key, robot, source, stop))
+    return tasks
+
+
+@lru_cache(maxsize=64)
+def _synthetic(seed: int, noise_mm: float, robot):
+    from bench.data import synthetic_dataset
+
+    return synthetic_dataset(seed=seed, noise_mm=noise_mm, robot=robot)
+
+
+@lru_cache(maxsize=8)
+def _file(path: str, robot):
+    from bench.data import load_dataset
+
+    return load_dataset(path, robot=robot)
+
+
+def cell_dataset(source: DataSource, robot, seed: int, noise_mm: float):
+    """The data set of a cell (cached per process): the synthetic instance of ``seed`` with ``noise_mm``, or
+    the file, checked against the checksum the sweep was planned with."""
+    if source.is_synthetic:
+        return _synthetic(seed, noise_mm, robot)
+    assert source.path is not None
+    dataset = _file(source.path, robot)
+    if source.sha256 and dataset.sha256 != source.sha256:
+        raise ValueError(f"{source.path} changed since the sweep was planned (sha256 {dataset.sha256}, "
+                         f"planned {source.sha256})")
+    return dataset
+
+
+def run_cell(task: CellTask, dataset=None):
+    """Computes one cell (in whichever process runs it) and returns ``(key, Cell)``; a failure, also of
+    the set-up, is a failed record, never an exception. ``dataset``: the cell's data set when the caller
+    has it (Ray's object store), else it is built or read here."""
+    from bench.harness import Protocol, before_cell, make_cases, method_cell
+    from bench.records import Cell, failed_record
+    from optimizers import FAILED, EvaluationCounts
+    from optimizers.run import CellLimits
+
+    key = task.key
+    try:
+        if dataset is None:
+            dataset = cell_dataset(task.source, task.robot, key.seed, key.noise_mm)
+        protocol = Protocol(cases=key.case + 1, case_size=key.case_size, train_fraction=key.train_fraction,
+                            seed=key.seed, stop=stop_rule(task.stop), model=key.model)
+        case = make_cases(len(dataset), protocol)[key.case]
+        if key.method == BEFORE:
+            return key, before_cell(dataset, case, protocol)
+        return key, method_cell(dataset, case, key.method, protocol, CellLimits(task.timeout, task.memory_bytes))
+    except Exception as err:  # noqa: BLE001 - a cell that cannot be set up is recorded, the sweep goes on
+        message = f"the cell could not be set up: {type(err).__name__}: {err}"
+        return key, Cell(failed_record(key.method, "", key.case, key.stop_rule, FAILED, message, 0.0,
+                                       EvaluationCounts()))
+
+
+def counts_by(tasks: Iterable[CellTask], column: str) -> dict:
+    """How many cells have each value of a key column (for ``--dry-run``)."""
+    out: dict = {}
+    for task in tasks:
+        value = getattr(task.key, column)
+        out[value] = out.get(value, 0) + 1
+    return out

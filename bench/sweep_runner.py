@@ -1,0 +1,196 @@
+"""``calbench sweep``: plan a sweep file's cells, run the missing ones, keep every finished one.
+
+:func:`run_sweep` opens (or reopens) the sweep folder under its lock, writes the sweep file, the
+parsed grid and the plan, skips every cell whose id is done already (in the store or
+checkpointed), runs the others on the chosen backend (:mod:`bench.executors`) with a progress
+bar over the whole sweep, checkpoints each cell the moment it is back, and at the end merges
+the checkpoints into the Parquet store (:mod:`bench.store`). A sweep killed at any point
+(SIGKILL included) resumes with the same command and computes each cell once.
+
+:func:`estimate` (``--dry-run``) times one case of each method in this process, on the grid's
+middle case size, and scales it by each cell's training rows (the methods' cost grows about
+linearly with them), divided by the workers.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pandas as pd
+
+from bench.store import ENV, PLAN, SWEEP_FILE, SWEEP_JSON, SweepStore, write_json
+from bench.sweep import BEFORE, KEY_COLUMNS, CellTask, SweepSpec, counts_by, plan_cells, run_cell
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    """What one invocation did: cells planned, done before it, computed by it, failed among those."""
+
+    planned: int
+    done_before: int
+    computed: int
+    failed: int
+    seconds: float
+    interrupted: bool = False
+
+
+def robot_of(spec: SweepSpec):
+    from kinematics import robot_from_spec
+
+    return robot_from_spec(spec.robot_path or spec.robot)
+
+
+def n_train(task: CellTask) -> int:
+    return round(task.key.train_fraction * task.key.case_size)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    seconds: float  # wall time of the remaining cells on the workers
+    probe_seconds: dict[str, float]  # method → seconds of its probe cell
+    probe_rows: int  # training rows of the probe case
+
+
+def estimate(tasks: list[CellTask], workers: int) -> Estimate:
+    """Times one cell per method (and ``before``) on the grid's middle case size in this process, without
+    the optimum cache, and scales each remaining cell by its training rows."""
+    if not tasks:
+        return Estimate(0.0, {}, 0)
+    sizes = sorted({t.key.case_size for t in tasks})
+    middle = sizes[len(sizes) // 2]
+    first = tasks[0].key
+    probes = {}
+    for task in tasks:
+        k = task.key
+        if (k.case_size, k.scenario, k.seed, k.case, k.stop_rule, k.train_fraction) == \
+                (middle, first.scenario, first.seed, first.case, first.stop_rule, first.train_fraction):
+            probes.setdefault(k.method, task)
+    cache = os.environ.get("CALBENCH_CACHE")
+    os.environ["CALBENCH_CACHE"] = "off"
+    try:
+        seconds = {}
+        for method, task in probes.items():
+            started = time.perf_counter()
+            run_cell(task)
+            seconds[method] = time.perf_counter() - started
+    finally:
+        if cache is None:
+            os.environ.pop("CALBENCH_CACHE", None)
+        else:
+            os.environ["CALBENCH_CACHE"] = cache
+    rows = n_train(next(iter(probes.values())))
+    fallback = statistics.median(seconds.values())
+    total = sum(seconds.get(t.key.method, fallback) * n_train(t) / rows for t in tasks)
+    return Estimate(total / max(workers, 1), seconds, rows)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers: int, probe: bool = True) -> str:
+    """What ``--dry-run`` prints: the grid, the cell count (done and remaining) and, with ``probe``,
+    the time estimate."""
+    remaining = [t for t in tasks if t.key.cell not in done]
+    methods = counts_by(tasks, "method")
+    lines = [f"sweep {spec.name}: {len(tasks)} cells = {len(tasks) // len(methods)} cases × "
+             f"({len(methods) - 1} methods + before); {len(tasks) - len(remaining)} done, {len(remaining)} to run",
+             f"  data: {', '.join(s.name for s in spec.data)}; robot: {spec.robot}; models: {', '.join(spec.models)}",
+             f"  case sizes: {', '.join(map(str, spec.case_sizes))}; train fractions: "
+             f"{', '.join(f'{f:g}' for f in spec.train_fractions)}; noise (synthetic): "
+             f"{', '.join(f'{n:g} mm' for n in spec.noise_levels)}; stop: {', '.join(s['rule'] for s in spec.stops)}",
+             f"  seeds: {len(spec.seeds)} ({spec.seeds[0]}..{spec.seeds[-1]}), {spec.cases} case(s) each; methods: "
+             f"{', '.join(m for m in methods if m != BEFORE)}"]
+    if probe and remaining:
+        guess = estimate(remaining, workers)
+        timed = ", ".join(f"{m} {s:.2f} s" for m, s in guess.probe_seconds.items())
+        lines.append(f"estimate: about {_duration(guess.seconds)} on {workers} worker(s) (one case of each method "
+                     f"timed here with {guess.probe_rows} training rows: {timed}; scaled by each cell's rows)")
+    return "\n".join(lines)
+
+
+def _write_plan(folder: Path, spec: SweepSpec, tasks: list[CellTask]) -> None:
+    from bench.rundir import write_atomically
+
+    write_atomically(folder / SWEEP_FILE, spec.text.encode())
+    write_json(folder / SWEEP_JSON, {"format": 1, "name": spec.name, "cells": len(tasks), "grid": spec.describe()})
+    plan = pd.DataFrame([asdict(t.key) for t in tasks], columns=list(KEY_COLUMNS))
+    temp = folder / f".{PLAN}.tmp"
+    plan.to_parquet(temp, index=False, engine="pyarrow")
+    os.replace(temp, folder / PLAN)
+
+
+def _environment(folder: Path, argv: list[str], invocation: dict) -> dict:
+    import json
+
+    from bench.environment import environment
+
+    path = folder / ENV
+    history = []
+    if path.is_file():
+        try:
+            history = json.loads(path.read_text()).get("invocations", [])
+        except ValueError:
+            history = []
+    return {**environment(argv), "invocations": [*history, invocation]}
+
+
+def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local", workers: int = 1,
+              threads: int = 1, address: str | None = None, quiet: bool = False, timeout: float | None = 600.0,
+              memory_bytes: int | None = None) -> SweepOutcome:
+    """Runs every cell of ``spec`` not done yet into the sweep folder ``out``; see the module docstring."""
+    from tqdm import tqdm
+
+    from bench.executors import run_cells
+    from bench.records import REPORTED_STATUSES
+    from optimizers.run import RunInterrupted, stop_on_signals
+
+    started = time.perf_counter()
+    tasks = [replace(t, timeout=timeout, memory_bytes=memory_bytes) for t in plan_cells(spec, robot_of(spec))]
+    with SweepStore(out) as store:
+        _write_plan(store.folder, spec, tasks)
+        done = store.done_ids()
+        todo = [t for t in tasks if t.key.cell not in done]
+        done_before = len(tasks) - len(todo)
+        if done_before and not quiet:
+            print(f"resuming: {done_before} of {len(tasks)} cells are done", file=sys.stderr)
+        bar = tqdm(total=len(tasks), initial=done_before, unit="cell", desc=spec.name, disable=quiet,
+                   file=sys.stderr, smoothing=0.05)
+        failed = computed = 0
+
+        def on_done(key, cell) -> None:
+            nonlocal failed, computed
+            store.put(key, cell)
+            computed += 1
+            record = cell.record
+            if record.status not in REPORTED_STATUSES or not math.isfinite(record.rmse):
+                failed += 1
+            bar.set_postfix_str(f"failed {failed}, remaining {len(todo) - computed}")
+            bar.update()
+
+        interrupted = False
+        try:
+            with stop_on_signals():
+                run_cells(todo, on_done, backend, workers, threads, address)
+        except RunInterrupted:
+            interrupted = True
+        bar.close()
+        invocation = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "backend": backend,
+                      "workers": workers, "threads": threads, "address": address, "planned": len(tasks),
+                      "done_before": done_before, "computed": computed, "failed": failed,
+                      "seconds": time.perf_counter() - started, "interrupted": interrupted}
+        write_json(store.folder / ENV, _environment(store.folder, argv, invocation))
+        if not interrupted:
+            store.compact()
+    return SweepOutcome(len(tasks), done_before, computed, failed, time.perf_counter() - started, interrupted)

@@ -404,6 +404,11 @@ def cmd_table(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from bench.report import build_report
     from bench.rundir import RunFolder, validate_run
+    from bench.sweep_report import build_sweep_report, is_sweep_folder
+
+    if is_sweep_folder(args.run_dir):
+        print(f"report: {build_sweep_report(args.run_dir, allow_partial=args.allow_partial)}")
+        return 0
 
     problems = validate_run(args.run_dir)
     if problems and not args.allow_partial:
@@ -707,7 +712,8 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser("report", help="rebuild the tables, figures and report.md of a run folder",
                             description="Rebuild every table, figure and report.md from a run folder's raw records "
                                         "(no optimizer runs).")
-    report.add_argument("run_dir", type=Path, help="a run folder written by 'calbench run' or 'calbench table'")
+    report.add_argument("run_dir", type=Path, help="a run folder written by 'calbench run' or 'calbench table', or a "
+                                                   "sweep folder written by 'calbench sweep'")
     _add_report_options(report)
     report.add_argument("--linear-y", action="store_true", help="linear RMSE axis in Fig. 4 (default: log)")
     report.add_argument("--allow-partial", action="store_true",
@@ -811,8 +817,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--no-probe", action="store_true", help="with --dry-run: the cell count alone, no timing")
     sweep.add_argument("--no-report", action="store_true", help="do not build report.md and the figures at the end")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_limit_arguments(sweep, "one cell may take before it is recorded as 'timeout'", "one cell may allocate before it is recorded as failed (local "
-                                "backend)", " shared by the jobs")
+    _add_limit_arguments(sweep, "one cell may take before it is recorded as 'timeout'",
+                         "one cell may allocate before it is recorded as failed (local backend)", " shared by the jobs")
     sweep.set_defaults(handler=cmd_sweep)
     methods = sub.add_parser("methods", help="list the registered methods")
     methods.set_defaults(handler=cmd_methods)

@@ -24,6 +24,7 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
+from typing import Any
 
 from bench.records import Cell, failed_record
 from bench.sweep import CellKey, CellTask, run_cell
@@ -98,10 +99,13 @@ def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int
                             queue.append(task)
                 if broken and not running:
                     break
-        except BaseException:
+        except BaseException:  # an interrupt: end the workers now (the cells they finished are checkpointed)
+            processes = list((getattr(pool, "_processes", None) or {}).values())
             pool.shutdown(wait=False, cancel_futures=True)
-            for process in list(getattr(pool, "_processes", {}).values()):
+            for process in processes:
                 process.terminate()
+            for process in processes:
+                process.join(timeout=10)
             raise
         pool.shutdown(wait=True, cancel_futures=True)
 
@@ -120,7 +124,7 @@ def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int =
         raise ValueError("--backend ray needs Ray: pip install -e '.[ray]' (or pip install 'calbench[ray]')") from None
     started_here = not ray.is_initialized()
     if started_here:
-        options = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING,
+        options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING,
                    "configure_logging": True}
         if address:
             ray.init(address=address, **options)

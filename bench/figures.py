@@ -217,6 +217,16 @@ def figure_work(traces: pd.DataFrame, records: pd.DataFrame) -> Figure:
     return fig
 
 
+def method_legend_outside(ax) -> None:
+    """The seaborn legend of ``ax`` titled "method", outside the axes on the right, without a frame."""
+    legend = ax.get_legend()
+    if legend is not None:
+        legend.set_title("method")
+        legend.set_bbox_to_anchor((1.01, 1.0))
+        legend.set_loc("upper left")
+        legend.set_frame_on(False)
+
+
 GAP_FLOOR = 1e-9  # objective ratios within this of 1 are drawn at it (a log axis has no 0)
 
 
@@ -234,22 +244,21 @@ def figure_gap_ecdf(records: pd.DataFrame) -> Figure:
         if len(data):
             sns.ecdfplot(data=data, x="gap", hue="label", hue_order=order, palette=colors, log_scale=True,
                          linewidth=1.8, ax=ax)
-            legend = ax.get_legend()
-            if legend is not None:
-                legend.set_title("method")
-                legend.set_bbox_to_anchor((1.01, 1.0))
-                legend.set_loc("upper left")
-                legend.set_frame_on(False)
+            method_legend_outside(ax)
         ax.set(xlabel=f"optimality gap f / f* − 1 (training objective over the best known; ≤ {GAP_FLOOR:g} drawn "
                       f"at {GAP_FLOOR:g})", ylabel="share of cases",
                title="Fig. 7. ECDF of the optimality gap over cases")
     return fig
 
 
-def figure_critical_difference(records: pd.DataFrame) -> Figure:
+CD_TITLE = ("Fig. 8. Critical difference: average rank by validation RMSE (1 = best);\n"
+            "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
+
+
+def figure_critical_difference(records: pd.DataFrame, title: str = CD_TITLE) -> Figure:
     """Fig. 8: critical-difference diagram of the calibrated methods' average ranks by validation
     RMSE (cases where all succeeded), bars joining methods the Nemenyi post-hoc test of the Friedman
-    test does not tell apart at α = 0.05 (scikit-posthocs)."""
+    test does not tell apart at α = 0.05 (scikit-posthocs). A sweep passes its problems as ``case``."""
     import scikit_posthocs as sp
 
     names, colors = labels(records), palette(records)
@@ -272,8 +281,7 @@ def figure_critical_difference(records: pd.DataFrame) -> Figure:
         else:
             ax.text(0.5, 0.5, "needs at least three methods and two cases where all succeeded", ha="center")
             ax.set_axis_off()
-        ax.set_title("Fig. 8. Critical difference: average rank by validation RMSE (1 = best);\n"
-                     "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
+        ax.set_title(title)
     return fig
 
 

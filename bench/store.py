@@ -59,7 +59,7 @@ class SweepStore:
     def lock(self) -> None:
         """Takes the folder's writer lock (``flock``), so two sweeps cannot write one folder."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        handle = os.open(self.folder / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        handle = os.open(self.folder / ".sweep.lock", os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

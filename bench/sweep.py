@@ -40,7 +40,7 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, fields
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -52,7 +52,7 @@ CELL_FORMAT = 1
 BEFORE = "before"
 DEFAULT_NOISE_MM = 0.05  # bench.data.SYNTHETIC_NOISE_MM (named here so that --help imports no torch)
 SYNTHETIC = "synthetic"
-STOP_DEFAULTS = {"paper": {"tol": 1e-3, "max_iter": 60, "patience": 1},
+STOP_DEFAULTS: dict[str, dict[str, Any]] = {"paper": {"tol": 1e-3, "max_iter": 60, "patience": 1},
                  "relative": {"rtol": 1e-4, "window": 5, "max_iter": 400},
                  "budget": {"budget": 50_000, "max_iter": 100_000}}
 """The stop rules a sweep file names, with the CLI's defaults (``calbench table --help``)."""
@@ -157,15 +157,16 @@ def _list(doc: dict, key: str, default: list, path: Path) -> list:
 
 
 def _typed(values: list, kind: type, path: Path, key: str, positive: bool = True) -> tuple:
-    out = []
+    out: list[Any] = []
     for value in values:
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         if not isinstance(value, kind) or isinstance(value, bool):
             raise SweepError(f"{_where(path, key)} takes {kind.__name__} values, got {value!r}")
-        if kind is float and not math.isfinite(value):
+        number = cast(float, value)
+        if kind is float and not math.isfinite(number):
             raise SweepError(f"{_where(path, key)} takes finite numbers, got {value!r}")
-        if positive and value <= 0:
+        if positive and number <= 0:
             raise SweepError(f"{_where(path, key)} takes positive values, got {value!r}")
         out.append(value)
     if len(set(out)) != len(out):
@@ -216,7 +217,8 @@ def _stops(values: list, path: Path) -> tuple[dict, ...]:
 
     stops = []
     for entry in values:
-        settings = {"rule": entry} if isinstance(entry, str) else dict(entry) if isinstance(entry, dict) else None
+        settings: dict[str, Any] | None = ({"rule": entry} if isinstance(entry, str)
+                                           else dict(entry) if isinstance(entry, dict) else None)
         if settings is None or settings.get("rule") not in STOP_DEFAULTS:
             raise SweepError(f"{_where(path, 'stop')} takes rules out of {', '.join(STOP_DEFAULTS)} or tables "
                              f"{{rule = ..., <setting> = ...}}, got {entry!r}")

@@ -66,7 +66,7 @@ def estimate(tasks: list[CellTask], workers: int) -> Estimate:
     sizes = sorted({t.key.case_size for t in tasks})
     middle = sizes[len(sizes) // 2]
     first = tasks[0].key
-    probes = {}
+    probes: dict[str, CellTask] = {}
     for task in tasks:
         k = task.key
         if (k.case_size, k.scenario, k.seed, k.case, k.stop_rule, k.train_fraction) == \
@@ -143,7 +143,8 @@ def _environment(folder: Path, argv: list[str], invocation: dict) -> dict:
             history = json.loads(path.read_text()).get("invocations", [])
         except ValueError:
             history = []
-    return {**environment(argv), "invocations": [*history, invocation]}
+    # the workers' torch threads, not this (driver) process's
+    return {**environment(argv), "threads": invocation["threads"], "invocations": [*history, invocation]}
 
 
 def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local", workers: int = 1,
@@ -157,6 +158,11 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
     from optimizers.run import RunInterrupted, stop_on_signals
 
     started = time.perf_counter()
+    from bench.rundir import RunFolderError
+    from bench.sweep_report import is_sweep_folder
+
+    if out.is_dir() and any(p for p in out.iterdir() if not p.name.startswith(".")) and not is_sweep_folder(out):
+        raise RunFolderError(f"--out {out} holds files that are not a calbench sweep; choose another --out")
     tasks = [replace(t, timeout=timeout, memory_bytes=memory_bytes) for t in plan_cells(spec, robot_of(spec))]
     with SweepStore(out) as store:
         _write_plan(store.folder, spec, tasks)

@@ -1,0 +1,340 @@
+"""Sweeps: the grid of a sweep file, content-addressed cells, the Parquet store, resuming after SIGKILL,
+local and Ray backends holding identical records, and the sweep report."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bench.cli import main
+from bench.data import synthetic_dataset
+from bench.harness import Protocol, run_experiment
+from bench.records import RECORD_KINDS
+from bench.store import SweepStore
+from bench.sweep import SweepError, load_sweep, plan_cells
+from bench.sweep_report import cross_ranking, performance_profiles, performance_ratios
+from bench.sweep_runner import robot_of, run_sweep
+from optimizers import register
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMING = {"seconds", "cached"}  # wall times, and whether the optimum came from the disk cache
+SORT = ("cell", "iteration", "sample", "parameter", "point")
+
+
+def sweep_file(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+SMALL = """
+name = "small"
+data = ["synthetic"]
+methods = ["lm", {name = "amlm", mu0 = [0.01, 1.0]}]
+seeds = 2
+case_size = [60, 120]
+noise_mm = [0.01, 0.2]
+"""
+
+
+def comparable(frame: pd.DataFrame) -> pd.DataFrame:
+    """A store table without its timing columns, in a fixed row order."""
+    keep = [c for c in frame.columns if c not in TIMING]
+    order = [c for c in SORT if c in frame.columns]
+    return frame[keep].sort_values(order).reset_index(drop=True)
+
+
+# --- the sweep file ------------------------------------------------------------------------------
+
+
+def test_a_sweep_file_spans_its_grid(tmp_path):
+    spec = load_sweep(sweep_file(tmp_path, SMALL))
+    assert spec.methods == ("lm", "amlm:mu0=0.01", "amlm:mu0=1.0")
+    tasks = plan_cells(spec, robot_of(spec))
+    assert len(tasks) == 2 * 2 * 2 * (1 + 3)  # noise × sizes × seeds × (before + methods)
+    ids = [t.key.cell for t in tasks]
+    assert len(set(ids)) == len(ids)
+    assert {t.key.scenario for t in tasks} == {"synthetic σ=0.01 mm", "synthetic σ=0.2 mm"}
+
+
+def test_cell_ids_depend_on_what_the_cell_computes_only(tmp_path):
+    """A wider grid keeps the ids of the cells it shares with the narrower one; a changed setting is a new cell."""
+    spec = load_sweep(sweep_file(tmp_path, SMALL))
+    narrow = {t.key.cell for t in plan_cells(spec, robot_of(spec))}
+    wider = load_sweep(sweep_file(tmp_path, SMALL.replace("seeds = 2", "seeds = 3"), "wider.toml"))
+    assert narrow < {t.key.cell for t in plan_cells(wider, robot_of(wider))}
+    tighter = load_sweep(sweep_file(tmp_path, SMALL + 'stop = [{rule = "paper", tol = 1e-4}]\n', "tol.toml"))
+    changed = {t.key.cell for t in plan_cells(tighter, robot_of(tighter))}
+    assert not narrow & changed
+
+
+@pytest.mark.parametrize("text, where", [
+    ("colour = 1", "unknown key(s) colour"),
+    ("methods = ['nonesuch']", "methods"),
+    ("methods = [{name = 'lm', nonesuch = [1, 2]}]", "bad setting"),
+    ("case_size = [30]", "too few for 27 free parameters"),
+    ("case_size = [2000]", "the data set has 1042 samples"),
+    ("noise_mm = [-0.1]", "noise_mm"),
+    ("stop = [{rule = 'relative', tol = 1}]", "has no setting tol"),
+    ("stop = ['sometimes']", "stop takes rules"),
+    ("seeds = 0", "seeds must be at least 1"),
+    ("data = ['no-such-file.csv']", "data"),
+    ("case_size = [120, 120]", "repeats a value"),
+    ("methods = ['lm', 'lm']", "twice"),
+])
+def test_a_bad_sweep_file_names_the_file_and_the_key(tmp_path, text, where, capsys):
+    path = sweep_file(tmp_path, text)
+    with pytest.raises(SweepError) as error:
+        load_sweep(path)
+    assert str(path) in str(error.value) and where in str(error.value)
+    assert main(["sweep", str(path), "--dry-run"]) == 2
+    assert where in capsys.readouterr().err
+
+
+def test_dry_run_counts_and_estimates_without_writing(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep_file(tmp_path, SMALL)), "--out", str(out), "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "32 cells = 8 cases × (3 methods + before); 0 done, 32 to run" in text
+    assert "estimate: about" in text and "lm " in text
+    assert not out.exists()
+
+
+# --- running, the store, resuming ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_sweep(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("sweep")
+    path = sweep_file(folder, SMALL)
+    out = folder / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--jobs", "1", "--quiet"]) == 0
+    return out
+
+
+def test_a_sweep_stores_every_cell_once_with_its_key(small_sweep):
+    store = SweepStore(small_sweep)
+    tables = store.tables()
+    plan = pd.read_parquet(small_sweep / "plan.parquet")
+    records = tables["records"]
+    assert sorted(records["cell"]) == sorted(plan["cell"])
+    assert not store.checkpoints()  # merged into the store
+    assert set(RECORD_KINDS) == {p.stem for p in (small_sweep / "store").glob("*.parquet")}
+    for name, frame in tables.items():
+        assert list(frame.columns[:4]) == ["cell", "scenario", "data", "data_sha256"], name
+        assert frame["cell"].isin(plan["cell"]).all(), name
+    assert len(tables["optimum"]) == (records["method"] == "before").sum()
+    assert (tables["traces"].groupby("cell").size() == records.set_index("cell")["iterations"].dropna()
+            .loc[lambda s: s.index.isin(tables["traces"]["cell"])] + 1).all()
+
+
+def test_duckdb_reads_the_store_as_it_is(small_sweep):
+    import duckdb
+
+    records = SweepStore(small_sweep).tables()["records"]
+    path = small_sweep / "store" / "records.parquet"
+    rows = duckdb.sql(f"SELECT method, count(*) AS n, avg(rmse) AS rmse FROM '{path}' GROUP BY method ORDER BY method")
+    mine = records.groupby("method")["rmse"].agg(["size", "mean"]).sort_index()
+    assert [(m, n) for m, n, _ in rows.fetchall()] == list(zip(mine.index, mine["size"]))
+    assert [r for _, _, r in rows.fetchall()] == pytest.approx(mine["mean"].tolist(), rel=1e-12)
+
+
+def test_a_sweep_cell_holds_the_records_calbench_run_gives(small_sweep):
+    """The cell of lm on seed 1, case size 60, noise 0.2 has the record of `calbench run` on that set and protocol."""
+    records = SweepStore(small_sweep).tables()["records"]
+    mine = records[(records["method"] == "lm") & (records["seed"] == 1) & (records["case_size"] == 60)
+                   & (records["noise_mm"] == 0.2)]
+    dataset = synthetic_dataset(seed=1, noise_mm=0.2)
+    cells = run_experiment(dataset, ["lm"], Protocol(cases=1, case_size=60, seed=1))
+    theirs = dataclasses.asdict(next(c.record for c in cells if c.record.method == "lm"))
+    row = mine.iloc[0]
+    for column in ("rmse", "train_rmse", "iterations", "pos_err_aligned_mm", "status"):
+        assert row[column] == theirs[column], column
+
+
+def test_a_rerun_computes_nothing_and_a_wider_grid_only_the_new_cells(small_sweep, tmp_path):
+    small_sweep = Path(shutil.copytree(small_sweep, tmp_path / "copy"))  # the fixture stays as it was
+    spec = load_sweep(small_sweep / "sweep.toml")
+    again = run_sweep(spec, small_sweep, [], quiet=True)
+    assert (again.computed, again.done_before) == (0, again.planned)
+    before = SweepStore(small_sweep).tables()["records"]
+    wider_path = sweep_file(tmp_path, SMALL.replace("seeds = 2", "seeds = 3"))
+    wider = run_sweep(load_sweep(wider_path), small_sweep, [], quiet=True)
+    assert wider.computed == wider.planned - again.planned == 16
+    after = SweepStore(small_sweep).tables()["records"]
+    kept = after[after["cell"].isin(before["cell"])]
+    pd.testing.assert_frame_equal(comparable(kept), comparable(before))
+    history = json.loads((small_sweep / "env.json").read_text())["invocations"]
+    assert [h["computed"] for h in history] == [32, 0, 16]
+
+
+KILLABLE = """
+name = "killable"
+data = ["synthetic"]
+methods = ["pso", "lm"]
+seeds = 6
+case_size = [120]
+stop = [{rule = "paper", tol = 0.0, max_iter = 200}]
+"""
+
+
+def test_a_sweep_killed_with_sigkill_resumes_with_every_cell_exactly_once(tmp_path):
+    path = sweep_file(tmp_path, KILLABLE)
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "bench", "sweep", str(path), "--out", str(out), "--jobs", "2",
+                                "--quiet", "--no-report"], cwd=ROOT, start_new_session=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list((out / "cells").glob("*.json"))) < 3:
+        assert process.poll() is None, process.stderr.read().decode() if process.stderr else ""
+        time.sleep(0.005)
+    os.killpg(process.pid, signal.SIGKILL)
+    assert process.wait() == -signal.SIGKILL
+    kept = {p.stem for p in (out / "cells").glob("*.json")}
+    spec = load_sweep(path)
+    planned = len(plan_cells(spec, robot_of(spec)))
+    assert 3 <= len(kept) < planned
+    resumed = run_sweep(spec, out, [], workers=2, quiet=True)
+    assert resumed.done_before == len(kept) and resumed.computed == planned - len(kept)
+    records = SweepStore(out).tables()["records"]
+    assert len(records) == planned and records["cell"].is_unique
+    reference = tmp_path / "reference"
+    run_sweep(spec, reference, [], workers=1, quiet=True)
+    for name, frame in SweepStore(reference).tables().items():
+        pd.testing.assert_frame_equal(comparable(SweepStore(out).tables()[name]), comparable(frame), obj=name)
+
+
+def test_sigint_stops_the_workers_keeps_the_finished_cells_and_says_how_to_resume(tmp_path):
+    path = sweep_file(tmp_path, KILLABLE)
+    out = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "bench", "sweep", str(path), "--out", str(out), "--jobs", "2",
+                                "--no-report"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list((out / "cells").glob("*.json"))) < 2:
+        time.sleep(0.005)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    kept = len(list((out / "cells").glob("*.json")))
+    assert f"{kept} of 18 cells are kept" in err and "calbench sweep" in err
+    assert json.loads((out / "env.json").read_text())["invocations"][-1]["interrupted"] is True
+    children = subprocess.run(["pgrep", "-P", str(process.pid)], capture_output=True, text=True).stdout
+    assert children == ""
+
+
+def test_a_folder_that_is_not_a_sweep_is_refused(tmp_path, capsys):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "notes.txt").write_text("mine")
+    assert main(["sweep", str(sweep_file(tmp_path, SMALL)), "--out", str(tmp_path / "out")]) == 2
+    assert "not a calbench sweep" in capsys.readouterr().err
+    assert (tmp_path / "out" / "notes.txt").read_text() == "mine"
+
+
+@register("test-sweep-raises")
+@dataclasses.dataclass(frozen=True)
+class Raises:
+    """Fails every case."""
+
+    def minimize(self, problem, x0, stop, generator):
+        raise RuntimeError("this method always fails")
+
+
+def test_a_failing_method_is_recorded_and_the_sweep_completes(tmp_path):
+    path = sweep_file(tmp_path, SMALL.replace('methods = ["lm", {name = "amlm", mu0 = [0.01, 1.0]}]',
+                                              'methods = ["lm", "test-sweep-raises"]'))
+    outcome = run_sweep(load_sweep(path), tmp_path / "out", [], quiet=True)
+    assert outcome.failed == 8 and outcome.computed == 24
+    records = SweepStore(tmp_path / "out").tables()["records"]
+    failed = records[records["method"] == "test-sweep-raises"]
+    assert (failed["status"] == "failed").all() and failed["message"].str.contains("always fails").all()
+    assert (records.loc[records["method"] == "lm", "status"] != "failed").all()
+
+
+def test_ray_and_local_processes_store_identical_records(small_sweep, tmp_path):
+    pytest.importorskip("ray")  # the [ray] extra; CI installs it
+    spec = load_sweep(small_sweep / "sweep.toml")
+    local, ray = tmp_path / "local", tmp_path / "ray"
+    assert run_sweep(spec, local, [], backend="local", workers=2, quiet=True).computed == 32
+    assert run_sweep(spec, ray, [], backend="ray", workers=2, quiet=True).computed == 32
+    for name, frame in SweepStore(local).tables().items():
+        theirs = SweepStore(ray).tables()[name]
+        pd.testing.assert_frame_equal(comparable(theirs), comparable(frame), obj=name)
+        pd.testing.assert_frame_equal(comparable(SweepStore(small_sweep).tables()[name]), comparable(frame), obj=name)
+    backends = [h["backend"] for h in json.loads((ray / "env.json").read_text())["invocations"]]
+    assert backends == ["ray"]
+
+
+# --- the report ----------------------------------------------------------------------------------
+
+
+def test_report_writes_the_sample_size_and_noise_figures_from_the_store(small_sweep):
+    assert main(["report", str(small_sweep)]) == 0
+    text = (small_sweep / "report.md").read_text()
+    for figure in ("sample-size", "noise", "profiles", "critical-difference"):
+        assert (small_sweep / "figures" / f"{figure}.png").stat().st_size > 10_000
+        assert f"figures/{figure}.png" in text
+    records = SweepStore(small_sweep).tables()["records"]
+    methods = records[records["method"] != "before"]
+    table = methods.pivot_table(index=["scenario", "case_size", "seed"], columns="method", values="rmse")
+    ranks = table.rank(axis=1).mean()
+    for method, rank in ranks.items():
+        label = "M2 lm" if method == "lm" else method
+        assert f"| {label} | {rank:.2f} |" in text
+    median = records.loc[(records["method"] == "lm") & (records["scenario"] == "synthetic σ=0.2 mm")
+                         & (records["case_size"] == 120), "rmse"].median()
+    assert f"{median:.3f} [" in text
+
+
+def test_report_refuses_an_unfinished_sweep(tmp_path, capsys):
+    out = tmp_path / "out"
+    spec = load_sweep(sweep_file(tmp_path, SMALL))
+    run_sweep(spec, out, [], quiet=True, )
+    wider = load_sweep(sweep_file(tmp_path, SMALL.replace("seeds = 2", "seeds = 3"), "wider.toml"))
+    from bench.sweep_runner import _write_plan
+
+    _write_plan(out, wider, plan_cells(wider, robot_of(wider)))  # planned, not run
+    assert main(["report", str(out)]) == 2
+    assert "16 of 48 planned cells are not computed" in capsys.readouterr().err
+    assert main(["report", str(out), "--allow-partial"]) == 0
+    assert "**Partial:** 16 planned cells" in (out / "report.md").read_text()
+
+
+def test_performance_profiles_count_failures_as_never_within():
+    rows = []
+    for problem, (a, b) in enumerate([(1.0, 2.0), (3.0, 1.5), (np.nan, 1.0)]):
+        for method, rmse in (("a", a), ("b", b)):
+            rows.append({"scenario": "s", "model": "cable", "case_size": 120, "train_fraction": 0.8,
+                         "stop_rule": "paper", "seed": problem, "case": 0, "method": method, "paper_id": "",
+                         "status": "failed" if np.isnan(rmse) else "converged", "rmse": rmse,
+                         "train_rmse": rmse, "seconds": 1.0})
+    records = pd.DataFrame(rows)
+    ratios = performance_ratios(records, pd.DataFrame())
+    profiles = performance_profiles(ratios, np.array([1.0, 2.0, 100.0]))["rmse"]
+    assert profiles["a"].tolist() == pytest.approx([1 / 3, 2 / 3, 2 / 3])
+    assert profiles["b"].tolist() == pytest.approx([2 / 3, 1.0, 1.0])
+    ranking, test = cross_ranking(records)
+    assert ranking["method"].tolist() == ["a", "b"] and ranking["average_rank"].tolist() == [1.5, 1.5]
+    assert test["problems"] == 2 and test["left_out"] == 1
+
+
+def test_the_committed_sweep_report_is_rebuilt_from_its_store():
+    """results/sweeps/size-noise: report.md is a pure function of the committed store, plan and env.json."""
+    from bench.sweep_report import load_sweep_tables, report_markdown
+
+    folder = ROOT / "results" / "sweeps" / "size-noise"
+    tables, plan = load_sweep_tables(folder)
+    assert len(tables["records"]) == len(plan) == 2400 and tables["records"]["cell"].is_unique
+    assert report_markdown(folder, tables, plan, figures=False) == (folder / "report.md").read_text()
+    for stem in ("sample-size", "noise", "profiles", "critical-difference"):
+        assert (folder / "figures" / f"{stem}.png").is_file()

@@ -29,8 +29,14 @@ def _methods(spec: str) -> list[str]:
     return parse_methods(spec)
 
 
-def _add_data_source(parser: argparse.ArgumentParser) -> None:
-    """``--data``, ``--sheet``, ``--robot`` and the flags of :func:`_add_data_arguments` (read by :func:`_load`)."""
+def _add_data_source(parser: argparse.ArgumentParser, suite: bool = False) -> None:
+    """``--scenario``, ``--data``, ``--sheet``, ``--robot`` and the flags of :func:`_add_data_arguments` (read by
+    :func:`_load`); ``suite``: ``--scenario`` also takes a comma list or ``all`` (``calbench table``)."""
+    parser.add_argument("--scenario", default=None,
+                        help="a registered benchmark problem ('calbench scenarios' lists them): its robot, model, data "
+                             "and protocol defaults" + (", or a comma list or 'all' to run the suite and rank the "
+                                                        "methods across scenarios" if suite else "")
+                             + " (instead of --data/--robot)")
     parser.add_argument("--data", default="synthetic",
                         help="'synthetic' (the embedded default, with a known truth) or a RobotCali .xlsx/.csv path")
     parser.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file (default: all non-empty)")
@@ -38,11 +44,14 @@ def _add_data_source(parser: argparse.ArgumentParser) -> None:
     _add_data_arguments(parser)
 
 
-def _add_protocol(parser: argparse.ArgumentParser) -> None:
-    _add_data_source(parser)
-    parser.add_argument("--cases", type=int, default=10, help="number of random cases (default: 10)")
-    parser.add_argument("--case-size", type=int, default=120, help="samples per case (default: 120)")
-    parser.add_argument("--train-fraction", type=float, default=0.8, help="training share of a case (default: 0.8)")
+def _add_protocol(parser: argparse.ArgumentParser, suite: bool = False) -> None:
+    _add_data_source(parser, suite)
+    parser.add_argument("--cases", type=int, default=None, help="number of random cases (default: 10, or the "
+                                                                  "scenario's)")
+    parser.add_argument("--case-size", type=int, default=None, help="samples per case (default: 120, or the "
+                                                                      "scenario's)")
+    parser.add_argument("--train-fraction", type=float, default=None,
+                        help="training share of a case (default: 0.8, or the scenario's)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the case draws and the methods (default: 0)")
     _add_stop_arguments(parser)
     parser.add_argument("--threads", type=int, default=1,
@@ -111,11 +120,42 @@ def data_options(args: argparse.Namespace):
                        allow_duplicates=args.allow_duplicates)
 
 
+def _scenario(args: argparse.Namespace):
+    """The :class:`bench.scenarios.Scenario` of ``--scenario`` (``None`` for an ad-hoc --data/--robot run), with
+    the protocol flags and ``--model`` left unset filled from it (or from the defaults)."""
+    from bench.scenarios import lookup
+
+    name = getattr(args, "scenario", None)
+    scenario = None
+    if name is not None:
+        if "," in name or name.strip() == "all":
+            raise ValueError(f"--scenario {name!r}: this command takes one scenario (a list or 'all' is for "
+                             f"'calbench table')")
+        flags = (("--data", args.data, "synthetic"), ("--robot", args.robot, "irb120"), ("--sheet", args.sheet, None),
+                 ("--truth", args.truth, None))
+        given = [flag for flag, value, default in flags if value != default]
+        if given:
+            raise ValueError(f"--scenario names the data and robot; drop {', '.join(given)} (or drop --scenario for "
+                             f"an ad-hoc run)")
+        scenario = lookup(name.strip())
+    for flag, default in (("cases", 10), ("case_size", 120), ("train_fraction", 0.8), ("model", "cable")):
+        if hasattr(args, flag) and getattr(args, flag) is None:
+            setattr(args, flag, getattr(scenario, flag) if scenario is not None else default)
+    return scenario
+
+
 def _load(args: argparse.Namespace) -> Dataset:
-    """The data set of ``--data`` with ``--robot``, ``--sheet`` and the unit flags; warnings printed once."""
+    """The data set of ``--scenario``, or of ``--data`` with ``--robot``, ``--sheet`` and the unit flags;
+    warnings printed once."""
     from bench.data import load_dataset
     from kinematics import robot_from_spec
 
+    scenario = _scenario(args)
+    if scenario is not None:
+        dataset = scenario.dataset(seed=args.seed)
+        for note in dataset.warnings:
+            print(f"warning: {note}", file=sys.stderr)
+        return dataset
     dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed,
                            options=data_options(args), truth=args.truth)
     for note in dataset.warnings:
@@ -204,6 +244,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     _check_threads(args)
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
+    _scenario(args)
     rankings = getattr(args, "rankings", "")
     others = [r.strip() for r in rankings.split(",") if r.strip() and r.strip() != args.stop]
     unknown = sorted(set(others) - set(STOP_CAPS))
@@ -234,8 +275,9 @@ def _add_selection_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_model_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default="cable",
-                        help="the measurement model: 'cable' (default, paper eq. 1) or 'cable+<extension>[+...]' "
+    parser.add_argument("--model", default=None,
+                        help="the measurement model: 'cable' (default, paper eq. 1, or the scenario's) or "
+                             "'cable+<extension>[+...]' "
                              "with extensions tool, group (an encoder zero per session), drift, scale, compliance; "
                              "'calbench diagnose' says which the data need")
 
@@ -379,12 +421,57 @@ def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
     return copies
 
 
+def _is_suite(args: argparse.Namespace) -> bool:
+    name = getattr(args, "scenario", None)
+    return name is not None and ("," in name or name.strip() == "all")
+
+
 def cmd_table(args: argparse.Namespace) -> int:
+    if _is_suite(args):
+        return _table_suite(args)
+    return _table_one(args)
+
+
+def _table_suite(args: argparse.Namespace) -> int:
+    """``--scenario all`` or a list: one ``calbench table`` per scenario into ``OUT/<scenario>``, then the suite
+    report across them (:mod:`bench.suite`). A scenario that fails is left out and named; the others complete."""
+    from bench.scenarios import scenarios, select
+    from bench.suite import build_suite_report, write_suite_manifest
+
+    if args.diagnosis is not None or args.baseline is not None:
+        raise ValueError("--diagnosis and --baseline belong to one data set; run them with one --scenario")
+    chosen = select(args.scenario)
+    skipped = {s.name: "its data file is not found (set CALBENCH_DATA)" for s in scenarios().values()
+               if args.scenario.strip() == "all" and not s.available()}
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out or DEFAULT_RESULTS / f"suite-{stamp}")
+    done = []
+    for scenario in chosen:
+        print(f"scenario {scenario.name}", file=sys.stderr)
+        one = argparse.Namespace(**{**vars(args), "scenario": scenario.name, "out": out / scenario.name})
+        try:
+            code = _table_one(one, quiet_summary=True)
+        except (ValueError, KeyError, FileNotFoundError) as err:
+            print(f"calbench: scenario {scenario.name} left out: {err}", file=sys.stderr)
+            skipped[scenario.name] = str(err)
+            continue
+        if code == INTERRUPTED:
+            return code
+        done.append(scenario.name)
+    if not done:
+        raise ValueError(f"no scenario of {args.scenario!r} completed ({'; '.join(skipped.values())})")
+    write_suite_manifest(out, done, skipped)
+    print(f"suite report: {build_suite_report(out)}")
+    return 0
+
+
+def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
     import shutil
 
     from bench.report import build_report
     from bench.summary import write_table6
 
+    _scenario(args)
     copies = _adequacy_inputs(args)
 
     def derive(folder: Path) -> None:
@@ -396,7 +483,8 @@ def cmd_table(args: argparse.Namespace) -> int:
     run_dir = _run(args, _methods(args.methods), derive=derive)
     if run_dir is None:
         return INTERRUPTED
-    print((run_dir / "table6.md").read_text())
+    if not quiet_summary:
+        print((run_dir / "table6.md").read_text())
     print(f"report: {run_dir / 'report.md'}")
     return 0
 
@@ -404,10 +492,14 @@ def cmd_table(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from bench.report import build_report
     from bench.rundir import RunFolder, validate_run
+    from bench.suite import build_suite_report, is_suite_folder
     from bench.sweep_report import build_sweep_report, is_sweep_folder
 
     if is_sweep_folder(args.run_dir):
         print(f"report: {build_sweep_report(args.run_dir, allow_partial=args.allow_partial)}")
+        return 0
+    if is_suite_folder(args.run_dir):
+        print(f"report: {build_suite_report(args.run_dir)}")
         return 0
 
     problems = validate_run(args.run_dir)
@@ -529,6 +621,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         comment += (f"\nmeasurement model {args.model}: its {len(extra)} further parameters ({', '.join(extra[:6])}"
                     f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
     write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
+    from kinematics.urdf import write_urdf
+
+    temp = write_urdf(result.robot, args.out / ".calibrated.urdf.tmp", tool_link="flange")
+    os.replace(temp, args.out / "calibrated.urdf")
     write_atomically(args.out / "calibration.json", (json.dumps(summary, indent=2) + "\n").encode())
     save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
          args.out / "correlation")
@@ -536,7 +632,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
           f"({summary['iterations']} iterations, {summary['status']})")
-    print(f"calibrated robot: {args.out / 'calibrated.toml'} (use with --robot); "
+    print(f"calibrated robot: {args.out / 'calibrated.toml'} (use with --robot) and {args.out / 'calibrated.urdf'}; "
           f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
     for finding in result.findings:
         print(f"warning: {finding.text}", file=sys.stderr)
@@ -660,6 +756,19 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from bench.scenarios import data_roots, scenarios
+
+    known = scenarios()
+    width = max(len(n) for n in known)
+    for name, scenario in known.items():
+        note = "" if scenario.available() else "  (data not found; set CALBENCH_DATA)"
+        print(f"{name:<{width}}  {scenario.line()}{note}")
+    print(f"\ndata files are looked for under {', '.join(map(str, data_roots()))}; run one with "
+          f"'calbench table --scenario NAME', all with '--scenario all'")
+    return 0
+
+
 def cmd_methods(args: argparse.Namespace) -> int:
     from optimizers import available, describe, paper_methods
 
@@ -693,7 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
     table = sub.add_parser("table", help="the paper's whole experiment: run, then Tables 5-7, Figs. 3-5, report.md",
                            description="Run the methods on the cases, then write Tables 5, 6, 7, the Friedman test, "
                                        "Figs. 3-5 (PNG and SVG) and report.md into the run folder.")
-    _add_protocol(table)
+    _add_protocol(table, suite=True)
     _add_model_argument(table)
     _add_selection_arguments(table)
     _add_jobs(table)
@@ -742,8 +851,9 @@ def build_parser() -> argparse.ArgumentParser:
     throughput.set_defaults(handler=cmd_throughput)
     calibrate = sub.add_parser("calibrate", help="calibrate one robot: fit a method, write the calibrated DH table",
                                description="Fit one method on a data set (a seeded share held out to check it) and "
-                                           "write calibrated.toml (the DH table, readable by --robot) and "
-                                           "calibration.json (parameters, anchor, metrics).")
+                                           "write calibrated.toml (the DH table, readable by --robot), calibrated.urdf "
+                                           "(the same chain as a URDF) and calibration.json (parameters, anchor, "
+                                           "metrics).")
     _add_data_source(calibrate)
     calibrate.add_argument("--method", default="ukf-vslm", help="a method name or spec (default: ukf-vslm)")
     calibrate.add_argument("--holdout", type=float, default=0.2,
@@ -820,6 +930,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_limit_arguments(sweep, "one cell may take before it is recorded as 'timeout'",
                          "one cell may allocate before it is recorded as failed (local backend)", " shared by the jobs")
     sweep.set_defaults(handler=cmd_sweep)
+    listing = sub.add_parser("scenarios", help="list the registered benchmark scenarios, one line each")
+    listing.set_defaults(handler=cmd_scenarios)
     methods = sub.add_parser("methods", help="list the registered methods")
     methods.set_defaults(handler=cmd_methods)
     return parser

@@ -537,20 +537,36 @@ def detect_sessions(q: np.ndarray) -> tuple[str, ...]:
 
 
 def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float = SYNTHETIC_NOISE_MM,
-                      robot: DHTable = IRB120) -> Dataset:
+                      robot: DHTable = IRB120, outlier_share: float = 0.0, outlier_mm: float = 5.0,
+                      name: str = "synthetic") -> Dataset:
     """The embedded default: a seeded IRB 120 with known true deviations (``random_truth``:
     0.8 mm / 0.2° sigma), a RobotCali-like anchor and joint ranges (wrist barely excited,
     as on the real data), and Gaussian cable noise of ``noise_mm``. The controller's
-    ``x, y, z`` are the nominal FK, as a real controller reports."""
+    ``x, y, z`` are the nominal FK, as a real controller reports.
+
+    ``outlier_share`` of the rows (rounded; drawn after the noise, so the other rows are those of
+    the outlier-free set) get a gross error of random sign and size ``outlier_mm·(1 + U(0, 1))``
+    (a cable that slipped or snagged); their row labels say ``(outlier)``."""
+    if not 0 <= outlier_share < 0.5:
+        raise ValueError(f"the outlier share must be in [0, 0.5), got {outlier_share}")
     generator = torch.Generator().manual_seed(10_000 + seed)
     truth = random_truth(robot, generator)
     ranges = ROBOTCALI_JOINT_RANGES_DEG if robot.n_joints == 6 else [(-90, 90)] * robot.n_joints
     q = random_joint_angles(rows, ranges, generator)
     lengths = simulate_cable_lengths(robot, q, truth, noise_mm, generator)
+    labels = [f"row {i}" for i in range(rows)]
+    outliers = round(outlier_share * rows)
+    if outliers:
+        where = torch.randperm(rows, generator=generator)[:outliers]
+        sign = torch.randint(0, 2, (outliers,), generator=generator, dtype=torch.float64) * 2 - 1
+        size = outlier_mm * (1 + torch.rand(outliers, generator=generator, dtype=torch.float64))
+        lengths = lengths.index_add(0, where, sign * size)
+        for i in where.tolist():
+            labels[i] += " (outlier)"
     xyz = nominal_positions(PoseSet.from_angles(robot, q))
     return Dataset(
-        name="synthetic", q=q, lengths=lengths, robot=robot, xyz=xyz, path=None, sha256=None,
-        row_labels=tuple(f"row {i}" for i in range(rows)), truth=truth, noise_mm=noise_mm,
+        name=name, q=q, lengths=lengths, robot=robot, xyz=xyz, path=None, sha256=None,
+        row_labels=tuple(labels), truth=truth, noise_mm=noise_mm,
     )
 
 

@@ -5,7 +5,7 @@ one data set under one protocol point. A sweep file spans a grid of them::
 
     name = "size-noise"
     robot = "irb120"                   # or a DH table TOML file (relative to the sweep file)
-    data = ["synthetic"]               # "synthetic" and/or data files (relative to the sweep file)
+    data = ["synthetic"]               # "synthetic", scenario names (bench.scenarios), data files (relative paths)
     methods = ["paper", {name = "lm", mu0 = [0.01, 1.0]}]   # --methods lists; a table is a grid
     seeds = 20                         # n: seeds 0..n-1; or a list of seeds
     cases = 1                          # cases drawn per seed (default 1)
@@ -16,7 +16,8 @@ one data set under one protocol point. A sweep file spans a grid of them::
     model = "cable"                    # measurement models (bench.models), one or a list
 
 Every axis takes one value or a list; the grid is their product (``noise_mm`` applies to the
-synthetic data alone: a file's cells do not multiply by it). Interpretations, as for
+plain synthetic data alone: a file's or a synthetic scenario's cells, which have their own noise, do
+not multiply by it). Interpretations, as for
 ``calbench table``: the seed draws the cases and seeds the methods, and on synthetic data it
 also draws the robot instance (its true deviations and poses; :func:`bench.data.synthetic_dataset`),
 so seeds are instances as in COCO. Case ``k`` of a seed is the ``k``-th draw of
@@ -93,14 +94,18 @@ which methods are ranked."""
 
 @dataclass(frozen=True)
 class DataSource:
-    """A data set of the sweep: ``synthetic`` (``noise_mm``; an instance per seed) or a file (``path``,
-    ``sha256``, ``rows``)."""
+    """A data set of the sweep: synthetic (an instance per seed) or a file (``path``, ``sha256``, ``rows``,
+    ``sheet``). ``noise_mm``: the fixed noise of a synthetic scenario (NaN: the sweep's ``noise_mm`` axis);
+    ``outlier_share``, ``outlier_mm``: its gross errors (:func:`bench.data.synthetic_dataset`)."""
 
     name: str
     path: str | None = None
     sha256: str = ""
     rows: int = 0
     noise_mm: float = math.nan
+    outlier_share: float = 0.0
+    outlier_mm: float = 5.0
+    sheet: str | None = None
 
     @property
     def is_synthetic(self) -> bool:
@@ -247,11 +252,35 @@ def stop_rule(settings: dict):
     return StopRule(**settings)
 
 
+def _scenario_source(name: str, robot, path: Path) -> DataSource:
+    """The data source of a registered scenario (:mod:`bench.scenarios`), on the sweep's robot."""
+    from bench.scenarios import ScenarioError, lookup
+    from kinematics import robot_from_spec
+
+    scenario = lookup(name)
+    if robot_from_spec(scenario.robot) != robot:
+        raise SweepError(f"{_where(path, 'data')}: scenario {name!r} is on robot {scenario.robot}, the sweep on "
+                         f"{robot.name}; run it in a sweep of its robot")
+    if scenario.is_synthetic:
+        return DataSource(name, noise_mm=scenario.noise_mm, outlier_share=scenario.outlier_share,
+                          outlier_mm=scenario.outlier_mm)
+    try:
+        file = scenario.path()
+        dataset = scenario.dataset()
+    except ScenarioError as err:
+        raise SweepError(f"{_where(path, 'data')}: {err}") from None
+    return DataSource(name, str(file), dataset.sha256 or "", len(dataset), sheet=scenario.sheet)
+
+
 def _data_source(entry: Any, base: Path, path: Path, robot) -> list[DataSource]:
     if not isinstance(entry, str):
-        raise SweepError(f"{_where(path, 'data')} takes 'synthetic' or data file paths, got {entry!r}")
+        raise SweepError(f"{_where(path, 'data')} takes 'synthetic', scenario names or data file paths, got {entry!r}")
     if entry == SYNTHETIC:
         return [DataSource(SYNTHETIC)]
+    from bench.scenarios import scenarios
+
+    if entry in scenarios():
+        return [_scenario_source(entry, robot, path)]
     from bench.data import DataError, load_dataset
 
     file = (base / entry).resolve()
@@ -361,23 +390,21 @@ def content_id(parts: dict) -> str:
 
 
 def scenario_label(source: DataSource, noise_mm: float, model: str) -> str:
-    label = f"{source.name} σ={noise_mm:g} mm" if source.is_synthetic else source.name
+    label = f"{source.name} σ={noise_mm:g} mm" if source.name == SYNTHETIC else source.name
     return label if model == "cable" else f"{label} [{model}]"
 
 
 def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
     """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
     seed, case; ``before`` first, then the methods)."""
-    from bench.data import SYNTHETIC_ROWS
-
     tasks = []
     robot_id = _robot_identity(robot)
     for source, model in itertools.product(spec.data, spec.models):
-        for noise in spec.noise_levels if source.is_synthetic else (math.nan,):
+        axis = spec.noise_levels if source.is_synthetic and math.isnan(source.noise_mm) else (source.noise_mm,)
+        for noise in axis:
             for size, fraction, stop, seed, case in itertools.product(
                     spec.case_sizes, spec.train_fractions, spec.stops, spec.seeds, range(spec.cases)):
-                data_id = ({"synthetic": {"seed": seed, "noise_mm": noise, "rows": SYNTHETIC_ROWS}}
-                           if source.is_synthetic else {"file": source.name, "sha256": source.sha256})
+                data_id = _data_identity(source, seed, noise)
                 for method in (BEFORE, *spec.methods):
                     parts = {"format": CELL_FORMAT, "data": data_id, "robot": robot_id, "method": method,
                              "protocol": {"case_size": size, "train_fraction": fraction, "stop": stop,
@@ -390,27 +417,40 @@ def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
     return tasks
 
 
+def _data_identity(source: DataSource, seed: int, noise: float) -> dict:
+    """What the cell id says of its data (a plain synthetic source's keys are those of the first format)."""
+    from bench.data import SYNTHETIC_ROWS
+
+    if not source.is_synthetic:
+        return {"file": source.name, "sha256": source.sha256, **({"sheet": source.sheet} if source.sheet else {})}
+    identity = {"seed": seed, "noise_mm": noise, "rows": SYNTHETIC_ROWS}
+    if source.outlier_share:
+        identity.update(outlier_share=source.outlier_share, outlier_mm=source.outlier_mm)
+    return {"synthetic": identity}
+
+
 @lru_cache(maxsize=64)
-def _synthetic(seed: int, noise_mm: float, robot):
+def _synthetic(seed: int, noise_mm: float, robot, outlier_share: float, outlier_mm: float):
     from bench.data import synthetic_dataset
 
-    return synthetic_dataset(seed=seed, noise_mm=noise_mm, robot=robot)
+    return synthetic_dataset(seed=seed, noise_mm=noise_mm, robot=robot, outlier_share=outlier_share,
+                             outlier_mm=outlier_mm)
 
 
 @lru_cache(maxsize=8)
-def _file(path: str, robot):
+def _file(path: str, robot, sheet: str | None):
     from bench.data import load_dataset
 
-    return load_dataset(path, robot=robot)
+    return load_dataset(path, robot=robot, sheet=sheet)
 
 
 def cell_dataset(source: DataSource, robot, seed: int, noise_mm: float):
     """The data set of a cell (cached per process): the synthetic instance of ``seed`` with ``noise_mm``, or
     the file, checked against the checksum the sweep was planned with."""
     if source.is_synthetic:
-        return _synthetic(seed, noise_mm, robot)
+        return _synthetic(seed, noise_mm, robot, source.outlier_share, source.outlier_mm)
     assert source.path is not None
-    dataset = _file(source.path, robot)
+    dataset = _file(source.path, robot, source.sheet)
     if source.sha256 and dataset.sha256 != source.sha256:
         raise ValueError(f"{source.path} changed since the sweep was planned (sha256 {dataset.sha256}, "
                          f"planned {source.sha256})")

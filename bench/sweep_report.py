@@ -350,39 +350,10 @@ def report_markdown(folder: Path, tables: dict[str, pd.DataFrame], plan: pd.Data
     if records.loc[np.isfinite(records["noise_mm"].astype(float)), "noise_mm"].nunique() > 1:
         files = _save(lambda: figure_noise(records), folder, "noise", figures)
         lines += [f"![accuracy against noise]({files[0]})", ""]
-    ratios = performance_ratios(records, tables["optimum"])
-    taus = np.unique(np.concatenate([[1.0, 1.01, 1.1], np.geomspace(1.0, TAU_MAX, 400)]))
-    profiles = performance_profiles(ratios, taus)
-    files = _save(lambda: figure_profiles(records, profiles), folder, "profiles", figures)
-    lines += ["## Performance profiles", "",
-              "ρ(τ): the share of problems on which a method is within a factor τ of the best method there "
-              "(training objective: of the best known, reference optimum included). ρ(1) is the share it wins.", "",
-              f"![performance profiles]({files[0]})", "",
-              "| method | wins: validation RMSE ρ(1) | within 10 %: ρ(1.1) | training objective within 1 % of f*: "
-              "ρ(1.01) | fastest: seconds ρ(1) |", "|:---|---:|---:|---:|---:|"]
-    for method in [m for m in method_order(records) if m in profiles["rmse"].columns]:
-        cells = [profile_value(profiles["rmse"], method, 1.0), profile_value(profiles["rmse"], method, 1.1),
-                 profile_value(profiles["objective"], method, 1.01), profile_value(profiles["seconds"], method, 1.0)]
-        lines.append(f"| {names[method]} | " + " | ".join(f"{v:.2f}" for v in cells) + " |")
+    lines += profile_section(folder, records, tables["optimum"], figures)
     ranking, test = cross_ranking(records)
-    shown = ranking.assign(method=ranking["method"].map(names))
-    for column in shown.columns:
-        if column.startswith("rank") or column == "average_rank":
-            shown[column] = shown[column].map(lambda v: number(v, 2))
-    lines += ["", "## Ranking across scenarios", "",
-              f"Average rank by validation RMSE (1 = best; ties share their mid-rank) over the {test['problems']} "
-              f"problems where every method reported ({test['left_out']} left out); `wins`: problems ranked first. "
-              f"Friedman χ² = {number(test['statistic'], 1)} (dof {test['dof']}), p = {p_value(test['p'])}.", "",
-              markdown_table(shown)]
-    from bench.figures import figure_critical_difference
-
-    problems = records.assign(case=problem_index(records))
-    if test["problems"] >= 2 and ranking.shape[0] >= 3:
-        files = _save(lambda: figure_critical_difference(
-            problems, title="Critical difference across all problems: average rank by validation RMSE (1 = best);\n"
-                            "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)"),
-            folder, "critical-difference", figures)
-        lines += ["", f"![critical difference]({files[0]})"]
+    lines += ["", "## Ranking across scenarios", ""] + ranking_lines(records, ranking, test, "problems")
+    lines += critical_difference_lines(folder, records, ranking, test, "all problems", figures)
     if len(failed):
         lines += ["", "## Failed cells", "", "| scenario | method | case size | seed | case | status | message |",
                   "|:---|:---|---:|---:|---:|:---|:---|"]
@@ -392,6 +363,53 @@ def report_markdown(folder: Path, tables: dict[str, pd.DataFrame], plan: pd.Data
         if len(failed) > 50:
             lines.append(f"| … {len(failed) - 50} more in store/records.parquet | | | | | | |")
     return "\n".join(lines) + "\n"
+
+
+def profile_section(folder: Path, records: pd.DataFrame, optimum: pd.DataFrame, figures: bool = True) -> list[str]:
+    """The performance-profile section: the figure and, per method, ρ at the telling τ."""
+    names = labels(records)
+    ratios = performance_ratios(records, optimum)
+    taus = np.unique(np.concatenate([[1.0, 1.01, 1.1], np.geomspace(1.0, TAU_MAX, 400)]))
+    profiles = performance_profiles(ratios, taus)
+    files = _save(lambda: figure_profiles(records, profiles), folder, "profiles", figures)
+    lines = ["## Performance profiles", "",
+             "ρ(τ): the share of problems on which a method is within a factor τ of the best method there "
+             "(training objective: of the best known, reference optimum included). ρ(1) is the share it wins.", "",
+             f"![performance profiles]({files[0]})", "",
+             "| method | wins: validation RMSE ρ(1) | within 10 %: ρ(1.1) | training objective within 1 % of f*: "
+             "ρ(1.01) | fastest: seconds ρ(1) |", "|:---|---:|---:|---:|---:|"]
+    for method in [m for m in method_order(records) if m in profiles["rmse"].columns]:
+        cells = [profile_value(profiles["rmse"], method, 1.0), profile_value(profiles["rmse"], method, 1.1),
+                 profile_value(profiles["objective"], method, 1.01), profile_value(profiles["seconds"], method, 1.0)]
+        lines.append(f"| {names[method]} | " + " | ".join(f"{v:.2f}" for v in cells) + " |")
+    return lines
+
+
+def critical_difference_lines(folder: Path, records: pd.DataFrame, ranking: pd.DataFrame, test: dict, what: str,
+                              figures: bool = True) -> list[str]:
+    """The critical-difference diagram over the problems (``what`` names them), when it can be drawn."""
+    from bench.figures import figure_critical_difference
+
+    if test["problems"] < 2 or ranking.shape[0] < 3:
+        return []
+    problems = records.assign(case=problem_index(records))
+    title = (f"Critical difference across {what}: average rank by validation RMSE (1 = best);\n"
+             f"a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
+    files = _save(lambda: figure_critical_difference(problems, title=title), folder, "critical-difference", figures)
+    return ["", f"![critical difference]({files[0]})"]
+
+
+def ranking_lines(records: pd.DataFrame, ranking: pd.DataFrame, test: dict, what: str) -> list[str]:
+    """The ranking table of :func:`cross_ranking` with its sentence; ``what`` names the problems."""
+    names = labels(records)
+    shown = ranking.assign(method=ranking["method"].map(names))
+    for column in shown.columns:
+        if column.startswith("rank") or column == "average_rank":
+            shown[column] = shown[column].map(lambda v: number(v, 2))
+    return [f"Average rank by validation RMSE (1 = best; ties share their mid-rank) over the {test['problems']} "
+            f"{what} where every method reported ({test['left_out']} left out); `wins`: problems ranked first. "
+            f"Friedman χ² = {number(test['statistic'], 1)} (dof {test['dof']}), p = {p_value(test['p'])}.", "",
+            markdown_table(shown)]
 
 
 def is_sweep_folder(path: str | Path) -> bool:

@@ -32,6 +32,16 @@ def test_calibrated_table_is_the_identified_model(tmp_path, capsys):
     r = model.residuals(torch.cat([torch.zeros(24, dtype=torch.float64), anchor])[None])[0]
     assert float(r.square().mean().sqrt()) < 1.5 * data.noise_mm
     assert "calibrated.toml" in capsys.readouterr().out
+    # the URDF written beside it (read with our float64 reader) is the same chain, and pytorch-kinematics reads it
+    from kinematics.urdf import read_urdf
+
+    chain = read_urdf(out / "calibrated.urdf")
+    assert (chain.positions(data.q[:50]) - nominal_plus_deviation).norm(dim=1).max() < 1e-9
+    import pytorch_kinematics as pk
+
+    pk_chain = pk.build_serial_chain_from_urdf((out / "calibrated.urdf").read_bytes(), end_link_name="flange")
+    pk_positions = pk_chain.forward_kinematics(data.q[:50].float()).get_matrix()[:, :3, 3].double() * 1000
+    assert (pk_positions - nominal_plus_deviation).norm(dim=1).max() < 5e-3  # its reader parses in float32
 
 
 def test_calibrate_rejects_bad_settings(tmp_path, capsys):

@@ -30,6 +30,26 @@ def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
         assert (tmp_path / derived).read_text() == (committed / derived).read_text(), derived
 
 
+def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
+    """results/reference/suite (`calbench table --scenario all --rankings ''`): its report.md from the raw files."""
+    import json
+
+    from bench.suite import build_suite_report
+
+    committed = REFERENCE / "suite"
+    manifest = json.loads((committed / "suite.json").read_text())
+    assert len(manifest["scenarios"]) == 6 and manifest["skipped"] == {}
+    shutil.copy(committed / "suite.json", tmp_path / "suite.json")
+    for name in manifest["scenarios"]:
+        (tmp_path / name).mkdir()
+        for raw in RAW:
+            shutil.copy(committed / name / raw, tmp_path / name / raw)
+        assert validate_run(tmp_path / name) == []
+    build_suite_report(tmp_path)
+    assert (tmp_path / "report.md").read_text() == (committed / "report.md").read_text()
+    assert "M4 ukf-vslm | 3.03 | 21 |" in (committed / "report.md").read_text()  # first across the six
+
+
 def test_robotcali_new_table6_is_the_mean_of_the_records():
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")

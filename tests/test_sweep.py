@@ -79,6 +79,26 @@ def test_cell_ids_depend_on_what_the_cell_computes_only(tmp_path):
     assert not narrow & changed
 
 
+def test_scenario_names_are_data_sources_with_their_own_noise(tmp_path):
+    text = SMALL.replace('data = ["synthetic"]', 'data = ["synthetic-outliers", "robotcali-130"]')
+    spec = load_sweep(sweep_file(tmp_path, text.replace('methods = ["lm", {name = "amlm", mu0 = [0.01, 1.0]}]',
+                                                         'methods = ["lm"]')))
+    tasks = plan_cells(spec, robot_of(spec))
+    assert len(tasks) == 2 * 2 * 2 * 2  # two sources (not multiplied by the noise axis) × sizes × seeds × (before + lm)
+    assert {t.key.scenario for t in tasks} == {"synthetic-outliers", "robotcali-130"}
+    assert {t.key.noise_mm for t in tasks if t.key.scenario == "synthetic-outliers"} == {0.05}
+    outcome = run_sweep(spec, tmp_path / "out", [], quiet=True)
+    assert outcome.computed == 16 and outcome.failed == 0
+    records = SweepStore(tmp_path / "out").tables()["records"]
+    mine = records[(records["scenario"] == "synthetic-outliers") & (records["method"] == "lm")
+                   & (records["seed"] == 0) & (records["case_size"] == 120)].iloc[0]
+    from bench.scenarios import lookup
+
+    dataset = lookup("synthetic-outliers").dataset(seed=0)
+    cells = run_experiment(dataset, ["lm"], Protocol(cases=1, seed=0))
+    assert mine["rmse"] == next(c.record.rmse for c in cells if c.record.method == "lm")
+
+
 @pytest.mark.parametrize("text, where", [
     ("colour = 1", "unknown key(s) colour"),
     ("methods = ['nonesuch']", "methods"),

@@ -1,0 +1,315 @@
+"""URDF in and out: a DH table written as a URDF chain, and a float64 reader of serial URDF chains.
+
+:func:`write_urdf` writes a :class:`~kinematics.robot.DHTable` as a chain of revolute joints
+whose forward kinematics is the table's, to rounding. Standard DH (paper eq. 2) is
+``T = Π_i Rz(θ_i) Tz(d_i) Tx(a_i) Rx(α_i)`` with ``θ_i = q_i + o_i`` (``o_i`` the θ offset),
+and a URDF joint is ``origin_i · Rot(axis_i, q_i)``. Since ``Rz(q_i + o_i) = Rz(q_i) Rz(o_i)``,
+the product regroups into a joint rotation followed by a fixed link transform::
+
+    T = Rz(q_1) L_1 · Rz(q_2) L_2 · … · Rz(q_n) L_n,   L_i = Rz(o_i) Tz(d_i) Tx(a_i) Rx(α_i)
+
+so joint 1's origin is the identity, joint ``i > 1``'s origin is ``L_{i−1}``, every axis is
+``0 0 1``, and a last fixed joint to the tool link carries ``L_n``. ``L_i`` is written exactly
+as ``xyz = (a_i cos o_i, a_i sin o_i, d_i)``, ``rpy = (α_i, 0, o_i)`` (``Rz(o_i) Rx(α_i)`` is
+URDF's ``Rz(yaw) Ry(pitch) Rx(roll)`` with yaw ``o_i``, roll ``α_i``): no angle is
+re-extracted from a matrix. At ``q = 0`` the child link of joint ``i`` is DH frame ``i − 1``,
+and the tool link is the flange frame ``n``. Lengths are converted mm → m, and every number
+is written with ``repr(float)``, which reads back to the same float64.
+
+URDF requires ``<limit>`` on revolute joints; :func:`write_urdf` writes placeholders, not the
+robot's: ``±2π`` rad (:data:`LIMIT_ANGLE`), :data:`LIMIT_EFFORT` and :data:`LIMIT_VELOCITY`.
+Links carry no inertia or geometry.
+
+:func:`read_urdf` reads the serial chain of a URDF from a base link to a tool link into a
+:class:`UrdfChain` in float64 with ``xml.etree`` (our own reader: pytorch-kinematics parses
+origins in float32). URDF conventions: ``rpy`` are fixed-axis roll, pitch, yaw,
+``R = Rz(yaw) Ry(pitch) Rx(roll)``; a missing ``<origin>`` (or attribute) is the identity
+(zero), a missing ``<axis>`` is ``1 0 0``; axes are normalised. ``continuous`` joints are
+read as ``revolute`` (the same motion without limits; limits are not read), ``fixed`` joints
+are folded into the neighbouring transforms, every other type is refused. Only the joints
+between base and tool are interpreted: the rest of the tree (other branches) needs only
+names, parents and children. Every error is a ``ValueError`` naming the file and the joint or
+link. The chain's lengths are mm, like calbench's; angles are radians.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+
+from kinematics.robot import DHTable
+
+MM_PER_M = 1000.0
+LIMIT_ANGLE = 2.0 * math.pi
+"""Placeholder joint limit written by :func:`write_urdf`, ``±`` this many radians."""
+LIMIT_EFFORT = 1000.0
+"""Placeholder effort limit (N·m) written by :func:`write_urdf`: URDF requires one."""
+LIMIT_VELOCITY = 10.0
+"""Placeholder velocity limit (rad/s) written by :func:`write_urdf`: URDF requires one."""
+MOVING_TYPES = ("revolute", "continuous")
+
+
+def write_urdf(robot: DHTable, path: str | Path, name: str | None = None, base_link: str = "base_link",
+               tool_link: str = "flange") -> Path:
+    """Writes ``robot`` to ``path`` as a URDF (the mapping is in the module docstring) and returns the path.
+
+    Links ``base_link, link_1 … link_n, tool_link``; revolute joints ``joint_1 … joint_n`` (about
+    ``z``, placeholder limits), then the fixed joint ``{tool_link}_joint``. ``name``: the robot's
+    name in the file (default ``robot.name``). A ``ValueError`` if the link names repeat.
+    """
+    path = Path(path)
+    n = robot.n_joints
+    links = [base_link, *(f"link_{i}" for i in range(1, n + 1)), tool_link]
+    if len(set(links)) != len(links):
+        raise ValueError(f"{path}: link names repeat: {', '.join(links)} (choose other base_link/tool_link)")
+    root = ET.Element("robot", name=robot.name if name is None else name)
+    root.append(ET.Comment(" Written by calbench (kinematics.urdf.write_urdf) from a standard DH table; "
+                           "joint limits, effort and velocity are placeholders. "))
+    for link in links:
+        ET.SubElement(root, "link", name=link)
+    for i in range(n + 1):
+        moving = i < n
+        joint = ET.SubElement(root, "joint", name=f"joint_{i + 1}" if moving else f"{tool_link}_joint",
+                              type="revolute" if moving else "fixed")
+        ET.SubElement(joint, "parent", link=links[i])
+        ET.SubElement(joint, "child", link=links[i + 1])
+        xyz, rpy = _link_transform(robot, i - 1) if i else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        ET.SubElement(joint, "origin", xyz=_numbers(xyz), rpy=_numbers(rpy))
+        if moving:
+            ET.SubElement(joint, "axis", xyz="0 0 1")
+            ET.SubElement(joint, "limit", lower=repr(-LIMIT_ANGLE), upper=repr(LIMIT_ANGLE),
+                          effort=repr(LIMIT_EFFORT), velocity=repr(LIMIT_VELOCITY))
+    ET.indent(root)
+    ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)
+    return path
+
+
+def _link_transform(robot: DHTable, i: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """``L_i = Rz(o_i) Tz(d_i) Tx(a_i) Rx(α_i)`` of row ``i`` (0-based) as URDF ``xyz`` (m) and ``rpy``."""
+    a, d, offset = robot.a[i] / MM_PER_M, robot.d[i] / MM_PER_M, robot.theta_offset[i]
+    return (a * math.cos(offset), a * math.sin(offset), d), (robot.alpha[i], 0.0, offset)
+
+
+def _numbers(values: tuple[float, ...]) -> str:
+    return " ".join(repr(float(v)) for v in values)
+
+
+@dataclass(frozen=True)
+class UrdfChain:
+    """A serial chain of ``n`` revolute joints read from a URDF, float64, lengths in mm.
+
+    The tool frame in the base frame is ``origin_1 Rot(axis_1, q_1) · … · origin_n Rot(axis_n, q_n) · tip``.
+
+    ``joint_names``: the moving joints, base to tool; ``origins: (n, 4, 4)`` each joint's origin
+    (the transform from its parent link, translation mm), the fixed joints before it folded in;
+    ``axes: (n, 3)`` unit rotation axes in the joint frames; ``tip: (4, 4)`` the fixed joints after
+    the last moving joint (the tool link in its child link). ``name`` is the URDF's robot name.
+    """
+
+    name: str
+    base_link: str
+    tool_link: str
+    joint_names: tuple[str, ...]
+    origins: torch.Tensor
+    axes: torch.Tensor
+    tip: torch.Tensor
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    def frames(self, q: torch.Tensor) -> torch.Tensor:
+        """Tool frames, ``q: (N, n)`` radians → ``(N, 4, 4)`` homogeneous transforms (translation mm),
+        in ``q``'s dtype (float64 for integer ``q``) and on its device. Rodrigues per joint, batched over ``N``."""
+        q = torch.as_tensor(q)
+        if not q.is_floating_point():
+            q = q.to(torch.float64)
+        if q.ndim != 2 or q.shape[1] != self.n_joints:
+            raise ValueError(f"joint angles must have shape (N, {self.n_joints}) for {self.name}, got {tuple(q.shape)}")
+        frame = torch.eye(4, dtype=q.dtype, device=q.device).expand(q.shape[0], 4, 4)
+        for origin, axis, angle in zip(self.origins.to(q), self.axes.to(q), q.T):  # .to(q): q's dtype and device
+            frame = frame @ origin @ _rotation(axis, angle)
+        return frame @ self.tip.to(q)
+
+    def positions(self, q: torch.Tensor) -> torch.Tensor:
+        """Tool positions, ``q: (N, n)`` radians → ``(N, 3)`` mm (see :meth:`frames`)."""
+        return self.frames(q)[:, :3, 3]
+
+
+def _rotation(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: the rotations by ``angle: (N,)`` about the unit ``axis: (3,)``, ``(N, 4, 4)`` homogeneous.
+
+    ``R = I + sin θ K + (1 − cos θ) K²`` with ``K`` the cross-product matrix of the axis and
+    ``1 − cos θ = 2 sin²(θ/2)`` (no cancellation at small angles)."""
+    k = axis.new_zeros(4, 4)
+    k[0, 1], k[0, 2], k[1, 2] = -axis[2], axis[1], -axis[0]
+    k = k - k.T  # [[0, −z, y], [z, 0, −x], [−y, x, 0]], zero last row and column
+    sin, versine = torch.sin(angle)[:, None, None], (2.0 * torch.sin(angle / 2.0).square())[:, None, None]
+    return torch.eye(4, dtype=axis.dtype, device=axis.device) + sin * k + versine * (k @ k)
+
+
+class _Joint(NamedTuple):
+    """A ``<joint>`` element with the names every joint of the tree must have."""
+
+    name: str
+    parent: str
+    child: str
+    element: ET.Element
+
+
+def read_urdf(path: str | Path, base_link: str | None = None, tool_link: str | None = None) -> UrdfChain:
+    """The serial chain of the URDF at ``path`` from ``base_link`` to ``tool_link``, float64.
+
+    ``base_link`` defaults to the root link of the tree, ``tool_link`` to the leaf reached from the
+    base, which must then be the only one (a tree that branches below the base needs ``tool_link``).
+    Conventions and the joints accepted are in the module docstring. A ``ValueError`` naming the file
+    and the joint or link for a file that is not a URDF tree, a branch without ``tool_link``, a
+    tool not below the base, an unsupported joint type, a missing attribute or a malformed number.
+    """
+    path = Path(path)
+    try:
+        root = ET.parse(path).getroot()
+    except FileNotFoundError:
+        raise ValueError(f"{path}: URDF file not found") from None
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read the URDF file ({err.strerror})") from None
+    except ET.ParseError as err:
+        raise ValueError(f"{path}: not well-formed XML ({err})") from None
+    if root.tag != "robot":
+        raise ValueError(f"{path}: the root element is <{root.tag}>, a URDF's is <robot>")
+    links = [_required(path, element, "name", f"link #{k + 1}") for k, element in enumerate(root.findall("link"))]
+    _unique(path, "link", links)
+    joints = [_tree_joint(path, element, k, set(links)) for k, element in enumerate(root.findall("joint"))]
+    _unique(path, "joint", [joint.name for joint in joints])
+    chain = _path(path, links, joints, base_link, tool_link)
+    names, origins, axes = [], [], []
+    pending = torch.eye(4, dtype=torch.float64)  # the fixed joints since the last moving one
+    for joint in chain:
+        kind = _required(path, joint.element, "type", f"joint {joint.name!r}")
+        if kind not in (*MOVING_TYPES, "fixed"):
+            raise ValueError(f"{path}: joint {joint.name!r} is of type {kind!r}; only revolute, continuous "
+                             f"(read as revolute) and fixed joints are supported")
+        pending = pending @ _origin(path, joint)
+        if kind in MOVING_TYPES:
+            names.append(joint.name)
+            origins.append(pending)
+            axes.append(_axis(path, joint))
+            pending = torch.eye(4, dtype=torch.float64)
+    if not names:
+        raise ValueError(f"{path}: no revolute or continuous joint between links {chain[0].parent!r} "
+                         f"and {chain[-1].child!r}")
+    return UrdfChain(root.get("name", path.stem), chain[0].parent, chain[-1].child, tuple(names),
+                     torch.stack(origins), torch.stack(axes), pending)
+
+
+def _required(path: Path, element: ET.Element, attribute: str, where: str) -> str:
+    value = element.get(attribute)
+    if value is None:
+        raise ValueError(f"{path}: {where}: <{element.tag}> has no {attribute!r} attribute")
+    return value
+
+
+def _unique(path: Path, what: str, names: list[str]) -> None:
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        raise ValueError(f"{path}: {what} name(s) {', '.join(map(repr, repeated))} declared more than once")
+
+
+def _tree_joint(path: Path, element: ET.Element, k: int, links: set[str]) -> _Joint:
+    name = _required(path, element, "name", f"joint #{k + 1}")
+    ends = []
+    for tag in ("parent", "child"):
+        end = element.find(tag)
+        if end is None:
+            raise ValueError(f"{path}: joint {name!r} has no <{tag}> element")
+        link = _required(path, end, "link", f"joint {name!r}")
+        if link not in links:
+            raise ValueError(f"{path}: joint {name!r}: {tag} link {link!r} is not declared as a <link>")
+        ends.append(link)
+    return _Joint(name, ends[0], ends[1], element)
+
+
+def _path(path: Path, links: list[str], joints: list[_Joint], base: str | None, tool: str | None) -> list[_Joint]:
+    """The joints from ``base`` to ``tool`` (defaults as in :func:`read_urdf`), in order."""
+    if not joints:
+        raise ValueError(f"{path}: the URDF has no joints")
+    above: dict[str, _Joint] = {}  # link -> the joint whose child it is
+    below: dict[str, list[_Joint]] = {link: [] for link in links}
+    for joint in joints:
+        if joint.child in above:
+            raise ValueError(f"{path}: link {joint.child!r} is the child of joints {above[joint.child].name!r} "
+                             f"and {joint.name!r}: not a tree")
+        above[joint.child] = joint
+        below[joint.parent].append(joint)
+    for given, role in ((base, "base_link"), (tool, "tool_link")):
+        if given is not None and given not in below:
+            raise ValueError(f"{path}: {role} {given!r} is not a link of the URDF")
+    if base is None:
+        roots = [link for link in links if link not in above and below[link]]
+        if len(roots) != 1:
+            found = ", ".join(map(repr, roots)) or "none (the joints form a loop)"
+            raise ValueError(f"{path}: a URDF tree has one root link, found {found}")
+        base = roots[0]
+    if tool is None:
+        chain, link = [], base
+        while below[link]:
+            if len(below[link]) > 1:
+                children = ", ".join(repr(j.name) for j in below[link])
+                raise ValueError(f"{path}: not a serial chain: link {link!r} branches into joints {children} "
+                                 f"(name the tool_link)")
+            chain.append(below[link][0])
+            link = chain[-1].child
+            if len(chain) > len(joints):
+                raise ValueError(f"{path}: the joints below link {base!r} form a loop")
+        if not chain:
+            raise ValueError(f"{path}: base_link {base!r} has no joint below it")
+        return chain
+    chain, link = [], tool
+    while link != base:
+        if link not in above or len(chain) > len(joints):
+            raise ValueError(f"{path}: tool_link {tool!r} is not below base_link {base!r}")
+        chain.append(above[link])
+        link = chain[-1].parent
+    if not chain:
+        raise ValueError(f"{path}: base_link and tool_link are the same link {base!r}")
+    return chain[::-1]
+
+
+def _vector(path: Path, joint: _Joint, tag: str, attribute: str, default: str) -> tuple[float, float, float]:
+    """The three finite numbers of ``<tag attribute="x y z">`` in ``joint`` (``default`` when absent)."""
+    element = joint.element.find(tag)
+    text = default if element is None else element.get(attribute, default)
+    try:
+        x, y, z = (float(v) for v in text.split())
+    except ValueError:
+        x = y = z = math.nan
+    if not all(math.isfinite(v) for v in (x, y, z)):
+        raise ValueError(f"{path}: joint {joint.name!r}: <{tag} {attribute}={text!r}> is not three finite numbers")
+    return x, y, z
+
+
+def _origin(path: Path, joint: _Joint) -> torch.Tensor:
+    """``(4, 4)`` float64: the joint's ``<origin>``, translation in mm, ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+    x, y, z = _vector(path, joint, "origin", "xyz", "0 0 0")
+    roll, pitch, yaw = _vector(path, joint, "origin", "rpy", "0 0 0")
+    cr, sr, cp, sp, cy, sy = (f(v) for v in (roll, pitch, yaw) for f in (math.cos, math.sin))
+    return torch.tensor([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, x * MM_PER_M],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr, y * MM_PER_M],
+        [-sp, cp * sr, cp * cr, z * MM_PER_M],
+        [0.0, 0.0, 0.0, 1.0],
+    ], dtype=torch.float64)
+
+
+def _axis(path: Path, joint: _Joint) -> torch.Tensor:
+    """``(3,)`` float64: the joint's ``<axis xyz>``, normalised (URDF's default ``1 0 0``)."""
+    axis = torch.tensor(_vector(path, joint, "axis", "xyz", "1 0 0"), dtype=torch.float64)
+    norm = float(axis.norm())
+    if norm == 0.0:
+        raise ValueError(f"{path}: joint {joint.name!r}: <axis xyz> is the zero vector")
+    return axis / norm

@@ -1,0 +1,127 @@
+"""The scenario registry: listing, --scenario on the commands, the synthetic variants, and the suite run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from bench.cli import main
+from bench.data import synthetic_dataset
+from bench.scenarios import Scenario, ScenarioError, lookup, register_scenario, scenarios, select
+
+BUILT_INS = ("robotcali-new", "robotcali-130", "synthetic-low", "synthetic", "synthetic-high", "synthetic-outliers")
+QUICK = ["--cases", "2", "--methods", "lm,amlm,ekf", "--rankings", "", "--quiet"]
+
+
+def test_scenarios_lists_every_built_in_on_one_line(capsys):
+    assert main(["scenarios"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for name in BUILT_INS:
+        (line,) = [line for line in lines if line.split()[:1] == [name]]
+        assert "not found" not in line  # the shared data are beside the checkout
+    assert set(BUILT_INS) <= set(scenarios())
+
+
+@pytest.mark.parametrize("name", BUILT_INS)
+def test_table_completes_on_each_built_in(name, tmp_path):
+    out = tmp_path / name
+    assert main(["table", "--scenario", name, *QUICK, "--out", str(out)]) == 0
+    records = pd.read_csv(out / "records.csv")
+    assert set(records["method"]) == {"before", "lm", "amlm", "ekf"}
+    assert (records["status"] != "failed").all()
+    assert json.loads((out / "env.json").read_text())["data"]["name"] == (
+        "synthetic" if name == "synthetic" else Path(lookup(name).data).stem if not lookup(name).is_synthetic
+        else name)
+
+
+def test_a_file_scenario_gives_the_records_of_its_file(robotcali_new, tmp_path):
+    by_name, by_path = tmp_path / "name", tmp_path / "path"
+    argv = ["run", "--cases", "1", "--methods", "lm", "--quiet"]
+    assert main([*argv, "--scenario", "robotcali-new", "--out", str(by_name)]) == 0
+    assert main([*argv, "--data", str(robotcali_new), "--out", str(by_path)]) == 0
+    mine, theirs = pd.read_csv(by_name / "records.csv"), pd.read_csv(by_path / "records.csv")
+    pd.testing.assert_series_equal(mine["rmse"], theirs["rmse"])
+
+
+def test_the_synthetic_variants_differ_only_where_they_say():
+    plain = lookup("synthetic").dataset(seed=3)
+    high = lookup("synthetic-high").dataset(seed=3)
+    outliers = lookup("synthetic-outliers").dataset(seed=3)
+    assert high.noise_mm == 0.2 and plain.noise_mm == 0.05
+    assert (high.q == plain.q).all() and (high.truth.x == plain.truth.x).all()
+    moved = (outliers.lengths - plain.lengths).abs()
+    assert int((moved > 0).sum()) == round(0.02 * len(plain)) == 21
+    assert ((moved[moved > 0] >= 5.0) & (moved[moved > 0] <= 10.0)).all()
+    assert sum("(outlier)" in label for label in outliers.row_labels) == 21
+    assert (synthetic_dataset(seed=3).lengths == plain.lengths).all()  # the embedded default is the plain scenario
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--scenario", "nonesuch"], "unknown scenario 'nonesuch'"),
+    (["run", "--scenario", "robotcali-new", "--data", "x.csv"], "drop --data"),
+    (["run", "--scenario", "all"], "this command takes one scenario"),
+    (["table", "--scenario", "synthetic,synthetic"], "names a scenario twice"),
+    (["table", "--scenario", "synthetic,nonesuch"], "unknown scenario 'nonesuch'"),
+])
+def test_bad_scenario_selections_are_refused(argv, message, tmp_path, capsys):
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_changed_data_file_is_refused(tmp_path, monkeypatch, capsys):
+    (tmp_path / "robotcali").mkdir()
+    (tmp_path / "robotcali" / "RobotCali-new.xlsx").write_bytes(b"not the data set")
+    monkeypatch.setenv("CALBENCH_DATA", str(tmp_path))
+    assert main(["run", "--scenario", "robotcali-new", "--out", str(tmp_path / "out")]) == 2
+    assert "is not the file the scenario names" in capsys.readouterr().err
+    monkeypatch.setenv("CALBENCH_DATA", str(tmp_path / "elsewhere"))
+    assert not lookup("robotcali-new").available()
+    assert "robotcali-new" not in {s.name for s in select("all")}
+    with pytest.raises(ScenarioError, match="set CALBENCH_DATA"):
+        lookup("robotcali-new").dataset()
+
+
+def test_a_plugin_registers_a_scenario_and_a_clash_is_refused():
+    mine = register_scenario(Scenario("test-synthetic-tiny-noise", "synthetic IRB 120, noise 1 µm", noise_mm=0.001))
+    assert lookup("test-synthetic-tiny-noise") is mine
+    assert register_scenario(mine) is mine  # the same scenario again is fine
+    with pytest.raises(ValueError, match="registered already"):
+        register_scenario(Scenario("test-synthetic-tiny-noise", "another", noise_mm=0.5))
+    with pytest.raises(ValueError, match="cannot be named"):
+        register_scenario(Scenario("all", "everything"))
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("suite") / "out"
+    assert main(["table", "--scenario", "synthetic,synthetic-high,robotcali-130", *QUICK, "--out", str(out)]) == 0
+    return out
+
+
+def test_the_suite_ranks_the_methods_across_scenarios(suite):
+    manifest = json.loads((suite / "suite.json").read_text())
+    assert manifest["scenarios"] == ["synthetic", "synthetic-high", "robotcali-130"]
+    text = (suite / "report.md").read_text()
+    rows = []
+    for name in manifest["scenarios"]:
+        records = pd.read_csv(suite / name / "records.csv")
+        rows.append(records[records["method"] != "before"].assign(scenario=name))
+    table = pd.concat(rows).pivot_table(index=["scenario", "case"], columns="method", values="rmse")
+    assert len(table) == 6
+    for method, rank in table.rank(axis=1).mean().items():
+        label = {"lm": "M2 lm", "amlm": "M7 amlm", "ekf": "M1 ekf"}[method]
+        assert f"| {label} | {rank:.2f} |" in text
+    assert "over the 6 scenario × case problems" in text
+    for figure in ("critical-difference", "profiles"):
+        assert (suite / "figures" / f"{figure}.png").is_file()
+
+
+def test_report_rebuilds_the_suite_page(suite):
+    before = (suite / "report.md").read_text()
+    (suite / "report.md").unlink()
+    assert main(["report", str(suite)]) == 0
+    assert (suite / "report.md").read_text() == before

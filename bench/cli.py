@@ -132,11 +132,12 @@ def _scenario(args: argparse.Namespace):
             raise ValueError(f"--scenario {name!r}: this command takes one scenario (a list or 'all' is for "
                              f"'calbench table')")
         flags = (("--data", args.data, "synthetic"), ("--robot", args.robot, "irb120"), ("--sheet", args.sheet, None),
-                 ("--truth", args.truth, None))
+                 ("--truth", args.truth, None), ("--angle-unit", args.angle_unit, "deg"),
+                 ("--length-unit", args.length_unit, "mm"), ("--allow-duplicates", args.allow_duplicates, False))
         given = [flag for flag, value, default in flags if value != default]
         if given:
-            raise ValueError(f"--scenario names the data and robot; drop {', '.join(given)} (or drop --scenario for "
-                             f"an ad-hoc run)")
+            raise ValueError(f"--scenario names the data, how they are read and the robot; drop {', '.join(given)} "
+                             f"(or drop --scenario for an ad-hoc run)")
         scenario = lookup(name.strip())
     for flag, default in (("cases", 10), ("case_size", 120), ("train_fraction", 0.8), ("model", "cable")):
         if hasattr(args, flag) and getattr(args, flag) is None:
@@ -244,7 +245,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     _check_threads(args)
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    _scenario(args)
+    scenario = _scenario(args)
     rankings = getattr(args, "rankings", "")
     others = [r.strip() for r in rankings.split(",") if r.strip() and r.strip() != args.stop]
     unknown = sorted(set(others) - set(STOP_CAPS))
@@ -260,7 +261,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     protocol.check(len(dataset), parameters=layout.size)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = args.out or DEFAULT_RESULTS / f"{folder_prefix}{dataset.name}-{stamp}"
-    return Session(dataset, protocol, Path(out), started, args.sheet)
+    return Session(dataset, protocol, Path(out), started, scenario.sheet if scenario is not None else args.sheet)
 
 
 def _add_selection_arguments(parser: argparse.ArgumentParser) -> None:
@@ -435,12 +436,18 @@ def cmd_table(args: argparse.Namespace) -> int:
 def _table_suite(args: argparse.Namespace) -> int:
     """``--scenario all`` or a list: one ``calbench table`` per scenario into ``OUT/<scenario>``, then the suite
     report across them (:mod:`bench.suite`). A scenario that fails is left out and named; the others complete."""
-    from bench.scenarios import scenarios, select
+    from bench.data import DataError
+    from bench.scenarios import ScenarioError, scenarios, select
     from bench.suite import build_suite_report, write_suite_manifest
 
     if args.diagnosis is not None or args.baseline is not None:
         raise ValueError("--diagnosis and --baseline belong to one data set; run them with one --scenario")
     chosen = select(args.scenario)
+    _methods(args.methods)  # the settings every scenario shares are checked once, before any run
+    first = argparse.Namespace(**{**vars(args), "scenario": chosen[0].name})
+    _scenario(first)
+    stop_rule(first)
+    parameter_selection(first)
     skipped = {s.name: "its data file is not found (set CALBENCH_DATA)" for s in scenarios().values()
                if args.scenario.strip() == "all" and not s.available()}
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
@@ -451,7 +458,7 @@ def _table_suite(args: argparse.Namespace) -> int:
         one = argparse.Namespace(**{**vars(args), "scenario": scenario.name, "out": out / scenario.name})
         try:
             code = _table_one(one, quiet_summary=True)
-        except (ValueError, KeyError, FileNotFoundError) as err:
+        except (ScenarioError, DataError) as err:  # this scenario's data; anything else stops the suite
             print(f"calbench: scenario {scenario.name} left out: {err}", file=sys.stderr)
             skipped[scenario.name] = str(err)
             continue

@@ -4,13 +4,14 @@ Every executor takes the cells to compute (:class:`bench.sweep.CellTask`) and ha
 one to ``on_done(key, cell)`` in the calling process, as soon as it is back; the caller
 checkpoints it there (:meth:`bench.store.SweepStore.put`). A cell's records depend only on its
 task (:func:`bench.sweep.run_cell`: fresh data, a seeded generator, one torch thread unless told
-otherwise), so they are the same whichever executor, worker count or order computed them.
+otherwise; data sets are cached per process and only read), so they are the same whichever executor,
+worker count or order computed them.
 
 * ``local`` with one worker runs the cells in this process.
 * ``local`` with ``workers > 1``: a ``spawn`` process pool (:class:`concurrent.futures.ProcessPoolExecutor`).
   Workers ignore SIGINT (the parent decides) and die with the parent (``PR_SET_PDEATHSIG``). A worker
-  that dies (a segfault, the OOM killer) breaks the pool: the cells in flight are retried once in a
-  fresh pool, and a cell that breaks it again is recorded as failed.
+  that dies (a segfault, the OOM killer) breaks the pool, and every cell in flight is suspect: each is
+  then run alone in a one-worker pool, and only a cell that breaks that one is recorded as failed.
 * ``ray``: one Ray task per cell (``num_cpus=1``) on the cluster at ``address``, or on a local Ray
   started here with ``workers`` CPUs; file data sets go through the object store once, so the nodes
   need calbench installed but not the files. A task whose worker dies is retried by Ray
@@ -68,46 +69,52 @@ def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int
     if workers <= 1:
         run_here(tasks, on_done, threads)
         return
+    pending = tasks
+    while pending:
+        suspects, pending = _pooled(pending, on_done, workers, threads)
+        for task in suspects:  # each alone: a cell that kills its worker again is the culprit
+            if _pooled([task], on_done, 1, threads)[0]:
+                on_done(task.key, _crashed(task, "the worker process died running this cell alone (a crash or "
+                                                 "the out-of-memory killer)"))
+
+
+def _pooled(tasks: list[CellTask], on_done: OnDone, workers: int,
+            threads: int) -> tuple[list[CellTask], list[CellTask]]:
+    """Runs ``tasks`` on a pool of ``workers`` processes until done or the pool breaks; returns the cells
+    in flight when it broke (the suspects) and those not started yet (both ``[]`` when all finished)."""
     import multiprocessing
 
     queue = list(reversed(tasks))  # popped from the end: the plan's order
-    attempts: dict[str, int] = {}
-    while queue:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_pool_worker_start, initargs=(threads,))
-        running: dict[Future, CellTask] = {}
-        broken = False
-        try:
-            while queue or running:
-                while queue and len(running) < 2 * workers and not broken:
-                    task = queue.pop()
-                    running[pool.submit(_pool_cell, task)] = task
-                if not running:
-                    break
-                finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    task = running.pop(future)
-                    try:
-                        on_done(*future.result())
-                    except BrokenProcessPool:
-                        broken = True
-                        attempts[task.key.cell] = attempts.get(task.key.cell, 0) + 1
-                        if attempts[task.key.cell] >= 2:
-                            on_done(task.key, _crashed(task, "the worker process died running this cell twice "
-                                                             "(a crash or the out-of-memory killer)"))
-                        else:
-                            queue.append(task)
-                if broken and not running:
-                    break
-        except BaseException:  # an interrupt: end the workers now (the cells they finished are checkpointed)
-            processes = list((getattr(pool, "_processes", None) or {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            for process in processes:
-                process.terminate()
-            for process in processes:
-                process.join(timeout=10)
-            raise
-        pool.shutdown(wait=True, cancel_futures=True)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_pool_worker_start, initargs=(threads,))
+    running: dict[Future, CellTask] = {}
+    suspects: list[CellTask] = []
+    try:
+        while queue or running:
+            while queue and len(running) < 2 * workers and not suspects:
+                task = queue.pop()
+                running[pool.submit(_pool_cell, task)] = task
+            if not running:
+                break
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                task = running.pop(future)
+                try:
+                    result = future.result()
+                except BrokenProcessPool:
+                    suspects.append(task)
+                    continue
+                on_done(*result)
+    except BaseException:  # an interrupt: end the workers now (the cells they finished are checkpointed)
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join(timeout=10)
+        raise
+    pool.shutdown(wait=True, cancel_futures=True)
+    return suspects, list(reversed(queue))
 
 
 def _ray_cell(task: CellTask, dataset, threads: int) -> tuple[CellKey, Cell]:
@@ -139,9 +146,10 @@ def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int =
             if not task.source.is_synthetic:
                 from bench.sweep import cell_dataset
 
-                if task.source.sha256 not in datasets:
-                    datasets[task.source.sha256] = ray.put(cell_dataset(task.source, task.robot, 0, 0.0))
-                ref = datasets[task.source.sha256]
+                source_key = f"{task.source.sha256}:{task.source.sheet}"
+                if source_key not in datasets:
+                    datasets[source_key] = ray.put(cell_dataset(task.source, task.robot, 0, 0.0))
+                ref = datasets[source_key]
             pending[remote.remote(replace(task, memory_bytes=None), ref, threads)] = task
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=min(len(pending), 8), timeout=0.5)
@@ -149,8 +157,7 @@ def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int =
                 task = pending.pop(ref)
                 try:
                     on_done(*ray.get(ref))
-                except (ray.exceptions.WorkerCrashedError, ray.exceptions.RayTaskError,
-                        ray.exceptions.NodeDiedError) as err:
+                except ray.exceptions.RayError as err:  # a crashed worker or node, Ray's OOM killer, a lost object
                     on_done(task.key, _crashed(task, f"the Ray task failed {RAY_RETRIES + 1} times: "
                                                      f"{type(err).__name__}: {str(err).splitlines()[0]}"))
     except BaseException:

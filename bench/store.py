@@ -3,7 +3,8 @@
 Layout of a sweep folder ``DIR``:
 
 * ``sweep.toml`` — the sweep file as given; ``sweep.json`` — the parsed grid; ``plan.parquet`` — every
-  planned cell's :class:`~bench.sweep.CellKey` (a rerun with a wider grid adds rows).
+  planned cell's :class:`~bench.sweep.CellKey` (a rerun with another grid replaces them; the store keeps
+  the cells of earlier grids, and the report reads only the planned ones).
 * ``cells/<id>.json`` — the checkpoint of a finished cell not yet in the store, written atomically
   (temp file, fsync, rename) by the process that runs the sweep the moment the cell is back; a
   kill at any point leaves whole checkpoints only.
@@ -82,9 +83,14 @@ class SweepStore:
         self.close()
 
     def clean(self) -> None:
-        """Removes what a killed writer can leave: temp files of atomic writes, a half-written store."""
+        """Removes what a killed writer can leave: temp files of atomic writes, a half-written store. A
+        kill between the two renames of the fallback swap (no ``renameat2``) leaves the old store aside
+        and none in place: it is put back (its cells were in no checkpoint any more)."""
         for leftover in (*self.cells.glob(".*.tmp"), *self.folder.glob(".*.tmp")):
             leftover.unlink(missing_ok=True)
+        aside = self.folder / f".{STORE}.old"
+        if aside.is_dir() and not self.store.exists():
+            os.rename(aside, self.store)
         for name in (f".{STORE}.new", f".{STORE}.old"):
             shutil.rmtree(self.folder / name, ignore_errors=True)
 
@@ -145,7 +151,12 @@ class SweepStore:
         new.mkdir(parents=True)
         for name, kind in RECORD_KINDS.items():
             frame = frame_of(kind, rows[name], KEY_COLUMNS)
-            merged = frame if not len(old[name]) else pd.concat([old[name], frame], ignore_index=True)
+            if not len(old[name]):
+                merged = frame
+            elif not len(frame):  # an empty frame would turn the old integer columns into floats
+                merged = old[name]
+            else:
+                merged = pd.concat([old[name], frame], ignore_index=True)
             merged = merged.reindex(columns=list(dict.fromkeys([*old[name].columns, *frame.columns])))
             merged.to_parquet(new / f"{name}.parquet", index=False, engine="pyarrow")
         for path in new.iterdir():

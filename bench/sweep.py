@@ -171,7 +171,7 @@ def _typed(values: list, kind: type, path: Path, key: str, positive: bool = True
         number = cast(float, value)
         if kind is float and not math.isfinite(number):
             raise SweepError(f"{_where(path, key)} takes finite numbers, got {value!r}")
-        if positive and number <= 0:
+        if positive and kind is not str and number <= 0:
             raise SweepError(f"{_where(path, key)} takes positive values, got {value!r}")
         out.append(value)
     if len(set(out)) != len(out):
@@ -233,6 +233,11 @@ def _stops(values: list, path: Path) -> tuple[dict, ...]:
             raise SweepError(f"{_where(path, 'stop')}: the {rule} rule has no setting {', '.join(unknown)} "
                              f"(it takes {', '.join(STOP_DEFAULTS[rule])})")
         full = {"rule": rule, **STOP_DEFAULTS[rule], **settings}
+        for setting, value in settings.items():
+            expected = (int, float) if isinstance(STOP_DEFAULTS[rule][setting], float) else int
+            if isinstance(value, bool) or not isinstance(value, expected):
+                raise SweepError(f"{_where(path, 'stop')}: the {rule} rule's {setting} takes "
+                                 f"{type(STOP_DEFAULTS[rule][setting]).__name__} values, got {value!r}")
         try:
             stop_rule(full)
         except (ValueError, TypeError) as err:
@@ -318,8 +323,9 @@ def load_sweep(path: str | Path) -> SweepSpec:
     except (OSError, ValueError, KeyError) as err:
         raise SweepError(f"{_where(path, 'robot')}: {err}") from None
     data = tuple(s for entry in _list(doc, "data", [SYNTHETIC], path) for s in _data_source(entry, base, path, robot))
-    if len({(s.name, s.sha256) for s in data}) != len(data):
-        raise SweepError(f"{_where(path, 'data')} names a data set twice")
+    if len({s.name for s in data}) != len(data):
+        raise SweepError(f"{_where(path, 'data')} names a data set twice, or two files of one name (the "
+                         f"scenario labels of the records would mix them)")
     seeds_doc = doc.get("seeds", 10)
     if isinstance(seeds_doc, int) and not isinstance(seeds_doc, bool):
         if seeds_doc < 1:
@@ -332,7 +338,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
     cases = doc.get("cases", 1)
     if not isinstance(cases, int) or isinstance(cases, bool) or cases < 1:
         raise SweepError(f"{_where(path, 'cases')} takes a number of cases per seed ≥ 1, got {cases!r}")
-    models = tuple(_list(doc, "model", ["cable"], path))
+    models = _typed(_list(doc, "model", ["cable"], path), str, path, "model", positive=False)
     from kinematics.extensions import parse_model
 
     for model in models:
@@ -354,6 +360,10 @@ def load_sweep(path: str | Path) -> SweepSpec:
     if min(spec.noise_levels) < 0:
         raise SweepError(f"{_where(path, 'noise_mm')} takes noise levels ≥ 0 mm, got {min(spec.noise_levels)}")
     check_protocols(spec, robot, path)
+    try:
+        plan_cells(spec, robot)  # refuses a grid that holds one cell twice
+    except SweepError as err:
+        raise SweepError(f"{path}: {err}") from None
     return spec
 
 
@@ -414,6 +424,12 @@ def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
                                   model=model, method=method, case_size=size, train_fraction=fraction,
                                   stop_rule=stop["rule"], seed=seed, case=case)
                     tasks.append(CellTask(key, robot, source, stop))
+    ids = [t.key.cell for t in tasks]
+    if len(set(ids)) != len(ids):
+        twice = next(t.key for t in tasks if ids.count(t.key.cell) > 1)
+        raise SweepError(f"the grid holds one cell twice ({twice.scenario}, {twice.method}, case size "
+                         f"{twice.case_size}, seed {twice.seed}): two data entries or models give the same data; "
+                         f"name each once")
     return tasks
 
 
@@ -422,7 +438,7 @@ def _data_identity(source: DataSource, seed: int, noise: float) -> dict:
     from bench.data import SYNTHETIC_ROWS
 
     if not source.is_synthetic:
-        return {"file": source.name, "sha256": source.sha256, **({"sheet": source.sheet} if source.sheet else {})}
+        return {"file_sha256": source.sha256, **({"sheet": source.sheet} if source.sheet else {})}  # content only
     identity = {"seed": seed, "noise_mm": noise, "rows": SYNTHETIC_ROWS}
     if source.outlier_share:
         identity.update(outlier_share=source.outlier_share, outlier_mm=source.outlier_mm)

@@ -151,19 +151,21 @@ def cross_ranking(records: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
     methods["problem"] = problem_index(methods)
     ok = methods[reported(methods)]
     table = ok.pivot_table(index="problem", columns="method", values="rmse", aggfunc="first")
-    order = [m for m in method_order(records) if m != BEFORE]
+    never = [m for m in method_order(records) if m != BEFORE and m not in table.columns]  # failed everywhere
+    order = [m for m in method_order(records) if m != BEFORE and m in table.columns]
     table = table.reindex(columns=order)
     complete = table.dropna()
     ranks = complete.rank(axis=1, method="average")
     scenario_of = methods.drop_duplicates("problem").set_index("problem")["scenario"]
+    wins = ranks.eq(ranks.min(axis=1), axis=0)  # tied winners win too
     frame = pd.DataFrame({"method": order, "average_rank": ranks.mean().reindex(order).to_numpy(),
-                          "wins": (ranks == 1).sum().reindex(order).to_numpy()})
+                          "wins": wins.sum().reindex(order).to_numpy()})
     for scenario in sorted(scenario_of.unique()):
         rows = ranks.index[scenario_of.reindex(ranks.index) == scenario]
         frame[f"rank: {scenario}"] = ranks.loc[rows].mean().reindex(order).to_numpy()
     friedman = stats.friedman(table)
     test = {"statistic": friedman.statistic, "p": friedman.p, "dof": friedman.dof, "problems": friedman.n_cases,
-            "left_out": len(table) - len(complete), "note": friedman.note}
+            "left_out": len(table) - len(complete), "note": friedman.note, "never_reported": never}
     return frame.sort_values("average_rank", kind="stable").reset_index(drop=True), test
 
 
@@ -186,6 +188,9 @@ def _line_panels(records: pd.DataFrame, x: str, panel: str, xlabel: str, title: 
     from bench.figures import _style, method_legend_outside, palette
 
     data = _plot_data(records)
+    if data["stop_rule"].nunique() > 1 or data["train_fraction"].nunique() > 1:  # never pool protocols
+        data[panel] = (data[panel].astype(str) + " · " + data["stop_rule"] + " rule, train "
+                       + data["train_fraction"].map("{:g}".format))
     colors = palette(records)
     names = labels(records)
     order = [names[m] for m in method_order(records) if names[m] in set(data["label"])]
@@ -240,7 +245,7 @@ def figure_sample_size(records: pd.DataFrame):
 
 def figure_noise(records: pd.DataFrame):
     """Accuracy against the synthetic noise level, a panel per case size."""
-    synthetic = records[np.isfinite(records["noise_mm"].astype(float))]
+    synthetic = records[records["data"] == "synthetic"]  # the noise axis applies to it alone
     return _line_panels(synthetic, "noise_mm", "case_size", "cable noise σ (mm)",
                         "Accuracy against measurement noise (synthetic; mean, 95 % bootstrap band)", log_x=True)
 
@@ -300,7 +305,7 @@ def build_sweep_report(folder: str | Path, allow_partial: bool = False) -> Path:
         store.compact()
         tables, plan = load_sweep_tables(folder)
         records = tables["records"]
-        missing = len(plan) - len(records)
+        missing = len(set(plan["cell"]) - set(records["cell"]))
         if missing and not allow_partial:
             raise RunFolderError(f"{folder}: {missing} of {len(plan)} planned cells are not computed; rerun the "
                                  f"same 'calbench sweep' to finish them, or report with --allow-partial")
@@ -330,8 +335,9 @@ def report_markdown(folder: Path, tables: dict[str, pd.DataFrame], plan: pd.Data
                   "|:---|:---|---:|---:|---:|---:|"]
         lines += [f"| {r['started']} | {r['backend']} | {r['workers']} | {r['computed']} | {r['failed']} | "
                   f"{r['seconds']:.1f} |" for r in runs]
-    if len(records) < len(plan):
-        lines += ["", f"**Partial:** {len(plan) - len(records)} planned cells are not computed yet."]
+    missing = len(set(plan["cell"]) - set(records["cell"]))
+    if missing:
+        lines += ["", f"**Partial:** {missing} planned cells are not computed yet."]
     lines += ["", "## Per-scenario tables", "",
               "Median validation RMSE (mm) over seeds and cases, [interquartile range]; `failed`: cells without a "
               "reported result (left out of every statistic)."]
@@ -347,7 +353,7 @@ def report_markdown(folder: Path, tables: dict[str, pd.DataFrame], plan: pd.Data
     if records["case_size"].nunique() > 1:
         files = _save(lambda: figure_sample_size(records), folder, "sample-size", figures)
         lines += [f"![accuracy against sample size]({files[0]})", ""]
-    if records.loc[np.isfinite(records["noise_mm"].astype(float)), "noise_mm"].nunique() > 1:
+    if records.loc[records["data"] == "synthetic", "noise_mm"].nunique() > 1:
         files = _save(lambda: figure_noise(records), folder, "noise", figures)
         lines += [f"![accuracy against noise]({files[0]})", ""]
     lines += profile_section(folder, records, tables["optimum"], figures)
@@ -406,10 +412,12 @@ def ranking_lines(records: pd.DataFrame, ranking: pd.DataFrame, test: dict, what
     for column in shown.columns:
         if column.startswith("rank") or column == "average_rank":
             shown[column] = shown[column].map(lambda v: number(v, 2))
+    never = test.get("never_reported", [])
+    left = (f" Left out, since they reported on no problem: {', '.join(names[m] for m in never)}." if never else "")
     return [f"Average rank by validation RMSE (1 = best; ties share their mid-rank) over the {test['problems']} "
-            f"{what} where every method reported ({test['left_out']} left out); `wins`: problems ranked first. "
-            f"Friedman χ² = {number(test['statistic'], 1)} (dof {test['dof']}), p = {p_value(test['p'])}.", "",
-            markdown_table(shown)]
+            f"{what} where every method reported ({test['left_out']} left out); `wins`: problems ranked first "
+            f"(ties included). Friedman χ² = {number(test['statistic'], 1)} (dof {test['dof']}), "
+            f"p = {p_value(test['p'])}.{left}", "", markdown_table(shown)]
 
 
 def is_sweep_folder(path: str | Path) -> bool:

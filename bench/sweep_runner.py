@@ -59,33 +59,35 @@ class Estimate:
 
 
 def estimate(tasks: list[CellTask], workers: int) -> Estimate:
-    """Times one cell per method (and ``before``) on the grid's middle case size in this process, without
-    the optimum cache, and scales each remaining cell by its training rows."""
+    """Times one cell per method (and ``before``) of ``tasks`` in this process with one torch thread, without
+    the optimum cache, on the grid's middle case size where one is left, and scales each cell by its
+    training rows."""
     if not tasks:
         return Estimate(0.0, {}, 0)
     sizes = sorted({t.key.case_size for t in tasks})
     middle = sizes[len(sizes) // 2]
-    first = tasks[0].key
     probes: dict[str, CellTask] = {}
-    for task in tasks:
-        k = task.key
-        if (k.case_size, k.scenario, k.seed, k.case, k.stop_rule, k.train_fraction) == \
-                (middle, first.scenario, first.seed, first.case, first.stop_rule, first.train_fraction):
-            probes.setdefault(k.method, task)
+    for task in sorted(tasks, key=lambda t: t.key.case_size != middle):  # the middle size first, else any
+        probes.setdefault(task.key.method, task)
+    import torch
+
     cache = os.environ.get("CALBENCH_CACHE")
     os.environ["CALBENCH_CACHE"] = "off"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the workers run
     try:
         seconds = {}
         for method, task in probes.items():
             started = time.perf_counter()
             run_cell(task)
-            seconds[method] = time.perf_counter() - started
+            seconds[method] = (time.perf_counter() - started) * middle / task.key.case_size  # per middle-size case
     finally:
+        torch.set_num_threads(threads)
         if cache is None:
             os.environ.pop("CALBENCH_CACHE", None)
         else:
             os.environ["CALBENCH_CACHE"] = cache
-    rows = n_train(next(iter(probes.values())))
+    rows = round(tasks[0].key.train_fraction * middle)
     fallback = statistics.median(seconds.values())
     total = sum(seconds.get(t.key.method, fallback) * n_train(t) / rows for t in tasks)
     return Estimate(total / max(workers, 1), seconds, rows)

@@ -112,6 +112,10 @@ def test_scenario_names_are_data_sources_with_their_own_noise(tmp_path):
     ("data = ['no-such-file.csv']", "data"),
     ("case_size = [120, 120]", "repeats a value"),
     ("methods = ['lm', 'lm']", "twice"),
+    ("data = ['synthetic', 'synthetic-high']\nnoise_mm = [0.2]", "holds one cell twice"),
+    ("model = 1", "model takes str values"),
+    ("model = ['cable', 'cable']", "repeats a value"),
+    ("stop = [{rule = 'paper', max_iter = 1.5}]", "max_iter takes int values"),
 ])
 def test_a_bad_sweep_file_names_the_file_and_the_key(tmp_path, text, where, capsys):
     path = sweep_file(tmp_path, text)
@@ -197,6 +201,36 @@ def test_a_rerun_computes_nothing_and_a_wider_grid_only_the_new_cells(small_swee
     pd.testing.assert_frame_equal(comparable(kept), comparable(before))
     history = json.loads((small_sweep / "env.json").read_text())["invocations"]
     assert [h["computed"] for h in history] == [32, 0, 16]
+
+
+def test_a_store_keeps_its_column_types_across_compactions(small_sweep, tmp_path):
+    """A second compaction that adds method cells only (no optimum, cases or identify rows) keeps the integer
+    columns of those tables integers, so a resumed store equals an uninterrupted one."""
+    folder = Path(shutil.copytree(small_sweep, tmp_path / "copy"))
+    before = SweepStore(folder).tables()
+    wider = load_sweep(sweep_file(tmp_path, SMALL.replace('"lm", {', '"lm", "ekf", {')))
+    assert run_sweep(wider, folder, [], quiet=True).computed == 8
+    after = SweepStore(folder).tables()
+    for name in ("optimum", "cases", "identify"):
+        pd.testing.assert_frame_equal(after[name], before[name], obj=name)
+    assert after["records"]["seed"].dtype == before["records"]["seed"].dtype == np.int64
+
+
+def test_a_store_set_aside_by_a_killed_swap_is_put_back(small_sweep, tmp_path):
+    folder = Path(shutil.copytree(small_sweep, tmp_path / "copy"))
+    count = len(SweepStore(folder).tables()["records"])
+    (folder / "store").rename(folder / ".store.old")  # killed between the two renames of the fallback swap
+    with SweepStore(folder) as store:
+        assert len(store.tables()["records"]) == count
+
+
+def test_the_estimate_needs_no_cell_at_the_middle_size(tmp_path):
+    from bench.sweep_runner import estimate
+
+    spec = load_sweep(sweep_file(tmp_path, SMALL.replace("case_size = [60, 120]", "case_size = [60, 120, 500]")))
+    tasks = [t for t in plan_cells(spec, robot_of(spec)) if t.key.case_size != 120 and t.key.seed == 0]
+    guess = estimate(tasks, workers=2)
+    assert set(guess.probe_seconds) == {"before", "lm", "amlm:mu0=0.01", "amlm:mu0=1.0"} and guess.seconds > 0
 
 
 KILLABLE = """
@@ -346,6 +380,11 @@ def test_performance_profiles_count_failures_as_never_within():
     ranking, test = cross_ranking(records)
     assert ranking["method"].tolist() == ["a", "b"] and ranking["average_rank"].tolist() == [1.5, 1.5]
     assert test["problems"] == 2 and test["left_out"] == 1
+    tied = records.assign(rmse=records["rmse"].fillna(1.0).where(records["seed"] != 0, 2.0))
+    assert cross_ranking(tied)[0].set_index("method")["wins"].to_dict() == {"a": 1, "b": 2}  # a tie: both win
+    never = pd.concat([records, records[records["method"] == "a"].assign(method="c", status="failed")])
+    ranking, test = cross_ranking(never)
+    assert ranking["method"].tolist() == ["a", "b"] and test["never_reported"] == ["c"] and test["problems"] == 2
 
 
 def test_the_committed_sweep_report_is_rebuilt_from_its_store():

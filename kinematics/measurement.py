@@ -203,3 +203,28 @@ class PositionModel:
     def subset(self, rows) -> PositionModel:
         """The model of a subset of the poses (``rows``: index or slice)."""
         return PositionModel(self.poses.subset(rows), self.measured[rows])
+
+    def residual_rows(self, rows: torch.Tensor) -> ResidualRows:
+        """The model of a subset of the residual rows, ``rows: (k,)`` into the ``3N`` (pose-major): what
+        :meth:`optimizers.Problem.restricted` needs for filters that update one measurement at a time."""
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        return ResidualRows(self.subset(rows // 3), rows % 3)
+
+
+@dataclass(frozen=True)
+class ResidualRows:
+    """Some residual rows of a :class:`PositionModel`: component ``components[j]`` (0 x, 1 y, 2 z) of pose
+    ``j`` of ``model`` (``components: (k,)``, one per pose of ``model``)."""
+
+    model: PositionModel
+    components: torch.Tensor
+
+    def residuals(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (B, p)`` → ``(B, k)`` mm."""
+        r = self.model.residuals(x).reshape(x.shape[0], -1, 3)  # (B, k, 3)
+        return r[:, torch.arange(len(self.components)), self.components]
+
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (B, p)`` → ``(B, k, p)``."""
+        j = self.model.jacobian(x).reshape(x.shape[0], -1, 3, x.shape[-1])  # (B, k, 3, p)
+        return j[:, torch.arange(len(self.components)), self.components]

@@ -141,13 +141,14 @@ class Problem:
 
     @classmethod
     def from_model(cls, model, x0: Tensor) -> Problem:
-        """A problem from a measurement model (``layout``, ``residuals``, ``jacobian``, ``subset``,
-        as in ``kinematics.measurement``), starting at ``x0: (p,)`` with the layout's default
+        """A problem from a measurement model (``layout``, ``residuals``, ``jacobian``, ``subset``, and
+        ``residual_rows`` where a data row gives several residuals, as in ``kinematics.measurement``),
+        starting at ``x0: (p,)`` with the layout's default
         bounds around it (DESIGN.md: ±5 mm, ±8°, anchor ±5 mm)."""
         lower, upper = model.layout.bounds(x0)
 
-        def restrict(rows):
-            sub = model.subset(rows)
+        def restrict(rows):  # residual rows: the data rows of a model with one residual per row
+            sub = model.residual_rows(rows) if hasattr(model, "residual_rows") else model.subset(rows)
             return sub.residuals, sub.jacobian, getattr(sub, "linearize", None)
 
         return cls(model.layout.names, model.layout.kinds, lower, upper, x0, model.residuals, model.jacobian, restrict,

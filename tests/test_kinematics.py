@@ -507,3 +507,26 @@ def test_linearize_equals_residuals_and_jacobian():
     r, jac = model.linearize(x)
     assert torch.allclose(r, model.residuals(x), rtol=0, atol=1e-10)
     assert torch.allclose(jac, batched_jacobian(model.residuals, x), rtol=0, atol=1e-9)
+
+
+def test_filters_update_one_coordinate_of_a_position_model_at_a_time():
+    """A position model gives three residual rows per pose; Problem.restricted selects residual rows, so
+    the filters (one measurement per update) run on it and recover a planted deviation."""
+    from kinematics.simulate import random_truth
+    from optimizers import Problem, StopRule, make
+    from optimizers.run import run_one
+
+    gen = torch.Generator().manual_seed(5)
+    q = random_joint_angles(40, WIDE_DEG[:6], gen)
+    poses = PoseSet.from_angles(IRB120, q)
+    truth = random_truth(IRB120, gen).x[:24]
+    model = PositionModel(poses, positions(poses, truth[None])[0])
+    problem = Problem.from_model(model, torch.zeros(24, dtype=torch.float64))
+    rows = torch.tensor([0, 4, 119, 58])
+    point = 0.01 * torch.randn(1, 24, generator=gen, dtype=torch.float64)
+    assert torch.equal(problem.restricted(rows).residuals(point)[0], problem.residuals(point)[0, rows])
+    assert torch.equal(problem.restricted(rows).jacobian(point)[0], problem.jacobian(point)[0, rows])
+    for spec in ("ekf", "ukf"):
+        outcome = run_one(make(spec), problem.fresh(), StopRule.relative(rtol=1e-6, window=5, max_iter=200), 0)
+        assert outcome.status != "failed", outcome.message
+        assert float(model.residuals(outcome.result.x[None]).square().mean().sqrt()) < 1e-3, spec

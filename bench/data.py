@@ -23,6 +23,7 @@ import re
 import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
@@ -133,6 +134,13 @@ class Dataset:
         """The poses of every row, or of ``rows: (k,)`` only (the same values: the joint trigonometry
         is element-wise, so a case need not build the whole set)."""
         return PoseSet.from_angles(self.robot, self.q if rows is None else self.q[rows])
+
+    @cached_property
+    def content_sha256(self) -> str:
+        """The sha256 of the joint angles and lengths as float64 (what the fits see), computed once."""
+        digest = hashlib.sha256(self.q.double().contiguous().numpy().data)  # the buffer itself, no copy
+        digest.update(self.lengths.double().contiguous().numpy().data)
+        return digest.hexdigest()
 
     def describe(self) -> dict:
         """What a run folder records of the data (bounded in size: the warnings are summaries)."""

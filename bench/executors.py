@@ -27,8 +27,9 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from typing import Any
 
+from bench.harness import _worker_start
 from bench.records import Cell, failed_record
-from bench.sweep import CellKey, CellTask, run_cell
+from bench.sweep import CellKey, CellTask, cell_dataset, run_cell
 
 BACKENDS = ("local", "ray")
 RAY_RETRIES = 2
@@ -46,16 +47,6 @@ def _set_threads(threads: int) -> None:
     import torch
 
     torch.set_num_threads(threads)
-
-
-def _pool_worker_start(threads: int) -> None:
-    from bench.harness import _worker_start
-
-    _worker_start(threads)
-
-
-def _pool_cell(task: CellTask) -> tuple[CellKey, Cell]:
-    return run_cell(task)
 
 
 def run_here(tasks: list[CellTask], on_done: OnDone, threads: int = 1) -> None:
@@ -86,14 +77,14 @@ def _pooled(tasks: list[CellTask], on_done: OnDone, workers: int,
 
     queue = list(reversed(tasks))  # popped from the end: the plan's order
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_pool_worker_start, initargs=(threads,))
+                               initializer=_worker_start, initargs=(threads,))
     running: dict[Future, CellTask] = {}
     suspects: list[CellTask] = []
     try:
         while queue or running:
             while queue and len(running) < 2 * workers and not suspects:
                 task = queue.pop()
-                running[pool.submit(_pool_cell, task)] = task
+                running[pool.submit(run_cell, task)] = task
             if not running:
                 break
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
@@ -144,8 +135,6 @@ def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int =
         for task in tasks:
             ref = None
             if not task.source.is_synthetic:
-                from bench.sweep import cell_dataset
-
                 source_key = f"{task.source.sha256}:{task.source.sheet}"
                 if source_key not in datasets:
                     datasets[source_key] = ray.put(cell_dataset(task.source, task.robot, 0, 0.0))

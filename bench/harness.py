@@ -199,15 +199,6 @@ def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: st
     return Cell(record, params, traces, residuals, cases)
 
 
-def data_digest(dataset: Dataset) -> str:
-    """The sha256 of the data set's joint angles and lengths as float64 (what the fits see)."""
-    import hashlib
-
-    digest = hashlib.sha256(dataset.q.double().contiguous().numpy().tobytes())
-    digest.update(dataset.lengths.double().contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
 def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     """The baseline of a case (nominal DH, anchor fitted on the training set) and its split,
     labelled with the primary stop rule."""
@@ -219,7 +210,7 @@ def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     start = setup.full(setup.problem.x0)  # (p,)
     cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, start, base, cases=split)
     identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
-    identity["content"] = data_digest(dataset)  # synthetic sets differ in more than describe() says (outliers)
+    identity["content"] = dataset.content_sha256  # synthetic sets differ in more than describe() says (outliers)
     optimum, x_optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
     identify = (identify_records(case.index, "start", model_identifiability(setup.train, start))
                 + identify_records(case.index, "optimum", model_identifiability(setup.train, setup.full(x_optimum),

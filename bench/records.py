@@ -233,8 +233,14 @@ def frames(cells: list[Cell]) -> dict[str, pd.DataFrame]:
 
 
 def reported_mask(records: pd.DataFrame) -> pd.Series:
-    """True for the records whose metrics enter the tables: a reported status and a finite RMSE."""
+    """True for the records whose metrics enter the tables: a reported status and a finite RMSE
+    (:func:`is_reported` for one record)."""
     return records["status"].isin(REPORTED_STATUSES) & np.isfinite(records["rmse"].astype(float))
+
+
+def is_reported(record: MethodRecord) -> bool:
+    """:func:`reported_mask` of one record."""
+    return record.status in REPORTED_STATUSES and math.isfinite(record.rmse)
 
 
 def failed_record(method: str, paper_id: str, case: int, stop_rule: str, status: str, message: str,
@@ -249,5 +255,5 @@ __all__ = [
     "BEFORE", "FAILED", "REFERENCE", "RECORD_STATUSES", "REPORTED_STATUSES", "MethodRecord", "ParamsRecord",
     "TraceRecord", "ResidualRecord", "CaseRecord", "IdentifyRecord", "Cell", "RECORD_KINDS", "cell_rows", "columns",
     "frame_of", "frames",
-    "failed_record", "reported_mask",
+    "failed_record", "is_reported", "reported_mask",
 ]

@@ -210,20 +210,7 @@ class RunFolder:
 
     def lock(self) -> None:
         """Takes the writer's lock (before any other check, so two writers cannot both pass them)."""
-        if self.target.exists() and not self.target.is_dir():
-            raise RunFolderError(f"--out {self.target} is a file, not a folder; choose another --out")
-        try:
-            self.target.parent.mkdir(parents=True, exist_ok=True)
-            handle = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            raise RunFolderError(f"cannot write beside --out {self.target}: {err.strerror or err}") from None
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(handle)
-            raise RunFolderError(f"another calbench process is writing {self.target} (lock {self.lock_path}); "
-                                 f"wait for it or choose another --out") from None
-        self._lock = handle
+        self._lock = writer_lock(self.lock_path, self.target)
 
     def open(self, plan: Plan, force: bool = False, resume: bool = False) -> None:
         """Checks and prepares the staging folder for ``plan``; raises :class:`RunFolderError`
@@ -360,6 +347,26 @@ class RunFolder:
         if self._lock is not None:
             os.close(self._lock)
             self._lock = None
+
+
+def writer_lock(lock_path: Path, target: Path) -> int:
+    """Takes the exclusive ``flock`` at ``lock_path`` (created with its folders) for writing ``target`` and
+    returns its handle; a :class:`RunFolderError` when ``target`` is a file, the lock cannot be created or
+    another process holds it."""
+    if target.exists() and not target.is_dir():
+        raise RunFolderError(f"--out {target} is a file, not a folder; choose another --out")
+    try:
+        lock_path.parent.mkdir(parents=True, exist_ok=True)
+        handle = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise RunFolderError(f"cannot write beside --out {target}: {err.strerror or err}") from None
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(handle)
+        raise RunFolderError(f"another calbench process is writing {target} (lock {lock_path}); "
+                             f"wait for it or choose another --out") from None
+    return handle
 
 
 def _json(doc: dict) -> bytes:

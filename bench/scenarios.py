@@ -19,7 +19,6 @@ exists. A scenario whose file is missing is listed as unavailable, with where it
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -90,14 +89,22 @@ class Scenario:
         if self.is_synthetic:
             return synthetic_dataset(seed=seed, noise_mm=self.noise_mm, robot=robot, outlier_share=self.outlier_share,
                                      outlier_mm=self.outlier_mm, name=self.name)
+        return load_dataset(str(self.checked_path()), robot=robot, sheet=self.sheet)
+
+    def checked_path(self) -> Path:
+        """The data file, if it is the one the scenario names (its sha256), before anything reads it; a
+        :class:`ScenarioError` otherwise (also for synthetic data, which has no file)."""
+        from bench.rundir import sha256
+
         path = self.path()
-        assert path is not None
+        if path is None:
+            raise ScenarioError(f"scenario {self.name!r} is synthetic: it has no data file")
         if self.sha256 is not None:
-            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            digest = sha256(path)
             if digest != self.sha256:
                 raise ScenarioError(f"scenario {self.name!r}: {path} is not the file the scenario names (sha256 "
                                     f"{digest}, expected {self.sha256}); use --data {path} for an ad-hoc run")
-        return load_dataset(str(path), robot=robot, sheet=self.sheet)
+        return path
 
     def line(self) -> str:
         """One line for ``calbench scenarios``."""

@@ -25,7 +25,6 @@ whichever backend, worker count or sequence of interruptions produced it.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import shutil
@@ -35,7 +34,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.records import RECORD_KINDS, Cell, cell_rows, frame_of
-from bench.rundir import RunFolderError, _exchange, write_atomically
+from bench.rundir import RunFolderError, _exchange, write_atomically, writer_lock
 from bench.sweep import KEY_COLUMNS, CellKey
 
 CELLS = "cells"
@@ -59,15 +58,7 @@ class SweepStore:
 
     def lock(self) -> None:
         """Takes the folder's writer lock (``flock``), so two sweeps cannot write one folder."""
-        self.folder.mkdir(parents=True, exist_ok=True)
-        handle = os.open(self.folder / ".sweep.lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(handle)
-            raise RunFolderError(f"another calbench process is writing the sweep folder {self.folder}; wait for it "
-                                 f"or choose another --out") from None
-        self._lock = handle
+        self._lock = writer_lock(self.folder / ".sweep.lock", self.folder)
 
     def close(self) -> None:
         if self._lock is not None:

@@ -56,7 +56,7 @@ def suite_records(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
 
 def scenario_means(records: pd.DataFrame) -> pd.DataFrame:
     """Methods × scenarios: mean validation RMSE ± sd over the reported cases (mm), failures counted."""
-    from bench.sweep_report import reported
+    from bench.records import reported_mask
 
     names = labels(records)
     rows = []
@@ -64,7 +64,7 @@ def scenario_means(records: pd.DataFrame) -> pd.DataFrame:
         row: dict[str, object] = {"method": names[method]}
         for scenario, frame in records.groupby("scenario", sort=False):
             mine = frame[(frame["method"] == method)]
-            ok = mine[reported(mine)]["rmse"].astype(float)
+            ok = mine[reported_mask(mine)]["rmse"].astype(float)
             failed = len(mine) - len(ok)
             row[scenario] = mean_sd(ok.mean(), ok.std(ddof=1), 3) + (f" ({failed} failed)" if failed else "")
         rows.append(row)

@@ -218,8 +218,6 @@ def _methods(values: list, path: Path) -> tuple[str, ...]:
 
 
 def _stops(values: list, path: Path) -> tuple[dict, ...]:
-    from optimizers import StopRule
-
     stops = []
     for entry in values:
         settings: dict[str, Any] | None = ({"rule": entry} if isinstance(entry, str)
@@ -239,10 +237,9 @@ def _stops(values: list, path: Path) -> tuple[dict, ...]:
                 raise SweepError(f"{_where(path, 'stop')}: the {rule} rule's {setting} takes "
                                  f"{type(STOP_DEFAULTS[rule][setting]).__name__} values, got {value!r}")
         try:
-            stop_rule(full)
+            stops.append(stop_rule(full).describe())
         except (ValueError, TypeError) as err:
             raise SweepError(f"{_where(path, 'stop')}: {err}") from None
-        stops.append(StopRule(**full).describe())
     rules = [s["rule"] for s in stops]
     if len(set(rules)) != len(rules):
         raise SweepError(f"{_where(path, 'stop')} names a rule twice ({', '.join(rules)}); the records tell cells "
@@ -269,10 +266,12 @@ def _scenario_source(name: str, robot, path: Path) -> DataSource:
     if scenario.is_synthetic:
         return DataSource(name, noise_mm=scenario.noise_mm, outlier_share=scenario.outlier_share,
                           outlier_mm=scenario.outlier_mm)
+    from bench.data import DataError
+
     try:
-        file = scenario.path()
-        dataset = scenario.dataset()
-    except ScenarioError as err:
+        file = scenario.checked_path()
+        dataset = _file(str(file), robot, scenario.sheet)
+    except (ScenarioError, DataError) as err:
         raise SweepError(f"{_where(path, 'data')}: {err}") from None
     return DataSource(name, str(file), dataset.sha256 or "", len(dataset), sheet=scenario.sheet)
 
@@ -286,11 +285,11 @@ def _data_source(entry: Any, base: Path, path: Path, robot) -> list[DataSource]:
 
     if entry in scenarios():
         return [_scenario_source(entry, robot, path)]
-    from bench.data import DataError, load_dataset
+    from bench.data import DataError
 
     file = (base / entry).resolve()
     try:
-        dataset = load_dataset(str(file), robot=robot)
+        dataset = _file(str(file), robot, None)
     except (DataError, FileNotFoundError, ValueError) as err:
         raise SweepError(f"{_where(path, 'data')}: {err}") from None
     return [DataSource(dataset.name, str(file), dataset.sha256 or "", len(dataset))]
@@ -375,18 +374,18 @@ def check_protocols(spec: SweepSpec, robot, path: Path) -> None:
     from bench.harness import Protocol
     from bench.models import case_models
 
-    for source, model, size, fraction in itertools.product(spec.data, spec.models, spec.case_sizes,
-                                                           spec.train_fractions):
+    for source, model in itertools.product(spec.data, spec.models):
         dataset = cell_dataset(source, robot, spec.seeds[0], spec.noise_levels[0])
         everything = torch.arange(len(dataset))
         parameters = case_models(dataset, everything, everything[:1], model)[0].layout.size
-        try:
-            Protocol(cases=spec.cases, case_size=size, train_fraction=fraction, model=model).check(
-                len(dataset), parameters=parameters)
-        except ValueError as err:
-            message = str(err).replace("--case-size", "case_size")
-            raise SweepError(f"{path}: case_size {size}, train_fraction {fraction} on {source.name} "
-                             f"({model}): {message}") from None
+        for size, fraction in itertools.product(spec.case_sizes, spec.train_fractions):
+            try:
+                Protocol(cases=spec.cases, case_size=size, train_fraction=fraction, model=model).check(
+                    len(dataset), parameters=parameters)
+            except ValueError as err:
+                message = str(err).replace("--case-size", "case_size")
+                raise SweepError(f"{path}: case_size {size}, train_fraction {fraction} on {source.name} "
+                                 f"({model}): {message}") from None
 
 
 def _robot_identity(robot) -> dict:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.records import REPORTED_STATUSES
+from bench.records import reported_mask
 from bench.rundir import RunFolderError, write_atomically
 from bench.store import ENV, PLAN, SWEEP_JSON, SweepStore
 from bench.sweep import BEFORE, PROBLEM_COLUMNS
@@ -42,10 +42,6 @@ TRUTH_METRIC = "pos_err_aligned_mm"
 PROFILE_MEASURES = (("rmse", "validation RMSE"), ("objective", "training objective f / f*"),
                     ("seconds", "seconds"))
 TAU_MAX = 16.0  # the profiles' right end: within a factor 16 of the best
-
-
-def reported(records: pd.DataFrame) -> pd.Series:
-    return records["status"].isin(REPORTED_STATUSES) & np.isfinite(records["rmse"].astype(float))
 
 
 def in_plan(tables: dict[str, pd.DataFrame], plan: pd.DataFrame) -> dict[str, pd.DataFrame]:
@@ -71,7 +67,7 @@ def scenario_tables(records: pd.DataFrame, metric: str = "rmse") -> dict[tuple, 
     order = method_order(records)
     out = {}
     for group, frame in records.groupby(["scenario", "train_fraction", "stop_rule"], sort=True):
-        ok = frame[reported(frame)]
+        ok = frame[reported_mask(frame)]
         sizes = sorted(frame["case_size"].unique())
         rows = []
         for method in (m for m in order if m in set(frame["method"])):
@@ -79,7 +75,7 @@ def scenario_tables(records: pd.DataFrame, metric: str = "rmse") -> dict[tuple, 
             row: dict[str, object] = {"method": names[method]}
             for size in sizes:
                 row[f"n={size}"] = _iqr_cell(mine.loc[mine["case_size"] == size, metric])
-            row["failed"] = int(((frame["method"] == method) & ~reported(frame)).sum())
+            row["failed"] = int(((frame["method"] == method) & ~reported_mask(frame)).sum())
             rows.append(row)
         out[group] = pd.DataFrame(rows)
     return out
@@ -93,7 +89,7 @@ def problem_index(records: pd.DataFrame) -> pd.Series:
 def _objective(records: pd.DataFrame, optimum: pd.DataFrame) -> pd.Series:
     """Training objective over the best known of the row's problem (reference optimum or any method)."""
     loss = records["train_rmse"].astype(float) ** 2
-    loss = loss.where(reported(records))
+    loss = loss.where(reported_mask(records))
     keys = list(PROBLEM_COLUMNS)
     best = loss.groupby([records[k] for k in keys]).transform("min")
     if len(optimum):
@@ -108,7 +104,7 @@ def performance_ratios(records: pd.DataFrame, optimum: pd.DataFrame) -> pd.DataF
     the best method on that problem (training objective: to the best known); failures ``inf``."""
     methods = records[records["method"] != BEFORE].copy()
     methods["problem"] = problem_index(methods)
-    ok = reported(methods)
+    ok = reported_mask(methods)
     out = methods[["problem", "method", *PROBLEM_COLUMNS]].copy()
     for measure, _ in PROFILE_MEASURES:
         if measure == "objective":
@@ -149,7 +145,7 @@ def cross_ranking(records: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
 
     methods = records[records["method"] != BEFORE].copy()
     methods["problem"] = problem_index(methods)
-    ok = methods[reported(methods)]
+    ok = methods[reported_mask(methods)]
     table = ok.pivot_table(index="problem", columns="method", values="rmse", aggfunc="first")
     never = [m for m in method_order(records) if m != BEFORE and m not in table.columns]  # failed everywhere
     order = [m for m in method_order(records) if m != BEFORE and m in table.columns]
@@ -174,7 +170,7 @@ def cross_ranking(records: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
 
 def _plot_data(records: pd.DataFrame) -> pd.DataFrame:
     names = labels(records)
-    ok = records[reported(records)].copy()
+    ok = records[reported_mask(records)].copy()
     ok["label"] = ok["method"].map(names)
     ok["n_train"] = (ok["train_fraction"] * ok["case_size"]).round().astype(int)
     return ok
@@ -261,15 +257,14 @@ def figure_profiles(records: pd.DataFrame, profiles: dict[str, pd.DataFrame]):
     with style, context:
         fig = Figure(figsize=(15, 4.6), layout="constrained")
         axes = fig.subplots(1, len(PROFILE_MEASURES))
-        for ax, (measure, title) in zip(axes, PROFILE_MEASURES):
+        for letter, ax, (measure, title) in zip("abc", axes, PROFILE_MEASURES):
             frame = profiles[measure]
             for method in [m for m in method_order(records) if m in frame.columns]:
                 ax.step(frame.index, frame[method], where="post", color=colors[names[method]], label=names[method],
                         linewidth=1.6)
             ax.set_xscale("log", base=2)
             ax.set(xlim=(1, TAU_MAX), ylim=(0, 1.02), xlabel="τ (ratio to the best on the problem)",
-                   ylabel="share of problems within τ", title=f"({'abc'[PROFILE_MEASURES.index((measure, title))]}) "
-                                                           f"{title}")
+                   ylabel="share of problems within τ", title=f"({letter}) {title}")
         axes[-1].legend(title="method", bbox_to_anchor=(1.01, 1.0), loc="upper left", frameon=False)
         fig.suptitle("Performance profiles (Dolan–Moré) over all problems; a failure is never within τ")
     return fig
@@ -322,7 +317,7 @@ def report_markdown(folder: Path, tables: dict[str, pd.DataFrame], plan: pd.Data
     sweep = json.loads((folder / SWEEP_JSON).read_text()) if (folder / SWEEP_JSON).is_file() else {}
     env = json.loads((folder / ENV).read_text()) if (folder / ENV).is_file() else {}
     names = labels(records)
-    failed = records[~reported(records)]
+    failed = records[~reported_mask(records)]
     lines = [f"# Sweep {sweep.get('name', folder.name)}", ""]
     lines += [f"{len(records)} of {len(plan)} planned cells are in the store "
               f"({records['scenario'].nunique()} scenario(s), {records['method'].nunique() - 1} method(s) and the "

@@ -14,7 +14,6 @@ linearly with them), divided by the workers.
 
 from __future__ import annotations
 
-import math
 import os
 import statistics
 import sys
@@ -156,13 +155,12 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
     from tqdm import tqdm
 
     from bench.executors import run_cells
-    from bench.records import REPORTED_STATUSES
+    from bench.records import is_reported
+    from bench.rundir import RunFolderError
+    from bench.sweep_report import is_sweep_folder
     from optimizers.run import RunInterrupted, stop_on_signals
 
     started = time.perf_counter()
-    from bench.rundir import RunFolderError
-    from bench.sweep_report import is_sweep_folder
-
     if out.is_dir() and any(p for p in out.iterdir() if not p.name.startswith(".")) and not is_sweep_folder(out):
         raise RunFolderError(f"--out {out} holds files that are not a calbench sweep; choose another --out")
     tasks = [replace(t, timeout=timeout, memory_bytes=memory_bytes) for t in plan_cells(spec, robot_of(spec))]
@@ -181,8 +179,7 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
             nonlocal failed, computed
             store.put(key, cell)
             computed += 1
-            record = cell.record
-            if record.status not in REPORTED_STATUSES or not math.isfinite(record.rmse):
+            if not is_reported(cell.record):
                 failed += 1
             bar.set_postfix_str(f"failed {failed}, remaining {len(todo) - computed}")
             bar.update()

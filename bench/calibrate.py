@@ -94,10 +94,10 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     x = mask.embed(result.x)
     free = list(mask.free_indices)
     ident = model_identifiability(train, x, with_residuals=True, free=mask.free)  # the estimated parameters
-    n_dh = train.layout.n_dh
+    n_kinematic = train.layout.n_kinematic
     return Calibration(
         robot=dataset.robot.calibrated(x, name=f"{dataset.robot.name} calibrated by {spec}"),
-        anchor=tuple(x[n_dh:n_dh + 3].tolist()), result=result, problem=problem, mask=mask, x=x,
+        anchor=tuple(x[n_kinematic:n_kinematic + 3].tolist()), result=result, problem=problem, mask=mask, x=x,
         layout=train.layout, model=model, unseen_session_rows=unseen_sessions(dataset, train_rows, holdout_rows),
         identifiability=ident, findings=tuple(solution_warnings(ident, x[free], x0[free], full.lower[free],
                                                                 full.upper[free])),

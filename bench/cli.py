@@ -213,21 +213,19 @@ class Session:
         robot = self.dataset.robot
         return {"data": {**{k: data.get(k) for k in ("name", "sha256", "rows", "noise_mm", "options", "truth")},
                          "sheet": self.sheet},
-                "robot": {"name": robot.name, "a": list(robot.a), "d": list(robot.d), "alpha": list(robot.alpha),
-                          "theta_offset": list(robot.theta_offset)},
+                "robot": robot.describe(),
                 "protocol": self.protocol.describe()}
 
     def env(self, argv: list[str], **extra) -> dict:
         from bench.environment import environment
+        from bench.tables import nominal_kinematics
 
         robot, stop, protocol = self.dataset.robot, self.protocol.stop, self.protocol
         return {
             **environment(argv), "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "seconds": time.perf_counter() - self.started, "seed": protocol.seed, "cases": protocol.cases,
             "data": self.dataset.describe(), "robot": robot.name,
-            "nominal_dh": {"a": list(robot.a), "d": list(robot.d),
-                           "alpha_deg": [math.degrees(v) for v in robot.alpha],
-                           "theta_offset_deg": [math.degrees(v) for v in robot.theta_offset]},
+            **nominal_kinematics(robot),
             "stop": stop.describe(), "rankings": [rule.describe() for rule in protocol.rankings],
             "params": protocol.params.describe(), "model": protocol.model,
             "split": {"case_size": protocol.case_size, "train": protocol.n_train,

@@ -33,11 +33,13 @@ import torch
 
 from kinematics import IRB120, DHTable, PoseSet, nominal_positions
 from kinematics.simulate import (
+    ROBOTCALI_ANCHOR_MM,
     ROBOTCALI_JOINT_RANGES_DEG,
     Truth,
     random_joint_angles,
     random_truth,
     simulate_cable_lengths,
+    simulate_positions,
 )
 
 # A row whose controller position disagrees with nominal FK(q) by more than this is
@@ -110,12 +112,20 @@ class DataOptions:
             raise ValueError(f"length_unit must be one of {', '.join(LENGTH_UNITS)}, got {self.length_unit!r}")
 
 
+CABLE, POSITION = "cable", "position"
+"""The measurement models a data set can support: cable lengths ``L`` or tracker positions."""
+
+
 @dataclass(frozen=True)
 class Dataset:
+    """The rows of one data set. ``lengths``: cable readings; ``measured``: laser-tracker readings of the
+    tool point (a data set holds one of the two: :attr:`measurement`); ``xyz``: the controller's
+    flange positions (a check, never a measurement)."""
+
     name: str
     q: torch.Tensor  # (N, n) radians
-    lengths: torch.Tensor  # (N,) mm
-    robot: DHTable = IRB120
+    lengths: torch.Tensor | None  # (N,) mm, cable lengths (None: a tracker data set)
+    robot: DHTable = IRB120  # or a kinematics.chain.Chain
     xyz: torch.Tensor | None = None  # (N, 3) mm, controller-reported flange positions
     path: str | None = None
     sha256: str | None = None
@@ -126,9 +136,26 @@ class Dataset:
     options: DataOptions | None = None  # how a file was read (None: synthetic)
     groups: tuple[str, ...] = ()  # each row's session (file column or detected runs); () for none
     group_source: str = "none"  # where the sessions come from: a column name, "detected" or "none"
+    measured: torch.Tensor | None = None  # (N, 3) mm, laser-tracker readings of the tool point
+
+    def __post_init__(self) -> None:
+        if (self.lengths is None) == (self.measured is None):
+            raise ValueError(f"data set {self.name!r}: give cable lengths or tracker positions, one of the two")
 
     def __len__(self) -> int:
-        return len(self.lengths)
+        return len(self.q)
+
+    @property
+    def measurement(self) -> str:
+        """The measurement model the data support: ``"cable"`` or ``"position"``."""
+        return CABLE if self.lengths is not None else POSITION
+
+    def readings(self, rows: torch.Tensor) -> torch.Tensor:
+        """What was measured at ``rows: (k,)``, flat as the model's residuals: ``(k,)`` lengths or ``(3k,)``."""
+        if self.lengths is not None:
+            return self.lengths[rows]
+        assert self.measured is not None
+        return self.measured[rows].reshape(-1)
 
     def poses(self, rows: torch.Tensor | None = None) -> PoseSet:
         """The poses of every row, or of ``rows: (k,)`` only (the same values: the joint trigonometry
@@ -139,12 +166,15 @@ class Dataset:
     def content_sha256(self) -> str:
         """The sha256 of the joint angles and lengths as float64 (what the fits see), computed once."""
         digest = hashlib.sha256(self.q.double().contiguous().numpy().data)  # the buffer itself, no copy
-        digest.update(self.lengths.double().contiguous().numpy().data)
+        readings = self.lengths if self.lengths is not None else self.measured
+        assert readings is not None
+        digest.update(readings.double().contiguous().numpy().data)
         return digest.hexdigest()
 
     def describe(self) -> dict:
         """What a run folder records of the data (bounded in size: the warnings are summaries)."""
         return {"name": self.name, "path": self.path, "sha256": self.sha256, "rows": len(self),
+                **({"measurement": POSITION} if self.measured is not None else {}),
                 "noise_mm": self.noise_mm, "options": asdict(self.options) if self.options else None,
                 "truth": None if self.truth is None else self.truth.x.tolist(),
                 "sessions": {"source": self.group_source, "count": len(set(self.groups))},
@@ -546,7 +576,7 @@ def detect_sessions(q: np.ndarray) -> tuple[str, ...]:
 
 def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float = SYNTHETIC_NOISE_MM,
                       robot: DHTable = IRB120, outlier_share: float = 0.0, outlier_mm: float = 5.0,
-                      name: str = "synthetic") -> Dataset:
+                      name: str = "synthetic", simulator: Simulator | None = None) -> Dataset:
     """The embedded default: a seeded IRB 120 with known true deviations (``random_truth``:
     0.8 mm / 0.2° sigma), a RobotCali-like anchor and joint ranges (wrist barely excited,
     as on the real data), and Gaussian cable noise of ``noise_mm``. The controller's
@@ -554,10 +584,15 @@ def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float
 
     ``outlier_share`` of the rows (rounded; drawn after the noise, so the other rows are those of
     the outlier-free set) get a gross error of random sign and size ``outlier_mm·(1 + U(0, 1))``
-    (a cable that slipped or snagged); their row labels say ``(outlier)``."""
+    (a cable that slipped or snagged); their row labels say ``(outlier)``.
+
+    ``simulator`` (:class:`Simulator`): another arm, sensor or truth (the scenarios of other robots);
+    ``robot`` is then the kinematics calibrated, which may be another parameterisation than the truth's."""
     if not 0 <= outlier_share < 0.5:
         raise ValueError(f"the outlier share must be in [0, 0.5), got {outlier_share}")
     generator = torch.Generator().manual_seed(10_000 + seed)
+    if simulator is not None:
+        return simulator.dataset(robot, generator, rows, noise_mm, name)
     truth = random_truth(robot, generator)
     ranges = ROBOTCALI_JOINT_RANGES_DEG if robot.n_joints == 6 else [(-90, 90)] * robot.n_joints
     q = random_joint_angles(rows, ranges, generator)
@@ -576,6 +611,36 @@ def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float
         name=name, q=q, lengths=lengths, robot=robot, xyz=xyz, path=None, sha256=None,
         row_labels=tuple(labels), truth=truth, noise_mm=noise_mm,
     )
+
+
+@dataclass(frozen=True)
+class Simulator:
+    """A synthetic data source beyond the IRB 120 cable default.
+
+    ``truth_robot``: the kinematics the truth is drawn in and the data made with (``None``: the robot
+    calibrated); ``measurement``: ``"cable"`` (port ``anchor``, mm) or ``"position"`` (a tracker reading the
+    tool point, noise per coordinate); ``ranges_deg``: each joint's range of motion; ``frame``: truth
+    parameters set outright (mm, rad; e.g. where the tracker stands)."""
+
+    truth_robot: object | None = None
+    measurement: str = CABLE
+    ranges_deg: tuple[tuple[float, float], ...] = ()
+    anchor: tuple[float, float, float] = ROBOTCALI_ANCHOR_MM
+    frame: tuple[tuple[str, float], ...] = ()
+
+    def dataset(self, robot: DHTable, generator: torch.Generator, rows: int, noise_mm: float, name: str) -> Dataset:
+        true_robot = robot if self.truth_robot is None else self.truth_robot
+        cable = self.measurement == CABLE
+        truth = random_truth(true_robot, generator, anchor=self.anchor if cable else None, frame=dict(self.frame))
+        ranges = self.ranges_deg or [(-90, 90)] * robot.n_joints
+        q = random_joint_angles(rows, ranges, generator)
+        simulate = simulate_cable_lengths if cable else simulate_positions
+        readings = simulate(true_robot, q, truth, noise_mm, generator)
+        if self.truth_robot is not None:
+            truth = replace(truth, robot=true_robot)
+        return Dataset(name=name, q=q, lengths=readings if cable else None, robot=robot,
+                       measured=None if cable else readings, row_labels=tuple(f"row {i}" for i in range(rows)),
+                       truth=truth, noise_mm=noise_mm)
 
 
 def load_dataset(spec: str, robot: DHTable = IRB120, sheet: str | None = None, seed: int = 0,

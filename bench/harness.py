@@ -45,7 +45,7 @@ from bench.records import (
     failed_record,
 )
 from bench.selection import ParameterSelection, fixed_names
-from kinematics import CableModel
+from kinematics import PoseSet, positions
 from kinematics.extensions import BASE_MODEL, parse_model
 from kinematics.identifiability import model_identifiability
 from kinematics.truth import truth_reference
@@ -176,12 +176,22 @@ def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
     identified model predicts at the validation poses against the true, noise-free ones."""
     if dataset.truth is None:
         return {}
-    validation = setup.validation
-    plain = CableModel(validation.poses, validation.lengths)  # the truth has no extensions
-    predicted = validation.residuals(x[None])[0] + validation.lengths  # (m,)
-    true_lengths = plain.residuals(dataset.truth.x[None])[0] + validation.lengths  # (m,) noise-free
-    return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x[: dataset.truth.x.numel()]),
-            "noise_free_rmse_mm": float((predicted - true_lengths).square().mean().sqrt())}
+    rows = setup.case.validation
+    predicted = setup.validation.residuals(x[None])[0] + dataset.readings(rows)  # (m,)
+    return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x),
+            "noise_free_rmse_mm": float((predicted - noise_free_readings(dataset, rows)).square().mean().sqrt())}
+
+
+def noise_free_readings(dataset: Dataset, rows: torch.Tensor) -> torch.Tensor:
+    """What the true robot reads at ``rows: (k,)`` without noise, flat as the residuals: ``(k,)`` cable lengths
+    (the true port) or ``(3k,)`` tracker positions. Needs ``dataset.truth``."""
+    truth = dataset.truth
+    assert truth is not None
+    robot = dataset.robot if truth.robot is None else truth.robot
+    tool = positions(PoseSet.from_angles(robot, dataset.q[rows]), truth.x[None])[0]  # (k, 3)
+    if dataset.measured is not None:
+        return tool.reshape(-1)
+    return (tool - truth.x[truth.layout.n_kinematic:]).norm(dim=1)
 
 
 def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str, x: torch.Tensor,
@@ -194,8 +204,9 @@ def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: st
                           **residual_metrics(r), train_rmse=train_rmse, **truth_metrics(dataset, setup, x))
     layout = setup.train.layout
     params = ParamsRecord(method, index, rule, setup.fixed, dict(zip(layout.names, layout.to_display(x).tolist())))
+    per_sample = len(r) // len(setup.case.validation)  # 3 for the position model: x, y, z of a sample in turn
     residuals = tuple(ResidualRecord(method, index, rule, int(s), float(v))
-                      for s, v in zip(setup.case.validation.tolist(), r.tolist()))
+                      for s, v in zip(setup.case.validation.repeat_interleave(per_sample).tolist(), r.tolist()))
     return Cell(record, params, traces, residuals, cases)
 
 

@@ -1,4 +1,5 @@
-"""The measurement models of a case: the paper's cable model, or it with extensions (``--model``).
+"""The measurement models of a case: the paper's cable model, or it with extensions, or the laser tracker's
+position model (``--model``, which must be the one the data set's readings support).
 
 :func:`case_models` builds the training and the validation model of one split of a data set from
 a model spec (``"cable"`` or ``"cable+<extension>[+…]"``, :mod:`kinematics.extensions`). With
@@ -13,10 +14,10 @@ from __future__ import annotations
 import torch
 
 from bench.data import Dataset
-from kinematics import CableModel
-from kinematics.extensions import BASE_MODEL, ExtendedCableModel, RowContext, parse_model
+from kinematics import CableModel, PositionModel
+from kinematics.extensions import BASE_MODEL, POSITION_MODEL, ExtendedCableModel, RowContext, parse_model
 
-Model = CableModel | ExtendedCableModel
+Model = CableModel | ExtendedCableModel | PositionModel
 
 
 def session_labels(dataset: Dataset, rows: torch.Tensor) -> tuple[str, ...]:
@@ -30,6 +31,14 @@ def case_models(dataset: Dataset, train_rows: torch.Tensor, check_rows: torch.Te
                 spec: str = BASE_MODEL) -> tuple[Model, Model]:
     """The models of the training rows and of the rows that check them (validation, hold-out)."""
     names = parse_model(spec)
+    wanted = POSITION_MODEL if spec.strip() == POSITION_MODEL else BASE_MODEL
+    if wanted != dataset.measurement:
+        raise ValueError(f"data set {dataset.name!r} holds {dataset.measurement} readings: it supports the "
+                         f"{dataset.measurement} model, not --model {spec}")
+    if dataset.measured is not None:
+        return (PositionModel(dataset.poses(train_rows), dataset.measured[train_rows]),
+                PositionModel(dataset.poses(check_rows), dataset.measured[check_rows]))
+    assert dataset.lengths is not None
     if not names:
         return (CableModel(dataset.poses(train_rows), dataset.lengths[train_rows]),
                 CableModel(dataset.poses(check_rows), dataset.lengths[check_rows]))
@@ -39,6 +48,7 @@ def case_models(dataset: Dataset, train_rows: torch.Tensor, check_rows: torch.Te
     def model(rows: torch.Tensor) -> ExtendedCableModel:
         poses = dataset.poses(rows)
         context = RowContext.of(poses, session_labels(dataset, rows), rows, len(dataset), sessions)
+        assert dataset.lengths is not None
         return ExtendedCableModel(poses, dataset.lengths[rows], names, context)
 
     return model(train_rows), model(check_rows)

@@ -29,6 +29,7 @@ from bench.identify import BOUND_HALF_WIDTH, CORRELATION_LIMIT, MEANING, insigni
 from bench.selection import ParameterSelection
 from bench.stats import signed_rank_p_from_sums
 from bench.tables import (
+    ANCHOR,
     BEFORE,
     DASH,
     Run,
@@ -38,6 +39,7 @@ from bench.tables import (
     labels,
     load_run,
     markdown_table,
+    nominal_kinematics,
     number,
     p_value,
     present_truth_columns,
@@ -47,7 +49,7 @@ from bench.tables import (
     theta_cell,
     write_tables,
 )
-from kinematics import ParameterLayout
+from kinematics import IRB120, ParameterLayout
 from optimizers import StopRule
 
 SIGNIFICANCE = 0.05
@@ -142,10 +144,10 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         "## Identifiability",
         identifiability_section(run),
         solution_flags(run, tables.table5_method),
-        "## Calibrated DH table (Table 5)",
+        "## Calibrated DH table (Table 5)" if "nominal_dh" in run.env else "## Calibrated parameters (Table 5)",
         tables.markdown["table5"],
-        "### Beside the paper's Table 5",
-        table5_beside_paper(tables.table5, names[tables.table5_method]),
+        *(("### Beside the paper's Table 5", table5_beside_paper(tables.table5, names[tables.table5_method]))
+          if run.env.get("nominal_dh") == nominal_kinematics(IRB120)["nominal_dh"] else ()),
         "## Figures",
         *(f"![{alt}]({name}.png)\n\n{caption} ([SVG]({name}.svg))" for name, (alt, caption) in FIGURES.items()),
         "## Consistency of the raw records",
@@ -322,7 +324,8 @@ def solution_flags(run: Run, method: str) -> str:
     reported = set(successful(run.records).query("method == @method")["case"])
     on_bound: dict[str, int] = {}
     weak: dict[str, int] = {}
-    base = set(ParameterLayout(len(run.env["nominal_dh"]["a"])).names)  # the extensions have boxes of their own
+    nominal = run.env.get("nominal_dh")  # the extensions have boxes of their own
+    base = set(ParameterLayout(len(nominal["a"])).names if nominal else run.env["nominal_parameters"]) | set(ANCHOR)
     boxed = [n for n in names if n in base]  # DH deviations and the port
     half = torch.tensor([BOUND_HALF_WIDTH[kinds[n]] for n in boxed], dtype=torch.float64)
     for case in sorted(reported & set(starts.index) & set(mine.index)):
@@ -404,6 +407,17 @@ def identifiability_section(run: Run) -> str:
     return "\n".join(lines)
 
 
+def robot_sentence(env: dict) -> str:
+    """The nominal kinematics of a run, from env.json: the DH table, or a chain's parameterisation and size."""
+    if "nominal_dh" in env:
+        dh = env["nominal_dh"]
+        return (f"nominal DH a = {dh['a']} mm, d = {dh['d']} mm, α = {dh['alpha_deg']}°, "
+                f"θ offset = {dh['theta_offset_deg']}°")
+    chain = env["kinematics"]
+    return (f"a {chain['parameterisation']} chain of {len(chain['steps'])} elementary transforms with "
+            f"{len(env['nominal_parameters'])} kinematic parameters (`env.json` kinematics; Table 5 lists them)")
+
+
 def _rule_sentence(stop: dict) -> str:
     """The rule env.json records, in :meth:`optimizers.StopRule.sentence`'s words."""
     return StopRule(**stop).sentence() if stop else "not recorded"
@@ -421,8 +435,7 @@ def protocol(run: Run) -> str:
         f"sha256 `{data.get('sha256', '?')}`" + (f", synthetic measurement noise {data['noise_mm']} mm"
                                                  if data.get("noise_mm") is not None else ""),
         *(f"Data warning: {note}" for note in data.get("warnings", [])),
-        f"Robot: {env.get('robot', '?')}; nominal DH a = {env['nominal_dh']['a']} mm, d = {env['nominal_dh']['d']} mm, "
-        f"α = {env['nominal_dh']['alpha_deg']}°, θ offset = {env['nominal_dh']['theta_offset_deg']}°",
+        f"Robot: {env.get('robot', '?')}; " + robot_sentence(env),
         f"Cases: {env.get('cases', records['case'].nunique())}, each {split.get('case_size', '?')} samples drawn "
         f"without replacement, {split.get('train', '?')} for training and {split.get('validation', '?')} for "
         f"validation (`cases.csv`)",

@@ -495,12 +495,15 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
     cases = tables["cases"]
     split = cases.groupby("case")["role"].value_counts().unstack(fill_value=0) if len(cases) else pd.DataFrame()
     residuals = tables["residuals"]
-    counts = residuals.groupby(key).size() if len(residuals) else pd.Series(dtype=int)
+    # one residual per validation sample, or the same number of each (x, y, z of a tracker reading)
+    grouped = residuals.groupby(key)["sample"] if len(residuals) else None
+    counts = grouped.size() if grouped is not None else pd.Series(dtype=int)
+    samples = grouped.nunique() if grouped is not None else pd.Series(dtype=int)
     short = [key for key in usable
              if "validation" in split.columns and key[1] in split.index
-             and counts.get(key, 0) != split.loc[key[1], "validation"]]
+             and (samples.get(key, 0) != split.loc[key[1], "validation"] or counts.get(key, 0) % max(1, samples.get(key, 1)))]
     if short:
-        problems.append(f"residuals.csv does not hold one residual per validation sample for {len(short)} "
+        problems.append(f"residuals.csv does not hold the residuals of every validation sample for {len(short)} "
                         f"reported records (first: {short[0][0]} case {short[0][1]})")
     traced = reported[reported["method"] != BEFORE]
     traces = tables["traces"]

@@ -56,10 +56,41 @@ class Scenario:
     cases: int = 10
     case_size: int = 120
     train_fraction: float = 0.8
+    truth_parameterisation: str | None = None
+    joint_ranges_deg: tuple[tuple[float, float], ...] = ()
+    anchor_mm: tuple[float, float, float] = (242.8, -454.5, 9.1)
+    base_frame: bool = False
+    tool_point_mm: tuple[float, float, float] | None = None
+    true_frame: tuple[tuple[str, float], ...] = ()
 
     @property
     def is_synthetic(self) -> bool:
         return self.data == SYNTHETIC
+
+    @property
+    def is_simulated(self) -> bool:
+        """Synthetic data of another arm, sensor or truth than the IRB 120 cable default's
+        (:class:`bench.data.Simulator`)."""
+        return self.is_synthetic and (self.robot != "irb120" or self.model != "cable" or self.parameterisation != "dh"
+                                      or self.truth_parameterisation is not None or self.base_frame
+                                      or self.tool_point_mm is not None)
+
+    def kinematics(self, parameterisation: str | None = None):
+        """The robot as calibrated (``parameterisation``: the scenario's own, or the truth's): a
+        :class:`kinematics.DHTable` for plain standard DH, else a :class:`kinematics.chain.Chain` with the
+        base frame and tool point groups where the scenario has them."""
+        from kinematics import DHTable, robot_from_spec
+        from kinematics.chain import dh_chain, mdh_chain, parameterise
+
+        robot = robot_from_spec(self.robot)
+        kind = parameterisation or self.parameterisation
+        if not isinstance(robot, DHTable):
+            return robot  # a URDF chain: its joint origins are the parameterisation
+        if not (self.base_frame or self.tool_point_mm is not None):
+            return parameterise(robot, kind)
+        if kind == "mdh":
+            return mdh_chain(robot, base=self.base_frame, tool=self.tool_point_mm)
+        return dh_chain(robot, hayati=kind == "hayati", base=self.base_frame, tool=self.tool_point_mm)
 
     def path(self) -> Path | None:
         """The data file (``None`` for synthetic data); raises :class:`ScenarioError` when it is not found."""
@@ -86,6 +117,14 @@ class Scenario:
         from kinematics import robot_from_spec
 
         robot = robot_from_spec(self.robot)
+        if self.is_simulated:
+            from bench.data import Simulator
+
+            truth = None if self.truth_parameterisation is None else self.kinematics(self.truth_parameterisation)
+            simulator = Simulator(truth_robot=truth, measurement=self.model, ranges_deg=self.joint_ranges_deg,
+                                  anchor=self.anchor_mm, frame=self.true_frame)
+            return synthetic_dataset(seed=seed, noise_mm=self.noise_mm, robot=self.kinematics(), name=self.name,
+                                     simulator=simulator)
         if self.is_synthetic:
             return synthetic_dataset(seed=seed, noise_mm=self.noise_mm, robot=robot, outlier_share=self.outlier_share,
                                      outlier_mm=self.outlier_mm, name=self.name)
@@ -119,6 +158,18 @@ def data_roots() -> list[Path]:
     roots = [Path.cwd().parent / "shared" / "data", Path(__file__).resolve().parents[2] / "shared" / "data"]
     return list(dict.fromkeys(root.resolve() for root in roots))
 
+
+WIDE_IRB120_RANGES_DEG = ((-120, 120), (-60, 90), (-90, 50), (-150, 150), (-110, 110), (-180, 180))
+"""Joint ranges of the tracker scenario: most of the IRB 120's workspace (a tracker sees it all)."""
+TRACKER_REFLECTOR_MM = (30.0, 0.0, 80.0)
+"""The reflector's nominal place in the flange frame: off the axis of joint 6, so that joint moves it."""
+TRACKER_FRAME = (("base_x", 1500.0), ("base_y", -800.0), ("base_z", -350.0), ("base_rz", 0.6109),
+                 ("base_ry", 0.0087), ("base_rx", -0.014))
+"""Where the simulated tracker stands in the robot's base frame: 1.7 m away, turned 35° (a 0.5° and 0.8° tilt)."""
+UR5_RANGES_DEG = ((-90, 90), (-150, -30), (30, 150), (-150, -30), (-90, 90), (-180, 180))
+UR5_PORT_MM = (400.0, -600.0, 0.0)
+ARM7_RANGES_DEG = ((-120, 120), (-90, 90), (-120, 120), (-100, 100), (-120, 120), (-100, 100), (-170, 170))
+ARM7_PORT_MM = (600.0, -500.0, 100.0)
 
 _SCENARIOS: dict[str, Scenario] = {}
 _loaded = False
@@ -176,5 +227,18 @@ for _scenario in (
     Scenario("synthetic-high", "synthetic IRB 120 with a known truth, cable noise 0.2 mm", noise_mm=0.2),
     Scenario("synthetic-outliers", "synthetic IRB 120, noise 0.05 mm, 2 % of rows off by ±5–10 mm (gross errors)",
              outlier_share=0.02),
+    Scenario("irb120-tracker", "synthetic IRB 120 measured by a laser tracker: xyz of a reflector, noise 0.02 mm "
+             "per axis; the tracker's frame and the reflector are identified", model="position", noise_mm=0.02,
+             base_frame=True, tool_point_mm=TRACKER_REFLECTOR_MM, joint_ranges_deg=WIDE_IRB120_RANGES_DEG,
+             true_frame=TRACKER_FRAME),
+    Scenario("ur5-hayati", "synthetic UR5 (axes 2-3-4 parallel), cable noise 0.05 mm, truth and calibration "
+             "in Hayati's parameterisation", robot="ur5", parameterisation="hayati", truth_parameterisation="hayati",
+             joint_ranges_deg=UR5_RANGES_DEG, anchor_mm=UR5_PORT_MM),
+    Scenario("ur5-dh", "the same UR5 data calibrated in standard DH, which cannot tilt a parallel pair "
+             "within its bounds", robot="ur5", parameterisation="dh", truth_parameterisation="hayati",
+             joint_ranges_deg=UR5_RANGES_DEG, anchor_mm=UR5_PORT_MM),
+    Scenario("arm7-urdf", "synthetic 7-joint arm read from a URDF (joint origins as parameters), cable noise "
+             "0.05 mm", robot="arm7", parameterisation="urdf", joint_ranges_deg=ARM7_RANGES_DEG,
+             anchor_mm=ARM7_PORT_MM),
 ):
     register_scenario(_scenario)

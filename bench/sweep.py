@@ -388,11 +388,6 @@ def check_protocols(spec: SweepSpec, robot, path: Path) -> None:
                                  f"({model}): {message}") from None
 
 
-def _robot_identity(robot) -> dict:
-    return {"name": robot.name, "a": list(robot.a), "d": list(robot.d), "alpha": list(robot.alpha),
-            "theta_offset": list(robot.theta_offset)}
-
-
 def content_id(parts: dict) -> str:
     """The sha256 of ``parts`` as canonical JSON (sorted keys; floats as ``repr``, which round-trips)."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -407,7 +402,7 @@ def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
     """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
     seed, case; ``before`` first, then the methods)."""
     tasks = []
-    robot_id = _robot_identity(robot)
+    robot_id = robot.describe()
     for source, model in itertools.product(spec.data, spec.models):
         axis = spec.noise_levels if source.is_synthetic and math.isnan(source.noise_mm) else (source.noise_mm,)
         for noise in axis:

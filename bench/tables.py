@@ -338,6 +338,21 @@ def friedman_markdown(frame: pd.DataFrame, result: stats.Friedman, records: pd.D
 # --- Table 5 -------------------------------------------------------------------------------------
 
 
+def nominal_kinematics(robot) -> dict:
+    """What env.json records of the nominal robot: ``nominal_dh`` (a, d mm; α, θ offset degrees) for a DH table;
+    for a chain (:mod:`kinematics.chain`) ``kinematics`` (its steps) and ``nominal_parameters`` (each parameter's
+    nominal value, mm or degrees, what Table 5 adds the deviations to)."""
+    from kinematics import DHTable  # here, so that reading a run folder imports no torch
+
+    if isinstance(robot, DHTable):
+        return {"nominal_dh": {"a": list(robot.a), "d": list(robot.d),
+                               "alpha_deg": [math.degrees(v) for v in robot.alpha],
+                               "theta_offset_deg": [math.degrees(v) for v in robot.theta_offset]}}
+    nominal = {s.parameter: math.degrees(s.value) if s.is_rotation else s.value
+               for s in robot.steps if s.parameter is not None}
+    return {"kinematics": robot.describe(), "nominal_parameters": {name: nominal[name] for name in robot.order}}
+
+
 def table5(params: pd.DataFrame, records: pd.DataFrame, env: dict, method: str) -> pd.DataFrame:
     """The calibrated DH table of ``method``: nominal + identified deviation, averaged over its successful cases.
 
@@ -355,11 +370,13 @@ def table5(params: pd.DataFrame, records: pd.DataFrame, env: dict, method: str) 
     rows = params[(params["method"] == method) & params["case"].isin(cases)]
     if rows.empty:
         raise ValueError(f"no successful parameters of method {method!r} in params.csv")
-    nominal_dh = env["nominal_dh"]
     out: list[tuple[str, str, float, float]] = []
-    for symbol in DH_SYMBOLS:
-        for joint, nominal in enumerate(nominal_dh[NOMINAL_KEYS[symbol]], start=1):
-            out.append((f"d{symbol}{joint}", symbol, joint, float(nominal)))
+    if "nominal_dh" in env:
+        for symbol in DH_SYMBOLS:
+            for joint, nominal in enumerate(env["nominal_dh"][NOMINAL_KEYS[symbol]], start=1):
+                out.append((f"d{symbol}{joint}", symbol, joint, float(nominal)))
+    else:  # a chain (kinematics.chain): its parameters in vector order, kind "chain"
+        out += [(name, "chain", math.nan, float(nominal)) for name, nominal in env["nominal_parameters"].items()]
     out += [(name, "anchor", math.nan, 0.0) for name in ANCHOR if name in params.columns]  # cable model only
     frame = pd.DataFrame(out, columns=["parameter", "kind", "joint", "nominal"])
     frame["deviation_mean"] = frame["parameter"].map(rows[frame["parameter"]].mean())
@@ -377,19 +394,30 @@ def theta_cell(joint: int, offset: str) -> str:
 
 
 def table5_markdown(frame: pd.DataFrame) -> str:
-    """Paper-layout DH table (value ± sd over cases) and the anchor below it."""
+    """Paper-layout DH table (value ± sd over cases) and the anchor below it; for a chain, one row per parameter
+    (nominal, deviation, value: what its step turns or moves by, mm or degrees)."""
+    if (frame["kind"] == "chain").any():
+        chain = frame[frame["kind"] == "chain"]
+        text = markdown_table(pd.DataFrame({
+            "parameter": chain["parameter"], "nominal": chain["nominal"].map(lambda v: number(v, 3)),
+            "deviation": [mean_sd(m, sd, 4) for m, sd in zip(chain["deviation_mean"], chain["deviation_sd"])],
+            "value": chain["value"].map(lambda v: number(v, 4))}))
+        return text + _anchor_line(frame)
     dh = frame[frame["kind"] != "anchor"].set_index(["kind", "joint"])
     rows = []
     for joint in sorted(dh.index.get_level_values("joint").unique()):
         cell = {s: mean_sd(dh.loc[(s, joint), "value"], dh.loc[(s, joint), "deviation_sd"], 3) for s in DH_SYMBOLS}
         rows.append({"Joint i": str(int(joint)), "a_i (mm)": cell["a"], "d_i (mm)": cell["d"],
                      "α_i (°)": cell["alpha"], "θ_i (°)": theta_cell(int(joint), cell["theta"])})
-    text = markdown_table(pd.DataFrame(rows))
+    return markdown_table(pd.DataFrame(rows)) + _anchor_line(frame)
+
+
+def _anchor_line(frame: pd.DataFrame) -> str:
     anchor = frame[frame["kind"] == "anchor"]
-    if not anchor.empty:
-        text += "\n\nEncoder port P_E (mm, base frame): " + ", ".join(
-            f"{r.parameter} = {mean_sd(r.value, r.deviation_sd, 3)}" for r in anchor.itertuples())
-    return text
+    if anchor.empty:
+        return ""
+    return "\n\nEncoder port P_E (mm, base frame): " + ", ".join(
+        f"{r.parameter} = {mean_sd(r.value, r.deviation_sd, 3)}" for r in anchor.itertuples())
 
 
 # --- formatting ----------------------------------------------------------------------------------

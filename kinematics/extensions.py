@@ -43,9 +43,11 @@ import torch
 from kinematics.fk import CandidateTerms, PoseSet, add_angles, flange_jacobian, point_jacobian, point_kernel
 from kinematics.jacobian import batched_jacobian
 from kinematics.measurement import CableModel
-from kinematics.robot import ANGLE, LENGTH, ParameterLayout
+from kinematics.robot import ANGLE, LENGTH, DHTable, ParameterLayout
 
 BASE_MODEL = "cable"
+POSITION_MODEL = "position"
+"""The laser tracker's model (:class:`kinematics.measurement.PositionModel`), beside the cable's."""
 ENTRY_POINT_GROUP = "calbench.extensions"
 _EXTENSIONS: dict[str, type] = {}
 _loaded = False
@@ -75,8 +77,13 @@ def extensions() -> dict[str, type]:
 
 
 def parse_model(spec: str) -> tuple[str, ...]:
-    """``"cable"`` or ``"cable+tool+group"`` → the extension names, checked (``()`` for the plain model)."""
+    """``"cable"``, ``"position"`` or ``"cable+tool+group"`` → the extension names, checked (``()`` for a plain
+    model)."""
     parts = [p.strip() for p in spec.split("+")]
+    if parts == [POSITION_MODEL]:
+        return ()
+    if parts and parts[0] == POSITION_MODEL:
+        raise ValueError(f"--model {spec!r}: the extensions are of the cable model; the position model takes none")
     if not parts or parts[0] != BASE_MODEL:
         raise ValueError(f"--model must start with {BASE_MODEL!r} (e.g. cable+tool+group), got {spec!r}")
     names = tuple(parts[1:])
@@ -209,6 +216,9 @@ class ExtendedCableModel:
     slices: tuple[slice, ...] = field(init=False)  # each part's columns in the parameter vector
 
     def __post_init__(self) -> None:
+        if not isinstance(self.poses.robot, DHTable):
+            raise ValueError(f"robot {self.poses.robot.name!r}: the cable model's extensions work with standard DH "
+                             f"tables; a chain (MDH, Hayati, URDF) takes the plain cable model")
         known = extensions()
         parts = tuple(known[name]() for name in self.names)
         groups = [part.parameters(self.context) for part in parts]
@@ -264,7 +274,7 @@ class ExtendedCableModel:
                                                             torch.sin(deflection))
                 terms = terms._replace(cos_dtheta=torch.stack(cos_d), sin_dtheta=torch.stack(sin_d))
         px, py, pz = point_kernel(terms, self.poses.cos_theta, self.poses.sin_theta, point)  # (B, N)
-        anchor = x[:, self.layout.n_dh : self.layout.n_dh + 3]
+        anchor = x[:, self.layout.n_kinematic : self.layout.n_kinematic + 3]
         return ((px - anchor[:, 0:1]) ** 2 + (py - anchor[:, 1:2]) ** 2 + (pz - anchor[:, 2:3]) ** 2).sqrt()
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
@@ -305,9 +315,9 @@ class ExtendedCableModel:
         """The distance to the tool point and its Jacobian in the geometry columns (DH, port, tool),
         closed form (:func:`kinematics.fk.point_jacobian`): ``(B, N)``, ``(B, N, 4n + 6)``."""
         where = next(w for part, w in zip(self.parts, self.slices) if isinstance(part, ToolOffset))
-        n_dh = self.layout.n_dh
+        n_kinematic = self.layout.n_kinematic
         tip, dp, dt = point_jacobian(self.poses, x, x[:, where])  # (B, N, 3), (B, N, 3, 4n), (B, N, 3, 3)
-        offset = tip - x[:, None, n_dh : n_dh + 3]  # (B, N, 3)
+        offset = tip - x[:, None, n_kinematic : n_kinematic + 3]  # (B, N, 3)
         distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (B, N, 1)
         u = offset / distance  # (B, N, 3)
         along = lambda d: (d * u[..., None]).sum(dim=-2)  # noqa: E731  uᵀ ∂P  (B, N, k)

@@ -61,7 +61,7 @@ class PoseSet:
             raise ValueError(
                 f"joint angles must have shape (N, {robot.n_joints}) for {robot.name}, got {tuple(q.shape)}"
             )
-        theta = (q + robot.nominal(q.dtype)[3]).T  # (n, N)
+        theta = robot.joint_angles(q)  # (n, N)
         return cls(robot, q, torch.cos(theta).contiguous(), torch.sin(theta).contiguous())
 
     def __len__(self) -> int:
@@ -194,8 +194,15 @@ def flange_components(poses: PoseSet, x: torch.Tensor) -> tuple[torch.Tensor, to
     as the anchor, are ignored). Returns three ``(B, N)`` tensors ``px, py, pz`` in mm.
     """
     robot = poses.robot
+    if not isinstance(robot, DHTable):
+        return robot.components(poses, x)  # a kinematics.chain.Chain
     kernel = lambda xc: flange_kernel(CandidateTerms.of(robot, xc), poses.cos_theta, poses.sin_theta)
     return map_chunks(kernel, x, len(poses))
+
+
+def kinematic_size(robot) -> int:
+    """The number of kinematic parameters of ``robot``: ``4n`` for a DH table, a chain's own count."""
+    return 4 * robot.n_joints if isinstance(robot, DHTable) else len(robot.order)
 
 
 def positions(poses: PoseSet, x: torch.Tensor) -> torch.Tensor:
@@ -205,7 +212,7 @@ def positions(poses: PoseSet, x: torch.Tensor) -> torch.Tensor:
 
 def nominal_positions(poses: PoseSet) -> torch.Tensor:
     """Flange positions of the nominal robot, ``(N, 3)`` mm."""
-    zero = torch.zeros(1, 4 * poses.robot.n_joints, dtype=poses.cos_theta.dtype)
+    zero = torch.zeros(1, kinematic_size(poses.robot), dtype=poses.cos_theta.dtype)
     return positions(poses, zero)[0]
 
 
@@ -270,6 +277,8 @@ def flange_jacobian(poses: PoseSet, x: torch.Tensor) -> tuple[torch.Tensor, torc
     call it with ``B = 1``), chunked over ``B`` to bound the memory.
     """
     robot = poses.robot
+    if not isinstance(robot, DHTable):
+        return robot.jacobian(poses, x)  # a kinematics.chain.Chain
     row_cost = len(poses) * robot.n_joints * 3 * 4 * 3  # the (n, N, 3, 3) frames and (4n, N, 3) columns of a row
     flange, dp = map_chunks(lambda xc: _flange_jacobian_block(robot, poses, xc), x, row_cost, JACOBIAN_CHUNK_ELEMENTS)
     return flange, dp.permute(0, 2, 3, 1)  # (B, 4n, N, 3) -> (B, N, 3, 4n)

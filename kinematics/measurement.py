@@ -31,7 +31,7 @@ from kinematics.fk import (
     map_chunks,
     nominal_positions,
 )
-from kinematics.robot import ParameterLayout
+from kinematics.robot import DHTable, ParameterLayout
 
 
 def cable_kernel(
@@ -82,16 +82,21 @@ class CableModel:
             raise ValueError(
                 f"compile_mode must be None or one of {', '.join(COMPILE_MODES)}, got {self.compile_mode!r}"
             )
-        object.__setattr__(self, "layout", ParameterLayout(self.poses.robot.n_joints, with_anchor=True))
+        object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=True))
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, N)`` mm: compiled in one call, or eagerly in row blocks of
         bounded size (:func:`kinematics.fk.map_chunks`)."""
-        robot, n_dh, n_poses = self.poses.robot, self.layout.n_dh, len(self.poses)
+        robot, n_kinematic, n_poses = self.poses.robot, self.layout.n_kinematic, len(self.poses)
+        if not isinstance(robot, DHTable):  # a chain (kinematics.chain): its own element-wise kernel
+            px, py, pz = flange_components(self.poses, x)  # (B, N) each
+            anchor = x[:, n_kinematic:]
+            dx, dy, dz = px - anchor[:, 0:1], py - anchor[:, 1:2], pz - anchor[:, 2:3]
+            return (dx * dx + dy * dy + dz * dz).sqrt() - self.lengths
 
         def block(xb: torch.Tensor, kernel) -> torch.Tensor:
             terms = CandidateTerms.of(robot, xb)  # eager: the kernel's trigonometry is of (B, n) only
-            return kernel(terms, self.poses.cos_theta, self.poses.sin_theta, xb[:, n_dh:], self.lengths)
+            return kernel(terms, self.poses.cos_theta, self.poses.sin_theta, xb[:, n_kinematic:], self.lengths)
 
         if CABLE_RESIDUALS.wants_compiled(x.shape[0], n_poses, self.compile_mode):
             return block(x, CABLE_RESIDUALS.compiled)  # one fused loop: no temporaries to bound
@@ -111,14 +116,14 @@ class CableModel:
         residuals come from the Jacobian's own flange positions (equal to :meth:`residuals`
         to rounding).
         """
-        flange, dp = flange_jacobian(self.poses, x)  # (B, N, 3), (B, N, 3, n_dh)
-        offset = flange - x[:, None, self.layout.n_dh :]  # (B, N, 3)
+        flange, dp = flange_jacobian(self.poses, x)  # (B, N, 3), (B, N, 3, n_kinematic)
+        offset = flange - x[:, None, self.layout.n_kinematic :]  # (B, N, 3)
         distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (B, N, 1)
         direction = offset / distance  # (B, N, 3)
         # uᵀ ∂P/∂x summed over the 3 components element-wise (a batched matmul's rounding
         # may depend on memory alignment, i.e. differ from one process to the next)
         dh = (dp[..., 0, :] * direction[..., 0:1] + dp[..., 1, :] * direction[..., 1:2]
-              + dp[..., 2, :] * direction[..., 2:3])  # (B, N, n_dh)
+              + dp[..., 2, :] * direction[..., 2:3])  # (B, N, n_kinematic)
         return distance[..., 0] - self.lengths, torch.cat([dh, -direction], dim=-1)
 
     def subset(self, rows) -> CableModel:
@@ -176,9 +181,19 @@ class CableModel:
             )
 
 
+BASE_FRAME = ("base_x", "base_y", "base_z", "base_rz", "base_ry", "base_rx")
+"""The base-frame parameters of a chain (:mod:`kinematics.chain`), translation then yaw, pitch, roll."""
+
+
 @dataclass(frozen=True)
 class PositionModel:
-    """3-D position residuals (laser tracker), ``measured: (N, 3)`` mm."""
+    """3-D position residuals (laser tracker), ``measured: (N, 3)`` mm: ``r = P(q; x) − p_measured``.
+
+    With a chain that has the base group (:func:`kinematics.chain.dh_chain` ``base=True``), the base
+    frame is the tracker's frame in the robot's base and ``P`` the tool point (``tool`` group, e.g. the
+    reflector) in the tracker's frame: the frame is identified with the geometry, as the cable model
+    identifies its port, and :meth:`start` pre-fits it with the nominal robot.
+    """
 
     poses: PoseSet
     measured: torch.Tensor
@@ -187,7 +202,39 @@ class PositionModel:
     def __post_init__(self) -> None:
         if self.measured.shape != (len(self.poses), 3):
             raise ValueError(f"need one 3-D point per pose: {tuple(self.measured.shape)} vs {len(self.poses)} poses")
-        object.__setattr__(self, "layout", ParameterLayout(self.poses.robot.n_joints, with_anchor=False))
+        object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=False))
+
+    def start(self) -> torch.Tensor:
+        """``(p,)`` the start of a calibration: zero deviation but for the base frame, fitted rigidly
+        (:meth:`fit_frame`) when the robot has one."""
+        x = self.layout.x0()
+        names = self.layout.names
+        if all(name in names for name in BASE_FRAME):
+            x[[names.index(name) for name in BASE_FRAME]] = self.fit_frame()
+        return x
+
+    def fit_frame(self) -> torch.Tensor:
+        """The rigid motion that best carries the nominal tool points onto the measured ones (Kabsch, through
+        ``scipy.spatial.transform.Rotation.align_vectors``), as the base group's deviations ``(6,)``: translation
+        mm, then yaw, pitch, roll (rad) of ``R = Rz Ry Rx``. Needs 3 poses whose points are not on a line."""
+        from scipy.spatial.transform import Rotation
+
+        if len(self.poses) < 3:
+            raise ValueError(f"fitting the tracker frame needs at least 3 poses, got {len(self.poses)}")
+        robot = self.poses.robot
+        if any(step.value != 0.0 for step in robot.steps if step.parameter in BASE_FRAME):
+            raise ValueError(f"robot {robot.name!r}: the base group of a tracker chain must have a zero nominal "
+                             f"(its start is fitted)")
+        nominal = torch.stack(flange_components(self.poses, self.layout.x0()[None]), dim=-1)[0]  # (N, 3), base at 0
+        source, target = nominal.numpy(), self.measured.numpy()
+        source_c, target_c = source - source.mean(axis=0), target - target.mean(axis=0)
+        spread = torch.linalg.svdvals(torch.from_numpy(source_c))  # (3,) descending
+        if float(spread[1]) <= PLANAR_SPREAD_RATIO * float(spread[0]):
+            raise ValueError("the tracker frame cannot be fitted: the tool points lie on a line")
+        rotation, _ = Rotation.align_vectors(target_c, source_c)  # target ≈ R · source
+        translation = target.mean(axis=0) - rotation.apply(source.mean(axis=0))
+        roll, pitch, yaw = rotation.as_euler("xyz")
+        return torch.tensor([*translation, yaw, pitch, roll], dtype=torch.float64)
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, 3N)`` mm, ordered pose-major (x, y, z of pose 0 first)."""

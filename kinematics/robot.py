@@ -63,6 +63,15 @@ class DHTable:
         """``Σ|a| + Σ|d|``, mm: a bound on the flange's distance from the base origin."""
         return sum(abs(v) for v in self.a) + sum(abs(v) for v in self.d)
 
+    def describe(self) -> dict:
+        """The table as plain data (run folders, sweep cell ids): lengths mm, angles radians."""
+        return {"name": self.name, "a": list(self.a), "d": list(self.d), "alpha": list(self.alpha),
+                "theta_offset": list(self.theta_offset)}
+
+    def joint_angles(self, q: torch.Tensor) -> torch.Tensor:
+        """``q: (N, n)`` joint angles → ``(n, N)`` the DH ``θ = q + offset``, joint-major."""
+        return (q + self.nominal(q.dtype)[3]).T
+
     def nominal(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         """Returns the nominal table as a ``(4, n)`` tensor, rows ``a, d, α, θ-offset``."""
         return torch.tensor([self.a, self.d, self.alpha, self.theta_offset], dtype=dtype)
@@ -200,10 +209,32 @@ IRB120 = DHTable.from_degrees(
 """The paper's Table 2."""
 
 
-def robot_from_spec(spec: str) -> DHTable:
-    """``"irb120"`` (the preset) or a path to a TOML file."""
-    if spec.lower().replace(" ", "").replace("-", "") in ("irb120", "abbirb120"):
-        return IRB120
+UR5 = DHTable.from_degrees(
+    "UR5",
+    a=(0, -425, -392.25, 0, 0, 0),
+    d=(89.159, 0, 0, 109.15, 94.65, 82.3),
+    alpha_deg=(90, 0, 0, 90, -90, 0),
+    theta_offset_deg=(0, 0, 0, 0, 0, 0),
+)
+"""Universal Robots' published DH table of the UR5: joint axes 2, 3 and 4 are parallel (α2 = α3 = 0)."""
+
+PRESETS = {"irb120": IRB120, "abbirb120": IRB120, "ur5": UR5}
+URDF_PRESETS = {"arm7": Path(__file__).with_name("robots") / "arm7.urdf"}
+"""Robots shipped as URDF files: ``arm7``, a 7-joint arm after the KUKA LBR iiwa 7 R800."""
+
+
+def robot_from_spec(spec: str):
+    """A preset (``"irb120"``, ``"ur5"``, the URDF ``"arm7"``), a URDF file (``.urdf``: its serial chain with the joint origins as
+    the parameters, :func:`kinematics.chain.urdf_chain`) or a robot TOML file (:meth:`DHTable.from_toml`)."""
+    preset = PRESETS.get(spec.lower().replace(" ", "").replace("-", ""))
+    if preset is not None:
+        return preset
+    spec = str(URDF_PRESETS.get(spec.lower(), spec))
+    if spec.lower().endswith(".urdf"):
+        from kinematics.chain import urdf_chain
+        from kinematics.urdf import read_urdf
+
+        return urdf_chain(read_urdf(spec))
     return DHTable.from_toml(spec)
 
 
@@ -215,7 +246,8 @@ class ParameterLayout:
     length deviations, ±``angle_bound_deg`` on angle deviations and, when the anchor
     is part of the vector, ±``anchor_bound`` mm around its pre-fitted value.
 
-    ``extra``: named parameters appended after the anchor (measurement-model extensions,
+    ``kinematic``: the ``(name, kind)`` of the kinematic parameters of a :class:`kinematics.chain.Chain`
+    (``()``: the ``4n`` DH deviations). ``extra``: named parameters appended after the anchor (measurement-model extensions,
     :mod:`kinematics.extensions`), each ``(name, kind, half_width)`` with the half-width of
     its bounds around the start in internal units (mm, rad) and a start of zero.
     """
@@ -226,15 +258,17 @@ class ParameterLayout:
     angle_bound_deg: float = 8.0
     anchor_bound: float = 5.0
     extra: tuple[tuple[str, str, float], ...] = ()
+    kinematic: tuple[tuple[str, str], ...] = ()
     names: tuple[str, ...] = field(init=False)
     kinds: tuple[str, ...] = field(init=False)
 
     def __post_init__(self) -> None:
         n = self.n_joints
-        names, kinds = [], []
-        for symbol, kind in (("a", LENGTH), ("d", LENGTH), ("alpha", ANGLE), ("theta", ANGLE)):
-            names += [f"d{symbol}{i + 1}" for i in range(n)]
-            kinds += [kind] * n
+        names, kinds = [name for name, _ in self.kinematic], [kind for _, kind in self.kinematic]
+        if not self.kinematic:
+            for symbol, kind in (("a", LENGTH), ("d", LENGTH), ("alpha", ANGLE), ("theta", ANGLE)):
+                names += [f"d{symbol}{i + 1}" for i in range(n)]
+                kinds += [kind] * n
         if self.with_anchor:
             names += ["PEx", "PEy", "PEz"]
             kinds += [ANCHOR] * 3
@@ -245,13 +279,20 @@ class ParameterLayout:
         object.__setattr__(self, "names", tuple(names))
         object.__setattr__(self, "kinds", tuple(kinds))
 
+    @classmethod
+    def of(cls, robot, with_anchor: bool, extra: tuple[tuple[str, str, float], ...] = ()) -> ParameterLayout:
+        """The layout of ``robot`` (a :class:`DHTable` or a :class:`kinematics.chain.Chain`)."""
+        kinematic = () if isinstance(robot, DHTable) else robot.parameters
+        return cls(robot.n_joints, with_anchor=with_anchor, extra=extra, kinematic=kinematic)
+
     @property
     def size(self) -> int:
         return len(self.names)
 
     @property
-    def n_dh(self) -> int:
-        return 4 * self.n_joints
+    def n_kinematic(self) -> int:
+        """The kinematic parameters (DH deviations or a chain's), first in the vector."""
+        return len(self.kinematic) if self.kinematic else 4 * self.n_joints
 
     @property
     def n_base(self) -> int:
@@ -268,7 +309,7 @@ class ParameterLayout:
         if self.with_anchor:
             if anchor is None:
                 raise ValueError("the cable model needs an anchor (encoder port) to start from")
-            x[self.n_dh : self.n_dh + 3] = torch.as_tensor(anchor, dtype=torch.float64)
+            x[self.n_kinematic : self.n_kinematic + 3] = torch.as_tensor(anchor, dtype=torch.float64)
         return x
 
     def bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -19,10 +20,14 @@ ROBOTCALI_ANCHOR_MM = (242.8, -454.5, 9.1)
 
 @dataclass(frozen=True)
 class Truth:
-    """A known calibration truth: ``x: (p,)`` true deviations + anchor, in the layout's order."""
+    """A known calibration truth: ``x: (p,)`` true deviations + anchor, in the layout's order.
+
+    ``robot``: the kinematics ``x`` is for, when it is not the one calibrated (a truth simulated with
+    Hayati's parameterisation and calibrated with standard DH); ``None``: the data set's robot."""
 
     layout: ParameterLayout
     x: torch.Tensor
+    robot: Any = None
 
 
 def random_truth(
@@ -31,18 +36,24 @@ def random_truth(
     length_sigma: float = 0.8,
     angle_sigma_deg: float = 0.2,
     anchor=ROBOTCALI_ANCHOR_MM,
+    frame: dict[str, float] | None = None,
 ) -> Truth:
-    """Realistic DH deviations: ``N(0, length_sigma)`` mm, ``N(0, angle_sigma_deg)`` degrees,
+    """Realistic deviations: ``N(0, length_sigma)`` mm, ``N(0, angle_sigma_deg)`` degrees,
     clipped to three sigma (machining and assembly tolerances of an industrial arm give
-    nominal-model errors of a few mm, as on the real IRB 120)."""
-    layout = ParameterLayout(robot.n_joints, with_anchor=True)
+    nominal-model errors of a few mm, as on the real IRB 120), for a :class:`DHTable` or a
+    :class:`kinematics.chain.Chain` (``robot``). ``anchor``: the cable port (``None``: a model without
+    one, the laser tracker's); ``frame``: parameters set outright (mm, rad), e.g. the tracker's frame."""
+    layout = ParameterLayout.of(robot, with_anchor=anchor is not None)
     noise = torch.randn(layout.size, generator=generator, dtype=torch.float64).clamp(-3, 3)
     sigma = torch.tensor(
         [{LENGTH: length_sigma, ANGLE: math.radians(angle_sigma_deg), ANCHOR: 0.0}[k] for k in layout.kinds],
         dtype=torch.float64,
     )
     x = noise * sigma
-    x[layout.n_dh :] = torch.tensor(anchor, dtype=torch.float64)
+    if anchor is not None:
+        x[layout.n_kinematic :] = torch.tensor(anchor, dtype=torch.float64)
+    for name, value in (frame or {}).items():
+        x[layout.names.index(name)] = value
     return Truth(layout, x)
 
 
@@ -59,6 +70,15 @@ def simulate_cable_lengths(
 ) -> torch.Tensor:
     """Cable lengths ``(N,)`` mm that the true robot gives at ``q: (N, n)``, with Gaussian noise."""
     p = positions(PoseSet.from_angles(robot, q), truth.x[None])[0]  # (N, 3)
-    anchor = truth.x[truth.layout.n_dh :]
+    anchor = truth.x[truth.layout.n_kinematic :]
     lengths = (p - anchor).norm(dim=1)
     return lengths + noise_sigma * torch.randn(len(lengths), generator=generator, dtype=torch.float64)
+
+
+def simulate_positions(
+    robot: DHTable, q: torch.Tensor, truth: Truth, noise_sigma: float, generator: torch.Generator
+) -> torch.Tensor:
+    """Tracker readings ``(N, 3)`` mm of the true robot's tool point at ``q: (N, n)``, with isotropic
+    Gaussian noise of ``noise_sigma`` per coordinate."""
+    p = positions(PoseSet.from_angles(robot, q), truth.x[None])[0]  # (N, 3)
+    return p + noise_sigma * torch.randn(p.shape, generator=generator, dtype=torch.float64)

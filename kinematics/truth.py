@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from kinematics.fk import PoseSet, positions
 from kinematics.identifiability import analyse
-from kinematics.measurement import CableModel
+from kinematics.measurement import CableModel, PositionModel
 from kinematics.robot import ANGLE, LENGTH, DHTable, ParameterLayout, finite_list, read_document
 from kinematics.simulate import Truth
 
@@ -61,55 +61,73 @@ def aligned_rmse(moving: np.ndarray, target: np.ndarray) -> float:
 
 @dataclass(frozen=True, eq=False)
 class TruthReference:
-    """What the truth metrics of one data set share: the workspace poses ``(W,)``, the true flange
-    positions ``(W, 3)`` and distances ``(W,)``, and the row-space projector ``(p, p)`` (scaled)."""
+    """What the truth metrics of one data set share: the workspace poses ``(W,)`` of the calibrated robot,
+    the true tool positions ``(W, 3)`` and, for the cable model, distances ``(W,)``, and the row-space
+    projector ``(p, p)`` (scaled; ``None`` when the truth is of another parameterisation, whose parameter
+    errors are then not defined: only the position errors are)."""
 
     truth: Truth
+    layout: ParameterLayout
     poses: PoseSet
     flange: torch.Tensor
-    distances: torch.Tensor
-    projector: np.ndarray
+    distances: torch.Tensor | None
+    projector: np.ndarray | None
     scale: np.ndarray
 
     @classmethod
     def of(cls, robot: DHTable, truth: Truth, q: torch.Tensor) -> TruthReference:
-        """The reference of ``truth`` for ``robot`` over the joint ranges of ``q: (N, n)`` (radians)."""
+        """The reference of ``truth`` for the calibrated ``robot`` over the joint ranges of ``q: (N, n)``
+        (radians). ``truth.robot`` (when set) gives the true kinematics."""
         low, high = q.min(dim=0).values, q.max(dim=0).values
         u = torch.rand(WORKSPACE_POSES, q.shape[1], generator=torch.Generator().manual_seed(WORKSPACE_SEED),
                        dtype=torch.float64)
-        poses = PoseSet.from_angles(robot, low + u * (high - low))
-        n_dh = truth.layout.n_dh
-        flange = positions(poses, truth.x[None])[0]  # (W, 3)
-        distances = (flange - truth.x[n_dh:]).norm(dim=1)  # (W,)
-        model = CableModel(poses, distances)
-        lower, upper = model.layout.bounds(truth.x)
+        angles = low + u * (high - low)
+        poses = PoseSet.from_angles(robot, angles)
+        true_robot = robot if truth.robot is None else truth.robot
+        true_poses = poses if truth.robot is None else PoseSet.from_angles(true_robot, angles)
+        with_anchor = truth.layout.with_anchor
+        layout = ParameterLayout.of(robot, with_anchor=with_anchor)
+        flange = positions(true_poses, truth.x[None])[0]  # (W, 3)
+        n_kinematic = truth.layout.n_kinematic
+        distances = (flange - truth.x[n_kinematic:]).norm(dim=1) if with_anchor else None  # (W,)
+        lower, upper = truth.layout.bounds(truth.x)
         scale = (upper - lower) / 2
-        ident = analyse(model.jacobian(truth.x[None])[0], model.layout.names, model.layout.kinds, scale)
-        basis = ident.row_basis  # (p, r), scaled coordinates
-        return cls(truth, poses, flange, distances, basis @ basis.T, scale.numpy())
+        projector = None
+        if layout.names == truth.layout.names:
+            model = CableModel(true_poses, distances) if distances is not None else PositionModel(true_poses, flange)
+            ident = analyse(model.jacobian(truth.x[None])[0], model.layout.names, model.layout.kinds, scale)
+            basis = ident.row_basis  # (p, r), scaled coordinates
+            projector = basis @ basis.T
+        return cls(truth, layout, poses, flange, distances, projector, scale.numpy())
 
     def metrics(self, x: torch.Tensor) -> dict:
-        """The truth metrics of parameters ``x: (p,)`` (module docstring) but ``noise_free_rmse_mm``."""
-        layout = self.truth.layout
-        kinds = layout.kinds
+        """The truth metrics of parameters ``x: (≥p,)`` (module docstring) but ``noise_free_rmse_mm``; entries
+        beyond the kinematics and the anchor (model extensions) are not compared."""
+        x = x[: self.layout.size]
+        flange = positions(self.poses, x[None])[0]  # (W, 3)
+        metrics = {
+            "pos_err_rmse_mm": float((flange - self.flange).norm(dim=1).square().mean().sqrt()),
+            "pos_err_aligned_mm": aligned_rmse(flange.numpy(), self.flange.numpy()),
+            "dist_err_workspace_mm": math.nan,
+            **dict.fromkeys(("param_err_length_mm", "param_err_angle_deg", "param_err_ident_length_mm",
+                             "param_err_ident_angle_deg"), math.nan),
+        }
+        if self.distances is not None:
+            distances = (flange - x[self.layout.n_kinematic:]).norm(dim=1)
+            metrics["dist_err_workspace_mm"] = float((distances - self.distances).square().mean().sqrt())
+        if self.projector is None:
+            return metrics
+        kinds = self.layout.kinds
         error = (x - self.truth.x).detach().numpy()
         projected = self.scale * (self.projector @ (error / self.scale))  # (p,)
-        flange = positions(self.poses, x[None])[0]  # (W, 3)
-        distances = (flange - x[layout.n_dh:]).norm(dim=1)
 
         def rms(values: np.ndarray, kind: str) -> float:
             chosen = values[[k == kind for k in kinds]]
             return float(np.sqrt(np.square(chosen).mean())) if chosen.size else math.nan
 
-        return {
-            "param_err_length_mm": rms(error, LENGTH),
-            "param_err_angle_deg": math.degrees(rms(error, ANGLE)),
-            "param_err_ident_length_mm": rms(projected, LENGTH),
-            "param_err_ident_angle_deg": math.degrees(rms(projected, ANGLE)),
-            "pos_err_rmse_mm": float((flange - self.flange).norm(dim=1).square().mean().sqrt()),
-            "pos_err_aligned_mm": aligned_rmse(flange.numpy(), self.flange.numpy()),
-            "dist_err_workspace_mm": float((distances - self.distances).square().mean().sqrt()),
-        }
+        return {**metrics, "param_err_length_mm": rms(error, LENGTH), "param_err_angle_deg": math.degrees(rms(error, ANGLE)),
+                "param_err_ident_length_mm": rms(projected, LENGTH),
+                "param_err_ident_angle_deg": math.degrees(rms(projected, ANGLE))}
 
 
 _REFERENCES: dict[tuple, TruthReference] = {}
@@ -117,7 +135,7 @@ _REFERENCES: dict[tuple, TruthReference] = {}
 
 def truth_reference(robot: DHTable, truth: Truth, q: torch.Tensor) -> TruthReference:
     """:meth:`TruthReference.of`, computed once per robot, truth and joint ranges in a process."""
-    key = (robot, tuple(truth.x.tolist()), tuple(q.min(dim=0).values.tolist()), tuple(q.max(dim=0).values.tolist()))
+    key = (robot, truth.robot, tuple(truth.x.tolist()), tuple(q.min(dim=0).values.tolist()), tuple(q.max(dim=0).values.tolist()))
     if key not in _REFERENCES:
         _REFERENCES[key] = TruthReference.of(robot, truth, q)
     return _REFERENCES[key]
@@ -135,7 +153,7 @@ def load_truth(path: str | Path, robot: DHTable) -> Truth:
         raise ValueError(f"{path}: the true arm has {true_robot.n_joints} joints, the robot "
                          f"{robot.name!r} {robot.n_joints}")
     deviations = true_robot.nominal() - robot.nominal()  # (4, n): δa, δd, δα, δθ
-    layout = ParameterLayout(robot.n_joints, with_anchor=True)
+    layout = ParameterLayout.of(robot, with_anchor=True)
     x = torch.cat([deviations.reshape(-1), torch.tensor(port, dtype=torch.float64)])
     lower, upper = layout.bounds(x.new_zeros(layout.size))
     outside = [name for name, value, low, high, kind in zip(layout.names, x.tolist(), lower.tolist(), upper.tolist(),

@@ -263,7 +263,7 @@ def central_differences(fn, x: torch.Tensor, step: float = 1e-6) -> torch.Tensor
 def start(model, batch: int, seed: int) -> torch.Tensor:
     x = random_deviations(model.layout.size, batch, seed)
     if model.layout.with_anchor:
-        x[:, model.layout.n_dh :] += torch.tensor(ROBOTCALI_ANCHOR_MM, dtype=torch.float64)
+        x[:, model.layout.n_kinematic :] += torch.tensor(ROBOTCALI_ANCHOR_MM, dtype=torch.float64)
     return x
 
 
@@ -408,7 +408,7 @@ def test_missing_robot_file(tmp_path):
 
 def test_parameter_layout_names_kinds_bounds():
     layout = ParameterLayout(6)
-    assert layout.size == 27 and layout.n_dh == 24
+    assert layout.size == 27 and layout.n_kinematic == 24
     assert layout.names[:6] == tuple(f"da{i}" for i in range(1, 7))
     assert layout.names[6:12] == tuple(f"dd{i}" for i in range(1, 7))
     assert layout.names[12:18] == tuple(f"dalpha{i}" for i in range(1, 7))

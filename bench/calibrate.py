@@ -32,8 +32,8 @@ class Calibration:
     parameters of ``mask``), ``x`` the whole calibrated vector, metrics (mm), the identifiability at
     the solution (with the noise of its training residuals) and the findings for the engineer."""
 
-    robot: DHTable
-    anchor: tuple[float, float, float]
+    robot: DHTable  # or a kinematics.chain.Chain
+    anchor: tuple[float, ...]  # the cable port, mm (() for the position model)
     result: Result
     problem: Problem
     mask: ParameterMask
@@ -97,7 +97,8 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     n_kinematic = train.layout.n_kinematic
     return Calibration(
         robot=dataset.robot.calibrated(x, name=f"{dataset.robot.name} calibrated by {spec}"),
-        anchor=tuple(x[n_kinematic:n_kinematic + 3].tolist()), result=result, problem=problem, mask=mask, x=x,
+        anchor=tuple(x[n_kinematic:n_kinematic + 3].tolist()) if train.layout.with_anchor else (),
+        result=result, problem=problem, mask=mask, x=x,
         layout=train.layout, model=model, unseen_session_rows=unseen_sessions(dataset, train_rows, holdout_rows),
         identifiability=ident, findings=tuple(solution_warnings(ident, x[free], x0[free], full.lower[free],
                                                                 full.upper[free])),

@@ -544,6 +544,16 @@ def cmd_peers(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parameterisation_list(text: str) -> list[str]:
+    from bench.throughput import PARAMETERISATIONS
+
+    values = [v.strip() for v in text.split(",") if v.strip()]
+    unknown = [v for v in values if v not in PARAMETERISATIONS]
+    if not values or unknown:
+        raise argparse.ArgumentTypeError(f"expected a comma list out of {', '.join(PARAMETERISATIONS)}, got {text!r}")
+    return values
+
+
 def _int_list(text: str) -> list[int]:
     try:
         values = [int(v) for v in text.split(",") if v.strip()]
@@ -560,9 +570,11 @@ def cmd_throughput(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from bench.tables import markdown_table
-    from bench.throughput import measure_throughput, scaling_table
+    from bench.throughput import measure_throughput, parameterisation_table, scaling_table
 
     headline = measure_throughput(200, 96, compiled=args.compiled, threads=args.threads[0])
+    by_kind = [measure_throughput(200, 96, compiled=args.compiled, threads=args.threads[0], parameterisation=kind,
+                                  ceiling=False) for kind in args.parameterisation]
     rows = scaling_table(args.batch, args.poses, args.threads, args.compiled)
     frame = pd.DataFrame(rows)
     shown = frame.assign(residual_ms=frame.residual_ms.map("{:.3f}".format),
@@ -580,6 +592,8 @@ def cmd_throughput(args: argparse.Namespace) -> int:
             f"{headline['ceiling_max_difference_mm']:.1e} mm). Jacobian B = 1, N = 96: closed form "
             f"{1e3 * headline['jacobian_analytic_seconds']:.3f} ms, torch.func "
             f"{1e3 * headline['jacobian_autodiff_seconds']:.3f} ms ({headline['jacobian_speedup']:.0f}x).\n\n"
+            f"Per parameterisation (the IRB 120; B = 200 x N = 96 residuals, {kernel} for dh, eager chains "
+            f"otherwise; Jacobian B = 1, N = 96):\n\n{markdown_table(parameterisation_table(by_kind))}\n\n"
             f"Scaling (median residual time per call; the C ceiling is one thread; peak RSS of the process so "
             f"far):\n\n"
             f"{markdown_table(shown)}\n")
@@ -587,7 +601,8 @@ def cmd_throughput(args: argparse.Namespace) -> int:
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "throughput.md").write_text(text)
-        (args.out / "throughput.json").write_text(json.dumps({"headline": headline, "scaling": rows}, indent=2) + "\n")
+        (args.out / "throughput.json").write_text(json.dumps({"headline": headline, "parameterisations": by_kind,
+                                                              "scaling": rows}, indent=2) + "\n")
         print(f"written: {args.out / 'throughput.md'}, {args.out / 'throughput.json'}")
     return 0
 
@@ -617,16 +632,21 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     selection = parameter_selection(args)
     result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=_limits(args),
                        params=selection, model=args.model)
-    summary = result.summary()
-    anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
-    comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
-               f"cable-encoder port P_E = ({anchor}) mm")
-    if args.model != "cable":
-        extra = [n for n in result.layout.names[result.layout.n_base:]]
-        comment += (f"\nmeasurement model {args.model}: its {len(extra)} further parameters ({', '.join(extra[:6])}"
-                    f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
-    write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
+    from kinematics import DHTable
     from kinematics.urdf import write_urdf
+
+    summary = result.summary()
+    written = [args.out / "calibrated.urdf"]
+    if isinstance(result.robot, DHTable):  # a chain (MDH, Hayati, URDF) has no DH table: its URDF says it all
+        anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
+        comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
+                   f"cable-encoder port P_E = ({anchor}) mm")
+        if args.model != "cable":
+            extra = [n for n in result.layout.names[result.layout.n_base:]]
+            comment += (f"\nmeasurement model {args.model}: its {len(extra)} further parameters ({', '.join(extra[:6])}"
+                        f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
+        write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
+        written.insert(0, args.out / "calibrated.toml")
 
     temp = write_urdf(result.robot, args.out / ".calibrated.urdf.tmp", tool_link="flange")
     os.replace(temp, args.out / "calibrated.urdf")
@@ -637,7 +657,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
           f"({summary['iterations']} iterations, {summary['status']})")
-    print(f"calibrated robot: {args.out / 'calibrated.toml'} (use with --robot) and {args.out / 'calibrated.urdf'}; "
+    print(f"calibrated robot: {' and '.join(map(str, written))} (use with --robot); "
           f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
     for finding in result.findings:
         print(f"warning: {finding.text}", file=sys.stderr)
@@ -718,6 +738,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     save(figure_residual_order(found.residuals, found.session_labels,
                                f"{dataset.name}: residuals of the paper's model against the sample order"),
          args.out / "diagnose-order")
+    assert dataset.lengths is not None  # diagnose refuses tracker data
     save(figure_residual_joints(found.residuals, torch.rad2deg(dataset.q).numpy(), dataset.lengths.numpy(),
                                 f"{dataset.name}: residuals against each joint and the length"),
          args.out / "diagnose-joints")
@@ -852,6 +873,9 @@ def build_parser() -> argparse.ArgumentParser:
     throughput.add_argument("--threads", type=_int_list, default=[1, 2],
                             help="torch threads, comma list (default: 1,2)")
     throughput.add_argument("--compiled", action="store_true", help="time the torch.compile kernel (default: eager)")
+    throughput.add_argument("--parameterisation", type=_parameterisation_list, default=["dh", "mdh", "hayati", "urdf"],
+                            help="kinematic parameterisations timed side by side, comma list (default: "
+                                 "dh,mdh,hayati,urdf; urdf: the joint origins of the IRB 120's URDF)")
     throughput.add_argument("--out", type=Path, default=None, help="also write throughput.md and throughput.json here")
     throughput.set_defaults(handler=cmd_throughput)
     calibrate = sub.add_parser("calibrate", help="calibrate one robot: fit a method, write the calibrated DH table",

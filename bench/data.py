@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -622,7 +622,7 @@ class Simulator:
     tool point, noise per coordinate); ``ranges_deg``: each joint's range of motion; ``frame``: truth
     parameters set outright (mm, rad; e.g. where the tracker stands)."""
 
-    truth_robot: object | None = None
+    truth_robot: Any = None
     measurement: str = CABLE
     ranges_deg: tuple[tuple[float, float], ...] = ()
     anchor: tuple[float, float, float] = ROBOTCALI_ANCHOR_MM

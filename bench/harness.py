@@ -45,7 +45,7 @@ from bench.records import (
     failed_record,
 )
 from bench.selection import ParameterSelection, fixed_names
-from kinematics import PoseSet, positions
+from kinematics import DHTable, PoseSet, positions
 from kinematics.extensions import BASE_MODEL, parse_model
 from kinematics.identifiability import model_identifiability
 from kinematics.truth import truth_reference
@@ -210,13 +210,23 @@ def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: st
     return Cell(record, params, traces, residuals, cases)
 
 
+def start_message(dataset: Dataset, setup: CaseSetup) -> str:
+    """What the baseline of a case is: the nominal kinematics with the port (or the tracker frame) fitted."""
+    robot = dataset.robot
+    kinematics = "nominal DH" if isinstance(robot, DHTable) else f"nominal {robot.parameterisation} chain"
+    if setup.train.layout.with_anchor:
+        return f"{kinematics}, anchor fitted on the training set"
+    fitted = "tracker frame fitted" if "base_x" in setup.train.layout.names else "nothing fitted"
+    return f"{kinematics}, {fitted} on the training set"
+
+
 def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     """The baseline of a case (nominal DH, anchor fitted on the training set) and its split,
     labelled with the primary stop rule."""
     setup = setup_case(dataset, case, protocol.params, protocol.model)
     split = tuple(CaseRecord(case.index, int(s), role, dataset.groups[int(s)] if dataset.groups else "")
                   for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
-    base = {"status": REFERENCE, "message": "nominal DH, anchor fitted on the training set", "seconds": 0.0,
+    base = {"status": REFERENCE, "message": start_message(dataset, setup), "seconds": 0.0,
             "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
     start = setup.full(setup.problem.x0)  # (p,)
     cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, start, base, cases=split)

@@ -501,7 +501,8 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
     samples = grouped.nunique() if grouped is not None else pd.Series(dtype=int)
     short = [key for key in usable
              if "validation" in split.columns and key[1] in split.index
-             and (samples.get(key, 0) != split.loc[key[1], "validation"] or counts.get(key, 0) % max(1, samples.get(key, 1)))]
+             and (samples.get(key, 0) != split.loc[key[1], "validation"]
+                  or counts.get(key, 0) % max(1, samples.get(key, 1)))]
     if short:
         problems.append(f"residuals.csv does not hold the residuals of every validation sample for {len(short)} "
                         f"reported records (first: {short[0][0]} case {short[0][1]})")

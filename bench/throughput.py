@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import torch
 
+from kinematics.chain import parameterise
 from kinematics.fk import PoseSet
 from kinematics.jacobian import batched_jacobian
 from kinematics.measurement import CableModel
@@ -49,8 +50,13 @@ def measure_throughput(
     seed: int = 0,
     min_seconds: float = 0.02,
     ceiling: bool = True,
+    parameterisation: str = "dh",
 ) -> dict:
     """Measures the cable-residual throughput and, with ``jacobian``, the Jacobian timings.
+
+    ``parameterisation``: the IRB 120 as calibrated (:data:`PARAMETERISATIONS`): ``dh`` the fused DH kernel,
+    ``mdh``, ``hayati`` and ``urdf`` (its URDF's joint origins) the chain kernels of :mod:`kinematics.chain`,
+    which are eager only (``compiled`` and the C ceiling apply to ``dh``).
 
     ``compiled``: run the residuals through ``torch.compile`` (mode ``"on"``) or eagerly
     (``"off"``), whatever ``CALBENCH_COMPILE`` says. ``threads``: torch intra-op threads
@@ -72,10 +78,12 @@ def measure_throughput(
         torch.set_num_threads(threads)
     try:
         gen = torch.Generator().manual_seed(seed)
-        truth = random_truth(IRB120, gen)
+        robot = parameterised_irb120(parameterisation)
+        compiled, ceiling = compiled and parameterisation == "dh", ceiling and parameterisation == "dh"
+        truth = random_truth(robot, gen)
         q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
-        lengths = simulate_cable_lengths(IRB120, q, truth, 0.02, gen)
-        model = CableModel(PoseSet.from_angles(IRB120, q), lengths, compile_mode="on" if compiled else "off")
+        lengths = simulate_cable_lengths(robot, q, truth, 0.02, gen)
+        model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode="on" if compiled else "off")
         spread = torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64) * 0.01
         x = truth.x + spread  # (batch, p)
 
@@ -85,6 +93,8 @@ def measure_throughput(
         seconds, _ = _timings(lambda: model.residuals(x), repeats, min_seconds)
         median, best = statistics.median(seconds), min(seconds)
         out = {
+            "parameterisation": parameterisation,
+            "parameters": model.layout.size,
             "batch": batch,
             "poses": poses,
             "threads": torch.get_num_threads(),
@@ -112,6 +122,25 @@ def measure_throughput(
         return out
     finally:
         torch.set_num_threads(previous_threads)
+
+
+PARAMETERISATIONS = ("dh", "mdh", "hayati", "urdf")
+
+
+def parameterised_irb120(parameterisation: str):
+    """The IRB 120 in ``parameterisation`` (``urdf``: the joint-origin chain of its URDF, :func:`write_urdf`)."""
+    if parameterisation == "urdf":
+        import tempfile
+        from pathlib import Path
+
+        from kinematics.chain import urdf_chain
+        from kinematics.urdf import read_urdf, write_urdf
+
+        with tempfile.TemporaryDirectory() as folder:
+            return urdf_chain(read_urdf(write_urdf(IRB120, Path(folder) / "irb120.urdf")))
+    if parameterisation not in PARAMETERISATIONS:
+        raise ValueError(f"unknown parameterisation {parameterisation!r} (expected {', '.join(PARAMETERISATIONS)})")
+    return parameterise(IRB120, parameterisation)
 
 
 def _ceiling(model: CableModel, x: torch.Tensor, kernel_seconds: float, repeats: int, min_seconds: float) -> dict:
@@ -153,3 +182,18 @@ def scaling_table(batches: list[int], poses: list[int], threads: list[int], comp
                     "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 })
     return rows
+
+
+def parameterisation_table(rows: list[dict]):
+    """One line per :func:`measure_throughput` result of a parameterisation: a ``pandas.DataFrame`` for the report."""
+    import pandas as pd
+
+    return pd.DataFrame({
+        "parameterisation": [r["parameterisation"] for r in rows],
+        "parameters": [r["parameters"] for r in rows],
+        "residuals (ms)": [f"{1e3 * r['residual_seconds']:.3f}" for r in rows],
+        "M poses/s": [f"{r['poses_per_second'] / 1e6:.2f}" for r in rows],
+        "Jacobian closed form (ms)": [f"{1e3 * r['jacobian_analytic_seconds']:.3f}" for r in rows],
+        "torch.func (ms)": [f"{1e3 * r['jacobian_autodiff_seconds']:.3f}" for r in rows],
+        "closed form vs torch.func, max |diff|": [f"{r['max_abs_jacobian_difference']:.1e}" for r in rows],
+    })

@@ -58,6 +58,8 @@ PARALLEL_SIN = 1e-3
 """A link whose nominal ``|sin α|`` is below this has (near) parallel joint axes: Hayati's ``β`` replaces ``d``."""
 BASE_STEPS = (("tx", "base_x"), ("ty", "base_y"), ("tz", "base_z"),
               ("rz", "base_rz"), ("ry", "base_ry"), ("rx", "base_rx"))
+ORIGIN_OPS = ("tx", "ty", "tz", "rz", "ry", "rx")
+"""A URDF origin as steps: ``T(xyz) Rz(yaw) Ry(pitch) Rx(roll)``."""
 TOOL_STEPS = (("tx", "tool_x"), ("ty", "tool_y"), ("tz", "tool_z"))
 
 
@@ -111,7 +113,8 @@ class Chain:
                              f"parameter step once ({named})")
         joints = sorted(s.joint for s in self.steps if s.joint is not None)
         if joints != list(range(len(joints))) or not joints:
-            raise ValueError(f"chain {self.name!r}: every joint 0..n-1 must be carried by exactly one step, got {joints}")
+            raise ValueError(f"chain {self.name!r}: every joint 0..n-1 must be carried by exactly one step, "
+                             f"got {joints}")
         if self.joint_names and len(self.joint_names) != len(joints):
             raise ValueError(f"chain {self.name!r}: {len(self.joint_names)} joint names for {len(joints)} joints")
         object.__setattr__(self, "index", {name: k for k, name in enumerate(self.order)})
@@ -148,7 +151,7 @@ class Chain:
 
     def joint_steps(self) -> list[Step]:
         """The step of each joint, joint order."""
-        return sorted((s for s in self.steps if s.joint is not None), key=lambda s: s.joint)
+        return sorted((s for s in self.steps if s.joint is not None), key=lambda s: -1 if s.joint is None else s.joint)
 
     def joint_angles(self, q: torch.Tensor) -> torch.Tensor:
         """``q: (N, n)`` → ``(n, N)`` the angle each joint step turns by (``sign·q + nominal``; prismatic
@@ -234,7 +237,8 @@ def chain_components(chain: Chain, poses, x: torch.Tensor) -> tuple[torch.Tensor
         if point[u] is None and point[v] is None:
             continue
         if j >= 0:
-            c, s = add_angles(poses.cos_theta[j], poses.sin_theta[j], cos_d[:, i : i + 1], sin_d[:, i : i + 1])  # (B, N)
+            c, s = add_angles(poses.cos_theta[j], poses.sin_theta[j], cos_d[:, i : i + 1],
+                              sin_d[:, i : i + 1])  # (B, N)
         else:
             c, s = cos_r[:, slot : slot + 1], sin_r[:, slot : slot + 1]  # (B, 1)
         point[u], point[v] = _rotate(point[u], point[v], c, s)
@@ -367,13 +371,12 @@ def urdf_chain(urdf, name: str | None = None) -> Chain:
         origin = urdf.origins[j]
         roll, pitch, yaw = _rpy(origin[:3, :3])
         values = [*origin[:3, 3].tolist(), yaw, pitch, roll]
-        ops = ("tx", "ty", "tz", "rz", "ry", "rx")
-        steps += [Step(op, v, f"d{sym}{j + 1}") for op, v, sym in zip(ops, values, symbols)]
+        steps += [Step(op, v, f"d{sym}{j + 1}") for op, v, sym in zip(ORIGIN_OPS, values, symbols)]
         before, joint, after = _axis_steps(urdf.axes[j], j)
         steps += [*before, joint, *after]
     tip = urdf.tip
     roll, pitch, yaw = _rpy(tip[:3, :3])
-    steps += [Step(op, v) for op, v in zip(("tx", "ty", "tz", "rz", "ry", "rx"), [*tip[:3, 3].tolist(), yaw, pitch, roll])]
+    steps += [Step(op, v) for op, v in zip(ORIGIN_OPS, [*tip[:3, 3].tolist(), yaw, pitch, roll])]
     order = tuple(f"d{sym}{j + 1}" for sym in symbols for j in range(urdf.n_joints))
     return Chain(name or urdf.name, tuple(steps), order, "urdf", tuple(urdf.joint_names))
 

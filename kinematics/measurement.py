@@ -222,7 +222,8 @@ class PositionModel:
         if len(self.poses) < 3:
             raise ValueError(f"fitting the tracker frame needs at least 3 poses, got {len(self.poses)}")
         robot = self.poses.robot
-        if any(step.value != 0.0 for step in robot.steps if step.parameter in BASE_FRAME):
+        if not isinstance(robot, DHTable) and any(step.value != 0.0 for step in robot.steps
+                                                  if step.parameter in BASE_FRAME):
             raise ValueError(f"robot {robot.name!r}: the base group of a tracker chain must have a zero nominal "
                              f"(its start is fitted)")
         nominal = torch.stack(flange_components(self.poses, self.layout.x0()[None]), dim=-1)[0]  # (N, 3), base at 0

@@ -224,8 +224,9 @@ URDF_PRESETS = {"arm7": Path(__file__).with_name("robots") / "arm7.urdf"}
 
 
 def robot_from_spec(spec: str):
-    """A preset (``"irb120"``, ``"ur5"``, the URDF ``"arm7"``), a URDF file (``.urdf``: its serial chain with the joint origins as
-    the parameters, :func:`kinematics.chain.urdf_chain`) or a robot TOML file (:meth:`DHTable.from_toml`)."""
+    """A preset (``"irb120"``, ``"ur5"``, the URDF ``"arm7"``), a URDF file (``.urdf``: its serial chain with
+    the joint origins as the parameters, :func:`kinematics.chain.urdf_chain`) or a robot TOML file
+    (:meth:`DHTable.from_toml`)."""
     preset = PRESETS.get(spec.lower().replace(" ", "").replace("-", ""))
     if preset is not None:
         return preset
@@ -247,9 +248,9 @@ class ParameterLayout:
     is part of the vector, ±``anchor_bound`` mm around its pre-fitted value.
 
     ``kinematic``: the ``(name, kind)`` of the kinematic parameters of a :class:`kinematics.chain.Chain`
-    (``()``: the ``4n`` DH deviations). ``extra``: named parameters appended after the anchor (measurement-model extensions,
-    :mod:`kinematics.extensions`), each ``(name, kind, half_width)`` with the half-width of
-    its bounds around the start in internal units (mm, rad) and a start of zero.
+    (``()``: the ``4n`` DH deviations). ``extra``: named parameters appended after the anchor
+    (measurement-model extensions, :mod:`kinematics.extensions`), each ``(name, kind, half_width)`` with
+    the half-width of its bounds around the start in internal units (mm, rad) and a start of zero.
     """
 
     n_joints: int

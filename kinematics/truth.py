@@ -125,7 +125,8 @@ class TruthReference:
             chosen = values[[k == kind for k in kinds]]
             return float(np.sqrt(np.square(chosen).mean())) if chosen.size else math.nan
 
-        return {**metrics, "param_err_length_mm": rms(error, LENGTH), "param_err_angle_deg": math.degrees(rms(error, ANGLE)),
+        return {**metrics, "param_err_length_mm": rms(error, LENGTH),
+                "param_err_angle_deg": math.degrees(rms(error, ANGLE)),
                 "param_err_ident_length_mm": rms(projected, LENGTH),
                 "param_err_ident_angle_deg": math.degrees(rms(projected, ANGLE))}
 
@@ -135,7 +136,8 @@ _REFERENCES: dict[tuple, TruthReference] = {}
 
 def truth_reference(robot: DHTable, truth: Truth, q: torch.Tensor) -> TruthReference:
     """:meth:`TruthReference.of`, computed once per robot, truth and joint ranges in a process."""
-    key = (robot, truth.robot, tuple(truth.x.tolist()), tuple(q.min(dim=0).values.tolist()), tuple(q.max(dim=0).values.tolist()))
+    key = (robot, truth.robot, tuple(truth.x.tolist()), tuple(q.min(dim=0).values.tolist()),
+           tuple(q.max(dim=0).values.tolist()))
     if key not in _REFERENCES:
         _REFERENCES[key] = TruthReference.of(robot, truth, q)
     return _REFERENCES[key]

@@ -30,6 +30,12 @@ are folded into the neighbouring transforms, every other type is refused. Only t
 between base and tool are interpreted: the rest of the tree (other branches) needs only
 names, parents and children. Every error is a ``ValueError`` naming the file and the joint or
 link. The chain's lengths are mm, like calbench's; angles are radians.
+
+A :class:`kinematics.chain.Chain` (MDH, Hayati, a URDF read by :func:`kinematics.chain.urdf_chain`, calibrated or
+not) is written the same way, joint for joint: joint ``j``'s origin is the product of the chain's fixed steps
+since joint ``j − 1`` and of joint ``j``'s own nominal angle, its axis the joint step's (signed) coordinate axis,
+and the steps after the last joint are the fixed tool joint; each origin's ``rpy`` is re-extracted from its
+rotation (scipy, float64: 1e-16 relative).
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ from typing import NamedTuple
 
 import torch
 
+from kinematics.chain import chain_origins
 from kinematics.robot import DHTable
 
 MM_PER_M = 1000.0
@@ -54,9 +61,10 @@ LIMIT_VELOCITY = 10.0
 MOVING_TYPES = ("revolute", "continuous")
 
 
-def write_urdf(robot: DHTable, path: str | Path, name: str | None = None, base_link: str = "base_link",
+def write_urdf(robot, path: str | Path, name: str | None = None, base_link: str = "base_link",
                tool_link: str = "flange") -> Path:
-    """Writes ``robot`` to ``path`` as a URDF (the mapping is in the module docstring) and returns the path.
+    """Writes ``robot`` (a :class:`DHTable` or a :class:`kinematics.chain.Chain`) to ``path`` as a URDF (the
+    mapping is in the module docstring) and returns the path.
 
     Links ``base_link, link_1 … link_n, tool_link``; revolute joints ``joint_1 … joint_n`` (about
     ``z``, placeholder limits), then the fixed joint ``{tool_link}_joint``. ``name``: the robot's
@@ -67,21 +75,31 @@ def write_urdf(robot: DHTable, path: str | Path, name: str | None = None, base_l
     links = [base_link, *(f"link_{i}" for i in range(1, n + 1)), tool_link]
     if len(set(links)) != len(links):
         raise ValueError(f"{path}: link names repeat: {', '.join(links)} (choose other base_link/tool_link)")
+    if isinstance(robot, DHTable):
+        origins = [((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))] + [_link_transform(robot, i) for i in range(n)]
+        axes = ["0 0 1"] * n
+        source = "a standard DH table"
+    else:
+        matrices, steps, tip = chain_origins(robot)
+        origins = [_pose(m) for m in (*matrices, tip)]
+        axes = [_numbers(tuple(step.sign if k == step.axis else 0.0 for k in range(3))) for step in steps]
+        source = f"a {robot.parameterisation} chain"
+    joint_names = list(getattr(robot, "joint_names", ()) or (f"joint_{i}" for i in range(1, n + 1)))
     root = ET.Element("robot", name=robot.name if name is None else name)
-    root.append(ET.Comment(" Written by calbench (kinematics.urdf.write_urdf) from a standard DH table; "
+    root.append(ET.Comment(f" Written by calbench (kinematics.urdf.write_urdf) from {source}; "
                            "joint limits, effort and velocity are placeholders. "))
     for link in links:
         ET.SubElement(root, "link", name=link)
     for i in range(n + 1):
         moving = i < n
-        joint = ET.SubElement(root, "joint", name=f"joint_{i + 1}" if moving else f"{tool_link}_joint",
+        joint = ET.SubElement(root, "joint", name=joint_names[i] if moving else f"{tool_link}_joint",
                               type="revolute" if moving else "fixed")
         ET.SubElement(joint, "parent", link=links[i])
         ET.SubElement(joint, "child", link=links[i + 1])
-        xyz, rpy = _link_transform(robot, i - 1) if i else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        xyz, rpy = origins[i]
         ET.SubElement(joint, "origin", xyz=_numbers(xyz), rpy=_numbers(rpy))
         if moving:
-            ET.SubElement(joint, "axis", xyz="0 0 1")
+            ET.SubElement(joint, "axis", xyz=axes[i])
             ET.SubElement(joint, "limit", lower=repr(-LIMIT_ANGLE), upper=repr(LIMIT_ANGLE),
                           effort=repr(LIMIT_EFFORT), velocity=repr(LIMIT_VELOCITY))
     ET.indent(root)
@@ -93,6 +111,16 @@ def _link_transform(robot: DHTable, i: int) -> tuple[tuple[float, float, float],
     """``L_i = Rz(o_i) Tz(d_i) Tx(a_i) Rx(α_i)`` of row ``i`` (0-based) as URDF ``xyz`` (m) and ``rpy``."""
     a, d, offset = robot.a[i] / MM_PER_M, robot.d[i] / MM_PER_M, robot.theta_offset[i]
     return (a * math.cos(offset), a * math.sin(offset), d), (robot.alpha[i], 0.0, offset)
+
+
+def _pose(matrix: torch.Tensor) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """A ``(4, 4)`` transform (translation mm) as URDF ``xyz`` (m) and ``rpy`` (scipy's extrinsic ``xyz``
+    Euler angles: ``R = Rz(yaw) Ry(pitch) Rx(roll)``)."""
+    from scipy.spatial.transform import Rotation
+
+    roll, pitch, yaw = Rotation.from_matrix(matrix[:3, :3].numpy()).as_euler("xyz")
+    x, y, z = (float(v) / MM_PER_M for v in matrix[:3, 3])
+    return (x, y, z), (float(roll), float(pitch), float(yaw))
 
 
 def _numbers(values: tuple[float, ...]) -> str:

@@ -12,7 +12,8 @@ from bench.cli import main
 from bench.data import synthetic_dataset
 from bench.scenarios import Scenario, ScenarioError, lookup, register_scenario, scenarios, select
 
-BUILT_INS = ("robotcali-new", "robotcali-130", "synthetic-low", "synthetic", "synthetic-high", "synthetic-outliers")
+BUILT_INS = ("robotcali-new", "robotcali-130", "synthetic-low", "synthetic", "synthetic-high", "synthetic-outliers",
+             "irb120-tracker", "ur5-hayati", "ur5-dh", "arm7-urdf")
 QUICK = ["--cases", "2", "--methods", "lm,amlm,ekf", "--rankings", "", "--quiet"]
 
 
@@ -35,6 +36,46 @@ def test_table_completes_on_each_built_in(name, tmp_path):
     assert json.loads((out / "env.json").read_text())["data"]["name"] == (
         "synthetic" if name == "synthetic" else Path(lookup(name).data).stem if not lookup(name).is_synthetic
         else name)
+
+
+PARALLEL_PAIR = ("da2", "da3", "dd2", "dd3", "dd4")
+"""The lengths of the UR5's links between its parallel axes (Hayati has no dd2, dd3)."""
+
+
+def test_on_the_parallel_axes_hayati_reaches_the_noise_floor_and_dh_does_not():
+    """The UR5's axes 2-3-4 are parallel and the true arm tilts them (Hayati's β, 0.2° sigma). LM in Hayati's
+    parameterisation reaches the noise floor (validation RMSE ≈ σ·sqrt(1 + p/n), the position error a fraction of
+    a millimetre); in standard DH the tilt needs d2, d3 of metres, so the best fit the box allows (the reference
+    optimum) presses on the ±5 mm bounds and LM stays at twice the noise, and d2, d3, d4 enter only as their sum
+    (rank two lower at the nominal)."""
+    from bench.harness import Protocol, before_cell, make_cases, method_cell, setup_case
+    from kinematics.identifiability import model_identifiability
+
+    found = {}
+    for name in ("ur5-hayati", "ur5-dh"):
+        dataset = lookup(name).dataset(seed=0)
+        protocol = Protocol()
+        cases = make_cases(len(dataset), protocol)[:4]
+        cells = [method_cell(dataset, case, "lm", protocol) for case in cases]
+        optima = [before_cell(dataset, case, protocol).optimum for case in cases]  # the best the box allows
+        setup = setup_case(dataset, cases[0])
+        start = model_identifiability(setup.train, setup.problem.x0).describe()
+        found[name] = {
+            "rmse": float(pd.Series([c.record.rmse for c in cells]).median()),
+            "aligned": float(pd.Series([c.record.pos_err_aligned_mm for c in cells]).median()),
+            "rank": start["rank"], "combinations": start["combinations"],
+            "at_bound": sum(any(abs(v) >= 5.0 - 1e-6 for k, v in optimum.values.items() if k in PARALLEL_PAIR)
+                            for optimum in optima),
+        }
+    noise = lookup("ur5-hayati").noise_mm
+    hayati, dh = found["ur5-hayati"], found["ur5-dh"]
+    assert hayati["rmse"] < 1.4 * noise, hayati
+    assert hayati["aligned"] < 0.1, hayati
+    assert dh["rmse"] > 1.6 * hayati["rmse"], (dh, hayati)
+    assert dh["aligned"] > 3 * hayati["aligned"], (dh, hayati)
+    assert dh["at_bound"] >= 3 and hayati["at_bound"] == 0, (dh, hayati)  # DH's pair presses on its ±5 mm box
+    assert dh["rank"] == hayati["rank"] - 2
+    assert dh["combinations"]["dd4"] == "dd4 + 1·dd2 + 1·dd3", dh
 
 
 def test_a_file_scenario_gives_the_records_of_its_file(robotcali_new, tmp_path):

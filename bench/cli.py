@@ -149,7 +149,8 @@ def _load(args: argparse.Namespace) -> Dataset:
     """The data set of ``--scenario``, or of ``--data`` with ``--robot``, ``--sheet`` and the unit flags;
     warnings printed once."""
     from bench.data import load_dataset
-    from kinematics import robot_from_spec
+    from kinematics import DHTable, robot_from_spec
+    from kinematics.chain import dh_chain
 
     scenario = _scenario(args)
     if scenario is not None:
@@ -157,7 +158,10 @@ def _load(args: argparse.Namespace) -> Dataset:
         for note in dataset.warnings:
             print(f"warning: {note}", file=sys.stderr)
         return dataset
-    dataset = load_dataset(args.data, robot=robot_from_spec(args.robot), sheet=args.sheet, seed=args.seed,
+    robot = robot_from_spec(args.robot)
+    if getattr(args, "model", None) == "position" and isinstance(robot, DHTable):
+        robot = dh_chain(robot, base=True, tool=(0.0, 0.0, 0.0))  # the tracker's frame and the reflector identified
+    dataset = load_dataset(args.data, robot=robot, sheet=args.sheet, seed=args.seed,
                            options=data_options(args), truth=args.truth)
     for note in dataset.warnings:
         print(f"warning: {note}", file=sys.stderr)
@@ -278,7 +282,9 @@ def _add_model_argument(parser: argparse.ArgumentParser) -> None:
                         help="the measurement model: 'cable' (default, paper eq. 1, or the scenario's) or "
                              "'cable+<extension>[+...]' "
                              "with extensions tool, group (an encoder zero per session), drift, scale, compliance; "
-                             "'calbench diagnose' says which the data need")
+                             "'calbench diagnose' says which the data need; or 'position', a laser tracker's x, y, z "
+                             "(a file with x, y, z and no L; with a DH --robot the tracker's frame and the reflector, "
+                             "nominally at the flange, are identified with the geometry)")
 
 
 def parameter_selection(args: argparse.Namespace):

@@ -1,5 +1,9 @@
 """Data sets: the RobotCali files (xlsx or CSV) and the embedded synthetic IRB 120.
 
+A file with a column ``L`` holds cable readings (the cable model; its ``x, y, z``, if any, are the
+controller's); a file with ``x, y, z`` and no ``L`` holds laser-tracker readings of the tool point (the
+position model, ``--model position``): ``Dataset.measurement`` says which model a file supports.
+
 A :class:`Dataset` holds joint angles ``q: (N, n)`` (radians), cable lengths ``(N,)`` (mm),
 optionally the controller's flange positions ``(N, 3)`` and, for synthetic data, the
 known truth. Calibration uses ``q`` and ``L`` only; ``x, y, z`` serve to flag suspicious
@@ -199,7 +203,7 @@ class _Rows:
 
     labels: list[str]  # where each row is in the file, e.g. "Sheet1 row 952" (the header is row 1)
     q: np.ndarray  # (N, n)
-    lengths: np.ndarray  # (N,)
+    lengths: np.ndarray | None  # (N,); None: a tracker file, whose x, y, z are the readings
     xyz: np.ndarray | None  # (N, 3)
     groups: list[str] | None = None  # the file's session/group column, as text
 
@@ -209,7 +213,7 @@ class _Rows:
         has_xyz = all(part.xyz is not None for part in parts)
         has_groups = all(part.groups is not None for part in parts)
         return cls([label for part in parts for label in part.labels], np.concatenate([part.q for part in parts]),
-                   np.concatenate([part.lengths for part in parts]),
+                   np.concatenate([part.lengths for part in parts]) if parts[0].lengths is not None else None,
                    np.concatenate([part.xyz for part in parts]) if has_xyz else None,
                    [g for part in parts for g in (part.groups or [])] if has_groups else None)
 
@@ -286,7 +290,8 @@ def _columns(header: list, where: str, robot: DHTable) -> dict[str, int]:
             spelled = ", ".join(f"{i + 1} ({str(header[i])!r})" if str(header[i]) != name else str(i + 1) for i in at)
             raise DataError(f"{where}: column {name!r} appears {len(at)} times (columns {spelled}); "
                             f"rename or delete the copies so that it is clear which one holds the data")
-    needed = joint_columns(robot) + ["L"]
+    tracker = "L" not in positions and all(c in positions for c in ("x", "y", "z"))  # x, y, z are the readings
+    needed = joint_columns(robot) + ([] if tracker else ["L"])
     missing = [c for c in needed if c not in positions]
     if missing:
         raise DataError(f"{where}: missing column(s) {', '.join(missing)} (found: {', '.join(n for n in names if n)})")
@@ -328,7 +333,7 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
     """The rows of one sheet as numbers, each cell checked: finite, ``|q| ≤ 720°``, ``0 < L ≤ 1 km``."""
     joints = [c for c in columns if _JOINT_COLUMN.fullmatch(c)]
     q = _numeric(frame, joints, where, raw_column)
-    lengths = _numeric(frame, ["L"], where, raw_column)[:, 0]
+    lengths = _numeric(frame, ["L"], where, raw_column)[:, 0] if "L" in columns else np.ones(len(frame))
     rows = frame.index.to_numpy()
     if (lengths <= 0).any():
         i = int(np.argmax(lengths <= 0))
@@ -354,7 +359,7 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
             row = frame.index[int(np.argmax(empty))]
             raise DataError(f"{where}, row {row}, column {group!r}: an empty cell (every row needs its {group})")
         groups = [_group_text(cell) for cell in cells.tolist()]
-    return _Rows([prefix + str(row) for row in rows.tolist()], q, lengths, xyz, groups)
+    return _Rows([prefix + str(row) for row in rows.tolist()], q, lengths if "L" in columns else None, xyz, groups)
 
 
 def _group_text(cell: object) -> str:
@@ -441,13 +446,13 @@ def _read(path: Path, robot: DHTable, sheet: str | None, options: DataOptions) -
     return _Rows.joined(parts)
 
 
-def _check_units(path: Path, q: np.ndarray, lengths: np.ndarray, robot: DHTable, options: DataOptions) -> None:
+def _check_units(path: Path, q: np.ndarray, lengths: np.ndarray | None, robot: DHTable, options: DataOptions) -> None:
     """Refuses a table whose numbers look like another unit than ``options`` says: angles
     that look like radians (every ``|q| ≤ 2π``, some joint spanning more than
     ``RADIAN_LIKE_MIN_SPAN``), cable lengths that look like metres (all below
     ``METRE_LIKE_REACH_SHARE`` of the reach) or, read as metres, like millimetres.
-    ``q: (N, n)``, ``lengths: (N,)`` in the file's units."""
-    if len(lengths) < UNIT_CHECK_MIN_ROWS:
+    ``q: (N, n)``, ``lengths: (N,)`` in the file's units (``None``, a tracker file: the angles only)."""
+    if len(q) < UNIT_CHECK_MIN_ROWS:
         return
     if options.angle_unit == "deg":
         largest, spans = max(float(q.max()), -float(q.min())), q.max(axis=0) - q.min(axis=0)
@@ -457,6 +462,8 @@ def _check_units(path: Path, q: np.ndarray, lengths: np.ndarray, robot: DHTable,
                             f"most {largest:.3g} (≤ 2π) while q{joint + 1} spans {spans[joint]:.3g}; if the file "
                             f"holds radians, read it with angle_unit='rad' (--angle-unit rad)")
     reach = robot.reach
+    if lengths is None:
+        return
     if options.length_unit == "mm" and lengths.max() < METRE_LIKE_REACH_SHARE * reach:
         raise DataError(f"{path}: the cable lengths look like metres, the format is millimetres: the longest L is "
                         f"{lengths.max():.4g} while robot {robot.name!r} reaches {reach:.0f} mm; if L (and x, y, z) "
@@ -491,7 +498,9 @@ def _duplicate_rows(path: Path, rows: _Rows, options: DataOptions) -> list[str]:
     """A note on rows that repeat an earlier row exactly (the same ``q`` and ``L``), or an error
     from ``DUPLICATE_SHARE_LIMIT`` of the rows on unless ``options.allow_duplicates``. A joint
     configuration measured again with another cable length is no copy."""
-    table = np.column_stack([rows.q, rows.lengths])  # (N, n + 1)
+    readings = rows.lengths if rows.lengths is not None else rows.xyz
+    assert readings is not None  # a tracker file has x, y, z (_columns)
+    table = np.column_stack([rows.q, readings])  # (N, n + 1 or n + 3)
     table += 0.0  # -0.0 becomes 0.0, equal as a number
     copies, originals = _repeated_rows(table)
     if len(copies) == 0:
@@ -541,14 +550,16 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
     path = Path(path)
     rows = _read(path, robot, sheet, options)
     _check_units(path, rows.q, rows.lengths, robot, options)
-    if len(rows.lengths) < min_rows:
-        raise DataError(f"{path}: {len(rows.lengths)} data rows, the experiment needs at least {min_rows}")
+    if len(rows.q) < min_rows:
+        raise DataError(f"{path}: {len(rows.q)} data rows, the experiment needs at least {min_rows}")
     notes = _duplicate_rows(path, rows, options)
     to_mm = LENGTH_UNITS[options.length_unit]
+    xyz = torch.from_numpy(rows.xyz * to_mm) if rows.xyz is not None else None
+    cable = rows.lengths is not None
     dataset = Dataset(
         name=path.stem, q=torch.from_numpy(rows.q * ANGLE_UNITS[options.angle_unit]),
-        lengths=torch.from_numpy(rows.lengths * to_mm), robot=robot,
-        xyz=torch.from_numpy(rows.xyz * to_mm) if rows.xyz is not None else None,
+        lengths=torch.from_numpy(rows.lengths * to_mm) if rows.lengths is not None else None, robot=robot,
+        xyz=xyz if cable else None, measured=None if cable else xyz,
         path=str(path), sha256=_sha256(path), row_labels=tuple(rows.labels), options=options,
     )
     if rows.groups is not None:

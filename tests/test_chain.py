@@ -321,6 +321,40 @@ def check_urdf_round_trip(tmp_path, nominal: Chain, written: Chain, x: torch.Ten
     assert max_error(fk(back, q), ours) <= F64_MM
 
 
+def axes_urdf(last_axis: str) -> str:
+    """Three revolute joints with rpy on every origin, the middle axis off the coordinate axes, the last ``last_axis``,
+    and a fixed tool joint with its own rpy."""
+    joints = [("j1", "0 0 1", "0.01 -0.02 0.15", "0.1 0.2 0.3"), ("j2", "1 1 1", "0.2 0.03 0.1", "-0.4 0.1 0.7"),
+              ("j3", last_axis, "0.25 -0.05 0.02", "0.3 -0.6 0.2")]
+    links = ["l0", "l1", "l2", "l3", "tool"]
+    body = "".join(f'<joint name="{name}" type="revolute"><parent link="{links[k]}"/><child link="{links[k + 1]}"/>'
+                   f'<origin xyz="{xyz}" rpy="{rpy}"/><axis xyz="{axis}"/></joint>'
+                   for k, (name, axis, xyz, rpy) in enumerate(joints))
+    tip = ('<joint name="tool_joint" type="fixed"><parent link="l3"/><child link="tool"/>'
+           '<origin xyz="0.04 0.03 0.12" rpy="-0.5 0.25 0.9"/></joint>')
+    return f'<robot name="axes">{"".join(f"<link name={chr(34)}{k}{chr(34)}/>" for k in links)}{body}{tip}</robot>'
+
+
+@pytest.mark.parametrize("last_axis", ["0 0 1", "1 0 0", "0 -1 0", "0 0.6 0.8"])
+def test_urdf_chain_with_any_axes_is_the_urdf(tmp_path, last_axis):
+    """``urdf_chain`` of a URDF with axes along and off the coordinate axes gives read_urdf's own FK (Rodrigues),
+    through the kernel and the closed-form Jacobian alike, to 1e-9 mm, and writes back to the same URDF kinematics."""
+    path = tmp_path / "axes.urdf"
+    path.write_text(axes_urdf(last_axis))
+    urdf = read_urdf(path)
+    chain = urdf_chain(urdf)
+    assert chain.joint_names == ("j1", "j2", "j3") and len(chain.order) == 18
+    q = random_angles(3, count=100, seed=21)
+    reference = urdf.positions(q)
+    assert float(reference.norm(dim=1).min()) > 50.0
+    zero = torch.zeros(1, 18, dtype=torch.float64)
+    tip, _ = flange_jacobian(PoseSet.from_angles(chain, q), zero)
+    assert max_error(tip[0], reference) <= F64_MM
+    assert max_error(fk(chain, q), reference) <= F64_MM
+    written = write_urdf(chain, tmp_path / "written.urdf", tool_link="flange")
+    assert max_error(pk_frames(pk_float64_chain(written.read_bytes(), "flange"), q)[:, :3, 3], reference) <= F64_MM
+
+
 def test_arm7_calibrated_urdf_round_trip(tmp_path):
     """The issue's acceptance test: arm7 read from its URDF, calibrated by LM on the arm7-urdf scenario, written
     as a URDF that pytorch-kinematics (float64) and calbench read back to the calibrated FK to 1e-9 mm."""

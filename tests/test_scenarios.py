@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 from bench.cli import main
 from bench.data import synthetic_dataset
@@ -76,6 +77,37 @@ def test_on_the_parallel_axes_hayati_reaches_the_noise_floor_and_dh_does_not():
     assert dh["at_bound"] >= 3 and hayati["at_bound"] == 0, (dh, hayati)  # DH's pair presses on its ±5 mm box
     assert dh["rank"] == hayati["rank"] - 2
     assert dh["combinations"]["dd4"] == "dd4 + 1·dd2 + 1·dd3", dh
+
+
+def test_a_tracker_file_is_read_as_positions_and_calibrated_with_the_position_model(tmp_path):
+    """A CSV with q1..q6 and x, y, z but no L holds tracker readings: the loader says so (``measurement``), the
+    cable model is refused on it, and ``run --model position`` identifies the tracker's frame with the geometry
+    down to the noise (0.02 mm per axis)."""
+    from bench.data import Simulator, load_table
+    from kinematics import IRB120
+    from kinematics.chain import dh_chain
+    from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG
+
+    frame = (("base_x", 1200.0), ("base_y", 300.0), ("base_z", -200.0), ("base_rz", -0.4))
+    robot = dh_chain(IRB120, base=True, tool=(0.0, 0.0, 0.0))
+    simulated = Simulator(measurement="position", ranges_deg=ROBOTCALI_JOINT_RANGES_DEG, frame=frame).dataset(
+        robot, torch.Generator().manual_seed(5), 300, 0.02, "tracker")
+    table = pd.DataFrame(torch.rad2deg(simulated.q).numpy(), columns=[f"q{i}" for i in range(1, 7)])
+    table[["x", "y", "z"]] = simulated.measured.numpy()
+    path = tmp_path / "tracker.csv"
+    table.to_csv(path, index=False)
+    dataset = load_table(path, robot=robot)
+    assert dataset.measurement == "position" and dataset.lengths is None and dataset.xyz is None
+    torch.testing.assert_close(dataset.measured, simulated.measured, rtol=0, atol=1e-9)
+    out = tmp_path / "run"
+    argv = ["run", "--data", str(path), "--cases", "2", "--methods", "lm", "--quiet", "--out", str(out)]
+    assert main([*argv, "--model", "cable"]) == 2  # the file holds no cable lengths
+    assert main([*argv, "--model", "position"]) == 0
+    rmse = pd.read_csv(out / "records.csv").groupby("method")["rmse"]
+    assert rmse.min()["before"] > 0.2  # the nominal arm in the fitted frame is off by tenths of a millimetre
+    assert rmse.max()["lm"] < 0.03
+    residuals = pd.read_csv(out / "residuals.csv")
+    assert residuals.groupby(["method", "case"])["sample"].value_counts().eq(3).all()  # x, y, z of each sample
 
 
 def test_a_file_scenario_gives_the_records_of_its_file(robotcali_new, tmp_path):

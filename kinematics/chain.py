@@ -217,7 +217,7 @@ def _rotate(u, v, c, s):
         return -s * v, c * v
     if v is None:
         return c * u, s * u
-    return (c * u).addcmul_(s, v, value=-1.0), (s * u).addcmul_(c, v)
+    return torch.addcmul(c * u, s, v, value=-1.0), torch.addcmul(s * u, c, v)  # u, v may differ in shape
 
 
 def chain_components(chain: Chain, poses, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

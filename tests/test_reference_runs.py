@@ -31,14 +31,16 @@ def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
 
 
 def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
-    """results/reference/suite (`calbench table --scenario all --rankings ''`): its report.md from the raw files."""
+    """results/reference/suite (`calbench table --scenario all --rankings ''`, every built-in scenario): its
+    report.md from the raw files."""
     import json
 
+    from bench.scenarios import scenarios
     from bench.suite import build_suite_report
 
     committed = REFERENCE / "suite"
     manifest = json.loads((committed / "suite.json").read_text())
-    assert len(manifest["scenarios"]) == 6 and manifest["skipped"] == {}
+    assert manifest["scenarios"] == list(scenarios()) and manifest["skipped"] == {}
     shutil.copy(committed / "suite.json", tmp_path / "suite.json")
     for name in manifest["scenarios"]:
         (tmp_path / name).mkdir()

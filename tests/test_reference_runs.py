@@ -49,7 +49,16 @@ def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
         assert validate_run(tmp_path / name) == []
     build_suite_report(tmp_path)
     assert (tmp_path / "report.md").read_text() == (committed / "report.md").read_text()
-    assert "M4 ukf-vslm | 3.03 | 21 |" in (committed / "report.md").read_text()  # first across the six
+    rows = []
+    for name in manifest["scenarios"]:
+        records = pd.read_csv(committed / name / "records.csv")
+        records = records[(records["method"] != "before") & (records["stop_rule"] == "paper")]
+        rows.append(records.assign(scenario=name, label=records["paper_id"] + " " + records["method"]))
+    table = pd.concat(rows).pivot_table(index=["scenario", "case"], columns="label", values="rmse")
+    assert table.shape == (10 * len(manifest["scenarios"]), 9)  # the nine methods on every scenario x case
+    text = (committed / "report.md").read_text()
+    for label, rank in table.rank(axis=1).mean().items():
+        assert f"| {label} | {rank:.2f} |" in text
 
 
 def test_robotcali_new_table6_is_the_mean_of_the_records():

@@ -294,7 +294,9 @@ def _columns(header: list, where: str, robot: DHTable) -> dict[str, int]:
     needed = joint_columns(robot) + ([] if tracker else ["L"])
     missing = [c for c in needed if c not in positions]
     if missing:
-        raise DataError(f"{where}: missing column(s) {', '.join(missing)} (found: {', '.join(n for n in names if n)})")
+        reading = "; without L, its x, y, z are read as laser-tracker positions" if tracker else ""
+        raise DataError(f"{where}: missing column(s) {', '.join(missing)} (found: {', '.join(n for n in names if n)})"
+                        f"{reading}")
     foreign = [n for n in positions if (m := _JOINT_COLUMN.fullmatch(n)) and not 1 <= int(m.group(1)) <= robot.n_joints]
     if foreign:
         raise DataError(f"{where}: joint column(s) {', '.join(foreign)}, but robot {robot.name!r} has {robot.n_joints} "

@@ -373,8 +373,11 @@ def identifiability_section(run: Run) -> str:
         return f"{format(values.median(), fmt)} (median; {format(values.min(), fmt)}–{format(values.max(), fmt)})"
 
     parameters = list(dict.fromkeys(ident["parameter"]))
-    lines = [f"The cable model's Jacobian on each case's training rows (`identify.csv`; QR with column pivoting, "
-             f"columns scaled by the bounds, `kinematics.identifiability`): at the start (nominal DH, fitted port) "
+    before = run.records.loc[run.records["method"] == BEFORE, "message"]
+    start_point = before.iloc[0] if len(before) else "nominal DH, anchor fitted on the training set"
+    lines = [f"The {run.env.get('model', 'cable')} model's Jacobian on each case's training rows (`identify.csv`; QR "
+             f"with column pivoting, columns scaled by the bounds, `kinematics.identifiability`): at the start "
+             f"({start_point}) "
              f"rank {spread(start, 'rank', 'g')} of {len(parameters)} parameters, condition number "
              f"{spread(start, 'condition', '.3g')}, O1 {spread(start, 'o1', '.3g')}, O3 {spread(start, 'o3', '.3g')} "
              f"mm; at the reference optimum rank {spread(optimum, 'rank', 'g')}, condition number "

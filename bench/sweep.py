@@ -260,6 +260,10 @@ def _scenario_source(name: str, robot, path: Path) -> DataSource:
     from kinematics import robot_from_spec
 
     scenario = lookup(name)
+    if scenario.is_simulated:
+        raise SweepError(f"{_where(path, 'data')}: scenario {name!r} simulates another arm, sensor or "
+                         f"parameterisation than the IRB 120 cable default, which sweeps do not plan yet; run it "
+                         f"with 'calbench table --scenario {name}'")
     if robot_from_spec(scenario.robot) != robot:
         raise SweepError(f"{_where(path, 'data')}: scenario {name!r} is on robot {scenario.robot}, the sweep on "
                          f"{robot.name}; run it in a sweep of its robot")

@@ -73,8 +73,11 @@ def test_bad_xlsx_cell_names_sheet(tmp_path):
 
 def test_missing_column(tmp_path):
     path = tmp_path / "nol.csv"
-    good_frame().drop(columns=["L", "q6"]).to_csv(path, index=False)
+    good_frame().drop(columns=["L", "q6", "x"]).to_csv(path, index=False)
     with pytest.raises(DataError, match=r"missing column\(s\) q6, L"):
+        load_table(path)
+    good_frame().drop(columns=["L", "q6"]).to_csv(path, index=False)  # x, y, z without L: a tracker file
+    with pytest.raises(DataError, match=r"missing column\(s\) q6 .*without L, its x, y, z are read as laser-tracker"):
         load_table(path)
 
 

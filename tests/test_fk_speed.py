@@ -97,6 +97,18 @@ def test_measure_throughput_reports_consistent_figures():
     assert out["jacobian_speedup"] == pytest.approx(out["jacobian_autodiff_seconds"] / out["jacobian_analytic_seconds"])
 
 
+@pytest.mark.parametrize("parameterisation, parameters", [("mdh", 27), ("hayati", 27), ("urdf", 39)])
+def test_throughput_times_each_parameterisation_on_its_own_kernel(parameterisation, parameters):
+    """``calbench throughput --parameterisation``: the chain kernels (eager, no C ceiling) with their closed-form
+    Jacobians checked against torch.func on the same IRB 120 poses."""
+    out = measure_throughput(batch=20, poses=24, repeats=3, compiled=True, threads=1, min_seconds=0.001,
+                             parameterisation=parameterisation)
+    assert (out["parameterisation"], out["parameters"], out["compiled"]) == (parameterisation, parameters, False)
+    assert "ceiling_poses_per_second" not in out
+    assert out["max_abs_jacobian_difference"] < 1e-9
+    assert out["poses_per_second"] == pytest.approx(20 * 24 / out["residual_seconds"])
+
+
 @pytest.mark.parametrize("batch, poses", [(200, 96), (1000, 1042)])
 @pytest.mark.benchmark(group="cable residuals, one thread, against the C ceiling")
 def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses):

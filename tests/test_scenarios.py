@@ -110,6 +110,18 @@ def test_a_tracker_file_is_read_as_positions_and_calibrated_with_the_position_mo
     assert residuals.groupby(["method", "case"])["sample"].value_counts().eq(3).all()  # x, y, z of each sample
 
 
+@pytest.mark.parametrize("name", ["irb120-tracker", "ur5-hayati", "arm7-urdf"])
+def test_a_sweep_refuses_a_simulated_scenario_it_cannot_plan(name, tmp_path):
+    """A sweep plans the IRB 120 cable simulator and files; a scenario of another arm or sensor is refused by name,
+    not silently replaced by the IRB 120 cable data."""
+    from bench.sweep import SweepError, load_sweep
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(f'name = "s"\ndata = ["{name}"]\nrobot = "irb120"\nmethods = ["lm"]\n')
+    with pytest.raises(SweepError, match=f"scenario '{name}' simulates another arm.*calbench table --scenario {name}"):
+        load_sweep(spec)
+
+
 def test_a_file_scenario_gives_the_records_of_its_file(robotcali_new, tmp_path):
     by_name, by_path = tmp_path / "name", tmp_path / "path"
     argv = ["run", "--cases", "1", "--methods", "lm", "--quiet"]

@@ -255,7 +255,8 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
         raise ValueError(f"--rankings takes stop rules out of {', '.join(STOP_CAPS)}; got {', '.join(unknown)}")
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
                         seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others),
-                        params=parameter_selection(args), model=getattr(args, "model", "cable"))
+                        params=parameter_selection(args),
+                        model=getattr(args, "model", None) or (scenario.model if scenario is not None else "cable"))
     dataset = _load(args)
     everything = torch.arange(len(dataset))
     layout = case_models(dataset, everything, everything[:1], protocol.model)[0].layout  # the model on every row

@@ -47,6 +47,7 @@ from scipy import stats
 
 from bench.data import Dataset
 from bench.models import case_models
+from kinematics import DHTable
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import model_identifiability
 from optimizers import Problem
@@ -280,6 +281,10 @@ def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[
     """The diagnosis of ``dataset`` (module docstring); ``on_step(model)`` after each candidate."""
     if folds < 2:
         raise ValueError(f"--folds must be at least 2, got {folds}")
+    if dataset.measurement != BASE_MODEL or not isinstance(dataset.robot, DHTable):
+        what = "tracker positions" if dataset.measurement != BASE_MODEL else "a kinematic chain (MDH, Hayati, URDF)"
+        raise ValueError(f"'calbench diagnose' compares extensions of the cable model on a standard DH table; data "
+                         f"set {dataset.name!r} has {what}")
     candidates = (BASE_MODEL, *[c for c in candidates if c != BASE_MODEL])
     everything = torch.arange(len(dataset))
     random_folds = fold_rows(dataset, folds, seed, grouped=False)

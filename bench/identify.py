@@ -172,5 +172,5 @@ def analyse_poses(model, spec: str, stop, seed: int, limits) -> Analysis:
     x = outcome.result.x
     at_solution = model_identifiability(model, x, with_residuals=True)
     found = solution_warnings(at_solution, x, x0, problem.lower, problem.upper)
-    return Analysis(len(model.lengths), model_identifiability(model, x0), at_solution, x, tuple(found), spec,
+    return Analysis(len(model.poses), model_identifiability(model, x0), at_solution, x, tuple(found), spec,
                     outcome.status)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 
 from bench.data import Dataset
-from kinematics import CableModel, PositionModel
+from kinematics import CableModel, DHTable, PositionModel
 from kinematics.extensions import BASE_MODEL, POSITION_MODEL, ExtendedCableModel, RowContext, parse_model
 
 Model = CableModel | ExtendedCableModel | PositionModel
@@ -35,6 +35,9 @@ def case_models(dataset: Dataset, train_rows: torch.Tensor, check_rows: torch.Te
     if wanted != dataset.measurement:
         raise ValueError(f"data set {dataset.name!r} holds {dataset.measurement} readings: it supports the "
                          f"{dataset.measurement} model, not --model {spec}")
+    if names and not isinstance(dataset.robot, DHTable):
+        raise ValueError(f"robot {dataset.robot.name!r}: the cable model's extensions work with standard DH tables; "
+                         f"a chain (MDH, Hayati, URDF) takes the plain cable model")
     if dataset.measured is not None:
         return (PositionModel(dataset.poses(train_rows), dataset.measured[train_rows]),
                 PositionModel(dataset.poses(check_rows), dataset.measured[check_rows]))

@@ -159,7 +159,7 @@ def _load(args: argparse.Namespace) -> Dataset:
             print(f"warning: {note}", file=sys.stderr)
         return dataset
     robot = robot_from_spec(args.robot)
-    if getattr(args, "model", None) == "position" and isinstance(robot, DHTable):
+    if getattr(args, "model", None) in ("position", "pose") and isinstance(robot, DHTable):
         robot = dh_chain(robot, base=True, tool=(0.0, 0.0, 0.0))  # the tracker's frame and the reflector identified
     dataset = load_dataset(args.data, robot=robot, sheet=args.sheet, seed=args.seed,
                            options=data_options(args), truth=args.truth)

@@ -2,7 +2,8 @@
 
 A file with a column ``L`` holds cable readings (the cable model; its ``x, y, z``, if any, are the
 controller's); a file with ``x, y, z`` and no ``L`` holds laser-tracker readings of the tool point (the
-position model, ``--model position``): ``Dataset.measurement`` says which model a file supports.
+position model, ``--model position``) and, with ``qw, qx, qy, qz``, of the tool frame's orientation too (a
+6-DoF probe: the pose model, ``--model pose``): ``Dataset.models`` says which models a file supports.
 
 A :class:`Dataset` holds joint angles ``q: (N, n)`` (radians), cable lengths ``(N,)`` (mm),
 optionally the controller's flange positions ``(N, 3)`` and, for synthetic data, the
@@ -44,6 +45,7 @@ from kinematics.simulate import (
     random_truth,
     simulate_cable_lengths,
     simulate_positions,
+    simulate_rotations,
 )
 
 # A row whose controller position disagrees with nominal FK(q) by more than this is
@@ -78,6 +80,10 @@ BLOCK_ROWS = 100_000
 """Rows parsed (CSV) and checked against the nominal FK at a time, so that buffers stay small."""
 
 _JOINT_COLUMN = re.compile(r"q(\d+)")
+QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
+"""A tracker file's optional orientation of the tool frame (a 6-DoF probe), a unit quaternion, scalar first."""
+UNIT_QUATERNION_TOLERANCE = 1e-3
+"""A quaternion whose norm is off 1 by more than this is refused (rounding in a file is far smaller)."""
 GROUP_COLUMNS = ("session", "group")
 """An optional column that names each row's measurement session (any text)."""
 MIN_DETECTED_GROUP = 3
@@ -116,8 +122,9 @@ class DataOptions:
             raise ValueError(f"length_unit must be one of {', '.join(LENGTH_UNITS)}, got {self.length_unit!r}")
 
 
-CABLE, POSITION = "cable", "position"
-"""The measurement models a data set can support: cable lengths ``L`` or tracker positions."""
+CABLE, POSITION, POSE = "cable", "position", "pose"
+"""The measurement models a data set can support: cable lengths ``L``, tracker positions, or positions and
+orientations (a 6-DoF probe)."""
 
 
 @dataclass(frozen=True)
@@ -141,25 +148,28 @@ class Dataset:
     groups: tuple[str, ...] = ()  # each row's session (file column or detected runs); () for none
     group_source: str = "none"  # where the sessions come from: a column name, "detected" or "none"
     measured: torch.Tensor | None = None  # (N, 3) mm, laser-tracker readings of the tool point
+    orientations: torch.Tensor | None = None  # (N, 3, 3), a 6-DoF probe's readings of the tool frame's rotation
 
     def __post_init__(self) -> None:
         if (self.lengths is None) == (self.measured is None):
             raise ValueError(f"data set {self.name!r}: give cable lengths or tracker positions, one of the two")
+        if self.orientations is not None and self.measured is None:
+            raise ValueError(f"data set {self.name!r}: orientations come with tracker positions")
 
     def __len__(self) -> int:
         return len(self.q)
 
     @property
     def measurement(self) -> str:
-        """The measurement model the data support: ``"cable"`` or ``"position"``."""
-        return CABLE if self.lengths is not None else POSITION
+        """The richest measurement model the data support: ``"cable"``, ``"position"`` or ``"pose"``."""
+        return self.models[0]
 
-    def readings(self, rows: torch.Tensor) -> torch.Tensor:
-        """What was measured at ``rows: (k,)``, flat as the model's residuals: ``(k,)`` lengths or ``(3k,)``."""
+    @property
+    def models(self) -> tuple[str, ...]:
+        """The measurement models the data support: ``cable``; ``position``; or ``pose`` and ``position``."""
         if self.lengths is not None:
-            return self.lengths[rows]
-        assert self.measured is not None
-        return self.measured[rows].reshape(-1)
+            return (CABLE,)
+        return (POSE, POSITION) if self.orientations is not None else (POSITION,)
 
     def poses(self, rows: torch.Tensor | None = None) -> PoseSet:
         """The poses of every row, or of ``rows: (k,)`` only (the same values: the joint trigonometry
@@ -170,15 +180,15 @@ class Dataset:
     def content_sha256(self) -> str:
         """The sha256 of the joint angles and lengths as float64 (what the fits see), computed once."""
         digest = hashlib.sha256(self.q.double().contiguous().numpy().data)  # the buffer itself, no copy
-        readings = self.lengths if self.lengths is not None else self.measured
-        assert readings is not None
-        digest.update(readings.double().contiguous().numpy().data)
+        for readings in (self.lengths, self.measured, self.orientations):
+            if readings is not None:
+                digest.update(readings.double().contiguous().numpy().data)
         return digest.hexdigest()
 
     def describe(self) -> dict:
         """What a run folder records of the data (bounded in size: the warnings are summaries)."""
         return {"name": self.name, "path": self.path, "sha256": self.sha256, "rows": len(self),
-                **({"measurement": POSITION} if self.measured is not None else {}),
+                **({"measurement": self.measurement} if self.measured is not None else {}),
                 "noise_mm": self.noise_mm, "options": asdict(self.options) if self.options else None,
                 "truth": None if self.truth is None else self.truth.x.tolist(),
                 "sessions": {"source": self.group_source, "count": len(set(self.groups))},
@@ -206,16 +216,19 @@ class _Rows:
     lengths: np.ndarray | None  # (N,); None: a tracker file, whose x, y, z are the readings
     xyz: np.ndarray | None  # (N, 3)
     groups: list[str] | None = None  # the file's session/group column, as text
+    quaternions: np.ndarray | None = None  # (N, 4) w, x, y, z of a tracker file's orientations
 
     @classmethod
     def joined(cls, parts: list[_Rows]) -> _Rows:
         """The rows of ``parts`` one after the other (``xyz`` and groups only if every part has them)."""
         has_xyz = all(part.xyz is not None for part in parts)
         has_groups = all(part.groups is not None for part in parts)
+        has_quaternions = all(part.quaternions is not None for part in parts)
         return cls([label for part in parts for label in part.labels], np.concatenate([part.q for part in parts]),
                    np.concatenate([part.lengths for part in parts]) if parts[0].lengths is not None else None,
                    np.concatenate([part.xyz for part in parts]) if has_xyz else None,
-                   [g for part in parts for g in (part.groups or [])] if has_groups else None)
+                   [g for part in parts for g in (part.groups or [])] if has_groups else None,
+                   np.concatenate([part.quaternions for part in parts]) if has_quaternions else None)
 
 
 def _check_file(path: Path, sheet: str | None) -> None:
@@ -302,6 +315,8 @@ def _columns(header: list, where: str, robot: DHTable) -> dict[str, int]:
         raise DataError(f"{where}: joint column(s) {', '.join(foreign)}, but robot {robot.name!r} has {robot.n_joints} "
                         f"joints (q1..q{robot.n_joints}); give the robot the data was measured on (--robot)")
     used = needed + (["x", "y", "z"] if all(c in positions for c in ("x", "y", "z")) else [])
+    if tracker and all(c in positions for c in QUATERNION_COLUMNS):
+        used += list(QUATERNION_COLUMNS)
     group = [c for c in GROUP_COLUMNS if c in positions]
     if len(group) > 1:
         raise DataError(f"{where}: both a 'session' and a 'group' column; keep the one that names the sessions")
@@ -361,7 +376,18 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
             row = frame.index[int(np.argmax(empty))]
             raise DataError(f"{where}, row {row}, column {group!r}: an empty cell (every row needs its {group})")
         groups = [_group_text(cell) for cell in cells.tolist()]
-    return _Rows([prefix + str(row) for row in rows.tolist()], q, lengths if "L" in columns else None, xyz, groups)
+    quaternions = None
+    if "qw" in columns:
+        quaternions = _numeric(frame, list(QUATERNION_COLUMNS), where, raw_column)
+        norm = np.linalg.norm(quaternions, axis=1)
+        off = np.abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE
+        if off.any():
+            i = int(np.argmax(off))
+            raise DataError(f"{where}, row {rows[i]}, columns qw, qx, qy, qz: the orientation is no unit quaternion "
+                            f"(norm {norm[i]:.6g})")
+        quaternions = quaternions / norm[:, None]
+    return _Rows([prefix + str(row) for row in rows.tolist()], q, lengths if "L" in columns else None, xyz, groups,
+                 quaternions)
 
 
 def _group_text(cell: object) -> str:
@@ -561,7 +587,7 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
     dataset = Dataset(
         name=path.stem, q=torch.from_numpy(rows.q * ANGLE_UNITS[options.angle_unit]),
         lengths=torch.from_numpy(rows.lengths * to_mm) if rows.lengths is not None else None, robot=robot,
-        xyz=xyz if cable else None, measured=None if cable else xyz,
+        xyz=xyz if cable else None, measured=None if cable else xyz, orientations=_rotations(rows.quaternions),
         path=str(path), sha256=_sha256(path), row_labels=tuple(rows.labels), options=options,
     )
     if rows.groups is not None:
@@ -570,6 +596,15 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
         detected = detect_sessions(rows.q)
         groups, source = (detected, "detected") if detected else ((), "none")
     return replace(dataset, warnings=tuple(notes + _position_notes(dataset)), groups=groups, group_source=source)
+
+
+def _rotations(quaternions: np.ndarray | None) -> torch.Tensor | None:
+    """``(N, 4)`` unit quaternions (w, x, y, z) → ``(N, 3, 3)`` rotations (scipy's convention is x, y, z, w)."""
+    if quaternions is None:
+        return None
+    from scipy.spatial.transform import Rotation
+
+    return torch.from_numpy(Rotation.from_quat(quaternions[:, [1, 2, 3, 0]]).as_matrix())
 
 
 def detect_sessions(q: np.ndarray) -> tuple[str, ...]:
@@ -631,8 +666,9 @@ class Simulator:
     """A synthetic data source beyond the IRB 120 cable default.
 
     ``truth_robot``: the kinematics the truth is drawn in and the data made with (``None``: the robot
-    calibrated); ``measurement``: ``"cable"`` (port ``anchor``, mm) or ``"position"`` (a tracker reading the
-    tool point, noise per coordinate); ``ranges_deg``: each joint's range of motion; ``frame``: truth
+    calibrated); ``measurement``: ``"cable"`` (port ``anchor``, mm), ``"position"`` (a tracker reading the
+    tool point, noise per coordinate) or ``"pose"`` (a 6-DoF probe: the point and the tool frame's rotation,
+    ``orientation_noise_deg`` per axis); ``ranges_deg``: each joint's range of motion; ``frame``: truth
     parameters set outright (mm, rad; e.g. where the tracker stands)."""
 
     truth_robot: Any = None
@@ -640,6 +676,7 @@ class Simulator:
     ranges_deg: tuple[tuple[float, float], ...] = ()
     anchor: tuple[float, float, float] = ROBOTCALI_ANCHOR_MM
     frame: tuple[tuple[str, float], ...] = ()
+    orientation_noise_deg: float = 0.01  # a 6-DoF probe's orientation noise per axis (the pose model)
 
     def dataset(self, robot: DHTable, generator: torch.Generator, rows: int, noise_mm: float, name: str) -> Dataset:
         true_robot = robot if self.truth_robot is None else self.truth_robot
@@ -649,11 +686,13 @@ class Simulator:
         q = random_joint_angles(rows, ranges, generator)
         simulate = simulate_cable_lengths if cable else simulate_positions
         readings = simulate(true_robot, q, truth, noise_mm, generator)
+        rotations = (simulate_rotations(true_robot, q, truth, math.radians(self.orientation_noise_deg), generator)
+                     if self.measurement == POSE else None)
         if self.truth_robot is not None:
             truth = replace(truth, robot=true_robot)
         return Dataset(name=name, q=q, lengths=readings if cable else None, robot=robot,
-                       measured=None if cable else readings, row_labels=tuple(f"row {i}" for i in range(rows)),
-                       truth=truth, noise_mm=noise_mm)
+                       measured=None if cable else readings, orientations=rotations,
+                       row_labels=tuple(f"row {i}" for i in range(rows)), truth=truth, noise_mm=noise_mm)
 
 
 def load_dataset(spec: str, robot: DHTable = IRB120, sheet: str | None = None, seed: int = 0,

@@ -172,12 +172,16 @@ def residual_metrics(r: torch.Tensor) -> dict:
 
 def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
     """Errors of ``x: (p,)`` against a known truth (synthetic data, or ``--truth``; ``{}`` otherwise):
-    raw and gauge-free (:mod:`kinematics.truth`), and ``noise_free_rmse_mm``, the cable lengths the
-    identified model predicts at the validation poses against the true, noise-free ones."""
+    raw and gauge-free (:mod:`kinematics.truth`), and ``noise_free_rmse_mm``, the cable lengths (or, for a
+    tracker, the tool positions) the identified model predicts at the validation poses against the true,
+    noise-free ones."""
     if dataset.truth is None:
         return {}
     rows = setup.case.validation
-    predicted = setup.validation.residuals(x[None])[0] + dataset.readings(rows)  # (m,)
+    if dataset.lengths is not None:  # the model's lengths, extensions included
+        predicted = setup.validation.residuals(x[None])[0] + dataset.lengths[rows]  # (m,)
+    else:
+        predicted = positions(PoseSet.from_angles(dataset.robot, dataset.q[rows]), x[None])[0].reshape(-1)  # (3m,)
     return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x),
             "noise_free_rmse_mm": float((predicted - noise_free_readings(dataset, rows)).square().mean().sqrt())}
 
@@ -189,7 +193,7 @@ def noise_free_readings(dataset: Dataset, rows: torch.Tensor) -> torch.Tensor:
     assert truth is not None
     robot = dataset.robot if truth.robot is None else truth.robot
     tool = positions(PoseSet.from_angles(robot, dataset.q[rows]), truth.x[None])[0]  # (k, 3)
-    if dataset.measured is not None:
+    if dataset.lengths is None:
         return tool.reshape(-1)
     return (tool - truth.x[truth.layout.n_kinematic:]).norm(dim=1)
 

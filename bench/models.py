@@ -15,9 +15,10 @@ import torch
 
 from bench.data import Dataset
 from kinematics import CableModel, DHTable, PositionModel
-from kinematics.extensions import BASE_MODEL, POSITION_MODEL, ExtendedCableModel, RowContext, parse_model
+from kinematics.extensions import BASE_MODEL, POSE_MODEL, POSITION_MODEL, ExtendedCableModel, RowContext, parse_model
+from kinematics.measurement import PoseModel
 
-Model = CableModel | ExtendedCableModel | PositionModel
+Model = CableModel | ExtendedCableModel | PositionModel | PoseModel
 
 
 def session_labels(dataset: Dataset, rows: torch.Tensor) -> tuple[str, ...]:
@@ -31,10 +32,14 @@ def case_models(dataset: Dataset, train_rows: torch.Tensor, check_rows: torch.Te
                 spec: str = BASE_MODEL) -> tuple[Model, Model]:
     """The models of the training rows and of the rows that check them (validation, hold-out)."""
     names = parse_model(spec)
-    wanted = POSITION_MODEL if spec.strip() == POSITION_MODEL else BASE_MODEL
-    if wanted != dataset.measurement:
+    wanted = spec.strip() if spec.strip() in (POSITION_MODEL, POSE_MODEL) else BASE_MODEL
+    if wanted not in dataset.models:
         raise ValueError(f"data set {dataset.name!r} holds {dataset.measurement} readings: it supports the "
-                         f"{dataset.measurement} model, not --model {spec}")
+                         f"{' and the '.join(dataset.models)} model, not --model {spec}")
+    if wanted == POSE_MODEL:
+        assert dataset.measured is not None and dataset.orientations is not None
+        return (PoseModel(dataset.poses(train_rows), dataset.measured[train_rows], dataset.orientations[train_rows]),
+                PoseModel(dataset.poses(check_rows), dataset.measured[check_rows], dataset.orientations[check_rows]))
     if names and not isinstance(dataset.robot, DHTable):
         raise ValueError(f"robot {dataset.robot.name!r}: the cable model's extensions work with standard DH tables; "
                          f"a chain (MDH, Hayati, URDF) takes the plain cable model")

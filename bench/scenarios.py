@@ -231,6 +231,10 @@ for _scenario in (
              "per axis; the tracker's frame and the reflector are identified", model="position", noise_mm=0.02,
              base_frame=True, tool_point_mm=TRACKER_REFLECTOR_MM, joint_ranges_deg=WIDE_IRB120_RANGES_DEG,
              true_frame=TRACKER_FRAME),
+    Scenario("irb120-pose", "synthetic IRB 120 measured by a 6-DoF tracker probe: the reflector's xyz (0.02 mm) and "
+             "the tool frame's orientation (0.01°) per axis; the tracker's frame and the reflector are identified",
+             model="pose", noise_mm=0.02, base_frame=True, tool_point_mm=TRACKER_REFLECTOR_MM,
+             joint_ranges_deg=WIDE_IRB120_RANGES_DEG, true_frame=TRACKER_FRAME),
     Scenario("ur5-hayati", "synthetic UR5 (axes 2-3-4 parallel), cable noise 0.05 mm, truth and calibration "
              "in Hayati's parameterisation", robot="ur5", parameterisation="hayati", truth_parameterisation="hayati",
              joint_ranges_deg=UR5_RANGES_DEG, anchor_mm=UR5_PORT_MM),

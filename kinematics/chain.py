@@ -249,6 +249,15 @@ def chain_components(chain: Chain, poses, x: torch.Tensor) -> tuple[torch.Tensor
 def chain_jacobian(chain: Chain, poses, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``x: (B, p)`` → the tool point ``P: (B, N, 3)``, ``∂P/∂x: (B, N, 3, p)`` and the tool frame's rotation
     ``(B, N, 3, 3)``: a forward pass keeps the frame ``(R, o)`` before each step (module docstring)."""
+    tip, derivative, rotation, _ = chain_pose_jacobian(chain, poses, x)
+    return tip, derivative, rotation
+
+
+def chain_pose_jacobian(chain: Chain, poses,
+                        x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`chain_jacobian` and the tool frame's angular Jacobian ``(B, N, 3, p)``: the base-frame angular
+    velocity of the tool frame per unit of each parameter (``R e_k`` for a rotation about ``k``, zero for a
+    translation), i.e. ``R(x + dx) = exp([ω dx]×) R(x)``."""
     values, _, cos_r, sin_r, cos_d, sin_d = _static_terms(chain, x)
     batch, n_poses, dtype = x.shape[0], len(poses), x.dtype
     columns = [torch.zeros(batch, n_poses, 3, dtype=dtype) for _ in range(3)]  # R's columns  (B, N, 3)
@@ -275,9 +284,12 @@ def chain_jacobian(chain: Chain, poses, x: torch.Tensor) -> tuple[torch.Tensor, 
         columns[u], columns[v] = c * columns[u] + s * columns[v], c * columns[v] - s * columns[u]
     tip = origin
     derivative = x.new_zeros(batch, n_poses, 3, len(chain.order))
+    angular = x.new_zeros(batch, n_poses, 3, len(chain.order))
     for k, direction, at in recorded:
         derivative[..., k] = direction if at is None else torch.linalg.cross(direction, tip - at, dim=-1)
-    return tip, derivative, torch.stack(columns, dim=-1)
+        if at is not None:
+            angular[..., k] = direction
+    return tip, derivative, torch.stack(columns, dim=-1), angular
 
 
 # ------------------------------------------------------------------------------------------- builders

@@ -48,6 +48,8 @@ from kinematics.robot import ANGLE, LENGTH, DHTable, ParameterLayout
 BASE_MODEL = "cable"
 POSITION_MODEL = "position"
 """The laser tracker's model (:class:`kinematics.measurement.PositionModel`), beside the cable's."""
+POSE_MODEL = "pose"
+"""A 6-DoF tracker probe's model, position and orientation (:class:`kinematics.measurement.PoseModel`)."""
 ENTRY_POINT_GROUP = "calbench.extensions"
 _EXTENSIONS: dict[str, type] = {}
 _loaded = False
@@ -80,10 +82,10 @@ def parse_model(spec: str) -> tuple[str, ...]:
     """``"cable"``, ``"position"`` or ``"cable+tool+group"`` → the extension names, checked (``()`` for a plain
     model)."""
     parts = [p.strip() for p in spec.split("+")]
-    if parts == [POSITION_MODEL]:
+    if parts in ([POSITION_MODEL], [POSE_MODEL]):
         return ()
-    if parts and parts[0] == POSITION_MODEL:
-        raise ValueError(f"--model {spec!r}: the extensions are of the cable model; the position model takes none")
+    if parts and parts[0] in (POSITION_MODEL, POSE_MODEL):
+        raise ValueError(f"--model {spec!r}: the extensions are of the cable model; the {parts[0]} model takes none")
     if not parts or parts[0] != BASE_MODEL:
         raise ValueError(f"--model must start with {BASE_MODEL!r} (e.g. cable+tool+group), got {spec!r}")
     names = tuple(parts[1:])

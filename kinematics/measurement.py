@@ -23,6 +23,7 @@ import torch
 
 from kinematics.compiled import COMPILE_MODES, LazyCompiled
 from kinematics.fk import (
+    JACOBIAN_CHUNK_ELEMENTS,
     CandidateTerms,
     PoseSet,
     flange_components,
@@ -276,3 +277,123 @@ class ResidualRows:
         """``x: (B, p)`` → ``(B, k, p)``."""
         j = self.model.jacobian(x).reshape(x.shape[0], -1, 3, x.shape[-1])  # (B, k, 3, p)
         return j[:, torch.arange(len(self.components)), self.components]
+
+
+ORIENTATION_MM_PER_RAD = 100.0
+"""The pose model's weight of an orientation error against a position error: 100 mm per radian, so 0.01°
+(1.75e-4 rad, a 6-DoF tracker probe's orientation accuracy) weighs as 0.017 mm, about a tracker's position
+accuracy: the literature's rule of weighting each reading by its sensor's noise (here the ratio of the two
+accuracies, not tuned on any case)."""
+
+
+def rotation_log(rotation: torch.Tensor) -> torch.Tensor:
+    """The rotation vector ``φ`` of rotations ``(..., 3, 3)`` (``R = exp([φ]×)``, ``|φ| < π``) → ``(..., 3)``:
+    ``θ = atan2(|v|, (tr R − 1)/2)`` with ``v = vee(R − Rᵀ)/2 = sin θ·n``, so no cancellation at small angles."""
+    skew = rotation - rotation.transpose(-1, -2)
+    v = 0.5 * torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1)  # (..., 3)
+    sin = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    cos = 0.5 * (rotation.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True) - 1.0)
+    theta = torch.atan2(sin, cos)
+    small = sin < 1e-12
+    factor = torch.where(small, torch.ones_like(theta), theta / torch.where(small, torch.ones_like(sin), sin))
+    return factor * v
+
+
+def inverse_left_jacobian(phi: torch.Tensor) -> torch.Tensor:
+    """``J_l⁻¹(φ)`` of SO(3), ``(..., 3)`` → ``(..., 3, 3)``: ``d log(exp([δ]×) R) = J_l⁻¹(log R) δ``;
+    ``I − ½[φ]× + (1/θ² − (1 + cos θ)/(2θ sin θ))[φ]×²`` (the coefficient tends to 1/12 at 0)."""
+    theta = torch.linalg.vector_norm(phi, dim=-1)[..., None, None]
+    zero = torch.zeros_like(phi[..., 0])
+    k = torch.stack([zero, -phi[..., 2], phi[..., 1], phi[..., 2], zero, -phi[..., 0], -phi[..., 1], phi[..., 0], zero],
+                    dim=-1).unflatten(-1, (3, 3))
+    small = theta < 1e-6
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    coefficient = torch.where(small, torch.full_like(theta, 1.0 / 12.0),
+                              1.0 / safe**2 - (1.0 + torch.cos(safe)) / (2.0 * safe * torch.sin(safe)))
+    eye = torch.eye(3, dtype=phi.dtype, device=phi.device)
+    return eye - 0.5 * k + coefficient * (k @ k)
+
+
+@dataclass(frozen=True)
+class PoseModel:
+    """Full-pose residuals (a 6-DoF tracker probe): position ``P − p_measured`` (mm) and orientation
+    ``w·log(R Rᵀ_measured)`` (the rotation vector, weighted by ``w =`` :data:`ORIENTATION_MM_PER_RAD`), six per
+    pose, flattened pose-major to ``(B, 6N)``. ``measured: (N, 3)`` mm, ``rotations: (N, 3, 3)`` of the tool
+    frame in the tracker's frame. The robot must be a :class:`kinematics.chain.Chain` (the frame of its tool);
+    the tracker's frame is pre-fitted from the positions as in :class:`PositionModel`."""
+
+    poses: PoseSet
+    measured: torch.Tensor
+    rotations: torch.Tensor
+    mm_per_rad: float = ORIENTATION_MM_PER_RAD
+    layout: ParameterLayout = field(init=False)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.poses.robot, DHTable):
+            raise ValueError(f"robot {self.poses.robot.name!r}: the pose model needs a chain with the tool's frame "
+                             f"(kinematics.chain.dh_chain), not a DH table")
+        if self.measured.shape != (len(self.poses), 3) or self.rotations.shape != (len(self.poses), 3, 3):
+            raise ValueError(f"need one point and one rotation per pose: {tuple(self.measured.shape)}, "
+                             f"{tuple(self.rotations.shape)} vs {len(self.poses)} poses")
+        object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=False))
+
+    @property
+    def positions_only(self) -> PositionModel:
+        return PositionModel(self.poses, self.measured)
+
+    def start(self) -> torch.Tensor:
+        """As :meth:`PositionModel.start`: zero deviation, the tracker frame fitted to the positions."""
+        return self.positions_only.start()
+
+    def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x: (B, p)`` → residuals ``(B, 6N)`` and their closed-form Jacobian ``(B, 6N, p)``."""
+        from kinematics.chain import chain_pose_jacobian
+
+        robot, p = self.poses.robot, self.layout.n_kinematic
+        assert not isinstance(robot, DHTable)  # __post_init__
+        outs = map_chunks(lambda xc: chain_pose_jacobian(robot, self.poses, xc), x[:, :p],
+                          len(self.poses) * (len(robot.steps) + 2 * p) * 12, JACOBIAN_CHUNK_ELEMENTS)
+        tip, dp, rotation, angular = outs  # (B, N, 3), (B, N, 3, p), (B, N, 3, 3), (B, N, 3, p)
+        phi = rotation_log(rotation @ self.rotations.transpose(-1, -2))  # (B, N, 3)
+        dphi = inverse_left_jacobian(phi) @ angular  # (B, N, 3, p)
+        r = torch.cat([tip - self.measured, self.mm_per_rad * phi], dim=-1)  # (B, N, 6)
+        jac = torch.cat([dp, self.mm_per_rad * dphi], dim=-2)  # (B, N, 6, p)
+        return r.reshape(x.shape[0], -1), jac.reshape(x.shape[0], -1, p)
+
+    def residuals(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (B, p)`` → ``(B, 6N)``: x, y, z (mm) then the weighted rotation vector of each pose in turn."""
+        return self.linearize(x)[0]
+
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (B, p)`` → ``(B, 6N, p)``, closed form."""
+        return self.linearize(x)[1]
+
+    def subset(self, rows) -> PoseModel:
+        return PoseModel(self.poses.subset(rows), self.measured[rows], self.rotations[rows], self.mm_per_rad)
+
+    def residual_rows(self, rows: torch.Tensor) -> PoseRows:
+        """The model of residual rows ``rows: (k,)`` into the ``6N`` (for the filters' row updates)."""
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        return PoseRows(self.subset(rows // 6), rows % 6)
+
+
+@dataclass(frozen=True)
+class PoseRows:
+    """Some residual rows of a :class:`PoseModel`: component ``components[j]`` (0–2 position, 3–5 orientation) of
+    pose ``j`` of ``model``."""
+
+    model: PoseModel
+    components: torch.Tensor
+
+    def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r, j = self.model.linearize(x)
+        pick = torch.arange(len(self.components))
+        r = r.reshape(x.shape[0], -1, 6)[:, pick, self.components]  # (B, k)
+        j = j.reshape(x.shape[0], -1, 6, j.shape[-1])[:, pick, self.components]  # (B, k, p)
+        return r, j
+
+    def residuals(self, x: torch.Tensor) -> torch.Tensor:
+        return self.linearize(x)[0]
+
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        return self.linearize(x)[1]

@@ -75,6 +75,20 @@ def simulate_cable_lengths(
     return lengths + noise_sigma * torch.randn(len(lengths), generator=generator, dtype=torch.float64)
 
 
+def simulate_rotations(robot, q: torch.Tensor, truth: Truth, noise_rad: float,
+                       generator: torch.Generator) -> torch.Tensor:
+    """A 6-DoF probe's readings ``(N, 3, 3)`` of the true tool frame's rotation at ``q: (N, n)`` (``robot`` a
+    :class:`kinematics.chain.Chain`), each turned by a random rotation vector of ``N(0, noise_rad)`` per axis."""
+    from scipy.spatial.transform import Rotation
+
+    from kinematics.chain import chain_pose_jacobian
+
+    poses = PoseSet.from_angles(robot, q)
+    rotation = chain_pose_jacobian(robot, poses, truth.x[None, : len(robot.order)])[2][0]  # (N, 3, 3)
+    noise = noise_rad * torch.randn(len(q), 3, generator=generator, dtype=torch.float64)
+    return torch.from_numpy(Rotation.from_rotvec(noise.numpy()).as_matrix()) @ rotation
+
+
 def simulate_positions(
     robot: DHTable, q: torch.Tensor, truth: Truth, noise_sigma: float, generator: torch.Generator
 ) -> torch.Tensor:

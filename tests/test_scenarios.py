@@ -14,7 +14,7 @@ from bench.data import synthetic_dataset
 from bench.scenarios import Scenario, ScenarioError, lookup, register_scenario, scenarios, select
 
 BUILT_INS = ("robotcali-new", "robotcali-130", "synthetic-low", "synthetic", "synthetic-high", "synthetic-outliers",
-             "irb120-tracker", "ur5-hayati", "ur5-dh", "arm7-urdf")
+             "irb120-tracker", "irb120-pose", "ur5-hayati", "ur5-dh", "arm7-urdf")
 QUICK = ["--cases", "2", "--methods", "lm,amlm,ekf", "--rankings", "", "--quiet"]
 
 

@@ -1,0 +1,124 @@
+"""The pose model (a 6-DoF tracker probe): the SO(3) log and its Jacobian, the closed-form Jacobian against
+torch.func, pose files (x, y, z and a unit quaternion), and a calibration that uses the orientations."""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from bench.cli import main
+from bench.data import DataError, Simulator, load_table
+from kinematics import IRB120
+from kinematics.chain import chain_pose_jacobian, dh_chain
+from kinematics.fk import PoseSet
+from kinematics.measurement import PoseModel, inverse_left_jacobian, rotation_log
+from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG
+
+ROBOT = dh_chain(IRB120, base=True, tool=(30.0, 0.0, 80.0))
+AD_HOC = dh_chain(IRB120, base=True, tool=(0.0, 0.0, 0.0))
+"""What ``--model pose`` makes of ``--robot irb120``: the tracker frame and a reflector nominally at the flange."""
+FRAME = (("base_x", 1200.0), ("base_y", 300.0), ("base_z", -200.0), ("base_rz", -0.4))
+
+
+def test_rotation_log_is_scipys_rotation_vector_also_near_zero_and_near_pi():
+    """The log of ``exp([φ]×)`` gives ``φ`` back for angles from 1e-9 to 3 rad."""
+    gen = torch.Generator().manual_seed(0)
+    axes = torch.nn.functional.normalize(torch.randn(6, 3, generator=gen, dtype=torch.float64), dim=1)
+    for angle in (1e-9, 1e-4, 0.5, 2.0, 3.0):
+        phi = angle * axes
+        matrix = torch.from_numpy(Rotation.from_rotvec(phi.numpy()).as_matrix())
+        torch.testing.assert_close(rotation_log(matrix), phi, atol=1e-12, rtol=1e-9)
+
+
+def test_inverse_left_jacobian_is_the_derivative_of_the_log():
+    """``log(exp([δ]×) R) ≈ log R + J_l⁻¹(log R) δ`` to first order, checked by central differences."""
+    gen = torch.Generator().manual_seed(1)
+    for angle in (1e-8, 0.3, 1.5):
+        phi = angle * torch.nn.functional.normalize(torch.randn(3, generator=gen, dtype=torch.float64), dim=0)
+        base = torch.from_numpy(Rotation.from_rotvec(phi.numpy()).as_matrix())
+        step = 1e-6
+        columns = []
+        for k in range(3):
+            delta = torch.zeros(3, dtype=torch.float64)
+            delta[k] = step
+            plus = torch.from_numpy(Rotation.from_rotvec(delta.numpy()).as_matrix()) @ base
+            minus = torch.from_numpy(Rotation.from_rotvec((-delta).numpy()).as_matrix()) @ base
+            columns.append((rotation_log(plus) - rotation_log(minus)) / (2 * step))
+        torch.testing.assert_close(inverse_left_jacobian(phi), torch.stack(columns, dim=1), atol=1e-7, rtol=0)
+
+
+def test_pose_jacobian_is_torch_func_of_the_residuals():
+    """Six residuals per pose (position, weighted rotation vector); the closed form equals autodiff, and the
+    orientation rows see a joint-6 twist that the reflector's position alone barely sees."""
+    gen = torch.Generator().manual_seed(2)
+    q = (torch.rand(15, 6, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi
+    poses = PoseSet.from_angles(ROBOT, q)
+    truth = torch.randn(len(ROBOT.order), generator=gen, dtype=torch.float64) * 0.01
+    tip, _, rotation, _ = chain_pose_jacobian(ROBOT, poses, truth[None])
+    model = PoseModel(poses, tip[0], rotation[0])
+    assert float(model.residuals(truth[None]).abs().max()) < 1e-9
+    x = torch.stack([truth + 0.01 * torch.randn(len(ROBOT.order), generator=gen, dtype=torch.float64)
+                     for _ in range(2)])  # (2, p): a batch
+    jac = model.jacobian(x)
+    assert jac.shape == (2, 6 * 15, len(ROBOT.order))
+    for b in range(2):
+        reference = torch.func.jacrev(lambda v: model.residuals(v[None])[0])(x[b])
+        torch.testing.assert_close(jac[b], reference, atol=1e-9, rtol=0)
+    rows = model.residual_rows(torch.tensor([4, 11, 89]))  # orientation y of pose 0, z of pose 1, ...
+    torch.testing.assert_close(rows.residuals(x), model.residuals(x)[:, [4, 11, 89]])
+    torch.testing.assert_close(rows.jacobian(x), jac[:, [4, 11, 89]])
+
+
+def pose_file(tmp_path, rows: int = 300, quaternion_scale: float = 1.0):
+    data = Simulator(measurement="pose", ranges_deg=ROBOTCALI_JOINT_RANGES_DEG, frame=FRAME).dataset(
+        AD_HOC, torch.Generator().manual_seed(5), rows, 0.02, "pose")
+    table = pd.DataFrame(torch.rad2deg(data.q).numpy(), columns=[f"q{i}" for i in range(1, 7)])
+    table[["x", "y", "z"]] = data.measured.numpy()
+    xyzw = Rotation.from_matrix(data.orientations.numpy()).as_quat()  # scipy: x, y, z, w
+    table[["qw", "qx", "qy", "qz"]] = quaternion_scale * xyzw[:, [3, 0, 1, 2]]
+    path = tmp_path / "pose.csv"
+    table.to_csv(path, index=False)
+    return path, data
+
+
+def test_a_pose_file_supports_the_pose_and_the_position_model(tmp_path):
+    """x, y, z with qw, qx, qy, qz and no L: positions and orientations, both models; ``run --model pose`` reaches
+    the noise and its residuals hold six rows per sample."""
+    path, data = pose_file(tmp_path)
+    dataset = load_table(path, robot=AD_HOC)
+    assert dataset.models == ("pose", "position") and dataset.lengths is None
+    torch.testing.assert_close(dataset.orientations, data.orientations, atol=1e-12, rtol=0)
+    out = tmp_path / "run"
+    argv = ["run", "--data", str(path), "--cases", "2", "--methods", "lm", "--quiet", "--out", str(out)]
+    assert main([*argv, "--model", "cable"]) == 2
+    assert main([*argv, "--model", "pose"]) == 0
+    rmse = pd.read_csv(out / "records.csv").groupby("method")["rmse"]
+    assert rmse.min()["before"] > 0.2 and rmse.max()["lm"] < 0.03
+    residuals = pd.read_csv(out / "residuals.csv")
+    assert residuals.groupby(["method", "case"])["sample"].value_counts().eq(6).all()
+
+
+def test_a_quaternion_that_is_not_unit_is_refused_with_its_row(tmp_path):
+    path, _ = pose_file(tmp_path, rows=20, quaternion_scale=1.01)
+    with pytest.raises(DataError, match=r"pose.csv, row 2, columns qw, qx, qy, qz: the orientation is no unit "
+                                        r"quaternion \(norm 1.01\)"):
+        load_table(path, robot=AD_HOC)
+
+
+def test_the_orientations_make_the_pose_model_more_accurate_than_positions_alone():
+    """On the same 6-DoF data (irb120-pose), LM with the pose model ends closer to the true arm than with the
+    positions only: the orientation rows fix the wrist parameters the reflector's positions leave loose."""
+    from bench.harness import Protocol, make_cases, method_cell
+    from bench.scenarios import lookup
+
+    dataset = lookup("irb120-pose").dataset(seed=0)
+    errors = {}
+    for model in ("pose", "position"):
+        protocol = Protocol(model=model)
+        cells = [method_cell(dataset, case, "lm", protocol) for case in make_cases(len(dataset), protocol)[:3]]
+        errors[model] = sorted(c.record.param_err_ident_angle_deg for c in cells)[1]
+    assert errors["pose"] < 0.8 * errors["position"], errors

@@ -149,8 +149,8 @@ def _load(args: argparse.Namespace) -> Dataset:
     """The data set of ``--scenario``, or of ``--data`` with ``--robot``, ``--sheet`` and the unit flags;
     warnings printed once."""
     from bench.data import load_dataset
-    from kinematics import DHTable, robot_from_spec
-    from kinematics.chain import dh_chain
+    from kinematics import robot_from_spec
+    from kinematics.chain import with_frames
 
     scenario = _scenario(args)
     if scenario is not None:
@@ -159,8 +159,8 @@ def _load(args: argparse.Namespace) -> Dataset:
             print(f"warning: {note}", file=sys.stderr)
         return dataset
     robot = robot_from_spec(args.robot)
-    if getattr(args, "model", None) in ("position", "pose") and isinstance(robot, DHTable):
-        robot = dh_chain(robot, base=True, tool=(0.0, 0.0, 0.0))  # the tracker's frame and the reflector identified
+    if getattr(args, "model", None) in ("position", "pose"):
+        robot = with_frames(robot)  # the tracker's frame and the reflector (nominally at the flange) identified
     dataset = load_dataset(args.data, robot=robot, sheet=args.sheet, seed=args.seed,
                            options=data_options(args), truth=args.truth)
     for note in dataset.warnings:

@@ -344,6 +344,18 @@ def mdh_chain(table: DHTable, base: bool = False, tool: tuple[float, float, floa
     return Chain(name or table.name, tuple(steps), tuple(order), "mdh")
 
 
+def with_frames(robot: DHTable | Chain, tool: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Chain:
+    """``robot`` measured by a tracker: its chain with the base group (the tracker's frame, zero nominal) before
+    the first step and a tool point (``tool``, mm in the flange frame) after the last, unless it has them."""
+    if isinstance(robot, DHTable):
+        return dh_chain(robot, base=True, tool=tool)
+    names = set(robot.order)
+    head, tail, _ = _frame_steps(not names & {name for _, name in BASE_STEPS},
+                                 None if names & {name for _, name in TOOL_STEPS} else tool)
+    extra = tuple(s.parameter for s in (*head, *tail) if s.parameter is not None)
+    return replace(robot, steps=(*head, *robot.steps, *tail), order=(*robot.order, *extra))
+
+
 def parameterise(table: DHTable, parameterisation: str) -> DHTable | Chain:
     """The robot a scenario calibrates: the table itself for ``dh`` (the fused kernel), else its chain."""
     if parameterisation == "dh":

@@ -146,6 +146,9 @@ def truth_reference(robot: DHTable, truth: Truth, q: torch.Tensor) -> TruthRefer
 def load_truth(path: str | Path, robot: DHTable) -> Truth:
     """The truth of a truth file (module docstring) for the nominal ``robot``."""
     path = Path(path)
+    if not isinstance(robot, DHTable):
+        raise ValueError(f"{path}: a truth file holds a DH table, but robot {robot.name!r} is a "
+                         f"{robot.parameterisation} chain; --truth works with DH robots")
     doc = read_document(path, "truth file")
     if "port" not in doc:
         raise ValueError(f"{path}: missing key 'port' (the true cable-encoder port [x, y, z], mm)")

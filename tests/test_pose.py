@@ -122,3 +122,32 @@ def test_the_orientations_make_the_pose_model_more_accurate_than_positions_alone
         cells = [method_cell(dataset, case, "lm", protocol) for case in make_cases(len(dataset), protocol)[:3]]
         errors[model] = sorted(c.record.param_err_ident_angle_deg for c in cells)[1]
     assert errors["pose"] < 0.8 * errors["position"], errors
+
+
+def test_a_urdf_robot_measured_by_a_tracker_gets_the_tracker_frame(tmp_path, capsys):
+    """``--robot arm7 --model position``: the URDF chain gains the base group and a reflector point
+    (``with_frames``), and a tracker file of it calibrates to the noise; ``--truth`` (a DH table) is refused on a
+    chain by name."""
+    from kinematics import robot_from_spec
+    from kinematics.chain import with_frames
+
+    robot = with_frames(robot_from_spec("arm7"))
+    assert robot.order[-9:] == ("base_x", "base_y", "base_z", "base_rz", "base_ry", "base_rx", "tool_x", "tool_y",
+                                "tool_z")
+    data = Simulator(measurement="position", ranges_deg=((-120, 120),) * 7, frame=FRAME).dataset(
+        robot, torch.Generator().manual_seed(6), 300, 0.02, "arm7-tracker")
+    table = pd.DataFrame(torch.rad2deg(data.q).numpy(), columns=[f"q{i}" for i in range(1, 8)])
+    table[["x", "y", "z"]] = data.measured.numpy()
+    path = tmp_path / "arm7.csv"
+    table.to_csv(path, index=False)
+    out = tmp_path / "run"
+    argv = ["run", "--data", str(path), "--robot", "arm7", "--model", "position", "--cases", "1", "--case-size",
+            "200", "--methods", "lm", "--quiet"]
+    assert main([*argv, "--out", str(out)]) == 0
+    rmse = pd.read_csv(out / "records.csv").set_index("method")["rmse"]
+    assert rmse["before"] > 0.2 and rmse["lm"] < 0.03
+    truth = tmp_path / "truth.toml"
+    truth.write_text("a = [0]\nd = [0]\nalpha = [0]\ntheta_offset = [0]\nport = [0, 0, 0]\n")
+    capsys.readouterr()
+    assert main([*argv, "--truth", str(truth), "--out", str(tmp_path / "t")]) == 2
+    assert "a truth file holds a DH table, but robot 'arm7' is a urdf chain" in capsys.readouterr().err

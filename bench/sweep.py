@@ -96,7 +96,9 @@ which methods are ranked."""
 class DataSource:
     """A data set of the sweep: synthetic (an instance per seed) or a file (``path``, ``sha256``, ``rows``,
     ``sheet``). ``noise_mm``: the fixed noise of a synthetic scenario (NaN: the sweep's ``noise_mm`` axis);
-    ``outlier_share``, ``outlier_mm``: its gross errors (:func:`bench.data.synthetic_dataset`)."""
+    ``outlier_share``, ``outlier_mm``: its gross errors (:func:`bench.data.synthetic_dataset`); ``scenario``: a
+    simulated scenario (:attr:`bench.scenarios.Scenario.is_simulated`), whose kinematics, sensor and model the
+    cells take from it."""
 
     name: str
     path: str | None = None
@@ -106,6 +108,7 @@ class DataSource:
     outlier_share: float = 0.0
     outlier_mm: float = 5.0
     sheet: str | None = None
+    scenario: str | None = None  # a simulated scenario (another arm, sensor or parameterisation) by name
 
     @property
     def is_synthetic(self) -> bool:
@@ -260,13 +263,11 @@ def _scenario_source(name: str, robot, path: Path) -> DataSource:
     from kinematics import robot_from_spec
 
     scenario = lookup(name)
-    if scenario.is_simulated:
-        raise SweepError(f"{_where(path, 'data')}: scenario {name!r} simulates another arm, sensor or "
-                         f"parameterisation than the IRB 120 cable default, which sweeps do not plan yet; run it "
-                         f"with 'calbench table --scenario {name}'")
     if robot_from_spec(scenario.robot) != robot:
         raise SweepError(f"{_where(path, 'data')}: scenario {name!r} is on robot {scenario.robot}, the sweep on "
-                         f"{robot.name}; run it in a sweep of its robot")
+                         f"{robot.name}; run it in a sweep of its robot (robot = \"{scenario.robot}\")")
+    if scenario.is_simulated:
+        return DataSource(name, noise_mm=scenario.noise_mm, scenario=name)
     if scenario.is_synthetic:
         return DataSource(name, noise_mm=scenario.noise_mm, outlier_share=scenario.outlier_share,
                           outlier_mm=scenario.outlier_mm)
@@ -314,12 +315,15 @@ def load_sweep(path: str | Path) -> SweepSpec:
         raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)}; a sweep file takes {', '.join(sorted(KEYS))}")
     base = path.parent
     from kinematics import robot_from_spec
+    from kinematics.robot import PRESETS, URDF_PRESETS
 
     robot_spec = doc.get("robot", "irb120")
     if not isinstance(robot_spec, str):
-        raise SweepError(f"{_where(path, 'robot')} takes 'irb120' or a DH table file, got {robot_spec!r}")
+        raise SweepError(f"{_where(path, 'robot')} takes a preset ({', '.join(sorted({*PRESETS, *URDF_PRESETS}))}), "
+                         f"a DH table file or a URDF, got {robot_spec!r}")
     robot_path = None
-    if robot_spec.lower().replace("-", "") not in ("irb120", "abbirb120"):
+    preset = robot_spec.lower().replace(" ", "").replace("-", "")
+    if preset not in PRESETS and robot_spec.lower() not in URDF_PRESETS:
         robot_path = str((base / robot_spec).resolve())
     try:
         robot = robot_from_spec(robot_path or robot_spec)
@@ -378,18 +382,37 @@ def check_protocols(spec: SweepSpec, robot, path: Path) -> None:
     from bench.harness import Protocol
     from bench.models import case_models
 
-    for source, model in itertools.product(spec.data, spec.models):
+    for source in spec.data:
         dataset = cell_dataset(source, robot, spec.seeds[0], spec.noise_levels[0])
         everything = torch.arange(len(dataset))
-        parameters = case_models(dataset, everything, everything[:1], model)[0].layout.size
-        for size, fraction in itertools.product(spec.case_sizes, spec.train_fractions):
-            try:
-                Protocol(cases=spec.cases, case_size=size, train_fraction=fraction, model=model).check(
-                    len(dataset), parameters=parameters)
-            except ValueError as err:
-                message = str(err).replace("--case-size", "case_size")
-                raise SweepError(f"{path}: case_size {size}, train_fraction {fraction} on {source.name} "
-                                 f"({model}): {message}") from None
+        for model in source_models(source, spec):
+            parameters = case_models(dataset, everything, everything[:1], model)[0].layout.size
+            for size, fraction in itertools.product(spec.case_sizes, spec.train_fractions):
+                try:
+                    Protocol(cases=spec.cases, case_size=size, train_fraction=fraction, model=model).check(
+                        len(dataset), parameters=parameters)
+                except ValueError as err:
+                    message = str(err).replace("--case-size", "case_size")
+                    raise SweepError(f"{path}: case_size {size}, train_fraction {fraction} on {source.name} "
+                                     f"({model}): {message}") from None
+
+
+def source_models(source: DataSource, spec: SweepSpec) -> tuple[str, ...]:
+    """The measurement models the cells of ``source`` run: a simulated scenario's own, else the sweep's axis."""
+    if source.scenario is not None:
+        from bench.scenarios import lookup
+
+        return (lookup(source.scenario).model,)
+    return spec.models
+
+
+def source_robot(source: DataSource, robot):
+    """The kinematics the cells of ``source`` calibrate: a simulated scenario's own, else the sweep's robot."""
+    if source.scenario is not None:
+        from bench.scenarios import lookup
+
+        return lookup(source.scenario).kinematics()
+    return robot
 
 
 def content_id(parts: dict) -> str:
@@ -406,8 +429,9 @@ def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
     """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
     seed, case; ``before`` first, then the methods)."""
     tasks = []
-    robot_id = robot.describe()
-    for source, model in itertools.product(spec.data, spec.models):
+    for source, model in ((s, m) for s in spec.data for m in source_models(s, spec)):
+        cell_robot = source_robot(source, robot)
+        robot_id = cell_robot.describe()
         axis = spec.noise_levels if source.is_synthetic and math.isnan(source.noise_mm) else (source.noise_mm,)
         for noise in axis:
             for size, fraction, stop, seed, case in itertools.product(
@@ -418,10 +442,10 @@ def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
                              "protocol": {"case_size": size, "train_fraction": fraction, "stop": stop,
                                           "model": model, "params": "all", "seed": seed}, "case": case}
                     key = CellKey(cell=content_id(parts), scenario=scenario_label(source, noise, model),
-                                  data=source.name, data_sha256=source.sha256, noise_mm=noise, robot=robot.name,
+                                  data=source.name, data_sha256=source.sha256, noise_mm=noise, robot=cell_robot.name,
                                   model=model, method=method, case_size=size, train_fraction=fraction,
                                   stop_rule=stop["rule"], seed=seed, case=case)
-                    tasks.append(CellTask(key, robot, source, stop))
+                    tasks.append(CellTask(key, cell_robot, source, stop))
     ids = [t.key.cell for t in tasks]
     if len(set(ids)) != len(ids):
         twice = next(t.key for t in tasks if ids.count(t.key.cell) > 1)
@@ -437,6 +461,10 @@ def _data_identity(source: DataSource, seed: int, noise: float) -> dict:
 
     if not source.is_synthetic:
         return {"file_sha256": source.sha256, **({"sheet": source.sheet} if source.sheet else {})}  # content only
+    if source.scenario is not None:  # the simulator is the scenario's: its whole definition
+        from bench.scenarios import lookup
+
+        return {"simulated": {**asdict(lookup(source.scenario)), "seed": seed, "rows": SYNTHETIC_ROWS}}
     identity = {"seed": seed, "noise_mm": noise, "rows": SYNTHETIC_ROWS}
     if source.outlier_share:
         identity.update(outlier_share=source.outlier_share, outlier_mm=source.outlier_mm)
@@ -451,6 +479,13 @@ def _synthetic(seed: int, noise_mm: float, robot, outlier_share: float, outlier_
                              outlier_mm=outlier_mm)
 
 
+@lru_cache(maxsize=16)
+def _simulated(scenario: str, seed: int):
+    from bench.scenarios import lookup
+
+    return lookup(scenario).dataset(seed=seed)
+
+
 @lru_cache(maxsize=8)
 def _file(path: str, robot, sheet: str | None):
     from bench.data import load_dataset
@@ -461,6 +496,8 @@ def _file(path: str, robot, sheet: str | None):
 def cell_dataset(source: DataSource, robot, seed: int, noise_mm: float):
     """The data set of a cell (cached per process): the synthetic instance of ``seed`` with ``noise_mm``, or
     the file, checked against the checksum the sweep was planned with."""
+    if source.scenario is not None:
+        return _simulated(source.scenario, seed)
     if source.is_synthetic:
         return _synthetic(seed, noise_mm, robot, source.outlier_share, source.outlier_mm)
     assert source.path is not None

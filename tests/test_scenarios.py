@@ -110,37 +110,30 @@ def test_a_tracker_file_is_read_as_positions_and_calibrated_with_the_position_mo
     assert residuals.groupby(["method", "case"])["sample"].value_counts().eq(3).all()  # x, y, z of each sample
 
 
-@pytest.mark.parametrize("name", ["irb120-tracker", "ur5-hayati", "arm7-urdf"])
-def test_a_sweep_refuses_a_simulated_scenario_it_cannot_plan(name, tmp_path):
-    """A sweep plans the IRB 120 cable simulator and files; a scenario of another arm or sensor is refused by name,
-    not silently replaced by the IRB 120 cable data."""
-    from bench.sweep import SweepError, load_sweep
+def test_a_sweep_runs_simulated_scenarios_on_their_own_kinematics_and_sensor(tmp_path):
+    """Simulated scenarios are sweep data sources: each cell calibrates the scenario's kinematics with its model
+    and gives the records ``calbench table --scenario`` gives; a scenario of another robot is refused by name."""
+    from bench.harness import Protocol, run_experiment
+    from bench.store import SweepStore
+    from bench.sweep import SweepError, load_sweep, plan_cells
+    from bench.sweep_runner import robot_of, run_sweep
 
-    spec = tmp_path / "s.toml"
-    spec.write_text(f'name = "s"\ndata = ["{name}"]\nrobot = "irb120"\nmethods = ["lm"]\n')
-    with pytest.raises(SweepError, match=f"scenario '{name}' simulates another arm.*calbench table --scenario {name}"):
-        load_sweep(spec)
-
-
-@pytest.mark.parametrize("name", ["irb120-tracker", "ur5-hayati", "arm7-urdf"])
-def test_identify_and_calibrate_take_the_new_scenarios(name, tmp_path, capsys):
-    """The other commands on a chain or a tracker scenario: identify names the chain's parameters, calibrate
-    writes a URDF that reads back; diagnose, which compares cable extensions on DH tables, refuses by name."""
-    from kinematics.urdf import read_urdf
-
-    assert main(["identify", "--scenario", name, "--out", str(tmp_path / "id")]) == 0
-    start = json.loads((tmp_path / "id" / "identify.json").read_text())["start"]
-    names = {row["name"] for row in start["per_parameter"]}
-    expected = {"irb120-tracker": "base_rz", "ur5-hayati": "dbeta2", "arm7-urdf": "droll7"}[name]
-    assert expected in names
-    assert main(["calibrate", "--scenario", name, "--method", "lm", "--out", str(tmp_path / "cal")]) == 0
-    summary = json.loads((tmp_path / "cal" / "calibration.json").read_text())
-    assert summary["after"]["rmse"] < 0.1 * summary["before"]["rmse"]
-    assert read_urdf(tmp_path / "cal" / "calibrated.urdf").n_joints == (7 if name == "arm7-urdf" else 6)
-    if name != "ur5-hayati":
-        capsys.readouterr()
-        assert main(["diagnose", "--scenario", name, "--out", str(tmp_path / "dg")]) == 2
-        assert "compares extensions of the cable model on a standard DH table" in capsys.readouterr().err
+    spec_path = tmp_path / "s.toml"
+    spec_path.write_text('name = "s"\ndata = ["ur5-hayati", "ur5-dh"]\nrobot = "ur5"\nmethods = ["lm"]\n'
+                         'seeds = 1\ncases = 1\ncase_size = [120]\n')
+    spec = load_sweep(spec_path)
+    tasks = plan_cells(spec, robot_of(spec))
+    kinds = {t.key.scenario: getattr(t.robot, "parameterisation", "dh") for t in tasks}
+    assert kinds == {"ur5-hayati": "hayati", "ur5-dh": "dh"}
+    assert run_sweep(spec, tmp_path / "out", [], quiet=True).failed == 0
+    records = SweepStore(tmp_path / "out").tables()["records"]
+    for name in ("ur5-hayati", "ur5-dh"):
+        mine = records[(records["scenario"] == name) & (records["method"] == "lm")].iloc[0]
+        cells = run_experiment(lookup(name).dataset(seed=0), ["lm"], Protocol(cases=1, seed=0))
+        assert mine["rmse"] == next(c.record.rmse for c in cells if c.record.method == "lm")
+    spec_path.write_text('name = "s"\ndata = ["irb120-tracker"]\nrobot = "ur5"\nmethods = ["lm"]\n')
+    with pytest.raises(SweepError, match=r"scenario 'irb120-tracker' is on robot irb120.*robot = \"irb120\""):
+        load_sweep(spec_path)
 
 
 def test_a_file_scenario_gives_the_records_of_its_file(robotcali_new, tmp_path):

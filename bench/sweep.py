@@ -4,7 +4,7 @@ A *cell* is one method (or the ``before`` baseline with its reference optimum) o
 one data set under one protocol point. A sweep file spans a grid of them::
 
     name = "size-noise"
-    robot = "irb120"                   # or a DH table TOML file (relative to the sweep file)
+    robot = "irb120"                   # a preset (irb120, ur5, arm7), a DH table TOML or a URDF (relative paths)
     data = ["synthetic"]               # "synthetic", scenario names (bench.scenarios), data files (relative paths)
     methods = ["paper", {name = "lm", mu0 = [0.01, 1.0]}]   # --methods lists; a table is a grid
     seeds = 20                         # n: seeds 0..n-1; or a list of seeds
@@ -17,7 +17,10 @@ one data set under one protocol point. A sweep file spans a grid of them::
 
 Every axis takes one value or a list; the grid is their product (``noise_mm`` applies to the
 plain synthetic data alone: a file's or a synthetic scenario's cells, which have their own noise, do
-not multiply by it). Interpretations, as for
+not multiply by it). A simulated scenario (another arm, sensor or parameterisation: ``ur5-hayati``,
+``irb120-tracker``, ...) must be on the sweep's robot; its cells calibrate the scenario's own kinematics
+with its own measurement model (the ``model`` axis does not apply to them), and their id holds the
+scenario's whole definition. Interpretations, as for
 ``calbench table``: the seed draws the cases and seeds the methods, and on synthetic data it
 also draws the robot instance (its true deviations and poses; :func:`bench.data.synthetic_dataset`),
 so seeds are instances as in COCO. Case ``k`` of a seed is the ``k``-th draw of

@@ -136,6 +136,27 @@ def test_a_sweep_runs_simulated_scenarios_on_their_own_kinematics_and_sensor(tmp
         load_sweep(spec_path)
 
 
+@pytest.mark.parametrize("name", ["irb120-tracker", "ur5-hayati", "arm7-urdf"])
+def test_identify_and_calibrate_take_the_new_scenarios(name, tmp_path, capsys):
+    """The other commands on a chain or a tracker scenario: identify names the chain's parameters, calibrate
+    writes a URDF that reads back; diagnose, which compares cable extensions on DH tables, refuses by name."""
+    from kinematics.urdf import read_urdf
+
+    assert main(["identify", "--scenario", name, "--out", str(tmp_path / "id")]) == 0
+    start = json.loads((tmp_path / "id" / "identify.json").read_text())["start"]
+    names = {row["name"] for row in start["per_parameter"]}
+    expected = {"irb120-tracker": "base_rz", "ur5-hayati": "dbeta2", "arm7-urdf": "droll7"}[name]
+    assert expected in names
+    assert main(["calibrate", "--scenario", name, "--method", "lm", "--out", str(tmp_path / "cal")]) == 0
+    summary = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    assert summary["after"]["rmse"] < 0.1 * summary["before"]["rmse"]
+    assert read_urdf(tmp_path / "cal" / "calibrated.urdf").n_joints == (7 if name == "arm7-urdf" else 6)
+    if name != "ur5-hayati":
+        capsys.readouterr()
+        assert main(["diagnose", "--scenario", name, "--out", str(tmp_path / "dg")]) == 2
+        assert "compares extensions of the cable model on a standard DH table" in capsys.readouterr().err
+
+
 def test_a_file_scenario_gives_the_records_of_its_file(robotcali_new, tmp_path):
     by_name, by_path = tmp_path / "name", tmp_path / "path"
     argv = ["run", "--cases", "1", "--methods", "lm", "--quiet"]

@@ -121,16 +121,15 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         failures(records),
         "## Accuracy and cost (Table 6)",
         tables.markdown["table6"],
-        "### Beside the paper's Table 6",
-        "Measured: mean over the successful cases. Paper: Table 6 as published (its \"Std\" is eq. 32, the mean "
-        "absolute error, shown under MAE). Ranks by RMSE among the paper's methods present in both.",
-        markdown_table(table6_beside_paper(tables.table6)),
-        "### Where the measurement disagrees with the paper",
-        "\n".join(f"- {line}" for line in disagreements(run, tables)),
+        *(("### Beside the paper's Table 6",
+           "Measured: mean over the successful cases. Paper: Table 6 as published (its \"Std\" is eq. 32, the mean "
+           "absolute error, shown under MAE). Ranks by RMSE among the paper's methods present in both.",
+           markdown_table(table6_beside_paper(tables.table6)),
+           "### Where the measurement disagrees with the paper",
+           "\n".join(f"- {line}" for line in disagreements(run, tables))) if on_paper_robot(run) else ()),
         "## Wilcoxon signed-rank tests (Table 7)",
         tables.markdown["table7"],
-        "### Beside the paper's Table 7",
-        table7_beside_paper(tables),
+        *(("### Beside the paper's Table 7", table7_beside_paper(tables)) if on_paper_robot(run) else ()),
         "## Friedman test",
         tables.markdown["friedman"],
         "## Optimality gap",
@@ -147,7 +146,7 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         "## Calibrated DH table (Table 5)" if "nominal_dh" in run.env else "## Calibrated parameters (Table 5)",
         tables.markdown["table5"],
         *(("### Beside the paper's Table 5", table5_beside_paper(tables.table5, names[tables.table5_method]))
-          if run.env.get("nominal_dh") == nominal_kinematics(IRB120)["nominal_dh"] else ()),
+          if on_paper_robot(run) else ()),
         "## Figures",
         *(f"![{alt}]({name}.png)\n\n{caption} ([SVG]({name}.svg))" for name, (alt, caption) in FIGURES.items()),
         "## Consistency of the raw records",
@@ -410,6 +409,19 @@ def identifiability_section(run: Run) -> str:
     return "\n".join(lines)
 
 
+def on_paper_robot(run: Run) -> bool:
+    """The paper's experiment: its IRB 120 DH table measured by a cable (only then are Tables 5–7 set beside the
+    paper's)."""
+    return (run.env.get("nominal_dh") == nominal_kinematics(IRB120)["nominal_dh"]
+            and run.env.get("model", "cable").startswith("cable"))
+
+
+def _baseline(records: pd.DataFrame) -> str:
+    """What the "Before" rows are (their record's message; older runs: the DH cable baseline)."""
+    before = records.loc[records["method"] == BEFORE, "message"]
+    return str(before.iloc[0]) if len(before) else "nominal DH with the anchor fitted on the training set"
+
+
 def robot_sentence(env: dict) -> str:
     """The nominal kinematics of a run, from env.json: the DH table, or a chain's parameterisation and size."""
     if "nominal_dh" in env:
@@ -445,7 +457,7 @@ def protocol(run: Run) -> str:
         f"Stop rule (Tables 5–7): {_rule_sentence(stop)}",
         f"Parameters: {selection.sentence()}" + ("" if selection.is_all else
                                                  " (the `fixed` column of params.csv lists them per case)"),
-        f"Methods: {', '.join(methods)}; baseline \"Before\": nominal DH with the anchor fitted on the training set",
+        f"Methods: {', '.join(methods)}; baseline \"Before\": {_baseline(records)}",
         f"Seed {env.get('seed', '?')}; {env.get('threads', '?')} thread(s) on {env.get('platform', '?')}; "
         f"commit `{env.get('commit', '?')}`; "
         f"started {env.get('started', '?')}; {number(env.get('seconds', float('nan')), 1)} s in all",

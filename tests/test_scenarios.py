@@ -34,6 +34,8 @@ def test_table_completes_on_each_built_in(name, tmp_path):
     records = pd.read_csv(out / "records.csv")
     assert set(records["method"]) == {"before", "lm", "amlm", "ekf"}
     assert (records["status"] != "failed").all()
+    paper_experiment = lookup(name).robot == "irb120" and lookup(name).model == "cable"  # Tables 5-7 beside the paper
+    assert ("### Beside the paper's Table 6" in (out / "report.md").read_text()) == paper_experiment
     assert json.loads((out / "env.json").read_text())["data"]["name"] == (
         "synthetic" if name == "synthetic" else Path(lookup(name).data).stem if not lookup(name).is_synthetic
         else name)

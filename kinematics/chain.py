@@ -127,9 +127,8 @@ class Chain:
         key = (like.dtype, like.device)
         if key not in self._constants:
             nominal = torch.tensor([s.value for s in self.steps], dtype=like.dtype, device=like.device)
-            index = torch.tensor([-1 if s.parameter is None else self.index[s.parameter] for s in self.steps],
-                                 device=like.device)
-            static = torch.tensor([i for i, s in enumerate(self.steps) if s.is_rotation and s.joint is None],
+            index = torch.tensor([k for _, k, _, _, _ in self.plan], device=like.device)
+            static = torch.tensor([i for i, (_, _, _, slot, _) in enumerate(self.plan) if slot >= 0],
                                   dtype=torch.long, device=like.device)
             self._constants[key] = (nominal, index, static)
         return self._constants[key]
@@ -151,7 +150,8 @@ class Chain:
 
     def joint_steps(self) -> list[Step]:
         """The step of each joint, joint order."""
-        return sorted((s for s in self.steps if s.joint is not None), key=lambda s: -1 if s.joint is None else s.joint)
+        by_joint = {s.joint: s for s in self.steps if s.joint is not None}
+        return [by_joint[j] for j in range(len(by_joint))]
 
     def joint_angles(self, q: torch.Tensor) -> torch.Tensor:
         """``q: (N, n)`` → ``(n, N)`` the angle each joint step turns by (``sign·q + nominal``; prismatic
@@ -258,6 +258,27 @@ def chain_pose_jacobian(chain: Chain, poses,
     """:func:`chain_jacobian` and the tool frame's angular Jacobian ``(B, N, 3, p)``: the base-frame angular
     velocity of the tool frame per unit of each parameter (``R e_k`` for a rotation about ``k``, zero for a
     translation), i.e. ``R(x + dx) = exp([ω dx]×) R(x)``."""
+    tip, columns, recorded = _forward(chain, poses, x, record=True)
+    derivative = x.new_zeros(x.shape[0], len(poses), 3, len(chain.order))
+    angular = x.new_zeros(x.shape[0], len(poses), 3, len(chain.order))
+    for k, direction, at in recorded:
+        derivative[..., k] = direction if at is None else torch.linalg.cross(direction, tip - at, dim=-1)
+        if at is not None:
+            angular[..., k] = direction
+    return tip, derivative, torch.stack(columns, dim=-1), angular
+
+
+def chain_frame(chain: Chain, poses, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x: (B, p)`` → the tool point ``(B, N, 3)`` and the tool frame's rotation ``(B, N, 3, 3)``: the forward
+    pass of :func:`chain_pose_jacobian` without the derivatives (the same numbers)."""
+    tip, columns, _ = _forward(chain, poses, x, record=False)
+    return tip, torch.stack(columns, dim=-1)
+
+
+def _forward(chain: Chain, poses, x: torch.Tensor, record: bool):
+    """Base to tool: the tool point ``(B, N, 3)``, the tool frame's columns (three ``(B, N, 3)``) and, with
+    ``record``, per parameter step ``(column, the step's axis before it, the origin before it or None for a
+    translation)``."""
     values, _, cos_r, sin_r, cos_d, sin_d = _static_terms(chain, x)
     batch, n_poses, dtype = x.shape[0], len(poses), x.dtype
     columns = [torch.zeros(batch, n_poses, 3, dtype=dtype) for _ in range(3)]  # R's columns  (B, N, 3)
@@ -267,7 +288,7 @@ def chain_pose_jacobian(chain: Chain, poses,
     recorded: list[tuple[int, torch.Tensor, torch.Tensor | None]] = []
     for i, (axis, k, j, slot, rotation) in enumerate(chain.plan):
         step = chain.steps[i]
-        if k >= 0:
+        if record and k >= 0:
             recorded.append((k, columns[axis], origin if rotation else None))
         if not rotation:
             t = values[:, i : i + 1].expand(batch, n_poses)  # (B, N)
@@ -282,14 +303,7 @@ def chain_pose_jacobian(chain: Chain, poses,
             c, s = cos_r[:, None, slot : slot + 1], sin_r[:, None, slot : slot + 1]  # (B, 1, 1)
         u, v = (axis + 1) % 3, (axis + 2) % 3
         columns[u], columns[v] = c * columns[u] + s * columns[v], c * columns[v] - s * columns[u]
-    tip = origin
-    derivative = x.new_zeros(batch, n_poses, 3, len(chain.order))
-    angular = x.new_zeros(batch, n_poses, 3, len(chain.order))
-    for k, direction, at in recorded:
-        derivative[..., k] = direction if at is None else torch.linalg.cross(direction, tip - at, dim=-1)
-        if at is not None:
-            angular[..., k] = direction
-    return tip, derivative, torch.stack(columns, dim=-1), angular
+    return origin, columns, recorded
 
 
 # ------------------------------------------------------------------------------------------- builders
@@ -367,7 +381,7 @@ def parameterise(table: DHTable, parameterisation: str) -> DHTable | Chain:
     raise ValueError(f"unknown parameterisation {parameterisation!r} (expected {', '.join(PARAMETERISATIONS)})")
 
 
-def _rpy(matrix: torch.Tensor) -> tuple[float, float, float]:
+def rpy(matrix: torch.Tensor) -> tuple[float, float, float]:
     """URDF ``rpy`` (roll, pitch, yaw; ``R = Rz(yaw) Ry(pitch) Rx(roll)``) of a rotation ``(3, 3)``."""
     from scipy.spatial.transform import Rotation
 
@@ -393,13 +407,13 @@ def urdf_chain(urdf, name: str | None = None) -> Chain:
     symbols = ("x", "y", "z", "yaw", "pitch", "roll")
     for j in range(urdf.n_joints):
         origin = urdf.origins[j]
-        roll, pitch, yaw = _rpy(origin[:3, :3])
+        roll, pitch, yaw = rpy(origin[:3, :3])
         values = [*origin[:3, 3].tolist(), yaw, pitch, roll]
         steps += [Step(op, v, f"d{sym}{j + 1}") for op, v, sym in zip(ORIGIN_OPS, values, symbols)]
         before, joint, after = _axis_steps(urdf.axes[j], j)
         steps += [*before, joint, *after]
     tip = urdf.tip
-    roll, pitch, yaw = _rpy(tip[:3, :3])
+    roll, pitch, yaw = rpy(tip[:3, :3])
     steps += [Step(op, v) for op, v in zip(ORIGIN_OPS, [*tip[:3, 3].tolist(), yaw, pitch, roll])]
     order = tuple(f"d{sym}{j + 1}" for sym in symbols for j in range(urdf.n_joints))
     return Chain(name or urdf.name, tuple(steps), order, "urdf", tuple(urdf.joint_names))

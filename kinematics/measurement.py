@@ -253,30 +253,49 @@ class PositionModel:
         """The model of a subset of the poses (``rows``: index or slice)."""
         return PositionModel(self.poses.subset(rows), self.measured[rows])
 
+    def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`residuals` and :meth:`jacobian` (the position model has no cheaper joint pass)."""
+        return self.residuals(x), self.jacobian(x)
+
     def residual_rows(self, rows: torch.Tensor) -> ResidualRows:
         """The model of a subset of the residual rows, ``rows: (k,)`` into the ``3N`` (pose-major): what
         :meth:`optimizers.Problem.restricted` needs for filters that update one measurement at a time."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
-        return ResidualRows(self.subset(rows // 3), rows % 3)
+        return ResidualRows.of(self, rows, 3)
 
 
 @dataclass(frozen=True)
 class ResidualRows:
-    """Some residual rows of a :class:`PositionModel`: component ``components[j]`` (0 x, 1 y, 2 z) of pose
-    ``j`` of ``model`` (``components: (k,)``, one per pose of ``model``)."""
+    """Some residual rows of a model with ``per_pose`` residuals per pose (:class:`PositionModel`: x, y, z;
+    :class:`PoseModel`: and the weighted rotation vector): component ``components[j]`` of pose ``j`` of ``model``
+    (``components: (k,)``, one per pose of ``model``)."""
 
-    model: PositionModel
+    model: PositionModel | PoseModel
     components: torch.Tensor
+    per_pose: int
+
+    @classmethod
+    def of(cls, model: PositionModel | PoseModel, rows: torch.Tensor, per_pose: int) -> ResidualRows:
+        """Rows ``rows: (k,)`` into the model's ``per_pose·N`` (pose-major)."""
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        return cls(model.subset(rows // per_pose), rows % per_pose, per_pose)
+
+    def _pick(self, values: torch.Tensor) -> torch.Tensor:
+        """``(B, per_pose·k[, p])`` → ``(B, k[, p])``: each pose's chosen component."""
+        grouped = values.reshape(values.shape[0], -1, self.per_pose, *values.shape[2:])  # (B, k, per_pose[, p])
+        return grouped[:, torch.arange(len(self.components)), self.components]
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, k)`` mm."""
-        r = self.model.residuals(x).reshape(x.shape[0], -1, 3)  # (B, k, 3)
-        return r[:, torch.arange(len(self.components)), self.components]
+        return self._pick(self.model.residuals(x))
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, k, p)``."""
-        j = self.model.jacobian(x).reshape(x.shape[0], -1, 3, x.shape[-1])  # (B, k, 3, p)
-        return j[:, torch.arange(len(self.components)), self.components]
+        return self._pick(self.model.jacobian(x))
+
+    def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both, through the model's :meth:`linearize`."""
+        r, jac = self.model.linearize(x)
+        return self._pick(r), self._pick(jac)
 
 
 ORIENTATION_MM_PER_RAD = 100.0
@@ -354,15 +373,28 @@ class PoseModel:
         outs = map_chunks(lambda xc: chain_pose_jacobian(robot, self.poses, xc), x[:, :p],
                           len(self.poses) * (len(robot.steps) + 2 * p) * 12, JACOBIAN_CHUNK_ELEMENTS)
         tip, dp, rotation, angular = outs  # (B, N, 3), (B, N, 3, p), (B, N, 3, 3), (B, N, 3, p)
-        phi = rotation_log(rotation @ self.rotations.transpose(-1, -2))  # (B, N, 3)
+        r, phi = self._residuals(tip, rotation)
         dphi = inverse_left_jacobian(phi) @ angular  # (B, N, 3, p)
-        r = torch.cat([tip - self.measured, self.mm_per_rad * phi], dim=-1)  # (B, N, 6)
         jac = torch.cat([dp, self.mm_per_rad * dphi], dim=-2)  # (B, N, 6, p)
-        return r.reshape(x.shape[0], -1), jac.reshape(x.shape[0], -1, p)
+        return r, jac.reshape(x.shape[0], -1, p)
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (B, p)`` → ``(B, 6N)``: x, y, z (mm) then the weighted rotation vector of each pose in turn."""
-        return self.linearize(x)[0]
+        """``x: (B, p)`` → ``(B, 6N)``: x, y, z (mm) then the weighted rotation vector of each pose in turn (the
+        forward pass only: no derivatives for the population methods to pay for)."""
+        from kinematics.chain import chain_frame
+
+        robot, p = self.poses.robot, self.layout.n_kinematic
+        assert not isinstance(robot, DHTable)  # __post_init__
+        tip, rotation = map_chunks(lambda xc: chain_frame(robot, self.poses, xc), x[:, :p],
+                                   len(self.poses) * len(robot.steps) * 12)
+        return self._residuals(tip, rotation)[0]
+
+    def _residuals(self, tip: torch.Tensor, rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tool points ``(B, N, 3)`` and frames ``(B, N, 3, 3)`` → residuals ``(B, 6N)`` and the unweighted
+        rotation vectors ``(B, N, 3)``."""
+        phi = rotation_log(rotation @ self.rotations.transpose(-1, -2))  # (B, N, 3)
+        r = torch.cat([tip - self.measured, self.mm_per_rad * phi], dim=-1)  # (B, N, 6)
+        return r.reshape(tip.shape[0], -1), phi
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, 6N, p)``, closed form."""
@@ -371,29 +403,6 @@ class PoseModel:
     def subset(self, rows) -> PoseModel:
         return PoseModel(self.poses.subset(rows), self.measured[rows], self.rotations[rows], self.mm_per_rad)
 
-    def residual_rows(self, rows: torch.Tensor) -> PoseRows:
+    def residual_rows(self, rows: torch.Tensor) -> ResidualRows:
         """The model of residual rows ``rows: (k,)`` into the ``6N`` (for the filters' row updates)."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
-        return PoseRows(self.subset(rows // 6), rows % 6)
-
-
-@dataclass(frozen=True)
-class PoseRows:
-    """Some residual rows of a :class:`PoseModel`: component ``components[j]`` (0–2 position, 3–5 orientation) of
-    pose ``j`` of ``model``."""
-
-    model: PoseModel
-    components: torch.Tensor
-
-    def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        r, j = self.model.linearize(x)
-        pick = torch.arange(len(self.components))
-        r = r.reshape(x.shape[0], -1, 6)[:, pick, self.components]  # (B, k)
-        j = j.reshape(x.shape[0], -1, 6, j.shape[-1])[:, pick, self.components]  # (B, k, p)
-        return r, j
-
-    def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        return self.linearize(x)[0]
-
-    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
-        return self.linearize(x)[1]
+        return ResidualRows.of(self, rows, 6)

@@ -81,10 +81,10 @@ def simulate_rotations(robot, q: torch.Tensor, truth: Truth, noise_rad: float,
     :class:`kinematics.chain.Chain`), each turned by a random rotation vector of ``N(0, noise_rad)`` per axis."""
     from scipy.spatial.transform import Rotation
 
-    from kinematics.chain import chain_pose_jacobian
+    from kinematics.chain import chain_frame
 
     poses = PoseSet.from_angles(robot, q)
-    rotation = chain_pose_jacobian(robot, poses, truth.x[None, : len(robot.order)])[2][0]  # (N, 3, 3)
+    rotation = chain_frame(robot, poses, truth.x[None, : len(robot.order)])[1][0]  # (N, 3, 3)
     noise = noise_rad * torch.randn(len(q), 3, generator=generator, dtype=torch.float64)
     return torch.from_numpy(Rotation.from_rotvec(noise.numpy()).as_matrix()) @ rotation
 

@@ -48,7 +48,7 @@ from typing import NamedTuple
 
 import torch
 
-from kinematics.chain import chain_origins
+from kinematics.chain import chain_origins, rpy
 from kinematics.robot import DHTable
 
 MM_PER_M = 1000.0
@@ -116,11 +116,8 @@ def _link_transform(robot: DHTable, i: int) -> tuple[tuple[float, float, float],
 def _pose(matrix: torch.Tensor) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """A ``(4, 4)`` transform (translation mm) as URDF ``xyz`` (m) and ``rpy`` (scipy's extrinsic ``xyz``
     Euler angles: ``R = Rz(yaw) Ry(pitch) Rx(roll)``)."""
-    from scipy.spatial.transform import Rotation
-
-    roll, pitch, yaw = Rotation.from_matrix(matrix[:3, :3].numpy()).as_euler("xyz")
     x, y, z = (float(v) / MM_PER_M for v in matrix[:3, 3])
-    return (x, y, z), (float(roll), float(pitch), float(yaw))
+    return (x, y, z), rpy(matrix[:3, :3])
 
 
 def _numbers(values: tuple[float, ...]) -> str:

@@ -283,9 +283,10 @@ def _add_model_argument(parser: argparse.ArgumentParser) -> None:
                         help="the measurement model: 'cable' (default, paper eq. 1, or the scenario's) or "
                              "'cable+<extension>[+...]' "
                              "with extensions tool, group (an encoder zero per session), drift, scale, compliance; "
-                             "'calbench diagnose' says which the data need; or 'position', a laser tracker's x, y, z "
-                             "(a file with x, y, z and no L; with a DH --robot the tracker's frame and the reflector, "
-                             "nominally at the flange, are identified with the geometry)")
+                             "'calbench diagnose' says which the data need; 'position', a laser tracker's x, y, z "
+                             "(a file with x, y, z and no L); or 'pose', those and the tool's orientation (columns "
+                             "qw, qx, qy, qz). With --robot the tracker's frame and the reflector, nominally at the "
+                             "flange, are identified with the geometry")
 
 
 def parameter_selection(args: argparse.Namespace):

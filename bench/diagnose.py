@@ -198,9 +198,7 @@ def structure_tests(dataset: Dataset, r: np.ndarray) -> list[StructureTest]:
     for j in range(angles.shape[1]):
         rho, p = stats.spearmanr(angles[:, j], r)
         out.append(StructureTest(f"q{j + 1}", "Spearman ρ", float(rho), float(p), ""))
-    if dataset.lengths is None:
-        raise ValueError(f"data set {dataset.name!r} holds tracker positions: 'calbench diagnose' tests the "
-                         f"cable model")
+    assert dataset.lengths is not None  # diagnose() refuses tracker data
     rho, p = stats.spearmanr(dataset.lengths.numpy(), r)
     out.append(StructureTest("L", "Spearman ρ", float(rho), float(p), ""))
     if dataset.groups:

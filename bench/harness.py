@@ -48,6 +48,7 @@ from bench.selection import ParameterSelection, fixed_names
 from kinematics import DHTable, PoseSet, positions
 from kinematics.extensions import BASE_MODEL, parse_model
 from kinematics.identifiability import model_identifiability
+from kinematics.measurement import BASE_FRAME
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
 from optimizers.run import CellLimits, Outcome, run_one
@@ -220,7 +221,7 @@ def start_message(dataset: Dataset, setup: CaseSetup) -> str:
     kinematics = "nominal DH" if isinstance(robot, DHTable) else f"nominal {robot.parameterisation} chain"
     if setup.train.layout.with_anchor:
         return f"{kinematics}, anchor fitted on the training set"
-    fitted = "tracker frame fitted" if "base_x" in setup.train.layout.names else "nothing fitted"
+    fitted = "tracker frame fitted" if BASE_FRAME[0] in setup.train.layout.names else "nothing fitted"
     return f"{kinematics}, {fitted} on the training set"
 
 

@@ -372,11 +372,9 @@ def identifiability_section(run: Run) -> str:
         return f"{format(values.median(), fmt)} (median; {format(values.min(), fmt)}–{format(values.max(), fmt)})"
 
     parameters = list(dict.fromkeys(ident["parameter"]))
-    before = run.records.loc[run.records["method"] == BEFORE, "message"]
-    start_point = before.iloc[0] if len(before) else "nominal DH, anchor fitted on the training set"
     lines = [f"The {run.env.get('model', 'cable')} model's Jacobian on each case's training rows (`identify.csv`; QR "
              f"with column pivoting, columns scaled by the bounds, `kinematics.identifiability`): at the start "
-             f"({start_point}) "
+             f"({baseline(run.records)}) "
              f"rank {spread(start, 'rank', 'g')} of {len(parameters)} parameters, condition number "
              f"{spread(start, 'condition', '.3g')}, O1 {spread(start, 'o1', '.3g')}, O3 {spread(start, 'o3', '.3g')} "
              f"mm; at the reference optimum rank {spread(optimum, 'rank', 'g')}, condition number "
@@ -416,8 +414,8 @@ def on_paper_robot(run: Run) -> bool:
             and run.env.get("model", "cable").startswith("cable"))
 
 
-def _baseline(records: pd.DataFrame) -> str:
-    """What the "Before" rows are (their record's message; older runs: the DH cable baseline)."""
+def baseline(records: pd.DataFrame) -> str:
+    """What the "Before" rows are: their record's message (the DH cable baseline for a run without them)."""
     before = records.loc[records["method"] == BEFORE, "message"]
     return str(before.iloc[0]) if len(before) else "nominal DH with the anchor fitted on the training set"
 
@@ -457,7 +455,7 @@ def protocol(run: Run) -> str:
         f"Stop rule (Tables 5–7): {_rule_sentence(stop)}",
         f"Parameters: {selection.sentence()}" + ("" if selection.is_all else
                                                  " (the `fixed` column of params.csv lists them per case)"),
-        f"Methods: {', '.join(methods)}; baseline \"Before\": {_baseline(records)}",
+        f"Methods: {', '.join(methods)}; baseline \"Before\": {baseline(records)}",
         f"Seed {env.get('seed', '?')}; {env.get('threads', '?')} thread(s) on {env.get('platform', '?')}; "
         f"commit `{env.get('commit', '?')}`; "
         f"started {env.get('started', '?')}; {number(env.get('seconds', float('nan')), 1)} s in all",

@@ -80,17 +80,12 @@ class Scenario:
         :class:`kinematics.DHTable` for plain standard DH, else a :class:`kinematics.chain.Chain` with the
         base frame and tool point groups where the scenario has them."""
         from kinematics import DHTable, robot_from_spec
-        from kinematics.chain import dh_chain, mdh_chain, parameterise
+        from kinematics.chain import parameterise
 
         robot = robot_from_spec(self.robot)
-        kind = parameterisation or self.parameterisation
         if not isinstance(robot, DHTable):
             return robot  # a URDF chain: its joint origins are the parameterisation
-        if not (self.base_frame or self.tool_point_mm is not None):
-            return parameterise(robot, kind)
-        if kind == "mdh":
-            return mdh_chain(robot, base=self.base_frame, tool=self.tool_point_mm)
-        return dh_chain(robot, hayati=kind == "hayati", base=self.base_frame, tool=self.tool_point_mm)
+        return parameterise(robot, parameterisation or self.parameterisation, self.base_frame, self.tool_point_mm)
 
     def path(self) -> Path | None:
         """The data file (``None`` for synthetic data); raises :class:`ScenarioError` when it is not found."""
@@ -215,7 +210,7 @@ def select(text: str) -> list[Scenario]:
     return [lookup(n) for n in names]
 
 
-for _scenario in (
+BUILT_INS = (
     Scenario("robotcali-new", "RobotCali-new: the paper's IRB 120 cable data, 1042 rows, 51 sessions",
              data="robotcali/RobotCali-new.xlsx",
              sha256="724dbbeb90f6469dc1ce9273618df3326a0791aa8a118c79c3c8e59dcf83d7aa"),
@@ -244,5 +239,7 @@ for _scenario in (
     Scenario("arm7-urdf", "synthetic 7-joint arm read from a URDF (joint origins as parameters), cable noise "
              "0.05 mm", robot="arm7", parameterisation="urdf", joint_ranges_deg=ARM7_RANGES_DEG,
              anchor_mm=ARM7_PORT_MM),
-):
+)
+"""The scenarios calbench ships (plug-ins add theirs through the entry points)."""
+for _scenario in BUILT_INS:
     register_scenario(_scenario)

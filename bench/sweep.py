@@ -318,15 +318,14 @@ def load_sweep(path: str | Path) -> SweepSpec:
         raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)}; a sweep file takes {', '.join(sorted(KEYS))}")
     base = path.parent
     from kinematics import robot_from_spec
-    from kinematics.robot import PRESETS, URDF_PRESETS
+    from kinematics.robot import PRESETS, URDF_PRESETS, is_preset
 
     robot_spec = doc.get("robot", "irb120")
     if not isinstance(robot_spec, str):
         raise SweepError(f"{_where(path, 'robot')} takes a preset ({', '.join(sorted({*PRESETS, *URDF_PRESETS}))}), "
                          f"a DH table file or a URDF, got {robot_spec!r}")
     robot_path = None
-    preset = robot_spec.lower().replace(" ", "").replace("-", "")
-    if preset not in PRESETS and robot_spec.lower() not in URDF_PRESETS:
+    if not is_preset(robot_spec):
         robot_path = str((base / robot_spec).resolve())
     try:
         robot = robot_from_spec(robot_path or robot_spec)

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import torch
 
-from kinematics.chain import parameterise
+from kinematics import chain
 from kinematics.fk import PoseSet
 from kinematics.jacobian import batched_jacobian
 from kinematics.measurement import CableModel
@@ -124,7 +124,7 @@ def measure_throughput(
         torch.set_num_threads(previous_threads)
 
 
-PARAMETERISATIONS = ("dh", "mdh", "hayati", "urdf")
+PARAMETERISATIONS = (*chain.PARAMETERISATIONS, "urdf")
 
 
 def parameterised_irb120(parameterisation: str):
@@ -133,14 +133,11 @@ def parameterised_irb120(parameterisation: str):
         import tempfile
         from pathlib import Path
 
-        from kinematics.chain import urdf_chain
         from kinematics.urdf import read_urdf, write_urdf
 
         with tempfile.TemporaryDirectory() as folder:
-            return urdf_chain(read_urdf(write_urdf(IRB120, Path(folder) / "irb120.urdf")))
-    if parameterisation not in PARAMETERISATIONS:
-        raise ValueError(f"unknown parameterisation {parameterisation!r} (expected {', '.join(PARAMETERISATIONS)})")
-    return parameterise(IRB120, parameterisation)
+            return chain.urdf_chain(read_urdf(write_urdf(IRB120, Path(folder) / "irb120.urdf")))
+    return chain.parameterise(IRB120, parameterisation)  # refuses an unknown one
 
 
 def _ceiling(model: CableModel, x: torch.Tensor, kernel_seconds: float, repeats: int, min_seconds: float) -> dict:

@@ -370,14 +370,16 @@ def with_frames(robot: DHTable | Chain, tool: tuple[float, float, float] = (0.0,
     return replace(robot, steps=(*head, *robot.steps, *tail), order=(*robot.order, *extra))
 
 
-def parameterise(table: DHTable, parameterisation: str) -> DHTable | Chain:
-    """The robot a scenario calibrates: the table itself for ``dh`` (the fused kernel), else its chain."""
-    if parameterisation == "dh":
+def parameterise(table: DHTable, parameterisation: str, base: bool = False,
+                 tool: tuple[float, float, float] | None = None) -> DHTable | Chain:
+    """The robot a scenario calibrates: the table itself for plain ``dh`` (the fused kernel), else its chain,
+    with the base and tool groups of :func:`dh_chain` when asked for."""
+    if parameterisation == "dh" and not base and tool is None:
         return table
+    if parameterisation in ("dh", "hayati"):
+        return dh_chain(table, hayati=parameterisation == "hayati", base=base, tool=tool)
     if parameterisation == "mdh":
-        return mdh_chain(table)
-    if parameterisation == "hayati":
-        return dh_chain(table, hayati=True)
+        return mdh_chain(table, base=base, tool=tool)
     raise ValueError(f"unknown parameterisation {parameterisation!r} (expected {', '.join(PARAMETERISATIONS)})")
 
 

@@ -35,12 +35,12 @@ def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
     report.md from the raw files."""
     import json
 
-    from bench.scenarios import scenarios
+    from bench.scenarios import BUILT_INS
     from bench.suite import build_suite_report
 
     committed = REFERENCE / "suite"
     manifest = json.loads((committed / "suite.json").read_text())
-    assert manifest["scenarios"] == list(scenarios()) and manifest["skipped"] == {}
+    assert manifest["scenarios"] == [s.name for s in BUILT_INS] and manifest["skipped"] == {}
     shutil.copy(committed / "suite.json", tmp_path / "suite.json")
     for name in manifest["scenarios"]:
         (tmp_path / name).mkdir()

@@ -315,7 +315,13 @@ def _columns(header: list, where: str, robot: DHTable) -> dict[str, int]:
         raise DataError(f"{where}: joint column(s) {', '.join(foreign)}, but robot {robot.name!r} has {robot.n_joints} "
                         f"joints (q1..q{robot.n_joints}); give the robot the data was measured on (--robot)")
     used = needed + (["x", "y", "z"] if all(c in positions for c in ("x", "y", "z")) else [])
-    if tracker and all(c in positions for c in QUATERNION_COLUMNS):
+    quaternion = [c for c in QUATERNION_COLUMNS if c in positions]
+    if quaternion and (len(quaternion) < len(QUATERNION_COLUMNS) or not tracker):
+        missing = [c for c in QUATERNION_COLUMNS if c not in positions]
+        why = f"missing {', '.join(missing)}" if missing else "a cable file (it has L) takes no orientations"
+        raise DataError(f"{where}: orientation column(s) {', '.join(quaternion)}, but {why} (an orientation is the "
+                        f"unit quaternion qw, qx, qy, qz beside a tracker's x, y, z)")
+    if quaternion:
         used += list(QUATERNION_COLUMNS)
     group = [c for c in GROUP_COLUMNS if c in positions]
     if len(group) > 1:

@@ -102,6 +102,19 @@ def test_a_pose_file_supports_the_pose_and_the_position_model(tmp_path):
     assert residuals.groupby(["method", "case"])["sample"].value_counts().eq(6).all()
 
 
+def test_orientation_columns_without_their_partners_are_refused(tmp_path):
+    """Part of a quaternion, or orientations in a cable file, is an error naming the columns, never silently
+    read as a position-only file."""
+    path, _ = pose_file(tmp_path, rows=20)
+    table = pd.read_csv(path)
+    table.drop(columns=["qz"]).to_csv(path, index=False)
+    with pytest.raises(DataError, match=r"pose.csv: orientation column\(s\) qw, qx, qy, but missing qz"):
+        load_table(path, robot=AD_HOC)
+    table.assign(L=1000.0).to_csv(path, index=False)
+    with pytest.raises(DataError, match=r"a cable file \(it has L\) takes no orientations"):
+        load_table(path, robot=AD_HOC)
+
+
 def test_a_quaternion_that_is_not_unit_is_refused_with_its_row(tmp_path):
     path, _ = pose_file(tmp_path, rows=20, quaternion_scale=1.01)
     with pytest.raises(DataError, match=r"pose.csv, row 2, columns qw, qx, qy, qz: the orientation is no unit "

@@ -11,8 +11,10 @@ Both expose ``layout`` (names, kinds, bounds), ``residuals(x: (B, p)) -> (B, m)`
 and ``jacobian(x: (B, p)) -> (B, m, p)``, the latter in closed form from
 :func:`kinematics.fk.flange_jacobian` (``torch.func`` autodiff,
 :func:`kinematics.jacobian.batched_jacobian`, is the cross-check in the tests).
-The cable residuals, the hot loop of the population methods, run through
-:data:`CABLE_RESIDUALS` (eager or compiled, :mod:`kinematics.compiled`).
+The cable residuals of a DH arm, the hot loop of the population methods, run in C where they can
+(:func:`kinematics.native.cable_residuals`, bit for bit the eager kernel), else through
+:data:`CABLE_RESIDUALS` (eager or compiled, :mod:`kinematics.compiled`); the extended Kalman filter's row
+loop likewise (:meth:`CableModel.filter_pass`).
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ from dataclasses import dataclass, field
 
 import torch
 
-from kinematics.compiled import COMPILE_MODES, LazyCompiled
+from kinematics import native
+from kinematics.compiled import COMPILE_MODES, LazyCompiled, compile_mode
 from kinematics.fk import (
     JACOBIAN_CHUNK_ELEMENTS,
     CandidateTerms,
     PoseSet,
+    _deviation_base,
     flange_components,
     flange_jacobian,
     flange_kernel,
@@ -68,7 +72,8 @@ class CableModel:
 
     ``poses``: N joint configurations; ``lengths: (N,)`` measured cable lengths, mm;
     ``compile_mode``: ``"auto"``, ``"on"`` or ``"off"`` for :data:`CABLE_RESIDUALS`,
-    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.compiled`).
+    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.compiled`). Except under ``"on"``,
+    a DH arm's residuals run in C where :func:`kinematics.native.plain` allows it.
     """
 
     poses: PoseSet
@@ -86,9 +91,13 @@ class CableModel:
         object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=True))
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (B, p)`` → ``(B, N)`` mm: compiled in one call, or eagerly in row blocks of
-        bounded size (:func:`kinematics.fk.map_chunks`)."""
+        """``x: (B, p)`` → ``(B, N)`` mm: in C (the same roundings), compiled in one call, or eagerly in row
+        blocks of bounded size (:func:`kinematics.fk.map_chunks`)."""
         robot, n_kinematic, n_poses = self.poses.robot, self.layout.n_kinematic, len(self.poses)
+        if self._native(x):
+            assert isinstance(robot, DHTable)
+            return native.cable_residuals(_deviation_base(robot, x.dtype), self.poses.cos_theta,
+                                          self.poses.sin_theta, self.lengths, x)
         if not isinstance(robot, DHTable):  # a chain (kinematics.chain): its own element-wise kernel
             px, py, pz = flange_components(self.poses, x)  # (B, N) each
             anchor = x[:, n_kinematic:]
@@ -102,6 +111,25 @@ class CableModel:
         if CABLE_RESIDUALS.wants_compiled(x.shape[0], n_poses, self.compile_mode):
             return block(x, CABLE_RESIDUALS.compiled)  # one fused loop: no temporaries to bound
         return map_chunks(lambda xb: block(xb, cable_kernel), x, n_poses)
+
+    def _native(self, x: torch.Tensor) -> bool:
+        """Whether the C paths (:mod:`kinematics.native`) take this model at ``x``: a DH arm, plain float64
+        tensors, and no ``torch.compile`` asked for."""
+        return (isinstance(self.poses.robot, DHTable) and (self.compile_mode or compile_mode()) != "on"
+                and native.plain(x, self.lengths, self.poses.cos_theta))
+
+    def filter_pass(self, x: torch.Tensor, cov: torch.Tensor, process_cov: torch.Tensor, noise_var: float,
+                    lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int] | None:
+        """One extended-Kalman pass over every row in C (:func:`kinematics.native.ekf_cable_pass`, bit for bit
+        :func:`optimizers.methods.ekf.filter_pass` over :meth:`subset` rows): ``x: (p,)``, ``cov, process_cov:
+        (p, p)``, bounds ``(p,)`` → ``(x, cov, rows updated)``; ``None`` where the C path does not apply."""
+        if not self._native(x) or not native.plain(cov, process_cov, lower, upper):
+            return None
+        assert isinstance(self.poses.robot, DHTable)
+        x, cov = native.ekf_cable_pass(_deviation_base(self.poses.robot, x.dtype), self.poses.cos_theta,
+                                       self.poses.sin_theta, self.lengths, x, cov, process_cov, noise_var, lower,
+                                       upper)
+        return x, cov, len(self.poses)
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, N, p)``, closed form.

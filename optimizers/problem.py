@@ -52,7 +52,9 @@ class Problem:
     ``linearize_fn: (B, p) -> ((B, m), (B, m, p))`` gives both at once where the model can
     do so cheaper (:meth:`linearize`). ``restrict_fn(rows: (k,) long) -> (residual_fn,
     jacobian_fn, linearize_fn)`` gives the functions of a subset of the residual rows (for
-    filters that update one measurement at a time); :meth:`restricted` uses it. Only
+    filters that update one measurement at a time); :meth:`restricted` uses it.
+    ``filter_pass_fn(x, cov, process_cov, noise_var, lower, upper) -> (x, cov, rows) | None`` is the model's own
+    extended-Kalman pass over all its residual rows (:meth:`filter_pass`), where it has one. Only
     ``counts`` changes: it counts the evaluations.
     """
 
@@ -66,6 +68,7 @@ class Problem:
     restrict_fn: Callable[[Tensor], tuple[Callable, Callable | None, Callable | None]] | None = None
     linearize_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
     counts: EvaluationCounts = field(default_factory=EvaluationCounts)
+    filter_pass_fn: Callable[..., tuple[Tensor, Tensor, int] | None] | None = None
 
     def __post_init__(self) -> None:
         p = len(self.names)
@@ -137,7 +140,27 @@ class Problem:
         else:
             residual_fn, jacobian_fn, linearize_fn = self.restrict_fn(rows)
         return replace(self, residual_fn=residual_fn, jacobian_fn=jacobian_fn, linearize_fn=linearize_fn,
-                       restrict_fn=None)
+                       restrict_fn=None, filter_pass_fn=None)
+
+    def filter_pass(self, x: Tensor, cov: Tensor, process_cov: Tensor,
+                    noise_var: float) -> tuple[Tensor, Tensor] | None:
+        """One pass of an extended Kalman filter over every residual row in order, by the model itself
+        (``x: (p,)``, ``cov, process_cov: (p, p)``): per row ``P ← P + Q``, the row's residual and Jacobian at
+        the current state, the Joseph-form update with variance ``noise_var``, the projection onto the box.
+        ``None`` when the model has no such pass (a filter then loops over :meth:`restricted` rows, which is
+        what the model's pass computes, bit for bit: :mod:`kinematics.native`). Counted as one linearisation
+        per row, as that loop is."""
+        if self.filter_pass_fn is None:
+            return None
+        out = self.filter_pass_fn(x, cov, process_cov, noise_var, self.lower, self.upper)
+        if out is None:
+            return None
+        x, cov, rows = out
+        self.counts.residuals += rows
+        self.counts.poses += rows
+        self.counts.jacobians += rows
+        self.counts.jacobian_rows += rows
+        return x, cov
 
     @classmethod
     def from_model(cls, model, x0: Tensor) -> Problem:
@@ -152,7 +175,7 @@ class Problem:
             return sub.residuals, sub.jacobian, getattr(sub, "linearize", None)
 
         return cls(model.layout.names, model.layout.kinds, lower, upper, x0, model.residuals, model.jacobian, restrict,
-                   getattr(model, "linearize", None))
+                   getattr(model, "linearize", None), filter_pass_fn=getattr(model, "filter_pass", None))
 
     def masked(self, mask: ParameterMask) -> Problem:
         """The problem over the free parameters of ``mask`` alone, the fixed ones held at their

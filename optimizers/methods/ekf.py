@@ -129,13 +129,18 @@ class ExtendedKalmanFilter:
         x = problem.clip(x0)
         r = problem.residuals(x[None])[0]  # (m,)
         progress = Progress(problem, stop, x, float(r.square().mean()))
-        rows = [problem.restricted(torch.tensor([i])) for i in range(r.shape[0])]
+        rows: list[Problem] = []  # the single-row problems, made only if the model has no pass of its own
         cov = self.initial_covariance(problem)
         process_cov = self.process_covariance(problem)
         loss = progress.best_loss
         while True:
             noise_var = max(self.measurement_sigma**2, loss) if self.adaptive_noise else self.measurement_sigma**2
-            x, cov = filter_pass(rows, x, cov, process_cov, noise_var, problem.clip)
+            native = problem.filter_pass(x, cov, process_cov, noise_var)  # the model's own row loop (C), if any
+            if native is not None:
+                x, cov = native
+            else:
+                rows = rows or [problem.restricted(torch.tensor([i])) for i in range(r.shape[0])]
+                x, cov = filter_pass(rows, x, cov, process_cov, noise_var, problem.clip)
             loss = float(problem.loss(x[None])[0])
             if progress.record(x, loss):
                 break

@@ -1,0 +1,422 @@
+"""Native row paths: C compiled on first use, bit for bit the roundings of the torch kernels they replace.
+
+Two hot paths of ``calbench table`` are torch call overhead, not arithmetic: the cable kernel at paper
+sizes (``B = 200`` candidates × ``N = 96`` poses, a few hundred small element-wise kernels per call) and the
+extended Kalman filter's row update (one residual, its Jacobian and the 27 × 27 Joseph update per
+measurement, some sixty torch calls). This module does each in one C call:
+
+* :func:`cable_residuals` is :func:`kinematics.measurement.cable_kernel` on a DH table
+  (:func:`kinematics.fk.flange_kernel`, then ``||P − P_E|| − L``);
+* :func:`ekf_cable_pass` is one pass of :func:`optimizers.methods.ekf.filter_pass` over the rows of a
+  cable model: per row ``P ← P + Q``, :meth:`kinematics.measurement.CableModel.linearize` of the one pose
+  (the frames of :func:`kinematics.fk.flange_jacobian`), :func:`optimizers.methods.ekf.kalman_update`
+  and the projection onto the box.
+
+**Bit for bit, not to rounding.** The EKF-ICMA-ES cascade hands the filter's estimate to CMA-ES, which
+is chaotic in its start (a 1e-11 change of the start moves its final RMSE by 0.1 mm), so a row path that
+only agrees to rounding would change the records. The C code therefore performs torch's own operations in
+torch's own order, established operation by operation (``tests/test_native.py`` checks each against torch
+on random inputs, and the whole pass against the torch loop):
+
+* element-wise ``+ − × ÷ √`` are correctly rounded in both; ``addcmul_`` is a fused multiply-add in torch's
+  vectorised CPU kernels (``a·b`` then ``fma(±c, d, ·)``), and so is each term of ``torch.linalg.cross``
+  (``fma(a₁, b₂, −a₂b₁)``) and the squares of ``torch.linalg.vector_norm`` (``fma(x₂, x₂, fma(x₁, x₁, x₀²))``);
+  everything else is compiled with ``-ffp-contract=off``, so the compiler fuses nothing of its own;
+* the 3 × 3 products of the chain are torch's small-matrix ``bmm`` loop (``acc = 0; acc += a·b`` in ``k``
+  order), the cumulative sum of the steps starts from 0;
+* ``cos``, ``sin`` and ``sqrt`` of a double tensor are MKL's ``vmdCos``/``vmdSin``/``vmdSqrt`` in high-accuracy
+  mode (not correctly rounded: ``sqrt`` is not the instruction; ``torch.linalg.vector_norm``'s is), the 27 × 27
+  products MKL's ``dgemm_`` with the transposes and strides torch's ``addmm`` passes, and a 1 × 1
+  ``torch.linalg.solve`` multiplies by the reciprocal (MKL's ``getrs``): the C code calls the very same
+  MKL entry points, which torch's own library exports (:func:`torch_symbols`).
+
+So the native path exists where torch runs on MKL (the x86-64 wheels); elsewhere, without a C compiler, or
+with ``CALBENCH_NATIVE=off``, the callers keep the torch path (and say so in ``calbench throughput``).
+
+:func:`compile_library` builds a source with ``$CC`` (else ``cc``, else ``gcc``) into the cache folder
+(:func:`cache_directory`), keyed by the source, the flags and the compiler, so a fresh process pays only
+the ``dlopen`` (milliseconds) once the library exists; a cold build takes about half a second.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+
+def cache_directory() -> Path | None:
+    """``$CALBENCH_CACHE``, else ``~/.cache/calbench``; ``None`` when the variable says ``off``, ``0`` or ``none``."""
+    setting = os.environ.get("CALBENCH_CACHE", "")
+    if setting.lower() in ("off", "0", "none"):
+        return None
+    return Path(setting) if setting else Path.home() / ".cache" / "calbench"
+
+
+def native_enabled() -> bool:
+    """The native paths are used unless ``CALBENCH_NATIVE`` is ``off``, ``0`` or ``none``."""
+    return os.environ.get("CALBENCH_NATIVE", "").lower() not in ("off", "0", "none")
+
+
+def compiler() -> str | None:
+    """The C compiler: ``$CC``, else ``cc``, else ``gcc`` (``None`` when there is none)."""
+    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+
+
+_LIBRARIES: dict[str, tuple[ctypes.CDLL | None, str]] = {}
+
+
+def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[ctypes.CDLL | None, str]:
+    """The shared library of ``source`` built with ``flags`` (once per process, cached on disk), and ``""``;
+    or ``None`` and why not."""
+    if name in _LIBRARIES:
+        return _LIBRARIES[name]
+    cc = compiler()
+    if cc is None:
+        _LIBRARIES[name] = (None, "no C compiler (set CC)")
+        return _LIBRARIES[name]
+    key = hashlib.sha256((source + " ".join(flags) + cc).encode()).hexdigest()[:16]
+    target = (cache_directory() or Path(tempfile.gettempdir())) / "native" / f"{name}-{key}.so"
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only home: build where temporary files go
+        target = Path(tempfile.gettempdir()) / "calbench-native" / f"{name}-{key}.so"
+        target.parent.mkdir(parents=True, exist_ok=True)
+    if not target.is_file():
+        with tempfile.TemporaryDirectory() as work:
+            path = Path(work) / f"{name}.c"
+            path.write_text(source)
+            built = Path(work) / f"{name}.so"
+            done = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(built), str(path), "-lm"],
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                _LIBRARIES[name] = (None, f"the C compiler failed: {done.stderr.strip()[:200]}")
+                return _LIBRARIES[name]
+            os.replace(built, target)  # atomic: a concurrent build leaves one complete file
+    _LIBRARIES[name] = (ctypes.CDLL(str(target)), "")
+    return _LIBRARIES[name]
+
+
+TORCH_SYMBOLS = ("dgemm_", "vmdCos", "vmdSin", "vmdSqrt")
+"""The MKL entry points torch's CPU kernels use for a double ``mm`` and ``cos``/``sin``/``sqrt`` (module docstring)."""
+
+
+def torch_symbols() -> tuple[tuple[int, ...] | None, str]:
+    """The addresses of :data:`TORCH_SYMBOLS` in torch's own CPU library, and ``""``; or ``None`` and why not
+    (a torch built without MKL)."""
+    library_dir = Path(torch.__file__).parent / "lib"
+    candidates = sorted(library_dir.glob("libtorch_cpu.*"))
+    if not candidates:
+        return None, f"no libtorch_cpu in {library_dir}"
+    library = ctypes.CDLL(str(candidates[0]))
+    try:
+        return tuple(ctypes.cast(getattr(library, name), ctypes.c_void_p).value or 0 for name in TORCH_SYMBOLS), ""
+    except AttributeError as missing:
+        return None, f"torch's CPU library does not export MKL's {missing} (a torch without MKL)"
+
+
+SOURCE = r"""
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef void (*dgemm_fn)(const char *, const char *, const int *, const int *, const int *, const double *,
+                         const double *, const int *, const double *, const int *, const double *, double *,
+                         const int *);
+typedef void (*vml_fn)(int, const double *, double *, long long);
+/* VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE: the mode of torch's vml::vcos and vml::vsin */
+static const long long VML_MODE = 0x2 | 0x140000 | 0x100;
+
+/* The candidates' terms, as kinematics.fk.CandidateTerms: actual = x[:, :4n] + base, (B, 4n); cos and sin of
+   its alpha and dtheta columns, (B, 2n) each (alpha first). x: (B, stride). */
+static void candidate_terms(int n, long B, const double *x, long stride, const double *base, double *actual,
+                            double *angles, double *cosv, double *sinv, vml_fn vcos, vml_fn vsin) {
+    const int q = 4 * n, h = 2 * n;
+    for (long b = 0; b < B; ++b)
+        for (int j = 0; j < q; ++j) actual[b * q + j] = x[b * stride + j] + base[j];
+    for (long b = 0; b < B; ++b)
+        for (int j = 0; j < h; ++j) angles[b * h + j] = actual[b * q + h + j];
+    vcos((int)(B * h), angles, cosv, VML_MODE);
+    vsin((int)(B * h), angles, sinv, VML_MODE);
+}
+
+/* kinematics.measurement.cable_kernel on a DH table: out (B, N) = ||P - anchor|| - lengths.
+   x: (B, stride), DH deviations first and the anchor at column 4n; base: (4n,); cq, sq: (n, N);
+   work: >= 10nB + 3N doubles. Per candidate the point of every pose is pushed through one joint at a time
+   (kinematics.fk.flange_kernel), the pose loop innermost. */
+void cable_residuals(int n, long B, long N, const double *x, long stride, const double *base,
+                     const double *cq, const double *sq, const double *lengths, double *out, double *work,
+                     vml_fn vcos, vml_fn vsin, vml_fn vsqrt) {
+    const int q = 4 * n, h = 2 * n, last = n - 1;
+    double *actual = work, *angles = actual + q * B, *cosv = angles + h * B, *sinv = cosv + h * B;
+    double *restrict px = sinv + h * B, *restrict py = px + N, *restrict pz = py + N;
+    candidate_terms(n, B, x, stride, base, actual, angles, cosv, sinv, vcos, vsin);
+    for (long b = 0; b < B; ++b) {
+        const double *t = actual + b * q, *c = cosv + b * h, *s = sinv + b * h;
+        {
+            const double al = t[last], dl = t[n + last], cdl = c[n + last], sdl = s[n + last];
+            const double *restrict cqi = cq + last * N, *restrict sqi = sq + last * N;
+            for (long k = 0; k < N; ++k) {
+                const double ct = fma(-sqi[k], sdl, cqi[k] * cdl), st = fma(cqi[k], sdl, sqi[k] * cdl);
+                px[k] = al * ct;
+                py[k] = al * st;
+                pz[k] = dl;
+            }
+        }
+        for (int i = last - 1; i >= 0; --i) {
+            const double ai = t[i], di = t[n + i], cai = c[i], sai = s[i], cdi = c[n + i], sdi = s[n + i];
+            const double *restrict cqi = cq + i * N, *restrict sqi = sq + i * N;
+            for (long k = 0; k < N; ++k) {
+                const double ct = fma(-sqi[k], sdi, cqi[k] * cdi), st = fma(cqi[k], sdi, sqi[k] * cdi);
+                const double uy = fma(-pz[k], sai, py[k] * cai), uz = fma(pz[k], cai, py[k] * sai);
+                const double wx = px[k] + ai;
+                px[k] = fma(-st, uy, ct * wx);
+                py[k] = fma(ct, uy, st * wx);
+                pz[k] = uz + di;
+            }
+        }
+        const double ax = x[b * stride + q], ay = x[b * stride + q + 1], az = x[b * stride + q + 2];
+        double *restrict row = out + b * N;
+        for (long k = 0; k < N; ++k) {
+            const double dx = px[k] - ax, dy = py[k] - ay, dz = pz[k] - az;
+            row[k] = fma(dz, dz, fma(dy, dy, dx * dx));
+        }
+        vsqrt((int)N, row, px, VML_MODE);  /* torch's sqrt_ of a double tensor is MKL's, not the instruction */
+        for (long k = 0; k < N; ++k) row[k] = px[k] - lengths[k];
+    }
+}
+
+static void cross(const double *a, const double *b, double *r) {  /* torch.linalg.cross */
+    r[0] = fma(a[1], b[2], -(a[2] * b[1]));
+    r[1] = fma(a[2], b[0], -(a[0] * b[2]));
+    r[2] = fma(a[0], b[1], -(a[1] * b[0]));
+}
+
+/* CableModel.linearize of one pose (row `row` of cq, sq: (n, N)) at x: (p,), p = 4n + 3: the residual, and
+   its Jacobian into jac (p,). scratch: >= 37n doubles. */
+static double cable_row(int n, long N, long row, const double *x, const double *base, const double *cq,
+                        const double *sq, double length, double *jac, double *scratch, vml_fn vcos, vml_fn vsin) {
+    const int q = 4 * n, h = 2 * n;
+    double *actual = scratch, *angles = actual + q, *cosv = angles + h, *sinv = cosv + h;
+    double *frames = sinv + h;        /* R_1 .. R_n, row-major 3x3: (n, 9) */
+    double *origins = frames + 9 * n; /* o_1 .. o_n: (n, 3) */
+    double *steps = origins + 3 * n;  /* o_i - o_{i-1}: (n, 3) */
+    double *dp = steps + 3 * n;       /* columns x_i, z_{i-1}, dP/dalpha_i, dP/dtheta_i: (4n, 3) */
+    static const double eye[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+    candidate_terms(n, 1, x, 0, base, actual, angles, cosv, sinv, vcos, vsin);
+    double cum[3] = {0, 0, 0};
+    for (int i = 0; i < n; ++i) {
+        const double cqi = cq[i * N + row], sqi = sq[i * N + row];
+        const double ca = cosv[i], sa = sinv[i], cd = cosv[n + i], sd = sinv[n + i];
+        const double ct = fma(-sqi, sd, cqi * cd), st = fma(cqi, sd, sqi * cd);
+        const double rz_rx[9] = {ct, (-st) * ca, st * sa, st, ct * ca, (-ct) * sa, 0.0, sa, ca};
+        const double *previous = i == 0 ? eye : frames + 9 * (i - 1);
+        double *frame = frames + 9 * i;
+        if (i == 0) {
+            memcpy(frame, rz_rx, sizeof rz_rx);
+        } else {
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c) {
+                    double acc = 0.0;
+                    for (int k = 0; k < 3; ++k) acc += previous[3 * r + k] * rz_rx[3 * k + c];
+                    frame[3 * r + c] = acc;
+                }
+        }
+        const double link[3] = {actual[i] * ct, actual[i] * st, actual[n + i]};
+        for (int r = 0; r < 3; ++r) {
+            double acc = 0.0;
+            for (int k = 0; k < 3; ++k) acc += previous[3 * r + k] * link[k];
+            steps[3 * i + r] = acc;
+            cum[r] += steps[3 * i + r];
+            origins[3 * i + r] = cum[r];
+        }
+        for (int r = 0; r < 3; ++r) {
+            dp[3 * i + r] = frame[3 * r];                /* x_i */
+            dp[3 * (n + i) + r] = previous[3 * r + 2];   /* z_{i-1} */
+        }
+    }
+    const double *flange = origins + 3 * (n - 1);
+    for (int i = 0; i < n; ++i) {
+        double lever[3], base_lever[3];
+        for (int r = 0; r < 3; ++r) {
+            lever[r] = flange[r] - origins[3 * i + r];
+            base_lever[r] = flange[r] - (origins[3 * i + r] - steps[3 * i + r]);
+        }
+        cross(dp + 3 * i, lever, dp + 3 * (2 * n + i));
+        cross(dp + 3 * (n + i), base_lever, dp + 3 * (3 * n + i));
+    }
+    const double offset[3] = {flange[0] - x[q], flange[1] - x[q + 1], flange[2] - x[q + 2]};
+    const double distance = sqrt(fma(offset[2], offset[2], fma(offset[1], offset[1], offset[0] * offset[0])));
+    const double u[3] = {offset[0] / distance, offset[1] / distance, offset[2] / distance};
+    for (int c = 0; c < q; ++c) jac[c] = (dp[3 * c] * u[0] + dp[3 * c + 1] * u[1]) + dp[3 * c + 2] * u[2];
+    for (int r = 0; r < 3; ++r) jac[q + r] = -u[r];
+    return distance - length;
+}
+
+/* The residual and Jacobian of rows 0..N-1 at x (p,): residuals (N,), jac (N, p). For the tests. */
+void cable_rows(int n, long N, const double *x, const double *base, const double *cq, const double *sq,
+                const double *lengths, double *residuals, double *jac, double *scratch, vml_fn vcos, vml_fn vsin) {
+    const int p = 4 * n + 3;
+    for (long row = 0; row < N; ++row)
+        residuals[row] = cable_row(n, N, row, x, base, cq, sq, lengths[row], jac + row * p, scratch, vcos, vsin);
+}
+
+/* optimizers.methods.ekf.kalman_update of one measurement (residual r, Jacobian jac: (p,)) and the clip:
+   x (p,), P (p, p) in place; work: 3 aligned (p, p) blocks and 2 aligned (p,) vectors. */
+static void kalman_row(int p, double *x, double *P, double residual, const double *jac, double noise_var,
+                       const double *lower, const double *upper, double *reduce, double *reduced, double *joseph,
+                       double *jp, double *gain, dgemm_fn gemm) {
+    const char N = 'N', T = 'T';
+    const int one = 1;
+    const double alpha = 1.0, beta = 0.0;
+    double s;
+    gemm(&N, &N, &p, &one, &p, &alpha, P, &p, jac, &p, &beta, jp, &p);          /* jac @ P: (1, p) */
+    gemm(&T, &N, &one, &one, &p, &alpha, jp, &p, jac, &p, &beta, &s, &one);     /* (jac @ P) @ jac.T */
+    const double inverse = 1.0 / (s + noise_var * 1.0);                         /* solve of the 1x1 S */
+    for (int i = 0; i < p; ++i) gain[i] = jp[i] * inverse;
+    for (int i = 0; i < p; ++i)
+        for (int k = 0; k < p; ++k) reduce[i * p + k] = (i == k ? 1.0 : 0.0) - gain[i] * jac[k];
+    gemm(&N, &N, &p, &p, &p, &alpha, P, &p, reduce, &p, &beta, reduced, &p);    /* reduce @ P */
+    gemm(&T, &N, &p, &p, &p, &alpha, reduce, &p, reduced, &p, &beta, joseph, &p); /* (reduce @ P) @ reduce.T */
+    for (int i = 0; i < p; ++i)
+        for (int k = 0; k < p; ++k) P[i * p + k] = joseph[i * p + k] + noise_var * (gain[i] * gain[k]);
+    for (int i = 0; i < p; ++i) {
+        const double v = x[i] - gain[i] * residual;
+        x[i] = v != v ? v : (v < lower[i] ? lower[i] : (v > upper[i] ? upper[i] : v)); /* torch.clamp */
+    }
+}
+
+static double *aligned(size_t count) { return aligned_alloc(64, ((count * sizeof(double) + 63) / 64) * 64); }
+
+/* One pass of optimizers.methods.ekf.filter_pass over the N rows of a cable model: x (p,), P (p, p) updated in
+   place; Q (p, p); lower, upper (p,). Returns 0, or -1 when memory ran out (x and P then untouched). */
+int ekf_cable_pass(int n, long N, const double *base, const double *cq, const double *sq, const double *lengths,
+                   double *x, double *P, const double *Q, double noise_var, const double *lower, const double *upper,
+                   dgemm_fn gemm, vml_fn vcos, vml_fn vsin) {
+    const int p = 4 * n + 3;
+    double *reduce = aligned((size_t)p * p), *reduced = aligned((size_t)p * p), *joseph = aligned((size_t)p * p);
+    double *jac = aligned(p), *jp = aligned(p), *gain = aligned(p), *state = aligned(p);
+    double *cov = aligned((size_t)p * p), *scratch = aligned(48 * (size_t)n + 16);
+    int status = 0;
+    if (!reduce || !reduced || !joseph || !jac || !jp || !gain || !state || !cov || !scratch) {
+        status = -1;
+    } else {
+        memcpy(state, x, p * sizeof(double));
+        memcpy(cov, P, (size_t)p * p * sizeof(double));
+        for (long row = 0; row < N; ++row) {
+            for (int k = 0; k < p * p; ++k) cov[k] = cov[k] + Q[k];
+            const double residual = cable_row(n, N, row, state, base, cq, sq, lengths[row], jac, scratch, vcos, vsin);
+            kalman_row(p, state, cov, residual, jac, noise_var, lower, upper, reduce, reduced, joseph, jp, gain,
+                       gemm);
+        }
+        memcpy(x, state, p * sizeof(double));
+        memcpy(P, cov, (size_t)p * p * sizeof(double));
+    }
+    free(reduce); free(reduced); free(joseph); free(jac); free(jp); free(gain); free(state); free(cov);
+    free(scratch);
+    return status;
+}
+"""
+FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno")
+"""Optimised and vectorised for this machine, but with no fused multiply-add the source does not write
+(``-ffp-contract=off``): the roundings are the source's, i.e. torch's (module docstring)."""
+
+_POINTER = ctypes.c_void_p
+
+
+@functools.cache
+def _library() -> tuple[ctypes.CDLL | None, tuple[int, ...], str]:
+    """The compiled :data:`SOURCE` with typed entry points, torch's MKL symbols, and ``""``; or ``None`` and why
+    (once per process)."""
+    symbols, reason = torch_symbols()
+    if symbols is None:
+        return None, (), reason
+    library, reason = compile_library("native", SOURCE, FLAGS)
+    if library is None:
+        return None, (), reason
+    long_, int_, double = ctypes.c_long, ctypes.c_int, ctypes.c_double
+    library.cable_residuals.restype = None
+    library.cable_residuals.argtypes = [int_, long_, long_, _POINTER, long_, *[_POINTER] * 9]
+    library.cable_rows.restype = None
+    library.cable_rows.argtypes = [int_, long_, *[_POINTER] * 10]
+    library.ekf_cable_pass.restype = int_
+    library.ekf_cable_pass.argtypes = [int_, long_, *[_POINTER] * 7, double, *[_POINTER] * 5]
+    return library, symbols, ""
+
+
+def availability() -> str:
+    """``""`` when the native paths run here, else why not (disabled, no compiler, a torch without MKL)."""
+    if not native_enabled():
+        return "disabled by CALBENCH_NATIVE"
+    return _library()[2]
+
+
+def plain(*tensors: torch.Tensor) -> bool:
+    """Whether the native paths may take these tensors: float64 on the CPU, with no autograd and no
+    ``torch.func`` transform (``jacfwd``, ``vmap``) around them, and the paths enabled and available."""
+    for t in tensors:
+        if t.dtype != torch.float64 or t.device.type != "cpu" or t.requires_grad:
+            return False
+        if torch._C._functorch.is_functorch_wrapped_tensor(t):
+            return False
+    return availability() == ""
+
+
+def _pointers(*tensors: torch.Tensor) -> list[int]:
+    return [t.data_ptr() for t in tensors]
+
+
+def cable_residuals(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor, lengths: torch.Tensor,
+                    x: torch.Tensor) -> torch.Tensor:
+    """:func:`kinematics.measurement.cable_kernel` of a DH arm, bit for bit: ``x: (B, ≥4n+3)`` (the DH
+    deviations, then the anchor) → ``(B, N)`` mm. ``base: (4n,)`` what the deviations add to
+    (:func:`kinematics.fk._deviation_base`), ``cos_q, sin_q: (n, N)`` (:class:`kinematics.fk.PoseSet`),
+    ``lengths: (N,)``. The caller checks :func:`plain`."""
+    library, (_, vcos, vsin, vsqrt), _ = _library()
+    assert library is not None
+    n, count = cos_q.shape
+    x = x if x.stride(-1) == 1 else x.contiguous()
+    out = x.new_empty(x.shape[0], count)
+    work = x.new_empty(10 * n * x.shape[0] + 3 * count)
+    library.cable_residuals(n, x.shape[0], count, x.data_ptr(), x.stride(0), *_pointers(base, cos_q, sin_q, lengths),
+                            out.data_ptr(), work.data_ptr(), vcos, vsin, vsqrt)
+    return out
+
+
+def cable_rows(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor, lengths: torch.Tensor,
+               x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The residual and Jacobian of every row at ``x: (p,)``, one pose at a time as :func:`ekf_cable_pass`
+    computes them: ``(N,)``, ``(N, p)`` (what ``CableModel.subset([i]).linearize(x[None])`` gives, bit for bit)."""
+    library, (_, vcos, vsin, _), _ = _library()
+    assert library is not None
+    n, count = cos_q.shape
+    x = x.contiguous()
+    residuals, jac, scratch = x.new_empty(count), x.new_empty(count, x.shape[0]), x.new_empty(48 * n + 16)
+    library.cable_rows(n, count, x.data_ptr(), *_pointers(base, cos_q, sin_q, lengths), residuals.data_ptr(),
+                       jac.data_ptr(), scratch.data_ptr(), vcos, vsin)
+    return residuals, jac
+
+
+def ekf_cable_pass(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor, lengths: torch.Tensor,
+                   x: torch.Tensor, cov: torch.Tensor, process_cov: torch.Tensor, noise_var: float,
+                   lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One extended-Kalman pass over the rows (module docstring), bit for bit the torch loop's:
+    ``x: (p,)``, ``cov, process_cov: (p, p)``, bounds ``(p,)`` → the new ``(x, cov)`` (the inputs untouched)."""
+    library, (gemm, vcos, vsin, _), _ = _library()
+    assert library is not None
+    n, count = cos_q.shape
+    state, covariance = x.detach().clone().contiguous(), cov.detach().clone().contiguous()
+    process, low, high = (t.detach().contiguous() for t in (process_cov, lower, upper))
+    status = library.ekf_cable_pass(n, count, *_pointers(base, cos_q, sin_q, lengths), state.data_ptr(),
+                                    covariance.data_ptr(), process.data_ptr(), float(noise_var), low.data_ptr(),
+                                    high.data_ptr(), gemm, vcos, vsin)
+    if status != 0:
+        raise MemoryError("the native EKF pass could not allocate its 27 x 27 work blocks")
+    return state, covariance

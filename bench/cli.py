@@ -580,10 +580,11 @@ def cmd_throughput(args: argparse.Namespace) -> int:
     from bench.tables import markdown_table
     from bench.throughput import measure_throughput, parameterisation_table, scaling_table
 
-    headline = measure_throughput(200, 96, compiled=args.compiled, threads=args.threads[0])
-    by_kind = [measure_throughput(200, 96, compiled=args.compiled, threads=args.threads[0], parameterisation=kind,
+    kernel = "compiled" if args.compiled else args.kernel
+    headline = measure_throughput(200, 96, kernel=kernel, threads=args.threads[0])
+    by_kind = [measure_throughput(200, 96, kernel=kernel, threads=args.threads[0], parameterisation=kind,
                                   ceiling=False) for kind in args.parameterisation]
-    rows = scaling_table(args.batch, args.poses, args.threads, args.compiled)
+    rows = scaling_table(args.batch, args.poses, args.threads, kernel)
     frame = pd.DataFrame(rows)
     shown = frame.assign(residual_ms=frame.residual_ms.map("{:.3f}".format),
                          poses_per_second=frame.poses_per_second.map(lambda v: f"{v / 1e6:.1f} M"),
@@ -591,8 +592,7 @@ def cmd_throughput(args: argparse.Namespace) -> int:
                          fraction_of_ceiling=frame.fraction_of_ceiling.map(lambda v: f"{100 * v:.1f} %"),
                          first_call_seconds=frame.first_call_seconds.map("{:.3f}".format),
                          peak_rss_mib=frame.peak_rss_mib.map("{:.0f}".format))
-    kernel = "compiled" if args.compiled else "eager"
-    text = (f"Cable residuals, {kernel}, B = 200 x N = 96, {headline['threads']} thread(s): "
+    text = (f"Cable residuals, {headline['kernel']}, B = 200 x N = 96, {headline['threads']} thread(s): "
             f"{headline['poses_per_second'] / 1e6:.1f} M pose evaluations/s (median; best round "
             f"{headline['poses_per_second_best'] / 1e6:.1f} M/s); the C reference of the same formulation "
             f"({headline['ceiling_note']}): {headline['ceiling_poses_per_second'] / 1e6:.1f} M/s, so the kernel "
@@ -600,7 +600,7 @@ def cmd_throughput(args: argparse.Namespace) -> int:
             f"{headline['ceiling_max_difference_mm']:.1e} mm). Jacobian B = 1, N = 96: closed form "
             f"{1e3 * headline['jacobian_analytic_seconds']:.3f} ms, torch.func "
             f"{1e3 * headline['jacobian_autodiff_seconds']:.3f} ms ({headline['jacobian_speedup']:.0f}x).\n\n"
-            f"Per parameterisation (the IRB 120; B = 200 x N = 96 residuals, {kernel} for dh, eager chains "
+            f"Per parameterisation (the IRB 120; B = 200 x N = 96 residuals, {headline['kernel']} for dh, eager chains "
             f"otherwise; Jacobian B = 1, N = 96):\n\n{markdown_table(parameterisation_table(by_kind))}\n\n"
             f"Scaling (median residual time per call; the C ceiling is one thread; peak RSS of the process so "
             f"far):\n\n"
@@ -880,7 +880,10 @@ def build_parser() -> argparse.ArgumentParser:
                             help="poses per call, comma list (default: 96,1042)")
     throughput.add_argument("--threads", type=_int_list, default=[1, 2],
                             help="torch threads, comma list (default: 1,2)")
-    throughput.add_argument("--compiled", action="store_true", help="time the torch.compile kernel (default: eager)")
+    throughput.add_argument("--kernel", choices=("default", "eager", "compiled"), default="default",  # throughput.KERNELS
+                            help="the cable kernel path: 'default' (what calbench table runs: C where it is available, "
+                                 "else eager torch), 'eager' (torch alone) or 'compiled' (torch.compile)")
+    throughput.add_argument("--compiled", action="store_true", help="the same as --kernel compiled")
     throughput.add_argument("--parameterisation", type=_parameterisation_list, default=["dh", "mdh", "hayati", "urdf"],
                             help="kinematic parameterisations timed side by side, comma list (default: "
                                  "dh,mdh,hayati,urdf; urdf: the joint origins of the IRB 120's URDF)")

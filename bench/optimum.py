@@ -29,17 +29,11 @@ import torch
 
 from bench.records import OptimumRecord
 from bench.rundir import write_atomically
+from kinematics.native import cache_directory
 
 EXTRA_STARTS = 4
 FTOL, MAX_ITER = 1e-12, 500
 SOLVER = {"name": "bounded-lm", "ftol": FTOL, "max_iter": MAX_ITER, "extra_starts": EXTRA_STARTS, "version": 2}
-
-
-def cache_directory() -> Path | None:
-    setting = os.environ.get("CALBENCH_CACHE", "")
-    if setting.lower() in ("off", "0", "none"):
-        return None
-    return Path(setting) if setting else Path.home() / ".cache" / "calbench"
 
 
 def _key(identity: dict) -> str:

@@ -26,7 +26,8 @@ unit that a run checkpoints, resumes and assembles (:mod:`bench.rundir`).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+import functools
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -171,6 +172,17 @@ def columns(kind: type) -> list[str]:
     return [f.name for f in fields(kind) if f.name != "values"]
 
 
+@functools.cache
+def _field_names(kind: type) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(kind))
+
+
+def as_row(record) -> dict[str, Any]:
+    """A record's fields as a dict (``dataclasses.asdict`` without its deep copy: record fields are scalars and
+    tuples of scalars, and a run writes some 25,000 of them)."""
+    return {name: getattr(record, name) for name in _field_names(type(record))}
+
+
 @dataclass(frozen=True)
 class Cell:
     """What one method (or ``before``) produced on one case: its record and the rows that go
@@ -185,11 +197,11 @@ class Cell:
     identify: tuple[IdentifyRecord, ...] = ()
 
     def to_json(self) -> dict:
-        return {"record": asdict(self.record), "params": None if self.params is None else asdict(self.params),
-                "traces": [asdict(t) for t in self.traces], "residuals": [asdict(r) for r in self.residuals],
-                "cases": [asdict(c) for c in self.cases],
-                "optimum": None if self.optimum is None else asdict(self.optimum),
-                "identify": [asdict(i) for i in self.identify]}
+        return {"record": as_row(self.record), "params": None if self.params is None else as_row(self.params),
+                "traces": [as_row(t) for t in self.traces], "residuals": [as_row(r) for r in self.residuals],
+                "cases": [as_row(c) for c in self.cases],
+                "optimum": None if self.optimum is None else as_row(self.optimum),
+                "identify": [as_row(i) for i in self.identify]}
 
     @classmethod
     def from_json(cls, doc: dict) -> Cell:
@@ -206,13 +218,13 @@ class Cell:
 
 def cell_rows(cell: Cell) -> dict[str, list[dict[str, Any]]]:
     """The rows ``cell`` adds to each raw table (:data:`RECORD_KINDS` order; a kind it has none of: ``[]``)."""
-    return {"records": [asdict(cell.record)],
+    return {"records": [as_row(cell.record)],
             "params": [] if cell.params is None else [cell.params.row()],
-            "traces": [asdict(t) for t in cell.traces],
-            "residuals": [asdict(r) for r in cell.residuals],
-            "cases": [asdict(c) for c in cell.cases],
+            "traces": [as_row(t) for t in cell.traces],
+            "residuals": [as_row(r) for r in cell.residuals],
+            "cases": [as_row(c) for c in cell.cases],
             "optimum": [] if cell.optimum is None else [cell.optimum.row()],
-            "identify": [asdict(i) for i in cell.identify]}
+            "identify": [as_row(i) for i in cell.identify]}
 
 
 def frame_of(kind: type, rows: list[dict[str, Any]], leading: tuple[str, ...] = ()) -> pd.DataFrame:

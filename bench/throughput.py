@@ -1,10 +1,14 @@
-"""Throughput of the kinematics kernels: cable residuals (eager or compiled) and Jacobians.
+"""Throughput of the kinematics kernels: cable residuals (each kernel path) and Jacobians.
 
 ``measure_throughput()`` builds a synthetic IRB 120 cable problem (RobotCali-like joint
 ranges), times ``CableModel.residuals`` on ``batch`` parameter sets × ``poses`` poses
 and, optionally, the ``B = 1`` Jacobian in closed form and with ``torch.func``, and
 returns the figures as a dict (for the CLI and the reports), with the C reference of
 :mod:`bench.ceiling` timed beside it (the machine's ceiling for this formulation).
+
+The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs, the C path of
+:mod:`kinematics.native` where it is available (bit for bit the eager kernel), else eager torch;
+``eager`` is torch alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
 """
 
 from __future__ import annotations
@@ -40,11 +44,24 @@ def _timings(fn: Callable[[], object], repeats: int, min_seconds: float) -> tupl
     return per_call, calls
 
 
+KERNELS = ("default", "eager", "compiled")
+
+
+def kernel_label(kernel: str) -> str:
+    """What ``kernel`` (:data:`KERNELS`) runs on this machine, for the reports."""
+    from kinematics.native import availability
+
+    if kernel == "default":
+        reason = availability()
+        return "default: C (kinematics.native)" if not reason else f"default: eager torch ({reason})"
+    return {"eager": "eager torch", "compiled": "torch.compile"}[kernel]
+
+
 def measure_throughput(
     batch: int = 200,
     poses: int = 96,
     repeats: int = 15,
-    compiled: bool = True,
+    kernel: str = "default",
     threads: int | None = None,
     jacobian: bool = True,
     seed: int = 0,
@@ -56,15 +73,15 @@ def measure_throughput(
 
     ``parameterisation``: the IRB 120 as calibrated (:data:`PARAMETERISATIONS`): ``dh`` the fused DH kernel,
     ``mdh``, ``hayati`` and ``urdf`` (its URDF's joint origins) the chain kernels of :mod:`kinematics.chain`,
-    which are eager only (``compiled`` and the C ceiling apply to ``dh``).
+    which are eager only (``kernel`` and the C ceiling apply to ``dh``).
 
-    ``compiled``: run the residuals through ``torch.compile`` (mode ``"on"``) or eagerly
-    (``"off"``), whatever ``CALBENCH_COMPILE`` says. ``threads``: torch intra-op threads
+    ``kernel``: the path of :data:`KERNELS` (module docstring), whatever ``CALBENCH_COMPILE`` says. ``threads``: torch intra-op threads
     for the measurement (restored afterwards; ``None`` keeps the current setting).
     Figures are medians over ``repeats`` timed rounds (``*_best``: the fastest round,
     an estimate of the speed on an idle machine).
 
-    Returns a dict: ``batch, poses, threads, compiled, first_call_seconds`` (includes the
+    Returns a dict: ``batch, poses, threads, kernel`` (its :func:`kernel_label`), ``compiled, first_call_seconds``
+    (includes the
     compilation when compiled), ``residual_seconds, residual_seconds_best,
     poses_per_second, poses_per_second_best`` and, with ``jacobian``,
     ``jacobian_analytic_seconds, jacobian_autodiff_seconds, jacobian_speedup``
@@ -78,12 +95,16 @@ def measure_throughput(
         torch.set_num_threads(threads)
     try:
         gen = torch.Generator().manual_seed(seed)
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
         robot = parameterised_irb120(parameterisation)
-        compiled, ceiling = compiled and parameterisation == "dh", ceiling and parameterisation == "dh"
+        kernel = kernel if parameterisation == "dh" else "eager"
+        compiled, ceiling = kernel == "compiled", ceiling and parameterisation == "dh"
         truth = random_truth(robot, gen)
         q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
         lengths = simulate_cable_lengths(robot, q, truth, 0.02, gen)
-        model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode="on" if compiled else "off")
+        model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode="on" if compiled else "off",
+                           native=kernel == "default")
         spread = torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64) * 0.01
         x = truth.x + spread  # (batch, p)
 
@@ -98,6 +119,7 @@ def measure_throughput(
             "batch": batch,
             "poses": poses,
             "threads": torch.get_num_threads(),
+            "kernel": kernel_label(kernel),
             "compiled": compiled,
             "first_call_seconds": first_call,
             "residual_seconds": median,
@@ -156,7 +178,7 @@ def _ceiling(model: CableModel, x: torch.Tensor, kernel_seconds: float, repeats:
             "ceiling_note": "C, one thread, -O3 -march=native -ffast-math"}
 
 
-def scaling_table(batches: list[int], poses: list[int], threads: list[int], compiled: bool,
+def scaling_table(batches: list[int], poses: list[int], threads: list[int], kernel: str = "default",
                   repeats: int = 7) -> list[dict]:
     """:func:`measure_throughput` over a grid, one row per ``batch × poses × threads``:
     the residual time (ms, median), poses per second, the C reference's (one thread) and the
@@ -168,10 +190,10 @@ def scaling_table(batches: list[int], poses: list[int], threads: list[int], comp
     for n_threads in threads:
         for n_poses in poses:
             for n_batch in batches:
-                m = measure_throughput(n_batch, n_poses, repeats=repeats, compiled=compiled, threads=n_threads,
+                m = measure_throughput(n_batch, n_poses, repeats=repeats, kernel=kernel, threads=n_threads,
                                        jacobian=False)
                 rows.append({
-                    "batch": n_batch, "poses": n_poses, "threads": m["threads"], "compiled": compiled,
+                    "batch": n_batch, "poses": n_poses, "threads": m["threads"], "kernel": m["kernel"],
                     "residual_ms": 1e3 * m["residual_seconds"], "poses_per_second": m["poses_per_second"],
                     "ceiling_poses_per_second": m["ceiling_poses_per_second"],
                     "fraction_of_ceiling": m["fraction_of_ceiling"],

@@ -72,13 +72,15 @@ class CableModel:
 
     ``poses``: N joint configurations; ``lengths: (N,)`` measured cable lengths, mm;
     ``compile_mode``: ``"auto"``, ``"on"`` or ``"off"`` for :data:`CABLE_RESIDUALS`,
-    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.compiled`). Except under ``"on"``,
-    a DH arm's residuals run in C where :func:`kinematics.native.plain` allows it.
+    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.compiled`). ``native``: a DH arm's residuals and
+    the filters' row pass run in C (:mod:`kinematics.native`, the same roundings) where
+    :func:`kinematics.native.plain` allows it and ``compile_mode`` is not ``"on"``; ``False`` keeps torch.
     """
 
     poses: PoseSet
     lengths: torch.Tensor
     compile_mode: str | None = None
+    native: bool = True
     layout: ParameterLayout = field(init=False)
 
     def __post_init__(self) -> None:
@@ -115,7 +117,7 @@ class CableModel:
     def _native(self, x: torch.Tensor) -> bool:
         """Whether the C paths (:mod:`kinematics.native`) take this model at ``x``: a DH arm, plain float64
         tensors, and no ``torch.compile`` asked for."""
-        return (isinstance(self.poses.robot, DHTable) and (self.compile_mode or compile_mode()) != "on"
+        return (self.native and isinstance(self.poses.robot, DHTable) and (self.compile_mode or compile_mode()) != "on"
                 and native.plain(x, self.lengths, self.poses.cos_theta))
 
     def filter_pass(self, x: torch.Tensor, cov: torch.Tensor, process_cov: torch.Tensor, noise_var: float,
@@ -157,7 +159,7 @@ class CableModel:
 
     def subset(self, rows) -> CableModel:
         """The model of a subset of the poses (``rows``: index or slice)."""
-        return CableModel(self.poses.subset(rows), self.lengths[rows], self.compile_mode)
+        return CableModel(self.poses.subset(rows), self.lengths[rows], self.compile_mode, self.native)
 
     def fit_anchor(self, iterations: int = 20) -> torch.Tensor:
         """Least-squares port position for the *nominal* robot, ``(3,)`` mm.

@@ -370,6 +370,8 @@ def plain(*tensors: torch.Tensor) -> bool:
 
 
 def _pointers(*tensors: torch.Tensor) -> list[int]:
+    """The data of each tensor, which must be contiguous (the caller keeps the tensors alive)."""
+    assert all(t.is_contiguous() for t in tensors)
     return [t.data_ptr() for t in tensors]
 
 
@@ -382,6 +384,7 @@ def cable_residuals(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor
     library, (_, vcos, vsin, vsqrt), _ = _library()
     assert library is not None
     n, count = cos_q.shape
+    base, cos_q, sin_q, lengths = (t.contiguous() for t in (base, cos_q, sin_q, lengths))  # no copy when they are
     x = x if x.stride(-1) == 1 else x.contiguous()
     out = x.new_empty(x.shape[0], count)
     work = x.new_empty(10 * n * x.shape[0] + 3 * count)
@@ -397,7 +400,7 @@ def cable_rows(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor, len
     library, (_, vcos, vsin, _), _ = _library()
     assert library is not None
     n, count = cos_q.shape
-    x = x.contiguous()
+    base, cos_q, sin_q, lengths, x = (t.contiguous() for t in (base, cos_q, sin_q, lengths, x))
     residuals, jac, scratch = x.new_empty(count), x.new_empty(count, x.shape[0]), x.new_empty(48 * n + 16)
     library.cable_rows(n, count, x.data_ptr(), *_pointers(base, cos_q, sin_q, lengths), residuals.data_ptr(),
                        jac.data_ptr(), scratch.data_ptr(), vcos, vsin)
@@ -412,6 +415,7 @@ def ekf_cable_pass(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor,
     library, (gemm, vcos, vsin, _), _ = _library()
     assert library is not None
     n, count = cos_q.shape
+    base, cos_q, sin_q, lengths = (t.contiguous() for t in (base, cos_q, sin_q, lengths))
     state, covariance = x.detach().clone().contiguous(), cov.detach().clone().contiguous()
     process, low, high = (t.detach().contiguous() for t in (process_cov, lower, upper))
     status = library.ekf_cable_pass(n, count, *_pointers(base, cos_q, sin_q, lengths), state.data_ptr(),

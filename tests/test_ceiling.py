@@ -3,12 +3,13 @@
 import pytest
 import torch
 
-from bench.ceiling import _compiler, reference_kernel
+from bench.ceiling import reference_kernel
 from bench.throughput import measure_throughput
 from kinematics import IRB120, CableModel, PoseSet
+from kinematics.native import compiler
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth
 
-needs_cc = pytest.mark.skipif(_compiler() is None, reason="no C compiler on this machine (the ceiling needs one)")
+needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler on this machine (the ceiling needs one)")
 
 
 @needs_cc
@@ -25,7 +26,7 @@ def test_the_c_reference_computes_the_cable_residuals():
 
 @needs_cc
 def test_throughput_reports_the_fraction_of_the_ceiling():
-    m = measure_throughput(20, 30, repeats=2, compiled=False, threads=1, jacobian=False, min_seconds=0.001)
+    m = measure_throughput(20, 30, repeats=2, kernel="eager", threads=1, jacobian=False, min_seconds=0.001)
     assert m["ceiling_max_difference_mm"] < 1e-9
     assert m["fraction_of_ceiling"] > 0
     speeds = m["poses_per_second"] / m["ceiling_poses_per_second"]

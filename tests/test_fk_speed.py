@@ -46,7 +46,7 @@ def case():
 @pytest.mark.benchmark(group="cable residuals B=200 N=96")
 def test_cable_residuals_eager(benchmark, case):
     poses, lengths, x, reference = case
-    model = CableModel(poses, lengths, compile_mode="off")
+    model = CableModel(poses, lengths, compile_mode="off", native=False)
     r = benchmark(model.residuals, x)
     assert r.shape == (BATCH, POSES) and r.dtype == torch.float64
     torch.testing.assert_close(r, reference, atol=1e-10, rtol=0)
@@ -88,9 +88,10 @@ def test_cable_jacobian_autodiff(benchmark, case):
 
 def test_measure_throughput_reports_consistent_figures():
     threads = torch.get_num_threads()
-    out = measure_throughput(batch=20, poses=24, repeats=3, compiled=False, threads=1, min_seconds=0.001)
+    out = measure_throughput(batch=20, poses=24, repeats=3, kernel="eager", threads=1, min_seconds=0.001)
     assert torch.get_num_threads() == threads  # restored
     assert out["batch"] == 20 and out["poses"] == 24 and out["threads"] == 1 and out["compiled"] is False
+    assert out["kernel"] == "eager torch"
     assert out["residual_seconds_best"] <= out["residual_seconds"]
     assert out["poses_per_second"] == pytest.approx(20 * 24 / out["residual_seconds"])
     assert out["max_abs_jacobian_difference"] < 1e-9
@@ -101,7 +102,7 @@ def test_measure_throughput_reports_consistent_figures():
 def test_throughput_times_each_parameterisation_on_its_own_kernel(parameterisation, parameters):
     """``calbench throughput --parameterisation``: the chain kernels (eager, no C ceiling) with their closed-form
     Jacobians checked against torch.func on the same IRB 120 poses."""
-    out = measure_throughput(batch=20, poses=24, repeats=3, compiled=True, threads=1, min_seconds=0.001,
+    out = measure_throughput(batch=20, poses=24, repeats=3, kernel="compiled", threads=1, min_seconds=0.001,
                              parameterisation=parameterisation)
     assert (out["parameterisation"], out["parameters"], out["compiled"]) == (parameterisation, parameters, False)
     assert "ceiling_poses_per_second" not in out
@@ -109,11 +110,13 @@ def test_throughput_times_each_parameterisation_on_its_own_kernel(parameterisati
     assert out["poses_per_second"] == pytest.approx(20 * 24 / out["residual_seconds"])
 
 
+@pytest.mark.parametrize("kernel", ["default", "eager"])
 @pytest.mark.parametrize("batch, poses", [(200, 96), (1000, 1042)])
 @pytest.mark.benchmark(group="cable residuals, one thread, against the C ceiling")
-def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses):
-    """The speed issue's two sizes on one thread: the eager kernel (timed) and the C reference of
-    the same formulation (bench.ceiling, timed by ``calbench throughput``), which must agree."""
+def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, kernel):
+    """The speed issue's two sizes on one thread: the default kernel path (C where available) and eager torch
+    (timed), and the C reference of the same formulation (bench.ceiling, timed by ``calbench throughput``),
+    which must agree."""
     from bench.ceiling import reference_kernel
 
     torch.set_num_threads(1)
@@ -121,7 +124,7 @@ def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses):
     truth = random_truth(IRB120, gen)
     q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
     model = CableModel(PoseSet.from_angles(IRB120, q), simulate_cable_lengths(IRB120, q, truth, 0.02, gen),
-                       compile_mode="off")
+                       compile_mode="off", native=kernel == "default")
     x = truth.x + 0.01 * torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64)
     r = benchmark(model.residuals, x)
     reference, note = reference_kernel(model.poses, model.lengths)

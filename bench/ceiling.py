@@ -85,7 +85,8 @@ def _library() -> tuple[ctypes.CDLL | None, str]:
     library, reason = compile_library("ceiling", SOURCE, FLAGS)
     if library is not None:
         library.cable_residuals.restype = None
-        library.cable_residuals.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p, ctypes.c_int] + [ctypes.c_void_p] * 5
+        pointer, count = ctypes.c_void_p, ctypes.c_int
+        library.cable_residuals.argtypes = [count, count, count, pointer, count, *[pointer] * 5]
     return library, reason
 
 

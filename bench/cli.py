@@ -880,7 +880,8 @@ def build_parser() -> argparse.ArgumentParser:
                             help="poses per call, comma list (default: 96,1042)")
     throughput.add_argument("--threads", type=_int_list, default=[1, 2],
                             help="torch threads, comma list (default: 1,2)")
-    throughput.add_argument("--kernel", choices=("default", "eager", "compiled"), default="default",  # throughput.KERNELS
+    kernels = ("default", "eager", "compiled")  # bench.throughput.KERNELS (tests/test_cli.py checks they agree)
+    throughput.add_argument("--kernel", choices=kernels, default="default",
                             help="the cable kernel path: 'default' (what calbench table runs: C where it is available, "
                                  "else eager torch), 'eager' (torch alone) or 'compiled' (torch.compile)")
     throughput.add_argument("--compiled", action="store_true", help="the same as --kernel compiled")

@@ -20,10 +20,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import asdict
-from pathlib import Path
 
 import torch
 

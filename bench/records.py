@@ -25,8 +25,8 @@ unit that a run checkpoints, resumes and assembles (:mod:`bench.rundir`).
 
 from __future__ import annotations
 
-import math
 import functools
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -172,15 +172,15 @@ def columns(kind: type) -> list[str]:
     return [f.name for f in fields(kind) if f.name != "values"]
 
 
-@functools.cache
-def _field_names(kind: type) -> tuple[str, ...]:
-    return tuple(f.name for f in fields(kind))
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
 
 
 def as_row(record) -> dict[str, Any]:
     """A record's fields as a dict (``dataclasses.asdict`` without its deep copy: record fields are scalars and
     tuples of scalars, and a run writes some 25,000 of them)."""
-    return {name: getattr(record, name) for name in _field_names(type(record))}
+    kind = type(record)
+    names = _FIELD_NAMES.get(kind) or _FIELD_NAMES.setdefault(kind, tuple(f.name for f in fields(kind)))
+    return {name: getattr(record, name) for name in names}
 
 
 @dataclass(frozen=True)

@@ -75,8 +75,8 @@ def measure_throughput(
     ``mdh``, ``hayati`` and ``urdf`` (its URDF's joint origins) the chain kernels of :mod:`kinematics.chain`,
     which are eager only (``kernel`` and the C ceiling apply to ``dh``).
 
-    ``kernel``: the path of :data:`KERNELS` (module docstring), whatever ``CALBENCH_COMPILE`` says. ``threads``: torch intra-op threads
-    for the measurement (restored afterwards; ``None`` keeps the current setting).
+    ``kernel``: the path of :data:`KERNELS` (module docstring), whatever ``CALBENCH_COMPILE`` says.
+    ``threads``: torch intra-op threads for the measurement (restored afterwards; ``None`` keeps the current setting).
     Figures are medians over ``repeats`` timed rounds (``*_best``: the fastest round,
     an estimate of the speed on an idle machine).
 

@@ -131,3 +131,13 @@ def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, k
     if reference is not None:
         torch.testing.assert_close(reference(x), r, atol=1e-9, rtol=0)
     benchmark.extra_info.update(batch=batch, poses=poses, ceiling=note or "C, one thread")
+
+
+def test_the_throughput_command_offers_every_kernel_path():
+    """``calbench throughput --kernel`` lists :data:`bench.throughput.KERNELS` (the parser does not import torch)."""
+    from bench.cli import build_parser
+    from bench.throughput import KERNELS
+
+    action = next(a for a in build_parser()._subparsers._group_actions[0].choices["throughput"]._actions
+                  if a.dest == "kernel")
+    assert tuple(action.choices) == KERNELS and action.default == "default"

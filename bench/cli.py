@@ -353,9 +353,10 @@ def _resume_command(args: argparse.Namespace, out: Path) -> str:
     return shlex.join(["calbench", *argv])
 
 
-def _run(args: argparse.Namespace, methods: list[str], derive=None) -> Path | None:
+def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None) -> Path | None:
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
-    derived files before the folder is swapped into place. ``None`` when interrupted."""
+    derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
+    case cells to run before they start. ``None`` when interrupted."""
     from bench.harness import run_experiment
     from bench.rundir import Plan, RunFolder
     from optimizers.run import RunInterrupted, stop_on_signals
@@ -373,6 +374,8 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None) -> Path | No
         if folder.resumed_cells:
             print(f"resuming: {folder.resumed_cells} of {len(plan.cells)} cells are done", file=sys.stderr)
         total = session.protocol.cases * len(methods) * len(session.protocol.stops)
+        if on_plan is not None:
+            on_plan(total - done_before)
         bar, step = _progress(args, total, session.dataset.name, done_before)
         try:
             with stop_on_signals():
@@ -481,19 +484,22 @@ def _table_suite(args: argparse.Namespace) -> int:
 def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
     import shutil
 
-    from bench.report import build_report
+    from bench.report import FigureWorkers, build_report
     from bench.summary import write_table6
 
     _scenario(args)
     copies = _adequacy_inputs(args)
+    workers = FigureWorkers()  # they import matplotlib while the methods run, and draw while the tables are built
 
     def derive(folder: Path) -> None:
         for source, name in copies:
             shutil.copyfile(source, folder / name)
         write_table6(folder)
-        build_report(folder, reference=args.reference, table5_method=args.table5_method)
+        build_report(folder, reference=args.reference, table5_method=args.table5_method, workers=workers)
 
-    run_dir = _run(args, _methods(args.methods), derive=derive)
+    with workers:
+        run_dir = _run(args, _methods(args.methods), derive=derive,
+                       on_plan=lambda cells: workers.start(cells, args.jobs))
     if run_dir is None:
         return INTERRUPTED
     if not quiet_summary:

@@ -333,11 +333,30 @@ def figure_residual_joints(residuals: np.ndarray, angles_deg: np.ndarray, length
     return fig
 
 
+RUN_FIGURES = ("fig3", "fig4", "fig5", "fig6", "fig7", "fig8")
+"""The figures of a run folder, in the order they are drawn (:func:`draw`)."""
+
+
+def draw(run: Run, name: str, log_y: bool = True) -> Figure:
+    """One of :data:`RUN_FIGURES` of ``run``."""
+    builders = {"fig3": lambda: figure3(run.records),
+                "fig4": lambda: figure4(run.traces, run.records, log_y),
+                "fig5": lambda: figure5(run.residuals, run.records),
+                "fig6": lambda: figure_work(run.traces, run.records),
+                "fig7": lambda: figure_gap_ecdf(run.records),
+                "fig8": lambda: figure_critical_difference(run.records)}
+    return builders[name]()
+
+
 def write_figures(run: Run, out_dir: str | Path, log_y: bool = True) -> list[Path]:
     """Writes Figs. 3–8 as PNG and SVG into ``out_dir``; returns the paths."""
-    out_dir = Path(out_dir)
-    figures = {"fig3": figure3(run.records), "fig4": figure4(run.traces, run.records, log_y),
-               "fig5": figure5(run.residuals, run.records), "fig6": figure_work(run.traces, run.records),
-               "fig7": figure_gap_ecdf(run.records), "fig8": figure_critical_difference(run.records)}
-    return [path for name, fig in figures.items() for path in save(fig, out_dir / name)]
+    return [path for name in RUN_FIGURES for path in save(draw(run, name, log_y), Path(out_dir) / name)]
+
+
+def write_figure(run_dir: str | Path, name: str, log_y: bool = True) -> list[Path]:
+    """Reads the run folder ``run_dir`` and writes its figure ``name`` into it (a task for a figure worker,
+    :class:`bench.report.FigureWorkers`)."""
+    from bench.tables import load_run
+
+    return save(draw(load_run(run_dir), name, log_y), Path(run_dir) / name)
 

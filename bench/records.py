@@ -25,7 +25,6 @@ unit that a run checkpoints, resumes and assembles (:mod:`bench.rundir`).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field, fields
 from typing import Any

@@ -16,6 +16,7 @@ method by mean validation RMSE, and the report says so).
 from __future__ import annotations
 
 import json
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,6 @@ import torch
 from scipy import stats as sps
 
 from bench import paper
-from bench.figures import write_figures
 from bench.identify import BOUND_HALF_WIDTH, CORRELATION_LIMIT, MEANING, insignificant, on_a_bound
 from bench.selection import ParameterSelection
 from bench.stats import signed_rank_p_from_sums
@@ -76,21 +76,93 @@ FIGURES = {  # file stem → (alt text, caption)
 }
 
 
+class FigureWorkers:
+    """Processes that draw a run's figures while the tables are built, started before the run.
+
+    Drawing and saving Figs. 3–8 (PNG and SVG) is seconds of matplotlib, and importing matplotlib and seaborn
+    seconds more; neither needs the main process. :meth:`start` starts ``count`` spawned processes that
+    import :mod:`bench.figures` at once (while the methods run), for a run of at least :data:`MIN_CELLS`
+    method × case cells (a smaller one is over before the workers would have imported matplotlib) on one job
+    (with more, the cores are busy with cases, and the figures are drawn here);
+    :func:`build_report` then hands them one figure each (:func:`bench.figures.write_figure`, which reads the
+    run folder's raw records itself), builds the tables and ``report.md`` meanwhile, and waits for the figures.
+    Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
+    worker never costs a figure. A context manager: leaving it stops the processes.
+    """
+
+    MIN_CELLS = 60
+
+    def __init__(self, count: int = 2) -> None:
+        self.count = count
+        self.pool: ProcessPoolExecutor | None = None
+
+    def start(self, cells: int, jobs: int = 1) -> None:
+        """Starts the workers if a run of ``cells`` method × case cells on ``jobs`` processes is worth them."""
+        if cells < self.MIN_CELLS or jobs > 1 or self.pool is not None:
+            return
+        import multiprocessing
+
+        self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=multiprocessing.get_context("spawn"))
+        for _ in range(self.count):  # one import per process
+            self.pool.submit(_import_figures)
+
+    def submit(self, run_dir: Path, log_y: bool) -> list[tuple[str, Future]]:
+        """One task per figure of :data:`FIGURES` (the names of :data:`bench.figures.RUN_FIGURES`); none when
+        the workers were not started."""
+        if self.pool is None:
+            return []
+        return [(name, self.pool.submit(_write_figure, run_dir, name, log_y)) for name in FIGURES]
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+
+    def __enter__(self) -> FigureWorkers:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _import_figures() -> None:
+    import bench.figures  # noqa: F401  (matplotlib and seaborn, in a figure worker before it is needed)
+
+
+def _write_figure(run_dir: Path, name: str, log_y: bool) -> None:
+    from bench.figures import write_figure
+
+    write_figure(run_dir, name, log_y)
+
+
 def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None,
-                 log_y: bool = True, problems: list[str] | tuple[str, ...] = ()) -> Path:
+                 log_y: bool = True, problems: list[str] | tuple[str, ...] = (),
+                 workers: FigureWorkers | None = None) -> Path:
     """Writes every table, figure and ``report.md`` into ``run_dir``; returns the path of ``report.md``.
 
     ``reference``: the method Table 7 compares against every other; ``table5_method``:
     the method whose DH table is shown (default: the best by mean validation RMSE);
     ``log_y``: logarithmic RMSE axis in Fig. 4; ``problems``: what :func:`bench.rundir.validate_run`
-    found wrong with the folder (a report built with ``--allow-partial`` lists them up front).
+    found wrong with the folder (a report built with ``--allow-partial`` lists them up front);
+    ``workers``: processes that draw the figures meanwhile (:class:`FigureWorkers`; default: drawn here).
     """
     run = load_run(run_dir)
+    pending = workers.submit(run.path, log_y) if workers is not None else []
     tables = build_tables(run, reference, table5_method)
     write_tables(tables, run.path)
-    write_figures(run, run.path, log_y)
     path = run.path / "report.md"
     path.write_text(report_markdown(run, tables, problems))
+    if not pending:
+        from bench.figures import write_figures
+
+        write_figures(run, run.path, log_y)
+    for name, future in pending:
+        try:
+            future.result()
+        except Exception:  # a worker that died or failed: the figure is drawn here, where its error shows
+            from bench.figures import draw, save
+
+            save(draw(run, name, log_y), run.path / name)
     return path
 
 

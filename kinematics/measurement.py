@@ -147,6 +147,10 @@ class CableModel:
         residuals come from the Jacobian's own flange positions (equal to :meth:`residuals`
         to rounding).
         """
+        if self._native(x):  # the same formulas, one pose at a time in C, bit for bit
+            assert isinstance(self.poses.robot, DHTable)
+            return native.cable_rows(_deviation_base(self.poses.robot, x.dtype), self.poses.cos_theta,
+                                     self.poses.sin_theta, self.lengths, x)
         flange, dp = flange_jacobian(self.poses, x)  # (B, N, 3), (B, N, 3, n_kinematic)
         offset = flange - x[:, None, self.layout.n_kinematic :]  # (B, N, 3)
         distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (B, N, 1)

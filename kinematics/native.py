@@ -7,6 +7,8 @@ measurement, some sixty torch calls). This module does each in one C call:
 
 * :func:`cable_residuals` is :func:`kinematics.measurement.cable_kernel` on a DH table
   (:func:`kinematics.fk.flange_kernel`, then ``||P − P_E|| − L``);
+* :func:`cable_rows` is :meth:`kinematics.measurement.CableModel.linearize` (residuals and closed-form
+  Jacobian, the Levenberg–Marquardt family's and the filters' linearisation);
 * :func:`ekf_cable_pass` is one pass of :func:`optimizers.methods.ekf.filter_pass` over the rows of a
   cable model: per row ``P ← P + Q``, :meth:`kinematics.measurement.CableModel.linearize` of the one pose
   (the frames of :func:`kinematics.fk.flange_jacobian`), :func:`optimizers.methods.ekf.kalman_update`
@@ -260,12 +262,15 @@ static double cable_row(int n, long N, long row, const double *x, const double *
     return distance - length;
 }
 
-/* The residual and Jacobian of rows 0..N-1 at x (p,): residuals (N,), jac (N, p). For the tests. */
-void cable_rows(int n, long N, const double *x, const double *base, const double *cq, const double *sq,
+/* CableModel.linearize: the residuals and Jacobian of rows 0..N-1 at each of B parameter sets x (B, p):
+   residuals (B, N), jac (B, N, p). */
+void cable_rows(int n, long B, long N, const double *x, const double *base, const double *cq, const double *sq,
                 const double *lengths, double *residuals, double *jac, double *scratch, vml_fn vcos, vml_fn vsin) {
     const int p = 4 * n + 3;
-    for (long row = 0; row < N; ++row)
-        residuals[row] = cable_row(n, N, row, x, base, cq, sq, lengths[row], jac + row * p, scratch, vcos, vsin);
+    for (long b = 0; b < B; ++b)
+        for (long row = 0; row < N; ++row)
+            residuals[b * N + row] = cable_row(n, N, row, x + b * p, base, cq, sq, lengths[row],
+                                               jac + (b * N + row) * p, scratch, vcos, vsin);
 }
 
 /* optimizers.methods.ekf.kalman_update of one measurement (residual r, Jacobian jac: (p,)) and the clip:
@@ -345,7 +350,7 @@ def _library() -> tuple[ctypes.CDLL | None, tuple[int, ...], str]:
     library.cable_residuals.restype = None
     library.cable_residuals.argtypes = [int_, long_, long_, _POINTER, long_, *[_POINTER] * 9]
     library.cable_rows.restype = None
-    library.cable_rows.argtypes = [int_, long_, *[_POINTER] * 10]
+    library.cable_rows.argtypes = [int_, long_, long_, *[_POINTER] * 10]
     library.ekf_cable_pass.restype = int_
     library.ekf_cable_pass.argtypes = [int_, long_, *[_POINTER] * 7, double, *[_POINTER] * 5]
     return library, symbols, ""
@@ -395,16 +400,19 @@ def cable_residuals(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor
 
 def cable_rows(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor, lengths: torch.Tensor,
                x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The residual and Jacobian of every row at ``x: (p,)``, one pose at a time as :func:`ekf_cable_pass`
-    computes them: ``(N,)``, ``(N, p)`` (what ``CableModel.subset([i]).linearize(x[None])`` gives, bit for bit)."""
+    """:meth:`kinematics.measurement.CableModel.linearize` of a DH arm, bit for bit, one pose at a time as
+    :func:`ekf_cable_pass` computes them: ``x: (B, p)`` or ``(p,)`` → residuals ``(B, N)`` and Jacobian
+    ``(B, N, p)`` (without the leading ``B`` for a ``(p,)`` x)."""
     library, (_, vcos, vsin, _), _ = _library()
     assert library is not None
     n, count = cos_q.shape
-    base, cos_q, sin_q, lengths, x = (t.contiguous() for t in (base, cos_q, sin_q, lengths, x))
-    residuals, jac, scratch = x.new_empty(count), x.new_empty(count, x.shape[0]), x.new_empty(48 * n + 16)
-    library.cable_rows(n, count, x.data_ptr(), *_pointers(base, cos_q, sin_q, lengths), residuals.data_ptr(),
-                       jac.data_ptr(), scratch.data_ptr(), vcos, vsin)
-    return residuals, jac
+    base, cos_q, sin_q, lengths = (t.contiguous() for t in (base, cos_q, sin_q, lengths))
+    rows = x.reshape(-1, x.shape[-1]).contiguous()
+    residuals, jac = rows.new_empty(rows.shape[0], count), rows.new_empty(rows.shape[0], count, rows.shape[1])
+    scratch = rows.new_empty(48 * n + 16)
+    library.cable_rows(n, rows.shape[0], count, rows.data_ptr(), *_pointers(base, cos_q, sin_q, lengths),
+                       residuals.data_ptr(), jac.data_ptr(), scratch.data_ptr(), vcos, vsin)
+    return (residuals[0], jac[0]) if x.ndim == 1 else (residuals, jac)
 
 
 def ekf_cable_pass(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor, lengths: torch.Tensor,

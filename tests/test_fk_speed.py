@@ -127,10 +127,12 @@ def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, k
                        compile_mode="off", native=kernel == "default")
     x = truth.x + 0.01 * torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64)
     r = benchmark(model.residuals, x)
+    eager = CableModel(model.poses, model.lengths, compile_mode="off", native=False).residuals(x)
+    assert torch.equal(r, eager)  # the default path (C where available) keeps the eager kernel's roundings
     reference, note = reference_kernel(model.poses, model.lengths)
     if reference is not None:
         torch.testing.assert_close(reference(x), r, atol=1e-9, rtol=0)
-    benchmark.extra_info.update(batch=batch, poses=poses, ceiling=note or "C, one thread")
+    benchmark.extra_info.update(batch=batch, poses=poses, kernel=kernel, ceiling=note or "C, one thread")
 
 
 def test_the_throughput_command_offers_every_kernel_path():

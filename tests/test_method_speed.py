@@ -36,21 +36,3 @@ def test_method_on_one_case(benchmark, setup, spec):
     rmse = lambda x: float(case.validation.residuals(x[None]).square().mean().sqrt())
     assert rmse(result.x) < rmse(case.problem.x0)
     benchmark.extra_info.update(iterations=result.iterations, validation_rmse_mm=rmse(result.x))
-
-
-def test_ekf_row_update(benchmark, setup):
-    """One EKF measurement update as :func:`optimizers.methods.ekf.filter_pass` does it (the
-    random-walk prediction, the row's residual and Jacobian at the current state, the Kalman
-    update, the projection): the speed issue's EKF row path."""
-    from optimizers.methods.ekf import ExtendedKalmanFilter, filter_pass
-
-    case, _, _ = setup
-    problem = case.problem.fresh()
-    ekf = ExtendedKalmanFilter()
-    rows = [problem.restricted(torch.tensor([0]))]
-    cov, process = ekf.initial_covariance(problem), ekf.process_covariance(problem)
-    x, cov_after = benchmark(filter_pass, rows, problem.x0, cov, process, 1.0, problem.clip)
-    r_before = float(rows[0].residuals(problem.x0[None])[0, 0])
-    r_after = float(rows[0].residuals(x[None])[0, 0])
-    assert abs(r_after) < abs(r_before)  # the update moves the state toward the measurement
-    assert bool((torch.linalg.eigvalsh(cov_after) > 0).all())

@@ -76,11 +76,12 @@ def spy(monkeypatch, name: str) -> list[int]:
     return calls
 
 
-def simulated_problem(n_poses: int = 96, seed: int = 11, noise: float = 0.2) -> tuple[Problem, CableModel]:
+def simulated_problem(n_poses: int = 96, seed: int = 11, noise: float = 0.2,
+                      use_native: bool = True) -> tuple[Problem, CableModel]:
     """The bench's problem on a simulated cable data set (zero DH deviation and the fitted port as start), and
-    its model."""
+    its model; ``use_native=False``: the torch paths alone (the reference)."""
     poses, lengths, _, _ = simulated(n_poses, seed, noise)
-    model = CableModel(poses, lengths)
+    model = CableModel(poses, lengths, native=use_native)
     return Problem.from_model(model, model.start()), model
 
 
@@ -167,7 +168,7 @@ def test_model_residuals_of_a_strided_subset():
 @requires_native
 def test_rows_equal_the_per_row_torch_linearisation():
     poses, lengths, centre, gen = simulated(30, seed=8)
-    model = CableModel(poses, lengths)
+    model = CableModel(poses, lengths, native=False)  # the torch reference
     for x in (centre, candidates(centre, 1, gen)[0], model.start()):
         residuals, jac = native.cable_rows(BASE, poses.cos_theta, poses.sin_theta, lengths, x)
         assert residuals.shape == (30,) and jac.shape == (30, 27)
@@ -175,10 +176,12 @@ def test_rows_equal_the_per_row_torch_linearisation():
             r_i, jac_i = model.subset(torch.tensor([i])).linearize(x[None])
             assert torch.equal(residuals[i], r_i[0, 0]), i
             assert torch.equal(jac[i], jac_i[0, 0]), i
-        # and to rounding what the batched torch linearisation of every row at once gives
+        # and what the batched torch linearisation of every row at once gives, which CableModel now hands to C
         r_all, jac_all = model.linearize(x[None])
-        torch.testing.assert_close(residuals, r_all[0], rtol=0, atol=1e-9)
-        torch.testing.assert_close(jac, jac_all[0], rtol=1e-9, atol=1e-12)
+        assert torch.equal(residuals, r_all[0]) and torch.equal(jac, jac_all[0])
+        r_c, jac_c = CableModel(poses, lengths).linearize(torch.stack([x, centre]))
+        r_t, jac_t = model.linearize(torch.stack([x, centre]))
+        assert torch.equal(r_c, r_t) and torch.equal(jac_c, jac_t)
 
 
 @requires_native
@@ -188,10 +191,12 @@ def test_ekf_pass_equals_the_torch_loop(box):
     :meth:`Problem.filter_pass`) against :func:`filter_pass` over :meth:`Problem.restricted` rows; in the tight box
     the projection binds, so the clip is part of what must agree."""
     problem, model = simulated_problem()
+    reference, _ = simulated_problem(use_native=False)
     ekf = ExtendedKalmanFilter()
     prior = ekf.initial_covariance(problem)  # the default box's, in the tight box too: the clip acts
     problem = tight(problem) if box == "tight" else problem.fresh()
-    rows = [problem.restricted(torch.tensor([i])) for i in range(96)]
+    reference = tight(reference) if box == "tight" else reference.fresh()
+    rows = [reference.restricted(torch.tensor([i])) for i in range(96)]  # torch alone
     process_cov = ekf.process_covariance(problem)
     x = x_native = x_problem = problem.x0
     cov = cov_native = cov_problem = prior
@@ -307,26 +312,15 @@ def test_disabled_by_the_environment(monkeypatch, setting):
 
 # ---------------------------------------------------------------------------------------------- benchmarks
 # One thread (the CLI's default); compare the groups' rows in the benchmark table. Each also checks its result
-# against torch, bit for bit, so under --benchmark-disable (CI) it runs once as a test.
-
-
-@requires_native
-@pytest.mark.parametrize("batch, n_poses", [(200, 96), (1000, 1042)])
-@pytest.mark.benchmark(group="cable residuals, one thread, native (the default path)")
-def test_benchmark_cable_residuals_native(benchmark, batch, n_poses):
-    poses, lengths, centre, gen = simulated(n_poses, seed=7)
-    model = CableModel(poses, lengths)
-    x = candidates(centre, batch, gen)
-    assert model._native(x)  # the default path is the C one
-    r = benchmark(model.residuals, x)
-    assert torch.equal(r, torch_kernel(poses, lengths, x))
-    benchmark.extra_info.update(batch=batch, poses=n_poses)
+# against torch, bit for bit, so under --benchmark-disable (CI) it runs once as a test. The kernel at the speed
+# issue's two sizes, default path against eager torch: tests/test_fk_speed.py.
 
 
 @pytest.fixture(scope="module")
 def ekf_case():
-    """A 96-pose problem, its model, the EKF's prior and process covariance, and the first-pass variance."""
-    problem, model = simulated_problem()
+    """A 96-pose problem on torch alone (the C benchmarks call :mod:`kinematics.native` themselves, and compare
+    with this torch path), its model, the EKF's prior and process covariance, and the first-pass variance."""
+    problem, model = simulated_problem(use_native=False)
     ekf = ExtendedKalmanFilter()
     return problem, model, ekf.initial_covariance(problem), ekf.process_covariance(problem), 1.0
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import pandas as pd
 import seaborn as sns
@@ -58,10 +59,12 @@ def _style():
 
 
 def save(fig: Figure, stem: Path) -> list[Path]:
-    """Writes ``stem.png`` and ``stem.svg``."""
+    """Writes ``stem.png`` and ``stem.svg`` (the SVG's element ids from a fixed salt, so the same figure gives the
+    same bytes in any process)."""
     png, svg = stem.with_suffix(".png"), stem.with_suffix(".svg")
     fig.savefig(png, dpi=DPI)
-    fig.savefig(svg, metadata={"Date": None})
+    with matplotlib.rc_context({"svg.hashsalt": "calbench"}):
+        fig.savefig(svg, metadata={"Date": None})
     return [png, svg]
 
 
@@ -335,17 +338,28 @@ def figure_residual_joints(residuals: np.ndarray, angles_deg: np.ndarray, length
 
 RUN_FIGURES = ("fig3", "fig4", "fig5", "fig6", "fig7", "fig8")
 """The figures of a run folder, in the order they are drawn (:func:`draw`)."""
+FIGURE_SEED = 0
+"""Seeds the jitter of the strip plots (:func:`draw`)."""
 
 
 def draw(run: Run, name: str, log_y: bool = True) -> Figure:
-    """One of :data:`RUN_FIGURES` of ``run``."""
-    builders = {"fig3": lambda: figure3(run.records),
-                "fig4": lambda: figure4(run.traces, run.records, log_y),
-                "fig5": lambda: figure5(run.residuals, run.records),
-                "fig6": lambda: figure_work(run.traces, run.records),
-                "fig7": lambda: figure_gap_ecdf(run.records),
-                "fig8": lambda: figure_critical_difference(run.records)}
-    return builders[name]()
+    """One of :data:`RUN_FIGURES` of ``run``. The strip plots' jitter (seaborn draws it from numpy's global
+    generator) is seeded per figure and the generator restored, so a figure is the same wherever it is drawn."""
+    state = np.random.get_state()
+    np.random.seed(FIGURE_SEED)
+    try:
+        return _builders(run, log_y)[name]()
+    finally:
+        np.random.set_state(state)
+
+
+def _builders(run: Run, log_y: bool) -> dict:
+    return {"fig3": lambda: figure3(run.records),
+            "fig4": lambda: figure4(run.traces, run.records, log_y),
+            "fig5": lambda: figure5(run.residuals, run.records),
+            "fig6": lambda: figure_work(run.traces, run.records),
+            "fig7": lambda: figure_gap_ecdf(run.records),
+            "fig8": lambda: figure_critical_difference(run.records)}
 
 
 def write_figures(run: Run, out_dir: str | Path, log_y: bool = True) -> list[Path]:

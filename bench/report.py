@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -111,7 +112,10 @@ class FigureWorkers:
         the workers were not started."""
         if self.pool is None:
             return []
-        return [(name, self.pool.submit(_write_figure, run_dir, name, log_y)) for name in FIGURES]
+        try:
+            return [(name, self.pool.submit(_write_figure, run_dir, name, log_y)) for name in FIGURES]
+        except BrokenProcessPool:  # a worker died before the run ended: the figures are drawn here
+            return []
 
     def close(self) -> None:
         if self.pool is not None:

@@ -213,3 +213,43 @@ def test_the_flags_leave_extension_parameters_to_their_own_boxes():
               / "report.md").read_text()
     bound_line = next(line for line in report.splitlines() if line.startswith("- on a bound"))
     assert "PEy" in bound_line and "offset[" not in bound_line and "tool_" not in bound_line
+
+
+def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path):
+    """:class:`FigureWorkers` (what ``calbench table`` starts for a run of 60 cells or more): the same figure
+    files as drawn in-process, byte for byte, and the same tables and report; and not started for a small run
+    or on several jobs."""
+    from bench.report import FIGURES, FigureWorkers
+
+    assert tuple(FIGURES) == figures.RUN_FIGURES  # the report's captions are the figures the workers draw
+    small = FigureWorkers()
+    small.start(FigureWorkers.MIN_CELLS - 1)
+    small.start(10 * FigureWorkers.MIN_CELLS, jobs=2)
+    assert small.pool is None and small.submit(tmp_path, True) == []
+    run_dir = tmp_path / "run_small"
+    shutil.copytree(FIXTURE, run_dir)
+    with FigureWorkers() as workers:
+        workers.start(FigureWorkers.MIN_CELLS)
+        assert workers.pool is not None
+        build_report(run_dir, workers=workers)
+    assert workers.pool is None  # stopped on leaving the context
+    for name in [*(f"{stem}.{ext}" for stem in figures.RUN_FIGURES for ext in ("png", "svg")), *OUTPUTS]:
+        assert (run_dir / name).read_bytes() == (built / name).read_bytes(), name
+
+
+def test_a_broken_figure_worker_costs_no_figure(tmp_path):
+    """Workers that died before the run ends: every figure is drawn in the main process instead."""
+    from bench.report import FigureWorkers
+
+    run_dir = tmp_path / "run_small"
+    shutil.copytree(FIXTURE, run_dir)
+    with FigureWorkers(count=1) as workers:
+        workers.start(FigureWorkers.MIN_CELLS)
+        assert workers.pool is not None
+        workers.pool.submit(int).result()  # the worker is up
+        for process in list(workers.pool._processes.values()):
+            process.kill()
+            process.join()
+        build_report(run_dir, workers=workers)
+    for stem in figures.RUN_FIGURES:
+        assert (run_dir / f"{stem}.png").stat().st_size > 0 and (run_dir / f"{stem}.svg").stat().st_size > 0

@@ -38,12 +38,17 @@ def git_commit() -> str:
 
 
 def environment(argv: list[str]) -> dict:
-    """``argv``: the command's arguments after ``calbench``."""
+    """``argv``: the command's arguments after ``calbench``. ``native``: whether the C paths of
+    :mod:`kinematics.native` ran (``"on"``) or why not; they give the torch path's numbers bit for bit, so this
+    explains the seconds, not the results."""
+    from kinematics.native import availability
+
     return {
         "command": shlex.join(["calbench", *argv]),
         "versions": package_versions(),
         "platform": platform.platform(),
         "machine": platform.machine(),
         "threads": torch.get_num_threads(),
+        "native": availability() or "on",
         "commit": git_commit(),
     }

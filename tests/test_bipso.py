@@ -7,7 +7,7 @@ from scipy.interpolate import BSpline, make_interp_spline
 
 from bench.tuning import score
 from optimizers import Problem, StopRule, lookup, make
-from optimizers.methods import bipso
+from optimizers.methods import bipso, bspline
 from optimizers.methods.bspline import (
     basis_functions,
     chord_parameters,
@@ -225,3 +225,27 @@ def test_particle_chord_shares_one_parameterisation_across_dimensions():
             and torch.allclose(candidates[-1], problem.clip(swarm[-1])))
     with pytest.raises(ValueError, match="chord must be one of"):
         make("bipso:chord=vector")
+
+
+@pytest.mark.parametrize("degree", [1, 3, 5])
+def test_the_c_basis_is_the_torch_recursion_bit_for_bit(monkeypatch, degree):
+    """``basis_functions`` in C (where it runs) against the torch recursion, at the data parameters (the
+    collocation matrix, with repeated values and so tiny chord steps) and at evenly spaced points (the ends
+    included): the dense rows are equal, not close."""
+    from kinematics import native
+
+    if native.availability():
+        pytest.skip(native.availability())
+    generator = torch.Generator().manual_seed(degree)
+    for n_points in (degree + 1, 17, 100):
+        values = torch.randn(27, n_points, generator=generator, dtype=torch.float64)
+        values[:, 1:3] = values[:, :1]  # equal consecutive coordinates
+        params = chord_parameters(values, 0.01)
+        knots = not_a_knot_knots(params, degree)
+        for points in (params, torch.linspace(0.0, 1.0, 100, dtype=torch.float64).expand(27, -1)):
+            in_c = basis_functions(knots, points, degree)
+            assert bspline._native_basis(knots, points, degree) is not None  # the C path ran
+            monkeypatch.setenv("CALBENCH_NATIVE", "off")
+            in_torch = basis_functions(knots, points, degree)
+            monkeypatch.delenv("CALBENCH_NATIVE")
+            assert in_c.shape == (27, points.shape[1], n_points) and torch.equal(in_c, in_torch)

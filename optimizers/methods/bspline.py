@@ -11,11 +11,21 @@ Splines*, XIII(12)): the first and last parameters repeated ``k + 1`` times, the
 interior knots the parameters ``t_{(k+1)/2} … t_{N-1-(k+1)/2}``. With strictly increasing
 parameters it satisfies the Schoenberg–Whitney conditions, so ``A`` is non-singular.
 ``tests/test_bipso.py`` checks these curves against ``scipy.interpolate.make_interp_spline``.
+
+:func:`basis_functions` runs in C where it can (:data:`BASIS_SOURCE`, compiled on first use by
+:func:`kinematics.native.compile_library`): the same recursion, operation for operation (no fused
+multiply-add, which torch's separate element-wise kernels do not have either), so the dense rows are the
+torch path's bit for bit (``tests/test_bipso.py``); BIPSO builds two of them per iteration.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
+
 import torch
+
+from kinematics import native
 
 
 def chord_parameters(values: torch.Tensor, uniform_share: float, chord: torch.Tensor | None = None) -> torch.Tensor:
@@ -55,6 +65,72 @@ def not_a_knot_knots(params: torch.Tensor, degree: int) -> torch.Tensor:
     return torch.cat([first, params[:, half : n - half], last], dim=1)  # (P, N+k+1)
 
 
+BASIS_SOURCE = r"""
+#include <string.h>
+/* basis_functions: knots (P, K) non-decreasing, u (P, Q) -> out (P, Q, K - degree - 1), dense. */
+void bspline_basis(long P, long K, long Q, int degree, const double *knots, const double *u, double *out) {
+    const long n_basis = K - degree - 1;
+    double left[64], right[64], values[64];
+    memset(out, 0, (size_t)P * Q * n_basis * sizeof(double));
+    for (long p = 0; p < P; ++p) {
+        const double *t = knots + p * K;
+        for (long q = 0; q < Q; ++q) {
+            const double x = u[p * Q + q];
+            long lo = 0, hi = K;  /* torch.searchsorted(right=True): the first knot above x */
+            while (lo < hi) {
+                const long mid = lo + (hi - lo) / 2;
+                if (!(x < t[mid])) lo = mid + 1; else hi = mid;
+            }
+            long span = lo - 1;
+            span = span < degree ? degree : (span > n_basis - 1 ? n_basis - 1 : span);
+            for (int j = 1; j <= degree; ++j) {
+                left[j] = x - t[span + 1 - j];
+                right[j] = t[span + j] - x;
+            }
+            values[0] = 1.0;
+            for (int order = 1; order <= degree; ++order) {
+                double carry = 0.0;
+                for (int r = 0; r < order; ++r) {
+                    const double ratio = values[r] / (right[r + 1] + left[order - r]);
+                    values[r] = carry + right[r + 1] * ratio;
+                    carry = left[order - r] * ratio;
+                }
+                values[order] = carry;
+            }
+            double *row = out + (p * Q + q) * n_basis + (span - degree);
+            for (int i = 0; i <= degree; ++i) row[i] = values[i];
+        }
+    }
+}
+"""
+MAX_NATIVE_DEGREE = 63
+"""The C basis keeps its recursion on the stack: degrees up to this (BIPSO's is 3)."""
+
+
+@functools.cache
+def _basis_library() -> ctypes.CDLL | None:
+    library, _ = native.compile_library("bspline", BASIS_SOURCE, native.FLAGS)
+    if library is not None:
+        library.bspline_basis.restype = None
+        library.bspline_basis.argtypes = [ctypes.c_long] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 3
+    return library
+
+
+def _native_basis(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor | None:
+    """:func:`basis_functions` in C, or ``None`` where it does not apply (not plain float64 tensors, no compiler,
+    ``CALBENCH_NATIVE=off``, a degree above :data:`MAX_NATIVE_DEGREE`)."""
+    if degree > MAX_NATIVE_DEGREE or not native.plain(knots, u):
+        return None
+    library = _basis_library()
+    if library is None:
+        return None
+    knots, u = knots.contiguous(), u.contiguous()
+    out = knots.new_empty(u.shape[0], u.shape[1], knots.shape[1] - degree - 1)
+    library.bspline_basis(knots.shape[0], knots.shape[1], u.shape[1], degree, knots.data_ptr(), u.data_ptr(),
+                          out.data_ptr())
+    return out
+
+
 def basis_functions(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor:
     """Cox–de Boor recursion (paper eq. 25), batched over curves and evaluation points.
 
@@ -68,8 +144,11 @@ def basis_functions(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.
     interval that contains the span, so none is zero. The degree-0 functions are half-open
     intervals ``[t_i, t_{i+1})`` except that the right end of the domain belongs to the
     last non-empty interval (eq. 25 writes ``≤`` on both sides, which would count a point
-    on an interior knot twice).
+    on an interior knot twice). In C where it can be (module docstring), the same numbers.
     """
+    done = _native_basis(knots, u, degree)
+    if done is not None:
+        return done
     n_basis = knots.shape[1] - degree - 1
     span = torch.searchsorted(knots, u.contiguous(), right=True) - 1  # (P, Q)
     span = span.clamp(degree, n_basis - 1)

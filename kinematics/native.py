@@ -1,7 +1,8 @@
 """Native row paths: C compiled on first use, bit for bit the roundings of the torch kernels they replace.
 
-Two hot paths of ``calbench table`` are torch call overhead, not arithmetic: the cable kernel at paper
-sizes (``B = 200`` candidates × ``N = 96`` poses, a few hundred small element-wise kernels per call) and the
+The hot paths of ``calbench table`` are torch call overhead, not arithmetic: the cable kernel at paper
+sizes (``B = 200`` candidates × ``N = 96`` poses, a few hundred small element-wise kernels per call), the
+closed-form Jacobian of the Levenberg–Marquardt family (some forty kernels on ``(N, 3, 3)`` frames) and the
 extended Kalman filter's row update (one residual, its Jacobian and the 27 × 27 Joseph update per
 measurement, some sixty torch calls). This module does each in one C call:
 
@@ -430,5 +431,5 @@ def ekf_cable_pass(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor,
                                     covariance.data_ptr(), process.data_ptr(), float(noise_var), low.data_ptr(),
                                     high.data_ptr(), gemm, vcos, vsin)
     if status != 0:
-        raise MemoryError("the native EKF pass could not allocate its 27 x 27 work blocks")
+        raise MemoryError(f"the native EKF pass could not allocate its {x.shape[0]} x {x.shape[0]} work blocks")
     return state, covariance

@@ -37,8 +37,9 @@ So the native path exists where torch runs on MKL (the x86-64 wheels); elsewhere
 with ``CALBENCH_NATIVE=off``, the callers keep the torch path (and say so in ``calbench throughput``).
 
 :func:`compile_library` builds a source with ``$CC`` (else ``cc``, else ``gcc``) into the cache folder
-(:func:`cache_directory`), keyed by the source, the flags and the compiler, so a fresh process pays only
-the ``dlopen`` (milliseconds) once the library exists; a cold build takes about half a second.
+(:func:`cache_directory`), keyed by the source, the flags, the compiler and the CPU (:func:`machine_key`), so
+a fresh process pays only the ``dlopen`` (milliseconds) once the library exists; a cold build takes about half
+a second.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import ctypes
 import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -76,6 +78,18 @@ def compiler() -> str | None:
 _LIBRARIES: dict[str, tuple[ctypes.CDLL | None, str]] = {}
 
 
+@functools.cache
+def machine_key() -> str:
+    """What ``-march=native`` compiles for: the CPU's model and feature flags (``/proc/cpuinfo`` on Linux), so a
+    cache folder shared by several machines never hands one a library built for another's instructions."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    picked = [line for line in lines if line.startswith(("model name", "flags"))][:2]
+    return " ".join([platform.machine(), platform.processor(), *picked])
+
+
 def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[ctypes.CDLL | None, str]:
     """The shared library of ``source`` built with ``flags`` (once per process, cached on disk), and ``""``;
     or ``None`` and why not."""
@@ -85,7 +99,7 @@ def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[cty
     if cc is None:
         _LIBRARIES[name] = (None, "no C compiler (set CC)")
         return _LIBRARIES[name]
-    key = hashlib.sha256((source + " ".join(flags) + cc).encode()).hexdigest()[:16]
+    key = hashlib.sha256((source + " ".join(flags) + cc + machine_key()).encode()).hexdigest()[:16]
     target = (cache_directory() or Path(tempfile.gettempdir())) / "native" / f"{name}-{key}.so"
     try:
         target.parent.mkdir(parents=True, exist_ok=True)

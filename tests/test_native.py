@@ -377,3 +377,20 @@ def test_benchmark_ekf_pass_torch(benchmark, ekf_case):
     assert float(problem.loss(x[None])[0]) < float(problem.loss(problem.x0[None])[0])
     assert float(torch.linalg.eigvalsh(cov_after).min()) > 0
     benchmark.extra_info.update(rows=96)
+
+
+def test_the_cache_keeps_one_library_per_cpu(monkeypatch, tmp_path):
+    """A cache folder shared by machines (a network home) holds one build per CPU: ``-march=native`` code
+    from another machine is never loaded."""
+    if native.compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("CALBENCH_CACHE", str(tmp_path))
+    source = "int answer(void) { return 42; }\n"
+    builds = []
+    for cpu in ("cpu one", "cpu two", "cpu one"):
+        monkeypatch.setattr(native, "machine_key", lambda cpu=cpu: cpu)
+        monkeypatch.setattr(native, "_LIBRARIES", {})
+        library, reason = native.compile_library("answer", source, native.FLAGS)
+        assert library is not None and library.answer() == 42, reason
+        builds.append(sorted(p.name for p in (tmp_path / "native").iterdir()))
+    assert len(builds[0]) == 1 and len(builds[1]) == 2 and builds[2] == builds[1]  # the first CPU's build reused

@@ -20,6 +20,10 @@ from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles,
 
 BATCH, POSES = 200, 96
 THREADS = 2  # the speed target's setting (the suite's conftest runs on 1)
+FAST_ROUNDS = {"rounds": 200, "iterations": 20, "warmup_rounds": 1}
+"""Calls of well under a millisecond: 200 rounds of 20 calls each (pytest-benchmark's default calibration would
+keep thousands of raw timings per benchmark in the committed JSON)."""
+SLOW_ROUNDS = {"rounds": 50, "iterations": 1, "warmup_rounds": 1}
 
 
 @pytest.fixture(autouse=True)
@@ -61,7 +65,7 @@ def test_cable_residuals_compiled(benchmark, case):
         first = model.residuals(x)  # compiles (once per process), outside the timing
     fallbacks = [str(w.message) for w in caught if "torch.compile of" in str(w.message)]
     assert not fallbacks and CABLE_RESIDUALS.wants_compiled(BATCH, POSES, mode="on"), fallbacks
-    r = benchmark(model.residuals, x)
+    r = benchmark.pedantic(model.residuals, args=(x,), **FAST_ROUNDS)
     torch.testing.assert_close(r, first, atol=0, rtol=0)
     torch.testing.assert_close(r, reference, atol=1e-9, rtol=0)
     # one compiled kernel serves other batch and pose counts (dynamic shapes)
@@ -73,7 +77,7 @@ def test_cable_residuals_compiled(benchmark, case):
 def test_cable_jacobian_analytic(benchmark, case):
     poses, lengths, x, _ = case
     model = CableModel(poses, lengths)
-    jac = benchmark(model.jacobian, x[:1])
+    jac = benchmark.pedantic(model.jacobian, args=(x[:1],), **FAST_ROUNDS)
     assert jac.shape == (1, POSES, 27)
     torch.testing.assert_close(jac, batched_jacobian(model.residuals, x[:1]), atol=1e-9, rtol=1e-10)
 
@@ -126,7 +130,7 @@ def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, k
     model = CableModel(PoseSet.from_angles(IRB120, q), simulate_cable_lengths(IRB120, q, truth, 0.02, gen),
                        compile_mode="off", native=kernel == "default")
     x = truth.x + 0.01 * torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64)
-    r = benchmark(model.residuals, x)
+    r = benchmark.pedantic(model.residuals, args=(x,), **(FAST_ROUNDS if batch * poses < 100_000 else SLOW_ROUNDS))
     eager = CableModel(model.poses, model.lengths, compile_mode="off", native=False).residuals(x)
     assert torch.equal(r, eager)  # the default path (C where available) keeps the eager kernel's roundings
     reference, note = reference_kernel(model.poses, model.lengths)

@@ -314,6 +314,7 @@ def test_disabled_by_the_environment(monkeypatch, setting):
 # One thread (the CLI's default); compare the groups' rows in the benchmark table. Each also checks its result
 # against torch, bit for bit, so under --benchmark-disable (CI) it runs once as a test. The kernel at the speed
 # issue's two sizes, default path against eager torch: tests/test_fk_speed.py.
+FAST_ROUNDS = {"rounds": 200, "iterations": 20, "warmup_rounds": 1}  # as tests/test_fk_speed.py
 
 
 @pytest.fixture(scope="module")
@@ -337,7 +338,7 @@ def test_benchmark_ekf_row_update_native(benchmark, ekf_case):
     row = one_row(model)
     args = (BASE, row.poses.cos_theta, row.poses.sin_theta, row.lengths, problem.x0, cov, process_cov, noise_var,
             problem.lower, problem.upper)
-    x, cov_after = benchmark(native.ekf_cable_pass, *args)
+    x, cov_after = benchmark.pedantic(native.ekf_cable_pass, args=args, **FAST_ROUNDS)
     expected = torch_row_update(row, problem.x0, cov, process_cov, noise_var, problem.lower, problem.upper)
     assert torch.equal(x, expected[0]) and torch.equal(cov_after, expected[1])
     assert abs(float(row.residuals(x[None])[0, 0])) < abs(float(row.residuals(problem.x0[None])[0, 0]))
@@ -348,8 +349,8 @@ def test_benchmark_ekf_row_update_torch(benchmark, ekf_case):
     """The same row in torch: the prediction, one row linearisation, one :func:`kalman_update`, the clip."""
     problem, model, cov, process_cov, noise_var = ekf_case
     row = one_row(model)
-    x, cov_after = benchmark(torch_row_update, row, problem.x0, cov, process_cov, noise_var, problem.lower,
-                             problem.upper)
+    x, cov_after = benchmark.pedantic(torch_row_update, args=(row, problem.x0, cov, process_cov, noise_var,
+                                                              problem.lower, problem.upper), **FAST_ROUNDS)
     assert torch.equal(x, filter_pass([problem.restricted(torch.tensor([0]))], problem.x0, cov, process_cov,
                                       noise_var, problem.clip)[0])
     assert abs(float(row.residuals(x[None])[0, 0])) < abs(float(row.residuals(problem.x0[None])[0, 0]))
@@ -362,7 +363,7 @@ def test_benchmark_ekf_pass_native(benchmark, ekf_case):
     problem, model, cov, process_cov, noise_var = ekf_case
     args = (BASE, model.poses.cos_theta, model.poses.sin_theta, model.lengths, problem.x0, cov, process_cov,
             noise_var, problem.lower, problem.upper)
-    x, cov_after = benchmark(native.ekf_cable_pass, *args)
+    x, cov_after = benchmark.pedantic(native.ekf_cable_pass, args=args, **FAST_ROUNDS)
     rows = [problem.restricted(torch.tensor([i])) for i in range(96)]
     expected = filter_pass(rows, problem.x0, cov, process_cov, noise_var, problem.clip)
     assert torch.equal(x, expected[0]) and torch.equal(cov_after, expected[1])

@@ -51,6 +51,10 @@ def filter_pass(
     the bounds. Each row is a random-walk prediction ``P ← P + Q`` followed by
     :func:`kalman_update` with that row's residual and ``(1, p)`` Jacobian at the
     current state, then the projection. Returns ``(x, cov)`` after the pass.
+
+    A model may do the whole pass itself (:meth:`Problem.filter_pass`; the cable model of a DH arm in C,
+    :func:`kinematics.native.ekf_cable_pass`), with these operations in this order, bit for bit; the filter
+    then does not call this loop.
     """
     for row in rows:
         cov = cov + process_cov  # (p, p)

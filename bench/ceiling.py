@@ -3,12 +3,11 @@
 ``calbench throughput`` times :func:`kinematics.measurement.cable_kernel` against this reference
 on the same data in the same run, and prints the kernel's fraction of it (the speed issue measures
 its goal that way). The C kernel does what the torch kernel does, in one loop: the candidate's
-terms (``a, d, cos α, sin α, cos δθ, sin δθ``, in C from the parameter row, as the default path does) and the
-poses' joint trigonometry are computed once (hoisted, as :class:`kinematics.fk.CandidateTerms` and
-:class:`kinematics.fk.PoseSet` do), each
-joint's angle by the angle-sum identity, and the flange point pushed right to left through the
-chain (:func:`kinematics.fk.flange_kernel`), then ``||P − P_E|| − L``. One thread; per candidate
-the poses are the innermost, vectorised loop (as the torch kernel's element-wise passes are).
+terms (``a, d, cos α, sin α, cos δθ, sin δθ``, in C from the parameter row, as the default path does) and
+the poses' joint trigonometry are computed once (hoisted, as :class:`kinematics.fk.CandidateTerms` and
+:class:`kinematics.fk.PoseSet` do), each joint's angle by the angle-sum identity, and the flange point pushed
+right to left through the chain (:func:`kinematics.fk.flange_kernel`), then ``||P − P_E|| − L``. One thread;
+per candidate the poses are the innermost, vectorised loop (as the torch kernel's element-wise passes are).
 
 It is compiled on first use with the system's C compiler (``-O3 -march=native -ffast-math``) by
 :func:`kinematics.native.compile_library`, cached by source and flags. Without a compiler the ceiling is
@@ -23,7 +22,7 @@ import ctypes
 
 import torch
 
-from kinematics.fk import PoseSet, _deviation_base
+from kinematics.fk import PoseSet, deviation_base
 from kinematics.native import compile_library
 
 FLAGS = ("-O3", "-march=native", "-ffast-math")
@@ -97,7 +96,7 @@ def reference_kernel(poses: PoseSet, lengths: torch.Tensor):
     if library is None:
         return None, reason
     robot = poses.robot
-    base = _deviation_base(robot, torch.float64)
+    base = deviation_base(robot, torch.float64)
     cq, sq, measured = poses.cos_theta.contiguous(), poses.sin_theta.contiguous(), lengths.contiguous()
 
     def run(x: torch.Tensor) -> torch.Tensor:

@@ -243,8 +243,10 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
 
     from bench.harness import Protocol
     from bench.models import case_models
+    from kinematics.native import native_enabled
 
     _check_threads(args)
+    native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in every cell
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     scenario = _scenario(args)
@@ -886,7 +888,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="poses per call, comma list (default: 96,1042)")
     throughput.add_argument("--threads", type=_int_list, default=[1, 2],
                             help="torch threads, comma list (default: 1,2)")
-    kernels = ("default", "eager", "compiled")  # bench.throughput.KERNELS (tests/test_cli.py checks they agree)
+    kernels = ("default", "eager", "compiled")  # bench.throughput.KERNELS (tests/test_fk_speed.py checks they agree)
     throughput.add_argument("--kernel", choices=kernels, default="default",
                             help="the cable kernel path: 'default' (what calbench table runs: C where it is available, "
                                  "else eager torch), 'eager' (torch alone) or 'compiled' (torch.compile)")

@@ -80,9 +80,8 @@ def measure_throughput(
     Figures are medians over ``repeats`` timed rounds (``*_best``: the fastest round,
     an estimate of the speed on an idle machine).
 
-    Returns a dict: ``batch, poses, threads, kernel`` (its :func:`kernel_label`), ``compiled, first_call_seconds``
-    (includes the
-    compilation when compiled), ``residual_seconds, residual_seconds_best,
+    Returns a dict: ``batch, poses, threads, kernel`` (its :func:`kernel_label`), ``compiled,
+    first_call_seconds`` (includes the compilation when compiled), ``residual_seconds, residual_seconds_best,
     poses_per_second, poses_per_second_best`` and, with ``jacobian``,
     ``jacobian_analytic_seconds, jacobian_autodiff_seconds, jacobian_speedup``
     (``B = 1``, the same poses), ``max_abs_jacobian_difference`` and ``torch``. With ``ceiling``,

@@ -41,16 +41,17 @@ AUTO_MIN_POSE_EVALUATIONS = 1 << 18
 B ≥ 252 parameter sets on RobotCali's 1042 poses)."""
 
 COMPILE_MODES = ("auto", "on", "off")
-_MODES = {"": "auto", "auto": "auto", "1": "on", "on": "on", "true": "on", "yes": "on",
-          "0": "off", "off": "off", "false": "off", "no": "off"}
+SWITCHES = {"": "auto", "auto": "auto", "1": "on", "on": "on", "true": "on", "yes": "on",
+            "0": "off", "off": "off", "false": "off", "no": "off", "none": "off"}
+"""How an on/off environment variable is read (``CALBENCH_COMPILE``, ``CALBENCH_NATIVE``)."""
 
 
 def compile_mode() -> str:
     """``"auto"``, ``"on"`` or ``"off"`` from ``CALBENCH_COMPILE`` (read at every call)."""
     value = os.environ.get(COMPILE_ENV, "auto").strip().lower()
-    if value not in _MODES:
+    if value not in SWITCHES:
         raise ValueError(f"{COMPILE_ENV}={value!r}: expected auto, 1/on or 0/off")
-    return _MODES[value]
+    return SWITCHES[value]
 
 
 def _standalone(value):

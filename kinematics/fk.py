@@ -92,7 +92,7 @@ class CandidateTerms(NamedTuple):
     def of(cls, robot: DHTable, x: torch.Tensor) -> CandidateTerms:
         """``x: (B, ≥4n)``, DH deviations ``δa, δd, δα, δθ`` first (extra columns ignored)."""
         n = robot.n_joints
-        actual = x[:, : 4 * n] + _deviation_base(robot, x.dtype)  # (B, 4n): a, d, α, δθ
+        actual = x[:, : 4 * n] + deviation_base(robot, x.dtype)  # (B, 4n): a, d, α, δθ
         columns = actual.T.reshape(4, n, x.shape[0], 1)  # (4, n, B, 1)
         angles = columns[2:]  # α and δθ
         cos, sin = torch.cos(angles), torch.sin(angles)  # (2, n, B, 1)
@@ -100,7 +100,7 @@ class CandidateTerms(NamedTuple):
 
 
 @functools.lru_cache(maxsize=32)
-def _deviation_base(robot: DHTable, dtype: torch.dtype) -> torch.Tensor:
+def deviation_base(robot: DHTable, dtype: torch.dtype) -> torch.Tensor:
     """``(4n,)`` what the deviations are added to: nominal ``a, d, α`` and 0 for ``δθ``
     (the θ offset is in :class:`PoseSet`). Cached: read only."""
     base = robot.nominal(dtype)

@@ -29,7 +29,7 @@ from kinematics.fk import (
     JACOBIAN_CHUNK_ELEMENTS,
     CandidateTerms,
     PoseSet,
-    _deviation_base,
+    deviation_base,
     flange_components,
     flange_jacobian,
     flange_kernel,
@@ -97,9 +97,7 @@ class CableModel:
         blocks of bounded size (:func:`kinematics.fk.map_chunks`)."""
         robot, n_kinematic, n_poses = self.poses.robot, self.layout.n_kinematic, len(self.poses)
         if self._native(x):
-            assert isinstance(robot, DHTable)
-            return native.cable_residuals(_deviation_base(robot, x.dtype), self.poses.cos_theta,
-                                          self.poses.sin_theta, self.lengths, x)
+            return native.cable_residuals(*self._arrays(x), x)
         if not isinstance(robot, DHTable):  # a chain (kinematics.chain): its own element-wise kernel
             px, py, pz = flange_components(self.poses, x)  # (B, N) each
             anchor = x[:, n_kinematic:]
@@ -114,6 +112,12 @@ class CableModel:
             return block(x, CABLE_RESIDUALS.compiled)  # one fused loop: no temporaries to bound
         return map_chunks(lambda xb: block(xb, cable_kernel), x, n_poses)
 
+    def _arrays(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the C paths read of this model (a DH arm): the deviation base, the joint trigonometry
+        ``(n, N)`` twice and the lengths ``(N,)``."""
+        assert isinstance(self.poses.robot, DHTable)
+        return deviation_base(self.poses.robot, x.dtype), self.poses.cos_theta, self.poses.sin_theta, self.lengths
+
     def _native(self, x: torch.Tensor) -> bool:
         """Whether the C paths (:mod:`kinematics.native`) take this model at ``x``: a DH arm, plain float64
         tensors, and no ``torch.compile`` asked for."""
@@ -127,10 +131,7 @@ class CableModel:
         (p, p)``, bounds ``(p,)`` → ``(x, cov, rows updated)``; ``None`` where the C path does not apply."""
         if not self._native(x) or not native.plain(cov, process_cov, lower, upper):
             return None
-        assert isinstance(self.poses.robot, DHTable)
-        x, cov = native.ekf_cable_pass(_deviation_base(self.poses.robot, x.dtype), self.poses.cos_theta,
-                                       self.poses.sin_theta, self.lengths, x, cov, process_cov, noise_var, lower,
-                                       upper)
+        x, cov = native.ekf_cable_pass(*self._arrays(x), x, cov, process_cov, noise_var, lower, upper)
         return x, cov, len(self.poses)
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
@@ -148,9 +149,7 @@ class CableModel:
         to rounding).
         """
         if self._native(x):  # the same formulas, one pose at a time in C, bit for bit
-            assert isinstance(self.poses.robot, DHTable)
-            return native.cable_rows(_deviation_base(self.poses.robot, x.dtype), self.poses.cos_theta,
-                                     self.poses.sin_theta, self.lengths, x)
+            return native.cable_rows(*self._arrays(x), x)
         flange, dp = flange_jacobian(self.poses, x)  # (B, N, 3), (B, N, 3, n_kinematic)
         offset = flange - x[:, None, self.layout.n_kinematic :]  # (B, N, 3)
         distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (B, N, 1)

@@ -56,6 +56,8 @@ from pathlib import Path
 
 import torch
 
+from kinematics.compiled import SWITCHES
+
 
 def cache_directory() -> Path | None:
     """``$CALBENCH_CACHE``, else ``~/.cache/calbench``; ``None`` when the variable says ``off``, ``0`` or ``none``."""
@@ -65,9 +67,16 @@ def cache_directory() -> Path | None:
     return Path(setting) if setting else Path.home() / ".cache" / "calbench"
 
 
+NATIVE_ENV = "CALBENCH_NATIVE"
+
+
 def native_enabled() -> bool:
-    """The native paths are used unless ``CALBENCH_NATIVE`` is ``off``, ``0`` or ``none``."""
-    return os.environ.get("CALBENCH_NATIVE", "").lower() not in ("off", "0", "none")
+    """The native paths are used unless ``CALBENCH_NATIVE`` says off (``off``, ``0``, ``false``, ``no``, ``none``;
+    read as ``CALBENCH_COMPILE`` is, :data:`kinematics.compiled.SWITCHES`); another word is refused."""
+    value = os.environ.get(NATIVE_ENV, "").strip().lower()
+    if value not in SWITCHES:
+        raise ValueError(f"{NATIVE_ENV}={value!r}: expected on (1, true, yes) or off (0, false, no, none)")
+    return SWITCHES[value] != "off"
 
 
 def compiler() -> str | None:
@@ -100,25 +109,39 @@ def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[cty
         _LIBRARIES[name] = (None, "no C compiler (set CC)")
         return _LIBRARIES[name]
     key = hashlib.sha256((source + " ".join(flags) + cc + machine_key()).encode()).hexdigest()[:16]
-    target = (cache_directory() or Path(tempfile.gettempdir())) / "native" / f"{name}-{key}.so"
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-    except OSError:  # a read-only home: build where temporary files go
-        target = Path(tempfile.gettempdir()) / "calbench-native" / f"{name}-{key}.so"
-        target.parent.mkdir(parents=True, exist_ok=True)
-    if not target.is_file():
-        with tempfile.TemporaryDirectory() as work:
-            path = Path(work) / f"{name}.c"
-            path.write_text(source)
-            built = Path(work) / f"{name}.so"
-            done = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(built), str(path), "-lm"],
-                                  capture_output=True, text=True)
-            if done.returncode != 0:
-                _LIBRARIES[name] = (None, f"the C compiler failed: {done.stderr.strip()[:200]}")
-                return _LIBRARIES[name]
-            os.replace(built, target)  # atomic: a concurrent build leaves one complete file
-    _LIBRARIES[name] = (ctypes.CDLL(str(target)), "")
+    folders = [(cache_directory() or Path(tempfile.gettempdir())) / "native",
+               Path(tempfile.gettempdir()) / "calbench-native"]  # the second if the first cannot be written
+    reason = ""
+    for folder in folders:
+        target = folder / f"{name}-{key}.so"
+        try:
+            if not target.is_file():
+                reason = _build(cc, flags, source, target)
+                if reason:  # the compiler failed: another folder will not help
+                    break
+            _LIBRARIES[name] = (ctypes.CDLL(str(target)), "")
+            return _LIBRARIES[name]
+        except OSError as err:  # a read-only or full cache folder, or a library that will not load
+            reason = f"cannot build or load {target}: {err.strerror or err}"
+    _LIBRARIES[name] = (None, reason)
     return _LIBRARIES[name]
+
+
+def _build(cc: str, flags: tuple[str, ...], source: str, target: Path) -> str:
+    """Compiles ``source`` into ``target``; ``""``, or the compiler's complaint. Built in a temporary folder
+    beside ``target`` and moved into place (atomic on one file system: a concurrent build leaves one complete
+    file)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as work:
+        path = Path(work) / "source.c"
+        path.write_text(source)
+        built = Path(work) / target.name
+        done = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(built), str(path), "-lm"],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            return f"the C compiler failed: {done.stderr.strip()[:200]}"
+        os.replace(built, target)
+    return ""
 
 
 TORCH_SYMBOLS = ("dgemm_", "vmdCos", "vmdSin", "vmdSqrt")
@@ -399,7 +422,7 @@ def cable_residuals(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor
                     x: torch.Tensor) -> torch.Tensor:
     """:func:`kinematics.measurement.cable_kernel` of a DH arm, bit for bit: ``x: (B, ≥4n+3)`` (the DH
     deviations, then the anchor) → ``(B, N)`` mm. ``base: (4n,)`` what the deviations add to
-    (:func:`kinematics.fk._deviation_base`), ``cos_q, sin_q: (n, N)`` (:class:`kinematics.fk.PoseSet`),
+    (:func:`kinematics.fk.deviation_base`), ``cos_q, sin_q: (n, N)`` (:class:`kinematics.fk.PoseSet`),
     ``lengths: (N,)``. The caller checks :func:`plain`."""
     library, (_, vcos, vsin, vsqrt), _ = _library()
     assert library is not None

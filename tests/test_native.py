@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from kinematics import IRB120, CableModel, PoseSet, batched_jacobian, native
-from kinematics.fk import CandidateTerms, _deviation_base
+from kinematics.fk import CandidateTerms, deviation_base
 from kinematics.measurement import cable_kernel
 from kinematics.simulate import random_joint_angles, random_truth, simulate_cable_lengths
 from optimizers import make
@@ -23,7 +23,7 @@ from optimizers.testing import WIDE_RANGES_DEG
 UNAVAILABLE = native.availability()
 requires_native = pytest.mark.skipif(bool(UNAVAILABLE), reason=UNAVAILABLE or "the native paths run here")
 
-BASE = _deviation_base(IRB120, torch.float64)
+BASE = deviation_base(IRB120, torch.float64)
 N_KINEMATIC = 4 * IRB120.n_joints  # 24: the DH deviations, then the anchor's 3 columns
 
 
@@ -294,7 +294,7 @@ def test_autodiff_of_the_residuals_falls_back_to_torch(monkeypatch):
     assert torch.equal(r.detach(), model.residuals(x)) and len(calls) == 1  # the same values from C
 
 
-@pytest.mark.parametrize("setting", ["off", "0", "none", "OFF"])
+@pytest.mark.parametrize("setting", ["off", "0", "none", "OFF", "false", "no"])
 def test_disabled_by_the_environment(monkeypatch, setting):
     problem, model = simulated_problem(n_poses=12, seed=6)
     ekf = ExtendedKalmanFilter()
@@ -395,3 +395,26 @@ def test_the_cache_keeps_one_library_per_cpu(monkeypatch, tmp_path):
         assert library is not None and library.answer() == 42, reason
         builds.append(sorted(p.name for p in (tmp_path / "native").iterdir()))
     assert len(builds[0]) == 1 and len(builds[1]) == 2 and builds[2] == builds[1]  # the first CPU's build reused
+
+
+def test_a_switch_that_is_neither_on_nor_off_is_refused_by_name(monkeypatch, tmp_path, capsys):
+    """``CALBENCH_NATIVE=maybe``: the command stops before any cell with the variable and the words it takes."""
+    from bench.cli import main
+
+    monkeypatch.setenv("CALBENCH_NATIVE", "maybe")
+    with pytest.raises(ValueError, match="CALBENCH_NATIVE='maybe': expected on"):
+        native.native_enabled()
+    assert main(["run", "--methods", "lm", "--cases", "2", "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    assert "CALBENCH_NATIVE='maybe'" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
+def test_a_cache_folder_that_cannot_be_written_falls_back_to_a_temporary_one(monkeypatch, tmp_path):
+    """``CALBENCH_CACHE`` naming a file (or a read-only folder): the library is built in the temporary folder."""
+    if native.compiler() is None:
+        pytest.skip("no C compiler")
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")
+    monkeypatch.setenv("CALBENCH_CACHE", str(blocker))
+    monkeypatch.setattr(native, "_LIBRARIES", {})
+    library, reason = native.compile_library("answer", "int answer(void) { return 42; }\n", native.FLAGS)
+    assert library is not None and library.answer() == 42 and reason == ""

@@ -241,11 +241,13 @@ class Session:
 def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
+    from bench.environment import retain_freed_memory
     from bench.harness import Protocol
     from bench.models import case_models
     from kinematics.native import native_enabled
 
     _check_threads(args)
+    retain_freed_memory()
     native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in every cell
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
@@ -501,7 +503,7 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
 
     with workers:
         run_dir = _run(args, _methods(args.methods), derive=derive,
-                       on_plan=lambda cells: workers.start(cells, args.jobs))
+                       on_plan=workers.start)
     if run_dir is None:
         return INTERRUPTED
     if not quiet_summary:

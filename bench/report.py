@@ -83,8 +83,9 @@ class FigureWorkers:
     Drawing and saving Figs. 3–8 (PNG and SVG) is seconds of matplotlib, and importing matplotlib and seaborn
     seconds more; neither needs the main process. :meth:`start` starts ``count`` spawned processes that
     import :mod:`bench.figures` at once (while the methods run), for a run of at least :data:`MIN_CELLS`
-    method × case cells (a smaller one is over before the workers would have imported matplotlib) on one job
-    (with more, the cores are busy with cases, and the figures are drawn here);
+    method × case cells (a smaller one is over before the workers would have imported matplotlib), on any
+    number of jobs (with ``--jobs 2`` their imports share the cores with the cases, which costs the run less
+    than drawing the figures here after it: results/README.md, "Speed");
     :func:`build_report` then hands them one figure each (:func:`bench.figures.write_figure`, which reads the
     run folder's raw records itself), builds the tables and ``report.md`` meanwhile, and waits for the figures.
     Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
@@ -97,9 +98,9 @@ class FigureWorkers:
         self.count = count
         self.pool: ProcessPoolExecutor | None = None
 
-    def start(self, cells: int, jobs: int = 1) -> None:
-        """Starts the workers if a run of ``cells`` method × case cells on ``jobs`` processes is worth them."""
-        if cells < self.MIN_CELLS or jobs > 1 or self.pool is not None:
+    def start(self, cells: int) -> None:
+        """Starts the workers if a run of ``cells`` method × case cells is worth them."""
+        if cells < self.MIN_CELLS or self.pool is not None:
             return
         import multiprocessing
 

@@ -217,14 +217,12 @@ def test_the_flags_leave_extension_parameters_to_their_own_boxes():
 
 def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path):
     """:class:`FigureWorkers` (what ``calbench table`` starts for a run of 60 cells or more): the same figure
-    files as drawn in-process, byte for byte, and the same tables and report; and not started for a small run
-    or on several jobs."""
+    files as drawn in-process, byte for byte, and the same tables and report; and not started for a small run."""
     from bench.report import FIGURES, FigureWorkers
 
     assert tuple(FIGURES) == figures.RUN_FIGURES  # the report's captions are the figures the workers draw
     small = FigureWorkers()
     small.start(FigureWorkers.MIN_CELLS - 1)
-    small.start(10 * FigureWorkers.MIN_CELLS, jobs=2)
     assert small.pool is None and small.submit(tmp_path, True) == []
     run_dir = tmp_path / "run_small"
     shutil.copytree(FIXTURE, run_dir)

@@ -238,6 +238,15 @@ class Session:
         }
 
 
+def _build_native() -> None:
+    """Compiles (or loads) every C library of the native paths before the first cell, in parallel."""
+    from kinematics import native
+    from optimizers import bounded
+    from optimizers.methods import bspline
+
+    native.build_all(native.main_library, bspline.basis_library, bounded.step_library)
+
+
 def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
@@ -249,6 +258,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     _check_threads(args)
     retain_freed_memory()
     native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in every cell
+    _build_native()
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     scenario = _scenario(args)

@@ -52,6 +52,8 @@ import platform
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -127,6 +129,15 @@ def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[cty
     return _LIBRARIES[name]
 
 
+def build_all(*builders: Callable[[], object]) -> None:
+    """Runs ``builders`` (the cached functions that compile and load each C library, such as :func:`_library`)
+    at once in threads, so that a cold cache costs one compile's time and no cell's seconds include one."""
+    if not native_enabled():
+        return
+    with ThreadPoolExecutor(max_workers=len(builders) or 1) as pool:
+        list(pool.map(lambda build: build(), builders))
+
+
 def _build(cc: str, flags: tuple[str, ...], source: str, target: Path) -> str:
     """Compiles ``source`` into ``target``; ``""``, or the compiler's complaint. Built in a temporary folder
     beside ``target`` and moved into place (atomic on one file system: a concurrent build leaves one complete
@@ -148,16 +159,16 @@ TORCH_SYMBOLS = ("dgemm_", "vmdCos", "vmdSin", "vmdSqrt")
 """The MKL entry points torch's CPU kernels use for a double ``mm`` and ``cos``/``sin``/``sqrt`` (module docstring)."""
 
 
-def torch_symbols() -> tuple[tuple[int, ...] | None, str]:
-    """The addresses of :data:`TORCH_SYMBOLS` in torch's own CPU library, and ``""``; or ``None`` and why not
-    (a torch built without MKL)."""
+def torch_symbols(names: tuple[str, ...] = TORCH_SYMBOLS) -> tuple[tuple[int, ...] | None, str]:
+    """The addresses of ``names`` (default :data:`TORCH_SYMBOLS`) in torch's own CPU library, and ``""``; or
+    ``None`` and why not (a torch built without MKL)."""
     library_dir = Path(torch.__file__).parent / "lib"
     candidates = sorted(library_dir.glob("libtorch_cpu.*"))
     if not candidates:
         return None, f"no libtorch_cpu in {library_dir}"
     library = ctypes.CDLL(str(candidates[0]))
     try:
-        return tuple(ctypes.cast(getattr(library, name), ctypes.c_void_p).value or 0 for name in TORCH_SYMBOLS), ""
+        return tuple(ctypes.cast(getattr(library, name), ctypes.c_void_p).value or 0 for name in names), ""
     except AttributeError as missing:
         return None, f"torch's CPU library does not export MKL's {missing} (a torch without MKL)"
 
@@ -375,7 +386,7 @@ _POINTER = ctypes.c_void_p
 
 
 @functools.cache
-def _library() -> tuple[ctypes.CDLL | None, tuple[int, ...], str]:
+def main_library() -> tuple[ctypes.CDLL | None, tuple[int, ...], str]:
     """The compiled :data:`SOURCE` with typed entry points, torch's MKL symbols, and ``""``; or ``None`` and why
     (once per process)."""
     symbols, reason = torch_symbols()
@@ -398,7 +409,7 @@ def availability() -> str:
     """``""`` when the native paths run here, else why not (disabled, no compiler, a torch without MKL)."""
     if not native_enabled():
         return "disabled by CALBENCH_NATIVE"
-    return _library()[2]
+    return main_library()[2]
 
 
 def plain(*tensors: torch.Tensor) -> bool:
@@ -424,7 +435,7 @@ def cable_residuals(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor
     deviations, then the anchor) → ``(B, N)`` mm. ``base: (4n,)`` what the deviations add to
     (:func:`kinematics.fk.deviation_base`), ``cos_q, sin_q: (n, N)`` (:class:`kinematics.fk.PoseSet`),
     ``lengths: (N,)``. The caller checks :func:`plain`."""
-    library, (_, vcos, vsin, vsqrt), _ = _library()
+    library, (_, vcos, vsin, vsqrt), _ = main_library()
     assert library is not None
     n, count = cos_q.shape
     base, cos_q, sin_q, lengths = (t.contiguous() for t in (base, cos_q, sin_q, lengths))  # no copy when they are
@@ -441,7 +452,7 @@ def cable_rows(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor, len
     """:meth:`kinematics.measurement.CableModel.linearize` of a DH arm, bit for bit, one pose at a time as
     :func:`ekf_cable_pass` computes them: ``x: (B, p)`` or ``(p,)`` → residuals ``(B, N)`` and Jacobian
     ``(B, N, p)`` (without the leading ``B`` for a ``(p,)`` x)."""
-    library, (_, vcos, vsin, _), _ = _library()
+    library, (_, vcos, vsin, _), _ = main_library()
     assert library is not None
     n, count = cos_q.shape
     base, cos_q, sin_q, lengths = (t.contiguous() for t in (base, cos_q, sin_q, lengths))
@@ -458,7 +469,7 @@ def ekf_cable_pass(base: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor,
                    lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """One extended-Kalman pass over the rows (module docstring), bit for bit the torch loop's:
     ``x: (p,)``, ``cov, process_cov: (p, p)``, bounds ``(p,)`` → the new ``(x, cov)`` (the inputs untouched)."""
-    library, (gemm, vcos, vsin, _), _ = _library()
+    library, (gemm, vcos, vsin, _), _ = main_library()
     assert library is not None
     n, count = cos_q.shape
     base, cos_q, sin_q, lengths = (t.contiguous() for t in (base, cos_q, sin_q, lengths))

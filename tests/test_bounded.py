@@ -207,3 +207,46 @@ def test_solve_bounded_matches_scipy_trf_with_tight_tolerances(robotcali_case):
     assert loss <= scipy_loss * (1 + 1e-12), "no worse than scipy beyond its own ftol"
     assert bool(((x >= problem.lower) & (x <= problem.upper)).all())
     assert math.isclose(loss, float(problem.loss(x[None])[0]), rel_tol=1e-15)
+
+
+def test_the_c_step_is_the_torch_step_bit_for_bit(robotcali_case, monkeypatch):
+    """``bounded_step`` in C (MKL's products and solves called as torch calls them) against the torch path, on
+    every step of a bounded LM on a RobotCali-new case (12–17 bounds active, so the active-set passes cut at
+    bounds and release them) at three dampings, and on seeded steps of other shapes: equal, not close."""
+    from kinematics import native
+    from optimizers import bounded
+
+    if native.availability() or bounded.step_library() is None:
+        pytest.skip(native.availability() or "no C step library (a torch without MKL)")
+    problem = robotcali_case.fresh()
+    x = problem.clip(problem.x0)
+    r, jac = (t[0] for t in problem.linearize(x[None]))
+    held = 0
+    for iteration in range(12):
+        for mu in (1e-3, 1.0, 1e3):
+            in_c = bounded._native_step(jac, r, x, problem.lower, problem.upper, mu)
+            assert in_c is not None  # the C path ran
+            in_torch = bounded._torch_bounded_step(jac, r, x, problem.lower, problem.upper, mu)
+            assert torch.equal(in_c, in_torch)
+            held += int(((x + in_c <= problem.lower) | (x + in_c >= problem.upper)).sum())
+        x = problem.clip(x + in_c)
+        r, jac = (t[0] for t in problem.linearize(x[None]))
+    assert held > 0  # the box acted
+    for m, p in ((7, 3), (96, 24), (300, 30)):
+        assert bounded._c_matches_torch(m, p, torch.get_num_threads())
+
+
+@pytest.mark.parametrize("spec", ["lm", "amlm", "lm-bas"])
+def test_the_lm_family_runs_the_same_with_the_c_step_on_and_off(spec, robotcali_case, monkeypatch):
+    """Whole runs (x, trace, evaluation counts) with the C step and with the torch step are the same."""
+    stop = StopRule(max_iter=15)
+
+    def run():
+        problem = robotcali_case.fresh()
+        result = make(spec).minimize(problem, problem.x0, stop, torch.Generator().manual_seed(3))
+        return result, problem.counts
+
+    (on, on_counts) = run()
+    monkeypatch.setenv("CALBENCH_NATIVE", "off")
+    (off, off_counts) = run()
+    assert torch.equal(on.x, off.x) and torch.equal(on.trace, off.trace) and on_counts == off_counts

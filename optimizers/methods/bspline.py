@@ -265,7 +265,7 @@ MAX_NATIVE_DEGREE = 63
 
 
 @functools.cache
-def _basis_library() -> ctypes.CDLL | None:
+def basis_library() -> ctypes.CDLL | None:
     library, _ = native.compile_library("bspline", BASIS_SOURCE, native.FLAGS)
     if library is not None:
         library.bspline_basis.restype = None
@@ -280,7 +280,7 @@ def _native_basis(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Te
     ``CALBENCH_NATIVE=off``, a degree above :data:`MAX_NATIVE_DEGREE`)."""
     if degree > MAX_NATIVE_DEGREE or not native.plain(knots, u):
         return None
-    library = _basis_library()
+    library = basis_library()
     if library is None:
         return None
     knots, u = knots.contiguous(), u.contiguous()
@@ -314,7 +314,7 @@ def _c_matches_mkl(n: int, count: int, degree: int, threads: int) -> bool:
     some of them repeated (zero chords, so the floor of ``uniform_share`` acts) or on a bound. The C emulates
     MKL's dense LU and solve, whose blocking is MKL's choice per size and CPU; where it differs, the torch
     path runs."""
-    library = _basis_library()
+    library = basis_library()
     if library is None:
         return False
     generator = torch.Generator().manual_seed(20261217 + n)
@@ -338,7 +338,7 @@ def _native_resample(knots: torch.Tensor, params: torch.Tensor, values: torch.Te
     size where the C is not MKL's bit for bit)."""
     if degree > MAX_NATIVE_DEGREE or not native.plain(knots, params, values, u):
         return None
-    library = _basis_library()
+    library = basis_library()
     if library is None or not _c_matches_mkl(values.shape[1], u.shape[1], degree, torch.get_num_threads()):
         return None
     return _c_resample(library, knots, params, values, u, degree)

@@ -451,6 +451,9 @@ def _is_suite(args: argparse.Namespace) -> bool:
 
 
 def cmd_table(args: argparse.Namespace) -> int:
+    from bench.processes import start_server
+
+    start_server()  # its imports run while this process does its own
     if _is_suite(args):
         return _table_suite(args)
     return _table_one(args)

@@ -364,9 +364,9 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     cases = make_cases(len(dataset), protocol)
     if jobs <= 1:
         return [cell for case in cases for cell in case_cells(dataset, case, methods, protocol, limits, sink, on_step)]
-    import multiprocessing
+    from bench.processes import worker_context
 
-    context = multiprocessing.get_context("spawn")  # no fork after torch has started its threads
+    context = worker_context()  # a fork server: no fork after torch has started its threads
     work = [(dataset, case, methods, protocol, limits, sink) for case in cases]
     pool = context.Pool(processes=jobs, initializer=_worker_start, initargs=(torch.get_num_threads(),))
     try:

@@ -102,9 +102,9 @@ class FigureWorkers:
         """Starts the workers if a run of ``cells`` method × case cells is worth them."""
         if cells < self.MIN_CELLS or self.pool is not None:
             return
-        import multiprocessing
+        from bench.processes import worker_context
 
-        self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=multiprocessing.get_context("spawn"))
+        self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=worker_context())
         for _ in range(self.count):  # one import per process
             self.pool.submit(_import_figures)
 

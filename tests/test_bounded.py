@@ -222,7 +222,7 @@ def test_the_c_step_is_the_torch_step_bit_for_bit(robotcali_case, monkeypatch):
     x = problem.clip(problem.x0)
     r, jac = (t[0] for t in problem.linearize(x[None]))
     held = 0
-    for iteration in range(12):
+    for _ in range(12):
         for mu in (1e-3, 1.0, 1e3):
             in_c = bounded._native_step(jac, r, x, problem.lower, problem.upper, mu)
             assert in_c is not None  # the C path ran

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import math
 import os
 import sys
@@ -1021,5 +1022,17 @@ def main(argv: list[str] | None = None) -> int:
         return INTERRUPTED
 
 
+def console() -> None:
+    """The ``calbench`` command: :func:`main`, then the exit functions (``atexit``: worker pools, Ray) and an exit
+    that skips the interpreter's teardown of its modules. Everything a command writes is written and flushed
+    by then; tearing torch, pandas, scipy and matplotlib down object by object takes another 0.4–0.7 s that
+    nothing needs."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -28,6 +28,7 @@ Agg renderer for PNG), styled inside seaborn context managers so nothing global 
 
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 
@@ -36,7 +37,7 @@ import numpy as np
 import pandas as pd
 import seaborn as sns
 from matplotlib.figure import Figure
-from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
+from matplotlib.ticker import FormatStrFormatter, LogFormatter, LogLocator, NullFormatter
 
 from bench.tables import BEFORE, Run, labels, method_order, successful
 
@@ -63,9 +64,33 @@ def save(fig: Figure, stem: Path) -> list[Path]:
     same bytes in any process)."""
     png, svg = stem.with_suffix(".png"), stem.with_suffix(".svg")
     fig.savefig(png, dpi=DPI)
+    fig.set_layout_engine("none")  # the SVG keeps the PNG's layout rather than computing it again
     with matplotlib.rc_context({"svg.hashsalt": "calbench"}):
         fig.savefig(svg, metadata={"Date": None})
     return [png, svg]
+
+
+SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+class PlainLogFormatter(LogFormatter):
+    """Labels of a log axis in plain text: the ticks matplotlib's default (``LogFormatterSciNotation``) labels,
+    a power of ten from 10² up or 10⁻² down written as ``10`` with a superscript exponent, any other value as
+    ``%g``. The default writes mathtext (``$\\mathdefault{2.1\\times10^{0}}$``), whose parser was 40 % of the time
+    of drawing Figs. 6 and 7."""
+
+    def _num_to_string(self, x, vmin, vmax):
+        exponent = round(math.log10(x)) if x > 0 else 0
+        if abs(exponent) >= 2 and math.isclose(x, 10.0**exponent):
+            return "10" + str(exponent).translate(SUPERSCRIPT)
+        return f"{x:g}"
+
+
+def plain_log_labels(*axes) -> None:
+    """:class:`PlainLogFormatter` on the major and minor ticks of each log ``axes`` (``ax.xaxis``, ``ax.yaxis``)."""
+    for axis in axes:
+        axis.set_major_formatter(PlainLogFormatter())
+        axis.set_minor_formatter(PlainLogFormatter(labelOnlyBase=False))
 
 
 def figure3(records: pd.DataFrame) -> Figure:
@@ -213,6 +238,7 @@ def figure_work(traces: pd.DataFrame, records: pd.DataFrame) -> Figure:
                              linewidth=1.8, ax=ax, legend=work == "seconds")
                 ax.set_xscale("log")
                 ax.set_yscale("log")
+                plain_log_labels(ax.xaxis, ax.yaxis)
             ax.set(xlabel=xlabel, ylabel="validation RMSE (mm)")
             if work == "seconds" and len(curves):
                 ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
@@ -247,6 +273,7 @@ def figure_gap_ecdf(records: pd.DataFrame) -> Figure:
         if len(data):
             sns.ecdfplot(data=data, x="gap", hue="label", hue_order=order, palette=colors, log_scale=True,
                          linewidth=1.8, ax=ax)
+            plain_log_labels(ax.xaxis)
             method_legend_outside(ax)
         ax.set(xlabel=f"optimality gap f / f* − 1 (training objective over the best known; ≤ {GAP_FLOOR:g} drawn "
                       f"at {GAP_FLOOR:g})", ylabel="share of cases",

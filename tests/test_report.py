@@ -251,3 +251,22 @@ def test_a_broken_figure_worker_costs_no_figure(tmp_path):
         build_report(run_dir, workers=workers)
     for stem in figures.RUN_FIGURES:
         assert (run_dir / f"{stem}.png").stat().st_size > 0 and (run_dir / f"{stem}.svg").stat().st_size > 0
+
+
+def test_log_axes_are_labelled_in_plain_text(monkeypatch):
+    """Figs. 6 and 7 label their log axes without mathtext (its parser was 40 % of their drawing time): powers of
+    ten from 10² up or 10⁻² down with superscript exponents, the rest as %g, on the ticks matplotlib labels."""
+    import matplotlib.mathtext
+
+    formatter = figures.PlainLogFormatter()
+    assert [formatter._num_to_string(x, 1e-9, 1e5) for x in (1e-7, 0.01, 0.1, 1.0, 2.1, 10.0, 100.0, 1e5)] == [
+        "10⁻⁷", "10⁻²", "0.1", "1", "2.1", "10", "10²", "10⁵"]
+    run = tables.load_run(FIXTURE)
+    parsed = []
+    original = matplotlib.mathtext.MathTextParser.parse
+    monkeypatch.setattr(matplotlib.mathtext.MathTextParser, "parse",
+                        lambda self, text, *a, **k: parsed.append(text) or original(self, text, *a, **k))
+    fig = figures.draw(run, "fig7")  # (the fixture's traces have no work column: its Fig. 6 is empty)
+    fig.draw_without_rendering()
+    assert [t.get_text() for t in fig.axes[0].get_xticklabels()][:3] == ["10⁻¹⁰", "10⁻⁸", "10⁻⁶"]
+    assert parsed == []

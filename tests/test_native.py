@@ -380,6 +380,48 @@ def test_benchmark_ekf_pass_torch(benchmark, ekf_case):
     benchmark.extra_info.update(rows=96)
 
 
+@pytest.fixture(scope="module")
+def box_step():
+    """An LM step on 96 residuals and 27 parameters from a point in a tight box, so the active-set solve of
+    :func:`optimizers.bounded.bounded_step` runs (a third of the parameters start on a bound)."""
+    generator = torch.Generator().manual_seed(13)
+    jac = torch.randn(96, 27, generator=generator, dtype=torch.float64)
+    r = 10.0 * torch.randn(96, generator=generator, dtype=torch.float64)
+    width = 0.1 * torch.rand(27, generator=generator, dtype=torch.float64)
+    x = -width + 2 * width * torch.rand(27, generator=generator, dtype=torch.float64)
+    x[:9] = width[:9]
+    return jac, r, x, -width, width, 1e-2
+
+
+@pytest.mark.parametrize("path", ["native", "torch"])
+@pytest.mark.benchmark(group="bounded LM step (box QP), 96 x 27, one thread")
+def test_benchmark_bounded_step(benchmark, box_step, path):
+    from optimizers import bounded
+
+    if path == "native" and (UNAVAILABLE or bounded.step_library() is None):
+        pytest.skip(UNAVAILABLE or "no C step library")
+    step = bounded._native_step if path == "native" else bounded._torch_bounded_step
+    result = benchmark.pedantic(step, args=box_step, **FAST_ROUNDS)
+    assert torch.equal(result, bounded._torch_bounded_step(*box_step))
+    jac, r, x, lower, upper, mu = box_step
+    assert bool(((x + result <= lower) | (x + result >= upper)).any())  # the box acted
+
+
+@pytest.mark.parametrize("path", ["native", "torch"])
+@pytest.mark.benchmark(group="BIPSO interpolation, 27 curves x 100 points, one thread")
+def test_benchmark_bipso_resample(benchmark, monkeypatch, path):
+    from optimizers.methods import bspline
+
+    values = torch.randn(27, 100, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    reference = bspline.resample(values, 100, 3, 0.01)
+    if path == "torch":
+        monkeypatch.setenv("CALBENCH_NATIVE", "off")
+    elif UNAVAILABLE or not bspline._c_matches_mkl(100, 100, 3, torch.get_num_threads()):
+        pytest.skip(UNAVAILABLE or "this machine's MKL factors 100 x 100 matrices with another blocking")
+    result = benchmark.pedantic(bspline.resample, args=(values, 100, 3, 0.01), **FAST_ROUNDS)
+    assert torch.equal(result, reference)
+
+
 def test_the_cache_keeps_one_library_per_cpu(monkeypatch, tmp_path):
     """A cache folder shared by machines (a network home) holds one build per CPU: ``-march=native`` code
     from another machine is never loaded."""

@@ -306,11 +306,15 @@ class CellSink(TypingProtocol):
 
 
 def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol, limits: CellLimits,
-               sink: CellSink | None = None, on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
+               sink: CellSink | None = None, on_step: Callable[[str, int], None] | None = None,
+               stops: tuple[StopRule, ...] | None = None) -> list[Cell]:
     """The ``before`` cell and every method's cell under every stop rule of one case that ``sink``
-    does not hold yet (each handed to ``sink`` as soon as it is finished)."""
+    does not hold yet (each handed to ``sink`` as soon as it is finished). ``stops``: only the cells of these
+    rules (default: every rule of the protocol), and the ``before`` cell only with the primary rule."""
     cells = []
-    work = [(BEFORE, protocol.stop)] + [(method, stop) for stop in protocol.stops for method in methods]
+    stops = protocol.stops if stops is None else stops
+    work = [(BEFORE, protocol.stop)] if protocol.stop in stops else []
+    work += [(method, stop) for stop in stops for method in methods]
     for method, stop in work:
         if sink is not None and sink.done(case.index, method.strip(), stop.rule):
             continue
@@ -344,8 +348,8 @@ def _worker_start(threads: int) -> None:
 
 
 def _case_in_worker(args) -> list[Cell]:
-    dataset, case, methods, protocol, limits, sink = args
-    return case_cells(dataset, case, methods, protocol, limits, sink)
+    dataset, case, methods, protocol, limits, sink, stop = args
+    return case_cells(dataset, case, methods, protocol, limits, sink, stops=(stop,))
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -353,10 +357,10 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
                    limits: CellLimits = CellLimits(), sink: CellSink | None = None) -> list[Cell]:
     """Every method on every case; returns the cells computed now (case by case, ``before`` first,
     then the methods in order), each also handed to ``sink``. ``on_step(method, case)`` is called
-    after each method's cell (progress bars; with ``jobs > 1`` after each case).
+    after each method's cell (progress bars; with ``jobs > 1`` after each case and stop rule).
 
-    ``jobs > 1`` runs cases in that many worker processes (each with this process's torch
-    thread count); the records are the same as with one job, except for the wall times.
+    ``jobs > 1`` runs each case's cells of each stop rule as one task in that many worker processes (each with
+    this process's torch thread count); the records are the same as with one job, except for the wall times.
     Workers ignore SIGINT (the parent stops them) and die with the parent. Plug-ins
     registered at run time (not through an entry point or an importable module) are not
     seen by the workers.
@@ -367,15 +371,16 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     from bench.processes import worker_context
 
     context = worker_context()  # a fork server: no fork after torch has started its threads
-    work = [(dataset, case, methods, protocol, limits, sink) for case in cases]
+    # one task per case and stop rule (a case's rules are of unequal length: smaller tasks even out the workers)
+    work = [(dataset, case, methods, protocol, limits, sink, stop) for case in cases for stop in protocol.stops]
     pool = context.Pool(processes=jobs, initializer=_worker_start, initargs=(torch.get_num_threads(),))
     try:
         cells = []
-        for case, part in zip(cases, pool.imap(_case_in_worker, work)):
+        for task, part in zip(work, pool.imap(_case_in_worker, work)):
             cells += part
             if on_step is not None:
-                for method in methods * len(protocol.stops):
-                    on_step(method, case.index)
+                for method in methods:
+                    on_step(method, task[1].index)
         pool.close()
     except BaseException:
         pool.terminate()  # an interrupt: end the workers now; the cells they finished are in the sink

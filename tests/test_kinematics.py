@@ -349,6 +349,25 @@ def test_fit_anchor_recovers_a_known_port():
     torch.testing.assert_close(model.fit_anchor(), port, atol=1e-8, rtol=0)
 
 
+def test_a_kept_port_fit_is_the_fit_itself_and_a_copy(monkeypatch):
+    """The second fit of the same positions and lengths comes from the per-process store: equal to a fresh fit
+    bit for bit, and a copy (changing it changes nothing later); other lengths are another fit."""
+    from kinematics import measurement
+
+    monkeypatch.setattr(measurement, "_ANCHOR_FITS", {})
+    gen = torch.Generator().manual_seed(82)
+    poses = PoseSet.from_angles(IRB120, random_joint_angles(40, ROBOTCALI_JOINT_RANGES_DEG, gen))
+    lengths = (nominal_positions(poses) - torch.tensor([150.0, -300.0, 20.0], dtype=torch.float64)).norm(dim=1)
+    model = CableModel(poses, lengths)
+    first = model.fit_anchor()
+    assert len(measurement._ANCHOR_FITS) == 1
+    first += 1.0  # the caller's copy
+    again = model.fit_anchor()
+    assert torch.equal(again, model._fit_anchor(nominal_positions(poses), 20)) and not torch.equal(again, first)
+    other = CableModel(poses, lengths + 0.5).fit_anchor()
+    assert len(measurement._ANCHOR_FITS) == 2 and not torch.equal(other, again)
+
+
 # --------------------------------------------------------------------------- robots as data
 
 def test_planar_arm_from_toml_hand_checked():

@@ -16,7 +16,7 @@ PACKAGES = ("calbench", "torch", "numpy", "scipy", "pandas", "seaborn", "matplot
 
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
-RETAINED_BYTES = 1 << 30
+RETAINED_BYTES = 64 << 20
 """Freed memory glibc keeps for reuse, and the size from which an allocation gets its own mapping
 (:func:`retain_freed_memory`)."""
 

@@ -1,6 +1,6 @@
 """The start method of calbench's worker processes: a fork server that has imported calbench once.
 
-``calbench table`` runs cases in worker processes (``--jobs``) and draws its figures in others
+``calbench table`` runs its cells in worker processes (``--jobs``) and draws its figures in others
 (:class:`bench.report.FigureWorkers`). Spawned, each would import torch, pandas, scipy and (a figure worker)
 matplotlib and seaborn for itself: 2.5–3.5 s of CPU per process, four of them on a two-core machine while the
 run starts. Forked from the main process, they would inherit torch's thread pools, which a fork may leave in a

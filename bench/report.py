@@ -81,11 +81,11 @@ class FigureWorkers:
     """Processes that draw a run's figures while the tables are built, started before the run.
 
     Drawing and saving Figs. 3–8 (PNG and SVG) is seconds of matplotlib, and importing matplotlib and seaborn
-    seconds more; neither needs the main process. :meth:`start` starts ``count`` spawned processes that
-    import :mod:`bench.figures` at once (while the methods run), for a run of at least :data:`MIN_CELLS`
-    method × case cells (a smaller one is over before the workers would have imported matplotlib), on any
-    number of jobs (with ``--jobs 2`` their imports share the cores with the cases, which costs the run less
-    than drawing the figures here after it: results/README.md, "Speed");
+    seconds more; neither needs the main process. :meth:`start` starts ``count`` worker processes
+    (:func:`bench.processes.worker_context`: forked by the fork server with :mod:`bench.figures` imported, or
+    spawned and importing it at once, while the methods run), for a run of at least :data:`MIN_CELLS`
+    method × case cells (a smaller one is over before spawned workers would have imported matplotlib), on any
+    number of jobs;
     :func:`build_report` then hands them one figure each (:func:`bench.figures.write_figure`, which reads the
     run folder's raw records itself), builds the tables and ``report.md`` meanwhile, and waits for the figures.
     Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
@@ -105,7 +105,7 @@ class FigureWorkers:
         from bench.processes import worker_context
 
         self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=worker_context())
-        for _ in range(self.count):  # one import per process
+        for _ in range(self.count):  # the workers start now (spawned ones import the figures' modules)
             self.pool.submit(_import_figures)
 
     def submit(self, run_dir: Path, log_y: bool) -> list[tuple[str, Future]]:

@@ -391,9 +391,13 @@ def fit_interpolating_spline(params: torch.Tensor, values: torch.Tensor, degree:
     ``A: (P, N, N)`` is the basis matrix at the parameters, ``A C = Pt`` one batched solve.
     """
     knots = not_a_knot_knots(params, degree)  # (P, N+k+1)
+    return knots, _control_points(knots, params, values, degree)
+
+
+def _control_points(knots: torch.Tensor, params: torch.Tensor, values: torch.Tensor, degree: int) -> torch.Tensor:
+    """Eq. 26 in torch: the dense collocation matrix ``A: (P, N, N)`` and one batched solve of ``A C = Pt``."""
     collocation = basis_functions(knots, params, degree)  # (P, N, N)
-    control = torch.linalg.solve(collocation, values[..., None])[..., 0]  # (P, N)  eq. 26
-    return knots, control
+    return torch.linalg.solve(collocation, values[..., None])[..., 0]  # (P, N)
 
 
 def evaluate_spline(knots: torch.Tensor, control: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor:
@@ -407,9 +411,7 @@ def evaluate_spline(knots: torch.Tensor, control: torch.Tensor, u: torch.Tensor,
 def _torch_resample(knots: torch.Tensor, params: torch.Tensor, values: torch.Tensor, u: torch.Tensor,
                     degree: int) -> torch.Tensor:
     """Eq. 23–27 in torch: the dense collocation matrix, one batched solve, the dense basis at ``u``."""
-    collocation = basis_functions(knots, params, degree)  # (P, N, N)
-    control = torch.linalg.solve(collocation, values[..., None])[..., 0]  # (P, N)  eq. 26
-    return evaluate_spline(knots, control, u, degree)  # (P, Q)  eq. 27
+    return evaluate_spline(knots, _control_points(knots, params, values, degree), u, degree)  # (P, Q)
 
 
 def resample(values: torch.Tensor, count: int, degree: int, uniform_share: float,

@@ -251,13 +251,11 @@ def _build_native() -> None:
 def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
-    from bench.environment import retain_freed_memory
     from bench.harness import Protocol
     from bench.models import case_models
     from kinematics.native import native_enabled
 
     _check_threads(args)
-    retain_freed_memory()
     native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in every cell
     _build_native()
     torch.set_num_threads(args.threads)

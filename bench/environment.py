@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ctypes
 import platform
 import shlex
 import subprocess
@@ -13,25 +12,6 @@ import torch
 
 PACKAGES = ("calbench", "torch", "numpy", "scipy", "pandas", "seaborn", "matplotlib", "pytorch-kinematics", "openpyxl",
             "pyarrow", "ray")
-
-
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
-RETAINED_BYTES = 64 << 20
-"""Freed memory glibc keeps for reuse, and the size from which an allocation gets its own mapping
-(:func:`retain_freed_memory`)."""
-
-
-def retain_freed_memory() -> bool:
-    """Lets glibc's malloc keep up to :data:`RETAINED_BYTES` of freed memory and serve allocations below that from
-    its heap instead of fresh mappings. A method's temporaries of a few MB (a swarm's ``(S, N)`` pose arrays) are
-    freed and allocated again every iteration; with glibc's defaults each one is a new mapping whose pages fault
-    in and are zeroed again, which was a second of system time per ``calbench table``. Changes the seconds,
-    never a number. Returns whether it took effect (``False`` without glibc)."""
-    try:
-        libc = ctypes.CDLL(None)
-        return bool(libc.mallopt(M_MMAP_THRESHOLD, RETAINED_BYTES) and libc.mallopt(M_TRIM_THRESHOLD, RETAINED_BYTES))
-    except (OSError, AttributeError):
-        return False
 
 
 def package_versions() -> dict[str, str]:

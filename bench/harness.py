@@ -30,7 +30,6 @@ from typing import Protocol as TypingProtocol
 import torch
 
 from bench.data import Dataset
-from bench.environment import retain_freed_memory
 from bench.identify import identify_records
 from bench.models import Model, case_models
 from bench.optimum import reference_optimum
@@ -331,12 +330,10 @@ def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Proto
 
 
 def _worker_start(threads: int) -> None:
-    """Worker process set-up: the parent decides on SIGINT; die with the parent (Linux); the parent's threads and
-    allocator settings (:func:`bench.environment.retain_freed_memory`)."""
+    """Worker process set-up: the parent decides on SIGINT; die with the parent (Linux); the parent's threads."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     torch.set_num_threads(threads)
-    retain_freed_memory()
     if os.uname().sysname == "Linux":
         import ctypes
 

@@ -304,13 +304,15 @@ def _c_resample(library: ctypes.CDLL, knots: torch.Tensor, params: torch.Tensor,
 
 
 SELF_CHECK_CURVES = 64
-"""Curves of the one-time check that the C resampling is MKL's bit for bit at a size (:func:`_c_matches_mkl`)."""
+"""Curves of the one-time check that the C resampling is MKL's bit for bit at a size (:func:`_c_matches_mkl`),
+at most; fewer for large sizes, so that the check's dense matrices stay within :data:`SELF_CHECK_ENTRIES`."""
+SELF_CHECK_ENTRIES = 1 << 22  # 32 MiB of float64 per dense (curves, points, points) matrix
 
 
 @functools.cache
 def _c_matches_mkl(n: int, count: int, degree: int, threads: int) -> bool:
     """Whether the C resampling gives torch's numbers bit for bit for ``n`` points sampled at ``count``, checked
-    once per size (and thread count) on :data:`SELF_CHECK_CURVES` seeded curves like BIPSO's: random values,
+    once per size (and thread count) on up to :data:`SELF_CHECK_CURVES` seeded curves like BIPSO's: random values,
     some of them repeated (zero chords, so the floor of ``uniform_share`` acts) or on a bound. The C emulates
     MKL's dense LU and solve, whose blocking is MKL's choice per size and CPU; where it differs, the torch
     path runs."""
@@ -318,7 +320,8 @@ def _c_matches_mkl(n: int, count: int, degree: int, threads: int) -> bool:
     if library is None:
         return False
     generator = torch.Generator().manual_seed(20261217 + n)
-    values = torch.rand(SELF_CHECK_CURVES, n, generator=generator, dtype=torch.float64)
+    curves = max(4, min(SELF_CHECK_CURVES, SELF_CHECK_ENTRIES // (n * max(n, count))))
+    values = torch.rand(curves, n, generator=generator, dtype=torch.float64)
     values[::4, n // 3 : n // 3 + 3] = values[::4, n // 3 : n // 3 + 1]  # repeated values (zero chords)
     values[1::4] = values[1::4].clamp(0.1, 0.9)  # stuck on a bound
     values[2::4] = values[2::4].sort(dim=1).values  # monotone

@@ -130,7 +130,7 @@ def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[cty
 
 
 def build_all(*builders: Callable[[], object]) -> None:
-    """Runs ``builders`` (the cached functions that compile and load each C library, such as :func:`_library`)
+    """Runs ``builders`` (the cached functions that compile and load each C library, such as :func:`main_library`)
     at once in threads, so that a cold cache costs one compile's time and no cell's seconds include one."""
     if not native_enabled():
         return
@@ -173,14 +173,24 @@ def torch_symbols(names: tuple[str, ...] = TORCH_SYMBOLS) -> tuple[tuple[int, ..
         return None, f"torch's CPU library does not export MKL's {missing} (a torch without MKL)"
 
 
+BLAS_DECLARATIONS = r"""
+typedef void (*dgemm_fn)(const char *, const char *, const int *, const int *, const int *, const double *,
+                         const double *, const int *, const double *, const int *, const double *, double *,
+                         const int *);
+typedef void (*dgemv_fn)(const char *, const int *, const int *, const double *, const double *, const int *,
+                         const double *, const int *, const double *, double *, const int *);
+typedef void (*dgetrf_fn)(const int *, const int *, double *, const int *, int *, int *);
+typedef void (*dgetrs_fn)(const char *, const int *, const int *, const double *, const int *, const int *,
+                          double *, const int *, int *);
+"""
+"""The C types of the BLAS/LAPACK entry points (Fortran calling convention) that torch's library exports and the
+C sources call through pointers (:func:`torch_symbols`)."""
+
 SOURCE = r"""
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
-typedef void (*dgemm_fn)(const char *, const char *, const int *, const int *, const int *, const double *,
-                         const double *, const int *, const double *, const int *, const double *, double *,
-                         const int *);
 typedef void (*vml_fn)(int, const double *, double *, long long);
 /* VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE: the mode of torch's vml::vcos and vml::vsin */
 static const long long VML_MODE = 0x2 | 0x140000 | 0x100;
@@ -392,7 +402,7 @@ def main_library() -> tuple[ctypes.CDLL | None, tuple[int, ...], str]:
     symbols, reason = torch_symbols()
     if symbols is None:
         return None, (), reason
-    library, reason = compile_library("native", SOURCE, FLAGS)
+    library, reason = compile_library("native", BLAS_DECLARATIONS + SOURCE, FLAGS)
     if library is None:
         return None, (), reason
     long_, int_, double = ctypes.c_long, ctypes.c_int, ctypes.c_double

@@ -157,18 +157,9 @@ def _torch_bounded_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper:
 STEP_SYMBOLS = ("dgemm_", "dgemv_", "dgetrf_", "dgetrs_")
 """The MKL entry points torch calls for this module's double products and solves (module docstring)."""
 
-STEP_SOURCE = f"#define QP_ITERATIONS_PER_PARAMETER {QP_ITERATIONS_PER_PARAMETER}\n" + r"""
+STEP_SOURCE = f"#define QP_ITERATIONS_PER_PARAMETER {QP_ITERATIONS_PER_PARAMETER}\n" + native.BLAS_DECLARATIONS + r"""
 #include <float.h>
 #include <string.h>
-
-typedef void (*dgemm_fn)(const char *, const char *, const int *, const int *, const int *, const double *,
-                         const double *, const int *, const double *, const int *, const double *, double *,
-                         const int *);
-typedef void (*dgemv_fn)(const char *, const int *, const int *, const double *, const double *, const int *,
-                         const double *, const int *, const double *, double *, const int *);
-typedef void (*dgetrf_fn)(const int *, const int *, double *, const int *, int *, int *);
-typedef void (*dgetrs_fn)(const char *, const int *, const int *, const double *, const int *, const int *,
-                          double *, const int *, int *);
 
 typedef struct { dgemm_fn gemm; dgemv_fn gemv; dgetrf_fn getrf; dgetrs_fn getrs; } mkl;  /* STEP_SYMBOLS */
 

@@ -36,6 +36,14 @@ class EvaluationCounts:
     poses: int = 0  # residual rows computed (B × m): a cost measure that is fair to row-wise filters
     jacobian_rows: int = 0  # Jacobian rows computed (B × m)
 
+    def add_linearisations(self, points: int, rows: int) -> None:
+        """Counts ``points`` parameter sets whose residuals and Jacobian were computed together, ``rows`` rows of
+        each."""
+        self.residuals += points
+        self.poses += rows
+        self.jacobians += points
+        self.jacobian_rows += rows
+
     @property
     def cost(self) -> int:
         """Pose evaluations spent: residual rows plus Jacobian rows (the budget rule's currency;
@@ -116,10 +124,7 @@ class Problem:
             return self.residuals(x), self.jacobian(x)
         self._check(x)
         r, jac = self.linearize_fn(x)
-        self.counts.residuals += x.shape[0]
-        self.counts.poses += r.numel()
-        self.counts.jacobians += x.shape[0]
-        self.counts.jacobian_rows += r.numel()
+        self.counts.add_linearisations(x.shape[0], r.numel())
         return r, jac
 
     def clip(self, x: Tensor) -> Tensor:
@@ -156,10 +161,7 @@ class Problem:
         if out is None:
             return None
         x, cov, rows = out
-        self.counts.residuals += rows
-        self.counts.poses += rows
-        self.counts.jacobians += rows
-        self.counts.jacobian_rows += rows
+        self.counts.add_linearisations(rows, rows)  # one point per row
         return x, cov
 
     @classmethod

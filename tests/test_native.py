@@ -23,6 +23,20 @@ from optimizers.testing import WIDE_RANGES_DEG
 UNAVAILABLE = native.availability()
 requires_native = pytest.mark.skipif(bool(UNAVAILABLE), reason=UNAVAILABLE or "the native paths run here")
 
+
+
+def test_every_c_source_compiles_where_there_is_a_compiler():
+    """The capability skips above are for a machine without a compiler or MKL: a C source that fails to
+    compile here must fail a test, not turn the native tests into skips."""
+    from optimizers import bounded
+    from optimizers.methods import bspline
+
+    if native.compiler() is None or native.torch_symbols()[0] is None:
+        pytest.skip("no C compiler, or a torch without MKL")
+    assert native.main_library()[2] == ""
+    assert bspline.basis_library() is not None and bounded.step_library() is not None
+
+
 BASE = deviation_base(IRB120, torch.float64)
 N_KINEMATIC = 4 * IRB120.n_joints  # 24: the DH deviations, then the anchor's 3 columns
 

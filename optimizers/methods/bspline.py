@@ -30,7 +30,7 @@ with the columns right of a panel updated by ``c − round(l·u)`` in the panel'
 chain from 0) below them; ``dgetrs`` substitutes forward column by column with fused multiply-adds and
 back in blocks of 32 rows from the bottom (divisions), the rows above a block updated in ascending order;
 ``bmm`` sums each row as an fma chain from 0. The blocking is MKL's choice per size and CPU, so the C path
-runs only for a size where a one-time check (:func:`_c_matches_mkl`, 128 seeded curves against
+runs only for a size where a one-time check (:func:`_c_matches_mkl`, up to 128 seeded curves against
 ``torch.linalg.solve``) found it equal; elsewhere the torch path runs. BIPSO is about four times faster and
 its records are unchanged.
 """
@@ -136,6 +136,17 @@ void bspline_basis(long P, long K, long Q, int degree, const double *knots, cons
 static long min_l(long x, long y) { return x < y ? x : y; }
 static long max_l(long x, long y) { return x > y ? x : y; }
 
+/* a(i, j) -= round(a(i, k) * a(k, j)) for k from k0 up to i - 1, the exact zeros skipped: MKL's update of an
+   entry of U by forward substitution (band_getrf) */
+static void subtract_rounded(long n, double *a, long i, long j, long k0) {
+    for (long k = k0; k < i; ++k) {
+        const double l = A(i, k), u = A(k, j);
+        if (l == 0.0 || u == 0.0) continue;
+        const double product = l * u;
+        A(i, j) = A(i, j) - product;
+    }
+}
+
 /* MKL's dgetrf on the n x n column-major a (this CPU's code path, measured: module docstring), restricted to
    where a matrix of kl sub- and ku super-diagonals has non-zeros after partial pivoting: column j in rows up to
    j + kl, U within kl + ku above the diagonal. The row interchanges move whole rows, multipliers included, so
@@ -145,13 +156,8 @@ static void band_getrf(long n, long kl, long ku, double *a, long *piv, long *fir
     for (long p0 = 0; p0 < n; p0 += GETRF_PANEL) {
         const long p1 = min_l(p0 + GETRF_PANEL, n);
         for (long j = p0; j < p1; ++j) {  /* left-looking in the panel */
-            for (long i = max_l(p0 + 1, j - wide); i < j; ++i)  /* above the diagonal: c - round(l u) */
-                for (long k = max_l(p0, j - wide); k < i; ++k) {
-                    const double l = A(i, k), u = A(k, j);
-                    if (l == 0.0 || u == 0.0) continue;
-                    const double product = l * u;
-                    A(i, j) = A(i, j) - product;
-                }
+            for (long i = max_l(p0 + 1, j - wide); i < j; ++i)  /* above the diagonal */
+                subtract_rounded(n, a, i, j, max_l(p0, j - wide));
             for (long i = j; i <= min_l(n - 1, j + kl); ++i)  /* on and below: fused, k ascending */
                 for (long k = max_l(p0, j - wide); k < j; ++k) {
                     const double l = A(i, k), u = A(k, j);
@@ -174,13 +180,8 @@ static void band_getrf(long n, long kl, long ku, double *a, long *piv, long *fir
             }
         }
         for (long j = p1; j < min_l(n, p1 + wide); ++j) {  /* the columns right of the panel */
-            for (long i = max_l(p0, j - wide); i < p1; ++i)  /* rows of the panel: c - round(l u) */
-                for (long k = max_l(p0, j - wide); k < i; ++k) {
-                    const double l = A(i, k), u = A(k, j);
-                    if (l == 0.0 || u == 0.0) continue;
-                    const double product = l * u;
-                    A(i, j) = A(i, j) - product;
-                }
+            for (long i = max_l(p0, j - wide); i < p1; ++i)  /* rows of the panel */
+                subtract_rounded(n, a, i, j, max_l(p0, j - wide));
             for (long i = p1; i <= min_l(n - 1, p1 - 1 + kl); ++i) {  /* rows below: c - (fma chain from 0) */
                 double sum = 0.0;
                 int any = 0;

@@ -16,9 +16,14 @@ case on the cases where both succeeded. With ``d = other − reference`` per cas
   are treated as equal, as scipy's documentation advises.
 - The two-sided p comes from :func:`scipy.stats.wilcoxon`: ``"exact"`` (the exact
   null distribution of the signed-rank statistic) when no ties remain; with ties,
-  ``"exact permutation"`` (all ``2^n`` sign flips of the mid-ranks, scipy's
-  ``PermutationMethod``) for ``n ≤ 13`` and ``"asymptotic"`` (normal, tie-corrected,
-  no continuity correction) above. The method used is reported with every p.
+  ``"exact permutation"`` (all ``2^n`` sign flips of the mid-ranks) for ``n ≤ 13`` and
+  ``"asymptotic"`` (normal, tie-corrected, no continuity correction) above. The method
+  used is reported with every p. The exact permutation p is
+  :func:`scipy.stats.permutation_test` of the signed-rank statistic ``R+``, the test
+  ``wilcoxon(..., method=PermutationMethod(n_resamples=inf))`` runs, with the statistic
+  vectorised over the flips (:func:`positive_rank_sum`): the same null distribution and p,
+  bit for bit, in a twentieth of the time (scipy's own call evaluates ``R+`` one flip at a
+  time, 0.4 s per comparison at ``n = 13``).
 - ``p_holm``: Holm's step-down adjustment over the family of comparisons.
 - ``median_difference``: the median of ``d`` over the paired cases (mm; positive
   means the reference is better).
@@ -75,13 +80,24 @@ def signed_rank(reference: np.ndarray, other: np.ndarray, decimals: int = 9) -> 
     if np.unique(np.abs(nonzero)).size == n:
         method, scipy_method = EXACT, "exact"
     elif n <= MAX_PERMUTATION_N:
-        method, scipy_method = PERMUTATION, sps.PermutationMethod(n_resamples=np.inf)
+        method, scipy_method = PERMUTATION, None
     else:
         method, scipy_method = ASYMPTOTIC, "asymptotic"
-    p = float(sps.wilcoxon(nonzero, alternative="two-sided", method=scipy_method).pvalue)
+    if scipy_method is None:
+        p = float(sps.permutation_test((nonzero,), positive_rank_sum, permutation_type="samples",
+                                       n_resamples=np.inf, alternative="two-sided", vectorized=True).pvalue)
+    else:
+        p = float(sps.wilcoxon(nonzero, alternative="two-sided", method=scipy_method).pvalue)
     if n < difference.size:
         method += f", {difference.size - n} zero difference(s) dropped"
     return SignedRank(int(difference.size), n, r_plus, r_minus, p, method, median)
+
+
+def positive_rank_sum(differences: np.ndarray, axis: int = -1) -> np.ndarray:
+    """``R+`` of each row of ``differences: (..., n)`` along ``axis``: the sum of the mid-ranks of ``|d|`` where
+    ``d > 0`` (scipy's signed-rank statistic, ``_wilcoxon_statistic``); returns ``(...)``."""
+    ranks = sps.rankdata(np.abs(differences), axis=axis)
+    return np.sum((differences > 0) * ranks, axis=axis)
 
 
 def signed_rank_p_from_sums(r_plus: int, r_minus: int) -> float:

@@ -140,3 +140,21 @@ def test_friedman_needs_three_methods_and_two_cases():
     assert two_methods.average_ranks.to_dict() == {"a": 4 / 3, "b": 5 / 3}
     one_case = stats.friedman(pd.DataFrame({"a": [1.0], "b": [2.0], "c": [3.0]}))
     assert math.isnan(one_case.p)
+
+
+def test_the_exact_permutation_p_is_scipys_wilcoxon_permutation_p():
+    """The vectorised permutation test gives scipy's ``wilcoxon(method=PermutationMethod(n_resamples=inf))`` p bit
+    for bit, on tied differences of 2 to 13 values (half-integers, so ties are common)."""
+    from scipy.stats import PermutationMethod
+
+    rng = np.random.default_rng(7)
+    compared = 0
+    while compared < 25:
+        n = int(rng.integers(2, stats.MAX_PERMUTATION_N + 1))
+        d = rng.integers(1, 5, size=n) * 0.5 * rng.choice([-1.0, 1.0], size=n)
+        if np.unique(np.abs(d)).size == n:
+            continue  # untied: the exact distribution, not the permutation test
+        result = stats.signed_rank(np.zeros(n), d)
+        assert result.p_method == stats.PERMUTATION
+        assert result.p == wilcoxon(d, method=PermutationMethod(n_resamples=np.inf)).pvalue
+        compared += 1

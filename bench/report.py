@@ -93,6 +93,10 @@ class FigureWorkers:
     """
 
     MIN_CELLS = 60
+    LONGEST_FIRST = ("fig3", "fig5", "fig6", "fig4", "fig7", "fig8")
+    """The figures of :data:`FIGURES` in the order they are handed out, the longest to draw first so that the
+    workers end together (on RobotCali-new 0.95, 0.75, 0.57, 0.42, 0.40 and 0.30 s); :meth:`submit` returns them
+    in :data:`FIGURES`' order."""
 
     def __init__(self, count: int = 2) -> None:
         self.count = count
@@ -114,9 +118,10 @@ class FigureWorkers:
         if self.pool is None:
             return []
         try:
-            return [(name, self.pool.submit(_write_figure, run_dir, name, log_y)) for name in FIGURES]
+            futures = {name: self.pool.submit(_write_figure, run_dir, name, log_y) for name in self.LONGEST_FIRST}
         except BrokenProcessPool:  # a worker died before the run ended: the figures are drawn here
             return []
+        return [(name, futures[name]) for name in FIGURES]
 
     def close(self) -> None:
         if self.pool is not None:

@@ -221,6 +221,7 @@ def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path)
     from bench.report import FIGURES, FigureWorkers
 
     assert tuple(FIGURES) == figures.RUN_FIGURES  # the report's captions are the figures the workers draw
+    assert sorted(FigureWorkers.LONGEST_FIRST) == sorted(FIGURES)  # each handed out once
     small = FigureWorkers()
     small.start(FigureWorkers.MIN_CELLS - 1)
     assert small.pool is None and small.submit(tmp_path, True) == []

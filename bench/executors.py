@@ -8,7 +8,7 @@ otherwise; data sets are cached per process and only read), so they are the same
 worker count or order computed them.
 
 * ``local`` with one worker runs the cells in this process.
-* ``local`` with ``workers > 1``: a ``spawn`` process pool (:class:`concurrent.futures.ProcessPoolExecutor`).
+* ``local`` with ``workers > 1``: a ``spawn`` process pool (:func:`bench.processes.run_pooled`).
   Workers ignore SIGINT (the parent decides) and die with the parent (``PR_SET_PDEATHSIG``). A worker
   that dies (a segfault, the OOM killer) breaks the pool, and every cell in flight is suspect: each is
   then run alone in a one-worker pool, and only a cell that breaks that one is recorded as failed.
@@ -21,13 +21,13 @@ worker count or order computed them.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from typing import Any
 
 from bench.harness import _worker_start
+from bench.processes import run_pooled
 from bench.records import Cell, failed_record
 from bench.sweep import CellKey, CellTask, cell_dataset, run_cell
 
@@ -56,56 +56,20 @@ def run_here(tasks: list[CellTask], on_done: OnDone, threads: int = 1) -> None:
 
 
 def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int = 1) -> None:
-    """The cells on ``workers`` local processes (in this process when ``workers`` is 1)."""
+    """The cells on ``workers`` local processes (in this process when ``workers`` is 1), through
+    :func:`bench.processes.run_pooled`: a cell that kills its worker even when run alone is recorded as failed."""
     if workers <= 1:
         run_here(tasks, on_done, threads)
         return
-    pending = tasks
-    while pending:
-        suspects, pending = _pooled(pending, on_done, workers, threads)
-        for task in suspects:  # each alone: a cell that kills its worker again is the culprit
-            if _pooled([task], on_done, 1, threads)[0]:
-                on_done(task.key, _crashed(task, "the worker process died running this cell alone (a crash or "
-                                                 "the out-of-memory killer)"))
-
-
-def _pooled(tasks: list[CellTask], on_done: OnDone, workers: int,
-            threads: int) -> tuple[list[CellTask], list[CellTask]]:
-    """Runs ``tasks`` on a pool of ``workers`` processes until done or the pool breaks; returns the cells
-    in flight when it broke (the suspects) and those not started yet (both ``[]`` when all finished)."""
     import multiprocessing
 
-    queue = list(reversed(tasks))  # popped from the end: the plan's order
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_start, initargs=(threads,))
-    running: dict[Future, CellTask] = {}
-    suspects: list[CellTask] = []
-    try:
-        while queue or running:
-            while queue and len(running) < 2 * workers and not suspects:
-                task = queue.pop()
-                running[pool.submit(run_cell, task)] = task
-            if not running:
-                break
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for future in finished:
-                task = running.pop(future)
-                try:
-                    result = future.result()
-                except BrokenProcessPool:
-                    suspects.append(task)
-                    continue
-                on_done(*result)
-    except BaseException:  # an interrupt: end the workers now (the cells they finished are checkpointed)
-        processes = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            process.terminate()
-        for process in processes:
-            process.join(timeout=10)
-        raise
-    pool.shutdown(wait=True, cancel_futures=True)
-    return suspects, list(reversed(queue))
+    def crashed(task: CellTask) -> bool:
+        on_done(task.key, _crashed(task, "the worker process died running this cell alone (a crash or "
+                                         "the out-of-memory killer)"))
+        return False
+
+    run_pooled(run_cell, tasks, workers, multiprocessing.get_context("spawn"), lambda task, done: on_done(*done),
+               crashed, initializer=_worker_start, initargs=(threads, os.getpid()))
 
 
 def _ray_cell(task: CellTask, dataset, threads: int) -> tuple[CellKey, Cell]:

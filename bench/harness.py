@@ -22,9 +22,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import signal
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol as TypingProtocol
 
 import torch
@@ -258,10 +259,30 @@ def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
     except (ValueError, KeyError, TypeError) as err:
         return Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
                                   EvaluationCounts()))
-    paper_id = (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
+    paper_id = _paper_id(method, optimizer)
     setup = setup_case(dataset, case, protocol.params, protocol.model)
     outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case), limits)
     return outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
+
+
+def _paper_id(method: str, optimizer: object) -> str:
+    """The paper's id (M1…M9) of ``optimizer`` when ``method`` names it with its default settings, else ``""``."""
+    return (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
+
+
+WORKER_DIED = "the worker process died running this cell (a crash or the out-of-memory killer)"
+
+
+def worker_died_cell(case: int, method: str, rule: str) -> Cell:
+    """The failed cell of ``method`` (``before`` or a spec, stripped) on ``case`` under ``rule`` whose worker
+    process died, labelled as :func:`method_cell` labels the method's records."""
+    paper_id = ""
+    if method != BEFORE:
+        try:
+            paper_id = _paper_id(method, make(method))
+        except (ValueError, KeyError, TypeError):
+            pass
+    return Cell(failed_record(method, paper_id, case, rule, FAILED, WORKER_DIED, 0.0, EvaluationCounts()))
 
 
 def stage2_gain(result: Result) -> float:
@@ -297,11 +318,21 @@ def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str,
 
 
 class CellSink(TypingProtocol):
-    """Where finished cells go (the run folder's checkpoints); must pickle for worker processes."""
+    """Where finished cells go (the run folder's checkpoints); must pickle for worker processes, and a cell put
+    in one process is done and got in every other."""
 
     def done(self, case: int, method: str, rule: str) -> bool: ...
 
     def put(self, cell: Cell) -> None: ...
+
+    def get(self, case: int, method: str, rule: str) -> Cell: ...
+
+
+def case_work(methods: list[str], protocol: Protocol, stops: tuple[StopRule, ...]) -> list[tuple[str, StopRule]]:
+    """The cells of one case under ``stops``, in the order they are computed: ``(method, rule)``, the ``before``
+    cell first (only with the primary rule), then every method (as given) under each rule in turn."""
+    work = [(BEFORE, protocol.stop)] if protocol.stop in stops else []
+    return work + [(method, stop) for stop in stops for method in methods]
 
 
 def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol, limits: CellLimits,
@@ -311,10 +342,7 @@ def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Proto
     does not hold yet (each handed to ``sink`` as soon as it is finished). ``stops``: only the cells of these
     rules (default: every rule of the protocol), and the ``before`` cell only with the primary rule."""
     cells = []
-    stops = protocol.stops if stops is None else stops
-    work = [(BEFORE, protocol.stop)] if protocol.stop in stops else []
-    work += [(method, stop) for stop in stops for method in methods]
-    for method, stop in work:
+    for method, stop in case_work(methods, protocol, protocol.stops if stops is None else stops):
         if sink is not None and sink.done(case.index, method.strip(), stop.rule):
             continue
         if method == BEFORE:
@@ -329,24 +357,35 @@ def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Proto
     return cells
 
 
-def _worker_start(threads: int) -> None:
-    """Worker process set-up: the parent decides on SIGINT; die with the parent (Linux); the parent's threads."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+def _worker_start(threads: int, parent: int) -> None:
+    """Worker process set-up (:func:`bench.processes.worker_setup`: SIGINT to the parent, end with ``parent``) and
+    the parent's torch threads."""
+    from bench.processes import worker_setup
+
+    worker_setup(parent)
     torch.set_num_threads(threads)
-    if os.uname().sysname == "Linux":
-        import ctypes
-
-        PR_SET_PDEATHSIG = 1
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-        except (OSError, AttributeError):
-            pass
 
 
-def _case_in_worker(args) -> list[Cell]:
-    dataset, case, methods, protocol, limits, sink, stop = args
-    return case_cells(dataset, case, methods, protocol, limits, sink, stops=(stop,))
+@dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so the parent can key its tasks
+class _CaseTask:
+    """What a worker process computes as one task: the cells of one case under one stop rule."""
+
+    dataset: Dataset
+    case: Case
+    methods: list[str]
+    protocol: Protocol
+    limits: CellLimits
+    sink: CellSink
+    stop: StopRule
+
+    @property
+    def cells(self) -> list[tuple[str, str]]:
+        """``(method, rule)`` of its cells, in the order they are computed, keyed as the sink keys them."""
+        return [(method.strip(), stop.rule) for method, stop in case_work(self.methods, self.protocol, (self.stop,))]
+
+
+def _case_in_worker(task: _CaseTask) -> list[Cell]:
+    return case_cells(task.dataset, task.case, task.methods, task.protocol, task.limits, task.sink, stops=(task.stop,))
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -354,34 +393,56 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
                    limits: CellLimits = CellLimits(), sink: CellSink | None = None) -> list[Cell]:
     """Every method on every case; returns the cells computed now (case by case, ``before`` first,
     then the methods in order), each also handed to ``sink``. ``on_step(method, case)`` is called
-    after each method's cell (progress bars; with ``jobs > 1`` after each case and stop rule).
+    after each method's cell computed now (progress bars; with ``jobs > 1`` when its case and stop rule are done).
 
     ``jobs > 1`` runs each case's cells of each stop rule as one task in that many worker processes (each with
-    this process's torch thread count); the records are the same as with one job, except for the wall times.
-    Workers ignore SIGINT (the parent stops them) and die with the parent. Plug-ins
-    registered at run time (not through an entry point or an importable module) are not
-    seen by the workers.
+    this process's torch thread count; :func:`bench.processes.run_pooled`); the records are the same as with one
+    job, except for the wall times. Workers ignore SIGINT (the parent stops them) and die with the parent. Plug-ins
+    registered at run time (not through an entry point or an importable module) are not seen by the workers.
+
+    A worker that dies (a segfault, ``os._exit``, the out-of-memory killer) loses no finished cell: its cells are
+    in ``sink`` as soon as each is done. A task that kills its worker even when run alone is blamed on its first
+    cell not in ``sink``: that cell is recorded as failed (:data:`WORKER_DIED`) and the rest of the task runs
+    again, until the task completes. Without a ``sink`` the cells go to a scratch one (a temporary folder) for
+    that. With one job a cell that ends the process ends the run.
     """
     cases = make_cases(len(dataset), protocol)
     if jobs <= 1:
         return [cell for case in cases for cell in case_cells(dataset, case, methods, protocol, limits, sink, on_step)]
-    from bench.processes import worker_context
+    if sink is None:
+        from bench.rundir import CellStore
 
-    context = worker_context()  # a fork server: no fork after torch has started its threads
+        with tempfile.TemporaryDirectory(prefix="calbench-cells-") as scratch:
+            return run_experiment(dataset, methods, protocol, on_step, jobs, limits, CellStore(Path(scratch)))
+    from bench.processes import run_pooled, worker_context
+
     # one task per case and stop rule (a case's rules are of unequal length: smaller tasks even out the workers)
-    work = [(dataset, case, methods, protocol, limits, sink, stop) for case in cases for stop in protocol.stops]
-    pool = context.Pool(processes=jobs, initializer=_worker_start, initargs=(torch.get_num_threads(),))
-    try:
-        cells = []
-        for task, part in zip(work, pool.imap(_case_in_worker, work)):
-            cells += part
-            if on_step is not None:
-                for method in methods:
-                    on_step(method, task[1].index)
-        pool.close()
-    except BaseException:
-        pool.terminate()  # an interrupt: end the workers now; the cells they finished are in the sink
-        raise
-    finally:
-        pool.join()
-    return cells
+    tasks = [_CaseTask(dataset, case, methods, protocol, limits, sink, stop)
+             for case in cases for stop in protocol.stops]
+    to_compute = {task: [(method, rule) for method, rule in task.cells if not sink.done(task.case.index, method, rule)]
+                  for task in tasks}
+    computed: dict[_CaseTask, list[Cell]] = {}
+
+    def done(task: _CaseTask, cells: list[Cell]) -> None:
+        index = task.case.index
+        if len(cells) < len(to_compute[task]):  # run again after a worker died: the cells it finished are in sink
+            cells = [sink.get(index, method, rule) for method, rule in to_compute[task]]
+        computed[task] = cells
+        if on_step is not None:
+            for method, _ in to_compute[task]:
+                if method != BEFORE:
+                    on_step(method, index)
+
+    def crashed(task: _CaseTask) -> bool:
+        index = task.case.index
+        culprit = next((cell for cell in to_compute[task] if not sink.done(index, *cell)), None)
+        if culprit is None:  # the worker died after it had stored the task's last cell
+            done(task, [])
+            return False
+        sink.put(worker_died_cell(index, *culprit))
+        return True
+
+    # a fork server: no fork after torch has started its threads
+    run_pooled(_case_in_worker, tasks, jobs, worker_context(), done, crashed, initializer=_worker_start,
+               initargs=(torch.get_num_threads(), os.getpid()))
+    return [cell for task in tasks for cell in computed[task]]

@@ -8,12 +8,26 @@ broken state. A fork server is the middle way: one fresh process (started before
 torch computation) imports :data:`PRELOAD` once and forks every worker from that state, so each worker starts
 in milliseconds with the imports done and no threads inherited. Where there is no fork server (Windows), the
 workers are spawned.
+
+:func:`run_pooled` is the pool both ``calbench run --jobs`` (:func:`bench.harness.run_experiment`) and a local
+sweep (:func:`bench.executors.run_local`) run their tasks on, with the recovery from a worker that dies.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
+import select
+import signal
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing.context import BaseContext
+from typing import TypeVar
+
+Task = TypeVar("Task")
+Outcome = TypeVar("Outcome")
 
 PRELOAD = ("bench.harness", "bench.figures")
 """What the fork server imports before it forks a worker: everything a case worker and a figure worker need."""
@@ -35,3 +49,100 @@ def start_server() -> None:
         from multiprocessing import forkserver
 
         forkserver.ensure_running()
+
+
+def worker_setup(parent: int) -> None:
+    """What every worker process does first: the parent decides on SIGINT (the workers ignore it, the parent ends
+    them), SIGTERM ends the worker, and the worker ends with the process ``parent`` (:func:`end_with`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    end_with(parent)
+
+
+def end_with(parent: int) -> None:
+    """Ends this process the moment the process ``parent`` ends, however it ends (``kill -9`` included).
+
+    A worker forked by the fork server is the server's child, not ``parent``'s, so ``PR_SET_PDEATHSIG`` alone waits
+    for the server, and the server waits for its children (each holds the write end of its alive pipe): a killed
+    ``calbench`` left its workers and the server behind, blocked forever. So a daemon thread waits on a pidfd of
+    ``parent`` (Linux ≥ 5.3) and ends the process when it is readable. ``PR_SET_PDEATHSIG`` is set as well (Linux),
+    for the process's own parent; elsewhere nothing."""
+    if os.uname().sysname == "Linux":
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    try:
+        handle = os.pidfd_open(parent)
+    except ProcessLookupError:  # ended already
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfd here
+        return
+
+    def watch() -> None:
+        select.select([handle], [], [])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="calbench-end-with-parent", daemon=True).start()
+
+
+def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], workers: int, context: BaseContext,
+               on_done: Callable[[Task, Outcome], None], on_crash: Callable[[Task], bool],
+               initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> None:
+    """``function(task)`` for every task on ``workers`` processes of ``context`` (each set up by
+    ``initializer(*initargs)``); ``on_done(task, outcome)`` hears each outcome in this process as soon as it is back.
+
+    A worker that dies (a segfault, ``os._exit``, the out-of-memory killer) breaks the pool, and every task in
+    flight is suspect: each is then run alone in a one-worker pool, and one that breaks that pool too goes to
+    ``on_crash(task)``, which returns ``True`` to have it run alone again (it has changed what the task will do,
+    e.g. recorded the part that killed the worker as failed) or ``False`` to give it up. The tasks not started go
+    on in a new pool. An exception (an interrupt) ends the worker processes at once and propagates; ``on_done`` has
+    heard every task that finished before it."""
+    pending = list(tasks)
+    while pending:
+        suspects, pending = _until_broken(function, pending, workers, context, on_done, initializer, initargs)
+        for task in suspects:  # each alone: a task that kills its worker again is the culprit
+            while _until_broken(function, [task], 1, context, on_done, initializer, initargs)[0]:
+                if not on_crash(task):
+                    break
+
+
+def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], workers: int, context: BaseContext,
+                  on_done: Callable[[Task, Outcome], None], initializer: Callable[..., None] | None,
+                  initargs: tuple) -> tuple[list[Task], list[Task]]:
+    """Runs ``tasks`` (at most two per worker in flight) on a new pool until all are done or the pool breaks;
+    returns the tasks in flight when it broke (the suspects) and those not started (both ``[]`` when all
+    finished)."""
+    queue = list(reversed(tasks))  # popped from the end: the tasks' order
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=initializer, initargs=initargs)
+    running: dict[Future, Task] = {}
+    suspects: list[Task] = []
+    try:
+        while queue or running:
+            while queue and len(running) < 2 * workers and not suspects:
+                task = queue.pop()
+                running[pool.submit(function, task)] = task
+            if not running:
+                break
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                task = running.pop(future)
+                try:
+                    outcome = future.result()
+                except BrokenProcessPool:
+                    suspects.append(task)
+                    continue
+                on_done(task, outcome)
+    except BaseException:  # an interrupt: end the workers now (ProcessPoolExecutor has no terminate of its own)
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join(timeout=10)
+        raise
+    pool.shutdown(wait=True, cancel_futures=True)
+    return suspects, list(reversed(queue))

@@ -16,6 +16,7 @@ method by mean validation RMSE, and the report says so).
 from __future__ import annotations
 
 import json
+import os
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -106,9 +107,10 @@ class FigureWorkers:
         """Starts the workers if a run of ``cells`` method × case cells is worth them."""
         if cells < self.MIN_CELLS or self.pool is not None:
             return
-        from bench.processes import worker_context
+        from bench.processes import worker_context, worker_setup
 
-        self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=worker_context())
+        self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=worker_context(), initializer=worker_setup,
+                                        initargs=(os.getpid(),))
         for _ in range(self.count):  # the workers start now (spawned ones import the figures' modules)
             self.pool.submit(_import_figures)
 

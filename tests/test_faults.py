@@ -114,10 +114,16 @@ def test_sigint_then_resume_gives_the_records_of_an_uninterrupted_run(complete_r
     assert json.loads((out / "env.json").read_text())["resumed_cells"] == kept
 
 
-def _children(pid: int) -> set[int]:
-    found = set()
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        found |= {int(c) for c in (task / "children").read_text().split()}
+def _descendants(pid: int) -> set[int]:
+    """Every process below ``pid``: the fork server and resource tracker, and the workers the server forked."""
+    found: set[int] = set()
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            found |= {int(c) for c in (task / "children").read_text().split()}
+    except FileNotFoundError:
+        return found
+    for child in list(found):
+        found |= _descendants(child)
     return found
 
 
@@ -132,13 +138,14 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
 def test_stopping_a_two_job_run_ends_its_workers(tmp_path, how):
     out = tmp_path / "run"
-    process = calbench("run", "--methods", "bipso,pso", "--cases", "6", "--jobs", "2", "--quiet", "--out", str(out))
+    # 40 cases: the run lasts seconds past its first checkpoint (6 had ended half a second after it)
+    process = calbench("run", "--methods", "bipso,pso", "--cases", "40", "--jobs", "2", "--quiet", "--out", str(out))
     cells = out.parent / f".{out.name}.partial" / "cells"
     deadline = time.monotonic() + 120
     while not list(cells.glob("*.json")) and time.monotonic() < deadline:
         time.sleep(0.02)
-    workers = _children(process.pid)
-    assert workers, "the run should have started its worker processes"
+    workers = _descendants(process.pid)
+    assert len(workers) >= 3, "the run should have started its fork server and two workers"
     process.send_signal(how)
     process.communicate(timeout=60)
     deadline = time.monotonic() + 20

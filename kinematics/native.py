@@ -186,6 +186,47 @@ typedef void (*dgetrs_fn)(const char *, const int *, const int *, const double *
 """The C types of the BLAS/LAPACK entry points (Fortran calling convention) that torch's library exports and the
 C sources call through pointers (:func:`torch_symbols`)."""
 
+LAPACK_SYMBOLS = ("dgemm_", "dgemv_", "dgetrf_", "dgetrs_")
+"""The MKL entry points torch calls for a double ``mm``, ``mv`` and ``linalg.solve``: the table of
+:func:`library_with_symbols` that the C of :mod:`optimizers.bounded` and :mod:`optimizers.methods.ukf` takes."""
+
+LAPACK_TABLE = BLAS_DECLARATIONS + r"""
+#include <string.h>
+
+typedef struct { dgemm_fn gemm; dgemv_fn gemv; dgetrf_fn getrf; dgetrs_fn getrs; } mkl;  /* LAPACK_SYMBOLS */
+
+static const double ONE = 1.0, ZERO = 0.0;
+static const int INC = 1;
+
+/* torch.linalg.solve(a, b) of a row-major (n, n) and b (n, count) whose columns are contiguous (b[j * n + i]; a
+   vector when count is 1): dgetrf on the column-major copy of a, dgetrs 'N'; x like b. Returns LAPACK's info
+   (non-zero: singular). lu: n * n doubles, pivots: n ints. */
+static int solve(const mkl *f, int n, int count, const double *a, const double *b, double *x, double *lu,
+                 int *pivots) {
+    int info = 0;
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) lu[i + (long)j * n] = a[(long)i * n + j];
+    f->getrf(&n, &n, lu, &n, pivots, &info);
+    if (info != 0) return info;
+    memcpy(x, b, (size_t)n * count * sizeof(double));
+    f->getrs("N", &n, &count, lu, &n, pivots, x, &n, &info);
+    return info;
+}
+"""
+"""The C declarations of :data:`LAPACK_SYMBOLS` as the table ``mkl`` a source's functions take first, and
+``solve``: ``torch.linalg.solve`` as torch calls MKL for it."""
+
+
+def library_with_symbols(name: str, source: str,
+                         symbols: tuple[str, ...] = LAPACK_SYMBOLS) -> tuple[ctypes.CDLL, ctypes.Array] | None:
+    """The compiled ``source`` (:func:`compile_library` with :data:`FLAGS`) and the table of torch's entry points
+    ``symbols`` (addresses, in order) that its functions are handed; ``None`` without a compiler or MKL."""
+    addresses, _ = torch_symbols(symbols)
+    library, _ = compile_library(name, source, FLAGS)
+    if addresses is None or library is None:
+        return None
+    return library, (ctypes.c_void_p * len(addresses))(*addresses)
+
 SOURCE = r"""
 #include <math.h>
 #include <stdlib.h>

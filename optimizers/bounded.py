@@ -34,8 +34,8 @@ dtype and device of its inputs.
 :func:`kinematics.native.compile_library`): each pass of the active-set solve is a dozen torch calls and a
 ``torch.linalg.solve`` of about 18 µs, nearly all of it call overhead, and the LM family, UKF-VSLM's second
 stage and the reference optimum take thousands of steps per table. The C calls the MKL entry points that
-torch's own library exports (:data:`STEP_SYMBOLS`) with the arguments torch passes them, established by
-probing: ``jac.T @ jac`` is ``dgemm('N', 'T')`` on ``jac``'s buffer, ``jac.T @ r`` is ``dgemv('N')``, a
+torch's own library exports (:data:`kinematics.native.LAPACK_SYMBOLS`) with the arguments torch passes them,
+established by probing: ``jac.T @ jac`` is ``dgemm('N', 'T')`` on ``jac``'s buffer, ``jac.T @ r`` is ``dgemv('N')``, a
 ``(p, p) @ (p,)`` product is ``dgemv('T')``, and ``torch.linalg.solve`` is ``dgetrf`` on the column-major copy
 then ``dgetrs('N')``; every element-wise operation is torch's, in torch's order, with no fused multiply-add.
 So the steps are the torch path's bit for bit, which a one-time check per shape (:func:`_c_matches_torch`)
@@ -154,34 +154,12 @@ def _torch_bounded_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper:
     return box_qp(hessian, jac.T @ r, lower - x, upper - x)
 
 
-STEP_SYMBOLS = ("dgemm_", "dgemv_", "dgetrf_", "dgetrs_")
-"""The MKL entry points torch calls for this module's double products and solves (module docstring)."""
-
-STEP_SOURCE = f"#define QP_ITERATIONS_PER_PARAMETER {QP_ITERATIONS_PER_PARAMETER}\n" + native.BLAS_DECLARATIONS + r"""
+STEP_SOURCE = f"#define QP_ITERATIONS_PER_PARAMETER {QP_ITERATIONS_PER_PARAMETER}\n" + native.LAPACK_TABLE + r"""
 #include <float.h>
-#include <string.h>
-
-typedef struct { dgemm_fn gemm; dgemv_fn gemv; dgetrf_fn getrf; dgetrs_fn getrs; } mkl;  /* STEP_SYMBOLS */
-
-static const double ONE = 1.0, ZERO = 0.0;
-static const int INC = 1;
 
 /* torch.mv(a, v) of a row-major (p, p): MKL's dgemv 'T' on the buffer */
 static void mv(const mkl *f, int p, const double *a, const double *v, double *out) {
     f->gemv("T", &p, &p, &ONE, a, &p, v, &INC, &ZERO, out, &INC);
-}
-
-/* torch.linalg.solve(a, b) of a row-major (p, p) and b (p,): dgetrf on the column-major copy, dgetrs 'N'.
-   Returns LAPACK's info (non-zero: singular). lu: p * p doubles, piv: p ints. */
-static int solve(const mkl *f, int p, const double *a, const double *b, double *x, double *lu, int *piv) {
-    int info = 0;
-    for (int i = 0; i < p; ++i)
-        for (int j = 0; j < p; ++j) lu[i + j * p] = a[i * p + j];
-    f->getrf(&p, &p, lu, &p, piv, &info);
-    if (info != 0) return info;
-    memcpy(x, b, (size_t)p * sizeof(double));
-    f->getrs("N", &p, &INC, lu, &p, piv, x, &p, &info);
-    return info;
 }
 
 /* optimizers.bounded.bounded_step: jac (m, p) row-major, r (m,), x, lower, upper (p,) -> step (p,).
@@ -198,7 +176,7 @@ int bounded_step(const mkl *f, int m, int p, const double *jac, const double *r,
     for (int i = 0; i < p; ++i)
         for (int j = 0; j < p; ++j) hessian[i * p + j] = hessian[i * p + j] + mu * (i == j ? 1.0 : 0.0);
     f->gemv("N", &p, &m, &ONE, jac, &p, r, &INC, &ZERO, g, &INC);  /* jac.T @ r */
-    int info = solve(f, p, hessian, g, step, lu, iwork);  /* damped_step */
+    int info = solve(f, p, 1, hessian, g, step, lu, iwork);  /* damped_step */
     if (info != 0) return info;
     int inside = 1;
     for (int i = 0; i < p; ++i) {
@@ -233,7 +211,7 @@ int bounded_step(const mkl *f, int m, int p, const double *jac, const double *r,
             const double sum = g[i] + product[i];
             rhs[i] = free_[i] ? -sum : held[i];
         }
-        info = solve(f, p, system, rhs, z, lu, iwork);
+        info = solve(f, p, 1, system, rhs, z, lu, iwork);
         if (info != 0) return info;
         int crossed = 0;
         for (int i = 0; i < p; ++i) crossed |= (z[i] > hi[i]) | (z[i] < lo[i]);
@@ -277,17 +255,15 @@ int bounded_step(const mkl *f, int m, int p, const double *jac, const double *r,
 
 @functools.cache
 def step_library() -> tuple[ctypes.CDLL, ctypes.Array] | None:
-    """The compiled :data:`STEP_SOURCE` and the table of :data:`STEP_SYMBOLS` it calls, or ``None`` (no compiler,
-    a torch without MKL)."""
-    symbols, _ = native.torch_symbols(STEP_SYMBOLS)
-    library, _ = native.compile_library("bounded", STEP_SOURCE, native.FLAGS)
-    if symbols is None or library is None:
-        return None
-    pointer = ctypes.c_void_p
-    library.bounded_step.restype = ctypes.c_int
-    library.bounded_step.argtypes = [pointer, ctypes.c_int, ctypes.c_int, *[pointer] * 5, ctypes.c_double,
-                                     *[pointer] * 3]
-    return library, (pointer * len(symbols))(*symbols)
+    """The compiled :data:`STEP_SOURCE` and the table of :data:`kinematics.native.LAPACK_SYMBOLS` it calls, or
+    ``None`` (no compiler, a torch without MKL)."""
+    built = native.library_with_symbols("bounded", STEP_SOURCE)
+    if built is not None:
+        pointer = ctypes.c_void_p
+        built[0].bounded_step.restype = ctypes.c_int
+        built[0].bounded_step.argtypes = [pointer, ctypes.c_int, ctypes.c_int, *[pointer] * 5, ctypes.c_double,
+                                          *[pointer] * 3]
+    return built
 
 
 def _c_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper: Tensor, mu: float) -> Tensor | None:

@@ -29,12 +29,13 @@ def test_every_c_source_compiles_where_there_is_a_compiler():
     """The capability skips above are for a machine without a compiler or MKL: a C source that fails to
     compile here must fail a test, not turn the native tests into skips."""
     from optimizers import bounded
-    from optimizers.methods import bspline
+    from optimizers.methods import bspline, ukf
 
     if native.compiler() is None or native.torch_symbols()[0] is None:
         pytest.skip("no C compiler, or a torch without MKL")
     assert native.main_library()[2] == ""
     assert bspline.basis_library() is not None and bounded.step_library() is not None
+    assert ukf.posterior_library() is not None
 
 
 BASE = deviation_base(IRB120, torch.float64)
@@ -434,6 +435,38 @@ def test_benchmark_bipso_resample(benchmark, monkeypatch, path):
         pytest.skip(UNAVAILABLE or "this machine's MKL factors 100 x 100 matrices with another blocking")
     result = benchmark.pedantic(bspline.resample, args=(values, 100, 3, 0.01), **FAST_ROUNDS)
     assert torch.equal(result, reference)
+
+
+@pytest.fixture(scope="module")
+def ukf_update():
+    """A UKF measurement update of 27 parameters and 96 residuals (the sizes of a RobotCali-new case): the sigma
+    points about a centre in a box that some of them leave, so the projection pins parameters."""
+    from optimizers.methods.ukf import SigmaWeights
+
+    generator = torch.Generator().manual_seed(17)
+    p, m = 27, 96
+    centre = torch.randn(p, generator=generator, dtype=torch.float64)
+    offsets = 0.01 * torch.randn(p, p, generator=generator, dtype=torch.float64)
+    lower, upper = centre - 0.012, centre + 0.012
+    points = torch.cat([centre[None], centre + offsets, centre - offsets]).clamp(lower, upper)  # (2p+1, p)
+    design = torch.randn(p, m, generator=generator, dtype=torch.float64)
+    predicted = (points - centre) @ design + 1.0  # residuals that the update moves the mean out of the box to cut
+    return points, predicted, SigmaWeights.scaled(p), 0.01, lower, upper
+
+
+@pytest.mark.parametrize("path", ["native", "torch"])
+@pytest.mark.benchmark(group="UKF update after the residuals, 27 x 96, one thread")
+def test_benchmark_ukf_posterior(benchmark, ukf_update, path):
+    from optimizers.methods import ukf
+
+    reference = ukf.posterior(*ukf_update)
+    if path == "native" and (UNAVAILABLE or ukf._native_posterior(*ukf_update) is None):
+        pytest.skip(UNAVAILABLE or "no C posterior here")
+    update = ukf._native_posterior if path == "native" else ukf.posterior
+    x, cov = benchmark.pedantic(update, args=ukf_update, **FAST_ROUNDS)
+    assert torch.equal(x, reference[0]) and torch.equal(cov, reference[1])
+    lower, upper = ukf_update[4:]
+    assert bool(((x == lower) | (x == upper)).any())  # the projection pinned parameters
 
 
 def test_the_cache_keeps_one_library_per_cpu(monkeypatch, tmp_path):

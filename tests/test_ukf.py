@@ -131,3 +131,76 @@ def test_vslm_takes_the_best_step_size_along_the_lm_step():
     best = int(losses.argmin())
     assert sizes[best] != 1.0, "on this case the damped unit step is not the best of the grid"
     torch.testing.assert_close(result.x, x0 + sizes[best] * step)
+
+
+@pytest.fixture(scope="module")
+def robotcali_case(robotcali_new):
+    """The problem of case 2 of the paper's protocol on RobotCali-new: 27 parameters, 96 residuals."""
+    from bench.data import load_table
+    from bench.harness import Protocol, make_cases, setup_case
+
+    data = load_table(robotcali_new)
+    return setup_case(data, make_cases(len(data), Protocol())[2]).problem
+
+
+def test_the_c_posterior_is_the_torch_posterior_bit_for_bit(robotcali_case, monkeypatch):
+    """:func:`posterior` in C (ATen's ``sum(0)`` order, MKL's products and solves called as torch calls them)
+    against the torch path on every update of a UKF run on a RobotCali-new case, whose projection pins parameters:
+    equal, not close. And the one-time check passes for other shapes."""
+    from kinematics import native
+    from optimizers.methods import ukf
+
+    if native.availability() or ukf.posterior_library() is None:
+        pytest.skip(native.availability() or "no C posterior library (a torch without MKL)")
+    compared, projected = [], []
+    torch_posterior, native_posterior = ukf.posterior, ukf._native_posterior
+    p, m = robotcali_case.p, 96
+    assert ukf._c_matches_torch(2 * p + 1, p, m, torch.get_num_threads())  # checked (and cached) before the patch
+
+    def both(points, predicted, weights, noise_variance, lower, upper):
+        in_torch = torch_posterior(points, predicted, weights, noise_variance, lower, upper)
+        in_c = native_posterior(points, predicted, weights, noise_variance, lower, upper)
+        assert in_c is not None  # the C path ran
+        compared.append(torch.equal(in_c[0], in_torch[0]) and torch.equal(in_c[1], in_torch[1]))
+        projected.append(bool(((in_c[0] == lower) | (in_c[0] == upper)).any()))
+        return in_torch
+
+    monkeypatch.setattr(ukf, "_native_posterior", lambda *args: None)
+    monkeypatch.setattr(ukf, "posterior", both)
+    problem = robotcali_case.fresh()
+    UnscentedKalmanFilter().minimize(problem, problem.x0, StopRule(max_iter=30), torch.Generator().manual_seed(0))
+    monkeypatch.undo()
+    assert len(compared) == 30 and all(compared)
+    assert any(projected)  # the box acted
+    for p, m in ((3, 8), (20, 50), (27, 300)):
+        assert ukf._c_matches_torch(2 * p + 1, p, m, 1)
+
+
+def test_a_shape_whose_check_fails_runs_the_torch_posterior(monkeypatch):
+    from optimizers.methods import ukf
+
+    problem = synthetic_problem()[0]
+    x, cov = problem.clip(problem.x0), torch.diag(problem.by_kind(1.0, 0.2).square())
+    weights = SigmaWeights.scaled(problem.p)
+    expected = unscented_update(problem.fresh(), x, cov, weights, 0.01)
+    monkeypatch.setattr(ukf, "_c_matches_torch", lambda *args: False)
+    monkeypatch.setattr(ukf, "_c_posterior", lambda *args: pytest.fail("the C posterior ran"))
+    fallback = unscented_update(problem.fresh(), x, cov, weights, 0.01)
+    assert torch.equal(fallback[0], expected[0]) and torch.equal(fallback[1], expected[1])
+
+
+@pytest.mark.parametrize("spec", ["ukf", "ukf-vslm"])
+def test_the_ukf_runs_the_same_with_the_c_posterior_on_and_off(spec, robotcali_case, monkeypatch):
+    """Whole runs (x, trace, evaluation counts) with the C posterior and with the torch one are the same."""
+    from optimizers import make
+
+
+    def run():
+        problem = robotcali_case.fresh()
+        result = make(spec).minimize(problem, problem.x0, StopRule(max_iter=20), torch.Generator().manual_seed(1))
+        return result, problem.counts
+
+    on, on_counts = run()
+    monkeypatch.setenv("CALBENCH_NATIVE", "off")
+    off, off_counts = run()
+    assert torch.equal(on.x, off.x) and torch.equal(on.trace, off.trace) and on_counts == off_counts

@@ -412,11 +412,14 @@ def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monke
 # --- scale -------------------------------------------------------------------------------------
 
 
+# The run's own peak: VmHWM of its memory map. Not getrusage's ru_maxrss, which Linux carries over exec from the
+# process that forked it (the test runner, by then over 1 GiB in a whole suite: a run of 0.8 GB measured 1.1 GiB).
 PEAK_MEMORY = textwrap.dedent('''
-    import resource, sys
+    import re, sys
+    from pathlib import Path
     from bench.cli import main
     code = main(sys.argv[1:])
-    print("peak_rss_kib", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    print("peak_rss_kib", re.search(r"VmHWM:\\s*(\\d+) kB", Path("/proc/self/status").read_text()).group(1))
     sys.exit(code)
 ''')
 

@@ -9,7 +9,7 @@ worker count or order computed them.
 
 * ``local`` with one worker runs the cells in this process.
 * ``local`` with ``workers > 1``: a ``spawn`` process pool (:func:`bench.processes.run_pooled`).
-  Workers ignore SIGINT (the parent decides) and die with the parent (``PR_SET_PDEATHSIG``). A worker
+  Workers ignore SIGINT (the parent decides) and end with the parent (:func:`bench.processes.end_with`). A worker
   that dies (a segfault, the OOM killer) breaks the pool, and every cell in flight is suspect: each is
   then run alone in a one-worker pool, and only a cell that breaks that one is recorded as failed.
 * ``ray``: one Ray task per cell (``num_cpus=1``) on the cluster at ``address``, or on a local Ray

@@ -188,7 +188,7 @@ static void column_sums(long rows, int columns, const double *a, double *out, do
 }
 
 /* SigmaWeights.moments of a: (S, u) and b: (S, v), weights w: (S - 1,), coefficient c = beta - alpha^2:
-   mean_a (u,), mean_b (v,), cov (u, v). work: 2 (S - 1)(u + v) + 16 SUM_VECTOR doubles. */
+   mean_a (u,), mean_b (v,), cov (u, v). work: (S - 1)(u + 2 v) + 16 SUM_VECTOR doubles. */
 static void moments(const mkl *f, int S, int u, int v, const double *a, const double *b, const double *w, double c,
                     double *mean_a, double *mean_b, double *cov, double *work) {
     const int R = S - 1;

@@ -26,9 +26,9 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
-from bench.harness import _worker_start
+from bench.harness import _worker_start, worker_died_cell
 from bench.processes import run_pooled
-from bench.records import Cell, failed_record
+from bench.records import Cell
 from bench.sweep import CellKey, CellTask, cell_dataset, run_cell
 
 BACKENDS = ("local", "ray")
@@ -37,10 +37,10 @@ OnDone = Callable[[CellKey, Cell], None]
 
 
 def _crashed(task: CellTask, why: str) -> Cell:
-    from optimizers import FAILED, EvaluationCounts
-
+    """The failed cell of a task whose worker died (``why``), labelled as the sweep's other cells of its method
+    (:func:`bench.harness.worker_died_cell`)."""
     key = task.key
-    return Cell(failed_record(key.method, "", key.case, key.stop_rule, FAILED, why, 0.0, EvaluationCounts()))
+    return worker_died_cell(key.case, key.method, key.stop_rule, why)
 
 
 def _set_threads(threads: int) -> None:

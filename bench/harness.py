@@ -273,16 +273,16 @@ def _paper_id(method: str, optimizer: object) -> str:
 WORKER_DIED = "the worker process died running this cell (a crash or the out-of-memory killer)"
 
 
-def worker_died_cell(case: int, method: str, rule: str) -> Cell:
+def worker_died_cell(case: int, method: str, rule: str, why: str = WORKER_DIED) -> Cell:
     """The failed cell of ``method`` (``before`` or a spec, stripped) on ``case`` under ``rule`` whose worker
-    process died, labelled as :func:`method_cell` labels the method's records."""
+    process died (``why``), labelled as :func:`method_cell` labels the method's records."""
     paper_id = ""
     if method != BEFORE:
         try:
             paper_id = _paper_id(method, make(method))
         except (ValueError, KeyError, TypeError):
             pass
-    return Cell(failed_record(method, paper_id, case, rule, FAILED, WORKER_DIED, 0.0, EvaluationCounts()))
+    return Cell(failed_record(method, paper_id, case, rule, FAILED, why, 0.0, EvaluationCounts()))
 
 
 def stage2_gain(result: Result) -> float:

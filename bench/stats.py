@@ -75,22 +75,18 @@ def signed_rank(reference: np.ndarray, other: np.ndarray, decimals: int = 9) -> 
     n = int(nonzero.size)
     if n == 0:
         return SignedRank(int(difference.size), 0, 0.0, 0.0, math.nan, "undefined (no non-zero difference)", median)
-    ranks = sps.rankdata(np.abs(nonzero))
-    r_plus, r_minus = float(ranks[nonzero > 0].sum()), float(ranks[nonzero < 0].sum())
+    r_plus, r_minus = float(positive_rank_sum(nonzero)), float(positive_rank_sum(-nonzero))
     if np.unique(np.abs(nonzero)).size == n:
-        method, scipy_method = EXACT, "exact"
+        method, p = EXACT, sps.wilcoxon(nonzero, alternative="two-sided", method="exact").pvalue
     elif n <= MAX_PERMUTATION_N:
-        method, scipy_method = PERMUTATION, None
+        method, p = PERMUTATION, sps.permutation_test((nonzero,), positive_rank_sum, permutation_type="samples",
+                                                      n_resamples=np.inf, alternative="two-sided",
+                                                      vectorized=True).pvalue
     else:
-        method, scipy_method = ASYMPTOTIC, "asymptotic"
-    if scipy_method is None:
-        p = float(sps.permutation_test((nonzero,), positive_rank_sum, permutation_type="samples",
-                                       n_resamples=np.inf, alternative="two-sided", vectorized=True).pvalue)
-    else:
-        p = float(sps.wilcoxon(nonzero, alternative="two-sided", method=scipy_method).pvalue)
+        method, p = ASYMPTOTIC, sps.wilcoxon(nonzero, alternative="two-sided", method="asymptotic").pvalue
     if n < difference.size:
         method += f", {difference.size - n} zero difference(s) dropped"
-    return SignedRank(int(difference.size), n, r_plus, r_minus, p, method, median)
+    return SignedRank(int(difference.size), n, r_plus, r_minus, float(p), method, median)
 
 
 def positive_rank_sum(differences: np.ndarray, axis: int = -1) -> np.ndarray:

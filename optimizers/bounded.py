@@ -257,13 +257,10 @@ int bounded_step(const mkl *f, int m, int p, const double *jac, const double *r,
 def step_library() -> tuple[ctypes.CDLL, ctypes.Array] | None:
     """The compiled :data:`STEP_SOURCE` and the table of :data:`kinematics.native.LAPACK_SYMBOLS` it calls, or
     ``None`` (no compiler, a torch without MKL)."""
-    built = native.library_with_symbols("bounded", STEP_SOURCE)
-    if built is not None:
-        pointer = ctypes.c_void_p
-        built[0].bounded_step.restype = ctypes.c_int
-        built[0].bounded_step.argtypes = [pointer, ctypes.c_int, ctypes.c_int, *[pointer] * 5, ctypes.c_double,
-                                          *[pointer] * 3]
-    return built
+    pointer = ctypes.c_void_p
+    return native.library_with_symbols("bounded", STEP_SOURCE, {
+        "bounded_step": (ctypes.c_int, [pointer, ctypes.c_int, ctypes.c_int, *[pointer] * 5, ctypes.c_double,
+                                        *[pointer] * 3])})
 
 
 def _c_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper: Tensor, mu: float) -> Tensor | None:

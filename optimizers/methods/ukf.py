@@ -287,15 +287,11 @@ int posterior(const mkl *f, int S, int p, int m, const double *points, const dou
 def posterior_library() -> tuple[ctypes.CDLL, ctypes.Array] | None:
     """The compiled :data:`POSTERIOR_SOURCE` and the table of :data:`kinematics.native.LAPACK_SYMBOLS` it calls, or
     ``None`` (no compiler, a torch without MKL)."""
-    built = native.library_with_symbols("ukf", POSTERIOR_SOURCE)
-    if built is not None:
-        library, pointer = built[0], ctypes.c_void_p
-        library.posterior.restype = ctypes.c_int
-        library.posterior.argtypes = [pointer, ctypes.c_int, ctypes.c_int, ctypes.c_int, *[pointer] * 3,
-                                      ctypes.c_double, ctypes.c_double, *[pointer] * 6]
-        library.posterior_work.restype = ctypes.c_long
-        library.posterior_work.argtypes = [ctypes.c_int] * 3
-    return built
+    pointer, integer = ctypes.c_void_p, ctypes.c_int
+    return native.library_with_symbols("ukf", POSTERIOR_SOURCE, {
+        "posterior": (integer, [pointer, integer, integer, integer, *[pointer] * 3, ctypes.c_double, ctypes.c_double,
+                                *[pointer] * 6]),
+        "posterior_work": (ctypes.c_long, [integer] * 3)})
 
 
 def _c_posterior(points: torch.Tensor, predicted: torch.Tensor, weights: SigmaWeights, noise_variance: float,

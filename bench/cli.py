@@ -315,6 +315,8 @@ def _progress(args: argparse.Namespace, total: int, desc: str, initial: int = 0)
     """A progress bar on stderr and the ``on_step(name, case)`` callback that advances it."""
     from tqdm import tqdm
 
+    tqdm.monitor_interval = 0  # no monitor thread: the bar redraws at each step, and cell workers are forked from
+    # this process only while it runs a single thread (bench.processes.cell_context)
     bar = tqdm(total=total, initial=initial, unit="run", disable=args.quiet, file=sys.stderr, desc=desc)
 
     def step(name: str, case: int) -> None:
@@ -505,7 +507,7 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
 
     _scenario(args)
     copies = _adequacy_inputs(args)
-    workers = FigureWorkers()  # they import matplotlib while the methods run, and draw while the tables are built
+    workers = FigureWorkers()  # they draw while the tables are built
 
     def derive(folder: Path) -> None:
         for source, name in copies:
@@ -1024,7 +1026,11 @@ def console() -> None:
     """The ``calbench`` command: :func:`main`, then the exit functions (``atexit``: worker pools, Ray) and an exit
     that skips the interpreter's teardown of its modules. Everything a command writes is written and flushed
     by then; tearing torch, pandas, scipy and matplotlib down object by object takes another 0.4–0.7 s that
-    nothing needs."""
+    nothing needs. Before anything is imported, the process is kept from starting library threads
+    (:func:`bench.processes.keep_single_threaded`), so that ``--jobs`` workers are forked from it."""
+    from bench.processes import keep_single_threaded
+
+    keep_single_threaded()
     code = main()
     sys.stdout.flush()
     sys.stderr.flush()

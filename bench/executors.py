@@ -61,6 +61,7 @@ def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int
     if workers <= 1:
         run_here(tasks, on_done, threads)
         return
+    import functools
     import multiprocessing
 
     def crashed(task: CellTask) -> bool:
@@ -68,8 +69,9 @@ def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int
                                          "the out-of-memory killer)"))
         return False
 
-    run_pooled(run_cell, tasks, workers, multiprocessing.get_context("spawn"), lambda task, done: on_done(*done),
-               crashed, initializer=_worker_start, initargs=(threads, os.getpid()))
+    spawned = functools.partial(multiprocessing.get_context, "spawn")
+    run_pooled(run_cell, tasks, workers, spawned, lambda task, done: on_done(*done), crashed,
+               initializer=_worker_start, initargs=(threads, os.getpid()))
 
 
 def _ray_cell(task: CellTask, dataset, threads: int) -> tuple[CellKey, Cell]:

@@ -366,26 +366,49 @@ def _worker_start(threads: int, parent: int) -> None:
     torch.set_num_threads(threads)
 
 
-@dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so the parent can key its tasks
-class _CaseTask:
-    """What a worker process computes as one task: the cells of one case under one stop rule."""
+@dataclass(frozen=True)
+class _CaseRun:
+    """What every task of one :func:`run_experiment` shares: handed to each worker process once, as it starts
+    (:func:`_case_worker_start`; a forked worker inherits it without a copy), not with every task. A task that
+    carried the data set's tensors would have torch move them to shared memory and pass their file descriptors
+    through a server thread of this process, per task."""
 
     dataset: Dataset
-    case: Case
+    cases: list[Case]
     methods: list[str]
     protocol: Protocol
     limits: CellLimits
     sink: CellSink
+
+    def cells(self, task: _CaseTask) -> list[tuple[str, str]]:
+        """``(method, rule)`` of a task's cells, in the order they are computed, keyed as the sink keys them."""
+        return [(method.strip(), stop.rule) for method, stop in case_work(self.methods, self.protocol, (task.stop,))]
+
+
+_CASE_RUN: _CaseRun | None = None
+"""In a case worker process: the run its tasks belong to (set by :func:`_case_worker_start`)."""
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so the parent can key its tasks
+class _CaseTask:
+    """What a worker process computes as one task: the cells of one case (its index) under one stop rule."""
+
+    case: int
     stop: StopRule
 
-    @property
-    def cells(self) -> list[tuple[str, str]]:
-        """``(method, rule)`` of its cells, in the order they are computed, keyed as the sink keys them."""
-        return [(method.strip(), stop.rule) for method, stop in case_work(self.methods, self.protocol, (self.stop,))]
+
+def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
+    """:func:`_worker_start`, and ``run`` kept for the worker's tasks."""
+    global _CASE_RUN
+    _worker_start(threads, parent)
+    _CASE_RUN = run
 
 
 def _case_in_worker(task: _CaseTask) -> list[Cell]:
-    return case_cells(task.dataset, task.case, task.methods, task.protocol, task.limits, task.sink, stops=(task.stop,))
+    run = _CASE_RUN
+    assert run is not None, "a case task outside a case worker"
+    return case_cells(run.dataset, run.cases[task.case], run.methods, run.protocol, run.limits, run.sink,
+                      stops=(task.stop,))
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -414,35 +437,32 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
 
         with tempfile.TemporaryDirectory(prefix="calbench-cells-") as scratch:
             return run_experiment(dataset, methods, protocol, on_step, jobs, limits, CellStore(Path(scratch)))
-    from bench.processes import run_pooled, worker_context
+    from bench.processes import cell_context, run_pooled
 
+    run = _CaseRun(dataset, cases, methods, protocol, limits, sink)
     # one task per case and stop rule (a case's rules are of unequal length: smaller tasks even out the workers)
-    tasks = [_CaseTask(dataset, case, methods, protocol, limits, sink, stop)
-             for case in cases for stop in protocol.stops]
-    to_compute = {task: [(method, rule) for method, rule in task.cells if not sink.done(task.case.index, method, rule)]
+    tasks = [_CaseTask(case.index, stop) for case in cases for stop in protocol.stops]
+    to_compute = {task: [(method, rule) for method, rule in run.cells(task) if not sink.done(task.case, method, rule)]
                   for task in tasks}
     computed: dict[_CaseTask, list[Cell]] = {}
 
     def done(task: _CaseTask, cells: list[Cell]) -> None:
-        index = task.case.index
         if len(cells) < len(to_compute[task]):  # run again after a worker died: the cells it finished are in sink
-            cells = [sink.get(index, method, rule) for method, rule in to_compute[task]]
+            cells = [sink.get(task.case, method, rule) for method, rule in to_compute[task]]
         computed[task] = cells
         if on_step is not None:
             for method, _ in to_compute[task]:
                 if method != BEFORE:
-                    on_step(method, index)
+                    on_step(method, task.case)
 
     def crashed(task: _CaseTask) -> bool:
-        index = task.case.index
-        culprit = next((cell for cell in to_compute[task] if not sink.done(index, *cell)), None)
+        culprit = next((cell for cell in to_compute[task] if not sink.done(task.case, *cell)), None)
         if culprit is None:  # the worker died after it had stored the task's last cell
             done(task, [])
             return False
-        sink.put(worker_died_cell(index, *culprit))
+        sink.put(worker_died_cell(task.case, *culprit))
         return True
 
-    # a fork server: no fork after torch has started its threads
-    run_pooled(_case_in_worker, tasks, jobs, worker_context(), done, crashed, initializer=_worker_start,
-               initargs=(torch.get_num_threads(), os.getpid()))
+    run_pooled(_case_in_worker, tasks, jobs, cell_context, done, crashed, initializer=_case_worker_start,
+               initargs=(torch.get_num_threads(), os.getpid(), run))
     return [cell for task in tasks for cell in computed[task]]

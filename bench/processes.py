@@ -1,13 +1,22 @@
-"""The start method of calbench's worker processes: a fork server that has imported calbench once.
+"""The start method of calbench's worker processes: forked from the main process when that is safe, else forked
+by a fork server that has imported the figures' modules once.
 
 ``calbench table`` runs its cells in worker processes (``--jobs``) and draws its figures in others
 (:class:`bench.report.FigureWorkers`). Spawned, each would import torch, pandas, scipy and (a figure worker)
-matplotlib and seaborn for itself: 2.5–3.5 s of CPU per process, four of them on a two-core machine while the
-run starts. Forked from the main process, they would inherit torch's thread pools, which a fork may leave in a
-broken state. A fork server is the middle way: one fresh process (started before the main process has run any
-torch computation) imports :data:`PRELOAD` once and forks every worker from that state, so each worker starts
-in milliseconds with the imports done and no threads inherited. Where there is no fork server (Windows), the
-workers are spawned.
+matplotlib and seaborn for itself: 2.5–3.5 s of CPU per process, four of them on a two-core machine.
+
+* **Cell workers** (:func:`cell_context`) are forked from the main process itself when it runs a single thread
+  (Linux, read from ``/proc/self/task``): they start in milliseconds with calbench, torch and the data already
+  in memory, and no thread of the parent (a torch or OpenMP pool, which a fork leaves broken) can have been
+  inherited, because there is none. The CLI keeps the main process single-threaded up to then: it sets
+  :data:`QUIET_LIBRARIES` (:func:`keep_single_threaded`), torch runs with the ``--threads`` count (one by
+  default, so no pool exists), the progress bar runs without tqdm's monitor thread, and the figure workers are
+  started only after the cells. A process that does run a second thread (a library caller such as pytest, an
+  ``OPENBLAS_NUM_THREADS`` of the user's, ``--threads 2`` after a torch computation) gets the fork server.
+* **Figure workers** and that fallback come from a fork server (:func:`worker_context`): one fresh process,
+  started at the top of ``calbench table`` (:func:`start_server`), imports :data:`PRELOAD` on the core the
+  main process leaves idle while it imports and loads the data, and forks every such worker from that state.
+  Where there is no fork server (Windows), the workers are spawned.
 
 :func:`run_pooled` is the pool both ``calbench run --jobs`` (:func:`bench.harness.run_experiment`) and a local
 sweep (:func:`bench.executors.run_local`) run their tasks on, with the recovery from a worker that dies.
@@ -29,8 +38,9 @@ from typing import TypeVar
 Task = TypeVar("Task")
 Outcome = TypeVar("Outcome")
 
-PRELOAD = ("bench.harness", "bench.figures")
-"""What the fork server imports before it forks a worker: everything a case worker and a figure worker need."""
+PRELOAD = ("bench.figures",)
+"""What the fork server imports before it forks a worker: what a figure worker needs (which is calbench's tables,
+torch, pandas, scipy, matplotlib and seaborn; a cell worker forked by the server imports the harness itself)."""
 
 
 def worker_context() -> BaseContext:
@@ -40,6 +50,38 @@ def worker_context() -> BaseContext:
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(list(PRELOAD))
     return context
+
+
+QUIET_LIBRARIES = {"OPENBLAS_NUM_THREADS": "1", "JE_ARROW_MALLOC_CONF": "background_thread:false"}
+"""The environment that keeps the libraries calbench loads from starting threads at import: numpy's and scipy's
+OpenBLAS start one per further core (calbench's BLAS work is torch's MKL, at ``--threads``; numpy's and scipy's
+matrices are small), pyarrow's jemalloc a purging thread (jemalloc then purges on its allocation path)."""
+
+
+def keep_single_threaded() -> None:
+    """Sets :data:`QUIET_LIBRARIES` where the user has not set them; it acts only before numpy and pyarrow are
+    first imported (the ``calbench`` command calls it first)."""
+    for name, value in QUIET_LIBRARIES.items():
+        os.environ.setdefault(name, value)
+
+
+def cell_context() -> BaseContext:
+    """The multiprocessing context of the cell workers (module docstring): ``fork`` from this process when it is
+    single-threaded on Linux, else :func:`worker_context`. Asked when a pool is made; a
+    :class:`~concurrent.futures.ProcessPoolExecutor` of the ``fork`` context forks all its workers at its first
+    ``submit``, before it starts its own threads."""
+    if os.uname().sysname == "Linux" and single_threaded():
+        return multiprocessing.get_context("fork")
+    return worker_context()
+
+
+def single_threaded() -> bool:
+    """Whether this process runs one thread, counted by the kernel (``/proc/self/task``): threads started by C
+    libraries (OpenMP, MKL) count, which :func:`threading.active_count` does not see."""
+    try:
+        return len(os.listdir("/proc/self/task")) == 1
+    except OSError:
+        return False
 
 
 def start_server() -> None:
@@ -89,11 +131,13 @@ def end_with(parent: int) -> None:
     threading.Thread(target=watch, name="calbench-end-with-parent", daemon=True).start()
 
 
-def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], workers: int, context: BaseContext,
+def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], workers: int,
+               context: Callable[[], BaseContext],
                on_done: Callable[[Task, Outcome], None], on_crash: Callable[[Task], bool],
                initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> None:
-    """``function(task)`` for every task on ``workers`` processes of ``context`` (each set up by
-    ``initializer(*initargs)``); ``on_done(task, outcome)`` hears each outcome in this process as soon as it is back.
+    """``function(task)`` for every task on ``workers`` processes of the context ``context()`` (asked for each pool
+    made, e.g. :func:`cell_context`; each process set up by ``initializer(*initargs)``); ``on_done(task, outcome)``
+    hears each outcome in this process as soon as it is back.
 
     A worker that dies (a segfault, ``os._exit``, the out-of-memory killer) breaks the pool, and every task in
     flight is suspect: each is then run alone in a one-worker pool, and one that breaks that pool too goes to
@@ -110,14 +154,15 @@ def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], worke
                     break
 
 
-def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], workers: int, context: BaseContext,
+def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], workers: int,
+                  context: Callable[[], BaseContext],
                   on_done: Callable[[Task, Outcome], None], initializer: Callable[..., None] | None,
                   initargs: tuple) -> tuple[list[Task], list[Task]]:
     """Runs ``tasks`` (at most two per worker in flight) on a new pool until all are done or the pool breaks;
     returns the tasks in flight when it broke (the suspects) and those not started (both ``[]`` when all
     finished)."""
     queue = list(reversed(tasks))  # popped from the end: the tasks' order
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=initializer, initargs=initargs)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context(), initializer=initializer, initargs=initargs)
     running: dict[Future, Task] = {}
     suspects: list[Task] = []
     try:

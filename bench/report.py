@@ -79,14 +79,16 @@ FIGURES = {  # file stem → (alt text, caption)
 
 
 class FigureWorkers:
-    """Processes that draw a run's figures while the tables are built, started before the run.
+    """Processes that draw a run's figures while the tables are built.
 
     Drawing and saving Figs. 3–8 (PNG and SVG) is seconds of matplotlib, and importing matplotlib and seaborn
-    seconds more; neither needs the main process. :meth:`start` starts ``count`` worker processes
-    (:func:`bench.processes.worker_context`: forked by the fork server with :mod:`bench.figures` imported, or
-    spawned and importing it at once, while the methods run), for a run of at least :data:`MIN_CELLS`
-    method × case cells (a smaller one is over before spawned workers would have imported matplotlib), on any
-    number of jobs;
+    seconds more; neither needs the main process. :meth:`start` decides, for a run of at least :data:`MIN_CELLS`
+    method × case cells (a smaller one is over before the fork server has imported matplotlib), that ``count``
+    worker processes of :func:`bench.processes.worker_context` draw them. Those of the fork server, which has
+    imported :mod:`bench.figures` while the main process started, are forked when the figures are handed out, in
+    milliseconds; so while the cells run, no thread of this pool runs in the main process (cell workers are forked
+    from it only while it is single-threaded, :func:`bench.processes.cell_context`). Spawned ones (no fork
+    server) start at once and import the figures' modules while the methods run.
     :func:`build_report` then hands them one figure each (:func:`bench.figures.write_figure`, which reads the
     run folder's raw records itself), builds the tables and ``report.md`` meanwhile, and waits for the figures.
     Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
@@ -101,27 +103,41 @@ class FigureWorkers:
 
     def __init__(self, count: int = 2) -> None:
         self.count = count
+        self.wanted = False
         self.pool: ProcessPoolExecutor | None = None
 
     def start(self, cells: int) -> None:
-        """Starts the workers if a run of ``cells`` method × case cells is worth them."""
-        if cells < self.MIN_CELLS or self.pool is not None:
+        """Has the workers draw the figures if a run of ``cells`` method × case cells is worth them (spawned ones
+        start now)."""
+        if cells < self.MIN_CELLS:
             return
-        from bench.processes import worker_context, worker_setup
+        self.wanted = True
+        from bench.processes import worker_context
 
-        self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=worker_context(), initializer=worker_setup,
-                                        initargs=(os.getpid(),))
-        for _ in range(self.count):  # the workers start now (spawned ones import the figures' modules)
-            self.pool.submit(_import_figures)
+        if worker_context().get_start_method() == "spawn":
+            self._open()
+
+    def _open(self) -> ProcessPoolExecutor:
+        if self.pool is None:
+            from bench.processes import worker_context, worker_setup
+
+            context = worker_context()
+            self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=context, initializer=worker_setup,
+                                            initargs=(os.getpid(),))
+            if context.get_start_method() == "spawn":
+                for _ in range(self.count):  # the workers start now and import the figures' modules
+                    self.pool.submit(_import_figures)
+        return self.pool
 
     def submit(self, run_dir: Path, log_y: bool) -> list[tuple[str, Future]]:
         """One task per figure of :data:`FIGURES` (the names of :data:`bench.figures.RUN_FIGURES`); none when
         the workers were not started."""
-        if self.pool is None:
+        if not self.wanted:
             return []
         try:
-            futures = {name: self.pool.submit(_write_figure, run_dir, name, log_y) for name in self.LONGEST_FIRST}
-        except BrokenProcessPool:  # a worker died before the run ended: the figures are drawn here
+            pool = self._open()
+            futures = {name: pool.submit(_write_figure, run_dir, name, log_y) for name in self.LONGEST_FIRST}
+        except (BrokenProcessPool, OSError, EOFError):  # a worker or the fork server is gone: drawn here
             return []
         return [(name, futures[name]) for name in FIGURES]
 

@@ -115,7 +115,8 @@ def test_sigint_then_resume_gives_the_records_of_an_uninterrupted_run(complete_r
 
 
 def _descendants(pid: int) -> set[int]:
-    """Every process below ``pid``: the fork server and resource tracker, and the workers the server forked."""
+    """Every process below ``pid``: its workers (forked by it or by its fork server), the server and the resource
+    tracker."""
     found: set[int] = set()
     try:
         for task in Path(f"/proc/{pid}/task").iterdir():
@@ -125,6 +126,13 @@ def _descendants(pid: int) -> set[int]:
     for child in list(found):
         found |= _descendants(child)
     return found
+
+
+def _command_line(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except FileNotFoundError:
+        return b""
 
 
 def _alive(pid: int) -> bool:
@@ -145,7 +153,9 @@ def test_stopping_a_two_job_run_ends_its_workers(tmp_path, how):
     while not list(cells.glob("*.json")) and time.monotonic() < deadline:
         time.sleep(0.02)
     workers = _descendants(process.pid)
-    assert len(workers) >= 3, "the run should have started its fork server and two workers"
+    assert len(workers) >= 2, "the run should have started two workers"
+    forked = [w for w in workers if _command_line(w) == _command_line(process.pid)]  # not exec'd: a fork of calbench
+    assert len(forked) >= 2, "the CLI forks its --jobs workers from itself (bench.processes.cell_context)"
     process.send_signal(how)
     process.communicate(timeout=60)
     deadline = time.monotonic() + 20

@@ -2,13 +2,14 @@
 
 import multiprocessing
 import os
+import subprocess
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pytest
 
-from bench.processes import PRELOAD, run_pooled, worker_context
+from bench.processes import PRELOAD, QUIET_LIBRARIES, run_pooled, worker_context
 
 
 def imported_before_the_task() -> list[str]:
@@ -48,7 +49,35 @@ def test_a_task_that_kills_its_worker_goes_to_on_crash_and_the_others_complete(t
             return True
         return False
 
-    run_pooled(square_unless_it_dies, [(tmp_path, n) for n in range(8)], 2, worker_context(),
+    run_pooled(square_unless_it_dies, [(tmp_path, n) for n in range(8)], 2, worker_context,
                lambda task, outcome: done.__setitem__(task[1], outcome), on_crash)
     assert done == {n: n * n for n in range(8) if n != 4}
     assert sorted(crashes) == [2, 4]
+
+
+SINGLE_THREADED_CHECK = """
+import threading
+from bench.processes import keep_single_threaded
+keep_single_threaded()
+import bench.harness, bench.report, pandas, pyarrow.parquet  # what the CLI has imported when the cells start
+from bench.processes import cell_context, single_threaded
+print(single_threaded(), cell_context().get_start_method())
+event = threading.Event()
+threading.Thread(target=event.wait).start()
+print(single_threaded(), cell_context().get_start_method())
+event.set()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="cell workers are forked only on Linux")
+def test_cell_workers_are_forked_only_from_a_single_threaded_process():
+    """With :data:`QUIET_LIBRARIES` set, importing calbench, torch, pandas and pyarrow starts no thread, so the CLI
+    forks its cell workers; one more thread, and they come from the fork server. Without the setting, numpy's
+    OpenBLAS and pyarrow's jemalloc start threads at import (the pytest process here has them)."""
+    env = {k: v for k, v in os.environ.items() if k not in QUIET_LIBRARIES}
+    lines = subprocess.run([sys.executable, "-c", SINGLE_THREADED_CHECK], env=env, capture_output=True, text=True,
+                           check=True).stdout.split("\n")
+    assert lines[:2] == ["True fork", "False forkserver"]
+    unquiet = subprocess.run([sys.executable, "-c", SINGLE_THREADED_CHECK.replace("keep_single_threaded()\n", "")],
+                             env=env, capture_output=True, text=True, check=True).stdout.split("\n")
+    assert unquiet[0] == "False forkserver"

@@ -443,9 +443,11 @@ def _read_csv(path: Path, robot: DHTable, options: DataOptions) -> list[_Rows]:
 def _read_xlsx(path: Path, robot: DHTable, sheet: str | None, options: DataOptions) -> list[_Rows]:
     """The rows of every non-empty sheet of a workbook (or of ``sheet`` only), in sheet order.
 
-    A sheet's first non-blank row is its header."""
+    A sheet's first non-blank row is its header. pandas reads it with python-calamine (Rust: 10 ms for RobotCali-new's
+    1042 rows against 160 ms with openpyxl, the same values of the same types, tests/test_data.py; pandas makes it
+    its default engine in a future version)."""
     try:
-        with pd.ExcelFile(path) as book:
+        with pd.ExcelFile(path, engine="calamine") as book:
             names = [str(name) for name in book.sheet_names]
             if sheet is not None and sheet not in names:
                 raise DataError(f"{path}: no sheet {sheet!r}; the workbook's sheets are {', '.join(map(repr, names))}")
@@ -453,7 +455,7 @@ def _read_xlsx(path: Path, robot: DHTable, sheet: str | None, options: DataOptio
                     for name in ([sheet] if sheet else names)}
     except DataError:
         raise
-    except Exception as err:  # openpyxl's many zip, XML and value errors of a broken workbook
+    except Exception as err:  # the engine's many zip, XML and value errors of a broken workbook
         raise DataError(f"{path}: a zip archive, but not a readable .xlsx workbook "
                         f"({type(err).__name__}: {err})") from None
     parts = []

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import torch
 
-PACKAGES = ("calbench", "torch", "numpy", "scipy", "pandas", "seaborn", "matplotlib", "pytorch-kinematics", "openpyxl",
-            "pyarrow", "ray")
+PACKAGES = ("calbench", "torch", "numpy", "scipy", "pandas", "seaborn", "matplotlib", "pytorch-kinematics",
+            "python-calamine", "pyarrow", "ray")
 
 
 def package_versions() -> dict[str, str]:

@@ -28,6 +28,20 @@ def test_robotcali_new(robotcali_new):
     assert math.isclose(float(data.q[:, 4].rad2deg().max()), 82.1, abs_tol=1e-9)
 
 
+def test_calamine_reads_what_openpyxl_reads(robotcali_old, robotcali_new):
+    """The workbooks are read with python-calamine (bench.data._read_xlsx); openpyxl, pandas' default engine, reads
+    the same cells: the same values of the same Python types, the same blanks, on every sheet of both files."""
+    for path in (robotcali_old, robotcali_new):
+        sheets = [pd.read_excel(path, sheet_name=None, header=None, dtype=object, engine=engine)
+                  for engine in ("calamine", "openpyxl")]
+        assert list(sheets[0]) == list(sheets[1])
+        for name, ours in sheets[0].items():
+            theirs = sheets[1][name]
+            assert ours.shape == theirs.shape
+            assert ours.map(type).equals(theirs.map(type)), (path, name)
+            assert ours.equals(theirs), (path, name)
+
+
 def test_robotcali_both_sheets(robotcali_old, robotcali_new):
     data = load_table(robotcali_old)
     assert len(data) == 130  # Sheet1 120 + Sheet2 10, the empty Sheet3 skipped
@@ -40,7 +54,7 @@ def test_robotcali_both_sheets(robotcali_old, robotcali_new):
 
 
 def test_csv_same_as_xlsx(tmp_path, robotcali_old):
-    frame = pd.read_excel(robotcali_old, sheet_name="Sheet1")
+    frame = pd.read_excel(robotcali_old, sheet_name="Sheet1", engine="calamine")
     frame.to_csv(tmp_path / "cali.csv", index=False)
     from_csv = load_table(tmp_path / "cali.csv")
     from_xlsx = load_table(robotcali_old, sheet="Sheet1")

@@ -23,7 +23,7 @@ JOINTS = [f"q{i}" for i in range(1, 7)]
 @pytest.fixture(scope="module")
 def robotcali_frame(robotcali_new) -> pd.DataFrame:
     """RobotCali-new's rows: x, y, z, q1..q6 (degrees), L (mm)."""
-    return pd.read_excel(robotcali_new)
+    return pd.read_excel(robotcali_new, engine="calamine")
 
 
 def write_csv(frame: pd.DataFrame, path) -> str:

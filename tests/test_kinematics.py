@@ -192,7 +192,7 @@ def test_fk_matches_pytorch_kinematics(robot_spec):
 @pytest.fixture(scope="module")
 def robotcali(robotcali_new):
     """The 1042 rows of RobotCali-new read directly with pandas (not through bench)."""
-    frame = pd.read_excel(robotcali_new, sheet_name="Sheet1")
+    frame = pd.read_excel(robotcali_new, sheet_name="Sheet1", engine="calamine")
     q = torch.tensor(np.deg2rad(frame[[f"q{i}" for i in range(1, 7)]].to_numpy(float)))
     xyz = torch.tensor(frame[["x", "y", "z"]].to_numpy(float))
     lengths = torch.tensor(frame["L"].to_numpy(float))

@@ -24,6 +24,7 @@ sweep (:func:`bench.executors.run_local`) run their tasks on, with the recovery 
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing
 import os
 import select
@@ -32,8 +33,9 @@ import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from multiprocessing.context import BaseContext
-from typing import TypeVar
+from typing import Any, TypeVar
 
 Task = TypeVar("Task")
 Outcome = TypeVar("Outcome")
@@ -91,6 +93,19 @@ def start_server() -> None:
         from multiprocessing import forkserver
 
         forkserver.ensure_running()
+
+
+@dataclass(frozen=True)
+class ByName:
+    """The function ``name`` of the module ``module``, called in a worker: pickled as the two names, so that a task
+    makes the worker import that module and not the module that submitted it (``bench.report`` imports torch, which
+    a figure worker of the fork server does not have, :data:`PRELOAD`)."""
+
+    module: str
+    name: str
+
+    def __call__(self, *args: Any) -> Any:
+        return getattr(importlib.import_module(self.module), self.name)(*args)
 
 
 def worker_setup(parent: int) -> None:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from optimizers.run import FAILED, OUTCOME_STATUSES, USABLE_STATUSES
+from optimizers.status import FAILED, OUTCOME_STATUSES, USABLE_STATUSES
 
 BEFORE = "before"
 REFERENCE = "reference"  # the status of the before row

@@ -15,6 +15,7 @@ method by mean validation RMSE, and the report says so).
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -126,7 +127,7 @@ class FigureWorkers:
                                             initargs=(os.getpid(),))
             if context.get_start_method() == "spawn":
                 for _ in range(self.count):  # the workers start now and import the figures' modules
-                    self.pool.submit(_import_figures)
+                    self.pool.submit(importlib.import_module, "bench.figures")
         return self.pool
 
     def submit(self, run_dir: Path, log_y: bool) -> list[tuple[str, Future]]:
@@ -134,9 +135,12 @@ class FigureWorkers:
         the workers were not started."""
         if not self.wanted:
             return []
+        from bench.processes import ByName
+
         try:
             pool = self._open()
-            futures = {name: pool.submit(_write_figure, run_dir, name, log_y) for name in self.LONGEST_FIRST}
+            draw = ByName("bench.figures", "write_figure")  # so that the worker imports no bench.report (torch)
+            futures = {name: pool.submit(draw, run_dir, name, log_y) for name in self.LONGEST_FIRST}
         except (BrokenProcessPool, OSError, EOFError):  # a worker or the fork server is gone: drawn here
             return []
         return [(name, futures[name]) for name in FIGURES]
@@ -151,16 +155,6 @@ class FigureWorkers:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _import_figures() -> None:
-    import bench.figures  # noqa: F401  (matplotlib and seaborn, in a figure worker before it is needed)
-
-
-def _write_figure(run_dir: Path, name: str, log_y: bool) -> None:
-    from bench.figures import write_figure
-
-    write_figure(run_dir, name, log_y)
 
 
 def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None,

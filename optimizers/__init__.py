@@ -1,21 +1,38 @@
-"""The plug-in interface, the registry, the methods and the cascade (sees only ``Problem``)."""
+"""The plug-in interface, the registry, the methods and the cascade (sees only ``Problem``).
 
-from optimizers.cascade import Cascade
-from optimizers.problem import (
-    CONVERGED,
-    FAILED,
-    MAX_ITER,
-    STALLED,
-    EvaluationCounts,
-    Optimizer,
-    ParameterMask,
-    Problem,
-    Progress,
-    Result,
-    StopRule,
-)
-from optimizers.registry import available, describe, lookup, paper_methods, register
-from optimizers.spec import make, parse_methods, spec_name
+The names below are loaded when first used (PEP 562), so that importing a torch-free part of the package, such
+as :mod:`optimizers.status`, does not import torch: ``from optimizers import Problem, register`` works as always.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from optimizers.cascade import Cascade
+    from optimizers.problem import (
+        EvaluationCounts,
+        Optimizer,
+        ParameterMask,
+        Problem,
+        Progress,
+        Result,
+        StopRule,
+    )
+    from optimizers.registry import available, describe, lookup, paper_methods, register
+    from optimizers.spec import make, parse_methods, spec_name
+    from optimizers.status import CONVERGED, FAILED, MAX_ITER, STALLED
+
+_WHERE = {
+    "Cascade": "optimizers.cascade",
+    **dict.fromkeys(("CONVERGED", "FAILED", "MAX_ITER", "STALLED"), "optimizers.status"),
+    **dict.fromkeys(("EvaluationCounts", "Optimizer", "ParameterMask", "Problem", "Progress", "Result", "StopRule"),
+                    "optimizers.problem"),
+    **dict.fromkeys(("available", "describe", "lookup", "paper_methods", "register"), "optimizers.registry"),
+    **dict.fromkeys(("make", "parse_methods", "spec_name"), "optimizers.spec"),
+}
+"""Each exported name and the module that defines it."""
 
 __all__ = [
     "CONVERGED",
@@ -39,3 +56,16 @@ __all__ = [
     "register",
     "spec_name",
 ]
+"""The same names as :data:`_WHERE`, spelled out for static tools (a test checks that they agree)."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'optimizers' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_WHERE[name]), name)
+    globals()[name] = value  # once: later lookups do not come here
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -17,14 +17,9 @@ from typing import Protocol, runtime_checkable
 import torch
 
 from kinematics.jacobian import batched_jacobian
+from optimizers.status import CONVERGED, FAILED, MAX_ITER, STALLED, STATUSES  # noqa: F401  (the plug-in API's names)
 
 Tensor = torch.Tensor
-
-CONVERGED = "converged"  # the objective fell by less than tol
-MAX_ITER = "max_iter"  # the iteration budget ran out
-STALLED = "stalled"  # the method found no further descent (e.g. LM damping exhausted)
-FAILED = "failed"  # the method raised or produced a non-finite result
-STATUSES = (CONVERGED, MAX_ITER, STALLED, FAILED)
 
 
 @dataclass

@@ -39,12 +39,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from optimizers.problem import FAILED, STATUSES, EvaluationCounts, Optimizer, Problem, Result, StopRule
-
-OUT_OF_BOUNDS = "out_of_bounds"  # the method returned parameters outside the box
-TIMEOUT = "timeout"  # the cell ran past its time limit
-OUTCOME_STATUSES = STATUSES + (OUT_OF_BOUNDS, TIMEOUT)
-USABLE_STATUSES = tuple(s for s in STATUSES if s != FAILED)  # an outcome whose x may be reported
+from optimizers.problem import EvaluationCounts, Optimizer, Problem, Result, StopRule
+from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
 
 
 class RunInterrupted(KeyboardInterrupt):

@@ -106,3 +106,21 @@ def test_settings_are_type_checked(spec, message):
 def test_settings_convert_ints_for_floats():
     assert make("pso:inertia=1").inertia == 1.0 and type(make("pso:inertia=1").inertia) is float
     assert make("bipso:chord=particle").chord == "particle"
+
+
+def test_the_package_exports_what_it_lists_and_loads_it_on_first_use():
+    """``optimizers`` loads its names lazily (PEP 562): each of ``__all__`` resolves to the object its module
+    defines, an unknown name is an AttributeError, and importing the torch-free ``optimizers.status`` imports no
+    torch (a fresh interpreter)."""
+    import importlib
+    import subprocess
+
+    import optimizers
+
+    assert set(optimizers.__all__) == set(optimizers._WHERE)
+    for name in optimizers.__all__:
+        assert getattr(optimizers, name) is getattr(importlib.import_module(optimizers._WHERE[name]), name)
+    with pytest.raises(AttributeError, match="no attribute 'Nothing'"):
+        optimizers.Nothing  # noqa: B018
+    check = "import sys, optimizers.status; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "False"

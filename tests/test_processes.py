@@ -28,6 +28,13 @@ def test_workers_start_with_calbench_imported_by_the_fork_server():
         assert pool.submit(imported_before_the_task).result() == list(PRELOAD)
 
 
+def test_the_fork_server_imports_no_torch():
+    """:data:`PRELOAD` (what a figure worker needs) does not import torch: the server imports it on the core the main
+    process leaves idle while it starts, and torch would be 1.3 s more of it, spilling into the cells."""
+    check = f"import sys; {'; '.join(f'import {name}' for name in PRELOAD)}; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "False"
+
+
 def square_unless_it_dies(task: tuple[Path, int]) -> int:
     """Ends its worker process on tasks 2 and 4 until ``folder`` holds a note that task was recorded as failed."""
     folder, number = task

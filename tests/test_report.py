@@ -217,7 +217,8 @@ def test_the_flags_leave_extension_parameters_to_their_own_boxes():
 
 def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path):
     """:class:`FigureWorkers` (what ``calbench table`` starts for a run of 60 cells or more): the same figure
-    files as drawn in-process, byte for byte, and the same tables and report; and not started for a small run."""
+    files as drawn in-process, byte for byte, and the same tables and report, drawn by workers that never imported
+    torch (the fork server's and the task's imports are torch-free); and not started for a small run."""
     from bench.report import FIGURES, FigureWorkers
 
     assert tuple(FIGURES) == figures.RUN_FIGURES  # the report's captions are the figures the workers draw
@@ -229,8 +230,10 @@ def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path)
     shutil.copytree(FIXTURE, run_dir)
     with FigureWorkers() as workers:
         workers.start(FigureWorkers.MIN_CELLS)
-        assert workers.pool is not None
+        assert workers.wanted
         build_report(run_dir, workers=workers)
+        assert workers.pool is not None
+        assert workers.pool.submit(eval, "'torch' in __import__('sys').modules").result() is False
     assert workers.pool is None  # stopped on leaving the context
     for name in [*(f"{stem}.{ext}" for stem in figures.RUN_FIGURES for ext in ("png", "svg")), *OUTPUTS]:
         assert (run_dir / name).read_bytes() == (built / name).read_bytes(), name
@@ -244,9 +247,9 @@ def test_a_broken_figure_worker_costs_no_figure(tmp_path):
     shutil.copytree(FIXTURE, run_dir)
     with FigureWorkers(count=1) as workers:
         workers.start(FigureWorkers.MIN_CELLS)
-        assert workers.pool is not None
-        workers.pool.submit(int).result()  # the worker is up
-        for process in list(workers.pool._processes.values()):
+        pool = workers._open()
+        pool.submit(int).result()  # the worker is up
+        for process in list(pool._processes.values()):
             process.kill()
             process.join()
         build_report(run_dir, workers=workers)

@@ -422,6 +422,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
     """The files ``--diagnosis`` and ``--baseline`` put into the run folder (source, name), checked
     before the run: a diagnose.json, and a complete run folder of the same data and cases."""
+    if args.diagnosis is None and args.baseline is None:
+        return []  # (and the run starts without importing the report's modules)
     from bench.report import BASELINE_FILE, DIAGNOSIS_FILE
     from bench.rundir import validate_run
 
@@ -502,14 +504,16 @@ def _table_suite(args: argparse.Namespace) -> int:
 def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
     import shutil
 
-    from bench.report import FigureWorkers, build_report
-    from bench.summary import write_table6
+    from bench.processes import FigureWorkers
 
     _scenario(args)
     copies = _adequacy_inputs(args)
     workers = FigureWorkers()  # they draw while the tables are built
 
     def derive(folder: Path) -> None:
+        from bench.report import build_report  # here: the cells start without the report's imports (scipy.stats)
+        from bench.summary import write_table6
+
         for source, name in copies:
             shutil.copyfile(source, folder / name)
         write_table6(folder)

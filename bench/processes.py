@@ -2,7 +2,7 @@
 by a fork server that has imported the figures' modules once.
 
 ``calbench table`` runs its cells in worker processes (``--jobs``) and draws its figures in others
-(:class:`bench.report.FigureWorkers`). Spawned, each would import torch, pandas, scipy and (a figure worker)
+(:class:`FigureWorkers`). Spawned, each would import torch, pandas, scipy and (a figure worker)
 matplotlib and seaborn for itself: 2.5–3.5 s of CPU per process, four of them on a two-core machine.
 
 * **Cell workers** (:func:`cell_context`) are forked from the main process itself when it runs a single thread
@@ -35,6 +35,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing.context import BaseContext
+from pathlib import Path
 from typing import Any, TypeVar
 
 Task = TypeVar("Task")
@@ -144,6 +145,77 @@ def end_with(parent: int) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="calbench-end-with-parent", daemon=True).start()
+
+
+class FigureWorkers:
+    """Processes that draw a run's figures while the tables are built.
+
+    Drawing and saving Figs. 3–8 (PNG and SVG) is seconds of matplotlib, and importing matplotlib and seaborn
+    seconds more; neither needs the main process. :meth:`start` decides, for a run of at least :data:`MIN_CELLS`
+    method × case cells (a smaller one is over before the fork server has imported matplotlib), that ``count``
+    worker processes of :func:`worker_context` draw them. Those of the fork server, which has
+    imported :mod:`bench.figures` while the main process started, are forked when the figures are handed out, in
+    milliseconds; so while the cells run, no thread of this pool runs in the main process (cell workers are forked
+    from it only while it is single-threaded, :func:`cell_context`). Spawned ones (no fork
+    server) start at once and import the figures' modules while the methods run.
+    :func:`bench.report.build_report` then hands them one figure each (:func:`bench.figures.write_figure`, which
+    reads the run folder's raw records itself), builds the tables and ``report.md`` meanwhile, and waits for the
+    figures. Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
+    worker never costs a figure. A context manager: leaving it stops the processes. Here, not in
+    :mod:`bench.report`, so that ``calbench table`` starts its cells without importing the report's modules.
+    """
+
+    MIN_CELLS = 60
+    LONGEST_FIRST = ("fig3", "fig5", "fig6", "fig4", "fig7", "fig8")
+    """The figures (:data:`bench.figures.RUN_FIGURES`) in the order they are handed out, the longest to draw first
+    so that the workers end together (on RobotCali-new 0.95, 0.75, 0.57, 0.42, 0.40 and 0.30 s)."""
+
+    def __init__(self, count: int = 2) -> None:
+        self.count = count
+        self.wanted = False
+        self.pool: ProcessPoolExecutor | None = None
+
+    def start(self, cells: int) -> None:
+        """Has the workers draw the figures if a run of ``cells`` method × case cells is worth them (spawned ones
+        start now)."""
+        if cells < self.MIN_CELLS:
+            return
+        self.wanted = True
+        if worker_context().get_start_method() == "spawn":
+            self._open()
+
+    def _open(self) -> ProcessPoolExecutor:
+        if self.pool is None:
+            context = worker_context()
+            self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=context, initializer=worker_setup,
+                                            initargs=(os.getpid(),))
+            if context.get_start_method() == "spawn":
+                for _ in range(self.count):  # the workers start now and import the figures' modules
+                    self.pool.submit(importlib.import_module, "bench.figures")
+        return self.pool
+
+    def submit(self, run_dir: Path, log_y: bool) -> dict[str, Future]:
+        """One task per figure (:data:`LONGEST_FIRST`), by name; none when the workers were not started."""
+        if not self.wanted:
+            return {}
+        try:
+            pool = self._open()
+            draw = ByName("bench.figures", "write_figure")  # so that the worker imports no bench.report (torch)
+            futures = {name: pool.submit(draw, run_dir, name, log_y) for name in self.LONGEST_FIRST}
+        except (BrokenProcessPool, OSError, EOFError):  # a worker or the fork server is gone: drawn here
+            return {}
+        return futures
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+
+    def __enter__(self) -> FigureWorkers:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], workers: int,

@@ -15,11 +15,7 @@ method by mean validation RMSE, and the report says so).
 
 from __future__ import annotations
 
-import importlib
 import json
-import os
-from concurrent.futures import Future, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +25,7 @@ from scipy import stats as sps
 
 from bench import paper
 from bench.identify import BOUND_HALF_WIDTH, CORRELATION_LIMIT, MEANING, insignificant, on_a_bound
+from bench.processes import FigureWorkers
 from bench.selection import ParameterSelection
 from bench.stats import signed_rank_p_from_sums
 from bench.tables import (
@@ -79,84 +76,6 @@ FIGURES = {  # file stem → (alt text, caption)
 }
 
 
-class FigureWorkers:
-    """Processes that draw a run's figures while the tables are built.
-
-    Drawing and saving Figs. 3–8 (PNG and SVG) is seconds of matplotlib, and importing matplotlib and seaborn
-    seconds more; neither needs the main process. :meth:`start` decides, for a run of at least :data:`MIN_CELLS`
-    method × case cells (a smaller one is over before the fork server has imported matplotlib), that ``count``
-    worker processes of :func:`bench.processes.worker_context` draw them. Those of the fork server, which has
-    imported :mod:`bench.figures` while the main process started, are forked when the figures are handed out, in
-    milliseconds; so while the cells run, no thread of this pool runs in the main process (cell workers are forked
-    from it only while it is single-threaded, :func:`bench.processes.cell_context`). Spawned ones (no fork
-    server) start at once and import the figures' modules while the methods run.
-    :func:`build_report` then hands them one figure each (:func:`bench.figures.write_figure`, which reads the
-    run folder's raw records itself), builds the tables and ``report.md`` meanwhile, and waits for the figures.
-    Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
-    worker never costs a figure. A context manager: leaving it stops the processes.
-    """
-
-    MIN_CELLS = 60
-    LONGEST_FIRST = ("fig3", "fig5", "fig6", "fig4", "fig7", "fig8")
-    """The figures of :data:`FIGURES` in the order they are handed out, the longest to draw first so that the
-    workers end together (on RobotCali-new 0.95, 0.75, 0.57, 0.42, 0.40 and 0.30 s); :meth:`submit` returns them
-    in :data:`FIGURES`' order."""
-
-    def __init__(self, count: int = 2) -> None:
-        self.count = count
-        self.wanted = False
-        self.pool: ProcessPoolExecutor | None = None
-
-    def start(self, cells: int) -> None:
-        """Has the workers draw the figures if a run of ``cells`` method × case cells is worth them (spawned ones
-        start now)."""
-        if cells < self.MIN_CELLS:
-            return
-        self.wanted = True
-        from bench.processes import worker_context
-
-        if worker_context().get_start_method() == "spawn":
-            self._open()
-
-    def _open(self) -> ProcessPoolExecutor:
-        if self.pool is None:
-            from bench.processes import worker_context, worker_setup
-
-            context = worker_context()
-            self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=context, initializer=worker_setup,
-                                            initargs=(os.getpid(),))
-            if context.get_start_method() == "spawn":
-                for _ in range(self.count):  # the workers start now and import the figures' modules
-                    self.pool.submit(importlib.import_module, "bench.figures")
-        return self.pool
-
-    def submit(self, run_dir: Path, log_y: bool) -> list[tuple[str, Future]]:
-        """One task per figure of :data:`FIGURES` (the names of :data:`bench.figures.RUN_FIGURES`); none when
-        the workers were not started."""
-        if not self.wanted:
-            return []
-        from bench.processes import ByName
-
-        try:
-            pool = self._open()
-            draw = ByName("bench.figures", "write_figure")  # so that the worker imports no bench.report (torch)
-            futures = {name: pool.submit(draw, run_dir, name, log_y) for name in self.LONGEST_FIRST}
-        except (BrokenProcessPool, OSError, EOFError):  # a worker or the fork server is gone: drawn here
-            return []
-        return [(name, futures[name]) for name in FIGURES]
-
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-            self.pool = None
-
-    def __enter__(self) -> FigureWorkers:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
 def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None,
                  log_y: bool = True, problems: list[str] | tuple[str, ...] = (),
                  workers: FigureWorkers | None = None) -> Path:
@@ -169,16 +88,16 @@ def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_meth
     ``workers``: processes that draw the figures meanwhile (:class:`FigureWorkers`; default: drawn here).
     """
     run = load_run(run_dir)
-    pending = workers.submit(run.path, log_y) if workers is not None else []
+    drawing = workers.submit(run.path, log_y) if workers is not None else {}
     tables = build_tables(run, reference, table5_method)
     write_tables(tables, run.path)
     path = run.path / "report.md"
     path.write_text(report_markdown(run, tables, problems))
-    if not pending:
+    if not drawing:
         from bench.figures import write_figures
 
         write_figures(run, run.path, log_y)
-    for name, future in pending:
+    for name, future in drawing.items():
         try:
             future.result()
         except Exception:  # a worker that died or failed: the figure is drawn here, where its error shows

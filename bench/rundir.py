@@ -39,7 +39,6 @@ import numpy as np
 import pandas as pd
 
 from bench.records import BEFORE, RECORD_KINDS, RECORD_STATUSES, REPORTED_STATUSES, Cell, frames
-from bench.tables import read_raw
 
 MANIFEST = "run.json"
 FORMAT = 1
@@ -436,6 +435,8 @@ def validate_run(folder: str | Path, require_complete: bool = True) -> list[str]
                             f"{(folder / name).stat().st_size} bytes, {expected.get('bytes')} written)")
     try:
         plan = read_plan(folder)
+        from bench.tables import read_raw  # here: the run's own start imports no scipy.stats (bench.tables)
+
         tables = {name: read_raw(folder / f"{name}.csv", ()) for name in RECORD_KINDS}
         env = json.loads((folder / "env.json").read_text())
     except (KeyError, ValueError, pd.errors.ParserError) as err:

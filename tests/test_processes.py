@@ -35,6 +35,14 @@ def test_the_fork_server_imports_no_torch():
     assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "False"
 
 
+def test_the_cells_start_without_the_reports_imports():
+    """What ``calbench table`` imports before its first cell (the harness, the run folder, the workers) leaves out
+    the report's modules: scipy.stats alone is 0.5 s of the main process's start, which every cell waits for."""
+    check = ("import sys, bench.cli, bench.harness, bench.rundir, bench.processes; "
+             "print([m for m in ('scipy.stats', 'bench.tables', 'bench.report', 'matplotlib') if m in sys.modules])")
+    assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "[]"
+
+
 def square_unless_it_dies(task: tuple[Path, int]) -> int:
     """Ends its worker process on tasks 2 and 4 until ``folder`` holds a note that task was recorded as failed."""
     folder, number = task

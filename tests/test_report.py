@@ -219,13 +219,14 @@ def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path)
     """:class:`FigureWorkers` (what ``calbench table`` starts for a run of 60 cells or more): the same figure
     files as drawn in-process, byte for byte, and the same tables and report, drawn by workers that never imported
     torch (the fork server's and the task's imports are torch-free); and not started for a small run."""
-    from bench.report import FIGURES, FigureWorkers
+    from bench.processes import FigureWorkers
+    from bench.report import FIGURES
 
     assert tuple(FIGURES) == figures.RUN_FIGURES  # the report's captions are the figures the workers draw
     assert sorted(FigureWorkers.LONGEST_FIRST) == sorted(FIGURES)  # each handed out once
     small = FigureWorkers()
     small.start(FigureWorkers.MIN_CELLS - 1)
-    assert small.pool is None and small.submit(tmp_path, True) == []
+    assert small.pool is None and small.submit(tmp_path, True) == {}
     run_dir = tmp_path / "run_small"
     shutil.copytree(FIXTURE, run_dir)
     with FigureWorkers() as workers:
@@ -241,7 +242,7 @@ def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path)
 
 def test_a_broken_figure_worker_costs_no_figure(tmp_path):
     """Workers that died before the run ends: every figure is drawn in the main process instead."""
-    from bench.report import FigureWorkers
+    from bench.processes import FigureWorkers
 
     run_dir = tmp_path / "run_small"
     shutil.copytree(FIXTURE, run_dir)

@@ -8,6 +8,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -368,7 +369,8 @@ def _resume_command(args: argparse.Namespace, out: Path) -> str:
     return shlex.join(["calbench", *argv])
 
 
-def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None) -> Path | None:
+def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None,
+         imports: tuple[str, ...] = ()) -> Path | None:
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
@@ -395,7 +397,8 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
         try:
             with stop_on_signals():
                 run_experiment(session.dataset, methods, session.protocol, on_step=step, jobs=args.jobs,
-                               limits=limits, sink=folder.store)
+                               limits=limits, sink=folder.store,
+                               on_started=_importer(imports) if imports and args.jobs > 1 else None)
         except RunInterrupted as signal_name:
             bar.close()
             kept = folder.store.count(plan)
@@ -406,6 +409,21 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
         env = session.env(args.argv, methods=methods, jobs=args.jobs, resumed_cells=folder.resumed_cells,
                           limits={"timeout_s": limits.timeout, "memory_bytes": limits.memory_bytes})
         return folder.commit(plan, env, derive)
+
+
+def _importer(modules: tuple[str, ...]) -> Callable[[], None]:
+    """An ``on_started`` of :func:`bench.harness.run_experiment` that imports ``modules`` in a daemon thread, while
+    the worker processes compute the cells and this process waits for them: what it needs afterwards (the report's
+    modules, 0.6 s) is then imported off the end of the run. With one job the cells run here, and it would take
+    their time instead."""
+    import importlib
+    import threading
+
+    def start() -> None:
+        threading.Thread(target=lambda: [importlib.import_module(name) for name in modules], daemon=True,
+                         name="calbench-imports").start()
+
+    return start
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -520,8 +538,8 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
         build_report(folder, reference=args.reference, table5_method=args.table5_method, workers=workers)
 
     with workers:
-        run_dir = _run(args, _methods(args.methods), derive=derive,
-                       on_plan=workers.start)
+        run_dir = _run(args, _methods(args.methods), derive=derive, on_plan=workers.start,
+                       imports=("bench.report", "bench.summary"))
     if run_dir is None:
         return INTERRUPTED
     if not quiet_summary:

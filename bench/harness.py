@@ -413,10 +413,13 @@ def _case_in_worker(task: _CaseTask) -> list[Cell]:
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
                    on_step: Callable[[str, int], None] | None = None, jobs: int = 1,
-                   limits: CellLimits = CellLimits(), sink: CellSink | None = None) -> list[Cell]:
+                   limits: CellLimits = CellLimits(), sink: CellSink | None = None,
+                   on_started: Callable[[], None] | None = None) -> list[Cell]:
     """Every method on every case; returns the cells computed now (case by case, ``before`` first,
     then the methods in order), each also handed to ``sink``. ``on_step(method, case)`` is called
     after each method's cell computed now (progress bars; with ``jobs > 1`` when its case and stop rule are done).
+    ``on_started()`` is called once the cells have started: before the first with one job, with ``jobs > 1`` once
+    the worker processes run (so that a thread it starts does not keep them from being forked).
 
     ``jobs > 1`` runs each case's cells of each stop rule as one task in that many worker processes (each with
     this process's torch thread count; :func:`bench.processes.run_pooled`); the records are the same as with one
@@ -431,12 +434,15 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     """
     cases = make_cases(len(dataset), protocol)
     if jobs <= 1:
+        if on_started is not None:
+            on_started()
         return [cell for case in cases for cell in case_cells(dataset, case, methods, protocol, limits, sink, on_step)]
     if sink is None:
         from bench.rundir import CellStore
 
         with tempfile.TemporaryDirectory(prefix="calbench-cells-") as scratch:
-            return run_experiment(dataset, methods, protocol, on_step, jobs, limits, CellStore(Path(scratch)))
+            return run_experiment(dataset, methods, protocol, on_step, jobs, limits, CellStore(Path(scratch)),
+                                  on_started)
     from bench.processes import cell_context, run_pooled
 
     run = _CaseRun(dataset, cases, methods, protocol, limits, sink)
@@ -464,5 +470,5 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
         return True
 
     run_pooled(_case_in_worker, tasks, jobs, cell_context, done, crashed, initializer=_case_worker_start,
-               initargs=(torch.get_num_threads(), os.getpid(), run))
+               initargs=(torch.get_num_threads(), os.getpid(), run), on_started=on_started)
     return [cell for task in tasks for cell in computed[task]]

@@ -221,7 +221,8 @@ class FigureWorkers:
 def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], workers: int,
                context: Callable[[], BaseContext],
                on_done: Callable[[Task, Outcome], None], on_crash: Callable[[Task], bool],
-               initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> None:
+               initializer: Callable[..., None] | None = None, initargs: tuple = (),
+               on_started: Callable[[], None] | None = None) -> None:
     """``function(task)`` for every task on ``workers`` processes of the context ``context()`` (asked for each pool
     made, e.g. :func:`cell_context`; each process set up by ``initializer(*initargs)``); ``on_done(task, outcome)``
     hears each outcome in this process as soon as it is back.
@@ -231,10 +232,13 @@ def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], worke
     ``on_crash(task)``, which returns ``True`` to have it run alone again (it has changed what the task will do,
     e.g. recorded the part that killed the worker as failed) or ``False`` to give it up. The tasks not started go
     on in a new pool. An exception (an interrupt) ends the worker processes at once and propagates; ``on_done`` has
-    heard every task that finished before it."""
+    heard every task that finished before it. ``on_started()`` is called once, when the first tasks are handed to
+    the first pool (whose ``fork`` workers are forked by then: a thread it starts does not keep them from it)."""
     pending = list(tasks)
     while pending:
-        suspects, pending = _until_broken(function, pending, workers, context, on_done, initializer, initargs)
+        suspects, pending = _until_broken(function, pending, workers, context, on_done, initializer, initargs,
+                                          on_started)
+        on_started = None
         for task in suspects:  # each alone: a task that kills its worker again is the culprit
             while _until_broken(function, [task], 1, context, on_done, initializer, initargs)[0]:
                 if not on_crash(task):
@@ -244,10 +248,10 @@ def run_pooled(function: Callable[[Task], Outcome], tasks: Sequence[Task], worke
 def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], workers: int,
                   context: Callable[[], BaseContext],
                   on_done: Callable[[Task, Outcome], None], initializer: Callable[..., None] | None,
-                  initargs: tuple) -> tuple[list[Task], list[Task]]:
-    """Runs ``tasks`` (at most two per worker in flight) on a new pool until all are done or the pool breaks;
-    returns the tasks in flight when it broke (the suspects) and those not started (both ``[]`` when all
-    finished)."""
+                  initargs: tuple, on_started: Callable[[], None] | None = None) -> tuple[list[Task], list[Task]]:
+    """Runs ``tasks`` (at most two per worker in flight) on a new pool until all are done or the pool breaks,
+    calling ``on_started()`` once the first are handed out; returns the tasks in flight when it broke (the
+    suspects) and those not started (both ``[]`` when all finished)."""
     queue = list(reversed(tasks))  # popped from the end: the tasks' order
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context(), initializer=initializer, initargs=initargs)
     running: dict[Future, Task] = {}
@@ -257,6 +261,9 @@ def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], worker
             while queue and len(running) < 2 * workers and not suspects:
                 task = queue.pop()
                 running[pool.submit(function, task)] = task
+            if on_started is not None:
+                on_started()
+                on_started = None
             if not running:
                 break
             finished, _ = wait(running, return_when=FIRST_COMPLETED)

@@ -64,8 +64,11 @@ def test_a_task_that_kills_its_worker_goes_to_on_crash_and_the_others_complete(t
             return True
         return False
 
+    started: list[int] = []
     run_pooled(square_unless_it_dies, [(tmp_path, n) for n in range(8)], 2, worker_context,
-               lambda task, outcome: done.__setitem__(task[1], outcome), on_crash)
+               lambda task, outcome: done.__setitem__(task[1], outcome), on_crash,
+               on_started=lambda: started.append(len(done)))
+    assert started == [0]  # once, before any outcome, though the pool broke and others were made
     assert done == {n: n * n for n in range(8) if n != 4}
     assert sorted(crashes) == [2, 4]
 

@@ -244,9 +244,10 @@ def _build_native() -> None:
     """Compiles (or loads) every C library of the native paths before the first cell, in parallel."""
     from kinematics import native
     from optimizers import bounded
-    from optimizers.methods import bspline, ukf
+    from optimizers.methods import bspline, pso, ukf
 
-    native.build_all(native.main_library, bspline.basis_library, bounded.step_library, ukf.posterior_library)
+    native.build_all(native.main_library, bspline.basis_library, bounded.step_library, ukf.posterior_library,
+                     pso.velocity_library)
 
 
 def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:

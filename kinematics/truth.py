@@ -38,7 +38,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 
 from kinematics.fk import PoseSet, positions
 from kinematics.identifiability import analyse
@@ -53,6 +52,8 @@ WORKSPACE_SEED = 20_261_216
 def aligned_rmse(moving: np.ndarray, target: np.ndarray) -> float:
     """RMS distance of ``moving: (N, 3)`` to ``target: (N, 3)`` after the best rigid motion of
     ``moving`` (least squares, proper rotation, no scale)."""
+    from scipy.spatial.transform import Rotation  # here, as elsewhere: a run without a truth never imports it
+
     moving_c, target_c = moving - moving.mean(axis=0), target - target.mean(axis=0)
     rotation, _ = Rotation.align_vectors(target_c, moving_c)  # target ≈ R · moving
     residual = target_c - rotation.apply(moving_c)  # (N, 3)

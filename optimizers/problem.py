@@ -451,7 +451,7 @@ class Progress:
         """Offers the iteration's best candidate; keeps the better of it and the previous best.
         The stop rule applies to ``criterion`` when given, else to the best loss."""
         loss = float(loss)
-        if not math.isfinite(loss) or not bool(torch.isfinite(x).all()):
+        if not math.isfinite(loss) or not _all_finite(x):
             self.finish(FAILED, f"non-finite objective or parameters at iteration {self.iteration + 1}")
             return True
         if loss < self.losses[-1]:
@@ -508,6 +508,12 @@ class Progress:
             costs=tuple(self.costs),
             times=tuple(self.times),
         )
+
+
+def _all_finite(x: Tensor) -> bool:
+    """Whether every entry of ``x`` is finite: a finite sum says so in one torch call (an infinity or a NaN makes
+    the sum non-finite); only a non-finite sum, which an overflow can also give, asks ``isfinite`` (three calls)."""
+    return math.isfinite(float(x.sum())) or bool(torch.isfinite(x).all())
 
 
 @runtime_checkable

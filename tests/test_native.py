@@ -29,13 +29,13 @@ def test_every_c_source_compiles_where_there_is_a_compiler():
     """The capability skips above are for a machine without a compiler or MKL: a C source that fails to
     compile here must fail a test, not turn the native tests into skips."""
     from optimizers import bounded
-    from optimizers.methods import bspline, ukf
+    from optimizers.methods import bspline, pso, ukf
 
     if native.compiler() is None or native.torch_symbols()[0] is None:
         pytest.skip("no C compiler, or a torch without MKL")
     assert native.main_library()[2] == ""
     assert bspline.basis_library() is not None and bounded.step_library() is not None
-    assert ukf.posterior_library() is not None
+    assert ukf.posterior_library() is not None and pso.velocity_library() is not None
 
 
 BASE = deviation_base(IRB120, torch.float64)

@@ -38,8 +38,9 @@ def test_the_fork_server_imports_no_torch():
 def test_the_cells_start_without_the_reports_imports():
     """What ``calbench table`` imports before its first cell (the harness, the run folder, the workers) leaves out
     the report's modules: scipy.stats alone is 0.5 s of the main process's start, which every cell waits for."""
-    check = ("import sys, bench.cli, bench.harness, bench.rundir, bench.processes; "
-             "print([m for m in ('scipy.stats', 'bench.tables', 'bench.report', 'matplotlib') if m in sys.modules])")
+    left_out = ("scipy.stats", "scipy.spatial", "bench.tables", "bench.report", "matplotlib")
+    check = (f"import sys, bench.cli, bench.harness, bench.rundir, bench.processes; "
+             f"print([m for m in {left_out} if m in sys.modules])")
     assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "[]"
 
 

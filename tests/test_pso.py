@@ -136,3 +136,59 @@ def test_recorded_losses_are_the_objective_of_the_trace():
                                torch.Generator().manual_seed(0))
     assert torch.allclose(problem.loss(res.trace), res.loss_trace, rtol=1e-12, atol=0.0)
     assert float(res.loss_trace[-1]) < float(res.loss_trace[0])
+
+
+def torch_velocity(x, velocity, personal, global_best, inertia, cognitive, social, speed, generator):
+    """The torch expression of :func:`velocity_update`, as it was before its C path."""
+    r1 = torch.rand(x.shape, generator=generator, dtype=x.dtype)
+    r2 = torch.rand(x.shape, generator=generator, dtype=x.dtype)
+    v = inertia * velocity + cognitive * r1 * (personal - x) + social * r2 * (global_best - x)
+    return torch.clamp(v, -speed, speed)
+
+
+def test_the_c_velocity_update_gives_torchs_doubles():
+    """The C velocity update (``VELOCITY_SOURCE``) against the torch expression on 100 random swarms of other
+    shapes, with the clamp acting on about half of the entries and a NaN velocity: the same doubles bit for bit
+    (a NaN stays a NaN), and the same draws of the generator."""
+    from kinematics import native
+    from optimizers.methods import pso
+
+    if native.availability() or pso.velocity_library() is None:
+        pytest.skip(native.availability() or "no C velocity library")
+    clamped = 0
+    for seed in range(100):
+        gen = torch.Generator().manual_seed(seed)
+        size, p = (int(n) for n in torch.randint(1, 130, (2,), generator=gen))
+        x, velocity, personal = (torch.randn(size, p, dtype=F64, generator=gen) * 10 for _ in range(3))
+        global_best, speed = torch.randn(p, dtype=F64, generator=gen) * 10, torch.rand(p, dtype=F64, generator=gen) * 9
+        velocity[0, 0] = math.nan if seed % 4 == 0 else velocity[0, 0]
+        ours_generator, theirs_generator = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed)
+        ours = velocity_update(x, velocity, personal, global_best, 0.8, 1.2, 1.5, speed, ours_generator)
+        theirs = torch_velocity(x, velocity, personal, global_best, 0.8, 1.2, 1.5, speed, theirs_generator)
+        finite = theirs.isfinite()
+        assert torch.equal(ours.isnan(), theirs.isnan()) and torch.equal(ours[finite], theirs[finite])
+        assert torch.equal(ours_generator.get_state(), theirs_generator.get_state())
+        clamped += int((theirs.abs() == speed).sum())
+    assert clamped > 0.3 * 100 * 65 * 65  # the clamp acted on a good share
+
+
+@pytest.mark.parametrize("spec", ["pso", "bipso"])
+def test_a_swarm_runs_the_same_with_the_c_velocity_update_on_and_off(spec, robotcali_new, monkeypatch):
+    """Whole runs (x, trace, evaluation counts) on a RobotCali-new case with the C velocity update and with
+    torch's are the same."""
+    from bench.data import load_table
+    from bench.harness import Protocol, make_cases, setup_case
+    from optimizers.methods import pso
+
+    data = load_table(robotcali_new)
+    case = setup_case(data, make_cases(len(data), Protocol())[3]).problem
+
+    def run():
+        problem = case.fresh()
+        result = make(spec).minimize(problem, problem.x0, StopRule(max_iter=40), torch.Generator().manual_seed(2))
+        return result, problem.counts
+
+    on, on_counts = run()
+    monkeypatch.setattr(pso, "velocity_library", lambda: None)
+    off, off_counts = run()
+    assert torch.equal(on.x, off.x) and torch.equal(on.trace, off.trace) and on_counts == off_counts

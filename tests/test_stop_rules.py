@@ -111,3 +111,19 @@ def test_the_cli_names_every_stop_rule():
     from optimizers.problem import STOP_RULES
 
     assert tuple(STOP_CAPS) == STOP_RULES
+
+
+def test_a_non_finite_candidate_fails_and_a_huge_finite_one_does_not():
+    """:meth:`Progress.record` fails a run whose candidate holds a NaN or an infinity, whatever its loss; entries
+    whose sum overflows (each finite) are not mistaken for it (the check's fast path sums the entries)."""
+    from optimizers.problem import FAILED, Progress
+
+    problem = synthetic_problem()[0]
+    for bad in (float("nan"), float("inf")):
+        progress = Progress(problem, StopRule(max_iter=10), problem.x0)
+        x = problem.x0.clone()
+        x[3] = bad
+        assert progress.record(x, 1.0) and progress.status == FAILED and "non-finite" in progress.message
+    progress = Progress(problem, StopRule(max_iter=10), problem.x0)
+    assert not progress.record(torch.full_like(problem.x0, 1e308), 1e-9)
+    assert progress.status is None and progress.best_loss == 1e-9

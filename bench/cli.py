@@ -371,7 +371,7 @@ def _resume_command(args: argparse.Namespace, out: Path) -> str:
 
 
 def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None,
-         imports: tuple[str, ...] = ()) -> Path | None:
+         imports: tuple[str, ...] = (), on_raw=None) -> Path | None:
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
@@ -409,7 +409,7 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
         bar.close()
         env = session.env(args.argv, methods=methods, jobs=args.jobs, resumed_cells=folder.resumed_cells,
                           limits={"timeout_s": limits.timeout, "memory_bytes": limits.memory_bytes})
-        return folder.commit(plan, env, derive)
+        return folder.commit(plan, env, derive, on_raw)
 
 
 def _importer(modules: tuple[str, ...]) -> Callable[[], None]:
@@ -540,7 +540,7 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
 
     with workers:
         run_dir = _run(args, _methods(args.methods), derive=derive, on_plan=workers.start,
-                       imports=("bench.report", "bench.summary"))
+                       imports=("bench.report", "bench.summary"), on_raw=lambda folder: workers.submit(folder, True))
     if run_dir is None:
         return INTERRUPTED
     if not quiet_summary:

@@ -28,6 +28,7 @@ Agg renderer for PNG), styled inside seaborn context managers so nothing global 
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from pathlib import Path
@@ -396,8 +397,31 @@ def write_figures(run: Run, out_dir: str | Path, log_y: bool = True) -> list[Pat
 
 def write_figure(run_dir: str | Path, name: str, log_y: bool = True) -> list[Path]:
     """Reads the run folder ``run_dir`` and writes its figure ``name`` into it (a task for a figure worker,
-    :class:`bench.report.FigureWorkers`)."""
+    :class:`bench.processes.FigureWorkers`). A worker that draws several figures of a run reads it once, as
+    :func:`write_figures` does (:func:`_read_run`)."""
+    folder = Path(run_dir)
+    return save(draw(_read_run(folder, _stamp(folder)), name, log_y), folder / name)
+
+
+def _stamp(folder: Path) -> tuple:
+    """The size and modification time of each file of ``folder`` that :func:`bench.tables.load_run` reads: a
+    rewritten one is another run (the figures and tables written meanwhile are not)."""
+    from bench.tables import RUN_FILES
+
+    return tuple((stat.st_size, stat.st_mtime_ns) if (stat := _stat(folder / name)) else None for name in RUN_FILES)
+
+
+def _stat(path: Path):
+    try:
+        return path.stat()
+    except FileNotFoundError:
+        return None
+
+
+@functools.lru_cache(maxsize=1)
+def _read_run(folder: Path, stamp: tuple) -> Run:
+    """:func:`bench.tables.load_run`, kept for the next figure of the same files (``stamp``)."""
     from bench.tables import load_run
 
-    return save(draw(load_run(run_dir), name, log_y), Path(run_dir) / name)
+    return load_run(folder)
 

@@ -174,6 +174,7 @@ class FigureWorkers:
         self.count = count
         self.wanted = False
         self.pool: ProcessPoolExecutor | None = None
+        self.drawing: tuple[tuple[Path, bool], dict[str, Future]] | None = None
 
     def start(self, cells: int) -> None:
         """Has the workers draw the figures if a run of ``cells`` method × case cells is worth them (spawned ones
@@ -195,21 +196,26 @@ class FigureWorkers:
         return self.pool
 
     def submit(self, run_dir: Path, log_y: bool) -> dict[str, Future]:
-        """One task per figure (:data:`LONGEST_FIRST`), by name; none when the workers were not started."""
+        """One task per figure (:data:`LONGEST_FIRST`), by name; none when the workers were not started. Handed
+        out once per folder and axis: a second call (the report's, after ``calbench table`` handed them out as
+        soon as the raw files were written) returns the same tasks."""
         if not self.wanted:
             return {}
+        if self.drawing is not None and self.drawing[0] == (Path(run_dir), log_y):
+            return self.drawing[1]
         try:
             pool = self._open()
             draw = ByName("bench.figures", "write_figure")  # so that the worker imports no bench.report (torch)
             futures = {name: pool.submit(draw, run_dir, name, log_y) for name in self.LONGEST_FIRST}
         except (BrokenProcessPool, OSError, EOFError):  # a worker or the fork server is gone: drawn here
             return {}
+        self.drawing = ((Path(run_dir), log_y), futures)
         return futures
 
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
-            self.pool = None
+            self.pool, self.drawing = None, None
 
     def __enter__(self) -> FigureWorkers:
         return self

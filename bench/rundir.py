@@ -280,15 +280,20 @@ class RunFolder:
 
     # --- committing ------------------------------------------------------------------------
 
-    def commit(self, plan: Plan, env: dict, derive: Callable[[Path], None] | None = None) -> Path:
+    def commit(self, plan: Plan, env: dict, derive: Callable[[Path], None] | None = None,
+               on_raw: Callable[[Path], None] | None = None) -> Path:
         """Assembles the checkpoints of ``plan`` into the raw files, lets ``derive(staging)`` write
-        the derived files (tables, figures), writes ``run.json`` and swaps the folder into place."""
+        the derived files (tables, figures), writes ``run.json`` and swaps the folder into place.
+        ``on_raw(staging)`` hears of the raw files as soon as they are written, before they are validated (to
+        start drawing figures from them: a folder that fails validation is never swapped in)."""
         missing = [cell for cell in plan.cells if not self.store.done(*cell)]
         if missing:
             raise RunFolderError(f"{len(missing)} cells are not computed yet (first: {missing[0][1]} case "
                                  f"{missing[0][0]}); --resume computes them")
         cells = [self.store.get(*cell) for cell in plan.cells]
         write_raw(self.staging, cells, env)
+        if on_raw is not None:
+            on_raw(self.staging)
         write_manifest(self.staging, plan, complete=False)
         problems = validate_run(self.staging, require_complete=False)
         if problems:  # the run's own records: a bug in calbench, never to be reported as a result

@@ -528,6 +528,7 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
     _scenario(args)
     copies = _adequacy_inputs(args)
     workers = FigureWorkers()  # they draw while the tables are built
+    log_y = True  # Fig. 4's axis, for the figures handed out early and the report alike (calbench report --linear-y)
 
     def derive(folder: Path) -> None:
         from bench.report import build_report  # here: the cells start without the report's imports (scipy.stats)
@@ -536,11 +537,12 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
         for source, name in copies:
             shutil.copyfile(source, folder / name)
         write_table6(folder)
-        build_report(folder, reference=args.reference, table5_method=args.table5_method, workers=workers)
+        build_report(folder, reference=args.reference, table5_method=args.table5_method, log_y=log_y,
+                     workers=workers)
 
     with workers:
         run_dir = _run(args, _methods(args.methods), derive=derive, on_plan=workers.start,
-                       imports=("bench.report", "bench.summary"), on_raw=lambda folder: workers.submit(folder, True))
+                       imports=("bench.report", "bench.summary"), on_raw=lambda folder: workers.submit(folder, log_y))
     if run_dir is None:
         return INTERRUPTED
     if not quiet_summary:

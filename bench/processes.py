@@ -42,8 +42,9 @@ Task = TypeVar("Task")
 Outcome = TypeVar("Outcome")
 
 PRELOAD = ("bench.figures",)
-"""What the fork server imports before it forks a worker: what a figure worker needs (which is calbench's tables,
-torch, pandas, scipy, matplotlib and seaborn; a cell worker forked by the server imports the harness itself)."""
+"""What the fork server imports before it forks a worker: what a figure worker needs (calbench's tables, pandas,
+scipy, matplotlib and seaborn, and not torch: tests/test_processes.py; a cell worker forked by the server imports
+the harness itself)."""
 
 
 def worker_context() -> BaseContext:
@@ -158,8 +159,9 @@ class FigureWorkers:
     milliseconds; so while the cells run, no thread of this pool runs in the main process (cell workers are forked
     from it only while it is single-threaded, :func:`cell_context`). Spawned ones (no fork
     server) start at once and import the figures' modules while the methods run.
-    :func:`bench.report.build_report` then hands them one figure each (:func:`bench.figures.write_figure`, which
-    reads the run folder's raw records itself), builds the tables and ``report.md`` meanwhile, and waits for the
+    :meth:`submit` hands them one figure each (:func:`bench.figures.write_figure`, which reads the run folder's
+    raw records itself), once per folder: ``calbench table`` as soon as the raw files are written, else
+    :func:`bench.report.build_report`, which builds the tables and ``report.md`` meanwhile and waits for the
     figures. Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
     worker never costs a figure. A context manager: leaving it stops the processes. Here, not in
     :mod:`bench.report`, so that ``calbench table`` starts its cells without importing the report's modules.

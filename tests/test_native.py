@@ -469,6 +469,26 @@ def test_benchmark_ukf_posterior(benchmark, ukf_update, path):
     assert bool(((x == lower) | (x == upper)).any())  # the projection pinned parameters
 
 
+@pytest.mark.parametrize("path", ["native", "torch"])
+@pytest.mark.benchmark(group="PSO velocity update, swarm of 100 x 27, one thread")
+def test_benchmark_pso_velocity_update(benchmark, path, monkeypatch):
+    """The whole update, the two ``torch.rand`` included (33 µs of it): C against torch's expression."""
+    from optimizers.methods import pso
+
+    generator = torch.Generator().manual_seed(5)
+    x, velocity, personal = (torch.randn(100, 27, generator=generator, dtype=torch.float64) for _ in range(3))
+    global_best, speed = torch.randn(27, generator=generator, dtype=torch.float64), torch.full((27,), 0.5).double()
+    args = (x, velocity, personal, global_best, 0.8, 1.2, 1.5, speed)
+    reference = pso.velocity_update(*args, torch.Generator().manual_seed(0))
+    if path == "native" and (UNAVAILABLE or pso.velocity_library() is None):
+        pytest.skip(UNAVAILABLE or "no C velocity library")
+    if path == "torch":
+        monkeypatch.setattr(pso, "velocity_library", lambda: None)
+    draws = torch.Generator()
+    benchmark.pedantic(lambda: pso.velocity_update(*args, draws.manual_seed(0)), **FAST_ROUNDS)
+    assert torch.equal(pso.velocity_update(*args, torch.Generator().manual_seed(0)), reference)
+
+
 def test_the_cache_keeps_one_library_per_cpu(monkeypatch, tmp_path):
     """A cache folder shared by machines (a network home) holds one build per CPU: ``-march=native`` code
     from another machine is never loaded."""

@@ -408,14 +408,8 @@ def _stamp(folder: Path) -> tuple:
     rewritten one is another run (the figures and tables written meanwhile are not)."""
     from bench.tables import RUN_FILES
 
-    return tuple((stat.st_size, stat.st_mtime_ns) if (stat := _stat(folder / name)) else None for name in RUN_FILES)
-
-
-def _stat(path: Path):
-    try:
-        return path.stat()
-    except FileNotFoundError:
-        return None
+    stats = [(folder / name).stat() if (folder / name).is_file() else None for name in RUN_FILES]
+    return tuple((stat.st_size, stat.st_mtime_ns) if stat is not None else None for stat in stats)
 
 
 @functools.lru_cache(maxsize=1)

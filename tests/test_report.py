@@ -275,3 +275,18 @@ def test_log_axes_are_labelled_in_plain_text(monkeypatch):
     fig.draw_without_rendering()
     assert [t.get_text() for t in fig.axes[0].get_xticklabels()][:3] == ["10⁻¹⁰", "10⁻⁸", "10⁻⁶"]
     assert parsed == []
+
+
+def test_a_figure_worker_reads_a_run_once_and_again_when_its_files_change(tmp_path):
+    """:func:`bench.figures.write_figure` keeps the run it read for the next figure of the same files, and reads
+    it again when one of them is rewritten (a figure written meanwhile does not count)."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(FIXTURE, run_dir)
+    figures._read_run.cache_clear()
+    figures.write_figure(run_dir, "fig8")
+    figures.write_figure(run_dir, "fig7")
+    assert figures._read_run.cache_info().misses == 1
+    records = run_dir / "records.csv"
+    records.write_text(records.read_text() + "\n")  # the same rows, another file
+    figures.write_figure(run_dir, "fig8")
+    assert figures._read_run.cache_info().misses == 2

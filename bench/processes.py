@@ -264,11 +264,16 @@ def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], worker
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context(), initializer=initializer, initargs=initargs)
     running: dict[Future, Task] = {}
     suspects: list[Task] = []
+    broken = False
     try:
         while queue or running:
-            while queue and len(running) < 2 * workers and not suspects:
+            while queue and len(running) < 2 * workers and not suspects and not broken:
                 task = queue.pop()
-                running[pool.submit(function, task)] = task
+                try:
+                    running[pool.submit(function, task)] = task
+                except BrokenProcessPool:  # a worker died since the last outcome came back: this task never ran
+                    queue.append(task)
+                    broken = True
             if on_started is not None:
                 on_started()
                 on_started = None

@@ -100,3 +100,33 @@ def test_cell_workers_are_forked_only_from_a_single_threaded_process():
     unquiet = subprocess.run([sys.executable, "-c", SINGLE_THREADED_CHECK.replace("keep_single_threaded()\n", "")],
                              env=env, capture_output=True, text=True, check=True).stdout.split("\n")
     assert unquiet[0] == "False forkserver"
+
+
+def test_a_pool_that_breaks_between_two_outcomes_loses_and_repeats_no_task(monkeypatch):
+    """A worker may die after one outcome came back and before the next task is handed out: the pool's
+    ``submit`` then raises. That task never ran; it goes on in a new pool with the others not started, and each
+    task's outcome is heard once."""
+    import bench.processes as processes
+
+    submitted: list[int] = []
+
+    class BreaksOnItsThirdSubmit(ProcessPoolExecutor):
+        made = 0
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            type(self).made += 1
+            self.first = type(self).made == 1
+
+        def submit(self, function, task):
+            if self.first and len(submitted) == 2:
+                submitted.append(-1)  # once
+                raise processes.BrokenProcessPool("a worker died")
+            submitted.append(task)
+            return super().submit(function, task)
+
+    monkeypatch.setattr(processes, "ProcessPoolExecutor", BreaksOnItsThirdSubmit)
+    done: list[int] = []
+    run_pooled(abs, list(range(6)), 1, worker_context, lambda task, outcome: done.append(outcome),
+               lambda task: pytest.fail("no task killed its worker"))
+    assert sorted(done) == list(range(6)) and BreaksOnItsThirdSubmit.made == 2

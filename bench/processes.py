@@ -185,16 +185,14 @@ class FigureWorkers:
             return
         self.wanted = True
         if worker_context().get_start_method() == "spawn":
-            self._open()
+            pool = self._open()
+            for _ in range(self.count):  # the workers start now and import the figures' modules
+                pool.submit(importlib.import_module, "bench.figures")
 
     def _open(self) -> ProcessPoolExecutor:
         if self.pool is None:
-            context = worker_context()
-            self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=context, initializer=worker_setup,
-                                            initargs=(os.getpid(),))
-            if context.get_start_method() == "spawn":
-                for _ in range(self.count):  # the workers start now and import the figures' modules
-                    self.pool.submit(importlib.import_module, "bench.figures")
+            self.pool = ProcessPoolExecutor(max_workers=self.count, mp_context=worker_context(),
+                                            initializer=worker_setup, initargs=(os.getpid(),))
         return self.pool
 
     def submit(self, run_dir: Path, log_y: bool) -> dict[str, Future]:
@@ -264,10 +262,10 @@ def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], worker
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context(), initializer=initializer, initargs=initargs)
     running: dict[Future, Task] = {}
     suspects: list[Task] = []
-    broken = False
+    broken = False  # no more tasks for this pool: a worker died
     try:
         while queue or running:
-            while queue and len(running) < 2 * workers and not suspects and not broken:
+            while queue and len(running) < 2 * workers and not broken:
                 task = queue.pop()
                 try:
                     running[pool.submit(function, task)] = task
@@ -286,6 +284,7 @@ def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], worker
                     outcome = future.result()
                 except BrokenProcessPool:
                     suspects.append(task)
+                    broken = True
                     continue
                 on_done(task, outcome)
     except BaseException:  # an interrupt: end the workers now (ProcessPoolExecutor has no terminate of its own)

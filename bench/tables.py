@@ -85,15 +85,15 @@ def stop_rules(env: dict) -> list[dict]:
     return [{"rule": PAPER_RULE, **env.get("stop", {})}, *env.get("rankings", [])]
 
 
-RUN_FILES = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "env.json", "optimum.csv",
-             "identify.csv")
-"""The files of a run folder :func:`load_run` reads; all but the last two are required."""
+REQUIRED_RUN_FILES = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "env.json")
+RUN_FILES = REQUIRED_RUN_FILES + ("optimum.csv", "identify.csv")
+"""The files of a run folder :func:`load_run` reads: :data:`REQUIRED_RUN_FILES`, and two it reads where present."""
 
 
 def load_run(run_dir: str | Path) -> Run:
     """Reads a run folder (:data:`RUN_FILES`); ``paper_id`` and ``message`` become strings ("" when empty)."""
     path = Path(run_dir)
-    missing = [n for n in RUN_FILES[:-2] if not (path / n).is_file()]
+    missing = [n for n in REQUIRED_RUN_FILES if not (path / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{path}: not a complete run folder, missing {', '.join(missing)}")
     keyed = ("method", "case")

@@ -217,18 +217,27 @@ static int solve(const mkl *f, int n, int count, const double *a, const double *
 ``solve``: ``torch.linalg.solve`` as torch calls MKL for it."""
 
 
+def typed_library(name: str, source: str, signatures: dict[str, tuple[object, list]]) -> ctypes.CDLL | None:
+    """The compiled ``source`` (:func:`compile_library` with :data:`FLAGS`) with its functions typed by
+    ``signatures`` (name → ``(restype, argtypes)``); ``None`` without a compiler or with the native paths off."""
+    library, _ = compile_library(name, source, FLAGS)
+    if library is not None:
+        for function, (restype, argtypes) in signatures.items():
+            getattr(library, function).restype = restype
+            getattr(library, function).argtypes = argtypes
+    return library
+
+
 def library_with_symbols(name: str, source: str, signatures: dict[str, tuple[object, list]],
                          symbols: tuple[str, ...] = LAPACK_SYMBOLS) -> tuple[ctypes.CDLL, ctypes.Array] | None:
-    """The compiled ``source`` (:func:`compile_library` with :data:`FLAGS`), its functions typed by ``signatures``
-    (name → ``(restype, argtypes)``), and the table of torch's entry points ``symbols`` (addresses, in order) that
-    they are handed; ``None`` without a compiler or MKL."""
+    """:func:`typed_library`, and the table of torch's entry points ``symbols`` (addresses, in order) that its
+    functions are handed; ``None`` without a compiler or MKL."""
     addresses, _ = torch_symbols(symbols)
-    library, _ = compile_library(name, source, FLAGS)
-    if addresses is None or library is None:
+    if addresses is None:
         return None
-    for function, (restype, argtypes) in signatures.items():
-        getattr(library, function).restype = restype
-        getattr(library, function).argtypes = argtypes
+    library = typed_library(name, source, signatures)
+    if library is None:
+        return None
     return library, (ctypes.c_void_p * len(addresses))(*addresses)
 
 SOURCE = r"""

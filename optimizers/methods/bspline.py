@@ -267,13 +267,9 @@ MAX_NATIVE_DEGREE = 63
 
 @functools.cache
 def basis_library() -> ctypes.CDLL | None:
-    library, _ = native.compile_library("bspline", BASIS_SOURCE, native.FLAGS)
-    if library is not None:
-        library.bspline_basis.restype = None
-        library.bspline_basis.argtypes = [ctypes.c_long] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 3
-        library.bspline_resample.restype = None
-        library.bspline_resample.argtypes = [ctypes.c_long] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 8
-    return library
+    return native.typed_library("bspline", BASIS_SOURCE, {
+        "bspline_basis": (None, [ctypes.c_long] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 3),
+        "bspline_resample": (None, [ctypes.c_long] * 3 + [ctypes.c_int] + [ctypes.c_void_p] * 8)})
 
 
 def _native_basis(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor | None:

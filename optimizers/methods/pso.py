@@ -76,12 +76,9 @@ void velocity_update(long count, long p, const double *x, const double *velocity
 def velocity_library() -> ctypes.CDLL | None:
     """The compiled :data:`VELOCITY_SOURCE` (once per process, cached on disk), or ``None`` (no compiler, or
     ``CALBENCH_NATIVE=off``)."""
-    library, _ = native.compile_library("pso", VELOCITY_SOURCE, native.FLAGS)
-    if library is not None:
-        library.velocity_update.restype = None
-        library.velocity_update.argtypes = ([ctypes.c_long] * 2 + [ctypes.c_void_p] * 6 + [ctypes.c_double] * 3
-                                            + [ctypes.c_void_p] * 2)
-    return library
+    return native.typed_library("pso", VELOCITY_SOURCE, {
+        "velocity_update": (None, [ctypes.c_long] * 2 + [ctypes.c_void_p] * 6 + [ctypes.c_double] * 3
+                            + [ctypes.c_void_p] * 2)})
 
 
 def update_personal_best(x: torch.Tensor, loss: torch.Tensor, best: torch.Tensor, best_loss: torch.Tensor):

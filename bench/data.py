@@ -455,6 +455,9 @@ def _read_xlsx(path: Path, robot: DHTable, sheet: str | None, options: DataOptio
                     for name in ([sheet] if sheet else names)}
     except DataError:
         raise
+    except ImportError as err:  # an environment installed before calbench needed python-calamine
+        raise DataError(f"{path}: reading .xlsx needs python-calamine ({err}); pip install python-calamine, "
+                        f"or save the sheet as .csv") from None
     except Exception as err:  # the engine's many zip, XML and value errors of a broken workbook
         raise DataError(f"{path}: a zip archive, but not a readable .xlsx workbook "
                         f"({type(err).__name__}: {err})") from None

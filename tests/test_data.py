@@ -147,3 +147,21 @@ def test_synthetic_default():
     assert 0.5 < float(nominal.square().mean().sqrt()) < 5.0
     # the controller's x, y, z are the nominal FK
     assert torch.allclose(data.xyz, nominal_positions(data.poses()))
+
+
+def test_a_missing_workbook_engine_is_named(robotcali_new, monkeypatch):
+    """Without python-calamine (an environment installed before calbench needed it) the error says what to install,
+    not that the workbook is broken."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_calamine(name, *args, **kwargs):
+        if name.startswith("python_calamine"):
+            raise ImportError("No module named 'python_calamine'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.delitem(__import__("sys").modules, "python_calamine", raising=False)
+    monkeypatch.setattr(builtins, "__import__", no_calamine)
+    with pytest.raises(DataError, match=r"RobotCali-new.xlsx: reading .xlsx needs python-calamine"):
+        load_table(robotcali_new)

@@ -172,13 +172,46 @@ def _load(args: argparse.Namespace) -> Dataset:
 
 def _check_threads(args: argparse.Namespace) -> None:
     jobs = getattr(args, "jobs", 1)
-    if args.threads < 1 or jobs < 1:
+    if args.threads < 1 or (jobs != AUTO_JOBS and jobs < 1):
         raise ValueError(f"--threads and --jobs must be at least 1, got {args.threads} and {jobs}")
 
 
+AUTO_JOBS = "auto"
+
+
+def _jobs_option(text: str) -> int | str:
+    """``--jobs``: a count, or :data:`AUTO_JOBS` (resolved by :func:`_resolved_jobs`)."""
+    if text.strip().lower() == AUTO_JOBS:
+        return AUTO_JOBS
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of worker processes or 'auto', got {text!r}") from None
+
+
+def _resolved_jobs(jobs: int | str, threads: int) -> int:
+    """The worker processes of ``--jobs``: a count as given; ``auto``, the cores this process may run on divided by
+    ``--threads`` where the workers are forked from this process (Linux and a single thread here,
+    :func:`bench.processes.single_threaded`: they start in milliseconds), else 1 (a worker of the fork server
+    imports the harness itself, 2–3 s, which a short run does not win back). Asked after the data are loaded, when
+    this process runs what it will run when it forks."""
+    if jobs != AUTO_JOBS:
+        return int(jobs)
+    from bench.processes import single_threaded
+
+    if os.uname().sysname != "Linux" or not single_threaded():
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // threads)
+
+
 def _add_jobs(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="worker processes, one case each at a time (default: 1; 2 uses both cores here)")
+    parser.add_argument("--jobs", type=_jobs_option, default=AUTO_JOBS,
+                        help="worker processes, one case and stop rule each at a time: a number, or 'auto' "
+                             "(default): the cores divided by --threads on Linux, where the workers are forked from "
+                             "calbench, else 1. The records are the same for any number; the seconds of Table 6 "
+                             "come out higher when the jobs share the cores (about 17 %% with two on two cores "
+                             "here): --jobs 1 measures each cell alone")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run into --out: only the missing method × case cells run")
     parser.add_argument("--force", action="store_true",
@@ -250,7 +283,39 @@ def _build_native() -> None:
                      pso.velocity_library)
 
 
-def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
+def _start_native() -> Callable[[], None]:
+    """Starts :func:`_build_native` in a thread and returns the function that waits for it (and raises what it
+    raised): with a cold cache the compilers (1.2 s of CPU for the five libraries) then run while this process
+    imports the harness and reads the data, not after. Waited for before the first cell, so that the cell workers
+    are forked from a single-threaded process (:func:`bench.processes.cell_context`)."""
+    import threading
+
+    from kinematics.native import native_enabled
+
+    native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in the thread
+    failure: list[BaseException] = []
+
+    def build() -> None:
+        try:
+            _build_native()
+        except BaseException as error:  # handed to the waiting thread
+            failure.append(error)
+
+    thread = threading.Thread(target=build, name="calbench-native")
+    thread.start()
+
+    def wait() -> None:
+        thread.join()
+        if failure:
+            raise failure[0]
+
+    return wait
+
+
+def _session(args: argparse.Namespace, folder_prefix: str = "",
+             native_ready: Callable[[], None] | None = None) -> Session:
+    """The data, protocol and output folder of a command; ``native_ready``: waits for the C libraries that
+    :func:`_start_native` started building (default: they are built here)."""
     import torch
 
     from bench.harness import Protocol
@@ -259,7 +324,7 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
 
     _check_threads(args)
     native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in every cell
-    _build_native()
+    (native_ready or _build_native)()
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     scenario = _scenario(args)
@@ -328,15 +393,15 @@ def _progress(args: argparse.Namespace, total: int, desc: str, initial: int = 0)
     return bar, step
 
 
-def _limits(args: argparse.Namespace):
+def _limits(args: argparse.Namespace, jobs: int = 1):
     """The per-cell limits of ``--timeout`` and ``--memory-limit`` (``auto``: 80 % of the memory
-    available now, shared by the ``--jobs`` worker processes)."""
+    available now, shared by the ``jobs`` worker processes)."""
     from optimizers.run import CellLimits
 
     timeout = None if args.timeout == 0 else args.timeout
     if args.memory_limit == "auto":
         available = _available_memory()
-        memory = None if available is None else int(0.8 * available / max(1, getattr(args, "jobs", 1)))
+        memory = None if available is None else int(0.8 * available / max(1, jobs))
     else:
         try:
             gib = float(args.memory_limit)
@@ -375,12 +440,14 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
+    native_ready = _start_native()  # while the harness is imported
     from bench.harness import run_experiment
     from bench.rundir import Plan, RunFolder
     from optimizers.run import RunInterrupted, stop_on_signals
 
-    session = _session(args)
-    limits = _limits(args)
+    session = _session(args, native_ready=native_ready)
+    jobs = _resolved_jobs(args.jobs, args.threads)
+    limits = _limits(args, jobs)
     plan = Plan(tuple(methods), tuple(range(session.protocol.cases)), session.fingerprint(),
                 tuple(rule.rule for rule in session.protocol.stops))
     with RunFolder(session.out) as folder:
@@ -397,9 +464,9 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
         bar, step = _progress(args, total, session.dataset.name, done_before)
         try:
             with stop_on_signals():
-                run_experiment(session.dataset, methods, session.protocol, on_step=step, jobs=args.jobs,
-                               limits=limits, sink=folder.store,
-                               on_started=_importer(imports) if imports and args.jobs > 1 else None)
+                computed = run_experiment(session.dataset, methods, session.protocol, on_step=step,
+                                          jobs=jobs, limits=limits, sink=folder.store,
+                                          on_started=_importer(imports) if imports and jobs > 1 else None)
         except RunInterrupted as signal_name:
             bar.close()
             kept = folder.store.count(plan)
@@ -407,9 +474,9 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
                   f"{folder.staging}; continue with:\n  {_resume_command(args, session.out)}", file=sys.stderr)
             return None
         bar.close()
-        env = session.env(args.argv, methods=methods, jobs=args.jobs, resumed_cells=folder.resumed_cells,
+        env = session.env(args.argv, methods=methods, jobs=jobs, resumed_cells=folder.resumed_cells,
                           limits={"timeout_s": limits.timeout, "memory_bytes": limits.memory_bytes})
-        return folder.commit(plan, env, derive, on_raw)
+        return folder.commit(plan, env, derive, on_raw, computed)
 
 
 def _importer(modules: tuple[str, ...]) -> Callable[[], None]:
@@ -817,7 +884,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         done = SweepStore(out).done_ids() if out.is_dir() else set()
         print(dry_run_text(spec, plan_cells(spec, robot_of(spec)), done, args.jobs, probe=not args.no_probe))
         return 0
-    limits = _limits(args)
+    limits = _limits(args, args.jobs)
     outcome = run_sweep(spec, out, args.argv, backend=args.backend, workers=args.jobs, threads=args.threads,
                         address=args.address, quiet=args.quiet, timeout=limits.timeout, memory_bytes=limits.memory_bytes
                         if args.backend == "local" else None)

@@ -94,6 +94,14 @@ def plain_log_labels(*axes) -> None:
         axis.set_minor_formatter(PlainLogFormatter(labelOnlyBase=False))
 
 
+def top_title(ax, title: str) -> None:
+    """``title`` at the top of ``ax`` (``y = 1``, matplotlib's place for it above an axes with nothing drawn on
+    top), not placed automatically: the automatic placement measures every tick label of the axes at each draw,
+    which took 17 % of drawing Figs. 3–7 into PNG and SVG; their files are the same bytes (Fig. 8, whose axis is on
+    top, keeps it)."""
+    ax.set_title(title, y=1.0)
+
+
 def figure3(records: pd.DataFrame) -> Figure:
     """Four panels of bars (mean ± sd over cases) of RMSE, MAE, Max and time per calibrated method."""
     names, colors = labels(records), palette(records)
@@ -108,7 +116,8 @@ def figure3(records: pd.DataFrame) -> Figure:
                         errorbar="sd", capsize=0.3, err_kws={"linewidth": 1.2}, legend=False, ax=ax)
             sns.stripplot(data=ok, y="label", x=metric, order=order, color="black", size=3, alpha=0.6,
                           jitter=0.15, ax=ax)
-            ax.set(title=title, xlabel="", ylabel="")
+            ax.set(xlabel="", ylabel="")
+            top_title(ax, title)
             ax.set_xlim(left=0)
         fig.suptitle("Fig. 3. Validation accuracy and time per method "
                      "(bar: mean over cases, error bar: sd, dots: cases)")
@@ -160,8 +169,8 @@ def figure4(traces: pd.DataFrame, records: pd.DataFrame, log_y: bool = True) -> 
             ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=ticks))
             ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
             ax.yaxis.set_minor_formatter(NullFormatter())
-        ax.set(xlabel="iteration", ylabel="validation RMSE (mm)",
-               title="Fig. 4. Training progress: validation RMSE of the best-so-far parameters (mean over cases)")
+        ax.set(xlabel="iteration", ylabel="validation RMSE (mm)")
+        top_title(ax, "Fig. 4. Training progress: validation RMSE of the best-so-far parameters (mean over cases)")
         ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     return fig
 
@@ -187,7 +196,8 @@ def figure5(residuals: pd.DataFrame, records: pd.DataFrame) -> Figure:
             sns.stripplot(data=frame, x="label", y="residual", order=panel_order, color="black", size=2.5,
                           alpha=0.5, jitter=0.2, ax=ax)
             ax.axhline(0.0, color="black", linewidth=0.8)
-            ax.set(title=title, xlabel="", ylabel="validation residual ΔL (mm)")
+            ax.set(xlabel="", ylabel="validation residual ΔL (mm)")
+            top_title(ax, title)
             ax.tick_params(axis="x", labelrotation=35)
             for tick in ax.get_xticklabels():
                 tick.set_horizontalalignment("right")
@@ -277,8 +287,8 @@ def figure_gap_ecdf(records: pd.DataFrame) -> Figure:
             plain_log_labels(ax.xaxis)
             method_legend_outside(ax)
         ax.set(xlabel=f"optimality gap f / f* − 1 (training objective over the best known; ≤ {GAP_FLOOR:g} drawn "
-                      f"at {GAP_FLOOR:g})", ylabel="share of cases",
-               title="Fig. 7. ECDF of the optimality gap over cases")
+                      f"at {GAP_FLOOR:g})", ylabel="share of cases")
+        top_title(ax, "Fig. 7. ECDF of the optimality gap over cases")
     return fig
 
 

@@ -31,7 +31,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -281,16 +281,20 @@ class RunFolder:
     # --- committing ------------------------------------------------------------------------
 
     def commit(self, plan: Plan, env: dict, derive: Callable[[Path], None] | None = None,
-               on_raw: Callable[[Path], None] | None = None) -> Path:
+               on_raw: Callable[[Path], None] | None = None, computed: Sequence[Cell] = ()) -> Path:
         """Assembles the checkpoints of ``plan`` into the raw files, lets ``derive(staging)`` write
         the derived files (tables, figures), writes ``run.json`` and swaps the folder into place.
         ``on_raw(staging)`` hears of the raw files as soon as they are written, before they are validated (to
-        start drawing figures from them: a folder that fails validation is never swapped in)."""
+        start drawing figures from them: a folder that fails validation is never swapped in). ``computed``: the
+        cells this process computed or received since the run started, which are their checkpoints' content (JSON
+        keeps every double) and are taken as they are instead of read back (0.15 s for RobotCali-new's 280 cells);
+        the others (a resumed run's) are read from their checkpoints."""
         missing = [cell for cell in plan.cells if not self.store.done(*cell)]
         if missing:
             raise RunFolderError(f"{len(missing)} cells are not computed yet (first: {missing[0][1]} case "
                                  f"{missing[0][0]}); --resume computes them")
-        cells = [self.store.get(*cell) for cell in plan.cells]
+        known = {(cell.record.case, cell.record.method, cell.record.stop_rule): cell for cell in computed}
+        cells = [known[cell] if cell in known else self.store.get(*cell) for cell in plan.cells]
         write_raw(self.staging, cells, env)
         if on_raw is not None:
             on_raw(self.staging)

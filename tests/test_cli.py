@@ -1,8 +1,10 @@
 """The command line: run, methods, and clear errors for bad input."""
 
 import json
+import os
 import subprocess
 import sys
+import textwrap
 
 import numpy as np
 import pandas as pd
@@ -85,6 +87,46 @@ def test_jobs_give_the_same_records(tmp_path):
         one = pd.read_csv(tmp_path / "one" / f"{name}.csv").drop(columns=["seconds"], errors="ignore")
         two = pd.read_csv(tmp_path / "two" / f"{name}.csv").drop(columns=["seconds"], errors="ignore")
         pd.testing.assert_frame_equal(one, two, check_exact=True)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="--jobs auto forks its workers on Linux only")
+def test_jobs_auto_takes_the_cores_where_the_workers_fork_from_calbench(tmp_path):
+    """``--jobs auto``, the default: the cores over ``--threads`` in a single-threaded process (the calbench
+    command), one job in a process that runs a second thread (its workers would come from the fork server and
+    import the harness themselves); a number as given. The run's env.json records the count it ran with."""
+    code = textwrap.dedent("""
+        import os, threading
+        from bench.cli import _resolved_jobs
+        cores = len(os.sched_getaffinity(0))
+        print(_resolved_jobs("auto", 1) == cores, _resolved_jobs("auto", 2) == max(1, cores // 2),
+              _resolved_jobs(3, 1) == 3)
+        release = threading.Event()
+        waiting = threading.Thread(target=release.wait)
+        waiting.start()
+        print(_resolved_jobs("auto", 1))
+        release.set()
+        waiting.join()
+    """)
+    printed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert printed.split("\n")[:2] == ["True True True", "1"]
+    out = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "bench", "run", "--methods", "lm", "--cases", "2", "--quiet", "--out",
+                    str(out)], capture_output=True, check=True)
+    assert json.loads((out / "env.json").read_text())["jobs"] == len(os.sched_getaffinity(0))
+
+
+def test_a_run_reads_no_checkpoint_back_that_it_computed(tmp_path, monkeypatch):
+    """The cells a run computes (here or in its workers) go into the raw files as they are: a fresh run never
+    reads a checkpoint back (a resumed one reads those of the cells it did not compute)."""
+    from bench.rundir import CellStore
+
+    def refuse(*args):
+        raise AssertionError("a checkpoint was read back")
+
+    monkeypatch.setattr(CellStore, "get", refuse)
+    for jobs in ("1", "2"):
+        assert main(["run", "--methods", "lm,pso", "--cases", "2", "--quiet", "--jobs", jobs, "--out",
+                     str(tmp_path / jobs)]) == 0
 
 
 def test_peers_command(tmp_path, capsys):

@@ -11,7 +11,7 @@ from bench.data import load_table, synthetic_dataset
 from bench.harness import Protocol, make_cases, run_experiment, setup_case
 from bench.records import frames
 from bench.rundir import write_raw
-from optimizers import register
+from optimizers import StopRule, register
 
 
 def test_cases_follow_the_protocol():
@@ -134,3 +134,42 @@ def test_robotcali_paper_protocol(robotcali_new):
     assert mean["lm"] < 0.9 * mean["before"]
     paired = records.pivot(index="case", columns="method", values="rmse")
     assert (paired["lm"] < paired["before"]).sum() >= 8
+
+
+def test_the_raw_files_of_the_cells_computed_are_those_of_their_checkpoints(tmp_path):
+    """A run's commit takes the cells computed in its process as they are and reads only a resumed run's cells
+    back from their checkpoints: both give the raw files byte for byte (JSON keeps every double), so a resumed
+    run's files are an uninterrupted one's."""
+    from bench.rundir import CellStore
+
+    store = CellStore(tmp_path / "cells")
+    store.directory.mkdir()
+    protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(),))
+    cells = run_experiment(synthetic_dataset(), ["lm", "pso", "ekf", "test-nan"], protocol, sink=store)
+    read_back = [store.get(cell.record.case, cell.record.method, cell.record.stop_rule) for cell in cells]
+    for name, cellset in (("memory", cells), ("checkpoints", read_back)):
+        (tmp_path / name).mkdir()
+        write_raw(tmp_path / name, cellset, {"seed": 1})
+    for name in ("records", "params", "traces", "residuals", "cases"):
+        memory, checkpoints = (tmp_path / folder / f"{name}.csv" for folder in ("memory", "checkpoints"))
+        assert memory.read_bytes() == checkpoints.read_bytes(), name
+
+
+def test_tasks_are_handed_out_stop_rule_by_stop_rule(monkeypatch):
+    """With jobs, the (case, stop rule) tasks go to the workers rule by rule, so the last ones are of one rule and
+    the workers end together; the cells come back case by case."""
+    import bench.processes
+
+    handed_out = []
+    real = bench.processes.run_pooled
+
+    def spy(function, tasks, *args, **kwargs):
+        handed_out.extend((task.case, task.stop.rule) for task in tasks)
+        return real(function, tasks, *args, **kwargs)
+
+    monkeypatch.setattr(bench.processes, "run_pooled", spy)
+    protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(),))
+    cells = run_experiment(synthetic_dataset(), ["lm"], protocol, jobs=2)
+    assert handed_out == [(0, "paper"), (1, "paper"), (0, "relative"), (1, "relative")]
+    assert [(cell.record.case, cell.record.stop_rule) for cell in cells if cell.record.method == "lm"] == [
+        (0, "paper"), (0, "relative"), (1, "paper"), (1, "relative")]

@@ -599,17 +599,15 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
 
     def derive(folder: Path) -> None:
         from bench.report import build_report  # here: the cells start without the report's imports (scipy.stats)
-        from bench.summary import write_table6
 
         for source, name in copies:
             shutil.copyfile(source, folder / name)
-        write_table6(folder)
         build_report(folder, reference=args.reference, table5_method=args.table5_method, log_y=log_y,
-                     workers=workers)
+                     workers=workers)  # table6.md and .csv among the tables
 
     with workers:
-        run_dir = _run(args, _methods(args.methods), derive=derive, on_plan=workers.start,
-                       imports=("bench.report", "bench.summary"), on_raw=lambda folder: workers.submit(folder, log_y))
+        run_dir = _run(args, _methods(args.methods), derive=derive, on_plan=workers.start, imports=("bench.report",),
+                       on_raw=lambda folder: workers.submit(folder, log_y))
     if run_dir is None:
         return INTERRUPTED
     if not quiet_summary:

@@ -485,6 +485,17 @@ class Tables:
     markdown: dict[str, str]
 
 
+def shared_cores_note(env: dict) -> str:
+    """What Table 6's seconds measured, where the run computed several cells at once (``env.json``'s ``jobs``):
+    those cells shared the machine's cores, which makes each one slower than alone (about 17 % with two jobs on
+    two cores); ``""`` for one job."""
+    jobs = int(env.get("jobs") or 1)
+    if jobs <= 1:
+        return ""
+    return (f" The times are of {jobs} cells computed at once in worker processes, which shared the cores "
+            f"(`--jobs 1` measures each cell alone).")
+
+
 def build_tables(run: Run, reference: str = "amlm-bipso", table5_method: str | None = None) -> Tables:
     """Computes every table; Table 5 shows ``table5_method`` (default: the best method by mean RMSE)."""
     records = run.records
@@ -503,7 +514,8 @@ def build_tables(run: Run, reference: str = "amlm-bipso", table5_method: str | N
                    + ("the errors against the known truth (validation cable lengths without noise, identified "
                       "parameters by kind, flange positions), "
                       if present_truth_columns(records) else "")
-                   + f"the mean iterations and evaluations per case.\n\n{table6_markdown(t6)}\n"),
+                   + f"the mean iterations and evaluations per case.{shared_cores_note(run.env)}\n\n"
+                   f"{table6_markdown(t6)}\n"),
         "table7": (f"Table 7. {table7_caption(names[reference], len(t7))}\n\n{table7_markdown(t7, records)}\n"),
         "friedman": f"Friedman test on the validation RMSE.\n\n{friedman_markdown(fr, fr_result, records)}\n",
     }

@@ -290,3 +290,15 @@ def test_a_figure_worker_reads_a_run_once_and_again_when_its_files_change(tmp_pa
     records.write_text(records.read_text() + "\n")  # the same rows, another file
     figures.write_figure(run_dir, "fig8")
     assert figures._read_run.cache_info().misses == 2
+
+
+def test_table6_says_when_its_times_are_of_cells_that_shared_the_cores():
+    """A run of several jobs (env.json ``jobs``) measured each cell beside others: Table 6's caption says so, and
+    says nothing for one job."""
+    import dataclasses
+
+    run = tables.load_run(FIXTURE)
+    note = "cells computed at once in worker processes, which shared the cores"
+    alone = tables.build_tables(dataclasses.replace(run, env={**run.env, "jobs": 1})).markdown["table6"]
+    shared = tables.build_tables(dataclasses.replace(run, env={**run.env, "jobs": 2})).markdown["table6"]
+    assert note not in alone and f"The times are of 2 {note}" in shared

@@ -169,8 +169,12 @@ static void band_getrf(long n, long kl, long ku, double *a, long *piv, long *fir
             for (long i = j + 1; i <= min_l(n - 1, j + kl); ++i)
                 if (fabs(A(i, j)) > best) { best = fabs(A(i, j)); pivot = i; }
             piv[j] = pivot;
-            if (pivot != j) {
-                for (long c = 0; c < n; ++c) { const double swap = A(j, c); A(j, c) = A(pivot, c); A(pivot, c) = swap; }
+            if (pivot != j) {  /* the interchange, over the columns where either row may hold a non-zero: its
+                                  multipliers from first[], U within wide of the diagonal (the rest is 0 in both) */
+                const long c1 = min_l(n, j + wide + 1);
+                for (long c = min_l(first[j], first[pivot]); c < c1; ++c) {
+                    const double swap = A(j, c); A(j, c) = A(pivot, c); A(pivot, c) = swap;
+                }
                 const long swap = first[j]; first[j] = first[pivot]; first[pivot] = swap;
             }
             const double reciprocal = 1.0 / A(j, j);

@@ -30,6 +30,7 @@ import os
 import select
 import signal
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -79,13 +80,27 @@ def cell_context() -> BaseContext:
     return worker_context()
 
 
+SETTLE_SECONDS = 0.1
+"""How long :func:`single_threaded` waits for threads that are ending."""
+
+
 def single_threaded() -> bool:
     """Whether this process runs one thread, counted by the kernel (``/proc/self/task``): threads started by C
-    libraries (OpenMP, MKL) count, which :func:`threading.active_count` does not see."""
-    try:
-        return len(os.listdir("/proc/self/task")) == 1
-    except OSError:
-        return False
+    libraries (OpenMP, MKL) count, which :func:`threading.active_count` does not see. A thread that Python has
+    joined may still be ending in the kernel for a few milliseconds (a process pool's manager thread just after its
+    shutdown: in a ``calbench table`` suite, every second scenario found one and ran on one job); so while Python
+    runs no other thread, the kernel's count is read again for up to :data:`SETTLE_SECONDS`."""
+    deadline = time.monotonic() + SETTLE_SECONDS
+    while True:
+        try:
+            count = len(os.listdir("/proc/self/task"))
+        except OSError:
+            return False
+        if count == 1:
+            return True
+        if threading.active_count() > 1 or time.monotonic() > deadline:
+            return False
+        time.sleep(0.002)
 
 
 def start_server() -> None:

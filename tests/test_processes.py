@@ -102,6 +102,28 @@ def test_cell_workers_are_forked_only_from_a_single_threaded_process():
     assert unquiet[0] == "False forkserver"
 
 
+ENDING_THREAD_CHECK = """
+import _thread, time
+from bench.processes import SETTLE_SECONDS, single_threaded
+_thread.start_new_thread(time.sleep, (SETTLE_SECONDS / 3,))  # a thread Python does not count, ending soon
+time.sleep(0.005)
+print(single_threaded())
+_thread.start_new_thread(time.sleep, (30 * SETTLE_SECONDS,))  # one that stays
+time.sleep(0.005)
+started = time.monotonic()
+print(single_threaded(), time.monotonic() - started >= SETTLE_SECONDS)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel's thread count is read on Linux")
+def test_a_thread_that_is_ending_is_waited_for_and_one_that_stays_is_not():
+    """single_threaded waits up to SETTLE_SECONDS for a thread that the kernel still counts while Python runs none
+    (a pool's manager thread just after its shutdown), and says no for one that stays."""
+    lines = subprocess.run([sys.executable, "-c", ENDING_THREAD_CHECK], env={**os.environ, **QUIET_LIBRARIES},
+                           capture_output=True, text=True, check=True).stdout.split("\n")
+    assert lines[:2] == ["True", "False True"]
+
+
 def test_a_pool_that_breaks_between_two_outcomes_loses_and_repeats_no_task(monkeypatch):
     """A worker may die after one outcome came back and before the next task is handed out: the pool's
     ``submit`` then raises. That task never ran; it goes on in a new pool with the others not started, and each

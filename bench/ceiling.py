@@ -24,8 +24,9 @@ import torch
 
 from kinematics.fk import PoseSet, deviation_base
 from kinematics.native import compile_library
+from kinematics.native_build import CEILING_FLAGS
 
-FLAGS = ("-O3", "-march=native", "-ffast-math")
+FLAGS = CEILING_FLAGS  # may round as it likes: it is the speed of the formulation that is measured
 SOURCE = r"""
 #include <math.h>
 #include <stdlib.h>

@@ -36,21 +36,18 @@ on random inputs, and the whole pass against the torch loop):
 So the native path exists where torch runs on MKL (the x86-64 wheels); elsewhere, without a C compiler, or
 with ``CALBENCH_NATIVE=off``, the callers keep the torch path (and say so in ``calbench throughput``).
 
-:func:`compile_library` builds a source with ``$CC`` (else ``cc``, else ``gcc``) into the cache folder
-(:func:`cache_directory`), keyed by the source, the flags, the compiler and the CPU (:func:`machine_key`), so
-a fresh process pays only the ``dlopen`` (milliseconds) once the library exists; a cold build takes about half
-a second.
+:func:`compile_library` loads a library the install built for this machine
+(:data:`kinematics.native_build.PREBUILT`), else builds the source with ``$CC`` (else ``cc``, else ``gcc``) into
+the cache folder (:func:`cache_directory`); either is keyed by the source, the flags, the compiler and the CPU
+(:func:`kinematics.native_build.library_file`), so a fresh process pays only the ``dlopen`` (milliseconds) once
+the library exists; a cold build takes about half a second.
 """
 
 from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
 import tempfile
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -58,7 +55,9 @@ from pathlib import Path
 
 import torch
 
+from kinematics import native_build
 from kinematics.compiled import SWITCHES
+from kinematics.native_build import FLAGS, build, compiler, library_file, machine_key
 
 
 def cache_directory() -> Path | None:
@@ -81,24 +80,7 @@ def native_enabled() -> bool:
     return SWITCHES[value] != "off"
 
 
-def compiler() -> str | None:
-    """The C compiler: ``$CC``, else ``cc``, else ``gcc`` (``None`` when there is none)."""
-    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-
-
 _LIBRARIES: dict[str, tuple[ctypes.CDLL | None, str]] = {}
-
-
-@functools.cache
-def machine_key() -> str:
-    """What ``-march=native`` compiles for: the CPU's model and feature flags (``/proc/cpuinfo`` on Linux), so a
-    cache folder shared by several machines never hands one a library built for another's instructions."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        lines = []
-    picked = [line for line in lines if line.startswith(("model name", "flags"))][:2]
-    return " ".join([platform.machine(), platform.processor(), *picked])
 
 
 def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[ctypes.CDLL | None, str]:
@@ -110,15 +92,22 @@ def compile_library(name: str, source: str, flags: tuple[str, ...]) -> tuple[cty
     if cc is None:
         _LIBRARIES[name] = (None, "no C compiler (set CC)")
         return _LIBRARIES[name]
-    key = hashlib.sha256((source + " ".join(flags) + cc + machine_key()).encode()).hexdigest()[:16]
+    file = library_file(name, source, flags, cc, machine_key())
+    prebuilt = native_build.PREBUILT / file  # built by the install for this machine
+    if prebuilt.is_file():
+        try:
+            _LIBRARIES[name] = (ctypes.CDLL(str(prebuilt)), "")
+            return _LIBRARIES[name]
+        except OSError:  # a damaged file: built anew below
+            pass
     folders = [(cache_directory() or Path(tempfile.gettempdir())) / "native",
                Path(tempfile.gettempdir()) / "calbench-native"]  # the second if the first cannot be written
     reason = ""
     for folder in folders:
-        target = folder / f"{name}-{key}.so"
+        target = folder / file
         try:
             if not target.is_file():
-                reason = _build(cc, flags, source, target)
+                reason = build(cc, flags, source, target)
                 if reason:  # the compiler failed: another folder will not help
                     break
             _LIBRARIES[name] = (ctypes.CDLL(str(target)), "")
@@ -136,23 +125,6 @@ def build_all(*builders: Callable[[], object]) -> None:
         return
     with ThreadPoolExecutor(max_workers=len(builders) or 1) as pool:
         list(pool.map(lambda build: build(), builders))
-
-
-def _build(cc: str, flags: tuple[str, ...], source: str, target: Path) -> str:
-    """Compiles ``source`` into ``target``; ``""``, or the compiler's complaint. Built in a temporary folder
-    beside ``target`` and moved into place (atomic on one file system: a concurrent build leaves one complete
-    file)."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent) as work:
-        path = Path(work) / "source.c"
-        path.write_text(source)
-        built = Path(work) / target.name
-        done = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", str(built), str(path), "-lm"],
-                              capture_output=True, text=True)
-        if done.returncode != 0:
-            return f"the C compiler failed: {done.stderr.strip()[:200]}"
-        os.replace(built, target)
-    return ""
 
 
 TORCH_SYMBOLS = ("dgemm_", "vmdCos", "vmdSin", "vmdSqrt")
@@ -442,9 +414,6 @@ int ekf_cable_pass(int n, long N, const double *base, const double *cq, const do
     return status;
 }
 """
-FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno")
-"""Optimised and vectorised for this machine, but with no fused multiply-add the source does not write
-(``-ffp-contract=off``): the roundings are the source's, i.e. torch's (module docstring)."""
 
 _POINTER = ctypes.c_void_p
 

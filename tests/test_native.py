@@ -527,3 +527,47 @@ def test_a_cache_folder_that_cannot_be_written_falls_back_to_a_temporary_one(mon
     monkeypatch.setattr(native, "_LIBRARIES", {})
     library, reason = native.compile_library("answer", "int answer(void) { return 42; }\n", native.FLAGS)
     assert library is not None and library.answer() == 42 and reason == ""
+
+
+def test_the_install_reads_the_sources_the_modules_compile():
+    """setup.py reads each C source from its module's text (no torch in the build environment): the very strings
+    the modules compile at run time, so an install's libraries are the ones a run would build."""
+    from pathlib import Path
+
+    from bench import ceiling
+    from kinematics import native_build
+    from optimizers import bounded
+    from optimizers.methods import bspline, pso, ukf
+
+    compiled = {"native": (native.BLAS_DECLARATIONS + native.SOURCE, native.FLAGS),
+                "bounded": (bounded.STEP_SOURCE, native.FLAGS), "bspline": (bspline.BASIS_SOURCE, native.FLAGS),
+                "pso": (pso.VELOCITY_SOURCE, native.FLAGS), "ukf": (ukf.POSTERIOR_SOURCE, native.FLAGS),
+                "ceiling": (ceiling.SOURCE, ceiling.FLAGS)}
+    read = native_build.sources(Path(__file__).resolve().parents[1])
+    assert read == {name: source for name, (source, _) in compiled.items()}
+    assert {name: flags for name, _, _, flags in native_build.LIBRARIES} == {
+        name: flags for name, (_, flags) in compiled.items()}
+
+
+def test_a_run_loads_the_libraries_the_install_built_and_compiles_nothing(monkeypatch, tmp_path):
+    """prebuild (setup.py) builds every library into a folder; a process that finds them there loads them and
+    builds nothing into its (empty) cache; one that finds a library of another source builds that one."""
+    from pathlib import Path
+
+    from kinematics import native_build
+
+    if native.compiler() is None:
+        pytest.skip("no C compiler")
+    prebuilt = tmp_path / "prebuilt"
+    notes = native_build.prebuild(Path(__file__).resolve().parents[1], prebuilt)
+    assert len(notes) == len(native_build.LIBRARIES) and all(note.startswith("calbench: built ") for note in notes)
+    assert len(list(prebuilt.glob("*.so"))) == len(native_build.LIBRARIES)
+    monkeypatch.setattr(native_build, "PREBUILT", prebuilt)
+    monkeypatch.setenv("CALBENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "_LIBRARIES", {})
+    library, reason = native.compile_library("native", native.BLAS_DECLARATIONS + native.SOURCE, native.FLAGS)
+    assert library is not None and reason == "" and not (tmp_path / "cache").exists()
+    library, reason = native.compile_library("answer", "int answer(void) { return 42; }\n", native.FLAGS)
+    assert library is not None and library.answer() == 42 and len(list((tmp_path / "cache" / "native").iterdir())) == 1
+    again = native_build.prebuild(Path(__file__).resolve().parents[1], prebuilt)  # a second install builds nothing
+    assert all(note.endswith(" is built already") for note in again)

@@ -1,0 +1,29 @@
+"""setuptools' build, and calbench's C libraries built for this machine on the way (kinematics.native_build), so
+that the first run loads them instead of compiling them. Without a compiler the install goes on: the first run
+builds them then, or keeps the torch paths."""
+
+import importlib.util
+from pathlib import Path
+
+from setuptools import setup
+from setuptools.command.build_py import build_py
+
+ROOT = Path(__file__).resolve().parent
+
+
+class BuildWithLibraries(build_py):
+    """``build_py``, then :func:`kinematics.native_build.prebuild` into the package's ``_prebuilt`` folder: the
+    source tree's for an editable install, the build's otherwise (the wheel carries them)."""
+
+    def run(self) -> None:
+        super().run()
+        spec = importlib.util.spec_from_file_location("calbench_native_build", ROOT / "kinematics" / "native_build.py")
+        assert spec is not None and spec.loader is not None
+        native_build = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(native_build)  # the standard library only: no torch in the build environment
+        base = ROOT if getattr(self, "editable_mode", False) else Path(self.build_lib)
+        for line in native_build.prebuild(ROOT, base / "kinematics" / "_prebuilt"):
+            print(line)
+
+
+setup(cmdclass={"build_py": BuildWithLibraries})

@@ -1,4 +1,5 @@
-"""Native row paths: C compiled on first use, bit for bit the roundings of the torch kernels they replace.
+"""Native row paths: C compiled at install (else on first use), bit for bit the roundings of the torch kernels they
+replace.
 
 The hot paths of ``calbench table`` are torch call overhead, not arithmetic: the cable kernel at paper
 sizes (``B = 200`` candidates × ``N = 96`` poses, a few hundred small element-wise kernels per call), the

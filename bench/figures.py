@@ -96,9 +96,8 @@ def plain_log_labels(*axes) -> None:
 
 def top_title(ax, title: str) -> None:
     """``title`` at the top of ``ax`` (``y = 1``, matplotlib's place for it above an axes with nothing drawn on
-    top), not placed automatically: the automatic placement measures every tick label of the axes at each draw,
-    which took 17 % of drawing Figs. 3–7 into PNG and SVG; their files are the same bytes (Fig. 8, whose axis is on
-    top, keeps it)."""
+    top), not placed automatically: the automatic placement measures every tick label of the axes at each draw
+    (results/README.md); Figs. 3–7 come out the same bytes. Fig. 8, whose axis is on top, keeps it."""
     ax.set_title(title, y=1.0)
 
 

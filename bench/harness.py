@@ -470,7 +470,7 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
         return True
 
     # handed out stop rule by stop rule, so that the last tasks are of one rule and about one length and the
-    # workers end together (case by case, one worker idled 0.2 s while another ran the last case's long rule)
+    # workers end together (case by case, one worker idled while another ran the last case's long rule)
     handed_out = sorted(tasks, key=lambda task: protocol.stops.index(task.stop))  # stable: case order within
     run_pooled(_case_in_worker, handed_out, jobs, cell_context, done, crashed, initializer=_case_worker_start,
                initargs=(torch.get_num_threads(), os.getpid(), run), on_started=on_started)

@@ -287,8 +287,8 @@ class RunFolder:
         ``on_raw(staging)`` hears of the raw files as soon as they are written, before they are validated (to
         start drawing figures from them: a folder that fails validation is never swapped in). ``computed``: the
         cells this process computed or received since the run started, which are their checkpoints' content (JSON
-        keeps every double) and are taken as they are instead of read back (0.15 s for RobotCali-new's 280 cells);
-        the others (a resumed run's) are read from their checkpoints."""
+        keeps every double) and are taken as they are instead of read back; the others (a resumed run's) are read from
+        their checkpoints."""
         missing = [cell for cell in plan.cells if not self.store.done(*cell)]
         if missing:
             raise RunFolderError(f"{len(missing)} cells are not computed yet (first: {missing[0][1]} case "

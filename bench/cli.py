@@ -191,18 +191,17 @@ def _jobs_option(text: str) -> int | str:
 
 def _resolved_jobs(jobs: int | str, threads: int) -> int:
     """The worker processes of ``--jobs``: a count as given; ``auto``, the cores this process may run on divided by
-    ``--threads`` where the workers are forked from this process (Linux and a single thread here,
-    :func:`bench.processes.single_threaded`: they start in milliseconds), else 1 (a worker of the fork server
+    ``--threads`` where the workers are forked from this process (:func:`bench.processes.forks_here`: they start
+    in milliseconds), else 1 (a worker of the fork server
     imports the harness itself, 2–3 s, which a short run does not win back). Asked after the data are loaded, when
     this process runs what it will run when it forks."""
     if jobs != AUTO_JOBS:
         return int(jobs)
-    from bench.processes import single_threaded
+    from bench.processes import forks_here
 
-    if os.uname().sysname != "Linux" or not single_threaded():
+    if not forks_here():
         return 1
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // threads)
+    return max(1, len(os.sched_getaffinity(0)) // threads)  # Linux has sched_getaffinity
 
 
 def _add_jobs(parser: argparse.ArgumentParser) -> None:
@@ -285,9 +284,9 @@ def _build_native() -> None:
 
 def _start_native() -> Callable[[], None]:
     """Starts :func:`_build_native` in a thread and returns the function that waits for it (and raises what it
-    raised): with a cold cache the compilers (1.2 s of CPU for the five libraries) then run while this process
-    imports the harness and reads the data, not after. Waited for before the first cell, so that the cell workers
-    are forked from a single-threaded process (:func:`bench.processes.cell_context`)."""
+    raised): where neither the install (:mod:`kinematics.native_build`) nor the cache has a library, the compiler
+    then runs while this process imports the harness and reads the data, not after. Waited for before the first
+    cell, so that the cell workers are forked from a single-threaded process (:func:`bench.processes.cell_context`)."""
     import threading
 
     from kinematics.native import native_enabled

@@ -29,6 +29,7 @@ import multiprocessing
 import os
 import select
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -75,9 +76,15 @@ def cell_context() -> BaseContext:
     single-threaded on Linux, else :func:`worker_context`. Asked when a pool is made; a
     :class:`~concurrent.futures.ProcessPoolExecutor` of the ``fork`` context forks all its workers at its first
     ``submit``, before it starts its own threads."""
-    if os.uname().sysname == "Linux" and single_threaded():
+    if forks_here():
         return multiprocessing.get_context("fork")
     return worker_context()
+
+
+def forks_here() -> bool:
+    """Whether worker processes may be forked from this process: on Linux, while it runs a single thread
+    (:func:`single_threaded`)."""
+    return sys.platform.startswith("linux") and single_threaded()
 
 
 SETTLE_SECONDS = 0.1
@@ -141,7 +148,7 @@ def end_with(parent: int) -> None:
     ``calbench`` left its workers and the server behind, blocked forever. So a daemon thread waits on a pidfd of
     ``parent`` (Linux ≥ 5.3) and ends the process when it is readable. ``PR_SET_PDEATHSIG`` is set as well (Linux),
     for the process's own parent; elsewhere nothing."""
-    if os.uname().sysname == "Linux":
+    if sys.platform.startswith("linux"):
         import ctypes
 
         PR_SET_PDEATHSIG = 1

@@ -1,6 +1,7 @@
 """setuptools' build, and calbench's C libraries built for this machine on the way (kinematics.native_build), so
 that the first run loads them instead of compiling them. Without a compiler the install goes on: the first run
-builds them then, or keeps the torch paths."""
+builds them then, or keeps the torch paths. An editable install also writes the bytecode of the source tree's
+modules, which pip writes for a wheel's."""
 
 import importlib.util
 from pathlib import Path
@@ -13,7 +14,8 @@ ROOT = Path(__file__).resolve().parent
 
 class BuildWithLibraries(build_py):
     """``build_py``, then :func:`kinematics.native_build.prebuild` into the package's ``_prebuilt`` folder: the
-    source tree's for an editable install, the build's otherwise (the wheel carries them)."""
+    source tree's for an editable install, the build's otherwise (the wheel carries them). An editable install then
+    gets its modules' bytecode (:func:`kinematics.native_build.compile_bytecode`)."""
 
     def run(self) -> None:
         super().run()
@@ -22,7 +24,10 @@ class BuildWithLibraries(build_py):
         native_build = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(native_build)  # the standard library only: no torch in the build environment
         base = ROOT if getattr(self, "editable_mode", False) else Path(self.build_lib)
-        for line in native_build.prebuild(ROOT, base / "kinematics" / "_prebuilt"):
+        notes = native_build.prebuild(ROOT, base / "kinematics" / "_prebuilt")
+        if getattr(self, "editable_mode", False):
+            notes += native_build.compile_bytecode(ROOT, sorted({name.split(".")[0] for name in self.packages}))
+        for line in notes:
             print(line)
 
 

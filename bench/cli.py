@@ -455,6 +455,9 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
             print(f"{session.out} holds this run complete already; nothing to resume", file=sys.stderr)
             return session.out
         done_before = sum(folder.store.done(*cell) for cell in plan.cells if cell[1] != "before")
+        for path in folder.discarded:
+            print(f"warning: {path} did not read back (left by a crash of the machine?); its cell is computed "
+                  f"again", file=sys.stderr)
         if folder.resumed_cells:
             print(f"resuming: {folder.resumed_cells} of {len(plan.cells)} cells are done", file=sys.stderr)
         total = session.protocol.cases * len(methods) * len(session.protocol.stops)

@@ -71,15 +71,18 @@ def _umask() -> int:
 FILE_MODE = 0o666 & ~_umask()  # what open() would have given the file
 
 
-def write_atomically(path: Path, data: bytes) -> None:
-    """``path`` holds either its old content or ``data``, never a part (temp file, fsync, rename)."""
+def write_atomically(path: Path, data: bytes, durable: bool = True) -> None:
+    """``path`` holds either its old content or ``data``, never a part (temp file, fsync, rename). ``durable=False``
+    leaves out the fsync: still whole or absent for a killed process (the kernel holds the data), but a crash of the
+    machine may lose the file or leave it garbled (for a file that is cheap to make again and checked when read)."""
     handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(handle, FILE_MODE)
         with os.fdopen(handle, "wb") as out:
             out.write(data)
             out.flush()
-            os.fsync(out.fileno())
+            if durable:
+                os.fsync(out.fileno())
         os.replace(temp, path)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
@@ -95,7 +98,13 @@ class CellStore:
     """The checkpoints of a run: one JSON file per finished cell (picklable, so worker
     processes write their cells themselves and a killed run keeps every finished one).
     JSON keeps float64 exactly (``repr`` round-trips), so a resumed run assembles the same
-    records as an uninterrupted one."""
+    records as an uninterrupted one.
+
+    A checkpoint is written whole or not at all, but not forced to the disk (``durable=False``): a killed or
+    interrupted run keeps every finished cell, and a crash of the machine may lose the cells of its last seconds
+    or garble one, which ``--resume`` then computes again (:meth:`discard_unreadable`). The fsync per cell cost
+    0.3–0.7 s of the workers' time in a ``calbench table`` (1–2.5 ms a cell on this machine's disk), for cells of
+    about 20 ms each. The raw files and ``run.json``, the result, are forced to the disk."""
 
     directory: Path
 
@@ -108,7 +117,8 @@ class CellStore:
     def put(self, cell: Cell) -> None:
         record = cell.record
         doc = {"method": record.method, "case": record.case, "stop_rule": record.stop_rule, "cell": cell.to_json()}
-        write_atomically(self.path(record.case, record.method, record.stop_rule), json.dumps(doc).encode())
+        write_atomically(self.path(record.case, record.method, record.stop_rule), json.dumps(doc).encode(),
+                         durable=False)
 
     def get(self, case: int, method: str, rule: str) -> Cell:
         path = self.path(case, method, rule)
@@ -123,6 +133,20 @@ class CellStore:
 
     def count(self, plan: Plan) -> int:
         return sum(self.done(*cell) for cell in plan.cells)
+
+    def discard_unreadable(self, plan: Plan) -> list[Path]:
+        """Removes the checkpoints of ``plan`` that do not read back (what a crash of the machine may leave,
+        :class:`CellStore`), so that they are computed again; returns them."""
+        discarded = []
+        for cell in plan.cells:
+            if self.done(*cell):
+                try:
+                    self.get(*cell)
+                except RunFolderError:
+                    path = self.path(*cell)
+                    path.unlink()
+                    discarded.append(path)
+        return discarded
 
 
 @dataclass(frozen=True)
@@ -197,6 +221,7 @@ class RunFolder:
         self.store = CellStore(self.staging / CELLS)
         self._lock: int | None = None
         self.resumed_cells = 0
+        self.discarded: list[Path] = []  # unreadable checkpoints a resume computes again
         self.already_complete = False
 
     def __enter__(self) -> RunFolder:
@@ -232,6 +257,8 @@ class RunFolder:
                 return
             if resume:
                 self._check_resumable(plan)
+                if (self.staging / CELLS).is_dir():
+                    self.discarded = self.store.discard_unreadable(plan)
                 self.resumed_cells = self.store.count(plan)
             elif force:
                 shutil.rmtree(self.staging)

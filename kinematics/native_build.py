@@ -14,6 +14,7 @@ for another CPU than the one that runs it, has none there: the first run builds 
 from __future__ import annotations
 
 import ast
+import compileall
 import functools
 import hashlib
 import os
@@ -154,3 +155,16 @@ def prebuild(root: Path, target: Path) -> list[str]:
 
     with ThreadPoolExecutor(max_workers=len(LIBRARIES)) as pool:
         return list(pool.map(one, LIBRARIES))
+
+
+def compile_bytecode(root: Path, packages: list[str]) -> list[str]:
+    """The bytecode of every module of ``packages`` (top-level package names) under ``root``, written beside the
+    sources as Python would write it at the first import (``__pycache__``, checked by the source's time stamp), as
+    pip does for the modules a wheel installs. For an editable install, whose modules are the source tree's: without
+    it each run compiles them again where the bytecode is not written (``PYTHONDONTWRITEBYTECODE``), 0.3 s of CPU
+    over the processes of a ``calbench table`` (results/README.md). Returns what it did, a line per package."""
+    notes = []
+    for package in packages:
+        done = compileall.compile_dir(root / package, quiet=2)
+        notes.append(f"calbench: bytecode of {package} " + ("written" if done else "not written (a module fails)"))
+    return notes

@@ -57,13 +57,13 @@ KILL_AT_WRITE = textwrap.dedent('''
     import bench.rundir as rundir
     kill_at, calls = int(sys.argv[1]), [0]
     write, exchange = rundir.write_atomically, rundir._exchange
-    def write_then_die(path, data):
+    def write_then_die(path, data, **options):
         calls[0] += 1
         if calls[0] == kill_at:  # SIGKILL halfway through this file
             with open(str(path) + ".part", "wb") as f:
                 f.write(data[: len(data) // 2])
             os.kill(os.getpid(), signal.SIGKILL)
-        write(path, data)
+        write(path, data, **options)
     def die_before_exchange(a, b):
         if kill_at == 0:
             os.kill(os.getpid(), signal.SIGKILL)
@@ -113,6 +113,34 @@ def test_sigint_then_resume_gives_the_records_of_an_uninterrupted_run(complete_r
     assert_same_records(out, complete_run)
     assert json.loads((out / "env.json").read_text())["resumed_cells"] == kept
 
+
+def test_a_resume_computes_again_the_checkpoints_a_machine_crash_garbled(complete_run, tmp_path, monkeypatch, capsys):
+    """Checkpoints are not forced to the disk (bench.rundir.CellStore), so a crash of the machine may leave one cut
+    or empty. A resume finds them, says so, computes those cells again and ends with the records of an
+    uninterrupted run."""
+    out = tmp_path / "run"
+    argv = ["run", *SMALL, "--out", str(out)]
+
+    class MachineDown(Exception):
+        pass
+
+    def crash(*args, **kwargs):
+        raise MachineDown
+
+    with monkeypatch.context() as patched:  # the cells are written, the folder never
+        patched.setattr(RunFolder, "commit", crash)
+        with pytest.raises(MachineDown):
+            main(argv)
+    cells = sorted((out.parent / f".{out.name}.partial" / "cells").glob("*.json"))
+    assert len(cells) == 3 * 3
+    cells[0].write_text(cells[0].read_text()[:100])
+    cells[1].write_bytes(b"")
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert f"{cells[0]} did not read back" in err and f"{cells[1]} did not read back" in err
+    assert_same_records(out, complete_run)
+    assert json.loads((out / "env.json").read_text())["resumed_cells"] == 3 * 3 - 2
 
 def _descendants(pid: int) -> set[int]:
     """Every process below ``pid``: its workers (forked by it or by its fork server), the server and the resource
@@ -400,11 +428,11 @@ def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monke
 
     write, calls = rundir.write_atomically, []
 
-    def fails_on_the_fourth(path, data):
+    def fails_on_the_fourth(path, data, **options):
         calls.append(path)
         if len(calls) == 4:
             raise OSError(28, "No space left on device", str(path))
-        write(path, data)
+        write(path, data, **options)
 
     monkeypatch.setattr(rundir, "write_atomically", fails_on_the_fourth)
     out = tmp_path / "run"

@@ -571,3 +571,32 @@ def test_a_run_loads_the_libraries_the_install_built_and_compiles_nothing(monkey
     assert library is not None and library.answer() == 42 and len(list((tmp_path / "cache" / "native").iterdir())) == 1
     again = native_build.prebuild(Path(__file__).resolve().parents[1], prebuilt)  # a second install builds nothing
     assert all(note.endswith(" is built already") for note in again)
+
+
+def test_an_editable_install_leaves_bytecode_that_imports_use(tmp_path):
+    """compile_bytecode (setup.py, editable installs) writes each module's bytecode where Python looks for it, and a
+    process that may not write bytecode (``PYTHONDONTWRITEBYTECODE``) runs it: a source changed behind the bytecode's
+    back (same size and time stamp) still imports as compiled. A package with a module that does not compile says so."""
+    import os
+    import subprocess
+    import sys
+
+    from kinematics import native_build
+
+    package = tmp_path / "pkg"
+    (package / "sub").mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    (package / "sub" / "__init__.py").write_text("")
+    module = package / "sub" / "answer.py"
+    module.write_text("VALUE = 42\n")
+    assert native_build.compile_bytecode(tmp_path, ["pkg"]) == ["calbench: bytecode of pkg written"]
+    stamp = module.stat()
+    module.write_text("VALUE = 24\n")  # same size
+    os.utime(module, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(tmp_path)}
+    done = subprocess.run([sys.executable, "-c", "import pkg.sub.answer as m; print(m.VALUE)"], env=env,
+                          capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "42"
+    (package / "broken.py").write_text("def (:\n")
+    failed = native_build.compile_bytecode(tmp_path, ["pkg"])
+    assert failed == ["calbench: bytecode of pkg not written (a module fails)"]

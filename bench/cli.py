@@ -14,11 +14,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from optimizers.stop import StopRule
+
 DEFAULT_RESULTS = Path("results") / "runs"
 INTERRUPTED = 130  # the exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT)
-STOP_CAPS = {"paper": 60, "relative": 400, "budget": 100_000}
-"""The stop rules (``optimizers.problem.STOP_RULES``, named here so that ``--help`` imports no torch) and
-their default iteration caps."""
+STOP_CAPS = {rule.rule: rule.max_iter for rule in (StopRule(), StopRule.relative(), StopRule.fixed_budget())}
+"""The stop rules and their default iteration caps (:mod:`optimizers.stop` imports no torch, so ``--help`` does not
+either)."""
 
 if TYPE_CHECKING:
     from bench.data import Dataset
@@ -86,8 +88,6 @@ def _add_stop_arguments(parser: argparse.ArgumentParser, default: str = "paper")
 def stop_rule(args: argparse.Namespace, rule: str | None = None):
     """The :class:`optimizers.StopRule` of the flags (``rule`` overrides ``--stop``; the
     iteration cap is the rule's default unless ``--max-iter`` is given)."""
-    from optimizers import StopRule
-
     rule = rule or args.stop
     cap = STOP_CAPS[rule] if args.max_iter is None else args.max_iter
     if rule == "paper":
@@ -435,7 +435,7 @@ def _resume_command(args: argparse.Namespace, out: Path) -> str:
 
 
 def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None,
-         imports: tuple[str, ...] = (), on_raw=None) -> Path | None:
+         imports: Callable[[], tuple[str, ...]] | None = None, on_raw=None) -> Path | None:
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
@@ -468,7 +468,7 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
             with stop_on_signals():
                 computed = run_experiment(session.dataset, methods, session.protocol, on_step=step,
                                           jobs=jobs, limits=limits, sink=folder.store,
-                                          on_started=_importer(imports) if imports and jobs > 1 else None)
+                                          on_started=_importer(imports) if imports is not None and jobs > 1 else None)
         except RunInterrupted as signal_name:
             bar.close()
             kept = folder.store.count(plan)
@@ -481,17 +481,19 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
         return folder.commit(plan, env, derive, on_raw, computed)
 
 
-def _importer(modules: tuple[str, ...]) -> Callable[[], None]:
-    """An ``on_started`` of :func:`bench.harness.run_experiment` that imports ``modules`` in a daemon thread, while
-    the worker processes compute the cells and this process waits for them: what it needs afterwards (the report's
-    modules, 0.6 s) is then imported off the end of the run. With one job the cells run here, and it would take
-    their time instead."""
+def _importer(modules: Callable[[], tuple[str, ...]]) -> Callable[[], None]:
+    """An ``on_started`` of :func:`bench.harness.run_experiment` that imports ``modules()`` (asked then) in a daemon
+    thread, while the worker processes compute the cells and this process waits for them: what it needs afterwards
+    (the report's modules, 0.5 s, when no figure worker writes the report) is then imported off the end of the run.
+    With one job the cells run here, and it would take their time instead."""
     import importlib
     import threading
 
     def start() -> None:
-        threading.Thread(target=lambda: [importlib.import_module(name) for name in modules], daemon=True,
-                         name="calbench-imports").start()
+        names = modules()
+        if names:
+            threading.Thread(target=lambda: [importlib.import_module(name) for name in names], daemon=True,
+                             name="calbench-imports").start()
 
     return start
 
@@ -596,20 +598,28 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
 
     _scenario(args)
     copies = _adequacy_inputs(args)
-    workers = FigureWorkers()  # they draw while the tables are built
+    workers = FigureWorkers()  # they draw the figures and write the report (a run of 60 cells or more)
     log_y = True  # Fig. 4's axis, for the figures handed out early and the report alike (calbench report --linear-y)
 
-    def derive(folder: Path) -> None:
-        from bench.report import build_report  # here: the cells start without the report's imports (scipy.stats)
-
+    def on_raw(folder: Path) -> None:  # the raw files are written: the workers start on the report and figures
         for source, name in copies:
             shutil.copyfile(source, folder / name)
+        workers.submit(folder, log_y, report=(args.reference, args.table5_method))
+
+    def derive(folder: Path) -> None:
+        if workers.finished(folder, log_y):
+            return
+        from bench.report import build_report  # here: the cells start without the report's imports (scipy.stats)
+
         build_report(folder, reference=args.reference, table5_method=args.table5_method, log_y=log_y,
                      workers=workers)  # table6.md and .csv among the tables
 
+    def report_imports() -> tuple[str, ...]:  # what this process will need: nothing when the workers write it
+        return () if workers.wanted else ("bench.report",)
+
     with workers:
-        run_dir = _run(args, _methods(args.methods), derive=derive, on_plan=workers.start, imports=("bench.report",),
-                       on_raw=lambda folder: workers.submit(folder, log_y))
+        run_dir = _run(args, _methods(args.methods), derive=derive, on_plan=workers.start, imports=report_imports,
+                       on_raw=on_raw)
     if run_dir is None:
         return INTERRUPTED
     if not quiet_summary:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
 from bench import stats
 from bench.records import BEFORE, REPORTED_STATUSES, reported_mask
@@ -73,6 +72,8 @@ def rank_agreement(table: pd.DataFrame, primary: str, rule: str) -> float:
     both = table[[f"{primary}_rank", f"{rule}_rank"]].dropna()
     if len(both) < 2:
         return float("nan")
+    from scipy import stats as sps  # here: importing bench.tables does not import scipy.stats
+
     return float(sps.kendalltau(both.iloc[:, 0], both.iloc[:, 1]).statistic)
 
 

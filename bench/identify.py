@@ -17,13 +17,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from bench.records import IdentifyRecord
-from kinematics import ANCHOR, ANGLE, LENGTH, ParameterLayout
-from kinematics.identifiability import COMBINED, DEPENDENT, UNIDENTIFIABLE, Identifiability, model_identifiability
+from kinematics.robot import ANCHOR, ANGLE, LENGTH, ParameterLayout
+from kinematics.roles import COMBINED, DEPENDENT, UNIDENTIFIABLE
+
+if TYPE_CHECKING:  # the module imports without torch: the report's readings of a solution (on_a_bound, ...)
+    import torch
+
+    from kinematics.identifiability import Identifiability
 
 SHOWN = 8
 """At most this many names or combinations in one finding's sentence (the JSON lists them all)."""
@@ -81,9 +86,10 @@ MEANING = {
 }
 
 
-def on_a_bound(x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
-    """``(p,)`` bool: within :data:`BOUND_SHARE` of the box's width from a bound."""
-    width = (upper - lower).clamp_min(1e-300)
+def on_a_bound(x, lower, upper):
+    """``(p,)`` bool: within :data:`BOUND_SHARE` of the box's width from a bound; tensors or numpy arrays
+    ``x, lower, upper: (p,)`` (a box of zero width: on the bound)."""
+    width = upper - lower
     return ((x - lower) <= BOUND_SHARE * width) | ((upper - x) <= BOUND_SHARE * width)
 
 
@@ -161,6 +167,7 @@ class Analysis:
 def analyse_poses(model, spec: str, stop, seed: int, limits) -> Analysis:
     """Fits ``spec`` on ``model`` (a measurement model: :class:`~kinematics.CableModel` or one with
     extensions) from the nominal start (as a case does) and analyses both points."""
+    from kinematics.identifiability import model_identifiability
     from optimizers import Problem, make
     from optimizers.run import run_one
 

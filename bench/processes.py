@@ -43,10 +43,10 @@ from typing import Any, TypeVar
 Task = TypeVar("Task")
 Outcome = TypeVar("Outcome")
 
-PRELOAD = ("bench.figures",)
-"""What the fork server imports before it forks a worker: what a figure worker needs (calbench's tables, pandas,
-scipy, matplotlib and seaborn, and not torch: tests/test_processes.py; a cell worker forked by the server imports
-the harness itself)."""
+PRELOAD = ("bench.figures", "bench.report")
+"""What the fork server imports before it forks a worker: what a figure worker needs to draw the figures and write
+the report (calbench's tables, pandas, scipy, matplotlib and seaborn, and not torch: tests/test_processes.py; a cell
+worker forked by the server imports the harness itself)."""
 
 
 def worker_context() -> BaseContext:
@@ -171,7 +171,7 @@ def end_with(parent: int) -> None:
 
 
 class FigureWorkers:
-    """Processes that draw a run's figures while the tables are built.
+    """Processes that draw a run's figures and write its report.
 
     Drawing and saving Figs. 3–8 (PNG and SVG) is seconds of matplotlib, and importing matplotlib and seaborn
     seconds more; neither needs the main process. :meth:`start` decides, for a run of at least :data:`MIN_CELLS`
@@ -182,11 +182,14 @@ class FigureWorkers:
     from it only while it is single-threaded, :func:`cell_context`). Spawned ones (no fork
     server) start at once and import the figures' modules while the methods run.
     :meth:`submit` hands them one figure each (:func:`bench.figures.write_figure`, which reads the run folder's
-    raw records itself), once per folder: ``calbench table`` as soon as the raw files are written, else
-    :func:`bench.report.build_report`, which builds the tables and ``report.md`` meanwhile and waits for the
-    figures. Not started, or for a figure whose worker fails, the figures are drawn in the main process, so a broken
-    worker never costs a figure. A context manager: leaving it stops the processes. Here, not in
-    :mod:`bench.report`, so that ``calbench table`` starts its cells without importing the report's modules.
+    raw records itself), once per folder: ``calbench table`` as soon as the raw files are written, with the tables
+    and ``report.md`` as one more task first (:func:`bench.report.write_report`), so that the main process never
+    imports the report's modules (scipy.stats: 0.5 s of CPU the fork server has spent already, while the main
+    process started); :meth:`finished` then waits for them. Else :func:`bench.report.build_report` hands out the
+    figures and builds the tables meanwhile. Not started, or for a task whose worker fails, the main process does
+    the work (:func:`bench.report.build_report`), so a broken worker never costs a figure. A context manager: leaving
+    it stops the processes. Here, not in :mod:`bench.report`, so that ``calbench table`` starts its cells without
+    importing the report's modules.
     """
 
     MIN_CELLS = 60
@@ -199,6 +202,7 @@ class FigureWorkers:
         self.wanted = False
         self.pool: ProcessPoolExecutor | None = None
         self.drawing: tuple[tuple[Path, bool], dict[str, Future]] | None = None
+        self.reporting: Future | None = None  # the tables and report.md of the folder being drawn
 
     def start(self, cells: int) -> None:
         """Has the workers draw the figures if a run of ``cells`` method × case cells is worth them (spawned ones
@@ -217,27 +221,45 @@ class FigureWorkers:
                                             initializer=worker_setup, initargs=(os.getpid(),))
         return self.pool
 
-    def submit(self, run_dir: Path, log_y: bool) -> dict[str, Future]:
-        """One task per figure (:data:`LONGEST_FIRST`), by name; none when the workers were not started. Handed
-        out once per folder and axis: a second call (the report's, after ``calbench table`` handed them out as
-        soon as the raw files were written) returns the same tasks."""
+    def submit(self, run_dir: Path, log_y: bool, report: tuple[str, str | None] | None = None) -> dict[str, Future]:
+        """One task per figure (:data:`LONGEST_FIRST`), by name; none when the workers were not started. With
+        ``report`` (Table 7's reference method and Table 5's method), a task that writes the tables and
+        ``report.md`` (:func:`bench.report.write_report`) goes first, the longest. Handed out once per folder and
+        axis: a second call (the report's, after ``calbench table`` handed them out as soon as the raw files were
+        written) returns the same figure tasks."""
         if not self.wanted:
             return {}
         if self.drawing is not None and self.drawing[0] == (Path(run_dir), log_y):
             return self.drawing[1]
         try:
             pool = self._open()
-            draw = ByName("bench.figures", "write_figure")  # so that the worker imports no bench.report (torch)
+            if report is not None:  # by name: the submitting module is not imported in the worker
+                self.reporting = pool.submit(ByName("bench.report", "write_report"), run_dir, *report)
+            draw = ByName("bench.figures", "write_figure")
             futures = {name: pool.submit(draw, run_dir, name, log_y) for name in self.LONGEST_FIRST}
         except (BrokenProcessPool, OSError, EOFError):  # a worker or the fork server is gone: drawn here
+            self.reporting = None
             return {}
         self.drawing = ((Path(run_dir), log_y), futures)
         return futures
 
+    def finished(self, run_dir: Path, log_y: bool) -> bool:
+        """Waits for the report and the figures of ``run_dir`` handed out by :meth:`submit`; whether the workers
+        wrote all of them (``False``: not handed out, or a task failed, which the caller then does itself)."""
+        if self.reporting is None or self.drawing is None or self.drawing[0] != (Path(run_dir), log_y):
+            return False
+        written = True
+        for future in (self.reporting, *self.drawing[1].values()):
+            try:
+                future.result()
+            except Exception:  # a worker that died or failed: the caller writes it, where its error shows
+                written = False
+        return written
+
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
-            self.pool, self.drawing = None, None
+            self.pool, self.drawing, self.reporting = None, None, None
 
     def __enter__(self) -> FigureWorkers:
         return self

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 from scipy import stats as sps
 
 from bench import paper
@@ -89,10 +88,7 @@ def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_meth
     """
     run = load_run(run_dir)
     drawing = workers.submit(run.path, log_y) if workers is not None else {}
-    tables = build_tables(run, reference, table5_method)
-    write_tables(tables, run.path)
-    path = run.path / "report.md"
-    path.write_text(report_markdown(run, tables, problems))
+    path = _write_tables_and_report(run, reference, table5_method, problems)
     if not drawing:
         from bench.figures import write_figures
 
@@ -104,6 +100,22 @@ def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_meth
             from bench.figures import draw, save
 
             save(draw(run, name, log_y), run.path / name)
+    return path
+
+
+def write_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None) -> Path:
+    """The tables and ``report.md`` of the run folder ``run_dir`` (of a run whose folder passed validation), without
+    the figures; returns the path of ``report.md``. A task for a figure worker, whose process has the report's
+    modules and no torch (:meth:`bench.processes.FigureWorkers.submit`); :func:`build_report` writes the same."""
+    return _write_tables_and_report(load_run(run_dir), reference, table5_method, ())
+
+
+def _write_tables_and_report(run: Run, reference: str, table5_method: str | None,
+                             problems: list[str] | tuple[str, ...]) -> Path:
+    tables = build_tables(run, reference, table5_method)
+    write_tables(tables, run.path)
+    path = run.path / "report.md"
+    path.write_text(report_markdown(run, tables, problems))
     return path
 
 
@@ -339,13 +351,13 @@ def solution_flags(run: Run, method: str) -> str:
     nominal = run.env.get("nominal_dh")  # the extensions have boxes of their own
     base = set(ParameterLayout(len(nominal["a"])).names if nominal else run.env["nominal_parameters"]) | set(ANCHOR)
     boxed = [n for n in names if n in base]  # DH deviations and the port
-    half = torch.tensor([BOUND_HALF_WIDTH[kinds[n]] for n in boxed], dtype=torch.float64)
+    half = np.array([BOUND_HALF_WIDTH[kinds[n]] for n in boxed], dtype=float)
     for case in sorted(reported & set(starts.index) & set(mine.index)):
         at = optimum[optimum["case"] == case].set_index("parameter")
-        start = torch.tensor(starts.loc[case, boxed].to_numpy(float))
-        value = torch.tensor(mine.loc[case, boxed].to_numpy(float))
+        start = starts.loc[case, boxed].to_numpy(float)
+        value = mine.loc[case, boxed].to_numpy(float)
         for name, bound, change in zip(boxed, on_a_bound(value, start - half, start + half).tolist(),
-                                       (value - start).abs().tolist()):
+                                       np.abs(value - start).tolist()):
             if bound:
                 on_bound[name] = on_bound.get(name, 0) + 1
             if name in at.index and insignificant(at.loc[name, "role"], float(at.loc[name, "std"]), change):

@@ -17,10 +17,12 @@ params.csv names what was fixed in each row.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:  # the module imports without torch: reports describe a selection
+    import torch
 
-from optimizers import ParameterMask
+    from optimizers import ParameterMask
 
 ALL, BASE = "all", "base"
 PARAMETER_SETS = (ALL, BASE)
@@ -78,6 +80,7 @@ class ParameterSelection:
     def mask(self, model, x0: torch.Tensor) -> ParameterMask:
         """The mask of this selection for ``model`` (a measurement model) starting at ``x0: (p,)``."""
         from kinematics.identifiability import model_identifiability
+        from optimizers import ParameterMask
 
         names = model.layout.names
         free = self.user_free(names)

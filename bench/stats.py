@@ -31,6 +31,10 @@ case on the cases where both succeeded. With ``d = other − reference`` per cas
 Friedman test over all given methods on the cases where every one succeeded
 (:func:`scipy.stats.friedmanchisquare`), with each method's average rank
 (rank 1 = lowest RMSE in the case, ties share their mid-rank).
+
+scipy.stats is imported where a test is computed: a process that only reads the tables (the ``calbench table``
+main process, whose report a figure worker writes, :class:`bench.processes.FigureWorkers`) does not import it
+(0.5 s of CPU).
 """
 
 from __future__ import annotations
@@ -40,7 +44,6 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
 EXACT, PERMUTATION, ASYMPTOTIC = "exact", "exact permutation", "asymptotic"
 MAX_PERMUTATION_N = 13
@@ -76,6 +79,8 @@ def signed_rank(reference: np.ndarray, other: np.ndarray, decimals: int = 9) -> 
     if n == 0:
         return SignedRank(int(difference.size), 0, 0.0, 0.0, math.nan, "undefined (no non-zero difference)", median)
     r_plus, r_minus = float(positive_rank_sum(nonzero)), float(positive_rank_sum(-nonzero))
+    from scipy import stats as sps
+
     if np.unique(np.abs(nonzero)).size == n:
         method, p = EXACT, sps.wilcoxon(nonzero, alternative="two-sided", method="exact").pvalue
     elif n <= MAX_PERMUTATION_N:
@@ -92,6 +97,8 @@ def signed_rank(reference: np.ndarray, other: np.ndarray, decimals: int = 9) -> 
 def positive_rank_sum(differences: np.ndarray, axis: int = -1) -> np.ndarray:
     """``R+`` of each row of ``differences: (..., n)`` along ``axis``: the sum of the mid-ranks of ``|d|`` where
     ``d > 0`` (scipy's signed-rank statistic, ``_wilcoxon_statistic``); returns ``(...)``."""
+    from scipy import stats as sps
+
     ranks = sps.rankdata(np.abs(differences), axis=axis)
     return np.sum((differences > 0) * ranks, axis=axis)
 
@@ -112,6 +119,8 @@ def signed_rank_p_from_sums(r_plus: int, r_minus: int) -> float:
         if rank <= remaining:
             signs[rank - 1] = -1.0
             remaining -= rank
+    from scipy import stats as sps
+
     return float(sps.wilcoxon(signs * np.arange(1, n + 1), method="exact").pvalue)
 
 
@@ -176,6 +185,8 @@ def friedman(table: pd.DataFrame) -> Friedman:
     if k < 3 or n < 2:
         note = f"not computed: needs at least 3 methods and 2 complete cases, has {k} and {n}"
         return Friedman(math.nan, math.nan, max(k - 1, 0), n, average_ranks, excluded, note)
+    from scipy import stats as sps
+
     result = sps.friedmanchisquare(*(complete[c].to_numpy() for c in complete.columns))
     note = f"{k} methods on {n} complete cases"
     if excluded:

@@ -47,17 +47,12 @@ import scipy.linalg
 import torch
 
 from kinematics.robot import ANGLE
+from kinematics.roles import BASE, COMBINED, DEPENDENT, ROLES, UNIDENTIFIABLE  # noqa: F401  (its names)
 
 QR_TOLERANCE = 1e-8
 """Relative tolerance on ``|R_kk| / |R_00|`` for the numerical rank (FIGAROH's default ``tol_qr``)."""
 COEFFICIENT_TOLERANCE = 1e-6
 """A scaled combination coefficient ``|β_ij|`` below this is zero (dropped from the combination)."""
-
-BASE, COMBINED, DEPENDENT, UNIDENTIFIABLE = "base", "base (combination)", "combination", "unidentifiable"
-ROLES = (BASE, COMBINED, DEPENDENT, UNIDENTIFIABLE)
-"""``base``: estimable alone; ``base (combination)``: estimable, but its value stands for a combination
-with dependent parameters; ``combination``: enters only through a base parameter's combination;
-``unidentifiable``: no effect on the measurements at all."""
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,9 @@ hard-wired to six joints.
 Parameter vector (DESIGN.md, paper eq. 7): ``δa1..δan, δd1..δdn, δα1..δαn,
 δθ1..δθn`` followed, for the cable model, by the absolute encoder-port
 position ``PEx, PEy, PEz`` in the base frame. Lengths in mm, angles in radians.
+
+The module imports without torch (the methods that make tensors import it), so that a report built where torch
+is not loaded (a figure worker, :mod:`bench.processes`) reads the names, kinds and bounds of the parameters.
 """
 
 from __future__ import annotations
@@ -17,9 +20,12 @@ import math
 import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import tomli_w
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 try:
     import tomllib
@@ -72,9 +78,11 @@ class DHTable:
         """``q: (N, n)`` joint angles → ``(n, N)`` the DH ``θ = q + offset``, joint-major."""
         return (q + self.nominal(q.dtype)[3]).T
 
-    def nominal(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-        """Returns the nominal table as a ``(4, n)`` tensor, rows ``a, d, α, θ-offset``."""
-        return torch.tensor([self.a, self.d, self.alpha, self.theta_offset], dtype=dtype)
+    def nominal(self, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """Returns the nominal table as a ``(4, n)`` tensor (float64 unless ``dtype``), rows ``a, d, α, θ-offset``."""
+        import torch
+
+        return torch.tensor([self.a, self.d, self.alpha, self.theta_offset], dtype=dtype or torch.float64)
 
     @classmethod
     def from_degrees(cls, name: str, a, d, alpha_deg, theta_offset_deg) -> DHTable:
@@ -311,10 +319,14 @@ class ParameterLayout:
 
     def kind_mask(self, kind: str) -> torch.Tensor:
         """``(p,)`` bool mask of the parameters of one kind."""
+        import torch
+
         return torch.tensor([k == kind for k in self.kinds])
 
     def x0(self, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """``(p,)`` start: zero DH deviation and the given (pre-fitted) anchor."""
+        import torch
+
         x = torch.zeros(self.size, dtype=torch.float64)
         if self.with_anchor:
             if anchor is None:
@@ -324,6 +336,8 @@ class ParameterLayout:
 
     def bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(p,), (p,)`` lower and upper bounds around ``center`` (usually x0)."""
+        import torch
+
         by_kind = {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}
         half = torch.tensor([by_kind[k] for k in self.kinds[: self.n_base]] + [w for _, _, w in self.extra],
                             dtype=torch.float64)
@@ -340,5 +354,7 @@ class ParameterLayout:
     def _angle_scale(self, factor: float, dtype: torch.dtype) -> torch.Tensor:
         """``(p,)``: ``factor`` on angles, 1 elsewhere, in ``dtype`` (a float32 factor would
         cost 1e-8 relative on every angle)."""
+        import torch
+
         one = torch.ones(self.size, dtype=dtype)
         return torch.where(self.kind_mask(ANGLE), torch.tensor(factor, dtype=dtype), one)

@@ -6,8 +6,9 @@ as :mod:`optimizers.status`, does not import torch: ``from optimizers import Pro
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from kinematics.exports import lazy_exports
 
 if TYPE_CHECKING:
     from optimizers.cascade import Cascade
@@ -18,17 +19,18 @@ if TYPE_CHECKING:
         Problem,
         Progress,
         Result,
-        StopRule,
     )
     from optimizers.registry import available, describe, lookup, paper_methods, register
     from optimizers.spec import make, parse_methods, spec_name
     from optimizers.status import CONVERGED, FAILED, MAX_ITER, STALLED
+    from optimizers.stop import StopRule
 
 _WHERE = {
     "Cascade": "optimizers.cascade",
     **dict.fromkeys(("CONVERGED", "FAILED", "MAX_ITER", "STALLED"), "optimizers.status"),
-    **dict.fromkeys(("EvaluationCounts", "Optimizer", "ParameterMask", "Problem", "Progress", "Result", "StopRule"),
+    **dict.fromkeys(("EvaluationCounts", "Optimizer", "ParameterMask", "Problem", "Progress", "Result"),
                     "optimizers.problem"),
+    "StopRule": "optimizers.stop",
     **dict.fromkeys(("available", "describe", "lookup", "paper_methods", "register"), "optimizers.registry"),
     **dict.fromkeys(("make", "parse_methods", "spec_name"), "optimizers.spec"),
 }
@@ -59,13 +61,4 @@ __all__ = [
 """The same names as :data:`_WHERE`, spelled out for static tools (a test checks that they agree)."""
 
 
-def __getattr__(name: str) -> Any:
-    if name not in _WHERE:
-        raise AttributeError(f"module 'optimizers' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_WHERE[name]), name)
-    globals()[name] = value  # once: later lookups do not come here
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE, globals(), __all__)

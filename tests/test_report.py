@@ -240,8 +240,34 @@ def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path)
         assert (run_dir / name).read_bytes() == (built / name).read_bytes(), name
 
 
+def test_figure_workers_write_the_report_the_main_process_would(built, tmp_path):
+    """What ``calbench table`` does for a run of 60 cells or more: the workers write the tables and report.md
+    (bench.report.write_report, handed out first) beside the figures, byte for byte what build_report writes in
+    one process, in processes without torch; :meth:`FigureWorkers.finished` says so, and says not for a folder
+    that was not handed out. Importing the report and the tables imports neither torch nor, for the tables,
+    scipy.stats (the main process of ``calbench table`` then never does)."""
+    import subprocess
+    import sys
+
+    from bench.processes import FigureWorkers
+
+    run_dir = tmp_path / "run_small"
+    shutil.copytree(FIXTURE, run_dir)
+    with FigureWorkers() as workers:
+        workers.start(FigureWorkers.MIN_CELLS)
+        workers.submit(run_dir, True, report=("amlm-bipso", None))
+        assert workers.finished(run_dir, True) and not workers.finished(tmp_path / "other", True)
+        assert workers.pool is not None
+        assert workers.pool.submit(eval, "'torch' in __import__('sys').modules").result() is False
+    for name in [*(f"{stem}.{ext}" for stem in figures.RUN_FIGURES for ext in ("png", "svg")), *OUTPUTS]:
+        assert (run_dir / name).read_bytes() == (built / name).read_bytes(), name
+    check = ("import sys; import bench.tables; tables = 'scipy.stats' in sys.modules; import bench.report; "
+             "print(tables, 'torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.split() == [
+        "False", "False"]
+
 def test_a_broken_figure_worker_costs_no_figure(tmp_path):
-    """Workers that died before the run ends: every figure is drawn in the main process instead."""
+    """Workers that died before the run ends: the report and every figure are written by the main process instead."""
     from bench.processes import FigureWorkers
 
     run_dir = tmp_path / "run_small"
@@ -253,7 +279,10 @@ def test_a_broken_figure_worker_costs_no_figure(tmp_path):
         for process in list(pool._processes.values()):
             process.kill()
             process.join()
+        workers.submit(run_dir, True, report=("amlm-bipso", None))  # calbench table's hand-out
+        assert not workers.finished(run_dir, True)  # so the main process writes them (calbench table's derive)
         build_report(run_dir, workers=workers)
+    assert (run_dir / "report.md").stat().st_size > 0
     for stem in figures.RUN_FIGURES:
         assert (run_dir / f"{stem}.png").stat().st_size > 0 and (run_dir / f"{stem}.svg").stat().st_size > 0
 

@@ -550,21 +550,3 @@ def test_filters_update_one_coordinate_of_a_position_model_at_a_time():
         assert outcome.status != "failed", outcome.message
         assert float(model.residuals(outcome.result.x[None]).square().mean().sqrt()) < 1e-3, spec
 
-
-def test_the_package_exports_what_it_lists_and_loads_it_on_first_use():
-    """``kinematics`` loads its names lazily (PEP 562, as ``optimizers``): each of ``__all__`` resolves to the object
-    its module defines, an unknown name is an AttributeError, and the torch-free modules the report reads
-    (``kinematics.robot``, ``kinematics.roles``) import no torch (a fresh interpreter)."""
-    import importlib
-    import subprocess
-    import sys
-
-    import kinematics
-
-    assert set(kinematics.__all__) == set(kinematics._WHERE)
-    for name in kinematics.__all__:
-        assert getattr(kinematics, name) is getattr(importlib.import_module(kinematics._WHERE[name]), name)
-    with pytest.raises(AttributeError, match="no attribute 'Nothing'"):
-        kinematics.Nothing  # noqa: B018
-    check = "import sys, kinematics.robot, kinematics.roles; print('torch' in sys.modules)"
-    assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "False"

@@ -108,19 +108,20 @@ def test_settings_convert_ints_for_floats():
     assert make("bipso:chord=particle").chord == "particle"
 
 
-def test_the_package_exports_what_it_lists_and_loads_it_on_first_use():
-    """``optimizers`` loads its names lazily (PEP 562): each of ``__all__`` resolves to the object its module
-    defines, an unknown name is an AttributeError, and importing the torch-free ``optimizers.status`` imports no
-    torch (a fresh interpreter)."""
+@pytest.mark.parametrize("package, torch_free", [("optimizers", "optimizers.status, optimizers.stop"),
+                                                 ("kinematics", "kinematics.robot, kinematics.roles")])
+def test_the_package_exports_what_it_lists_and_loads_it_on_first_use(package, torch_free):
+    """``optimizers`` and ``kinematics`` load their names lazily (PEP 562, :mod:`kinematics.exports`): each of
+    ``__all__`` resolves to the object its module defines, an unknown name is an AttributeError, and importing the
+    torch-free modules (those a report in a figure worker reads) imports no torch (a fresh interpreter)."""
     import importlib
     import subprocess
 
-    import optimizers
-
-    assert set(optimizers.__all__) == set(optimizers._WHERE)
-    for name in optimizers.__all__:
-        assert getattr(optimizers, name) is getattr(importlib.import_module(optimizers._WHERE[name]), name)
+    module = importlib.import_module(package)
+    assert set(module.__all__) == set(module._WHERE)
+    for name in module.__all__:
+        assert getattr(module, name) is getattr(importlib.import_module(module._WHERE[name]), name)
     with pytest.raises(AttributeError, match="no attribute 'Nothing'"):
-        optimizers.Nothing  # noqa: B018
-    check = "import sys, optimizers.status; print('torch' in sys.modules)"
+        module.Nothing  # noqa: B018
+    check = f"import sys, {torch_free}; print('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "False"

@@ -549,4 +549,3 @@ def test_filters_update_one_coordinate_of_a_position_model_at_a_time():
         outcome = run_one(make(spec), problem.fresh(), StopRule.relative(rtol=1e-6, window=5, max_iter=200), 0)
         assert outcome.status != "failed", outcome.message
         assert float(model.residuals(outcome.result.x[None]).square().mean().sqrt()) < 1e-3, spec
-

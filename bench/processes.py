@@ -224,9 +224,9 @@ class FigureWorkers:
     def submit(self, run_dir: Path, log_y: bool, report: tuple[str, str | None] | None = None) -> dict[str, Future]:
         """One task per figure (:data:`LONGEST_FIRST`), by name; none when the workers were not started. With
         ``report`` (Table 7's reference method and Table 5's method), a task that writes the tables and
-        ``report.md`` (:func:`bench.report.write_report`) goes first, the longest. Handed out once per folder and
-        axis: a second call (the report's, after ``calbench table`` handed them out as soon as the raw files were
-        written) returns the same figure tasks."""
+        ``report.md`` (:func:`bench.report.write_report`, 0.5 s on RobotCali-new) goes first. Handed out once per
+        folder and axis: a second call (the report's, after ``calbench table`` handed them out as soon as the raw
+        files were written) returns the same figure tasks."""
         if not self.wanted:
             return {}
         if self.drawing is not None and self.drawing[0] == (Path(run_dir), log_y):

@@ -121,9 +121,10 @@ def start_server() -> None:
 
 @dataclass(frozen=True)
 class ByName:
-    """The function ``name`` of the module ``module``, called in a worker: pickled as the two names, so that a task
-    makes the worker import that module and not the module that submitted it (``bench.report`` imports torch, which
-    a figure worker of the fork server does not have, :data:`PRELOAD`)."""
+    """The function ``name`` of the module ``module``, called in a worker: pickled as the two names, so that the
+    process that submits the task need not import that module to name it (the main process of ``calbench table``
+    imports neither ``bench.figures``, matplotlib, nor ``bench.report``, scipy.stats; the workers have them,
+    :data:`PRELOAD`)."""
 
     module: str
     name: str

@@ -134,19 +134,19 @@ class CellStore:
     def count(self, plan: Plan) -> int:
         return sum(self.done(*cell) for cell in plan.cells)
 
-    def discard_unreadable(self, plan: Plan) -> list[Path]:
-        """Removes the checkpoints of ``plan`` that do not read back (what a crash of the machine may leave,
-        :class:`CellStore`), so that they are computed again; returns them."""
-        discarded = []
+    def read_back(self, plan: Plan) -> tuple[list[Cell], list[Path]]:
+        """The checkpointed cells of ``plan`` that read back, and the checkpoints that do not (what a crash of the
+        machine may leave, :class:`CellStore`), which are removed so that their cells are computed again."""
+        cells, discarded = [], []
         for cell in plan.cells:
             if self.done(*cell):
                 try:
-                    self.get(*cell)
+                    cells.append(self.get(*cell))
                 except RunFolderError:
                     path = self.path(*cell)
                     path.unlink()
                     discarded.append(path)
-        return discarded
+        return cells, discarded
 
 
 @dataclass(frozen=True)
@@ -220,9 +220,14 @@ class RunFolder:
         self.lock_path = self.target.parent / f".{self.target.name}.lock"
         self.store = CellStore(self.staging / CELLS)
         self._lock: int | None = None
-        self.resumed_cells = 0
+        self.resumed: list[Cell] = []  # the cells a resume read back, taken as they are at the commit
         self.discarded: list[Path] = []  # unreadable checkpoints a resume computes again
         self.already_complete = False
+
+    @property
+    def resumed_cells(self) -> int:
+        """How many cells a resume found done."""
+        return len(self.resumed)
 
     def __enter__(self) -> RunFolder:
         return self
@@ -258,8 +263,7 @@ class RunFolder:
             if resume:
                 self._check_resumable(plan)
                 if (self.staging / CELLS).is_dir():
-                    self.discarded = self.store.discard_unreadable(plan)
-                self.resumed_cells = self.store.count(plan)
+                    self.resumed, self.discarded = self.store.read_back(plan)
             elif force:
                 shutil.rmtree(self.staging)
             else:
@@ -314,13 +318,14 @@ class RunFolder:
         ``on_raw(staging)`` hears of the raw files as soon as they are written, before they are validated (to
         start drawing figures from them: a folder that fails validation is never swapped in). ``computed``: the
         cells this process computed or received since the run started, which are their checkpoints' content (JSON
-        keeps every double) and are taken as they are instead of read back; the others (a resumed run's) are read from
-        their checkpoints."""
+        keeps every double) and are taken as they are instead of read back, as are those a resume read back when the
+        folder was opened; any other is read from its checkpoint."""
         missing = [cell for cell in plan.cells if not self.store.done(*cell)]
         if missing:
             raise RunFolderError(f"{len(missing)} cells are not computed yet (first: {missing[0][1]} case "
                                  f"{missing[0][0]}); --resume computes them")
-        known = {(cell.record.case, cell.record.method, cell.record.stop_rule): cell for cell in computed}
+        known = {(cell.record.case, cell.record.method, cell.record.stop_rule): cell
+                 for cell in (*self.resumed, *computed)}
         cells = [known[cell] if cell in known else self.store.get(*cell) for cell in plan.cells]
         write_raw(self.staging, cells, env)
         if on_raw is not None:

@@ -23,9 +23,10 @@ class BuildWithLibraries(build_py):
         assert spec is not None and spec.loader is not None
         native_build = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(native_build)  # the standard library only: no torch in the build environment
-        base = ROOT if getattr(self, "editable_mode", False) else Path(self.build_lib)
+        editable = getattr(self, "editable_mode", False)
+        base = ROOT if editable else Path(self.build_lib)
         notes = native_build.prebuild(ROOT, base / "kinematics" / "_prebuilt")
-        if getattr(self, "editable_mode", False):
+        if editable:
             notes += native_build.compile_bytecode(ROOT, sorted({name.split(".")[0] for name in self.packages}))
         for line in notes:
             print(line)

@@ -7,10 +7,13 @@ nominal model; that start is the ``before`` row. Each method runs on each case f
 that start, with the same seeded generator per case for every method (common random
 numbers, so paired tests compare methods, not seeds).
 
-The unit of work is a *cell*: one method (or the ``before`` baseline) on one case. Each
-cell is built from scratch (:func:`setup_case` per cell: fresh data, start and bounds),
-run through :func:`optimizers.run.run_one` (isolation, time and memory limits, checked
-result) and returned as a typed :class:`~bench.records.Cell`; a :class:`CellSink` may
+The unit of work is a *cell*: one method (or the ``before`` baseline) on one case under one
+stop rule. Each cell is built from scratch (:func:`setup_case` per cell: fresh data, start and
+bounds), run through :func:`optimizers.run.run_one` (isolation, time and memory limits, checked
+result) and returned as a typed :class:`~bench.records.Cell`. An anytime method (its search does
+not depend on the rule, :data:`~optimizers.problem.ANYTIME`) has its cells of every rule of a case
+from one run and one setup (:func:`optimizers.run.run_rules`), the same records but for the wall
+times; that saves the runs under the rules that stop it earlier. a :class:`CellSink` may
 store each cell the moment it is finished (the run folder's checkpoints,
 :mod:`bench.rundir`), and cells already stored are not computed again (``--resume``).
 The records of a cell depend only on the data, the protocol, the case and the spec,
@@ -52,7 +55,8 @@ from kinematics.identifiability import model_identifiability
 from kinematics.measurement import BASE_FRAME
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
-from optimizers.run import CellLimits, Outcome, run_one
+from optimizers.problem import ANYTIME
+from optimizers.run import CellLimits, Outcome, run_one, run_rules
 
 
 @dataclass(frozen=True)
@@ -252,17 +256,32 @@ def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
 
     The record is labelled with the spec as given (stripped), so ``lm`` and ``lm:mu0=1`` stay apart;
     ``paper_id`` is set when the spec is a paper method with its default settings."""
+    return method_cells(dataset, case, spec, protocol, limits, (protocol.stop if stop is None else stop,))[0]
+
+
+def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, limits: CellLimits,
+                 stops: tuple[StopRule, ...]) -> list[Cell]:
+    """The cells of one method on one case under each of ``stops``, labelled as :func:`method_cell` labels
+    them. One run serves every rule when the method is anytime (:func:`optimizers.run.run_rules`); its cells
+    share that run's setup. Otherwise each cell is :func:`method_cell`'s, from a setup of its own."""
     method = spec.strip()
-    stop = protocol.stop if stop is None else stop
     try:
         optimizer = make(spec)  # the CLI checks specs before the run; a library caller may not
     except (ValueError, KeyError, TypeError) as err:
-        return Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
-                                  EvaluationCounts()))
+        return [Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
+                                   EvaluationCounts())) for stop in stops]
     paper_id = _paper_id(method, optimizer)
-    setup = setup_case(dataset, case, protocol.params, protocol.model)
-    outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case), limits)
-    return outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
+    if len(stops) > 1 and ANYTIME in optimizer.capabilities:
+        setup = setup_case(dataset, case, protocol.params, protocol.model)
+        outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case), limits)
+        return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
+                for stop, outcome in zip(stops, outcomes)]
+    cells = []
+    for stop in stops:
+        setup = setup_case(dataset, case, protocol.params, protocol.model)
+        outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case), limits)
+        cells.append(outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome))
+    return cells
 
 
 def _paper_id(method: str, optimizer: object) -> str:
@@ -329,32 +348,67 @@ class CellSink(TypingProtocol):
 
 
 def case_work(methods: list[str], protocol: Protocol, stops: tuple[StopRule, ...]) -> list[tuple[str, StopRule]]:
-    """The cells of one case under ``stops``, in the order they are computed: ``(method, rule)``, the ``before``
+    """The cells of one case under ``stops``, in the order of the records: ``(method, rule)``, the ``before``
     cell first (only with the primary rule), then every method (as given) under each rule in turn."""
     work = [(BEFORE, protocol.stop)] if protocol.stop in stops else []
     return work + [(method, stop) for stop in stops for method in methods]
+
+
+def case_runs(methods: list[str], protocol: Protocol,
+              stops: tuple[StopRule, ...]) -> list[tuple[str, tuple[StopRule, ...]]]:
+    """The runs that compute the cells of one case whose rule is one of ``stops`` (of the protocol's), in the
+    order they are computed: ``(method, rules)``. As :func:`case_work`, except that an anytime method
+    (:data:`~optimizers.problem.ANYTIME`) runs once for all of the protocol's rules, under the primary one:
+    with ``stops`` that hold it, else not at all. ``before`` keeps to the primary rule."""
+    shared = {method for method in methods if len(protocol.stops) > 1 and _anytime(method)}
+    runs: list[tuple[str, tuple[StopRule, ...]]] = []
+    for method, stop in case_work(methods, protocol, stops):
+        if method not in shared:
+            runs.append((method, (stop,)))
+        elif stop == protocol.stop:
+            runs.append((method, protocol.stops))
+    return runs
+
+
+def _anytime(spec: str) -> bool:
+    """Whether the method of ``spec`` is anytime (False for a spec that does not build: its cells fail)."""
+    try:
+        return ANYTIME in make(spec).capabilities
+    except (ValueError, KeyError, TypeError):
+        return False
 
 
 def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol, limits: CellLimits,
                sink: CellSink | None = None, on_step: Callable[[str, int], None] | None = None,
                stops: tuple[StopRule, ...] | None = None) -> list[Cell]:
     """The ``before`` cell and every method's cell under every stop rule of one case that ``sink``
-    does not hold yet (each handed to ``sink`` as soon as it is finished). ``stops``: only the cells of these
-    rules (default: every rule of the protocol), and the ``before`` cell only with the primary rule."""
+    does not hold yet (each handed to ``sink`` as soon as its run is finished), in :func:`case_work`'s order.
+    ``stops``: only the runs of these rules (default: every rule of the protocol; :func:`case_runs`: an
+    anytime method's cells of every rule come with the primary rule's), and the ``before`` cell only with the
+    primary rule."""
     cells = []
-    for method, stop in case_work(methods, protocol, protocol.stops if stops is None else stops):
-        if sink is not None and sink.done(case.index, method.strip(), stop.rule):
+    for method, rules in case_runs(methods, protocol, protocol.stops if stops is None else stops):
+        rules = tuple(stop for stop in rules if sink is None or not sink.done(case.index, method.strip(), stop.rule))
+        if not rules:
             continue
         if method == BEFORE:
-            cell = before_cell(dataset, case, protocol)
+            run = [before_cell(dataset, case, protocol)]
         else:
-            cell = method_cell(dataset, case, method, protocol, limits, stop)
-        if sink is not None:
-            sink.put(cell)
-        cells.append(cell)
-        if on_step is not None and method != BEFORE:
-            on_step(method, case.index)
-    return cells
+            run = method_cells(dataset, case, method, protocol, limits, rules)
+        for cell in run:
+            if sink is not None:
+                sink.put(cell)
+            cells.append(cell)
+            if on_step is not None and method != BEFORE:
+                on_step(method, case.index)
+    return in_record_order(cells, methods, protocol)
+
+
+def in_record_order(cells: list[Cell], methods: list[str], protocol: Protocol) -> list[Cell]:
+    """``cells`` in the order of the records: case by case, in :func:`case_work`'s order within a case."""
+    work = case_work(methods, protocol, protocol.stops)
+    place = {(method.strip(), stop.rule): index for index, (method, stop) in enumerate(work)}
+    return sorted(cells, key=lambda cell: (cell.record.case, place[cell.record.method, cell.record.stop_rule]))
 
 
 def _worker_start(threads: int, parent: int) -> None:
@@ -382,7 +436,8 @@ class _CaseRun:
 
     def cells(self, task: _CaseTask) -> list[tuple[str, str]]:
         """``(method, rule)`` of a task's cells, in the order they are computed, keyed as the sink keys them."""
-        return [(method.strip(), stop.rule) for method, stop in case_work(self.methods, self.protocol, (task.stop,))]
+        return [(method.strip(), stop.rule) for method, rules in case_runs(self.methods, self.protocol, (task.stop,))
+                for stop in rules]
 
 
 _CASE_RUN: _CaseRun | None = None
@@ -391,7 +446,8 @@ _CASE_RUN: _CaseRun | None = None
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so the parent can key its tasks
 class _CaseTask:
-    """What a worker process computes as one task: the cells of one case (its index) under one stop rule."""
+    """What a worker process computes as one task: the runs of one case (its index) under one stop rule
+    (:func:`case_runs`: with the primary rule, an anytime method's run for every rule)."""
 
     case: int
     stop: StopRule
@@ -421,10 +477,11 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     ``on_started()`` is called once the cells have started: before the first with one job, with ``jobs > 1`` once
     the worker processes run (so that a thread it starts does not keep them from being forked).
 
-    ``jobs > 1`` runs each case's cells of each stop rule as one task in that many worker processes (each with
-    this process's torch thread count; :func:`bench.processes.run_pooled`); the records are the same as with one
-    job, except for the wall times. Workers ignore SIGINT (the parent stops them) and die with the parent. Plug-ins
-    registered at run time (not through an entry point or an importable module) are not seen by the workers.
+    ``jobs > 1`` runs each case's runs of each stop rule (:func:`case_runs`) as one task in that many worker
+    processes (each with this process's torch thread count; :func:`bench.processes.run_pooled`); the records are
+    the same as with one job, except for the wall times. Workers ignore SIGINT (the parent stops them) and die
+    with the parent. Plug-ins registered at run time (not through an entry point or an importable module) are not
+    seen by the workers.
 
     A worker that dies (a segfault, ``os._exit``, the out-of-memory killer) loses no finished cell: its cells are
     in ``sink`` as soon as each is done. A task that kills its worker even when run alone is blamed on its first
@@ -474,4 +531,4 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     handed_out = sorted(tasks, key=lambda task: protocol.stops.index(task.stop))  # stable: case order within
     run_pooled(_case_in_worker, handed_out, jobs, cell_context, done, crashed, initializer=_case_worker_start,
                initargs=(torch.get_num_threads(), os.getpid(), run), on_started=on_started)
-    return [cell for task in tasks for cell in computed[task]]
+    return in_record_order([cell for task in tasks for cell in computed[task]], methods, protocol)

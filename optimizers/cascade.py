@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.problem import FAILED, Optimizer, Problem, Result, StopRule
+from optimizers.problem import ANYTIME, FAILED, Optimizer, Problem, Result, StopRule
 
 
 @dataclass(frozen=True)
@@ -43,10 +43,11 @@ class Cascade:
     @property
     def capabilities(self) -> frozenset[str]:
         """Stochastic if either stage is; exact if the second stage is (a stage that declares
-        none has none)."""
+        none has none); never anytime, since the stages split the stop rule's budget
+        (:data:`~optimizers.problem.ANYTIME`)."""
         first: frozenset[str] = getattr(self.first, "capabilities", frozenset())
         second: frozenset[str] = getattr(self.second, "capabilities", frozenset())
-        return ((first | second) - {"exact"}) | (second & {"exact"})
+        return ((first | second) - {"exact", ANYTIME}) | (second & {"exact"})
 
     def stage_rules(self, stop: StopRule) -> tuple[StopRule, StopRule]:
         """Each stage's rule: ``round(split · max_iter)`` iterations (at least one each) and, under

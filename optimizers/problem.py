@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field, replace
 from typing import Protocol, runtime_checkable
 
@@ -287,6 +289,54 @@ class Result:
     times: tuple[float, ...] = ()
 
 
+ANYTIME = "anytime"
+"""The capability of a method whose search does not depend on the stop rule: the rule only decides when it stops
+(it reads the rule only through its one :class:`Progress`, and returns :meth:`Progress.result` as it is). A run
+under one rule is then the first iterations of a run under a rule that stops later, so one run serves every stop
+rule of a case (:func:`optimizers.run.run_rules`; COCO's anytime view of a run). The conformance kit checks the
+claim against runs under each rule alone. A two-stage method is never anytime: its stages split the rule's budget."""
+
+
+class SharedRun:
+    """One run of an :data:`ANYTIME` method serving several stop rules, ``rules[0]`` the one ``minimize`` is given
+    (set up around the call by :func:`optimizers.run.run_rules`, through :func:`sharing`).
+
+    The first :class:`Progress` the method makes for ``rules[0]`` joins the run (``progress``): it applies every
+    rule and lets the method go on until each has stopped it. A rule that stops it while another still runs gets
+    its result as it stands then (:attr:`Progress.results`), with the clock and the problem's counters at that
+    moment (``early``: rule index → ``(time.perf_counter(), counts)``). A second Progress, or one made for another
+    rule, spoils the run (``spoiled``): the caller then runs the rules one by one.
+    """
+
+    def __init__(self, rules: tuple[StopRule, ...]) -> None:
+        self.rules = rules
+        self.progress: Progress | None = None
+        self.spoiled = False
+        self.early: dict[int, tuple[float, EvaluationCounts]] = {}
+
+    def join(self, progress: Progress, stop: StopRule) -> tuple[StopRule, ...]:
+        """The rules ``progress`` applies: every rule of the run for its first Progress, else ``stop`` alone."""
+        if self.progress is None and not self.spoiled and stop == self.rules[0]:
+            self.progress = progress
+            return self.rules
+        self.spoiled = True
+        return (stop,)
+
+
+_SHARED_RUN: ContextVar[SharedRun | None] = ContextVar("calbench_shared_run", default=None)
+
+
+@contextmanager
+def sharing(rules: tuple[StopRule, ...]) -> Iterator[SharedRun]:
+    """A :class:`SharedRun` of ``rules`` for the Progress made inside the block (in this thread or task)."""
+    shared = SharedRun(rules)
+    token = _SHARED_RUN.set(shared)
+    try:
+        yield shared
+    finally:
+        _SHARED_RUN.reset(token)
+
+
 class Progress:
     """Records a method's best-so-far parameters per iteration and applies the stop rule.
 
@@ -297,11 +347,23 @@ class Progress:
     iterations by design may measure the fall over a longer window (``patience``; the
     larger of it and the stop rule's applies). :meth:`result` builds the ``Result``
     (evaluation counts since this object was made, so stages sharing a problem count apart).
+
+    Inside a :class:`SharedRun` (an :data:`ANYTIME` method run for several rules at once) it applies each of the
+    run's ``rules`` and returns True only once all have stopped the method; ``results`` holds each rule's
+    ``Result`` (index of ``rules``), kept as it stood when that rule stopped the method, or built by
+    :meth:`result` for the rules that end the run. :meth:`result` returns the one of ``rules[0]``, the rule the
+    method was given; alone, that is the only rule.
     """
 
     def __init__(self, problem: Problem, stop: StopRule, x0: Tensor, loss0: float | None = None,
                  patience: int | None = None) -> None:
         self.problem, self.stop, self.patience = problem, stop, max(stop.patience, patience or 1)
+        self._own_patience = patience
+        self._shared = _SHARED_RUN.get()
+        self.rules = (stop,) if self._shared is None else self._shared.join(self, stop)
+        self._running = list(range(len(self.rules)))  # the rules that have not stopped the method yet
+        self._ending: dict[int, tuple[str, str]] = {}  # the rules that stopped it at its last record: status, message
+        self.results: dict[int, Result] = {}
         self._start_counts = replace(problem.counts)
         self._started = time.perf_counter()
         if loss0 is None:
@@ -346,24 +408,35 @@ class Progress:
         self.criteria.append(self.losses[-1] if criterion is None else float(criterion))
         self.costs.append(self._spent())
         self.times.append(time.perf_counter() - self._started)
-        reason = self.stop.reason(self.criteria, self.patience, self.costs[-1])
-        if reason is not None:
-            self.finish(reason, self._describe(reason))
-            return True
-        return False
+        stopping = {}
+        for index in self._running:
+            reason = self.rules[index].reason(self.criteria, self._own_patience, self.costs[-1])
+            if reason is not None:
+                stopping[index] = (reason, self._describe(reason, self.rules[index]))
+        if not stopping:
+            return False
+        self._running = [index for index in self._running if index not in stopping]
+        if self._running:  # these rules stop the method here while others run on: their results as they are now
+            assert self._shared is not None
+            for index, (status, message) in stopping.items():
+                self.results[index] = self._result(status, message)
+                self._shared.early[index] = (time.perf_counter(), replace(self.problem.counts))
+            return False
+        self._ending = stopping
+        self.finish(*next(iter(stopping.values())))
+        return True
 
     def _spent(self) -> int:
         """Pose evaluations since this object was made (:attr:`EvaluationCounts.cost`)."""
         return self.problem.counts.cost - self._start_counts.cost
 
-    def _describe(self, reason: str) -> str:
-        stop = self.stop
+    def _describe(self, reason: str, stop: StopRule) -> str:
         if reason == CONVERGED:
             what = "objective" if self.criteria[1:] == self.losses[1:] else "stop criterion"
             if stop.rule == RELATIVE:
                 return (f"{what} fell by less than {stop.rtol:g} of itself over {stop.window} iterations at "
                         f"iteration {self.iteration}")
-            return (f"{what} fell by less than {stop.tol:g} mm² over {self.patience} "
+            return (f"{what} fell by less than {stop.tol:g} mm² over {max(stop.patience, self._own_patience or 1)} "
                     f"iteration(s) at iteration {self.iteration}")
         if stop.rule == BUDGET and self.iteration < stop.max_iter:
             return f"spent {self._spent():,} of its {stop.budget:,} pose evaluations at iteration {self.iteration}"
@@ -374,9 +447,18 @@ class Progress:
             self.status, self.message = status, message
 
     def result(self) -> Result:
+        """The result under the method's rule (``rules[0]``); also builds those of the other rules still open."""
         if self.status is None:
             self.finish(MAX_ITER, f"stopped after {self.iteration} iterations")
         assert self.status is not None
+        for index in self._running:  # the method stopped itself (or failed) before these rules stopped it
+            self.results[index] = self._result(self.status, self.message)
+        for index, (status, message) in self._ending.items():
+            self.results[index] = self._result(status, message)
+        return self.results[0]
+
+    def _result(self, status: str, message: str) -> Result:
+        """The Result as it stands now, with ``status`` and ``message``."""
         counts = self.problem.counts
         return Result(
             x=self.best_x,
@@ -385,8 +467,8 @@ class Progress:
             iterations=self.iteration,
             residual_evals=counts.residuals - self._start_counts.residuals,
             jacobian_evals=counts.jacobians - self._start_counts.jacobians,
-            status=self.status,
-            message=self.message,
+            status=status,
+            message=message,
             stages=(self.iteration,),
             costs=tuple(self.costs),
             times=tuple(self.times),

@@ -1,8 +1,9 @@
 """Running one method on one problem: isolated, limited, and its result checked.
 
-:func:`run_one` is the one place where a method is called. The harness (every cell of
-a run), ``calbench peers`` (our side), ``calbench calibrate`` and the conformance kit
-all go through it, so a plug-in is treated the same everywhere:
+:func:`run_one` is the one place where a method is called (:func:`run_rules`, one call for
+several stop rules, goes through the same steps). The harness (every cell of a run),
+``calbench peers`` (our side), ``calbench calibrate`` and the conformance kit all go
+through it, so a plug-in is treated the same everywhere:
 
 - **Isolation.** The method gets :meth:`Problem.fresh` (fresh copies of ``x0`` and
   the bounds, fresh counters) and a generator seeded for the cell; what it does to them
@@ -39,7 +40,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from optimizers.problem import EvaluationCounts, Optimizer, Problem, Result, StopRule
+from optimizers.problem import ANYTIME, EvaluationCounts, Optimizer, Problem, Result, StopRule, sharing
 from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
 
 
@@ -96,21 +97,78 @@ def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
     seeded by ``seed``; never raises, except :class:`RunInterrupted`."""
     isolated = problem.fresh()
     start = time.perf_counter()
+    ended, result = _minimize(optimizer, isolated, stop, seed, limits, start)
+    if ended is not None:
+        return ended
+    return _checked(result, problem, stop, time.perf_counter() - start, isolated.counts)
+
+
+def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
+              limits: CellLimits = CellLimits()) -> list[Outcome]:
+    """:func:`run_one` under each of ``stops``: one run serves them all when the method is
+    :data:`~optimizers.problem.ANYTIME` (:func:`one_run_for_rules`), else a run per rule."""
+    shared = one_run_for_rules(optimizer, problem, stops, seed, limits) if len(stops) > 1 else None
+    return shared if shared is not None else [run_one(optimizer, problem, stop, seed, limits) for stop in stops]
+
+
+def one_run_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
+                      limits: CellLimits = CellLimits()) -> list[Outcome] | None:
+    """The outcome under each of ``stops`` from one run of an :data:`~optimizers.problem.ANYTIME` method, or
+    ``None`` when the method is not one or the run could not serve every rule (a second
+    :class:`~optimizers.problem.Progress`, none, or a result other than :meth:`Progress.result`; the caller
+    then runs the rules one by one).
+
+    The method is given ``stops[0]`` and runs until every rule has stopped it (:class:`SharedRun`). A rule
+    that stopped it earlier has the outcome of that moment: its result then, the seconds from the start of
+    ``minimize`` to it and the counters then, which is what a run under that rule alone records (its
+    search is the same, the kit checks it), apart from the wall time. A run that raises or runs out of time
+    keeps the outcomes of the rules that had stopped it; the others get the failure. ``limits`` apply to
+    the whole run."""
+    if ANYTIME not in getattr(optimizer, "capabilities", frozenset()):
+        return None
+    isolated = problem.fresh()
+    with sharing(stops) as shared:
+        start = time.perf_counter()
+        ended, result = _minimize(optimizer, isolated, stops[0], seed, limits, start)
+        seconds = time.perf_counter() - start
+    progress = shared.progress
+    if shared.spoiled or progress is None or (ended is None and result is not progress.results.get(0)):
+        return None
+    outcomes = []
+    for index, stop in enumerate(stops):
+        if index in shared.early:
+            at, counts = shared.early[index]
+            outcomes.append(_checked(progress.results[index], problem, stop, at - start, counts))
+        elif ended is not None:
+            outcomes.append(ended)
+        else:
+            outcomes.append(_checked(progress.results[index], problem, stop, seconds, isolated.counts))
+    return outcomes
+
+
+def _minimize(optimizer: Optimizer, isolated: Problem, stop: StopRule, seed: int, limits: CellLimits,
+              start: float) -> tuple[Outcome, None] | tuple[None, object]:
+    """``minimize`` on ``isolated`` within ``limits``: ``(None, what it returned)``, or the outcome of a raise or
+    a timeout (its seconds from ``start``) and ``None``."""
     try:
         with _time_limit(limits.timeout), _memory_limit(limits.memory_bytes):
-            result = optimizer.minimize(isolated, isolated.x0, stop, seeded_generator(seed))
+            return None, optimizer.minimize(isolated, isolated.x0, stop, seeded_generator(seed))
     except RunInterrupted:
         raise
     except CellTimeout:
         return Outcome(TIMEOUT, f"stopped after the cell time limit of {limits.timeout:g} s (--timeout)",
-                       time.perf_counter() - start, isolated.counts)
+                       time.perf_counter() - start, isolated.counts), None
     except BaseException as err:  # noqa: BLE001 - a plug-in's SystemExit or KeyboardInterrupt is its failure
-        return Outcome(FAILED, _describe_failure(err, limits), time.perf_counter() - start, isolated.counts)
-    seconds = time.perf_counter() - start
+        return Outcome(FAILED, _describe_failure(err, limits), time.perf_counter() - start, isolated.counts), None
+
+
+def _checked(result: object, problem: Problem, stop: StopRule, seconds: float, counts: EvaluationCounts) -> Outcome:
+    """The outcome of ``result`` under ``stop`` after :func:`check_result` (``problem``: the cell's own)."""
     status, message = check_result(result, problem, stop)
     if status == FAILED:
-        return Outcome(FAILED, message, seconds, isolated.counts)
-    return Outcome(status, message, seconds, isolated.counts, result)
+        return Outcome(FAILED, message, seconds, counts)
+    assert isinstance(result, Result)
+    return Outcome(status, message, seconds, counts, result)
 
 
 def check_result(result: object, problem: Problem, stop: StopRule) -> tuple[str, str]:

@@ -8,9 +8,10 @@ Use it from a plug-in's own tests (as botorch's test mixins)::
         spec = "my-method"          # a registered name or a spec such as "lm>bipso"
 
 Checks skip by declared capability, never by name: seeded determinism for every
-method, different seeds giving different runs only for ``"stochastic"`` ones, and
+method, different seeds giving different runs only for ``"stochastic"`` ones,
 exact recovery only for ``"exact"`` ones (the rest must still cut the error by the
-``recovery_factor`` of the class).
+``recovery_factor`` of the class), and one run serving every stop rule only for
+``"anytime"`` ones.
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ from kinematics.robot import IRB120
 from kinematics.simulate import random_joint_angles, random_truth, simulate_cable_lengths
 from kinematics.truth import truth_reference
 from optimizers import make
-from optimizers.problem import STATUSES, ParameterMask, Problem, StopRule
-from optimizers.run import check_result, run_one
+from optimizers.problem import ANYTIME, STATUSES, ParameterMask, Problem, StopRule
+from optimizers.run import Outcome, check_result, one_run_for_rules, run_one
 
 # Wider than RobotCali's ranges, so the noise-free problem is well conditioned.
 WIDE_RANGES_DEG = ((-150, 150), (-60, 80), (-120, 60), (-150, 150), (-110, 110), (-180, 180))
@@ -56,6 +57,21 @@ def first_stage_alone(cascade, problem: Problem, stop: StopRule):
     rule, _ = cascade.stage_rules(stop)
     return cascade.first.minimize(problem.fresh(), problem.x0, rule,
                                   torch.Generator().manual_seed(0))
+
+
+def outcome_differences(shared: Outcome, alone: Outcome) -> list[str]:
+    """What differs between two outcomes of a rule, bar the wall times: status, message, counters, and the
+    result's parameters, traces, counts and stages (names of the fields that differ, empty when none does)."""
+    fields = [name for name in ("status", "message", "counts") if getattr(shared, name) != getattr(alone, name)]
+    if (shared.result is None) != (alone.result is None):
+        return [*fields, "result"]
+    if shared.result is not None and alone.result is not None:
+        a, b = shared.result, alone.result
+        fields += [name for name in ("x", "trace", "loss_trace") if not torch.equal(getattr(a, name), getattr(b, name))]
+        fields += [name for name in ("iterations", "residual_evals", "jacobian_evals", "status", "message", "stages",
+                                     "costs") if getattr(a, name) != getattr(b, name)]
+        fields += ["times"] if len(a.times) != len(b.times) else []
+    return fields
 
 
 def rmse(model: CableModel, x: torch.Tensor) -> float:
@@ -193,6 +209,22 @@ class ConformanceChecks:
         metrics = reference.metrics(result.x)
         assert metrics["pos_err_aligned_mm"] < 1e-2, metrics
         assert metrics["param_err_ident_length_mm"] < 1e-2 and metrics["param_err_ident_angle_deg"] < 1e-3, metrics
+
+    def test_one_run_serves_every_stop_rule(self, optimizer, case):
+        """An ``anytime`` method's search does not depend on the stop rule: one run for the bench's three rules
+        (:func:`optimizers.run.one_run_for_rules`) gives each rule what a run under it alone gives, bar the wall
+        times, and the rules stop it at different iterations here (else the check would prove nothing)."""
+        if ANYTIME not in optimizer.capabilities:
+            pytest.skip("method does not declare the 'anytime' capability")
+        problem = case[0]
+        stops = (self.stop, StopRule.relative(), StopRule.fixed_budget(budget=20_000))
+        shared = one_run_for_rules(optimizer, problem, stops, seed=0)
+        assert shared is not None, ("an anytime method makes one Progress, for the rule it is given, and returns "
+                                    "its result() as it is")
+        alone = [run_one(optimizer, problem, stop, seed=0) for stop in stops]
+        for stop, one, other in zip(stops, shared, alone):
+            assert outcome_differences(one, other) == [], f"under the {stop.rule} rule"
+        assert len({outcome.result.iterations for outcome in alone if outcome.result is not None}) > 1
 
     def test_runs_on_a_masked_problem(self, optimizer, case):
         """A method sees a reduced problem (``--fix``, ``--params base``) through the same interface:

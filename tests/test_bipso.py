@@ -116,7 +116,7 @@ def test_interpolated_candidates_are_the_per_dimension_curves_clipped_to_the_bou
 
 def test_registered_as_m8_with_table3_settings():
     cls = lookup("bipso")
-    assert cls.paper_id == "M8" and cls.capabilities == frozenset({"stochastic"})
+    assert cls.paper_id == "M8" and cls.capabilities == frozenset({"stochastic", "anytime"})
     s = make("bipso")
     settings = (s.inertia, s.cognitive, s.social, s.swarm_size, s.interpolated_points, s.degree)
     assert settings == (0.8, 1.2, 1.5, 100, 100, 3)

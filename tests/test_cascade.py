@@ -57,6 +57,7 @@ def test_split_and_capabilities():
         Cascade(FixedSteps(1), FixedSteps(1), split=1.0)
     assert make("lm>bipso").capabilities == {"stochastic"}  # exact only if the second stage is
     assert make("bipso>lm").capabilities == {"stochastic", "exact"}
+    assert "anytime" in make("pso").capabilities and make("pso>bipso").capabilities == {"stochastic"}  # stages split
 
 
 def test_failed_first_stage_stops_the_cascade(problem):

@@ -21,7 +21,7 @@ def quadratic_problem(target: torch.Tensor) -> Problem:
 
 def test_registered_as_m3():
     cls = lookup("pso")
-    assert cls.paper_id == "M3" and cls.capabilities == frozenset({"stochastic"})
+    assert cls.paper_id == "M3" and cls.capabilities == frozenset({"stochastic", "anytime"})
     settings = make("pso")
     assert (settings.swarm_size, settings.inertia, settings.cognitive, settings.social) == (100, 0.8, 1.2, 1.5)
 

@@ -11,7 +11,7 @@ from optimizers.registry import register
 from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
 
 
-@register("bas", capabilities={"stochastic"})
+@register("bas", capabilities={"stochastic", "anytime"})
 @dataclass(frozen=True)
 class BeetleAntennaeSearch:
     """Beetle antennae search of Jiang & Li (2017), elitist, optionally several directions at once.

@@ -31,7 +31,7 @@ def interpolated_candidates(problem: Problem, swarm: torch.Tensor, count: int, d
     return problem.clip(resample(swarm.T, count, degree, uniform_share, distances).T)  # (M, p)
 
 
-@register("bipso", paper_id="M8", capabilities={"stochastic"})
+@register("bipso", paper_id="M8", capabilities={"stochastic", "anytime"})
 @dataclass(frozen=True)
 class BSplinePSO(ParticleSwarm):
     """B-spline interpolated PSO (BIPSO), paper eq. 14–31 and Table 3 lines 13–30.

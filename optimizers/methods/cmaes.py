@@ -144,7 +144,7 @@ def cma_update(state: CMAState, constants: CMAConstants, selected: torch.Tensor)
     return CMAState(mean, sigma, cov, basis, eigenvalues.sqrt(), path_sigma, path_c, generation)
 
 
-@register("icmaes", capabilities={"stochastic"})
+@register("icmaes", capabilities={"stochastic", "anytime"})
 @dataclass(frozen=True)
 class ImprovedCMAES:
     """Improved CMA-ES: Hansen's default CMA-ES, scaled coordinates, elitist by injection, bounded by repair.

@@ -64,7 +64,7 @@ def filter_pass(
     return x, cov
 
 
-@register("ekf", paper_id="M1")
+@register("ekf", paper_id="M1", capabilities={"anytime"})
 @dataclass(frozen=True)
 class ExtendedKalmanFilter:
     """Extended Kalman filter over the parameter vector (M1), one cable length per update.

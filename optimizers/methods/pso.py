@@ -101,7 +101,7 @@ def update_global_best(candidates: torch.Tensor, losses: torch.Tensor, best: tor
     return best, best_loss
 
 
-@register("pso", paper_id="M3", capabilities={"stochastic"})
+@register("pso", paper_id="M3", capabilities={"stochastic", "anytime"})
 @dataclass(frozen=True)
 class ParticleSwarm:
     """Standard global-best PSO, paper eq. 14–18 (inertia, cognitive and social terms).

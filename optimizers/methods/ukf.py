@@ -354,7 +354,7 @@ def _native_posterior(points: torch.Tensor, predicted: torch.Tensor, weights: Si
     return _c_posterior(points, predicted, weights, noise_variance, lower, upper)
 
 
-@register("ukf", capabilities={"exact"})
+@register("ukf", capabilities={"exact", "anytime"})
 @dataclass(frozen=True)
 class UnscentedKalmanFilter:
     """Unscented Kalman filter over the parameter vector (scaled sigma points, α=1e-3, β=2, κ=0).

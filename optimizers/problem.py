@@ -353,6 +353,10 @@ class Progress:
     ``Result`` (index of ``rules``), kept as it stood when that rule stopped the method, or built by
     :meth:`result` for the rules that end the run. :meth:`result` returns the one of ``rules[0]``, the rule the
     method was given; alone, that is the only rule.
+
+    ``annotate``: what a method may set to complete each ``Result`` as it is built from the method's state of that
+    moment (LM's note of the stationarity of its point: a function that reads the method's current Jacobian and
+    residuals), so that a rule's result stopped early carries the note of its own point.
     """
 
     def __init__(self, problem: Problem, stop: StopRule, x0: Tensor, loss0: float | None = None,
@@ -375,6 +379,7 @@ class Progress:
         self.times: list[float] = [time.perf_counter() - self._started]
         self.status: str | None = None
         self.message = ""
+        self.annotate: Callable[[Result], Result] | None = None
 
     def start_criterion(self, value: float) -> None:
         """The stop criterion's value at the start (population methods; before the first record)."""
@@ -460,7 +465,7 @@ class Progress:
     def _result(self, status: str, message: str) -> Result:
         """The Result as it stands now, with ``status`` and ``message``."""
         counts = self.problem.counts
-        return Result(
+        result = Result(
             x=self.best_x,
             trace=torch.stack(self.xs),
             loss_trace=torch.tensor(self.losses, dtype=torch.float64),
@@ -473,6 +478,7 @@ class Progress:
             costs=tuple(self.costs),
             times=tuple(self.times),
         )
+        return result if self.annotate is None else self.annotate(result)
 
 
 def _all_finite(x: Tensor) -> bool:

@@ -31,7 +31,7 @@ def momentum_step(gamma: float, previous_step: torch.Tensor, lm_step: torch.Tens
     return gamma * previous_step + (1.0 - gamma) * lm_step
 
 
-@register("amlm", paper_id="M7", capabilities={"exact"})
+@register("amlm", paper_id="M7", capabilities={"exact", "anytime"})
 @dataclass(frozen=True)
 class AdaptiveMomentumLM:
     """Levenberg–Marquardt with adaptive momentum (AMLM), paper eq. 9–13, μ=5, α=0.6, γmax=0.95.
@@ -81,6 +81,7 @@ class AdaptiveMomentumLM:
         loss = float(r.square().mean())
         progress = Progress(problem, stop, x, loss)
         jac = problem.jacobian(x[None])[0]  # (m, p)
+        progress.annotate = lambda result: with_stationarity(result, problem, jac, r)  # at the current jac, r
         mu, nu = self.mu0, 2.0
         previous_step, previous_loss = torch.zeros_like(x), loss  # Δx_0 = 0, x_{−1} = x_0
         while True:
@@ -105,4 +106,4 @@ class AdaptiveMomentumLM:
             jac = problem.jacobian(x[None])[0]
             if progress.record(x, loss):
                 break
-        return with_stationarity(progress.result(), problem, jac, r)
+        return progress.result()

@@ -11,7 +11,7 @@ from optimizers.problem import STALLED, Problem, Progress, Result, StopRule
 from optimizers.registry import register
 
 
-@register("lm", paper_id="M2", capabilities={"exact"})
+@register("lm", paper_id="M2", capabilities={"exact", "anytime"})
 @dataclass(frozen=True)
 class LevenbergMarquardt:
     """Levenberg–Marquardt, paper eq. 9, damping adapted by the gain ratio (Nielsen).
@@ -48,6 +48,7 @@ class LevenbergMarquardt:
         r = problem.residuals(x[None])[0]  # (m,)
         progress = Progress(problem, stop, x, float(r.square().mean()))
         jac = problem.jacobian(x[None])[0]  # (m, p)
+        progress.annotate = lambda result: with_stationarity(result, problem, jac, r)  # at the current jac, r
         mu, nu = self.mu0, 2.0
         while True:
             for _ in range(self.max_retries):
@@ -62,4 +63,4 @@ class LevenbergMarquardt:
             jac = problem.jacobian(x[None])[0]
             if progress.record(x, float(r.square().mean())):
                 break
-        return with_stationarity(progress.result(), problem, jac, r)
+        return progress.result()

@@ -11,7 +11,7 @@ from optimizers.problem import STALLED, Problem, Progress, Result, StopRule
 from optimizers.registry import register
 
 
-@register("vslm", capabilities={"exact"})
+@register("vslm", capabilities={"exact", "anytime"})
 @dataclass(frozen=True)
 class VariableStepLM:
     """Levenberg–Marquardt with a variable step size: a batched line search along the LM step.
@@ -65,6 +65,7 @@ class VariableStepLM:
         r = problem.residuals(x[None])[0]  # (m,)
         progress = Progress(problem, stop, x, float(r.square().mean()))
         jac = problem.jacobian(x[None])[0]  # (m, p)
+        progress.annotate = lambda result: with_stationarity(result, problem, jac, r)  # at the current jac, r
         mu, nu = self.mu0, 2.0
         while True:
             sq = r.square().sum()
@@ -88,4 +89,4 @@ class VariableStepLM:
             jac = problem.jacobian(x[None])[0]
             if progress.record(x, float(r.square().mean())):
                 break
-        return with_stationarity(progress.result(), problem, jac, r)
+        return progress.result()

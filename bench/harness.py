@@ -13,7 +13,8 @@ bounds), run through :func:`optimizers.run.run_one` (isolation, time and memory 
 result) and returned as a typed :class:`~bench.records.Cell`. An anytime method (its search does
 not depend on the rule, :data:`~optimizers.problem.ANYTIME`) has its cells of every rule of a case
 from one run and one setup (:func:`optimizers.run.run_rules`), the same records but for the wall
-times; that saves the runs under the rules that stop it earlier. a :class:`CellSink` may
+times; that saves the runs under the rules that stop it earlier. A two-stage method whose first
+stage is anytime shares that stage's run the same way. a :class:`CellSink` may
 store each cell the moment it is finished (the run folder's checkpoints,
 :mod:`bench.rundir`), and cells already stored are not computed again (``--resume``).
 The records of a cell depend only on the data, the protocol, the case and the spec,
@@ -55,8 +56,7 @@ from kinematics.identifiability import model_identifiability
 from kinematics.measurement import BASE_FRAME
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
-from optimizers.problem import ANYTIME
-from optimizers.run import CellLimits, Outcome, run_one, run_rules
+from optimizers.run import CellLimits, Outcome, run_one, run_rules, shares_runs
 
 
 @dataclass(frozen=True)
@@ -262,8 +262,9 @@ def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
 def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, limits: CellLimits,
                  stops: tuple[StopRule, ...]) -> list[Cell]:
     """The cells of one method on one case under each of ``stops``, labelled as :func:`method_cell` labels
-    them. One run serves every rule when the method is anytime (:func:`optimizers.run.run_rules`); its cells
-    share that run's setup. Otherwise each cell is :func:`method_cell`'s, from a setup of its own."""
+    them. One run serves every rule when the method is anytime, one run of its first stage when it is a
+    two-stage method whose first stage is (:func:`optimizers.run.run_rules`); its cells share that run's
+    setup. Otherwise each cell is :func:`method_cell`'s, from a setup of its own."""
     method = spec.strip()
     try:
         optimizer = make(spec)  # the CLI checks specs before the run; a library caller may not
@@ -271,7 +272,7 @@ def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, li
         return [Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
                                    EvaluationCounts())) for stop in stops]
     paper_id = _paper_id(method, optimizer)
-    if len(stops) > 1 and ANYTIME in optimizer.capabilities:
+    if len(stops) > 1 and shares_runs(optimizer):
         setup = setup_case(dataset, case, protocol.params, protocol.model)
         outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case), limits)
         return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
@@ -357,10 +358,11 @@ def case_work(methods: list[str], protocol: Protocol, stops: tuple[StopRule, ...
 def case_runs(methods: list[str], protocol: Protocol,
               stops: tuple[StopRule, ...]) -> list[tuple[str, tuple[StopRule, ...]]]:
     """The runs that compute the cells of one case whose rule is one of ``stops`` (of the protocol's), in the
-    order they are computed: ``(method, rules)``. As :func:`case_work`, except that an anytime method
-    (:data:`~optimizers.problem.ANYTIME`) runs once for all of the protocol's rules, under the primary one:
-    with ``stops`` that hold it, else not at all. ``before`` keeps to the primary rule."""
-    shared = {method for method in methods if len(protocol.stops) > 1 and _anytime(method)}
+    order they are computed: ``(method, rules)``. As :func:`case_work`, except that a method whose rules one
+    run may serve (:func:`optimizers.run.shares_runs`: anytime, or two-stage with an anytime first stage) runs
+    once for all of the protocol's rules, under the primary one: with ``stops`` that hold it, else not at all.
+    ``before`` keeps to the primary rule."""
+    shared = {method for method in methods if len(protocol.stops) > 1 and _shares_runs(method)}
     runs: list[tuple[str, tuple[StopRule, ...]]] = []
     for method, stop in case_work(methods, protocol, stops):
         if method not in shared:
@@ -370,10 +372,11 @@ def case_runs(methods: list[str], protocol: Protocol,
     return runs
 
 
-def _anytime(spec: str) -> bool:
-    """Whether the method of ``spec`` is anytime (False for a spec that does not build: its cells fail)."""
+def _shares_runs(spec: str) -> bool:
+    """:func:`optimizers.run.shares_runs` of the method of ``spec`` (False for a spec that does not build: its
+    cells fail)."""
     try:
-        return ANYTIME in make(spec).capabilities
+        return shares_runs(make(spec))
     except (ValueError, KeyError, TypeError):
         return False
 
@@ -386,22 +389,29 @@ def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Proto
     ``stops``: only the runs of these rules (default: every rule of the protocol; :func:`case_runs`: an
     anytime method's cells of every rule come with the primary rule's), and the ``before`` cell only with the
     primary rule."""
-    cells = []
-    for method, rules in case_runs(methods, protocol, protocol.stops if stops is None else stops):
-        rules = tuple(stop for stop in rules if sink is None or not sink.done(case.index, method.strip(), stop.rule))
-        if not rules:
-            continue
-        if method == BEFORE:
-            run = [before_cell(dataset, case, protocol)]
-        else:
-            run = method_cells(dataset, case, method, protocol, limits, rules)
-        for cell in run:
-            if sink is not None:
-                sink.put(cell)
-            cells.append(cell)
-            if on_step is not None and method != BEFORE:
-                on_step(method, case.index)
+    cells = [cell for method, rules in case_runs(methods, protocol, protocol.stops if stops is None else stops)
+             for cell in run_cells(dataset, case, method, rules, protocol, limits, sink, on_step)]
     return in_record_order(cells, methods, protocol)
+
+
+def run_cells(dataset: Dataset, case: Case, method: str, rules: tuple[StopRule, ...], protocol: Protocol,
+              limits: CellLimits, sink: CellSink | None = None,
+              on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
+    """The cells of one run of :func:`case_runs` (``method`` or ``before`` under ``rules``) that ``sink`` does not
+    hold yet, each handed to ``sink`` once the run is done."""
+    rules = tuple(stop for stop in rules if sink is None or not sink.done(case.index, method.strip(), stop.rule))
+    if not rules:
+        return []
+    if method == BEFORE:
+        cells = [before_cell(dataset, case, protocol)]
+    else:
+        cells = method_cells(dataset, case, method, protocol, limits, rules)
+    for cell in cells:
+        if sink is not None:
+            sink.put(cell)
+        if on_step is not None and method != BEFORE:
+            on_step(method, case.index)
+    return cells
 
 
 def in_record_order(cells: list[Cell], methods: list[str], protocol: Protocol) -> list[Cell]:
@@ -436,8 +446,7 @@ class _CaseRun:
 
     def cells(self, task: _CaseTask) -> list[tuple[str, str]]:
         """``(method, rule)`` of a task's cells, in the order they are computed, keyed as the sink keys them."""
-        return [(method.strip(), stop.rule) for method, rules in case_runs(self.methods, self.protocol, (task.stop,))
-                for stop in rules]
+        return [(task.method.strip(), stop.rule) for stop in task.rules]
 
 
 _CASE_RUN: _CaseRun | None = None
@@ -446,11 +455,12 @@ _CASE_RUN: _CaseRun | None = None
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so the parent can key its tasks
 class _CaseTask:
-    """What a worker process computes as one task: the runs of one case (its index) under one stop rule
-    (:func:`case_runs`: with the primary rule, an anytime method's run for every rule)."""
+    """What a worker process computes as one task: one run of :func:`case_runs` of one case (its index): the
+    ``before`` cell, a method under one rule, or a method under every rule one run serves."""
 
     case: int
-    stop: StopRule
+    method: str
+    rules: tuple[StopRule, ...]
 
 
 def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
@@ -463,8 +473,7 @@ def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
 def _case_in_worker(task: _CaseTask) -> list[Cell]:
     run = _CASE_RUN
     assert run is not None, "a case task outside a case worker"
-    return case_cells(run.dataset, run.cases[task.case], run.methods, run.protocol, run.limits, run.sink,
-                      stops=(task.stop,))
+    return run_cells(run.dataset, run.cases[task.case], task.method, task.rules, run.protocol, run.limits, run.sink)
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -477,7 +486,7 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     ``on_started()`` is called once the cells have started: before the first with one job, with ``jobs > 1`` once
     the worker processes run (so that a thread it starts does not keep them from being forked).
 
-    ``jobs > 1`` runs each case's runs of each stop rule (:func:`case_runs`) as one task in that many worker
+    ``jobs > 1`` runs each run of each case (:func:`case_runs`) as one task in that many worker
     processes (each with this process's torch thread count; :func:`bench.processes.run_pooled`); the records are
     the same as with one job, except for the wall times. Workers ignore SIGINT (the parent stops them) and die
     with the parent. Plug-ins registered at run time (not through an entry point or an importable module) are not
@@ -503,8 +512,10 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     from bench.processes import cell_context, run_pooled
 
     run = _CaseRun(dataset, cases, methods, protocol, limits, sink)
-    # one task per case and stop rule (a case's rules are of unequal length: smaller tasks even out the workers)
-    tasks = [_CaseTask(case.index, stop) for case in cases for stop in protocol.stops]
+    # one task per run (a method on a case, under one rule or under all that one run serves): small tasks, handed
+    # out case by case, so that the last ones are short and the workers end together
+    tasks = [_CaseTask(case.index, method, rules) for case in cases
+             for method, rules in case_runs(methods, protocol, protocol.stops)]
     to_compute = {task: [(method, rule) for method, rule in run.cells(task) if not sink.done(task.case, method, rule)]
                   for task in tasks}
     computed: dict[_CaseTask, list[Cell]] = {}
@@ -526,9 +537,6 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
         sink.put(worker_died_cell(task.case, *culprit))
         return True
 
-    # handed out stop rule by stop rule, so that the last tasks are of one rule and about one length and the
-    # workers end together (case by case, one worker idled while another ran the last case's long rule)
-    handed_out = sorted(tasks, key=lambda task: protocol.stops.index(task.stop))  # stable: case order within
-    run_pooled(_case_in_worker, handed_out, jobs, cell_context, done, crashed, initializer=_case_worker_start,
+    run_pooled(_case_in_worker, tasks, jobs, cell_context, done, crashed, initializer=_case_worker_start,
                initargs=(torch.get_num_threads(), os.getpid(), run), on_started=on_started)
     return in_record_order([cell for task in tasks for cell in computed[task]], methods, protocol)

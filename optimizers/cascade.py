@@ -65,6 +65,11 @@ class Cascade:
         if first.status == FAILED:
             return first
         second = self.second.minimize(problem, first.x, second_rule, generator)
+        return self.join(first, second)
+
+    @staticmethod
+    def join(first: Result, second: Result) -> Result:
+        """The two-stage result of a first stage's ``first`` and the second stage's ``second``, run from its best."""
         return Result(
             x=second.x,
             trace=torch.cat([first.trace, second.trace[1:]]),

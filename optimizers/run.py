@@ -36,7 +36,7 @@ import time
 import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -97,7 +97,7 @@ def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
     seeded by ``seed``; never raises, except :class:`RunInterrupted`."""
     isolated = problem.fresh()
     start = time.perf_counter()
-    ended, result = _minimize(optimizer, isolated, stop, seed, limits, start)
+    ended, result = _minimize(optimizer, isolated, isolated.x0, stop, seeded_generator(seed), limits, start)
     if ended is not None:
         return ended
     return _checked(result, problem, stop, time.perf_counter() - start, isolated.counts)
@@ -106,9 +106,23 @@ def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
 def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
               limits: CellLimits = CellLimits()) -> list[Outcome]:
     """:func:`run_one` under each of ``stops``: one run serves them all when the method is
-    :data:`~optimizers.problem.ANYTIME` (:func:`one_run_for_rules`), else a run per rule."""
-    shared = one_run_for_rules(optimizer, problem, stops, seed, limits) if len(stops) > 1 else None
+    :data:`~optimizers.problem.ANYTIME` (:func:`one_run_for_rules`), one run of the first stage when it is a
+    two-stage method whose first stage is (:func:`one_first_stage_for_rules`), else a run per rule."""
+    shared = None
+    if len(stops) > 1:
+        shared = (one_run_for_rules(optimizer, problem, stops, seed, limits)
+                  or one_first_stage_for_rules(optimizer, problem, stops, seed, limits))
     return shared if shared is not None else [run_one(optimizer, problem, stop, seed, limits) for stop in stops]
+
+
+def shares_runs(optimizer: Optimizer) -> bool:
+    """Whether :func:`run_rules` may serve several stop rules with one run of ``optimizer`` (an
+    :data:`~optimizers.problem.ANYTIME` method, or a two-stage one whose first stage is; the run itself
+    tells whether it could)."""
+    from optimizers.cascade import Cascade
+
+    method = optimizer.first if isinstance(optimizer, Cascade) else optimizer
+    return ANYTIME in getattr(method, "capabilities", frozenset())
 
 
 def one_run_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
@@ -126,33 +140,108 @@ def one_run_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopR
     the whole run."""
     if ANYTIME not in getattr(optimizer, "capabilities", frozenset()):
         return None
-    isolated = problem.fresh()
+    stopped = _shared_run(optimizer, problem.fresh(), stops, seeded_generator(seed), limits)
+    if stopped is None:
+        return None
+    return [rule.ended or _checked(rule.result, problem, stop, rule.seconds, rule.counts)
+            for stop, rule in zip(stops, stopped)]
+
+
+def one_first_stage_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
+                              limits: CellLimits = CellLimits()) -> list[Outcome] | None:
+    """The outcome under each of ``stops`` of a two-stage method (:class:`~optimizers.cascade.Cascade`) whose
+    first stage is :data:`~optimizers.problem.ANYTIME` and draws nothing from the generator, or ``None`` when it
+    is not such a method or that run could not serve every rule.
+
+    The first stage runs once for each rule's share of the budget (:meth:`Cascade.stage_rules`,
+    :func:`one_run_for_rules`'s way); each rule's second stage then starts where that rule's first stage stopped,
+    on a copy of the problem whose counters are those of that moment, with a generator in the state the first
+    stage left it in (the seeded one: a first stage that drew from it makes this ``None``). Its seconds are its
+    first stage's plus its second stage's, each within what is left of ``limits.timeout``. So each rule gets the
+    outcome of the two-stage method run under it alone, bar the wall times."""
+    from optimizers.cascade import Cascade
+
+    if not isinstance(optimizer, Cascade) or ANYTIME not in getattr(optimizer.first, "capabilities", frozenset()):
+        return None
+    stage_rules = [optimizer.stage_rules(stop) for stop in stops]
+    generator = seeded_generator(seed)
+    untouched = generator.get_state()
+    stopped = _shared_run(optimizer.first, problem.fresh(), tuple(first for first, _ in stage_rules), generator,
+                          limits)
+    if stopped is None or not torch.equal(generator.get_state(), untouched):
+        return None
+    outcomes = []
+    for stop, (_, second_rule), first in zip(stops, stage_rules, stopped):
+        if first.ended is not None:
+            outcomes.append(first.ended)
+            continue
+        assert isinstance(first.result, Result)  # a Progress's
+        if first.result.status == FAILED:  # the cascade hands over no failed first stage
+            outcomes.append(_checked(first.result, problem, stop, first.seconds, first.counts))
+            continue
+        isolated = replace(problem.fresh(), counts=replace(first.counts))
+        second_generator = torch.Generator().set_state(untouched)
+        start = time.perf_counter() - first.seconds  # the clock of a run whose first stage just ended
+        ended, second = _minimize(optimizer.second, isolated, first.result.x, second_rule, second_generator, limits,
+                                  start)
+        if ended is not None:
+            outcomes.append(ended)
+            continue
+        try:
+            joined: object = optimizer.join(first.result, second)  # type: ignore[arg-type]  # checked below
+        except Exception as err:  # noqa: BLE001 - a second stage's malformed result, as the cascade would raise
+            outcomes.append(Outcome(FAILED, _describe_failure(err, limits), time.perf_counter() - start,
+                                    isolated.counts))
+            continue
+        outcomes.append(_checked(joined, problem, stop, time.perf_counter() - start, isolated.counts))
+    return outcomes
+
+
+@dataclass(frozen=True)
+class _Stopped:
+    """Where one rule of a shared run left the method: its result then (``None`` after a raise or a timeout,
+    whose outcome is ``ended``), the seconds from the start of ``minimize`` and the counters then."""
+
+    result: object
+    seconds: float
+    counts: EvaluationCounts
+    ended: Outcome | None = None
+
+
+def _shared_run(optimizer: Optimizer, isolated: Problem, stops: tuple[StopRule, ...], generator: torch.Generator,
+                limits: CellLimits) -> list[_Stopped] | None:
+    """One run of ``optimizer`` on ``isolated`` from its ``x0`` for every rule of ``stops``
+    (:func:`one_run_for_rules`); ``None`` where it could not serve them all."""
     with sharing(stops) as shared:
         start = time.perf_counter()
-        ended, result = _minimize(optimizer, isolated, stops[0], seed, limits, start)
+        ended, result = _minimize(optimizer, isolated, isolated.x0, stops[0], generator, limits, start)
         seconds = time.perf_counter() - start
     progress = shared.progress
     if shared.spoiled or progress is None or (ended is None and result is not progress.results.get(0)):
         return None
-    outcomes = []
-    for index, stop in enumerate(stops):
+    stopped = []
+    for index in range(len(stops)):
         if index in shared.early:
             at, counts = shared.early[index]
-            outcomes.append(_checked(progress.results[index], problem, stop, at - start, counts))
+            stopped.append(_Stopped(progress.results[index], at - start, counts))
         elif ended is not None:
-            outcomes.append(ended)
+            stopped.append(_Stopped(None, ended.seconds, ended.counts, ended))
         else:
-            outcomes.append(_checked(progress.results[index], problem, stop, seconds, isolated.counts))
-    return outcomes
+            stopped.append(_Stopped(progress.results[index], seconds, isolated.counts))
+    return stopped
 
 
-def _minimize(optimizer: Optimizer, isolated: Problem, stop: StopRule, seed: int, limits: CellLimits,
-              start: float) -> tuple[Outcome, None] | tuple[None, object]:
-    """``minimize`` on ``isolated`` within ``limits``: ``(None, what it returned)``, or the outcome of a raise or
-    a timeout (its seconds from ``start``) and ``None``."""
+def _minimize(optimizer: Optimizer, isolated: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator,
+              limits: CellLimits, start: float) -> tuple[Outcome, None] | tuple[None, object]:
+    """``minimize`` on ``isolated`` from ``x0`` within ``limits`` (the time limit counted from ``start``):
+    ``(None, what it returned)``, or the outcome of a raise or a timeout (its seconds from ``start``) and
+    ``None``."""
+    timeout = None if limits.timeout is None else limits.timeout - (time.perf_counter() - start)
     try:
-        with _time_limit(limits.timeout), _memory_limit(limits.memory_bytes):
-            return None, optimizer.minimize(isolated, isolated.x0, stop, seeded_generator(seed))
+        if timeout is not None and timeout <= 0:  # a second stage whose first used up the time
+            raise CellTimeout
+        with _time_limit(timeout), _memory_limit(limits.memory_bytes):
+            return None, optimizer.minimize(isolated, x0, stop, generator)
     except RunInterrupted:
         raise
     except CellTimeout:

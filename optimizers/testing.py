@@ -11,7 +11,7 @@ Checks skip by declared capability, never by name: seeded determinism for every
 method, different seeds giving different runs only for ``"stochastic"`` ones,
 exact recovery only for ``"exact"`` ones (the rest must still cut the error by the
 ``recovery_factor`` of the class), and one run serving every stop rule only for
-``"anytime"`` ones.
+``"anytime"`` ones (and two-stage ones whose first stage is).
 """
 
 from __future__ import annotations
@@ -28,7 +28,15 @@ from kinematics.simulate import random_joint_angles, random_truth, simulate_cabl
 from kinematics.truth import truth_reference
 from optimizers import make
 from optimizers.problem import ANYTIME, STATUSES, ParameterMask, Problem, StopRule
-from optimizers.run import Outcome, check_result, one_run_for_rules, run_one
+from optimizers.run import (
+    Outcome,
+    check_result,
+    one_first_stage_for_rules,
+    one_run_for_rules,
+    run_one,
+    run_rules,
+    shares_runs,
+)
 
 # Wider than RobotCali's ranges, so the noise-free problem is well conditioned.
 WIDE_RANGES_DEG = ((-150, 150), (-60, 80), (-120, 60), (-150, 150), (-110, 110), (-180, 180))
@@ -212,17 +220,24 @@ class ConformanceChecks:
 
     def test_one_run_serves_every_stop_rule(self, optimizer, case):
         """An ``anytime`` method's search does not depend on the stop rule: one run for the bench's three rules
-        (:func:`optimizers.run.one_run_for_rules`) gives each rule what a run under it alone gives, bar the wall
-        times, and the rules stop it at different iterations here (else the check would prove nothing)."""
-        if ANYTIME not in optimizer.capabilities:
-            pytest.skip("method does not declare the 'anytime' capability")
+        (:func:`optimizers.run.run_rules`) gives each rule what a run under it alone gives, bar the wall times;
+        so does one run of the anytime first stage of a two-stage method (which must then draw nothing from the
+        generator unless it is ``"stochastic"``). The rules stop it at different iterations here (else the
+        check would prove nothing)."""
+        if not shares_runs(optimizer):
+            pytest.skip("neither anytime nor two-stage with an anytime first stage")
         problem = case[0]
         stops = (self.stop, StopRule.relative(), StopRule.fixed_budget(budget=20_000))
-        shared = one_run_for_rules(optimizer, problem, stops, seed=0)
-        assert shared is not None, ("an anytime method makes one Progress, for the rule it is given, and returns "
-                                    "its result() as it is")
+        if ANYTIME in optimizer.capabilities:
+            shared = one_run_for_rules(optimizer, problem, stops, seed=0)
+            assert shared is not None, ("an anytime method makes one Progress, for the rule it is given, and "
+                                        "returns its result() as it is")
+        else:
+            shared = one_first_stage_for_rules(optimizer, problem, stops, seed=0)
+            assert shared is not None or "stochastic" in optimizer.first.capabilities, (
+                "the first stage drew from the generator without declaring 'stochastic'")
         alone = [run_one(optimizer, problem, stop, seed=0) for stop in stops]
-        for stop, one, other in zip(stops, shared, alone):
+        for stop, one, other in zip(stops, run_rules(optimizer, problem, stops, seed=0), alone):
             assert outcome_differences(one, other) == [], f"under the {stop.rule} rule"
         assert len({outcome.result.iterations for outcome in alone if outcome.result is not None}) > 1
 

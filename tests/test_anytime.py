@@ -180,3 +180,16 @@ def test_the_harness_records_of_a_shared_run_are_those_of_runs_rule_by_rule(tmp_
     assert [(c.record.method, c.record.stop_rule) for c in again] == [("before", "paper"), ("pso", "paper"),
                                                                       ("pso", "budget")]
     assert [_without_times(c) for c in again[1:]] == [_without_times(cells[1]), _without_times(cells[5])]
+
+
+def test_a_first_stage_that_draws_from_the_generator_is_not_shared(problem):
+    """``pso>lm``: PSO is anytime but draws from the generator, so how far it drew by each rule's stop is not
+    known from one run; each rule gets a run of its own, with the outcome of a run under it alone."""
+    from optimizers import make
+    from optimizers.run import one_first_stage_for_rules
+
+    method, stops = make("pso>lm"), (StopRule(max_iter=10), StopRule.relative(max_iter=40))
+    assert one_first_stage_for_rules(method, problem, stops, seed=3) is None
+    assert one_first_stage_for_rules(make("lm>pso"), problem, stops, seed=3) is not None
+    for outcome, stop in zip(run_rules(method, problem, stops, seed=3), stops):
+        assert outcome_differences(outcome, run_one(method, problem, stop, seed=3)) == []

@@ -155,21 +155,26 @@ def test_the_raw_files_of_the_cells_computed_are_those_of_their_checkpoints(tmp_
         assert memory.read_bytes() == checkpoints.read_bytes(), name
 
 
-def test_tasks_are_handed_out_stop_rule_by_stop_rule(monkeypatch):
-    """With jobs, the (case, stop rule) tasks go to the workers rule by rule, so the last ones are of one rule and
-    the workers end together; the cells come back case by case."""
+def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
+    """With jobs, each run is a task (the before cell, a method under one rule, an anytime method under every
+    rule at once), handed out case by case so that the last ones are short; the cells come back in the records'
+    order, as with one job."""
     import bench.processes
 
     handed_out = []
     real = bench.processes.run_pooled
 
     def spy(function, tasks, *args, **kwargs):
-        handed_out.extend((task.case, task.stop.rule) for task in tasks)
+        handed_out.extend((task.case, task.method, tuple(stop.rule for stop in task.rules)) for task in tasks)
         return real(function, tasks, *args, **kwargs)
 
     monkeypatch.setattr(bench.processes, "run_pooled", spy)
     protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(),))
-    cells = run_experiment(synthetic_dataset(), ["lm"], protocol, jobs=2)
-    assert handed_out == [(0, "paper"), (1, "paper"), (0, "relative"), (1, "relative")]
-    assert [(cell.record.case, cell.record.stop_rule) for cell in cells if cell.record.method == "lm"] == [
-        (0, "paper"), (0, "relative"), (1, "paper"), (1, "relative")]
+    cells = run_experiment(synthetic_dataset(), ["lm", "test-nan"], protocol, jobs=2)
+    assert handed_out == [(case, method, rules) for case in (0, 1) for method, rules in (
+        ("before", ("paper",)), ("lm", ("paper", "relative")), ("test-nan", ("paper",)), ("test-nan", ("relative",)))]
+    order = [(cell.record.case, cell.record.method, cell.record.stop_rule) for cell in cells]
+    assert order == [(case, method, rule) for case in (0, 1) for method, rule in (
+        ("before", "paper"), ("lm", "paper"), ("test-nan", "paper"), ("lm", "relative"), ("test-nan", "relative"))]
+    alone = run_experiment(synthetic_dataset(), ["lm", "test-nan"], protocol)
+    assert [(c.record.case, c.record.method, c.record.stop_rule) for c in alone] == order

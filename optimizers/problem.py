@@ -294,7 +294,8 @@ ANYTIME = "anytime"
 (it reads the rule only through its one :class:`Progress`, and returns :meth:`Progress.result` as it is). A run
 under one rule is then the first iterations of a run under a rule that stops later, so one run serves every stop
 rule of a case (:func:`optimizers.run.run_rules`; COCO's anytime view of a run). The conformance kit checks the
-claim against runs under each rule alone. A two-stage method is never anytime: its stages split the rule's budget."""
+claim against runs under each rule alone. A two-stage method is never anytime, since its stages split the rule's
+budget; one whose first stage is shares that stage's run (:func:`optimizers.run.one_first_stage_for_rules`)."""
 
 
 class SharedRun:
@@ -361,8 +362,8 @@ class Progress:
 
     def __init__(self, problem: Problem, stop: StopRule, x0: Tensor, loss0: float | None = None,
                  patience: int | None = None) -> None:
-        self.problem, self.stop, self.patience = problem, stop, max(stop.patience, patience or 1)
-        self._own_patience = patience
+        self.problem, self.stop = problem, stop
+        self._own_patience = patience  # the method's own window, if it declares one (StopRule.reason)
         self._shared = _SHARED_RUN.get()
         self.rules = (stop,) if self._shared is None else self._shared.join(self, stop)
         self._running = list(range(len(self.rules)))  # the rules that have not stopped the method yet

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from optimizers.cascade import Cascade
 from optimizers.problem import ANYTIME, EvaluationCounts, Optimizer, Problem, Result, StopRule, sharing
 from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
 
@@ -119,8 +120,6 @@ def shares_runs(optimizer: Optimizer) -> bool:
     """Whether :func:`run_rules` may serve several stop rules with one run of ``optimizer`` (an
     :data:`~optimizers.problem.ANYTIME` method, or a two-stage one whose first stage is; the run itself
     tells whether it could)."""
-    from optimizers.cascade import Cascade
-
     method = optimizer.first if isinstance(optimizer, Cascade) else optimizer
     return ANYTIME in getattr(method, "capabilities", frozenset())
 
@@ -159,8 +158,6 @@ def one_first_stage_for_rules(optimizer: Optimizer, problem: Problem, stops: tup
     stage left it in (the seeded one: a first stage that drew from it makes this ``None``). Its seconds are its
     first stage's plus its second stage's, each within what is left of ``limits.timeout``. So each rule gets the
     outcome of the two-stage method run under it alone, bar the wall times."""
-    from optimizers.cascade import Cascade
-
     if not isinstance(optimizer, Cascade) or ANYTIME not in getattr(optimizer.first, "capabilities", frozenset()):
         return None
     stage_rules = [optimizer.stage_rules(stop) for stop in stops]

@@ -49,7 +49,7 @@ class MethodRecord:
     stop_rule: str  # the protocol's stop rule the cell ran under (``StopRule.rule``)
     status: str
     message: str
-    seconds: float
+    seconds: float  # wall time of the method up to where this cell's rule stopped it (a run may serve several rules)
     iterations: int
     residual_evals: int
     jacobian_evals: int

@@ -487,7 +487,7 @@ class Tables:
 
 def shared_cores_note(env: dict) -> str:
     """What Table 6's seconds measured, where the run computed several cells at once (``env.json``'s ``jobs``):
-    those cells shared the machine's cores, which makes each one slower than alone (about 17 % with two jobs on
+    those cells shared the machine's cores, which makes each one slower than alone (about 15 % with two jobs on
     two cores); ``""`` for one job."""
     jobs = int(env.get("jobs") or 1)
     if jobs <= 1:

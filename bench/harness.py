@@ -14,7 +14,7 @@ result) and returned as a typed :class:`~bench.records.Cell`. An anytime method 
 not depend on the rule, :data:`~optimizers.problem.ANYTIME`) has its cells of every rule of a case
 from one run and one setup (:func:`optimizers.run.run_rules`), the same records but for the wall
 times; that saves the runs under the rules that stop it earlier. A two-stage method whose first
-stage is anytime shares that stage's run the same way. a :class:`CellSink` may
+stage is anytime shares that stage's run the same way. A :class:`CellSink` may
 store each cell the moment it is finished (the run folder's checkpoints,
 :mod:`bench.rundir`), and cells already stored are not computed again (``--resume``).
 The records of a cell depend only on the data, the protocol, the case and the spec,

@@ -102,7 +102,7 @@ class CellStore:
 
     A checkpoint is written whole or not at all, but not forced to the disk (``durable=False``): a killed or
     interrupted run keeps every finished cell, and a crash of the machine may lose the cells of its last seconds
-    or garble one, which ``--resume`` then computes again (:meth:`discard_unreadable`). The fsync per cell cost
+    or garble one, which ``--resume`` then computes again (:meth:`read_back`). The fsync per cell cost
     0.3–0.7 s of the workers' time in a ``calbench table`` (1–2.5 ms a cell on this machine's disk), for cells of
     about 20 ms each. The raw files and ``run.json``, the result, are forced to the disk."""
 

@@ -442,7 +442,7 @@ class Progress:
             if stop.rule == RELATIVE:
                 return (f"{what} fell by less than {stop.rtol:g} of itself over {stop.window} iterations at "
                         f"iteration {self.iteration}")
-            return (f"{what} fell by less than {stop.tol:g} mm² over {max(stop.patience, self._own_patience or 1)} "
+            return (f"{what} fell by less than {stop.tol:g} mm² over {stop.paper_window(self._own_patience)} "
                     f"iteration(s) at iteration {self.iteration}")
         if stop.rule == BUDGET and self.iteration < stop.max_iter:
             return f"spent {self._spent():,} of its {stop.budget:,} pose evaluations at iteration {self.iteration}"

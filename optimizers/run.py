@@ -142,7 +142,7 @@ def one_run_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopR
     stopped = _shared_run(optimizer, problem.fresh(), stops, seeded_generator(seed), limits)
     if stopped is None:
         return None
-    return [rule.ended or _checked(rule.result, problem, stop, rule.seconds, rule.counts)
+    return [rule.ended if rule.ended is not None else _checked(rule.result, problem, stop, rule.seconds, rule.counts)
             for stop, rule in zip(stops, stopped)]
 
 
@@ -172,7 +172,7 @@ def one_first_stage_for_rules(optimizer: Optimizer, problem: Problem, stops: tup
         if first.ended is not None:
             outcomes.append(first.ended)
             continue
-        assert isinstance(first.result, Result)  # a Progress's
+        assert first.result is not None  # a rule's result, when the run did not end in a failure
         if first.result.status == FAILED:  # the cascade hands over no failed first stage
             outcomes.append(_checked(first.result, problem, stop, first.seconds, first.counts))
             continue
@@ -199,7 +199,7 @@ class _Stopped:
     """Where one rule of a shared run left the method: its result then (``None`` after a raise or a timeout,
     whose outcome is ``ended``), the seconds from the start of ``minimize`` and the counters then."""
 
-    result: object
+    result: Result | None
     seconds: float
     counts: EvaluationCounts
     ended: Outcome | None = None

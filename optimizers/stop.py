@@ -91,13 +91,18 @@ class StopRule:
             stages = [replace(stages[0], budget=spend), replace(stages[1], budget=self.budget - spend)]
         return stages[0], stages[1]
 
+    def paper_window(self, patience: int | None = None) -> int:
+        """The iterations over which the paper rule measures the fall: its own ``patience``, or a method's longer
+        one (``patience``)."""
+        return max(self.patience, patience or 1)
+
     def reason(self, objective: list[float], patience: int | None = None, spent: int = 0) -> str | None:
         """``objective[k]`` is the objective after ``k`` iterations (``[0]`` at the start);
         ``patience``: a method's own longer window, if it declares one (``Progress``; paper
         rule only); ``spent``: the pose evaluations spent so far (budget rule)."""
         k = len(objective) - 1
         if self.rule == PAPER:
-            window = max(self.patience, patience or 1)
+            window = self.paper_window(patience)
             if k >= window and objective[k - window] - objective[k] < self.tol:
                 return CONVERGED
         elif self.rule == RELATIVE:

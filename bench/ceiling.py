@@ -3,30 +3,37 @@
 ``calbench throughput`` times :func:`kinematics.measurement.cable_kernel` against this reference
 on the same data in the same run, and prints the kernel's fraction of it (the speed issue measures
 its goal that way). The C kernel does what the torch kernel does, in one loop: the candidate's
-terms (``a, d, cos α, sin α, cos δθ, sin δθ``, in C from the parameter row, as the default path does) and
-the poses' joint trigonometry are computed once (hoisted, as :class:`kinematics.fk.CandidateTerms` and
-:class:`kinematics.fk.PoseSet` do), each joint's angle by the angle-sum identity, and the flange point pushed
-right to left through the chain (:func:`kinematics.fk.flange_kernel`), then ``||P − P_E|| − L``. One thread;
-per candidate the poses are the innermost, vectorised loop (as the torch kernel's element-wise passes are).
+terms (``a, d, cos α, sin α, cos δθ, sin δθ``, from the parameter row) and the poses' joint trigonometry
+are computed once (hoisted, as :class:`kinematics.fk.CandidateTerms` and :class:`kinematics.fk.PoseSet` do),
+each joint's angle by the angle-sum identity, and the flange point pushed right to left through the chain
+(:func:`kinematics.fk.flange_kernel`), then ``||P − P_E|| − L``. One thread; per candidate the poses are the
+innermost, vectorised loop (as the torch kernel's element-wise passes are).
 
-It is compiled on first use with the system's C compiler (``-O3 -march=native -ffast-math``) by
-:func:`kinematics.native.compile_library`, cached by source and flags. Without a compiler the ceiling is
-not measured and :func:`reference_kernel` says why. The default kernel path of ``calbench table`` is itself
-C (:func:`kinematics.native.cable_residuals`), but compiled without ``-ffast-math`` so that it keeps torch's
-roundings; this reference may reassociate and contract freely, which is what a ceiling is.
+This is a measuring stick, never a path that a result runs through: it is the only C in calbench. It is
+compiled on first use with the system's C compiler (``$CC``, else ``cc``, else ``gcc``; ``-O3 -march=native
+-ffast-math``, so it may reassociate and contract freely, which is what a ceiling is), cached under
+:func:`bench.environment.cache_directory` by a key of the source, the flags, the compiler and the CPU. Without
+a compiler the ceiling is not measured and :func:`reference_kernel` says why.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
 
 import torch
 
+from bench.environment import cache_directory
 from kinematics.fk import PoseSet, deviation_base
-from kinematics.native import compile_library
-from kinematics.native_build import CEILING_FLAGS
 
-FLAGS = CEILING_FLAGS  # may round as it likes: it is the speed of the formulation that is measured
+FLAGS = ("-O3", "-march=native", "-ffast-math")  # may round as it likes: the formulation's speed is measured
 SOURCE = r"""
 #include <math.h>
 #include <stdlib.h>
@@ -80,14 +87,57 @@ void cable_residuals(int n, int B, int N, const double *restrict x, int stride, 
     free(px);
 }
 """
+def compiler() -> str | None:
+    """The C compiler: ``$CC``, else ``cc``, else ``gcc`` (``None`` when there is none)."""
+    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+
+
+def _machine_key() -> str:
+    """What ``-march=native`` compiles for (the CPU's model and feature flags where ``/proc/cpuinfo`` tells), so a
+    cache folder shared by several machines never hands one a library built for another's instructions."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    picked = [line for line in lines if line.startswith(("model name", "flags"))][:2]
+    return " ".join([platform.machine(), platform.processor(), *picked])
+
+
+def _build(cc: str, target: Path) -> str:
+    """Compiles :data:`SOURCE` into ``target``: ``""``, or the compiler's complaint. Built in a temporary folder
+    beside ``target`` and moved into place, so a concurrent build leaves one complete file."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as work:
+        path = Path(work) / "ceiling.c"
+        path.write_text(SOURCE)
+        built = Path(work) / target.name
+        done = subprocess.run([cc, *FLAGS, "-shared", "-fPIC", "-o", str(built), str(path), "-lm"],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            return f"the C compiler failed: {done.stderr.strip()[:200]}"
+        os.replace(built, target)
+    return ""
+
+
+@functools.cache
 def _library() -> tuple[ctypes.CDLL | None, str]:
-    """The compiled reference, built once per source and flags (``None`` and why not without a compiler)."""
-    library, reason = compile_library("ceiling", SOURCE, FLAGS)
-    if library is not None:
-        library.cable_residuals.restype = None
-        pointer, count = ctypes.c_void_p, ctypes.c_int
-        library.cable_residuals.argtypes = [count, count, count, pointer, count, *[pointer] * 5]
-    return library, reason
+    """The compiled reference, built once per source, flags, compiler and CPU (``None`` and why not)."""
+    cc = compiler()
+    if cc is None:
+        return None, "no C compiler (set CC)"
+    key = hashlib.sha256((SOURCE + " ".join(FLAGS) + cc + _machine_key()).encode()).hexdigest()[:16]
+    target = (cache_directory() or Path(tempfile.gettempdir())) / "ceiling" / f"ceiling-{key}.so"
+    try:
+        reason = "" if target.is_file() else _build(cc, target)
+        if reason:
+            return None, reason
+        library = ctypes.CDLL(str(target))
+    except OSError as err:  # a read-only or full cache folder, or a library that will not load
+        return None, f"cannot build or load {target}: {err.strerror or err}"
+    library.cable_residuals.restype = None
+    pointer, count = ctypes.c_void_p, ctypes.c_int
+    library.cable_residuals.argtypes = [count, count, count, pointer, count, *[pointer] * 5]
+    return library, ""
 
 
 def reference_kernel(poses: PoseSet, lengths: torch.Tensor):

@@ -272,58 +272,14 @@ class Session:
         }
 
 
-def _build_native() -> None:
-    """Compiles (or loads) every C library of the native paths before the first cell, in parallel."""
-    from kinematics import native
-    from optimizers import bounded
-    from optimizers.methods import bspline, pso, ukf
-
-    native.build_all(native.main_library, bspline.basis_library, bounded.step_library, ukf.posterior_library,
-                     pso.velocity_library)
-
-
-def _start_native() -> Callable[[], None]:
-    """Starts :func:`_build_native` in a thread and returns the function that waits for it (and raises what it
-    raised): where neither the install (:mod:`kinematics.native_build`) nor the cache has a library, the compiler
-    then runs while this process imports the harness and reads the data, not after. Waited for before the first
-    cell, so that the cell workers are forked from a single-threaded process (:func:`bench.processes.cell_context`)."""
-    import threading
-
-    from kinematics.native import native_enabled
-
-    native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in the thread
-    failure: list[BaseException] = []
-
-    def build() -> None:
-        try:
-            _build_native()
-        except BaseException as error:  # handed to the waiting thread
-            failure.append(error)
-
-    thread = threading.Thread(target=build, name="calbench-native")
-    thread.start()
-
-    def wait() -> None:
-        thread.join()
-        if failure:
-            raise failure[0]
-
-    return wait
-
-
-def _session(args: argparse.Namespace, folder_prefix: str = "",
-             native_ready: Callable[[], None] | None = None) -> Session:
-    """The data, protocol and output folder of a command; ``native_ready``: waits for the C libraries that
-    :func:`_start_native` started building (default: they are built here)."""
+def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
+    """The data, protocol and output folder of a command."""
     import torch
 
     from bench.harness import Protocol
     from bench.models import case_models
-    from kinematics.native import native_enabled
 
     _check_threads(args)
-    native_enabled()  # a CALBENCH_NATIVE that is neither on nor off is refused here, not in every cell
-    (native_ready or _build_native)()
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     scenario = _scenario(args)
@@ -439,12 +395,11 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
-    native_ready = _start_native()  # while the harness is imported
     from bench.harness import run_experiment
     from bench.rundir import Plan, RunFolder
     from optimizers.run import RunInterrupted, stop_on_signals
 
-    session = _session(args, native_ready=native_ready)
+    session = _session(args)
     jobs = _resolved_jobs(args.jobs, args.threads)
     limits = _limits(args, jobs)
     plan = Plan(tuple(methods), tuple(range(session.protocol.cases)), session.fingerprint(),

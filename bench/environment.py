@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import shlex
 import subprocess
@@ -12,6 +13,15 @@ import torch
 
 PACKAGES = ("calbench", "torch", "numpy", "scipy", "pandas", "seaborn", "matplotlib", "pytorch-kinematics",
             "python-calamine", "pyarrow", "ray")
+
+
+def cache_directory() -> Path | None:
+    """``$CALBENCH_CACHE``, else ``~/.cache/calbench``; ``None`` when the variable says ``off``, ``0`` or ``none``
+    (the reference optima, :mod:`bench.optimum`, and the throughput command's C ceiling, :mod:`bench.ceiling`)."""
+    setting = os.environ.get("CALBENCH_CACHE", "")
+    if setting.lower() in ("off", "0", "none"):
+        return None
+    return Path(setting) if setting else Path.home() / ".cache" / "calbench"
 
 
 def package_versions() -> dict[str, str]:
@@ -38,17 +48,12 @@ def git_commit() -> str:
 
 
 def environment(argv: list[str]) -> dict:
-    """``argv``: the command's arguments after ``calbench``. ``native``: whether the C paths of
-    :mod:`kinematics.native` ran (``"on"``) or why not; they give the torch path's numbers bit for bit, so this
-    explains the seconds, not the results."""
-    from kinematics.native import availability
-
+    """``argv``: the command's arguments after ``calbench``."""
     return {
         "command": shlex.join(["calbench", *argv]),
         "versions": package_versions(),
         "platform": platform.platform(),
         "machine": platform.machine(),
         "threads": torch.get_num_threads(),
-        "native": availability() or "on",
         "commit": git_commit(),
     }

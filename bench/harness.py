@@ -53,10 +53,10 @@ from bench.selection import ParameterSelection, fixed_names
 from kinematics import DHTable, PoseSet, positions
 from kinematics.extensions import BASE_MODEL, parse_model
 from kinematics.identifiability import model_identifiability
-from kinematics.measurement import BASE_FRAME
+from kinematics.measurement import BASE_FRAME, StackedCableModel
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
-from optimizers.run import CellLimits, Outcome, run_one, run_rules, shares_runs
+from optimizers.run import CellLimits, Outcome, run_one, run_rules, run_stack, runs_stacked, shares_runs
 
 
 @dataclass(frozen=True)
@@ -285,6 +285,38 @@ def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, li
     return cells
 
 
+def method_stack_cells(dataset: Dataset, cases: list[Case], spec: str, protocol: Protocol, limits: CellLimits,
+                       stops: tuple[StopRule, ...]) -> list[Cell]:
+    """The cells of one method under each of ``stops`` on each of ``cases``, case by case, labelled as
+    :func:`method_cell` labels them. A method that runs on a stack of problems
+    (:data:`~optimizers.stack.BATCHED`) runs once on the stack of the cases (:func:`optimizers.run.run_stack`:
+    one kinematics call for all of them where the measurement model stacks, :func:`stacked_model`); any other is
+    :func:`method_cells` case by case."""
+    method = spec.strip()
+    try:
+        optimizer = make(spec)
+    except (ValueError, KeyError, TypeError):
+        optimizer = None
+    if optimizer is None or not runs_stacked(optimizer):
+        return [cell for case in cases for cell in method_cells(dataset, case, spec, protocol, limits, stops)]
+    paper_id = _paper_id(method, optimizer)
+    setups = [setup_case(dataset, case, protocol.params, protocol.model) for case in cases]
+    outcomes = run_stack(optimizer, [setup.problem for setup in setups], stops,
+                         [case_seed(protocol, case) for case in cases], limits, stacked_model(setups))
+    return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
+            for setup, own in zip(setups, outcomes) for stop, outcome in zip(stops, own)]
+
+
+def stacked_model(setups: list[CaseSetup]):
+    """The training models of ``setups`` as one stacked model (:class:`kinematics.measurement.StackedCableModel`),
+    or ``None`` where they do not stack (an extension, a chain, another measurement model, or parameters held
+    fixed, whose problems see another vector than the model): the stack then loops over the problems' own
+    functions."""
+    if not all(setup.mask.is_full for setup in setups):
+        return None
+    return StackedCableModel.of([setup.train for setup in setups])
+
+
 def _paper_id(method: str, optimizer: object) -> str:
     """The paper's id (M1…M9) of ``optimizer`` when ``method`` names it with its default settings, else ``""``."""
     return (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
@@ -381,6 +413,35 @@ def _shares_runs(spec: str) -> bool:
         return False
 
 
+def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol,
+                    stops: tuple[StopRule, ...]) -> list[tuple[tuple[int, ...], str, tuple[StopRule, ...]]]:
+    """The runs that compute the cells of ``cases`` whose rule is one of ``stops``, in the order they are computed:
+    ``(case indices, method, rules)``. Each case's runs are :func:`case_runs`'s, except that a method that runs on a
+    stack of problems (:func:`optimizers.run.runs_stacked`) has one run for all the cases, where its first case's
+    run stood."""
+    runs: list[tuple[tuple[int, ...], str, tuple[StopRule, ...]]] = []
+    stacked: dict[tuple[str, tuple[StopRule, ...]], int] = {}  # (method, rules) → its run's place in runs
+    for case in cases:
+        for method, rules in case_runs(methods, protocol, stops):
+            if method == BEFORE or not _runs_stacked(method):
+                runs.append(((case.index,), method, rules))
+            elif (method, rules) in stacked:
+                at = stacked[method, rules]
+                runs[at] = ((*runs[at][0], case.index), method, rules)
+            else:
+                stacked[method, rules] = len(runs)
+                runs.append(((case.index,), method, rules))
+    return runs
+
+
+def _runs_stacked(spec: str) -> bool:
+    """:func:`optimizers.run.runs_stacked` of the method of ``spec`` (False for a spec that does not build)."""
+    try:
+        return runs_stacked(make(spec))
+    except (ValueError, KeyError, TypeError):
+        return False
+
+
 def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol, limits: CellLimits,
                sink: CellSink | None = None, on_step: Callable[[str, int], None] | None = None,
                stops: tuple[StopRule, ...] | None = None) -> list[Cell]:
@@ -389,28 +450,39 @@ def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Proto
     ``stops``: only the runs of these rules (default: every rule of the protocol; :func:`case_runs`: an
     anytime method's cells of every rule come with the primary rule's), and the ``before`` cell only with the
     primary rule."""
-    cells = [cell for method, rules in case_runs(methods, protocol, protocol.stops if stops is None else stops)
-             for cell in run_cells(dataset, case, method, rules, protocol, limits, sink, on_step)]
+    runs = experiment_runs([case], methods, protocol, protocol.stops if stops is None else stops)
+    cells = [cell for _, method, rules in runs
+             for cell in run_cells(dataset, [case], method, rules, protocol, limits, sink, on_step)]
     return in_record_order(cells, methods, protocol)
 
 
-def run_cells(dataset: Dataset, case: Case, method: str, rules: tuple[StopRule, ...], protocol: Protocol,
+def run_cells(dataset: Dataset, cases: list[Case], method: str, rules: tuple[StopRule, ...], protocol: Protocol,
               limits: CellLimits, sink: CellSink | None = None,
               on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
-    """The cells of one run of :func:`case_runs` (``method`` or ``before`` under ``rules``) that ``sink`` does not
-    hold yet, each handed to ``sink`` once the run is done."""
-    rules = tuple(stop for stop in rules if sink is None or not sink.done(case.index, method.strip(), stop.rule))
-    if not rules:
+    """The cells of one run of :func:`experiment_runs` (``method`` or ``before`` under ``rules`` on ``cases``) that
+    ``sink`` does not hold yet, each handed to ``sink`` once the run is done. A case whose cells ``sink`` holds
+    under every rule is left out of the run (of the stack, for a stacked method)."""
+    def missing(case: Case) -> tuple[StopRule, ...]:
+        return tuple(stop for stop in rules if sink is None or not sink.done(case.index, method.strip(), stop.rule))
+
+    todo = [case for case in cases if missing(case)]
+    if not todo:
         return []
     if method == BEFORE:
-        cells = [before_cell(dataset, case, protocol)]
+        cells = [before_cell(dataset, case, protocol) for case in todo]
+    elif len(todo) > 1 or _runs_stacked(method):
+        wanted = {(case.index, stop.rule) for case in todo for stop in missing(case)}
+        every = set().union(*(missing(case) for case in todo))
+        cells = [cell for cell in method_stack_cells(dataset, todo, method, protocol, limits,
+                                                     tuple(stop for stop in rules if stop in every))
+                 if (cell.record.case, cell.record.stop_rule) in wanted]
     else:
-        cells = method_cells(dataset, case, method, protocol, limits, rules)
+        cells = method_cells(dataset, todo[0], method, protocol, limits, missing(todo[0]))
     for cell in cells:
         if sink is not None:
             sink.put(cell)
         if on_step is not None and method != BEFORE:
-            on_step(method, case.index)
+            on_step(method, cell.record.case)
     return cells
 
 
@@ -444,9 +516,10 @@ class _CaseRun:
     limits: CellLimits
     sink: CellSink
 
-    def cells(self, task: _CaseTask) -> list[tuple[str, str]]:
-        """``(method, rule)`` of a task's cells, in the order they are computed, keyed as the sink keys them."""
-        return [(task.method.strip(), stop.rule) for stop in task.rules]
+    def cells(self, task: _CaseTask) -> list[tuple[int, str, str]]:
+        """``(case, method, rule)`` of a task's cells, in the order they are computed, keyed as the sink keys
+        them."""
+        return [(case, task.method.strip(), stop.rule) for case in task.cases for stop in task.rules]
 
 
 _CASE_RUN: _CaseRun | None = None
@@ -455,10 +528,11 @@ _CASE_RUN: _CaseRun | None = None
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so the parent can key its tasks
 class _CaseTask:
-    """What a worker process computes as one task: one run of :func:`case_runs` of one case (its index): the
-    ``before`` cell, a method under one rule, or a method under every rule one run serves."""
+    """What a worker process computes as one task: one run of :func:`experiment_runs` (its cases' indices): the
+    ``before`` cell of a case, a method on a case under one rule or under every rule one run serves, or a stacked
+    method on all the cases."""
 
-    case: int
+    cases: tuple[int, ...]
     method: str
     rules: tuple[StopRule, ...]
 
@@ -473,7 +547,8 @@ def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
 def _case_in_worker(task: _CaseTask) -> list[Cell]:
     run = _CASE_RUN
     assert run is not None, "a case task outside a case worker"
-    return run_cells(run.dataset, run.cases[task.case], task.method, task.rules, run.protocol, run.limits, run.sink)
+    return run_cells(run.dataset, [run.cases[case] for case in task.cases], task.method, task.rules, run.protocol,
+                     run.limits, run.sink)
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -486,7 +561,8 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     ``on_started()`` is called once the cells have started: before the first with one job, with ``jobs > 1`` once
     the worker processes run (so that a thread it starts does not keep them from being forked).
 
-    ``jobs > 1`` runs each run of each case (:func:`case_runs`) as one task in that many worker
+    The runs are :func:`experiment_runs`': one per method and case, or one per stacked method for all the cases.
+    ``jobs > 1`` runs each as one task in that many worker
     processes (each with this process's torch thread count; :func:`bench.processes.run_pooled`); the records are
     the same as with one job, except for the wall times. Workers ignore SIGINT (the parent stops them) and die
     with the parent. Plug-ins registered at run time (not through an entry point or an importable module) are not
@@ -499,10 +575,13 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     that. With one job a cell that ends the process ends the run.
     """
     cases = make_cases(len(dataset), protocol)
+    runs = experiment_runs(cases, methods, protocol, protocol.stops)
     if jobs <= 1:
         if on_started is not None:
             on_started()
-        return [cell for case in cases for cell in case_cells(dataset, case, methods, protocol, limits, sink, on_step)]
+        return in_record_order([cell for indices, method, rules in runs
+                                for cell in run_cells(dataset, [cases[i] for i in indices], method, rules, protocol,
+                                                      limits, sink, on_step)], methods, protocol)
     if sink is None:
         from bench.rundir import CellStore
 
@@ -512,29 +591,29 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     from bench.processes import cell_context, run_pooled
 
     run = _CaseRun(dataset, cases, methods, protocol, limits, sink)
-    # one task per run (a method on a case, under one rule or under all that one run serves): small tasks, handed
-    # out case by case, so that the last ones are short and the workers end together
-    tasks = [_CaseTask(case.index, method, rules) for case in cases
-             for method, rules in case_runs(methods, protocol, protocol.stops)]
-    to_compute = {task: [(method, rule) for method, rule in run.cells(task) if not sink.done(task.case, method, rule)]
-                  for task in tasks}
+    # one task per run (a method on a case, under one rule or under all that one run serves; a stacked method on
+    # all the cases, first): small tasks, handed out case by case, so that the last ones are short and the workers
+    # end together
+    tasks = [_CaseTask(indices, method, rules) for indices, method, rules in runs]
+    tasks.sort(key=lambda task: len(task.cases) == 1)  # the stacks first: the longest tasks
+    to_compute = {task: [cell for cell in run.cells(task) if not sink.done(*cell)] for task in tasks}
     computed: dict[_CaseTask, list[Cell]] = {}
 
     def done(task: _CaseTask, cells: list[Cell]) -> None:
         if len(cells) < len(to_compute[task]):  # run again after a worker died: the cells it finished are in sink
-            cells = [sink.get(task.case, method, rule) for method, rule in to_compute[task]]
+            cells = [sink.get(*cell) for cell in to_compute[task]]
         computed[task] = cells
         if on_step is not None:
-            for method, _ in to_compute[task]:
+            for case, method, _ in to_compute[task]:
                 if method != BEFORE:
-                    on_step(method, task.case)
+                    on_step(method, case)
 
     def crashed(task: _CaseTask) -> bool:
-        culprit = next((cell for cell in to_compute[task] if not sink.done(task.case, *cell)), None)
+        culprit = next((cell for cell in to_compute[task] if not sink.done(*cell)), None)
         if culprit is None:  # the worker died after it had stored the task's last cell
             done(task, [])
             return False
-        sink.put(worker_died_cell(task.case, *culprit))
+        sink.put(worker_died_cell(*culprit))
         return True
 
     run_pooled(_case_in_worker, tasks, jobs, cell_context, done, crashed, initializer=_case_worker_start,

@@ -25,9 +25,9 @@ from dataclasses import asdict
 
 import torch
 
+from bench.environment import cache_directory
 from bench.records import OptimumRecord
 from bench.rundir import write_atomically
-from kinematics.native import cache_directory
 
 EXTRA_STARTS = 4
 FTOL, MAX_ITER = 1e-12, 500

@@ -6,9 +6,10 @@ and, optionally, the ``B = 1`` Jacobian in closed form and with ``torch.func``, 
 returns the figures as a dict (for the CLI and the reports), with the C reference of
 :mod:`bench.ceiling` timed beside it (the machine's ceiling for this formulation).
 
-The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs, the C path of
-:mod:`kinematics.native` where it is available (bit for bit the eager kernel), else eager torch;
-``eager`` is torch alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
+The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs, torch with
+``CALBENCH_COMPILE``'s choice (``auto``: compiled for batches of at least
+:data:`kinematics.compiled.AUTO_MIN_POSE_EVALUATIONS` pose evaluations, eager below); ``eager`` is eager torch
+alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ from collections.abc import Callable
 import torch
 
 from kinematics import chain
+from kinematics.compiled import compile_mode
 from kinematics.fk import PoseSet
 from kinematics.jacobian import batched_jacobian
-from kinematics.measurement import CableModel
+from kinematics.measurement import CABLE_RESIDUALS, CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
 
@@ -49,11 +51,8 @@ KERNELS = ("default", "eager", "compiled")
 
 def kernel_label(kernel: str) -> str:
     """What ``kernel`` (:data:`KERNELS`) runs on this machine, for the reports."""
-    from kinematics.native import availability
-
     if kernel == "default":
-        reason = availability()
-        return "default: C (kinematics.native)" if not reason else f"default: eager torch ({reason})"
+        return f"default: torch, CALBENCH_COMPILE={compile_mode()}"
     return {"eager": "eager torch", "compiled": "torch.compile"}[kernel]
 
 
@@ -98,12 +97,13 @@ def measure_throughput(
             raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
         robot = parameterised_irb120(parameterisation)
         kernel = kernel if parameterisation == "dh" else "eager"
-        compiled, ceiling = kernel == "compiled", ceiling and parameterisation == "dh"
+        ceiling = ceiling and parameterisation == "dh"
         truth = random_truth(robot, gen)
         q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
         lengths = simulate_cable_lengths(robot, q, truth, 0.02, gen)
-        model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode="on" if compiled else "off",
-                           native=kernel == "default")
+        mode = {"default": None, "eager": "off", "compiled": "on"}[kernel]
+        model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode=mode)
+        compiled = parameterisation == "dh" and CABLE_RESIDUALS.wants_compiled(batch, poses, mode)
         spread = torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64) * 0.01
         x = truth.x + spread  # (batch, p)
 

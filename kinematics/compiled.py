@@ -43,7 +43,7 @@ B ≥ 252 parameter sets on RobotCali's 1042 poses)."""
 COMPILE_MODES = ("auto", "on", "off")
 SWITCHES = {"": "auto", "auto": "auto", "1": "on", "on": "on", "true": "on", "yes": "on",
             "0": "off", "off": "off", "false": "off", "no": "off", "none": "off"}
-"""How an on/off environment variable is read (``CALBENCH_COMPILE``, ``CALBENCH_NATIVE``)."""
+"""How an on/off environment variable is read (``CALBENCH_COMPILE``)."""
 
 
 def compile_mode() -> str:

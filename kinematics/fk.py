@@ -75,7 +75,8 @@ class PoseSet:
 
 
 class CandidateTerms(NamedTuple):
-    """What the parameter sets contribute to the chain, joint-major: ``(n, B, 1)`` each.
+    """What the parameter sets contribute to the chain, joint-major: ``(n, B, 1)`` each (``(n, K, B, 1)`` for a
+    stack of ``K`` problems).
 
     ``a, d`` the actual link lengths (nominal + deviation), ``cos_alpha, sin_alpha`` of
     the actual twists, ``cos_dtheta, sin_dtheta`` of the joint-angle deviations.
@@ -90,12 +91,13 @@ class CandidateTerms(NamedTuple):
 
     @classmethod
     def of(cls, robot: DHTable, x: torch.Tensor) -> CandidateTerms:
-        """``x: (B, ≥4n)``, DH deviations ``δa, δd, δα, δθ`` first (extra columns ignored)."""
+        """``x: (..., B, ≥4n)``, DH deviations ``δa, δd, δα, δθ`` first (extra columns ignored) → terms of shape
+        ``(n, ..., B, 1)``: leading dimensions (a stack of problems, :class:`StackedPoses`) are kept."""
         n = robot.n_joints
-        actual = x[:, : 4 * n] + deviation_base(robot, x.dtype)  # (B, 4n): a, d, α, δθ
-        columns = actual.T.reshape(4, n, x.shape[0], 1)  # (4, n, B, 1)
+        actual = x[..., : 4 * n] + deviation_base(robot, x.dtype).to(x.device)  # (..., B, 4n): a, d, α, δθ
+        columns = actual.movedim(-1, 0).unflatten(0, (4, n))[..., None]  # (4, n, ..., B, 1)
         angles = columns[2:]  # α and δθ
-        cos, sin = torch.cos(angles), torch.sin(angles)  # (2, n, B, 1)
+        cos, sin = torch.cos(angles), torch.sin(angles)  # (2, n, ..., B, 1)
         return cls(columns[0], columns[1], cos[0], sin[0], cos[1], sin[1])
 
 
@@ -230,7 +232,7 @@ def point_jacobian(poses: PoseSet, x: torch.Tensor,
 
 def _point_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor,
                           point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    origins, steps, frames, previous = _chain_frames(robot, poses, x)
+    origins, steps, frames, previous = _chain_frames(robot, poses.cos_theta[:, None, :], poses.sin_theta[:, None, :], x)
     tip = origins[-1] + (frames[-1] @ point[:, None, :, None])[..., 0]  # (B, N, 3)
     x_axes, z_prev = frames[..., 0], previous[..., 2]  # (n, B, N, 3)
     d_alpha = torch.linalg.cross(x_axes, tip - origins, dim=-1)
@@ -239,11 +241,11 @@ def _point_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor,
     return tip, dp, frames[-1]
 
 
-def _chain_frames(robot: DHTable, poses: PoseSet, x: torch.Tensor):
+def _chain_frames(robot: DHTable, cq: torch.Tensor, sq: torch.Tensor, x: torch.Tensor):
     """The origins ``o_1..o_n``, the steps ``o_i − o_{i−1}``, the rotations ``R_1..R_n`` and
-    ``R_0..R_{n−1}`` of the chain, each ``(n, B, N, 3[, 3])``."""
+    ``R_0..R_{n−1}`` of the chain, each ``(n, ..., B, N, 3[, 3])``, for ``x: (..., B, p)`` and the joint
+    trigonometry ``cq, sq: (n, ..., 1, N)``."""
     terms = CandidateTerms.of(robot, x)
-    cq, sq = poses.cos_theta[:, None, :], poses.sin_theta[:, None, :]  # (n, 1, N)
     ct, st = add_angles(cq, sq, terms.cos_dtheta, terms.sin_dtheta)  # (n, B, N)
     ca, sa = terms.cos_alpha.expand_as(ct), terms.sin_alpha.expand_as(ct)
     rz_rx = torch.stack(  # Rz(θ) Rx(α), row-major  (n, B, N, 3, 3)
@@ -253,7 +255,8 @@ def _chain_frames(robot: DHTable, poses: PoseSet, x: torch.Tensor):
     for i in range(1, robot.n_joints):
         chain.append(chain[-1] @ rz_rx[i])
     frames = torch.stack(chain)  # (n, B, N, 3, 3)
-    previous = torch.cat([torch.eye(3, dtype=x.dtype).expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    previous = torch.cat([eye.expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
     link = torch.stack([terms.a * ct, terms.a * st, terms.d.expand_as(ct)], dim=-1)  # in frame i-1  (n, B, N, 3)
     steps = (previous @ link[..., None])[..., 0]  # o_i − o_{i−1}  (n, B, N, 3)
     return steps.cumsum(0), steps, frames, previous
@@ -280,17 +283,18 @@ def flange_jacobian(poses: PoseSet, x: torch.Tensor) -> tuple[torch.Tensor, torc
     if not isinstance(robot, DHTable):
         return robot.jacobian(poses, x)  # a kinematics.chain.Chain
     row_cost = len(poses) * robot.n_joints * 3 * 4 * 3  # the (n, N, 3, 3) frames and (4n, N, 3) columns of a row
-    flange, dp = map_chunks(lambda xc: _flange_jacobian_block(robot, poses, xc), x, row_cost, JACOBIAN_CHUNK_ELEMENTS)
-    return flange, dp.permute(0, 2, 3, 1)  # (B, 4n, N, 3) -> (B, N, 3, 4n)
+    cq, sq = poses.cos_theta[:, None, :], poses.sin_theta[:, None, :]  # (n, 1, N)
+    return map_chunks(lambda xc: frames_jacobian(robot, cq, sq, xc), x, row_cost, JACOBIAN_CHUNK_ELEMENTS)
 
 
-def _flange_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`flange_jacobian` of one block of rows: ``(B, N, 3)`` and ``(B, 4n, N, 3)``, the
-    latter a view of a parameter-major ``(4n, B, N, 3)`` tensor (batch first so that
-    blocks concatenate along dim 0)."""
-    origins, steps, frames, previous = _chain_frames(robot, poses, x)  # o_1 .. o_n, ...
-    flange = origins[-1]  # (B, N, 3)
-    x_axes, z_prev = frames[..., 0], previous[..., 2]  # x_i, z_{i−1}  (n, B, N, 3)
+def frames_jacobian(robot: DHTable, cq: torch.Tensor, sq: torch.Tensor,
+                    x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`flange_jacobian` of ``x: (..., B, p)`` at the poses of the joint trigonometry ``cq, sq: (n, ..., 1,
+    N)``: ``(..., B, N, 3)`` and ``(..., B, N, 3, 4n)`` (a view of a parameter-major tensor). Leading dimensions
+    are a stack of problems (:class:`kinematics.measurement.StackedCableModel`), each with its own poses."""
+    origins, steps, frames, previous = _chain_frames(robot, cq, sq, x)  # o_1 .. o_n, ...
+    flange = origins[-1]  # (..., B, N, 3)
+    x_axes, z_prev = frames[..., 0], previous[..., 2]  # x_i, z_{i−1}  (n, ..., B, N, 3)
     d_alpha = torch.linalg.cross(x_axes, flange - origins, dim=-1)
     d_theta = torch.linalg.cross(z_prev, flange - (origins - steps), dim=-1)
-    return flange, torch.cat([x_axes, z_prev, d_alpha, d_theta]).transpose(0, 1)  # (B, N, 3), (B, 4n, N, 3)
+    return flange, torch.cat([x_axes, z_prev, d_alpha, d_theta]).movedim(0, -1)  # (..., B, N, 3, 4n)

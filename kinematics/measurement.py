@@ -11,10 +11,8 @@ Both expose ``layout`` (names, kinds, bounds), ``residuals(x: (B, p)) -> (B, m)`
 and ``jacobian(x: (B, p)) -> (B, m, p)``, the latter in closed form from
 :func:`kinematics.fk.flange_jacobian` (``torch.func`` autodiff,
 :func:`kinematics.jacobian.batched_jacobian`, is the cross-check in the tests).
-The cable residuals of a DH arm, the hot loop of the population methods, run in C where they can
-(:func:`kinematics.native.cable_residuals`, bit for bit the eager kernel), else through
-:data:`CABLE_RESIDUALS` (eager or compiled, :mod:`kinematics.compiled`); the extended Kalman filter's row
-loop likewise (:meth:`CableModel.filter_pass`).
+The cable residuals of a DH arm, the hot loop of the population methods, run through
+:data:`CABLE_RESIDUALS` (eager or compiled, :mod:`kinematics.compiled`).
 """
 
 from __future__ import annotations
@@ -24,16 +22,15 @@ from dataclasses import dataclass, field
 
 import torch
 
-from kinematics import native
-from kinematics.compiled import COMPILE_MODES, LazyCompiled, compile_mode
+from kinematics.compiled import COMPILE_MODES, LazyCompiled
 from kinematics.fk import (
     JACOBIAN_CHUNK_ELEMENTS,
     CandidateTerms,
     PoseSet,
-    deviation_base,
     flange_components,
     flange_jacobian,
     flange_kernel,
+    frames_jacobian,
     map_chunks,
     nominal_positions,
 )
@@ -46,12 +43,30 @@ def cable_kernel(
     """Paper eq. 1/8, ``||P − P_E|| − L``: ``(B, N)`` mm.
 
     ``terms`` of ``B`` parameter sets; ``cos_q, sin_q: (n, N)`` (:class:`PoseSet`);
-    ``anchor: (B, 3)`` the encoder port of each set; ``lengths: (N,)`` measured.
+    ``anchor: (B, 3)`` the encoder port of each set; ``lengths: (N,)`` measured. With leading dimensions
+    (a stack of problems, :class:`StackedCableModel`): terms ``(n, K, B, 1)``, ``cos_q, sin_q: (n, K, 1, N)``,
+    ``anchor: (K, B, 3)``, ``lengths: (K, 1, N)`` → ``(K, B, N)``.
     """
     px, py, pz = flange_kernel(terms, cos_q, sin_q)  # (B, N) each
-    dx, dy, dz = px - anchor[:, 0:1], py - anchor[:, 1:2], pz - anchor[:, 2:3]
+    dx, dy, dz = px - anchor[..., 0:1], py - anchor[..., 1:2], pz - anchor[..., 2:3]
     squared = (dx * dx).addcmul_(dy, dy).addcmul_(dz, dz)  # (B, N)
     return squared.sqrt_() - lengths  # not sub_: sqrt keeps its output for a backward pass
+
+
+def cable_linearization(flange: torch.Tensor, dp: torch.Tensor, anchor: torch.Tensor,
+                        lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cable residuals and their Jacobian from the flange positions ``flange: (..., B, N, 3)`` and their
+    Jacobian ``dp: (..., B, N, 3, n_kinematic)``, the port ``anchor: (..., B, 3)`` and the lengths ``(..., N)``
+    (broadcast): ``(..., B, N)`` and ``(..., B, N, n_kinematic + 3)``. With ``u = (P − P_E)/||P − P_E||``:
+    ``∂r/∂x_DH = uᵀ ∂P/∂x_DH`` and ``∂r/∂P_E = −u``."""
+    offset = flange - anchor[..., None, :]  # (..., B, N, 3)
+    distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (..., B, N, 1)
+    direction = offset / distance  # (..., B, N, 3)
+    # uᵀ ∂P/∂x summed over the 3 components element-wise (a batched matmul's rounding
+    # may depend on memory alignment, i.e. differ from one process to the next)
+    dh = (dp[..., 0, :] * direction[..., 0:1] + dp[..., 1, :] * direction[..., 1:2]
+          + dp[..., 2, :] * direction[..., 2:3])  # (..., B, N, n_kinematic)
+    return distance[..., 0] - lengths, torch.cat([dh, -direction], dim=-1)
 
 
 CABLE_RESIDUALS = LazyCompiled(cable_kernel)
@@ -73,15 +88,12 @@ class CableModel:
 
     ``poses``: N joint configurations; ``lengths: (N,)`` measured cable lengths, mm;
     ``compile_mode``: ``"auto"``, ``"on"`` or ``"off"`` for :data:`CABLE_RESIDUALS`,
-    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.compiled`). ``native``: a DH arm's residuals and
-    the filters' row pass run in C (:mod:`kinematics.native`, the same roundings) where
-    :func:`kinematics.native.plain` allows it and ``compile_mode`` is not ``"on"``; ``False`` keeps torch.
+    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.compiled`).
     """
 
     poses: PoseSet
     lengths: torch.Tensor
     compile_mode: str | None = None
-    native: bool = True
     layout: ParameterLayout = field(init=False)
 
     def __post_init__(self) -> None:
@@ -94,11 +106,9 @@ class CableModel:
         object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=True))
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (B, p)`` → ``(B, N)`` mm: in C (the same roundings), compiled in one call, or eagerly in row
-        blocks of bounded size (:func:`kinematics.fk.map_chunks`)."""
+        """``x: (B, p)`` → ``(B, N)`` mm: compiled in one call, or eagerly in row blocks of bounded size
+        (:func:`kinematics.fk.map_chunks`)."""
         robot, n_kinematic, n_poses = self.poses.robot, self.layout.n_kinematic, len(self.poses)
-        if self._native(x):
-            return native.cable_residuals(*self._arrays(x), x)
         if not isinstance(robot, DHTable):  # a chain (kinematics.chain): its own element-wise kernel
             px, py, pz = flange_components(self.poses, x)  # (B, N) each
             anchor = x[:, n_kinematic:]
@@ -112,28 +122,6 @@ class CableModel:
         if CABLE_RESIDUALS.wants_compiled(x.shape[0], n_poses, self.compile_mode):
             return block(x, CABLE_RESIDUALS.compiled)  # one fused loop: no temporaries to bound
         return map_chunks(lambda xb: block(xb, cable_kernel), x, n_poses)
-
-    def _arrays(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """What the C paths read of this model (a DH arm): the deviation base, the joint trigonometry
-        ``(n, N)`` twice and the lengths ``(N,)``."""
-        assert isinstance(self.poses.robot, DHTable)
-        return deviation_base(self.poses.robot, x.dtype), self.poses.cos_theta, self.poses.sin_theta, self.lengths
-
-    def _native(self, x: torch.Tensor) -> bool:
-        """Whether the C paths (:mod:`kinematics.native`) take this model at ``x``: a DH arm, plain float64
-        tensors, and no ``torch.compile`` asked for."""
-        return (self.native and isinstance(self.poses.robot, DHTable) and (self.compile_mode or compile_mode()) != "on"
-                and native.plain(x, self.lengths, self.poses.cos_theta))
-
-    def filter_pass(self, x: torch.Tensor, cov: torch.Tensor, process_cov: torch.Tensor, noise_var: float,
-                    lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, int] | None:
-        """One extended-Kalman pass over every row in C (:func:`kinematics.native.ekf_cable_pass`, bit for bit
-        :func:`optimizers.methods.ekf.filter_pass` over :meth:`subset` rows): ``x: (p,)``, ``cov, process_cov:
-        (p, p)``, bounds ``(p,)`` → ``(x, cov, rows updated)``; ``None`` where the C path does not apply."""
-        if not self._native(x) or not native.plain(cov, process_cov, lower, upper):
-            return None
-        x, cov = native.ekf_cable_pass(*self._arrays(x), x, cov, process_cov, noise_var, lower, upper)
-        return x, cov, len(self.poses)
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, N, p)``, closed form.
@@ -149,21 +137,12 @@ class CableModel:
         residuals come from the Jacobian's own flange positions (equal to :meth:`residuals`
         to rounding).
         """
-        if self._native(x):  # the same formulas, one pose at a time in C, bit for bit
-            return native.cable_rows(*self._arrays(x), x)
         flange, dp = flange_jacobian(self.poses, x)  # (B, N, 3), (B, N, 3, n_kinematic)
-        offset = flange - x[:, None, self.layout.n_kinematic :]  # (B, N, 3)
-        distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (B, N, 1)
-        direction = offset / distance  # (B, N, 3)
-        # uᵀ ∂P/∂x summed over the 3 components element-wise (a batched matmul's rounding
-        # may depend on memory alignment, i.e. differ from one process to the next)
-        dh = (dp[..., 0, :] * direction[..., 0:1] + dp[..., 1, :] * direction[..., 1:2]
-              + dp[..., 2, :] * direction[..., 2:3])  # (B, N, n_kinematic)
-        return distance[..., 0] - self.lengths, torch.cat([dh, -direction], dim=-1)
+        return cable_linearization(flange, dp, x[..., self.layout.n_kinematic :], self.lengths)
 
     def subset(self, rows) -> CableModel:
         """The model of a subset of the poses (``rows``: index or slice)."""
-        return CableModel(self.poses.subset(rows), self.lengths[rows], self.compile_mode, self.native)
+        return CableModel(self.poses.subset(rows), self.lengths[rows], self.compile_mode)
 
     def fit_anchor(self, iterations: int = 20) -> torch.Tensor:
         """Least-squares port position for the *nominal* robot, ``(3,)`` mm.
@@ -245,6 +224,53 @@ def _anchor_key(p: torch.Tensor, lengths: torch.Tensor, iterations: int) -> tupl
     digest = hashlib.sha256(p.detach().contiguous().numpy().tobytes())
     digest.update(lengths.detach().to(p.dtype).contiguous().numpy().tobytes())
     return (digest.hexdigest(), str(p.dtype), iterations)
+
+
+@dataclass(frozen=True, eq=False)
+class StackedCableModel:
+    """``K`` cable models of one DH arm with ``N`` poses each, evaluated as one: the stack of problems of
+    DESIGN.md ("One torch path, batched across problems"), e.g. the ten cases of a table.
+
+    ``cos_theta, sin_theta: (n, K, 1, N)`` each problem's joint trigonometry (:class:`PoseSet`'s, a problem
+    axis and a candidate axis added); ``lengths: (K, 1, N)``. :meth:`residuals` and :meth:`linearize` take
+    ``x: (K, B, p)`` (each problem its own ``B`` candidates) and run the kernels of :class:`CableModel` once for
+    all of them, so problem ``k``'s slice is :class:`CableModel`'s result on its own to rounding.
+    """
+
+    robot: DHTable
+    cos_theta: torch.Tensor
+    sin_theta: torch.Tensor
+    lengths: torch.Tensor
+    layout: ParameterLayout
+
+    @classmethod
+    def of(cls, models: list) -> StackedCableModel | None:
+        """The stack of ``models``, or ``None`` unless each is a plain :class:`CableModel` (no extension) of one
+        DH table with the same number of poses."""
+        if not models or any(type(model) is not CableModel for model in models):
+            return None
+        robot, size = models[0].poses.robot, len(models[0].poses)
+        if not isinstance(robot, DHTable) or any(m.poses.robot != robot or len(m.poses) != size for m in models):
+            return None
+        cos = torch.stack([m.poses.cos_theta for m in models], dim=1)[:, :, None, :]  # (n, K, 1, N)
+        sin = torch.stack([m.poses.sin_theta for m in models], dim=1)[:, :, None, :]
+        lengths = torch.stack([m.lengths for m in models])[:, None, :]  # (K, 1, N)
+        return cls(robot, cos, sin, lengths, models[0].layout)
+
+    def residuals(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (K, B, p)`` → ``(K, B, N)`` mm (:func:`cable_kernel`, eager)."""
+        terms = CandidateTerms.of(self.robot, x)  # (n, K, B, 1)
+        return cable_kernel(terms, self.cos_theta, self.sin_theta, x[..., self.layout.n_kinematic :], self.lengths)
+
+    def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x: (K, B, p)`` → residuals ``(K, B, N)`` and Jacobian ``(K, B, N, p)`` (:meth:`CableModel.linearize`)."""
+        flange, dp = frames_jacobian(self.robot, self.cos_theta, self.sin_theta, x)
+        return cable_linearization(flange, dp, x[..., self.layout.n_kinematic :], self.lengths)
+
+    def rows(self, index) -> StackedCableModel:
+        """The stack of the poses ``index`` (an index tensor, a list or a slice) of every problem."""
+        return StackedCableModel(self.robot, self.cos_theta[..., index], self.sin_theta[..., index],
+                                 self.lengths[..., index], self.layout)
 
 
 BASE_FRAME = ("base_x", "base_y", "base_z", "base_rz", "base_ry", "base_rx")

@@ -29,29 +29,14 @@ and to compare along one problem, not a scale-free tolerance.
 
 Shapes: ``jac: (m, p)``, ``r: (m,)``, ``x, g, lower, upper: (p,)``; every tensor returned has the
 dtype and device of its inputs.
-
-:func:`bounded_step` runs in C where it can (:data:`STEP_SOURCE`, compiled on first use by
-:func:`kinematics.native.compile_library`): each pass of the active-set solve is a dozen torch calls and a
-``torch.linalg.solve`` of about 18 µs, nearly all of it call overhead, and the LM family, UKF-VSLM's second
-stage and the reference optimum take thousands of steps per table. The C calls the MKL entry points that
-torch's own library exports (:data:`kinematics.native.LAPACK_SYMBOLS`) with the arguments torch passes them,
-established by probing: ``jac.T @ jac`` is ``dgemm('N', 'T')`` on ``jac``'s buffer, ``jac.T @ r`` is ``dgemv('N')``, a
-``(p, p) @ (p,)`` product is ``dgemv('T')``, and ``torch.linalg.solve`` is ``dgetrf`` on the column-major copy
-then ``dgetrs('N')``; every element-wise operation is torch's, in torch's order, with no fused multiply-add.
-So the steps are the torch path's bit for bit, which a one-time check per shape (:func:`_c_matches_torch`)
-confirms before the C path is used for it; elsewhere, for float32, autograd or ``CALBENCH_NATIVE=off``, the
-torch path runs.
 """
 
 from __future__ import annotations
 
-import ctypes
-import functools
 from dataclasses import replace
 
 import torch
 
-from kinematics import native
 from optimizers.problem import Problem, Result
 
 Tensor = torch.Tensor
@@ -140,172 +125,13 @@ def bounded_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper: Tensor
     with ``x + Δx`` inside the box (up to rounding: clip the sum). It is :func:`damped_step` when
     that stays inside the box, else :func:`box_qp` on ``H = JᵀJ + μI``, ``g = Jᵀr``: on the
     parameters it leaves free it solves eq. 9's damped normal equations with the held ones fixed on
-    their bounds. In C where that gives the same numbers (module docstring).
+    their bounds.
     """
-    done = _native_step(jac, r, x, lower, upper, mu)
-    return done if done is not None else _torch_bounded_step(jac, r, x, lower, upper, mu)
-
-
-def _torch_bounded_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper: Tensor, mu: float) -> Tensor:
     step = damped_step(jac, r, mu)
     if bool(((x + step >= lower) & (x + step <= upper)).all()):
         return step
     hessian = jac.T @ jac + mu * torch.eye(x.shape[0], dtype=x.dtype, device=x.device)
     return box_qp(hessian, jac.T @ r, lower - x, upper - x)
-
-
-STEP_SOURCE = f"#define QP_ITERATIONS_PER_PARAMETER {QP_ITERATIONS_PER_PARAMETER}\n" + native.LAPACK_TABLE + r"""
-#include <float.h>
-
-/* torch.mv(a, v) of a row-major (p, p): MKL's dgemv 'T' on the buffer */
-static void mv(const mkl *f, int p, const double *a, const double *v, double *out) {
-    f->gemv("T", &p, &p, &ONE, a, &p, v, &INC, &ZERO, out, &INC);
-}
-
-/* optimizers.bounded.bounded_step: jac (m, p) row-major, r (m,), x, lower, upper (p,) -> step (p,).
-   work: 6 p^2 + 16 p doubles, iwork: p ints. Returns 0, or LAPACK's info of a singular system (then the
-   caller runs the torch path, which raises). Every operation is the torch path's, in its order. */
-int bounded_step(const mkl *f, int m, int p, const double *jac, const double *r, const double *x,
-                 const double *lower, const double *upper, double mu, double *step, double *work, int *iwork) {
-    double *hessian = work, *lu = hessian + p * p, *system = lu + p * p;
-    double *g = system + p * p, *lo = g + p, *hi = lo + p, *h = hi + p, *held = h + p, *rhs = held + p;
-    double *z = rhs + p, *product = z + p;
-    unsigned char *flags = (unsigned char *)(product + p);  /* 4 p bytes */
-    unsigned char *pinned = flags, *on_lower = pinned + p, *on_upper = on_lower + p, *free_ = on_upper + p;
-    f->gemm("N", "T", &p, &p, &m, &ONE, jac, &p, jac, &p, &ZERO, hessian, &p);  /* jac.T @ jac */
-    for (int i = 0; i < p; ++i)
-        for (int j = 0; j < p; ++j) hessian[i * p + j] = hessian[i * p + j] + mu * (i == j ? 1.0 : 0.0);
-    f->gemv("N", &p, &m, &ONE, jac, &p, r, &INC, &ZERO, g, &INC);  /* jac.T @ r */
-    int info = solve(f, p, 1, hessian, g, step, lu, iwork);  /* damped_step */
-    if (info != 0) return info;
-    int inside = 1;
-    for (int i = 0; i < p; ++i) {
-        step[i] = -step[i];
-        const double moved = x[i] + step[i];
-        inside &= (moved >= lower[i]) & (moved <= upper[i]);
-    }
-    if (inside) return 0;
-    /* box_qp(hessian, g, lower - x, upper - x) */
-    double gmax = 0.0;
-    for (int i = 0; i < p; ++i) {
-        lo[i] = lower[i] - x[i];
-        hi[i] = upper[i] - x[i];
-        const double size = g[i] < 0 ? -g[i] : g[i];
-        if (size > gmax || i == 0) gmax = size;
-        pinned[i] = lo[i] >= hi[i];
-        on_lower[i] = lo[i] >= 0;
-        on_upper[i] = !pinned[i] && (hi[i] <= 0);
-        h[i] = 0.0;
-    }
-    const double release_tol = 1e3 * DBL_EPSILON * gmax;
-    for (int pass = 0; pass < QP_ITERATIONS_PER_PARAMETER * p; ++pass) {
-        for (int i = 0; i < p; ++i) {
-            free_[i] = !(on_lower[i] || on_upper[i]);
-            held[i] = free_[i] ? 0.0 : h[i];
-        }
-        for (int i = 0; i < p; ++i)
-            for (int j = 0; j < p; ++j)
-                system[i * p + j] = (free_[i] && free_[j]) ? hessian[i * p + j] : (i == j ? 1.0 : 0.0);
-        mv(f, p, hessian, held, product);
-        for (int i = 0; i < p; ++i) {
-            const double sum = g[i] + product[i];
-            rhs[i] = free_[i] ? -sum : held[i];
-        }
-        info = solve(f, p, 1, system, rhs, z, lu, iwork);
-        if (info != 0) return info;
-        int crossed = 0;
-        for (int i = 0; i < p; ++i) crossed |= (z[i] > hi[i]) | (z[i] < lo[i]);
-        if (crossed) {
-            double t = 0.0;
-            for (int i = 0; i < p; ++i) {  /* product: the fraction of the way to the first bound crossed */
-                const double d = z[i] - h[i];
-                product[i] = z[i] > hi[i] ? (hi[i] - h[i]) / d : (z[i] < lo[i] ? (lo[i] - h[i]) / d : 1.0);
-                if (i == 0 || product[i] < t) t = product[i];
-            }
-            t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
-            for (int i = 0; i < p; ++i) {
-                const int blocking = product[i] <= t;
-                on_upper[i] = on_upper[i] | ((z[i] > hi[i]) & blocking);
-                on_lower[i] = on_lower[i] | ((z[i] < lo[i]) & blocking);
-            }
-            for (int i = 0; i < p; ++i) {
-                const double d = z[i] - h[i];
-                const double along = t * d;
-                h[i] = on_upper[i] ? hi[i] : (on_lower[i] ? lo[i] : h[i] + along);
-            }
-            continue;
-        }
-        memcpy(h, z, (size_t)p * sizeof(double));
-        mv(f, p, hessian, h, product);
-        int worst = 0;
-        double wrong = 0.0;
-        for (int i = 0; i < p; ++i) {
-            const double gradient = product[i] + g[i];
-            const double sign = (on_lower[i] && !pinned[i]) ? -gradient : (on_upper[i] ? gradient : 0.0);
-            if (i == 0 || sign > wrong) { wrong = sign; worst = i; }
-        }
-        if (wrong <= release_tol) break;
-        on_lower[worst] = on_upper[worst] = 0;
-    }
-    memcpy(step, h, (size_t)p * sizeof(double));
-    return 0;
-}
-"""
-
-
-@functools.cache
-def step_library() -> tuple[ctypes.CDLL, ctypes.Array] | None:
-    """The compiled :data:`STEP_SOURCE` and the table of :data:`kinematics.native.LAPACK_SYMBOLS` it calls, or
-    ``None`` (no compiler, a torch without MKL)."""
-    pointer = ctypes.c_void_p
-    return native.library_with_symbols("bounded", STEP_SOURCE, {
-        "bounded_step": (ctypes.c_int, [pointer, ctypes.c_int, ctypes.c_int, *[pointer] * 5, ctypes.c_double,
-                                        *[pointer] * 3])})
-
-
-def _c_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper: Tensor, mu: float) -> Tensor | None:
-    """:func:`bounded_step` in C (contiguous float64 inputs), or ``None`` for a singular system."""
-    built = step_library()
-    assert built is not None
-    library, table = built
-    m, p = jac.shape
-    step, work = x.new_empty(p), x.new_empty(6 * p * p + 16 * p)
-    pivots = torch.empty(p, dtype=torch.int32)
-    info = library.bounded_step(table, m, p, jac.data_ptr(), r.data_ptr(), x.data_ptr(), lower.data_ptr(),
-                                upper.data_ptr(), mu, step.data_ptr(), work.data_ptr(), pivots.data_ptr())
-    return step if info == 0 else None
-
-
-@functools.cache
-def _c_matches_torch(m: int, p: int, threads: int) -> bool:
-    """Whether the C step gives the torch path's numbers bit for bit for ``m`` residuals and ``p`` parameters (and
-    this many threads), checked once per shape on seeded steps from points near the bounds of a tight box: MKL
-    may route other shapes to other kernels, and there the torch path runs."""
-    if step_library() is None:
-        return False
-    generator = torch.Generator().manual_seed(20261217 + 1000 * p + m)
-    for trial in range(8):
-        jac = torch.randn(m, p, generator=generator, dtype=torch.float64)
-        r = 10.0 * torch.randn(m, generator=generator, dtype=torch.float64)
-        width = torch.rand(p, generator=generator, dtype=torch.float64) * 10.0 ** -(trial % 4)
-        lower, upper = -width, width
-        x = lower + torch.rand(p, generator=generator, dtype=torch.float64) * (upper - lower)
-        x[: p // 3] = upper[: p // 3]  # some parameters on a bound
-        mu = 10.0 ** (trial - 4)
-        native_step = _c_step(jac, r, x, lower, upper, mu)
-        if native_step is None or not torch.equal(native_step, _torch_bounded_step(jac, r, x, lower, upper, mu)):
-            return False
-    return True
-
-
-def _native_step(jac: Tensor, r: Tensor, x: Tensor, lower: Tensor, upper: Tensor, mu: float) -> Tensor | None:
-    """:func:`bounded_step` in C where it gives the torch path's numbers (module docstring), else ``None``."""
-    tensors = (jac, r, x, lower, upper)
-    if jac.dim() != 2 or not native.plain(*tensors) or not all(t.is_contiguous() for t in tensors):
-        return None
-    if step_library() is None or not _c_matches_torch(jac.shape[0], jac.shape[1], torch.get_num_threads()):
-        return None
-    return _c_step(jac, r, x, lower, upper, mu)
 
 
 def gain_ratio(r: Tensor, r_new: Tensor, jac: Tensor, h: Tensor) -> float:

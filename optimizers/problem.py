@@ -58,10 +58,8 @@ class Problem:
     ``linearize_fn: (B, p) -> ((B, m), (B, m, p))`` gives both at once where the model can
     do so cheaper (:meth:`linearize`). ``restrict_fn(rows: (k,) long) -> (residual_fn,
     jacobian_fn, linearize_fn)`` gives the functions of a subset of the residual rows (for
-    filters that update one measurement at a time); :meth:`restricted` uses it.
-    ``filter_pass_fn(x, cov, process_cov, noise_var, lower, upper) -> (x, cov, rows) | None`` is the model's own
-    extended-Kalman pass over all its residual rows (:meth:`filter_pass`), where it has one. Only
-    ``counts`` changes: it counts the evaluations.
+    filters that update one measurement at a time); :meth:`restricted` uses it. Only ``counts`` changes: it
+    counts the evaluations.
     """
 
     names: tuple[str, ...]
@@ -74,7 +72,6 @@ class Problem:
     restrict_fn: Callable[[Tensor], tuple[Callable, Callable | None, Callable | None]] | None = None
     linearize_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
     counts: EvaluationCounts = field(default_factory=EvaluationCounts)
-    filter_pass_fn: Callable[..., tuple[Tensor, Tensor, int] | None] | None = None
 
     def __post_init__(self) -> None:
         p = len(self.names)
@@ -143,24 +140,7 @@ class Problem:
         else:
             residual_fn, jacobian_fn, linearize_fn = self.restrict_fn(rows)
         return replace(self, residual_fn=residual_fn, jacobian_fn=jacobian_fn, linearize_fn=linearize_fn,
-                       restrict_fn=None, filter_pass_fn=None)
-
-    def filter_pass(self, x: Tensor, cov: Tensor, process_cov: Tensor,
-                    noise_var: float) -> tuple[Tensor, Tensor] | None:
-        """One pass of an extended Kalman filter over every residual row in order, by the model itself
-        (``x: (p,)``, ``cov, process_cov: (p, p)``): per row ``P ← P + Q``, the row's residual and Jacobian at
-        the current state, the Joseph-form update with variance ``noise_var``, the projection onto the box.
-        ``None`` when the model has no such pass (a filter then loops over :meth:`restricted` rows, which is
-        what the model's pass computes, bit for bit: :mod:`kinematics.native`). Counted as one linearisation
-        per row, as that loop is."""
-        if self.filter_pass_fn is None:
-            return None
-        out = self.filter_pass_fn(x, cov, process_cov, noise_var, self.lower, self.upper)
-        if out is None:
-            return None
-        x, cov, rows = out
-        self.counts.add_linearisations(rows, rows)  # one point per row
-        return x, cov
+                       restrict_fn=None)
 
     @classmethod
     def from_model(cls, model, x0: Tensor) -> Problem:
@@ -175,7 +155,7 @@ class Problem:
             return sub.residuals, sub.jacobian, getattr(sub, "linearize", None)
 
         return cls(model.layout.names, model.layout.kinds, lower, upper, x0, model.residuals, model.jacobian, restrict,
-                   getattr(model, "linearize", None), filter_pass_fn=getattr(model, "filter_pass", None))
+                   getattr(model, "linearize", None))
 
     def masked(self, mask: ParameterMask) -> Problem:
         """The problem over the free parameters of ``mask`` alone, the fixed ones held at their
@@ -324,7 +304,9 @@ class SharedRun:
         return (stop,)
 
 
-_SHARED_RUN: ContextVar[SharedRun | None] = ContextVar("calbench_shared_run", default=None)
+_SHARED_RUN: ContextVar[SharedRun | dict[int, SharedRun] | None] = ContextVar("calbench_shared_run", default=None)
+"""The run the Progress made now joins: one :class:`SharedRun` for any problem, or one per problem of a stack
+(keyed by the identity of the problem's counters, which :meth:`Problem.restricted` shares)."""
 
 
 @contextmanager
@@ -334,6 +316,18 @@ def sharing(rules: tuple[StopRule, ...]) -> Iterator[SharedRun]:
     token = _SHARED_RUN.set(shared)
     try:
         yield shared
+    finally:
+        _SHARED_RUN.reset(token)
+
+
+@contextmanager
+def sharing_each(problems: tuple[Problem, ...], rules: tuple[StopRule, ...]) -> Iterator[list[SharedRun]]:
+    """A :class:`SharedRun` of ``rules`` for each of ``problems`` (a stack): the first Progress made inside the block
+    on problem ``k`` joins the ``k``-th."""
+    runs = [SharedRun(rules) for _ in problems]
+    token = _SHARED_RUN.set({id(problem.counts): run for problem, run in zip(problems, runs)})
+    try:
+        yield runs
     finally:
         _SHARED_RUN.reset(token)
 
@@ -364,20 +358,21 @@ class Progress:
                  patience: int | None = None) -> None:
         self.problem, self.stop = problem, stop
         self._own_patience = patience  # the method's own window, if it declares one (StopRule.reason)
-        self._shared = _SHARED_RUN.get()
+        context = _SHARED_RUN.get()
+        self._shared = context.get(id(problem.counts)) if isinstance(context, dict) else context
         self.rules = (stop,) if self._shared is None else self._shared.join(self, stop)
         self._running = list(range(len(self.rules)))  # the rules that have not stopped the method yet
         self._ending: dict[int, tuple[str, str]] = {}  # the rules that stopped it at its last record: status, message
         self.results: dict[int, Result] = {}
         self._start_counts = replace(problem.counts)
-        self._started = time.perf_counter()
+        self.started = time.perf_counter()  # the clock of ``times``
         if loss0 is None:
             loss0 = float(problem.loss(x0[None])[0])
         self.xs: list[Tensor] = [x0.detach().clone()]
         self.losses: list[float] = [float(loss0)]
         self.criteria: list[float] = [float(loss0)]
         self.costs: list[int] = [self._spent()]
-        self.times: list[float] = [time.perf_counter() - self._started]
+        self.times: list[float] = [time.perf_counter() - self.started]
         self.status: str | None = None
         self.message = ""
         self.annotate: Callable[[Result], Result] | None = None
@@ -413,7 +408,7 @@ class Progress:
             self.losses.append(self.losses[-1])
         self.criteria.append(self.losses[-1] if criterion is None else float(criterion))
         self.costs.append(self._spent())
-        self.times.append(time.perf_counter() - self._started)
+        self.times.append(time.perf_counter() - self.started)
         stopping = {}
         for index in self._running:
             reason = self.rules[index].reason(self.criteria, self._own_patience, self.costs[-1])

@@ -41,7 +41,8 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from optimizers.cascade import Cascade
-from optimizers.problem import ANYTIME, EvaluationCounts, Optimizer, Problem, Result, StopRule, sharing
+from optimizers.problem import ANYTIME, EvaluationCounts, Optimizer, Problem, Result, StopRule, sharing, sharing_each
+from optimizers.stack import BATCHED, ProblemStack
 from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
 
 
@@ -114,6 +115,67 @@ def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...
         shared = (one_run_for_rules(optimizer, problem, stops, seed, limits)
                   or one_first_stage_for_rules(optimizer, problem, stops, seed, limits))
     return shared if shared is not None else [run_one(optimizer, problem, stop, seed, limits) for stop in stops]
+
+
+def runs_stacked(optimizer: Optimizer) -> bool:
+    """Whether :func:`run_stack` runs ``optimizer`` on a stack of problems at once (the capability
+    :data:`~optimizers.stack.BATCHED`, with a ``minimize_stack``)."""
+    return BATCHED in getattr(optimizer, "capabilities", frozenset()) and hasattr(optimizer, "minimize_stack")
+
+
+def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...], seeds: list[int],
+              limits: CellLimits = CellLimits(), model=None) -> list[list[Outcome]]:
+    """The outcomes ``[k][rule]`` of a :data:`~optimizers.stack.BATCHED` method on each of ``problems`` under each
+    of ``stops``, from one ``minimize_stack`` call on their stack (``model``: their stacked measurement model,
+    :meth:`ProblemStack.of`), every problem with its own copy (:meth:`Problem.fresh`), its own generator seeded by
+    its seed and, for several rules, its own :class:`~optimizers.problem.SharedRun`.
+
+    A problem's outcome under a rule is what :func:`run_rules` gives it alone, but for the seconds: the stack's
+    wall time up to the moment that rule stopped the problem, divided by the number of problems (each problem's
+    share of a run they made together). ``limits.timeout`` applies to the stack times its size. Where the stack
+    call raises, runs out of time, returns something other than one result per problem, or a problem's run could
+    not serve its rules (another Progress, none, a result other than its Progress's), the problems concerned run
+    alone through :func:`run_rules`, so that one failing problem is recorded as failed and the others are not."""
+    if not runs_stacked(optimizer):
+        return [run_rules(optimizer, problem, stops, seed, limits) for problem, seed in zip(problems, seeds)]
+    isolated = [problem.fresh() for problem in problems]
+    stack = ProblemStack.of(isolated, model)
+    generators = [seeded_generator(seed) for seed in seeds]
+    stacked = replace(limits, timeout=None if limits.timeout is None else limits.timeout * len(problems))
+    with sharing_each(stack.problems, stops) as shared:
+        start = time.perf_counter()
+        ended, results = _minimize(_StackCall(optimizer, stack, generators), isolated[0], stack.x0, stops[0],
+                                   generators[0], stacked, start)
+    if ended is not None or not isinstance(results, list) or len(results) != len(problems):
+        return [run_rules(optimizer, problem, stops, seed, limits) for problem, seed in zip(problems, seeds)]
+    outcomes = []
+    for k, (problem, seed) in enumerate(zip(problems, seeds)):
+        run, result = shared[k], results[k]
+        progress = run.progress
+        if run.spoiled or progress is None or result is not progress.results.get(0):
+            outcomes.append(run_rules(optimizer, problem, stops, seed, limits))
+            continue
+        own = []
+        for index, stop in enumerate(stops):
+            rule_result = progress.results[index]
+            counts = run.early[index][1] if index in run.early else isolated[k].counts
+            seconds = (progress.started + rule_result.times[-1] - start) / len(problems)
+            own.append(_checked(rule_result, problem, stop, seconds, counts))
+        outcomes.append(own)
+    return outcomes
+
+
+@dataclass(frozen=True)
+class _StackCall:
+    """``minimize_stack`` on a stack seen as one ``minimize`` call (for :func:`_minimize`'s limits and isolation):
+    its arguments other than the stack's are ignored."""
+
+    optimizer: Optimizer
+    stack: ProblemStack
+    generators: list[torch.Generator]
+
+    def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> object:
+        return self.optimizer.minimize_stack(self.stack, x0, stop, self.generators)  # type: ignore[attr-defined]
 
 
 def shares_runs(optimizer: Optimizer) -> bool:
@@ -228,8 +290,9 @@ def _shared_run(optimizer: Optimizer, isolated: Problem, stops: tuple[StopRule, 
     return stopped
 
 
-def _minimize(optimizer: Optimizer, isolated: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator,
-              limits: CellLimits, start: float) -> tuple[Outcome, None] | tuple[None, object]:
+def _minimize(optimizer: Optimizer | _StackCall, isolated: Problem, x0: torch.Tensor, stop: StopRule,
+              generator: torch.Generator, limits: CellLimits,
+              start: float) -> tuple[Outcome, None] | tuple[None, object]:
     """``minimize`` on ``isolated`` from ``x0`` within ``limits`` (the time limit counted from ``start``):
     ``(None, what it returned)``, or the outcome of a raise or a timeout (its seconds from ``start``) and
     ``None``."""

@@ -22,12 +22,12 @@ import pytest
 import torch
 
 from kinematics.fk import PoseSet
-from kinematics.measurement import CableModel
+from kinematics.measurement import CableModel, StackedCableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import random_joint_angles, random_truth, simulate_cable_lengths
 from kinematics.truth import truth_reference
 from optimizers import make
-from optimizers.problem import ANYTIME, STATUSES, ParameterMask, Problem, StopRule
+from optimizers.problem import ANYTIME, STATUSES, ParameterMask, Problem, Result, StopRule
 from optimizers.run import (
     Outcome,
     check_result,
@@ -35,15 +35,19 @@ from optimizers.run import (
     one_run_for_rules,
     run_one,
     run_rules,
+    run_stack,
+    runs_stacked,
     shares_runs,
 )
+from optimizers.stack import ProblemStack
 
 # Wider than RobotCali's ranges, so the noise-free problem is well conditioned.
 WIDE_RANGES_DEG = ((-150, 150), (-60, 80), (-120, 60), (-150, 150), (-110, 110), (-180, 180))
 
 
-def synthetic_problem(n_train: int = 96, n_val: int = 48, seed: int = 7, noise: float = 0.0):
-    """A noise-free cable problem with a known deviation. Returns ``(problem, validation_model, truth)``."""
+def synthetic_models(n_train: int = 96, n_val: int = 48, seed: int = 7, noise: float = 0.0):
+    """The training and validation models of a cable problem with a known deviation: ``(train, validation,
+    truth)``."""
     gen = torch.Generator().manual_seed(seed)
     truth = random_truth(IRB120, gen)
     q = random_joint_angles(n_train + n_val, WIDE_RANGES_DEG, gen)
@@ -51,7 +55,40 @@ def synthetic_problem(n_train: int = 96, n_val: int = 48, seed: int = 7, noise: 
     poses = PoseSet.from_angles(IRB120, q)
     train = CableModel(poses.subset(slice(0, n_train)), lengths[:n_train])
     val = CableModel(poses.subset(slice(n_train, None)), lengths[n_train:])
+    return train, val, truth
+
+
+def synthetic_problem(n_train: int = 96, n_val: int = 48, seed: int = 7, noise: float = 0.0):
+    """A noise-free cable problem with a known deviation. Returns ``(problem, validation_model, truth)``."""
+    train, val, truth = synthetic_models(n_train, n_val, seed, noise)
     return problem_from_model(train, train.fit_anchor()), val, truth
+
+
+def synthetic_stack(seeds: tuple[int, ...], noise: float = 0.05) -> tuple[list[Problem], StackedCableModel]:
+    """Problems of :func:`synthetic_problem`'s kind, one per seed (each its own arm, poses and noise), and their
+    stacked model: a stack of cases as the bench builds it (:func:`bench.harness.stacked_model`)."""
+    models = [synthetic_models(seed=seed, noise=noise)[0] for seed in seeds]
+    stacked = StackedCableModel.of(models)
+    assert stacked is not None
+    return [problem_from_model(model, model.fit_anchor()) for model in models], stacked
+
+
+STACK_RTOL = 1e-9
+"""How far a deterministic method's result on a stack of problems may be from its result on each alone: relative
+to the parameters' scale, what rounding in another order of the same operations can add up to."""
+
+
+def stack_differences(stacked: Result, alone: Result) -> list[str]:
+    """What differs between a problem's result in a stack and alone, for a deterministic method: the fields whose
+    integers or strings differ, and ``x``, ``trace`` or ``loss_trace`` where they differ by more than
+    :data:`STACK_RTOL` relative (empty when nothing does)."""
+    fields = [name for name in ("iterations", "residual_evals", "jacobian_evals", "status", "stages", "costs")
+              if getattr(stacked, name) != getattr(alone, name)]
+    if fields:
+        return fields
+    return [name for name in ("x", "trace", "loss_trace")
+            if not torch.allclose(getattr(stacked, name), getattr(alone, name), rtol=STACK_RTOL,
+                                  atol=STACK_RTOL * float(getattr(alone, name).abs().max()))]
 
 
 def problem_from_model(model: CableModel, anchor: torch.Tensor) -> Problem:
@@ -92,6 +129,7 @@ class ConformanceChecks:
     spec: str = ""
     recovery_factor: float = 0.5  # non-exact methods must reach this fraction of the start RMSE
     stop = StopRule()
+    stack_stop = StopRule(tol=1e-4, max_iter=30)  # the stack checks' rule: their problems stop at different iterations
 
     @pytest.fixture(scope="class")
     def case(self):
@@ -254,3 +292,43 @@ class ConformanceChecks:
             n for n in problem.names if n not in fixed)
         assert bool(((res.x >= reduced.lower) & (res.x <= reduced.upper)).all())
         assert rmse(val, mask.embed(res.x)) < rmse(val, problem.x0)
+
+    def test_the_stack_is_the_loop(self, optimizer):
+        """A ``batched`` method on a stack of problems gives each what it gives that problem alone: to
+        :data:`STACK_RTOL` for a deterministic method, whatever the stack's size (1 or 4) and whether the model
+        stacks (one kernel call) or the stack loops over the members; each problem stops under its own rule,
+        at different iterations here (else the freezing of a finished problem would go untested)."""
+        if not runs_stacked(optimizer):
+            pytest.skip("method does not declare the 'batched' capability")
+        if "stochastic" in optimizer.capabilities:
+            pytest.skip("a stochastic method's stack is not compared with its loop here")
+        problems, model = synthetic_stack((11, 12, 13, 14))
+        alone = [optimizer.minimize(problem.fresh(), problem.x0, self.stack_stop, torch.Generator().manual_seed(0))
+                 for problem in problems]
+        assert len({result.iterations for result in alone}) > 1, "the problems must stop at different iterations"
+        for stack_model in (model, None):
+            members = [problem.fresh() for problem in problems]
+            stack = ProblemStack.of(members, stack_model)
+            stacked = optimizer.minimize_stack(stack, stack.x0, self.stack_stop,
+                                               [torch.Generator().manual_seed(0) for _ in members])
+            for k, (one, other) in enumerate(zip(stacked, alone)):
+                assert stack_differences(one, other) == [], f"problem {k}, {'stacked' if stack_model else 'looped'}"
+        first, first_model = synthetic_stack((11,))
+        single = ProblemStack.of([first[0].fresh()], first_model)
+        one_alone = optimizer.minimize_stack(single, single.x0, self.stack_stop, [torch.Generator().manual_seed(0)])
+        assert stack_differences(one_alone[0], alone[0]) == []
+
+    def test_the_bench_runs_a_stack_as_its_cells(self, optimizer):
+        """:func:`optimizers.run.run_stack` (how the bench runs a ``batched`` method on the cases of a table) gives
+        each problem the outcome of :func:`optimizers.run.run_rules` on it alone under every rule, to
+        :data:`STACK_RTOL`, bar the wall times."""
+        if not runs_stacked(optimizer) or "stochastic" in optimizer.capabilities:
+            pytest.skip("not a deterministic method that declares the 'batched' capability")
+        problems, model = synthetic_stack((21, 22, 23))
+        stops = (self.stack_stop, StopRule.relative(), StopRule.fixed_budget(budget=20_000))
+        stacked = run_stack(optimizer, problems, stops, [0, 1, 2], model=model)
+        for k, problem in enumerate(problems):
+            for stop, one, other in zip(stops, stacked[k], run_rules(optimizer, problem, stops, seed=k)):
+                assert (one.status, one.counts) == (other.status, other.counts), f"problem {k}, {stop.rule}"
+                assert one.result is not None and other.result is not None
+                assert stack_differences(one.result, other.result) == [], f"problem {k}, {stop.rule}"

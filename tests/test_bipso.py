@@ -7,7 +7,7 @@ from scipy.interpolate import BSpline, make_interp_spline
 
 from bench.tuning import score
 from optimizers import Problem, StopRule, lookup, make
-from optimizers.methods import bipso, bspline
+from optimizers.methods import bipso
 from optimizers.methods.bspline import (
     basis_functions,
     chord_parameters,
@@ -227,79 +227,3 @@ def test_particle_chord_shares_one_parameterisation_across_dimensions():
         make("bipso:chord=vector")
 
 
-@pytest.mark.parametrize("degree", [1, 3, 5])
-def test_the_c_basis_is_the_torch_recursion_bit_for_bit(monkeypatch, degree):
-    """``basis_functions`` in C (where it runs) against the torch recursion, at the data parameters (the
-    collocation matrix, with repeated values and so tiny chord steps) and at evenly spaced points (the ends
-    included): the dense rows are equal, not close."""
-    from kinematics import native
-
-    if native.availability():
-        pytest.skip(native.availability())
-    generator = torch.Generator().manual_seed(degree)
-    for n_points in (degree + 1, 17, 100):
-        values = torch.randn(27, n_points, generator=generator, dtype=torch.float64)
-        values[:, 1:3] = values[:, :1]  # equal consecutive coordinates
-        params = chord_parameters(values, 0.01)
-        knots = not_a_knot_knots(params, degree)
-        for points in (params, torch.linspace(0.0, 1.0, 100, dtype=torch.float64).expand(27, -1)):
-            in_c = basis_functions(knots, points, degree)
-            assert bspline._native_basis(knots, points, degree) is not None  # the C path ran
-            monkeypatch.setenv("CALBENCH_NATIVE", "off")
-            in_torch = basis_functions(knots, points, degree)
-            monkeypatch.delenv("CALBENCH_NATIVE")
-            assert in_c.shape == (27, points.shape[1], n_points) and torch.equal(in_c, in_torch)
-
-
-def bipso_like_values(seed: int, points: int = 100, dimensions: int = 27) -> torch.Tensor:
-    """``(dimensions, points)`` coordinates as BIPSO interpolates them: a swarm transposed, some particles on a
-    bound (equal coordinates, zero chords) and some dimensions collapsed."""
-    values = random_values(dimensions, points, seed)
-    values[:, 10:14] = values[:, 10:11]  # consecutive particles on one bound
-    values[3] = 0.25  # a collapsed dimension
-    return values.clamp(-1.5, 1.5)
-
-
-def test_the_c_resampling_is_the_torch_fit_and_sampling_bit_for_bit(monkeypatch):
-    """``resample`` in C (the banded emulation of MKL's LU and solve, where this machine's MKL is the one it was
-    measured on) against the dense torch path: equal, not close, over both chord readings and 40 swarms."""
-    from kinematics import native
-
-    if native.availability():
-        pytest.skip(native.availability())
-    if not bspline._c_matches_mkl(100, 100, 3, torch.get_num_threads()):
-        pytest.skip("this machine's MKL factors 100 x 100 matrices with another blocking (the torch path runs)")
-    for seed in range(40):
-        values = bipso_like_values(seed)
-        chord = (values[:, 1:] - values[:, :-1]).norm(dim=0, keepdim=True) if seed % 2 else None
-        params = chord_parameters(values, 0.01, chord)
-        knots = not_a_knot_knots(params, 3)
-        u = torch.linspace(0.0, 1.0, 100, dtype=F64).expand(27, -1)
-        assert bspline._native_resample(knots, params, values, u, 3) is not None  # the C path ran
-        in_c = resample(values, 100, 3, 0.01, chord)
-        monkeypatch.setenv("CALBENCH_NATIVE", "off")
-        in_torch = resample(values, 100, 3, 0.01, chord)
-        monkeypatch.delenv("CALBENCH_NATIVE")
-        assert torch.equal(in_c, in_torch)
-
-
-def test_the_c_resampling_steps_aside_where_it_is_not_mkl(monkeypatch):
-    """A size whose one-time check failed runs the torch path, with torch's numbers."""
-    values = bipso_like_values(0)
-    reference = resample(values, 100, 3, 0.01)
-    monkeypatch.setattr(bspline, "_c_matches_mkl", lambda *size: False)
-    params = chord_parameters(values, 0.01)
-    knots = not_a_knot_knots(params, 3)
-    u = torch.linspace(0.0, 1.0, 100, dtype=F64).expand(27, -1)
-    assert bspline._native_resample(knots, params, values, u, 3) is None
-    assert torch.equal(resample(values, 100, 3, 0.01), reference)
-
-
-def test_bipso_runs_the_same_with_the_c_paths_on_and_off(monkeypatch):
-    """A whole BIPSO run (and so every interpolation of it) is the same with and without C."""
-    problem = synthetic_problem(seed=3)[0]
-    stop = StopRule(max_iter=8)
-    on = make("bipso").minimize(problem.fresh(), problem.x0, stop, torch.Generator().manual_seed(5))
-    monkeypatch.setenv("CALBENCH_NATIVE", "off")
-    off = make("bipso").minimize(problem.fresh(), problem.x0, stop, torch.Generator().manual_seed(5))
-    assert torch.equal(on.x, off.x) and torch.equal(on.trace, off.trace) and on.iterations == off.iterations

@@ -3,10 +3,9 @@
 import pytest
 import torch
 
-from bench.ceiling import reference_kernel
+from bench.ceiling import compiler, reference_kernel
 from bench.throughput import measure_throughput
 from kinematics import IRB120, CableModel, PoseSet
-from kinematics.native import compiler
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth
 
 needs_cc = pytest.mark.skipif(compiler() is None, reason="no C compiler on this machine (the ceiling needs one)")

@@ -11,7 +11,6 @@ import pandas as pd
 import pytest
 
 from bench.cli import main
-from kinematics import native
 
 
 def test_run_writes_the_run_folder(tmp_path, capsys):
@@ -25,7 +24,6 @@ def test_run_writes_the_run_folder(tmp_path, capsys):
         assert column in records.columns
     env = json.loads((out / "env.json").read_text())
     assert env["seed"] == 0 and env["threads"] >= 1 and env["versions"]["torch"]
-    assert env["native"] == (native.availability() or "on")  # which kernel path ran (the numbers are the same)
     assert env["data"]["name"] == "synthetic" and "calbench run" in env["command"]
     table = (out / "table6.md").read_text()
     assert "| M2 lm |" in table and "| Before |" in table

@@ -50,7 +50,7 @@ def case():
 @pytest.mark.benchmark(group="cable residuals B=200 N=96")
 def test_cable_residuals_eager(benchmark, case):
     poses, lengths, x, reference = case
-    model = CableModel(poses, lengths, compile_mode="off", native=False)
+    model = CableModel(poses, lengths, compile_mode="off")
     r = benchmark(model.residuals, x)
     assert r.shape == (BATCH, POSES) and r.dtype == torch.float64
     torch.testing.assert_close(r, reference, atol=1e-10, rtol=0)
@@ -118,7 +118,8 @@ def test_throughput_times_each_parameterisation_on_its_own_kernel(parameterisati
 @pytest.mark.parametrize("batch, poses", [(200, 96), (1000, 1042)])
 @pytest.mark.benchmark(group="cable residuals, one thread, against the C ceiling")
 def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, kernel):
-    """The speed issue's two sizes on one thread: the default kernel path (C where available) and eager torch
+    """The speed issue's two sizes on one thread: the default kernel path (compiled where the batch is worth it)
+    and eager torch
     (timed), and the C reference of the same formulation (bench.ceiling, timed by ``calbench throughput``),
     which must agree."""
     from bench.ceiling import reference_kernel
@@ -128,11 +129,11 @@ def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, k
     truth = random_truth(IRB120, gen)
     q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
     model = CableModel(PoseSet.from_angles(IRB120, q), simulate_cable_lengths(IRB120, q, truth, 0.02, gen),
-                       compile_mode="off", native=kernel == "default")
+                       compile_mode=None if kernel == "default" else "off")
     x = truth.x + 0.01 * torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64)
     r = benchmark.pedantic(model.residuals, args=(x,), **(FAST_ROUNDS if batch * poses < 100_000 else SLOW_ROUNDS))
-    eager = CableModel(model.poses, model.lengths, compile_mode="off", native=False).residuals(x)
-    assert torch.equal(r, eager)  # the default path (C where available) keeps the eager kernel's roundings
+    eager = CableModel(model.poses, model.lengths, compile_mode="off").residuals(x)
+    torch.testing.assert_close(r, eager, atol=1e-9, rtol=0)  # the default path may run compiled (other roundings)
     reference, note = reference_kernel(model.poses, model.lengths)
     if reference is not None:
         torch.testing.assert_close(reference(x), r, atol=1e-9, rtol=0)

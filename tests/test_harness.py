@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from bench.data import load_table, synthetic_dataset
-from bench.harness import Protocol, make_cases, run_experiment, setup_case
+from bench.harness import Protocol, make_cases, method_cell, run_experiment, setup_case
 from bench.records import frames
 from bench.rundir import write_raw
 from optimizers import StopRule, register
@@ -157,24 +157,43 @@ def test_the_raw_files_of_the_cells_computed_are_those_of_their_checkpoints(tmp_
 
 def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
     """With jobs, each run is a task (the before cell, a method under one rule, an anytime method under every
-    rule at once), handed out case by case so that the last ones are short; the cells come back in the records'
-    order, as with one job."""
+    rule at once, a stacked method on every case at once, first), handed out case by case so that the last ones are
+    short; the cells come back in the records' order, as with one job."""
     import bench.processes
 
     handed_out = []
     real = bench.processes.run_pooled
 
     def spy(function, tasks, *args, **kwargs):
-        handed_out.extend((task.case, task.method, tuple(stop.rule for stop in task.rules)) for task in tasks)
+        handed_out.extend((task.cases, task.method, tuple(stop.rule for stop in task.rules)) for task in tasks)
         return real(function, tasks, *args, **kwargs)
 
     monkeypatch.setattr(bench.processes, "run_pooled", spy)
     protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(),))
-    cells = run_experiment(synthetic_dataset(), ["lm", "test-nan"], protocol, jobs=2)
-    assert handed_out == [(case, method, rules) for case in (0, 1) for method, rules in (
+    cells = run_experiment(synthetic_dataset(), ["lm", "test-nan", "ekf"], protocol, jobs=2)
+    assert handed_out == [((0, 1), "ekf", ("paper", "relative"))] + [((case,), method, rules) for case in (0, 1)
+                                                                      for method, rules in (
         ("before", ("paper",)), ("lm", ("paper", "relative")), ("test-nan", ("paper",)), ("test-nan", ("relative",)))]
     order = [(cell.record.case, cell.record.method, cell.record.stop_rule) for cell in cells]
     assert order == [(case, method, rule) for case in (0, 1) for method, rule in (
-        ("before", "paper"), ("lm", "paper"), ("test-nan", "paper"), ("lm", "relative"), ("test-nan", "relative"))]
-    alone = run_experiment(synthetic_dataset(), ["lm", "test-nan"], protocol)
+        ("before", "paper"), ("lm", "paper"), ("test-nan", "paper"), ("ekf", "paper"), ("lm", "relative"),
+        ("test-nan", "relative"), ("ekf", "relative"))]
+    alone = run_experiment(synthetic_dataset(), ["lm", "test-nan", "ekf"], protocol)
     assert [(c.record.case, c.record.method, c.record.stop_rule) for c in alone] == order
+
+
+def test_a_stacked_methods_records_do_not_depend_on_its_stack():
+    """EKF runs on the stack of every case of the run (one kernel call per row update for all of them); each
+    case's records are those of the case run alone (a stack of one), to 1e-9 relative, wall times aside."""
+    dataset = synthetic_dataset()
+    protocol = Protocol(cases=4, seed=2)
+    stacked = [cell for cell in run_experiment(dataset, ["ekf"], protocol) if cell.record.method == "ekf"]
+    cases = make_cases(len(dataset), protocol)
+    assert [cell.record.case for cell in stacked] == [0, 1, 2, 3]
+    for cell in stacked:
+        alone = method_cell(dataset, cases[cell.record.case], "ekf", protocol)
+        for field in ("status", "iterations", "residual_evals", "jacobian_evals", "pose_evals"):
+            assert getattr(cell.record, field) == getattr(alone.record, field), field
+        for field in ("rmse", "mae", "max", "train_rmse"):
+            assert math.isclose(getattr(cell.record, field), getattr(alone.record, field), rel_tol=1e-9), field
+        assert [t.train_loss for t in cell.traces] == pytest.approx([t.train_loss for t in alone.traces], rel=1e-9)

@@ -2,69 +2,83 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
 from optimizers.problem import Problem, Progress, Result, StopRule
 from optimizers.registry import register
+from optimizers.stack import BATCHED, ProblemStack
 
 
 def kalman_update(
-    x: torch.Tensor, cov: torch.Tensor, residual: torch.Tensor, jac: torch.Tensor, noise_var: float
+    x: torch.Tensor, cov: torch.Tensor, residual: torch.Tensor, jac: torch.Tensor, noise_var: torch.Tensor | float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One Kalman measurement update, covariance in Joseph form.
+    """One Kalman measurement update, covariance in Joseph form, batched over leading dimensions.
 
-    ``x: (p,)`` prior state, ``cov: (p, p)`` its covariance; ``residual: (k,)`` the
+    ``x: (..., p)`` prior state, ``cov: (..., p, p)`` its (symmetric) covariance; ``residual: (..., k)`` the
     residuals at ``x`` (predicted minus measured, so the innovation is ``−residual``);
-    ``jac: (k, p)`` their Jacobian; ``noise_var`` the variance R of each measurement.
-    Returns the posterior ``(x (p,), cov (p, p))``::
+    ``jac: (..., k, p)`` their Jacobian; ``noise_var`` the variance R of each measurement (a number, or
+    ``(...)`` one per problem of a stack). Returns the posterior ``(x (..., p), cov (..., p, p))``::
 
         S = H P Hᵀ + R,  K = P Hᵀ S⁻¹,  x ← x − K r,
         P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ
 
-    The Joseph form is a sum of two positive semi-definite terms, so rounding cannot
-    make ``P`` indefinite; the short form ``P − K H P`` subtracts and, over thousands of
-    updates that shrink ``P`` by orders of magnitude, can.
+    The Joseph form is a sum of two positive semi-definite terms and, unlike the short form ``P − K H P``,
+    insensitive to first order to an error in the gain (Bucy & Joseph 1968), so the thousands of updates
+    that shrink ``P`` by orders of magnitude keep it a covariance. For one measurement (``k = 1``, the
+    filter's case) it is evaluated in ``O(p²)``: with ``v = P hᵀ`` and ``g = v / S``, ``(I − g h) P (I − g h)ᵀ +
+    R g gᵀ = P − g vᵀ − v gᵀ + S g gᵀ`` exactly (``h P = vᵀ``), symmetric by construction; no ``p × p`` product
+    and no solver (which could raise on a problem of a stack whose state is no longer finite). Otherwise the
+    products and a solve with ``S``.
     """
-    k = jac.shape[0]
-    innovation_cov = jac @ cov @ jac.T + noise_var * torch.eye(k, dtype=cov.dtype)  # (k, k)
-    gain = torch.linalg.solve(innovation_cov, jac @ cov).T  # (p, k); S and P are symmetric
-    reduce = torch.eye(cov.shape[0], dtype=cov.dtype) - gain @ jac  # (p, p)
-    cov = reduce @ cov @ reduce.T + noise_var * (gain @ gain.T)  # (p, p)
-    return x - gain @ residual, cov
+    k, p = jac.shape[-2], jac.shape[-1]
+    noise = torch.as_tensor(noise_var, dtype=cov.dtype, device=cov.device)
+    if k == 1:
+        h = jac[..., 0, :]  # (..., p)
+        v = (cov @ h[..., None])[..., 0]  # (..., p)  P hᵀ
+        innovation = (h * v).sum(dim=-1) + noise  # (...,)  S
+        gain = v / innovation[..., None]  # (..., p)
+        outer = gain[..., :, None] * v[..., None, :]  # (..., p, p)  g vᵀ
+        cov = cov - outer - outer.mT + innovation[..., None, None] * (gain[..., :, None] * gain[..., None, :])
+        return x - gain * residual, cov
+    noise = noise[..., None, None]  # (..., 1, 1)
+    innovation_cov = jac @ cov @ jac.mT + noise * torch.eye(k, dtype=cov.dtype, device=cov.device)  # (..., k, k)
+    full_gain = torch.linalg.solve(innovation_cov, jac @ cov).mT  # (..., p, k); S and P are symmetric
+    reduce = torch.eye(p, dtype=cov.dtype, device=cov.device) - full_gain @ jac  # (..., p, p)
+    cov = reduce @ cov @ reduce.mT + noise * (full_gain @ full_gain.mT)  # (..., p, p)
+    return x - (full_gain @ residual[..., None])[..., 0], cov
 
 
 def filter_pass(
-    rows: list[Problem],
+    rows: list[ProblemStack],
     x: torch.Tensor,
     cov: torch.Tensor,
     process_cov: torch.Tensor,
-    noise_var: float,
-    clip: Callable[[torch.Tensor], torch.Tensor],
+    noise_var: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    active: list[bool],
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One pass of the filter over the measurement rows, in the given order.
+    """One pass of the filter over the measurement rows of every problem of a stack, in the given order.
 
-    ``rows``: one single-row problem per measurement (:meth:`Problem.restricted`);
-    ``x: (p,)``, ``cov, process_cov: (p, p)``; ``clip`` projects a ``(p,)`` state onto
-    the bounds. Each row is a random-walk prediction ``P ← P + Q`` followed by
-    :func:`kalman_update` with that row's residual and ``(1, p)`` Jacobian at the
-    current state, then the projection. Returns ``(x, cov)`` after the pass.
-
-    A model may do the whole pass itself (:meth:`Problem.filter_pass`; the cable model of a DH arm in C,
-    :func:`kinematics.native.ekf_cable_pass`), with these operations in this order, bit for bit; the filter
-    then does not call this loop.
+    ``rows``: the stack restricted to one row each (:meth:`ProblemStack.restricted`); ``x: (K, p)``,
+    ``cov, process_cov: (K, p, p)``, ``noise_var: (K,)``, the boxes ``lower, upper: (K, p)``; ``active: (K,)``
+    the problems still running (the others are evaluated but not counted, and their state is left as it is).
+    Each row is a random-walk prediction ``P ← P + Q`` followed by :func:`kalman_update` with that row's
+    residual and ``(1, p)`` Jacobian at the current state, then the projection onto each problem's box.
+    Returns ``(x, cov)`` after the pass.
     """
+    running = torch.tensor(active, device=x.device)  # (K,)
     for row in rows:
-        cov = cov + process_cov  # (p, p)
-        residual, jac = (t[0] for t in row.linearize(x[None]))  # (1,), (1, p)
-        x, cov = kalman_update(x, cov, residual, jac, noise_var)
-        x = clip(x)
+        residual, jac = row.linearize(x[:, None], active)  # (K, 1, 1), (K, 1, 1, p)
+        x_new, cov_new = kalman_update(x, cov + process_cov, residual[:, 0], jac[:, 0], noise_var)
+        x = torch.where(running[:, None], torch.clamp(x_new, lower, upper), x)
+        cov = torch.where(running[:, None, None], cov_new, cov)
     return x, cov
 
 
-@register("ekf", paper_id="M1", capabilities={"anytime"})
+@register("ekf", paper_id="M1", capabilities={"anytime", BATCHED})
 @dataclass(frozen=True)
 class ExtendedKalmanFilter:
     """Extended Kalman filter over the parameter vector (M1), one cable length per update.
@@ -120,32 +134,38 @@ class ExtendedKalmanFilter:
     process_sigma_length: float = 1e-4
     process_sigma_angle_deg: float = 1e-5
 
-    def initial_covariance(self, problem: Problem) -> torch.Tensor:
-        """``(p, p)`` prior covariance from the half-widths of the bounds."""
-        half_width = (problem.upper - problem.lower) / 2
-        return torch.diag((self.prior_fraction * half_width) ** 2)
+    def initial_covariance(self, stack: ProblemStack) -> torch.Tensor:
+        """``(K, p, p)`` prior covariance of each problem from the half-widths of its bounds."""
+        half_width = (stack.upper - stack.lower) / 2  # (K, p)
+        return torch.diag_embed((self.prior_fraction * half_width) ** 2)
 
-    def process_covariance(self, problem: Problem) -> torch.Tensor:
-        """``(p, p)`` random-walk covariance Q added before each update."""
-        return torch.diag(problem.by_kind(self.process_sigma_length, self.process_sigma_angle_deg) ** 2)
+    def process_covariance(self, stack: ProblemStack) -> torch.Tensor:
+        """``(K, p, p)`` random-walk covariance Q added before each update (the same for every problem)."""
+        sigma = stack.problems[0].by_kind(self.process_sigma_length, self.process_sigma_angle_deg)  # (p,)
+        return torch.diag(sigma**2).to(stack.x0.device).expand(stack.size, -1, -1)
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        x = problem.clip(x0)
-        r = problem.residuals(x[None])[0]  # (m,)
-        progress = Progress(problem, stop, x, float(r.square().mean()))
-        rows: list[Problem] = []  # the single-row problems, made only if the model has no pass of its own
-        cov = self.initial_covariance(problem)
-        process_cov = self.process_covariance(problem)
-        loss = progress.best_loss
-        while True:
-            noise_var = max(self.measurement_sigma**2, loss) if self.adaptive_noise else self.measurement_sigma**2
-            native = problem.filter_pass(x, cov, process_cov, noise_var)  # the model's own row loop (C), if any
-            if native is not None:
-                x, cov = native
-            else:
-                rows = rows or [problem.restricted(torch.tensor([i])) for i in range(r.shape[0])]
-                x, cov = filter_pass(rows, x, cov, process_cov, noise_var, problem.clip)
-            loss = float(problem.loss(x[None])[0])
-            if progress.record(x, loss):
-                break
-        return progress.result()
+        """The filter on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """The filter on every problem of ``stack`` at once, ``x0: (K, p)``: one row update of all the problems per
+        kernel call, each problem stopped by its own :class:`Progress` (and frozen from then on)."""
+        lower, upper = stack.lower, stack.upper  # (K, p)
+        x = torch.clamp(x0, lower, upper)  # (K, p)
+        r = stack.residuals(x[:, None])[:, 0]  # (K, m)
+        loss = r.square().mean(dim=-1)  # (K,)
+        progress = [Progress(problem, stop, x[k], float(loss[k])) for k, problem in enumerate(stack.problems)]
+        rows = [stack.restricted(torch.tensor([i], device=x.device)) for i in range(r.shape[-1])]  # a stack per row
+        cov, process_cov = self.initial_covariance(stack), self.process_covariance(stack)
+        active = [True] * stack.size
+        floor = torch.full_like(loss, self.measurement_sigma**2)
+        while any(active):
+            noise_var = torch.maximum(floor, loss) if self.adaptive_noise else floor  # (K,)
+            x, cov = filter_pass(rows, x, cov, process_cov, noise_var, lower, upper, active)
+            loss = stack.loss(x[:, None], active)[:, 0]
+            for k in range(stack.size):
+                if active[k] and progress[k].record(x[k], float(loss[k])):
+                    active[k] = False
+        return [own.result() for own in progress]

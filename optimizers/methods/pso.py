@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import ctypes
-import functools
 from dataclasses import dataclass
 
 import torch
 
-from kinematics import native
 from optimizers.problem import Problem, Progress, Result, StopRule
 from optimizers.registry import register
 from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
@@ -30,55 +27,12 @@ def velocity_update(x: torch.Tensor, velocity: torch.Tensor, personal_best: torc
     """Paper eq. 18, first line, clamped to ``±max_speed``.
 
     ``x, velocity, personal_best: (S, p)``, ``global_best, max_speed: (p,)`` → ``(S, p)``;
-    ``r1, r2 ~ U(0, 1)`` drawn per particle and dimension. The arithmetic runs in C where it can
-    (:data:`VELOCITY_SOURCE`: torch's nine element-wise operations in its order, one rounding each, so the same
-    doubles, a NaN perhaps with another payload; tests/test_pso.py), else in torch.
+    ``r1, r2 ~ U(0, 1)`` drawn per particle and dimension.
     """
     r1 = torch.rand(x.shape, generator=generator, dtype=x.dtype)  # (S, p)
     r2 = torch.rand(x.shape, generator=generator, dtype=x.dtype)  # (S, p)
-    library = velocity_library() if native.plain(x, velocity, personal_best, global_best, max_speed) else None
-    if library is not None and x.dim() == 2:
-        x, velocity, personal_best = x.contiguous(), velocity.contiguous(), personal_best.contiguous()
-        global_best, max_speed = global_best.contiguous(), max_speed.contiguous()
-        out = torch.empty_like(x)
-        library.velocity_update(x.shape[0], x.shape[1], x.data_ptr(), velocity.data_ptr(), personal_best.data_ptr(),
-                                global_best.data_ptr(), r1.data_ptr(), r2.data_ptr(), inertia, cognitive, social,
-                                max_speed.data_ptr(), out.data_ptr())
-        return out
     v = inertia * velocity + cognitive * r1 * (personal_best - x) + social * r2 * (global_best - x)  # (S, p)
     return torch.clamp(v, -max_speed, max_speed)
-
-
-VELOCITY_SOURCE = r"""
-/* velocity_update's torch expression, element by element in torch's order (compiled without contraction,
-   native.FLAGS, so each operation rounds once as torch's does):
-   t = inertia*v + (cognitive*r1)*(pb - x);  v' = t + (social*r2)*(gb - x);  clamp(v', -ms, ms)
-   torch.clamp with tensor bounds keeps a NaN and is min(max(v', lo), hi). */
-void velocity_update(long count, long p, const double *x, const double *velocity, const double *personal,
-                     const double *global, const double *r1, const double *r2, double inertia, double cognitive,
-                     double social, const double *max_speed, double *out) {
-    for (long i = 0; i < count; ++i) {
-        for (long j = 0; j < p; ++j) {
-            const long k = i * p + j;
-            const double own = (cognitive * r1[k]) * (personal[k] - x[k]);
-            const double shared = (social * r2[k]) * (global[j] - x[k]);
-            const double v = (inertia * velocity[k] + own) + shared;
-            const double lo = -max_speed[j], hi = max_speed[j];
-            const double above = v < lo ? lo : v;
-            out[k] = v != v ? v : (above > hi ? hi : above);
-        }
-    }
-}
-"""
-
-
-@functools.cache
-def velocity_library() -> ctypes.CDLL | None:
-    """The compiled :data:`VELOCITY_SOURCE` (once per process, cached on disk), or ``None`` (no compiler, or
-    ``CALBENCH_NATIVE=off``)."""
-    return native.typed_library("pso", VELOCITY_SOURCE, {
-        "velocity_update": (None, [ctypes.c_long] * 2 + [ctypes.c_void_p] * 6 + [ctypes.c_double] * 3
-                            + [ctypes.c_void_p] * 2)})
 
 
 def update_personal_best(x: torch.Tensor, loss: torch.Tensor, best: torch.Tensor, best_loss: torch.Tensor):

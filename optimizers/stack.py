@@ -1,0 +1,166 @@
+"""A stack of problems of one shape, evaluated as one (DESIGN.md, "One torch path, batched across problems").
+
+The cases of a table, the repeats of a case, the cells of a sweep that share their size and model: ``K``
+:class:`~optimizers.problem.Problem` s with the same parameter names and residual count. Work is batched by
+leading dimensions, outermost first: problems, then candidates, then poses, so ``x: (K, B, p)`` gives
+``(K, B, m)`` residuals in one kinematics call where the model can stack (the bench hands the stacked model's
+functions, e.g. :class:`kinematics.measurement.StackedCableModel`), and the members' own functions looped and
+stacked where it cannot. Each member keeps its own data, bounds, start and counters.
+
+A method that runs on a stack declares the capability :data:`BATCHED` and a
+``minimize_stack(stack, x0, stop, generators) -> list[Result]`` beside its one-case ``minimize``; each problem
+stops under its own rule, and a finished problem is frozen by the ``active`` mask of the evaluations (its
+counters stop, its state is no longer updated), not removed from the stack.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from optimizers.problem import Problem
+
+Tensor = torch.Tensor
+
+BATCHED = "batched"
+"""The capability of a method with a ``minimize_stack(stack, x0: (K, p), stop, generators) -> list[Result]``
+whose ``k``-th result is ``minimize`` on problem ``k`` alone, to rounding (the conformance kit checks it: 1e-9
+relative on a deterministic method). The bench then runs the cases of such a method as one stack
+(:func:`optimizers.run.run_stack`); a method that declares nothing is looped over them."""
+
+
+@dataclass(frozen=True, eq=False)
+class ProblemStack:
+    """``K`` problems of one shape with a leading problem dimension.
+
+    ``problems``: the members (equal names, kinds and residual counts); each counts its own evaluations.
+    ``residual_fn: (K, B, p) -> (K, B, m)`` and ``linearize_fn: (K, B, p) -> ((K, B, m), (K, B, m, p))`` are
+    a stacked model's (one kernel call for every problem); ``rows_fn(rows) -> (residual_fn, linearize_fn)``
+    the same for a subset of the residual rows of every problem. Where they are ``None`` the members' own
+    functions run one after the other (:meth:`Problem.residuals`, :meth:`Problem.restricted`), which is
+    what a stacked model computes, to rounding.
+
+    Every evaluation takes ``active: (K,)`` bool (default: all): only the active problems count it, and the
+    looped path evaluates only them (the rows of the others are zero). Shapes: ``lower, upper, x0: (K, p)``.
+    """
+
+    problems: tuple[Problem, ...]
+    residual_fn: Callable[[Tensor], Tensor] | None = None
+    linearize_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
+    rows_fn: Callable[[Tensor], tuple[Callable, Callable]] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.problems:
+            raise ValueError("a stack needs at least one problem")
+        first = self.problems[0]
+        for k, problem in enumerate(self.problems[1:], start=1):
+            if problem.names != first.names or problem.kinds != first.kinds:
+                raise ValueError(f"problem {k} of the stack has other parameters than problem 0")
+
+    @classmethod
+    def of(cls, problems: Sequence[Problem], model=None) -> ProblemStack:
+        """The stack of ``problems``; ``model``: their stacked measurement model (``residuals``, ``linearize``
+        and ``rows`` over ``(K, B, p)``, as :class:`kinematics.measurement.StackedCableModel`), or ``None``
+        for the looped path."""
+        if model is None:
+            return cls(tuple(problems))
+
+        def rows(index: Tensor) -> tuple[Callable, Callable]:
+            sub = model.rows(index)
+            return sub.residuals, sub.linearize
+
+        return cls(tuple(problems), model.residuals, model.linearize, rows)
+
+    @property
+    def size(self) -> int:
+        """``K``, the number of problems."""
+        return len(self.problems)
+
+    @property
+    def p(self) -> int:
+        return self.problems[0].p
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.problems[0].names
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        return self.problems[0].kinds
+
+    @property
+    def lower(self) -> Tensor:
+        return torch.stack([problem.lower for problem in self.problems])  # (K, p)
+
+    @property
+    def upper(self) -> Tensor:
+        return torch.stack([problem.upper for problem in self.problems])  # (K, p)
+
+    @property
+    def x0(self) -> Tensor:
+        return torch.stack([problem.x0 for problem in self.problems])  # (K, p)
+
+    def _active(self, active: Sequence[bool] | None) -> list[bool]:
+        return [True] * self.size if active is None else list(active)
+
+    def _check(self, x: Tensor) -> None:
+        if x.ndim != 3 or x.shape[0] != self.size or x.shape[2] != self.p:
+            raise ValueError(f"parameters must have shape ({self.size}, B, {self.p}), got {tuple(x.shape)}")
+
+    def residuals(self, x: Tensor, active: Sequence[bool] | None = None) -> Tensor:
+        """``x: (K, B, p)`` → ``(K, B, m)`` mm; counted for the active problems."""
+        self._check(x)
+        mask = self._active(active)
+        if self.residual_fn is None:
+            return self._looped(x, mask, lambda problem, xk: (problem.residuals(xk),))[0]
+        r = self.residual_fn(x)
+        for problem, on in zip(self.problems, mask):
+            if on:
+                problem.counts.residuals += x.shape[1]
+                problem.counts.poses += r.shape[1] * r.shape[2]
+        return r
+
+    def loss(self, x: Tensor, active: Sequence[bool] | None = None) -> Tensor:
+        """Mean squared residual, paper eq. 8: ``x: (K, B, p)`` → ``(K, B)`` mm²."""
+        return self.residuals(x, active).square().mean(dim=-1)
+
+    def linearize(self, x: Tensor, active: Sequence[bool] | None = None) -> tuple[Tensor, Tensor]:
+        """Residuals and Jacobian at ``x: (K, B, p)``: ``(K, B, m)``, ``(K, B, m, p)`` (counted as both)."""
+        self._check(x)
+        mask = self._active(active)
+        if self.linearize_fn is None:
+            r, jac = self._looped(x, mask, lambda problem, xk: problem.linearize(xk))
+            return r, jac
+        r, jac = self.linearize_fn(x)
+        for problem, on in zip(self.problems, mask):
+            if on:
+                problem.counts.add_linearisations(x.shape[1], r.shape[1] * r.shape[2])
+        return r, jac
+
+    def _looped(self, x: Tensor, mask: list[bool],
+                evaluate: Callable[[Problem, Tensor], tuple[Tensor, ...]]) -> tuple[Tensor, ...]:
+        """``evaluate(problem, x[k])`` (a tuple of tensors) of each active problem, each part stacked over the
+        problems; zeros for the inactive ones."""
+        outs = {k: evaluate(problem, x[k]) for k, (problem, on) in enumerate(zip(self.problems, mask)) if on}
+        if not outs:
+            raise ValueError("no active problem in the stack")
+        template = next(iter(outs.values()))
+        return tuple(torch.stack([outs[k][part] if k in outs else torch.zeros_like(template[part])
+                                  for k in range(self.size)]) for part in range(len(template)))
+
+    def clip(self, x: Tensor) -> Tensor:
+        """Projects ``x: (K, p)`` or ``(K, B, p)`` onto each problem's bounds."""
+        lower, upper = self.lower, self.upper
+        if x.ndim == 3:
+            lower, upper = lower[:, None, :], upper[:, None, :]
+        return torch.clamp(x, lower, upper)
+
+    def restricted(self, rows: Tensor) -> ProblemStack:
+        """The same stack on a subset of every problem's residual rows, ``rows: (k,)``; shares the counters."""
+        members = tuple(problem.restricted(rows) for problem in self.problems)
+        if self.rows_fn is None:
+            return ProblemStack(members)
+        residual_fn, linearize_fn = self.rows_fn(rows)
+        return ProblemStack(members, residual_fn, linearize_fn)

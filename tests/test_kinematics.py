@@ -350,8 +350,9 @@ def test_fit_anchor_recovers_a_known_port():
 
 
 def test_a_kept_port_fit_is_the_fit_itself_and_a_copy(monkeypatch):
-    """The second fit of the same positions and lengths comes from the per-process store: equal to a fresh fit
-    bit for bit, and a copy (changing it changes nothing later); other lengths are another fit."""
+    """The second fit of the same positions and lengths comes from the per-process store: the one computation's
+    numbers kept (equal to a fresh fit on this machine), and a copy (changing it changes nothing later); other
+    lengths are another fit."""
     from kinematics import measurement
 
     monkeypatch.setattr(measurement, "_ANCHOR_FITS", {})

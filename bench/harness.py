@@ -290,8 +290,9 @@ def method_stack_cells(dataset: Dataset, cases: list[Case], spec: str, protocol:
     """The cells of one method under each of ``stops`` on each of ``cases``, case by case, labelled as
     :func:`method_cell` labels them. A method that runs on a stack of problems
     (:data:`~optimizers.stack.BATCHED`) runs once on the stack of the cases (:func:`optimizers.run.run_stack`:
-    one kinematics call for all of them where the measurement model stacks, :func:`stacked_model`); any other is
-    :func:`method_cells` case by case."""
+    one kinematics call for all of them where the measurement model stacks, :func:`stacked_model`; one stack per
+    set of free parameters, which ``--params base`` may choose per case); any other is :func:`method_cells` case by
+    case."""
     method = spec.strip()
     try:
         optimizer = make(spec)
@@ -301,10 +302,17 @@ def method_stack_cells(dataset: Dataset, cases: list[Case], spec: str, protocol:
         return [cell for case in cases for cell in method_cells(dataset, case, spec, protocol, limits, stops)]
     paper_id = _paper_id(method, optimizer)
     setups = [setup_case(dataset, case, protocol.params, protocol.model) for case in cases]
-    outcomes = run_stack(optimizer, [setup.problem for setup in setups], stops,
-                         [case_seed(protocol, case) for case in cases], limits, stacked_model(setups))
-    return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
-            for setup, own in zip(setups, outcomes) for stop, outcome in zip(stops, own)]
+    groups: dict[tuple[str, ...], list[CaseSetup]] = {}  # a stack holds problems of one parameter vector
+    for setup in setups:  # (with --params base each case may free another set)
+        groups.setdefault(setup.problem.names, []).append(setup)
+    cells: dict[int, list[Cell]] = {}
+    for group in groups.values():
+        outcomes = run_stack(optimizer, [setup.problem for setup in group], stops,
+                             [case_seed(protocol, setup.case) for setup in group], limits, stacked_model(group))
+        for setup, own in zip(group, outcomes):
+            cells[setup.case.index] = [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
+                                       for stop, outcome in zip(stops, own)]
+    return [cell for case in cases for cell in cells[case.index]]
 
 
 def stacked_model(setups: list[CaseSetup]):

@@ -44,6 +44,7 @@ from bench.harness import CaseSetup, Protocol, case_seed, make_cases, setup_case
 from bench.tables import markdown_table
 from optimizers import FAILED, Problem, Result, StopRule, available, make
 from optimizers.run import Outcome, run_one
+from optimizers.stack import ProblemStack
 
 OK, SKIPPED = "ok", "skipped"
 
@@ -225,8 +226,9 @@ def _solve_filterpy_ekf(filterpy: ModuleType, problem: Problem, optimizer, ours:
     lower, upper = problem.lower.numpy()[:, None], problem.upper.numpy()[:, None]  # (p, 1)
     ekf = ExtendedKalmanFilter(dim_x=problem.p, dim_z=1)
     ekf.x = problem.clip(problem.x0).numpy()[:, None].copy()  # (p, 1)
-    ekf.P = optimizer.initial_covariance(problem).numpy()
-    ekf.Q = optimizer.process_covariance(problem).numpy()
+    alone = ProblemStack.of([problem])  # the filter's covariances are per problem of a stack
+    ekf.P = optimizer.initial_covariance(alone)[0].numpy()
+    ekf.Q = optimizer.process_covariance(alone)[0].numpy()
     zero = np.zeros((1, 1))
 
     def one_pass(loss: float) -> np.ndarray:

@@ -131,21 +131,27 @@ class ConformanceChecks:
     stop = StopRule()
     stack_stop = StopRule(tol=1e-4, max_iter=30)  # the stack checks' rule: their problems stop at different iterations
 
+    # class-scoped fixtures are class methods: they run once per class, not per instance (pytest 10 refuses
+    # instance methods for them)
     @pytest.fixture(scope="class")
-    def case(self):
+    @classmethod
+    def case(cls):
         return synthetic_problem()
 
     @pytest.fixture(scope="class")
-    def optimizer(self):
-        return make(self.spec)
+    @classmethod
+    def optimizer(cls):
+        return make(cls.spec)
 
     @pytest.fixture(scope="class")
-    def outcome(self, optimizer, case):
+    @classmethod
+    def outcome(cls, optimizer, case):
         """The method run as the harness runs every cell (:func:`optimizers.run.run_one`, seed 0)."""
-        return run_one(optimizer, case[0], self.stop, seed=0)
+        return run_one(optimizer, case[0], cls.stop, seed=0)
 
     @pytest.fixture(scope="class")
-    def result(self, outcome):
+    @classmethod
+    def result(cls, outcome):
         assert outcome.usable, f"{outcome.status}: {outcome.message}"
         return outcome.result
 

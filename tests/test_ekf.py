@@ -8,7 +8,26 @@ import torch
 
 from optimizers.methods.ekf import ExtendedKalmanFilter, filter_pass, kalman_update
 from optimizers.problem import Problem, StopRule
+from optimizers.stack import ProblemStack
 from optimizers.testing import rmse, synthetic_problem
+
+
+def one_pass(problem: Problem, x: torch.Tensor, cov: torch.Tensor, process_cov: torch.Tensor, noise_var: float,
+             order: list[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`filter_pass` over the rows of ``problem`` alone (a stack of one), in ``order`` (default: as they
+    are): ``x: (p,)``, ``cov, process_cov: (p, p)`` → the state and covariance after the pass."""
+    stack = ProblemStack.of([problem])
+    m = problem.residuals(x[None]).shape[1]
+    rows = [stack.restricted(torch.tensor([i])) for i in (range(m) if order is None else order)]
+    x, cov = filter_pass(rows, x[None], cov[None], process_cov[None], torch.tensor([noise_var], dtype=x.dtype),
+                         stack.lower, stack.upper, [True])
+    return x[0], cov[0]
+
+
+def prior_and_process(ekf: ExtendedKalmanFilter, problem: Problem) -> tuple[torch.Tensor, torch.Tensor]:
+    """The filter's ``(p, p)`` prior and process covariances of ``problem``."""
+    stack = ProblemStack.of([problem])
+    return ekf.initial_covariance(stack)[0], ekf.process_covariance(stack)[0]
 
 
 def random_spd(p: int, gen: torch.Generator) -> torch.Tensor:
@@ -64,45 +83,44 @@ def test_one_pass_on_a_linear_problem_is_the_batch_posterior():
     design = torch.randn(m, p, generator=gen, dtype=torch.float64)
     target = torch.randn(m, generator=gen, dtype=torch.float64)
     problem = linear_problem(design, target)
-    rows = [problem.restricted(torch.tensor([i])) for i in range(m)]
     x0 = torch.randn(p, generator=gen, dtype=torch.float64)
     cov0 = random_spd(p, gen)
     zero_q = torch.zeros(p, p, dtype=torch.float64)
 
-    x, cov = filter_pass(rows, x0, cov0, zero_q, noise_var, problem.clip)
+    x, cov = one_pass(problem, x0, cov0, zero_q, noise_var)
 
     prior_info = torch.linalg.inv(cov0)
     batch_cov = torch.linalg.inv(prior_info + design.T @ design / noise_var)
     batch_x = batch_cov @ (prior_info @ x0 + design.T @ target / noise_var)
     torch.testing.assert_close(x, batch_x, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(cov, batch_cov, rtol=1e-9, atol=1e-12)
-    reversed_x, _ = filter_pass(rows[::-1], x0, cov0, zero_q, noise_var, problem.clip)
+    reversed_x, _ = one_pass(problem, x0, cov0, zero_q, noise_var, order=list(range(m))[::-1])
     torch.testing.assert_close(reversed_x, batch_x, rtol=1e-10, atol=1e-10)
 
 
 def test_covariance_stays_symmetric_positive_definite_over_passes():
     problem, _, _ = synthetic_problem(n_train=48, n_val=8)
     ekf = ExtendedKalmanFilter()
-    rows = [problem.restricted(torch.tensor([i])) for i in range(48)]
-    x, cov = problem.x0, ekf.initial_covariance(problem)
-    process_cov = ekf.process_covariance(problem)
+    prior, process_cov = prior_and_process(ekf, problem)
+    x, cov = problem.x0, prior
     smallest = []
     for _ in range(6):
-        x, cov = filter_pass(rows, x, cov, process_cov, ekf.measurement_sigma**2, problem.clip)
+        x, cov = one_pass(problem, x, cov, process_cov, ekf.measurement_sigma**2)
         assert float((cov - cov.T).abs().max()) <= 1e-12 * float(cov.abs().max())
         eigenvalues = torch.linalg.eigvalsh(cov)
         assert float(eigenvalues.min()) > 0
         smallest.append(float(eigenvalues.min()))
     # the data make it more certain pass after pass (down from the prior's (0.83 mm)² and (1.3°)²)
-    assert smallest[-1] < smallest[0] < float(ekf.initial_covariance(problem).diagonal().min())
+    assert smallest[-1] < smallest[0] < float(prior.diagonal().min())
 
 
 def test_prior_and_process_noise_follow_the_bounds_and_kinds():
     problem, _, _ = synthetic_problem(n_train=8, n_val=2)
     ekf = ExtendedKalmanFilter()
-    prior_sd = ekf.initial_covariance(problem).diagonal().sqrt()
+    prior, process_cov = prior_and_process(ekf, problem)
+    prior_sd = prior.diagonal().sqrt()
     torch.testing.assert_close(prior_sd, problem.by_kind(5.0 / 6.0, 8.0 / 6.0))  # the box is the ±6σ region
-    process_sd = ekf.process_covariance(problem).diagonal().sqrt()
+    process_sd = process_cov.diagonal().sqrt()
     torch.testing.assert_close(process_sd, problem.by_kind(ekf.process_sigma_length, ekf.process_sigma_angle_deg))
 
 
@@ -124,10 +142,7 @@ def test_matched_noise_keeps_the_filter_stable_where_a_fixed_small_noise_does_no
     ekf = ExtendedKalmanFilter()
     matched = ekf.minimize(problem.fresh(), problem.x0, StopRule(max_iter=3, tol=0.0), torch.Generator())
     assert bool((matched.loss_trace[1:] < matched.loss_trace[0]).all())
-    rows = [problem.restricted(torch.tensor([i])) for i in range(96)]
-    fixed_x, _ = filter_pass(
-        rows, problem.x0, ekf.initial_covariance(problem), ekf.process_covariance(problem), 0.09, problem.clip
-    )
+    fixed_x, _ = one_pass(problem, problem.x0, *prior_and_process(ekf, problem), 0.09)
     assert float(problem.loss(fixed_x[None])[0]) > float(matched.loss_trace[1])
 
 
@@ -137,13 +152,15 @@ def test_projection_keeps_every_update_inside_the_bounds():
     tight = dataclasses.replace(problem.fresh(), lower=problem.x0 - half, upper=problem.x0 + half)
     ekf = ExtendedKalmanFilter()
     seen = []
-    rows = []
-    for i in range(24):
-        row = tight.restricted(torch.tensor([i]))
-        linearize_fn = row.linearize_fn
-        rows.append(dataclasses.replace(row, linearize_fn=lambda x, f=linearize_fn: seen.append(x) or f(x)))
+    restrict = tight.restrict_fn
+    assert restrict is not None
+
+    def recording(rows):
+        residual_fn, jacobian_fn, linearize_fn = restrict(rows)
+        return residual_fn, jacobian_fn, lambda x: seen.append(x) or linearize_fn(x)
+
     # the wide prior of the full box, clipped to the tight one
-    filter_pass(rows, tight.x0, ekf.initial_covariance(problem), ekf.process_covariance(problem), 0.09, tight.clip)
+    one_pass(dataclasses.replace(tight, restrict_fn=recording), tight.x0, *prior_and_process(ekf, problem), 0.09)
     states = torch.cat(seen)
     assert bool(((states >= tight.lower) & (states <= tight.upper)).all())
     assert bool(((states == tight.lower) | (states == tight.upper)).any()), "the bounds should bind here"

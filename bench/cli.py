@@ -963,8 +963,9 @@ def build_parser() -> argparse.ArgumentParser:
                             help="torch threads, comma list (default: 1,2)")
     kernels = ("default", "eager", "compiled")  # bench.throughput.KERNELS (tests/test_fk_speed.py checks they agree)
     throughput.add_argument("--kernel", choices=kernels, default="default",
-                            help="the cable kernel path: 'default' (what calbench table runs: C where it is available, "
-                                 "else eager torch), 'eager' (torch alone) or 'compiled' (torch.compile)")
+                            help="the cable kernel path: 'default' (what calbench table runs: CALBENCH_COMPILE's "
+                                 "choice, compiled for large batches), 'eager' (eager torch) or 'compiled' "
+                                 "(torch.compile)")
     throughput.add_argument("--compiled", action="store_true", help="the same as --kernel compiled")
     throughput.add_argument("--parameterisation", type=_parameterisation_list, default=["dh", "mdh", "hayati", "urdf"],
                             help="kinematic parameterisations timed side by side, comma list (default: "

@@ -246,20 +246,27 @@ def _chain_frames(robot: DHTable, cq: torch.Tensor, sq: torch.Tensor, x: torch.T
     ``R_0..R_{n−1}`` of the chain, each ``(n, ..., B, N, 3[, 3])``, for ``x: (..., B, p)`` and the joint
     trigonometry ``cq, sq: (n, ..., 1, N)``."""
     terms = CandidateTerms.of(robot, x)
-    ct, st = add_angles(cq, sq, terms.cos_dtheta, terms.sin_dtheta)  # (n, B, N)
+    ct, st = add_angles(cq, sq, terms.cos_dtheta, terms.sin_dtheta)  # (n, ..., B, N)
     ca, sa = terms.cos_alpha.expand_as(ct), terms.sin_alpha.expand_as(ct)
-    rz_rx = torch.stack(  # Rz(θ) Rx(α), row-major  (n, B, N, 3, 3)
+    n, shape = ct.shape[0], ct.shape[1:]
+    rz_rx = torch.stack(  # Rz(θ) Rx(α), row-major, every (..., B, N) point in one batch  (n, M, 3, 3)
         [ct, -st * ca, st * sa, st, ct * ca, -ct * sa, torch.zeros_like(ct), sa, ca], dim=-1
-    ).unflatten(-1, (3, 3))
-    chain = [rz_rx[0]]  # R_1 .. R_n  (B, N, 3, 3)
-    for i in range(1, robot.n_joints):
-        chain.append(chain[-1] @ rz_rx[i])
-    frames = torch.stack(chain)  # (n, B, N, 3, 3)
-    eye = torch.eye(3, dtype=x.dtype, device=x.device)
-    previous = torch.cat([eye.expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
-    link = torch.stack([terms.a * ct, terms.a * st, terms.d.expand_as(ct)], dim=-1)  # in frame i-1  (n, B, N, 3)
-    steps = (previous @ link[..., None])[..., 0]  # o_i − o_{i−1}  (n, B, N, 3)
+    ).reshape(n, -1, 3, 3)
+    chain = [rz_rx[0]]  # R_1 .. R_n  (M, 3, 3); bmm: no broadcasting to resolve per product
+    for i in range(1, n):
+        chain.append(torch.bmm(chain[-1], rz_rx[i]))
+    frames = torch.stack(chain)  # (n, M, 3, 3)
+    previous = torch.cat([_identity(x.dtype, x.device).expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
+    link = torch.stack([terms.a * ct, terms.a * st, terms.d.expand_as(ct)], dim=-1)  # in frame i-1  (n, ..., B, N, 3)
+    steps = torch.bmm(previous.reshape(-1, 3, 3), link.reshape(-1, 3, 1)).reshape(link.shape)  # o_i − o_{i−1}
+    frames, previous = frames.reshape(n, *shape, 3, 3), previous.reshape(n, *shape, 3, 3)
     return steps.cumsum(0), steps, frames, previous
+
+
+@functools.lru_cache(maxsize=8)
+def _identity(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The 3 × 3 identity (cached: read only)."""
+    return torch.eye(3, dtype=dtype, device=device)
 
 
 def flange_jacobian(poses: PoseSet, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -118,51 +118,82 @@ def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...
 
 
 def runs_stacked(optimizer: Optimizer) -> bool:
-    """Whether :func:`run_stack` runs ``optimizer`` on a stack of problems at once (the capability
-    :data:`~optimizers.stack.BATCHED`, with a ``minimize_stack``)."""
+    """Whether :func:`run_stack` runs ``optimizer`` on a stack of problems at once: it declares
+    :data:`~optimizers.stack.BATCHED` (with a ``minimize_stack``), or it is a two-stage method whose first stage
+    does and is :data:`~optimizers.problem.ANYTIME` (the stack then runs that stage, and each problem its second)."""
+    if isinstance(optimizer, Cascade):
+        first = optimizer.first
+        return runs_stacked(first) and ANYTIME in getattr(first, "capabilities", frozenset())
     return BATCHED in getattr(optimizer, "capabilities", frozenset()) and hasattr(optimizer, "minimize_stack")
 
 
 def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...], seeds: list[int],
               limits: CellLimits = CellLimits(), model=None) -> list[list[Outcome]]:
-    """The outcomes ``[k][rule]`` of a :data:`~optimizers.stack.BATCHED` method on each of ``problems`` under each
-    of ``stops``, from one ``minimize_stack`` call on their stack (``model``: their stacked measurement model,
-    :meth:`ProblemStack.of`), every problem with its own copy (:meth:`Problem.fresh`), its own generator seeded by
-    its seed and, for several rules, its own :class:`~optimizers.problem.SharedRun`.
+    """The outcomes ``[k][rule]`` of ``optimizer`` on each of ``problems`` under each of ``stops``: what
+    :func:`run_rules` gives each problem alone, from one ``minimize_stack`` call on their stack where
+    :func:`runs_stacked` (``model``: their stacked measurement model, :meth:`ProblemStack.of`). Every problem has
+    its own copy (:meth:`Problem.fresh`), its own generator seeded by its seed and, for several rules, its own
+    :class:`~optimizers.problem.SharedRun`. A two-stage method whose first stage runs stacked runs that stage on
+    the stack for every rule's share of the budget, then each problem's second stage from where its share stopped
+    (as :func:`one_first_stage_for_rules` does for one problem).
 
-    A problem's outcome under a rule is what :func:`run_rules` gives it alone, but for the seconds: the stack's
-    wall time up to the moment that rule stopped the problem, divided by the number of problems (each problem's
-    share of a run they made together). ``limits.timeout`` applies to the stack times its size. Where the stack
-    call raises, runs out of time, returns something other than one result per problem, or a problem's run could
-    not serve its rules (another Progress, none, a result other than its Progress's), the problems concerned run
-    alone through :func:`run_rules`, so that one failing problem is recorded as failed and the others are not."""
+    The seconds of a stacked run are the stack's wall time up to the moment a rule stopped the problem, divided by
+    the number of problems (each problem's share of a run they made together); a second stage adds its own.
+    ``limits.timeout`` applies to the stack times its size. Where the stack call raises, runs out of time or
+    returns something other than one result per problem, or a problem's run could not serve its rules (another
+    Progress, none, a result other than its Progress's, a first stage that drew from the generator), the problems
+    concerned run alone through :func:`run_rules`, so that one failing problem is recorded as failed and the others
+    are not."""
+    alone = [lambda problem=problem, seed=seed: run_rules(optimizer, problem, stops, seed, limits)
+             for problem, seed in zip(problems, seeds)]
     if not runs_stacked(optimizer):
-        return [run_rules(optimizer, problem, stops, seed, limits) for problem, seed in zip(problems, seeds)]
+        return [run() for run in alone]
+    cascade = optimizer if isinstance(optimizer, Cascade) else None
+    stage_rules = [cascade.stage_rules(stop) for stop in stops] if cascade is not None else []
+    stacked_rules = tuple(first for first, _ in stage_rules) if cascade is not None else stops
+    generators = [seeded_generator(seed) for seed in seeds]
+    untouched = [generator.get_state() for generator in generators]
+    stopped = _stacked_run(optimizer if cascade is None else cascade.first, problems, stacked_rules, generators,
+                           limits, model)
+    outcomes = []
+    for k, problem in enumerate(problems):
+        own = None if stopped is None else stopped[k]
+        if own is None or (cascade is not None and not torch.equal(generators[k].get_state(), untouched[k])):
+            outcomes.append(alone[k]())
+        elif cascade is None:
+            outcomes.append([rule.ended if rule.ended is not None else
+                             _checked(rule.result, problem, stop, rule.seconds, rule.counts)
+                             for stop, rule in zip(stops, own)])
+        else:
+            outcomes.append(_second_stages(cascade, problem, stops, stage_rules, own, untouched[k], limits))
+    return outcomes
+
+
+def _stacked_run(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...],
+                 generators: list[torch.Generator], limits: CellLimits, model) -> list[list[_Stopped] | None] | None:
+    """One ``minimize_stack`` call of ``optimizer`` on the stack of fresh copies of ``problems`` for every rule of
+    ``stops`` (:func:`run_stack`): per problem where each rule left it, ``None`` for a problem whose run could not
+    serve its rules; ``None`` where the call itself raised, ran out of time or returned no result per problem."""
     isolated = [problem.fresh() for problem in problems]
     stack = ProblemStack.of(isolated, model)
-    generators = [seeded_generator(seed) for seed in seeds]
     stacked = replace(limits, timeout=None if limits.timeout is None else limits.timeout * len(problems))
     with sharing_each(stack.problems, stops) as shared:
         start = time.perf_counter()
         ended, results = _minimize(_StackCall(optimizer, stack, generators), isolated[0], stack.x0, stops[0],
                                    generators[0], stacked, start)
     if ended is not None or not isinstance(results, list) or len(results) != len(problems):
-        return [run_rules(optimizer, problem, stops, seed, limits) for problem, seed in zip(problems, seeds)]
-    outcomes = []
-    for k, (problem, seed) in enumerate(zip(problems, seeds)):
-        run, result = shared[k], results[k]
+        return None
+    runs: list[list[_Stopped] | None] = []
+    for k, (run, result) in enumerate(zip(shared, results)):
         progress = run.progress
         if run.spoiled or progress is None or result is not progress.results.get(0):
-            outcomes.append(run_rules(optimizer, problem, stops, seed, limits))
+            runs.append(None)
             continue
-        own = []
-        for index, stop in enumerate(stops):
-            rule_result = progress.results[index]
-            counts = run.early[index][1] if index in run.early else isolated[k].counts
-            seconds = (progress.started + rule_result.times[-1] - start) / len(problems)
-            own.append(_checked(rule_result, problem, stop, seconds, counts))
-        outcomes.append(own)
-    return outcomes
+        runs.append([_Stopped(progress.results[index],
+                              (progress.started + progress.results[index].times[-1] - start) / len(problems),
+                              run.early[index][1] if index in run.early else isolated[k].counts)
+                     for index in range(len(stops))])
+    return runs
 
 
 @dataclass(frozen=True)
@@ -229,6 +260,15 @@ def one_first_stage_for_rules(optimizer: Optimizer, problem: Problem, stops: tup
                           limits)
     if stopped is None or not torch.equal(generator.get_state(), untouched):
         return None
+    return _second_stages(optimizer, problem, stops, stage_rules, stopped, untouched, limits)
+
+
+def _second_stages(optimizer: Cascade, problem: Problem, stops: tuple[StopRule, ...],
+                   stage_rules: list[tuple[StopRule, StopRule]], stopped: list[_Stopped], untouched: torch.Tensor,
+                   limits: CellLimits) -> list[Outcome]:
+    """Each rule's outcome of a two-stage method whose first stage one run served (``stopped``, per rule): its
+    second stage from where that rule's share of the first stopped, on a copy of ``problem`` holding the counters
+    of that moment, with a generator in the state ``untouched``, within what is left of ``limits.timeout``."""
     outcomes = []
     for stop, (_, second_rule), first in zip(stops, stage_rules, stopped):
         if first.ended is not None:

@@ -338,3 +338,19 @@ class ConformanceChecks:
                 assert (one.status, one.counts) == (other.status, other.counts), f"problem {k}, {stop.rule}"
                 assert one.result is not None and other.result is not None
                 assert stack_differences(one.result, other.result) == [], f"problem {k}, {stop.rule}"
+
+    def test_a_stack_keeps_the_distribution_over_seeds(self, optimizer):
+        """A stochastic method that runs stacked (or whose first stage does) may amplify a rounding of the stack
+        into another run, but not into another distribution: over problems and seeds, the training objectives of
+        its stacked cells and of its cells alone have medians within 10 % of each other, and every cell is
+        usable."""
+        if not runs_stacked(optimizer) or "stochastic" not in optimizer.capabilities:
+            pytest.skip("not a stochastic method that runs stacked")
+        problems, model = synthetic_stack((31, 32, 33, 34))
+        seeds = [5, 6, 7, 8]
+        stacked = [own[0] for own in run_stack(optimizer, problems, (self.stop,), seeds, model=model)]
+        alone = [run_one(optimizer, problem, self.stop, seed) for problem, seed in zip(problems, seeds)]
+        assert all(outcome.usable for outcome in stacked + alone)
+        losses = [torch.tensor([float(o.result.loss_trace[-1]) for o in outcomes if o.result is not None])
+                  for outcomes in (stacked, alone)]
+        assert abs(float(losses[0].median() / losses[1].median()) - 1) < 0.1, losses

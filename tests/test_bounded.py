@@ -5,7 +5,9 @@ problem in a tightened box, and a RobotCali-new case against scipy's trf with ti
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -188,10 +190,13 @@ def robotcali_case(robotcali_new):
     return setup_case(data, make_cases(len(data), Protocol())[7]).problem
 
 
-def test_solve_bounded_matches_scipy_trf_with_tight_tolerances(robotcali_case):
-    problem = robotcali_case
-    x, loss = solve_bounded(problem.fresh(), problem.x0)
+TRF_REFERENCE = Path(__file__).parent / "fixtures" / "trf-robotcali-new-case7.json"
+"""scipy's trf on the RobotCali-new case of :func:`robotcali_case` with ftol = xtol = gtol = 1e-15 (about 40 s of
+CPU): its answer, cached. ``python tests/test_bounded.py`` writes it again (after a change of the case)."""
 
+
+def trf_reference(problem) -> dict:
+    """scipy's trf inside the box from the start, tolerances 1e-15: ``{"x", "loss", "status", "scipy"}``."""
     def residuals(v: np.ndarray) -> np.ndarray:
         return problem.residuals(torch.from_numpy(v)[None])[0].numpy()
 
@@ -201,11 +206,27 @@ def test_solve_bounded_matches_scipy_trf_with_tight_tolerances(robotcali_case):
     fit = scipy.optimize.least_squares(residuals, problem.clip(problem.x0).numpy(), jac=jacobian,
                                        bounds=(problem.lower.numpy(), problem.upper.numpy()), method="trf",
                                        x_scale=1.0, ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=100_000)
-    assert fit.status > 0, fit.message
-    scipy_loss = float(np.mean(fit.fun**2))
+    return {"x": fit.x.tolist(), "loss": float(np.mean(fit.fun**2)), "status": int(fit.status),
+            "scipy": scipy.__version__}
+
+
+def test_solve_bounded_matches_scipy_trf_with_tight_tolerances(robotcali_case):
+    problem = robotcali_case
+    x, loss = solve_bounded(problem.fresh(), problem.x0)
+    fit = json.loads(TRF_REFERENCE.read_text())
+    assert fit["status"] > 0
+    # the cached answer is of this problem: its point gives its objective here (to rounding)
+    scipy_x = torch.tensor(fit["x"], dtype=torch.float64)
+    assert bool(((scipy_x >= problem.lower) & (scipy_x <= problem.upper)).all())
+    assert math.isclose(float(problem.loss(scipy_x[None])[0]), fit["loss"], rel_tol=1e-12)
+    scipy_loss = fit["loss"]
     assert abs(loss - scipy_loss) < 1e-6 * scipy_loss
     assert loss <= scipy_loss * (1 + 1e-12), "no worse than scipy beyond its own ftol"
     assert bool(((x >= problem.lower) & (x <= problem.upper)).all())
     assert math.isclose(loss, float(problem.loss(x[None])[0]), rel_tol=1e-15)
 
 
+if __name__ == "__main__":  # writes TRF_REFERENCE again
+    data = load_table(Path(__file__).resolve().parents[2] / "shared" / "data" / "robotcali" / "RobotCali-new.xlsx")
+    TRF_REFERENCE.write_text(json.dumps(trf_reference(setup_case(data, make_cases(len(data), Protocol())[7]).problem),
+                                        indent=1) + "\n")

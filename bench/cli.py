@@ -48,8 +48,13 @@ def _add_data_source(parser: argparse.ArgumentParser, suite: bool = False) -> No
     _add_data_arguments(parser)
 
 
-def _add_protocol(parser: argparse.ArgumentParser, suite: bool = False) -> None:
+def _add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: bool = False) -> None:
     _add_data_source(parser, suite)
+    if repeats:
+        parser.add_argument("--repeats", type=int, default=1,
+                            help="generator seeds per case for every method that draws random numbers (the "
+                                 "'stochastic' ones; the others run once), a 'repeat' column in the records; the "
+                                 "tables and tests read repeat 0 (default: 1)")
     parser.add_argument("--cases", type=int, default=None, help="number of random cases (default: 10, or the "
                                                                   "scenario's)")
     parser.add_argument("--case-size", type=int, default=None, help="samples per case (default: 120, or the "
@@ -291,7 +296,8 @@ def _session(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     protocol = Protocol(cases=args.cases, case_size=args.case_size, train_fraction=args.train_fraction,
                         seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others),
                         params=parameter_selection(args),
-                        model=getattr(args, "model", None) or (scenario.model if scenario is not None else "cable"))
+                        model=getattr(args, "model", None) or (scenario.model if scenario is not None else "cable"),
+                        repeats=getattr(args, "repeats", 1))
     dataset = _load(args)
     everything = torch.arange(len(dataset))
     layout = case_models(dataset, everything, everything[:1], protocol.model)[0].layout  # the model on every row
@@ -395,15 +401,17 @@ def _run(args: argparse.Namespace, methods: list[str], derive=None, on_plan=None
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
-    from bench.harness import run_experiment
+    from bench.harness import repeats_of, run_experiment
     from bench.rundir import Plan, RunFolder
     from optimizers.run import RunInterrupted, stop_on_signals
 
     session = _session(args)
     jobs = _resolved_jobs(args.jobs, args.threads)
     limits = _limits(args, jobs)
-    plan = Plan(tuple(methods), tuple(range(session.protocol.cases)), session.fingerprint(),
-                tuple(rule.rule for rule in session.protocol.stops))
+    protocol = session.protocol
+    plan = Plan(tuple(methods), tuple(range(protocol.cases)), session.fingerprint(),
+                tuple(rule.rule for rule in protocol.stops), protocol.repeats,
+                tuple(method for method in methods if repeats_of(method, protocol) > 1))
     with RunFolder(session.out) as folder:
         folder.open(plan, force=args.force, resume=args.resume)
         if folder.already_complete:
@@ -906,7 +914,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run methods on random cases and write a run folder",
                          description="Run every method on every case; writes records.csv, params.csv, traces.csv, "
                                      "residuals.csv, cases.csv, env.json and table6.md into the run folder.")
-    _add_protocol(run)
+    _add_protocol(run, repeats=True)
     _add_model_argument(run)
     _add_selection_arguments(run)
     _add_jobs(run)
@@ -917,7 +925,7 @@ def build_parser() -> argparse.ArgumentParser:
     table = sub.add_parser("table", help="the paper's whole experiment: run, then Tables 5-7, Figs. 3-5, report.md",
                            description="Run the methods on the cases, then write Tables 5, 6, 7, the Friedman test, "
                                        "Figs. 3-5 (PNG and SVG) and report.md into the run folder.")
-    _add_protocol(table, suite=True)
+    _add_protocol(table, suite=True, repeats=True)
     _add_model_argument(table)
     _add_selection_arguments(table)
     _add_jobs(table)

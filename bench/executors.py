@@ -40,7 +40,7 @@ def _crashed(task: CellTask, why: str) -> Cell:
     """The failed cell of a task whose worker died (``why``), labelled as the sweep's other cells of its method
     (:func:`bench.harness.worker_died_cell`)."""
     key = task.key
-    return worker_died_cell(key.case, key.method, key.stop_rule, why)
+    return worker_died_cell(key.case, key.method, key.stop_rule, why=why)
 
 
 def _set_threads(threads: int) -> None:

@@ -24,6 +24,7 @@ never on which other cells ran, in which process or in which order.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import tempfile
@@ -43,6 +44,7 @@ from bench.records import (
     REFERENCE,
     CaseRecord,
     Cell,
+    CellKey,
     MethodRecord,
     ParamsRecord,
     ResidualRecord,
@@ -71,9 +73,12 @@ class Protocol:
     rankings: tuple[StopRule, ...] = ()  # further stop rules every method also runs under (rankings only)
     params: ParameterSelection = field(default_factory=ParameterSelection)  # which parameters are estimated
     model: str = BASE_MODEL  # the measurement model: "cable" or "cable+<extension>[+...]" (bench.models)
+    repeats: int = 1  # generator seeds per case for every stochastic method (--repeats); the others run once
 
     def __post_init__(self) -> None:
         parse_model(self.model)
+        if self.repeats < 1:
+            raise ValueError(f"--repeats must be at least 1, got {self.repeats}")
         kinds = [rule.rule for rule in self.stops]
         if len(set(kinds)) != len(kinds):
             raise ValueError(f"each stop rule may appear once, got {', '.join(kinds)}")
@@ -108,7 +113,7 @@ class Protocol:
         return {"cases": self.cases, "case_size": self.case_size, "train_fraction": self.train_fraction,
                 "seed": self.seed, "stop": self.stop.describe(),
                 "rankings": [rule.describe() for rule in self.rankings], "params": self.params.describe(),
-                "model": self.model}
+                "model": self.model, **({"repeats": self.repeats} if self.repeats > 1 else {})}
 
 
 @dataclass(frozen=True)
@@ -129,8 +134,25 @@ def make_cases(rows: int, protocol: Protocol) -> list[Case]:
     return cases
 
 
-def case_seed(protocol: Protocol, case: Case) -> int:
-    return protocol.seed * 1_000_003 + case.index
+def case_seed(protocol: Protocol, case: Case, repeat: int = 0) -> int:
+    """The seed of the generator of every method on ``case`` (common random numbers: the same for each method),
+    for its ``repeat``-th run (``--repeats``). Repeat 0 is the seed of a run without repeats; the others are
+    drawn from a hash of the protocol's seed, the case and the repeat, so that no two runs share a stream."""
+    if repeat == 0:
+        return protocol.seed * 1_000_003 + case.index
+    digest = hashlib.sha256(f"calbench repeat {protocol.seed} {case.index} {repeat}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1  # below 2**63: any torch.Generator seed
+
+
+def repeats_of(spec: str, protocol: Protocol) -> int:
+    """How many runs of ``spec`` each case gets: ``protocol.repeats`` for a method that draws random numbers
+    (the capability ``"stochastic"``), else 1 (a deterministic method gives the same run for every seed)."""
+    if protocol.repeats == 1 or spec.strip() == BEFORE:
+        return 1
+    try:
+        return protocol.repeats if "stochastic" in getattr(make(spec), "capabilities", ()) else 1
+    except (ValueError, KeyError, TypeError):
+        return 1
 
 
 @dataclass(frozen=True)
@@ -205,17 +227,20 @@ def noise_free_readings(dataset: Dataset, rows: torch.Tensor) -> torch.Tensor:
 
 
 def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str, x: torch.Tensor,
-                   base: dict, traces: tuple[TraceRecord, ...] = (), cases: tuple[CaseRecord, ...] = ()) -> Cell:
+                   base: dict, traces: tuple[TraceRecord, ...] = (), cases: tuple[CaseRecord, ...] = (),
+                   repeat: int = 0) -> Cell:
     """The cell of parameters ``x: (p,)`` (the whole vector): validation metrics, params and residuals."""
     index = setup.case.index
     r = setup.validation.residuals(x[None])[0]  # (m,)
     train_rmse = float(setup.train.residuals(x[None])[0].square().mean().sqrt())
     record = MethodRecord(method=method, paper_id=paper_id, case=index, stop_rule=rule, **base,
-                          **residual_metrics(r), train_rmse=train_rmse, **truth_metrics(dataset, setup, x))
+                          **residual_metrics(r), train_rmse=train_rmse, **truth_metrics(dataset, setup, x),
+                          repeat=repeat)
     layout = setup.train.layout
-    params = ParamsRecord(method, index, rule, setup.fixed, dict(zip(layout.names, layout.to_display(x).tolist())))
+    params = ParamsRecord(method, index, rule, setup.fixed, dict(zip(layout.names, layout.to_display(x).tolist())),
+                          repeat)
     per_sample = len(r) // len(setup.case.validation)  # 3 for the position model: x, y, z of a sample in turn
-    residuals = tuple(ResidualRecord(method, index, rule, int(s), float(v))
+    residuals = tuple(ResidualRecord(method, index, rule, int(s), float(v), repeat)
                       for s, v in zip(setup.case.validation.repeat_interleave(per_sample).tolist(), r.tolist()))
     return Cell(record, params, traces, residuals, cases)
 
@@ -260,7 +285,7 @@ def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
 
 
 def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, limits: CellLimits,
-                 stops: tuple[StopRule, ...]) -> list[Cell]:
+                 stops: tuple[StopRule, ...], repeat: int = 0) -> list[Cell]:
     """The cells of one method on one case under each of ``stops``, labelled as :func:`method_cell` labels
     them. One run serves every rule when the method is anytime, one run of its first stage when it is a
     two-stage method whose first stage is (:func:`optimizers.run.run_rules`); its cells share that run's
@@ -270,49 +295,51 @@ def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, li
         optimizer = make(spec)  # the CLI checks specs before the run; a library caller may not
     except (ValueError, KeyError, TypeError) as err:
         return [Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
-                                   EvaluationCounts())) for stop in stops]
+                                   EvaluationCounts(), repeat)) for stop in stops]
     paper_id = _paper_id(method, optimizer)
     if len(stops) > 1 and shares_runs(optimizer):
         setup = setup_case(dataset, case, protocol.params, protocol.model)
-        outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case), limits)
-        return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
+        outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case, repeat), limits)
+        return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat)
                 for stop, outcome in zip(stops, outcomes)]
     cells = []
     for stop in stops:
         setup = setup_case(dataset, case, protocol.params, protocol.model)
-        outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case), limits)
-        cells.append(outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome))
+        outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case, repeat), limits)
+        cells.append(outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat))
     return cells
 
 
-def method_stack_cells(dataset: Dataset, cases: list[Case], spec: str, protocol: Protocol, limits: CellLimits,
-                       stops: tuple[StopRule, ...]) -> list[Cell]:
-    """The cells of one method under each of ``stops`` on each of ``cases``, case by case, labelled as
-    :func:`method_cell` labels them. A method that runs on a stack of problems
-    (:data:`~optimizers.stack.BATCHED`) runs once on the stack of the cases (:func:`optimizers.run.run_stack`:
-    one kinematics call for all of them where the measurement model stacks, :func:`stacked_model`; one stack per
-    set of free parameters, which ``--params base`` may choose per case); any other is :func:`method_cells` case by
-    case."""
+def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec: str, protocol: Protocol,
+                       limits: CellLimits, stops: tuple[StopRule, ...]) -> list[Cell]:
+    """The cells of one method under each of ``stops`` on each of ``instances`` (a case and the repeat of its seed,
+    ``--repeats``), one after the other, labelled as :func:`method_cell` labels them. A method that runs on a stack
+    of problems (:func:`optimizers.run.runs_stacked`) runs once on the stack of the instances
+    (:func:`optimizers.run.run_stack`: one kinematics call for all of them where the measurement model stacks,
+    :func:`stacked_model`; one stack per set of free parameters, which ``--params base`` may choose per case); any
+    other is :func:`method_cells` instance by instance."""
     method = spec.strip()
     try:
         optimizer = make(spec)
     except (ValueError, KeyError, TypeError):
         optimizer = None
     if optimizer is None or not runs_stacked(optimizer):
-        return [cell for case in cases for cell in method_cells(dataset, case, spec, protocol, limits, stops)]
+        return [cell for case, repeat in instances
+                for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
     paper_id = _paper_id(method, optimizer)
-    setups = [setup_case(dataset, case, protocol.params, protocol.model) for case in cases]
-    groups: dict[tuple[str, ...], list[CaseSetup]] = {}  # a stack holds problems of one parameter vector
-    for setup in setups:  # (with --params base each case may free another set)
-        groups.setdefault(setup.problem.names, []).append(setup)
-    cells: dict[int, list[Cell]] = {}
+    setups = [(setup_case(dataset, case, protocol.params, protocol.model), repeat) for case, repeat in instances]
+    groups: dict[tuple[str, ...], list[tuple[CaseSetup, int]]] = {}  # a stack holds problems of one vector
+    for setup, repeat in setups:  # (with --params base each case may free another set)
+        groups.setdefault(setup.problem.names, []).append((setup, repeat))
+    cells: dict[tuple[int, int], list[Cell]] = {}
     for group in groups.values():
-        outcomes = run_stack(optimizer, [setup.problem for setup in group], stops,
-                             [case_seed(protocol, setup.case) for setup in group], limits, stacked_model(group))
-        for setup, own in zip(group, outcomes):
-            cells[setup.case.index] = [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome)
-                                       for stop, outcome in zip(stops, own)]
-    return [cell for case in cases for cell in cells[case.index]]
+        outcomes = run_stack(optimizer, [setup.problem for setup, _ in group], stops,
+                             [case_seed(protocol, setup.case, repeat) for setup, repeat in group], limits,
+                             stacked_model([setup for setup, _ in group]))
+        for (setup, repeat), own in zip(group, outcomes):
+            cells[setup.case.index, repeat] = [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome,
+                                                            repeat) for stop, outcome in zip(stops, own)]
+    return [cell for case, repeat in instances for cell in cells[case.index, repeat]]
 
 
 def stacked_model(setups: list[CaseSetup]):
@@ -333,7 +360,7 @@ def _paper_id(method: str, optimizer: object) -> str:
 WORKER_DIED = "the worker process died running this cell (a crash or the out-of-memory killer)"
 
 
-def worker_died_cell(case: int, method: str, rule: str, why: str = WORKER_DIED) -> Cell:
+def worker_died_cell(case: int, method: str, rule: str, repeat: int = 0, why: str = WORKER_DIED) -> Cell:
     """The failed cell of ``method`` (``before`` or a spec, stripped) on ``case`` under ``rule`` whose worker
     process died (``why``), labelled as :func:`method_cell` labels the method's records."""
     paper_id = ""
@@ -342,7 +369,7 @@ def worker_died_cell(case: int, method: str, rule: str, why: str = WORKER_DIED) 
             paper_id = _paper_id(method, make(method))
         except (ValueError, KeyError, TypeError):
             pass
-    return Cell(failed_record(method, paper_id, case, rule, FAILED, why, 0.0, EvaluationCounts()))
+    return Cell(failed_record(method, paper_id, case, rule, FAILED, why, 0.0, EvaluationCounts(), repeat))
 
 
 def stage2_gain(result: Result) -> float:
@@ -355,14 +382,14 @@ def stage2_gain(result: Result) -> float:
 
 
 def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str,
-                 outcome: Outcome) -> Cell:
+                 outcome: Outcome, repeat: int = 0) -> Cell:
     """The cell of an :class:`~optimizers.run.Outcome`: full records when it has a result (also
     ``out_of_bounds``, whose metrics are kept but left out of the tables), else the failure alone."""
     counts = outcome.counts
     index = setup.case.index
     if outcome.result is None:
         return Cell(failed_record(method, paper_id, index, rule, outcome.status, outcome.message,
-                                  outcome.seconds, counts))
+                                  outcome.seconds, counts, repeat))
     result = outcome.result
     base = {"status": outcome.status, "message": outcome.message, "seconds": outcome.seconds,
             "iterations": result.iterations, "residual_evals": result.residual_evals,
@@ -372,20 +399,21 @@ def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str,
     costs = result.costs or (math.nan,) * len(val_rmse)
     times = result.times or (math.nan,) * len(val_rmse)
     traces = tuple(TraceRecord(method, index, rule, k, stage_of[min(k, len(stage_of) - 1)],
-                               float(result.loss_trace[k]), float(val_rmse[k]), float(costs[k]), float(times[k]))
-                   for k in range(len(val_rmse)))
-    return _solution_cell(dataset, setup, method, paper_id, rule, setup.full(result.x), base, traces)
+                               float(result.loss_trace[k]), float(val_rmse[k]), float(costs[k]), float(times[k]),
+                               repeat) for k in range(len(val_rmse)))
+    return _solution_cell(dataset, setup, method, paper_id, rule, setup.full(result.x), base, traces,
+                          repeat=repeat)
 
 
 class CellSink(TypingProtocol):
     """Where finished cells go (the run folder's checkpoints); must pickle for worker processes, and a cell put
     in one process is done and got in every other."""
 
-    def done(self, case: int, method: str, rule: str) -> bool: ...
+    def done(self, case: int, method: str, rule: str, repeat: int = 0) -> bool: ...
 
     def put(self, cell: Cell) -> None: ...
 
-    def get(self, case: int, method: str, rule: str) -> Cell: ...
+    def get(self, case: int, method: str, rule: str, repeat: int = 0) -> Cell: ...
 
 
 def case_work(methods: list[str], protocol: Protocol, stops: tuple[StopRule, ...]) -> list[tuple[str, StopRule]]:
@@ -421,24 +449,30 @@ def _shares_runs(spec: str) -> bool:
         return False
 
 
+Instance = tuple[int, int]
+"""One run's case index and the repeat of its seed (``--repeats``; 0 for every deterministic method)."""
+
+
 def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol,
-                    stops: tuple[StopRule, ...]) -> list[tuple[tuple[int, ...], str, tuple[StopRule, ...]]]:
+                    stops: tuple[StopRule, ...]) -> list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]]:
     """The runs that compute the cells of ``cases`` whose rule is one of ``stops``, in the order they are computed:
-    ``(case indices, method, rules)``. Each case's runs are :func:`case_runs`'s, except that a method that runs on a
-    stack of problems (:func:`optimizers.run.runs_stacked`) has one run for all the cases, where its first case's
-    run stood."""
-    runs: list[tuple[tuple[int, ...], str, tuple[StopRule, ...]]] = []
+    ``(instances, method, rules)``. Each case's runs are :func:`case_runs`'s, one per repeat of a stochastic
+    method (:func:`repeats_of`), except that a method that runs on a stack of problems
+    (:func:`optimizers.run.runs_stacked`) has one run for all the cases and repeats, where its first one stood."""
+    runs: list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]] = []
     stacked: dict[tuple[str, tuple[StopRule, ...]], int] = {}  # (method, rules) → its run's place in runs
+    repeats = {method: repeats_of(method, protocol) for method in methods}
     for case in cases:
         for method, rules in case_runs(methods, protocol, stops):
+            instances = tuple((case.index, repeat) for repeat in range(repeats.get(method, 1)))
             if method == BEFORE or not _runs_stacked(method):
-                runs.append(((case.index,), method, rules))
+                runs += [((instance,), method, rules) for instance in instances]
             elif (method, rules) in stacked:
                 at = stacked[method, rules]
-                runs[at] = ((*runs[at][0], case.index), method, rules)
+                runs[at] = ((*runs[at][0], *instances), method, rules)
             else:
                 stacked[method, rules] = len(runs)
-                runs.append(((case.index,), method, rules))
+                runs.append((instances, method, rules))
     return runs
 
 
@@ -453,39 +487,43 @@ def _runs_stacked(spec: str) -> bool:
 def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Protocol, limits: CellLimits,
                sink: CellSink | None = None, on_step: Callable[[str, int], None] | None = None,
                stops: tuple[StopRule, ...] | None = None) -> list[Cell]:
-    """The ``before`` cell and every method's cell under every stop rule of one case that ``sink``
+    """The ``before`` cell and every method's cell under every stop rule (and repeat) of one case that ``sink``
     does not hold yet (each handed to ``sink`` as soon as its run is finished), in :func:`case_work`'s order.
     ``stops``: only the runs of these rules (default: every rule of the protocol; :func:`case_runs`: an
     anytime method's cells of every rule come with the primary rule's), and the ``before`` cell only with the
     primary rule."""
     runs = experiment_runs([case], methods, protocol, protocol.stops if stops is None else stops)
-    cells = [cell for _, method, rules in runs
-             for cell in run_cells(dataset, [case], method, rules, protocol, limits, sink, on_step)]
+    cells = [cell for instances, method, rules in runs
+             for cell in run_cells(dataset, [(case, repeat) for _, repeat in instances], method, rules, protocol,
+                                   limits, sink, on_step)]
     return in_record_order(cells, methods, protocol)
 
 
-def run_cells(dataset: Dataset, cases: list[Case], method: str, rules: tuple[StopRule, ...], protocol: Protocol,
-              limits: CellLimits, sink: CellSink | None = None,
+def run_cells(dataset: Dataset, instances: list[tuple[Case, int]], method: str, rules: tuple[StopRule, ...],
+              protocol: Protocol, limits: CellLimits, sink: CellSink | None = None,
               on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
-    """The cells of one run of :func:`experiment_runs` (``method`` or ``before`` under ``rules`` on ``cases``) that
-    ``sink`` does not hold yet, each handed to ``sink`` once the run is done. A case whose cells ``sink`` holds
-    under every rule is left out of the run (of the stack, for a stacked method)."""
-    def missing(case: Case) -> tuple[StopRule, ...]:
-        return tuple(stop for stop in rules if sink is None or not sink.done(case.index, method.strip(), stop.rule))
+    """The cells of one run of :func:`experiment_runs` (``method`` or ``before`` under ``rules`` on each case and
+    repeat of ``instances``) that ``sink`` does not hold yet, each handed to ``sink`` once the run is done. An
+    instance whose cells ``sink`` holds under every rule is left out of the run (of the stack, for a stacked
+    method)."""
+    def missing(case: Case, repeat: int) -> tuple[StopRule, ...]:
+        return tuple(stop for stop in rules
+                     if sink is None or not sink.done(case.index, method.strip(), stop.rule, repeat))
 
-    todo = [case for case in cases if missing(case)]
+    todo = [(case, repeat) for case, repeat in instances if missing(case, repeat)]
     if not todo:
         return []
     if method == BEFORE:
-        cells = [before_cell(dataset, case, protocol) for case in todo]
+        cells = [before_cell(dataset, case, protocol) for case, _ in todo]
     elif len(todo) > 1 or _runs_stacked(method):
-        wanted = {(case.index, stop.rule) for case in todo for stop in missing(case)}
-        every = set().union(*(missing(case) for case in todo))
+        wanted = {(case.index, stop.rule, repeat) for case, repeat in todo for stop in missing(case, repeat)}
+        every = set().union(*(missing(case, repeat) for case, repeat in todo))
         cells = [cell for cell in method_stack_cells(dataset, todo, method, protocol, limits,
                                                      tuple(stop for stop in rules if stop in every))
-                 if (cell.record.case, cell.record.stop_rule) in wanted]
+                 if (cell.record.case, cell.record.stop_rule, cell.record.repeat) in wanted]
     else:
-        cells = method_cells(dataset, todo[0], method, protocol, limits, missing(todo[0]))
+        case, repeat = todo[0]
+        cells = method_cells(dataset, case, method, protocol, limits, missing(case, repeat), repeat)
     for cell in cells:
         if sink is not None:
             sink.put(cell)
@@ -498,7 +536,8 @@ def in_record_order(cells: list[Cell], methods: list[str], protocol: Protocol) -
     """``cells`` in the order of the records: case by case, in :func:`case_work`'s order within a case."""
     work = case_work(methods, protocol, protocol.stops)
     place = {(method.strip(), stop.rule): index for index, (method, stop) in enumerate(work)}
-    return sorted(cells, key=lambda cell: (cell.record.case, place[cell.record.method, cell.record.stop_rule]))
+    return sorted(cells, key=lambda cell: (cell.record.case, place[cell.record.method, cell.record.stop_rule],
+                                           cell.record.repeat))
 
 
 def _worker_start(threads: int, parent: int) -> None:
@@ -524,10 +563,11 @@ class _CaseRun:
     limits: CellLimits
     sink: CellSink
 
-    def cells(self, task: _CaseTask) -> list[tuple[int, str, str]]:
-        """``(case, method, rule)`` of a task's cells, in the order they are computed, keyed as the sink keys
-        them."""
-        return [(case, task.method.strip(), stop.rule) for case in task.cases for stop in task.rules]
+    def cells(self, task: _CaseTask) -> list[CellKey]:
+        """``(case, method, rule, repeat)`` of a task's cells, in the order they are computed, keyed as the sink
+        keys them."""
+        return [(case, task.method.strip(), stop.rule, repeat) for case, repeat in task.instances
+                for stop in task.rules]
 
 
 _CASE_RUN: _CaseRun | None = None
@@ -536,11 +576,11 @@ _CASE_RUN: _CaseRun | None = None
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity, so the parent can key its tasks
 class _CaseTask:
-    """What a worker process computes as one task: one run of :func:`experiment_runs` (its cases' indices): the
-    ``before`` cell of a case, a method on a case under one rule or under every rule one run serves, or a stacked
-    method on all the cases."""
+    """What a worker process computes as one task: one run of :func:`experiment_runs` (its cases and repeats): the
+    ``before`` cell of a case, a method on a case (and repeat) under one rule or under every rule one run serves,
+    or a stacked method on all the cases and repeats."""
 
-    cases: tuple[int, ...]
+    instances: tuple[Instance, ...]
     method: str
     rules: tuple[StopRule, ...]
 
@@ -555,8 +595,8 @@ def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
 def _case_in_worker(task: _CaseTask) -> list[Cell]:
     run = _CASE_RUN
     assert run is not None, "a case task outside a case worker"
-    return run_cells(run.dataset, [run.cases[case] for case in task.cases], task.method, task.rules, run.protocol,
-                     run.limits, run.sink)
+    return run_cells(run.dataset, [(run.cases[case], repeat) for case, repeat in task.instances], task.method,
+                     task.rules, run.protocol, run.limits, run.sink)
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -587,9 +627,10 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     if jobs <= 1:
         if on_started is not None:
             on_started()
-        return in_record_order([cell for indices, method, rules in runs
-                                for cell in run_cells(dataset, [cases[i] for i in indices], method, rules, protocol,
-                                                      limits, sink, on_step)], methods, protocol)
+        return in_record_order([cell for instances, method, rules in runs
+                                for cell in run_cells(dataset, [(cases[case], repeat) for case, repeat in instances],
+                                                      method, rules, protocol, limits, sink, on_step)],
+                               methods, protocol)
     if sink is None:
         from bench.rundir import CellStore
 
@@ -602,8 +643,8 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     # one task per run (a method on a case, under one rule or under all that one run serves; a stacked method on
     # all the cases, first): small tasks, handed out case by case, so that the last ones are short and the workers
     # end together
-    tasks = [_CaseTask(indices, method, rules) for indices, method, rules in runs]
-    tasks.sort(key=lambda task: len(task.cases) == 1)  # the stacks first: the longest tasks
+    tasks = [_CaseTask(instances, method, rules) for instances, method, rules in runs]
+    tasks.sort(key=lambda task: len(task.instances) == 1)  # the stacks first: the longest tasks
     to_compute = {task: [cell for cell in run.cells(task) if not sink.done(*cell)] for task in tasks}
     computed: dict[_CaseTask, list[Cell]] = {}
 
@@ -612,7 +653,7 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
             cells = [sink.get(*cell) for cell in to_compute[task]]
         computed[task] = cells
         if on_step is not None:
-            for case, method, _ in to_compute[task]:
+            for case, method, _, _ in to_compute[task]:
                 if method != BEFORE:
                     on_step(method, case)
 

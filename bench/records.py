@@ -68,6 +68,7 @@ class MethodRecord:
     param_err_ident_length_mm: float = NAN
     param_err_ident_angle_deg: float = NAN
     stage2_gain: float = NAN  # two-stage methods: relative fall of the training objective in stage 2
+    repeat: int = 0  # which of the --repeats seeds of the case (0 for a deterministic method and the before row)
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,7 @@ class ParamsRecord:
     stop_rule: str
     fixed: str  # the parameters held at their start values (space-separated; "" when all are estimated)
     values: dict[str, float]  # parameter name → value in display units; one CSV column each
+    repeat: int = 0
 
     def row(self) -> dict[str, Any]:
         return {**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "values"}, **self.values}
@@ -93,6 +95,7 @@ class TraceRecord:
     val_rmse: float
     cost: float  # pose evaluations spent up to this iteration (residual and Jacobian rows); NaN if unknown
     seconds: float  # wall time up to this iteration; NaN if unknown
+    repeat: int = 0
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,7 @@ class ResidualRecord:
     stop_rule: str
     sample: int
     residual: float
+    repeat: int = 0
 
 
 @dataclass(frozen=True)
@@ -255,16 +259,32 @@ def is_reported(record: MethodRecord) -> bool:
 
 
 def failed_record(method: str, paper_id: str, case: int, stop_rule: str, status: str, message: str,
-                  seconds: float, counts) -> MethodRecord:
+                  seconds: float, counts, repeat: int = 0) -> MethodRecord:
     """The record of a cell without a usable result (``status``: failed, timeout, out_of_bounds)."""
     assert status != REFERENCE and status in RECORD_STATUSES, status
     return MethodRecord(method, paper_id, case, stop_rule, status, message, seconds, 0, counts.residuals,
-                        counts.jacobians, counts.poses)
+                        counts.jacobians, counts.poses, repeat=repeat)
+
+
+CellKey = tuple[int, str, str, int]
+"""What identifies a cell in a run: ``(case, method, stop rule, repeat)``."""
+
+
+def cell_key(record: MethodRecord) -> CellKey:
+    """The key of the cell of ``record``."""
+    return record.case, record.method, record.stop_rule, record.repeat
+
+
+def first_repeat(frame: pd.DataFrame) -> pd.DataFrame:
+    """The rows of a raw table of repeat 0 (every row of a folder written before ``--repeats``, which has no
+    ``repeat`` column): what the tables, figures and tests of a report read. The other repeats of a stochastic
+    method (``--repeats R``) stay in the raw records, for the statistics that use them."""
+    return frame[frame["repeat"] == 0] if "repeat" in frame.columns else frame
 
 
 __all__ = [
     "BEFORE", "FAILED", "REFERENCE", "RECORD_STATUSES", "REPORTED_STATUSES", "MethodRecord", "ParamsRecord",
     "TraceRecord", "ResidualRecord", "CaseRecord", "IdentifyRecord", "Cell", "RECORD_KINDS", "cell_rows", "columns",
-    "frame_of", "frames",
+    "frame_of", "frames", "CellKey", "cell_key", "first_repeat",
     "failed_record", "is_reported", "reported_mask",
 ]

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.records import BEFORE, RECORD_KINDS, RECORD_STATUSES, REPORTED_STATUSES, Cell, frames
+from bench.records import BEFORE, RECORD_KINDS, RECORD_STATUSES, REPORTED_STATUSES, Cell, CellKey, cell_key, frames
 
 MANIFEST = "run.json"
 FORMAT = 1
@@ -108,24 +108,26 @@ class CellStore:
 
     directory: Path
 
-    def path(self, case: int, method: str, rule: str) -> Path:
-        return self.directory / f"case{case:05d}-{rule}-{_method_digest(method)}.json"
+    def path(self, case: int, method: str, rule: str, repeat: int = 0) -> Path:
+        again = f"-r{repeat}" if repeat else ""  # repeat 0 keeps the name of a checkpoint written before --repeats
+        return self.directory / f"case{case:05d}-{rule}-{_method_digest(method)}{again}.json"
 
-    def done(self, case: int, method: str, rule: str) -> bool:
-        return self.path(case, method, rule).is_file()
+    def done(self, case: int, method: str, rule: str, repeat: int = 0) -> bool:
+        return self.path(case, method, rule, repeat).is_file()
 
     def put(self, cell: Cell) -> None:
         record = cell.record
-        doc = {"method": record.method, "case": record.case, "stop_rule": record.stop_rule, "cell": cell.to_json()}
-        write_atomically(self.path(record.case, record.method, record.stop_rule), json.dumps(doc).encode(),
-                         durable=False)
+        doc = {"method": record.method, "case": record.case, "stop_rule": record.stop_rule, "repeat": record.repeat,
+               "cell": cell.to_json()}
+        write_atomically(self.path(*cell_key(record)), json.dumps(doc).encode(), durable=False)
 
-    def get(self, case: int, method: str, rule: str) -> Cell:
-        path = self.path(case, method, rule)
+    def get(self, case: int, method: str, rule: str, repeat: int = 0) -> Cell:
+        path = self.path(case, method, rule, repeat)
         try:
             doc = json.loads(path.read_text())
-            if (doc["method"], doc["case"], doc["stop_rule"]) != (method, case, rule):
-                raise ValueError(f"holds {doc['method']!r} case {doc['case']} under {doc['stop_rule']}")
+            if (doc["method"], doc["case"], doc["stop_rule"], doc.get("repeat", 0)) != (method, case, rule, repeat):
+                raise ValueError(f"holds {doc['method']!r} case {doc['case']} under {doc['stop_rule']}, "
+                                 f"repeat {doc.get('repeat', 0)}")
             return Cell.from_json(doc["cell"])
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise RunFolderError(f"{path}: unreadable checkpoint of {method} case {case} ({err}); "
@@ -152,24 +154,29 @@ class CellStore:
 @dataclass(frozen=True)
 class Plan:
     """What a run is to compute: the methods (labels as given, ``before`` not included), the
-    case indices, the stop rules (the primary one first) and the fingerprint (data, robot,
-    protocol) a resumed run must match."""
+    case indices, the stop rules (the primary one first), the fingerprint (data, robot,
+    protocol) a resumed run must match, and the ``repeats`` (seeds per case) of the ``repeated`` methods (the
+    stochastic ones; the others run once)."""
 
     methods: tuple[str, ...]
     cases: tuple[int, ...]
     fingerprint: dict
     rules: tuple[str, ...] = ("paper",)
+    repeats: int = 1
+    repeated: tuple[str, ...] = ()
 
     @property
-    def cells(self) -> list[tuple[int, str, str]]:
-        """``(case, method, stop rule)`` of every cell, in the order the raw files list them."""
+    def cells(self) -> list[CellKey]:
+        """``(case, method, stop rule, repeat)`` of every cell, in the order the raw files list them."""
         return [cell for case in self.cases
-                for cell in [(case, BEFORE, self.rules[0])]
-                + [(case, method, rule) for rule in self.rules for method in self.methods]]
+                for cell in [(case, BEFORE, self.rules[0], 0)]
+                + [(case, method, rule, repeat) for rule in self.rules for method in self.methods
+                   for repeat in range(self.repeats if method in self.repeated else 1)]]
 
     def to_json(self) -> dict:
+        again = {"repeats": self.repeats, "repeated": list(self.repeated)} if self.repeats > 1 else {}
         return {"methods": list(self.methods), "cases": list(self.cases), "rules": list(self.rules),
-                "fingerprint": self.fingerprint}
+                "fingerprint": self.fingerprint, **again}
 
 
 def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
@@ -324,7 +331,7 @@ class RunFolder:
         if missing:
             raise RunFolderError(f"{len(missing)} cells are not computed yet (first: {missing[0][1]} case "
                                  f"{missing[0][0]}); --resume computes them")
-        known = {(cell.record.case, cell.record.method, cell.record.stop_rule): cell
+        known = {cell_key(cell.record): cell
                  for cell in (*self.resumed, *computed)}
         cells = [known[cell] if cell in known else self.store.get(*cell) for cell in plan.cells]
         write_raw(self.staging, cells, env)
@@ -441,7 +448,8 @@ def write_manifest(folder: Path, plan: Plan, complete: bool = True) -> None:
 def read_plan(folder: Path) -> Plan:
     manifest = json.loads((Path(folder) / MANIFEST).read_text())
     return Plan(tuple(manifest["methods"]), tuple(manifest["cases"]), manifest["fingerprint"],
-                tuple(manifest.get("rules", ("paper",))))
+                tuple(manifest.get("rules", ("paper",))), manifest.get("repeats", 1),
+                tuple(manifest.get("repeated", ())))
 
 
 # --- validation --------------------------------------------------------------------------------
@@ -489,6 +497,8 @@ def validate_run(folder: str | Path, require_complete: bool = True) -> list[str]
 
 
 def _record_problems(plan: Plan, tables: dict[str, pd.DataFrame]) -> list[str]:
+    tables = {name: (table if "repeat" in table.columns or name not in ("records", "params", "traces", "residuals")
+                     else table.assign(repeat=0)) for name, table in tables.items()}  # written before --repeats
     records = tables["records"]
     problems = []
     needed = {"method", "case", "stop_rule", "status", *NON_NEGATIVE}
@@ -496,13 +506,16 @@ def _record_problems(plan: Plan, tables: dict[str, pd.DataFrame]) -> list[str]:
     if absent:
         return [f"records.csv lacks the column(s) {', '.join(absent)}"]
     keys = list(zip(records["method"].astype(str), pd.to_numeric(records["case"], errors="coerce"),
-                    records["stop_rule"].astype(str)))
-    expected = {(method, case, rule) for case, method, rule in plan.cells}
+                    records["stop_rule"].astype(str), pd.to_numeric(records["repeat"], errors="coerce")))
+    expected = {(method, case, rule, repeat) for case, method, rule, repeat in plan.cells}
     seen = pd.Series(keys).value_counts()
     lacking = sorted(expected - set(keys), key=str)
     if lacking:
+        def named(method: str, case: int, rule: str, repeat: int) -> str:
+            again = f", repeat {repeat}" if plan.repeats > 1 else ""
+            return f"{method} case {case} ({rule} rule{again})"
         problems.append(f"records.csv lacks {len(lacking)} of the {len(expected)} expected method × case records "
-                        f"(first: {', '.join(f'{m} case {c} ({r} rule)' for m, c, r in lacking[:3])})")
+                        f"(first: {', '.join(named(*key) for key in lacking[:3])})")
     extra = [k for k in seen.index if k not in expected]
     if extra:
         problems.append(f"records.csv holds {len(extra)} records that {MANIFEST} does not list (first: {extra[0]})")
@@ -520,7 +533,8 @@ def _record_problems(plan: Plan, tables: dict[str, pd.DataFrame]) -> list[str]:
             row = reported.iloc[int(np.argmax(bad))]
             problems.append(f"records.csv: {column} must be a finite number ≥ 0 for a reported record, "
                             f"got {row[column]!r} for {row['method']} case {row['case']} ({int(bad.sum())} such)")
-    usable = set(zip(reported["method"].astype(str), reported["case"], reported["stop_rule"].astype(str)))
+    usable = set(zip(reported["method"].astype(str), reported["case"], reported["stop_rule"].astype(str),
+                     reported["repeat"]))
     problems += _companion_problems(tables, usable, reported)
     return problems
 
@@ -529,9 +543,9 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
     """params, traces, residuals and cases rows that go with the reported records."""
     problems = []
     params = tables["params"]
-    key = ["method", "case", "stop_rule"]
-    have = set(zip(params["method"].astype(str), params["case"], params["stop_rule"].astype(str))) \
-        if len(params) else set()
+    key = ["method", "case", "stop_rule", "repeat"]
+    have = set(zip(params["method"].astype(str), params["case"], params["stop_rule"].astype(str),
+                   params["repeat"])) if len(params) else set()
     if usable - have:
         problems.append(f"params.csv lacks the parameters of {len(usable - have)} reported records")
     cases = tables["cases"]
@@ -552,7 +566,7 @@ def _companion_problems(tables: dict[str, pd.DataFrame], usable: set, reported: 
     traces = tables["traces"]
     lengths = traces.groupby(key).size() if len(traces) else pd.Series(dtype=int)
     untraced = [(r.method, r.case) for r in traced.itertuples()
-                if lengths.get((r.method, r.case, r.stop_rule), 0) != r.iterations + 1]
+                if lengths.get((r.method, r.case, r.stop_rule, r.repeat), 0) != r.iterations + 1]
     if untraced:
         problems.append(f"traces.csv does not hold iterations + 1 rows for {len(untraced)} reported records "
                         f"(first: {untraced[0][0]} case {untraced[0][1]})")

@@ -33,7 +33,7 @@ import pandas as pd
 
 from bench import stats
 from bench.comparison import best_known, with_objective_ratio
-from bench.records import reported_mask
+from bench.records import first_repeat, reported_mask
 
 BEFORE = "before"
 PAPER_RULE = "paper"
@@ -91,20 +91,24 @@ RUN_FILES = REQUIRED_RUN_FILES + ("optimum.csv", "identify.csv")
 
 
 def load_run(run_dir: str | Path) -> Run:
-    """Reads a run folder (:data:`RUN_FILES`); ``paper_id`` and ``message`` become strings ("" when empty)."""
+    """Reads a run folder (:data:`RUN_FILES`); ``paper_id`` and ``message`` become strings ("" when empty). The
+    records, parameters, traces and residuals are those of repeat 0 (:func:`bench.records.first_repeat`): the
+    tables and tests of a report are those of the seeds of a run without ``--repeats``."""
     path = Path(run_dir)
     missing = [n for n in REQUIRED_RUN_FILES if not (path / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{path}: not a complete run folder, missing {', '.join(missing)}")
     keyed = ("method", "case")
-    records = read_raw(path / "records.csv", (*keyed, "status"),
-                       {"method": str, "paper_id": str, "status": str, "message": str, "stop_rule": str})
+    records = first_repeat(read_raw(path / "records.csv", (*keyed, "status"),
+                                    {"method": str, "paper_id": str, "status": str, "message": str,
+                                     "stop_rule": str})).reset_index(drop=True)
     records[["paper_id", "message"]] = records[["paper_id", "message"]].fillna("")
     env = json.loads((path / "env.json").read_text())
     primary = stop_rules(env)[0]["rule"]
-    frames = {name: read_raw(path / f"{name}.csv", keys, {"method": str, "stop_rule": str})
-              for name, keys in (("params", keyed), ("traces", (*keyed, "iteration", "val_rmse")),
-                                 ("residuals", (*keyed, "sample", "residual")))}
+    kept = (("params", keyed), ("traces", (*keyed, "iteration", "val_rmse")),
+            ("residuals", (*keyed, "sample", "residual")))
+    frames = {name: first_repeat(read_raw(path / f"{name}.csv", keys, {"method": str, "stop_rule": str}))
+              .reset_index(drop=True) for name, keys in kept}
     under = lambda frame: frame[frame["stop_rule"] == primary].reset_index(drop=True) \
         if "stop_rule" in frame.columns else frame
     optimum = read_raw(path / "optimum.csv", ("case", "loss")) if (path / "optimum.csv").is_file() \

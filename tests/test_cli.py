@@ -199,3 +199,22 @@ def test_the_override_flags_read_what_the_user_means(transform, flag, tmp_path):
                  "--quiet"]) == 0
     records = pd.read_csv(out / "records.csv").set_index("method")
     assert records.loc["lm", "rmse"] < 0.2 < records.loc["before", "rmse"]
+
+
+def test_run_with_repeats_writes_a_repeat_column_and_a_folder_that_validates(tmp_path):
+    from bench.rundir import validate_run
+
+    out = tmp_path / "run"
+    assert main(["run", "--methods", "lm,pso", "--cases", "2", "--repeats", "2", "--out", str(out), "--quiet"]) == 0
+    records = pd.read_csv(out / "records.csv")
+    assert sorted(records.loc[records["method"] == "pso", "repeat"]) == [0, 0, 1, 1]
+    assert list(records.loc[records["method"] == "lm", "repeat"]) == [0, 0]
+    assert validate_run(out) == []
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["repeats"] == 2 and manifest["repeated"] == ["pso"] and manifest["cells"] == 2 * (1 + 1 + 2)
+    assert main(["report", str(out)]) == 0  # the tables read repeat 0
+    table = pd.read_csv(out / "table6.csv").set_index("method")
+    first = records[records["repeat"] == 0].groupby("method")["rmse"].mean()
+    assert table.loc["pso", "rmse_mean"] == pytest.approx(first["pso"])
+    (out / "records.csv").write_text(records[records["repeat"] == 0].to_csv(index=False))
+    assert any("lacks 2 of the" in problem for problem in validate_run(out))

@@ -165,7 +165,8 @@ def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
     real = bench.processes.run_pooled
 
     def spy(function, tasks, *args, **kwargs):
-        handed_out.extend((task.cases, task.method, tuple(stop.rule for stop in task.rules)) for task in tasks)
+        handed_out.extend((tuple(case for case, _ in task.instances), task.method,
+                           tuple(stop.rule for stop in task.rules)) for task in tasks)
         return real(function, tasks, *args, **kwargs)
 
     monkeypatch.setattr(bench.processes, "run_pooled", spy)
@@ -197,3 +198,34 @@ def test_a_stacked_methods_records_do_not_depend_on_its_stack():
         for field in ("rmse", "mae", "max", "train_rmse"):
             assert math.isclose(getattr(cell.record, field), getattr(alone.record, field), rel_tol=1e-9), field
         assert [t.train_loss for t in cell.traces] == pytest.approx([t.train_loss for t in alone.traces], rel=1e-9)
+
+
+def test_repeats_run_each_stochastic_method_under_seeds_of_their_own():
+    """``--repeats 3``: a stochastic method gets three cells per case (repeat 0 is the run without repeats, the
+    others another seed each), a deterministic one a single cell; a stacked stochastic method (EKF-ICMA-ES, its
+    EKF stage stacked) stacks the cases and repeats together."""
+    from bench.harness import case_seed
+
+    dataset = synthetic_dataset()
+    methods = ["lm", "pso", "ekf-icmaes"]
+    protocol = Protocol(cases=2, seed=3, repeats=3)
+    cells = run_experiment(dataset, methods, protocol)
+    keys = [(c.record.case, c.record.method, c.record.repeat) for c in cells]
+    assert keys == [(case, method, repeat) for case in (0, 1) for method, repeats in
+                    (("before", 1), ("lm", 1), ("pso", 3), ("ekf-icmaes", 3)) for repeat in range(repeats)]
+    assert all(t.repeat == c.record.repeat for c in cells for t in c.traces)
+    assert all(r.repeat == c.record.repeat for c in cells for r in c.residuals)
+    assert all(c.params is None or c.params.repeat == c.record.repeat for c in cells)
+    once = {(c.record.case, c.record.method): c.record for c in run_experiment(dataset, methods, dataclasses.replace(
+        protocol, repeats=1))}
+    for cell in cells:
+        if cell.record.repeat == 0:  # repeat 0 is the run without repeats (the same seed), on this machine
+            assert cell.record.rmse == once[cell.record.case, cell.record.method].rmse
+    for case in (0, 1):
+        rmses = [c.record.rmse for c in cells if c.record.method == "pso" and c.record.case == case]
+        assert len(set(rmses)) == 3  # another seed, another swarm
+    cases = make_cases(len(dataset), protocol)
+    seeds = {case_seed(protocol, case, repeat) for case in cases for repeat in range(3)}
+    assert len(seeds) == 6 and case_seed(protocol, cases[1]) == case_seed(protocol, cases[1], 0)
+    with pytest.raises(ValueError, match="--repeats must be at least 1"):
+        Protocol(repeats=0)

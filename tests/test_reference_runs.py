@@ -96,3 +96,36 @@ def test_robotcali_new_lm_stops_within_one_percent_of_the_best_known_optimum():
     fit = least_squares(fun, problem.x0.numpy(), jac=jac, bounds=(problem.lower.numpy(), problem.upper.numpy()),
                         method="trf")
     assert optimum.loc[0, "loss"] <= float((fit.fun**2).mean()) * (1 + 1e-12)
+
+
+DETERMINISTIC = ("ekf", "lm", "ukf-vslm", "lm-bas", "amlm")
+"""The paper's methods that draw no random number: their reference records are a function of the data, the
+protocol and the code, to rounding, on any machine."""
+CONCLUSION_RTOL = 1e-6
+"""How far a deterministic method's validation RMSE may move from the committed reference on another CPU, another
+BLAS or after a change that only reorders floating-point operations: their rounding (about 1e-12 relative here)
+with room, far below the differences between methods (0.1 % and more)."""
+
+
+def test_robotcali_new_conclusions_of_the_deterministic_methods_hold_on_this_machine(robotcali_new):
+    """The committed RobotCali-new reference, recomputed here under the paper's rule for the methods that draw
+    no random number: each case's RMSE within :data:`CONCLUSION_RTOL` of the committed one, so the per-method
+    medians and the order of the methods by their mean are the committed ones (records are robust to rounding,
+    not bit-exact: this passes on a CPU other than the one that wrote them)."""
+    from bench.data import load_table
+    from bench.harness import Protocol, run_experiment
+
+    committed = pd.read_csv(REFERENCE / "robotcali-new" / "records.csv")
+    committed = committed[committed["stop_rule"] == "paper"].set_index(["method", "case"])["rmse"]
+    cells = run_experiment(load_table(robotcali_new), list(DETERMINISTIC), Protocol())
+    here = pd.Series({(c.record.method, c.record.case): c.record.rmse for c in cells if c.record.method != "before"})
+    assert len(here) == 10 * len(DETERMINISTIC)
+    expected = committed.loc[here.index]
+    assert ((here - expected).abs() <= CONCLUSION_RTOL * expected).all(), (here - expected).abs().max()
+    medians, committed_medians = here.groupby(level=0).median(), expected.groupby(level=0).median()
+    pd.testing.assert_series_equal(medians, committed_medians, rtol=CONCLUSION_RTOL, check_names=False)
+    means, committed_means = here.groupby(level=0).mean(), expected.groupby(level=0).mean()
+    for a in DETERMINISTIC:  # every pair the committed means tell apart is in the same order here
+        for b in DETERMINISTIC:
+            if committed_means[a] < committed_means[b] * (1 - 10 * CONCLUSION_RTOL):
+                assert means[a] < means[b], (a, b)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from optimizers.problem import ANYTIME, FAILED, Optimizer, Problem, Result, StopRule
+from optimizers.stack import BATCHED
 
 
 @dataclass(frozen=True)
@@ -44,10 +45,11 @@ class Cascade:
     def capabilities(self) -> frozenset[str]:
         """Stochastic if either stage is; exact if the second stage is (a stage that declares
         none has none); never anytime, since the stages split the stop rule's budget
-        (:data:`~optimizers.problem.ANYTIME`)."""
+        (:data:`~optimizers.problem.ANYTIME`), and never batched: the cascade has no ``minimize_stack`` of its own
+        (:func:`optimizers.run.runs_stacked` says when its first stage runs on a stack)."""
         first: frozenset[str] = getattr(self.first, "capabilities", frozenset())
         second: frozenset[str] = getattr(self.second, "capabilities", frozenset())
-        return ((first | second) - {"exact", ANYTIME}) | (second & {"exact"})
+        return ((first | second) - {"exact", ANYTIME, BATCHED}) | (second & {"exact"})
 
     def stage_rules(self, stop: StopRule) -> tuple[StopRule, StopRule]:
         """Each stage's rule: ``round(split · max_iter)`` iterations (at least one each) and, under

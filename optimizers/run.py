@@ -120,10 +120,13 @@ def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...
 def runs_stacked(optimizer: Optimizer) -> bool:
     """Whether :func:`run_stack` runs ``optimizer`` on a stack of problems at once: it declares
     :data:`~optimizers.stack.BATCHED` (with a ``minimize_stack``), or it is a two-stage method whose first stage
-    does and is :data:`~optimizers.problem.ANYTIME` (the stack then runs that stage, and each problem its second)."""
+    does and is :data:`~optimizers.problem.ANYTIME` and deterministic (the stack then runs that stage, and each
+    problem its second; a stochastic first stage would leave the generator where the second stage must go on from
+    it, so such a cascade is looped)."""
     if isinstance(optimizer, Cascade):
         first = optimizer.first
-        return runs_stacked(first) and ANYTIME in getattr(first, "capabilities", frozenset())
+        capabilities: frozenset[str] = getattr(first, "capabilities", frozenset())
+        return runs_stacked(first) and ANYTIME in capabilities and "stochastic" not in capabilities
     return BATCHED in getattr(optimizer, "capabilities", frozenset()) and hasattr(optimizer, "minimize_stack")
 
 

@@ -164,3 +164,16 @@ class ProblemStack:
             return ProblemStack(members)
         residual_fn, linearize_fn = self.rows_fn(rows)
         return ProblemStack(members, residual_fn, linearize_fn)
+
+
+def own_draws(generators: Sequence[torch.Generator], shape: tuple[int, ...], active: Sequence[bool],
+              like: Tensor) -> Tensor:
+    """``U(0, 1)`` draws of ``shape`` for every problem of a stack from its own generator: ``(K, *shape)``, zeros
+    for the inactive problems, whose generators are not drawn from.
+
+    Each problem draws exactly what it would draw alone (the same calls on its generator in the same order), so a
+    stochastic method's cell does not depend on which other problems share its stack, beyond the rounding of the
+    batched arithmetic. That costs one generator call per problem (a loop over ``K``; one generator for the
+    whole stack would tie each cell's stream to its neighbours)."""
+    return torch.stack([torch.rand(shape, generator=generator, dtype=like.dtype, device=like.device) if on
+                        else like.new_zeros(shape) for generator, on in zip(generators, active)])

@@ -17,6 +17,7 @@ exact recovery only for ``"exact"`` ones (the rest must still cut the error by t
 from __future__ import annotations
 
 import dataclasses
+import statistics
 
 import pytest
 import torch
@@ -340,17 +341,24 @@ class ConformanceChecks:
                 assert stack_differences(one.result, other.result) == [], f"problem {k}, {stop.rule}"
 
     def test_a_stack_keeps_the_distribution_over_seeds(self, optimizer):
-        """A stochastic method that runs stacked (or whose first stage does) may amplify a rounding of the stack
-        into another run, but not into another distribution: over problems and seeds, the training objectives of
-        its stacked cells and of its cells alone have medians within 10 % of each other, and every cell is
-        usable."""
+        """A stochastic method that runs stacked (or whose first stage does) draws each problem's numbers from that
+        problem's own generator, so its stacked cell is the cell alone but for the rounding of the batched
+        arithmetic, which a chaotic method may amplify into another run, but not into another distribution. Over 4
+        problems and 3 seeds each: every cell is usable; each stacked cell's first three iterations are its cell
+        alone to 1e-6 relative (the same draws: a stream shared or shifted would differ at once); and the median
+        of the 12 paired ratios of the final training objectives, stacked over alone, is within 10 % of 1."""
         if not runs_stacked(optimizer) or "stochastic" not in optimizer.capabilities:
             pytest.skip("not a stochastic method that runs stacked")
         problems, model = synthetic_stack((31, 32, 33, 34))
-        seeds = [5, 6, 7, 8]
-        stacked = [own[0] for own in run_stack(optimizer, problems, (self.stop,), seeds, model=model)]
-        alone = [run_one(optimizer, problem, self.stop, seed) for problem, seed in zip(problems, seeds)]
-        assert all(outcome.usable for outcome in stacked + alone)
-        losses = [torch.tensor([float(o.result.loss_trace[-1]) for o in outcomes if o.result is not None])
-                  for outcomes in (stacked, alone)]
-        assert abs(float(losses[0].median() / losses[1].median()) - 1) < 0.1, losses
+        ratios = []
+        for seeds in ([5, 6, 7, 8], [9, 10, 11, 12], [13, 14, 15, 16]):
+            stacked = [own[0] for own in run_stack(optimizer, problems, (self.stop,), seeds, model=model)]
+            alone = [run_one(optimizer, problem, self.stop, seed) for problem, seed in zip(problems, seeds)]
+            assert all(outcome.usable and outcome.result is not None for outcome in stacked + alone)
+            for k, (one, other) in enumerate(zip(stacked, alone)):
+                assert one.result is not None and other.result is not None
+                mine, theirs = one.result.loss_trace, other.result.loss_trace
+                head = min(4, len(mine), len(theirs))
+                assert torch.allclose(mine[:head], theirs[:head], rtol=1e-6, atol=0.0), (k, seeds[k])
+                ratios.append(float(mine[-1] / theirs[-1]))
+        assert abs(statistics.median(ratios) - 1) < 0.1, ratios

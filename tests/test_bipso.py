@@ -9,8 +9,11 @@ from bench.tuning import score
 from optimizers import Problem, StopRule, lookup, make
 from optimizers.methods import bipso
 from optimizers.methods.bspline import (
+    BANDED_MIN_WORK,
+    banded_solve,
     basis_functions,
     chord_parameters,
+    collocation_bandwidth,
     evaluate_spline,
     fit_interpolating_spline,
     not_a_knot_knots,
@@ -92,6 +95,27 @@ def test_degenerate_points_give_finite_interpolants():
     assert bool(torch.isfinite(resample(stuck, 100, 3, 0.01)).all())
 
 
+@pytest.mark.parametrize("degree", [1, 3, 5, 7])
+def test_the_collocation_band_and_its_solve(degree):
+    """The not-a-knot collocation matrices have no non-zero beyond :func:`collocation_bandwidth` of the diagonal
+    (exactly that far for degree 3 and up), and the band elimination solves them as ``torch.linalg.solve`` does,
+    to 1e-12 relative; :func:`resample` gives the same curves whichever solve its batch size chooses."""
+    gen = torch.Generator().manual_seed(degree)
+    values = torch.rand(6, 40, generator=gen, dtype=F64)
+    params = chord_parameters(values, 0.01)
+    collocation = basis_functions(not_a_knot_knots(params, degree), params, degree)  # (6, 40, 40)
+    offsets = (torch.arange(40)[None, :] - torch.arange(40)[:, None]).abs()
+    reach = int(offsets[(collocation != 0).any(dim=0)].max())
+    assert reach <= collocation_bandwidth(degree) and (degree < 3 or reach == collocation_bandwidth(degree))
+    dense = torch.linalg.solve(collocation, values[..., None])[..., 0]
+    banded = banded_solve(collocation, values, collocation_bandwidth(degree))
+    assert torch.allclose(banded, dense, rtol=1e-12, atol=1e-12 * float(dense.abs().max()))
+    many = torch.rand(1 + BANDED_MIN_WORK // 40**2, 40, generator=gen, dtype=F64)  # a batch that solves in the band
+    few = many[:3]
+    assert torch.allclose(resample(many, 50, degree, 0.01)[:3], resample(few, 50, degree, 0.01), rtol=1e-12,
+                          atol=1e-12)
+
+
 # --- the interpolated swarm ------------------------------------------------------------------
 
 
@@ -102,7 +126,7 @@ def test_interpolated_candidates_are_the_per_dimension_curves_clipped_to_the_bou
     swarm = problem.lower + (problem.upper - problem.lower) * torch.rand(30, problem.p, generator=gen, dtype=F64)
     raw = resample(swarm.T, 80, 3, 0.01).T  # (80, p)
     assert bool(((raw < problem.lower) | (raw > problem.upper)).any())
-    candidates = bipso.interpolated_candidates(problem, swarm, 80, 3, 0.01)
+    candidates = bipso.interpolated_candidates(swarm, problem.lower, problem.upper, 80, 3, 0.01)
     assert candidates.shape == (80, problem.p)
     assert bool(((candidates >= problem.lower) & (candidates <= problem.upper)).all())
     assert torch.equal(candidates, problem.clip(raw))
@@ -114,9 +138,26 @@ def test_interpolated_candidates_are_the_per_dimension_curves_clipped_to_the_bou
         np.testing.assert_allclose(raw[:, j].numpy(), reference, rtol=0, atol=1e-9)
 
 
+def test_the_swarms_of_a_stack_are_interpolated_each_as_alone():
+    """Eq. 19–27 on the ``(K, N, p)`` swarms of a stack of problems, with each problem's bounds: every swarm's
+    candidates are those of that swarm alone (to 1e-12 relative), under both chord readings."""
+    problem, _, _ = synthetic_problem()
+    gen = torch.Generator().manual_seed(3)
+    width = problem.upper - problem.lower
+    swarms = problem.lower + width * torch.rand(3, 25, problem.p, generator=gen, dtype=F64)  # (K, N, p)
+    lower = torch.stack([problem.lower, problem.lower + 0.1 * width, problem.lower])  # (K, p)
+    upper = torch.stack([problem.upper, problem.upper, problem.upper - 0.2 * width])
+    for chord in bipso.CHORDS:
+        stacked = bipso.interpolated_candidates(swarms, lower, upper, 60, 3, 0.01, chord)
+        assert stacked.shape == (3, 60, problem.p)
+        for k in range(3):
+            alone = bipso.interpolated_candidates(swarms[k], lower[k], upper[k], 60, 3, 0.01, chord)
+            assert torch.allclose(stacked[k], alone, rtol=1e-12, atol=1e-12 * float(width.max())), (chord, k)
+
+
 def test_registered_as_m8_with_table3_settings():
     cls = lookup("bipso")
-    assert cls.paper_id == "M8" and cls.capabilities == frozenset({"stochastic", "anytime"})
+    assert cls.paper_id == "M8" and cls.capabilities == frozenset({"stochastic", "anytime", "batched"})
     s = make("bipso")
     settings = (s.inertia, s.cognitive, s.social, s.swarm_size, s.interpolated_points, s.degree)
     assert settings == (0.8, 1.2, 1.5, 100, 100, 3)
@@ -142,9 +183,9 @@ def test_more_interpolated_points_than_particles_keeps_n(monkeypatch):
     swarms = []
     original = bipso.interpolated_candidates
 
-    def spy(problem, swarm, count, degree, uniform_share, chord):
+    def spy(swarm, lower, upper, count, degree, uniform_share, chord):
         swarms.append(swarm.shape)
-        out = original(problem, swarm, count, degree, uniform_share, chord)
+        out = original(swarm, lower, upper, count, degree, uniform_share, chord)
         assert bool(((out >= problem.lower) & (out <= problem.upper)).all())
         return out
 
@@ -153,7 +194,7 @@ def test_more_interpolated_points_than_particles_keeps_n(monkeypatch):
     res = make("bipso:swarm_size=30,interpolated_points=70").minimize(
         watched(problem, batches), problem.x0, StopRule(tol=0.0, max_iter=6), torch.Generator().manual_seed(0))
     assert res.iterations == 6
-    assert swarms == [(30, problem.p)] * 6  # every interpolation starts from the N kept particles
+    assert swarms == [(1, 30, problem.p)] * 6  # every interpolation starts from the N kept particles
     assert batches == [1, 30] + [70] * 6  # start, initial swarm, ONE call on the M candidates per iteration
     assert res.residual_evals == 1 + 30 + 6 * 70
 
@@ -219,7 +260,7 @@ def test_particle_chord_shares_one_parameterisation_across_dimensions():
     assert torch.allclose(params[0], expected / expected[-1], atol=1e-15)
     per_dimension = chord_parameters(swarm.T, 0.01)
     assert not torch.allclose(per_dimension, per_dimension[:1].expand_as(per_dimension))
-    candidates = interpolated_candidates(problem, swarm, 40, 3, 0.01, chord="particle")
+    candidates = interpolated_candidates(swarm, problem.lower, problem.upper, 40, 3, 0.01, chord="particle")
     assert candidates.shape == (40, problem.p)
     assert (torch.allclose(candidates[0], problem.clip(swarm[0]))
             and torch.allclose(candidates[-1], problem.clip(swarm[-1])))

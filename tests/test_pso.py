@@ -21,7 +21,7 @@ def quadratic_problem(target: torch.Tensor) -> Problem:
 
 def test_registered_as_m3():
     cls = lookup("pso")
-    assert cls.paper_id == "M3" and cls.capabilities == frozenset({"stochastic", "anytime"})
+    assert cls.paper_id == "M3" and cls.capabilities == frozenset({"stochastic", "anytime", "batched"})
     settings = make("pso")
     assert (settings.swarm_size, settings.inertia, settings.cognitive, settings.social) == (100, 0.8, 1.2, 1.5)
 
@@ -57,7 +57,8 @@ def test_velocity_update_is_eq18_and_clamped():
     personal = torch.ones(1000, 3, dtype=F64)
     global_best = torch.full((3,), 2.0, dtype=F64)
     speed = torch.tensor([10.0, 10.0, 0.5], dtype=F64)
-    v = velocity_update(x, torch.zeros_like(x), personal, global_best, 0.8, 1.2, 1.5, speed, gen)
+    r1, r2 = (torch.rand(x.shape, generator=gen, dtype=F64) for _ in range(2))
+    v = velocity_update(x, torch.zeros_like(x), personal, global_best, 0.8, 1.2, 1.5, speed, r1, r2)
     assert bool((v.abs() <= speed).all())
     assert bool((v[:, 2] == 0.5).mean(dtype=F64) > 0.9)  # the clamp bites where the pull exceeds it
     # unclamped dimensions: c1·r1·1 + c2·r2·2 with r ~ U(0, 1) has mean 0.6 + 1.5 and range [0, 4.2]
@@ -65,7 +66,7 @@ def test_velocity_update_is_eq18_and_clamped():
     assert float(v[:, :2].min()) >= 0.0 and float(v[:, :2].max()) <= 4.2
     # pure inertia when the particle sits on both bests
     v0 = torch.full_like(x, 0.25)
-    still = velocity_update(personal, v0, personal, torch.ones(3, dtype=F64), 0.8, 1.2, 1.5, speed, gen)
+    still = velocity_update(personal, v0, personal, torch.ones(3, dtype=F64), 0.8, 1.2, 1.5, speed, r1, r2)
     assert torch.allclose(still, 0.8 * v0)
 
 
@@ -81,11 +82,18 @@ def test_personal_best_replaces_only_on_strict_improvement():
 def test_global_best_is_elitist():
     best = torch.zeros(2, dtype=F64)
     worse = torch.ones(4, 2, dtype=F64)
-    kept, kept_loss = update_global_best(worse, torch.full((4,), 3.0, dtype=F64), best, 1.0)
-    assert torch.equal(kept, best) and kept_loss == 1.0
+    kept, kept_loss = update_global_best(worse, torch.full((4,), 3.0, dtype=F64), best, torch.tensor(1.0, dtype=F64))
+    assert torch.equal(kept, best) and float(kept_loss) == 1.0
     losses = torch.tensor([3.0, 0.2, 0.5, 4.0], dtype=F64)
-    moved, moved_loss = update_global_best(torch.arange(8, dtype=F64).reshape(4, 2), losses, best, 1.0)
-    assert moved.tolist() == [2.0, 3.0] and moved_loss == 0.2
+    moved, moved_loss = update_global_best(torch.arange(8, dtype=F64).reshape(4, 2), losses, best,
+                                           torch.tensor(1.0, dtype=F64))
+    assert moved.tolist() == [2.0, 3.0] and float(moved_loss) == 0.2
+    # a stack of swarms: each problem's own best, the first of equal candidates, ties keep the previous best
+    swarms = torch.arange(16, dtype=F64).reshape(2, 4, 2)  # (K, S, p)
+    losses = torch.tensor([[3.0, 0.2, 0.2, 4.0], [2.0, 2.0, 5.0, 6.0]], dtype=F64)
+    bests, best_losses = update_global_best(swarms, losses, torch.zeros(2, 2, dtype=F64),
+                                            torch.tensor([1.0, 2.0], dtype=F64))
+    assert bests.tolist() == [[2.0, 3.0], [0.0, 0.0]] and best_losses.tolist() == [0.2, 2.0]
 
 
 def test_one_loss_call_per_iteration_on_the_whole_swarm():

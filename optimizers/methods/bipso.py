@@ -8,30 +8,36 @@ import torch
 
 from optimizers.methods.bspline import resample
 from optimizers.methods.pso import ParticleSwarm
-from optimizers.problem import Problem
 from optimizers.registry import register
+from optimizers.stack import BATCHED, ProblemStack
 
 CHORDS = ("dimension", "particle")
 
 
-def interpolated_candidates(problem: Problem, swarm: torch.Tensor, count: int, degree: int,
-                            uniform_share: float, chord: str = "dimension") -> torch.Tensor:
-    """Paper eq. 19–27 for all dimensions at once: ``swarm: (N, p)`` → ``(count, p)`` inside the bounds.
+def interpolated_candidates(swarm: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, count: int,
+                            degree: int, uniform_share: float, chord: str = "dimension") -> torch.Tensor:
+    """Paper eq. 19–27 for all dimensions (and swarms) at once: ``swarm: (..., N, p)`` inside the bounds
+    ``lower, upper: (..., p)`` → ``(..., count, p)`` inside them.
 
     Dimension ``j``'s curve passes through the particles' ``j``-th coordinates in swarm
     order (eq. 19); candidate ``m`` takes every curve at the ``m``-th of ``count`` evenly
     spaced parameters. ``chord``: ``"dimension"``, each curve over its own chord lengths
     ``|x(i+1, j) − x(i, j)|``; ``"particle"``, every curve over the Euclidean distances
-    between consecutive particles, in coordinates scaled by the bound ranges.
+    between consecutive particles, in coordinates scaled by the bound ranges. The curves of every
+    dimension of every swarm are one batch of :func:`optimizers.methods.bspline.resample`.
     """
+    *lead, n, p = swarm.shape
     distances = None
     if chord == "particle":
-        scaled = swarm / (problem.upper - problem.lower)  # (N, p)
-        distances = (scaled[1:] - scaled[:-1]).norm(dim=1)[None]  # (1, N-1)
-    return problem.clip(resample(swarm.T, count, degree, uniform_share, distances).T)  # (M, p)
+        scaled = swarm / (upper - lower)[..., None, :]  # (..., N, p)
+        steps = (scaled[..., 1:, :] - scaled[..., :-1, :]).norm(dim=-1)  # (..., N-1)
+        distances = steps[..., None, :].expand(*lead, p, n - 1).reshape(-1, n - 1)  # (L·p, N-1)
+    curves = resample(swarm.transpose(-1, -2).reshape(-1, n), count, degree, uniform_share, distances)  # (L·p, M)
+    candidates = curves.reshape(*lead, p, count).transpose(-1, -2)  # (..., M, p)
+    return torch.clamp(candidates, lower[..., None, :], upper[..., None, :])
 
 
-@register("bipso", paper_id="M8", capabilities={"stochastic", "anytime"})
+@register("bipso", paper_id="M8", capabilities={"stochastic", "anytime", BATCHED})
 @dataclass(frozen=True)
 class BSplinePSO(ParticleSwarm):
     """B-spline interpolated PSO (BIPSO), paper eq. 14–31 and Table 3 lines 13–30.
@@ -91,8 +97,9 @@ class BSplinePSO(ParticleSwarm):
     * **Global best elitist**: the best point ever evaluated (the start, the initial swarm,
       every interpolated candidate), not eq. 31's best of the current iteration alone,
       which could get worse; eq. 31's point is offered to it each iteration.
-    * One **iteration** = one PSO move, one interpolation and ONE ``problem.loss`` call on the
-      ``(M, p)`` candidates. The initial swarm's evaluation (Table 3 line 15) comes before.
+    * One **iteration** = one PSO move, one interpolation and ONE ``loss`` call on the
+      ``(M, p)`` candidates (on the ``(K, M, p)`` candidates of a stack of problems). The initial swarm's
+      evaluation (Table 3 line 15) comes before.
     """
 
     interpolated_points: int = 100
@@ -116,12 +123,13 @@ class BSplinePSO(ParticleSwarm):
         if self.chord not in CHORDS:
             raise ValueError(f"chord must be one of {', '.join(CHORDS)}, got {self.chord!r}")
 
-    def reposition(self, problem: Problem, moved: torch.Tensor, velocity: torch.Tensor):
-        """Eq. 19–31: the moved swarm ``(N, p)`` is interpolated into ``M`` candidates, the best
-        ``N`` are kept (``x (N, p), loss (N,)``) and, by default, the velocities reset."""
-        candidates = interpolated_candidates(problem, moved, self.interpolated_points, self.degree,
-                                             self.uniform_share, self.chord)  # (M, p)  eq. 19–27
-        candidate_loss = problem.loss(candidates)  # (M,)  eq. 28
-        kept = torch.argsort(candidate_loss, stable=True)[: self.swarm_size]  # (N,)  eq. 29
+    def reposition(self, stack: ProblemStack, moved: torch.Tensor, velocity: torch.Tensor, active: list[bool]):
+        """Eq. 19–31: each moved swarm ``(K, N, p)`` is interpolated into ``M`` candidates, the best
+        ``N`` of each are kept (``x (K, N, p), loss (K, N)``) and, by default, the velocities reset."""
+        candidates = interpolated_candidates(moved, stack.lower, stack.upper, self.interpolated_points, self.degree,
+                                             self.uniform_share, self.chord)  # (K, M, p)  eq. 19–27
+        candidate_loss = stack.loss(candidates, active)  # (K, M)  eq. 28
+        kept = torch.argsort(candidate_loss, dim=-1, stable=True)[..., : self.swarm_size]  # (K, N)  eq. 29
         velocity = velocity if self.keep_velocity else torch.zeros_like(velocity)
-        return candidates[kept], candidate_loss[kept], velocity  # eq. 30; eq. 31 in the global best
+        kept_points = candidates.gather(-2, kept[..., None].expand(*kept.shape, candidates.shape[-1]))  # (K, N, p)
+        return kept_points, candidate_loss.gather(-1, kept), velocity  # eq. 30; eq. 31 in the global best

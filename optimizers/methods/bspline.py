@@ -3,8 +3,8 @@
 Every function works on ``P`` independent curves at once (BIPSO: one per parameter
 dimension), each through ``N`` data values: chord-length parameters (eq. 20–22), a
 not-a-knot knot vector over them, the Cox–de Boor basis (eq. 25) evaluated as one
-``(P, Q, N)`` tensor, and one batched solve of ``A C = Pt`` (eq. 26). No Python loop
-runs over curves, data points or evaluation points; the only loops run over the degree.
+``(P, Q, N)`` tensor, and one batched banded solve of ``A C = Pt`` (eq. 26, :func:`banded_solve`). No Python
+loop runs over curves or evaluation points; the loops run over the degree and, in the solve, the columns.
 
 Knot vector: scipy's not-a-knot one for odd degree ``k`` (de Boor, *A Practical Guide to
 Splines*, XIII(12)): the first and last parameters repeated ``k + 1`` times, the
@@ -102,10 +102,69 @@ def fit_interpolating_spline(params: torch.Tensor, values: torch.Tensor, degree:
     return knots, _control_points(knots, params, values, degree)
 
 
+BANDED_MIN_WORK = 1 << 20
+"""The smallest ``P·N²`` (curves times points squared) whose collocation systems :func:`_control_points` solves
+inside their band (:func:`banded_solve`) rather than densely: a dense solve costs ``O(N³)`` per curve, the band
+elimination ``O(N)`` steps of a few batched calls whatever ``P`` is, so the band wins for many curves (BIPSO on a
+stack of problems: ``K·p`` curves) and loses for few (one swarm's 27); the crossover measured with BIPSO's 100
+points lies near 100 curves (results/README.md, "One torch path")."""
+
+
 def _control_points(knots: torch.Tensor, params: torch.Tensor, values: torch.Tensor, degree: int) -> torch.Tensor:
-    """Eq. 26 in torch: the dense collocation matrix ``A: (P, N, N)`` and one batched solve of ``A C = Pt``."""
+    """Eq. 26 in torch: the collocation matrix ``A: (P, N, N)`` and ``A C = Pt``, solved densely or, for
+    :data:`BANDED_MIN_WORK` and more, inside the band of :func:`collocation_bandwidth`."""
     collocation = basis_functions(knots, params, degree)  # (P, N, N)
+    curves, points = values.shape
+    if curves * points * points >= BANDED_MIN_WORK:
+        return banded_solve(collocation, values, collocation_bandwidth(degree))  # (P, N)
     return torch.linalg.solve(collocation, values[..., None])[..., 0]  # (P, N)
+
+
+def collocation_bandwidth(degree: int) -> int:
+    """How far from the diagonal the not-a-knot collocation matrix of odd ``degree`` has non-zeros, on either
+    side: ``max(k − 1, (k + 1)/2)``. An interior row ``i`` is the basis at ``t_i``, whose knot span is
+    ``i + (k + 1)/2`` (:func:`not_a_knot_knots`), so its columns are ``i − (k − 1)/2 … i + (k + 1)/2``; row 1 lies
+    in the first span, columns ``0 … k``, and the last rows mirror it (rows 0 and ``N − 1`` are one basis function
+    each). ``tests/test_bipso.py`` checks it on the matrices."""
+    return max(degree - 1, (degree + 1) // 2)
+
+
+def banded_solve(matrix: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> torch.Tensor:
+    """``A x = b`` for a batch of banded matrices, by Gaussian elimination without pivoting inside the band.
+
+    ``matrix: (P, N, N)`` with no non-zero farther than ``bandwidth = w`` from the diagonal on either side,
+    ``rhs: (P, N)`` → ``(P, N)``. The band is taken out as one ``(P, 2w + 1)`` tensor per row; each elimination
+    step updates the ``w`` rows below the pivot for all ``P`` systems at once, and the back substitution runs up
+    the rows: ``O(N·w)`` batched calls, ``O(P·N·w²)`` work.
+
+    Without pivoting because a B-spline collocation matrix at parameters that satisfy the Schoenberg–Whitney
+    conditions is totally positive (de Boor, "Total positivity of the spline collocation matrix", 1976), and
+    Gaussian elimination without pivoting is backward stable for totally positive matrices (de Boor & Pinkus,
+    "Backward error analysis for totally positive linear systems", 1977), as de Boor's own SPLINT solves its
+    banded collocation system. Elimination without pivoting keeps the band. ``tests/test_bipso.py`` checks it
+    against ``torch.linalg.solve``.
+    """
+    batch, n = rhs.shape
+    width = 2 * bandwidth + 1
+    columns = torch.arange(n, device=rhs.device)[:, None] + torch.arange(-bandwidth, bandwidth + 1,
+                                                                          device=rhs.device)  # (N, 2w+1)
+    inside = (columns >= 0) & (columns < n)
+    band = matrix.gather(2, columns.clamp(0, n - 1).expand(batch, -1, -1)) * inside  # (P, N, 2w+1)
+    rows = list(band.unbind(1))  # row i: (P, 2w+1), entry d is A[i, i − w + d]
+    x = list(rhs.unbind(1))  # (P,) each: b, then L⁻¹ b, then the solution
+    for j in range(n - 1):
+        pivot = rows[j]
+        for i in range(j + 1, min(n, j + bandwidth + 1)):
+            shift = i - j  # A[i, j] sits at entry w − shift of row i; row i's columns j … j + w at w − shift …
+            factor = rows[i][:, bandwidth - shift] / pivot[:, bandwidth]  # (P,)
+            updated = rows[i][:, bandwidth - shift : width - shift] - factor[:, None] * pivot[:, bandwidth:]
+            rows[i] = torch.cat([rows[i][:, : bandwidth - shift], updated, rows[i][:, width - shift :]], dim=1)
+            x[i] = x[i] - factor * x[j]
+    for j in range(n - 1, -1, -1):
+        for d in range(1, min(bandwidth, n - 1 - j) + 1):
+            x[j] = x[j] - rows[j][:, bandwidth + d] * x[j + d]
+        x[j] = x[j] / rows[j][:, bandwidth]
+    return torch.stack(x, dim=1)
 
 
 def evaluate_spline(knots: torch.Tensor, control: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor:

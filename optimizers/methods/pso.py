@@ -9,6 +9,7 @@ import torch
 from optimizers.problem import Problem, Progress, Result, StopRule
 from optimizers.registry import register
 from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
+from optimizers.stack import BATCHED, ProblemStack, own_draws
 
 
 def initial_swarm(problem: Problem, center: torch.Tensor, size: int, radius: torch.Tensor,
@@ -23,39 +24,46 @@ def initial_swarm(problem: Problem, center: torch.Tensor, size: int, radius: tor
 
 def velocity_update(x: torch.Tensor, velocity: torch.Tensor, personal_best: torch.Tensor,
                     global_best: torch.Tensor, inertia: float, cognitive: float, social: float,
-                    max_speed: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+                    max_speed: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor) -> torch.Tensor:
     """Paper eq. 18, first line, clamped to ``±max_speed``.
 
-    ``x, velocity, personal_best: (S, p)``, ``global_best, max_speed: (p,)`` → ``(S, p)``;
-    ``r1, r2 ~ U(0, 1)`` drawn per particle and dimension.
+    ``x, velocity, personal_best, r1, r2: (..., S, p)``, ``global_best, max_speed: (..., 1, p)`` or ``(p,)`` →
+    ``(..., S, p)``; ``r1, r2 ~ U(0, 1)`` are drawn per particle and dimension by the caller.
     """
-    r1 = torch.rand(x.shape, generator=generator, dtype=x.dtype)  # (S, p)
-    r2 = torch.rand(x.shape, generator=generator, dtype=x.dtype)  # (S, p)
-    v = inertia * velocity + cognitive * r1 * (personal_best - x) + social * r2 * (global_best - x)  # (S, p)
+    v = inertia * velocity + cognitive * r1 * (personal_best - x) + social * r2 * (global_best - x)  # (..., S, p)
     return torch.clamp(v, -max_speed, max_speed)
 
 
 def update_personal_best(x: torch.Tensor, loss: torch.Tensor, best: torch.Tensor, best_loss: torch.Tensor):
     """Paper eq. 16: a particle's best moves to its position when that is strictly better.
 
-    ``x, best: (S, p)``, ``loss, best_loss: (S,)`` → the new ``(best, best_loss)``.
+    ``x, best: (..., S, p)``, ``loss, best_loss: (..., S)`` → the new ``(best, best_loss)``.
     """
-    better = loss < best_loss  # (S,)
-    return torch.where(better[:, None], x, best), torch.where(better, loss, best_loss)
+    better = loss < best_loss  # (..., S)
+    return torch.where(better[..., None], x, best), torch.where(better, loss, best_loss)
 
 
-def update_global_best(candidates: torch.Tensor, losses: torch.Tensor, best: torch.Tensor, best_loss: float):
-    """Paper eq. 17, elitist: the best of the previous global best and ``candidates: (S, p)``.
+def update_global_best(candidates: torch.Tensor, losses: torch.Tensor, best: torch.Tensor,
+                       best_loss: torch.Tensor):
+    """Paper eq. 17, elitist: the best of the previous global best and ``candidates: (..., S, p)``.
 
-    ``losses: (S,)``, ``best: (p,)`` → the new ``(best (p,), best_loss)``.
+    ``losses: (..., S)``, ``best: (..., p)``, ``best_loss: (...)`` → the new ``(best (..., p), best_loss (...))``;
+    the first of equal candidates, and the previous best unless a candidate is strictly better.
     """
-    i = int(torch.argmin(losses))
-    if float(losses[i]) < best_loss:
-        return candidates[i].clone(), float(losses[i])
-    return best, best_loss
+    index = losses.argmin(dim=-1, keepdim=True)  # (..., 1)
+    loss = losses.gather(-1, index)[..., 0]  # (...)
+    point = candidates.gather(-2, index[..., None].expand(*index.shape, candidates.shape[-1]))[..., 0, :]  # (..., p)
+    better = loss < best_loss  # (...)
+    return torch.where(better[..., None], point, best), torch.where(better, loss, best_loss)
 
 
-@register("pso", paper_id="M3", capabilities={"stochastic", "anytime"})
+def kept_where(active: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """``new`` for the active problems, ``old`` for the stopped ones: ``active: (K,)`` bool, ``new, old: (K, ...)``
+    (a stopped problem's swarm is frozen as it stood when its rule stopped it)."""
+    return torch.where(active.reshape(-1, *([1] * (new.ndim - 1))), new, old)
+
+
+@register("pso", paper_id="M3", capabilities={"stochastic", "anytime", BATCHED})
 @dataclass(frozen=True)
 class ParticleSwarm:
     """Standard global-best PSO, paper eq. 14–18 (inertia, cognitive and social terms).
@@ -101,8 +109,9 @@ class ParticleSwarm:
     * Personal bests replace on strict improvement (eq. 16); the global best is elitist,
       the best point ever evaluated (eq. 17 over personal bests that never worsen).
     * One **iteration** = one velocity/position update of the whole swarm (eq. 18) and its
-      evaluation, ONE ``problem.loss`` call on the ``(N, p)`` swarm, then eq. 16–17. The
-      evaluation of the initial swarm (eq. 15) comes before the first iteration.
+      evaluation, ONE ``loss`` call on the ``(N, p)`` swarm (on the ``(K, N, p)`` swarms of a stack of
+      problems, :meth:`minimize_stack`), then eq. 16–17. The evaluation of the initial swarm (eq. 15) comes
+      before the first iteration.
     * Stop rule: applied to the swarm's mean personal-best objective (``StopRule``): the
       global best of a swarm may rest for an iteration, which under the paper's rule
       (``tol = 1e-3`` mm², patience 1) would end the run at once; Table 3 runs its
@@ -133,28 +142,49 @@ class ParticleSwarm:
             return Frame.covariance(problem, x, self.covariance_factor).axis_steps()
         return problem.by_kind(self.init_radius_mm, self.init_radius_deg)
 
-    def reposition(self, problem: Problem, moved: torch.Tensor, velocity: torch.Tensor):
-        """The swarm after the move of eq. 18: ``moved, velocity: (N, p)`` → ``(x (N, p), loss (N,),
-        velocity (N, p))``. Plain PSO evaluates the moved swarm; BIPSO rebuilds it here."""
-        return moved, problem.loss(moved), velocity
+    def reposition(self, stack: ProblemStack, moved: torch.Tensor, velocity: torch.Tensor, active: list[bool]):
+        """The swarms after the move of eq. 18: ``moved, velocity: (K, N, p)`` → ``(x (K, N, p), loss (K, N),
+        velocity (K, N, p))``. Plain PSO evaluates the moved swarms; BIPSO rebuilds them here."""
+        return moved, stack.loss(moved, active), velocity
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        start = problem.clip(x0)
-        progress = Progress(problem, stop, start)
-        radius = self.radius(problem, start)  # (p,)
-        max_speed = self.max_speed_share * (problem.upper - problem.lower)  # (p,)
-        x = initial_swarm(problem, start, self.swarm_size, radius, generator)  # (N, p)  eq. 14
-        loss = problem.loss(x)  # (N,)  eq. 15
+        """The swarm on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """One swarm per problem of ``stack``, ``x0: (K, p)``: the ``K`` swarms move and are evaluated together
+        (one ``loss`` call on ``(K, N, p)`` per iteration), each drawing from its own generator
+        (:func:`optimizers.stack.own_draws`) and stopped by its own :class:`Progress`, frozen from then on."""
+        start = stack.clip(x0)  # (K, p)
+        progress = [Progress(problem, stop, start[k]) for k, problem in enumerate(stack.problems)]  # counts the start
+        start_loss = start.new_tensor([own.best_loss for own in progress])  # (K,)
+        radius = [self.radius(problem, start[k]) for k, problem in enumerate(stack.problems)]  # (p,) each
+        max_speed = (self.max_speed_share * (stack.upper - stack.lower))[:, None]  # (K, 1, p)
+        x = torch.stack([initial_swarm(problem, start[k], self.swarm_size, radius[k], generators[k])
+                         for k, problem in enumerate(stack.problems)])  # (K, N, p)  eq. 14
+        loss = stack.loss(x)  # (K, N)  eq. 15
         personal_best, personal_loss = x.clone(), loss.clone()
-        global_best, global_loss = update_global_best(x, loss, progress.best_x, progress.best_loss)
-        progress.start_criterion(float(loss.mean()))
-        velocity = torch.zeros_like(x)  # (N, p)
-        while True:
-            velocity = velocity_update(x, velocity, personal_best, global_best, self.inertia, self.cognitive,
-                                       self.social, max_speed, generator)
-            x, loss, velocity = self.reposition(problem, problem.clip(x + velocity), velocity)  # eq. 18
-            personal_best, personal_loss = update_personal_best(x, loss, personal_best, personal_loss)
-            global_best, global_loss = update_global_best(x, loss, global_best, global_loss)
-            if progress.record(global_best, global_loss, float(personal_loss.mean())):
-                break
-        return progress.result()
+        global_best, global_loss = update_global_best(x, loss, start, start_loss)  # (K, p), (K,)
+        for own, criterion in zip(progress, loss.mean(dim=-1).tolist()):
+            own.start_criterion(criterion)
+        velocity = torch.zeros_like(x)  # (K, N, p)
+        active = [True] * stack.size
+        while any(active):
+            on = torch.tensor(active, device=x.device)
+            r1, r2 = (own_draws(generators, tuple(x.shape[1:]), active, x) for _ in range(2))  # (K, N, p)
+            moved_velocity = velocity_update(x, velocity, personal_best, global_best[:, None], self.inertia,
+                                             self.cognitive, self.social, max_speed, r1, r2)
+            moved, moved_loss, moved_velocity = self.reposition(stack, stack.clip(x + moved_velocity),
+                                                                moved_velocity, active)  # eq. 18
+            x, loss, velocity = (kept_where(on, new, old) for new, old in
+                                 ((moved, x), (moved_loss, loss), (moved_velocity, velocity)))
+            best, best_loss = update_personal_best(x, loss, personal_best, personal_loss)
+            personal_best, personal_loss = kept_where(on, best, personal_best), kept_where(on, best_loss, personal_loss)
+            best, best_loss = update_global_best(x, loss, global_best, global_loss)
+            global_best, global_loss = kept_where(on, best, global_best), kept_where(on, best_loss, global_loss)
+            losses, criteria = global_loss.tolist(), personal_loss.mean(dim=-1).tolist()
+            for k, own in enumerate(progress):
+                if active[k] and own.record(global_best[k], losses[k], criteria[k]):
+                    active[k] = False
+        return [own.result() for own in progress]

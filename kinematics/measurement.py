@@ -24,6 +24,7 @@ import torch
 
 from kinematics.compiled import COMPILE_MODES, LazyCompiled
 from kinematics.fk import (
+    CHUNK_ELEMENTS,
     JACOBIAN_CHUNK_ELEMENTS,
     CandidateTerms,
     PoseSet,
@@ -258,9 +259,31 @@ class StackedCableModel:
         return cls(robot, cos, sin, lengths, models[0].layout)
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (K, B, p)`` → ``(K, B, N)`` mm (:func:`cable_kernel`, eager)."""
-        terms = CandidateTerms.of(self.robot, x)  # (n, K, B, 1)
-        return cable_kernel(terms, self.cos_theta, self.sin_theta, x[..., self.layout.n_kinematic :], self.lengths)
+        """``x: (K, B, p)`` → ``(K, B, N)`` mm (:func:`cable_kernel`, eager), in blocks of whole problems (or of
+        one problem's candidates) of at most :data:`kinematics.fk.CHUNK_ELEMENTS` pose evaluations, as
+        :meth:`CableModel.residuals` bounds its temporaries: a stack of 50 swarms of 100 on 96 poses evaluated in
+        one block runs at a third of the speed per pose (its temporaries leave the cache)."""
+        size, batch = x.shape[:2]
+        poses = self.lengths.shape[-1]
+        problems = max(1, CHUNK_ELEMENTS // max(1, batch * poses))  # whole problems per block
+        candidates = max(1, CHUNK_ELEMENTS // max(1, poses))  # one problem's candidates per block
+        if problems >= size and batch <= candidates:
+            return self._block(x, slice(None))
+        blocks = []
+        for first in range(0, size, problems):
+            members = slice(first, first + problems)
+            if batch <= candidates:
+                blocks.append(self._block(x[members], members))
+            else:
+                blocks.append(torch.cat([self._block(x[members, start : start + candidates], members)
+                                         for start in range(0, batch, candidates)], dim=1))
+        return torch.cat(blocks)
+
+    def _block(self, x: torch.Tensor, members: slice) -> torch.Tensor:
+        """:meth:`residuals` of ``x: (k, b, p)``, the candidates of the problems ``members``."""
+        terms = CandidateTerms.of(self.robot, x)  # (n, k, b, 1)
+        return cable_kernel(terms, self.cos_theta[:, members], self.sin_theta[:, members],
+                            x[..., self.layout.n_kinematic :], self.lengths[members])
 
     def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x: (K, B, p)`` → residuals ``(K, B, N)`` and Jacobian ``(K, B, N, p)`` (:meth:`CableModel.linearize`)."""
@@ -271,6 +294,11 @@ class StackedCableModel:
         """The stack of the poses ``index`` (an index tensor, a list or a slice) of every problem."""
         return StackedCableModel(self.robot, self.cos_theta[..., index], self.sin_theta[..., index],
                                  self.lengths[..., index], self.layout)
+
+    def problems(self, index: torch.Tensor) -> StackedCableModel:
+        """The stack of the problems ``index: (K',)`` (e.g. those still running)."""
+        return StackedCableModel(self.robot, self.cos_theta[:, index], self.sin_theta[:, index], self.lengths[index],
+                                 self.layout)
 
 
 BASE_FRAME = ("base_x", "base_y", "base_z", "base_rz", "base_ry", "base_rx")

@@ -3,20 +3,21 @@
 The cases of a table, the repeats of a case, the cells of a sweep that share their size and model: ``K``
 :class:`~optimizers.problem.Problem` s with the same parameter names and residual count. Work is batched by
 leading dimensions, outermost first: problems, then candidates, then poses, so ``x: (K, B, p)`` gives
-``(K, B, m)`` residuals in one kinematics call where the model can stack (the bench hands the stacked model's
-functions, e.g. :class:`kinematics.measurement.StackedCableModel`), and the members' own functions looped and
-stacked where it cannot. Each member keeps its own data, bounds, start and counters.
+``(K, B, m)`` residuals in one kinematics call where the model can stack (the bench hands the stacked model,
+e.g. :class:`kinematics.measurement.StackedCableModel`), and the members' own functions looped and stacked where
+it cannot. Each member keeps its own data, bounds, start and counters.
 
 A method that runs on a stack declares the capability :data:`BATCHED` and a
 ``minimize_stack(stack, x0, stop, generators) -> list[Result]`` beside its one-case ``minimize``; each problem
-stops under its own rule, and a finished problem is frozen by the ``active`` mask of the evaluations (its
-counters stop, its state is no longer updated), not removed from the stack.
+stops under its own rule, and a finished problem is frozen by the ``active`` mask of the evaluations (it is no
+longer evaluated, its counters stop, its state is no longer updated); its place in the stack stays.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import torch
 
@@ -31,25 +32,38 @@ relative on a deterministic method). The bench then runs the cases of such a met
 (:func:`optimizers.run.run_stack`); a method that declares nothing is looped over them."""
 
 
+class StackedModel(Protocol):
+    """A measurement model of ``K`` problems evaluated as one (e.g. :class:`kinematics.measurement.StackedCableModel`):
+    ``residuals: (K, B, p) -> (K, B, m)``, ``linearize: (K, B, p) -> ((K, B, m), (K, B, m, p))``, ``rows(index)``
+    the same model on a subset of every problem's residual rows, ``problems(index)`` on a subset of the problems."""
+
+    def residuals(self, x: Tensor) -> Tensor: ...
+
+    def linearize(self, x: Tensor) -> tuple[Tensor, Tensor]: ...
+
+    def rows(self, index: Tensor) -> StackedModel: ...
+
+    def problems(self, index: Tensor) -> StackedModel: ...
+
+
 @dataclass(frozen=True, eq=False)
 class ProblemStack:
     """``K`` problems of one shape with a leading problem dimension.
 
     ``problems``: the members (equal names, kinds and residual counts); each counts its own evaluations.
-    ``residual_fn: (K, B, p) -> (K, B, m)`` and ``linearize_fn: (K, B, p) -> ((K, B, m), (K, B, m, p))`` are
-    a stacked model's (one kernel call for every problem); ``rows_fn(rows) -> (residual_fn, linearize_fn)``
-    the same for a subset of the residual rows of every problem. Where they are ``None`` the members' own
-    functions run one after the other (:meth:`Problem.residuals`, :meth:`Problem.restricted`), which is
-    what a stacked model computes, to rounding.
+    ``model``: their stacked model (one kernel call for every problem, :class:`StackedModel`); where it is
+    ``None`` the members' own functions run one after the other (:meth:`Problem.residuals`,
+    :meth:`Problem.restricted`), which is what a stacked model computes, to rounding.
 
-    Every evaluation takes ``active: (K,)`` bool (default: all): only the active problems count it, and the
-    looped path evaluates only them (the rows of the others are zero). Shapes: ``lower, upper, x0: (K, p)``.
+    Every evaluation takes ``active: (K,)`` bool (default: all): only the active problems are evaluated and
+    count it (the stacked model on the sub-stack of the active ones, kept for the next call with the same set;
+    the rows of the others are zero), so that problems that have stopped cost nothing while the others run on.
+    Shapes: ``lower, upper, x0: (K, p)``.
     """
 
     problems: tuple[Problem, ...]
-    residual_fn: Callable[[Tensor], Tensor] | None = None
-    linearize_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
-    rows_fn: Callable[[Tensor], tuple[Callable, Callable]] | None = None
+    model: StackedModel | None = None
+    _subset: dict[tuple[int, ...], StackedModel] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.problems:
@@ -60,18 +74,10 @@ class ProblemStack:
                 raise ValueError(f"problem {k} of the stack has other parameters than problem 0")
 
     @classmethod
-    def of(cls, problems: Sequence[Problem], model=None) -> ProblemStack:
-        """The stack of ``problems``; ``model``: their stacked measurement model (``residuals``, ``linearize``
-        and ``rows`` over ``(K, B, p)``, as :class:`kinematics.measurement.StackedCableModel`), or ``None``
-        for the looped path."""
-        if model is None:
-            return cls(tuple(problems))
-
-        def rows(index: Tensor) -> tuple[Callable, Callable]:
-            sub = model.rows(index)
-            return sub.residuals, sub.linearize
-
-        return cls(tuple(problems), model.residuals, model.linearize, rows)
+    def of(cls, problems: Sequence[Problem], model: StackedModel | None = None) -> ProblemStack:
+        """The stack of ``problems``; ``model``: their stacked measurement model, or ``None`` for the looped
+        path."""
+        return cls(tuple(problems), model)
 
     @property
     def size(self) -> int:
@@ -110,12 +116,12 @@ class ProblemStack:
             raise ValueError(f"parameters must have shape ({self.size}, B, {self.p}), got {tuple(x.shape)}")
 
     def residuals(self, x: Tensor, active: Sequence[bool] | None = None) -> Tensor:
-        """``x: (K, B, p)`` → ``(K, B, m)`` mm; counted for the active problems."""
+        """``x: (K, B, p)`` → ``(K, B, m)`` mm; evaluated and counted for the active problems."""
         self._check(x)
         mask = self._active(active)
-        if self.residual_fn is None:
+        if self.model is None:
             return self._looped(x, mask, lambda problem, xk: (problem.residuals(xk),))[0]
-        r = self.residual_fn(x)
+        r = self._stacked(x, mask, lambda model, xs: (model.residuals(xs),))[0]
         for problem, on in zip(self.problems, mask):
             if on:
                 problem.counts.residuals += x.shape[1]
@@ -130,14 +136,36 @@ class ProblemStack:
         """Residuals and Jacobian at ``x: (K, B, p)``: ``(K, B, m)``, ``(K, B, m, p)`` (counted as both)."""
         self._check(x)
         mask = self._active(active)
-        if self.linearize_fn is None:
+        if self.model is None:
             r, jac = self._looped(x, mask, lambda problem, xk: problem.linearize(xk))
             return r, jac
-        r, jac = self.linearize_fn(x)
+        r, jac = self._stacked(x, mask, lambda model, xs: model.linearize(xs))
         for problem, on in zip(self.problems, mask):
             if on:
                 problem.counts.add_linearisations(x.shape[1], r.shape[1] * r.shape[2])
         return r, jac
+
+    def _stacked(self, x: Tensor, mask: list[bool],
+                 evaluate: Callable[[StackedModel, Tensor], tuple[Tensor, ...]]) -> tuple[Tensor, ...]:
+        """``evaluate(model, x)`` of the stacked model, on the sub-stack of the active problems when some are not
+        (zeros for those); the sub-stack's model is kept for the next call with the same active set."""
+        assert self.model is not None
+        if all(mask):
+            return evaluate(self.model, x)
+        chosen = tuple(k for k, on in enumerate(mask) if on)
+        if not chosen:
+            raise ValueError("no active problem in the stack")
+        index = torch.tensor(chosen, device=x.device)
+        if chosen not in self._subset:
+            self._subset.clear()  # the active set only shrinks: the former one is not asked for again
+            self._subset[chosen] = self.model.problems(index)
+        parts = evaluate(self._subset[chosen], x[index])
+        outs = []
+        for part in parts:
+            full = part.new_zeros(self.size, *part.shape[1:])
+            full[index] = part
+            outs.append(full)
+        return tuple(outs)
 
     def _looped(self, x: Tensor, mask: list[bool],
                 evaluate: Callable[[Problem, Tensor], tuple[Tensor, ...]]) -> tuple[Tensor, ...]:
@@ -160,11 +188,7 @@ class ProblemStack:
     def restricted(self, rows: Tensor) -> ProblemStack:
         """The same stack on a subset of every problem's residual rows, ``rows: (k,)``; shares the counters."""
         members = tuple(problem.restricted(rows) for problem in self.problems)
-        if self.rows_fn is None:
-            return ProblemStack(members)
-        residual_fn, linearize_fn = self.rows_fn(rows)
-        return ProblemStack(members, residual_fn, linearize_fn)
-
+        return ProblemStack(members, None if self.model is None else self.model.rows(rows))
 
 def own_draws(generators: Sequence[torch.Generator], shape: tuple[int, ...], active: Sequence[bool],
               like: Tensor) -> Tensor:

@@ -108,7 +108,10 @@ def test_the_collocation_band_and_its_solve(degree):
     reach = int(offsets[(collocation != 0).any(dim=0)].max())
     assert reach <= collocation_bandwidth(degree) and (degree < 3 or reach == collocation_bandwidth(degree))
     dense = torch.linalg.solve(collocation, values[..., None])[..., 0]
-    banded = banded_solve(collocation, values, collocation_bandwidth(degree))
+    width = collocation_bandwidth(degree)
+    columns = torch.arange(40)[:, None] + torch.arange(-width, width + 1)  # (N, 2w+1): A[i, i − w + d]
+    band = collocation.gather(2, columns.clamp(0, 39).expand(6, -1, -1)) * ((columns >= 0) & (columns < 40))
+    banded = banded_solve(band, values, width)
     assert torch.allclose(banded, dense, rtol=1e-12, atol=1e-12 * float(dense.abs().max()))
     many = torch.rand(1 + BANDED_MIN_WORK // 40**2, 40, generator=gen, dtype=F64)  # a batch that solves in the band
     few = many[:3]

@@ -56,15 +56,23 @@ def not_a_knot_knots(params: torch.Tensor, degree: int) -> torch.Tensor:
 
 
 def basis_functions(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor:
-    """Cox–de Boor recursion (paper eq. 25), batched over curves and evaluation points.
+    """Cox–de Boor recursion (paper eq. 25), batched over curves and evaluation points, as dense rows.
 
     ``knots: (P, K)`` non-decreasing with ``degree + 1`` equal end knots, ``u: (P, Q)`` inside
     ``[knots[:, 0], knots[:, -1]]`` → ``(P, Q, K − degree − 1)``, row ``q`` the values of the
-    ``K − degree − 1`` basis functions at ``u[:, q]``.
+    ``K − degree − 1`` basis functions at ``u[:, q]``: :func:`local_basis` scattered into the dense rows.
+    """
+    local, columns = local_basis(knots, u, degree)
+    dense = local.new_zeros(*u.shape, knots.shape[1] - degree - 1)  # (P, Q, n)
+    return dense.scatter_(2, columns, local)
 
-    Only the ``degree + 1`` functions that can be non-zero on the knot span of each point
-    are computed (the triangular form of the recursion, Piegl & Tiller, *The NURBS Book*,
-    A2.2), then scattered into the dense rows; every denominator is the width of a knot
+
+def local_basis(knots: torch.Tensor, u: torch.Tensor, degree: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``degree + 1`` basis functions that can be non-zero at each point (paper eq. 25): ``knots, u`` as in
+    :func:`basis_functions` → their values and their indices, ``(P, Q, degree + 1)`` each.
+
+    Only these functions are computed, on the knot span of each point (the triangular form of the recursion,
+    Piegl & Tiller, *The NURBS Book*, A2.2); every denominator is the width of a knot
     interval that contains the span, so none is zero. The degree-0 functions are half-open
     intervals ``[t_i, t_{i+1})`` except that the right end of the domain belongs to the
     last non-empty interval (eq. 25 writes ``≤`` on both sides, which would count a point
@@ -87,9 +95,7 @@ def basis_functions(knots: torch.Tensor, u: torch.Tensor, degree: int) -> torch.
             carry = left[order - r] * ratio
         values = raised + [carry]
     local = torch.stack(values, dim=-1)  # (P, Q, k+1)  functions span−k … span
-    columns = span[..., None] - degree + torch.arange(degree + 1)  # (P, Q, k+1)
-    dense = torch.zeros(*u.shape, n_basis, dtype=knots.dtype)  # (P, Q, n)
-    return dense.scatter_(2, columns, local)
+    return local, span[..., None] - degree + torch.arange(degree + 1, device=span.device)  # (P, Q, k+1) each
 
 
 def fit_interpolating_spline(params: torch.Tensor, values: torch.Tensor, degree: int):
@@ -111,13 +117,19 @@ points lies near 100 curves (results/README.md, "One torch path")."""
 
 
 def _control_points(knots: torch.Tensor, params: torch.Tensor, values: torch.Tensor, degree: int) -> torch.Tensor:
-    """Eq. 26 in torch: the collocation matrix ``A: (P, N, N)`` and ``A C = Pt``, solved densely or, for
-    :data:`BANDED_MIN_WORK` and more, inside the band of :func:`collocation_bandwidth`."""
-    collocation = basis_functions(knots, params, degree)  # (P, N, N)
+    """Eq. 26 in torch: ``A C = Pt`` for the collocation matrix ``A: (P, N, N)``, solved densely or, for
+    :data:`BANDED_MIN_WORK` and more, inside its band of :func:`collocation_bandwidth` (built as the band, never
+    as the dense matrix)."""
     curves, points = values.shape
-    if curves * points * points >= BANDED_MIN_WORK:
-        return banded_solve(collocation, values, collocation_bandwidth(degree))  # (P, N)
-    return torch.linalg.solve(collocation, values[..., None])[..., 0]  # (P, N)
+    if curves * points * points < BANDED_MIN_WORK:
+        return torch.linalg.solve(basis_functions(knots, params, degree), values[..., None])[..., 0]  # (P, N)
+    bandwidth = collocation_bandwidth(degree)
+    local, columns = local_basis(knots, params, degree)  # (P, N, k+1): row i's functions and their columns
+    offsets = columns - torch.arange(points, device=columns.device)[:, None] + bandwidth  # entry of A[i, c]
+    inside = (offsets >= 0) & (offsets <= 2 * bandwidth)  # the others are the end rows' exact zeros
+    band = local.new_zeros(curves, points, 2 * bandwidth + 1).scatter_add_(
+        2, offsets.clamp(0, 2 * bandwidth), local * inside)  # (P, N, 2w+1)
+    return banded_solve(band, values, bandwidth)  # (P, N)
 
 
 def collocation_bandwidth(degree: int) -> int:
@@ -129,13 +141,13 @@ def collocation_bandwidth(degree: int) -> int:
     return max(degree - 1, (degree + 1) // 2)
 
 
-def banded_solve(matrix: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> torch.Tensor:
+def banded_solve(band: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> torch.Tensor:
     """``A x = b`` for a batch of banded matrices, by Gaussian elimination without pivoting inside the band.
 
-    ``matrix: (P, N, N)`` with no non-zero farther than ``bandwidth = w`` from the diagonal on either side,
-    ``rhs: (P, N)`` → ``(P, N)``. The band is taken out as one ``(P, 2w + 1)`` tensor per row; each elimination
-    step updates the ``w`` rows below the pivot for all ``P`` systems at once, and the back substitution runs up
-    the rows: ``O(N·w)`` batched calls, ``O(P·N·w²)`` work.
+    ``band: (P, N, 2w + 1)`` the matrices' entries within ``bandwidth = w`` of the diagonal, ``band[:, i, d] =
+    A[i, i − w + d]`` (nothing farther from the diagonal may be non-zero), ``rhs: (P, N)`` → ``(P, N)``. Each
+    elimination step updates the ``w`` rows below the pivot for all ``P`` systems at once, and the back
+    substitution runs up the rows: ``O(N·w)`` batched calls, ``O(P·N·w²)`` work.
 
     Without pivoting because a B-spline collocation matrix at parameters that satisfy the Schoenberg–Whitney
     conditions is totally positive (de Boor, "Total positivity of the spline collocation matrix", 1976), and
@@ -144,12 +156,8 @@ def banded_solve(matrix: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> tor
     banded collocation system. Elimination without pivoting keeps the band. ``tests/test_bipso.py`` checks it
     against ``torch.linalg.solve``.
     """
-    batch, n = rhs.shape
+    n = rhs.shape[1]
     width = 2 * bandwidth + 1
-    columns = torch.arange(n, device=rhs.device)[:, None] + torch.arange(-bandwidth, bandwidth + 1,
-                                                                          device=rhs.device)  # (N, 2w+1)
-    inside = (columns >= 0) & (columns < n)
-    band = matrix.gather(2, columns.clamp(0, n - 1).expand(batch, -1, -1)) * inside  # (P, N, 2w+1)
     rows = list(band.unbind(1))  # row i: (P, 2w+1), entry d is A[i, i − w + d]
     x = list(rhs.unbind(1))  # (P,) each: b, then L⁻¹ b, then the solution
     for j in range(n - 1):
@@ -172,7 +180,9 @@ def evaluate_spline(knots: torch.Tensor, control: torch.Tensor, u: torch.Tensor,
 
     ``knots: (P, K)``, ``control: (P, n)``, ``u: (P, Q)`` → ``(P, Q)``.
     """
-    return (basis_functions(knots, u, degree) @ control[..., None])[..., 0]  # (P, Q)
+    local, columns = local_basis(knots, u, degree)  # (P, Q, k+1)
+    weights = control.gather(1, columns.flatten(1)).view_as(columns)  # (P, Q, k+1)  the C_b of those functions
+    return (local * weights).sum(dim=-1)  # (P, Q)
 
 
 def resample(values: torch.Tensor, count: int, degree: int, uniform_share: float,

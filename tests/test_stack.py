@@ -1,0 +1,44 @@
+"""optimizers.stack: a stack of problems evaluates only its active members, stacked or looped alike."""
+
+import pytest
+import torch
+
+from optimizers.stack import ProblemStack, own_draws
+from optimizers.testing import synthetic_stack
+
+
+def test_an_inactive_problem_is_neither_evaluated_nor_counted():
+    """With ``active``, the stacked model runs on the sub-stack of the active problems (their rows are what the
+    whole stack gives them, to 1e-12), the others' rows are zero and their counters stay; the looped path agrees."""
+    problems, model = synthetic_stack((41, 42, 43))
+    x = torch.stack([problem.x0 for problem in problems])[:, None].repeat(1, 2, 1)  # (K, 2, p)
+    x[:, 1] += 0.01
+    whole = ProblemStack.of([problem.fresh() for problem in problems], model)
+    full_r, full_jac = whole.linearize(x)
+    for stack_model in (model, None):
+        stack = ProblemStack.of([problem.fresh() for problem in problems], stack_model)
+        active = [True, False, True]
+        r = stack.residuals(x, active)
+        res, jac = stack.linearize(x, active)
+        for k in (0, 2):
+            assert torch.allclose(r[k], full_r[k], rtol=1e-12, atol=1e-12)
+            assert torch.allclose(jac[k], full_jac[k], rtol=1e-12, atol=1e-12)
+        assert not r[1].any() and not res[1].any() and not jac[1].any()
+        counts = [problem.counts for problem in stack.problems]
+        assert counts[1].residuals == counts[1].jacobians == counts[1].poses == 0
+        assert counts[0].residuals == counts[2].residuals == 4 and counts[0].jacobians == 2
+        rows = stack.restricted(torch.tensor([3, 5]))
+        assert rows.loss(x, [False, True, False]).shape == (3, 2)
+        assert stack.problems[1].counts.residuals == 2 and stack.problems[0].counts.residuals == 4
+        with pytest.raises(ValueError, match="no active problem"):
+            stack.residuals(x, [False, False, False])
+
+
+def test_each_problem_draws_from_its_own_generator():
+    """``own_draws``: problem k's numbers are what its generator gives alone; an inactive one's is not drawn."""
+    generators = [torch.Generator().manual_seed(seed) for seed in (1, 2, 3)]
+    like = torch.zeros(1, dtype=torch.float64)
+    draws = own_draws(generators, (4, 2), [True, False, True], like)
+    assert draws.shape == (3, 4, 2) and not draws[1].any()
+    assert torch.equal(draws[0], torch.rand(4, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64))
+    assert torch.equal(generators[1].get_state(), torch.Generator().manual_seed(2).get_state())

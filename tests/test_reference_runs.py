@@ -101,31 +101,52 @@ def test_robotcali_new_lm_stops_within_one_percent_of_the_best_known_optimum():
 DETERMINISTIC = ("ekf", "lm", "ukf-vslm", "lm-bas", "amlm")
 """The paper's methods that draw no random number: their reference records are a function of the data, the
 protocol and the code, to rounding, on any machine."""
+STOCHASTIC = ("pso", "ekf-icmaes", "bipso", "amlm-bipso")
+"""The paper's methods that draw random numbers (one seed per case): a rounding of another CPU can turn a swarm
+into another run, so only their distribution over the cases is a conclusion."""
 CONCLUSION_RTOL = 1e-6
 """How far a deterministic method's validation RMSE may move from the committed reference on another CPU, another
 BLAS or after a change that only reorders floating-point operations: their rounding (about 1e-12 relative here)
 with room, far below the differences between methods (0.1 % and more)."""
+STOCHASTIC_MEDIAN_RTOL = 0.10
+"""How far a stochastic method's median validation RMSE over the ten cases may move: another CPU's rounding is
+another seed for a swarm, and the medians of five seeds (``calbench table --repeats 5``, paper rule) span 2.44–2.57
+mm for BIPSO (5.3 %), 2.089–2.112 mm for PSO and 2.016–2.039 mm for EKF-ICMA-ES (per-case SD over the seeds 0.067,
+0.032 and 0.022 mm); twice BIPSO's span."""
 
 
-def test_robotcali_new_conclusions_of_the_deterministic_methods_hold_on_this_machine(robotcali_new):
-    """The committed RobotCali-new reference, recomputed here under the paper's rule for the methods that draw
-    no random number: each case's RMSE within :data:`CONCLUSION_RTOL` of the committed one, so the per-method
-    medians and the order of the methods by their mean are the committed ones (records are robust to rounding,
-    not bit-exact: this passes on a CPU other than the one that wrote them)."""
+def test_robotcali_new_conclusions_hold_on_this_machine(robotcali_new):
+    """The committed RobotCali-new reference, recomputed here under the paper's rule. For the methods that draw no
+    random number, each case's RMSE is within :data:`CONCLUSION_RTOL` of the committed one, so the per-method
+    medians and the order of the methods by their mean are the committed ones. For the stochastic ones, each
+    method's median is within :data:`STOCHASTIC_MEDIAN_RTOL`, and a method whose committed median is more than
+    twice that apart from another's keeps its side of it. Records are robust to rounding, not bit-exact: this
+    passes on a CPU other than the one that wrote them."""
     from bench.data import load_table
     from bench.harness import Protocol, run_experiment
 
     committed = pd.read_csv(REFERENCE / "robotcali-new" / "records.csv")
     committed = committed[committed["stop_rule"] == "paper"].set_index(["method", "case"])["rmse"]
-    cells = run_experiment(load_table(robotcali_new), list(DETERMINISTIC), Protocol())
+    cells = run_experiment(load_table(robotcali_new), list(DETERMINISTIC + STOCHASTIC), Protocol())
     here = pd.Series({(c.record.method, c.record.case): c.record.rmse for c in cells if c.record.method != "before"})
-    assert len(here) == 10 * len(DETERMINISTIC)
+    assert len(here) == 10 * len(DETERMINISTIC + STOCHASTIC)
     expected = committed.loc[here.index]
-    assert ((here - expected).abs() <= CONCLUSION_RTOL * expected).all(), (here - expected).abs().max()
+    exact, expected_exact = here.loc[list(DETERMINISTIC)], expected.loc[list(DETERMINISTIC)]
+    moved = (exact - expected_exact).abs()
+    assert (moved <= CONCLUSION_RTOL * expected_exact).all(), moved.max()
     medians, committed_medians = here.groupby(level=0).median(), expected.groupby(level=0).median()
-    pd.testing.assert_series_equal(medians, committed_medians, rtol=CONCLUSION_RTOL, check_names=False)
+    pd.testing.assert_series_equal(medians[list(DETERMINISTIC)], committed_medians[list(DETERMINISTIC)],
+                                   rtol=CONCLUSION_RTOL, check_names=False)
+    for method in STOCHASTIC:
+        assert abs(medians[method] / committed_medians[method] - 1) <= STOCHASTIC_MEDIAN_RTOL, method
     means, committed_means = here.groupby(level=0).mean(), expected.groupby(level=0).mean()
     for a in DETERMINISTIC:  # every pair the committed means tell apart is in the same order here
         for b in DETERMINISTIC:
             if committed_means[a] < committed_means[b] * (1 - 10 * CONCLUSION_RTOL):
                 assert means[a] < means[b], (a, b)
+    for a in STOCHASTIC:
+        for b in DETERMINISTIC + STOCHASTIC:
+            if committed_medians[a] < committed_medians[b] * (1 - 2 * STOCHASTIC_MEDIAN_RTOL):
+                assert medians[a] < medians[b], (a, b)
+            if committed_medians[b] < committed_medians[a] * (1 - 2 * STOCHASTIC_MEDIAN_RTOL):
+                assert medians[b] < medians[a], (b, a)

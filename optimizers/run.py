@@ -34,6 +34,7 @@ import signal
 import threading
 import time
 import traceback
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -149,7 +150,7 @@ def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRu
     are not."""
     alone = [lambda problem=problem, seed=seed: run_rules(optimizer, problem, stops, seed, limits)
              for problem, seed in zip(problems, seeds)]
-    if not runs_stacked(optimizer):
+    if not runs_stacked(optimizer) or len(problems) == 1:  # a stack of one is its problem alone
         return [run() for run in alone]
     cascade = optimizer if isinstance(optimizer, Cascade) else None
     stage_rules = [cascade.stage_rules(stop) for stop in stops] if cascade is not None else []
@@ -185,6 +186,10 @@ def _stacked_run(optimizer: Optimizer, problems: list[Problem], stops: tuple[Sto
         ended, results = _minimize(_StackCall(optimizer, stack, generators), isolated[0], stack.x0, stops[0],
                                    generators[0], stacked, start)
     if ended is not None or not isinstance(results, list) or len(results) != len(problems):
+        why = (f"{ended.status}: {ended.message}" if ended is not None
+               else f"returned {type(results).__name__}, not one result per problem")
+        warnings.warn(f"{getattr(optimizer, 'name', type(optimizer).__name__)} on a stack of {len(problems)} "
+                      f"problems {why}; each problem runs alone", StackFallback, stacklevel=2)
         return None
     runs: list[list[_Stopped] | None] = []
     for k, (run, result) in enumerate(zip(shared, results)):
@@ -197,6 +202,11 @@ def _stacked_run(optimizer: Optimizer, problems: list[Problem], stops: tuple[Sto
                               run.early[index][1] if index in run.early else isolated[k].counts)
                      for index in range(len(stops))])
     return runs
+
+
+class StackFallback(UserWarning):
+    """A stacked run that raised, ran out of time or returned no result per problem: its problems run alone
+    (:func:`run_stack`), which gives the same records at the cost of the loop."""
 
 
 @dataclass(frozen=True)

@@ -42,3 +42,35 @@ def test_each_problem_draws_from_its_own_generator():
     assert draws.shape == (3, 4, 2) and not draws[1].any()
     assert torch.equal(draws[0], torch.rand(4, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64))
     assert torch.equal(generators[1].get_state(), torch.Generator().manual_seed(2).get_state())
+
+
+def test_a_stack_that_raises_runs_its_problems_alone_and_says_so():
+    """A batched method whose ``minimize_stack`` raises: :func:`run_stack` warns (``StackFallback``, naming the
+    method and the error) and gives every problem what it gets alone, so the run is slower, never wrong."""
+    from dataclasses import dataclass
+
+    from optimizers import make
+    from optimizers.problem import StopRule
+    from optimizers.run import StackFallback, run_rules, run_stack
+
+    ekf = make("ekf")
+
+    @dataclass(frozen=True)
+    class BrokenStack:
+        name = "broken-stack"
+        capabilities = frozenset({"batched", "anytime"})
+
+        def minimize(self, problem, x0, stop, generator):
+            return ekf.minimize(problem, x0, stop, generator)
+
+        def minimize_stack(self, stack, x0, stop, generators):
+            raise RuntimeError("no stack today")
+
+    problems, model = synthetic_stack((51, 52))
+    stop = StopRule(tol=1e-4, max_iter=5)
+    with pytest.warns(StackFallback, match="broken-stack on a stack of 2 problems failed: .*no stack today"):
+        stacked = run_stack(BrokenStack(), problems, (stop,), [0, 1], model=model)
+    for problem, seed, outcomes in zip(problems, (0, 1), stacked):
+        alone = run_rules(BrokenStack(), problem, (stop,), seed)[0]
+        assert outcomes[0].status == alone.status and outcomes[0].result is not None and alone.result is not None
+        assert torch.allclose(outcomes[0].result.x, alone.result.x, rtol=1e-12, atol=1e-12)

@@ -151,7 +151,7 @@ def repeats_of(spec: str, protocol: Protocol) -> int:
         return 1
     try:
         return protocol.repeats if "stochastic" in getattr(make(spec), "capabilities", ()) else 1
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError):  # a spec that does not build: its one cell is recorded as failed
         return 1
 
 

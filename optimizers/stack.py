@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Protocol
 
 import torch
@@ -96,13 +97,15 @@ class ProblemStack:
     def kinds(self) -> tuple[str, ...]:
         return self.problems[0].kinds
 
-    @property
+    @cached_property
     def lower(self) -> Tensor:
-        return torch.stack([problem.lower for problem in self.problems])  # (K, p)
+        """``(K, p)``, stacked once (a swarm clips to it every iteration); read only."""
+        return torch.stack([problem.lower for problem in self.problems])
 
-    @property
+    @cached_property
     def upper(self) -> Tensor:
-        return torch.stack([problem.upper for problem in self.problems])  # (K, p)
+        """``(K, p)``, stacked once; read only."""
+        return torch.stack([problem.upper for problem in self.problems])
 
     @property
     def x0(self) -> Tensor:

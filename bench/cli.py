@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import dataclasses
 import math
 import os
 import sys
@@ -852,6 +853,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.jobs < 1 or args.threads < 1:
         raise ValueError(f"--jobs and --threads must be at least 1, got {args.jobs} and {args.threads}")
     spec = load_sweep(args.sweep_file)
+    if args.repeats is not None:
+        if args.repeats < 1:
+            raise ValueError(f"--repeats must be at least 1, got {args.repeats}")
+        spec = dataclasses.replace(spec, repeats=args.repeats)
     out = args.out or Path("results") / "sweeps" / spec.name
     if args.dry_run:
         done = SweepStore(out).done_ids() if out.is_dir() else set()
@@ -1052,6 +1057,10 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--address", default=None,
                        help="with --backend ray: the address of a running Ray cluster (default: start a local one)")
     sweep.add_argument("--threads", type=int, default=1, help="torch threads per worker (default: 1)")
+    sweep.add_argument("--repeats", type=int, default=None,
+                       help="generator seeds per case for every method that draws random numbers (the 'stochastic' "
+                            "ones; the others run once), a 'repeat' column in the store; the report reads repeat 0 "
+                            "(default: the sweep file's 'repeats', else 1)")
     sweep.add_argument("--dry-run", action="store_true",
                        help="print the cell count and an estimate of the time (times one case of each method here); "
                             "runs nothing")

@@ -1,18 +1,20 @@
 """Where a sweep's cells run: this process, a local process pool (the default), or Ray.
 
-Every executor takes the cells to compute (:class:`bench.sweep.CellTask`) and hands each finished
-one to ``on_done(key, cell)`` in the calling process, as soon as it is back; the caller
-checkpoints it there (:meth:`bench.store.SweepStore.put`). A cell's records depend only on its
-task (:func:`bench.sweep.run_cell`: fresh data, a seeded generator, one torch thread unless told
-otherwise; data sets are cached per process and only read), so they are the same whichever executor,
-worker count or order computed them.
+Every executor takes the cells to compute (:class:`bench.sweep.CellTask`), runs them as the work units
+of :func:`bench.sweep.work_units` (a cell alone, or the cells of one stack), and hands each finished cell
+to ``on_done(key, cell)`` in the calling process, as soon as its unit is back; the caller checkpoints it
+there (:meth:`bench.store.SweepStore.put`). A cell's records depend only on its task and, to rounding, not
+on its stack (:func:`bench.sweep.run_unit`: fresh data, a seeded generator, one torch thread unless told
+otherwise; data sets are cached per process and only read); the units depend on the cells to run alone,
+so the records are the same whichever executor, worker count or order computed them.
 
 * ``local`` with one worker runs the cells in this process.
 * ``local`` with ``workers > 1``: a ``spawn`` process pool (:func:`bench.processes.run_pooled`).
   Workers ignore SIGINT (the parent decides) and end with the parent (:func:`bench.processes.end_with`). A worker
-  that dies (a segfault, the OOM killer) breaks the pool, and every cell in flight is suspect: each is
-  then run alone in a one-worker pool, and only a cell that breaks that one is recorded as failed.
-* ``ray``: one Ray task per cell (``num_cpus=1``) on the cluster at ``address``, or on a local Ray
+  that dies (a segfault, the OOM killer) breaks the pool, and every unit in flight is suspect: each is
+  then run alone in a one-worker pool; a stack that breaks that one too runs as its cells, each alone, and
+  only a cell that breaks a pool alone is recorded as failed.
+* ``ray``: one Ray task per unit (``num_cpus=1``) on the cluster at ``address``, or on a local Ray
   started here with ``workers`` CPUs; file data sets go through the object store once, so the nodes
   need calbench installed but not the files. A task whose worker dies is retried by Ray
   (``max_retries``), then recorded as failed. The memory guard is left to Ray's own monitor.
@@ -29,7 +31,7 @@ from typing import Any
 from bench.harness import _worker_start, worker_died_cell
 from bench.processes import run_pooled
 from bench.records import Cell
-from bench.sweep import CellKey, CellTask, cell_dataset, run_cell
+from bench.sweep import CellKey, CellTask, WorkUnit, cell_dataset, run_unit, work_units
 
 BACKENDS = ("local", "ray")
 RAY_RETRIES = 2
@@ -40,7 +42,7 @@ def _crashed(task: CellTask, why: str) -> Cell:
     """The failed cell of a task whose worker died (``why``), labelled as the sweep's other cells of its method
     (:func:`bench.harness.worker_died_cell`)."""
     key = task.key
-    return worker_died_cell(key.case, key.method, key.stop_rule, why=why)
+    return worker_died_cell(key.case, key.method, key.stop_rule, key.repeat, why=why)
 
 
 def _set_threads(threads: int) -> None:
@@ -51,32 +53,43 @@ def _set_threads(threads: int) -> None:
 
 def run_here(tasks: list[CellTask], on_done: OnDone, threads: int = 1) -> None:
     _set_threads(threads)
-    for task in tasks:
-        on_done(*run_cell(task))
+    for unit in work_units(tasks):
+        for done in run_unit(unit):
+            on_done(*done)
 
 
 def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int = 1) -> None:
-    """The cells on ``workers`` local processes (in this process when ``workers`` is 1), through
-    :func:`bench.processes.run_pooled`: a cell that kills its worker even when run alone is recorded as failed."""
+    """The cells' work units on ``workers`` local processes (in this process when ``workers`` is 1), through
+    :func:`bench.processes.run_pooled`: a stack that kills its worker even when run alone runs again as its cells,
+    each alone, and a cell that kills its worker alone is recorded as failed."""
     if workers <= 1:
         run_here(tasks, on_done, threads)
         return
     import functools
     import multiprocessing
 
-    def crashed(task: CellTask) -> bool:
-        on_done(task.key, _crashed(task, "the worker process died running this cell alone (a crash or "
-                                         "the out-of-memory killer)"))
+    spawned = functools.partial(multiprocessing.get_context, "spawn")
+
+    def finished(unit: WorkUnit, done: list) -> None:
+        for key, cell in done:
+            on_done(key, cell)
+
+    def crashed(unit: WorkUnit) -> bool:
+        if len(unit) > 1:  # the stack's cells one by one, to find the one that kills its worker
+            run_pooled(run_unit, [(task,) for task in unit], 1, spawned, finished, crashed,
+                       initializer=_worker_start, initargs=(threads, os.getpid()))
+        else:
+            on_done(unit[0].key, _crashed(unit[0], "the worker process died running this cell alone (a crash or "
+                                                   "the out-of-memory killer)"))
         return False
 
-    spawned = functools.partial(multiprocessing.get_context, "spawn")
-    run_pooled(run_cell, tasks, workers, spawned, lambda task, done: on_done(*done), crashed,
+    run_pooled(run_unit, work_units(tasks), workers, spawned, finished, crashed,
                initializer=_worker_start, initargs=(threads, os.getpid()))
 
 
-def _ray_cell(task: CellTask, dataset, threads: int) -> tuple[CellKey, Cell]:
+def _ray_unit(unit: WorkUnit, dataset, threads: int) -> list[tuple[CellKey, Cell]]:
     _set_threads(threads)
-    return run_cell(task, dataset)
+    return run_unit(unit, dataset)
 
 
 def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int = 1, address: str | None = None) -> None:
@@ -96,25 +109,29 @@ def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int =
             ray.init(num_cpus=workers, **options)
     pending: dict = {}
     try:
-        remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(_ray_cell)
+        remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(_ray_unit)
         datasets: dict[str, object] = {}
-        for task in tasks:
+        for unit in work_units([replace(task, memory_bytes=None) for task in tasks]):
             ref = None
-            if not task.source.is_synthetic:
-                source_key = f"{task.source.sha256}:{task.source.sheet}"
+            source = unit[0].source  # a stack's cells share their source
+            if not source.is_synthetic:
+                source_key = f"{source.sha256}:{source.sheet}"
                 if source_key not in datasets:
-                    datasets[source_key] = ray.put(cell_dataset(task.source, task.robot, 0, 0.0))
+                    datasets[source_key] = ray.put(cell_dataset(source, unit[0].robot, 0, 0.0))
                 ref = datasets[source_key]
-            pending[remote.remote(replace(task, memory_bytes=None), ref, threads)] = task
+            pending[remote.remote(unit, ref, threads)] = unit
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=min(len(pending), 8), timeout=0.5)
             for ref in ready:
-                task = pending.pop(ref)
+                unit = pending.pop(ref)
                 try:
-                    on_done(*ray.get(ref))
+                    done = ray.get(ref)
                 except ray.exceptions.RayError as err:  # a crashed worker or node, Ray's OOM killer, a lost object
-                    on_done(task.key, _crashed(task, f"the Ray task failed {RAY_RETRIES + 1} times: "
-                                                     f"{type(err).__name__}: {str(err).splitlines()[0]}"))
+                    why = (f"the Ray task failed {RAY_RETRIES + 1} times: {type(err).__name__}: "
+                           f"{str(err).splitlines()[0]}")
+                    done = [(task.key, _crashed(task, why)) for task in unit]
+                for key, cell in done:
+                    on_done(key, cell)
     except BaseException:
         for ref in list(pending):
             ray.cancel(ref, force=True)

@@ -59,6 +59,7 @@ from kinematics.measurement import BASE_FRAME, StackedCableModel
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
 from optimizers.run import CellLimits, Outcome, run_one, run_rules, run_stack, runs_stacked, shares_runs
+from optimizers.stack import STACK_PROBLEMS, even_pieces, stack_capacity
 
 
 @dataclass(frozen=True)
@@ -315,10 +316,7 @@ def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec
     """The cells of one method under each of ``stops`` on each of ``instances`` (a case and the repeat of its seed,
     ``--repeats``), one after the other, labelled as :func:`method_cell` labels them. A method that runs on a stack
     of problems (:func:`optimizers.run.runs_stacked`) runs once on the stack of the instances
-    (:func:`optimizers.run.run_stack`: one kinematics call for all of them where the measurement model stacks,
-    :func:`stacked_model`; one stack per set of free parameters, which ``--params base`` may choose per case); any
-    other is :func:`method_cells` instance by instance."""
-    method = spec.strip()
+    (:func:`stack_member_cells`); any other is :func:`method_cells` instance by instance."""
     try:
         optimizer = make(spec)
     except (ValueError, KeyError, TypeError):
@@ -326,20 +324,44 @@ def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec
     if optimizer is None or not runs_stacked(optimizer):
         return [cell for case, repeat in instances
                 for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
+    members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model),
+                           case_seed(protocol, case, repeat), repeat) for case, repeat in instances]
+    return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
+
+
+@dataclass(frozen=True, eq=False)
+class StackMember:
+    """One problem of a stack as the bench builds it: its data set, its case's setup, the seed of its generator
+    (:func:`case_seed`) and the repeat it labels. The members of one stack may come from other data sets (the
+    synthetic instances of a sweep's seeds) as long as their problems share a shape."""
+
+    dataset: Dataset
+    setup: CaseSetup
+    seed: int
+    repeat: int = 0
+
+
+def stack_member_cells(members: list[StackMember], spec: str, stops: tuple[StopRule, ...],
+                       limits: CellLimits) -> list[list[Cell]]:
+    """The cells ``[k][rule]`` of the method of ``spec`` (one that :func:`optimizers.run.runs_stacked`) on each of
+    ``members`` under each of ``stops``, labelled as :func:`method_cell` labels them: one
+    :func:`optimizers.run.run_stack` per set of free parameters (``--params base`` may choose another set per case),
+    with one kinematics call for all of its problems where their measurement models stack (:func:`stacked_model`)."""
+    method = spec.strip()
+    optimizer = make(spec)
     paper_id = _paper_id(method, optimizer)
-    setups = [(setup_case(dataset, case, protocol.params, protocol.model), repeat) for case, repeat in instances]
-    groups: dict[tuple[str, ...], list[tuple[CaseSetup, int]]] = {}  # a stack holds problems of one vector
-    for setup, repeat in setups:  # (with --params base each case may free another set)
-        groups.setdefault(setup.problem.names, []).append((setup, repeat))
-    cells: dict[tuple[int, int], list[Cell]] = {}
+    groups: dict[tuple[str, ...], list[int]] = {}  # a stack holds problems of one vector
+    for k, member in enumerate(members):
+        groups.setdefault(member.setup.problem.names, []).append(k)
+    cells: list[list[Cell]] = [[] for _ in members]
     for group in groups.values():
-        outcomes = run_stack(optimizer, [setup.problem for setup, _ in group], stops,
-                             [case_seed(protocol, setup.case, repeat) for setup, repeat in group], limits,
-                             stacked_model([setup for setup, _ in group]))
-        for (setup, repeat), own in zip(group, outcomes):
-            cells[setup.case.index, repeat] = [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome,
-                                                            repeat) for stop, outcome in zip(stops, own)]
-    return [cell for case, repeat in instances for cell in cells[case.index, repeat]]
+        chosen = [members[k] for k in group]
+        outcomes = run_stack(optimizer, [m.setup.problem for m in chosen], stops, [m.seed for m in chosen], limits,
+                             stacked_model([m.setup for m in chosen]))
+        for k, member, own in zip(group, chosen, outcomes):
+            cells[k] = [outcome_cell(member.dataset, member.setup, method, paper_id, stop.rule, outcome, member.repeat)
+                        for stop, outcome in zip(stops, own)]
+    return cells
 
 
 def stacked_model(setups: list[CaseSetup]):
@@ -453,12 +475,19 @@ Instance = tuple[int, int]
 """One run's case index and the repeat of its seed (``--repeats``; 0 for every deterministic method)."""
 
 
-def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol,
-                    stops: tuple[StopRule, ...]) -> list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]]:
+def parameter_bound(robot) -> int:
+    """An upper bound of the free parameters of a case's problem on ``robot`` (a DH table or a chain): six per
+    joint, a base and a tool frame and the port; what :func:`optimizers.stack.stack_capacity` sizes stacks by."""
+    return 6 * robot.n_joints + 15
+
+
+def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol, stops: tuple[StopRule, ...],
+                    capacity: int = STACK_PROBLEMS) -> list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]]:
     """The runs that compute the cells of ``cases`` whose rule is one of ``stops``, in the order they are computed:
     ``(instances, method, rules)``. Each case's runs are :func:`case_runs`'s, one per repeat of a stochastic
     method (:func:`repeats_of`), except that a method that runs on a stack of problems
-    (:func:`optimizers.run.runs_stacked`) has one run for all the cases and repeats, where its first one stood."""
+    (:func:`optimizers.run.runs_stacked`) has one run for all the cases and repeats, where its first one stood,
+    split evenly into stacks of at most ``capacity`` instances (:func:`optimizers.stack.stack_capacity`)."""
     runs: list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]] = []
     stacked: dict[tuple[str, tuple[StopRule, ...]], int] = {}  # (method, rules) → its run's place in runs
     repeats = {method: repeats_of(method, protocol) for method in methods}
@@ -473,7 +502,13 @@ def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol,
             else:
                 stacked[method, rules] = len(runs)
                 runs.append((instances, method, rules))
-    return runs
+    return [piece for run in runs for piece in _split(run, capacity)]
+
+
+def _split(run: tuple[tuple[Instance, ...], str, tuple[StopRule, ...]], capacity: int):
+    """A stacked run of :func:`experiment_runs` in even pieces of at most ``capacity`` instances."""
+    instances, method, rules = run
+    return [(instances[piece], method, rules) for piece in even_pieces(len(instances), capacity)]
 
 
 def _runs_stacked(spec: str) -> bool:
@@ -623,7 +658,8 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     that. With one job a cell that ends the process ends the run.
     """
     cases = make_cases(len(dataset), protocol)
-    runs = experiment_runs(cases, methods, protocol, protocol.stops)
+    runs = experiment_runs(cases, methods, protocol, protocol.stops,
+                           stack_capacity(protocol.n_train, parameter_bound(dataset.robot)))
     if jobs <= 1:
         if on_started is not None:
             on_started()

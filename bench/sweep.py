@@ -14,9 +14,15 @@ one data set under one protocol point. A sweep file spans a grid of them::
     noise_mm = [0.01, 0.05, 0.2]       # synthetic data only (default 0.05)
     stop = ["paper", {rule = "relative", rtol = 1e-5}]      # rules with the CLI's defaults, or tables
     model = "cable"                    # measurement models (bench.models), one or a list
+    repeats = 1                        # generator seeds per case of each stochastic method (--repeats)
 
-Every axis takes one value or a list; the grid is their product (``noise_mm`` applies to the
-plain synthetic data alone: a file's or a synthetic scenario's cells, which have their own noise, do
+``repeats`` (one number; ``calbench sweep --repeats`` overrides it) runs every method that draws random
+numbers (the capability ``"stochastic"``) with that many generator seeds per case, as ``calbench table
+--repeats`` does (:func:`bench.harness.case_seed`); repeat 0 is the cell a sweep without repeats has, with the
+same id, and the deterministic methods and ``before`` run once.
+
+Every axis takes one value or a list; the grid is their product (``noise_mm`` applies to the plain
+synthetic data alone: a file's or a synthetic scenario's cells, which have their own noise, do
 not multiply by it). A simulated scenario (another arm, sensor or parameterisation: ``ur5-hayati``,
 ``irb120-tracker``, ...) must be on the sweep's robot; its cells calibrate the scenario's own kinematics
 with its own measurement model (the ``model`` axis does not apply to them), and their id holds the
@@ -29,8 +35,15 @@ so seeds are instances as in COCO. Case ``k`` of a seed is the ``k``-th draw of
 A cell's id (:attr:`CellKey.cell`) is the sha256 of everything its records depend on: the data
 (the file's checksum, or the synthetic seed, noise and rows), the robot's DH table, the method
 spec, the protocol point (case size, train fraction, stop rule with its settings, model), the
-seed and the case, and :data:`CELL_FORMAT`. The same cell in two sweeps, on two backends or in
-a rerun is the same id and is computed once (:mod:`bench.store`).
+seed, the case, the repeat (when it is not 0) and :data:`CELL_FORMAT`. The same cell in two
+sweeps, on two backends or in a rerun is the same id and is computed once (:mod:`bench.store`).
+
+The cells of a method that runs on a stack of problems (:func:`optimizers.run.runs_stacked`) that share
+everything but their seed, noise, case and repeat (one data source, model, case size, train fraction and stop
+rule, so their problems share a shape) run as one stack (:func:`work_units`, :func:`run_unit`), in stacks of at
+most :func:`optimizers.stack.stack_capacity` problems; each stack is one task of the executor. A cell's records
+do not depend on its stack beyond rounding (:func:`bench.harness.stack_member_cells`), so a resumed sweep, whose
+stacks hold only the cells still to run, agrees with an uninterrupted one to rounding.
 """
 
 from __future__ import annotations
@@ -61,7 +74,7 @@ STOP_DEFAULTS: dict[str, dict[str, Any]] = {"paper": {"tol": 1e-3, "max_iter": 6
                  "budget": {"budget": 50_000, "max_iter": 100_000}}
 """The stop rules a sweep file names, with the CLI's defaults (``calbench table --help``)."""
 KEYS = {"name", "robot", "data", "methods", "seeds", "cases", "case_size", "train_fraction", "noise_mm", "stop",
-        "model"}
+        "model", "repeats"}
 
 
 class SweepError(ValueError):
@@ -87,6 +100,7 @@ class CellKey:
     stop_rule: str
     seed: int
     case: int
+    repeat: int = 0  # which of the repeats' generator seeds (0 for a deterministic method and ``before``)
 
 
 KEY_COLUMNS = tuple(f.name for f in fields(CellKey))
@@ -148,6 +162,7 @@ class SweepSpec:
     noise_levels: tuple[float, ...]
     stops: tuple[dict, ...]
     models: tuple[str, ...]
+    repeats: int = 1
     text: str = field(default="", compare=False)  # the sweep file as written
 
     def describe(self) -> dict:
@@ -355,6 +370,9 @@ def load_sweep(path: str | Path) -> SweepSpec:
             parse_model(model)
         except (ValueError, KeyError, TypeError) as err:
             raise SweepError(f"{_where(path, 'model')}: {err.args[0] if err.args else err}") from None
+    repeats = doc.get("repeats", 1)
+    if not isinstance(repeats, int) or isinstance(repeats, bool) or repeats < 1:
+        raise SweepError(f"{_where(path, 'repeats')} takes a number of generator seeds per case ≥ 1, got {repeats!r}")
     name = doc.get("name", path.stem)
     if not isinstance(name, str) or not name.strip():
         raise SweepError(f"{_where(path, 'name')} takes a text label, got {name!r}")
@@ -365,7 +383,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
         train_fractions=_typed(_list(doc, "train_fraction", [0.8], path), float, path, "train_fraction"),
         noise_levels=_typed(_list(doc, "noise_mm", [DEFAULT_NOISE_MM], path), float, path, "noise_mm",
                             positive=False),
-        stops=_stops(_list(doc, "stop", ["paper"], path), path), models=models, text=text)
+        stops=_stops(_list(doc, "stop", ["paper"], path), path), models=models, repeats=repeats, text=text)
     if min(spec.noise_levels) < 0:
         raise SweepError(f"{_where(path, 'noise_mm')} takes noise levels ≥ 0 mm, got {min(spec.noise_levels)}")
     check_protocols(spec, robot, path)
@@ -429,7 +447,10 @@ def scenario_label(source: DataSource, noise_mm: float, model: str) -> str:
 
 def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
     """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
-    seed, case; ``before`` first, then the methods)."""
+    seed, case; ``before`` first, then the methods, each with its repeats)."""
+    from bench.harness import Protocol, repeats_of
+
+    repeats = {method: repeats_of(method, Protocol(repeats=spec.repeats)) for method in (BEFORE, *spec.methods)}
     tasks = []
     for source, model in ((s, m) for s in spec.data for m in source_models(s, spec)):
         cell_robot = source_robot(source, robot)
@@ -440,14 +461,17 @@ def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
                     spec.case_sizes, spec.train_fractions, spec.stops, spec.seeds, range(spec.cases)):
                 data_id = _data_identity(source, seed, noise)
                 for method in (BEFORE, *spec.methods):
-                    parts = {"format": CELL_FORMAT, "data": data_id, "robot": robot_id, "method": method,
-                             "protocol": {"case_size": size, "train_fraction": fraction, "stop": stop,
-                                          "model": model, "params": "all", "seed": seed}, "case": case}
-                    key = CellKey(cell=content_id(parts), scenario=scenario_label(source, noise, model),
-                                  data=source.name, data_sha256=source.sha256, noise_mm=noise, robot=cell_robot.name,
-                                  model=model, method=method, case_size=size, train_fraction=fraction,
-                                  stop_rule=stop["rule"], seed=seed, case=case)
-                    tasks.append(CellTask(key, cell_robot, source, stop))
+                    for repeat in range(repeats[method]):
+                        parts = {"format": CELL_FORMAT, "data": data_id, "robot": robot_id, "method": method,
+                                 "protocol": {"case_size": size, "train_fraction": fraction, "stop": stop,
+                                              "model": model, "params": "all", "seed": seed}, "case": case,
+                                 **({"repeat": repeat} if repeat else {})}  # repeat 0: the id of a sweep without
+                        key = CellKey(cell=content_id(parts), scenario=scenario_label(source, noise, model),
+                                      data=source.name, data_sha256=source.sha256, noise_mm=noise,
+                                      robot=cell_robot.name, model=model, method=method, case_size=size,
+                                      train_fraction=fraction, stop_rule=stop["rule"], seed=seed, case=case,
+                                      repeat=repeat)
+                        tasks.append(CellTask(key, cell_robot, source, stop))
     ids = [t.key.cell for t in tasks]
     if len(set(ids)) != len(ids):
         twice = next(t.key for t in tasks if ids.count(t.key.cell) > 1)
@@ -510,29 +534,109 @@ def cell_dataset(source: DataSource, robot, seed: int, noise_mm: float):
     return dataset
 
 
+def _protocol(task: CellTask):
+    """The protocol of a cell: its case is the last of ``key.case + 1`` cases drawn with its seed."""
+    from bench.harness import Protocol
+
+    key = task.key
+    return Protocol(cases=key.case + 1, case_size=key.case_size, train_fraction=key.train_fraction, seed=key.seed,
+                    stop=stop_rule(task.stop), model=key.model)
+
+
+def _set_up_failure(key: CellKey, err: Exception):
+    from bench.records import Cell, failed_record
+    from optimizers import FAILED, EvaluationCounts
+
+    message = f"the cell could not be set up: {type(err).__name__}: {err}"
+    return Cell(failed_record(key.method, "", key.case, key.stop_rule, FAILED, message, 0.0, EvaluationCounts(),
+                              key.repeat))
+
+
 def run_cell(task: CellTask, dataset=None):
     """Computes one cell (in whichever process runs it) and returns ``(key, Cell)``; a failure, also of
     the set-up, is a failed record, never an exception. ``dataset``: the cell's data set when the caller
     has it (Ray's object store), else it is built or read here."""
-    from bench.harness import Protocol, before_cell, make_cases, method_cell
-    from bench.records import Cell, failed_record
-    from optimizers import FAILED, EvaluationCounts
+    from bench.harness import before_cell, make_cases, method_cells
     from optimizers.run import CellLimits
 
     key = task.key
     try:
         if dataset is None:
             dataset = cell_dataset(task.source, task.robot, key.seed, key.noise_mm)
-        protocol = Protocol(cases=key.case + 1, case_size=key.case_size, train_fraction=key.train_fraction,
-                            seed=key.seed, stop=stop_rule(task.stop), model=key.model)
+        protocol = _protocol(task)
         case = make_cases(len(dataset), protocol)[key.case]
         if key.method == BEFORE:
             return key, before_cell(dataset, case, protocol)
-        return key, method_cell(dataset, case, key.method, protocol, CellLimits(task.timeout, task.memory_bytes))
+        return key, method_cells(dataset, case, key.method, protocol, CellLimits(task.timeout, task.memory_bytes),
+                                 (protocol.stop,), key.repeat)[0]
     except Exception as err:  # noqa: BLE001 - a cell that cannot be set up is recorded, the sweep goes on
-        message = f"the cell could not be set up: {type(err).__name__}: {err}"
-        return key, Cell(failed_record(key.method, "", key.case, key.stop_rule, FAILED, message, 0.0,
-                                       EvaluationCounts()))
+        return key, _set_up_failure(key, err)
+
+
+WorkUnit = tuple[CellTask, ...]
+"""What an executor runs as one task: one cell, or the cells of one stack (:func:`work_units`)."""
+
+
+def work_units(tasks: list[CellTask]) -> list[WorkUnit]:
+    """``tasks`` as the executor's tasks: the cells of a method that runs on a stack
+    (:func:`optimizers.run.runs_stacked`) grouped by everything but their seed, noise, case and repeat, in stacks
+    of at most :func:`optimizers.stack.stack_capacity` (of the cells' training rows and the method's parameters,
+    split evenly), every other cell alone. The stacks come first (the longest tasks, so that the workers end
+    together), then the cells in ``tasks``' order. The units depend on ``tasks`` alone, not on the worker count."""
+    from bench.harness import _runs_stacked, parameter_bound
+    from optimizers.stack import even_pieces, stack_capacity
+
+    stacked: dict[str, bool] = {}
+    groups: dict[tuple, list[CellTask]] = {}
+    alone: list[WorkUnit] = []
+    for task in tasks:
+        key = task.key
+        if key.method != BEFORE and stacked.setdefault(key.method, _runs_stacked(key.method)):
+            groups.setdefault((key.method, key.data, key.model, key.case_size, key.train_fraction, key.stop_rule,
+                               task.timeout, task.memory_bytes), []).append(task)
+        else:
+            alone.append((task,))
+    units: list[WorkUnit] = []
+    for group in groups.values():
+        rows = round(group[0].key.train_fraction * group[0].key.case_size)
+        capacity = stack_capacity(rows, parameter_bound(group[0].robot))
+        units += [tuple(group[piece]) for piece in even_pieces(len(group), capacity)]
+    return units + alone
+
+
+def run_unit(unit: WorkUnit, dataset=None) -> list:
+    """Computes a work unit (:func:`work_units`) and returns ``[(key, Cell)]`` in its order: one cell through
+    :func:`run_cell`, a stack through :func:`bench.harness.stack_member_cells` (a cell whose set-up fails is
+    recorded as failed and the others run on). ``dataset``: the data set of every cell (a file's), when the
+    caller has it."""
+    if len(unit) == 1:
+        return [run_cell(unit[0], dataset)]
+    from bench.harness import StackMember, case_seed, make_cases, setup_case, stack_member_cells
+    from optimizers.run import CellLimits
+
+    cells: dict[str, object] = {}
+    members, ready = [], []
+    for task in unit:
+        key = task.key
+        try:
+            data = dataset if dataset is not None else cell_dataset(task.source, task.robot, key.seed, key.noise_mm)
+            protocol = _protocol(task)
+            case = make_cases(len(data), protocol)[key.case]
+            members.append(StackMember(data, setup_case(data, case, protocol.params, protocol.model),
+                                       case_seed(protocol, case, key.repeat), key.repeat))
+            ready.append(task)
+        except Exception as err:  # noqa: BLE001 - as in run_cell
+            cells[key.cell] = _set_up_failure(key, err)
+    if members:
+        first = ready[0]
+        limits = CellLimits(first.timeout, first.memory_bytes)
+        try:
+            stacked = stack_member_cells(members, first.key.method, (stop_rule(first.stop),), limits)
+        except Exception:  # noqa: BLE001 - a stack that cannot even be formed: each cell alone, as run_cell records it
+            stacked = [[run_cell(task, dataset)[1]] for task in ready]
+        for task, own in zip(ready, stacked):
+            cells[task.key.cell] = own[0]
+    return [(task.key, cells[task.key.cell]) for task in unit]
 
 
 def counts_by(tasks: Iterable[CellTask], column: str) -> dict:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.records import reported_mask
+from bench.records import first_repeat, reported_mask
 from bench.rundir import RunFolderError, write_atomically
 from bench.store import ENV, PLAN, SWEEP_JSON, SweepStore
 from bench.sweep import BEFORE, PROBLEM_COLUMNS
@@ -45,9 +45,11 @@ TAU_MAX = 16.0  # the profiles' right end: within a factor 16 of the best
 
 
 def in_plan(tables: dict[str, pd.DataFrame], plan: pd.DataFrame) -> dict[str, pd.DataFrame]:
-    """The store's rows of the cells the sweep file plans (a store may hold cells of an earlier, wider grid)."""
+    """The store's rows of the cells the sweep file plans (a store may hold cells of an earlier, wider grid), of
+    repeat 0 (:func:`bench.records.first_repeat`: the report's tables and figures are those of a sweep without
+    ``repeats``; the other repeats stay in the store for the statistics that use them)."""
     ids = set(plan["cell"])
-    return {name: frame[frame["cell"].isin(ids)] if "cell" in frame.columns else frame
+    return {name: first_repeat(frame[frame["cell"].isin(ids)]) if "cell" in frame.columns else frame
             for name, frame in tables.items()}
 
 
@@ -300,7 +302,7 @@ def build_sweep_report(folder: str | Path, allow_partial: bool = False) -> Path:
         store.compact()
         tables, plan = load_sweep_tables(folder)
         records = tables["records"]
-        missing = len(set(plan["cell"]) - set(records["cell"]))
+        missing = len(set(plan["cell"]) - store.stored_ids())  # every repeat, not only the report's
         if missing and not allow_partial:
             raise RunFolderError(f"{folder}: {missing} of {len(plan)} planned cells are not computed; rerun the "
                                  f"same 'calbench sweep' to finish them, or report with --allow-partial")

@@ -7,9 +7,9 @@ bar over the whole sweep, checkpoints each cell the moment it is back, and at th
 the checkpoints into the Parquet store (:mod:`bench.store`). A sweep killed at any point
 (SIGKILL included) resumes with the same command and computes each cell once.
 
-:func:`estimate` (``--dry-run``) times one case of each method in this process, on the grid's
-middle case size, and scales it by each cell's training rows (the methods' cost grows about
-linearly with them), divided by the workers.
+:func:`estimate` (``--dry-run``) times one case of each method in this process (a stack of up to
+:data:`PROBE_STACK` cells for a method that runs on stacks), on the grid's middle case size, and scales it
+by each cell's training rows (the methods' cost grows about linearly with them), divided by the workers.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.store import ENV, PLAN, SWEEP_FILE, SWEEP_JSON, SweepStore, write_json
-from bench.sweep import BEFORE, KEY_COLUMNS, CellTask, SweepSpec, counts_by, plan_cells, run_cell
+from bench.sweep import BEFORE, KEY_COLUMNS, CellTask, SweepSpec, WorkUnit, counts_by, plan_cells, run_unit, work_units
 
 
 @dataclass(frozen=True)
@@ -57,17 +57,22 @@ class Estimate:
     probe_rows: int  # training rows of the probe case
 
 
+PROBE_STACK = 8
+"""The cells of the stack :func:`estimate` times for a method that runs on stacks (per cell: a stack of the
+sweep's, often larger, costs less per cell, so the estimate errs long)."""
+
+
 def estimate(tasks: list[CellTask], workers: int) -> Estimate:
-    """Times one cell per method (and ``before``) of ``tasks`` in this process with one torch thread, without
-    the optimum cache, on the grid's middle case size where one is left, and scales each cell by its
-    training rows."""
+    """Times one work unit per method (and ``before``) of ``tasks`` (:func:`bench.sweep.work_units`: one cell, or
+    a stack of at most :data:`PROBE_STACK`) in this process with one torch thread, without the optimum cache, on
+    the grid's middle case size where one is left, and scales each cell by its training rows."""
     if not tasks:
         return Estimate(0.0, {}, 0)
     sizes = sorted({t.key.case_size for t in tasks})
     middle = sizes[len(sizes) // 2]
-    probes: dict[str, CellTask] = {}
-    for task in sorted(tasks, key=lambda t: t.key.case_size != middle):  # the middle size first, else any
-        probes.setdefault(task.key.method, task)
+    probes: dict[str, WorkUnit] = {}
+    for unit in sorted(work_units(tasks), key=lambda u: u[0].key.case_size != middle):  # the middle size first
+        probes.setdefault(unit[0].key.method, unit[:PROBE_STACK])
     import torch
 
     cache = os.environ.get("CALBENCH_CACHE")
@@ -76,10 +81,11 @@ def estimate(tasks: list[CellTask], workers: int) -> Estimate:
     torch.set_num_threads(1)  # as the workers run
     try:
         seconds = {}
-        for method, task in probes.items():
+        for method, unit in probes.items():
             started = time.perf_counter()
-            run_cell(task)
-            seconds[method] = (time.perf_counter() - started) * middle / task.key.case_size  # per middle-size case
+            run_unit(unit)
+            per_cell = (time.perf_counter() - started) / len(unit)
+            seconds[method] = per_cell * middle / unit[0].key.case_size  # per middle-size case
     finally:
         torch.set_num_threads(threads)
         if cache is None:
@@ -105,8 +111,12 @@ def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers
     the time estimate."""
     remaining = [t for t in tasks if t.key.cell not in done]
     methods = counts_by(tasks, "method")
-    lines = [f"sweep {spec.name}: {len(tasks)} cells = {len(tasks) // len(methods)} cases × "
-             f"({len(methods) - 1} methods + before); {len(tasks) - len(remaining)} done, {len(remaining)} to run",
+    cases = methods.get(BEFORE, 0)
+    repeated = [m for m, count in methods.items() if count > cases]
+    repeats = (f" ({', '.join(repeated)} with {spec.repeats} repeats each)" if repeated else "")
+    lines = [f"sweep {spec.name}: {len(tasks)} cells = {cases} cases × "
+             f"({len(methods) - 1} methods + before){repeats}; {len(tasks) - len(remaining)} done, "
+             f"{len(remaining)} to run",
              f"  data: {', '.join(s.name for s in spec.data)}; robot: {spec.robot}; models: {', '.join(spec.models)}",
              f"  case sizes: {', '.join(map(str, spec.case_sizes))}; train fractions: "
              f"{', '.join(f'{f:g}' for f in spec.train_fractions)}; noise (synthetic): "
@@ -116,8 +126,9 @@ def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers
     if probe and remaining:
         guess = estimate(remaining, workers)
         timed = ", ".join(f"{m} {s:.2f} s" for m, s in guess.probe_seconds.items())
-        lines.append(f"estimate: about {_duration(guess.seconds)} on {workers} worker(s) (one case of each method "
-                     f"timed here with {guess.probe_rows} training rows: {timed}; scaled by each cell's rows)")
+        lines.append(f"estimate: about {_duration(guess.seconds)} on {workers} worker(s) (one case of each method, "
+                     f"a stack of up to {PROBE_STACK} where it runs on stacks, timed here with {guess.probe_rows} "
+                     f"training rows: {timed}; scaled by each cell's rows)")
     return "\n".join(lines)
 
 

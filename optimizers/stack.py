@@ -33,6 +33,34 @@ relative on a deterministic method). The bench then runs the cases of such a met
 (:func:`optimizers.run.run_stack`); a method that declares nothing is looped over them."""
 
 
+STACK_PROBLEMS = 64
+"""The most problems a runner puts in one stack (:func:`stack_capacity`). Past a few dozen problems the per-call
+overhead a stack shares is already small against its arithmetic (a stack of 50 EKF problems on 96 poses spends
+most of a row update in the kernels), while a larger stack is a longer task that leaves other workers idle at the
+end of a sweep and makes the progress bar coarse."""
+
+STACK_BYTES = 1 << 28
+"""The memory a runner lets one stack's largest tensor take (:func:`stack_capacity`): the stacked Jacobian of a
+linearization, ``K·N·p`` float64 values (256 MiB)."""
+
+
+def stack_capacity(poses: int, parameters: int) -> int:
+    """How many problems of ``poses`` residual rows and ``parameters`` parameters a runner stacks at most: at most
+    :data:`STACK_PROBLEMS`, and few enough that their stacked Jacobian ``(K, 1, N, p)`` float64 stays within
+    :data:`STACK_BYTES` (at least one). The harness (the cases and repeats of a table) and the sweep (its cells that
+    share a shape) split larger stacks evenly."""
+    per_problem = 8 * max(1, poses) * max(1, parameters)
+    return max(1, min(STACK_PROBLEMS, STACK_BYTES // per_problem))
+
+
+def even_pieces(count: int, capacity: int) -> list[slice]:
+    """``count`` problems in as few stacks of at most ``capacity`` as can hold them, of sizes that differ by at most
+    one (10 in stacks of at most 4: 4, 3, 3)."""
+    pieces = -(-count // max(1, capacity))
+    bounds = [count * piece // pieces for piece in range(pieces + 1)] if count else [0]
+    return [slice(start, end) for start, end in zip(bounds, bounds[1:])]
+
+
 class StackedModel(Protocol):
     """A measurement model of ``K`` problems evaluated as one (e.g. :class:`kinematics.measurement.StackedCableModel`):
     ``residuals: (K, B, p) -> (K, B, m)``, ``linearize: (K, B, p) -> ((K, B, m), (K, B, m, p))``, ``rows(index)``

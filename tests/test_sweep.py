@@ -233,6 +233,90 @@ def test_the_estimate_needs_no_cell_at_the_middle_size(tmp_path):
     assert set(guess.probe_seconds) == {"before", "lm", "amlm:mu0=0.01", "amlm:mu0=1.0"} and guess.seconds > 0
 
 
+STACKED = """
+name = "stacked"
+data = ["synthetic"]
+methods = ["lm", "ekf", "pso"]
+seeds = 3
+case_size = [60]
+noise_mm = [0.01, 0.2]
+"""
+
+
+def test_a_stacked_method_runs_its_cells_as_stacks_whose_records_are_the_cells_alone(tmp_path):
+    """The cells of a batched method that share a shape (here: 3 seeds × 2 noise levels, six synthetic instances)
+    are one work unit, every other cell its own; each stacked cell's record is what the cell gives alone, to 1e-9
+    relative on the deterministic EKF (the kit checks the stochastic ones in distribution)."""
+    from bench.sweep import run_cell, run_unit, work_units
+
+    spec = load_sweep(sweep_file(tmp_path, STACKED))
+    tasks = plan_cells(spec, robot_of(spec))
+    units = work_units(tasks)
+    stacks = [unit for unit in units if len(unit) > 1]
+    assert sorted(unit[0].key.method for unit in stacks) == ["ekf", "pso"] and all(len(u) == 6 for u in stacks)
+    assert sum(len(unit) for unit in units) == len(tasks) == 24
+    assert {t.key.cell for unit in units for t in unit} == {t.key.cell for t in tasks}
+    ekf = next(unit for unit in stacks if unit[0].key.method == "ekf")
+    for (key, stacked), task in zip(run_unit(ekf), ekf):
+        alone_key, alone = run_cell(task)
+        assert key == alone_key == task.key
+        assert stacked.record.status == alone.record.status != "failed"
+        for column in ("rmse", "train_rmse", "pos_err_aligned_mm"):
+            assert getattr(stacked.record, column) == pytest.approx(getattr(alone.record, column), rel=1e-9), column
+        assert stacked.record.iterations == alone.record.iterations
+
+
+def test_stacks_are_split_evenly_within_the_capacity(tmp_path, monkeypatch):
+    """A group larger than :func:`optimizers.stack.stack_capacity` is split into even stacks (the capacity sized
+    by poses and parameters within the memory bound), in the sweep as in the harness."""
+    import optimizers.stack as stack
+    from bench.harness import experiment_runs, make_cases
+    from bench.sweep import work_units
+
+    assert stack.stack_capacity(96, 27) == stack.STACK_PROBLEMS
+    assert stack.stack_capacity(10**6, 27) == stack.STACK_BYTES // (8 * 10**6 * 27) >= 1
+    assert stack.stack_capacity(10**9, 45) == 1
+    monkeypatch.setattr(stack, "STACK_PROBLEMS", 4)
+    spec = load_sweep(sweep_file(tmp_path, STACKED))
+    sizes = sorted(len(unit) for unit in work_units(plan_cells(spec, robot_of(spec))) if len(unit) > 1)
+    assert sizes == [3, 3, 3, 3]  # 6 cells of a method in two stacks of 3, not 4 + 2
+    protocol = Protocol(cases=10, repeats=1)
+    runs = experiment_runs(make_cases(1042, protocol), ["ekf", "lm"], protocol, protocol.stops, capacity=4)
+    assert sorted(len(instances) for instances, method, _ in runs if method == "ekf") == [3, 3, 4]
+    assert sum(method == "lm" for _, method, _ in runs) == 10
+
+
+def test_repeats_add_the_stochastic_methods_seeds_and_keep_repeat_0(tmp_path):
+    """``repeats = 3``: three cells per case of the stochastic PSO, one of lm and ``before``; repeat 0 has the id
+    (and the records) of the sweep without repeats; the others have their own ids, seeds and results; the report
+    reads repeat 0. ``--repeats`` overrides the file."""
+    plain = load_sweep(sweep_file(tmp_path, STACKED))
+    repeated = load_sweep(sweep_file(tmp_path, STACKED + "repeats = 3\n", "repeated.toml"))
+    assert repeated.repeats == 3
+    tasks = plan_cells(repeated, robot_of(repeated))
+    counts = {m: sum(t.key.method == m for t in tasks) for m in ("before", "lm", "ekf", "pso")}
+    assert counts == {"before": 6, "lm": 6, "ekf": 6, "pso": 18}
+    first = {t.key.cell for t in tasks if t.key.repeat == 0}
+    assert first == {t.key.cell for t in plan_cells(plain, robot_of(plain))}
+    assert len({t.key.cell for t in tasks}) == len(tasks)
+    out = tmp_path / "out"
+    assert main(["sweep", str(tmp_path / "sweep.toml"), "--out", str(out), "--repeats", "3", "--jobs", "1",
+                 "--quiet"]) == 0
+    records = SweepStore(out).tables()["records"]
+    pso = records[records["method"] == "pso"].pivot_table(index=["seed", "noise_mm"], columns="repeat",
+                                                          values="rmse")
+    assert list(pso.columns) == [0, 1, 2] and (pso[1] != pso[0]).all() and (pso[2] != pso[1]).all()
+    assert (records.loc[records["method"] != "pso", "repeat"] == 0).all()
+    report = (out / "report.md").read_text()
+    assert "pso" in report
+    from bench.sweep_report import load_sweep_tables
+
+    tables, _ = load_sweep_tables(out)
+    assert (tables["records"]["repeat"] == 0).all() and len(tables["records"]) == 24
+    with pytest.raises(SweepError, match="repeats"):
+        load_sweep(sweep_file(tmp_path, STACKED + "repeats = 0\n", "zero.toml"))
+
+
 KILLABLE = """
 name = "killable"
 data = ["synthetic"]

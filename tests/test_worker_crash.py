@@ -34,6 +34,21 @@ PLUGIN = textwrap.dedent('''
             if os.environ.get("CALBENCH_TEST_DIES_AT") == f"{generator.initial_seed()}:{stop.rule}":
                 os._exit(3)
             return make("lm").minimize(problem, x0, stop, generator)
+
+    @register("test-dies-stacked", capabilities={"batched"})
+    @dataclasses.dataclass(frozen=True)
+    class DiesStacked:
+        """ekf on stacks, except that it ends its process where a problem's generator is $CALBENCH_TEST_DIES_AT's."""
+
+        def minimize(self, problem, x0, stop, generator):
+            if os.environ.get("CALBENCH_TEST_DIES_AT") == f"{generator.initial_seed()}:{stop.rule}":
+                os._exit(3)
+            return make("ekf").minimize(problem, x0, stop, generator)
+
+        def minimize_stack(self, stack, x0, stop, generators):
+            if any(os.environ.get("CALBENCH_TEST_DIES_AT") == f"{g.initial_seed()}:{stop.rule}" for g in generators):
+                os._exit(3)
+            return make("ekf").minimize_stack(stack, x0, stop, generators)
 ''')
 
 
@@ -154,3 +169,25 @@ def test_a_sweep_cell_that_kills_its_worker_is_recorded_as_failed(plugin_path, t
     dead = records.loc[(DIES, 1)]
     assert dead["status"] == "failed" and "the worker process died running this cell alone" in dead["message"]
     assert (records.drop(index=(DIES, 1))["status"] != "failed").all()
+
+
+def test_a_sweep_stack_that_kills_its_worker_runs_as_its_cells_and_fails_only_the_culprit(plugin_path, tmp_path):
+    """A batched method's stack of three seeds kills its worker, in the pool and alone: its cells then run one by
+    one, and only the cell of seed 1 is recorded as failed; the other two have the records of a sweep without it."""
+    (tmp_path / "sweep.toml").write_text(SWEEP.replace(f'"{DIES}"', '"test-dies-stacked"'))
+    out = tmp_path / "out"
+    done = calbench(plugin_path, "1000003:paper", "sweep", str(tmp_path / "sweep.toml"), "--out", str(out),
+                    "--jobs", "2", "--quiet", "--no-report")
+    assert done.returncode == 0, done.stderr
+    records = SweepStore(out).tables()["records"].set_index(["method", "seed"])
+    dead = records.loc[("test-dies-stacked", 1)]
+    assert dead["status"] == "failed" and "the worker process died running this cell alone" in dead["message"]
+    survivors = records.drop(index=("test-dies-stacked", 1))
+    assert (survivors["status"] != "failed").all() and len(survivors) == len(records) - 1
+    clean = tmp_path / "clean"
+    assert calbench(plugin_path, None, "sweep", str(tmp_path / "sweep.toml"), "--out", str(clean), "--jobs", "1",
+                    "--quiet", "--no-report").returncode == 0
+    theirs = SweepStore(clean).tables()["records"].set_index(["method", "seed"])
+    for seed in (0, 2):
+        assert survivors.loc[("test-dies-stacked", seed), "rmse"] == pytest.approx(
+            theirs.loc[("test-dies-stacked", seed), "rmse"], rel=1e-9)

@@ -133,7 +133,8 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         "# Calibration benchmark report",
         "Built by `bench.report` from the raw records of this folder (`records.csv`, `params.csv`, `traces.csv`, "
         "`residuals.csv`, `cases.csv`, `env.json`); every measured number below is recomputable from them. "
-        "Lengths in mm, angles in degrees, times in seconds of wall time per case.",
+        "Lengths in mm, angles in degrees, times in seconds of the method's CPU time per case (in its own worker "
+        "process, so the worker count does not change them).",
         "## Validation of the run folder",
         validation_section(problems),
         "## Protocol",

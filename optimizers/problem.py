@@ -278,6 +278,15 @@ claim against runs under each rule alone. A two-stage method is never anytime, s
 budget; one whose first stage is shares that stage's run (:func:`optimizers.run.one_first_stage_for_rules`)."""
 
 
+def clock() -> float:
+    """The clock of every seconds the suite records (Table 6's, the traces' ``time_s``, a stack's share): the CPU
+    time of this process (``time.process_time``: all its threads, so ``--threads`` counts), not the wall. A cell's
+    seconds then do not depend on how many worker processes share the cores (``--jobs 4`` on two cores doubles every
+    wall time) nor on what else the machine runs; a method's own worker threads count, its sleeping does not. The
+    time limit (``--timeout``) is on the wall (:func:`optimizers.run.run_one`)."""
+    return time.process_time()
+
+
 class SharedRun:
     """One run of an :data:`ANYTIME` method serving several stop rules, ``rules[0]`` the one ``minimize`` is given
     (set up around the call by :func:`optimizers.run.run_rules`, through :func:`sharing`).
@@ -285,7 +294,7 @@ class SharedRun:
     The first :class:`Progress` the method makes for ``rules[0]`` joins the run (``progress``): it applies every
     rule and lets the method go on until each has stopped it. A rule that stops it while another still runs gets
     its result as it stands then (:attr:`Progress.results`), with the clock and the problem's counters at that
-    moment (``early``: rule index → ``(time.perf_counter(), counts)``). A second Progress, or one made for another
+    moment (``early``: rule index → ``(clock(), counts)``). A second Progress, or one made for another
     rule, spoils the run (``spoiled``): the caller then runs the rules one by one.
     """
 
@@ -365,14 +374,14 @@ class Progress:
         self._ending: dict[int, tuple[str, str]] = {}  # the rules that stopped it at its last record: status, message
         self.results: dict[int, Result] = {}
         self._start_counts = replace(problem.counts)
-        self.started = time.perf_counter()  # the clock of ``times``
+        self.started = clock()  # the clock of ``times``
         if loss0 is None:
             loss0 = float(problem.loss(x0[None])[0])
         self.xs: list[Tensor] = [x0.detach().clone()]
         self.losses: list[float] = [float(loss0)]
         self.criteria: list[float] = [float(loss0)]
         self.costs: list[int] = [self._spent()]
-        self.times: list[float] = [time.perf_counter() - self.started]
+        self.times: list[float] = [clock() - self.started]
         self.status: str | None = None
         self.message = ""
         self.annotate: Callable[[Result], Result] | None = None
@@ -408,7 +417,7 @@ class Progress:
             self.losses.append(self.losses[-1])
         self.criteria.append(self.losses[-1] if criterion is None else float(criterion))
         self.costs.append(self._spent())
-        self.times.append(time.perf_counter() - self.started)
+        self.times.append(clock() - self.started)
         stopping = {}
         for index in self._running:
             reason = self.rules[index].reason(self.criteria, self._own_patience, self.costs[-1])
@@ -421,7 +430,7 @@ class Progress:
             assert self._shared is not None
             for index, (status, message) in stopping.items():
                 self.results[index] = self._result(status, message)
-                self._shared.early[index] = (time.perf_counter(), replace(self.problem.counts))
+                self._shared.early[index] = (clock(), replace(self.problem.counts))
             return False
         self._ending = stopping
         self.finish(*next(iter(stopping.values())))

@@ -32,7 +32,6 @@ import os
 import resource
 import signal
 import threading
-import time
 import traceback
 import warnings
 from collections.abc import Iterator
@@ -42,7 +41,17 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from optimizers.cascade import Cascade
-from optimizers.problem import ANYTIME, EvaluationCounts, Optimizer, Problem, Result, StopRule, sharing, sharing_each
+from optimizers.problem import (
+    ANYTIME,
+    EvaluationCounts,
+    Optimizer,
+    Problem,
+    Result,
+    StopRule,
+    clock,
+    sharing,
+    sharing_each,
+)
 from optimizers.stack import BATCHED, ProblemStack
 from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
 
@@ -77,7 +86,7 @@ class CellLimits:
 class Outcome:
     """What one cell produced. ``result`` is the method's :class:`Result` when it returned one of
     the right shape (also for ``out_of_bounds``), else ``None``; ``counts`` the problem's counters
-    after the run; ``seconds`` the wall time of ``minimize``."""
+    after the run; ``seconds`` the CPU time of ``minimize`` (:func:`optimizers.problem.clock`)."""
 
     status: str
     message: str
@@ -99,11 +108,11 @@ def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
     """Runs ``optimizer`` on an isolated copy of ``problem`` from its ``x0`` with a generator
     seeded by ``seed``; never raises, except :class:`RunInterrupted`."""
     isolated = problem.fresh()
-    start = time.perf_counter()
+    start = clock()
     ended, result = _minimize(optimizer, isolated, isolated.x0, stop, seeded_generator(seed), limits, start)
     if ended is not None:
         return ended
-    return _checked(result, problem, stop, time.perf_counter() - start, isolated.counts)
+    return _checked(result, problem, stop, clock() - start, isolated.counts)
 
 
 def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
@@ -141,8 +150,9 @@ def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRu
     the stack for every rule's share of the budget, then each problem's second stage from where its share stopped
     (as :func:`one_first_stage_for_rules` does for one problem).
 
-    The seconds of a stacked run are the stack's wall time up to the moment a rule stopped the problem, divided by
-    the number of problems (each problem's share of a run they made together); a second stage adds its own.
+    The seconds of a stacked run are the stack's CPU time (:func:`optimizers.problem.clock`) up to the moment a
+    rule stopped the problem, divided by the number of problems (each problem's share of a run they made together);
+    a second stage adds its own.
     ``limits.timeout`` applies to the stack times its size. Where the stack call raises, runs out of time or
     returns something other than one result per problem, or a problem's run could not serve its rules (another
     Progress, none, a result other than its Progress's, a first stage that drew from the generator), the problems
@@ -182,7 +192,7 @@ def _stacked_run(optimizer: Optimizer, problems: list[Problem], stops: tuple[Sto
     stack = ProblemStack.of(isolated, model)
     stacked = replace(limits, timeout=None if limits.timeout is None else limits.timeout * len(problems))
     with sharing_each(stack.problems, stops) as shared:
-        start = time.perf_counter()
+        start = clock()
         ended, results = _minimize(_StackCall(optimizer, stack, generators), isolated[0], stack.x0, stops[0],
                                    generators[0], stacked, start)
     if ended is not None or not isinstance(results, list) or len(results) != len(problems):
@@ -293,7 +303,7 @@ def _second_stages(optimizer: Cascade, problem: Problem, stops: tuple[StopRule, 
             continue
         isolated = replace(problem.fresh(), counts=replace(first.counts))
         second_generator = torch.Generator().set_state(untouched)
-        start = time.perf_counter() - first.seconds  # the clock of a run whose first stage just ended
+        start = clock() - first.seconds  # the clock of a run whose first stage just ended
         ended, second = _minimize(optimizer.second, isolated, first.result.x, second_rule, second_generator, limits,
                                   start)
         if ended is not None:
@@ -302,10 +312,10 @@ def _second_stages(optimizer: Cascade, problem: Problem, stops: tuple[StopRule, 
         try:
             joined: object = optimizer.join(first.result, second)  # type: ignore[arg-type]  # checked below
         except Exception as err:  # noqa: BLE001 - a second stage's malformed result, as the cascade would raise
-            outcomes.append(Outcome(FAILED, _describe_failure(err, limits), time.perf_counter() - start,
+            outcomes.append(Outcome(FAILED, _describe_failure(err, limits), clock() - start,
                                     isolated.counts))
             continue
-        outcomes.append(_checked(joined, problem, stop, time.perf_counter() - start, isolated.counts))
+        outcomes.append(_checked(joined, problem, stop, clock() - start, isolated.counts))
     return outcomes
 
 
@@ -325,9 +335,9 @@ def _shared_run(optimizer: Optimizer, isolated: Problem, stops: tuple[StopRule, 
     """One run of ``optimizer`` on ``isolated`` from its ``x0`` for every rule of ``stops``
     (:func:`one_run_for_rules`); ``None`` where it could not serve them all."""
     with sharing(stops) as shared:
-        start = time.perf_counter()
+        start = clock()
         ended, result = _minimize(optimizer, isolated, isolated.x0, stops[0], generator, limits, start)
-        seconds = time.perf_counter() - start
+        seconds = clock() - start
     progress = shared.progress
     if shared.spoiled or progress is None or (ended is None and result is not progress.results.get(0)):
         return None
@@ -349,7 +359,7 @@ def _minimize(optimizer: Optimizer | _StackCall, isolated: Problem, x0: torch.Te
     """``minimize`` on ``isolated`` from ``x0`` within ``limits`` (the time limit counted from ``start``):
     ``(None, what it returned)``, or the outcome of a raise or a timeout (its seconds from ``start``) and
     ``None``."""
-    timeout = None if limits.timeout is None else limits.timeout - (time.perf_counter() - start)
+    timeout = None if limits.timeout is None else limits.timeout - (clock() - start)
     try:
         if timeout is not None and timeout <= 0:  # a second stage whose first used up the time
             raise CellTimeout
@@ -359,9 +369,9 @@ def _minimize(optimizer: Optimizer | _StackCall, isolated: Problem, x0: torch.Te
         raise
     except CellTimeout:
         return Outcome(TIMEOUT, f"stopped after the cell time limit of {limits.timeout:g} s (--timeout)",
-                       time.perf_counter() - start, isolated.counts), None
+                       clock() - start, isolated.counts), None
     except BaseException as err:  # noqa: BLE001 - a plug-in's SystemExit or KeyboardInterrupt is its failure
-        return Outcome(FAILED, _describe_failure(err, limits), time.perf_counter() - start, isolated.counts), None
+        return Outcome(FAILED, _describe_failure(err, limits), clock() - start, isolated.counts), None
 
 
 def _checked(result: object, problem: Problem, stop: StopRule, seconds: float, counts: EvaluationCounts) -> Outcome:

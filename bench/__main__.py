@@ -1,3 +1,3 @@
-from bench.cli import console
+from bench.cli.main import console
 
 console()

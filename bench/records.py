@@ -14,19 +14,22 @@ hand-written list. Lengths in mm, angles in degrees, times in seconds.
   training loss (mm²), its validation RMSE (mm) and the cascade stage.
 * :class:`ResidualRecord` → ``residuals.csv``: the validation residuals per method × case × sample.
 * :class:`CaseRecord` → ``cases.csv``: which data rows train and validate each case.
-* :class:`OptimumRecord` → ``optimum.csv``: the reference optimum of each case (:mod:`bench.optimum`).
+* :class:`OptimumRecord` → ``optimum.csv``: the reference optimum of each case
+  (:mod:`bench.experiment.reference_optimum`).
 * :class:`IdentifyRecord` → ``identify.csv``: per case, at its start and at its reference optimum,
   each parameter's role (base, combination, unidentifiable), standard deviation and strongest
-  correlation, with the rank and observability (:mod:`bench.identify`).
+  correlation, with the rank and observability (:mod:`bench.experiment.identify`).
 
 A :class:`Cell` is everything one method (or the baseline) wrote for one case; it is the
-unit that a run checkpoints, resumes and assembles (:mod:`bench.rundir`).
+unit that a run checkpoints, resumes and assembles (:mod:`bench.storage.run_folder`).
 """
 
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -110,7 +113,7 @@ class ResidualRecord:
 
 @dataclass(frozen=True)
 class OptimumRecord:
-    """The reference optimum of a case (:mod:`bench.optimum`): training objective ``loss`` (mm²)
+    """The reference optimum of a case (:mod:`bench.experiment.reference_optimum`): training objective ``loss`` (mm²)
     and RMSE, the validation RMSE of that solution, how many starts, which won, the seconds, and
     the point (one column per parameter, display units; the ``optimum`` rows of identify.csv are
     computed there)."""
@@ -131,7 +134,7 @@ class OptimumRecord:
 
 @dataclass(frozen=True)
 class IdentifyRecord:
-    """The identifiability of a case's training set for one parameter (:mod:`bench.identify`), at
+    """The identifiability of a case's training set for one parameter (:mod:`bench.experiment.identify`), at
     ``point`` ``"start"`` (nominal DH, pre-fitted port; ``std`` per mm of noise) or ``"optimum"``
     (the reference optimum; ``std`` with the noise σ̂ of its residuals). ``role`` is one of
     :data:`kinematics.identifiability.ROLES`; ``combination`` what a base parameter stands for;
@@ -275,6 +278,19 @@ def cell_key(record: MethodRecord) -> CellKey:
     return record.case, record.method, record.stop_rule, record.repeat
 
 
+def read_raw(path: Path, keys: tuple[str, ...], dtype: dict | None = None) -> pd.DataFrame:
+    """A raw CSV file as written, or what is left of it: a last line cut short (a file cut by a
+    kill or a full disk) is dropped, and so are rows without their ``keys``. A complete file
+    (validated against ``run.json`` by :func:`bench.storage.run_folder.validate_run`) reads unchanged."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        data = data[: data.rfind(b"\n") + 1]
+    if not data:
+        raise ValueError(f"{path}: empty")
+    frame = pd.read_csv(io.BytesIO(data), dtype=dtype)
+    return frame.dropna(subset=[k for k in keys if k in frame.columns]).reset_index(drop=True)
+
+
 def first_repeat(frame: pd.DataFrame) -> pd.DataFrame:
     """The rows of a raw table of repeat 0 (every row of a folder written before ``--repeats``, which has no
     ``repeat`` column): what the tables, figures and tests of a report read. The other repeats of a stochastic
@@ -285,6 +301,6 @@ def first_repeat(frame: pd.DataFrame) -> pd.DataFrame:
 __all__ = [
     "BEFORE", "FAILED", "REFERENCE", "RECORD_STATUSES", "REPORTED_STATUSES", "MethodRecord", "ParamsRecord",
     "TraceRecord", "ResidualRecord", "CaseRecord", "IdentifyRecord", "Cell", "RECORD_KINDS", "cell_rows", "columns",
-    "frame_of", "frames", "CellKey", "cell_key", "first_repeat",
+    "frame_of", "frames", "CellKey", "cell_key", "first_repeat", "read_raw",
     "failed_record", "is_reported", "reported_mask",
 ]

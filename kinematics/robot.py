@@ -10,7 +10,7 @@ Parameter vector (DESIGN.md, paper eq. 7): ``δa1..δan, δd1..δdn, δα1..δα
 position ``PEx, PEy, PEz`` in the base frame. Lengths in mm, angles in radians.
 
 The module imports without torch (the methods that make tensors import it), so that a report built where torch
-is not loaded (a figure worker, :mod:`bench.processes`) reads the names, kinds and bounds of the parameters.
+is not loaded (a figure worker, :mod:`bench.experiment.processes`) reads the names, kinds and bounds of the parameters.
 """
 
 from __future__ import annotations
@@ -227,35 +227,6 @@ UR5 = DHTable.from_degrees(
 """Universal Robots' published DH table of the UR5: joint axes 2, 3 and 4 are parallel (α2 = α3 = 0)."""
 
 PRESETS = {"irb120": IRB120, "abbirb120": IRB120, "ur5": UR5}
-URDF_PRESETS = {"arm7": Path(__file__).with_name("robots") / "arm7.urdf"}
-"""Robots shipped as URDF files: ``arm7``, a 7-joint arm after the KUKA LBR iiwa 7 R800."""
-
-
-def _preset_key(spec: str) -> str:
-    return spec.lower().replace(" ", "").replace("-", "")
-
-
-def is_preset(spec: str) -> bool:
-    """Whether ``spec`` names a preset (``"IRB 120"``, ``"ur5"``, ``"arm7"``, …) rather than a file."""
-    return _preset_key(spec) in PRESETS or _preset_key(spec) in URDF_PRESETS
-
-
-def robot_from_spec(spec: str):
-    """A preset (``"irb120"``, ``"ur5"``, the URDF ``"arm7"``), a URDF file (``.urdf``: its serial chain with
-    the joint origins as the parameters, :func:`kinematics.chain.urdf_chain`) or a robot TOML file
-    (:meth:`DHTable.from_toml`)."""
-    preset = PRESETS.get(_preset_key(spec))
-    if preset is not None:
-        return preset
-    spec = str(URDF_PRESETS.get(_preset_key(spec), spec))
-    if spec.lower().endswith(".urdf"):
-        from kinematics.chain import urdf_chain
-        from kinematics.urdf import read_urdf
-
-        return urdf_chain(read_urdf(spec))
-    return DHTable.from_toml(spec)
-
-
 @dataclass(frozen=True)
 class ParameterLayout:
     """Names, kinds and default bounds of the identified parameter vector.

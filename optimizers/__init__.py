@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from kinematics._distribution import check_distribution
 from kinematics.exports import lazy_exports
 
 if TYPE_CHECKING:
@@ -61,4 +62,5 @@ __all__ = [
 """The same names as :data:`_WHERE`, spelled out for static tools (a test checks that they agree)."""
 
 
+check_distribution('optimizers')  # kinematics._distribution: a PyPI project of this name would clash
 __getattr__, __dir__ = lazy_exports(__name__, _WHERE, globals(), __all__)

@@ -2,7 +2,7 @@
 
 Torch-free, so that the tables and figures (:mod:`bench.records`) read them without importing torch: a figure
 worker of ``calbench table`` is forked from a fork server that imports only what drawing needs
-(:data:`bench.processes.PRELOAD`). :mod:`optimizers.problem` and :mod:`optimizers.run` re-export them."""
+(:data:`bench.experiment.processes.PRELOAD`). :mod:`optimizers.problem` and :mod:`optimizers.run` re-export them."""
 
 CONVERGED = "converged"  # the objective fell by less than tol
 MAX_ITER = "max_iter"  # the iteration budget ran out

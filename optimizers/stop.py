@@ -1,7 +1,7 @@
 """When a method stops: :class:`StopRule`, a protocol choice the same for every method.
 
 Torch-free, as :mod:`optimizers.status` is, so that a report built where torch is not loaded (a figure worker,
-:mod:`bench.processes`) words the rules; :mod:`optimizers.problem` re-exports it."""
+:mod:`bench.experiment.processes`) words the rules; :mod:`optimizers.problem` re-exports it."""
 
 from __future__ import annotations
 

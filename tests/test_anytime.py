@@ -6,9 +6,9 @@ import time
 import pytest
 import torch
 
-from bench.data import synthetic_dataset
-from bench.harness import Protocol, case_cells, make_cases, method_cell
-from bench.rundir import CellStore
+from bench.data.datasets import synthetic_dataset
+from bench.experiment.harness import Protocol, case_cells, make_cases, method_cell
+from bench.storage.run_folder import CellStore
 from optimizers import Progress, StopRule, register
 from optimizers.run import CellLimits, one_run_for_rules, run_one, run_rules
 from optimizers.testing import ConformanceChecks, outcome_differences, synthetic_problem

@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy.interpolate import BSpline, make_interp_spline
 
-from bench.tuning import score
+from bench.experiment.tuning import score
 from optimizers import Problem, StopRule, lookup, make
 from optimizers.methods import bipso
 from optimizers.methods.bspline import (
@@ -242,7 +242,7 @@ def test_tight_bounds_collapse_dimensions_without_failing():
 
 def test_reset_velocities_beat_slot_wise_velocities():
     """The docstring's claim: keeping the pre-sort velocities per slot (``keep_velocity``) is
-    worse, on the synthetic tuning set (``bench.tuning``, training RMSE)."""
+    worse, on the synthetic tuning set (``bench.experiment.tuning``, training RMSE)."""
     assert score("bipso", "train") < 0.95 * score("bipso:keep_velocity=true", "train")
 
 

@@ -14,8 +14,8 @@ import pytest
 import scipy.optimize
 import torch
 
-from bench.data import load_table
-from bench.harness import Protocol, make_cases, setup_case
+from bench.data.datasets import load_table
+from bench.experiment.harness import Protocol, make_cases, setup_case
 from optimizers import make
 from optimizers.bounded import (
     bounded_step,

@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from bench.cli import main
-from bench.data import synthetic_dataset
+from bench.cli.main import main
+from bench.data.datasets import synthetic_dataset
 from kinematics import IRB120, CableModel, DHTable, PoseSet, positions
 
 

@@ -1,10 +1,10 @@
-"""The C reference of the cable kernel (bench.ceiling): the same formulation, the same numbers."""
+"""The C reference of the cable kernel (bench.performance.ceiling): the same formulation, the same numbers."""
 
 import pytest
 import torch
 
-from bench.ceiling import compiler, reference_kernel
-from bench.throughput import measure_throughput
+from bench.performance.ceiling import compiler, reference_kernel
+from bench.performance.throughput import measure_throughput
 from kinematics import IRB120, CableModel, PoseSet
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth
 

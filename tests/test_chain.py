@@ -12,8 +12,8 @@ import torch
 from pk_float64 import pk_float64_chain, pk_frames
 from scipy.spatial.transform import Rotation
 
-from bench.calibrate import calibrate
-from bench.scenarios import lookup
+from bench.data.scenarios import lookup
+from bench.tasks.calibrate import calibrate
 from kinematics.chain import (
     Chain,
     Step,
@@ -25,7 +25,8 @@ from kinematics.chain import (
     urdf_chain,
 )
 from kinematics.fk import PoseSet, flange_jacobian, point_jacobian, positions
-from kinematics.robot import IRB120, UR5, DHTable, ParameterLayout, robot_from_spec
+from kinematics.loaders import robot_from_spec
+from kinematics.robot import IRB120, UR5, DHTable, ParameterLayout
 from kinematics.urdf import read_urdf, write_urdf
 from optimizers import StopRule
 

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cli import main
+from bench.cli.main import main
 
 
 def test_run_writes_the_run_folder(tmp_path, capsys):
@@ -94,7 +94,7 @@ def test_jobs_auto_takes_the_cores_where_the_workers_fork_from_calbench(tmp_path
     import the harness themselves); a number as given. The run's env.json records the count it ran with."""
     code = textwrap.dedent("""
         import os, threading
-        from bench.cli import _resolved_jobs
+        from bench.cli.main import _resolved_jobs
         cores = len(os.sched_getaffinity(0))
         print(_resolved_jobs("auto", 1) == cores, _resolved_jobs("auto", 2) == max(1, cores // 2),
               _resolved_jobs(3, 1) == 3)
@@ -116,7 +116,7 @@ def test_jobs_auto_takes_the_cores_where_the_workers_fork_from_calbench(tmp_path
 def test_a_run_reads_no_checkpoint_back_that_it_computed(tmp_path, monkeypatch):
     """The cells a run computes (here or in its workers) go into the raw files as they are: a fresh run never
     reads a checkpoint back (a resumed one reads those of the cells it did not compute)."""
-    from bench.rundir import CellStore
+    from bench.storage.run_folder import CellStore
 
     def refuse(*args):
         raise AssertionError("a checkpoint was read back")
@@ -142,7 +142,7 @@ def _robotcali_like(tmp_path, transform=None, name="data.csv"):
     """A small RobotCali-style CSV of the synthetic set (degrees, mm), optionally transformed."""
     import numpy as np
 
-    from bench.data import synthetic_dataset
+    from bench.data.datasets import synthetic_dataset
 
     data = synthetic_dataset(rows=200)
     frame = pd.DataFrame(np.degrees(data.q.numpy()), columns=[f"q{i + 1}" for i in range(6)])
@@ -202,7 +202,7 @@ def test_the_override_flags_read_what_the_user_means(transform, flag, tmp_path):
 
 
 def test_run_with_repeats_writes_a_repeat_column_and_a_folder_that_validates(tmp_path):
-    from bench.rundir import validate_run
+    from bench.storage.run_folder import validate_run
 
     out = tmp_path / "run"
     assert main(["run", "--methods", "lm,pso", "--cases", "2", "--repeats", "2", "--out", str(out), "--quiet"]) == 0

@@ -7,8 +7,15 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.comparison import best_known, rank_agreement, rankings, second_stages, verdicts, with_objective_ratio
-from bench.harness import stage2_gain
+from bench.experiment.harness import stage2_gain
+from bench.reporting.stop_rule_robustness import (
+    best_known,
+    rank_agreement,
+    rankings,
+    second_stages,
+    verdicts,
+    with_objective_ratio,
+)
 from optimizers import StopRule, make
 from optimizers.testing import synthetic_problem
 

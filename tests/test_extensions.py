@@ -1,4 +1,4 @@
-"""Measurement-model extensions (kinematics.extensions) and calbench diagnose (bench.diagnose).
+"""Measurement-model extensions (kinematics.extensions) and calbench diagnose (bench.tasks.diagnose).
 
 Each extension recovers its own planted effect on noise-free synthetic data, and leaves the
 plain model's fit unchanged when the effect is absent; diagnose finds a planted per-session
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from bench.cli import main
-from bench.data import Dataset, detect_sessions, load_dataset
-from bench.diagnose import diagnose, fit
-from bench.models import case_models
+from bench.cli.main import main
+from bench.data.datasets import Dataset, detect_sessions, load_dataset
+from bench.experiment.case_models import case_models
+from bench.tasks.diagnose import diagnose, fit
 from kinematics import IRB120, DHTable, PoseSet
 from kinematics.extensions import ExtendedCableModel, RowContext, parse_model
 from kinematics.fk import CandidateTerms, point_kernel
@@ -214,7 +214,7 @@ def test_session_detection_needs_runs():
 def test_session_offsets_cut_the_robotcali_new_holdout_error(robotcali_new):
     """The model-adequacy issue's bar: on RobotCali-new, calibrate with the per-session encoder zero
     (diagnose's choice for the paper's experiment) predicts the same hold-out rows at least 40 % better."""
-    from bench.calibrate import calibrate
+    from bench.tasks.calibrate import calibrate
     from optimizers import StopRule
 
     data = load_dataset(str(robotcali_new))

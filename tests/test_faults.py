@@ -14,8 +14,8 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.cli import main
-from bench.rundir import RunFolder, validate_run
+from bench.cli.main import main
+from bench.storage.run_folder import RunFolder, validate_run
 from optimizers import Progress, register
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,7 +54,7 @@ def complete_run(tmp_path_factory) -> Path:
 
 KILL_AT_WRITE = textwrap.dedent('''
     import os, signal, sys
-    import bench.rundir as rundir
+    import bench.storage.run_folder as rundir
     kill_at, calls = int(sys.argv[1]), [0]
     write, exchange = rundir.write_atomically, rundir._exchange
     def write_then_die(path, data, **options):
@@ -69,7 +69,7 @@ KILL_AT_WRITE = textwrap.dedent('''
             os.kill(os.getpid(), signal.SIGKILL)
         return exchange(a, b)
     rundir.write_atomically, rundir._exchange = write_then_die, die_before_exchange
-    from bench.cli import main
+    from bench.cli.main import main
     sys.exit(main(sys.argv[2:]))
 ''')
 
@@ -115,7 +115,8 @@ def test_sigint_then_resume_gives_the_records_of_an_uninterrupted_run(complete_r
 
 
 def test_a_resume_computes_again_the_checkpoints_a_machine_crash_garbled(complete_run, tmp_path, monkeypatch, capsys):
-    """Checkpoints are not forced to the disk (bench.rundir.CellStore), so a crash of the machine may leave one cut
+    """Checkpoints are not forced to the disk (bench.storage.run_folder.CellStore), so a crash of the machine may
+    leave one cut
     or empty. A resume finds them, says so, computes those cells again and ends with the records of an
     uninterrupted run."""
     out = tmp_path / "run"
@@ -183,7 +184,7 @@ def test_stopping_a_two_job_run_ends_its_workers(tmp_path, how):
     workers = _descendants(process.pid)
     assert len(workers) >= 2, "the run should have started two workers"
     forked = [w for w in workers if _command_line(w) == _command_line(process.pid)]  # not exec'd: a fork of calbench
-    assert len(forked) >= 2, "the CLI forks its --jobs workers from itself (bench.processes.cell_context)"
+    assert len(forked) >= 2, "the CLI forks its --jobs workers from itself (bench.experiment.processes.cell_context)"
     process.send_signal(how)
     process.communicate(timeout=60)
     deadline = time.monotonic() + 20
@@ -426,7 +427,7 @@ def test_a_swarm_too_large_for_memory_fails_its_cell_not_the_machine(tmp_path):
 
 
 def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monkeypatch, capsys):
-    import bench.rundir as rundir
+    import bench.storage.run_folder as rundir
 
     write, calls = rundir.write_atomically, []
 
@@ -457,7 +458,7 @@ def test_the_run_folder_keeps_finished_cells_when_the_disk_fails(tmp_path, monke
 PEAK_MEMORY = textwrap.dedent('''
     import re, sys
     from pathlib import Path
-    from bench.cli import main
+    from bench.cli.main import main
     code = main(sys.argv[1:])
     print("peak_rss_kib", re.search(r"VmHWM:\\s*(\\d+) kB", Path("/proc/self/status").read_text()).group(1))
     sys.exit(code)

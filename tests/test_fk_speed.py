@@ -13,7 +13,7 @@ import warnings
 import pytest
 import torch
 
-from bench.throughput import measure_throughput
+from bench.performance.throughput import measure_throughput
 from kinematics import IRB120, CableModel, PoseSet, batched_jacobian, positions
 from kinematics.measurement import CABLE_RESIDUALS
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
@@ -120,9 +120,9 @@ def test_throughput_times_each_parameterisation_on_its_own_kernel(parameterisati
 def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, kernel):
     """The speed issue's two sizes on one thread: the default kernel path (compiled where the batch is worth it)
     and eager torch
-    (timed), and the C reference of the same formulation (bench.ceiling, timed by ``calbench throughput``),
+    (timed), and the C reference of the same formulation (bench.performance.ceiling, timed by ``calbench throughput``),
     which must agree."""
-    from bench.ceiling import reference_kernel
+    from bench.performance.ceiling import reference_kernel
 
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(7)
@@ -141,9 +141,10 @@ def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, k
 
 
 def test_the_throughput_command_offers_every_kernel_path():
-    """``calbench throughput --kernel`` lists :data:`bench.throughput.KERNELS` (the parser does not import torch)."""
-    from bench.cli import build_parser
-    from bench.throughput import KERNELS
+    """``calbench throughput --kernel`` lists :data:`bench.performance.throughput.KERNELS` (the parser does not
+    import torch)."""
+    from bench.cli.main import build_parser
+    from bench.performance.throughput import KERNELS
 
     action = next(a for a in build_parser()._subparsers._group_actions[0].choices["throughput"]._actions
                   if a.dest == "kernel")

@@ -7,10 +7,10 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.data import load_table, synthetic_dataset
-from bench.harness import Protocol, make_cases, method_cell, run_experiment, setup_case
+from bench.data.datasets import load_table, synthetic_dataset
+from bench.experiment.harness import Protocol, make_cases, method_cell, run_experiment, setup_case
 from bench.records import frames
-from bench.rundir import write_raw
+from bench.storage.run_folder import write_raw
 from optimizers import StopRule, register
 
 
@@ -140,7 +140,7 @@ def test_the_raw_files_of_the_cells_computed_are_those_of_their_checkpoints(tmp_
     """A run's commit takes the cells computed in its process as they are and reads only a resumed run's cells
     back from their checkpoints: both give the raw files byte for byte (JSON keeps every double), so a resumed
     run's files are an uninterrupted one's."""
-    from bench.rundir import CellStore
+    from bench.storage.run_folder import CellStore
 
     store = CellStore(tmp_path / "cells")
     store.directory.mkdir()
@@ -159,17 +159,17 @@ def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
     """With jobs, each run is a task (the before cell, a method under one rule, an anytime method under every
     rule at once, a stacked method on every case at once, first), handed out case by case so that the last ones are
     short; the cells come back in the records' order, as with one job."""
-    import bench.processes
+    import bench.experiment.processes
 
     handed_out = []
-    real = bench.processes.run_pooled
+    real = bench.experiment.processes.run_pooled
 
     def spy(function, tasks, *args, **kwargs):
         handed_out.extend((tuple(case for case, _ in task.instances), task.method,
                            tuple(stop.rule for stop in task.rules)) for task in tasks)
         return real(function, tasks, *args, **kwargs)
 
-    monkeypatch.setattr(bench.processes, "run_pooled", spy)
+    monkeypatch.setattr(bench.experiment.processes, "run_pooled", spy)
     protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(),))
     cells = run_experiment(synthetic_dataset(), ["lm", "test-nan", "ekf"], protocol, jobs=2)
     assert handed_out == [((0, 1), "ekf", ("paper", "relative"))] + [((case,), method, rules) for case in (0, 1)
@@ -204,7 +204,7 @@ def test_repeats_run_each_stochastic_method_under_seeds_of_their_own():
     """``--repeats 3``: a stochastic method gets three cells per case (repeat 0 is the run without repeats, the
     others another seed each), a deterministic one a single cell; a stacked stochastic method (EKF-ICMA-ES, its
     EKF stage stacked) stacks the cases and repeats together."""
-    from bench.harness import case_seed
+    from bench.experiment.harness import case_seed
 
     dataset = synthetic_dataset()
     methods = ["lm", "pso", "ekf-icmaes"]

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from bench.data import load_dataset
+from bench.data.datasets import load_dataset
 from kinematics import CableModel, DHTable, ParameterLayout, PoseSet
 from kinematics.identifiability import BASE, COMBINED, DEPENDENT, UNIDENTIFIABLE, analyse, model_identifiability
 from kinematics.simulate import random_joint_angles
@@ -118,8 +118,8 @@ def test_identify_records_are_recomputable_from_the_run_folder(tmp_path):
     """identify.csv's optimum rows follow from optimum.csv's point and cases.csv's training rows."""
     import pandas as pd
 
-    from bench.cli import main
-    from bench.data import synthetic_dataset
+    from bench.cli.main import main
+    from bench.data.datasets import synthetic_dataset
 
     out = tmp_path / "run"
     assert main(["run", "--methods", "lm", "--cases", "2", "--out", str(out), "--quiet"]) == 0

@@ -10,8 +10,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bench.data import load_table
-from bench.harness import Protocol, case_seed, make_cases, setup_case
+from bench.data.datasets import load_table
+from bench.experiment.harness import Protocol, case_seed, make_cases, setup_case
 from optimizers import make, paper_methods
 
 

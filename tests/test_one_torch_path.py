@@ -9,9 +9,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("kinematics", "optimizers", "bench")
 
-SYSTEM_CALLS = {"bench/rundir.py": {"renameat2"}, "bench/processes.py": {"prctl"}}
+SYSTEM_CALLS = {"bench/storage/run_folder.py": {"renameat2"}, "bench/experiment/processes.py": {"prctl"}}
 """The modules that may load a C library through ctypes, and the libc functions they may call: system calls."""
-MEASURING_STICK = "bench/ceiling.py"
+MEASURING_STICK = "bench/performance/ceiling.py"
 """The one C source the package holds: ``calbench throughput``'s ceiling, which no result runs through."""
 
 TWO_IMPLEMENTATIONS = re.compile(r"bit for bit|bit-for-bit|\bin c\b|the c (step|path|posterior|kernel)|native|"

@@ -1,4 +1,4 @@
-"""The peers comparison: ours against library solvers on the same cases (bench/peers.py)."""
+"""The peers comparison: ours against library solvers on the same cases (bench/performance/peers.py)."""
 
 import dataclasses
 import logging
@@ -8,9 +8,9 @@ import sys
 import pandas as pd
 import pytest
 
-from bench.data import synthetic_dataset
-from bench.harness import Protocol
-from bench.peers import PEERS, SKIPPED, peers_table, run_peers, write_peers
+from bench.data.datasets import synthetic_dataset
+from bench.experiment.harness import Protocol
+from bench.performance.peers import PEERS, SKIPPED, peers_table, run_peers, write_peers
 from optimizers import StopRule, make
 
 # 2 cases of the paper's 120 samples, 20 iterations: every pair in a few seconds.

@@ -6,7 +6,7 @@ import textwrap
 import pytest
 
 import optimizers.registry as registry
-from bench.cli import main
+from bench.cli.main import main
 from optimizers import make, spec_name
 
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from bench.cli import main
-from bench.data import DataError, Simulator, load_table
+from bench.cli.main import main
+from bench.data.datasets import DataError, Simulator, load_table
 from kinematics import IRB120
 from kinematics.chain import chain_pose_jacobian, dh_chain
 from kinematics.fk import PoseSet
@@ -125,8 +125,8 @@ def test_a_quaternion_that_is_not_unit_is_refused_with_its_row(tmp_path):
 def test_the_orientations_make_the_pose_model_more_accurate_than_positions_alone():
     """On the same 6-DoF data (irb120-pose), LM with the pose model ends closer to the true arm than with the
     positions only: the orientation rows fix the wrist parameters the reflector's positions leave loose."""
-    from bench.harness import Protocol, make_cases, method_cell
-    from bench.scenarios import lookup
+    from bench.data.scenarios import lookup
+    from bench.experiment.harness import Protocol, make_cases, method_cell
 
     dataset = lookup("irb120-pose").dataset(seed=0)
     errors = {}

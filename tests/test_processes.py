@@ -1,4 +1,4 @@
-"""The worker processes' start method and their pool (:mod:`bench.processes`)."""
+"""The worker processes' start method and their pool (:mod:`bench.experiment.processes`)."""
 
 import multiprocessing
 import os
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.processes import PRELOAD, QUIET_LIBRARIES, run_pooled, worker_context
+from bench.experiment.processes import PRELOAD, QUIET_LIBRARIES, run_pooled, worker_context
 
 
 def imported_before_the_task() -> list[str]:
@@ -38,8 +38,9 @@ def test_the_fork_server_imports_no_torch():
 def test_the_cells_start_without_the_reports_imports():
     """What ``calbench table`` imports before its first cell (the harness, the run folder, the workers) leaves out
     the report's modules: scipy.stats alone is 0.5 s of the main process's start, which every cell waits for."""
-    left_out = ("scipy.stats", "scipy.spatial", "bench.tables", "bench.report", "matplotlib")
-    check = (f"import sys, bench.cli, bench.harness, bench.rundir, bench.processes; "
+    left_out = ("scipy.stats", "scipy.spatial", "bench.reporting.tables", "bench.reporting.report", "matplotlib")
+    check = (f"import sys, bench.cli.main, bench.experiment.harness, bench.storage.run_folder, "
+             f"bench.experiment.processes; "
              f"print([m for m in {left_out} if m in sys.modules])")
     assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "[]"
 
@@ -76,10 +77,11 @@ def test_a_task_that_kills_its_worker_goes_to_on_crash_and_the_others_complete(t
 
 SINGLE_THREADED_CHECK = """
 import threading
-from bench.processes import keep_single_threaded
+from bench.experiment.processes import keep_single_threaded
 keep_single_threaded()
-import bench.harness, bench.report, pandas, pyarrow.parquet  # what the CLI has imported when the cells start
-from bench.processes import cell_context, single_threaded
+# what the CLI has imported when the cells start
+import bench.experiment.harness, bench.reporting.report, pandas, pyarrow.parquet
+from bench.experiment.processes import cell_context, single_threaded
 print(single_threaded(), cell_context().get_start_method())
 event = threading.Event()
 threading.Thread(target=event.wait).start()
@@ -104,7 +106,7 @@ def test_cell_workers_are_forked_only_from_a_single_threaded_process():
 
 ENDING_THREAD_CHECK = """
 import _thread, time
-from bench.processes import SETTLE_SECONDS, single_threaded
+from bench.experiment.processes import SETTLE_SECONDS, single_threaded
 _thread.start_new_thread(time.sleep, (SETTLE_SECONDS / 3,))  # a thread Python does not count, ending soon
 time.sleep(0.005)
 print(single_threaded())
@@ -128,7 +130,7 @@ def test_a_pool_that_breaks_between_two_outcomes_loses_and_repeats_no_task(monke
     """A worker may die after one outcome came back and before the next task is handed out: the pool's
     ``submit`` then raises. That task never ran; it goes on in a new pool with the others not started, and each
     task's outcome is heard once."""
-    import bench.processes as processes
+    import bench.experiment.processes as processes
 
     submitted: list[int] = []
 

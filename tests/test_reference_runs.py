@@ -7,8 +7,8 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.report import build_report
-from bench.rundir import validate_run
+from bench.reporting.report import build_report
+from bench.storage.run_folder import validate_run
 
 REFERENCE = Path(__file__).resolve().parents[1] / "results" / "reference"
 RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", "optimum.csv", "identify.csv",
@@ -35,8 +35,8 @@ def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
     report.md from the raw files."""
     import json
 
-    from bench.scenarios import BUILT_INS
-    from bench.suite import build_suite_report
+    from bench.data.scenarios import BUILT_INS
+    from bench.sweeps.suite import build_suite_report
 
     committed = REFERENCE / "suite"
     manifest = json.loads((committed / "suite.json").read_text())
@@ -78,8 +78,8 @@ def test_robotcali_new_lm_stops_within_one_percent_of_the_best_known_optimum():
     1.01 times the best known inside the box, and the reference optimum is no worse than scipy trf."""
     from scipy.optimize import least_squares
 
-    from bench.data import load_table
-    from bench.harness import Protocol, make_cases, setup_case
+    from bench.data.datasets import load_table
+    from bench.experiment.harness import Protocol, make_cases, setup_case
 
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")
@@ -122,8 +122,8 @@ def test_robotcali_new_conclusions_hold_on_this_machine(robotcali_new):
     method's median is within :data:`STOCHASTIC_MEDIAN_RTOL`, and a method whose committed median is more than
     twice that apart from another's keeps its side of it. Records are robust to rounding, not bit-exact: this
     passes on a CPU other than the one that wrote them."""
-    from bench.data import load_table
-    from bench.harness import Protocol, run_experiment
+    from bench.data.datasets import load_table
+    from bench.experiment.harness import Protocol, run_experiment
 
     committed = pd.read_csv(REFERENCE / "robotcali-new" / "records.csv")
     committed = committed[committed["stop_rule"] == "paper"].set_index(["method", "case"])["rmse"]

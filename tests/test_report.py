@@ -12,8 +12,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import figures, paper, tables
-from bench.report import build_report, report_markdown
+from bench.reporting import figures, tables
+from bench.reporting import published as paper
+from bench.reporting.report import build_report, report_markdown
 
 FIXTURE = Path(__file__).parent / "fixtures" / "run_small"
 OUTPUTS = [f"{name}.{ext}" for name in ("table5", "table6", "table7", "friedman") for ext in ("md", "csv")] + [
@@ -219,8 +220,8 @@ def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path)
     """:class:`FigureWorkers` (what ``calbench table`` starts for a run of 60 cells or more): the same figure
     files as drawn in-process, byte for byte, and the same tables and report, drawn by workers that never imported
     torch (the fork server's and the task's imports are torch-free); and not started for a small run."""
-    from bench.processes import FigureWorkers
-    from bench.report import FIGURES
+    from bench.experiment.processes import FigureWorkers
+    from bench.reporting.report import FIGURES
 
     assert tuple(FIGURES) == figures.RUN_FIGURES  # the report's captions are the figures the workers draw
     assert sorted(FigureWorkers.LONGEST_FIRST) == sorted(FIGURES)  # each handed out once
@@ -242,14 +243,15 @@ def test_figure_workers_draw_the_figures_the_main_process_would(built, tmp_path)
 
 def test_figure_workers_write_the_report_the_main_process_would(built, tmp_path):
     """What ``calbench table`` does for a run of 60 cells or more: the workers write the tables and report.md
-    (bench.report.write_report, handed out first) beside the figures, byte for byte what build_report writes in
+    (bench.reporting.report.write_report, handed out first) beside the figures, byte for byte what build_report
+    writes in
     one process, in processes without torch; :meth:`FigureWorkers.finished` says so, and says not for a folder
     that was not handed out. Importing the report and the tables imports neither torch nor, for the tables,
     scipy.stats (the main process of ``calbench table`` then never does)."""
     import subprocess
     import sys
 
-    from bench.processes import FigureWorkers
+    from bench.experiment.processes import FigureWorkers
 
     run_dir = tmp_path / "run_small"
     shutil.copytree(FIXTURE, run_dir)
@@ -261,14 +263,15 @@ def test_figure_workers_write_the_report_the_main_process_would(built, tmp_path)
         assert workers.pool.submit(eval, "'torch' in __import__('sys').modules").result() is False
     for name in [*(f"{stem}.{ext}" for stem in figures.RUN_FIGURES for ext in ("png", "svg")), *OUTPUTS]:
         assert (run_dir / name).read_bytes() == (built / name).read_bytes(), name
-    check = ("import sys; import bench.tables; tables = 'scipy.stats' in sys.modules; import bench.report; "
+    check = ("import sys; import bench.reporting.tables; tables = 'scipy.stats' in sys.modules; "
+             "import bench.reporting.report; "
              "print(tables, 'torch' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.split() == [
         "False", "False"]
 
 def test_a_broken_figure_worker_costs_no_figure(tmp_path):
     """Workers that died before the run ends: the report and every figure are written by the main process instead."""
-    from bench.processes import FigureWorkers
+    from bench.experiment.processes import FigureWorkers
 
     run_dir = tmp_path / "run_small"
     shutil.copytree(FIXTURE, run_dir)
@@ -307,7 +310,8 @@ def test_log_axes_are_labelled_in_plain_text(monkeypatch):
 
 
 def test_a_figure_worker_reads_a_run_once_and_again_when_its_files_change(tmp_path):
-    """:func:`bench.figures.write_figure` keeps the run it read for the next figure of the same files, and reads
+    """:func:`bench.reporting.figures.write_figure` keeps the run it read for the next figure of the same files, and
+    reads
     it again when one of them is rewritten (a figure written meanwhile does not count)."""
     run_dir = tmp_path / "run"
     shutil.copytree(FIXTURE, run_dir)

@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.cli import main
-from bench.data import synthetic_dataset
-from bench.scenarios import Scenario, ScenarioError, lookup, register_scenario, scenarios, select
+from bench.cli.main import main
+from bench.data.datasets import synthetic_dataset
+from bench.data.scenarios import Scenario, ScenarioError, lookup, register_scenario, scenarios, select
 
 BUILT_INS = ("robotcali-new", "robotcali-130", "synthetic-low", "synthetic", "synthetic-high", "synthetic-outliers",
              "irb120-tracker", "irb120-pose", "ur5-hayati", "ur5-dh", "arm7-urdf")
@@ -51,7 +51,7 @@ def test_on_the_parallel_axes_hayati_reaches_the_noise_floor_and_dh_does_not():
     a millimetre); in standard DH the tilt needs d2, d3 of metres, so the best fit the box allows (the reference
     optimum) presses on the ±5 mm bounds and LM stays at twice the noise, and d2, d3, d4 enter only as their sum
     (rank two lower at the nominal)."""
-    from bench.harness import Protocol, before_cell, make_cases, method_cell, setup_case
+    from bench.experiment.harness import Protocol, before_cell, make_cases, method_cell, setup_case
     from kinematics.identifiability import model_identifiability
 
     found = {}
@@ -85,7 +85,7 @@ def test_a_tracker_file_is_read_as_positions_and_calibrated_with_the_position_mo
     """A CSV with q1..q6 and x, y, z but no L holds tracker readings: the loader says so (``measurement``), the
     cable model is refused on it, and ``run --model position`` identifies the tracker's frame with the geometry
     down to the noise (0.02 mm per axis)."""
-    from bench.data import Simulator, load_table
+    from bench.data.datasets import Simulator, load_table
     from kinematics import IRB120
     from kinematics.chain import dh_chain
     from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG
@@ -115,10 +115,10 @@ def test_a_tracker_file_is_read_as_positions_and_calibrated_with_the_position_mo
 def test_a_sweep_runs_simulated_scenarios_on_their_own_kinematics_and_sensor(tmp_path):
     """Simulated scenarios are sweep data sources: each cell calibrates the scenario's kinematics with its model
     and gives the records ``calbench table --scenario`` gives; a scenario of another robot is refused by name."""
-    from bench.harness import Protocol, run_experiment
-    from bench.store import SweepStore
-    from bench.sweep import SweepError, load_sweep, plan_cells
-    from bench.sweep_runner import robot_of, run_sweep
+    from bench.experiment.harness import Protocol, run_experiment
+    from bench.sweeps.runner import robot_of, run_sweep
+    from bench.sweeps.spec import SweepError, load_sweep, plan_cells
+    from bench.sweeps.store import SweepStore
 
     spec_path = tmp_path / "s.toml"
     spec_path.write_text('name = "s"\ndata = ["ur5-hayati", "ur5-dh"]\nrobot = "ur5"\nmethods = ["lm"]\n'

@@ -4,7 +4,7 @@ taken from that point, they lower the training objective below the first stage's
 import pytest
 import torch
 
-from bench.tuning import tuning_cases
+from bench.experiment.tuning import tuning_cases
 from optimizers import StopRule, make
 from optimizers.scale import COVARIANCE
 from optimizers.testing import first_stage_alone
@@ -15,7 +15,7 @@ CASCADES = ("ekf-icmaes", "lm-bas", "amlm-bipso")
 @pytest.fixture(scope="module")
 def noisy_case():
     """A synthetic IRB 120 case with 0.05 mm cable noise, RobotCali-like joint ranges: the first
-    case of the tuning set (``bench.tuning``; not an evaluation case)."""
+    case of the tuning set (``bench.experiment.tuning``; not an evaluation case)."""
     case = tuning_cases(seeds=(1000,), noise_levels=(0.05,))[0]
     assert case.noise_mm == 0.05
     return case.setup.problem

@@ -8,10 +8,10 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.cli import main
-from bench.data import synthetic_dataset
-from bench.harness import Protocol, make_cases, setup_case
-from bench.selection import ParameterSelection
+from bench.cli.main import main
+from bench.data.datasets import synthetic_dataset
+from bench.experiment.harness import Protocol, make_cases, setup_case
+from bench.experiment.parameters import ParameterSelection
 from optimizers import ParameterMask, paper_methods
 
 

@@ -1,4 +1,4 @@
-"""bench.stats against hand-computed Wilcoxon, Holm and Friedman results."""
+"""bench.reporting.stats against hand-computed Wilcoxon, Holm and Friedman results."""
 
 import math
 
@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from scipy.stats import norm, wilcoxon
 
-from bench import stats
+from bench.reporting import stats
 
 
 def test_ten_cases_all_in_favour_of_the_reference_give_the_papers_55_over_0():

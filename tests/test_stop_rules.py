@@ -91,8 +91,8 @@ def test_bad_rules_are_refused():
 def test_under_the_relative_rule_every_lm_family_method_reaches_the_noise_floor():
     """The issue's bar on the synthetic default: within 10 % of the validation RMSE that LM reaches
     with an unlimited budget (here: tol 0, 200 iterations), on the same cases."""
-    from bench.data import synthetic_dataset
-    from bench.harness import Protocol, run_experiment
+    from bench.data.datasets import synthetic_dataset
+    from bench.experiment.harness import Protocol, run_experiment
     from bench.records import frames
 
     data = synthetic_dataset()
@@ -107,7 +107,7 @@ def test_under_the_relative_rule_every_lm_family_method_reaches_the_noise_floor(
 
 
 def test_the_cli_names_every_stop_rule():
-    from bench.cli import STOP_CAPS
+    from bench.cli.main import STOP_CAPS
     from optimizers.problem import STOP_RULES
 
     assert tuple(STOP_CAPS) == STOP_RULES

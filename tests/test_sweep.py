@@ -17,14 +17,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cli import main
-from bench.data import synthetic_dataset
-from bench.harness import Protocol, run_experiment
+from bench.cli.main import main
+from bench.data.datasets import synthetic_dataset
+from bench.experiment.harness import Protocol, run_experiment
 from bench.records import RECORD_KINDS
-from bench.store import SweepStore
-from bench.sweep import SweepError, load_sweep, plan_cells
-from bench.sweep_report import cross_ranking, performance_profiles, performance_ratios
-from bench.sweep_runner import robot_of, run_sweep
+from bench.sweeps.report import cross_ranking, performance_profiles, performance_ratios
+from bench.sweeps.runner import robot_of, run_sweep
+from bench.sweeps.spec import SweepError, load_sweep, plan_cells
+from bench.sweeps.store import SweepStore
 from optimizers import register
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,7 +92,7 @@ def test_scenario_names_are_data_sources_with_their_own_noise(tmp_path):
     records = SweepStore(tmp_path / "out").tables()["records"]
     mine = records[(records["scenario"] == "synthetic-outliers") & (records["method"] == "lm")
                    & (records["seed"] == 0) & (records["case_size"] == 120)].iloc[0]
-    from bench.scenarios import lookup
+    from bench.data.scenarios import lookup
 
     dataset = lookup("synthetic-outliers").dataset(seed=0)
     cells = run_experiment(dataset, ["lm"], Protocol(cases=1, seed=0))
@@ -225,7 +225,7 @@ def test_a_store_set_aside_by_a_killed_swap_is_put_back(small_sweep, tmp_path):
 
 
 def test_the_estimate_needs_no_cell_at_the_middle_size(tmp_path):
-    from bench.sweep_runner import estimate
+    from bench.sweeps.runner import estimate
 
     spec = load_sweep(sweep_file(tmp_path, SMALL.replace("case_size = [60, 120]", "case_size = [60, 120, 500]")))
     tasks = [t for t in plan_cells(spec, robot_of(spec)) if t.key.case_size != 120 and t.key.seed == 0]
@@ -247,7 +247,7 @@ def test_a_stacked_method_runs_its_cells_as_stacks_whose_records_are_the_cells_a
     """The cells of a batched method that share a shape (here: 3 seeds × 2 noise levels, six synthetic instances)
     are one work unit, every other cell its own; each stacked cell's record is what the cell gives alone, to 1e-9
     relative on the deterministic EKF (the kit checks the stochastic ones in distribution)."""
-    from bench.sweep import run_cell, run_unit, work_units
+    from bench.sweeps.spec import run_cell, run_unit, work_units
 
     spec = load_sweep(sweep_file(tmp_path, STACKED))
     tasks = plan_cells(spec, robot_of(spec))
@@ -270,8 +270,8 @@ def test_stacks_are_split_evenly_within_the_capacity(tmp_path, monkeypatch):
     """A group larger than :func:`optimizers.stack.stack_capacity` is split into even stacks (the capacity sized
     by poses and parameters within the memory bound), in the sweep as in the harness."""
     import optimizers.stack as stack
-    from bench.harness import experiment_runs, make_cases
-    from bench.sweep import work_units
+    from bench.experiment.harness import experiment_runs, make_cases
+    from bench.sweeps.spec import work_units
 
     assert stack.stack_capacity(96, 27) == stack.STACK_PROBLEMS
     assert stack.stack_capacity(10**6, 27) == stack.STACK_BYTES // (8 * 10**6 * 27) >= 1
@@ -309,7 +309,7 @@ def test_repeats_add_the_stochastic_methods_seeds_and_keep_repeat_0(tmp_path):
     assert (records.loc[records["method"] != "pso", "repeat"] == 0).all()
     report = (out / "report.md").read_text()
     assert "pso" in report
-    from bench.sweep_report import load_sweep_tables
+    from bench.sweeps.report import load_sweep_tables
 
     tables, _ = load_sweep_tables(out)
     assert (tables["records"]["repeat"] == 0).all() and len(tables["records"]) == 24
@@ -439,7 +439,7 @@ def test_report_refuses_an_unfinished_sweep(tmp_path, capsys):
     spec = load_sweep(sweep_file(tmp_path, SMALL))
     run_sweep(spec, out, [], quiet=True, )
     wider = load_sweep(sweep_file(tmp_path, SMALL.replace("seeds = 2", "seeds = 3"), "wider.toml"))
-    from bench.sweep_runner import _write_plan
+    from bench.sweeps.runner import _write_plan
 
     _write_plan(out, wider, plan_cells(wider, robot_of(wider)))  # planned, not run
     assert main(["report", str(out)]) == 2
@@ -473,7 +473,7 @@ def test_performance_profiles_count_failures_as_never_within():
 
 def test_the_committed_sweep_report_is_rebuilt_from_its_store():
     """results/sweeps/size-noise: report.md is a pure function of the committed store, plan and env.json."""
-    from bench.sweep_report import load_sweep_tables, report_markdown
+    from bench.sweeps.report import load_sweep_tables, report_markdown
 
     folder = ROOT / "results" / "sweeps" / "size-noise"
     tables, plan = load_sweep_tables(folder)

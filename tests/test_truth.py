@@ -10,8 +10,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from bench.data import load_dataset, synthetic_dataset
-from bench.harness import Protocol, run_experiment
+from bench.data.datasets import load_dataset, synthetic_dataset
+from bench.experiment.harness import Protocol, run_experiment
 from bench.records import frames
 from kinematics import IRB120, DHTable
 from kinematics.truth import aligned_rmse, load_truth, truth_reference

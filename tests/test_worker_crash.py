@@ -11,10 +11,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from bench.harness import WORKER_DIED, worker_died_cell
+from bench.experiment.harness import WORKER_DIED, worker_died_cell
 from bench.records import frames
-from bench.rundir import validate_run
-from bench.store import SweepStore
+from bench.storage.run_folder import validate_run
+from bench.sweeps.store import SweepStore
 
 ROOT = Path(__file__).resolve().parents[1]
 RAW = ("records", "params", "traces", "residuals", "cases")
@@ -106,8 +106,8 @@ def test_a_method_that_kills_its_worker_fails_that_cell_and_the_run_completes(pl
 LIBRARY_RUN = textwrap.dedent('''
     import os, pickle, sys
     import torch
-    from bench.data import synthetic_dataset
-    from bench.harness import Protocol, run_experiment
+    from bench.data.datasets import synthetic_dataset
+    from bench.experiment.harness import Protocol, run_experiment
     from optimizers import StopRule
 
     torch.set_num_threads(1)  # as the CLI (--threads 1): a reduction over two threads may split differently
@@ -158,7 +158,7 @@ noise_mm = [0.2]
 
 
 def test_a_sweep_cell_that_kills_its_worker_is_recorded_as_failed(plugin_path, tmp_path):
-    """The same recovery in a local sweep (:func:`bench.executors.run_local`): the cell of seed 1 fails."""
+    """The same recovery in a local sweep (:func:`bench.sweeps.executors.run_local`): the cell of seed 1 fails."""
     (tmp_path / "sweep.toml").write_text(SWEEP)
     out = tmp_path / "out"
     done = calbench(plugin_path, "1000003:paper", "sweep", str(tmp_path / "sweep.toml"), "--out", str(out),

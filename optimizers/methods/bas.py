@@ -29,7 +29,7 @@ class BeetleAntennaeSearch:
         ``step_length`` mm for lengths and the anchor and ``step_angle_deg`` for angles
         (``problem.by_kind``), so the first move has norm 0.5 mm / 0.05° (0.05° at the
         IRB 120's ~500 mm reach moves the flange ~0.4 mm: both kinds weigh alike). Tuned on
-        the synthetic tuning set (:mod:`bench.tuning`, training RMSE, the paper's stop rule)
+        the synthetic tuning set (:mod:`bench.experiment.tuning`, training RMSE, the paper's stop rule)
         over 0.1, 0.3, 0.5, 1, 3 mm (the angle a tenth in degrees): 3.58, 3.47, **3.34**,
         3.55, 3.67.
       - ``"covariance"`` (the second stage of M6): the frame of the least-squares covariance

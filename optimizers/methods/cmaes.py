@@ -164,7 +164,7 @@ class ImprovedCMAES:
       - ``"fixed"`` (stand-alone, the default): ``k = p``, one coordinate per parameter,
         ``sigma_length`` mm for lengths and the anchor, ``sigma_angle_deg`` for angles.
         0.03 mm and 0.003° (the same size at the flange through a 570 mm arm, the ratio kept
-        throughout), tuned on the synthetic tuning set (:mod:`bench.tuning`, training RMSE,
+        throughout), tuned on the synthetic tuning set (:mod:`bench.experiment.tuning`, training RMSE,
         the paper's stop rule) over σ0 ∈ {0.01, 0.03, 0.1, 0.3, 0.5, 1} mm: scores 2.08,
         **1.92**, 1.94, 1.97, 2.18, 2.44 (the former 0.5 mm was set from the deviations
         expected of an industrial arm). Small steps lose little: cumulative step-size

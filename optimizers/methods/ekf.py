@@ -111,7 +111,7 @@ class ExtendedKalmanFilter:
       ``Q`` is not a physical drift: passing over the same rows again counts their
       information again, and without ``Q`` the gain would decay like ``1/pass``; ``Q``
       sets a floor under it.
-    * The values, tuned on the synthetic tuning set (:mod:`bench.tuning`, validation RMSE in
+    * The values, tuned on the synthetic tuning set (:mod:`bench.experiment.tuning`, validation RMSE in
       units of the noise, the paper's stop rule; one setting at a time: the floor with the
       others at the former defaults, then ``Q`` and the prior, each with the new floor and
       the other at its former value, then all together): the floor ``measurement_sigma = 0.03`` mm over

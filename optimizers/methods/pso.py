@@ -87,7 +87,7 @@ class ParticleSwarm:
       pin down (tried on the tuning set with the former clamp of 0.05: the stage improved on
       its start in 3 of 20 cases with the marginal deviations, 19 of 20 with the conditional).
       ``covariance_factor = 1`` tuned as ``amlm>bipso:start_scale=covariance`` on the
-      synthetic tuning set (:mod:`bench.tuning`, training RMSE, the paper's stop rule) over
+      synthetic tuning set (:mod:`bench.experiment.tuning`, training RMSE, the paper's stop rule) over
       {0.1, 0.3, 1, 3}: 1.0252, 1.0190, **1.0106**, 1.0108 (AMLM alone 1.0302). The linearisation costs one
       counted Jacobian and ``2k + 1`` residual evaluations before eq. 14.
     * The global best starts at ``x0`` itself, then is the best of it and the evaluated

@@ -130,7 +130,7 @@ class UnscentedKalmanFilter:
       then one evaluation of the new mean for the record.
     * Prior ``P_0 = diag(σ_0²)``: ``prior_length`` mm for lengths and the anchor,
       ``prior_angle_deg`` for angles; it regularises the directions the data do not see
-      (``δα6``). 1 mm and 0.2°, tuned on the synthetic tuning set (:mod:`bench.tuning`,
+      (``δα6``). 1 mm and 0.2°, tuned on the synthetic tuning set (:mod:`bench.experiment.tuning`,
       validation RMSE in units of the noise, the paper's stop rule) over {0.3, 1, 3} mm ×
       {0.06, 0.2, 0.6}°: 1.0714, 1.0701, 1.0798 / 1.0340, **1.0309**, 1.0374 / 1.0371,
       1.0332, 1.0419 (rows by length; the former values had been read off the synthetic

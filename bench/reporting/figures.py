@@ -1,0 +1,430 @@
+"""The paper's Figs. 3–5 and Figs. 6–8 beyond it, from a run folder's raw records, drawn by
+seaborn into PNG and SVG.
+
+- Fig. 3: bars of validation RMSE, MAE (the paper's "Std", eq. 32), Max and time per
+  method (four panels); bar = mean over the successful cases, error bar = their
+  sample sd (seaborn's ``errorbar="sd"``, ddof = 1, as in Table 6), dots = the cases.
+- Fig. 4: validation RMSE of the best-so-far parameters against the iteration, mean
+  over the successful cases, one line per method. A case that stopped early holds
+  its final value afterwards (its best-so-far does not change), so the mean does not
+  jump when cases drop out. Logarithmic y axis by default.
+- Fig. 5: validation residuals ΔL per method pooled over the successful cases, the
+  uncalibrated baseline first: box (quartiles, whiskers 1.5 IQR) with every residual
+  as a dot; panel (a) baseline and methods on one scale, panel (b) the calibrated
+  methods alone so their spread stays readable.
+
+- Fig. 6: validation RMSE against the pose evaluations spent and against the seconds
+  (the work, which an iteration measures differently per method), median over cases, log-log.
+- Fig. 7: ECDF over cases of the optimality gap ``f / f* − 1`` (COCO-style).
+- Fig. 8: critical-difference diagram (Friedman + Nemenyi post-hoc, scikit-posthocs).
+
+``calbench identify`` and ``calbench calibrate`` draw the correlation matrix of the estimates as a
+heat map (:func:`figure_correlation`); ``calbench diagnose`` the residuals against the sample order
+and against each joint (:func:`figure_residual_order`, :func:`figure_residual_joints`).
+
+Figures are built on :class:`matplotlib.figure.Figure` objects (no pyplot state, the
+Agg renderer for PNG), styled inside seaborn context managers so nothing global changes.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pandas as pd
+import seaborn as sns
+from matplotlib.figure import Figure
+from matplotlib.ticker import FormatStrFormatter, LogFormatter, LogLocator, NullFormatter
+
+from bench.reporting.tables import BEFORE, Run, labels, method_order, successful
+
+BASELINE_COLOR = (0.85, 0.85, 0.85)  # lighter than tab10's grey
+DPI = 150
+FIG3_PANELS = (("rmse", "(a) RMSE (mm)"), ("mae", '(b) MAE = paper "Std" (mm)'),
+               ("max", "(c) Max (mm)"), ("seconds", "(d) Time per case (s)"))
+
+
+def palette(records: pd.DataFrame) -> dict[str, tuple]:
+    """Method label → colour, the same in every figure; the baseline light grey."""
+    names = labels(records)
+    calibrated = [names[m] for m in method_order(records) if m != BEFORE]
+    colors = sns.color_palette("tab10" if len(calibrated) <= 10 else "husl", len(calibrated))
+    return {names[BEFORE]: BASELINE_COLOR, **dict(zip(calibrated, colors))}
+
+
+def _style():
+    return sns.axes_style("whitegrid"), sns.plotting_context("notebook", font_scale=0.85)
+
+
+def save(fig: Figure, stem: Path) -> list[Path]:
+    """Writes ``stem.png`` and ``stem.svg`` (the SVG's element ids from a fixed salt, so the same figure gives the
+    same bytes in any process)."""
+    png, svg = stem.with_suffix(".png"), stem.with_suffix(".svg")
+    fig.savefig(png, dpi=DPI)
+    fig.set_layout_engine("none")  # the SVG keeps the PNG's layout rather than computing it again
+    with matplotlib.rc_context({"svg.hashsalt": "calbench"}):
+        fig.savefig(svg, metadata={"Date": None})
+    return [png, svg]
+
+
+SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+class PlainLogFormatter(LogFormatter):
+    """Labels of a log axis in plain text: the ticks matplotlib's default (``LogFormatterSciNotation``) labels,
+    a power of ten from 10² up or 10⁻² down written as ``10`` with a superscript exponent, any other value as
+    ``%g``. The default writes mathtext (``$\\mathdefault{2.1\\times10^{0}}$``), whose parser was 40 % of the time
+    of drawing Figs. 6 and 7."""
+
+    def _num_to_string(self, x, vmin, vmax):
+        exponent = round(math.log10(x)) if x > 0 else 0
+        if abs(exponent) >= 2 and math.isclose(x, 10.0**exponent):
+            return "10" + str(exponent).translate(SUPERSCRIPT)
+        return f"{x:g}"
+
+
+def plain_log_labels(*axes) -> None:
+    """:class:`PlainLogFormatter` on the major and minor ticks of each log ``axes`` (``ax.xaxis``, ``ax.yaxis``)."""
+    for axis in axes:
+        axis.set_major_formatter(PlainLogFormatter())
+        axis.set_minor_formatter(PlainLogFormatter(labelOnlyBase=False))
+
+
+def top_title(ax, title: str) -> None:
+    """``title`` at the top of ``ax`` (``y = 1``, matplotlib's place for it above an axes with nothing drawn on
+    top), not placed automatically: the automatic placement measures every tick label of the axes at each draw
+    (results/README.md); Figs. 3–7 come out the same bytes. Fig. 8, whose axis is on top, keeps it."""
+    ax.set_title(title, y=1.0)
+
+
+def figure3(records: pd.DataFrame) -> Figure:
+    """Four panels of bars (mean ± sd over cases) of RMSE, MAE, Max and time per calibrated method."""
+    names, colors = labels(records), palette(records)
+    ok = successful(records[records["method"] != BEFORE]).assign(label=lambda f: f["method"].map(names))
+    order = [names[m] for m in method_order(records) if m != BEFORE]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(11, 1.6 + 0.75 * len(order)), layout="constrained")
+        axes = fig.subplots(2, 2, sharey=True)
+        for ax, (metric, title) in zip(axes.flat, FIG3_PANELS):
+            sns.barplot(data=ok, y="label", x=metric, hue="label", order=order, hue_order=order, palette=colors,
+                        errorbar="sd", capsize=0.3, err_kws={"linewidth": 1.2}, legend=False, ax=ax)
+            sns.stripplot(data=ok, y="label", x=metric, order=order, color="black", size=3, alpha=0.6,
+                          jitter=0.15, ax=ax)
+            ax.set(xlabel="", ylabel="")
+            top_title(ax, title)
+            ax.set_xlim(left=0)
+        fig.suptitle("Fig. 3. Validation accuracy and time per method "
+                     "(bar: mean over cases, error bar: sd, dots: cases)")
+    return fig
+
+
+def convergence_curves(traces: pd.DataFrame, records: pd.DataFrame) -> pd.DataFrame:
+    """Mean validation RMSE per method and iteration over the successful cases.
+
+    Returns ``method, iteration, val_rmse, cases`` (``cases``: how many were still
+    running at that iteration); each case's trace is held at its last value up to the
+    method's longest trace. Raises if an iteration repeats within a case (the harness
+    numbers iterations across the stages of a cascade).
+    """
+    ok = successful(records)[["method", "case"]]
+    traces = traces.merge(ok, on=["method", "case"])
+    repeated = traces.duplicated(["method", "case", "iteration"])
+    if repeated.any():
+        first = traces[repeated].iloc[0]
+        raise ValueError(f"traces.csv: iteration {first['iteration']} repeats for method {first['method']!r}, "
+                         f"case {first['case']}; expected one row per iteration, numbered across stages")
+    curves = []
+    for method, trace in traces.groupby("method", sort=False):
+        by_case = trace.pivot(index="iteration", columns="case", values="val_rmse")  # (iterations, cases)
+        steps = pd.RangeIndex(0, int(by_case.index.max()) + 1, name="iteration")
+        running = by_case.reindex(steps).notna().sum(axis=1)
+        held = by_case.reindex(steps).ffill()
+        curves.append(pd.DataFrame({"method": method, "iteration": steps, "val_rmse": held.mean(axis=1).to_numpy(),
+                                    "cases": running.to_numpy()}))
+    columns = ["method", "iteration", "val_rmse", "cases"]
+    return pd.concat(curves, ignore_index=True)[columns] if curves else pd.DataFrame(columns=columns)
+
+
+def figure4(traces: pd.DataFrame, records: pd.DataFrame, log_y: bool = True) -> Figure:
+    """Mean validation RMSE of the best-so-far parameters against the iteration, one line per method."""
+    names, colors = labels(records), palette(records)
+    curves = convergence_curves(traces, records).assign(label=lambda f: f["method"].map(names))
+    order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(9, 5.2), layout="constrained")
+        ax = fig.subplots()
+        sns.lineplot(data=curves, x="iteration", y="val_rmse", hue="label", hue_order=order, palette=colors,
+                     linewidth=1.8, ax=ax)
+        if log_y and len(curves):
+            ax.set_yscale("log")
+            decades = np.log10(curves["val_rmse"].max() / curves["val_rmse"].min())
+            ticks = (1.0, 1.5, 2.0, 3.0, 5.0, 7.0) if decades < 1.5 else (1.0, 2.0, 5.0)  # labelled ticks per decade
+            ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=ticks))
+            ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+            ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.set(xlabel="iteration", ylabel="validation RMSE (mm)")
+        top_title(ax, "Fig. 4. Training progress: validation RMSE of the best-so-far parameters (mean over cases)")
+        ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    return fig
+
+
+def figure5(residuals: pd.DataFrame, records: pd.DataFrame) -> Figure:
+    """Validation residuals per method: (a) baseline and methods on one scale, (b) the methods zoomed."""
+    names, colors = labels(records), palette(records)
+    ok = successful(records)[["method", "case"]]
+    data = residuals.merge(ok, on=["method", "case"]).assign(label=lambda f: f["method"].map(names))
+    order = [names[m] for m in method_order(records) if names[m] in set(data["label"])]
+    calibrated = [label for label in order if label != names[BEFORE]]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(max(7.0, 1.5 + 0.85 * len(order)), 9.0), layout="constrained")
+        axes = fig.subplots(2, 1)
+        panels = (("(a) before and after, one scale", data, order),
+                  ("(b) after calibration, zoomed", data[data["label"].isin(calibrated)], calibrated))
+        for ax, (title, frame, panel_order) in zip(axes, panels):
+            with warnings.catch_warnings():  # seaborn 0.13 passes matplotlib >= 3.11 the deprecated ``vert``
+                warnings.filterwarnings("ignore", message="vert: bool was deprecated", category=DeprecationWarning)
+                sns.boxplot(data=frame, x="label", y="residual", hue="label", order=panel_order,
+                            hue_order=panel_order, palette=colors, showfliers=False, width=0.6, legend=False, ax=ax)
+            sns.stripplot(data=frame, x="label", y="residual", order=panel_order, color="black", size=2.5,
+                          alpha=0.5, jitter=0.2, ax=ax)
+            ax.axhline(0.0, color="black", linewidth=0.8)
+            ax.set(xlabel="", ylabel="validation residual ΔL (mm)")
+            top_title(ax, title)
+            ax.tick_params(axis="x", labelrotation=35)
+            for tick in ax.get_xticklabels():
+                tick.set_horizontalalignment("right")
+        fig.suptitle("Fig. 5. Validation residuals ΔL per method, all successful cases "
+                     "(box: quartiles, dots: residuals)")
+    return fig
+
+
+def work_curves(traces: pd.DataFrame, records: pd.DataFrame, work: str = "cost") -> pd.DataFrame:
+    """Validation RMSE of the best-so-far parameters against the work done, per method: ``work``
+    is ``"cost"`` (pose evaluations spent) or ``"seconds"`` (wall time). The median over the
+    successful cases on a common log-spaced grid (each case held at its last value past its end,
+    and at its start before its first iteration). Returns ``method, <work>, val_rmse``; methods
+    that kept no such trace are left out."""
+    empty = pd.DataFrame(columns=["method", work, "val_rmse"])
+    if work not in traces.columns:  # a folder written before the work traces existed
+        return empty
+    ok = successful(records)[["method", "case"]]
+    traces = traces.merge(ok, on=["method", "case"]).dropna(subset=[work])
+    traces = traces[traces[work] > 0]
+    if traces.empty:
+        return empty
+    grid = np.geomspace(traces[work].min(), traces[work].max(), 60)
+    curves = []
+    for method, trace in traces.groupby("method", sort=False):
+        per_case = []
+        for _, one in trace.groupby("case"):
+            one = one.sort_values(work)
+            at = np.searchsorted(one[work].to_numpy(), grid, side="right") - 1
+            per_case.append(one["val_rmse"].to_numpy()[np.clip(at, 0, None)])
+        curves.append(pd.DataFrame({"method": method, work: grid, "val_rmse": np.median(per_case, axis=0)}))
+    return pd.concat(curves, ignore_index=True)
+
+
+def figure_work(traces: pd.DataFrame, records: pd.DataFrame) -> Figure:
+    """Fig. 6: convergence against the work done, (a) pose evaluations and (b) seconds, not iterations."""
+    names, colors = labels(records), palette(records)
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(13, 5.2), layout="constrained")
+        axes = fig.subplots(1, 2, sharey=True)
+        panels = (("cost", "(a) pose evaluations spent (residual and Jacobian rows)"),
+                  ("seconds", "(b) wall time (s)"))
+        for ax, (work, xlabel) in zip(axes, panels):
+            curves = work_curves(traces, records, work).assign(label=lambda f: f["method"].map(names))
+            order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
+            if len(curves):
+                sns.lineplot(data=curves, x=work, y="val_rmse", hue="label", hue_order=order, palette=colors,
+                             linewidth=1.8, ax=ax, legend=work == "seconds")
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+                plain_log_labels(ax.xaxis, ax.yaxis)
+            ax.set(xlabel=xlabel, ylabel="validation RMSE (mm)")
+            if work == "seconds" and len(curves):
+                ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+        fig.suptitle("Fig. 6. Validation RMSE of the best-so-far parameters against the work done (median over cases)")
+    return fig
+
+
+def method_legend_outside(ax) -> None:
+    """The seaborn legend of ``ax`` titled "method", outside the axes on the right, without a frame."""
+    legend = ax.get_legend()
+    if legend is not None:
+        legend.set_title("method")
+        legend.set_bbox_to_anchor((1.01, 1.0))
+        legend.set_loc("upper left")
+        legend.set_frame_on(False)
+
+
+GAP_FLOOR = 1e-9  # objective ratios within this of 1 are drawn at it (a log axis has no 0)
+
+
+def figure_gap_ecdf(records: pd.DataFrame) -> Figure:
+    """Fig. 7: the COCO-style ECDF over cases of each method's optimality gap ``f / f* − 1``."""
+    names, colors = labels(records), palette(records)
+    ok = successful(records)
+    ok = ok[ok["method"] != BEFORE].dropna(subset=["objective_ratio"])
+    data = ok.assign(gap=(ok["objective_ratio"] - 1).clip(lower=GAP_FLOOR), label=ok["method"].map(names))
+    order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(data["label"])]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(9, 5.2), layout="constrained")
+        ax = fig.subplots()
+        if len(data):
+            sns.ecdfplot(data=data, x="gap", hue="label", hue_order=order, palette=colors, log_scale=True,
+                         linewidth=1.8, ax=ax)
+            plain_log_labels(ax.xaxis)
+            method_legend_outside(ax)
+        ax.set(xlabel=f"optimality gap f / f* − 1 (training objective over the best known; ≤ {GAP_FLOOR:g} drawn "
+                      f"at {GAP_FLOOR:g})", ylabel="share of cases")
+        top_title(ax, "Fig. 7. ECDF of the optimality gap over cases")
+    return fig
+
+
+CD_TITLE = ("Fig. 8. Critical difference: average rank by validation RMSE (1 = best);\n"
+            "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
+
+
+def figure_critical_difference(records: pd.DataFrame, title: str = CD_TITLE) -> Figure:
+    """Fig. 8: critical-difference diagram of the calibrated methods' average ranks by validation
+    RMSE (cases where all succeeded), bars joining methods the Nemenyi post-hoc test of the Friedman
+    test does not tell apart at α = 0.05 (scikit-posthocs). A sweep passes its problems as ``case``."""
+    import scikit_posthocs as sp
+
+    names, colors = labels(records), palette(records)
+    methods = [m for m in method_order(records) if m != BEFORE]
+    table = successful(records).pivot(index="case", columns="method", values="rmse").reindex(columns=methods)
+    table = table.dropna().rename(columns=names)
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(9, 3.6), layout="constrained")
+        ax = fig.subplots()
+        if table.shape[0] >= 2 and table.shape[1] >= 3:
+            ranks = table.rank(axis=1).mean()
+            p_values = sp.posthoc_nemenyi_friedman(table.to_numpy())
+            p_values.index = p_values.columns = table.columns
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sp.critical_difference_diagram(ranks, p_values, ax=ax, label_fmt_left="{label} ({rank:.2f})",
+                                               label_fmt_right="({rank:.2f}) {label}",
+                                               color_palette={label: colors[label] for label in table.columns})
+        else:
+            ax.text(0.5, 0.5, "needs at least three methods and two cases where all succeeded", ha="center")
+            ax.set_axis_off()
+        ax.set_title(title)
+    return fig
+
+
+def figure_correlation(ident, title: str) -> Figure:
+    """The correlation matrix of the estimates (``ident``: a
+    :class:`kinematics.identifiability.Identifiability`) as a heat map, −1 blue to +1 red;
+    unidentifiable parameters (no variance) left blank."""
+    corr = pd.DataFrame(ident.correlation, index=list(ident.names), columns=list(ident.names))
+    with sns.axes_style("white"), sns.plotting_context("notebook", font_scale=0.85):
+        size = 3.0 + 0.28 * ident.p
+        fig = Figure(figsize=(size + 1.0, size), layout="constrained")
+        ax = fig.subplots()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PendingDeprecationWarning)  # seaborn's cmap.set_bad
+            sns.heatmap(corr, ax=ax, vmin=-1.0, vmax=1.0, center=0.0, cmap="vlag", square=True, mask=corr.isna(),
+                        cbar_kws={"label": "correlation", "shrink": 0.7}, xticklabels=True, yticklabels=True)
+        ax.set_title(title)
+    return fig
+
+
+def figure_residual_order(residuals: np.ndarray, sessions: tuple[str, ...], title: str) -> Figure:
+    """``calbench diagnose``: residuals against the sample order, coloured by session."""
+    frame = pd.DataFrame({"row": np.arange(len(residuals)), "residual (mm)": residuals,
+                          "session": list(sessions) if sessions else "all"})
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(10, 3.8), layout="constrained")
+        ax = fig.subplots()
+        count = frame["session"].nunique()
+        sns.scatterplot(frame, x="row", y="residual (mm)", hue="session", ax=ax, s=10, linewidth=0, legend=False,
+                        palette=sns.color_palette("husl", count))
+        ax.axhline(0.0, color="0.3", linewidth=0.8)
+        ax.set_title(title)
+    return fig
+
+
+def figure_residual_joints(residuals: np.ndarray, angles_deg: np.ndarray, lengths: np.ndarray, title: str) -> Figure:
+    """``calbench diagnose``: residuals against each joint angle and the measured length."""
+    columns = [(f"q{j + 1} (°)", angles_deg[:, j]) for j in range(angles_deg.shape[1])] + [("L (mm)", lengths)]
+    style, context = _style()
+    with style, context:
+        fig = Figure(figsize=(3.0 * len(columns), 3.0), layout="constrained")
+        axes = fig.subplots(1, len(columns), sharey=True)
+        for ax, (label, values) in zip(axes, columns):
+            sns.scatterplot(x=values, y=residuals, ax=ax, s=6, linewidth=0, color="tab:blue", alpha=0.6)
+            ax.set_xlabel(label)
+        axes[0].set_ylabel("residual (mm)")
+        fig.suptitle(title)
+    return fig
+
+
+RUN_FIGURES = ("fig3", "fig4", "fig5", "fig6", "fig7", "fig8")
+"""The figures of a run folder, in the order they are drawn (:func:`draw`)."""
+FIGURE_SEED = 0
+"""Seeds the jitter of the strip plots (:func:`draw`)."""
+
+
+def draw(run: Run, name: str, log_y: bool = True) -> Figure:
+    """One of :data:`RUN_FIGURES` of ``run``. The strip plots' jitter (seaborn draws it from numpy's global
+    generator) is seeded per figure and the generator restored, so a figure is the same wherever it is drawn."""
+    state = np.random.get_state()
+    np.random.seed(FIGURE_SEED)
+    try:
+        return _builders(run, log_y)[name]()
+    finally:
+        np.random.set_state(state)
+
+
+def _builders(run: Run, log_y: bool) -> dict:
+    return {"fig3": lambda: figure3(run.records),
+            "fig4": lambda: figure4(run.traces, run.records, log_y),
+            "fig5": lambda: figure5(run.residuals, run.records),
+            "fig6": lambda: figure_work(run.traces, run.records),
+            "fig7": lambda: figure_gap_ecdf(run.records),
+            "fig8": lambda: figure_critical_difference(run.records)}
+
+
+def write_figures(run: Run, out_dir: str | Path, log_y: bool = True) -> list[Path]:
+    """Writes Figs. 3–8 as PNG and SVG into ``out_dir``; returns the paths."""
+    return [path for name in RUN_FIGURES for path in save(draw(run, name, log_y), Path(out_dir) / name)]
+
+
+def write_figure(run_dir: str | Path, name: str, log_y: bool = True) -> list[Path]:
+    """Reads the run folder ``run_dir`` and writes its figure ``name`` into it (a task for a figure worker,
+    :class:`bench.experiment.processes.FigureWorkers`). A worker that draws several figures of a run reads it once, as
+    :func:`write_figures` does (:func:`_read_run`)."""
+    folder = Path(run_dir)
+    return save(draw(_read_run(folder, _stamp(folder)), name, log_y), folder / name)
+
+
+def _stamp(folder: Path) -> tuple:
+    """The size and modification time of each file of ``folder`` that :func:`bench.reporting.tables.load_run` reads: a
+    rewritten one is another run (the figures and tables written meanwhile are not)."""
+    from bench.reporting.tables import RUN_FILES
+
+    stats = [(folder / name).stat() if (folder / name).is_file() else None for name in RUN_FILES]
+    return tuple((stat.st_size, stat.st_mtime_ns) if stat is not None else None for stat in stats)
+
+
+@functools.lru_cache(maxsize=1)
+def _read_run(folder: Path, stamp: tuple) -> Run:
+    """:func:`bench.reporting.tables.load_run`, kept for the next figure of the same files (``stamp``)."""
+    from bench.reporting.tables import load_run
+
+    return load_run(folder)
+

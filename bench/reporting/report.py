@@ -1,0 +1,805 @@
+"""``report.md``: one page that turns a run folder into the paper's experiment, measured beside published.
+
+:func:`build_report` reads the raw records of a run folder (see :mod:`bench.reporting.tables`),
+writes Tables 5–7 and the Friedman test (``.md`` and ``.csv``), Figs. 3–5 (``.png``
+and ``.svg``) and ``report.md`` into the same folder. The report states the protocol
+from ``env.json``, lists every failed run, prints the paper's Tables 5–7
+(:mod:`bench.reporting.published`) beside the measured ones and says in words where they disagree.
+Every measured number is computed here from the records; nothing is cached.
+
+Comparisons with the paper are always made against the paper's own proposed method
+(M9, AMLM-BIPSO); on the measured side the reference method of Table 7 stands in for
+it (``amlm-bipso`` unless told otherwise; if it has no successful case, the best
+method by mean validation RMSE, and the report says so).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+from bench.experiment.identify import BOUND_HALF_WIDTH, CORRELATION_LIMIT, MEANING, insignificant, on_a_bound
+from bench.experiment.parameters import ParameterSelection
+from bench.experiment.processes import FigureWorkers
+from bench.reporting import published as paper
+from bench.reporting.stats import signed_rank_p_from_sums
+from bench.reporting.tables import (
+    ANCHOR,
+    BEFORE,
+    DASH,
+    Run,
+    Tables,
+    build_tables,
+    failed_mask,
+    labels,
+    load_run,
+    markdown_table,
+    nominal_kinematics,
+    number,
+    p_value,
+    present_truth_columns,
+    stop_rules,
+    successful,
+    table6,
+    theta_cell,
+    write_tables,
+)
+from kinematics import IRB120, ParameterLayout
+from optimizers import StopRule
+
+SIGNIFICANCE = 0.05
+CONSISTENCY_TOLERANCE_MM = 1e-6
+FIGURES = {  # file stem → (alt text, caption)
+    "fig3": ("Fig. 3: accuracy and time per method",
+             "Fig. 3. Validation RMSE, MAE (the paper's \"Std\"), Max and time per method: mean over the successful "
+             "cases, error bar = sd over cases, dots = cases."),
+    "fig4": ("Fig. 4: training progress",
+             "Fig. 4. Training progress: validation RMSE of the best-so-far parameters per iteration, mean over the "
+             "successful cases (a case that stopped early holds its final value)."),
+    "fig5": ("Fig. 5: validation residuals",
+             "Fig. 5. Validation residuals ΔL of every successful case, before calibration and after each method."),
+    "fig6": ("Fig. 6: convergence against work",
+             "Fig. 6. Validation RMSE of the best-so-far parameters against (a) the pose evaluations spent (residual "
+             "and Jacobian rows) and (b) the seconds: the work, which an iteration measures differently per method. "
+             "Median over cases."),
+    "fig7": ("Fig. 7: ECDF of the optimality gap",
+             "Fig. 7. Share of cases in which each method stopped within a given optimality gap f / f* − 1 of the "
+             "best known training objective inside the box (COCO-style ECDF)."),
+    "fig8": ("Fig. 8: critical-difference diagram",
+             "Fig. 8. Average rank by validation RMSE (cases where every method succeeded); a bar joins methods the "
+             "Nemenyi post-hoc test of the Friedman test does not tell apart at α = 0.05 (scikit-posthocs)."),
+}
+
+
+def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None,
+                 log_y: bool = True, problems: list[str] | tuple[str, ...] = (),
+                 workers: FigureWorkers | None = None) -> Path:
+    """Writes every table, figure and ``report.md`` into ``run_dir``; returns the path of ``report.md``.
+
+    ``reference``: the method Table 7 compares against every other; ``table5_method``:
+    the method whose DH table is shown (default: the best by mean validation RMSE);
+    ``log_y``: logarithmic RMSE axis in Fig. 4; ``problems``: what :func:`bench.storage.run_folder.validate_run`
+    found wrong with the folder (a report built with ``--allow-partial`` lists them up front);
+    ``workers``: processes that draw the figures meanwhile (:class:`FigureWorkers`; default: drawn here).
+    """
+    run = load_run(run_dir)
+    drawing = workers.submit(run.path, log_y) if workers is not None else {}
+    path = _write_tables_and_report(run, reference, table5_method, problems)
+    if not drawing:
+        from bench.reporting.figures import write_figures
+
+        write_figures(run, run.path, log_y)
+    for name, future in drawing.items():
+        try:
+            future.result()
+        except Exception:  # a worker that died or failed: the figure is drawn here, where its error shows
+            from bench.reporting.figures import draw, save
+
+            save(draw(run, name, log_y), run.path / name)
+    return path
+
+
+def write_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None) -> Path:
+    """The tables and ``report.md`` of the run folder ``run_dir`` (of a run whose folder passed validation), without
+    the figures; returns the path of ``report.md``. A task for a figure worker, whose process has the report's
+    modules and no torch (:meth:`bench.experiment.processes.FigureWorkers.submit`); :func:`build_report` writes the
+    same."""
+    return _write_tables_and_report(load_run(run_dir), reference, table5_method, ())
+
+
+def _write_tables_and_report(run: Run, reference: str, table5_method: str | None,
+                             problems: list[str] | tuple[str, ...]) -> Path:
+    tables = build_tables(run, reference, table5_method)
+    write_tables(tables, run.path)
+    path = run.path / "report.md"
+    path.write_text(report_markdown(run, tables, problems))
+    return path
+
+
+def validation_section(problems: list[str] | tuple[str, ...]) -> str:
+    if not problems:
+        return ("The raw files match their checksums in `run.json`, which lists every expected method × case "
+                "record; statuses, metrics and the companion files were checked "
+                "(`bench.storage.run_folder.validate_run`).")
+    return ("**This report was built with `--allow-partial` from a folder that fails validation**; its numbers "
+            "cover only what is there:\n\n" + "\n".join(f"- {problem}" for problem in problems))
+
+
+def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, ...] = ()) -> str:
+    records, names = run.records, labels(run.records)
+    sections = [
+        "# Calibration benchmark report",
+        "Built by `bench.reporting.report` from the raw records of this folder (`records.csv`, `params.csv`, "
+        "`traces.csv`, "
+        "`residuals.csv`, `cases.csv`, `env.json`); every measured number below is recomputable from them. "
+        "Lengths in mm, angles in degrees, times in seconds of the method's CPU time per case (in its own worker "
+        "process, so the worker count does not change them).",
+        "## Validation of the run folder",
+        validation_section(problems),
+        "## Protocol",
+        protocol(run),
+    ]
+    if tables.reference_note:
+        sections.append(f"**Reference method.** {tables.reference_note}")
+    sections += [
+        "## Failed runs",
+        failures(records),
+        "## Accuracy and cost (Table 6)",
+        tables.markdown["table6"],
+        *(("### Beside the paper's Table 6",
+           "Measured: mean over the successful cases. Paper: Table 6 as published (its \"Std\" is eq. 32, the mean "
+           "absolute error, shown under MAE). Ranks by RMSE among the paper's methods present in both.",
+           markdown_table(table6_beside_paper(tables.table6)),
+           "### Where the measurement disagrees with the paper",
+           "\n".join(f"- {line}" for line in disagreements(run, tables))) if on_paper_robot(run) else ()),
+        "## Wilcoxon signed-rank tests (Table 7)",
+        tables.markdown["table7"],
+        *(("### Beside the paper's Table 7", table7_beside_paper(tables)) if on_paper_robot(run) else ()),
+        "## Friedman test",
+        tables.markdown["friedman"],
+        "## Optimality gap",
+        optimality_section(run),
+        "## Stop rules: does the ranking survive?",
+        stop_rule_section(run, tables),
+        "## Second stages of the two-stage methods",
+        second_stage_section(run),
+        "## Model adequacy",
+        model_adequacy_section(run, tables),
+        "## Identifiability",
+        identifiability_section(run),
+        solution_flags(run, tables.table5_method),
+        "## Calibrated DH table (Table 5)" if "nominal_dh" in run.env else "## Calibrated parameters (Table 5)",
+        tables.markdown["table5"],
+        *(("### Beside the paper's Table 5", table5_beside_paper(tables.table5, names[tables.table5_method]))
+          if on_paper_robot(run) else ()),
+        "## Figures",
+        *(f"![{alt}]({name}.png)\n\n{caption} ([SVG]({name}.svg))" for name, (alt, caption) in FIGURES.items()),
+        "## Consistency of the raw records",
+        "\n".join(f"- {line}" for line in consistency(run)),
+    ]
+    return "\n\n".join(sections) + "\n"
+
+
+# --- beyond the paper: optimality, stop rules, second stages -------------------------------------
+
+
+def optimality_section(run: Run) -> str:
+    records, names = run.records, labels(run.records)
+    optimum = run.optimum
+    if not len(optimum):
+        return "This folder has no `optimum.csv` (written by an older calbench): no optimality gap."
+    ok = successful(records)
+    ok = ok[ok["method"] != BEFORE]
+    per_method = ok.groupby("method", sort=False).agg(
+        ratio=("objective_ratio", "mean"), worst=("objective_ratio", "max"), rmse=("rmse", "mean"),
+        optimal=("objective_ratio", lambda r: int((r <= 1 + 1e-6).sum())), cases=("case", "size"))
+    order = [m for m in labels(records) if m in per_method.index]
+    frame = pd.DataFrame({
+        "Method": [names[m] for m in order],
+        "objective / best known (mean)": [number(per_method.loc[m, "ratio"], 4) for m in order],
+        "worst case": [number(per_method.loc[m, "worst"], 4) for m in order],
+        "cases within 1e-6": [f"{per_method.loc[m, 'optimal']}/{per_method.loc[m, 'cases']}" for m in order],
+        "validation RMSE (mm)": [number(per_method.loc[m, "rmse"], 3) for m in order],
+    })
+    solved = optimum["train_rmse"].astype(float)
+    beaten = sum(1 for case, loss in optimum.set_index("case")["loss"].items()
+                 if (run.all_records[run.all_records["case"] == case]["train_rmse"] ** 2 < loss * (1 - 1e-12)).any())
+    return (f"The reference optimum of each case is the best of {int(optimum['starts'].iloc[0])} bound-constrained "
+            f"Levenberg–Marquardt solves to tight convergence inside the box (`optimum.csv`, "
+            f"`bench.experiment.reference_optimum`): "
+            f"training RMSE {solved.mean():.4f} mm on average, validation RMSE "
+            f"{optimum['rmse'].astype(float).mean():.3f} mm. The best known objective f* of a case is the smaller "
+            f"of it and every method's own result under any stop rule; a method beat the reference in {beaten} "
+            f"of {len(optimum)} cases.\n\n"
+            f"{markdown_table(frame)}")
+
+
+def stop_rule_section(run: Run, tables: Tables) -> str:
+    from bench.reporting.stop_rule_robustness import rank_agreement, rankings, verdicts
+
+    env, names = run.env, labels(run.all_records)
+    described = {rule["rule"]: rule for rule in stop_rules(env)}
+    rules = list(described)
+    if len(rules) < 2:
+        return ("This run used one stop rule only; `calbench table` also runs every method under the relative and "
+                "the fixed-budget rule (`--rankings`).")
+    methods = [m for m in labels(run.records) if m != BEFORE]
+    table = rankings(run.all_records, rules, methods)
+    shown = pd.DataFrame({"Method": [names[m] for m in table["method"]]})
+    for rule in rules:
+        shown[f"{rule}: RMSE (mm)"] = table[f"{rule}_rmse"].map(lambda v: number(v, 3))
+        shown[f"{rule}: rank"] = table[f"{rule}_rank"].map(lambda v: number(v, 2))
+        shown[f"{rule}: f / f*"] = table[f"{rule}_ratio"].map(lambda v: number(v, 4))
+    lines = [f"- **{rule}**: " + ", ".join(f"{k} {v}" for k, v in described[rule].items() if k != "rule")
+             for rule in rules]
+    primary = rules[0]
+    agreement = [f"Kendall's τ of the average ranks under the {rule} rule against the {primary} rule: "
+                 f"{rank_agreement(table, primary, rule):.2f}" for rule in rules[1:]]
+    verdict = verdicts(run.all_records, rules, tables.reference, methods)
+    changed = verdict[verdict[rules[1:]].ne(verdict[primary], axis=0).any(axis=1)]
+    verdict_frame = verdict.assign(other=verdict["other"].map(names)).rename(columns={"other": "Method"})
+    survive = ("Every Wilcoxon verdict of the primary rule survives under the other rules."
+               if changed.empty else
+               f"{len(changed)} of {len(verdict)} Wilcoxon verdicts change with the stop rule: "
+               + ", ".join(names[m] for m in changed["other"]) + ".")
+    return ("Every method ran on the same cases under each stop rule (one rule for all methods):\n\n"
+            + "\n".join(lines) + "\n\n" + markdown_table(shown) + "\n\n"
+            + "\n".join(f"- {line}" for line in agreement)
+            + f"\n\nWilcoxon verdicts of {names[tables.reference]} against each method (Holm-adjusted p < 0.05: "
+              "`better` means the reference is better):\n\n" + markdown_table(verdict_frame) + "\n\n" + survive)
+
+
+def second_stage_section(run: Run) -> str:
+    from bench.reporting.stop_rule_robustness import second_stages
+
+    names = labels(run.records)
+    frame = second_stages(run.records)
+    if frame.empty:
+        return "No two-stage method ran."
+    shown = pd.DataFrame({
+        "Method": frame["method"].map(names),
+        "cases where stage 2 changed the answer": [f"{c}/{n}" for c, n in zip(frame["changed"], frame["cases"])],
+        "mean relative fall in stage 2": frame["mean_gain"].map(lambda v: f"{100 * v:.3f} %"),
+        "largest": frame["max_gain"].map(lambda v: f"{100 * v:.3f} %"),
+    })
+    return ("`stage2_gain` in `records.csv`: the relative fall of the training objective in the second stage, "
+            "from the point the first stage handed over.\n\n" + markdown_table(shown))
+
+
+# --- protocol and failures -----------------------------------------------------------------------
+
+
+DIAGNOSIS_FILE = "diagnose.json"
+BASELINE_FILE = "baseline-records.csv"
+"""Files ``calbench table --diagnosis/--baseline`` copy into a run folder for the Model adequacy section."""
+
+
+def model_adequacy_section(run: Run, tables: Tables) -> str:
+    """The measurement model of the run, the sessions its validation rows miss, and, when the folder
+    holds them, the diagnosis of the plain model (``diagnose.json``) and the plain model's records
+    (``baseline-records.csv``), whose Table 6 RMSE stands beside this run's and the paper's."""
+    model = run.env.get("model", "cable")
+    lines = [f"Measurement model: `{model}`" + (" (paper eq. 1)." if model == "cable" else
+                                                " (the paper's eq. 1 with the extensions of `kinematics.extensions`).")]
+    cases = run.cases
+    if "group" in model.split("+") and "session" in cases.columns:
+        sessions = cases.fillna({"session": ""})
+        unseen = total = 0
+        for _, rows in sessions.groupby("case"):
+            seen = set(rows.loc[rows["role"] == "train", "session"])
+            validation = rows[rows["role"] == "validation"]
+            unseen += int((~validation["session"].isin(seen)).sum())
+            total += len(validation)
+        lines.append(f"{unseen} of {total} validation rows over the cases belong to a session without training "
+                     f"rows; the model predicts them with the mean of the sessions' offsets.")
+    diagnosis_path = run.path / DIAGNOSIS_FILE
+    if diagnosis_path.is_file():
+        doc = json.loads(diagnosis_path.read_text())
+        found = [t for t in doc["tests"] if t["finds_structure"]]
+        lines.append(f"`calbench diagnose` of the plain model on all {doc['rows']} rows (`{DIAGNOSIS_FILE}`): RMSE "
+                     f"{doc['baseline_rmse']:.3f} mm; structure at p < {doc['alpha']} in "
+                     + (", ".join(f"{t['against']} ({t['test']} {t['statistic']:.3g}, p = {t['p_value']:.2g})"
+                                  for t in found) or "nothing")
+                     + f". It chooses `{doc['chosen_for_protocol']}` for the paper's experiment (the lowest mean "
+                       f"validation RMSE on {doc['protocol_cases']} cases of the protocol) and `{doc['chosen']}` for a "
+                       f"calibration on all rows (the lowest {doc['folds']}-fold cross-validated RMSE):")
+        ranked = sorted(doc["candidates"], key=lambda c: c["protocol_rmse"])
+        lines += [markdown_table(pd.DataFrame([{
+            "model": c["model"], "parameters (effective)": f"{c['parameters']} ({c.get('effective', c['parameters'])})",
+            "paper's protocol (mm)": f"{c['protocol_rmse']:.3f}",
+            "CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}", "CV RMSE, session folds (mm)":
+            f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked]))]
+    baseline_path = run.path / BASELINE_FILE
+    if baseline_path.is_file():
+        baseline = pd.read_csv(baseline_path, dtype={"method": str, "paper_id": str, "status": str,
+                                                     "stop_rule": str})
+        baseline = baseline[baseline["stop_rule"] == run.records["stop_rule"].iloc[0]]
+        plain = table6(baseline).set_index("method")["rmse_mean"]
+        published = paper.table6()["rmse"]
+        rows = []
+        for row in tables.table6.itertuples(index=False):
+            item = "Before" if row.method == BEFORE else row.paper_id
+            rows.append({"Method": row.label,
+                         "paper RMSE (mm)": number(float(published.get(item, float("nan"))), 3),
+                         "plain model (mm)": number(float(plain.get(row.method, float("nan"))), 3),
+                         f"{model} (mm)": number(row.rmse_mean, 3)})
+        lines += [f"Validation RMSE, mean over the cases, beside the plain model's run (`{BASELINE_FILE}`, the same "
+                  f"protocol with `--model cable`) and the paper's Table 6:", markdown_table(pd.DataFrame(rows))]
+    elif model != "cable":
+        lines.append("(`calbench table --baseline DIR` with a run of the plain model puts its Table 6 beside "
+                     "this one.)")
+    return "\n\n".join(lines)
+
+
+def solution_flags(run: Run, method: str) -> str:
+    """What an engineer must know of ``method``'s solutions (the Table 5 method, paper rule) before
+    using them on a controller, from params.csv and identify.csv: DH and port parameters on a bound
+    of the default box (±5 mm, ±8°, the port ±5 mm around its pre-fit, :class:`ParameterLayout`),
+    parameters whose σ at the reference optimum exceeds their estimate (its change from the start),
+    and pairs correlated beyond 0.95 there (:mod:`bench.experiment.identify`)."""
+    ident = run.identify
+    params = run.params
+    if not len(ident) or method not in set(params["method"]):
+        return ""
+    optimum = ident[ident["point"] == "optimum"]
+    names = [n for n in dict.fromkeys(optimum["parameter"]) if n in params.columns]
+    kinds = optimum.groupby("parameter")["kind"].first()
+    starts = params[params["method"] == BEFORE].set_index("case")
+    mine = params[params["method"] == method].set_index("case")
+    reported = set(successful(run.records).query("method == @method")["case"])
+    on_bound: dict[str, int] = {}
+    weak: dict[str, int] = {}
+    nominal = run.env.get("nominal_dh")  # the extensions have boxes of their own
+    base = set(ParameterLayout(len(nominal["a"])).names if nominal else run.env["nominal_parameters"]) | set(ANCHOR)
+    boxed = [n for n in names if n in base]  # DH deviations and the port
+    half = np.array([BOUND_HALF_WIDTH[kinds[n]] for n in boxed], dtype=float)
+    for case in sorted(reported & set(starts.index) & set(mine.index)):
+        at = optimum[optimum["case"] == case].set_index("parameter")
+        start = starts.loc[case, boxed].to_numpy(float)
+        value = mine.loc[case, boxed].to_numpy(float)
+        for name, bound, change in zip(boxed, on_a_bound(value, start - half, start + half).tolist(),
+                                       np.abs(value - start).tolist()):
+            if bound:
+                on_bound[name] = on_bound.get(name, 0) + 1
+            if name in at.index and insignificant(at.loc[name, "role"], float(at.loc[name, "std"]), change):
+                weak[name] = weak.get(name, 0) + 1
+    pairs = optimum[optimum["max_corr"].abs() > CORRELATION_LIMIT]
+    correlated = sorted({tuple(sorted((r.parameter, r.max_corr_with))) for r in pairs.itertuples()})
+    cases = len(reported)
+    listed = lambda counts: ", ".join(  # noqa: E731
+        f"{n} ({k}/{cases})" for n, k in sorted(counts.items(), key=lambda i: -i[1]))
+    pair_text = ", ".join(f"{a}~{b}" for a, b in correlated[:12]) + (
+        f" and {len(correlated) - 12} more" if len(correlated) > 12 else "")
+    findings = (("on a bound of the box (±5 mm, ±8°, port ±5 mm), in how many cases", listed(on_bound), "bound"),
+                ("σ at the reference optimum exceeds the estimate", listed(weak), "insignificant"),
+                (f"correlated beyond {CORRELATION_LIMIT} at the reference optimum (in some case)", pair_text,
+                 "correlated"))
+    lines = [f"**Before using {labels(run.records)[method]}'s table on a controller** (its {cases} cases, the "
+             f"Table 5 method):"]
+    lines += [f"- {what}: " + (f"{found}; {MEANING[kind]}." if found else "none.") for what, found, kind in findings]
+    return "\n".join(lines)
+
+
+def identifiability_section(run: Run) -> str:
+    """What the cases' training data can identify (``identify.csv``, :mod:`bench.experiment.identify`): rank,
+    condition and observability at the start and at the reference optimum, and per parameter its
+    role, its standard deviation at the optimum and its strongest correlation."""
+    ident = run.identify
+    if not len(ident):
+        return "This folder has no `identify.csv` (written by an older calbench): no identifiability analysis."
+    by_point = {point: frame for point, frame in ident.groupby("point")}
+    start, optimum = by_point.get("start", ident.iloc[:0]), by_point.get("optimum", ident.iloc[:0])
+    cases = ident["case"].nunique()
+
+    def spread(frame: pd.DataFrame, column: str, fmt: str) -> str:
+        values = frame.groupby("case")[column].first().astype(float)
+        if values.min() == values.max():
+            return format(values.iloc[0], fmt)
+        return f"{format(values.median(), fmt)} (median; {format(values.min(), fmt)}–{format(values.max(), fmt)})"
+
+    parameters = list(dict.fromkeys(ident["parameter"]))
+    lines = [f"The {run.env.get('model', 'cable')} model's Jacobian on each case's training rows (`identify.csv`; QR "
+             f"with column pivoting, columns scaled by the bounds, `kinematics.identifiability`): at the start "
+             f"({baseline(run.records)}) "
+             f"rank {spread(start, 'rank', 'g')} of {len(parameters)} parameters, condition number "
+             f"{spread(start, 'condition', '.3g')}, O1 {spread(start, 'o1', '.3g')}, O3 {spread(start, 'o3', '.3g')} "
+             f"mm; at the reference optimum rank {spread(optimum, 'rank', 'g')}, condition number "
+             f"{spread(optimum, 'condition', '.3g')}, residual noise σ̂ {spread(optimum, 'sigma_mm', '.3f')} mm "
+             f"({cases} cases). The standard deviations below are σ̂·sqrt(diag((JᵀJ)⁺)) at the optimum, median "
+             f"over the cases; a role that differs between cases shows how many cases have it."]
+    rows = []
+    for name in parameters:
+        at_start = start[start["parameter"] == name]
+        roles = at_start["role"].value_counts()
+        role = roles.index[0] + ("" if roles.iloc[0] == len(at_start) else f" ({roles.iloc[0]} of {len(at_start)})")
+        combos = at_start["combination"][at_start["combination"] != ""]
+        at_optimum = optimum[optimum["parameter"] == name]
+        partners = at_optimum["max_corr_with"][at_optimum["max_corr_with"] != ""]
+        partner = partners.value_counts().index[0] if len(partners) else ""
+        corr = at_optimum["max_corr"][at_optimum["max_corr_with"] == partner].astype(float).median() if partner \
+            else float("nan")
+        rows.append({"parameter": name, "role at the start": role,
+                     "combination (in a case that has one)": combos.iloc[0] if len(combos) else "",
+                     "std at the optimum": f"{at_optimum['std'].astype(float).median():.4g}"
+                                           + ("°" if (at_optimum["kind"] == "angle").any() else " mm"),
+                     "strongest correlation": f"{partner} {corr:+.3f}" if partner else ""})
+    lines += ["", markdown_table(pd.DataFrame(rows)), "",
+              "A parameter without effect keeps its start value, and the members of a combination split it "
+              "arbitrarily: raw parameter errors against a truth measure this as much as the method, so the "
+              "truth columns of Table 6 also give gauge-free errors (after the best rigid alignment, and in the "
+              "identifiable subspace). `--params base` runs the methods on the base set alone; `calbench identify` "
+              "analyses any data file, `calbench calibrate` warns of parameters on a bound, insignificant or "
+              "strongly correlated."]
+    return "\n".join(lines)
+
+
+def on_paper_robot(run: Run) -> bool:
+    """The paper's experiment: its IRB 120 DH table measured by a cable (only then are Tables 5–7 set beside the
+    paper's)."""
+    return (run.env.get("nominal_dh") == nominal_kinematics(IRB120)["nominal_dh"]
+            and run.env.get("model", "cable").startswith("cable"))
+
+
+def baseline(records: pd.DataFrame) -> str:
+    """What the "Before" rows are: their record's message (the DH cable baseline for a run without them)."""
+    before = records.loc[records["method"] == BEFORE, "message"]
+    return str(before.iloc[0]) if len(before) else "nominal DH with the anchor fitted on the training set"
+
+
+def robot_sentence(env: dict) -> str:
+    """The nominal kinematics of a run, from env.json: the DH table, or a chain's parameterisation and size."""
+    if "nominal_dh" in env:
+        dh = env["nominal_dh"]
+        return (f"nominal DH a = {dh['a']} mm, d = {dh['d']} mm, α = {dh['alpha_deg']}°, "
+                f"θ offset = {dh['theta_offset_deg']}°")
+    chain = env["kinematics"]
+    return (f"a {chain['parameterisation']} chain of {len(chain['steps'])} elementary transforms with "
+            f"{len(env['nominal_parameters'])} kinematic parameters (`env.json` kinematics; Table 5 lists them)")
+
+
+def _rule_sentence(stop: dict) -> str:
+    """The rule env.json records, in :meth:`optimizers.StopRule.sentence`'s words."""
+    return StopRule(**stop).sentence() if stop else "not recorded"
+
+
+def protocol(run: Run) -> str:
+    env, records = run.env, run.records
+    data, split, stop = env.get("data", {}), env.get("split", {}), env.get("stop", {})
+    selection = ParameterSelection.from_description(env.get("params", {}))
+    versions = ", ".join(f"{k} {v}" for k, v in env.get("versions", {}).items()) or "not recorded"
+    methods = [m for m in labels(records).values() if m != "Before"]
+    lines = [
+        f"Command: `{env.get('command', 'not recorded')}`",
+        f"Data: {data.get('name', '?')} at `{data.get('path', '?')}`, {data.get('rows', '?')} rows, "
+        f"sha256 `{data.get('sha256', '?')}`" + (f", synthetic measurement noise {data['noise_mm']} mm"
+                                                 if data.get("noise_mm") is not None else ""),
+        *(f"Data warning: {note}" for note in data.get("warnings", [])),
+        f"Robot: {env.get('robot', '?')}; " + robot_sentence(env),
+        f"Cases: {env.get('cases', records['case'].nunique())}, each {split.get('case_size', '?')} samples drawn "
+        f"without replacement, {split.get('train', '?')} for training and {split.get('validation', '?')} for "
+        f"validation (`cases.csv`)",
+        f"Stop rule (Tables 5–7): {_rule_sentence(stop)}",
+        f"Parameters: {selection.sentence()}" + ("" if selection.is_all else
+                                                 " (the `fixed` column of params.csv lists them per case)"),
+        f"Methods: {', '.join(methods)}; baseline \"Before\": {baseline(records)}",
+        f"Seed {env.get('seed', '?')}; {env.get('threads', '?')} thread(s) on {env.get('platform', '?')}; "
+        f"commit `{env.get('commit', '?')}`; "
+        f"started {env.get('started', '?')}; {number(env.get('seconds', float('nan')), 1)} s in all",
+        f"Versions: {versions}",
+    ]
+    return "\n".join(f"- {line}" for line in lines)
+
+
+def failures(records: pd.DataFrame) -> str:
+    failed = records[failed_mask(records)]
+    if failed.empty:
+        return "None: every method succeeded on every case."
+    names = labels(records)
+    frame = pd.DataFrame({"Method": failed["method"].map(names), "case": failed["case"].astype(str),
+                          "status": failed["status"], "message": failed["message"]})
+    return (f"{len(failed)} run(s) failed; they are excluded from every mean, spread, test and figure and counted "
+            f"in the \"cases (failed)\" column of Table 6.\n\n{markdown_table(frame)}")
+
+
+# --- Table 6 beside the paper and the disagreements ----------------------------------------------
+
+
+def _paper_rows(t6: pd.DataFrame) -> pd.DataFrame:
+    """Measured Table 6 rows of the baseline and the paper's methods, indexed by paper item ("Before", "M1"..)."""
+    rows = t6[(t6["method"] == BEFORE) | (t6["paper_id"] != "")]
+    return rows.assign(item=np.where(rows["method"] == BEFORE, "Before", rows["paper_id"])).set_index("item")
+
+
+def _ranks(values: pd.Series) -> pd.Series:
+    return values.rank(method="min")
+
+
+def table6_beside_paper(t6: pd.DataFrame) -> pd.DataFrame:
+    published = paper.table6()
+    measured = _paper_rows(t6)
+    both = [i for i in published.index if i != "Before" and i in measured.index
+            and np.isfinite(measured.loc[i, "rmse_mean"])]
+    measured_rank, paper_rank = _ranks(measured.loc[both, "rmse_mean"]), _ranks(published.loc[both, "rmse"])
+    rows = []
+    for item in published.index:
+        here = measured.loc[item] if item in measured.index else pd.Series(dtype=float)
+        mean = {c: here.get(f"{c}_mean", np.nan) for c in ("rmse", "mae", "max", "seconds")}
+        rows.append({
+            "Item": here.get("label", item),
+            "RMSE measured": number(mean["rmse"], 3), "RMSE paper": number(published.loc[item, "rmse"], 3),
+            "MAE measured": number(mean["mae"], 3), "MAE (\"Std\") paper": number(published.loc[item, "mae"], 3),
+            "Max measured": number(mean["max"], 3), "Max paper": number(published.loc[item, "max"], 3),
+            "Time measured": DASH if item == "Before" else number(mean["seconds"], 3),
+            "Time paper": number(published.loc[item, "seconds"], 3),
+            "rank measured": number(measured_rank.get(item, np.nan), 0),
+            "rank paper": number(paper_rank.get(item, np.nan), 0),
+        })
+    others = t6[(t6["method"] != BEFORE) & (t6["paper_id"] == "")]
+    for row in others.itertuples():
+        rows.append({"Item": f"{row.label} (not in the paper)", "RMSE measured": number(row.rmse_mean, 3),
+                     "MAE measured": number(row.mae_mean, 3), "Max measured": number(row.max_mean, 3),
+                     "Time measured": number(row.seconds_mean, 3)})
+    return pd.DataFrame(rows).fillna(DASH)
+
+
+def percent(value: float) -> str:
+    return DASH if not np.isfinite(value) else f"{number(100.0 * value, 2)} %"
+
+
+def relative(gain: float) -> str:
+    """``12.34 % lower`` / ``5.00 % higher`` for ``gain = 1 − new/old``."""
+    return f"{percent(abs(gain))} {'lower' if gain >= 0 else 'higher'}"
+
+
+def disagreements(run: Run, tables: Tables) -> list[str]:
+    """Sentences with the measured and published numbers side by side."""
+    records, t6 = run.records, tables.table6.set_index("method")
+    names = labels(records)
+    published = paper.table6()
+    ref, ref_label = tables.reference, names[tables.reference]
+    calibrated = t6.drop(index=BEFORE)["rmse_mean"].dropna()
+    lines = []
+    if present_truth_columns(records):
+        lines.append("These records come from synthetic data with a known truth, the paper's from the RobotCali "
+                     "measurements: absolute numbers are not comparable, orderings and ratios are.")
+    best = calibrated.idxmin()
+    paper_best = published.drop(index="Before")["rmse"].idxmin()
+    verdict = "agrees with" if t6.loc[best, "paper_id"] == paper_best else "differs from"
+    lines.append(f"Lowest mean validation RMSE: measured {names[best]} ({number(calibrated[best], 3)} mm) — "
+                 f"{verdict} the paper's {paper_best} {paper.METHOD_NAMES[paper_best]} "
+                 f"({number(published.loc[paper_best, 'rmse'], 3)} mm).")
+    lines.append(ranking_sentence(t6, names))
+    lines.append(improvement_sentence(t6, ref, ref_label))
+    others = calibrated.drop(index=ref, errors="ignore")
+    if ref in calibrated.index and not others.empty:
+        rival = others.idxmin()
+        paper_rival = published.drop(index=["Before", "M9"])["rmse"].idxmin()
+        gain = 1.0 - calibrated[ref] / calibrated[rival]
+        paper_gain = 1.0 - published.loc["M9", "rmse"] / published.loc[paper_rival, "rmse"]
+        lines.append(f"{ref_label} against the best other method, {names[rival]}: RMSE {number(calibrated[ref], 3)} "
+                     f"vs {number(calibrated[rival], 3)} mm, {relative(gain)}; paper: M9 against {paper_rival}, "
+                     f"{number(published.loc['M9', 'rmse'], 3)} vs {number(published.loc[paper_rival, 'rmse'], 3)} mm, "
+                     f"{relative(paper_gain)}.")
+    lines += time_sentences(t6, ref, ref_label, names)
+    lines.append(significance_sentence(tables))
+    worse = calibrated[calibrated >= t6.loc[BEFORE, "rmse_mean"]]
+    if not worse.empty:
+        lines.append("Worse than no calibration (mean RMSE at or above Before's "
+                     f"{number(t6.loc[BEFORE, 'rmse_mean'], 3)} mm): "
+                     + ", ".join(f"{names[m]} ({number(v, 3)} mm)" for m, v in worse.items()) + ".")
+    uneven = t6.drop(index=BEFORE).query("failed > 0")
+    if not uneven.empty:
+        lines.append("Means are over each method's successful cases only, so methods with failures ("
+                     + ", ".join(f"{names[m]}: {r.failed} of {r.cases + r.failed}" for m, r in uneven.iterrows())
+                     + ") are averaged over fewer, different cases; the Wilcoxon and Friedman tests pair by case.")
+    return lines
+
+
+def ranking_sentence(t6: pd.DataFrame, names: dict[str, str]) -> str:
+    published = paper.table6()
+    common = t6[(t6["paper_id"] != "") & t6["rmse_mean"].notna()].set_index("paper_id")
+    common = common[common.index.isin(published.index)]
+    if len(common) < 2:
+        return "Fewer than two of the paper's methods ran successfully, so their order cannot be compared."
+    measured_order = common["rmse_mean"].sort_values(kind="stable").index
+    paper_order = published.loc[common.index, "rmse"].sort_values(kind="stable").index
+    tau = sps.kendalltau(common["rmse_mean"], published.loc[common.index, "rmse"]).statistic
+    return (f"Order by mean RMSE of the {len(common)} paper methods that ran: measured "
+            f"{' < '.join(measured_order)}; paper {' < '.join(paper_order)} (Kendall τ = {number(tau, 2)}).")
+
+
+def improvement_sentence(t6: pd.DataFrame, ref: str, ref_label: str) -> str:
+    published = paper.table6()
+    parts, paper_parts = [], []
+    for column, title in (("rmse", "RMSE"), ("mae", "MAE"), ("max", "Max")):
+        before, after = t6.loc[BEFORE, f"{column}_mean"], t6.loc[ref, f"{column}_mean"]
+        parts.append(f"{title} {number(before, 3)} → {number(after, 3)} ({percent(1.0 - after / before)})")
+        p_before, p_after = published.loc["Before", column], published.loc["M9", column]
+        paper_parts.append(f"{title} {number(p_before, 3)} → {number(p_after, 3)} "
+                           f"({percent(1.0 - p_after / p_before)})")
+    return (f"Improvement of {ref_label} over Before: measured {', '.join(parts)}; "
+            f"paper (M9): {', '.join(paper_parts)}.")
+
+
+def time_sentences(t6: pd.DataFrame, ref: str, ref_label: str, names: dict[str, str]) -> list[str]:
+    published = paper.table6()
+    seconds = t6.drop(index=BEFORE)["seconds_mean"].dropna()
+    if seconds.empty or ref not in seconds.index:
+        return []
+    fastest, slowest = seconds.idxmin(), seconds.idxmax()
+    paper_seconds = published.drop(index="Before")["seconds"]
+    lines = [f"Fastest method: measured {names[fastest]} ({number(seconds[fastest], 3)} s per case), slowest "
+             f"{names[slowest]} ({number(seconds[slowest], 3)} s); paper: fastest {paper_seconds.idxmin()} "
+             f"({number(paper_seconds.min(), 3)} s), slowest {paper_seconds.idxmax()} "
+             f"({number(paper_seconds.max(), 3)} s). The paper's times are its \"total execution time\" "
+             "and may not be per case; compare ratios."]
+    ratios = []
+    for method, value in seconds.drop(index=ref).items():
+        pid = t6.loc[method, "paper_id"]
+        published_ratio = (f"paper {number(paper_seconds['M9'] / paper_seconds[pid], 2)}×"
+                           if pid in paper_seconds.index else "not in the paper")
+        ratios.append(f"{names[method]} {number(seconds[ref] / value, 2)}× ({published_ratio})")
+    if ratios:
+        lines.append(f"Time of {ref_label} relative to each other method, measured (paper M9): {'; '.join(ratios)}.")
+    return lines
+
+
+def significance_sentence(tables: Tables) -> str:
+    t7 = tables.table7
+    tested = t7["p"].notna()
+    raw, holm = int((t7["p"] < SIGNIFICANCE).sum()), int((t7["p_holm"] < SIGNIFICANCE).sum())
+    published = paper.table7()
+    paper_count = int((published["p"] < SIGNIFICANCE).sum())
+    text = (f"Wilcoxon: {raw} of {int(tested.sum())} comparisons of the reference have p < {SIGNIFICANCE} "
+            f"({holm} after Holm's adjustment); paper: {paper_count} of {len(published)} (no adjustment).")
+    n = int(t7["n_nonzero"].max()) if len(t7) else 0
+    if 0 < n and 2.0 / 2**n >= SIGNIFICANCE:
+        text += (f" With at most {n} non-zero paired differences the smallest possible exact two-sided p is "
+                 f"2/2^{n} = {p_value(2.0 / 2**n)}, so no comparison can reach {SIGNIFICANCE}; the paper had "
+                 f"{paper.PAPER_CASES} cases.")
+    return text
+
+
+# --- Table 7 and Table 5 beside the paper --------------------------------------------------------
+
+
+def _printed_decimals(value: float) -> int:
+    text = repr(float(value))
+    return len(text.split(".")[1]) if "." in text else 0
+
+
+def table7_beside_paper(tables: Tables) -> str:
+    published = paper.table7()
+    measured = tables.table7.set_index("other_paper_id")
+    reference_ids = tables.table7["reference_paper_id"]
+    reference_is_m9 = bool(len(reference_ids)) and bool(reference_ids.eq(paper.PAPER_REFERENCE).all())
+    rows, notes = [], []
+    for other, row in published.iterrows():
+        recomputed = signed_rank_p_from_sums(int(row.r_plus), int(row.r_minus))
+        here = measured.loc[other] if reference_is_m9 and other in measured.index else None
+        rows.append({
+            "Comparison": f"M9 versus {other}",
+            "R+ / R− measured": DASH if here is None else f"{number(here.r_plus, 1)} / {number(here.r_minus, 1)}",
+            "p measured": DASH if here is None else p_value(here.p),
+            "R+ / R− paper": f"{int(row.r_plus)} / {int(row.r_minus)}",
+            "p paper (printed)": f"{row.p:g}",
+            "exact p of the paper's R+ / R−": p_value(recomputed),
+        })
+        if round(recomputed, _printed_decimals(row.p)) != row.p:
+            notes.append(f"the paper prints p = {row.p:g} for M9 versus {other} with R+ / R− = {int(row.r_plus)} / "
+                         f"{int(row.r_minus)}, but the exact two-sided p of those rank sums is {p_value(recomputed)}")
+    text = markdown_table(pd.DataFrame(rows))
+    if not reference_is_m9:
+        text = (f"The measured reference ({tables.reference}) is not the paper's M9, so only the paper's side is "
+                f"filled in.\n\n" + text)
+    if notes:
+        text += "\n\nNoticed in the paper: " + "; ".join(notes) + "."
+    return text
+
+
+def table5_beside_paper(t5: pd.DataFrame, method_label: str) -> str:
+    """Measured and published calibrated DH values per joint, and the paper's deviations outside its own bounds."""
+    published = paper.table5()
+    measured = t5[t5["kind"] != "anchor"].pivot(index="joint", columns="kind", values="value")
+    columns = {"a": "a_mm", "d": "d_mm", "alpha": "alpha_deg", "theta": "theta_offset_deg"}
+    titles = {"a": "a (mm)", "d": "d (mm)", "alpha": "α (°)", "theta": "θ (°)"}
+    rows = []
+    for joint in published.index:
+        row = {"Joint i": str(joint)}
+        for symbol, column in columns.items():
+            here = measured[symbol].get(joint, np.nan)
+            there = published.loc[joint, column]
+            if symbol == "theta":
+                row[f"{titles[symbol]} measured"] = theta_cell(joint, number(here, 3))
+                row[f"{titles[symbol]} paper"] = theta_cell(joint, number(there, 3))
+            else:
+                row[f"{titles[symbol]} measured"] = number(here, 3)
+                row[f"{titles[symbol]} paper"] = number(there, 3)
+        rows.append(row)
+    text = f"Measured: {method_label}, mean over its successful cases. Paper: AMLM-BIPSO, Table 5.\n\n"
+    text += markdown_table(pd.DataFrame(rows))
+    deviations = paper.table5_deviations()
+    outside = []
+    for column, bound, unit in (("a_mm", paper.BOUNDS["length_mm"], "mm"), ("d_mm", paper.BOUNDS["length_mm"], "mm"),
+                                ("alpha_deg", paper.BOUNDS["angle_deg"], "°"),
+                                ("theta_offset_deg", paper.BOUNDS["angle_deg"], "°")):
+        for joint, value in deviations[column].items():
+            if abs(value) > bound:
+                symbol = column.split("_")[0]
+                outside.append(f"δ{symbol}{joint} = {number(value, 3)} {unit} (Table 5 "
+                               f"{number(published.loc[joint, column], 3)} against the nominal "
+                               f"{number(paper.table2().loc[joint, column], 3)})")
+    if outside:
+        text += (f"\n\nNoticed in the paper: its Table 5 has deviation(s) outside its own stated bounds "
+                 f"(±{paper.BOUNDS['length_mm']:g} mm, ±{paper.BOUNDS['angle_deg']:g}°): " + "; ".join(outside) + ".")
+    return text
+
+
+# --- consistency ---------------------------------------------------------------------------------
+
+
+def consistency(run: Run) -> list[str]:
+    """Checks that the raw records agree with each other; one sentence per check."""
+    return [residuals_check(run), trace_check(run), split_check(run)]
+
+
+def _runs(index) -> str:
+    return ", ".join(f"{method} case {case}" for method, case in index)
+
+
+def residuals_check(run: Run) -> str:
+    """rmse, mae, std (ddof 0) and max of records.csv recomputed from residuals.csv."""
+    ok = successful(run.records).set_index(["method", "case"])[["rmse", "mae", "std", "max"]]
+    grouped = run.residuals.groupby(["method", "case"])["residual"]
+    recomputed = pd.DataFrame({
+        "rmse": grouped.apply(lambda r: np.sqrt(np.mean(r**2))),
+        "mae": grouped.apply(lambda r: np.mean(np.abs(r))),
+        "std": grouped.apply(lambda r: np.std(r.to_numpy())),
+        "max": grouped.apply(lambda r: np.max(np.abs(r))),
+    }).reindex(ok.index)
+    missing = recomputed["rmse"].isna()
+    gap = (ok - recomputed)[~missing].abs().max(axis=1)
+    mismatched = gap[gap > CONSISTENCY_TOLERANCE_MM].index
+    text = (f"`residuals.csv` reproduces rmse, mae, std and max of `records.csv` for "
+            f"{len(gap) - len(mismatched)} of {len(ok)} successful runs (largest difference "
+            f"{gap.max() if len(gap) else float('nan'):.1e} mm)")
+    if len(mismatched):
+        text += f"; MISMATCH for {_runs(mismatched)}"
+    if missing.any():
+        text += f"; no residuals for {_runs(ok.index[missing])}"
+    return text + "."
+
+
+def trace_check(run: Run) -> str:
+    """The last traced validation RMSE of every successful calibrated run equals its recorded RMSE."""
+    ok = successful(run.records)
+    ok = ok[ok["method"] != BEFORE].set_index(["method", "case"])["rmse"]
+    last = run.traces.sort_values("iteration").groupby(["method", "case"])["val_rmse"].last()
+    traced = pd.concat([ok, last], axis=1, join="inner")
+    off = traced[(traced["rmse"] - traced["val_rmse"]).abs() > CONSISTENCY_TOLERANCE_MM]
+    text = (f"The last traced validation RMSE equals the recorded RMSE for {len(traced) - len(off)} of "
+            f"{len(traced)} traced successful runs")
+    if len(off):
+        text += "; MISMATCH for " + ", ".join(f"{m} case {c} ({number(r.val_rmse, 6)} traced, {number(r.rmse, 6)} "
+                                               f"recorded)" for (m, c), r in off.iterrows())
+    untraced = ok.index.difference(traced.index)
+    if len(untraced):
+        text += f"; no trace for {_runs(untraced)}"
+    return text + "."
+
+
+def split_check(run: Run) -> str:
+    """Every case of cases.csv has the training and validation sizes of env.json."""
+    split = run.env.get("split", {})
+    roles = run.cases.groupby(["case", "role"]).size().unstack(fill_value=0)
+    expected = {role: split[role] for role in ("train", "validation") if role in split}
+    wrong = [case for case, row in roles.iterrows() if any(row.get(role, 0) != n for role, n in expected.items())]
+    if wrong:
+        return (f"`cases.csv`: MISMATCH, the split of env.json ({expected}) does not hold for case "
+                f"{', '.join(map(str, wrong))}.")
+    return (f"`cases.csv`: {len(roles)} cases, each with {expected.get('train', '?')} training and "
+            f"{expected.get('validation', '?')} validation samples.")

@@ -1,0 +1,222 @@
+"""``calbench sweep``: plan a sweep file's cells, run the missing ones, keep every finished one.
+
+:func:`run_sweep` opens (or reopens) the sweep folder under its lock, writes the sweep file, the
+parsed grid and the plan, skips every cell whose id is done already (in the store or
+checkpointed), runs the others on the chosen backend (:mod:`bench.sweeps.executors`) with a progress
+bar over the whole sweep, checkpoints each cell the moment it is back, and at the end merges
+the checkpoints into the Parquet store (:mod:`bench.sweeps.store`). A sweep killed at any point
+(SIGKILL included) resumes with the same command and computes each cell once.
+
+:func:`estimate` (``--dry-run``) times one case of each method in this process (a stack of up to
+:data:`PROBE_STACK` cells for a method that runs on stacks), on the grid's middle case size, and scales it
+by each cell's training rows (the methods' cost grows about linearly with them), divided by the workers.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pandas as pd
+
+from bench.sweeps.spec import (
+    BEFORE,
+    KEY_COLUMNS,
+    CellTask,
+    SweepSpec,
+    WorkUnit,
+    counts_by,
+    plan_cells,
+    run_unit,
+    work_units,
+)
+from bench.sweeps.store import ENV, PLAN, SWEEP_FILE, SWEEP_JSON, SweepStore, write_json
+
+
+@dataclass(frozen=True)
+class SweepOutcome:
+    """What one invocation did: cells planned, done before it, computed by it, failed among those."""
+
+    planned: int
+    done_before: int
+    computed: int
+    failed: int
+    seconds: float
+    interrupted: bool = False
+
+
+def robot_of(spec: SweepSpec):
+    from kinematics import robot_from_spec
+
+    return robot_from_spec(spec.robot_path or spec.robot)
+
+
+def n_train(task: CellTask) -> int:
+    return round(task.key.train_fraction * task.key.case_size)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    seconds: float  # wall time of the remaining cells on the workers
+    probe_seconds: dict[str, float]  # method → seconds of its probe cell
+    probe_rows: int  # training rows of the probe case
+
+
+PROBE_STACK = 8
+"""The cells of the stack :func:`estimate` times for a method that runs on stacks (per cell: a stack of the
+sweep's, often larger, costs less per cell, so the estimate errs long)."""
+
+
+def estimate(tasks: list[CellTask], workers: int) -> Estimate:
+    """Times one work unit per method (and ``before``) of ``tasks`` (:func:`bench.sweeps.spec.work_units`: one cell, or
+    a stack of at most :data:`PROBE_STACK`) in this process with one torch thread, without the optimum cache, on
+    the grid's middle case size where one is left, and scales each cell by its training rows."""
+    if not tasks:
+        return Estimate(0.0, {}, 0)
+    sizes = sorted({t.key.case_size for t in tasks})
+    middle = sizes[len(sizes) // 2]
+    probes: dict[str, WorkUnit] = {}
+    for unit in sorted(work_units(tasks), key=lambda u: u[0].key.case_size != middle):  # the middle size first
+        probes.setdefault(unit[0].key.method, unit[:PROBE_STACK])
+    import torch
+
+    cache = os.environ.get("CALBENCH_CACHE")
+    os.environ["CALBENCH_CACHE"] = "off"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the workers run
+    try:
+        seconds = {}
+        for method, unit in probes.items():
+            started = time.perf_counter()
+            run_unit(unit)
+            per_cell = (time.perf_counter() - started) / len(unit)
+            seconds[method] = per_cell * middle / unit[0].key.case_size  # per middle-size case
+    finally:
+        torch.set_num_threads(threads)
+        if cache is None:
+            os.environ.pop("CALBENCH_CACHE", None)
+        else:
+            os.environ["CALBENCH_CACHE"] = cache
+    rows = round(tasks[0].key.train_fraction * middle)
+    fallback = statistics.median(seconds.values())
+    total = sum(seconds.get(t.key.method, fallback) * n_train(t) / rows for t in tasks)
+    return Estimate(total / max(workers, 1), seconds, rows)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers: int, probe: bool = True) -> str:
+    """What ``--dry-run`` prints: the grid, the cell count (done and remaining) and, with ``probe``,
+    the time estimate."""
+    remaining = [t for t in tasks if t.key.cell not in done]
+    methods = counts_by(tasks, "method")
+    cases = methods.get(BEFORE, 0)
+    repeated = [m for m, count in methods.items() if count > cases]
+    repeats = (f" ({', '.join(repeated)} with {spec.repeats} repeats each)" if repeated else "")
+    lines = [f"sweep {spec.name}: {len(tasks)} cells = {cases} cases × "
+             f"({len(methods) - 1} methods + before){repeats}; {len(tasks) - len(remaining)} done, "
+             f"{len(remaining)} to run",
+             f"  data: {', '.join(s.name for s in spec.data)}; robot: {spec.robot}; models: {', '.join(spec.models)}",
+             f"  case sizes: {', '.join(map(str, spec.case_sizes))}; train fractions: "
+             f"{', '.join(f'{f:g}' for f in spec.train_fractions)}; noise (synthetic): "
+             f"{', '.join(f'{n:g} mm' for n in spec.noise_levels)}; stop: {', '.join(s['rule'] for s in spec.stops)}",
+             f"  seeds: {len(spec.seeds)} ({spec.seeds[0]}..{spec.seeds[-1]}), {spec.cases} case(s) each; methods: "
+             f"{', '.join(m for m in methods if m != BEFORE)}"]
+    if probe and remaining:
+        guess = estimate(remaining, workers)
+        timed = ", ".join(f"{m} {s:.2f} s" for m, s in guess.probe_seconds.items())
+        lines.append(f"estimate: about {_duration(guess.seconds)} on {workers} worker(s) (one case of each method, "
+                     f"a stack of up to {PROBE_STACK} where it runs on stacks, timed here with {guess.probe_rows} "
+                     f"training rows: {timed}; scaled by each cell's rows)")
+    return "\n".join(lines)
+
+
+def _write_plan(folder: Path, spec: SweepSpec, tasks: list[CellTask]) -> None:
+    from bench.storage.run_folder import write_atomically
+
+    write_atomically(folder / SWEEP_FILE, spec.text.encode())
+    write_json(folder / SWEEP_JSON, {"format": 1, "name": spec.name, "cells": len(tasks), "grid": spec.describe()})
+    plan = pd.DataFrame([asdict(t.key) for t in tasks], columns=list(KEY_COLUMNS))
+    temp = folder / f".{PLAN}.tmp"
+    plan.to_parquet(temp, index=False, engine="pyarrow")
+    os.replace(temp, folder / PLAN)
+
+
+def _environment(folder: Path, argv: list[str], invocation: dict) -> dict:
+    import json
+
+    from bench.storage.environment import environment
+
+    path = folder / ENV
+    history = []
+    if path.is_file():
+        try:
+            history = json.loads(path.read_text()).get("invocations", [])
+        except ValueError:
+            history = []
+    # the workers' torch threads, not this (driver) process's
+    return {**environment(argv), "threads": invocation["threads"], "invocations": [*history, invocation]}
+
+
+def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local", workers: int = 1,
+              threads: int = 1, address: str | None = None, quiet: bool = False, timeout: float | None = 600.0,
+              memory_bytes: int | None = None) -> SweepOutcome:
+    """Runs every cell of ``spec`` not done yet into the sweep folder ``out``; see the module docstring."""
+    from tqdm import tqdm
+
+    from bench.records import is_reported
+    from bench.storage.run_folder import RunFolderError
+    from bench.sweeps.executors import run_cells
+    from bench.sweeps.report import is_sweep_folder
+    from optimizers.run import RunInterrupted, stop_on_signals
+
+    started = time.perf_counter()
+    if out.is_dir() and any(p for p in out.iterdir() if not p.name.startswith(".")) and not is_sweep_folder(out):
+        raise RunFolderError(f"--out {out} holds files that are not a calbench sweep; choose another --out")
+    tasks = [replace(t, timeout=timeout, memory_bytes=memory_bytes) for t in plan_cells(spec, robot_of(spec))]
+    with SweepStore(out) as store:
+        _write_plan(store.folder, spec, tasks)
+        done = store.done_ids()
+        todo = [t for t in tasks if t.key.cell not in done]
+        done_before = len(tasks) - len(todo)
+        if done_before and not quiet:
+            print(f"resuming: {done_before} of {len(tasks)} cells are done", file=sys.stderr)
+        bar = tqdm(total=len(tasks), initial=done_before, unit="cell", desc=spec.name, disable=quiet,
+                   file=sys.stderr, smoothing=0.05)
+        failed = computed = 0
+
+        def on_done(key, cell) -> None:
+            nonlocal failed, computed
+            store.put(key, cell)
+            computed += 1
+            if not is_reported(cell.record):
+                failed += 1
+            bar.set_postfix_str(f"failed {failed}, remaining {len(todo) - computed}")
+            bar.update()
+
+        interrupted = False
+        try:
+            with stop_on_signals():
+                run_cells(todo, on_done, backend, workers, threads, address)
+        except RunInterrupted:
+            interrupted = True
+        bar.close()
+        invocation = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "backend": backend,
+                      "workers": workers, "threads": threads, "address": address, "planned": len(tasks),
+                      "done_before": done_before, "computed": computed, "failed": failed,
+                      "seconds": time.perf_counter() - started, "interrupted": interrupted}
+        write_json(store.folder / ENV, _environment(store.folder, argv, invocation))
+        if not interrupted:
+            store.compact()
+    return SweepOutcome(len(tasks), done_before, computed, failed, time.perf_counter() - started, interrupted)

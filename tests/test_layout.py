@@ -1,0 +1,92 @@
+"""The layout: the import contracts of pyproject.toml hold, no module imports itself back through others, and the
+three top-level packages belong to calbench alone."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import subprocess
+import sys
+from pathlib import Path
+
+import grimp
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("bench", "optimizers", "kinematics")
+
+
+def test_the_import_contracts_hold():
+    """``lint-imports`` (import-linter, the contracts in pyproject.toml): the CLI above the bench's parts, the bench
+    above optimizers above kinematics, and the reports never importing the harness. Imports inside functions count."""
+    done = subprocess.run([sys.executable, "-c", "from importlinter.cli import lint_imports_command; "
+                                                 "lint_imports_command()"],
+                          cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    assert "BROKEN" not in done.stdout and done.stdout.count("KEPT") == 2
+
+
+def cycles(graph: grimp.ImportGraph) -> list[list[str]]:
+    """The import cycles of ``graph`` (each as the strongly connected modules, Tarjan's algorithm)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(module: str) -> None:
+        index[module] = low[module] = len(index)
+        stack.append(module)
+        for imported in graph.find_modules_directly_imported_by(module):
+            if imported not in index:
+                visit(imported)
+                low[module] = min(low[module], low[imported])
+            elif imported in stack:
+                low[module] = min(low[module], index[imported])
+        if low[module] == index[module]:
+            component = []
+            while True:
+                member = stack.pop()
+                component.append(member)
+                if member == module:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for module in sorted(graph.modules):
+        if module not in index:
+            visit(module)
+    return found
+
+
+def test_no_module_imports_itself_back():
+    """No import cycle among calbench's modules, imports inside functions included (the loaders of
+    kinematics.loaders sit above robot, chain and urdf)."""
+    graph = grimp.build_graph(*PACKAGES)
+    assert cycles(graph) == []
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    graph = grimp.ImportGraph()
+    for a, b in (("p.a", "p.b"), ("p.b", "p.c"), ("p.c", "p.a"), ("p.c", "p.d")):
+        graph.add_import(importer=a, imported=b)
+    assert cycles(graph) == [["p.a", "p.b", "p.c"]]
+
+
+def test_the_top_level_packages_are_calbench_s_alone():
+    """``bench``, ``optimizers`` and ``kinematics`` are also names of PyPI distributions: installed, each maps to
+    calbench only."""
+    owners = importlib.metadata.packages_distributions()
+    for package in PACKAGES:
+        assert {name.lower() for name in owners.get(package, [])} == {"calbench"}, package  # an egg-info may add a copy
+
+
+def test_another_distribution_of_a_package_name_is_refused_at_import(tmp_path, monkeypatch):
+    """A distribution called ``optimizers`` (not calbench) on the path: the check that runs at import names it."""
+    from kinematics._distribution import check_distribution
+
+    dist = tmp_path / "optimizers-9.9.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: optimizers\nVersion: 9.9\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ImportError, match="'optimizers' 9.9 also provides a top-level package 'optimizers'"):
+        check_distribution("optimizers")
+    check_distribution("bench")  # calbench's own

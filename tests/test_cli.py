@@ -94,7 +94,7 @@ def test_jobs_auto_takes_the_cores_where_the_workers_fork_from_calbench(tmp_path
     import the harness themselves); a number as given. The run's env.json records the count it ran with."""
     code = textwrap.dedent("""
         import os, threading
-        from bench.cli.main import _resolved_jobs
+        from bench.cli.options import resolved_jobs as _resolved_jobs
         cores = len(os.sched_getaffinity(0))
         print(_resolved_jobs("auto", 1) == cores, _resolved_jobs("auto", 2) == max(1, cores // 2),
               _resolved_jobs(3, 1) == 3)

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 import bench.data.datasets
-from bench.cli.main import build_parser, data_options
+from bench.cli.main import build_parser
+from bench.cli.options import data_options
 from bench.data.datasets import DataError, DataOptions, load_dataset, load_table
 from kinematics import IRB120, CableModel, DHTable, PoseSet
 from kinematics.robot import robot_toml

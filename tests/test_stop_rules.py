@@ -107,7 +107,7 @@ def test_under_the_relative_rule_every_lm_family_method_reaches_the_noise_floor(
 
 
 def test_the_cli_names_every_stop_rule():
-    from bench.cli.main import STOP_CAPS
+    from bench.cli.options import STOP_CAPS
     from optimizers.problem import STOP_RULES
 
     assert tuple(STOP_CAPS) == STOP_RULES

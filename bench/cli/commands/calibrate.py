@@ -1,0 +1,103 @@
+"""``calbench calibrate``: fit one method on a robot's data and write the calibrated kinematics."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from bench.cli.options import (
+    add_data_source,
+    add_limit_arguments,
+    add_model_argument,
+    add_selection_arguments,
+    add_stop_arguments,
+    cell_limits,
+    check_threads,
+    load_data,
+    parameter_selection,
+    stop_rule,
+)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from bench.reporting.figures import figure_correlation, save
+    from bench.storage.run_folder import RunFolderError, write_atomically
+    from bench.tasks.calibrate import calibrate
+    from kinematics.robot import robot_toml
+
+    check_threads(args)
+    if args.out.exists() and not args.out.is_dir():
+        raise RunFolderError(f"--out {args.out} is a file, not a folder")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunFolderError(f"cannot create --out {args.out}: {err.strerror or err}") from None
+    if not os.access(args.out, os.W_OK):
+        raise RunFolderError(f"--out {args.out} is not writable")
+    torch.set_num_threads(args.threads)
+    dataset = load_data(args)
+    stop = stop_rule(args)
+    selection = parameter_selection(args)
+    result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=cell_limits(args),
+                       params=selection, model=args.model)
+    from kinematics import DHTable
+    from kinematics.urdf import write_urdf
+
+    summary = result.summary()
+    written = [args.out / "calibrated.urdf"]
+    if isinstance(result.robot, DHTable):  # a chain (MDH, Hayati, URDF) has no DH table: its URDF says it all
+        anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
+        comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
+                   f"cable-encoder port P_E = ({anchor}) mm")
+        if args.model != "cable":
+            extra = [n for n in result.layout.names[result.layout.n_base:]]
+            comment += (f"\nmeasurement model {args.model}: its {len(extra)} further parameters ({', '.join(extra[:6])}"
+                        f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
+        write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
+        written.insert(0, args.out / "calibrated.toml")
+
+    temp = write_urdf(result.robot, args.out / ".calibrated.urdf.tmp", tool_link="flange")
+    os.replace(temp, args.out / "calibrated.urdf")
+    write_atomically(args.out / "calibration.json", (json.dumps(summary, indent=2) + "\n").encode())
+    save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
+         args.out / "correlation")
+    where = summary["evaluated_on"]
+    print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
+          f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
+          f"({summary['iterations']} iterations, {summary['status']})")
+    print(f"calibrated robot: {' and '.join(map(str, written))} (use with --robot); "
+          f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
+    for finding in result.findings:
+        print(f"warning: {finding.text}", file=sys.stderr)
+    if result.findings:
+        print("warning: see 'calbench identify' for the full analysis; '--params base' estimates the "
+              "identifiable set only", file=sys.stderr)
+    return 0
+
+
+def add_parsers(sub) -> None:
+    """The subcommand parsers of this module on ``sub`` (``build_parser``'s subparsers)."""
+    calibrate = sub.add_parser("calibrate", help="calibrate one robot: fit a method, write the calibrated DH table",
+                               description="Fit one method on a data set (a seeded share held out to check it) and "
+                                           "write calibrated.toml (the DH table, readable by --robot), calibrated.urdf "
+                                           "(the same chain as a URDF) and calibration.json (parameters, anchor, "
+                                           "metrics).")
+    add_data_source(calibrate)
+    calibrate.add_argument("--method", default="ukf-vslm", help="a method name or spec (default: ukf-vslm)")
+    calibrate.add_argument("--holdout", type=float, default=0.2,
+                           help="share of rows held out to report on (default: 0.2; 0 fits every row)")
+    calibrate.add_argument("--seed", type=int, default=0, help="seed of the hold-out draw and the method (default: 0)")
+    add_stop_arguments(calibrate, default="relative")
+    add_model_argument(calibrate)
+    add_selection_arguments(calibrate)
+    calibrate.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
+    add_limit_arguments(calibrate, "the fit may take", "the fit may allocate")
+    calibrate.add_argument("--out", type=Path, default=Path("results") / "calibration",
+                           help="output folder (default: results/calibration)")
+    calibrate.set_defaults(handler=cmd_calibrate)

@@ -1,0 +1,190 @@
+"""``calbench run`` and ``calbench table``: the methods on the cases into a run folder; the table adds Tables 5–7,
+the figures and report.md (one scenario, or a suite of them)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+from bench.cli.options import (
+    DEFAULT_RESULTS,
+    INTERRUPTED,
+    add_jobs,
+    add_model_argument,
+    add_protocol,
+    add_report_options,
+    add_selection_arguments,
+    method_list,
+    parameter_selection,
+    run_methods,
+    scenario_of,
+    stop_rule,
+)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from bench.reporting.summary import summary_text, write_table6
+
+    run_dir = run_methods(args, method_list(args.methods), derive=write_table6)
+    if run_dir is None:
+        return INTERRUPTED
+    print(summary_text(run_dir))
+    print(f"run folder: {run_dir}")
+    return 0
+
+
+def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
+    """The files ``--diagnosis`` and ``--baseline`` put into the run folder (source, name), checked
+    before the run: a diagnose.json, and a complete run folder of the same data and cases."""
+    if args.diagnosis is None and args.baseline is None:
+        return []  # (and the run starts without importing the report's modules)
+    from bench.reporting.report import BASELINE_FILE, DIAGNOSIS_FILE
+    from bench.storage.run_folder import validate_run
+
+    copies = []
+    if args.diagnosis is not None:
+        if not args.diagnosis.is_file():
+            raise ValueError(f"--diagnosis {args.diagnosis}: not a file (give the diagnose.json of calbench diagnose)")
+        copies.append((args.diagnosis, DIAGNOSIS_FILE))
+    if args.baseline is not None:
+        problems = validate_run(args.baseline)
+        if problems:
+            raise ValueError(f"--baseline {args.baseline}: not a complete run folder ({problems[0]})")
+        import json
+
+        env = json.loads((args.baseline / "env.json").read_text())
+        mine = {"cases": args.cases, "seed": args.seed, "case_size": args.case_size}
+        theirs = {"cases": env.get("cases"), "seed": env.get("seed"),
+                  "case_size": env.get("split", {}).get("case_size")}
+        if mine != theirs:
+            raise ValueError(f"--baseline {args.baseline} ran other cases ({theirs}) than this run ({mine})")
+        copies.append((args.baseline / "records.csv", BASELINE_FILE))
+    return copies
+
+
+def _is_suite(args: argparse.Namespace) -> bool:
+    name = getattr(args, "scenario", None)
+    return name is not None and ("," in name or name.strip() == "all")
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    from bench.experiment.processes import start_server
+
+    start_server()  # its imports run while this process does its own
+    if _is_suite(args):
+        return _table_suite(args)
+    return _table_one(args)
+
+
+def _table_suite(args: argparse.Namespace) -> int:
+    """``--scenario all`` or a list: one ``calbench table`` per scenario into ``OUT/<scenario>``, then the suite
+    report across them (:mod:`bench.sweeps.suite`). A scenario that fails is left out and named; the others complete."""
+    from bench.data.datasets import DataError
+    from bench.data.scenarios import ScenarioError, scenarios, select
+    from bench.sweeps.suite import build_suite_report, write_suite_manifest
+
+    if args.diagnosis is not None or args.baseline is not None:
+        raise ValueError("--diagnosis and --baseline belong to one data set; run them with one --scenario")
+    chosen = select(args.scenario)
+    method_list(args.methods)  # the settings every scenario shares are checked once, before any run
+    first = argparse.Namespace(**{**vars(args), "scenario": chosen[0].name})
+    scenario_of(first)
+    stop_rule(first)
+    parameter_selection(first)
+    skipped = {s.name: "its data file is not found (set CALBENCH_DATA)" for s in scenarios().values()
+               if args.scenario.strip() == "all" and not s.available()}
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out or DEFAULT_RESULTS / f"suite-{stamp}")
+    done = []
+    for scenario in chosen:
+        print(f"scenario {scenario.name}", file=sys.stderr)
+        one = argparse.Namespace(**{**vars(args), "scenario": scenario.name, "out": out / scenario.name})
+        try:
+            code = _table_one(one, quiet_summary=True)
+        except (ScenarioError, DataError) as err:  # this scenario's data; anything else stops the suite
+            print(f"calbench: scenario {scenario.name} left out: {err}", file=sys.stderr)
+            skipped[scenario.name] = str(err)
+            continue
+        if code == INTERRUPTED:
+            return code
+        done.append(scenario.name)
+    if not done:
+        raise ValueError(f"no scenario of {args.scenario!r} completed ({'; '.join(skipped.values())})")
+    write_suite_manifest(out, done, skipped)
+    print(f"suite report: {build_suite_report(out)}")
+    return 0
+
+
+def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
+    import shutil
+
+    from bench.experiment.processes import FigureWorkers
+
+    scenario_of(args)
+    copies = _adequacy_inputs(args)
+    workers = FigureWorkers()  # they draw the figures and write the report (a run of 60 cells or more)
+    log_y = True  # Fig. 4's axis, for the figures handed out early and the report alike (calbench report --linear-y)
+
+    def on_raw(folder: Path) -> None:  # the raw files are written: the workers start on the report and figures
+        for source, name in copies:
+            shutil.copyfile(source, folder / name)
+        workers.submit(folder, log_y, report=(args.reference, args.table5_method))
+
+    def derive(folder: Path) -> None:
+        if workers.finished(folder, log_y):
+            return
+        from bench.reporting.report import (
+            build_report,  # here: the cells start without the report's imports (scipy.stats)
+        )
+
+        build_report(folder, reference=args.reference, table5_method=args.table5_method, log_y=log_y,
+                     workers=workers)  # table6.md and .csv among the tables
+
+    def report_imports() -> tuple[str, ...]:  # what this process will need: nothing when the workers write it
+        return () if workers.wanted else ("bench.reporting.report",)
+
+    with workers:
+        run_dir = run_methods(args, method_list(args.methods), derive=derive, on_plan=workers.start,
+                              imports=report_imports, on_raw=on_raw)
+    if run_dir is None:
+        return INTERRUPTED
+    if not quiet_summary:
+        print((run_dir / "table6.md").read_text())
+    print(f"report: {run_dir / 'report.md'}")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    """The subcommand parsers of this module on ``sub`` (``build_parser``'s subparsers)."""
+    run = sub.add_parser("run", help="run methods on random cases and write a run folder",
+                         description="Run every method on every case; writes records.csv, params.csv, traces.csv, "
+                                     "residuals.csv, cases.csv, env.json and table6.md into the run folder.")
+    add_protocol(run, repeats=True)
+    add_model_argument(run)
+    add_selection_arguments(run)
+    add_jobs(run)
+    run.add_argument("--methods", default="paper",
+                     help="'paper' (M1-M9, default), 'all' (every registered method), or a comma list of "
+                          "names/specs such as lm,amlm,lm>bipso,pso:swarm_size=50")
+    run.set_defaults(handler=cmd_run)
+    table = sub.add_parser("table", help="the paper's whole experiment: run, then Tables 5-7, Figs. 3-5, report.md",
+                           description="Run the methods on the cases, then write Tables 5, 6, 7, the Friedman test, "
+                                       "Figs. 3-5 (PNG and SVG) and report.md into the run folder.")
+    add_protocol(table, suite=True, repeats=True)
+    add_model_argument(table)
+    add_selection_arguments(table)
+    add_jobs(table)
+    table.add_argument("--methods", default="paper", help="as for 'run' (default: paper, M1-M9)")
+    table.add_argument("--rankings", default="relative,budget",
+                       help="further stop rules every method also runs under, for the rankings beside the "
+                            "main table (default: relative,budget; '' for none)")
+    add_report_options(table)
+    table.add_argument("--diagnosis", type=Path, default=None,
+                       help="the diagnose.json of 'calbench diagnose' on these data, for report.md's Model adequacy "
+                            "section (copied into the run folder)")
+    table.add_argument("--baseline", type=Path, default=None,
+                       help="a run folder of the same cases with the plain model, whose Table 6 report.md puts "
+                            "beside this run's (its records.csv is copied in)")
+    table.set_defaults(handler=cmd_table)

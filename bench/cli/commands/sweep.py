@@ -1,0 +1,87 @@
+"""``calbench sweep``: a grid of cells from a sweep file, resumable, locally or on Ray."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+
+from bench.cli.options import (
+    INTERRUPTED,
+    add_limit_arguments,
+    cell_limits,
+)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from bench.sweeps.runner import dry_run_text, robot_of, run_sweep
+    from bench.sweeps.spec import load_sweep, plan_cells
+    from bench.sweeps.store import SweepStore
+
+    if args.jobs < 1 or args.threads < 1:
+        raise ValueError(f"--jobs and --threads must be at least 1, got {args.jobs} and {args.threads}")
+    spec = load_sweep(args.sweep_file)
+    if args.repeats is not None:
+        if args.repeats < 1:
+            raise ValueError(f"--repeats must be at least 1, got {args.repeats}")
+        spec = dataclasses.replace(spec, repeats=args.repeats)
+    out = args.out or Path("results") / "sweeps" / spec.name
+    if args.dry_run:
+        done = SweepStore(out).done_ids() if out.is_dir() else set()
+        print(dry_run_text(spec, plan_cells(spec, robot_of(spec)), done, args.jobs, probe=not args.no_probe))
+        return 0
+    limits = cell_limits(args, args.jobs)
+    outcome = run_sweep(spec, out, args.argv, backend=args.backend, workers=args.jobs, threads=args.threads,
+                        address=args.address, quiet=args.quiet, timeout=limits.timeout, memory_bytes=limits.memory_bytes
+                        if args.backend == "local" else None)
+    if outcome.interrupted:
+        import shlex
+
+        print(f"calbench: interrupted; {outcome.done_before + outcome.computed} of {outcome.planned} cells are kept "
+              f"in {out}; continue with:\n  {shlex.join(['calbench', *args.argv])}", file=sys.stderr)
+        return INTERRUPTED
+    print(f"sweep {spec.name}: {outcome.planned} cells, {outcome.done_before} done before, {outcome.computed} "
+          f"computed ({outcome.failed} failed) in {outcome.seconds:.1f} s on {args.backend} with {args.jobs} "
+          f"worker(s)")
+    if not args.no_report:
+        from bench.sweeps.report import build_sweep_report
+
+        report = build_sweep_report(out)
+        print(f"report: {report}")
+    print(f"sweep folder: {out}")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    """The subcommand parsers of this module on ``sub`` (``build_parser``'s subparsers)."""
+    sweep = sub.add_parser(
+        "sweep", help="run a grid of cells (data, methods with hyper-parameters, protocols, seeds) from a TOML file",
+        description="Run every cell of a sweep file (one method on one case of one data set under one protocol "
+                    "point) that is not done yet, locally or on Ray, into a sweep folder: a checkpoint per finished "
+                    "cell, then one Parquet store (store/<kind>.parquet) and report.md with figures. The same "
+                    "command resumes a sweep stopped at any point. The file format: README, 'Sweeps'.")
+    sweep.add_argument("sweep_file", type=Path, help="the sweep file (TOML)")
+    sweep.add_argument("--out", type=Path, default=None, help="sweep folder (default: results/sweeps/<name>)")
+    sweep.add_argument("--backend", choices=("local", "ray"), default="local",
+                       help="local processes (default) or Ray (pip install -e '.[ray]')")
+    sweep.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                       help=f"workers: local processes, or the CPUs of a local Ray (default: {os.cpu_count() or 1}, "
+                            f"the cores here)")
+    sweep.add_argument("--address", default=None,
+                       help="with --backend ray: the address of a running Ray cluster (default: start a local one)")
+    sweep.add_argument("--threads", type=int, default=1, help="torch threads per worker (default: 1)")
+    sweep.add_argument("--repeats", type=int, default=None,
+                       help="generator seeds per case for every method that draws random numbers (the 'stochastic' "
+                            "ones; the others run once), a 'repeat' column in the store; the report reads repeat 0 "
+                            "(default: the sweep file's 'repeats', else 1)")
+    sweep.add_argument("--dry-run", action="store_true",
+                       help="print the cell count and an estimate of the time (times one case of each method here); "
+                            "runs nothing")
+    sweep.add_argument("--no-probe", action="store_true", help="with --dry-run: the cell count alone, no timing")
+    sweep.add_argument("--no-report", action="store_true", help="do not build report.md and the figures at the end")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_limit_arguments(sweep, "one cell may take before it is recorded as 'timeout'",
+                         "one cell may allocate before it is recorded as failed (local backend)", " shared by the jobs")
+    sweep.set_defaults(handler=cmd_sweep)

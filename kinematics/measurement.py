@@ -159,7 +159,7 @@ class CableModel:
         joint only), which cable lengths cannot tell from their mirror image.
 
         The fit is a pure function of the nominal flange positions and the lengths, and every cell of a run
-        starts from it (:func:`bench.experiment.harness.setup_case` builds each cell afresh): it is kept per process,
+        starts from it (:func:`bench.experiment.cells.setup_case` builds each cell afresh): it is kept per process,
         keyed by their bytes (:func:`_anchor_key`), and handed out as a copy.
         """
         p = nominal_positions(self.poses)  # (N, 3)

@@ -22,7 +22,7 @@ An error that lives in those directions is not a calibration error. So wherever 
 * ``noise_free_rmse_mm`` (validation poses) and the raw ``param_err_*`` as before.
 
 "Recovered" claims (the conformance kit, results/README.md) use only the gauge-free ones. The
-bench attaches these metrics to every record (:func:`bench.experiment.harness.truth_metrics`).
+bench attaches these metrics to every record (:func:`bench.experiment.cells.truth_metrics`).
 
 Truth files (``--truth``, TOML or JSON): a robot file's keys (:meth:`DHTable.from_toml`: ``a``,
 ``d``, ``alpha``, ``theta_offset`` of the *true* arm, mm and degrees, ``name`` optional) and

@@ -67,7 +67,7 @@ def synthetic_problem(n_train: int = 96, n_val: int = 48, seed: int = 7, noise: 
 
 def synthetic_stack(seeds: tuple[int, ...], noise: float = 0.05) -> tuple[list[Problem], StackedCableModel]:
     """Problems of :func:`synthetic_problem`'s kind, one per seed (each its own arm, poses and noise), and their
-    stacked model: a stack of cases as the bench builds it (:func:`bench.experiment.harness.stacked_model`)."""
+    stacked model: a stack of cases as the bench builds it (:func:`bench.experiment.cells.stacked_model`)."""
     models = [synthetic_models(seed=seed, noise=noise)[0] for seed in seeds]
     stacked = StackedCableModel.of(models)
     assert stacked is not None

@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from bench.data.datasets import synthetic_dataset
-from bench.experiment.harness import Protocol, case_cells, make_cases, method_cell
+from bench.experiment.cells import method_cell
+from bench.experiment.harness import case_cells
+from bench.experiment.protocol import Protocol, make_cases
 from bench.storage.run_folder import CellStore
 from optimizers import Progress, StopRule, register
 from optimizers.run import CellLimits, one_run_for_rules, run_one, run_rules

@@ -15,7 +15,8 @@ import scipy.optimize
 import torch
 
 from bench.data.datasets import load_table
-from bench.experiment.harness import Protocol, make_cases, setup_case
+from bench.experiment.cells import setup_case
+from bench.experiment.protocol import Protocol, make_cases
 from optimizers import make
 from optimizers.bounded import (
     bounded_step,

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.experiment.harness import stage2_gain
+from bench.experiment.cells import stage2_gain
 from bench.reporting.stop_rule_robustness import (
     best_known,
     rank_agreement,

@@ -8,7 +8,9 @@ import pytest
 import torch
 
 from bench.data.datasets import load_table, synthetic_dataset
-from bench.experiment.harness import Protocol, make_cases, method_cell, run_experiment, setup_case
+from bench.experiment.cells import method_cell, setup_case
+from bench.experiment.harness import run_experiment
+from bench.experiment.protocol import Protocol, make_cases
 from bench.records import frames
 from bench.storage.run_folder import write_raw
 from optimizers import StopRule, register
@@ -204,7 +206,7 @@ def test_repeats_run_each_stochastic_method_under_seeds_of_their_own():
     """``--repeats 3``: a stochastic method gets three cells per case (repeat 0 is the run without repeats, the
     others another seed each), a deterministic one a single cell; a stacked stochastic method (EKF-ICMA-ES, its
     EKF stage stacked) stacks the cases and repeats together."""
-    from bench.experiment.harness import case_seed
+    from bench.experiment.protocol import case_seed
 
     dataset = synthetic_dataset()
     methods = ["lm", "pso", "ekf-icmaes"]

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from bench.data.datasets import load_table
-from bench.experiment.harness import Protocol, case_seed, make_cases, setup_case
+from bench.experiment.cells import setup_case
+from bench.experiment.protocol import Protocol, case_seed, make_cases
 from optimizers import make, paper_methods
 
 

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from bench.data.datasets import synthetic_dataset
-from bench.experiment.harness import Protocol
+from bench.experiment.protocol import Protocol
 from bench.performance.peers import PEERS, SKIPPED, peers_table, run_peers, write_peers
 from optimizers import StopRule, make
 

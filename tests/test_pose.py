@@ -126,7 +126,8 @@ def test_the_orientations_make_the_pose_model_more_accurate_than_positions_alone
     """On the same 6-DoF data (irb120-pose), LM with the pose model ends closer to the true arm than with the
     positions only: the orientation rows fix the wrist parameters the reflector's positions leave loose."""
     from bench.data.scenarios import lookup
-    from bench.experiment.harness import Protocol, make_cases, method_cell
+    from bench.experiment.cells import method_cell
+    from bench.experiment.protocol import Protocol, make_cases
 
     dataset = lookup("irb120-pose").dataset(seed=0)
     errors = {}

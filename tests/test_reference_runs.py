@@ -79,7 +79,8 @@ def test_robotcali_new_lm_stops_within_one_percent_of_the_best_known_optimum():
     from scipy.optimize import least_squares
 
     from bench.data.datasets import load_table
-    from bench.experiment.harness import Protocol, make_cases, setup_case
+    from bench.experiment.cells import setup_case
+    from bench.experiment.protocol import Protocol, make_cases
 
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")
@@ -123,7 +124,8 @@ def test_robotcali_new_conclusions_hold_on_this_machine(robotcali_new):
     twice that apart from another's keeps its side of it. Records are robust to rounding, not bit-exact: this
     passes on a CPU other than the one that wrote them."""
     from bench.data.datasets import load_table
-    from bench.experiment.harness import Protocol, run_experiment
+    from bench.experiment.harness import run_experiment
+    from bench.experiment.protocol import Protocol
 
     committed = pd.read_csv(REFERENCE / "robotcali-new" / "records.csv")
     committed = committed[committed["stop_rule"] == "paper"].set_index(["method", "case"])["rmse"]

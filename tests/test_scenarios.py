@@ -51,7 +51,8 @@ def test_on_the_parallel_axes_hayati_reaches_the_noise_floor_and_dh_does_not():
     a millimetre); in standard DH the tilt needs d2, d3 of metres, so the best fit the box allows (the reference
     optimum) presses on the ±5 mm bounds and LM stays at twice the noise, and d2, d3, d4 enter only as their sum
     (rank two lower at the nominal)."""
-    from bench.experiment.harness import Protocol, before_cell, make_cases, method_cell, setup_case
+    from bench.experiment.cells import before_cell, method_cell, setup_case
+    from bench.experiment.protocol import Protocol, make_cases
     from kinematics.identifiability import model_identifiability
 
     found = {}
@@ -115,7 +116,8 @@ def test_a_tracker_file_is_read_as_positions_and_calibrated_with_the_position_mo
 def test_a_sweep_runs_simulated_scenarios_on_their_own_kinematics_and_sensor(tmp_path):
     """Simulated scenarios are sweep data sources: each cell calibrates the scenario's kinematics with its model
     and gives the records ``calbench table --scenario`` gives; a scenario of another robot is refused by name."""
-    from bench.experiment.harness import Protocol, run_experiment
+    from bench.experiment.harness import run_experiment
+    from bench.experiment.protocol import Protocol
     from bench.sweeps.runner import robot_of, run_sweep
     from bench.sweeps.spec import SweepError, load_sweep, plan_cells
     from bench.sweeps.store import SweepStore

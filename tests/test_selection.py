@@ -10,8 +10,9 @@ import torch
 
 from bench.cli.main import main
 from bench.data.datasets import synthetic_dataset
-from bench.experiment.harness import Protocol, make_cases, setup_case
+from bench.experiment.cells import setup_case
 from bench.experiment.parameters import ParameterSelection
+from bench.experiment.protocol import Protocol, make_cases
 from optimizers import ParameterMask, paper_methods
 
 

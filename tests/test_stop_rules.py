@@ -92,7 +92,8 @@ def test_under_the_relative_rule_every_lm_family_method_reaches_the_noise_floor(
     """The issue's bar on the synthetic default: within 10 % of the validation RMSE that LM reaches
     with an unlimited budget (here: tol 0, 200 iterations), on the same cases."""
     from bench.data.datasets import synthetic_dataset
-    from bench.experiment.harness import Protocol, run_experiment
+    from bench.experiment.harness import run_experiment
+    from bench.experiment.protocol import Protocol
     from bench.records import frames
 
     data = synthetic_dataset()

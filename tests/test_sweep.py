@@ -19,7 +19,8 @@ import pytest
 
 from bench.cli.main import main
 from bench.data.datasets import synthetic_dataset
-from bench.experiment.harness import Protocol, run_experiment
+from bench.experiment.harness import run_experiment
+from bench.experiment.protocol import Protocol
 from bench.records import RECORD_KINDS
 from bench.sweeps.report import cross_ranking, performance_profiles, performance_ratios
 from bench.sweeps.runner import robot_of, run_sweep
@@ -270,7 +271,8 @@ def test_stacks_are_split_evenly_within_the_capacity(tmp_path, monkeypatch):
     """A group larger than :func:`optimizers.stack.stack_capacity` is split into even stacks (the capacity sized
     by poses and parameters within the memory bound), in the sweep as in the harness."""
     import optimizers.stack as stack
-    from bench.experiment.harness import experiment_runs, make_cases
+    from bench.experiment.harness import experiment_runs
+    from bench.experiment.protocol import make_cases
     from bench.sweeps.spec import work_units
 
     assert stack.stack_capacity(96, 27) == stack.STACK_PROBLEMS

@@ -11,7 +11,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bench.data.datasets import load_dataset, synthetic_dataset
-from bench.experiment.harness import Protocol, run_experiment
+from bench.experiment.harness import run_experiment
+from bench.experiment.protocol import Protocol
 from bench.records import frames
 from kinematics import IRB120, DHTable
 from kinematics.truth import aligned_rmse, load_truth, truth_reference

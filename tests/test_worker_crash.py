@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from bench.experiment.harness import WORKER_DIED, worker_died_cell
+from bench.experiment.cells import WORKER_DIED, worker_died_cell
 from bench.records import frames
 from bench.storage.run_folder import validate_run
 from bench.sweeps.store import SweepStore

@@ -24,7 +24,7 @@ either)."""
 
 if TYPE_CHECKING:
     from bench.data.datasets import Dataset
-    from bench.experiment.harness import Protocol
+    from bench.experiment.protocol import Protocol
 
 
 def method_list(spec: str) -> list[str]:
@@ -283,7 +283,7 @@ def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     import torch
 
     from bench.experiment.case_models import case_models
-    from bench.experiment.harness import Protocol
+    from bench.experiment.protocol import Protocol
 
     check_threads(args)
     torch.set_num_threads(args.threads)
@@ -402,7 +402,8 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
-    from bench.experiment.harness import repeats_of, run_experiment
+    from bench.experiment.harness import run_experiment
+    from bench.experiment.protocol import repeats_of
     from bench.storage.run_folder import Plan, RunFolder
     from optimizers.run import RunInterrupted, stop_on_signals
 

@@ -2,7 +2,7 @@
 
 The evaluation data are never used to choose a setting: not the evaluation synthetic set
 (:func:`bench.data.datasets.synthetic_dataset` with ``seed=0``, generator seed 10 000, cases drawn by
-:func:`bench.experiment.harness.make_cases` under protocol seed 0), not the RobotCali files. The tuning
+:func:`bench.experiment.protocol.make_cases` under protocol seed 0), not the RobotCali files. The tuning
 set has its own seeds:
 
 * data sets ``synthetic_dataset(seed=s)`` for ``s`` in :data:`TUNING_SEEDS` (1000–1004:
@@ -11,9 +11,9 @@ set has its own seeds:
   Gaussian cable noise) and 1 mm (the order of RobotCali's unmodelled misfit, ~2 mm RMS, so
   that settings which depend on the noise level, such as a filter's measurement noise, are
   chosen for both regimes);
-* on each, the cases of :func:`bench.experiment.harness.make_cases` under :data:`TUNING_PROTOCOL`
+* on each, the cases of :func:`bench.experiment.protocol.make_cases` under :data:`TUNING_PROTOCOL`
   (120 samples, 96 train / 24 validation, protocol seed 1000, two cases), each method run
-  with the harness's per-case generator seed (:func:`bench.experiment.harness.case_seed`).
+  with the harness's per-case generator seed (:func:`bench.experiment.protocol.case_seed`).
 
 :func:`score` gives a method spec's mean RMSE over these cases in units of each data set's
 noise, the geometric mean over the cases (1 is the noise level; a least-squares fit of the
@@ -33,7 +33,8 @@ from functools import lru_cache
 import torch
 
 from bench.data.datasets import SYNTHETIC_NOISE_MM, synthetic_dataset
-from bench.experiment.harness import CaseSetup, Protocol, case_seed, make_cases, setup_case
+from bench.experiment.cells import CaseSetup, setup_case
+from bench.experiment.protocol import Protocol, case_seed, make_cases
 from optimizers import StopRule, make
 from optimizers.run import run_one
 

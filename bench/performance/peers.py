@@ -40,7 +40,8 @@ import pandas as pd
 import torch
 
 from bench.data.datasets import Dataset
-from bench.experiment.harness import CaseSetup, Protocol, case_seed, make_cases, setup_case
+from bench.experiment.cells import CaseSetup, setup_case
+from bench.experiment.protocol import Protocol, case_seed, make_cases
 from bench.reporting.tables import markdown_table
 from optimizers import FAILED, Problem, Result, StopRule, available, make
 from optimizers.run import Outcome, run_one

@@ -29,7 +29,8 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
-from bench.experiment.harness import _worker_start, worker_died_cell
+from bench.experiment.cells import worker_died_cell
+from bench.experiment.harness import _worker_start
 from bench.experiment.processes import run_pooled
 from bench.records import Cell
 from bench.sweeps.spec import CellKey, CellTask, WorkUnit, cell_dataset, run_unit, work_units
@@ -41,7 +42,7 @@ OnDone = Callable[[CellKey, Cell], None]
 
 def _crashed(task: CellTask, why: str) -> Cell:
     """The failed cell of a task whose worker died (``why``), labelled as the sweep's other cells of its method
-    (:func:`bench.experiment.harness.worker_died_cell`)."""
+    (:func:`bench.experiment.cells.worker_died_cell`)."""
     key = task.key
     return worker_died_cell(key.case, key.method, key.stop_rule, key.repeat, why=why)
 

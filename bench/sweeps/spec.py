@@ -18,7 +18,7 @@ one data set under one protocol point. A sweep file spans a grid of them::
 
 ``repeats`` (one number; ``calbench sweep --repeats`` overrides it) runs every method that draws random
 numbers (the capability ``"stochastic"``) with that many generator seeds per case, as ``calbench table
---repeats`` does (:func:`bench.experiment.harness.case_seed`); repeat 0 is the cell a sweep without repeats has,
+--repeats`` does (:func:`bench.experiment.protocol.case_seed`); repeat 0 is the cell a sweep without repeats has,
 with the
 same id, and the deterministic methods and ``before`` run once.
 
@@ -31,7 +31,7 @@ scenario's whole definition. Interpretations, as for
 ``calbench table``: the seed draws the cases and seeds the methods, and on synthetic data it
 also draws the robot instance (its true deviations and poses; :func:`bench.data.datasets.synthetic_dataset`),
 so seeds are instances as in COCO. Case ``k`` of a seed is the ``k``-th draw of
-:func:`bench.experiment.harness.make_cases` whatever ``cases`` is, so adding cases or seeds keeps the cells done.
+:func:`bench.experiment.protocol.make_cases` whatever ``cases`` is, so adding cases or seeds keeps the cells done.
 
 A cell's id (:attr:`CellKey.cell`) is the sha256 of everything its records depend on: the data
 (the file's checksum, or the synthetic seed, noise and rows), the robot's DH table, the method
@@ -43,7 +43,7 @@ The cells of a method that runs on a stack of problems (:func:`optimizers.run.ru
 everything but their seed, noise, case and repeat (one data source, model, case size, train fraction and stop
 rule, so their problems share a shape) run as one stack (:func:`work_units`, :func:`run_unit`), in stacks of at
 most :func:`optimizers.stack.stack_capacity` problems; each stack is one task of the executor. A cell's records
-do not depend on its stack beyond rounding (:func:`bench.experiment.harness.stack_member_cells`), so a resumed
+do not depend on its stack beyond rounding (:func:`bench.experiment.cells.stack_member_cells`), so a resumed
 sweep, whose
 stacks hold only the cells still to run, agrees with an uninterrupted one to rounding.
 """
@@ -403,7 +403,7 @@ def check_protocols(spec: SweepSpec, robot, path: Path) -> None:
     import torch
 
     from bench.experiment.case_models import case_models
-    from bench.experiment.harness import Protocol
+    from bench.experiment.protocol import Protocol
 
     for source in spec.data:
         dataset = cell_dataset(source, robot, spec.seeds[0], spec.noise_levels[0])
@@ -451,7 +451,7 @@ def scenario_label(source: DataSource, noise_mm: float, model: str) -> str:
 def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
     """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
     seed, case; ``before`` first, then the methods, each with its repeats)."""
-    from bench.experiment.harness import Protocol, repeats_of
+    from bench.experiment.protocol import Protocol, repeats_of
 
     repeats = {method: repeats_of(method, Protocol(repeats=spec.repeats)) for method in (BEFORE, *spec.methods)}
     tasks = []
@@ -539,7 +539,7 @@ def cell_dataset(source: DataSource, robot, seed: int, noise_mm: float):
 
 def _protocol(task: CellTask):
     """The protocol of a cell: its case is the last of ``key.case + 1`` cases drawn with its seed."""
-    from bench.experiment.harness import Protocol
+    from bench.experiment.protocol import Protocol
 
     key = task.key
     return Protocol(cases=key.case + 1, case_size=key.case_size, train_fraction=key.train_fraction, seed=key.seed,
@@ -559,7 +559,8 @@ def run_cell(task: CellTask, dataset=None):
     """Computes one cell (in whichever process runs it) and returns ``(key, Cell)``; a failure, also of
     the set-up, is a failed record, never an exception. ``dataset``: the cell's data set when the caller
     has it (Ray's object store), else it is built or read here."""
-    from bench.experiment.harness import before_cell, make_cases, method_cells
+    from bench.experiment.cells import before_cell, method_cells
+    from bench.experiment.protocol import make_cases
     from optimizers.run import CellLimits
 
     key = task.key
@@ -609,12 +610,13 @@ def work_units(tasks: list[CellTask]) -> list[WorkUnit]:
 
 def run_unit(unit: WorkUnit, dataset=None) -> list:
     """Computes a work unit (:func:`work_units`) and returns ``[(key, Cell)]`` in its order: one cell through
-    :func:`run_cell`, a stack through :func:`bench.experiment.harness.stack_member_cells` (a cell whose set-up fails is
+    :func:`run_cell`, a stack through :func:`bench.experiment.cells.stack_member_cells` (a cell whose set-up fails is
     recorded as failed and the others run on). ``dataset``: the data set of every cell (a file's), when the
     caller has it."""
     if len(unit) == 1:
         return [run_cell(unit[0], dataset)]
-    from bench.experiment.harness import StackMember, case_seed, make_cases, setup_case, stack_member_cells
+    from bench.experiment.cells import StackMember, setup_case, stack_member_cells
+    from bench.experiment.protocol import case_seed, make_cases
     from optimizers.run import CellLimits
 
     cells: dict[str, object] = {}

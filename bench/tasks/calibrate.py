@@ -16,7 +16,7 @@ import torch
 
 from bench.data.datasets import Dataset
 from bench.experiment.case_models import case_models, unseen_sessions
-from bench.experiment.harness import residual_metrics
+from bench.experiment.cells import residual_metrics
 from bench.experiment.identify import Finding, solution_warnings
 from bench.experiment.parameters import ParameterSelection, fixed_names
 from kinematics import DHTable, ParameterLayout

@@ -264,7 +264,7 @@ def standard_error(values: list[float]) -> float:
 def protocol_rmse(dataset: Dataset, spec: str, seed: int) -> tuple[float, float]:
     """Mean validation RMSE over :data:`PROTOCOL_CASES` cases of the paper's protocol, and its standard
     error (on a data set smaller than a case, each case draws all its rows)."""
-    from bench.experiment.harness import Protocol, make_cases
+    from bench.experiment.protocol import Protocol, make_cases
 
     size = min(120, len(dataset))
     protocol = Protocol(cases=PROTOCOL_CASES, case_size=size, seed=seed)

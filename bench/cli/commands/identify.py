@@ -23,8 +23,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
     import torch
 
     from bench.experiment.case_models import case_models
-    from bench.experiment.harness import Protocol, make_cases
     from bench.experiment.identify import analyse_poses
+    from bench.experiment.protocol import Protocol, make_cases
 
     check_threads(args)
     torch.set_num_threads(args.threads)

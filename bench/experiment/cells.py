@@ -1,0 +1,308 @@
+"""The cells of a case: its setup (:class:`CaseSetup`: data, start and bounds, built for each cell from scratch), the
+``before`` cell, a method's cells on one case or on a stack of problems (:func:`method_cells`,
+:func:`stack_member_cells`) and the typed records of an outcome (:func:`outcome_cell`): validation and truth
+metrics, parameters, traces and residuals."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+
+from bench.data.datasets import Dataset
+from bench.experiment.case_models import Model, case_models
+from bench.experiment.identify import identify_records
+from bench.experiment.parameters import ParameterSelection, fixed_names
+from bench.experiment.protocol import Case, Protocol, case_seed
+from bench.experiment.reference_optimum import reference_optimum
+from bench.records import (
+    BEFORE,
+    REFERENCE,
+    CaseRecord,
+    Cell,
+    MethodRecord,
+    ParamsRecord,
+    ResidualRecord,
+    TraceRecord,
+    failed_record,
+)
+from kinematics import DHTable, PoseSet, positions
+from kinematics.extensions import BASE_MODEL
+from kinematics.identifiability import model_identifiability
+from kinematics.measurement import BASE_FRAME, StackedCableModel
+from kinematics.truth import truth_reference
+from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
+from optimizers.run import CellLimits, Outcome, run_one, run_rules, run_stack, runs_stacked, shares_runs
+
+
+@dataclass(frozen=True)
+class CaseSetup:
+    """What every method of one case shares. ``problem`` is over the free parameters of ``mask``
+    (all of them unless ``--params``, ``--fix`` or ``--free`` say otherwise); :meth:`full` maps
+    its points back to the whole vector, which the models and the records use."""
+
+    case: Case
+    problem: Problem
+    train: Model
+    validation: Model
+    mask: ParameterMask
+
+    def full(self, x: torch.Tensor) -> torch.Tensor:
+        """``x: (..., k)`` of the problem → ``(..., p)`` of the models."""
+        return self.mask.embed(x)
+
+    @property
+    def fixed(self) -> str:
+        return fixed_names(self.train.layout.names, self.mask)
+
+
+def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = ParameterSelection(),
+               model: str = BASE_MODEL) -> CaseSetup:
+    """The case's training and validation models (``model``, :mod:`bench.experiment.case_models`) and its problem,
+    built from the data afresh."""
+    train, validation = case_models(dataset, case.train, case.validation, model)
+    x0 = train.start()
+    problem = Problem.from_model(train, x0)
+    mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
+    return CaseSetup(case, problem if mask.is_full else problem.masked(mask), train, validation, mask)
+
+
+def residual_metrics(r: torch.Tensor) -> dict:
+    """Validation metrics of residuals ``r: (m,)`` mm (paper eq. 32; ``mae`` is its "STD")."""
+    r = r.detach()
+    return {
+        "rmse": float(r.square().mean().sqrt()),
+        "mae": float(r.abs().mean()),
+        "std": float(r.std(correction=0)),
+        "max": float(r.abs().max()),
+    }
+
+
+def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
+    """Errors of ``x: (p,)`` against a known truth (synthetic data, or ``--truth``; ``{}`` otherwise):
+    raw and gauge-free (:mod:`kinematics.truth`), and ``noise_free_rmse_mm``, the cable lengths (or, for a
+    tracker, the tool positions) the identified model predicts at the validation poses against the true,
+    noise-free ones."""
+    if dataset.truth is None:
+        return {}
+    rows = setup.case.validation
+    if dataset.lengths is not None:  # the model's lengths, extensions included
+        predicted = setup.validation.residuals(x[None])[0] + dataset.lengths[rows]  # (m,)
+    else:
+        predicted = positions(PoseSet.from_angles(dataset.robot, dataset.q[rows]), x[None])[0].reshape(-1)  # (3m,)
+    return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x),
+            "noise_free_rmse_mm": float((predicted - noise_free_readings(dataset, rows)).square().mean().sqrt())}
+
+
+def noise_free_readings(dataset: Dataset, rows: torch.Tensor) -> torch.Tensor:
+    """What the true robot reads at ``rows: (k,)`` without noise, flat as the residuals: ``(k,)`` cable lengths
+    (the true port) or ``(3k,)`` tracker positions. Needs ``dataset.truth``."""
+    truth = dataset.truth
+    assert truth is not None
+    robot = dataset.robot if truth.robot is None else truth.robot
+    tool = positions(PoseSet.from_angles(robot, dataset.q[rows]), truth.x[None])[0]  # (k, 3)
+    if dataset.lengths is None:
+        return tool.reshape(-1)
+    return (tool - truth.x[truth.layout.n_kinematic:]).norm(dim=1)
+
+
+def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str, x: torch.Tensor,
+                   base: dict, traces: tuple[TraceRecord, ...] = (), cases: tuple[CaseRecord, ...] = (),
+                   repeat: int = 0) -> Cell:
+    """The cell of parameters ``x: (p,)`` (the whole vector): validation metrics, params and residuals."""
+    index = setup.case.index
+    r = setup.validation.residuals(x[None])[0]  # (m,)
+    train_rmse = float(setup.train.residuals(x[None])[0].square().mean().sqrt())
+    record = MethodRecord(method=method, paper_id=paper_id, case=index, stop_rule=rule, **base,
+                          **residual_metrics(r), train_rmse=train_rmse, **truth_metrics(dataset, setup, x),
+                          repeat=repeat)
+    layout = setup.train.layout
+    params = ParamsRecord(method, index, rule, setup.fixed, dict(zip(layout.names, layout.to_display(x).tolist())),
+                          repeat)
+    per_sample = len(r) // len(setup.case.validation)  # 3 for the position model: x, y, z of a sample in turn
+    residuals = tuple(ResidualRecord(method, index, rule, int(s), float(v), repeat)
+                      for s, v in zip(setup.case.validation.repeat_interleave(per_sample).tolist(), r.tolist()))
+    return Cell(record, params, traces, residuals, cases)
+
+
+def start_message(dataset: Dataset, setup: CaseSetup) -> str:
+    """What the baseline of a case is: the nominal kinematics with the port (or the tracker frame) fitted."""
+    robot = dataset.robot
+    kinematics = "nominal DH" if isinstance(robot, DHTable) else f"nominal {robot.parameterisation} chain"
+    if setup.train.layout.with_anchor:
+        return f"{kinematics}, anchor fitted on the training set"
+    fitted = "tracker frame fitted" if BASE_FRAME[0] in setup.train.layout.names else "nothing fitted"
+    return f"{kinematics}, {fitted} on the training set"
+
+
+def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
+    """The baseline of a case (nominal DH, anchor fitted on the training set) and its split,
+    labelled with the primary stop rule."""
+    setup = setup_case(dataset, case, protocol.params, protocol.model)
+    split = tuple(CaseRecord(case.index, int(s), role, dataset.groups[int(s)] if dataset.groups else "")
+                  for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
+    base = {"status": REFERENCE, "message": start_message(dataset, setup), "seconds": 0.0,
+            "iterations": 0, "residual_evals": 0, "jacobian_evals": 0, "pose_evals": 0}
+    start = setup.full(setup.problem.x0)  # (p,)
+    cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, start, base, cases=split)
+    identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
+    identity["content"] = dataset.content_sha256  # synthetic sets differ in more than describe() says (outliers)
+    optimum, x_optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
+    identify = (identify_records(case.index, "start", model_identifiability(setup.train, start))
+                + identify_records(case.index, "optimum", model_identifiability(setup.train, setup.full(x_optimum),
+                                                                                 with_residuals=True)))
+    return dataclasses.replace(cell, optimum=optimum, identify=identify)
+
+
+def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
+                limits: CellLimits = CellLimits(), stop: StopRule | None = None) -> Cell:
+    """One method on one case under ``stop`` (default: the protocol's primary rule), from a setup
+    built for this cell alone; a failure is recorded, not raised.
+
+    The record is labelled with the spec as given (stripped), so ``lm`` and ``lm:mu0=1`` stay apart;
+    ``paper_id`` is set when the spec is a paper method with its default settings."""
+    return method_cells(dataset, case, spec, protocol, limits, (protocol.stop if stop is None else stop,))[0]
+
+
+def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, limits: CellLimits,
+                 stops: tuple[StopRule, ...], repeat: int = 0) -> list[Cell]:
+    """The cells of one method on one case under each of ``stops``, labelled as :func:`method_cell` labels
+    them. One run serves every rule when the method is anytime, one run of its first stage when it is a
+    two-stage method whose first stage is (:func:`optimizers.run.run_rules`); its cells share that run's
+    setup. Otherwise each cell is :func:`method_cell`'s, from a setup of its own."""
+    method = spec.strip()
+    try:
+        optimizer = make(spec)  # the CLI checks specs before the run; a library caller may not
+    except (ValueError, KeyError, TypeError) as err:
+        return [Cell(failed_record(method, "", case.index, stop.rule, FAILED, f"bad method spec: {err}", 0.0,
+                                   EvaluationCounts(), repeat)) for stop in stops]
+    paper_id = _paper_id(method, optimizer)
+    if len(stops) > 1 and shares_runs(optimizer):
+        setup = setup_case(dataset, case, protocol.params, protocol.model)
+        outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case, repeat), limits)
+        return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat)
+                for stop, outcome in zip(stops, outcomes)]
+    cells = []
+    for stop in stops:
+        setup = setup_case(dataset, case, protocol.params, protocol.model)
+        outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case, repeat), limits)
+        cells.append(outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat))
+    return cells
+
+
+def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec: str, protocol: Protocol,
+                       limits: CellLimits, stops: tuple[StopRule, ...]) -> list[Cell]:
+    """The cells of one method under each of ``stops`` on each of ``instances`` (a case and the repeat of its seed,
+    ``--repeats``), one after the other, labelled as :func:`method_cell` labels them. A method that runs on a stack
+    of problems (:func:`optimizers.run.runs_stacked`) runs once on the stack of the instances
+    (:func:`stack_member_cells`); any other is :func:`method_cells` instance by instance."""
+    try:
+        optimizer = make(spec)
+    except (ValueError, KeyError, TypeError):
+        optimizer = None
+    if optimizer is None or not runs_stacked(optimizer):
+        return [cell for case, repeat in instances
+                for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
+    members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model),
+                           case_seed(protocol, case, repeat), repeat) for case, repeat in instances]
+    return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
+
+
+@dataclass(frozen=True, eq=False)
+class StackMember:
+    """One problem of a stack as the bench builds it: its data set, its case's setup, the seed of its generator
+    (:func:`case_seed`) and the repeat it labels. The members of one stack may come from other data sets (the
+    synthetic instances of a sweep's seeds) as long as their problems share a shape."""
+
+    dataset: Dataset
+    setup: CaseSetup
+    seed: int
+    repeat: int = 0
+
+
+def stack_member_cells(members: list[StackMember], spec: str, stops: tuple[StopRule, ...],
+                       limits: CellLimits) -> list[list[Cell]]:
+    """The cells ``[k][rule]`` of the method of ``spec`` (one that :func:`optimizers.run.runs_stacked`) on each of
+    ``members`` under each of ``stops``, labelled as :func:`method_cell` labels them: one
+    :func:`optimizers.run.run_stack` per set of free parameters (``--params base`` may choose another set per case),
+    with one kinematics call for all of its problems where their measurement models stack (:func:`stacked_model`)."""
+    method = spec.strip()
+    optimizer = make(spec)
+    paper_id = _paper_id(method, optimizer)
+    groups: dict[tuple[str, ...], list[int]] = {}  # a stack holds problems of one vector
+    for k, member in enumerate(members):
+        groups.setdefault(member.setup.problem.names, []).append(k)
+    cells: list[list[Cell]] = [[] for _ in members]
+    for group in groups.values():
+        chosen = [members[k] for k in group]
+        outcomes = run_stack(optimizer, [m.setup.problem for m in chosen], stops, [m.seed for m in chosen], limits,
+                             stacked_model([m.setup for m in chosen]))
+        for k, member, own in zip(group, chosen, outcomes):
+            cells[k] = [outcome_cell(member.dataset, member.setup, method, paper_id, stop.rule, outcome, member.repeat)
+                        for stop, outcome in zip(stops, own)]
+    return cells
+
+
+def stacked_model(setups: list[CaseSetup]):
+    """The training models of ``setups`` as one stacked model (:class:`kinematics.measurement.StackedCableModel`),
+    or ``None`` where they do not stack (an extension, a chain, another measurement model, or parameters held
+    fixed, whose problems see another vector than the model): the stack then loops over the problems' own
+    functions."""
+    if not all(setup.mask.is_full for setup in setups):
+        return None
+    return StackedCableModel.of([setup.train for setup in setups])
+
+
+def _paper_id(method: str, optimizer: object) -> str:
+    """The paper's id (M1…M9) of ``optimizer`` when ``method`` names it with its default settings, else ``""``."""
+    return (getattr(optimizer, "paper_id", None) or "") if method == spec_name(optimizer) else ""
+
+
+WORKER_DIED = "the worker process died running this cell (a crash or the out-of-memory killer)"
+
+
+def worker_died_cell(case: int, method: str, rule: str, repeat: int = 0, why: str = WORKER_DIED) -> Cell:
+    """The failed cell of ``method`` (``before`` or a spec, stripped) on ``case`` under ``rule`` whose worker
+    process died (``why``), labelled as :func:`method_cell` labels the method's records."""
+    paper_id = ""
+    if method != BEFORE:
+        try:
+            paper_id = _paper_id(method, make(method))
+        except (ValueError, KeyError, TypeError):
+            pass
+    return Cell(failed_record(method, paper_id, case, rule, FAILED, why, 0.0, EvaluationCounts(), repeat))
+
+
+def stage2_gain(result: Result) -> float:
+    """The relative fall of the training objective in the second stage of a two-stage result,
+    ``(f₁ − f₂) / f₁`` with ``f₁`` the objective the first stage handed over; NaN otherwise."""
+    if len(result.stages) != 2:
+        return math.nan
+    handed_over, final = float(result.loss_trace[result.stages[0]]), float(result.loss_trace[-1])
+    return (handed_over - final) / handed_over if handed_over > 0 else 0.0
+
+
+def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str,
+                 outcome: Outcome, repeat: int = 0) -> Cell:
+    """The cell of an :class:`~optimizers.run.Outcome`: full records when it has a result (also
+    ``out_of_bounds``, whose metrics are kept but left out of the tables), else the failure alone."""
+    counts = outcome.counts
+    index = setup.case.index
+    if outcome.result is None:
+        return Cell(failed_record(method, paper_id, index, rule, outcome.status, outcome.message,
+                                  outcome.seconds, counts, repeat))
+    result = outcome.result
+    base = {"status": outcome.status, "message": outcome.message, "seconds": outcome.seconds,
+            "iterations": result.iterations, "residual_evals": result.residual_evals,
+            "jacobian_evals": result.jacobian_evals, "pose_evals": counts.poses, "stage2_gain": stage2_gain(result)}
+    val_rmse = setup.validation.residuals(setup.full(result.trace)).square().mean(dim=1).sqrt()  # (T,)
+    stage_of = [1] + [s + 1 for s, n in enumerate(result.stages or (result.iterations,)) for _ in range(n)]
+    costs = result.costs or (math.nan,) * len(val_rmse)
+    times = result.times or (math.nan,) * len(val_rmse)
+    traces = tuple(TraceRecord(method, index, rule, k, stage_of[min(k, len(stage_of) - 1)],
+                               float(result.loss_trace[k]), float(val_rmse[k]), float(costs[k]), float(times[k]),
+                               repeat) for k in range(len(val_rmse)))
+    return _solution_cell(dataset, setup, method, paper_id, rule, setup.full(result.x), base, traces,
+                          repeat=repeat)

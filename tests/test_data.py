@@ -6,7 +6,8 @@ import pandas as pd
 import pytest
 import torch
 
-from bench.data.datasets import DataError, load_dataset, load_table, synthetic_dataset
+from bench.data.datasets import load_dataset, load_table, synthetic_dataset
+from bench.data.files import DataError
 from kinematics import CableModel, nominal_positions
 
 COLUMNS = ["x", "y", "z", "q1", "q2", "q3", "q4", "q5", "q6", "L"]
@@ -29,7 +30,7 @@ def test_robotcali_new(robotcali_new):
 
 
 def test_calamine_reads_what_openpyxl_reads(robotcali_old, robotcali_new):
-    """The workbooks are read with python-calamine (bench.data.datasets._read_xlsx); openpyxl, pandas' default
+    """The workbooks are read with python-calamine (bench.data.files._read_xlsx); openpyxl, pandas' default
     engine, reads
     the same cells: the same values of the same Python types, the same blanks, on every sheet of both files."""
     for path in (robotcali_old, robotcali_new):

@@ -10,10 +10,11 @@ import pandas as pd
 import pytest
 import torch
 
-import bench.data.datasets
+import bench.data.files
 from bench.cli.main import build_parser
 from bench.cli.options import data_options
-from bench.data.datasets import DataError, DataOptions, load_dataset, load_table
+from bench.data.datasets import load_dataset, load_table
+from bench.data.files import DataError, DataOptions
 from kinematics import IRB120, CableModel, DHTable, PoseSet
 from kinematics.robot import robot_toml
 from kinematics.simulate import random_joint_angles
@@ -172,7 +173,7 @@ def test_rows_are_file_rows_across_blank_lines_and_blocks(tmp_path, robotcali_fr
     lines[24] = ",".join(cells)
     path = tmp_path / "blank.csv"
     path.write_text("\n".join(lines) + "\n")
-    monkeypatch.setattr(bench.data.datasets, "BLOCK_ROWS", 7)  # the bad cell is in the fourth block
+    monkeypatch.setattr(bench.data.files, "BLOCK_ROWS", 7)  # the bad cell is in the fourth CSV block
     with pytest.raises(DataError, match=r"blank.csv, row 25, column 'q2': 'oops', not a finite number"):
         load_table(path)
     lines[24] = lines[25]

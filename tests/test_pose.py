@@ -11,7 +11,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bench.cli.main import main
-from bench.data.datasets import DataError, Simulator, load_table
+from bench.data.datasets import Simulator, load_table
+from bench.data.files import DataError
 from kinematics import IRB120
 from kinematics.chain import chain_pose_jacobian, dh_chain
 from kinematics.fk import PoseSet

@@ -103,7 +103,7 @@ def stop_rule(args: argparse.Namespace, rule: str | None = None):
 
 
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of :class:`bench.data.datasets.DataOptions` (here, so that ``--help`` imports no torch)."""
+    """The flags of :class:`bench.data.files.DataOptions` (here, so that ``--help`` imports no torch)."""
     parser.add_argument("--angle-unit", choices=("deg", "rad"), default="deg",
                         help="unit of the joint angles q1..qn in the data file (default: deg, as RobotCali); "
                              "a file whose angles look like radians is refused unless this says rad")
@@ -120,8 +120,8 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def data_options(args: argparse.Namespace):
-    """The :class:`bench.data.datasets.DataOptions` of the flags :func:`add_data_arguments` added."""
-    from bench.data.datasets import DataOptions
+    """The :class:`bench.data.files.DataOptions` of the flags :func:`add_data_arguments` added."""
+    from bench.data.files import DataOptions
 
     return DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
                        allow_duplicates=args.allow_duplicates)

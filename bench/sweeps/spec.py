@@ -291,7 +291,7 @@ def _scenario_source(name: str, robot, path: Path) -> DataSource:
     if scenario.is_synthetic:
         return DataSource(name, noise_mm=scenario.noise_mm, outlier_share=scenario.outlier_share,
                           outlier_mm=scenario.outlier_mm)
-    from bench.data.datasets import DataError
+    from bench.data.files import DataError
 
     try:
         file = scenario.checked_path()
@@ -310,7 +310,7 @@ def _data_source(entry: Any, base: Path, path: Path, robot) -> list[DataSource]:
 
     if entry in scenarios():
         return [_scenario_source(entry, robot, path)]
-    from bench.data.datasets import DataError
+    from bench.data.files import DataError
 
     file = (base / entry).resolve()
     try:

@@ -81,7 +81,7 @@ def cmd_table(args: argparse.Namespace) -> int:
 def _table_suite(args: argparse.Namespace) -> int:
     """``--scenario all`` or a list: one ``calbench table`` per scenario into ``OUT/<scenario>``, then the suite
     report across them (:mod:`bench.sweeps.suite`). A scenario that fails is left out and named; the others complete."""
-    from bench.data.datasets import DataError
+    from bench.data.files import DataError
     from bench.data.scenarios import ScenarioError, scenarios, select
     from bench.sweeps.suite import build_suite_report, write_suite_manifest
 

@@ -248,7 +248,7 @@ def test_a_stacked_method_runs_its_cells_as_stacks_whose_records_are_the_cells_a
     """The cells of a batched method that share a shape (here: 3 seeds × 2 noise levels, six synthetic instances)
     are one work unit, every other cell its own; each stacked cell's record is what the cell gives alone, to 1e-9
     relative on the deterministic EKF (the kit checks the stochastic ones in distribution)."""
-    from bench.sweeps.spec import run_cell, run_unit, work_units
+    from bench.sweeps.cells import run_cell, run_unit, work_units
 
     spec = load_sweep(sweep_file(tmp_path, STACKED))
     tasks = plan_cells(spec, robot_of(spec))
@@ -273,7 +273,7 @@ def test_stacks_are_split_evenly_within_the_capacity(tmp_path, monkeypatch):
     import optimizers.stack as stack
     from bench.experiment.harness import experiment_runs
     from bench.experiment.protocol import make_cases
-    from bench.sweeps.spec import work_units
+    from bench.sweeps.cells import work_units
 
     assert stack.stack_capacity(96, 27) == stack.STACK_PROBLEMS
     assert stack.stack_capacity(10**6, 27) == stack.STACK_BYTES // (8 * 10**6 * 27) >= 1

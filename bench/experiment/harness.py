@@ -112,7 +112,7 @@ def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol, s
     for case in cases:
         for method, rules in case_runs(methods, protocol, stops):
             instances = tuple((case.index, repeat) for repeat in range(repeats.get(method, 1)))
-            if method == BEFORE or not _runs_stacked(method):
+            if method == BEFORE or not spec_runs_stacked(method):
                 runs += [((instance,), method, rules) for instance in instances]
             elif (method, rules) in stacked:
                 at = stacked[method, rules]
@@ -129,7 +129,7 @@ def _split(run: tuple[tuple[Instance, ...], str, tuple[StopRule, ...]], capacity
     return [(instances[piece], method, rules) for piece in even_pieces(len(instances), capacity)]
 
 
-def _runs_stacked(spec: str) -> bool:
+def spec_runs_stacked(spec: str) -> bool:
     """:func:`optimizers.run.runs_stacked` of the method of ``spec`` (False for a spec that does not build)."""
     try:
         return runs_stacked(make(spec))
@@ -168,7 +168,7 @@ def run_cells(dataset: Dataset, instances: list[tuple[Case, int]], method: str, 
         return []
     if method == BEFORE:
         cells = [before_cell(dataset, case, protocol) for case, _ in todo]
-    elif len(todo) > 1 or _runs_stacked(method):
+    elif len(todo) > 1 or spec_runs_stacked(method):
         wanted = {(case.index, stop.rule, repeat) for case, repeat in todo for stop in missing(case, repeat)}
         every = set().union(*(missing(case, repeat) for case, repeat in todo))
         cells = [cell for cell in method_stack_cells(dataset, todo, method, protocol, limits,

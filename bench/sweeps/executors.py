@@ -33,7 +33,8 @@ from bench.experiment.cells import worker_died_cell
 from bench.experiment.harness import _worker_start
 from bench.experiment.processes import run_pooled
 from bench.records import Cell
-from bench.sweeps.spec import CellKey, CellTask, WorkUnit, cell_dataset, run_unit, work_units
+from bench.sweeps.cells import WorkUnit, run_unit, work_units
+from bench.sweeps.spec import CellKey, CellTask, cell_dataset
 
 BACKENDS = ("local", "ray")
 RAY_RETRIES = 2

@@ -24,17 +24,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.sweeps.spec import (
-    BEFORE,
-    KEY_COLUMNS,
-    CellTask,
-    SweepSpec,
-    WorkUnit,
-    counts_by,
-    plan_cells,
-    run_unit,
-    work_units,
-)
+from bench.sweeps.cells import WorkUnit, run_unit, work_units
+from bench.sweeps.spec import BEFORE, KEY_COLUMNS, CellTask, SweepSpec, counts_by, plan_cells
 from bench.sweeps.store import ENV, PLAN, SWEEP_FILE, SWEEP_JSON, SweepStore, write_json
 
 

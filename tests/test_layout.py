@@ -90,3 +90,25 @@ def test_another_distribution_of_a_package_name_is_refused_at_import(tmp_path, m
     with pytest.raises(ImportError, match="'optimizers' 9.9 also provides a top-level package 'optimizers'"):
         check_distribution("optimizers")
     check_distribution("bench")  # calbench's own
+
+
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 60
+
+
+def test_modules_and_functions_of_bench_stay_readable():
+    """No module of bench/ over 600 lines and no function over 60 (docstring included): a newcomer reads one at a
+    time (the layout issue's bar)."""
+    import ast
+
+    too_long = []
+    for path in sorted((ROOT / "bench").rglob("*.py")):
+        text = path.read_text()
+        if text.count("\n") > MAX_MODULE_LINES:
+            too_long.append(f"{path.relative_to(ROOT)}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = node.end_lineno - node.lineno + 1
+                if length > MAX_FUNCTION_LINES:
+                    too_long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {length} lines")
+    assert too_long == []

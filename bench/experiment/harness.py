@@ -293,9 +293,16 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
         with tempfile.TemporaryDirectory(prefix="calbench-cells-") as scratch:
             return run_experiment(dataset, methods, protocol, on_step, jobs, limits, CellStore(Path(scratch)),
                                   on_started)
+    run = _CaseRun(dataset, cases, methods, protocol, limits, sink)
+    return in_record_order(_pooled_cells(run, runs, jobs, on_step, on_started), methods, protocol)
+
+
+def _pooled_cells(run: _CaseRun, runs: list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]], jobs: int,
+                  on_step: Callable[[str, int], None] | None, on_started: Callable[[], None] | None) -> list[Cell]:
+    """The cells of ``runs`` on ``jobs`` worker processes (:func:`run_experiment`), in the tasks' order."""
     from bench.experiment.processes import cell_context, run_pooled
 
-    run = _CaseRun(dataset, cases, methods, protocol, limits, sink)
+    sink = run.sink
     # one task per run (a method on a case, under one rule or under all that one run serves; a stacked method on
     # all the cases, first): small tasks, handed out case by case, so that the last ones are short and the workers
     # end together
@@ -323,4 +330,4 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
 
     run_pooled(_case_in_worker, tasks, jobs, cell_context, done, crashed, initializer=_case_worker_start,
                initargs=(torch.get_num_threads(), os.getpid(), run), on_started=on_started)
-    return in_record_order([cell for task in tasks for cell in computed[task]], methods, protocol)
+    return [cell for task in tasks for cell in computed[task]]

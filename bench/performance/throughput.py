@@ -88,61 +88,66 @@ def measure_throughput(
     ``ceiling_poses_per_second``, ``fraction_of_ceiling`` (the kernel's median speed over the
     reference's) and ``ceiling_max_difference_mm``, or NaN and ``ceiling_note`` saying why not.
     """
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
     previous_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        gen = torch.Generator().manual_seed(seed)
-        if kernel not in KERNELS:
-            raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
-        robot = parameterised_irb120(parameterisation)
         kernel = kernel if parameterisation == "dh" else "eager"
-        ceiling = ceiling and parameterisation == "dh"
-        truth = random_truth(robot, gen)
-        q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
-        lengths = simulate_cable_lengths(robot, q, truth, 0.02, gen)
+        model, x = _timed_problem(parameterisation, kernel, batch, poses, seed)
         mode = {"default": None, "eager": "off", "compiled": "on"}[kernel]
-        model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode=mode)
-        compiled = parameterisation == "dh" and CABLE_RESIDUALS.wants_compiled(batch, poses, mode)
-        spread = torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64) * 0.01
-        x = truth.x + spread  # (batch, p)
-
-        start = time.perf_counter()
-        model.residuals(x)
-        first_call = time.perf_counter() - start
-        seconds, _ = _timings(lambda: model.residuals(x), repeats, min_seconds)
-        median, best = statistics.median(seconds), min(seconds)
-        out = {
-            "parameterisation": parameterisation,
-            "parameters": model.layout.size,
-            "batch": batch,
-            "poses": poses,
-            "threads": torch.get_num_threads(),
-            "kernel": kernel_label(kernel),
-            "compiled": compiled,
-            "first_call_seconds": first_call,
-            "residual_seconds": median,
-            "residual_seconds_best": best,
-            "poses_per_second": batch * poses / median,
-            "poses_per_second_best": batch * poses / best,
-            "torch": torch.__version__,
-        }
-        if ceiling:
+        out = {"parameterisation": parameterisation, "parameters": model.layout.size, "batch": batch, "poses": poses,
+               "threads": torch.get_num_threads(), "kernel": kernel_label(kernel),
+               "compiled": parameterisation == "dh" and CABLE_RESIDUALS.wants_compiled(batch, poses, mode),
+               **_residual_timings(model, x, repeats, min_seconds), "torch": torch.__version__}
+        median = out["residual_seconds"]
+        if ceiling and parameterisation == "dh":
             out.update(_ceiling(model, x, median, repeats, min_seconds))
         if jacobian:
-            x1 = x[:1]
-            analytic, _ = _timings(lambda: model.jacobian(x1), repeats, min_seconds)
-            autodiff, _ = _timings(lambda: batched_jacobian(model.residuals, x1), max(3, repeats // 3), min_seconds)
-            difference = (model.jacobian(x1) - batched_jacobian(model.residuals, x1)).abs().max()
-            out.update(
-                jacobian_analytic_seconds=statistics.median(analytic),
-                jacobian_autodiff_seconds=statistics.median(autodiff),
-                jacobian_speedup=statistics.median(autodiff) / statistics.median(analytic),
-                max_abs_jacobian_difference=float(difference),
-            )
+            out.update(_jacobian_timings(model, x[:1], repeats, min_seconds))
         return out
     finally:
         torch.set_num_threads(previous_threads)
+
+
+def _residual_timings(model: CableModel, x: torch.Tensor, repeats: int, min_seconds: float) -> dict:
+    """The first call (a compilation included) and the median and best of ``repeats`` timed rounds of
+    ``model.residuals(x)``, ``x: (B, N)``, with the poses per second they give."""
+    start = time.perf_counter()
+    model.residuals(x)
+    first_call = time.perf_counter() - start
+    seconds, _ = _timings(lambda: model.residuals(x), repeats, min_seconds)
+    median, best = statistics.median(seconds), min(seconds)
+    evaluations = x.shape[0] * len(model.lengths)
+    return {"first_call_seconds": first_call, "residual_seconds": median, "residual_seconds_best": best,
+            "poses_per_second": evaluations / median, "poses_per_second_best": evaluations / best}
+
+
+def _timed_problem(parameterisation: str, kernel: str, batch: int, poses: int, seed: int):
+    """The cable model of :func:`measure_throughput` (a random IRB 120 instance in ``parameterisation`` with ``poses``
+    simulated readings, on the ``kernel`` path) and ``batch`` parameter sets around its truth: ``(batch, p)``."""
+    gen = torch.Generator().manual_seed(seed)
+    robot = parameterised_irb120(parameterisation)
+    truth = random_truth(robot, gen)
+    q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
+    lengths = simulate_cable_lengths(robot, q, truth, 0.02, gen)
+    mode = {"default": None, "eager": "off", "compiled": "on"}[kernel]
+    model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode=mode)
+    spread = torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64) * 0.01
+    return model, truth.x + spread
+
+
+def _jacobian_timings(model: CableModel, x1: torch.Tensor, repeats: int, min_seconds: float) -> dict:
+    """The analytic and the autodiff Jacobian of ``model`` at ``x1: (1, p)``, timed as :func:`measure_throughput`
+    times the residuals, and their largest difference."""
+    analytic, _ = _timings(lambda: model.jacobian(x1), repeats, min_seconds)
+    autodiff, _ = _timings(lambda: batched_jacobian(model.residuals, x1), max(3, repeats // 3), min_seconds)
+    difference = (model.jacobian(x1) - batched_jacobian(model.residuals, x1)).abs().max()
+    return {"jacobian_analytic_seconds": statistics.median(analytic),
+            "jacobian_autodiff_seconds": statistics.median(autodiff),
+            "jacobian_speedup": statistics.median(autodiff) / statistics.median(analytic),
+            "max_abs_jacobian_difference": float(difference)}
 
 
 PARAMETERISATIONS = (*chain.PARAMETERISATIONS, "urdf")

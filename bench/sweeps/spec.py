@@ -61,6 +61,10 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, cast
 
+from kinematics.extensions import parse_model
+from kinematics.loaders import URDF_PRESETS, is_preset, robot_from_spec
+from kinematics.robot import PRESETS
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -334,59 +338,24 @@ def load_sweep(path: str | Path) -> SweepSpec:
     if unknown:
         raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)}; a sweep file takes {', '.join(sorted(KEYS))}")
     base = path.parent
-    from kinematics import robot_from_spec
-    from kinematics.loaders import URDF_PRESETS, is_preset
-    from kinematics.robot import PRESETS
-
-    robot_spec = doc.get("robot", "irb120")
-    if not isinstance(robot_spec, str):
-        raise SweepError(f"{_where(path, 'robot')} takes a preset ({', '.join(sorted({*PRESETS, *URDF_PRESETS}))}), "
-                         f"a DH table file or a URDF, got {robot_spec!r}")
-    robot_path = None
-    if not is_preset(robot_spec):
-        robot_path = str((base / robot_spec).resolve())
-    try:
-        robot = robot_from_spec(robot_path or robot_spec)
-    except (OSError, ValueError, KeyError) as err:
-        raise SweepError(f"{_where(path, 'robot')}: {err}") from None
+    robot, robot_path = _robot(doc, base, path)
     data = tuple(s for entry in _list(doc, "data", [SYNTHETIC], path) for s in _data_source(entry, base, path, robot))
     if len({s.name for s in data}) != len(data):
         raise SweepError(f"{_where(path, 'data')} names a data set twice, or two files of one name (the "
                          f"scenario labels of the records would mix them)")
-    seeds_doc = doc.get("seeds", 10)
-    if isinstance(seeds_doc, int) and not isinstance(seeds_doc, bool):
-        if seeds_doc < 1:
-            raise SweepError(f"{_where(path, 'seeds')} must be at least 1, got {seeds_doc}")
-        seeds = tuple(range(seeds_doc))
-    else:
-        seeds = _typed(_list(doc, "seeds", [], path), int, path, "seeds", positive=False)
-        if min(seeds) < 0:
-            raise SweepError(f"{_where(path, 'seeds')} takes seeds ≥ 0, got {min(seeds)}")
-    cases = doc.get("cases", 1)
-    if not isinstance(cases, int) or isinstance(cases, bool) or cases < 1:
-        raise SweepError(f"{_where(path, 'cases')} takes a number of cases per seed ≥ 1, got {cases!r}")
-    models = _typed(_list(doc, "model", ["cable"], path), str, path, "model", positive=False)
-    from kinematics.extensions import parse_model
-
-    for model in models:
-        try:
-            parse_model(model)
-        except (ValueError, KeyError, TypeError) as err:
-            raise SweepError(f"{_where(path, 'model')}: {err.args[0] if err.args else err}") from None
-    repeats = doc.get("repeats", 1)
-    if not isinstance(repeats, int) or isinstance(repeats, bool) or repeats < 1:
-        raise SweepError(f"{_where(path, 'repeats')} takes a number of generator seeds per case ≥ 1, got {repeats!r}")
     name = doc.get("name", path.stem)
     if not isinstance(name, str) or not name.strip():
         raise SweepError(f"{_where(path, 'name')} takes a text label, got {name!r}")
     spec = SweepSpec(
         name=name.strip(), robot=robot.name, robot_path=robot_path, data=data,
-        methods=_methods(_list(doc, "methods", ["paper"], path), path), seeds=seeds, cases=cases,
+        methods=_methods(_list(doc, "methods", ["paper"], path), path), seeds=_seeds(doc, path),
+        cases=_count(doc, "cases", "a number of cases per seed", path),
         case_sizes=_typed(_list(doc, "case_size", [120], path), int, path, "case_size"),
         train_fractions=_typed(_list(doc, "train_fraction", [0.8], path), float, path, "train_fraction"),
         noise_levels=_typed(_list(doc, "noise_mm", [DEFAULT_NOISE_MM], path), float, path, "noise_mm",
                             positive=False),
-        stops=_stops(_list(doc, "stop", ["paper"], path), path), models=models, repeats=repeats, text=text)
+        stops=_stops(_list(doc, "stop", ["paper"], path), path), models=_models(doc, path),
+        repeats=_count(doc, "repeats", "a number of generator seeds per case", path), text=text)
     if min(spec.noise_levels) < 0:
         raise SweepError(f"{_where(path, 'noise_mm')} takes noise levels ≥ 0 mm, got {min(spec.noise_levels)}")
     check_protocols(spec, robot, path)
@@ -395,6 +364,51 @@ def load_sweep(path: str | Path) -> SweepSpec:
     except SweepError as err:
         raise SweepError(f"{path}: {err}") from None
     return spec
+
+
+def _robot(doc: dict, base: Path, path: Path):
+    """The sweep's robot and, for a file, its resolved path (``None`` for a preset)."""
+    robot_spec = doc.get("robot", "irb120")
+    if not isinstance(robot_spec, str):
+        raise SweepError(f"{_where(path, 'robot')} takes a preset ({', '.join(sorted({*PRESETS, *URDF_PRESETS}))}), "
+                         f"a DH table file or a URDF, got {robot_spec!r}")
+    robot_path = None if is_preset(robot_spec) else str((base / robot_spec).resolve())
+    try:
+        return robot_from_spec(robot_path or robot_spec), robot_path
+    except (OSError, ValueError, KeyError) as err:
+        raise SweepError(f"{_where(path, 'robot')}: {err}") from None
+
+
+def _seeds(doc: dict, path: Path) -> tuple[int, ...]:
+    """``seeds``: a count n (seeds 0..n-1) or a list of seeds ≥ 0."""
+    seeds_doc = doc.get("seeds", 10)
+    if isinstance(seeds_doc, int) and not isinstance(seeds_doc, bool):
+        if seeds_doc < 1:
+            raise SweepError(f"{_where(path, 'seeds')} must be at least 1, got {seeds_doc}")
+        return tuple(range(seeds_doc))
+    seeds = _typed(_list(doc, "seeds", [], path), int, path, "seeds", positive=False)
+    if min(seeds) < 0:
+        raise SweepError(f"{_where(path, 'seeds')} takes seeds ≥ 0, got {min(seeds)}")
+    return seeds
+
+
+def _count(doc: dict, key: str, what: str, path: Path) -> int:
+    """A whole number ≥ 1 under ``key`` (default 1), ``what`` it counts named in the error."""
+    value = doc.get(key, 1)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise SweepError(f"{_where(path, key)} takes {what} ≥ 1, got {value!r}")
+    return value
+
+
+def _models(doc: dict, path: Path) -> tuple[str, ...]:
+    """``model``: measurement models that :func:`kinematics.extensions.parse_model` reads."""
+    models = _typed(_list(doc, "model", ["cable"], path), str, path, "model", positive=False)
+    for model in models:
+        try:
+            parse_model(model)
+        except (ValueError, KeyError, TypeError) as err:
+            raise SweepError(f"{_where(path, 'model')}: {err.args[0] if err.args else err}") from None
+    return models
 
 
 def check_protocols(spec: SweepSpec, robot, path: Path) -> None:

@@ -11,6 +11,9 @@ import contracts in pyproject.toml, checked by tests/test_layout.py):
 * :mod:`bench.records` — the typed records every layer shares (the schema of run folders and sweep stores).
 """
 
+import logging
+
 from kinematics._distribution import check_distribution
 
+logging.getLogger(__name__).addHandler(logging.NullHandler())  # the library logs; bench.cli.main shows it
 check_distribution("bench")  # kinematics._distribution: a PyPI project of this name would clash

@@ -112,3 +112,29 @@ def test_modules_and_functions_of_bench_stay_readable():
                 if length > MAX_FUNCTION_LINES:
                     too_long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {length} lines")
     assert too_long == []
+
+
+def test_only_the_cli_prints():
+    """The library logs (``logging``, a NullHandler on ``bench``) and warns; printing is the CLI's (bench/cli/)."""
+    import ast
+
+    printing = []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            if path.is_relative_to(ROOT / "bench" / "cli"):
+                continue
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print":
+                    printing.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert printing == []
+
+
+def test_the_cli_shows_the_library_s_log_on_stderr(capsys):
+    import logging
+
+    from bench.cli.main import show_logs
+
+    show_logs()
+    show_logs()  # once per process
+    logging.getLogger("bench.sweeps.runner").info("resuming: %d of %d cells are done", 2, 5)
+    assert capsys.readouterr().err == "resuming: 2 of 5 cells are done\n"

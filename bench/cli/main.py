@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import logging
 import os
 import sys
 
@@ -29,7 +30,34 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _CurrentStderr(logging.StreamHandler):
+    """A handler that writes to ``sys.stderr`` as it is at each record (a test's capture, a redirection made after
+    the handler), not as it was when the handler was made."""
+
+    calbench_cli = True
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
+def show_logs() -> None:
+    """Shows the library's log (``bench.*`` loggers, INFO and up) on stderr, as bare lines: the library itself only
+    logs (a NullHandler, :mod:`bench`), the command decides where it goes. Once per process."""
+    logger = logging.getLogger("bench")
+    if not any(getattr(handler, "calbench_cli", False) for handler in logger.handlers):
+        handler = _CurrentStderr()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+
+
 def main(argv: list[str] | None = None) -> int:
+    show_logs()
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else argv
     args = parser.parse_args(argv)

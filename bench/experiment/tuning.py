@@ -19,18 +19,15 @@ set has its own seeds:
 noise, the geometric mean over the cases (1 is the noise level; a least-squares fit of the
 ~24 identifiable directions reaches about ``sqrt(1 − 24/96) = 0.87`` on the training rows
 and ``sqrt(1 + 24/96) = 1.12`` on the validation rows), so the two noise levels weigh alike.
-``python -m bench.experiment.tuning SPEC...`` prints the scores of a grid (``--metric train`` for the training
-RMSE, ``--noise`` for one level): that is how the values the methods' docstrings cite were chosen.
+``python -m bench.cli.tune SPEC...`` (:mod:`bench.cli.tune`) prints the scores of a grid (``--metric train`` for
+the training RMSE, ``--noise`` for one level): that is how the values the methods' docstrings cite were chosen.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-
-import torch
 
 from bench.data.datasets import SYNTHETIC_NOISE_MM, synthetic_dataset
 from bench.experiment.cells import CaseSetup, setup_case
@@ -92,20 +89,3 @@ def score(spec: str, metric: str = "validation", stop: StopRule | None = None,
     mean (lower is better): a tenth less RMSE counts alike on either noise level."""
     scores = case_scores(spec, metric, stop, cases)
     return math.exp(math.fsum(math.log(s) for s in scores) / len(scores))
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.experiment.tuning", description=__doc__.split("\n\n")[0])
-    parser.add_argument("specs", nargs="+", help="method specs to score, e.g. 'ekf:measurement_sigma=0.1'")
-    parser.add_argument("--metric", choices=METRICS, default="validation")
-    parser.add_argument("--noise", type=float, action="append",
-                        help="score on this noise level only (mm; repeatable; default: all tuning levels)")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    cases = tuning_cases(noise_levels=tuple(args.noise)) if args.noise else tuning_cases()
-    for spec in args.specs:
-        print(f"{score(spec, args.metric, cases=cases):.5f}  {spec}", flush=True)
-
-
-if __name__ == "__main__":
-    main()

@@ -14,6 +14,7 @@ by each cell's training rows (the methods' cost grows about linearly with them),
 
 from __future__ import annotations
 
+import logging
 import os
 import statistics
 import sys
@@ -28,6 +29,7 @@ from bench.sweeps.cells import WorkUnit, run_unit, work_units
 from bench.sweeps.spec import BEFORE, KEY_COLUMNS, CellTask, SweepSpec, counts_by, plan_cells
 from bench.sweeps.store import ENV, PLAN, SWEEP_FILE, SWEEP_JSON, SweepStore, write_json
 
+LOG = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SweepOutcome:
@@ -182,7 +184,7 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
         todo = [t for t in tasks if t.key.cell not in done]
         done_before = len(tasks) - len(todo)
         if done_before and not quiet:
-            print(f"resuming: {done_before} of {len(tasks)} cells are done", file=sys.stderr)
+            LOG.info("resuming: %d of %d cells are done", done_before, len(tasks))
         bar = tqdm(total=len(tasks), initial=done_before, unit="cell", desc=spec.name, disable=quiet,
                    file=sys.stderr, smoothing=0.05)
         failed = computed = 0

@@ -52,7 +52,7 @@ class MethodRecord:
     stop_rule: str  # the protocol's stop rule the cell ran under (``StopRule.rule``)
     status: str
     message: str
-    seconds: float  # CPU time of the method (optimizers.problem.clock) up to where this cell's rule stopped it
+    seconds: float  # CPU time of the method (optimizers.progress.clock) up to where this cell's rule stopped it
     iterations: int
     residual_evals: int
     jacobian_evals: int
@@ -97,7 +97,7 @@ class TraceRecord:
     train_loss: float
     val_rmse: float
     cost: float  # pose evaluations spent up to this iteration (residual and Jacobian rows); NaN if unknown
-    seconds: float  # CPU time up to this iteration (optimizers.problem.clock); NaN if unknown
+    seconds: float  # CPU time up to this iteration (optimizers.progress.clock); NaN if unknown
     repeat: int = 0
 
 

@@ -13,14 +13,8 @@ from kinematics.exports import lazy_exports
 
 if TYPE_CHECKING:
     from optimizers.cascade import Cascade
-    from optimizers.problem import (
-        EvaluationCounts,
-        Optimizer,
-        ParameterMask,
-        Problem,
-        Progress,
-        Result,
-    )
+    from optimizers.problem import EvaluationCounts, Optimizer, ParameterMask, Problem, Result
+    from optimizers.progress import Progress
     from optimizers.registry import available, describe, lookup, paper_methods, register
     from optimizers.spec import make, parse_methods, spec_name
     from optimizers.status import CONVERGED, FAILED, MAX_ITER, STALLED
@@ -29,8 +23,8 @@ if TYPE_CHECKING:
 _WHERE = {
     "Cascade": "optimizers.cascade",
     **dict.fromkeys(("CONVERGED", "FAILED", "MAX_ITER", "STALLED"), "optimizers.status"),
-    **dict.fromkeys(("EvaluationCounts", "Optimizer", "ParameterMask", "Problem", "Progress", "Result"),
-                    "optimizers.problem"),
+    **dict.fromkeys(("EvaluationCounts", "Optimizer", "ParameterMask", "Problem", "Result"), "optimizers.problem"),
+    "Progress": "optimizers.progress",
     "StopRule": "optimizers.stop",
     **dict.fromkeys(("available", "describe", "lookup", "paper_methods", "register"), "optimizers.registry"),
     **dict.fromkeys(("make", "parse_methods", "spec_name"), "optimizers.spec"),

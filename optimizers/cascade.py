@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.problem import ANYTIME, FAILED, Optimizer, Problem, Result, StopRule
+from optimizers.problem import FAILED, Optimizer, Problem, Result, StopRule
+from optimizers.progress import ANYTIME
 from optimizers.stack import BATCHED
 
 
@@ -45,7 +46,7 @@ class Cascade:
     def capabilities(self) -> frozenset[str]:
         """Stochastic if either stage is; exact if the second stage is (a stage that declares
         none has none); never anytime, since the stages split the stop rule's budget
-        (:data:`~optimizers.problem.ANYTIME`), and never batched: the cascade has no ``minimize_stack`` of its own
+        (:data:`~optimizers.progress.ANYTIME`), and never batched: the cascade has no ``minimize_stack`` of its own
         (:func:`optimizers.run.runs_stacked` says when its first stage runs on a stack)."""
         first: frozenset[str] = getattr(self.first, "capabilities", frozenset())
         second: frozenset[str] = getattr(self.second, "capabilities", frozenset())

@@ -41,17 +41,8 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from optimizers.cascade import Cascade
-from optimizers.problem import (
-    ANYTIME,
-    EvaluationCounts,
-    Optimizer,
-    Problem,
-    Result,
-    StopRule,
-    clock,
-    sharing,
-    sharing_each,
-)
+from optimizers.problem import EvaluationCounts, Optimizer, Problem, Result, StopRule
+from optimizers.progress import ANYTIME, clock, sharing, sharing_each
 from optimizers.stack import BATCHED, ProblemStack
 from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
 
@@ -86,7 +77,7 @@ class CellLimits:
 class Outcome:
     """What one cell produced. ``result`` is the method's :class:`Result` when it returned one of
     the right shape (also for ``out_of_bounds``), else ``None``; ``counts`` the problem's counters
-    after the run; ``seconds`` the CPU time of ``minimize`` (:func:`optimizers.problem.clock`)."""
+    after the run; ``seconds`` the CPU time of ``minimize`` (:func:`optimizers.progress.clock`)."""
 
     status: str
     message: str
@@ -118,7 +109,7 @@ def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
 def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
               limits: CellLimits = CellLimits()) -> list[Outcome]:
     """:func:`run_one` under each of ``stops``: one run serves them all when the method is
-    :data:`~optimizers.problem.ANYTIME` (:func:`one_run_for_rules`), one run of the first stage when it is a
+    :data:`~optimizers.progress.ANYTIME` (:func:`one_run_for_rules`), one run of the first stage when it is a
     two-stage method whose first stage is (:func:`one_first_stage_for_rules`), else a run per rule."""
     shared = None
     if len(stops) > 1:
@@ -130,7 +121,7 @@ def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...
 def runs_stacked(optimizer: Optimizer) -> bool:
     """Whether :func:`run_stack` runs ``optimizer`` on a stack of problems at once: it declares
     :data:`~optimizers.stack.BATCHED` (with a ``minimize_stack``), or it is a two-stage method whose first stage
-    does and is :data:`~optimizers.problem.ANYTIME` and deterministic (the stack then runs that stage, and each
+    does and is :data:`~optimizers.progress.ANYTIME` and deterministic (the stack then runs that stage, and each
     problem its second; a stochastic first stage would leave the generator where the second stage must go on from
     it, so such a cascade is looped)."""
     if isinstance(optimizer, Cascade):
@@ -146,11 +137,11 @@ def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRu
     :func:`run_rules` gives each problem alone, from one ``minimize_stack`` call on their stack where
     :func:`runs_stacked` (``model``: their stacked measurement model, :meth:`ProblemStack.of`). Every problem has
     its own copy (:meth:`Problem.fresh`), its own generator seeded by its seed and, for several rules, its own
-    :class:`~optimizers.problem.SharedRun`. A two-stage method whose first stage runs stacked runs that stage on
+    :class:`~optimizers.progress.SharedRun`. A two-stage method whose first stage runs stacked runs that stage on
     the stack for every rule's share of the budget, then each problem's second stage from where its share stopped
     (as :func:`one_first_stage_for_rules` does for one problem).
 
-    The seconds of a stacked run are the stack's CPU time (:func:`optimizers.problem.clock`) up to the moment a
+    The seconds of a stacked run are the stack's CPU time (:func:`optimizers.progress.clock`) up to the moment a
     rule stopped the problem, divided by the number of problems (each problem's share of a run they made together);
     a second stage adds its own.
     ``limits.timeout`` applies to the stack times its size. Where the stack call raises, runs out of time or
@@ -234,7 +225,7 @@ class _StackCall:
 
 def shares_runs(optimizer: Optimizer) -> bool:
     """Whether :func:`run_rules` may serve several stop rules with one run of ``optimizer`` (an
-    :data:`~optimizers.problem.ANYTIME` method, or a two-stage one whose first stage is; the run itself
+    :data:`~optimizers.progress.ANYTIME` method, or a two-stage one whose first stage is; the run itself
     tells whether it could)."""
     method = optimizer.first if isinstance(optimizer, Cascade) else optimizer
     return ANYTIME in getattr(method, "capabilities", frozenset())
@@ -242,9 +233,9 @@ def shares_runs(optimizer: Optimizer) -> bool:
 
 def one_run_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
                       limits: CellLimits = CellLimits()) -> list[Outcome] | None:
-    """The outcome under each of ``stops`` from one run of an :data:`~optimizers.problem.ANYTIME` method, or
+    """The outcome under each of ``stops`` from one run of an :data:`~optimizers.progress.ANYTIME` method, or
     ``None`` when the method is not one or the run could not serve every rule (a second
-    :class:`~optimizers.problem.Progress`, none, or a result other than :meth:`Progress.result`; the caller
+    :class:`~optimizers.progress.Progress`, none, or a result other than :meth:`Progress.result`; the caller
     then runs the rules one by one).
 
     The method is given ``stops[0]`` and runs until every rule has stopped it (:class:`SharedRun`). A rule
@@ -265,7 +256,7 @@ def one_run_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopR
 def one_first_stage_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...], seed: int,
                               limits: CellLimits = CellLimits()) -> list[Outcome] | None:
     """The outcome under each of ``stops`` of a two-stage method (:class:`~optimizers.cascade.Cascade`) whose
-    first stage is :data:`~optimizers.problem.ANYTIME` and draws nothing from the generator, or ``None`` when it
+    first stage is :data:`~optimizers.progress.ANYTIME` and draws nothing from the generator, or ``None`` when it
     is not such a method or that run could not serve every rule.
 
     The first stage runs once for each rule's share of the budget (:meth:`Cascade.stage_rules`,

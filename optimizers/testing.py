@@ -28,7 +28,8 @@ from kinematics.robot import IRB120
 from kinematics.simulate import random_joint_angles, random_truth, simulate_cable_lengths
 from kinematics.truth import truth_reference
 from optimizers import make
-from optimizers.problem import ANYTIME, STATUSES, ParameterMask, Problem, Result, StopRule
+from optimizers.problem import STATUSES, ParameterMask, Problem, Result, StopRule
+from optimizers.progress import ANYTIME
 from optimizers.run import (
     Outcome,
     check_result,

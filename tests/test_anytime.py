@@ -1,4 +1,4 @@
-"""One run for every stop rule: anytime methods (optimizers.problem.ANYTIME, optimizers.run.run_rules)."""
+"""One run for every stop rule: anytime methods (optimizers.progress.ANYTIME, optimizers.run.run_rules)."""
 
 import dataclasses
 import time

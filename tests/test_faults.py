@@ -394,7 +394,7 @@ def test_a_hanging_plugin_is_recorded_as_timeout_and_the_run_completes(tmp_path)
     assert (records.loc["test-sleeper", "status"] == "timeout").all()
     assert records.loc["test-sleeper", "message"].str.contains("time limit of 0.5 s").all()
     assert (records.loc["lm", "status"] != "timeout").all() and records.loc["lm", "rmse"].notna().all()
-    # the limit is on the wall; the recorded seconds are CPU time (optimizers.problem.clock), which a sleep does
+    # the limit is on the wall; the recorded seconds are CPU time (optimizers.progress.clock), which a sleep does
     # not use
     assert records.loc["test-sleeper", "seconds"].between(0, 0.5, inclusive="left").all()
     assert time.perf_counter() - started < 120

@@ -117,7 +117,8 @@ def test_the_cli_names_every_stop_rule():
 def test_a_non_finite_candidate_fails_and_a_huge_finite_one_does_not():
     """:meth:`Progress.record` fails a run whose candidate holds a NaN or an infinity, whatever its loss; entries
     whose sum overflows (each finite) are not mistaken for it (the check's fast path sums the entries)."""
-    from optimizers.problem import FAILED, Progress
+    from optimizers.problem import FAILED
+    from optimizers.progress import Progress
 
     problem = synthetic_problem()[0]
     for bad in (float("nan"), float("inf")):

@@ -11,7 +11,7 @@ The unit of work is a *cell*: one method (or the ``before`` baseline) on one cas
 stop rule. Each cell is built from scratch (:func:`bench.experiment.cells.setup_case` per cell: fresh data, start and
 bounds), run through :func:`optimizers.run.run_one` (isolation, time and memory limits, checked
 result) and returned as a typed :class:`~bench.records.Cell`. An anytime method (its search does
-not depend on the rule, :data:`~optimizers.problem.ANYTIME`) has its cells of every rule of a case
+not depend on the rule, :data:`~optimizers.progress.ANYTIME`) has its cells of every rule of a case
 from one run and one setup (:func:`optimizers.run.run_rules`), the same records but for the wall
 times; that saves the runs under the rules that stop it earlier. A two-stage method whose first
 stage is anytime shares that stage's run the same way. A :class:`CellSink` may

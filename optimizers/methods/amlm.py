@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import torch
 
 from optimizers.bounded import bounded_step, gain_ratio, nielsen_damping, with_stationarity
-from optimizers.problem import STALLED, Problem, Progress, Result, StopRule
+from optimizers.problem import STALLED, Problem, Result, StopRule
+from optimizers.progress import Progress
 from optimizers.registry import register
 
 

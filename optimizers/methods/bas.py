@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.problem import Problem, Progress, Result, StopRule
+from optimizers.problem import Problem, Result, StopRule
+from optimizers.progress import Progress
 from optimizers.registry import register
 from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
 

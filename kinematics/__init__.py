@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from kinematics._distribution import check_distribution
-from kinematics.exports import lazy_exports
+from kinematics._lazy import lazy_exports
 
 if TYPE_CHECKING:
     from kinematics.fk import PoseSet, flange_components, flange_jacobian, nominal_positions, positions

@@ -12,7 +12,7 @@ The hot loop of every population method. What makes it cheap on a CPU:
   so each joint's pose terms are one contiguous ``(N,)`` row; fused multiply-adds
   (``addcmul_``) cut the number of eager kernels and, in place on the temporaries
   just made, the allocations; the same code compiles to one fused loop under
-  ``torch.compile`` (:mod:`kinematics.compiled`). In-place only on fresh temporaries
+  ``torch.compile`` (:mod:`kinematics.torch_compile`). In-place only on fresh temporaries
   that nothing saves for a backward pass, so autograd and ``torch.func`` still apply.
 * Large batches are cut into chunks of rows (:func:`row_chunks`) so the temporaries
   stay in cache and the memory stays bounded whatever ``B × N``.

@@ -12,7 +12,7 @@ and ``jacobian(x: (B, p)) -> (B, m, p)``, the latter in closed form from
 :func:`kinematics.fk.flange_jacobian` (``torch.func`` autodiff,
 :func:`kinematics.jacobian.batched_jacobian`, is the cross-check in the tests).
 The cable residuals of a DH arm, the hot loop of the population methods, run through
-:data:`CABLE_RESIDUALS` (eager or compiled, :mod:`kinematics.compiled`).
+:data:`CABLE_RESIDUALS` (eager or compiled, :mod:`kinematics.torch_compile`).
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import torch
 
-from kinematics.compiled import COMPILE_MODES, LazyCompiled
 from kinematics.fk import (
     CHUNK_ELEMENTS,
     JACOBIAN_CHUNK_ELEMENTS,
@@ -36,6 +35,7 @@ from kinematics.fk import (
     nominal_positions,
 )
 from kinematics.robot import DHTable, ParameterLayout
+from kinematics.torch_compile import COMPILE_MODES, LazyCompiled
 
 
 def cable_kernel(
@@ -89,7 +89,7 @@ class CableModel:
 
     ``poses``: N joint configurations; ``lengths: (N,)`` measured cable lengths, mm;
     ``compile_mode``: ``"auto"``, ``"on"`` or ``"off"`` for :data:`CABLE_RESIDUALS`,
-    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.compiled`).
+    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.torch_compile`).
     """
 
     poses: PoseSet

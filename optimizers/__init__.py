@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from kinematics._distribution import check_distribution
-from kinematics.exports import lazy_exports
+from kinematics._lazy import lazy_exports
 
 if TYPE_CHECKING:
     from optimizers.cascade import Cascade

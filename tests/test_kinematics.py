@@ -14,8 +14,8 @@ import pytest
 import pytorch_kinematics as pk
 import torch
 
-import kinematics.compiled as compiled
 import kinematics.fk as fk
+import kinematics.torch_compile as compiled
 from kinematics import (
     ANCHOR,
     ANGLE,

@@ -111,7 +111,7 @@ def test_settings_convert_ints_for_floats():
 @pytest.mark.parametrize("package, torch_free", [("optimizers", "optimizers.status, optimizers.stop"),
                                                  ("kinematics", "kinematics.robot, kinematics.roles")])
 def test_the_package_exports_what_it_lists_and_loads_it_on_first_use(package, torch_free):
-    """``optimizers`` and ``kinematics`` load their names lazily (PEP 562, :mod:`kinematics.exports`): each of
+    """``optimizers`` and ``kinematics`` load their names lazily (PEP 562, :mod:`kinematics._lazy`): each of
     ``__all__`` resolves to the object its module defines, an unknown name is an AttributeError, and importing the
     torch-free modules (those a report in a figure worker reads) imports no torch (a fresh interpreter)."""
     import importlib

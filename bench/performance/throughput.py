@@ -8,7 +8,7 @@ returns the figures as a dict (for the CLI and the reports), with the C referenc
 
 The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs, torch with
 ``CALBENCH_COMPILE``'s choice (``auto``: compiled for batches of at least
-:data:`kinematics.compiled.AUTO_MIN_POSE_EVALUATIONS` pose evaluations, eager below); ``eager`` is eager torch
+:data:`kinematics.torch_compile.AUTO_MIN_POSE_EVALUATIONS` pose evaluations, eager below); ``eager`` is eager torch
 alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
 """
 
@@ -22,12 +22,12 @@ from collections.abc import Callable
 import torch
 
 from kinematics import chain
-from kinematics.compiled import compile_mode
 from kinematics.fk import PoseSet
 from kinematics.jacobian import batched_jacobian
 from kinematics.measurement import CABLE_RESIDUALS, CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
+from kinematics.torch_compile import compile_mode
 
 
 def _timings(fn: Callable[[], object], repeats: int, min_seconds: float) -> tuple[list[float], int]:

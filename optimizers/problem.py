@@ -57,6 +57,25 @@ class Problem:
     jacobian_fn, linearize_fn)`` gives the functions of a subset of the residual rows (for
     filters that update one measurement at a time); :meth:`restricted` uses it. Only ``counts`` changes: it
     counts the evaluations.
+
+    Args:
+        names, kinds: the parameters' names and kinds (``"length"``, ``"angle"``), ``p`` of each.
+        lower, upper, x0: the box and the start, ``(p,)``.
+        residual_fn, jacobian_fn, linearize_fn, restrict_fn: the model, as above.
+
+    Returns (of the methods): :meth:`residuals` ``(B, m)`` mm, :meth:`loss` ``(B,)`` mm², :meth:`jacobian`
+    ``(B, m, p)``, each counted in ``counts``.
+
+    >>> import torch
+    >>> from optimizers import Problem
+    >>> target = torch.tensor([1.0, 2.0], dtype=torch.float64)
+    >>> problem = Problem(names=("a", "b"), kinds=("length", "length"), lower=-10 * torch.ones(2, dtype=torch.float64),
+    ...                   upper=10 * torch.ones(2, dtype=torch.float64), x0=torch.zeros(2, dtype=torch.float64),
+    ...                   residual_fn=lambda x: x - target)
+    >>> problem.loss(problem.x0[None])
+    tensor([2.5000], dtype=torch.float64)
+    >>> problem.jacobian(problem.x0[None]).shape, problem.counts.residuals
+    (torch.Size([1, 2, 2]), 1)
     """
 
     names: tuple[str, ...]

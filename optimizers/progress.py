@@ -109,6 +109,29 @@ class Progress:
     ``annotate``: what a method may set to complete each ``Result`` as it is built from the method's state of that
     moment (LM's note of the stationarity of its point: a function that reads the method's current Jacobian and
     residuals), so that a rule's result stopped early carries the note of its own point.
+
+    Args:
+        problem: the problem the method minimises (its counters are what the result reports).
+        stop: the stop rule the method was given.
+        x0: the start ``(p,)``; ``loss0`` its loss when the method has it (else one evaluation here).
+        patience: the method's own window of iterations without improvement, if it declares one.
+
+    Returns (of :meth:`record`): True when the method must stop; :meth:`result` the ``Result``.
+
+    >>> import torch
+    >>> from optimizers import Problem, Progress, StopRule
+    >>> problem = Problem(names=("a",), kinds=("length",), lower=torch.tensor([-5.0], dtype=torch.float64),
+    ...                   upper=torch.tensor([5.0], dtype=torch.float64), x0=torch.tensor([4.0], dtype=torch.float64),
+    ...                   residual_fn=lambda x: x)
+    >>> progress = Progress(problem, StopRule(tol=1e-3, max_iter=60), problem.x0)
+    >>> x = problem.x0
+    >>> while True:  # a method that halves x at each iteration
+    ...     x = x / 2
+    ...     if progress.record(x, float(problem.loss(x[None])[0])):
+    ...         break
+    >>> result = progress.result()
+    >>> result.status, result.iterations, len(result.loss_trace) == result.iterations + 1  # the fall < tol: stop
+    ('converged', 8, True)
     """
 
     def __init__(self, problem: Problem, stop: StopRule, x0: Tensor, loss0: float | None = None,

@@ -22,7 +22,33 @@ Method = TypeVar("Method", bound=type)
 
 
 def register(name: str, paper_id: str | None = None, capabilities: frozenset[str] | set[str] = frozenset()):
-    """Class decorator: registers a frozen dataclass of hyper-parameters under ``name``."""
+    """Class decorator: registers a frozen dataclass of hyper-parameters under ``name``.
+
+    Args:
+        name: the method's name in specs (``calbench run --methods NAME:setting=value``).
+        paper_id: the paper's id (``"M2"``) of a method of the paper, else ``None``.
+        capabilities: what the method declares (``"stochastic"``, ``"anytime"``, ``"batched"``, ...): the conformance
+            kit and the runners read them, never the name.
+
+    Returns: the decorator, which returns the class unchanged but for ``name``, ``paper_id`` and ``capabilities``.
+
+    >>> from dataclasses import dataclass
+    >>> from optimizers import make, register
+    >>> @register("doctest-start", capabilities={"anytime"})
+    ... @dataclass(frozen=True)
+    ... class StaysAtTheStart:  # returns its start: a method that does nothing, for this example
+    ...     step: float = 1.0
+    ...     def minimize(self, problem, x0, stop, generator):
+    ...         from optimizers import Progress
+    ...         progress = Progress(problem, stop, x0)
+    ...         progress.record(x0, progress.losses[0])
+    ...         return progress.result()
+    >>> make("doctest-start:step=0.5")
+    StaysAtTheStart(step=0.5)
+    >>> StaysAtTheStart.name, sorted(StaysAtTheStart.capabilities)
+    ('doctest-start', ['anytime'])
+    >>> del _REGISTRY["doctest-start"]  # this example's method leaves the registry as it found it
+    """
 
     def decorate(cls: Method) -> Method:
         params = getattr(cls, "__dataclass_params__", None)  # what @dataclass sets

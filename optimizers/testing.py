@@ -126,7 +126,26 @@ def rmse(model: CableModel, x: torch.Tensor) -> float:
 
 
 class ConformanceChecks:
-    """Mixin of pytest checks; set ``spec`` (and optionally ``recovery_factor``) in the subclass."""
+    """Mixin of pytest checks; set ``spec`` (and optionally ``recovery_factor``) in the subclass.
+
+    Args (class attributes):
+        spec: the method spec under test (``"lm"``, ``"pso:swarm_size=50"``, a plug-in's name).
+        recovery_factor: the share of the start RMSE a method that is not exact must reach on the synthetic problem.
+
+    The checks run once per subclass, skip by the method's declared capabilities (never by name) and cover the
+    result's contract, the stop rules, the counters, anytime runs and stacks. A plug-in's test module::
+
+        from optimizers.testing import ConformanceChecks
+
+        class TestMyMethod(ConformanceChecks):
+            spec = "my-method"
+
+    >>> from optimizers.testing import ConformanceChecks
+    >>> class TestLM(ConformanceChecks):
+    ...     spec = "lm"
+    >>> "test_bounds_respected" in dir(TestLM), "test_a_stack_keeps_the_distribution_over_seeds" in dir(TestLM)
+    (True, True)
+    """
 
     spec: str = ""
     recovery_factor: float = 0.5  # non-exact methods must reach this fraction of the start RMSE

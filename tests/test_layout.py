@@ -138,3 +138,11 @@ def test_the_cli_shows_the_library_s_log_on_stderr(capsys):
     show_logs()  # once per process
     logging.getLogger("bench.sweeps.runner").info("resuming: %d of %d cells are done", 2, 5)
     assert capsys.readouterr().err == "resuming: 2 of 5 cells are done\n"
+
+
+def test_every_tuning_page_a_docstring_names_exists():
+    import re
+
+    named = {match for path in (ROOT / "optimizers").rglob("*.py")
+             for match in re.findall(r"docs/methods/[\w-]+\.md", path.read_text())}
+    assert named and all((ROOT / page).is_file() for page in named), sorted(named)

@@ -87,9 +87,8 @@ class BSplinePSO(ParticleSwarm):
       parameter), so the momentum of the particle that held slot ``i`` before the sort
       does not belong to it. Kept slot-wise instead (``keep_velocity=True``), the
       mismatched velocities act as noise that ``ω`` keeps alive, the swarm drifts at the
-      velocity clamp and finds less: on the synthetic tuning set (:mod:`bench.experiment.tuning`,
-      training RMSE, the paper's stop rule) 2.58 with reset velocities, 2.79 kept
-      (``tests/test_bipso.py`` checks it). With zero velocities ``ω`` has no effect in the
+      velocity clamp and finds less on the synthetic tuning set (``docs/methods/bipso.md``;
+      ``tests/test_bipso.py`` checks it). With zero velocities ``ω`` has no effect in the
       default mode.
     * The PSO-moved positions of eq. 18 are not evaluated themselves (as in Table 3, which
       evaluates only the interpolated points).

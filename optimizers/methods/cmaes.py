@@ -165,10 +165,8 @@ class ImprovedCMAES:
       - ``"fixed"`` (stand-alone, the default): ``k = p``, one coordinate per parameter,
         ``sigma_length`` mm for lengths and the anchor, ``sigma_angle_deg`` for angles.
         0.03 mm and 0.003° (the same size at the flange through a 570 mm arm, the ratio kept
-        throughout), tuned on the synthetic tuning set (:mod:`bench.experiment.tuning`, training RMSE,
-        the paper's stop rule) over σ0 ∈ {0.01, 0.03, 0.1, 0.3, 0.5, 1} mm: scores 2.08,
-        **1.92**, 1.94, 1.97, 2.18, 2.44 (the former 0.5 mm was set from the deviations
-        expected of an industrial arm). Small steps lose little: cumulative step-size
+        throughout), tuned on the synthetic tuning set (``docs/methods/icmaes.md``). Small steps lose little:
+        cumulative step-size
         adaptation grows σ by up to ``exp(c_σ/d_σ · (||p_σ||/χ_n − 1))`` per generation
         while the search is far from the optimum.
       - ``"covariance"`` (the second stage of M5): the frame of the least-squares covariance
@@ -181,18 +179,16 @@ class ImprovedCMAES:
         ``C0``. Fixed per-kind steps are blind to those correlations and, per parameter, far
         larger than that error (the former 0.1 mm against conditional deviations
         ``σ̂/||J_j||`` of 0.2–30 µm at an AMLM estimate of a synthetic case with 0.05 mm
-        noise), so every sample was worse than the start. ``covariance_factor = 0.1`` tuned
-        as ``ekf>icmaes:start_scale=covariance`` on the tuning set (training RMSE) over
-        {0.03, 0.1, 0.3, 1}: 0.9120, **0.9094**, 0.9103, 0.9182 (EKF alone 0.9204). The
+        noise), so every sample was worse than the start. ``covariance_factor = 0.1``, tuned
+        as ``ekf>icmaes:start_scale=covariance`` (``docs/methods/icmaes.md``). The
         linearisation costs one counted Jacobian and ``2k + 1`` residual evaluations before
         the first generation.
     * **Elitism by injection** (``elitist``): each generation draws ``λ − 1`` samples
       and injects the best solution found so far as the ``λ``-th, with its known loss,
       under Hansen's rule for injected solutions (2011): its step ``(u_best − m)/σ`` is
       shortened to Mahalanobis length ``c_y = √n + 2n/(n + 2)``. The mean is then never
-      pulled far from the best point while ``σ`` adapts. On the tuning set (training
-      RMSE): stand-alone 1.916 with elitism, 1.984 without; as M5's second stage 0.9094
-      against 0.9092, a tie, so one setting serves both.
+      pulled far from the best point while ``σ`` adapts: better stand-alone on the tuning set, a tie as M5's
+      second stage (``docs/methods/icmaes.md``), so one setting serves both.
 
     Interpretations:
 

@@ -112,19 +112,9 @@ class ExtendedKalmanFilter:
       ``Q`` is not a physical drift: passing over the same rows again counts their
       information again, and without ``Q`` the gain would decay like ``1/pass``; ``Q``
       sets a floor under it.
-    * The values, tuned on the synthetic tuning set (:mod:`bench.experiment.tuning`, validation RMSE in
-      units of the noise, the paper's stop rule; one setting at a time: the floor with the
-      others at the former defaults, then ``Q`` and the prior, each with the new floor and
-      the other at its former value, then all together): the floor ``measurement_sigma = 0.03`` mm over
-      {0.03, 0.1, 0.3, 1}: 1.0500, 1.0505, 1.0939, 1.2315 with covariance matching against
-      1.1432, 1.1173, 1.1140, 1.2318 (and 1.3616 at 3 mm) with ``R`` fixed at the value; the
-      process noise ``10⁻⁴`` mm and ``10⁻⁵``° over ``10⁻⁶ … 10⁻²`` mm (the angle a tenth in
-      degrees): 1.0464, 1.0464, **1.0463**, 1.0500, 1.1195; ``prior_fraction = 1/6`` over
-      {1/12, 1/6, 1/3, 2/3}: 1.0591, **1.0430**, 1.0500, 1.0625. Together 1.0402 (the
-      former 0.3 mm, 10⁻³ mm, 1/3: 1.0939; with a 0.1 mm floor 1.0579, with a prior of 1/3
-      1.0463, with ``R`` fixed 1.1325). On the tuning set's noise levels (0.05 and 1 mm)
-      a 0.03 mm floor is not reached; it is a guard for noise-free data, which run on it
-      after their first pass.
+    * The values (``measurement_sigma = 0.03`` mm with covariance matching, ``Q`` from 10⁻⁴ mm and 10⁻⁵°,
+      ``prior_fraction = 1/6``) are tuned on the synthetic tuning set (:mod:`bench.experiment.tuning`, validation
+      RMSE, the paper's stop rule); the grids and scores: ``docs/methods/ekf.md``.
     * Bounds: after each update the state is projected onto the box (the covariance is
       left as it is, the usual practice for a projected Kalman filter).
     """

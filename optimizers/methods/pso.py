@@ -85,12 +85,10 @@ class ParticleSwarm:
       are as far from ``x0`` as the estimate's own statistical error. The conditional rather
       than the marginal deviation, because eq. 14 draws each dimension independently: the
       marginal ones of correlated parameters scatter the swarm along directions the data
-      pin down (tried on the tuning set with the former clamp of 0.05: the stage improved on
-      its start in 3 of 20 cases with the marginal deviations, 19 of 20 with the conditional).
-      ``covariance_factor = 1`` tuned as ``amlm>bipso:start_scale=covariance`` on the
-      synthetic tuning set (:mod:`bench.experiment.tuning`, training RMSE, the paper's stop rule) over
-      {0.1, 0.3, 1, 3}: 1.0252, 1.0190, **1.0106**, 1.0108 (AMLM alone 1.0302). The linearisation costs one
-      counted Jacobian and ``2k + 1`` residual evaluations before eq. 14.
+      pin down (``docs/methods/pso.md``). ``covariance_factor = 1``, tuned as
+      ``amlm>bipso:start_scale=covariance`` on the synthetic tuning set (:mod:`bench.experiment.tuning`;
+      ``docs/methods/pso.md``). The linearisation costs one counted Jacobian and ``2k + 1`` residual evaluations
+      before eq. 14.
     * The global best starts at ``x0`` itself, then is the best of it and the evaluated
       initial swarm: a swarm started at a good point (the cascade) never returns worse
       than its start, and the best agrees with the recorded trace.
@@ -99,12 +97,8 @@ class ParticleSwarm:
     * Velocity clamp ``±max_speed_share·(ub − lb)`` per dimension; the paper names none.
       Without a clamp ``ω = 0.8, c1 + c2 = 2.7`` lets particles fly across the box.
       ``max_speed_share = 0.01`` (±0.1 mm on lengths and the anchor, ±0.16° on angles under
-      the default bounds), tuned on the synthetic tuning set (training RMSE, the paper's stop
-      rule) over {0.005, 0.01, 0.02, 0.05, 0.1, 0.2} for M3 and M8 together (one value, so
-      that they differ only by the interpolation): M3 1.88, 1.87, 2.02, 2.07, 2.12, 2.20;
-      M8 2.73, 2.58, 2.49, 2.85, 2.98, 3.26; the geometric mean of the two 2.27, **2.20**,
-      2.24, 2.43, 2.52, 2.68. (The former 0.05 had been chosen on the conformance kit's
-      noise-free problem.)
+      the default bounds), tuned on the synthetic tuning set for M3 and M8 together (one value, so that they
+      differ only by the interpolation; ``docs/methods/pso.md``).
     * ``r1, r2`` are drawn per particle and per dimension.
     * Positions are projected onto the bounds after each move; the velocity is kept.
     * Personal bests replace on strict improvement (eq. 16); the global best is elitist,

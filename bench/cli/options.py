@@ -62,6 +62,13 @@ def add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: 
     parser.add_argument("--train-fraction", type=float, default=None,
                         help="training share of a case (default: 0.8, or the scenario's)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the case draws and the methods (default: 0)")
+    parser.add_argument("--method-seed", type=int, default=None,
+                        help="seed of the methods' generators alone, the cases staying those of --seed (default: "
+                             "--seed's)")
+    parser.add_argument("--split", choices=("random", "sessions"), default="random",
+                        help="how a case's rows are drawn: 'random' (the paper's) or 'sessions' (whole measurement "
+                             "sessions held out for validation: accuracy in a session the fit has not seen; the "
+                             "sessions from a session/group column or detected) (default: random)")
     add_stop_arguments(parser)
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default: 1; the tensors of one case are small, so more "
@@ -273,7 +280,8 @@ class Session:
             "stop": stop.describe(), "rankings": [rule.describe() for rule in protocol.rankings],
             "params": protocol.params.describe(), "model": protocol.model,
             "split": {"case_size": protocol.case_size, "train": protocol.n_train,
-                      "validation": protocol.case_size - protocol.n_train},
+                      "validation": protocol.case_size - protocol.n_train, "rows": protocol.split},
+            **({"method_seed": protocol.method_seed} if protocol.method_seed is not None else {}),
             **extra,
         }
 
@@ -298,7 +306,8 @@ def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
                         seed=args.seed, stop=stop_rule(args), rankings=tuple(stop_rule(args, r) for r in others),
                         params=parameter_selection(args),
                         model=getattr(args, "model", None) or (scenario.model if scenario is not None else "cable"),
-                        repeats=getattr(args, "repeats", 1))
+                        repeats=getattr(args, "repeats", 1), split=getattr(args, "split", "random"),
+                        method_seed=getattr(args, "method_seed", None))
     dataset = load_data(args)
     everything = torch.arange(len(dataset))
     layout = case_models(dataset, everything, everything[:1], protocol.model)[0].layout  # the model on every row

@@ -277,7 +277,7 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     again, until the task completes. Without a ``sink`` the cells go to a scratch one (a temporary folder) for
     that. With one job a cell that ends the process ends the run.
     """
-    cases = make_cases(len(dataset), protocol)
+    cases = make_cases(len(dataset), protocol, dataset.groups)
     runs = experiment_runs(cases, methods, protocol, protocol.stops,
                            stack_capacity(protocol.n_train, parameter_bound(dataset.robot)))
     if jobs <= 1:

@@ -15,6 +15,14 @@ from bench.records import BEFORE
 from kinematics.extensions import BASE_MODEL, parse_model
 from optimizers import StopRule, make
 
+RANDOM_SPLIT = "random"
+SESSION_SPLIT = "sessions"
+SPLITS = (RANDOM_SPLIT, SESSION_SPLIT)
+"""How a case's rows are drawn (``--split``). ``random``: the paper's ``case_size`` rows drawn uniformly, the first
+80 % train. ``sessions``: leave sessions out, so that no validation row shares a measurement session (and its
+fitted offset, its wrist angles) with a training row: the validation rows measure accuracy in a session the fit has
+not seen, not interpolation inside known ones (:func:`make_cases`)."""
+
 
 @dataclass(frozen=True)
 class Protocol:
@@ -29,11 +37,15 @@ class Protocol:
     params: ParameterSelection = field(default_factory=ParameterSelection)  # which parameters are estimated
     model: str = BASE_MODEL  # the measurement model: "cable" or "cable+<extension>[+...]" (experiment.case_models)
     repeats: int = 1  # generator seeds per case for every stochastic method (--repeats); the others run once
+    split: str = RANDOM_SPLIT  # how a case's rows are drawn (SPLITS): rows at random, or whole sessions held out
+    method_seed: int | None = None  # the methods' generators' seed (--method-seed); None: ``seed``, as before
 
     def __post_init__(self) -> None:
         parse_model(self.model)
         if self.repeats < 1:
             raise ValueError(f"--repeats must be at least 1, got {self.repeats}")
+        if self.split not in SPLITS:
+            raise ValueError(f"--split must be one of {', '.join(SPLITS)}, got {self.split!r}")
         kinds = [rule.rule for rule in self.stops]
         if len(set(kinds)) != len(kinds):
             raise ValueError(f"each stop rule may appear once, got {', '.join(kinds)}")
@@ -68,7 +80,14 @@ class Protocol:
         return {"cases": self.cases, "case_size": self.case_size, "train_fraction": self.train_fraction,
                 "seed": self.seed, "stop": self.stop.describe(),
                 "rankings": [rule.describe() for rule in self.rankings], "params": self.params.describe(),
-                "model": self.model, **({"repeats": self.repeats} if self.repeats > 1 else {})}
+                "model": self.model, **({"repeats": self.repeats} if self.repeats > 1 else {}),
+                **({"split": self.split} if self.split != RANDOM_SPLIT else {}),
+                **({"method_seed": self.method_seed} if self.method_seed is not None else {})}
+
+    @property
+    def generator_seed(self) -> int:
+        """What seeds the methods' generators (:func:`case_seed`): ``method_seed`` when given, else ``seed``."""
+        return self.seed if self.method_seed is None else self.method_seed
 
 
 @dataclass(frozen=True)
@@ -78,10 +97,19 @@ class Case:
     validation: torch.Tensor  # (n_val,) row indices
 
 
-def make_cases(rows: int, protocol: Protocol) -> list[Case]:
-    """Ten (``protocol.cases``) seeded draws of ``case_size`` rows without replacement."""
+def make_cases(rows: int, protocol: Protocol, sessions: tuple[str, ...] = ()) -> list[Case]:
+    """Ten (``protocol.cases``) seeded draws of ``case_size`` rows without replacement.
+
+    ``split = "random"``: the rows at random, the first ``n_train`` training. ``split = "sessions"`` (``sessions``:
+    each row's session, :attr:`bench.data.datasets.Dataset.groups`): the sessions in a seeded order; the first
+    ones, until they hold ``case_size − n_train`` rows, validate, and the case's validation rows are drawn from them;
+    its training rows are drawn from the other sessions' rows. No session then holds rows of both kinds. Raises
+    ``ValueError`` when there are no sessions, or when the sessions left after the validation ones hold fewer rows
+    than a case trains on."""
     protocol.check(rows)
     generator = torch.Generator().manual_seed(protocol.seed)
+    if protocol.split == SESSION_SPLIT:
+        return _session_cases(rows, protocol, sessions, generator)
     cases = []
     for k in range(protocol.cases):
         draw = torch.randperm(rows, generator=generator)[: protocol.case_size]
@@ -89,13 +117,48 @@ def make_cases(rows: int, protocol: Protocol) -> list[Case]:
     return cases
 
 
+def _session_cases(rows: int, protocol: Protocol, sessions: tuple[str, ...],
+                   generator: torch.Generator) -> list[Case]:
+    """:func:`make_cases` with whole sessions held out."""
+    if len(sessions) != rows or len(set(sessions)) < 2:
+        raise ValueError("--split sessions needs the data's measurement sessions (a 'session' or 'group' column, or "
+                         "runs of rows with the wrist held still), at least two; these data have "
+                         f"{len(set(sessions)) if len(sessions) == rows else 'no'} session(s)")
+    names = sorted(set(sessions))
+    members: dict[str, list[int]] = {name: [] for name in names}
+    for row, name in enumerate(sessions):
+        members[name].append(row)
+    n_val = protocol.case_size - protocol.n_train
+    cases = []
+    for k in range(protocol.cases):
+        order = [names[i] for i in torch.randperm(len(names), generator=generator).tolist()]
+        held: list[str] = []
+        count = 0
+        while count < n_val and len(held) < len(order):
+            held.append(order[len(held)])
+            count += len(members[held[-1]])
+        validation_rows = torch.tensor([row for name in held for row in members[name]])
+        training_rows = torch.tensor([row for name in order[len(held):] for row in members[name]], dtype=torch.long)
+        if len(training_rows) < protocol.n_train:
+            raise ValueError(f"case {k}: after holding out {len(held)} session(s) for {n_val} validation rows, the "
+                             f"other sessions hold {len(training_rows)} rows, fewer than the {protocol.n_train} a "
+                             f"case trains on (lower --case-size)")
+        validation = validation_rows[torch.randperm(len(validation_rows), generator=generator)[:n_val]]
+        train = training_rows[torch.randperm(len(training_rows), generator=generator)[: protocol.n_train]]
+        cases.append(Case(k, train, validation))
+    return cases
+
+
 def case_seed(protocol: Protocol, case: Case, repeat: int = 0) -> int:
     """The seed of the generator of every method on ``case`` (common random numbers: the same for each method),
     for its ``repeat``-th run (``--repeats``). Repeat 0 is the seed of a run without repeats; the others are
-    drawn from a hash of the protocol's seed, the case and the repeat, so that no two runs share a stream."""
+    drawn from a hash of the protocol's seed, the case and the repeat, so that no two runs share a stream. The seed
+    is the protocol's :attr:`~Protocol.generator_seed`: ``--method-seed`` changes the methods' draws and leaves the
+    cases (drawn by ``--seed``) as they are."""
+    seed = protocol.generator_seed
     if repeat == 0:
-        return protocol.seed * 1_000_003 + case.index
-    digest = hashlib.sha256(f"calbench repeat {protocol.seed} {case.index} {repeat}".encode()).digest()
+        return seed * 1_000_003 + case.index
+    digest = hashlib.sha256(f"calbench repeat {seed} {case.index} {repeat}".encode()).digest()
     return int.from_bytes(digest[:8], "little") >> 1  # below 2**63: any torch.Generator seed
 
 

@@ -385,7 +385,7 @@ def run_peers(dataset: Dataset, protocol: Protocol, pairs: list[str | Pair] | No
             runnable.append((pair, _import(pair.library)))
         except ImportError as err:
             rows.append(_skipped(pair, f"{pair.library} is not installed ({err}); pip install 'calbench[peers]'"))
-    cases = make_cases(len(dataset), protocol)
+    cases = make_cases(len(dataset), protocol, dataset.groups)
     if runnable:
         warm_up, warm_runs = setup_case(dataset, cases[0], model=protocol.model), OursRuns()
         for pair, library in runnable:

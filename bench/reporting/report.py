@@ -475,17 +475,28 @@ def protocol(run: Run) -> str:
         f"Robot: {env.get('robot', '?')}; " + robot_sentence(env),
         f"Cases: {env.get('cases', records['case'].nunique())}, each {split.get('case_size', '?')} samples drawn "
         f"without replacement, {split.get('train', '?')} for training and {split.get('validation', '?')} for "
-        f"validation (`cases.csv`)",
+        f"validation (`cases.csv`)" + split_sentence(split.get("rows", "random")),
         f"Stop rule (Tables 5–7): {_rule_sentence(stop)}",
         f"Parameters: {selection.sentence()}" + ("" if selection.is_all else
                                                  " (the `fixed` column of params.csv lists them per case)"),
         f"Methods: {', '.join(methods)}; baseline \"Before\": {baseline(records)}",
-        f"Seed {env.get('seed', '?')}; {env.get('threads', '?')} thread(s) on {env.get('platform', '?')}; "
-        f"commit `{env.get('commit', '?')}`; "
+        f"Seed {env.get('seed', '?')}" + (f" (the methods' generators: --method-seed {env['method_seed']})"
+                                           if "method_seed" in env else "")
+        + f"; {env.get('threads', '?')} thread(s) on {env.get('platform', '?')}; commit `{env.get('commit', '?')}`; "
         f"started {env.get('started', '?')}; {number(env.get('seconds', float('nan')), 1)} s in all",
         f"Versions: {versions}",
     ]
     return "\n".join(f"- {line}" for line in lines)
+
+
+def split_sentence(rows: str) -> str:
+    """What the validation rows of the cases measure, by the protocol's ``--split``
+    (:data:`bench.experiment.protocol.SPLITS`)."""
+    if rows == "sessions":
+        return ("; whole measurement sessions held out (`--split sessions`): no validation row shares a session "
+                "with a training row, so the validation RMSE is the accuracy in a session the fit has not seen")
+    return ("; rows drawn at random (the paper's split): validation rows may share a measurement session with "
+            "training rows, so the validation RMSE also rewards interpolation inside known sessions")
 
 
 def failures(records: pd.DataFrame) -> str:

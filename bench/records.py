@@ -54,8 +54,8 @@ class MethodRecord:
     message: str
     seconds: float  # CPU time of the method (optimizers.progress.clock) up to where this cell's rule stopped it
     iterations: int
-    residual_evals: int
-    jacobian_evals: int
+    residual_evals: int  # residual evaluations the bench counted through the cell's problem (not the method's claim)
+    jacobian_evals: int  # the same for Jacobians
     pose_evals: int
     rmse: float = NAN
     mae: float = NAN

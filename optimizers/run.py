@@ -374,6 +374,12 @@ def _checked(result: object, problem: Problem, stop: StopRule, seconds: float, c
     return Outcome(status, message, seconds, counts, result)
 
 
+TRACE_TOLERANCE = 1e-6
+"""How far (relative) a result's last loss-trace value may be from the loss the bench computes at its ``x``: a
+stacked or batched evaluation rounds otherwise than one alone, by far less than this; a trace that is not the
+method's own losses is refused (:func:`check_result`)."""
+
+
 def check_result(result: object, problem: Problem, stop: StopRule) -> tuple[str, str]:
     """``(status, message)``: the result's own when it passes every check, else ``failed`` or
     ``out_of_bounds`` with the reason. ``problem`` is the unmodified problem of the cell."""
@@ -406,6 +412,10 @@ def check_result(result: object, problem: Problem, stop: StopRule) -> tuple[str,
     outside = _outside_bounds(result.x, problem)
     if outside:
         return OUT_OF_BOUNDS, f"returned parameters outside the bounds: {outside}"
+    claimed, actual = float(result.loss_trace[-1]), float(problem.fresh().loss(result.x[None])[0])
+    if not math.isclose(claimed, actual, rel_tol=TRACE_TOLERANCE, abs_tol=1e-12):
+        return FAILED, (f"the loss trace ends at {claimed:.6g} mm², but the loss at the returned parameters is "
+                        f"{actual:.6g} mm² (the trace is the best-so-far loss at each iteration, the last at x)")
     return result.status, result.message
 
 

@@ -25,8 +25,10 @@ def problem():
 
 @dataclasses.dataclass(frozen=True)
 class Walk:
-    """A seeded random walk that keeps its best point (the search of the toy methods below): ``radius`` mm or rad
-    per step, ``trouble`` called with the iteration before each step."""
+    """A seeded walk down the gradient that keeps its best point (the search of the toy methods below): a step of
+    ``radius`` (mm or rad) along the normalised gradient plus a seeded jitter, halved until the loss falls, so that
+    every iteration records a true fall (the bench refuses a loss trace that is not the loss at ``x``); ``trouble``
+    is called with the iteration before each step."""
 
     radius: float = 1e-3
 
@@ -38,10 +40,18 @@ class Walk:
         x = x0
         while True:
             self.trouble(progress.iteration + 1)
-            step = self.step(stop) * torch.randn(problem.p, generator=generator, dtype=x0.dtype)
-            x = problem.clip(x + step)
-            loss = float(problem.loss(x[None])[0])
-            if progress.record(x, min(loss, progress.best_loss * (1 - 1e-3))):  # a fall every iteration
+            r, jac = problem.linearize(x[None])
+            gradient = jac[0].T @ r[0]
+            jitter = 1e-3 * torch.randn(problem.p, generator=generator, dtype=x0.dtype)
+            step = self.step(stop)
+            while True:
+                candidate = problem.clip(x - step * (gradient / gradient.norm() + jitter))
+                loss = float(problem.loss(candidate[None])[0])
+                if loss < progress.best_loss or step < 1e-12:
+                    break
+                step /= 2
+            x = candidate
+            if progress.record(x, loss):
                 break
         return progress.result()
 

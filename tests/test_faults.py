@@ -16,7 +16,7 @@ import torch
 
 from bench.cli.main import main
 from bench.storage.run_folder import RunFolder, validate_run
-from optimizers import Progress, register
+from optimizers import Progress, make, register
 
 ROOT = Path(__file__).resolve().parents[1]
 RAW = ("records", "params", "traces", "residuals", "cases")
@@ -497,3 +497,45 @@ def test_a_million_rows_warn_once_and_stay_under_a_gigabyte(tmp_path):
     assert (out / "env.json").stat().st_size < 20_000
     peak_kib = int(done.stdout.split("peak_rss_kib")[-1])
     assert peak_kib < 2**20, f"peak RSS {peak_kib / 2**10:.0f} MiB"
+
+
+@register("test-claims-counts")
+@dataclasses.dataclass(frozen=True)
+class ClaimsCounts:
+    """lm, then claims 10¹² residual evaluations and none of the Jacobians it evaluated."""
+
+    def minimize(self, problem, x0, stop, generator):
+        result = make("lm").minimize(problem, x0, stop, generator)
+        return dataclasses.replace(result, residual_evals=10**12, jacobian_evals=0)
+
+
+@register("test-claims-loss")
+@dataclasses.dataclass(frozen=True)
+class ClaimsLoss:
+    """Returns its start with a loss trace of 1e-9 mm²: a trace that is not the loss at x."""
+
+    def minimize(self, problem, x0, stop, generator):
+        from optimizers import Result
+
+        return Result(x=x0, loss_trace=torch.tensor([1e-9], dtype=torch.float64), trace=x0[None], iterations=0,
+                      residual_evals=1, jacobian_evals=0, status="converged", message="")
+
+
+def test_a_plug_in_s_counts_and_trace_are_not_taken_on_trust():
+    """The records hold the evaluations the bench counted through the problem (lm's own, whatever the plug-in
+    claims), and a loss trace that is not the loss at the returned parameters fails the cell, saying both."""
+    from bench.data.datasets import synthetic_dataset
+    from bench.experiment.cells import method_cell
+    from bench.experiment.protocol import Protocol, make_cases
+
+    dataset = synthetic_dataset(seed=0)
+    protocol = Protocol(cases=1)
+    case = make_cases(len(dataset), protocol)[0]
+    honest = method_cell(dataset, case, "lm", protocol).record
+    claims = method_cell(dataset, case, "test-claims-counts", protocol).record
+    assert claims.status == honest.status and claims.rmse == honest.rmse
+    assert (claims.residual_evals, claims.jacobian_evals) == (honest.residual_evals, honest.jacobian_evals)
+    assert 0 < claims.residual_evals < 1000 and claims.jacobian_evals > 0
+    lies = method_cell(dataset, case, "test-claims-loss", protocol).record
+    assert lies.status == "failed"
+    assert "the loss trace ends at 1e-09 mm², but the loss at the returned parameters is" in lies.message

@@ -295,8 +295,10 @@ def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str,
                                   outcome.seconds, counts, repeat))
     result = outcome.result
     base = {"status": outcome.status, "message": outcome.message, "seconds": outcome.seconds,
-            "iterations": result.iterations, "residual_evals": result.residual_evals,
-            "jacobian_evals": result.jacobian_evals, "pose_evals": counts.poses, "stage2_gain": stage2_gain(result)}
+            # the evaluations the bench counted through the problem, not those the method reports (a plug-in's
+            # claims are not taken on trust; a paper method's own count leaves out its set-up's one or two)
+            "iterations": result.iterations, "residual_evals": counts.residuals,
+            "jacobian_evals": counts.jacobians, "pose_evals": counts.poses, "stage2_gain": stage2_gain(result)}
     val_rmse = setup.validation.residuals(setup.full(result.trace)).square().mean(dim=1).sqrt()  # (T,)
     stage_of = [1] + [s + 1 for s, n in enumerate(result.stages or (result.iterations,)) for _ in range(n)]
     costs = result.costs or (math.nan,) * len(val_rmse)

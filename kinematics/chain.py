@@ -385,6 +385,7 @@ def parameterise(table: DHTable, parameterisation: str, base: bool = False,
 
 def rpy(matrix: torch.Tensor) -> tuple[float, float, float]:
     """URDF ``rpy`` (roll, pitch, yaw; ``R = Rz(yaw) Ry(pitch) Rx(roll)``) of a rotation ``(3, 3)``."""
+    # deferred: scipy.spatial only where rotations are used; the cells start without it (test_processes)
     from scipy.spatial.transform import Rotation
 
     roll, pitch, yaw = Rotation.from_matrix(matrix.numpy()).as_euler("xyz")

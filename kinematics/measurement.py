@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from kinematics.chain import chain_frame, chain_pose_jacobian
 from kinematics.fk import (
     CHUNK_ELEMENTS,
     JACOBIAN_CHUNK_ELEMENTS,
@@ -337,6 +338,7 @@ class PositionModel:
         """The rigid motion that best carries the nominal tool points onto the measured ones (Kabsch, through
         ``scipy.spatial.transform.Rotation.align_vectors``), as the base group's deviations ``(6,)``: translation
         mm, then yaw, pitch, roll (rad) of ``R = Rz Ry Rx``. Needs 3 poses whose points are not on a line."""
+        # deferred: scipy.spatial only where rotations are used; the cells start without it (test_processes)
         from scipy.spatial.transform import Rotation
 
         if len(self.poses) < 3:
@@ -485,7 +487,6 @@ class PoseModel:
 
     def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x: (B, p)`` → residuals ``(B, 6N)`` and their closed-form Jacobian ``(B, 6N, p)``."""
-        from kinematics.chain import chain_pose_jacobian
 
         robot, p = self.poses.robot, self.layout.n_kinematic
         assert not isinstance(robot, DHTable)  # __post_init__
@@ -500,7 +501,6 @@ class PoseModel:
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, 6N)``: x, y, z (mm) then the weighted rotation vector of each pose in turn (the
         forward pass only: no derivatives for the population methods to pay for)."""
-        from kinematics.chain import chain_frame
 
         robot, p = self.poses.robot, self.layout.n_kinematic
         assert not isinstance(robot, DHTable)  # __post_init__

@@ -80,6 +80,7 @@ class DHTable:
 
     def nominal(self, dtype: torch.dtype | None = None) -> torch.Tensor:
         """Returns the nominal table as a ``(4, n)`` tensor (float64 unless ``dtype``), rows ``a, d, α, θ-offset``."""
+        # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
         return torch.tensor([self.a, self.d, self.alpha, self.theta_offset], dtype=dtype or torch.float64)
@@ -290,12 +291,14 @@ class ParameterLayout:
 
     def kind_mask(self, kind: str) -> torch.Tensor:
         """``(p,)`` bool mask of the parameters of one kind."""
+        # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
         return torch.tensor([k == kind for k in self.kinds])
 
     def x0(self, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """``(p,)`` start: zero DH deviation and the given (pre-fitted) anchor."""
+        # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
         x = torch.zeros(self.size, dtype=torch.float64)
@@ -307,6 +310,7 @@ class ParameterLayout:
 
     def bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(p,), (p,)`` lower and upper bounds around ``center`` (usually x0)."""
+        # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
         by_kind = {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}
@@ -325,6 +329,7 @@ class ParameterLayout:
     def _angle_scale(self, factor: float, dtype: torch.dtype) -> torch.Tensor:
         """``(p,)``: ``factor`` on angles, 1 elsewhere, in ``dtype`` (a float32 factor would
         cost 1e-8 relative on every angle)."""
+        # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
         one = torch.ones(self.size, dtype=dtype)

@@ -8,6 +8,7 @@ from typing import Any
 
 import torch
 
+from kinematics.chain import chain_frame
 from kinematics.fk import PoseSet, positions
 from kinematics.robot import ANCHOR, ANGLE, LENGTH, DHTable, ParameterLayout
 
@@ -79,9 +80,9 @@ def simulate_rotations(robot, q: torch.Tensor, truth: Truth, noise_rad: float,
                        generator: torch.Generator) -> torch.Tensor:
     """A 6-DoF probe's readings ``(N, 3, 3)`` of the true tool frame's rotation at ``q: (N, n)`` (``robot`` a
     :class:`kinematics.chain.Chain`), each turned by a random rotation vector of ``N(0, noise_rad)`` per axis."""
+    # deferred: scipy.spatial only where rotations are used; the cells start without it (test_processes)
     from scipy.spatial.transform import Rotation
 
-    from kinematics.chain import chain_frame
 
     poses = PoseSet.from_angles(robot, q)
     rotation = chain_frame(robot, poses, truth.x[None, : len(robot.order)])[1][0]  # (N, 3, 3)

@@ -52,6 +52,7 @@ WORKSPACE_SEED = 20_261_216
 def aligned_rmse(moving: np.ndarray, target: np.ndarray) -> float:
     """RMS distance of ``moving: (N, 3)`` to ``target: (N, 3)`` after the best rigid motion of
     ``moving`` (least squares, proper rotation, no scale)."""
+    # deferred: scipy.spatial only where rotations are used; the cells start without it (test_processes)
     from scipy.spatial.transform import Rotation  # here, as elsewhere: a run without a truth never imports it
 
     moving_c, target_c = moving - moving.mean(axis=0), target - target.mean(axis=0)

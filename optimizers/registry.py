@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+import warnings
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
@@ -79,6 +80,7 @@ def _load() -> None:
     if _loaded:
         return
     _loaded = True
+    # deferred: the built-in methods register on first use, after this module (they import it)
     from optimizers import methods
 
     for info in sorted(pkgutil.iter_modules(methods.__path__), key=lambda m: m.name):
@@ -87,7 +89,6 @@ def _load() -> None:
         try:
             ep.load()
         except Exception as err:  # a broken third-party plug-in must not take the suite down
-            import warnings
 
             warnings.warn(f"plug-in {ep.name!r} ({ep.value}) failed to load: {err}", stacklevel=2)
 

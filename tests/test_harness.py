@@ -161,17 +161,17 @@ def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
     """With jobs, each run is a task (the before cell, a method under one rule, an anytime method under every
     rule at once, a stacked method on every case at once, first), handed out case by case so that the last ones are
     short; the cells come back in the records' order, as with one job."""
-    import bench.experiment.processes
+    import bench.experiment.harness
 
     handed_out = []
-    real = bench.experiment.processes.run_pooled
+    real = bench.experiment.harness.run_pooled
 
     def spy(function, tasks, *args, **kwargs):
         handed_out.extend((tuple(case for case, _ in task.instances), task.method,
                            tuple(stop.rule for stop in task.rules)) for task in tasks)
         return real(function, tasks, *args, **kwargs)
 
-    monkeypatch.setattr(bench.experiment.processes, "run_pooled", spy)
+    monkeypatch.setattr(bench.experiment.harness, "run_pooled", spy)  # the name the harness calls
     protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(),))
     cells = run_experiment(synthetic_dataset(), ["lm", "test-nan", "ekf"], protocol, jobs=2)
     assert handed_out == [((0, 1), "ekf", ("paper", "relative"))] + [((case,), method, rules) for case in (0, 1)

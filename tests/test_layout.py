@@ -146,3 +146,28 @@ def test_every_tuning_page_a_docstring_names_exists():
     named = {match for path in (ROOT / "optimizers").rglob("*.py")
              for match in re.findall(r"docs/methods/[\w-]+\.md", path.read_text())}
     assert named and all((ROOT / page).is_file() for page in named), sorted(named)
+
+
+def test_every_import_inside_a_function_says_why_it_is_deferred():
+    """An import inside a function defers an optional dependency or a heavy module from a process that must start
+    without it (--help without torch, a figure worker without torch, the cells without scipy.stats); the block of
+    such imports follows a ``# deferred: <why>`` line. Everything else is imported at the top."""
+    import ast
+
+    unexplained = []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            lines = path.read_text().split("\n")
+            for node in ast.walk(ast.parse("\n".join(lines))):
+                if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    continue
+                for sub in ast.walk(node):
+                    if isinstance(sub, (ast.Import, ast.ImportFrom)):
+                        above = sub.lineno - 2
+                        while above >= 0 and lines[above].strip().startswith(("from ", "import ", ")")) \
+                                or (above >= 0 and lines[above].startswith(" ") and lines[above].strip()
+                                    and not lines[above].strip().startswith("#") and lines[above].rstrip().endswith(",")):
+                            above -= 1
+                        if above < 0 or not lines[above].strip().startswith("# deferred: "):
+                            unexplained.append(f"{path.relative_to(ROOT)}:{sub.lineno} {ast.unparse(sub)}")
+    assert unexplained == []

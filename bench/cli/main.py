@@ -83,6 +83,7 @@ def console() -> None:
     by then; tearing torch, pandas, scipy and matplotlib down object by object takes another 0.4–0.7 s that
     nothing needs. Before anything is imported, the process is kept from starting library threads
     (:func:`bench.experiment.processes.keep_single_threaded`), so that ``--jobs`` workers are forked from it."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.processes import keep_single_threaded
 
     keep_single_threaded()

@@ -4,9 +4,12 @@ run folder session and the run of the methods into it."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import os
+import shlex
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +31,7 @@ if TYPE_CHECKING:
 
 
 def method_list(spec: str) -> list[str]:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from optimizers import parse_methods
 
     return parse_methods(spec)
@@ -128,6 +132,7 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
 
 def data_options(args: argparse.Namespace):
     """The :class:`bench.data.files.DataOptions` of the flags :func:`add_data_arguments` added."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.data.files import DataOptions
 
     return DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
@@ -137,6 +142,7 @@ def data_options(args: argparse.Namespace):
 def scenario_of(args: argparse.Namespace):
     """The :class:`bench.data.scenarios.Scenario` of ``--scenario`` (``None`` for an ad-hoc --data/--robot run), with
     the protocol flags and ``--model`` left unset filled from it (or from the defaults)."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.data.scenarios import lookup
 
     name = getattr(args, "scenario", None)
@@ -162,6 +168,7 @@ def scenario_of(args: argparse.Namespace):
 def load_data(args: argparse.Namespace) -> Dataset:
     """The data set of ``--scenario``, or of ``--data`` with ``--robot``, ``--sheet`` and the unit flags;
     warnings printed once."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.data.datasets import load_dataset
     from kinematics import robot_from_spec
     from kinematics.chain import with_frames
@@ -210,6 +217,7 @@ def resolved_jobs(jobs: int | str, threads: int) -> int:
     this process runs what it will run when it forks."""
     if jobs != AUTO_JOBS:
         return int(jobs)
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.processes import forks_here
 
     if not forks_here():
@@ -268,6 +276,7 @@ class Session:
                 "protocol": self.protocol.describe()}
 
     def env(self, argv: list[str], **extra) -> dict:
+        # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
         from bench.reporting.tables import nominal_kinematics
         from bench.storage.environment import environment
 
@@ -288,8 +297,10 @@ class Session:
 
 def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
     """The data, protocol and output folder of a command."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     import torch
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.case_models import case_models
     from bench.experiment.protocol import Protocol
 
@@ -343,6 +354,7 @@ def add_model_argument(parser: argparse.ArgumentParser) -> None:
 def parameter_selection(args: argparse.Namespace):
     """The :class:`bench.experiment.parameters.ParameterSelection` of ``--params``, ``--fix``, ``--free`` (all
     parameters for a command without them)."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.parameters import ParameterSelection
 
     return ParameterSelection.parse(getattr(args, "params", "all"), getattr(args, "fix", ""),
@@ -351,6 +363,7 @@ def parameter_selection(args: argparse.Namespace):
 
 def progress_bar(args: argparse.Namespace, total: int, desc: str, initial: int = 0):
     """A progress bar on stderr and the ``on_step(name, case)`` callback that advances it."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from tqdm import tqdm
 
     tqdm.monitor_interval = 0  # no monitor thread: the bar redraws at each step, and cell workers are forked from
@@ -367,6 +380,7 @@ def progress_bar(args: argparse.Namespace, total: int, desc: str, initial: int =
 def cell_limits(args: argparse.Namespace, jobs: int = 1):
     """The per-cell limits of ``--timeout`` and ``--memory-limit`` (``auto``: 80 % of the memory
     available now, shared by the ``jobs`` worker processes)."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from optimizers.run import CellLimits
 
     timeout = None if args.timeout == 0 else args.timeout
@@ -396,7 +410,6 @@ def available_memory() -> int | None:
 
 
 def resume_command(args: argparse.Namespace, out: Path) -> str:
-    import shlex
 
     argv = list(args.argv)
     if args.out is None:
@@ -411,6 +424,7 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
     """Runs ``methods`` on the protocol's cases into the run folder; ``derive(folder)`` writes the
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.harness import run_experiment
     from bench.experiment.protocol import repeats_of
     from bench.storage.run_folder import Plan, RunFolder
@@ -461,8 +475,6 @@ def importer(modules: Callable[[], tuple[str, ...]]) -> Callable[[], None]:
     thread, while the worker processes compute the cells and this process waits for them: what it needs afterwards
     (the report's modules, 0.5 s, when no figure worker writes the report) is then imported off the end of the run.
     With one job the cells run here, and it would take their time instead."""
-    import importlib
-    import threading
 
     def start() -> None:
         names = modules()
@@ -474,6 +486,7 @@ def importer(modules: Callable[[], tuple[str, ...]]) -> Callable[[], None]:
 
 
 def parameterisation_list(text: str) -> list[str]:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.performance.throughput import PARAMETERISATIONS
 
     values = [v.strip() for v in text.split(",") if v.strip()]

@@ -54,6 +54,7 @@ from kinematics.simulate import (
     simulate_positions,
     simulate_rotations,
 )
+from kinematics.truth import load_truth
 
 # A row whose controller position disagrees with nominal FK(q) by more than this is
 # reported (RobotCali: 0.4 mm RMS from 0.1° rounding, max 1.2 mm, one corrupt row at 99 mm).
@@ -282,6 +283,7 @@ def _rotations(quaternions: np.ndarray | None) -> torch.Tensor | None:
     """``(N, 4)`` unit quaternions (w, x, y, z) → ``(N, 3, 3)`` rotations (scipy's convention is x, y, z, w)."""
     if quaternions is None:
         return None
+    # deferred: scipy.spatial only where rotations are used; the cells start without it (test_processes)
     from scipy.spatial.transform import Rotation
 
     return torch.from_numpy(Rotation.from_quat(quaternions[:, [1, 2, 3, 0]]).as_matrix())
@@ -390,6 +392,5 @@ def load_dataset(spec: str, robot: DHTable = IRB120, sheet: str | None = None, s
     dataset = load_table(spec, robot=robot, sheet=sheet, min_rows=min_rows, options=options)
     if truth is None:
         return dataset
-    from kinematics.truth import load_truth
 
     return replace(dataset, truth=load_truth(truth, robot))

@@ -24,6 +24,11 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 
+from bench.data.datasets import Simulator, load_dataset, synthetic_dataset
+from bench.storage.run_folder import sha256
+from kinematics import DHTable, robot_from_spec
+from kinematics.chain import parameterise
+
 ENTRY_POINT_GROUP = "calbench.scenarios"
 DATA_ROOT_VARIABLE = "CALBENCH_DATA"
 SYNTHETIC = "synthetic"
@@ -79,8 +84,6 @@ class Scenario:
         """The robot as calibrated (``parameterisation``: the scenario's own, or the truth's): a
         :class:`kinematics.DHTable` for plain standard DH, else a :class:`kinematics.chain.Chain` with the
         base frame and tool point groups where the scenario has them."""
-        from kinematics import DHTable, robot_from_spec
-        from kinematics.chain import parameterise
 
         robot = robot_from_spec(self.robot)
         if not isinstance(robot, DHTable):
@@ -108,12 +111,9 @@ class Scenario:
 
     def dataset(self, seed: int = 0):
         """The scenario's :class:`bench.data.datasets.Dataset` (synthetic: the instance of ``seed``)."""
-        from bench.data.datasets import load_dataset, synthetic_dataset
-        from kinematics import robot_from_spec
 
         robot = robot_from_spec(self.robot)
         if self.is_simulated:
-            from bench.data.datasets import Simulator
 
             truth = None if self.truth_parameterisation is None else self.kinematics(self.truth_parameterisation)
             simulator = Simulator(truth_robot=truth, measurement=self.model, ranges_deg=self.joint_ranges_deg,
@@ -128,7 +128,6 @@ class Scenario:
     def checked_path(self) -> Path:
         """The data file, if it is the one the scenario names (its sha256), before anything reads it; a
         :class:`ScenarioError` otherwise (also for synthetic data, which has no file)."""
-        from bench.storage.run_folder import sha256
 
         path = self.path()
         if path is None:

@@ -34,12 +34,14 @@ import torch
 
 from bench.data.datasets import Dataset
 from bench.experiment.cells import before_cell, method_cells, method_stack_cells, worker_died_cell
+from bench.experiment.processes import cell_context, run_pooled, worker_setup
 from bench.experiment.protocol import Case, Protocol, make_cases, repeats_of
 from bench.records import (
     BEFORE,
     Cell,
     CellKey,
 )
+from bench.storage.run_folder import CellStore
 from optimizers import StopRule, make
 from optimizers.run import CellLimits, runs_stacked, shares_runs
 from optimizers.stack import STACK_PROBLEMS, even_pieces, stack_capacity
@@ -197,7 +199,6 @@ def _worker_start(threads: int, parent: int) -> None:
     """Worker process set-up (:func:`bench.experiment.processes.worker_setup`: SIGINT to the parent, end with
     ``parent``) and
     the parent's torch threads."""
-    from bench.experiment.processes import worker_setup
 
     worker_setup(parent)
     torch.set_num_threads(threads)
@@ -288,7 +289,6 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
                                                       method, rules, protocol, limits, sink, on_step)],
                                methods, protocol)
     if sink is None:
-        from bench.storage.run_folder import CellStore
 
         with tempfile.TemporaryDirectory(prefix="calbench-cells-") as scratch:
             return run_experiment(dataset, methods, protocol, on_step, jobs, limits, CellStore(Path(scratch)),
@@ -300,7 +300,6 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
 def _pooled_cells(run: _CaseRun, runs: list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]], jobs: int,
                   on_step: Callable[[str, int], None] | None, on_started: Callable[[], None] | None) -> list[Cell]:
     """The cells of ``runs`` on ``jobs`` worker processes (:func:`run_experiment`), in the tasks' order."""
-    from bench.experiment.processes import cell_context, run_pooled
 
     sink = run.sink
     # one task per run (a method on a case, under one rule or under all that one run serves; a stacked method on

@@ -167,6 +167,7 @@ class Analysis:
 def analyse_poses(model, spec: str, stop, seed: int, limits) -> Analysis:
     """Fits ``spec`` on ``model`` (a measurement model: :class:`~kinematics.CableModel` or one with
     extensions) from the nominal start (as a case does) and analyses both points."""
+    # deferred: the reports read identify's names and limits without torch; the analysis loads the solver
     from kinematics.identifiability import model_identifiability
     from optimizers import Problem, make
     from optimizers.run import run_one

@@ -79,6 +79,7 @@ class ParameterSelection:
 
     def mask(self, model, x0: torch.Tensor) -> ParameterMask:
         """The mask of this selection for ``model`` (a measurement model) starting at ``x0: (p,)``."""
+        # deferred: the reports read the parameter selection without torch; the mask loads the identifiability analysis
         from kinematics.identifiability import model_identifiability
         from optimizers import ParameterMask
 

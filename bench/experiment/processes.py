@@ -25,6 +25,7 @@ sweep (:func:`bench.sweeps.executors.run_local`) run their tasks on, with the re
 
 from __future__ import annotations
 
+import ctypes
 import importlib
 import multiprocessing
 import os
@@ -37,6 +38,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from multiprocessing import forkserver
 from multiprocessing.context import BaseContext
 from pathlib import Path
 from typing import Any, TypeVar
@@ -115,7 +117,6 @@ def start_server() -> None:
     """Starts the fork server now, so that its imports run while this process does its own; nothing without one."""
     context = worker_context()
     if context.get_start_method() == "forkserver":
-        from multiprocessing import forkserver
 
         forkserver.ensure_running()
 
@@ -152,7 +153,6 @@ def end_with(parent: int) -> None:
     ``parent`` (Linux ≥ 5.3) and ends the process when it is readable. ``PR_SET_PDEATHSIG`` is set as well (Linux),
     for the process's own parent; elsewhere nothing."""
     if sys.platform.startswith("linux"):
-        import ctypes
 
         PR_SET_PDEATHSIG = 1
         try:

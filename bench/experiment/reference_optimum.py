@@ -28,6 +28,7 @@ import torch
 from bench.records import OptimumRecord
 from bench.storage.environment import cache_directory
 from bench.storage.run_folder import write_atomically
+from optimizers.bounded import solve_bounded
 
 EXTRA_STARTS = 4
 FTOL, MAX_ITER = 1e-12, 500
@@ -54,7 +55,6 @@ def display(setup, x: torch.Tensor) -> dict[str, float]:
 def reference_optimum(setup, data_identity: dict, seed: int) -> tuple[OptimumRecord, torch.Tensor]:
     """The best of the multi-start bounded solves on ``setup``'s training problem (cached), and its
     point ``(p,)`` (in the problem's parameters)."""
-    from optimizers.bounded import solve_bounded
 
     problem = setup.problem
     identity = {"data": data_identity, "train": setup.case.train.tolist(), "names": list(problem.names),

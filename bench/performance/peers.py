@@ -44,6 +44,8 @@ from bench.experiment.cells import CaseSetup, setup_case
 from bench.experiment.protocol import Protocol, case_seed, make_cases
 from bench.reporting.tables import markdown_table
 from optimizers import FAILED, Problem, Result, StopRule, available, make
+from optimizers.methods.cmaes import CMAConstants
+from optimizers.methods.pso import initial_swarm
 from optimizers.run import Outcome, run_one
 from optimizers.stack import ProblemStack
 
@@ -151,7 +153,6 @@ def _solve_pyswarms(pyswarms: ModuleType, problem: Problem, optimizer, ours: Res
     """Ours' settings and ours' initial swarm (drawn by ours' function from the same seeded
     generator, so it is the same swarm), initial velocity zero as ours, the same per-dimension
     velocity clamp; pyswarms draws ``r1, r2`` from numpy, seeded by the case."""
-    from optimizers.methods.pso import initial_swarm
 
     start = problem.clip(problem.x0)
     radius = problem.by_kind(optimizer.init_radius_mm, optimizer.init_radius_deg)  # (p,)
@@ -175,7 +176,6 @@ def _solve_cma(cma: ModuleType, problem: Problem, optimizer, ours: Result, seed:
     ``CMA_stds`` = ours' scale (the search in ``x / s``), ours' population λ, the box through
     pycma's default ``BoundTransform``, and ``maxiter`` = ours' generations (pycma's own
     termination tests may stop it earlier). Ours' best-ever injection has no pycma default."""
-    from optimizers.methods.cmaes import CMAConstants
 
     scale = problem.by_kind(optimizer.sigma_length, optimizer.sigma_angle_deg).numpy()  # (p,)
     options = {
@@ -221,6 +221,7 @@ def _solve_filterpy_ekf(filterpy: ModuleType, problem: Problem, optimizer, ours:
     random walk), one training row per predict/update in ours' order, the measurement a
     residual of 0, ``R`` per pass = the training loss at its start, at least
     ``measurement_sigma²``; the state is clipped to the box after each update, as ours."""
+    # deferred: filterpy is optional (the [peers] extra)
     from filterpy.kalman import ExtendedKalmanFilter
 
     rows = [_numpy_functions(row) for row in _row_problems(problem)]
@@ -251,6 +252,7 @@ def _solve_filterpy_ukf(filterpy: ModuleType, problem: Problem, optimizer, ours:
     ``σ̂²`` the training loss at the current estimate (at least ``noise_floor²``); ``fx``
     clips each sigma point to the box (ours evaluates projected points too), and the state
     is clipped after each update (ours projects it in the metric of the covariance)."""
+    # deferred: filterpy is optional (the [peers] extra)
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
     residuals, _ = _numpy_functions(problem)

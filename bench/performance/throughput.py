@@ -15,12 +15,17 @@ alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
 from __future__ import annotations
 
 import math
+import resource
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
+import pandas as pd
 import torch
 
+from bench.performance.ceiling import reference_kernel
 from kinematics import chain
 from kinematics.fk import PoseSet
 from kinematics.jacobian import batched_jacobian
@@ -28,6 +33,7 @@ from kinematics.measurement import CABLE_RESIDUALS, CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
 from kinematics.torch_compile import compile_mode
+from kinematics.urdf import read_urdf, write_urdf
 
 
 def _timings(fn: Callable[[], object], repeats: int, min_seconds: float) -> tuple[list[float], int]:
@@ -156,10 +162,7 @@ PARAMETERISATIONS = (*chain.PARAMETERISATIONS, "urdf")
 def parameterised_irb120(parameterisation: str):
     """The IRB 120 in ``parameterisation`` (``urdf``: the joint-origin chain of its URDF, :func:`write_urdf`)."""
     if parameterisation == "urdf":
-        import tempfile
-        from pathlib import Path
 
-        from kinematics.urdf import read_urdf, write_urdf
 
         with tempfile.TemporaryDirectory() as folder:
             return chain.urdf_chain(read_urdf(write_urdf(IRB120, Path(folder) / "irb120.urdf")))
@@ -168,7 +171,6 @@ def parameterised_irb120(parameterisation: str):
 
 def _ceiling(model: CableModel, x: torch.Tensor, kernel_seconds: float, repeats: int, min_seconds: float) -> dict:
     """The C reference's speed on ``model`` and ``x`` and the kernel's fraction of it."""
-    from bench.performance.ceiling import reference_kernel
 
     reference, note = reference_kernel(model.poses, model.lengths)
     if reference is None:
@@ -188,7 +190,6 @@ def scaling_table(batches: list[int], poses: list[int], threads: list[int], kern
     the residual time (ms, median), poses per second, the C reference's (one thread) and the
     kernel's fraction of it, and the process's peak resident memory so far (MiB; it only grows,
     so read it along the grid in increasing size)."""
-    import resource
 
     rows = []
     for n_threads in threads:
@@ -209,7 +210,6 @@ def scaling_table(batches: list[int], poses: list[int], threads: list[int], kern
 
 def parameterisation_table(rows: list[dict]):
     """One line per :func:`measure_throughput` result of a parameterisation: a ``pandas.DataFrame`` for the report."""
-    import pandas as pd
 
     return pd.DataFrame({
         "parameterisation": [r["parameterisation"] for r in rows],

@@ -40,7 +40,7 @@ import seaborn as sns
 from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter, LogFormatter, LogLocator, NullFormatter
 
-from bench.reporting.tables import BEFORE, Run, labels, method_order, successful
+from bench.reporting.tables import BEFORE, RUN_FILES, Run, labels, load_run, method_order, successful
 
 BASELINE_COLOR = (0.85, 0.85, 0.85)  # lighter than tab10's grey
 DPI = 150
@@ -299,6 +299,7 @@ def figure_critical_difference(records: pd.DataFrame, title: str = CD_TITLE) -> 
     """Fig. 8: critical-difference diagram of the calibrated methods' average ranks by validation
     RMSE (cases where all succeeded), bars joining methods the Nemenyi post-hoc test of the Friedman
     test does not tell apart at α = 0.05 (scikit-posthocs). A sweep passes its problems as ``case``."""
+    # deferred: scikit-posthocs (and statsmodels) only for the critical-difference diagram
     import scikit_posthocs as sp
 
     names, colors = labels(records), palette(records)
@@ -415,7 +416,6 @@ def write_figure(run_dir: str | Path, name: str, log_y: bool = True) -> list[Pat
 def _stamp(folder: Path) -> tuple:
     """The size and modification time of each file of ``folder`` that :func:`bench.reporting.tables.load_run` reads: a
     rewritten one is another run (the figures and tables written meanwhile are not)."""
-    from bench.reporting.tables import RUN_FILES
 
     stats = [(folder / name).stat() if (folder / name).is_file() else None for name in RUN_FILES]
     return tuple((stat.st_size, stat.st_mtime_ns) if stat is not None else None for stat in stats)
@@ -424,7 +424,6 @@ def _stamp(folder: Path) -> tuple:
 @functools.lru_cache(maxsize=1)
 def _read_run(folder: Path, stamp: tuple) -> Run:
     """:func:`bench.reporting.tables.load_run`, kept for the next figure of the same files (``stamp``)."""
-    from bench.reporting.tables import load_run
 
     return load_run(folder)
 

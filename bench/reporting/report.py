@@ -27,6 +27,7 @@ from bench.experiment.processes import FigureWorkers
 from bench.reporting import published as paper
 from bench.reporting.against_paper import disagreements, table5_beside_paper, table6_beside_paper, table7_beside_paper
 from bench.reporting.consistency import consistency
+from bench.reporting.stop_rule_robustness import rank_agreement, rankings, second_stages, verdicts
 from bench.reporting.tables import (
     ANCHOR,
     BEFORE,
@@ -84,6 +85,7 @@ def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_meth
     drawing = workers.submit(run.path, log_y) if workers is not None else {}
     path = _write_tables_and_report(run, reference, table5_method, problems)
     if not drawing:
+        # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
         from bench.reporting.figures import write_figures
 
         write_figures(run, run.path, log_y)
@@ -91,6 +93,7 @@ def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_meth
         try:
             future.result()
         except Exception:  # a worker that died or failed: the figure is drawn here, where its error shows
+            # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
             from bench.reporting.figures import draw, save
 
             save(draw(run, name, log_y), run.path / name)
@@ -213,7 +216,6 @@ def optimality_section(run: Run) -> str:
 
 
 def stop_rule_section(run: Run, tables: Tables) -> str:
-    from bench.reporting.stop_rule_robustness import rank_agreement, rankings, verdicts
 
     env, names = run.env, labels(run.all_records)
     described = {rule["rule"]: rule for rule in stop_rules(env)}
@@ -248,7 +250,6 @@ def stop_rule_section(run: Run, tables: Tables) -> str:
 
 
 def second_stage_section(run: Run) -> str:
-    from bench.reporting.stop_rule_robustness import second_stages
 
     names = labels(run.records)
     frame = second_stages(run.records)

@@ -79,6 +79,7 @@ def signed_rank(reference: np.ndarray, other: np.ndarray, decimals: int = 9) -> 
     if n == 0:
         return SignedRank(int(difference.size), 0, 0.0, 0.0, math.nan, "undefined (no non-zero difference)", median)
     r_plus, r_minus = float(positive_rank_sum(nonzero)), float(positive_rank_sum(-nonzero))
+    # deferred: scipy.stats (0.5 s) only when a test is computed; the tables load without it (test_report)
     from scipy import stats as sps
 
     if np.unique(np.abs(nonzero)).size == n:
@@ -97,6 +98,7 @@ def signed_rank(reference: np.ndarray, other: np.ndarray, decimals: int = 9) -> 
 def positive_rank_sum(differences: np.ndarray, axis: int = -1) -> np.ndarray:
     """``R+`` of each row of ``differences: (..., n)`` along ``axis``: the sum of the mid-ranks of ``|d|`` where
     ``d > 0`` (scipy's signed-rank statistic, ``_wilcoxon_statistic``); returns ``(...)``."""
+    # deferred: scipy.stats (0.5 s) only when a test is computed; the tables load without it (test_report)
     from scipy import stats as sps
 
     ranks = sps.rankdata(np.abs(differences), axis=axis)
@@ -119,6 +121,7 @@ def signed_rank_p_from_sums(r_plus: int, r_minus: int) -> float:
         if rank <= remaining:
             signs[rank - 1] = -1.0
             remaining -= rank
+    # deferred: scipy.stats (0.5 s) only when a test is computed; the tables load without it (test_report)
     from scipy import stats as sps
 
     return float(sps.wilcoxon(signs * np.arange(1, n + 1), method="exact").pvalue)
@@ -185,6 +188,7 @@ def friedman(table: pd.DataFrame) -> Friedman:
     if k < 3 or n < 2:
         note = f"not computed: needs at least 3 methods and 2 complete cases, has {k} and {n}"
         return Friedman(math.nan, math.nan, max(k - 1, 0), n, average_ranks, excluded, note)
+    # deferred: scipy.stats (0.5 s) only when a test is computed; the tables load without it (test_report)
     from scipy import stats as sps
 
     result = sps.friedmanchisquare(*(complete[c].to_numpy() for c in complete.columns))

@@ -72,6 +72,7 @@ def rank_agreement(table: pd.DataFrame, primary: str, rule: str) -> float:
     both = table[[f"{primary}_rank", f"{rule}_rank"]].dropna()
     if len(both) < 2:
         return float("nan")
+    # deferred: scipy.stats (0.5 s) only when a test is computed; the tables load without it (test_report)
     from scipy import stats as sps  # here: importing bench.reporting.tables does not import scipy.stats
 
     return float(sps.kendalltau(both.iloc[:, 0], both.iloc[:, 1]).statistic)

@@ -33,6 +33,7 @@ import pandas as pd
 from bench.records import first_repeat, read_raw, reported_mask
 from bench.reporting import stats
 from bench.reporting.stop_rule_robustness import best_known, with_objective_ratio
+from kinematics import DHTable
 
 BEFORE = "before"
 PAPER_RULE = "paper"
@@ -336,7 +337,6 @@ def nominal_kinematics(robot) -> dict:
     """What env.json records of the nominal robot: ``nominal_dh`` (a, d mm; α, θ offset degrees) for a DH table;
     for a chain (:mod:`kinematics.chain`) ``kinematics`` (its steps) and ``nominal_parameters`` (each parameter's
     nominal value, mm or degrees, what Table 5 adds the deviations to)."""
-    from kinematics import DHTable  # here, so that reading a run folder imports no torch
 
     if isinstance(robot, DHTable):
         return {"nominal_dh": {"a": list(robot.a), "d": list(robot.d),

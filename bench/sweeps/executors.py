@@ -23,11 +23,15 @@ so the records are the same whichever executor, worker count or order computed t
 
 from __future__ import annotations
 
+import functools
 import logging
+import multiprocessing
 import os
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
+
+import torch
 
 from bench.experiment.cells import worker_died_cell
 from bench.experiment.harness import _worker_start
@@ -49,7 +53,6 @@ def _crashed(task: CellTask, why: str) -> Cell:
 
 
 def _set_threads(threads: int) -> None:
-    import torch
 
     torch.set_num_threads(threads)
 
@@ -69,8 +72,6 @@ def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int
     if workers <= 1:
         run_here(tasks, on_done, threads)
         return
-    import functools
-    import multiprocessing
 
     spawned = functools.partial(multiprocessing.get_context, "spawn")
 
@@ -100,6 +101,7 @@ def run_ray(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int =
     """The cells as Ray tasks on the cluster at ``address`` (``ray.init(address=...)``), or on a local Ray
     with ``workers`` CPUs started here (and shut down after)."""
     try:
+        # deferred: ray is optional (the [ray] extra)
         import ray
     except ImportError:
         raise ValueError("--backend ray needs Ray: pip install -e '.[ray]' (or pip install 'calbench[ray]')") from None

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from bench.records import first_repeat, reported_mask
+from bench.reporting import stats
 from bench.reporting.tables import labels, markdown_table, method_order, number, p_value
 from bench.storage.run_folder import RunFolderError, write_atomically
 from bench.sweeps.spec import BEFORE, PROBLEM_COLUMNS
@@ -143,8 +144,6 @@ def profile_value(profile: pd.DataFrame, method: str, tau: float) -> float:
 def cross_ranking(records: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
     """The ranking across every problem (see the module docstring): a frame with one row per method
     (best first) and the Friedman test."""
-    from bench.reporting import stats
-
     methods = records[records["method"] != BEFORE].copy()
     methods["problem"] = problem_index(methods)
     ok = methods[reported_mask(methods)]
@@ -180,9 +179,11 @@ def _plot_data(records: pd.DataFrame) -> pd.DataFrame:
 
 def _line_panels(records: pd.DataFrame, x: str, panel: str, xlabel: str, title: str, log_x: bool):
     """Rows: validation RMSE, then the aligned position error where known; columns: values of ``panel``."""
+    # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
     import seaborn as sns
     from matplotlib.figure import Figure
 
+    # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
     from bench.reporting.figures import _style, method_legend_outside, palette
 
     data = _plot_data(records)
@@ -222,6 +223,7 @@ def _line_panels(records: pd.DataFrame, x: str, panel: str, xlabel: str, title: 
 
 def _log_axes(ax, x_values: list | None) -> None:
     """Log y (ticks at 1, 2, 5 per decade, plain numbers) and, given ``x_values``, log x ticked at them."""
+    # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
     from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
 
     ax.set_yscale("log")
@@ -249,9 +251,11 @@ def figure_noise(records: pd.DataFrame):
 
 
 def figure_profiles(records: pd.DataFrame, profiles: dict[str, pd.DataFrame]):
+    # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
     import seaborn as sns  # noqa: F401 - the style
     from matplotlib.figure import Figure
 
+    # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
     from bench.reporting.figures import _style, palette
 
     colors, names = palette(records), labels(records)
@@ -277,6 +281,7 @@ def figure_profiles(records: pd.DataFrame, profiles: dict[str, pd.DataFrame]):
 
 def _save(draw, folder: Path, stem: str, figures: bool = True) -> list[str]:
     """Draws ``draw()`` into ``figures/<stem>.png`` and ``.svg`` (with ``figures``) and returns their paths."""
+    # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
     from bench.reporting.figures import save
 
     if figures:
@@ -391,6 +396,7 @@ def profile_section(folder: Path, records: pd.DataFrame, optimum: pd.DataFrame, 
 def critical_difference_lines(folder: Path, records: pd.DataFrame, ranking: pd.DataFrame, test: dict, what: str,
                               figures: bool = True) -> list[str]:
     """The critical-difference diagram over the problems (``what`` names them), when it can be drawn."""
+    # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
     from bench.reporting.figures import figure_critical_difference
 
     if test["problems"] < 2 or ranking.shape[0] < 3:

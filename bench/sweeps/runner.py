@@ -14,6 +14,7 @@ by each cell's training rows (the methods' cost grows about linearly with them),
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import statistics
@@ -24,10 +25,19 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import pandas as pd
+import torch
+from tqdm import tqdm
 
+from bench.records import is_reported
+from bench.storage.environment import environment
+from bench.storage.run_folder import RunFolderError, write_atomically
 from bench.sweeps.cells import WorkUnit, run_unit, work_units
+from bench.sweeps.executors import run_cells
+from bench.sweeps.report import is_sweep_folder
 from bench.sweeps.spec import BEFORE, KEY_COLUMNS, CellTask, SweepSpec, counts_by, plan_cells
 from bench.sweeps.store import ENV, PLAN, SWEEP_FILE, SWEEP_JSON, SweepStore, write_json
+from kinematics import robot_from_spec
+from optimizers.run import RunInterrupted, stop_on_signals
 
 LOG = logging.getLogger(__name__)
 
@@ -44,7 +54,6 @@ class SweepOutcome:
 
 
 def robot_of(spec: SweepSpec):
-    from kinematics import robot_from_spec
 
     return robot_from_spec(spec.robot_path or spec.robot)
 
@@ -76,7 +85,6 @@ def estimate(tasks: list[CellTask], workers: int) -> Estimate:
     probes: dict[str, WorkUnit] = {}
     for unit in sorted(work_units(tasks), key=lambda u: u[0].key.case_size != middle):  # the middle size first
         probes.setdefault(unit[0].key.method, unit[:PROBE_STACK])
-    import torch
 
     cache = os.environ.get("CALBENCH_CACHE")
     os.environ["CALBENCH_CACHE"] = "off"
@@ -136,7 +144,6 @@ def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers
 
 
 def _write_plan(folder: Path, spec: SweepSpec, tasks: list[CellTask]) -> None:
-    from bench.storage.run_folder import write_atomically
 
     write_atomically(folder / SWEEP_FILE, spec.text.encode())
     write_json(folder / SWEEP_JSON, {"format": 1, "name": spec.name, "cells": len(tasks), "grid": spec.describe()})
@@ -147,9 +154,7 @@ def _write_plan(folder: Path, spec: SweepSpec, tasks: list[CellTask]) -> None:
 
 
 def _environment(folder: Path, argv: list[str], invocation: dict) -> dict:
-    import json
 
-    from bench.storage.environment import environment
 
     path = folder / ENV
     history = []
@@ -166,13 +171,7 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
               threads: int = 1, address: str | None = None, quiet: bool = False, timeout: float | None = 600.0,
               memory_bytes: int | None = None) -> SweepOutcome:
     """Runs every cell of ``spec`` not done yet into the sweep folder ``out``; see the module docstring."""
-    from tqdm import tqdm
 
-    from bench.records import is_reported
-    from bench.storage.run_folder import RunFolderError
-    from bench.sweeps.executors import run_cells
-    from bench.sweeps.report import is_sweep_folder
-    from optimizers.run import RunInterrupted, stop_on_signals
 
     started = time.perf_counter()
     if out.is_dir() and any(p for p in out.iterdir() if not p.name.startswith(".")) and not is_sweep_folder(out):

@@ -220,6 +220,7 @@ def _method_grid(entry: dict, path: Path) -> list[str]:
 
 
 def _methods(values: list, path: Path) -> tuple[str, ...]:
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from optimizers import parse_methods
 
     specs: list[str] = []
@@ -276,6 +277,7 @@ def _stops(values: list, path: Path) -> tuple[dict, ...]:
 
 def stop_rule(settings: dict):
     """The :class:`optimizers.StopRule` of a stop entry (``StopRule.describe()`` form)."""
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from optimizers import StopRule
 
     return StopRule(**settings)
@@ -283,6 +285,7 @@ def stop_rule(settings: dict):
 
 def _scenario_source(name: str, robot, path: Path) -> DataSource:
     """The data source of a registered scenario (:mod:`bench.data.scenarios`), on the sweep's robot."""
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.scenarios import ScenarioError, lookup
     from kinematics import robot_from_spec
 
@@ -295,6 +298,7 @@ def _scenario_source(name: str, robot, path: Path) -> DataSource:
     if scenario.is_synthetic:
         return DataSource(name, noise_mm=scenario.noise_mm, outlier_share=scenario.outlier_share,
                           outlier_mm=scenario.outlier_mm)
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.files import DataError
 
     try:
@@ -310,10 +314,12 @@ def _data_source(entry: Any, base: Path, path: Path, robot) -> list[DataSource]:
         raise SweepError(f"{_where(path, 'data')} takes 'synthetic', scenario names or data file paths, got {entry!r}")
     if entry == SYNTHETIC:
         return [DataSource(SYNTHETIC)]
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.scenarios import scenarios
 
     if entry in scenarios():
         return [_scenario_source(entry, robot, path)]
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.files import DataError
 
     file = (base / entry).resolve()
@@ -414,8 +420,10 @@ def _models(doc: dict, path: Path) -> tuple[str, ...]:
 def check_protocols(spec: SweepSpec, robot, path: Path) -> None:
     """Refuses a grid point that some data set or model cannot serve (too few rows, too few training
     rows for the parameters) before any cell runs."""
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     import torch
 
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.experiment.case_models import case_models
     from bench.experiment.protocol import Protocol
 
@@ -437,6 +445,7 @@ def check_protocols(spec: SweepSpec, robot, path: Path) -> None:
 def source_models(source: DataSource, spec: SweepSpec) -> tuple[str, ...]:
     """The measurement models the cells of ``source`` run: a simulated scenario's own, else the sweep's axis."""
     if source.scenario is not None:
+        # deferred: the sweep report reads the keys without torch; planning loads data, harness
         from bench.data.scenarios import lookup
 
         return (lookup(source.scenario).model,)
@@ -446,6 +455,7 @@ def source_models(source: DataSource, spec: SweepSpec) -> tuple[str, ...]:
 def source_robot(source: DataSource, robot):
     """The kinematics the cells of ``source`` calibrate: a simulated scenario's own, else the sweep's robot."""
     if source.scenario is not None:
+        # deferred: the sweep report reads the keys without torch; planning loads data, harness
         from bench.data.scenarios import lookup
 
         return lookup(source.scenario).kinematics()
@@ -465,6 +475,7 @@ def scenario_label(source: DataSource, noise_mm: float, model: str) -> str:
 def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
     """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
     seed, case; ``before`` first, then the methods, each with its repeats)."""
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.experiment.protocol import Protocol, repeats_of
 
     repeats = {method: repeats_of(method, Protocol(repeats=spec.repeats)) for method in (BEFORE, *spec.methods)}
@@ -500,11 +511,13 @@ def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
 
 def _data_identity(source: DataSource, seed: int, noise: float) -> dict:
     """What the cell id says of its data (a plain synthetic source's keys are those of the first format)."""
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.datasets import SYNTHETIC_ROWS
 
     if not source.is_synthetic:
         return {"file_sha256": source.sha256, **({"sheet": source.sheet} if source.sheet else {})}  # content only
     if source.scenario is not None:  # the simulator is the scenario's: its whole definition
+        # deferred: the sweep report reads the keys without torch; planning loads data, harness
         from bench.data.scenarios import lookup
 
         return {"simulated": {**asdict(lookup(source.scenario)), "seed": seed, "rows": SYNTHETIC_ROWS}}
@@ -516,6 +529,7 @@ def _data_identity(source: DataSource, seed: int, noise: float) -> dict:
 
 @lru_cache(maxsize=64)
 def _synthetic(seed: int, noise_mm: float, robot, outlier_share: float, outlier_mm: float):
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.datasets import synthetic_dataset
 
     return synthetic_dataset(seed=seed, noise_mm=noise_mm, robot=robot, outlier_share=outlier_share,
@@ -524,6 +538,7 @@ def _synthetic(seed: int, noise_mm: float, robot, outlier_share: float, outlier_
 
 @lru_cache(maxsize=16)
 def _simulated(scenario: str, seed: int):
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.scenarios import lookup
 
     return lookup(scenario).dataset(seed=seed)
@@ -531,6 +546,7 @@ def _simulated(scenario: str, seed: int):
 
 @lru_cache(maxsize=8)
 def _file(path: str, robot, sheet: str | None):
+    # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.data.datasets import load_dataset
 
     return load_dataset(path, robot=robot, sheet=sheet)

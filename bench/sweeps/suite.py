@@ -21,8 +21,10 @@ from pathlib import Path
 
 import pandas as pd
 
+from bench.records import reported_mask
 from bench.reporting.tables import labels, load_run, markdown_table, mean_sd, method_order
 from bench.storage.run_folder import write_atomically
+from bench.sweeps.report import critical_difference_lines, cross_ranking, profile_section, ranking_lines
 
 SUITE_JSON = "suite.json"
 REPORT = "report.md"
@@ -56,7 +58,6 @@ def suite_records(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
 
 def scenario_means(records: pd.DataFrame) -> pd.DataFrame:
     """Methods × scenarios: mean validation RMSE ± sd over the reported cases (mm), failures counted."""
-    from bench.records import reported_mask
 
     names = labels(records)
     rows = []
@@ -73,7 +74,6 @@ def scenario_means(records: pd.DataFrame) -> pd.DataFrame:
 
 def build_suite_report(folder: str | Path) -> Path:
     """Writes ``report.md`` and ``figures/`` of the suite folder from its scenarios' run folders."""
-    from bench.sweeps.report import critical_difference_lines, cross_ranking, profile_section, ranking_lines
 
     folder = Path(folder)
     records, optima, manifest = suite_records(folder)

@@ -47,6 +47,8 @@ from scipy import stats
 
 from bench.data.datasets import Dataset
 from bench.experiment.case_models import case_models
+from bench.experiment.protocol import Protocol, make_cases
+from bench.reporting.tables import markdown_table
 from kinematics import DHTable
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import model_identifiability
@@ -133,7 +135,6 @@ class Diagnosis:
                                 f"paper's protocol, {PROTOCOL_CASES} cases (mm)":
                                     f"{c.protocol_rmse:.3f} ± {c.protocol_rmse_se:.3f}",
                                 "AIC": f"{c.aic:.1f}", "BIC": f"{c.bic:.1f}"} for c in ranked])
-        from bench.reporting.tables import markdown_table
 
         lines = [f"# Model adequacy: {name}", "",
                  f"The paper's cable model (24 DH deviations and the port) fitted on all {self.rows} rows inside the "
@@ -264,7 +265,6 @@ def standard_error(values: list[float]) -> float:
 def protocol_rmse(dataset: Dataset, spec: str, seed: int) -> tuple[float, float]:
     """Mean validation RMSE over :data:`PROTOCOL_CASES` cases of the paper's protocol, and its standard
     error (on a data set smaller than a case, each case draws all its rows)."""
-    from bench.experiment.protocol import Protocol, make_cases
 
     size = min(120, len(dataset))
     protocol = Protocol(cases=PROTOCOL_CASES, case_size=size, seed=seed)

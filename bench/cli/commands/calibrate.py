@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -22,10 +23,11 @@ from bench.cli.options import (
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    import json
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     import torch
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.figures import figure_correlation, save
     from bench.storage.run_folder import RunFolderError, write_atomically
     from bench.tasks.calibrate import calibrate
@@ -46,6 +48,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     selection = parameter_selection(args)
     result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=cell_limits(args),
                        params=selection, model=args.model)
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from kinematics import DHTable
     from kinematics.urdf import write_urdf
 

@@ -6,6 +6,7 @@ import argparse
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.data.scenarios import data_roots, scenarios
 
     known = scenarios()
@@ -19,6 +20,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_methods(args: argparse.Namespace) -> int:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from optimizers import available, describe, paper_methods
 
     names = paper_methods() + sorted(set(available()) - set(paper_methods()))

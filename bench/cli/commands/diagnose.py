@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from bench.cli.options import (
@@ -14,10 +15,11 @@ from bench.cli.options import (
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    import json
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     import torch
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.figures import figure_residual_joints, figure_residual_order, save
     from bench.storage.run_folder import write_atomically
     from bench.tasks.diagnose import CANDIDATES, diagnose
@@ -27,6 +29,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     dataset = load_data(args)
     candidates = CANDIDATES if args.candidates == "default" else tuple(
         c.strip() for c in args.candidates.split(",") if c.strip())
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from kinematics.extensions import parse_model
 
     for candidate in candidates:

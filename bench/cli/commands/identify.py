@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from bench.cli.options import (
@@ -18,10 +19,11 @@ from bench.cli.options import (
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    import json
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     import torch
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.case_models import case_models
     from bench.experiment.identify import analyse_poses
     from bench.experiment.protocol import Protocol, make_cases
@@ -42,6 +44,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     analysis = analyse_poses(model, args.method, stop_rule(args), args.seed, cell_limits(args))
     doc = {"data": dataset.describe(), "robot": dataset.robot.name, "rows": where, **analysis.describe()}
     if args.out is not None:
+        # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
         from bench.reporting.figures import figure_correlation, save
         from bench.storage.run_folder import write_atomically
 

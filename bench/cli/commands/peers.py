@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 from bench.cli.options import (
     add_protocol,
@@ -12,8 +13,8 @@ from bench.cli.options import (
 
 
 def cmd_peers(args: argparse.Namespace) -> int:
-    import json
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.performance.peers import PEERS, run_peers, write_peers
 
     pairs = list(PEERS) if args.pairs == "all" else [p.strip() for p in args.pairs.split(",") if p.strip()]

@@ -13,6 +13,7 @@ from bench.cli.options import (
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.report import build_report
     from bench.storage.run_folder import RunFolder, validate_run
     from bench.sweeps.report import build_sweep_report, is_sweep_folder

@@ -4,6 +4,8 @@ the figures and report.md (one scenario, or a suite of them)."""
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -25,6 +27,7 @@ from bench.cli.options import (
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.summary import summary_text, write_table6
 
     run_dir = run_methods(args, method_list(args.methods), derive=write_table6)
@@ -40,6 +43,7 @@ def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
     before the run: a diagnose.json, and a complete run folder of the same data and cases."""
     if args.diagnosis is None and args.baseline is None:
         return []  # (and the run starts without importing the report's modules)
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.report import BASELINE_FILE, DIAGNOSIS_FILE
     from bench.storage.run_folder import validate_run
 
@@ -52,7 +56,6 @@ def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
         problems = validate_run(args.baseline)
         if problems:
             raise ValueError(f"--baseline {args.baseline}: not a complete run folder ({problems[0]})")
-        import json
 
         env = json.loads((args.baseline / "env.json").read_text())
         mine = {"cases": args.cases, "seed": args.seed, "case_size": args.case_size}
@@ -70,6 +73,7 @@ def _is_suite(args: argparse.Namespace) -> bool:
 
 
 def cmd_table(args: argparse.Namespace) -> int:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.processes import start_server
 
     start_server()  # its imports run while this process does its own
@@ -81,6 +85,7 @@ def cmd_table(args: argparse.Namespace) -> int:
 def _table_suite(args: argparse.Namespace) -> int:
     """``--scenario all`` or a list: one ``calbench table`` per scenario into ``OUT/<scenario>``, then the suite
     report across them (:mod:`bench.sweeps.suite`). A scenario that fails is left out and named; the others complete."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.data.files import DataError
     from bench.data.scenarios import ScenarioError, scenarios, select
     from bench.sweeps.suite import build_suite_report, write_suite_manifest
@@ -118,8 +123,8 @@ def _table_suite(args: argparse.Namespace) -> int:
 
 
 def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
-    import shutil
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.processes import FigureWorkers
 
     scenario_of(args)
@@ -135,6 +140,7 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
     def derive(folder: Path) -> None:
         if workers.finished(folder, log_y):
             return
+        # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
         from bench.reporting.report import (
             build_report,  # here: the cells start without the report's imports (scipy.stats)
         )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from bench.cli.options import (
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.sweeps.runner import dry_run_text, robot_of, run_sweep
     from bench.sweeps.spec import load_sweep, plan_cells
     from bench.sweeps.store import SweepStore
@@ -37,7 +39,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                         address=args.address, quiet=args.quiet, timeout=limits.timeout, memory_bytes=limits.memory_bytes
                         if args.backend == "local" else None)
     if outcome.interrupted:
-        import shlex
 
         print(f"calbench: interrupted; {outcome.done_before + outcome.computed} of {outcome.planned} cells are kept "
               f"in {out}; continue with:\n  {shlex.join(['calbench', *args.argv])}", file=sys.stderr)
@@ -46,6 +47,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
           f"computed ({outcome.failed} failed) in {outcome.seconds:.1f} s on {args.backend} with {args.jobs} "
           f"worker(s)")
     if not args.no_report:
+        # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
         from bench.sweeps.report import build_sweep_report
 
         report = build_sweep_report(out)

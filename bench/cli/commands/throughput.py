@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from bench.cli.options import (
@@ -12,10 +13,11 @@ from bench.cli.options import (
 
 
 def cmd_throughput(args: argparse.Namespace) -> int:
-    import json
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     import pandas as pd
 
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.performance.throughput import measure_throughput, parameterisation_table, scaling_table
     from bench.reporting.tables import markdown_table
 

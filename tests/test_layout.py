@@ -148,6 +148,13 @@ def test_every_tuning_page_a_docstring_names_exists():
     assert named and all((ROOT / page).is_file() for page in named), sorted(named)
 
 
+def part_of_an_import(line: str) -> bool:
+    """Whether ``line`` is an import or a line of a parenthesised one (``    name,`` or ``)``)."""
+    text = line.strip()
+    return text.startswith(("from ", "import ", ")")) or (bool(text) and not text.startswith("#")
+                                                          and text.endswith(","))
+
+
 def test_every_import_inside_a_function_says_why_it_is_deferred():
     """An import inside a function defers an optional dependency or a heavy module from a process that must start
     without it (--help without torch, a figure worker without torch, the cells without scipy.stats); the block of
@@ -164,9 +171,7 @@ def test_every_import_inside_a_function_says_why_it_is_deferred():
                 for sub in ast.walk(node):
                     if isinstance(sub, (ast.Import, ast.ImportFrom)):
                         above = sub.lineno - 2
-                        while above >= 0 and lines[above].strip().startswith(("from ", "import ", ")")) \
-                                or (above >= 0 and lines[above].startswith(" ") and lines[above].strip()
-                                    and not lines[above].strip().startswith("#") and lines[above].rstrip().endswith(",")):
+                        while above >= 0 and part_of_an_import(lines[above]):
                             above -= 1
                         if above < 0 or not lines[above].strip().startswith("# deferred: "):
                             unexplained.append(f"{path.relative_to(ROOT)}:{sub.lineno} {ast.unparse(sub)}")

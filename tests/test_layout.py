@@ -17,12 +17,13 @@ PACKAGES = ("bench", "optimizers", "kinematics")
 
 def test_the_import_contracts_hold():
     """``lint-imports`` (import-linter, the contracts in pyproject.toml): the CLI above the bench's parts, the bench
-    above optimizers above kinematics, and the reports never importing the harness. Imports inside functions count."""
+    above optimizers above kinematics, the loaders above the models inside kinematics, and the reports never
+    importing the harness. Imports inside functions count."""
     done = subprocess.run([sys.executable, "-c", "from importlinter.cli import lint_imports_command; "
                                                  "lint_imports_command()"],
                           cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
-    assert "BROKEN" not in done.stdout and done.stdout.count("KEPT") == 2
+    assert "BROKEN" not in done.stdout and done.stdout.count("KEPT") == 3
 
 
 def cycles(graph: grimp.ImportGraph) -> list[list[str]]:

@@ -52,13 +52,15 @@ def add_data_source(parser: argparse.ArgumentParser, suite: bool = False) -> Non
     add_data_arguments(parser)
 
 
-def add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: bool = False) -> None:
+def add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: int = 0) -> None:
+    """The data source and the protocol's options; ``repeats``: the default of ``--repeats`` (0: no such option)."""
     add_data_source(parser, suite)
     if repeats:
-        parser.add_argument("--repeats", type=int, default=1,
+        parser.add_argument("--repeats", type=int, default=repeats,
                             help="generator seeds per case for every method that draws random numbers (the "
                                  "'stochastic' ones; the others run once), a 'repeat' column in the records; the "
-                                 "tables and tests read repeat 0 (default: 1)")
+                                 "paper's tables and tests read repeat 0, the verdicts of report.md each case's "
+                                 f"median over the repeats (default: {repeats})")
     parser.add_argument("--cases", type=int, default=None, help="number of random cases (default: 10, or the "
                                                                   "scenario's)")
     parser.add_argument("--case-size", type=int, default=None, help="samples per case (default: 120, or the "
@@ -248,11 +250,26 @@ def add_limit_arguments(parser: argparse.ArgumentParser, time_use: str, memory_u
                         help=f"GiB {memory_use} (default: auto, 80%% of the available memory{shared}; 0: no limit)")
 
 
+def positive_mm(text: str) -> float:
+    """An argparse type: a positive, finite length in mm."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive length in mm, got {text}")
+    return value
+
+
 def add_report_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", default="amlm-bipso",
                         help="the method Table 7 tests against every other (default: amlm-bipso)")
     parser.add_argument("--table5-method", default=None,
                         help="the method whose calibrated DH table is Table 5 (default: the best by mean RMSE)")
+    parser.add_argument("--margin", type=positive_mm, default=None, metavar="MM",
+                        help="the practical margin of the verdicts in report.md, mm: a smaller difference between "
+                             "two methods counts as none (default: the larger of 0.010 mm and 5%% of the data's "
+                             "noise floor; bench.reporting.verdicts)")
 
 
 @dataclass(frozen=True)
@@ -464,8 +481,9 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
                   f"{folder.staging}; continue with:\n  {resume_command(args, session.out)}", file=sys.stderr)
             return None
         bar.close()
+        margin = {"margin_mm": args.margin} if getattr(args, "margin", None) is not None else {}
         env = session.env(args.argv, methods=methods, jobs=jobs, resumed_cells=folder.resumed_cells,
-                          limits={"timeout_s": limits.timeout, "memory_bytes": limits.memory_bytes})
+                          limits={"timeout_s": limits.timeout, "memory_bytes": limits.memory_bytes}, **margin)
         return folder.commit(plan, env, derive, on_raw, computed)
 
 

@@ -45,6 +45,7 @@ from bench.reporting.tables import (
     table6,
     write_tables,
 )
+from bench.reporting.verdicts import Verdicts
 from kinematics import IRB120, ParameterLayout
 from optimizers import StopRule
 
@@ -72,18 +73,20 @@ FIGURES = {  # file stem → (alt text, caption)
 
 def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None,
                  log_y: bool = True, problems: list[str] | tuple[str, ...] = (),
-                 workers: FigureWorkers | None = None) -> Path:
+                 workers: FigureWorkers | None = None, margin: float | None = None) -> Path:
     """Writes every table, figure and ``report.md`` into ``run_dir``; returns the path of ``report.md``.
 
     ``reference``: the method Table 7 compares against every other; ``table5_method``:
     the method whose DH table is shown (default: the best by mean validation RMSE);
     ``log_y``: logarithmic RMSE axis in Fig. 4; ``problems``: what :func:`bench.storage.run_folder.validate_run`
     found wrong with the folder (a report built with ``--allow-partial`` lists them up front);
-    ``workers``: processes that draw the figures meanwhile (:class:`FigureWorkers`; default: drawn here).
+    ``workers``: processes that draw the figures meanwhile (:class:`FigureWorkers`; default: drawn here);
+    ``margin``: the verdicts' practical margin in mm (default: the run's ``--margin``, else
+    :func:`bench.reporting.verdicts.practical_margin`'s).
     """
     run = load_run(run_dir)
     drawing = workers.submit(run.path, log_y) if workers is not None else {}
-    path = _write_tables_and_report(run, reference, table5_method, problems)
+    path = _write_tables_and_report(run, reference, table5_method, problems, margin)
     if not drawing:
         # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
         from bench.reporting.figures import write_figures
@@ -109,11 +112,13 @@ def write_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_meth
 
 
 def _write_tables_and_report(run: Run, reference: str, table5_method: str | None,
-                             problems: list[str] | tuple[str, ...]) -> Path:
+                             problems: list[str] | tuple[str, ...], margin: float | None = None) -> Path:
     tables = build_tables(run, reference, table5_method)
     write_tables(tables, run.path)
+    verdicts_at_margin = Verdicts.of(run, margin)
+    verdicts_at_margin.write(run.path)
     path = run.path / "report.md"
-    path.write_text(report_markdown(run, tables, problems))
+    path.write_text(report_markdown(run, tables, problems, verdicts_at_margin))
     return path
 
 
@@ -126,8 +131,12 @@ def validation_section(problems: list[str] | tuple[str, ...]) -> str:
             "cover only what is there:\n\n" + "\n".join(f"- {problem}" for problem in problems))
 
 
-def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, ...] = ()) -> str:
+def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, ...] = (),
+                    verdicts_at_margin: Verdicts | None = None) -> str:
+    """report.md of ``run``; ``verdicts_at_margin``: its :class:`Verdicts` (default: computed here, at the run's
+    margin)."""
     records, names = run.records, labels(run.records)
+    verdicts_at_margin = verdicts_at_margin or Verdicts.of(run)
     sections = [
         "# Calibration benchmark report",
         "Built by `bench.reporting.report` from the raw records of this folder (`records.csv`, `params.csv`, "
@@ -158,6 +167,8 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         *(("### Beside the paper's Table 7", table7_beside_paper(tables)) if on_paper_robot(run) else ()),
         "## Friedman test",
         tables.markdown["friedman"],
+        "## Verdicts at a practical margin",
+        verdicts_at_margin.markdown(names),
         "## Optimality gap",
         optimality_section(run),
         "## Stop rules: does the ranking survive?",

@@ -64,6 +64,7 @@ class Run:
     identify: pd.DataFrame  # identifiability per case, point and parameter (identify.csv; empty in older folders)
     all_records: pd.DataFrame  # every stop rule's records (``records``: the primary rule's only)
     all_traces: pd.DataFrame
+    repeats: pd.DataFrame  # the primary rule's records of every repeat (``--repeats``; the verdicts read them)
 
 
 def stop_rules(env: dict) -> list[dict]:
@@ -80,16 +81,18 @@ RUN_FILES = REQUIRED_RUN_FILES + ("optimum.csv", "identify.csv")
 def load_run(run_dir: str | Path) -> Run:
     """Reads a run folder (:data:`RUN_FILES`); ``paper_id`` and ``message`` become strings ("" when empty). The
     records, parameters, traces and residuals are those of repeat 0 (:func:`bench.records.first_repeat`): the
-    tables and tests of a report are those of the seeds of a run without ``--repeats``."""
+    paper's tables and tests of a report are those of the seeds of a run without ``--repeats``; ``repeats`` holds
+    every repeat of the primary rule, for the verdicts (:mod:`bench.reporting.verdicts`), which take each case's
+    median over them."""
     path = Path(run_dir)
     missing = [n for n in REQUIRED_RUN_FILES if not (path / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{path}: not a complete run folder, missing {', '.join(missing)}")
     keyed = ("method", "case")
-    records = first_repeat(read_raw(path / "records.csv", (*keyed, "status"),
-                                    {"method": str, "paper_id": str, "status": str, "message": str,
-                                     "stop_rule": str})).reset_index(drop=True)
-    records[["paper_id", "message"]] = records[["paper_id", "message"]].fillna("")
+    every_repeat = read_raw(path / "records.csv", (*keyed, "status"),
+                            {"method": str, "paper_id": str, "status": str, "message": str, "stop_rule": str})
+    every_repeat[["paper_id", "message"]] = every_repeat[["paper_id", "message"]].fillna("")
+    records = first_repeat(every_repeat).reset_index(drop=True)
     env = json.loads((path / "env.json").read_text())
     primary = stop_rules(env)[0]["rule"]
     kept = (("params", keyed), ("traces", (*keyed, "iteration", "val_rmse")),
@@ -116,6 +119,7 @@ def load_run(run_dir: str | Path) -> Run:
         identify=identify,
         all_records=records,
         all_traces=frames["traces"],
+        repeats=under(every_repeat.reset_index(drop=True)),
     )
 
 

@@ -34,7 +34,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     with RunFolder(args.run_dir) as folder:
         def derive(work: Path) -> None:
             build_report(work, reference=args.reference, table5_method=args.table5_method, log_y=not args.linear_y,
-                         problems=problems)
+                         problems=problems, margin=args.margin)
 
         folder.rebuild(derive)
     for problem in problems:

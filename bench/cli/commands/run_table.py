@@ -25,6 +25,10 @@ from bench.cli.options import (
     stop_rule,
 )
 
+TABLE_REPEATS = 5
+"""``table``'s default ``--repeats``: five seeds per case for the stochastic methods, so that the verdicts of report.md
+rest on each case's median over seeds and show the seeds' spread (a deterministic method runs once)."""
+
 
 def cmd_run(args: argparse.Namespace) -> int:
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
@@ -167,7 +171,7 @@ def add_parsers(sub) -> None:
     run = sub.add_parser("run", help="run methods on random cases and write a run folder",
                          description="Run every method on every case; writes records.csv, params.csv, traces.csv, "
                                      "residuals.csv, cases.csv, env.json and table6.md into the run folder.")
-    add_protocol(run, repeats=True)
+    add_protocol(run, repeats=1)
     add_model_argument(run)
     add_selection_arguments(run)
     add_jobs(run)
@@ -178,7 +182,7 @@ def add_parsers(sub) -> None:
     table = sub.add_parser("table", help="the paper's whole experiment: run, then Tables 5-7, Figs. 3-5, report.md",
                            description="Run the methods on the cases, then write Tables 5, 6, 7, the Friedman test, "
                                        "Figs. 3-5 (PNG and SVG) and report.md into the run folder.")
-    add_protocol(table, suite=True, repeats=True)
+    add_protocol(table, suite=True, repeats=TABLE_REPEATS)
     add_model_argument(table)
     add_selection_arguments(table)
     add_jobs(table)

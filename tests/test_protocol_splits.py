@@ -75,7 +75,8 @@ def test_run_and_table_take_the_split_and_the_method_seed(tmp_path):
     validation rows measure, the cases are session-disjoint; PSO's records change with the method seed alone."""
     out = tmp_path / "sessions"
     assert main(["table", "--scenario", "robotcali-new", "--split", "sessions", "--method-seed", "5", "--methods",
-                 "lm,pso", "--cases", "3", "--rankings", "", "--quiet", "--jobs", "1", "--out", str(out)]) == 0
+                 "lm,pso", "--cases", "3", "--rankings", "", "--repeats", "1", "--quiet", "--jobs", "1",
+                 "--out", str(out)]) == 0
     env = json.loads((out / "env.json").read_text())
     assert env["split"]["rows"] == "sessions" and env["method_seed"] == 5
     report = (out / "report.md").read_text()

@@ -64,8 +64,10 @@ def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
 def test_robotcali_new_table6_is_the_mean_of_the_records():
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")
-    assert len(records) == 10 * (1 + 9 * 3) and (records["status"] != "failed").all()  # nine methods, three rules
-    records = records[records["stop_rule"] == "paper"]
+    # nine methods under three rules, the five stochastic ones five times (`table`'s default --repeats 5)
+    assert len(records) == 10 * (1 + 9 * 3 + 5 * 4 * 3) and (records["status"] != "failed").all()
+    assert set(records.loc[records["repeat"] > 0, "method"]) == {"pso", "ekf-icmaes", "lm-bas", "bipso", "amlm-bipso"}
+    records = records[(records["stop_rule"] == "paper") & (records["repeat"] == 0)]  # Table 6 reads repeat 0
     table6 = pd.read_csv(run / "table6.csv").set_index("method")
     means = records.groupby("method")[["rmse", "mae", "max", "seconds"]].mean()
     for column in means.columns:
@@ -85,7 +87,7 @@ def test_robotcali_new_lm_stops_within_one_percent_of_the_best_known_optimum():
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")
     optimum = pd.read_csv(run / "optimum.csv").set_index("case")
-    lm = records[(records["method"] == "lm") & (records["stop_rule"] == "paper")].set_index("case")
+    lm = records[(records["method"] == "lm") & (records["stop_rule"] == "paper")].set_index("case")  # deterministic
     best = pd.concat([optimum["loss"], (records["train_rmse"] ** 2).groupby(records["case"]).min()], axis=1).min(axis=1)
     assert (lm["train_rmse"] ** 2).mean() <= 1.01 * best.mean()
     assert (lm["train_rmse"] ** 2 / best).max() < 1.01
@@ -128,7 +130,8 @@ def test_robotcali_new_conclusions_hold_on_this_machine(robotcali_new):
     from bench.experiment.protocol import Protocol
 
     committed = pd.read_csv(REFERENCE / "robotcali-new" / "records.csv")
-    committed = committed[committed["stop_rule"] == "paper"].set_index(["method", "case"])["rmse"]
+    committed = committed[(committed["stop_rule"] == "paper") & (committed["repeat"] == 0)]
+    committed = committed.set_index(["method", "case"])["rmse"]
     cells = run_experiment(load_table(robotcali_new), list(DETERMINISTIC + STOCHASTIC), Protocol())
     here = pd.Series({(c.record.method, c.record.case): c.record.rmse for c in cells if c.record.method != "before"})
     assert len(here) == 10 * len(DETERMINISTIC + STOCHASTIC)
@@ -152,3 +155,20 @@ def test_robotcali_new_conclusions_hold_on_this_machine(robotcali_new):
                 assert medians[a] < medians[b], (a, b)
             if committed_medians[b] < committed_medians[a] * (1 - 2 * STOCHASTIC_MEDIAN_RTOL):
                 assert medians[b] < medians[a], (b, a)
+
+
+def test_an_undefined_wilcoxon_test_is_not_counted_as_a_changed_verdict():
+    """RobotCali-new: AMLM's ten differences from M9 are exactly 0 under the budget rule, so its test there is
+    undefined; the stop-rule section names it apart and counts the verdicts that change among defined tests."""
+    from bench.reporting.stop_rule_robustness import verdicts
+    from bench.reporting.tables import load_run
+
+    run = load_run(REFERENCE / "robotcali-new")
+    rules = ["paper", "relative", "budget"]
+    methods = [m for m in run.records["method"].unique() if m != "before"]
+    table = verdicts(run.all_records, rules, "amlm-bipso", methods).set_index("other")
+    assert table.loc["amlm", "budget"] == "undefined"
+    changed = [m for m, row in table.iterrows() if len(set(row[rules]) - {"undefined"}) > 1]
+    report = (REFERENCE / "robotcali-new" / "report.md").read_text()
+    assert f"{len(changed)} of {len(table)} Wilcoxon verdicts change with the stop rule" in report
+    assert "not counted as a change: M7 amlm." in report

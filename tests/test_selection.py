@@ -64,8 +64,8 @@ def test_fix_and_free_exclude_each_other_and_a_mask_must_leave_something():
 def test_table_params_base_runs_all_nine_methods(data, robotcali_new, tmp_path, capsys):
     out = tmp_path / "base"
     source = "synthetic" if data == "synthetic" else str(robotcali_new)
-    argv = ["table", "--data", source, "--params", "base", "--cases", "2", "--rankings", "", "--out", str(out),
-            "--quiet"]
+    argv = ["table", "--data", source, "--params", "base", "--cases", "2", "--rankings", "", "--repeats", "1",
+            "--out", str(out), "--quiet"]
     assert main(argv) == 0
     records = pd.read_csv(out / "records.csv")
     assert set(paper_methods()) <= set(records["method"])

@@ -247,12 +247,18 @@ def stop_rule_section(run: Run, tables: Tables) -> str:
     agreement = [f"Kendall's τ of the average ranks under the {rule} rule against the {primary} rule: "
                  f"{rank_agreement(table, primary, rule):.2f}" for rule in rules[1:]]
     verdict = verdicts(run.all_records, rules, tables.reference, methods)
-    changed = verdict[verdict[rules[1:]].ne(verdict[primary], axis=0).any(axis=1)]
+    decided = verdict[rules].where(verdict[rules].isin(["better", "worse", "no difference"]))
+    changed = verdict[decided.nunique(axis=1) > 1]  # an undefined test (no non-zero difference) is no change
+    undefined = verdict[decided.isna().any(axis=1)]
     verdict_frame = verdict.assign(other=verdict["other"].map(names)).rename(columns={"other": "Method"})
-    survive = ("Every Wilcoxon verdict of the primary rule survives under the other rules."
+    survive = ("Every Wilcoxon verdict of the primary rule survives under the other rules"
                if changed.empty else
                f"{len(changed)} of {len(verdict)} Wilcoxon verdicts change with the stop rule: "
-               + ", ".join(names[m] for m in changed["other"]) + ".")
+               + ", ".join(names[m] for m in changed["other"]))
+    if len(undefined):
+        survive += ("; undefined under some rule, where the test has no non-zero difference or no reference, and "
+                    "not counted as a change: " + ", ".join(names[m] for m in undefined["other"]))
+    survive += "."
     return ("Every method ran on the same cases under each stop rule (one rule for all methods):\n\n"
             + "\n".join(lines) + "\n\n" + markdown_table(shown) + "\n\n"
             + "\n".join(f"- {line}" for line in agreement)

@@ -17,7 +17,16 @@ import torch
 
 from kinematics.jacobian import batched_jacobian
 from optimizers.status import CONVERGED, FAILED, MAX_ITER, STALLED, STATUSES  # noqa: F401  (the plug-in API's names)
-from optimizers.stop import BUDGET, PAPER, RELATIVE, STOP_RULES, StopRule  # noqa: F401  (the plug-in API's names)
+from optimizers.stop import (  # noqa: F401  (the plug-in API's names)
+    BUDGET,
+    BUDGET_EVALS,
+    BUDGET_RULES,
+    BUDGET_SECONDS,
+    PAPER,
+    RELATIVE,
+    STOP_RULES,
+    StopRule,
+)
 
 Tensor = torch.Tensor
 

@@ -15,7 +15,7 @@ import torch
 
 from optimizers.problem import EvaluationCounts, Problem, Result, Tensor
 from optimizers.status import CONVERGED, FAILED, MAX_ITER
-from optimizers.stop import BUDGET, RELATIVE, StopRule
+from optimizers.stop import RELATIVE, StopRule
 
 ANYTIME = "anytime"
 """The capability of a method whose search does not depend on the stop rule: the rule only decides when it stops
@@ -191,7 +191,7 @@ class Progress:
         self.times.append(clock() - self.started)
         stopping = {}
         for index in self._running:
-            reason = self.rules[index].reason(self.criteria, self._own_patience, self.costs[-1])
+            reason = self.rules[index].reason(self.criteria, self._own_patience, self._spend(self.rules[index]))
             if reason is not None:
                 stopping[index] = (reason, self._describe(reason, self.rules[index]))
         if not stopping:
@@ -208,8 +208,15 @@ class Progress:
         return True
 
     def _spent(self) -> int:
-        """Pose evaluations since this object was made (:attr:`EvaluationCounts.cost`)."""
+        """Pose evaluations since this object was made (:attr:`EvaluationCounts.cost`): the traces' ``cost``."""
         return self.problem.counts.cost - self._start_counts.cost
+
+    def _spend(self, stop: StopRule) -> float:
+        """What the method has spent since this object was made, in the unit of ``stop``'s budget
+        (:meth:`StopRule.spend`; the seconds are those of the last record)."""
+        counts, start = self.problem.counts, self._start_counts
+        return stop.spend(counts.poses - start.poses, counts.jacobian_rows - start.jacobian_rows, self.problem.p,
+                          self.times[-1])
 
     def _describe(self, reason: str, stop: StopRule) -> str:
         if reason == CONVERGED:
@@ -219,8 +226,9 @@ class Progress:
                         f"iteration {self.iteration}")
             return (f"{what} fell by less than {stop.tol:g} mm² over {stop.paper_window(self._own_patience)} "
                     f"iteration(s) at iteration {self.iteration}")
-        if stop.rule == BUDGET and self.iteration < stop.max_iter:
-            return f"spent {self._spent():,} of its {stop.budget:,} pose evaluations at iteration {self.iteration}"
+        if stop.is_budget and self.iteration < stop.max_iter:
+            return (f"spent {self._spend(stop):,.6g} of its {stop.budget:,.6g} {stop.unit} at iteration "
+                    f"{self.iteration}")
         return f"reached the budget of {stop.max_iter} iterations"
 
     def finish(self, status: str, message: str) -> None:

@@ -151,6 +151,11 @@ class ConformanceChecks:
     recovery_factor: float = 0.5  # non-exact methods must reach this fraction of the start RMSE
     stop = StopRule()
     stack_stop = StopRule(tol=1e-4, max_iter=30)  # the stack checks' rule: their problems stop at different iterations
+    other_rules = (StopRule.relative(max_iter=60), StopRule.fixed_budget(budget=100_000))
+    """The rules beside ``stop`` (or ``stack_stop``) of the checks that one run serves them all: the bench's relative
+    and budget rules, the relative one capped at 60 iterations rather than 400 (what is checked is that each rule
+    stops the shared run where it would stop alone, which a shorter cap checks as well, in a sixth of a filter's
+    time)."""
 
     # class-scoped fixtures are class methods: they run once per class, not per instance (pytest 10 refuses
     # instance methods for them)
@@ -292,7 +297,7 @@ class ConformanceChecks:
         if not shares_runs(optimizer):
             pytest.skip("neither anytime nor two-stage with an anytime first stage")
         problem = case[0]
-        stops = (self.stop, StopRule.relative(), StopRule.fixed_budget(budget=20_000))
+        stops = (self.stop, *self.other_rules)
         if ANYTIME in optimizer.capabilities:
             shared = one_run_for_rules(optimizer, problem, stops, seed=0)
             assert shared is not None, ("an anytime method makes one Progress, for the rule it is given, and "
@@ -352,7 +357,7 @@ class ConformanceChecks:
         if not runs_stacked(optimizer) or "stochastic" in optimizer.capabilities:
             pytest.skip("not a deterministic method that declares the 'batched' capability")
         problems, model = synthetic_stack((21, 22, 23))
-        stops = (self.stack_stop, StopRule.relative(), StopRule.fixed_budget(budget=20_000))
+        stops = (self.stack_stop, *self.other_rules)
         stacked = run_stack(optimizer, problems, stops, [0, 1, 2], model=model)
         for k, problem in enumerate(problems):
             for stop, one, other in zip(stops, stacked[k], run_rules(optimizer, problem, stops, seed=k)):

@@ -129,7 +129,7 @@ def test_the_kit_catches_a_method_whose_search_depends_on_the_rule():
         spec = "test-anytime-liar"
 
     case = synthetic_problem(n_train=24, n_val=8)
-    with pytest.raises(AssertionError, match="under the relative rule"):
+    with pytest.raises(AssertionError, match="under the (relative|budget) rule"):
         Check().test_one_run_serves_every_stop_rule(RuleDependentWalk(), case)
 
 

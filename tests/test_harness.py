@@ -172,7 +172,7 @@ def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
         return real(function, tasks, *args, **kwargs)
 
     monkeypatch.setattr(bench.experiment.harness, "run_pooled", spy)  # the name the harness calls
-    protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(),))
+    protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(max_iter=40),))  # the tasks, not the fit
     cells = run_experiment(synthetic_dataset(), ["lm", "test-nan", "ekf"], protocol, jobs=2)
     assert handed_out == [((0, 1), "ekf", ("paper", "relative"))] + [((case,), method, rules) for case in (0, 1)
                                                                       for method, rules in (

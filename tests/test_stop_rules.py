@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from optimizers import Cascade, StopRule, make
-from optimizers.problem import BUDGET, CONVERGED, MAX_ITER, RELATIVE
+from optimizers.problem import BUDGET, BUDGET_EVALS, BUDGET_RULES, BUDGET_SECONDS, CONVERGED, MAX_ITER, RELATIVE
 from optimizers.run import run_one
 from optimizers.testing import synthetic_problem
 
@@ -40,17 +40,62 @@ def test_the_budget_rule_stops_on_the_spend_not_the_objective():
     assert rule.reason([1.0, 1.0], spent=1000) == MAX_ITER
 
 
+@pytest.mark.parametrize("rule", [BUDGET, BUDGET_EVALS])
 @pytest.mark.parametrize("spec", ["lm", "pso", "ekf", "lm>bipso"])
-def test_every_method_spends_about_its_budget(spec):
+def test_every_method_spends_about_its_budget(spec, rule):
+    """Under either count, a method stops within one iteration past its budget, the spend counted in the rule's
+    unit: a Jacobian row its p columns (``budget``) or one (``budget-evals``, the traces' ``cost``)."""
     problem, _, _ = synthetic_problem(noise=0.05)
-    budget = 20_000
-    outcome = run_one(make(spec), problem, StopRule.fixed_budget(budget=budget), seed=0)
+    budget = 20_000 if rule == BUDGET_EVALS else 200_000
+    stop = StopRule.fixed_budget(budget=budget, rule=rule)
+    outcome = run_one(make(spec), problem, stop, seed=0)
     assert outcome.usable, outcome.message
-    spent = outcome.counts.cost
-    assert budget <= spent or outcome.result.status != MAX_ITER  # stalled early (lm) is allowed
-    last = outcome.result.costs[-1] - outcome.result.costs[-2]
+    counts = outcome.counts
+    spent = stop.spend(counts.poses, counts.jacobian_rows, problem.p, 0.0)
+    assert spent == (counts.cost if rule == BUDGET_EVALS else counts.poses + problem.p * counts.jacobian_rows)
+    # stalled early (lm) is allowed; a cascade whose first stage stalled keeps only its second stage's share
+    floor = budget if len(outcome.result.stages) == 1 else stop.split(0.5)[1].budget
+    assert floor <= spent or outcome.result.status != MAX_ITER
+    last = (outcome.result.costs[-1] - outcome.result.costs[-2]) * (1 if rule == BUDGET_EVALS else problem.p)
     assert spent <= budget + last + 10 * problem.p * 96  # at most one iteration past the budget
-    assert outcome.result.costs[-1] <= spent
+    assert outcome.result.costs[-1] <= counts.cost
+
+
+def test_counting_a_jacobian_row_as_its_columns_charges_the_derivative_methods_not_the_swarm():
+    """The same budget number in the two counts: the swarm, which evaluates residuals only, gets the same
+    iterations; the LM, whose Jacobian rows now cost p each, fewer. The defaults give the swarm at least five times
+    the iterations of the former count (:data:`optimizers.stop.WEIGHTED_BUDGET`)."""
+    problem, _, _ = synthetic_problem(noise=0.05)
+    iterations = {}
+    for spec in ("pso", "lm"):
+        for rule in (BUDGET, BUDGET_EVALS):
+            stop = StopRule.fixed_budget(budget=40_000, rule=rule)
+            iterations[spec, rule] = run_one(make(spec), problem.fresh(), stop, seed=0).result.iterations
+    assert iterations["pso", BUDGET] == iterations["pso", BUDGET_EVALS]
+    assert iterations["lm", BUDGET] < iterations["lm", BUDGET_EVALS]
+    swarm = lambda rule: run_one(make("pso"), problem.fresh(), StopRule.fixed_budget(rule=rule), seed=0)  # noqa: E731
+    assert swarm(BUDGET).result.iterations >= 5 * swarm(BUDGET_EVALS).result.iterations
+
+
+def test_the_seconds_budget_stops_on_the_clock_and_every_rule_reads_back_its_description():
+    seconds = StopRule.fixed_budget(rule=BUDGET_SECONDS, budget=0.5)
+    assert seconds.reason([1.0, 0.5], spent=0.4) is None and seconds.reason([1.0, 0.5], spent=0.6) == MAX_ITER
+    assert seconds.spend(10, 10, 27, 0.25) == 0.25 and "not reproducible" in seconds.sentence()
+    for rule in (StopRule(), StopRule.relative(), *(StopRule.fixed_budget(rule=r) for r in BUDGET_RULES)):
+        assert StopRule.from_description(rule.describe()) == rule
+    assert StopRule.fixed_budget().describe()["unit"] == "jacobian-weighted"
+    with pytest.raises(ValueError, match="whole evaluations"):
+        StopRule.fixed_budget(budget=10.5)
+    with pytest.raises(ValueError, match="has no unit"):
+        StopRule.from_description({**StopRule.fixed_budget().describe(), "unit": "furlongs"})
+
+
+def test_a_budget_rule_written_before_the_units_is_worded_as_the_count_it_was():
+    from bench.reporting.report import _rule_sentence
+
+    legacy = {"rule": "budget", "budget": 50_000, "max_iter": 100_000}
+    assert _rule_sentence(legacy).startswith("budget rule in pose evaluations: 50,000")
+    assert "Jacobian row its columns' worth" in _rule_sentence(StopRule.fixed_budget().describe())
 
 
 def test_a_cascade_splits_iterations_and_pose_budget():
@@ -81,7 +126,7 @@ def test_the_relative_rule_lets_lm_reach_the_noise_floor_where_the_paper_rule_st
 def test_bad_rules_are_refused():
     with pytest.raises(ValueError, match="stop rule must be one of"):
         StopRule(rule="sometimes")
-    with pytest.raises(ValueError, match="budget of at least 1"):
+    with pytest.raises(ValueError, match="needs a positive, finite budget"):
         StopRule(rule=BUDGET)
     with pytest.raises(ValueError, match="rtol must be in"):
         StopRule.relative(rtol=float("nan"))

@@ -17,11 +17,21 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from optimizers.stop import StopRule
+from optimizers.stop import (
+    BUDGET,
+    BUDGET_EVALS,
+    BUDGET_RULES,
+    BUDGET_SECONDS,
+    EVALS_BUDGET,
+    SECONDS_BUDGET,
+    WEIGHTED_BUDGET,
+    StopRule,
+)
 
 DEFAULT_RESULTS = Path("results") / "runs"
 INTERRUPTED = 130  # the exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT)
-STOP_CAPS = {rule.rule: rule.max_iter for rule in (StopRule(), StopRule.relative(), StopRule.fixed_budget())}
+STOP_CAPS = {rule.rule: rule.max_iter for rule in (StopRule(), StopRule.relative(),
+                                                    *(StopRule.fixed_budget(rule=r) for r in BUDGET_RULES))}
 """The stop rules and their default iteration caps (:mod:`optimizers.stop` imports no torch, so ``--help`` does not
 either)."""
 
@@ -87,8 +97,11 @@ def add_stop_arguments(parser: argparse.ArgumentParser, default: str = "paper") 
     parser.add_argument("--stop", choices=tuple(STOP_CAPS), default=default,
                         help=f"stop rule, the same for every method (default: {default}): 'paper' (the objective "
                              "falls by less than --tol mm² between iterations, or --max-iter), 'relative' (falls by "
-                             "less than --rtol of itself over --window iterations) or 'budget' (--budget pose "
-                             "evaluations per method and case)")
+                             "less than --rtol of itself over --window iterations), 'budget' (--budget evaluations "
+                             "per method and case, a Jacobian row counting its columns' worth: fair to the "
+                             "derivative-free methods), 'budget-evals' (--budget-evals residual or Jacobian rows, "
+                             "each counting one) or 'budget-seconds' (--budget-seconds of CPU time; not "
+                             "reproducible bit for bit)")
     parser.add_argument("--tol", type=float, default=1e-3, help="paper rule: absolute fall, mm² (default: 1e-3)")
     parser.add_argument("--max-iter", type=int, default=None,
                         help="iteration cap (cascades split it; default: 60 for the paper rule, 400 for the "
@@ -98,9 +111,14 @@ def add_stop_arguments(parser: argparse.ArgumentParser, default: str = "paper") 
     parser.add_argument("--rtol", type=float, default=1e-4,
                         help="relative rule: relative fall over the window (default: 1e-4)")
     parser.add_argument("--window", type=int, default=5, help="relative rule: iterations (default: 5)")
-    parser.add_argument("--budget", type=int, default=50_000,
-                        help="budget rule: pose evaluations (residual and Jacobian rows) per method and case "
-                             "(default: 50000)")
+    parser.add_argument("--budget", type=int, default=WEIGHTED_BUDGET,
+                        help="budget rule: evaluations per method and case, a residual row counting one and a "
+                             f"Jacobian row its p columns (default: {WEIGHTED_BUDGET})")
+    parser.add_argument("--budget-evals", type=int, default=EVALS_BUDGET,
+                        help="budget-evals rule: residual and Jacobian rows per method and case, each counting one "
+                             f"(default: {EVALS_BUDGET})")
+    parser.add_argument("--budget-seconds", type=float, default=SECONDS_BUDGET,
+                        help=f"budget-seconds rule: CPU seconds per method and case (default: {SECONDS_BUDGET:g})")
 
 
 def stop_rule(args: argparse.Namespace, rule: str | None = None):
@@ -112,7 +130,8 @@ def stop_rule(args: argparse.Namespace, rule: str | None = None):
         return StopRule(tol=args.tol, max_iter=cap, patience=args.patience)
     if rule == "relative":
         return StopRule.relative(rtol=args.rtol, window=args.window, max_iter=cap)
-    return StopRule.fixed_budget(budget=args.budget, max_iter=cap)
+    budget = {BUDGET: args.budget, BUDGET_EVALS: args.budget_evals, BUDGET_SECONDS: args.budget_seconds}[rule]
+    return StopRule.fixed_budget(budget=budget, max_iter=cap, rule=rule)
 
 
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:

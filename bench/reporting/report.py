@@ -48,6 +48,7 @@ from bench.reporting.tables import (
 from bench.reporting.verdicts import Verdicts
 from kinematics import IRB120, ParameterLayout
 from optimizers import StopRule
+from optimizers.stop import BUDGET, BUDGET_EVALS
 
 FIGURES = {  # file stem → (alt text, caption)
     "fig3": ("Fig. 3: accuracy and time per method",
@@ -241,8 +242,7 @@ def stop_rule_section(run: Run, tables: Tables) -> str:
         shown[f"{rule}: RMSE (mm)"] = table[f"{rule}_rmse"].map(lambda v: number(v, 3))
         shown[f"{rule}: rank"] = table[f"{rule}_rank"].map(lambda v: number(v, 2))
         shown[f"{rule}: f / f*"] = table[f"{rule}_ratio"].map(lambda v: number(v, 4))
-    lines = [f"- **{rule}**: " + ", ".join(f"{k} {v}" for k, v in described[rule].items() if k != "rule")
-             for rule in rules]
+    lines = [f"- **{rule}**: {_rule_sentence(described[rule])}" for rule in rules]
     primary = rules[0]
     agreement = [f"Kendall's τ of the average ranks under the {rule} rule against the {primary} rule: "
                  f"{rank_agreement(table, primary, rule):.2f}" for rule in rules[1:]]
@@ -474,8 +474,14 @@ def robot_sentence(env: dict) -> str:
 
 
 def _rule_sentence(stop: dict) -> str:
-    """The rule env.json records, in :meth:`optimizers.StopRule.sentence`'s words."""
-    return StopRule(**stop).sentence() if stop else "not recorded"
+    """The rule env.json records, in :meth:`optimizers.StopRule.sentence`'s words. A ``budget`` rule without a
+    ``unit`` was written before the units, when a Jacobian row counted one evaluation: it is worded as
+    ``budget-evals``, which is what it was."""
+    if not stop:
+        return "not recorded"
+    if stop.get("rule") == BUDGET and "unit" not in stop:
+        stop = {**stop, "rule": BUDGET_EVALS}
+    return StopRule.from_description(stop).sentence()
 
 
 def protocol(run: Run) -> str:

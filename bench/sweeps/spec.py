@@ -77,7 +77,9 @@ DEFAULT_NOISE_MM = 0.05  # bench.data.datasets.SYNTHETIC_NOISE_MM (named here so
 SYNTHETIC = "synthetic"
 STOP_DEFAULTS: dict[str, dict[str, Any]] = {"paper": {"tol": 1e-3, "max_iter": 60, "patience": 1},
                  "relative": {"rtol": 1e-4, "window": 5, "max_iter": 400},
-                 "budget": {"budget": 50_000, "max_iter": 100_000}}
+                 "budget": {"budget": 300_000, "max_iter": 100_000},
+                 "budget-evals": {"budget": 50_000, "max_iter": 100_000},
+                 "budget-seconds": {"budget": 1.0, "max_iter": 100_000}}
 """The stop rules a sweep file names, with the CLI's defaults (``calbench table --help``)."""
 KEYS = {"name", "robot", "data", "methods", "seeds", "cases", "case_size", "train_fraction", "noise_mm", "stop",
         "model", "repeats"}
@@ -280,7 +282,7 @@ def stop_rule(settings: dict):
     # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from optimizers import StopRule
 
-    return StopRule(**settings)
+    return StopRule.from_description(settings)
 
 
 def _scenario_source(name: str, robot, path: Path) -> DataSource:

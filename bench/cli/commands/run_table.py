@@ -187,9 +187,9 @@ def add_parsers(sub) -> None:
     add_selection_arguments(table)
     add_jobs(table)
     table.add_argument("--methods", default="paper", help="as for 'run' (default: paper, M1-M9)")
-    table.add_argument("--rankings", default="relative,budget",
+    table.add_argument("--rankings", default="relative,budget,budget-evals",
                        help="further stop rules every method also runs under, for the rankings beside the "
-                            "main table (default: relative,budget; '' for none)")
+                            "main table (default: relative,budget,budget-evals; '' for none)")
     add_report_options(table)
     table.add_argument("--diagnosis", type=Path, default=None,
                        help="the diagnose.json of 'calbench diagnose' on these data, for report.md's Model adequacy "

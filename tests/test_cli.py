@@ -218,3 +218,12 @@ def test_run_with_repeats_writes_a_repeat_column_and_a_folder_that_validates(tmp
     assert table.loc["pso", "rmse_mean"] == pytest.approx(first["pso"])
     (out / "records.csv").write_text(records[records["repeat"] == 0].to_csv(index=False))
     assert any("lacks 2 of the" in problem for problem in validate_run(out))
+
+
+def test_version_is_the_installed_distributions(capsys):
+    from importlib import metadata
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"calbench {metadata.version('calbench')}"

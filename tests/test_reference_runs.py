@@ -64,8 +64,8 @@ def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
 def test_robotcali_new_table6_is_the_mean_of_the_records():
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")
-    # nine methods under three rules, the five stochastic ones five times (`table`'s default --repeats 5)
-    assert len(records) == 10 * (1 + 9 * 3 + 5 * 4 * 3) and (records["status"] != "failed").all()
+    # nine methods under four rules, the five stochastic ones five times (`table`'s default --repeats 5)
+    assert len(records) == 10 * (1 + 9 * 4 + 5 * 4 * 4) and (records["status"] != "failed").all()
     assert set(records.loc[records["repeat"] > 0, "method"]) == {"pso", "ekf-icmaes", "lm-bas", "bipso", "amlm-bipso"}
     records = records[(records["stop_rule"] == "paper") & (records["repeat"] == 0)]  # Table 6 reads repeat 0
     table6 = pd.read_csv(run / "table6.csv").set_index("method")
@@ -161,10 +161,11 @@ def test_an_undefined_wilcoxon_test_is_not_counted_as_a_changed_verdict():
     """RobotCali-new: AMLM's ten differences from M9 are exactly 0 under the budget rule, so its test there is
     undefined; the stop-rule section names it apart and counts the verdicts that change among defined tests."""
     from bench.reporting.stop_rule_robustness import verdicts
-    from bench.reporting.tables import load_run
+    from bench.reporting.tables import load_run, stop_rules
 
     run = load_run(REFERENCE / "robotcali-new")
-    rules = ["paper", "relative", "budget"]
+    rules = [rule["rule"] for rule in stop_rules(run.env)]
+    assert rules == ["paper", "relative", "budget", "budget-evals"]
     methods = [m for m in run.records["method"].unique() if m != "before"]
     table = verdicts(run.all_records, rules, "amlm-bipso", methods).set_index("other")
     assert table.loc["amlm", "budget"] == "undefined"
@@ -172,3 +173,16 @@ def test_an_undefined_wilcoxon_test_is_not_counted_as_a_changed_verdict():
     report = (REFERENCE / "robotcali-new" / "report.md").read_text()
     assert f"{len(changed)} of {len(table)} Wilcoxon verdicts change with the stop rule" in report
     assert "not counted as a change: M7 amlm." in report
+
+
+def test_robotcali_new_counts_derivatives_so_the_swarm_gets_five_times_the_iterations():
+    """The committed RobotCali-new reference runs every method under both budget counts: with a Jacobian row
+    counted as its 27 columns (``budget``, 300,000) PSO and BIPSO get at least five times the iterations of the
+    former count (``budget-evals``, 50,000, a Jacobian row counting one), while the LM's stay within its own stop."""
+    records = pd.read_csv(REFERENCE / "robotcali-new" / "records.csv")
+    records = records[records["repeat"] == 0]
+    iterations = records.pivot_table(index="method", columns="stop_rule", values="iterations")
+    for swarm in ("pso", "bipso"):
+        assert iterations.loc[swarm, "budget"] >= 5 * iterations.loc[swarm, "budget-evals"], swarm
+    spent = records[(records["stop_rule"] == "budget") & (records["method"] == "pso")]
+    assert (spent["pose_evals"] <= 300_000 + 100 * 96).all()  # a residual row counts one: the swarm's whole spend

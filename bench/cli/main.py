@@ -7,9 +7,18 @@ import atexit
 import logging
 import os
 import sys
+from importlib import metadata
 
 from bench.cli.commands import calibrate, catalogue, diagnose, identify, peers, report, run_table, sweep, throughput
 from bench.cli.options import INTERRUPTED
+
+
+def installed_version() -> str:
+    """calbench's version as installed (``importlib.metadata``); ``"unknown"`` in a checkout that is not installed."""
+    try:
+        return metadata.version("calbench")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed: pip install -e .)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="calbench",
         description="Benchmark robot geometric (DH) calibration methods on the AMLM-BIPSO paper's protocol.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {installed_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     run_table.add_parsers(sub)
     report.add_parsers(sub)

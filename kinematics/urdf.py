@@ -219,6 +219,11 @@ def read_urdf(path: str | Path, base_link: str | None = None, tool_link: str | N
         if kind not in (*MOVING_TYPES, "fixed"):
             raise ValueError(f"{path}: joint {joint.name!r} is of type {kind!r}; only revolute, continuous "
                              f"(read as revolute) and fixed joints are supported")
+        mimic = joint.element.find("mimic")
+        if mimic is not None and kind in MOVING_TYPES:
+            raise ValueError(f"{path}: joint {joint.name!r} mimics joint {mimic.get('joint', '?')!r} (<mimic>); "
+                             f"calbench calibrates chains of independent joints only, so a coupled joint is not "
+                             f"read as a joint of its own: choose a tool_link above it or remove the coupling")
         pending = pending @ _origin(path, joint)
         if kind in MOVING_TYPES:
             names.append(joint.name)

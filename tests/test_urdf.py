@@ -399,3 +399,63 @@ def test_one_joint_table_is_eq2(tmp_path):
         [0.0, math.sin(alpha), math.cos(alpha), -35.0],
         [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
     torch.testing.assert_close(chain.frames(q)[0], expected, atol=1e-13, rtol=0)
+
+
+def test_a_mimic_joint_is_refused_by_name(tmp_path):
+    mimic = joint("j2", "b", "c", "revolute", '<axis xyz="0 0 1"/><mimic joint="j1" multiplier="1" offset="0"/>')
+    path = write(tmp_path, urdf(joint("j1", "a", "b"), mimic))
+    with pytest.raises(ValueError, match="joint 'j2' mimics joint 'j1'"):
+        read_urdf(path)
+    assert read_urdf(path, tool_link="b").joint_names == ("j1",)  # a chain that stops above the coupling
+
+
+ROS_STYLE = """<?xml version="1.0"?>
+<robot name="cell">
+  <link name="world"/>
+  <link name="support"/>
+  <link name="base_link"/>
+  <link name="link_1"/><link name="link_2"/><link name="link_3"/>
+  <link name="flange"/><link name="tool0"/><link name="camera"/>
+  <joint name="support_joint" type="fixed"><parent link="world"/><child link="support"/></joint>
+  <joint name="wall_joint" type="fixed"><parent link="world"/><child link="base_link"/>
+    <origin xyz="0.5 0 0.2" rpy="0 0 1.5707963267948966"/></joint>
+  <joint name="joint_1" type="continuous"><parent link="base_link"/><child link="link_1"/>
+    <origin xyz="0 0 0.29"/><axis xyz="0 0 1"/></joint>
+  <joint name="joint_2" type="revolute"><parent link="link_1"/><child link="link_2"/>
+    <origin xyz="0 0 0"/><axis xyz="0 1 0"/><limit lower="-1.9" upper="1.9" effort="10" velocity="1"/></joint>
+  <joint name="joint_3" type="revolute"><parent link="link_2"/><child link="link_3"/>
+    <origin xyz="0 0 0.27"/><axis xyz="0 1 0"/><limit lower="-1.2" upper="1.2" effort="10" velocity="1"/></joint>
+  <joint name="flange_joint" type="fixed"><parent link="link_3"/><child link="flange"/>
+    <origin xyz="0.3 0 0.07"/></joint>
+  <joint name="tool0_joint" type="fixed"><parent link="flange"/><child link="tool0"/><origin xyz="0 0 0.1"/></joint>
+  <joint name="camera_joint" type="fixed"><parent link="link_3"/><child link="camera"/></joint>
+  <transmission name="t1"><type>transmission_interface/SimpleTransmission</type></transmission>
+  <gazebo reference="link_1"><material>Gazebo/Orange</material></gazebo>
+</robot>
+"""
+
+
+def test_the_cli_names_the_chain_of_a_ros_style_description(tmp_path, capsys):
+    """A description with a world and a support link beside the chain, a camera on link 3, fixed joints, a
+    continuous joint, a transmission and a gazebo tag: every command that takes --robot takes --base-link and
+    --tool-link; without --tool-link the branch is named; with a robot that is not a URDF they are an error."""
+    from bench.cli.main import main
+
+    path = tmp_path / "cell.urdf"
+    path.write_text(ROS_STYLE)
+    assert main(["identify", "--robot", str(path)]) != 0
+    assert "link 'world' branches into joints 'support_joint', 'wall_joint'" in capsys.readouterr().err
+    chain = read_urdf(path, base_link="base_link", tool_link="tool0")
+    assert chain.joint_names == ("joint_1", "joint_2", "joint_3")
+    assert read_urdf(path, tool_link="tool0").base_link == "world"
+    q = torch.zeros(1, 3, dtype=torch.float64)
+    torch.testing.assert_close(chain.positions(q), torch.tensor([[300.0, 0.0, 290.0 + 270.0 + 70.0 + 100.0]],
+                                                                dtype=torch.float64), atol=1e-9, rtol=0)
+    out = tmp_path / "run"
+    assert main(["run", "--robot", str(path), "--base-link", "base_link", "--tool-link", "tool0", "--methods", "lm",
+                 "--cases", "2", "--case-size", "40", "--out", str(out), "--quiet"]) == 0
+    rmse = __import__("pandas").read_csv(out / "records.csv").groupby("method")["rmse"].mean()
+    assert rmse["lm"] < rmse["before"]
+    capsys.readouterr()
+    assert main(["identify", "--tool-link", "tool0"]) != 0
+    assert "name the chain of a URDF robot; 'irb120' is not one" in capsys.readouterr().err

@@ -58,7 +58,14 @@ def add_data_source(parser: argparse.ArgumentParser, suite: bool = False) -> Non
     parser.add_argument("--data", default="synthetic",
                         help="'synthetic' (the embedded default, with a known truth) or a RobotCali .xlsx/.csv path")
     parser.add_argument("--sheet", default=None, help="read only this sheet of an .xlsx file (default: all non-empty)")
-    parser.add_argument("--robot", default="irb120", help="'irb120' or a DH table TOML file (default: irb120)")
+    parser.add_argument("--robot", default="irb120",
+                        help="'irb120', 'ur5', 'arm7', a DH table TOML file or a URDF file (.urdf) (default: "
+                             "irb120: give the robot your data were measured on)")
+    parser.add_argument("--base-link", default=None,
+                        help="URDF robots: the link the chain starts at (default: the tree's root)")
+    parser.add_argument("--tool-link", default=None,
+                        help="URDF robots: the link the chain ends at, where the measured point sits (default: the "
+                             "leaf below the base, when there is one)")
     add_data_arguments(parser)
 
 
@@ -173,6 +180,8 @@ def scenario_of(args: argparse.Namespace):
             raise ValueError(f"--scenario {name!r}: this command takes one scenario (a list or 'all' is for "
                              f"'calbench table')")
         flags = (("--data", args.data, "synthetic"), ("--robot", args.robot, "irb120"), ("--sheet", args.sheet, None),
+                 ("--base-link", getattr(args, "base_link", None), None),
+                 ("--tool-link", getattr(args, "tool_link", None), None),
                  ("--truth", args.truth, None), ("--angle-unit", args.angle_unit, "deg"),
                  ("--length-unit", args.length_unit, "mm"), ("--allow-duplicates", args.allow_duplicates, False))
         given = [flag for flag, value, default in flags if value != default]
@@ -200,7 +209,7 @@ def load_data(args: argparse.Namespace) -> Dataset:
         for note in dataset.warnings:
             print(f"warning: {note}", file=sys.stderr)
         return dataset
-    robot = robot_from_spec(args.robot)
+    robot = robot_from_spec(args.robot, getattr(args, "base_link", None), getattr(args, "tool_link", None))
     if getattr(args, "model", None) in ("position", "pose"):
         robot = with_frames(robot)  # the tracker's frame and the reflector (nominally at the flange) identified
     dataset = load_dataset(args.data, robot=robot, sheet=args.sheet, seed=args.seed,

@@ -30,3 +30,16 @@ def test_throughput_reports_the_fraction_of_the_ceiling():
     assert m["fraction_of_ceiling"] > 0
     speeds = m["poses_per_second"] / m["ceiling_poses_per_second"]
     assert abs(speeds - m["fraction_of_ceiling"]) < 1e-12 * max(1.0, speeds)
+
+
+def test_a_throughput_grid_larger_than_the_memory_is_refused_before_it_allocates(capsys, monkeypatch):
+    """``throughput --batch 100000000``: an error naming the flags and the sizes, not 21 GB of growth."""
+    from bench.cli.main import main
+    from bench.performance import throughput
+
+    assert throughput.measurement_bytes(100_000_000, 1042) > 3000 * 2**30
+    monkeypatch.setattr(throughput, "available_bytes", lambda: 8 * 2**30)
+    assert main(["throughput", "--batch", "10,100000000", "--poses", "1042"]) == 2
+    err = capsys.readouterr().err
+    assert "--batch 100000000 with --poses 1042 needs about" in err and "of the 8.0 GiB available" in err
+    throughput.check_memory([1000], [1042])  # the default grid's largest: 17 MB

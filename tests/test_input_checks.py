@@ -45,6 +45,20 @@ def test_the_real_files_load_without_error_or_false_duplicates(robotcali_new, ro
     assert "Sheet2 row 2 = Sheet1 row 92" in old.warnings[0]
 
 
+def test_joint_angles_that_do_not_fit_the_robot_are_refused(tmp_path, robotcali_frame):
+    """q2 and q3 swapped: 1039 of 1042 rows have x, y, z far from the nominal FK, which says the angles are not of
+    this robot (or not in this order); the file is refused with the count, not run with a note. The real file's one
+    corrupt row stays a note."""
+    swapped = robotcali_frame.copy()
+    swapped[["q2", "q3"]] = swapped[["q3", "q2"]].to_numpy()
+    path = write_csv(swapped, tmp_path / "swapped.csv")
+    with pytest.raises(DataError, match=r"swapped.csv: 10[0-9]{2} of 1042 rows have x, y, z more than 5 mm .* "
+                                        r"ABB IRB 120 .*do not fit this robot.*joint columns in another order"):
+        load_table(path)
+    few = write_csv(robotcali_frame.head(40), tmp_path / "few.csv")
+    assert not load_table(few).warnings
+
+
 def test_radians_are_refused_unless_said_and_then_read(tmp_path, robotcali_frame, robotcali_new):
     radians = robotcali_frame.copy()
     radians[JOINTS] = torch.deg2rad(torch.tensor(radians[JOINTS].to_numpy())).numpy()

@@ -186,3 +186,22 @@ def test_robotcali_new_counts_derivatives_so_the_swarm_gets_five_times_the_itera
         assert iterations.loc[swarm, "budget"] >= 5 * iterations.loc[swarm, "budget-evals"], swarm
     spent = records[(records["stop_rule"] == "budget") & (records["method"] == "pso")]
     assert (spent["pose_evals"] <= 300_000 + 100 * 96).all()  # a residual row counts one: the swarm's whole spend
+
+
+def test_the_parameters_on_the_box_are_counted_from_the_raw_files():
+    """RobotCali-new: the reference optimum has 13–17 of its 27 DH and port parameters on the ±5 mm / ±8° box
+    (the issue's count), and bench.reporting.box counts the same from optimum.csv and params.csv by hand."""
+    from bench.reporting.box import bound_counts
+    from bench.reporting.tables import load_run
+
+    run = load_run(REFERENCE / "robotcali-new")
+    optimum = pd.read_csv(REFERENCE / "robotcali-new" / "optimum.csv").set_index("case")
+    starts = run.params[run.params["method"] == "before"].set_index("case")
+    names = [c for c in starts.columns if c[:2] in ("da", "dd", "PE") or c.startswith(("dalpha", "dtheta"))]
+    half = pd.Series({n: 8.0 if n.startswith(("dalpha", "dtheta")) else 5.0 for n in names})
+    by_hand = ((optimum[names] - starts[names]).abs() >= half * (1 - 2e-3)).sum(axis=1)
+    counted = bound_counts(run, optimum.reset_index())
+    assert len(names) == 27 and counted.to_dict() == by_hand.astype(float).to_dict()
+    assert 13 <= counted.min() and counted.max() <= 17
+    report = (REFERENCE / "robotcali-new" / "report.md").read_text()
+    assert f"At the reference optimum {counted.mean():.1f} of the 27 boxed parameters lie on a bound" in report

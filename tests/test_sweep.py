@@ -136,6 +136,27 @@ def test_dry_run_counts_and_estimates_without_writing(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_the_cell_count_is_the_plans_and_a_grid_of_millions_is_refused_before_planning(tmp_path, capsys):
+    """``cell_count`` counts the axes (here with a stochastic method's repeats and a scenario's own noise); a grid of
+    18 million cells is refused at once with its count, by ``--dry-run`` and a run alike, nothing written."""
+    from bench.sweeps.spec import MAX_PLANNED_CELLS, cell_count
+
+    text = SMALL.replace('data = ["synthetic"]', 'data = ["synthetic", "synthetic-high"]') + "repeats = 3\n"
+    text = text.replace("noise_mm = [0.01, 0.2]", "noise_mm = [0.01, 0.05]")  # synthetic-high is the 0.2 mm one
+    text = text.replace('methods = ["lm", {name = "amlm", mu0 = [0.01, 1.0]}]', 'methods = ["lm", "pso"]')
+    spec = load_sweep(sweep_file(tmp_path, text, "counted.toml"))
+    assert cell_count(spec) == len(plan_cells(spec, robot_of(spec))) == (2 + 1) * 2 * 2 * (1 + 1 + 3)
+    huge = sweep_file(tmp_path, SMALL.replace("seeds = 2", "seeds = 1_125_000"), "huge.toml")
+    assert 18_000_000 > MAX_PLANNED_CELLS
+    with pytest.raises(SweepError, match="the grid has 18,000,000 cells"):  # the file is checked by planning it
+        load_sweep(huge)
+    out = tmp_path / "out"
+    for extra in (["--dry-run"], []):
+        assert main(["sweep", str(huge), "--out", str(out), *extra]) == 2
+        assert "the grid has 18,000,000 cells, more than the 1,000,000 a sweep plans" in capsys.readouterr().err
+    assert not out.exists()
+
+
 # --- running, the store, resuming ----------------------------------------------------------------
 
 

@@ -59,6 +59,10 @@ from kinematics.truth import load_truth
 # A row whose controller position disagrees with nominal FK(q) by more than this is
 # reported (RobotCali: 0.4 mm RMS from 0.1° rounding, max 1.2 mm, one corrupt row at 99 mm).
 SUSPICIOUS_POSITION_MM = 5.0
+MISFIT_SHARE_LIMIT = 0.5
+"""A file in which more than this share of the rows have x, y, z beyond ``SUSPICIOUS_POSITION_MM`` of the nominal FK
+is refused: the joint angles do not belong to the robot (RobotCali-new: 1 of 1042 rows; with q2 and q3 swapped,
+1039)."""
 SYNTHETIC_NOISE_MM = 0.05
 SYNTHETIC_ROWS = 1042
 
@@ -238,6 +242,13 @@ def _position_notes(dataset: Dataset) -> list[str]:
     far = torch.nonzero(offset > SUSPICIOUS_POSITION_MM).flatten().tolist()
     if not far:
         return []
+    if len(dataset) >= UNIT_CHECK_MIN_ROWS and len(far) > MISFIT_SHARE_LIMIT * len(dataset):
+        raise DataError(f"{dataset.path}: {len(far)} of {len(dataset)} rows have x, y, z more than "
+                        f"{SUSPICIOUS_POSITION_MM:g} mm from the nominal FK of their joint angles on "
+                        f"{dataset.robot.name} (median {float(offset.median()):.1f} mm): the joint angles do not fit "
+                        f"this robot. Is it another robot (--robot), are the joint columns in another order, or do "
+                        f"the angles count from another zero? If x, y, z are of a tool point rather than the "
+                        f"flange, drop those columns (calibration uses q and L only)")
     examples = _shown([f"{dataset.row_labels[i]} (data row {i}) {float(offset[i]):.1f} mm" for i in far[:SHOWN_ROWS]],
                       len(far))
     return [(f"{dataset.path}: {len(far)} row(s) with x, y, z more than {SUSPICIOUS_POSITION_MM:g} mm from the "

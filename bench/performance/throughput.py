@@ -15,6 +15,7 @@ alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
 from __future__ import annotations
 
 import math
+import os
 import resource
 import statistics
 import tempfile
@@ -182,6 +183,47 @@ def _ceiling(model: CableModel, x: torch.Tensor, kernel_seconds: float, repeats:
     return {"ceiling_poses_per_second": x.shape[0] * len(model.poses) / median,
             "fraction_of_ceiling": median / kernel_seconds, "ceiling_max_difference_mm": difference,
             "ceiling_note": "C, one thread, -O3 -march=native -ffast-math"}
+
+
+MEMORY_SHARE = 0.5
+"""The share of the machine's available memory one throughput measurement may take (:func:`check_memory`)."""
+
+
+def measurement_bytes(batch: int, poses: int, parameters: int = 27) -> int:
+    """An upper estimate of the memory one :func:`measure_throughput` call of ``batch × poses`` holds: the
+    candidates ``(B, p)``, the kernel's and the C reference's residuals ``(B, N)``, float64, twice (the kernel's
+    temporaries are bounded by its chunks, :data:`kinematics.fk.CHUNK_ELEMENTS`)."""
+    return 2 * 8 * batch * (parameters + 2 * poses)
+
+
+def available_bytes() -> int | None:
+    """The memory the system has available now (``/proc/meminfo``'s MemAvailable, else free physical pages);
+    ``None`` where neither can be read."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(batches: list[int], poses: list[int]) -> None:
+    """Refuses, before anything is allocated, a grid whose largest measurement would take more than
+    :data:`MEMORY_SHARE` of the available memory, naming the flags and the sizes."""
+    available = available_bytes()
+    if available is None:
+        return
+    for batch in batches:
+        for n_poses in poses:
+            need = measurement_bytes(batch, n_poses)
+            if need > MEMORY_SHARE * available:
+                raise ValueError(f"--batch {batch} with --poses {n_poses} needs about {need / 2**30:.1f} GiB, more "
+                                 f"than {MEMORY_SHARE:.0%} of the {available / 2**30:.1f} GiB available; choose a "
+                                 f"smaller batch or fewer poses")
 
 
 def scaling_table(batches: list[int], poses: list[int], threads: list[int], kernel: str = "default",

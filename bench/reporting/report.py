@@ -21,15 +21,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.experiment.identify import BOUND_HALF_WIDTH, CORRELATION_LIMIT, MEANING, insignificant, on_a_bound
+from bench.experiment.identify import CORRELATION_LIMIT, MEANING, insignificant, on_a_bound
 from bench.experiment.parameters import ParameterSelection
 from bench.experiment.processes import FigureWorkers
 from bench.reporting import published as paper
 from bench.reporting.against_paper import disagreements, table5_beside_paper, table6_beside_paper, table7_beside_paper
+from bench.reporting.box import bound_counts, boxed_parameters
 from bench.reporting.consistency import consistency
 from bench.reporting.stop_rule_robustness import rank_agreement, rankings, second_stages, verdicts
 from bench.reporting.tables import (
-    ANCHOR,
     BEFORE,
     Run,
     Tables,
@@ -46,7 +46,7 @@ from bench.reporting.tables import (
     write_tables,
 )
 from bench.reporting.verdicts import Verdicts
-from kinematics import IRB120, ParameterLayout
+from kinematics import IRB120
 from optimizers import StopRule
 from optimizers.stop import BUDGET, BUDGET_EVALS
 
@@ -207,13 +207,24 @@ def optimality_section(run: Run) -> str:
         ratio=("objective_ratio", "mean"), worst=("objective_ratio", "max"), rmse=("rmse", "mean"),
         optimal=("objective_ratio", lambda r: int((r <= 1 + 1e-6).sum())), cases=("case", "size"))
     order = [m for m in labels(records) if m in per_method.index]
+    boxed, _ = boxed_parameters(run)
+    reported = lambda m: run.params[(run.params["method"] == m)  # noqa: E731
+                                    & run.params["case"].isin(ok.loc[ok["method"] == m, "case"])]
+    on_box = {m: bound_counts(run, reported(m)) for m in order}
     frame = pd.DataFrame({
         "Method": [names[m] for m in order],
         "objective / best known (mean)": [number(per_method.loc[m, "ratio"], 4) for m in order],
         "worst case": [number(per_method.loc[m, "worst"], 4) for m in order],
         "cases within 1e-6": [f"{per_method.loc[m, 'optimal']}/{per_method.loc[m, 'cases']}" for m in order],
         "validation RMSE (mm)": [number(per_method.loc[m, "rmse"], 3) for m in order],
+        **({f"on the box (mean of {len(boxed)})": [number(on_box[m].mean(), 1) for m in order]} if boxed else {}),
     })
+    at_optimum = bound_counts(run, optimum)
+    box_note = (f" At the reference optimum {number(at_optimum.mean(), 1)} of the {len(boxed)} boxed parameters lie on "
+                f"a bound of the box (±5 mm, ±8°, port ±5 mm; {int(at_optimum.min())}–{int(at_optimum.max())} over the "
+                f"cases): where that is most of them, the optimum is the box's rather than the arm's, and the "
+                f"methods are ranked by how they meet the box (`bench.reporting.box`)."
+                if boxed and len(at_optimum) else "")
     solved = optimum["train_rmse"].astype(float)
     beaten = sum(1 for case, loss in optimum.set_index("case")["loss"].items()
                  if (run.all_records[run.all_records["case"] == case]["train_rmse"] ** 2 < loss * (1 - 1e-12)).any())
@@ -223,7 +234,7 @@ def optimality_section(run: Run) -> str:
             f"training RMSE {solved.mean():.4f} mm on average, validation RMSE "
             f"{optimum['rmse'].astype(float).mean():.3f} mm. The best known objective f* of a case is the smaller "
             f"of it and every method's own result under any stop rule; a method beat the reference in {beaten} "
-            f"of {len(optimum)} cases.\n\n"
+            f"of {len(optimum)} cases.{box_note}\n\n"
             f"{markdown_table(frame)}")
 
 
@@ -358,17 +369,12 @@ def solution_flags(run: Run, method: str) -> str:
     if not len(ident) or method not in set(params["method"]):
         return ""
     optimum = ident[ident["point"] == "optimum"]
-    names = [n for n in dict.fromkeys(optimum["parameter"]) if n in params.columns]
-    kinds = optimum.groupby("parameter")["kind"].first()
     starts = params[params["method"] == BEFORE].set_index("case")
     mine = params[params["method"] == method].set_index("case")
     reported = set(successful(run.records).query("method == @method")["case"])
     on_bound: dict[str, int] = {}
     weak: dict[str, int] = {}
-    nominal = run.env.get("nominal_dh")  # the extensions have boxes of their own
-    base = set(ParameterLayout(len(nominal["a"])).names if nominal else run.env["nominal_parameters"]) | set(ANCHOR)
-    boxed = [n for n in names if n in base]  # DH deviations and the port
-    half = np.array([BOUND_HALF_WIDTH[kinds[n]] for n in boxed], dtype=float)
+    boxed, half = boxed_parameters(run)  # DH deviations and the port (the extensions have boxes of their own)
     for case in sorted(reported & set(starts.index) & set(mine.index)):
         at = optimum[optimum["case"] == case].set_index("parameter")
         start = starts.loc[case, boxed].to_numpy(float)

@@ -474,13 +474,38 @@ def scenario_label(source: DataSource, noise_mm: float, model: str) -> str:
     return label if model == "cable" else f"{label} [{model}]"
 
 
-def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
-    """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
-    seed, case; ``before`` first, then the methods, each with its repeats)."""
+MAX_PLANNED_CELLS = 1_000_000
+"""The most cells a sweep plans. Each planned cell is a content id hashed from its key and a task held in memory
+(about 2 KB), so a grid of millions takes gigabytes and minutes before its first cell; such a grid is refused with
+its count, to be split into sweeps of fewer seeds, sizes or methods."""
+
+
+def _repeats(spec: SweepSpec) -> dict[str, int]:
+    """Each method's repeats per case (``before`` and the deterministic methods 1)."""
     # deferred: the sweep report reads the keys without torch; planning loads data, harness
     from bench.experiment.protocol import Protocol, repeats_of
 
-    repeats = {method: repeats_of(method, Protocol(repeats=spec.repeats)) for method in (BEFORE, *spec.methods)}
+    return {method: repeats_of(method, Protocol(repeats=spec.repeats)) for method in (BEFORE, *spec.methods)}
+
+
+def cell_count(spec: SweepSpec) -> int:
+    """How many cells :func:`plan_cells` plans, counted from the axes without enumerating them."""
+    per_case = sum(_repeats(spec).values())
+    grid = len(spec.case_sizes) * len(spec.train_fractions) * len(spec.stops) * len(spec.seeds) * spec.cases
+    noise = lambda source: (len(spec.noise_levels)  # noqa: E731
+                            if source.is_synthetic and math.isnan(source.noise_mm) else 1)
+    return sum(noise(source) * len(source_models(source, spec)) for source in spec.data) * grid * per_case
+
+
+def plan_cells(spec: SweepSpec, robot) -> list[CellTask]:
+    """Every cell of the grid, in a fixed order (data, model, noise, case size, train fraction, stop rule,
+    seed, case; ``before`` first, then the methods, each with its repeats). A grid of more than
+    :data:`MAX_PLANNED_CELLS` is a :class:`SweepError` that gives its count, before any cell is planned."""
+    count = cell_count(spec)
+    if count > MAX_PLANNED_CELLS:
+        raise SweepError(f"sweep {spec.name}: the grid has {count:,} cells, more than the {MAX_PLANNED_CELLS:,} a "
+                         f"sweep plans; split it into sweeps of fewer seeds, case sizes, noise levels or methods")
+    repeats = _repeats(spec)
     tasks = []
     for source, model in ((s, m) for s in spec.data for m in source_models(s, spec)):
         cell_robot = source_robot(source, robot)

@@ -18,9 +18,10 @@ def cmd_throughput(args: argparse.Namespace) -> int:
     import pandas as pd
 
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from bench.performance.throughput import measure_throughput, parameterisation_table, scaling_table
+    from bench.performance.throughput import check_memory, measure_throughput, parameterisation_table, scaling_table
     from bench.reporting.tables import markdown_table
 
+    check_memory(args.batch, args.poses)
     kernel = "compiled" if args.compiled else args.kernel
     headline = measure_throughput(200, 96, kernel=kernel, threads=args.threads[0])
     by_kind = [measure_throughput(200, 96, kernel=kernel, threads=args.threads[0], parameterisation=kind,

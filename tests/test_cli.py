@@ -227,3 +227,18 @@ def test_version_is_the_installed_distributions(capsys):
         main(["--version"])
     assert exit_info.value.code == 0
     assert capsys.readouterr().out.strip() == f"calbench {metadata.version('calbench')}"
+
+
+def test_a_baseline_of_other_data_is_refused_before_the_run(tmp_path, robotcali_new, capsys):
+    """``table --baseline``: the baseline must have run the same cases of the same data (its file's sha256, or the
+    same synthetic set); another data file is refused at once, naming both."""
+    base = tmp_path / "base"
+    assert main(["run", "--methods", "lm", "--cases", "2", "--out", str(base), "--quiet"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "table"
+    argv = ["table", "--methods", "lm", "--cases", "2", "--rankings", "", "--baseline", str(base), "--out", str(out),
+            "--quiet"]
+    assert main([*argv, "--data", str(robotcali_new)]) == 2
+    assert "ran on other data" in capsys.readouterr().err and not out.exists()
+    assert main(argv) == 0  # the same synthetic cases
+    assert (out / "baseline-records.csv").is_file()

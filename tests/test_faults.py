@@ -539,3 +539,29 @@ def test_a_plug_in_s_counts_and_trace_are_not_taken_on_trust():
     lies = method_cell(dataset, case, "test-claims-loss", protocol).record
     assert lies.status == "failed"
     assert "the loss trace ends at 1e-09 mm², but the loss at the returned parameters is" in lies.message
+
+
+def test_an_edited_cached_optimum_is_solved_again(tmp_path, monkeypatch):
+    """The reference optimum's disk cache is not taken on trust: its numbers are recomputed at its point, and an
+    entry whose stored objective the point does not give (here scaled by 0.01, which made every optimality gap
+    100) is solved again, as is one whose point left the box."""
+    import json
+
+    from bench.data.datasets import synthetic_dataset
+    from bench.experiment.cells import setup_case
+    from bench.experiment.protocol import Protocol, make_cases
+    from bench.experiment.reference_optimum import reference_optimum
+
+    monkeypatch.setenv("CALBENCH_CACHE", str(tmp_path))
+    data = synthetic_dataset()
+    setup = setup_case(data, make_cases(len(data), Protocol(cases=1))[0])
+    first, x = reference_optimum(setup, {"data": "synthetic"}, seed=0)
+    again, _ = reference_optimum(setup, {"data": "synthetic"}, seed=0)
+    assert not first.cached and again.cached and again.loss == pytest.approx(first.loss, rel=1e-12)
+    (entry,) = (tmp_path / "optimum").iterdir()
+    doc = json.loads(entry.read_text())
+    entry.write_text(json.dumps({**doc, "loss": doc["loss"] * 0.01}))
+    edited, _ = reference_optimum(setup, {"data": "synthetic"}, seed=0)
+    assert not edited.cached and edited.loss == pytest.approx(first.loss, rel=1e-9)
+    entry.write_text(json.dumps({**doc, "x": (x + 100.0).tolist()}))
+    assert not reference_optimum(setup, {"data": "synthetic"}, seed=0)[0].cached

@@ -52,6 +52,26 @@ def display(setup, x: torch.Tensor) -> dict[str, float]:
     return dict(zip(layout.names, layout.to_display(setup.full(x)).tolist()))
 
 
+CACHE_RTOL = 1e-9
+"""How far a cached optimum's stored training objective may be from the objective recomputed at its point."""
+
+
+def _checked(setup, doc: dict, x: torch.Tensor) -> OptimumRecord:
+    """The record of a cached optimum ``x: (p,)``, its numbers recomputed at ``x`` (two residual evaluations): a
+    point outside the box, or a stored objective that its point does not give (an edited or foreign file), is a
+    ``ValueError`` and the optimum is solved again."""
+    problem = setup.problem.fresh()  # the evaluations are not the methods'
+    if not bool(((x >= problem.lower) & (x <= problem.upper)).all()):
+        raise ValueError("a cached optimum outside the box")
+    loss = float(problem.residuals(x[None])[0].square().mean())
+    if not abs(loss - float(doc["loss"])) <= CACHE_RTOL * max(loss, 1e-300):
+        raise ValueError("a cached optimum whose objective its point does not give")
+    validation = setup.validation.residuals(setup.full(x)[None])[0]
+    return OptimumRecord(**{**doc, "loss": loss, "train_rmse": math.sqrt(loss),
+                            "rmse": float(validation.square().mean().sqrt()), "case": setup.case.index,
+                            "cached": True, "values": display(setup, x)})
+
+
 def reference_optimum(setup, data_identity: dict, seed: int) -> tuple[OptimumRecord, torch.Tensor]:
     """The best of the multi-start bounded solves on ``setup``'s training problem (cached), and its
     point ``(p,)`` (in the problem's parameters)."""
@@ -68,9 +88,9 @@ def reference_optimum(setup, data_identity: dict, seed: int) -> tuple[OptimumRec
             x = torch.tensor(doc.pop("x"), dtype=problem.x0.dtype)
             if x.shape != problem.x0.shape:
                 raise ValueError("a cached optimum of another size")
-            return OptimumRecord(**{**doc, "case": setup.case.index, "cached": True, "values": display(setup, x)}), x
+            return _checked(setup, doc, x), x
         except (OSError, ValueError, TypeError, KeyError):
-            pass  # a broken cache entry is recomputed
+            pass  # a broken or edited cache entry is recomputed
     started = time.perf_counter()
     best_x, best_loss, best_start = problem.x0, math.inf, 0
     for k, x0 in enumerate(starts(problem, seed)):

@@ -474,10 +474,7 @@ def scenario_label(source: DataSource, noise_mm: float, model: str) -> str:
     return label if model == "cable" else f"{label} [{model}]"
 
 
-MAX_PLANNED_CELLS = 1_000_000
-"""The most cells a sweep plans. Each planned cell is a content id hashed from its key and a task held in memory
-(about 2 KB), so a grid of millions takes gigabytes and minutes before its first cell; such a grid is refused with
-its count, to be split into sweeps of fewer seeds, sizes or methods."""
+MAX_PLANNED_CELLS = 1_000_000  # each planned cell is a hashed id and ~2 KB in memory: a larger grid is to be split
 
 
 def _repeats(spec: SweepSpec) -> dict[str, int]:
@@ -492,8 +489,7 @@ def cell_count(spec: SweepSpec) -> int:
     """How many cells :func:`plan_cells` plans, counted from the axes without enumerating them."""
     per_case = sum(_repeats(spec).values())
     grid = len(spec.case_sizes) * len(spec.train_fractions) * len(spec.stops) * len(spec.seeds) * spec.cases
-    noise = lambda source: (len(spec.noise_levels)  # noqa: E731
-                            if source.is_synthetic and math.isnan(source.noise_mm) else 1)
+    noise = lambda s: len(spec.noise_levels) if s.is_synthetic and math.isnan(s.noise_mm) else 1  # noqa: E731
     return sum(noise(source) * len(source_models(source, spec)) for source in spec.data) * grid * per_case
 
 

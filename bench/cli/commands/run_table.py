@@ -67,6 +67,18 @@ def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
                   "case_size": env.get("split", {}).get("case_size")}
         if mine != theirs:
             raise ValueError(f"--baseline {args.baseline} ran other cases ({theirs}) than this run ({mine})")
+        their_data = env.get("data", {})
+        given = Path(args.data) if getattr(args, "scenario", None) is None else None
+        if given is not None and given.is_file():
+            # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+            from bench.data.files import file_sha256
+
+            if file_sha256(given) != their_data.get("sha256"):
+                raise ValueError(f"--baseline {args.baseline} ran on other data ({their_data.get('path')}, sha256 "
+                                 f"{str(their_data.get('sha256'))[:12]}…) than this run's {given}")
+        elif given is not None and their_data.get("name") != str(args.data):
+            raise ValueError(f"--baseline {args.baseline} ran on {their_data.get('name')!r}, this run on "
+                             f"{str(args.data)!r}")
         copies.append((args.baseline / "records.csv", BASELINE_FILE))
     return copies
 

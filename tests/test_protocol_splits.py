@@ -89,3 +89,30 @@ def test_run_and_table_take_the_split_and_the_method_seed(tmp_path):
     records = [pd.read_csv(folder / "records.csv").set_index(["method", "case"]) for folder in (out, plain)]
     assert (records[0].loc["lm", "rmse"] - records[1].loc["lm", "rmse"]).abs().max() < 1e-9  # deterministic
     assert (records[0].loc["pso", "rmse"] != records[1].loc["pso", "rmse"]).any()
+
+
+def test_a_table_on_data_with_sessions_reports_both_protocols(tmp_path):
+    """``calbench table`` on RobotCali-new (51 detected sessions) also runs the methods with whole sessions held out,
+    into ``sessions/`` (a run folder of its own that validates), and report.md puts both side by side, its numbers
+    the means of the two records.csv; ``calbench report`` rebuilds the same; ``--no-sessions`` leaves it out."""
+    from bench.storage.run_folder import validate_run
+
+    out = tmp_path / "both"
+    argv = ["table", "--scenario", "robotcali-new", "--methods", "lm", "--cases", "3", "--rankings", "", "--repeats",
+            "1", "--quiet", "--jobs", "1"]
+    assert main([*argv, "--out", str(out)]) == 0
+    assert validate_run(out) == [] and validate_run(out / "sessions") == []
+    assert not list(out.glob(".*.lock"))
+    companion = json.loads((out / "sessions" / "env.json").read_text())
+    assert companion["split"]["rows"] == "sessions" and "--split sessions" in companion["command"]
+    report = (out / "report.md").read_text()
+    section = report.split("## Held-out sessions")[1].split("\n## ")[0]
+    random_rows = pd.read_csv(out / "records.csv").groupby("method")["rmse"].mean()
+    held_out = pd.read_csv(out / "sessions" / "records.csv").groupby("method")["rmse"].mean()
+    assert f"| M2 lm | {random_rows['lm']:.3f} | {held_out['lm']:.3f} | {held_out['lm'] - random_rows['lm']:+.3f} |" \
+        in section
+    assert main(["report", str(out)]) == 0 and (out / "report.md").read_text() == report
+    alone = tmp_path / "alone"
+    assert main([*argv, "--no-sessions", "--out", str(alone)]) == 0
+    assert not (alone / "sessions").exists()
+    assert "no leave-sessions-out companion" in (alone / "report.md").read_text()

@@ -28,6 +28,7 @@ from bench.reporting import published as paper
 from bench.reporting.against_paper import disagreements, table5_beside_paper, table6_beside_paper, table7_beside_paper
 from bench.reporting.box import bound_counts, boxed_parameters
 from bench.reporting.consistency import consistency
+from bench.reporting.protocols import sessions_section
 from bench.reporting.stop_rule_robustness import rank_agreement, rankings, second_stages, verdicts
 from bench.reporting.tables import (
     BEFORE,
@@ -140,8 +141,7 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
     verdicts_at_margin = verdicts_at_margin or Verdicts.of(run)
     sections = [
         "# Calibration benchmark report",
-        "Built by `bench.reporting.report` from the raw records of this folder (`records.csv`, `params.csv`, "
-        "`traces.csv`, "
+        "Built by `bench.reporting.report` from this folder's raw records (`records.csv`, `params.csv`, `traces.csv`, "
         "`residuals.csv`, `cases.csv`, `env.json`); every measured number below is recomputable from them. "
         "Lengths in mm, angles in degrees, times in seconds of the method's CPU time per case (in its own worker "
         "process, so the worker count does not change them).",
@@ -176,6 +176,8 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         stop_rule_section(run, tables),
         "## Second stages of the two-stage methods",
         second_stage_section(run),
+        "## Held-out sessions",
+        sessions_section(run),
         "## Model adequacy",
         model_adequacy_section(run, tables),
         "## Identifiability",

@@ -48,6 +48,7 @@ def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
     if args.diagnosis is None and args.baseline is None:
         return []  # (and the run starts without importing the report's modules)
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.reporting.protocols import BASELINE_SESSIONS_FILE, SESSIONS_FOLDER
     from bench.reporting.report import BASELINE_FILE, DIAGNOSIS_FILE
     from bench.storage.run_folder import validate_run
 
@@ -80,6 +81,8 @@ def _adequacy_inputs(args: argparse.Namespace) -> list[tuple[Path, str]]:
             raise ValueError(f"--baseline {args.baseline} ran on {their_data.get('name')!r}, this run on "
                              f"{str(args.data)!r}")
         copies.append((args.baseline / "records.csv", BASELINE_FILE))
+        if (args.baseline / SESSIONS_FOLDER / "records.csv").is_file():  # its leave-sessions-out companion's
+            copies.append((args.baseline / SESSIONS_FOLDER / "records.csv", BASELINE_SESSIONS_FILE))
     return copies
 
 
@@ -138,6 +141,34 @@ def _table_suite(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sessions_companion(args: argparse.Namespace, folder: Path) -> None:
+    """The same methods on cases whose validation rows come from sessions without training rows (``--split
+    sessions``), the primary stop rule only and one seed per case, into ``folder/sessions``: the table of a data set
+    with measurement sessions reports both protocols (report.md, "Held-out sessions"), since a random-row case
+    validates inside sessions whose offset and wrist angles its training rows share. Resumable as the table is; a
+    data set whose sessions cannot make such cases gets a warning, and the table goes on without it."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.reporting.protocols import SESSIONS_FOLDER
+    from bench.reporting.summary import write_table6
+
+    env = json.loads((folder / "env.json").read_text())
+    sessions = int(((env.get("data") or {}).get("sessions") or {}).get("count") or 0)
+    if getattr(args, "split", "random") != "random" or sessions < 2 or not args.sessions:
+        return
+    out = folder / SESSIONS_FOLDER
+    flags = ["--split", "sessions", "--rankings", "", "--repeats", "1", "--out", str(out), "--resume"]
+    companion = argparse.Namespace(**{**vars(args), "split": "sessions", "rankings": "", "repeats": 1, "out": out,
+                                      "force": False, "resume": True, "quiet": True,
+                                      "argv": [*(a for a in args.argv if a != "--force"), *flags]})
+    print(f"the same methods with whole sessions held out ({sessions} sessions) into {out}", file=sys.stderr)
+    try:
+        run_methods(companion, method_list(args.methods), derive=write_table6)
+    except ValueError as err:  # DataError and the protocol's checks: these sessions cannot make such cases
+        print(f"warning: no leave-sessions-out companion: {err}", file=sys.stderr)
+    finally:  # its writer lock, in the table's own staging folder, which no other process writes
+        (folder / f".{SESSIONS_FOLDER}.lock").unlink(missing_ok=True)
+
+
 def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
 
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
@@ -151,6 +182,7 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
     def on_raw(folder: Path) -> None:  # the raw files are written: the workers start on the report and figures
         for source, name in copies:
             shutil.copyfile(source, folder / name)
+        _sessions_companion(args, folder)  # before the report, which puts it beside the random-row cases
         workers.submit(folder, log_y, report=(args.reference, args.table5_method))
 
     def derive(folder: Path) -> None:
@@ -203,6 +235,10 @@ def add_parsers(sub) -> None:
                        help="further stop rules every method also runs under, for the rankings beside the "
                             "main table (default: relative,budget,budget-evals; '' for none)")
     add_report_options(table)
+    table.add_argument("--no-sessions", dest="sessions", action="store_false",
+                       help="on data with measurement sessions, do not also run the methods with whole sessions held "
+                            "out (by default a random-row table does, into <out>/sessions, and report.md puts both "
+                            "protocols side by side)")
     table.add_argument("--diagnosis", type=Path, default=None,
                        help="the diagnose.json of 'calbench diagnose' on these data, for report.md's Model adequacy "
                             "section (copied into the run folder)")

@@ -15,7 +15,7 @@ RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", 
        "env.json", "run.json")
 
 
-ADEQUACY = ("diagnose.json", "baseline-records.csv")  # what `table --diagnosis/--baseline` copied in
+ADEQUACY = ("diagnose.json", "baseline-records.csv", "baseline-sessions-records.csv")  # `table --diagnosis/--baseline`
 
 
 @pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base",
@@ -24,6 +24,9 @@ def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
     committed = REFERENCE / name
     for raw in RAW + tuple(a for a in ADEQUACY if (committed / a).is_file()):
         shutil.copy(committed / raw, tmp_path / raw)
+    if (committed / "sessions").is_dir():  # the leave-sessions-out companion, a run folder of its own
+        shutil.copytree(committed / "sessions", tmp_path / "sessions")
+        assert validate_run(tmp_path / "sessions") == []
     assert validate_run(tmp_path) == []
     build_report(tmp_path)
     for derived in ("report.md", "table5.md", "table6.md", "table7.md", "friedman.md", "table6.csv", "table7.csv"):
@@ -205,3 +208,22 @@ def test_the_parameters_on_the_box_are_counted_from_the_raw_files():
     assert 13 <= counted.min() and counted.max() <= 17
     report = (REFERENCE / "robotcali-new" / "report.md").read_text()
     assert f"At the reference optimum {counted.mean():.1f} of the 27 boxed parameters lie on a bound" in report
+
+
+def test_the_group_models_advantage_does_not_survive_held_out_sessions():
+    """The issue's bar: per-session offsets (`cable+group`) beat the plain model on random rows (they validate
+    inside known sessions), and lose to it with whole sessions held out; report.md says so in words. Recomputed from
+    the four records.csv (paper rule, repeat 0): best method's mean validation RMSE."""
+    def best(path):
+        records = pd.read_csv(path)
+        records = records[(records["stop_rule"] == "paper") & (records["repeat"] == 0)]
+        records = records[records["method"] != "before"]
+        return records.groupby("method")["rmse"].mean().min()
+
+    group, plain = REFERENCE / "robotcali-new-group", REFERENCE / "robotcali-new"
+    assert best(group / "records.csv") < best(plain / "records.csv")
+    assert best(group / "sessions" / "records.csv") > best(plain / "sessions" / "records.csv")
+    report = (group / "report.md").read_text()
+    assert "The advantage of the per-session offsets is reversed" in report
+    assert f"with sessions held out {best(group / 'sessions' / 'records.csv'):.3f} mm against " \
+           f"{best(plain / 'sessions' / 'records.csv'):.3f} mm" in report

@@ -94,9 +94,9 @@ def _group_words(run, held_out: pd.DataFrame, calibrated: list[str]) -> list[str
     mine_random, mine_held = best(successful(run.records)), best(held_out)
     theirs_random, theirs_held = best(plain), best(plain_held)
     if mine_held > theirs_held:
-        verdict = "is reversed: with sessions held out the plain model is the more accurate"
+        verdict = "is reversed (with sessions held out the plain model is the more accurate)"
     elif theirs_held - mine_held < 0.1 * max(theirs_random - mine_random, 1e-12):
-        verdict = "is gone: with sessions held out the two models are within a tenth of it"
+        verdict = "is gone (with sessions held out the two models are within a tenth of it)"
     else:
         verdict = "survives the sessions held out"
     return [f"**Per-session parameters (`{model}`) against the plain model.** Best method's mean validation RMSE on "

@@ -547,6 +547,7 @@ def test_filters_update_one_coordinate_of_a_position_model_at_a_time():
     assert torch.equal(problem.restricted(rows).residuals(point)[0], problem.residuals(point)[0, rows])
     assert torch.equal(problem.restricted(rows).jacobian(point)[0], problem.jacobian(point)[0, rows])
     for spec in ("ekf", "ukf"):
-        outcome = run_one(make(spec), problem.fresh(), StopRule.relative(rtol=1e-6, window=5, max_iter=200), 0)
+        # 40 passes: the EKF is at 1e-4 mm by then (200 passes, 2e-5 mm, took 21 s), the UKF stops at 18
+        outcome = run_one(make(spec), problem.fresh(), StopRule.relative(rtol=1e-6, window=5, max_iter=40), 0)
         assert outcome.status != "failed", outcome.message
         assert float(model.residuals(outcome.result.x[None]).square().mean().sqrt()) < 1e-3, spec

@@ -130,15 +130,17 @@ def signed_rank_p_from_sums(r_plus: int, r_minus: int) -> float:
 def holm(p_values) -> np.ndarray:
     """Holm's step-down adjusted p-values, in the input order; NaN entries are left out of the family.
 
-    Sorted ascending, ``p̃_(i) = max_{j ≤ i} min(1, (m − j + 1) · p_(j))`` with ``m`` the
-    number of non-NaN p-values.
+    Sorted ascending, ``p̃_(i) = max_{j ≤ i} min(1, (m − j + 1) · p_(j))`` with ``m`` the number of non-NaN
+    p-values: ``statsmodels.stats.multitest.multipletests(method="holm")`` on the non-NaN ones.
     """
+    # deferred: statsmodels (0.4 s) only when a test is computed; the tables load without it (test_report)
+    from statsmodels.stats.multitest import multipletests
+
     p = np.asarray(p_values, dtype=float)
     adjusted = np.full(p.shape, math.nan)
-    valid = np.flatnonzero(~np.isnan(p))
-    m = valid.size
-    order = valid[np.argsort(p[valid], kind="stable")]
-    adjusted[order] = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    valid = ~np.isnan(p)
+    if valid.any():
+        adjusted[valid] = multipletests(p[valid], method="holm")[1]
     return adjusted
 
 

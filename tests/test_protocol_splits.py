@@ -116,3 +116,17 @@ def test_a_table_on_data_with_sessions_reports_both_protocols(tmp_path):
     assert main([*argv, "--no-sessions", "--out", str(alone)]) == 0
     assert not (alone / "sessions").exists()
     assert "no leave-sessions-out companion" in (alone / "report.md").read_text()
+
+
+def test_the_row_check_counts_residuals_and_leaves_the_base_set_to_the_data(tmp_path, capsys):
+    """A tracker row gives three residuals: 24 training rows (72 residuals) identify the tracker scenario's 33
+    parameters, which the former count of rows refused; a cable row gives one, and 24 rows stay too few for 27
+    unless --params base lets the data say how many they determine; --fix counts the parameters left free."""
+    quick = ["--methods", "lm", "--cases", "1", "--case-size", "30", "--quiet"]
+    assert main(["run", "--scenario", "irb120-tracker", *quick, "--out", str(tmp_path / "tracker")]) == 0
+    assert main(["run", *quick, "--out", str(tmp_path / "cable")]) == 2
+    err = capsys.readouterr().err
+    assert "trains on 24 rows, too few for 27 free parameters" in err and "--case-size at least 35" in err
+    assert main(["run", *quick, "--params", "base", "--out", str(tmp_path / "base")]) == 0
+    fixed = ["--fix", "dalpha6,dtheta6,da6,dd6"]  # 23 left free: 24 rows suffice
+    assert main(["run", *quick, *fixed, "--out", str(tmp_path / "fixed")]) == 0

@@ -347,6 +347,7 @@ def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
 
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.experiment.case_models import case_models
+    from bench.experiment.parameters import BASE
     from bench.experiment.protocol import Protocol
 
     check_threads(args)
@@ -366,9 +367,13 @@ def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
                         method_seed=getattr(args, "method_seed", None))
     dataset = load_data(args)
     everything = torch.arange(len(dataset))
-    layout = case_models(dataset, everything, everything[:1], protocol.model)[0].layout  # the model on every row
+    model = case_models(dataset, everything, everything[:1], protocol.model)[0]  # the model on every row
+    layout = model.layout
     protocol.params.check(layout.names)
-    protocol.check(len(dataset), parameters=layout.size)
+    per_row = max(1, model.residuals(torch.zeros(1, layout.size, dtype=torch.float64)).shape[-1] // len(dataset))
+    free = sum(protocol.params.user_free(layout.names))  # --params base: the data decide how many, at most their rank
+    protocol.check(len(dataset), parameters=None if protocol.params.params == BASE else free,
+                   residuals_per_row=per_row)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = args.out or DEFAULT_RESULTS / f"{folder_prefix}{dataset.name}-{stamp}"
     return Session(dataset, protocol, Path(out), started, scenario.sheet if scenario is not None else args.sheet)

@@ -59,9 +59,10 @@ class Protocol:
     def n_train(self) -> int:
         return round(self.train_fraction * self.case_size)
 
-    def check(self, rows: int, parameters: int | None = None) -> None:
-        """Refuses a protocol that ``rows`` data rows cannot serve, or whose training share is
-        too small to identify ``parameters`` free parameters (a case needs more training rows)."""
+    def check(self, rows: int, parameters: int | None = None, residuals_per_row: int = 1) -> None:
+        """Refuses a protocol that ``rows`` data rows cannot serve, or whose training share is too small to identify
+        ``parameters`` free parameters: a case needs more training residuals than parameters, and each data row gives
+        ``residuals_per_row`` (1 for a cable length, 3 for a tracker's x, y, z, 6 with an orientation)."""
         if self.cases < 1:
             raise ValueError(f"--cases must be at least 1, got {self.cases}")
         if not math.isfinite(self.train_fraction) or not 0 < self.n_train < self.case_size:
@@ -70,10 +71,13 @@ class Protocol:
         if rows < self.case_size:
             raise ValueError(f"the data set has {rows} samples; a case needs {self.case_size} "
                              f"(set --case-size to at most {rows})")
-        if parameters is not None and self.n_train <= parameters:
-            raise ValueError(f"a case of {self.case_size} samples trains on {self.n_train} rows, too few for "
-                             f"{parameters} free parameters (a case needs more training rows than parameters: "
-                             f"--case-size at least {math.ceil((parameters + 1) / self.train_fraction)})")
+        if parameters is not None and self.n_train * residuals_per_row <= parameters:
+            per_row = residuals_per_row
+            given = f"{self.n_train} rows" + (f" ({self.n_train * per_row} residuals)" if per_row > 1 else "")
+            least = math.ceil((math.floor(parameters / per_row) + 1) / self.train_fraction)
+            raise ValueError(f"a case of {self.case_size} samples trains on {given}, too few for {parameters} free "
+                             f"parameters (a case needs more training residuals than parameters: --case-size at "
+                             f"least {least})")
 
     def describe(self) -> dict:
         """The protocol as plain data (the run manifest; a resumed run must match it)."""

@@ -117,6 +117,27 @@ def test_a_data_file_with_a_truth_file_is_scored(tmp_path):
         assert ours[column].to_numpy() == pytest.approx(embedded[column].to_numpy(), rel=1e-6)
 
 
+def test_a_truth_of_other_data_is_refused_by_its_port(tmp_path):
+    """A truth whose port is 9 m off (8995 mm from the port the data imply, the nominal sphere fit) is not these
+    data's truth: refused, naming both ports; the right truth, the same file with its own port, loads."""
+    from bench.data.files import DataError
+
+    data = synthetic_dataset()
+    q = np.degrees(data.q.numpy())
+    csv = tmp_path / "sim.csv"
+    header = ",".join([f"q{i + 1}" for i in range(6)] + ["L"])
+    csv.write_text(header + "\n" + "\n".join(",".join(f"{v:.17g}" for v in (*qi, li))
+                                             for qi, li in zip(q, data.lengths.tolist())) + "\n")
+    port = data.truth.x[-3:].tolist()
+    far = tmp_path / "far.toml"
+    write_truth(far, IRB120.calibrated(data.truth.x), [port[0] + 9000.0, port[1], port[2]])
+    with pytest.raises(DataError, match=r"far.toml: the truth's port \[.*\] mm is 899[0-9] mm from the port the data"):
+        load_dataset(str(csv), truth=far)
+    right = tmp_path / "right.toml"
+    write_truth(right, IRB120.calibrated(data.truth.x), port)
+    assert load_dataset(str(csv), truth=right).truth is not None
+
+
 def test_bad_truth_files_say_what_is_wrong(tmp_path):
     path = tmp_path / "t.toml"
     path.write_text('a = [0, 270, 70, 0, 0, 0]\nd = [290, 0, 0, 302, 0, 72]\n'

@@ -44,6 +44,7 @@ from bench.data.files import (
     read_rows,
 )
 from kinematics import IRB120, DHTable, PoseSet, nominal_positions
+from kinematics.measurement import CableModel
 from kinematics.simulate import (
     ROBOTCALI_ANCHOR_MM,
     ROBOTCALI_JOINT_RANGES_DEG,
@@ -59,6 +60,10 @@ from kinematics.truth import load_truth
 # A row whose controller position disagrees with nominal FK(q) by more than this is
 # reported (RobotCali: 0.4 mm RMS from 0.1° rounding, max 1.2 mm, one corrupt row at 99 mm).
 SUSPICIOUS_POSITION_MM = 5.0
+TRUTH_PORT_LIMIT_MM = 100.0
+"""How far a truth file's port may be from the port its data imply: DH deviations of a few millimetres move the
+nominal sphere fit by millimetres (RobotCali-new: the ports fitted on its ten cases span 6, 13 and 2.5 mm in x, y,
+z), so a port decimetres off is not this data set's."""
 MISFIT_SHARE_LIMIT = 0.5
 """A file in which more than this share of the rows have x, y, z beyond ``SUSPICIOUS_POSITION_MM`` of the nominal FK
 is refused: the joint angles do not belong to the robot (RobotCali-new: 1 of 1042 rows; with q2 and q3 swapped,
@@ -403,5 +408,21 @@ def load_dataset(spec: str, robot: DHTable = IRB120, sheet: str | None = None, s
     dataset = load_table(spec, robot=robot, sheet=sheet, min_rows=min_rows, options=options)
     if truth is None:
         return dataset
+    known = load_truth(truth, robot)
+    _check_truth_port(dataset, known.x[-3:], truth)
+    return replace(dataset, truth=known)
 
-    return replace(dataset, truth=load_truth(truth, robot))
+
+def _check_truth_port(dataset: Dataset, port: torch.Tensor, path: str | Path) -> None:
+    """Refuses a truth whose port ``(3,)`` is more than :data:`TRUTH_PORT_LIMIT_MM` from the port the cable data
+    imply (the sphere fit of the nominal flange positions to the lengths, :meth:`CableModel.fit_anchor`): the truth
+    of another data set or another unit, which would make every truth metric meaningless."""
+    if dataset.lengths is None:
+        return
+    fitted = CableModel(PoseSet.from_angles(dataset.robot, dataset.q), dataset.lengths).fit_anchor()
+    distance = float((port - fitted).norm())
+    if distance > TRUTH_PORT_LIMIT_MM:
+        shown = lambda v: "[" + ", ".join(f"{float(c):.1f}" for c in v) + "]"  # noqa: E731
+        raise DataError(f"{path}: the truth's port {shown(port)} mm is {distance:.0f} mm from the port the data "
+                        f"{dataset.path} imply, {shown(fitted)} mm (the sphere fit of the nominal flange positions "
+                        f"to the lengths); is it the truth of another data set, or in another unit?")

@@ -202,3 +202,9 @@ class StopRule:
                     f"case, a Jacobian row counting one (cap {self.max_iter} iterations)")
         return (f"budget rule in seconds: {self.budget:g} s of the method's CPU time per method and case (a "
                 f"measurement: not reproducible bit for bit; cap {self.max_iter} iterations)")
+
+
+def default_rules() -> tuple[StopRule, ...]:
+    """Every rule of :data:`STOP_RULES` with its defaults, in that order: the CLI's (``--stop``, ``--rankings``) and a
+    sweep file's defaults."""
+    return (StopRule(), StopRule.relative(), *(StopRule.fixed_budget(rule=rule) for rule in BUDGET_RULES))

@@ -20,18 +20,17 @@ from typing import TYPE_CHECKING
 from optimizers.stop import (
     BUDGET,
     BUDGET_EVALS,
-    BUDGET_RULES,
     BUDGET_SECONDS,
     EVALS_BUDGET,
     SECONDS_BUDGET,
     WEIGHTED_BUDGET,
     StopRule,
+    default_rules,
 )
 
 DEFAULT_RESULTS = Path("results") / "runs"
 INTERRUPTED = 130  # the exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT)
-STOP_CAPS = {rule.rule: rule.max_iter for rule in (StopRule(), StopRule.relative(),
-                                                    *(StopRule.fixed_budget(rule=r) for r in BUDGET_RULES))}
+STOP_CAPS = {rule.rule: rule.max_iter for rule in default_rules()}
 """The stop rules and their default iteration caps (:mod:`optimizers.stop` imports no torch, so ``--help`` does not
 either)."""
 

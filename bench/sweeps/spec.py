@@ -64,6 +64,7 @@ from typing import Any, cast
 from kinematics.extensions import parse_model
 from kinematics.loaders import URDF_PRESETS, is_preset, robot_from_spec
 from kinematics.robot import PRESETS
+from optimizers.stop import default_rules
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -75,12 +76,9 @@ CELL_FORMAT = 1
 BEFORE = "before"
 DEFAULT_NOISE_MM = 0.05  # bench.data.datasets.SYNTHETIC_NOISE_MM (named here so that --help imports no torch)
 SYNTHETIC = "synthetic"
-STOP_DEFAULTS: dict[str, dict[str, Any]] = {"paper": {"tol": 1e-3, "max_iter": 60, "patience": 1},
-                 "relative": {"rtol": 1e-4, "window": 5, "max_iter": 400},
-                 "budget": {"budget": 300_000, "max_iter": 100_000},
-                 "budget-evals": {"budget": 50_000, "max_iter": 100_000},
-                 "budget-seconds": {"budget": 1.0, "max_iter": 100_000}}
-"""The stop rules a sweep file names, with the CLI's defaults (``calbench table --help``)."""
+STOP_DEFAULTS: dict[str, dict[str, Any]] = {
+    rule.rule: {k: v for k, v in rule.describe().items() if k not in ("rule", "unit")} for rule in default_rules()}
+"""The stop rules a sweep file names, with the CLI's defaults (:func:`optimizers.stop.default_rules`)."""
 KEYS = {"name", "robot", "data", "methods", "seeds", "cases", "case_size", "train_fraction", "noise_mm", "stop",
         "model", "repeats"}
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.records import first_repeat, read_raw
+from bench.reporting.stop_rule_robustness import average_ranks
 from bench.reporting.tables import BEFORE, labels, markdown_table, method_order, number, successful
 
 SESSIONS_FOLDER = "sessions"
@@ -24,8 +25,14 @@ BASELINE_SESSIONS_FILE = "baseline-sessions-records.csv"
 """The plain model's companion records, copied in by ``calbench table --baseline`` when the baseline has them."""
 
 
-def primary_records(path: Path) -> pd.DataFrame:
-    """The records of repeat 0 under the first stop rule of ``path`` (a records.csv), failed ones dropped."""
+def session_count(env: dict) -> int:
+    """The measurement sessions the data of a run's ``env.json`` have (0 when none were found)."""
+    return int(((env.get("data") or {}).get("sessions") or {}).get("count") or 0)
+
+
+def successful_records(path: Path) -> pd.DataFrame:
+    """The successful records of repeat 0 under the first stop rule of ``path`` (a records.csv): what the paper's
+    tables of that run read."""
     records = first_repeat(read_raw(path, ("method", "case", "status"), {"method": str, "paper_id": str,
                                                                           "status": str, "stop_rule": str}))
     records = records[records["stop_rule"] == records["stop_rule"].iloc[0]] if len(records) else records
@@ -35,7 +42,7 @@ def primary_records(path: Path) -> pd.DataFrame:
 def sessions_section(run) -> str:
     """The report's "Held-out sessions" section of ``run`` (a :class:`bench.reporting.tables.Run`)."""
     companion = run.path / SESSIONS_FOLDER / "records.csv"
-    count = int(((run.env.get("data") or {}).get("sessions") or {}).get("count") or 0)
+    count = session_count(run.env)
     if run.env.get("split", {}).get("rows") == "sessions":
         return "This run holds whole sessions out itself (`--split sessions`)."
     if not companion.is_file():
@@ -43,12 +50,11 @@ def sessions_section(run) -> str:
                 else f"The data have {count} measurement sessions, but this folder has no leave-sessions-out "
                      f"companion (`calbench table` writes one into `{SESSIONS_FOLDER}/` unless `--no-sessions`).")
     random_rows = successful(run.records)
-    held_out = primary_records(companion)
+    held_out = successful_records(companion)
     methods = [m for m in method_order(random_rows) if m in set(held_out["method"])]
-    mean = lambda frame: frame.groupby("method")["rmse"].mean()  # noqa: E731
-    ranks = lambda frame: (frame[frame["method"] != BEFORE].pivot(index="case", columns="method", values="rmse")  # noqa: E731
-                           .dropna().rank(axis=1).mean())
-    a, b, rank_a, rank_b = mean(random_rows), mean(held_out), ranks(random_rows), ranks(held_out)
+    calibrated = [m for m in methods if m != BEFORE]
+    a, b = random_rows.groupby("method")["rmse"].mean(), held_out.groupby("method")["rmse"].mean()
+    rank_a, rank_b = average_ranks(random_rows, calibrated), average_ranks(held_out, calibrated)
     names = labels(random_rows)
     frame = pd.DataFrame({
         "Method": [names[m] for m in methods],
@@ -58,7 +64,6 @@ def sessions_section(run) -> str:
         "random rows: rank": [number(rank_a.get(m, float("nan")), 2) for m in methods],
         "held-out sessions: rank": [number(rank_b.get(m, float("nan")), 2) for m in methods],
     })
-    calibrated = [m for m in methods if m != BEFORE]
     change = pd.Series({m: b[m] - a[m] for m in calibrated})
     before = b.get(BEFORE, float("nan")) - a.get(BEFORE, float("nan"))
     lines = [f"The same methods on {held_out['case'].nunique()} cases whose validation rows come from sessions without "
@@ -89,7 +94,7 @@ def _group_words(run, held_out: pd.DataFrame, calibrated: list[str]) -> list[str
     baseline, baseline_sessions = run.path / "baseline-records.csv", run.path / BASELINE_SESSIONS_FILE
     if "group" not in model.split("+") or not baseline.is_file() or not baseline_sessions.is_file():
         return []
-    plain, plain_held = primary_records(baseline), primary_records(baseline_sessions)
+    plain, plain_held = successful_records(baseline), successful_records(baseline_sessions)
     best = lambda frame: float(frame[frame["method"].isin(calibrated)].groupby("method")["rmse"].mean().min())  # noqa: E731
     mine_random, mine_held = best(successful(run.records)), best(held_out)
     theirs_random, theirs_held = best(plain), best(plain_held)

@@ -148,11 +148,10 @@ def _sessions_companion(args: argparse.Namespace, folder: Path) -> None:
     validates inside sessions whose offset and wrist angles its training rows share. Resumable as the table is; a
     data set whose sessions cannot make such cases gets a warning, and the table goes on without it."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from bench.reporting.protocols import SESSIONS_FOLDER
+    from bench.reporting.protocols import SESSIONS_FOLDER, session_count
     from bench.reporting.summary import write_table6
 
-    env = json.loads((folder / "env.json").read_text())
-    sessions = int(((env.get("data") or {}).get("sessions") or {}).get("count") or 0)
+    sessions = session_count(json.loads((folder / "env.json").read_text()))
     if getattr(args, "split", "random") != "random" or sessions < 2 or not args.sessions:
         return
     out = folder / SESSIONS_FOLDER

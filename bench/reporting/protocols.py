@@ -30,13 +30,19 @@ def session_count(env: dict) -> int:
     return int(((env.get("data") or {}).get("sessions") or {}).get("count") or 0)
 
 
-def successful_records(path: Path) -> pd.DataFrame:
-    """The successful records of repeat 0 under the first stop rule of ``path`` (a records.csv): what the paper's
-    tables of that run read."""
+def primary_records(path: Path, rule: str | None = None) -> pd.DataFrame:
+    """The records of repeat 0 under ``rule`` (default: the first stop rule) of ``path``, a records.csv beside or
+    inside a run folder: what the paper's tables of that run read."""
     records = first_repeat(read_raw(path, ("method", "case", "status"), {"method": str, "paper_id": str,
                                                                           "status": str, "stop_rule": str}))
-    records = records[records["stop_rule"] == records["stop_rule"].iloc[0]] if len(records) else records
-    return successful(records.fillna({"paper_id": ""}))
+    if len(records):
+        records = records[records["stop_rule"] == (rule or records["stop_rule"].iloc[0])]
+    return records.fillna({"paper_id": ""})
+
+
+def successful_records(path: Path) -> pd.DataFrame:
+    """The successful records of :func:`primary_records`."""
+    return successful(primary_records(path))
 
 
 def sessions_section(run) -> str:

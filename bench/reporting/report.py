@@ -28,7 +28,7 @@ from bench.reporting import published as paper
 from bench.reporting.against_paper import disagreements, table5_beside_paper, table6_beside_paper, table7_beside_paper
 from bench.reporting.box import bound_counts, boxed_parameters
 from bench.reporting.consistency import consistency
-from bench.reporting.protocols import sessions_section
+from bench.reporting.protocols import primary_records, sessions_section
 from bench.reporting.stop_rule_robustness import rank_agreement, rankings, second_stages, verdicts
 from bench.reporting.tables import (
     BEFORE,
@@ -340,9 +340,7 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
             f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked]))]
     baseline_path = run.path / BASELINE_FILE
     if baseline_path.is_file():
-        baseline = pd.read_csv(baseline_path, dtype={"method": str, "paper_id": str, "status": str,
-                                                     "stop_rule": str})
-        baseline = baseline[baseline["stop_rule"] == run.records["stop_rule"].iloc[0]]
+        baseline = primary_records(baseline_path, run.records["stop_rule"].iloc[0])  # repeat 0, as this Table 6
         plain = table6(baseline).set_index("method")["rmse_mean"]
         published = paper.table6()["rmse"]
         rows = []

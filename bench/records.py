@@ -111,12 +111,20 @@ class ResidualRecord:
     repeat: int = 0
 
 
+OWN_BOX = "box"
+"""The :attr:`OptimumRecord.variant` of a case's reference optimum in its own box (the one the gaps divide by)."""
+
+
 @dataclass(frozen=True)
 class OptimumRecord:
     """The reference optimum of a case (:mod:`bench.experiment.reference_optimum`): training objective ``loss`` (mm²)
     and RMSE, the validation RMSE of that solution, how many starts, which won, the seconds, and
     the point (one column per parameter, display units; the ``optimum`` rows of identify.csv are
-    computed there)."""
+    computed there).
+
+    ``variant`` says which problem it solves: ``"box"``, the case's own (the optimum of the gaps), or one of the box
+    study's (:data:`bench.experiment.reference_optimum.BOX_VARIANTS`: the box widened, no box, the identifiable
+    subset alone); ``free`` how many parameters it estimates (0 in a file written before the box study)."""
 
     case: int
     loss: float
@@ -127,6 +135,8 @@ class OptimumRecord:
     seconds: float
     cached: bool
     values: dict[str, float] = field(default_factory=dict)  # the optimum itself, as in params.csv (identify.csv)
+    variant: str = OWN_BOX
+    free: int = 0
 
     def row(self) -> dict[str, Any]:
         return {**{f.name: getattr(self, f.name) for f in fields(self) if f.name != "values"}, **self.values}
@@ -192,7 +202,8 @@ def as_row(record) -> dict[str, Any]:
 @dataclass(frozen=True)
 class Cell:
     """What one method (or ``before``) produced on one case: its record and the rows that go
-    with it. ``cases``, ``optimum`` and ``identify`` are filled only in the ``before`` cell (one per case)."""
+    with it. ``cases``, ``optimum``, ``identify`` and ``box_optima`` are filled only in the ``before`` cell (one per
+    case)."""
 
     record: MethodRecord
     params: ParamsRecord | None = None
@@ -201,13 +212,15 @@ class Cell:
     cases: tuple[CaseRecord, ...] = field(default=())
     optimum: OptimumRecord | None = None
     identify: tuple[IdentifyRecord, ...] = ()
+    box_optima: tuple[OptimumRecord, ...] = ()  # the box study's optima of the case (OptimumRecord.variant)
 
     def to_json(self) -> dict:
         return {"record": as_row(self.record), "params": None if self.params is None else as_row(self.params),
                 "traces": [as_row(t) for t in self.traces], "residuals": [as_row(r) for r in self.residuals],
                 "cases": [as_row(c) for c in self.cases],
                 "optimum": None if self.optimum is None else as_row(self.optimum),
-                "identify": [as_row(i) for i in self.identify]}
+                "identify": [as_row(i) for i in self.identify],
+                "box_optima": [as_row(o) for o in self.box_optima]}
 
     @classmethod
     def from_json(cls, doc: dict) -> Cell:
@@ -219,6 +232,7 @@ class Cell:
             cases=tuple(CaseRecord(**c) for c in doc["cases"]),
             optimum=None if doc.get("optimum") is None else OptimumRecord(**doc["optimum"]),
             identify=tuple(IdentifyRecord(**i) for i in doc.get("identify", ())),
+            box_optima=tuple(OptimumRecord(**o) for o in doc.get("box_optima", ())),
         )
 
 
@@ -229,7 +243,7 @@ def cell_rows(cell: Cell) -> dict[str, list[dict[str, Any]]]:
             "traces": [as_row(t) for t in cell.traces],
             "residuals": [as_row(r) for r in cell.residuals],
             "cases": [as_row(c) for c in cell.cases],
-            "optimum": [] if cell.optimum is None else [cell.optimum.row()],
+            "optimum": ([] if cell.optimum is None else [cell.optimum.row()]) + [o.row() for o in cell.box_optima],
             "identify": [as_row(i) for i in cell.identify]}
 
 

@@ -216,6 +216,17 @@ class Problem:
         return Problem(tuple(self.names[i] for i in free), tuple(self.kinds[i] for i in free), self.lower[free],
                        self.upper[free], self.x0[free], residual_fn, jacobian_fn, restrict, linearize_fn, self.counts)
 
+    def widened(self, scale: float) -> Problem:
+        """The same problem with the box scaled by ``scale`` around ``x0`` (each side's distance from the start
+        times ``scale``; ``math.inf``: no bounds at all). Shares the counters."""
+        if not scale > 0:
+            raise ValueError(f"a box scale must be positive, got {scale}")
+        if math.isinf(scale):
+            infinite = torch.full_like(self.x0, math.inf)
+            return replace(self, lower=-infinite, upper=infinite)
+        return replace(self, lower=self.x0 - scale * (self.x0 - self.lower),
+                       upper=self.x0 + scale * (self.upper - self.x0))
+
     def fresh(self) -> Problem:
         """The same problem with zeroed counters and its own copies of ``x0`` and the bounds, so
         a method that edits them in place cannot reach the next one (:func:`optimizers.run.run_one`)."""

@@ -91,6 +91,10 @@ def add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: 
                         help="how a case's rows are drawn: 'random' (the paper's) or 'sessions' (whole measurement "
                              "sessions held out for validation: accuracy in a session the fit has not seen; the "
                              "sessions from a session/group column or detected) (default: random)")
+    parser.add_argument("--box-scale", type=float, default=1.0,
+                        help="scale the default box (±5 mm, ±8°, the port ±5 mm around the start) by this factor: "
+                             "where the fit ends on the box, 10 shows what the arm's optimum is (default: 1, the "
+                             "paper's box)")
     add_stop_arguments(parser)
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default: 1; the tensors of one case are small, so more "
@@ -335,6 +339,7 @@ class Session:
             "split": {"case_size": protocol.case_size, "train": protocol.n_train,
                       "validation": protocol.case_size - protocol.n_train, "rows": protocol.split},
             **({"method_seed": protocol.method_seed} if protocol.method_seed is not None else {}),
+            **({"box_scale": protocol.box_scale} if protocol.box_scale != 1.0 else {}),
             **extra,
         }
 
@@ -363,7 +368,8 @@ def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
                         params=parameter_selection(args),
                         model=getattr(args, "model", None) or (scenario.model if scenario is not None else "cable"),
                         repeats=getattr(args, "repeats", 1), split=getattr(args, "split", "random"),
-                        method_seed=getattr(args, "method_seed", None))
+                        method_seed=getattr(args, "method_seed", None), box_scale=getattr(args, "box_scale", 1.0),
+                        box_study=getattr(args, "box_study", False))
     dataset = load_data(args)
     everything = torch.arange(len(dataset))
     model = case_models(dataset, everything, everything[:1], protocol.model)[0]  # the model on every row

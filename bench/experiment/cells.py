@@ -14,15 +14,16 @@ import torch
 from bench.data.datasets import Dataset
 from bench.experiment.case_models import Model, case_models
 from bench.experiment.identify import identify_records
-from bench.experiment.parameters import ParameterSelection, fixed_names
+from bench.experiment.parameters import BASE, ParameterSelection, fixed_names
 from bench.experiment.protocol import Case, Protocol, case_seed
-from bench.experiment.reference_optimum import reference_optimum
+from bench.experiment.reference_optimum import box_study, reference_optimum
 from bench.records import (
     BEFORE,
     REFERENCE,
     CaseRecord,
     Cell,
     MethodRecord,
+    OptimumRecord,
     ParamsRecord,
     ResidualRecord,
     TraceRecord,
@@ -59,12 +60,14 @@ class CaseSetup:
 
 
 def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = ParameterSelection(),
-               model: str = BASE_MODEL) -> CaseSetup:
+               model: str = BASE_MODEL, box_scale: float = 1.0) -> CaseSetup:
     """The case's training and validation models (``model``, :mod:`bench.experiment.case_models`) and its problem,
-    built from the data afresh."""
+    built from the data afresh, in the default box scaled by ``box_scale`` around the start (``--box-scale``,
+    :meth:`optimizers.Problem.widened`)."""
     train, validation = case_models(dataset, case.train, case.validation, model)
     x0 = train.start()
     problem = Problem.from_model(train, x0)
+    problem = problem if box_scale == 1.0 else problem.widened(box_scale)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
     return CaseSetup(case, problem if mask.is_full else problem.masked(mask), train, validation, mask)
 
@@ -139,8 +142,10 @@ def start_message(dataset: Dataset, setup: CaseSetup) -> str:
 
 def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     """The baseline of a case (nominal DH, anchor fitted on the training set) and its split,
-    labelled with the primary stop rule."""
-    setup = setup_case(dataset, case, protocol.params, protocol.model)
+    labelled with the primary stop rule; with the protocol's ``box_study`` (``calbench table``) the box study's optima
+    too (:func:`bench.experiment.reference_optimum.box_study`), where the run's box is the default one and it
+    estimates every parameter."""
+    setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale)
     split = tuple(CaseRecord(case.index, int(s), role, dataset.groups[int(s)] if dataset.groups else "")
                   for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
     base = {"status": REFERENCE, "message": start_message(dataset, setup), "seconds": 0.0,
@@ -149,11 +154,36 @@ def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, start, base, cases=split)
     identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
     identity["content"] = dataset.content_sha256  # synthetic sets differ in more than describe() says (outliers)
-    optimum, x_optimum = reference_optimum(setup, {**identity, "robot": dataset.robot}, case_seed(protocol, case))
+    optimum, x_optimum = case_optimum(dataset, setup, protocol, {**identity, "robot": dataset.robot})
     identify = (identify_records(case.index, "start", model_identifiability(setup.train, start))
                 + identify_records(case.index, "optimum", model_identifiability(setup.train, setup.full(x_optimum),
                                                                                  with_residuals=True)))
-    return dataclasses.replace(cell, optimum=optimum, identify=identify)
+    box_optima = _box_optima(dataset, setup, protocol, x_optimum, identity) if protocol.box_study else ()
+    return dataclasses.replace(cell, optimum=optimum, identify=identify, box_optima=box_optima)
+
+
+def case_optimum(dataset: Dataset, setup: CaseSetup, protocol: Protocol,
+                 data_identity: dict) -> tuple[OptimumRecord, torch.Tensor]:
+    """The reference optimum of the case of ``setup`` and its point ``(p,)``: in the default box the multi-start
+    bounded LM's (:func:`reference_optimum`); in a box scaled by ``--box-scale``, trf's from the default box's
+    optimum (the box study's solver, :func:`bench.experiment.reference_optimum.trf_solve`: the unscaled LM crawls in a
+    wide box), which for ×10 is the box study's ``box-x10`` optimum, from the same cache."""
+    seed = case_seed(protocol, setup.case)
+    if protocol.box_scale == 1.0:
+        return reference_optimum(setup, data_identity, seed)
+    default = setup_case(dataset, setup.case, protocol.params, protocol.model)
+    x_default = reference_optimum(default, data_identity, seed)[1]
+    return reference_optimum(setup, data_identity, 0, setup.problem.clip(x_default)[None], study=True)
+
+
+def _box_optima(dataset: Dataset, setup: CaseSetup, protocol: Protocol, x_optimum: torch.Tensor,
+                identity: dict) -> tuple[OptimumRecord, ...]:
+    """The box study of the case of ``setup`` (:func:`box_study`) around its optimum ``x_optimum: (p,)``, where the
+    run's box is the default one and it estimates every parameter; ``()`` elsewhere."""
+    if protocol.box_scale != 1.0 or not protocol.params.is_all:
+        return ()
+    subset = setup_case(dataset, setup.case, ParameterSelection(BASE), protocol.model)
+    return box_study(setup, None if subset.mask.is_full else subset, x_optimum, {**identity, "robot": dataset.robot})
 
 
 def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,
@@ -180,13 +210,13 @@ def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, li
                                    EvaluationCounts(), repeat)) for stop in stops]
     paper_id = _paper_id(method, optimizer)
     if len(stops) > 1 and shares_runs(optimizer):
-        setup = setup_case(dataset, case, protocol.params, protocol.model)
+        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale)
         outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case, repeat), limits)
         return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat)
                 for stop, outcome in zip(stops, outcomes)]
     cells = []
     for stop in stops:
-        setup = setup_case(dataset, case, protocol.params, protocol.model)
+        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale)
         outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case, repeat), limits)
         cells.append(outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat))
     return cells
@@ -205,7 +235,7 @@ def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec
     if optimizer is None or not runs_stacked(optimizer):
         return [cell for case, repeat in instances
                 for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
-    members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model),
+    members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale),
                            case_seed(protocol, case, repeat), repeat) for case, repeat in instances]
     return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
 

@@ -39,11 +39,15 @@ class Protocol:
     repeats: int = 1  # generator seeds per case for every stochastic method (--repeats); the others run once
     split: str = RANDOM_SPLIT  # how a case's rows are drawn (SPLITS): rows at random, or whole sessions held out
     method_seed: int | None = None  # the methods' generators' seed (--method-seed); None: ``seed``, as before
+    box_scale: float = 1.0  # the default box (±5 mm, ±8°, port ±5 mm) scaled around the start (--box-scale)
+    box_study: bool = False  # the before cells solve the box study too (table; --no-box-study)
 
     def __post_init__(self) -> None:
         parse_model(self.model)
         if self.repeats < 1:
             raise ValueError(f"--repeats must be at least 1, got {self.repeats}")
+        if not (math.isfinite(self.box_scale) and self.box_scale > 0):
+            raise ValueError(f"--box-scale must be a positive finite number, got {self.box_scale}")
         if self.split not in SPLITS:
             raise ValueError(f"--split must be one of {', '.join(SPLITS)}, got {self.split!r}")
         kinds = [rule.rule for rule in self.stops]
@@ -86,7 +90,9 @@ class Protocol:
                 "rankings": [rule.describe() for rule in self.rankings], "params": self.params.describe(),
                 "model": self.model, **({"repeats": self.repeats} if self.repeats > 1 else {}),
                 **({"split": self.split} if self.split != RANDOM_SPLIT else {}),
-                **({"method_seed": self.method_seed} if self.method_seed is not None else {})}
+                **({"method_seed": self.method_seed} if self.method_seed is not None else {}),
+                **({"box_scale": self.box_scale} if self.box_scale != 1.0 else {}),
+                **({"box_study": True} if self.box_study else {})}
 
     @property
     def generator_seed(self) -> int:

@@ -26,7 +26,7 @@ from bench.experiment.parameters import ParameterSelection
 from bench.experiment.processes import FigureWorkers
 from bench.reporting import published as paper
 from bench.reporting.against_paper import disagreements, table5_beside_paper, table6_beside_paper, table7_beside_paper
-from bench.reporting.box import bound_counts, boxed_parameters
+from bench.reporting.box import bound_counts, box_section, boxed_parameters
 from bench.reporting.consistency import consistency
 from bench.reporting.protocols import primary_records, sessions_section
 from bench.reporting.stop_rule_robustness import rank_agreement, rankings, second_stages, verdicts
@@ -170,14 +170,7 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
         tables.markdown["friedman"],
         "## Verdicts at a practical margin",
         verdicts_at_margin.markdown(names),
-        "## Optimality gap",
-        optimality_section(run),
-        "## Stop rules: does the ranking survive?",
-        stop_rule_section(run, tables),
-        "## Second stages of the two-stage methods",
-        second_stage_section(run),
-        "## Held-out sessions",
-        sessions_section(run),
+        *beyond_the_paper(run, tables),
         "## Model adequacy",
         model_adequacy_section(run, tables),
         "## Identifiability",
@@ -196,6 +189,16 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
 
 
 # --- beyond the paper: optimality, stop rules, second stages -------------------------------------
+
+
+def beyond_the_paper(run: Run, tables: Tables) -> list[str]:
+    """The headings and sections of report.md on what the paper does not measure: optimality, the box, the stop
+    rules, the second stages and the held-out sessions."""
+    return ["## Optimality gap", optimality_section(run),
+            "## The box", box_section(run),
+            "## Stop rules: does the ranking survive?", stop_rule_section(run, tables),
+            "## Second stages of the two-stage methods", second_stage_section(run),
+            "## Held-out sessions", sessions_section(run)]
 
 
 def optimality_section(run: Run) -> str:
@@ -323,21 +326,7 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
                      f"rows; the model predicts them with the mean of the sessions' offsets.")
     diagnosis_path = run.path / DIAGNOSIS_FILE
     if diagnosis_path.is_file():
-        doc = json.loads(diagnosis_path.read_text())
-        found = [t for t in doc["tests"] if t["finds_structure"]]
-        lines.append(f"`calbench diagnose` of the plain model on all {doc['rows']} rows (`{DIAGNOSIS_FILE}`): RMSE "
-                     f"{doc['baseline_rmse']:.3f} mm; structure at p < {doc['alpha']} in "
-                     + (", ".join(f"{t['against']} ({t['test']} {t['statistic']:.3g}, p = {t['p_value']:.2g})"
-                                  for t in found) or "nothing")
-                     + f". It chooses `{doc['chosen_for_protocol']}` for the paper's experiment (the lowest mean "
-                       f"validation RMSE on {doc['protocol_cases']} cases of the protocol) and `{doc['chosen']}` for a "
-                       f"calibration on all rows (the lowest {doc['folds']}-fold cross-validated RMSE):")
-        ranked = sorted(doc["candidates"], key=lambda c: c["protocol_rmse"])
-        lines += [markdown_table(pd.DataFrame([{
-            "model": c["model"], "parameters (effective)": f"{c['parameters']} ({c.get('effective', c['parameters'])})",
-            "paper's protocol (mm)": f"{c['protocol_rmse']:.3f}",
-            "CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}", "CV RMSE, session folds (mm)":
-            f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"} for c in ranked]))]
+        lines += diagnosis_lines(json.loads(diagnosis_path.read_text()))
     baseline_path = run.path / BASELINE_FILE
     if baseline_path.is_file():
         baseline = primary_records(baseline_path, run.records["stop_rule"].iloc[0])  # repeat 0, as this Table 6
@@ -356,6 +345,40 @@ def model_adequacy_section(run: Run, tables: Tables) -> str:
         lines.append("(`calbench table --baseline DIR` with a run of the plain model puts its Table 6 beside "
                      "this one.)")
     return "\n\n".join(lines)
+
+
+def diagnosis_lines(doc: dict) -> list[str]:
+    """The Model adequacy paragraph and table of a ``diagnose.json``: the residual structure, the two choices with
+    the protocol each comes from (``chosen_by``) and the candidates that only help inside known sessions. A file
+    written before ``chosen_by`` (its choices by random folds and the paper's random cases) reads as it did."""
+    found = [t for t in doc["tests"] if t["finds_structure"]]
+    basis = doc.get("chosen_by")
+    if basis is None:
+        choices = (f". It chooses `{doc['chosen_for_protocol']}` for the paper's experiment (the lowest mean "
+                   f"validation RMSE on {doc['protocol_cases']} cases of the protocol) and `{doc['chosen']}` for a "
+                   f"calibration on all rows (the lowest {doc['folds']}-fold cross-validated RMSE):")
+    else:
+        inside = ", ".join(f"`{m}`" for m in doc.get("helps_only_inside_sessions", []))
+        choices = (f". It chooses `{doc['chosen_for_protocol']}` for the paper's experiment (by "
+                   f"{basis['chosen_for_protocol']['protocol']}) and `{doc['chosen']}` for a calibration on all rows "
+                   f"(by {basis['chosen']['protocol']})" + (f"; {inside} only help inside known sessions (a gain on "
+                                                            f"random folds, none on session folds)" if inside else "")
+                   + ":")
+    key = "protocol_rmse" if basis is None else basis["chosen_for_protocol"]["score"]
+    rows = []
+    for c in sorted(doc["candidates"], key=lambda c: c[key]):
+        effective = c.get("effective", c["parameters"])
+        row = {"model": c["model"], "parameters (effective)": f"{c['parameters']} ({effective})",
+               "paper's protocol (mm)": f"{c['protocol_rmse']:.3f}"}
+        if doc.get("session_protocol"):
+            row["leave-sessions-out (mm)"] = f"{c['session_protocol_rmse']:.3f}"
+        row |= {"CV RMSE, random folds (mm)": f"{c['cv_rmse']:.3f}",
+                "CV RMSE, session folds (mm)": f"{c['cv_rmse_grouped']:.3f}", "BIC": f"{c['bic']:.1f}"}
+        rows.append(row)
+    return [f"`calbench diagnose` of the plain model on all {doc['rows']} rows (`{DIAGNOSIS_FILE}`): RMSE "
+            f"{doc['baseline_rmse']:.3f} mm; structure at p < {doc['alpha']} in "
+            + (", ".join(f"{t['against']} ({t['test']} {t['statistic']:.3g}, p = {t['p_value']:.2g})" for t in found)
+               or "nothing") + choices, markdown_table(pd.DataFrame(rows))]
 
 
 def solution_flags(run: Run, method: str) -> str:

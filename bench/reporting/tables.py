@@ -24,13 +24,13 @@ from __future__ import annotations
 import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from bench.records import first_repeat, read_raw, reported_mask
+from bench.records import OWN_BOX, first_repeat, read_raw, reported_mask
 from bench.reporting import stats
 from bench.reporting.stop_rule_robustness import best_known, with_objective_ratio
 from kinematics import DHTable
@@ -65,6 +65,7 @@ class Run:
     all_records: pd.DataFrame  # every stop rule's records (``records``: the primary rule's only)
     all_traces: pd.DataFrame
     repeats: pd.DataFrame  # the primary rule's records of every repeat (``--repeats``; the verdicts read them)
+    box_optima: pd.DataFrame = field(default_factory=pd.DataFrame)  # the box study's optima (optimum.csv's variants)
 
 
 def stop_rules(env: dict) -> list[dict]:
@@ -101,8 +102,11 @@ def load_run(run_dir: str | Path) -> Run:
               .reset_index(drop=True) for name, keys in kept}
     under = lambda frame: frame[frame["stop_rule"] == primary].reset_index(drop=True) \
         if "stop_rule" in frame.columns else frame
-    optimum = read_raw(path / "optimum.csv", ("case", "loss")) if (path / "optimum.csv").is_file() \
+    optimum = read_raw(path / "optimum.csv", ("case", "loss"), {"variant": str}) if (path / "optimum.csv").is_file() \
         else pd.DataFrame(columns=["case", "loss", "train_rmse", "rmse"])
+    variant = optimum["variant"].fillna(OWN_BOX) if "variant" in optimum.columns else pd.Series(OWN_BOX, optimum.index)
+    optimum, box_optima = (optimum[variant == OWN_BOX].reset_index(drop=True),
+                           optimum[variant != OWN_BOX].reset_index(drop=True))
     identify = read_raw(path / "identify.csv", ("case", "point", "parameter"),
                         {"role": str, "combination": str, "max_corr_with": str}).fillna(
         {"combination": "", "max_corr_with": ""}) if (path / "identify.csv").is_file() else pd.DataFrame()
@@ -120,6 +124,7 @@ def load_run(run_dir: str | Path) -> Run:
         all_records=records,
         all_traces=frames["traces"],
         repeats=under(every_repeat.reset_index(drop=True)),
+        box_optima=box_optima,
     )
 
 

@@ -64,8 +64,9 @@ def add_parsers(sub) -> None:
         "diagnose", help="model adequacy: structure in the residuals, and which model extension removes it",
         description="Fit the paper's cable model on every row, test its residuals for structure (sample order, "
                     "joint angles, length, sessions) and rank the measurement-model extensions (tool, group, drift, "
-                    "scale, compliance) by cross-validated RMSE, AIC and BIC; writes diagnose.md, diagnose.json "
-                    "and figures.")
+                    "scale, compliance) by cross-validated RMSE, the paper's protocol, AIC and BIC; with measurement "
+                    "sessions in the data the choices are by whole sessions held out (session folds, the cases of "
+                    "'table --split sessions'). Writes diagnose.md, diagnose.json and figures.")
     add_data_source(diagnose)
     diagnose.add_argument("--folds", type=int, default=5, help="cross-validation folds (default: 5)")
     diagnose.add_argument("--seed", type=int, default=0, help="seed of the folds (default: 0)")

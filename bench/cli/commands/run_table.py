@@ -141,31 +141,53 @@ def _table_suite(args: argparse.Namespace) -> int:
     return 0
 
 
+def _companion(args: argparse.Namespace, folder: Path, name: str, changes: dict, flags: list[str], what: str) -> None:
+    """The same methods with ``changes`` to the table's arguments (``flags`` on its command line), the primary stop
+    rule only and one seed per case, into ``folder/name``: a run folder of its own, resumable as the table is. One
+    that cannot be run (a ``ValueError``: the data or the protocol's checks) is a warning, and the table goes on."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.reporting.summary import write_table6
+
+    out = folder / name
+    flags = [*flags, "--rankings", "", "--repeats", "1", "--out", str(out), "--resume"]
+    companion = argparse.Namespace(**{**vars(args), **changes, "rankings": "", "repeats": 1, "out": out,
+                                      "force": False, "resume": True, "quiet": True,
+                                      "argv": [*(a for a in args.argv if a != "--force"), *flags]})
+    print(f"the same methods {what} into {out}", file=sys.stderr)
+    try:
+        run_methods(companion, method_list(args.methods), derive=write_table6)
+    except ValueError as err:
+        print(f"warning: no companion run in {name}/: {err}", file=sys.stderr)
+    finally:  # its writer lock, in the table's own staging folder, which no other process writes
+        (folder / f".{name}.lock").unlink(missing_ok=True)
+
+
 def _sessions_companion(args: argparse.Namespace, folder: Path) -> None:
-    """The same methods on cases whose validation rows come from sessions without training rows (``--split
-    sessions``), the primary stop rule only and one seed per case, into ``folder/sessions``: the table of a data set
-    with measurement sessions reports both protocols (report.md, "Held-out sessions"), since a random-row case
-    validates inside sessions whose offset and wrist angles its training rows share. Resumable as the table is; a
-    data set whose sessions cannot make such cases gets a warning, and the table goes on without it."""
+    """On data with measurement sessions, the same methods on cases whose validation rows come from sessions without
+    training rows (``--split sessions``) into ``folder/sessions``: the table of such data reports both protocols
+    (report.md, "Held-out sessions"), since a random-row case validates inside sessions whose offset and wrist
+    angles its training rows share."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.protocols import SESSIONS_FOLDER, session_count
-    from bench.reporting.summary import write_table6
 
     sessions = session_count(json.loads((folder / "env.json").read_text()))
     if getattr(args, "split", "random") != "random" or sessions < 2 or not args.sessions:
         return
-    out = folder / SESSIONS_FOLDER
-    flags = ["--split", "sessions", "--rankings", "", "--repeats", "1", "--out", str(out), "--resume"]
-    companion = argparse.Namespace(**{**vars(args), "split": "sessions", "rankings": "", "repeats": 1, "out": out,
-                                      "force": False, "resume": True, "quiet": True,
-                                      "argv": [*(a for a in args.argv if a != "--force"), *flags]})
-    print(f"the same methods with whole sessions held out ({sessions} sessions) into {out}", file=sys.stderr)
-    try:
-        run_methods(companion, method_list(args.methods), derive=write_table6)
-    except ValueError as err:  # DataError and the protocol's checks: these sessions cannot make such cases
-        print(f"warning: no leave-sessions-out companion: {err}", file=sys.stderr)
-    finally:  # its writer lock, in the table's own staging folder, which no other process writes
-        (folder / f".{SESSIONS_FOLDER}.lock").unlink(missing_ok=True)
+    _companion(args, folder, SESSIONS_FOLDER, {"split": "sessions"}, ["--split", "sessions"],
+               f"with whole sessions held out ({sessions} sessions)")
+
+
+def _wide_box_companion(args: argparse.Namespace, folder: Path) -> None:
+    """Where the default box binds (:func:`bench.reporting.box.box_binds`: widened ×10 it gives a lower objective),
+    the same methods in the box widened ×10 (``--box-scale 10``) into ``folder/wide-box``:
+    report.md's "The box" flags a method whose rank changes with the box."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.reporting.box import WIDE_BOX_FOLDER, WIDE_BOX_SCALE, box_binds
+
+    if not args.box_study or not box_binds(folder):
+        return
+    _companion(args, folder, WIDE_BOX_FOLDER, {"box_scale": WIDE_BOX_SCALE}, ["--box-scale", f"{WIDE_BOX_SCALE:g}"],
+               f"in the box widened ×{WIDE_BOX_SCALE:g}, where the default box binds,")
 
 
 def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
@@ -181,7 +203,8 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
     def on_raw(folder: Path) -> None:  # the raw files are written: the workers start on the report and figures
         for source, name in copies:
             shutil.copyfile(source, folder / name)
-        _sessions_companion(args, folder)  # before the report, which puts it beside the random-row cases
+        _sessions_companion(args, folder)  # before the report, which puts them beside the table's own cases
+        _wide_box_companion(args, folder)
         workers.submit(folder, log_y, report=(args.reference, args.table5_method))
 
     def derive(folder: Path) -> None:
@@ -238,6 +261,11 @@ def add_parsers(sub) -> None:
                        help="on data with measurement sessions, do not also run the methods with whole sessions held "
                             "out (by default a random-row table does, into <out>/sessions, and report.md puts both "
                             "protocols side by side)")
+    table.add_argument("--no-box-study", dest="box_study", action="store_false",
+                       help="leave out the box study: by default each case's reference optimum is solved again in the "
+                            "box widened x10, without bounds and on the identifiable subset, and where the box binds "
+                            "the methods run again in the box x10 (into <out>/wide-box); report.md's 'The box' sets "
+                            "them beside the default box and flags the methods whose rank changes")
     table.add_argument("--diagnosis", type=Path, default=None,
                        help="the diagnose.json of 'calbench diagnose' on these data, for report.md's Model adequacy "
                             "section (copied into the run folder)")

@@ -96,7 +96,7 @@ class TraceRecord:
     stage: int
     train_loss: float
     val_rmse: float
-    cost: float  # pose evaluations spent up to this iteration (residual and Jacobian rows); NaN if unknown
+    cost: float  # evaluations up to this iteration, a Jacobian row as its p columns (budget's unit); NaN if unknown
     seconds: float  # CPU time up to this iteration (optimizers.progress.clock); NaN if unknown
     repeat: int = 0
 

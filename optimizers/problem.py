@@ -288,8 +288,9 @@ class Result:
     ``status`` one of ``STATUSES``; ``message`` says why it stopped or failed;
     ``stages`` the iterations spent in each stage (one entry unless a cascade);
     ``costs`` and ``times`` (``iterations + 1`` entries, or empty when a method does not
-    keep them; :class:`Progress` does) the pose evaluations spent and the seconds elapsed
-    up to each iteration, for convergence curves against work rather than iterations.
+    keep them; :class:`Progress` does) the evaluations spent (a Jacobian row counted as its ``p``
+    columns, the ``budget`` rule's unit) and the seconds elapsed up to each iteration, for
+    convergence curves against work rather than iterations.
     """
 
     x: Tensor

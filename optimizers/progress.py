@@ -208,8 +208,10 @@ class Progress:
         return True
 
     def _spent(self) -> int:
-        """Pose evaluations since this object was made (:attr:`EvaluationCounts.cost`): the traces' ``cost``."""
-        return self.problem.counts.cost - self._start_counts.cost
+        """Evaluations since this object was made, a Jacobian row counted as its ``p`` columns (the ``budget`` rule's
+        unit, :meth:`StopRule.spend`: what the row costs a method without derivatives): the traces' ``cost``."""
+        counts, start = self.problem.counts, self._start_counts
+        return counts.poses - start.poses + self.problem.p * (counts.jacobian_rows - start.jacobian_rows)
 
     def _spend(self, stop: StopRule) -> float:
         """What the method has spent since this object was made, in the unit of ``stop``'s budget

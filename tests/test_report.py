@@ -15,6 +15,7 @@ import pytest
 from bench.reporting import figures, tables
 from bench.reporting import published as paper
 from bench.reporting.report import build_report, report_markdown
+from bench.reporting.stop_rule_robustness import best_known
 
 FIXTURE = Path(__file__).parent / "fixtures" / "run_small"
 OUTPUTS = [f"{name}.{ext}" for name in ("table5", "table6", "table7", "friedman") for ext in ("md", "csv")] + [
@@ -303,9 +304,11 @@ def test_log_axes_are_labelled_in_plain_text(monkeypatch):
     original = matplotlib.mathtext.MathTextParser.parse
     monkeypatch.setattr(matplotlib.mathtext.MathTextParser, "parse",
                         lambda self, text, *a, **k: parsed.append(text) or original(self, text, *a, **k))
-    fig = figures.draw(run, "fig7")  # (the fixture's traces have no work column: its Fig. 6 is empty)
+    traces = run.traces.assign(cost=100.0 * (1 + run.traces["iteration"]) ** 3)  # the fixture predates the work
+    fig = figures.figure_work(traces, run.records, best_known(run.all_records, run.optimum))
     fig.draw_without_rendering()
-    assert [t.get_text() for t in fig.axes[0].get_xticklabels()][:3] == ["10⁻¹⁰", "10⁻⁸", "10⁻⁶"]
+    shown = [t.get_text() for ax in fig.axes for t in (*ax.get_xticklabels(), *ax.get_yticklabels())]
+    assert "10²" in shown and "0.1" in shown and not any("$" in text for text in shown)
     assert parsed == []
 
 

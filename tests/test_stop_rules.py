@@ -44,7 +44,7 @@ def test_the_budget_rule_stops_on_the_spend_not_the_objective():
 @pytest.mark.parametrize("spec", ["lm", "pso", "ekf", "lm>bipso"])
 def test_every_method_spends_about_its_budget(spec, rule):
     """Under either count, a method stops within one iteration past its budget, the spend counted in the rule's
-    unit: a Jacobian row its p columns (``budget``) or one (``budget-evals``, the traces' ``cost``)."""
+    unit: a Jacobian row its p columns (``budget``, the traces' ``cost``) or one (``budget-evals``)."""
     problem, _, _ = synthetic_problem(noise=0.05)
     budget = 20_000 if rule == BUDGET_EVALS else 200_000
     stop = StopRule.fixed_budget(budget=budget, rule=rule)
@@ -56,9 +56,10 @@ def test_every_method_spends_about_its_budget(spec, rule):
     # stalled early (lm) is allowed; a cascade whose first stage stalled keeps only its second stage's share
     floor = budget if len(outcome.result.stages) == 1 else stop.split(0.5)[1].budget
     assert floor <= spent or outcome.result.status != MAX_ITER
-    last = (outcome.result.costs[-1] - outcome.result.costs[-2]) * (1 if rule == BUDGET_EVALS else problem.p)
+    weighted = counts.poses + problem.p * counts.jacobian_rows  # the traces' cost: a Jacobian row as its p columns
+    last = outcome.result.costs[-1] - outcome.result.costs[-2]  # in that unit, at least the rule's own
     assert spent <= budget + last + 10 * problem.p * 96  # at most one iteration past the budget
-    assert outcome.result.costs[-1] <= counts.cost
+    assert outcome.result.costs[-1] <= weighted and outcome.result.costs[-1] >= 0.5 * weighted
 
 
 def test_counting_a_jacobian_row_as_its_columns_charges_the_derivative_methods_not_the_swarm():

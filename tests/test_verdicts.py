@@ -116,6 +116,9 @@ def test_a_run_with_repeats_reports_verdicts_recomputable_from_its_records(tmp_p
         d = medians[row.method] - medians[row.other]
         assert row.mean_difference_mm == pytest.approx(d.mean(), rel=1e-9, abs=1e-12)
         assert row.verdict == v.decide(row.low_mm, row.high_mm, 0.002)
+    counts = pairs["verdict"].value_counts()
+    tally = ", ".join(f"{int(counts.get(k, 0))} {k}" for k in (v.BETTER, v.WORSE, v.EQUIVALENT, v.UNDECIDED))
+    assert f"({len(pairs)} pairs: {tally})" in section  # the tally counts every pair, the worse ones too
     assert main(["report", str(out), "--margin", "5"]) == 0  # a margin given to the report overrides the run's
     rebuilt = pd.read_csv(out / "verdicts.csv")
     assert (rebuilt["margin_mm"] == 5.0).all() and (rebuilt["verdict"] != v.WORSE).all()

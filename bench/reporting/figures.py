@@ -13,9 +13,13 @@ seaborn into PNG and SVG.
   as a dot; panel (a) baseline and methods on one scale, panel (b) the calibrated
   methods alone so their spread stays readable.
 
-- Fig. 6: validation RMSE against the pose evaluations spent and against the seconds
-  (the work, which an iteration measures differently per method), median over cases, log-log.
-- Fig. 7: ECDF over cases of the optimality gap ``f / f* − 1`` (COCO-style).
+- Fig. 6: the optimality gap ``f / f* − 1`` of the best-so-far training objective against the evaluations spent (a
+  Jacobian row counted as its ``p`` columns, the budget rule's unit) and against the CPU seconds (the work, which
+  an iteration measures differently per method), median over cases, log-log. The accuracy against the validation
+  rows (Fig. 4) and against a known truth (the records) are apart from it: a profile of the objective measures the
+  optimizer, not the model.
+- Fig. 7: COCO's runtime ECDF: the share of (case, target) pairs whose gap target (1 … 1e-6) the best-so-far
+  objective has reached, against the evaluations spent.
 - Fig. 8: critical-difference diagram (Friedman + Nemenyi post-hoc, scikit-posthocs).
 
 ``calbench identify`` and ``calbench calibrate`` draw the correlation matrix of the estimates as a
@@ -40,7 +44,9 @@ import seaborn as sns
 from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter, LogFormatter, LogLocator, NullFormatter
 
+from bench.reporting.stop_rule_robustness import best_known
 from bench.reporting.tables import BEFORE, RUN_FILES, Run, labels, load_run, method_order, successful
+from bench.reporting.verdicts import EQUIVALENT, UNDECIDED, Verdicts, verdict_of
 
 BASELINE_COLOR = (0.85, 0.85, 0.85)  # lighter than tab10's grey
 DPI = 150
@@ -205,17 +211,29 @@ def figure5(residuals: pd.DataFrame, records: pd.DataFrame) -> Figure:
     return fig
 
 
-def work_curves(traces: pd.DataFrame, records: pd.DataFrame, work: str = "cost") -> pd.DataFrame:
-    """Validation RMSE of the best-so-far parameters against the work done, per method: ``work``
-    is ``"cost"`` (pose evaluations spent) or ``"seconds"`` (wall time). The median over the
-    successful cases on a common log-spaced grid (each case held at its last value past its end,
-    and at its start before its first iteration). Returns ``method, <work>, val_rmse``; methods
-    that kept no such trace are left out."""
-    empty = pd.DataFrame(columns=["method", work, "val_rmse"])
+def best_so_far_gaps(traces: pd.DataFrame, records: pd.DataFrame, best: pd.Series) -> pd.DataFrame:
+    """The traces of the successful cells with ``gap``: the optimality gap ``f / f* − 1`` of the best-so-far training
+    objective (``best``: the case's best known ``f*``, :func:`bench.reporting.stop_rule_robustness.best_known`),
+    at least :data:`GAP_FLOOR`."""
+    ok = successful(records)[["method", "case"]]
+    traces = traces.merge(ok, on=["method", "case"]).sort_values(["method", "case", "iteration"])
+    so_far = traces.groupby(["method", "case"], sort=False)["train_loss"].cummin()
+    gap = so_far / traces["case"].map(best).astype(float) - 1
+    return traces.assign(gap=gap.clip(lower=GAP_FLOOR)).dropna(subset=["gap"])
+
+
+def work_curves(traces: pd.DataFrame, records: pd.DataFrame, work: str = "cost", value: str = "val_rmse"
+                ) -> pd.DataFrame:
+    """``value`` (a column of ``traces``: the validation RMSE of the best-so-far parameters, or their ``gap``) against
+    the work done, per method: ``work`` is ``"cost"`` (evaluations spent, a Jacobian row counted as its ``p``
+    columns) or ``"seconds"`` (CPU time). The median over the successful cases on a common log-spaced grid (each
+    case held at its last value past its end, and at its start before its first iteration). Returns ``method,
+    <work>, <value>``; methods that kept no such trace are left out."""
+    empty = pd.DataFrame(columns=["method", work, value])
     if work not in traces.columns:  # a folder written before the work traces existed
         return empty
     ok = successful(records)[["method", "case"]]
-    traces = traces.merge(ok, on=["method", "case"]).dropna(subset=[work])
+    traces = traces.merge(ok, on=["method", "case"]).dropna(subset=[work, value])
     traces = traces[traces[work] > 0]
     if traces.empty:
         return empty
@@ -226,33 +244,36 @@ def work_curves(traces: pd.DataFrame, records: pd.DataFrame, work: str = "cost")
         for _, one in trace.groupby("case"):
             one = one.sort_values(work)
             at = np.searchsorted(one[work].to_numpy(), grid, side="right") - 1
-            per_case.append(one["val_rmse"].to_numpy()[np.clip(at, 0, None)])
-        curves.append(pd.DataFrame({"method": method, work: grid, "val_rmse": np.median(per_case, axis=0)}))
+            per_case.append(one[value].to_numpy()[np.clip(at, 0, None)])
+        curves.append(pd.DataFrame({"method": method, work: grid, value: np.median(per_case, axis=0)}))
     return pd.concat(curves, ignore_index=True)
 
 
-def figure_work(traces: pd.DataFrame, records: pd.DataFrame) -> Figure:
-    """Fig. 6: convergence against the work done, (a) pose evaluations and (b) seconds, not iterations."""
+def figure_work(traces: pd.DataFrame, records: pd.DataFrame, best: pd.Series) -> Figure:
+    """Fig. 6: the optimality gap of the best-so-far training objective against the work done, (a) evaluations (a
+    Jacobian row counted as its ``p`` columns, the budget rule's unit) and (b) CPU seconds, not iterations."""
     names, colors = labels(records), palette(records)
+    gaps = best_so_far_gaps(traces, records, best)
     style, context = _style()
     with style, context:
         fig = Figure(figsize=(13, 5.2), layout="constrained")
         axes = fig.subplots(1, 2, sharey=True)
-        panels = (("cost", "(a) pose evaluations spent (residual and Jacobian rows)"),
-                  ("seconds", "(b) wall time (s)"))
+        panels = (("cost", "(a) evaluations spent (a Jacobian row counted as its p columns)"),
+                  ("seconds", "(b) CPU time (s)"))
         for ax, (work, xlabel) in zip(axes, panels):
-            curves = work_curves(traces, records, work).assign(label=lambda f: f["method"].map(names))
+            curves = work_curves(gaps, records, work, "gap").assign(label=lambda f: f["method"].map(names))
             order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
             if len(curves):
-                sns.lineplot(data=curves, x=work, y="val_rmse", hue="label", hue_order=order, palette=colors,
+                sns.lineplot(data=curves, x=work, y="gap", hue="label", hue_order=order, palette=colors,
                              linewidth=1.8, ax=ax, legend=work == "seconds")
                 ax.set_xscale("log")
                 ax.set_yscale("log")
                 plain_log_labels(ax.xaxis, ax.yaxis)
-            ax.set(xlabel=xlabel, ylabel="validation RMSE (mm)")
+            ax.set(xlabel=xlabel, ylabel=f"optimality gap f / f* − 1 (≤ {GAP_FLOOR:g} drawn at it)")
             if work == "seconds" and len(curves):
                 ax.legend(title="method", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-        fig.suptitle("Fig. 6. Validation RMSE of the best-so-far parameters against the work done (median over cases)")
+        fig.suptitle("Fig. 6. Optimality gap of the best-so-far training objective against the work done "
+                     "(median over cases)")
     return fig
 
 
@@ -267,27 +288,55 @@ def method_legend_outside(ax) -> None:
 
 
 GAP_FLOOR = 1e-9  # objective ratios within this of 1 are drawn at it (a log axis has no 0)
+GAP_TARGETS = tuple(10.0 ** -k for k in range(7))
+"""Fig. 7's targets of the optimality gap ``f / f* − 1``: 1, 0.1, …, 1e-6 (COCO's runtime ECDF takes a ladder of
+targets per problem; 1e-6 is where the objective's own rounding and the stop rules' tolerances begin)."""
 
 
-def figure_gap_ecdf(records: pd.DataFrame) -> Figure:
-    """Fig. 7: the COCO-style ECDF over cases of each method's optimality gap ``f / f* − 1``."""
+def target_runtimes(gaps: pd.DataFrame) -> pd.DataFrame:
+    """Per method, case and target of :data:`GAP_TARGETS`: ``cost``, the evaluations (a Jacobian row as its ``p``
+    columns) after which its best-so-far gap first reached the target, ``inf`` if it never did (``gaps``: of
+    :func:`best_so_far_gaps`)."""
+    rows: list[dict] = []
+    if "cost" not in gaps.columns:  # a folder written before the work traces existed
+        return pd.DataFrame(rows, columns=["method", "case", "target", "cost"])
+    for (method, case), trace in gaps.dropna(subset=["cost"]).groupby(["method", "case"], sort=False):
+        trace = trace.sort_values("cost")
+        for target in GAP_TARGETS:
+            reached = trace.loc[trace["gap"] <= target, "cost"]
+            rows.append({"method": method, "case": case, "target": target,
+                         "cost": float(reached.iloc[0]) if len(reached) else math.inf})
+    return pd.DataFrame(rows, columns=["method", "case", "target", "cost"])
+
+
+def figure_runtime_ecdf(traces: pd.DataFrame, records: pd.DataFrame, best: pd.Series) -> Figure:
+    """Fig. 7: COCO's runtime ECDF: per method, the share of its (case, target) pairs (:data:`GAP_TARGETS`) whose
+    target gap the best-so-far training objective has reached, against the evaluations spent (a Jacobian row as its
+    ``p`` columns); a pair never reached (or a failed case) never counts."""
     names, colors = labels(records), palette(records)
-    ok = successful(records)
-    ok = ok[ok["method"] != BEFORE].dropna(subset=["objective_ratio"])
-    data = ok.assign(gap=(ok["objective_ratio"] - 1).clip(lower=GAP_FLOOR), label=ok["method"].map(names))
-    order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(data["label"])]
+    gaps = best_so_far_gaps(traces, records, best)
+    runtimes = target_runtimes(gaps)
+    spent = gaps.loc[gaps["cost"] > 0, "cost"] if "cost" in gaps.columns else pd.Series(dtype=float)
     style, context = _style()
     with style, context:
         fig = Figure(figsize=(9, 5.2), layout="constrained")
         ax = fig.subplots()
-        if len(data):
-            sns.ecdfplot(data=data, x="gap", hue="label", hue_order=order, palette=colors, log_scale=True,
-                         linewidth=1.8, ax=ax)
+        if len(runtimes) and len(spent):
+            grid = np.geomspace(spent.min(), spent.max(), 200)  # the whole range of the work the methods spent
+            pairs = len(GAP_TARGETS) * records.loc[records["method"] != BEFORE, "case"].nunique()
+            curves = pd.concat([pd.DataFrame({"label": names[m], "cost": grid,
+                                              "share": (one["cost"].to_numpy()[None] <= grid[:, None]).sum(1) / pairs})
+                                for m, one in runtimes.groupby("method", sort=False)], ignore_index=True)
+            order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
+            sns.lineplot(data=curves, x="cost", y="share", hue="label", hue_order=order, palette=colors,
+                         linewidth=1.8, drawstyle="steps-post", ax=ax)
+            ax.set_xscale("log")
             plain_log_labels(ax.xaxis)
             method_legend_outside(ax)
-        ax.set(xlabel=f"optimality gap f / f* − 1 (training objective over the best known; ≤ {GAP_FLOOR:g} drawn "
-                      f"at {GAP_FLOOR:g})", ylabel="share of cases")
-        top_title(ax, "Fig. 7. ECDF of the optimality gap over cases")
+        ax.set(xlabel="evaluations spent (a Jacobian row counted as its p columns)", ylim=(0, 1.02),
+               ylabel="share of (case, target) pairs reached")
+        top_title(ax, f"Fig. 7. Runtime ECDF: {len(GAP_TARGETS)} targets of f / f* − 1 (1 … {GAP_TARGETS[-1]:g}) "
+                      f"per case, reached against the evaluations")
     return fig
 
 
@@ -295,10 +344,14 @@ CD_TITLE = ("Fig. 8. Critical difference: average rank by validation RMSE (1 = b
             "a bar joins methods not significantly different (Friedman + Nemenyi, α = 0.05)")
 
 
-def figure_critical_difference(records: pd.DataFrame, title: str = CD_TITLE) -> Figure:
-    """Fig. 8: critical-difference diagram of the calibrated methods' average ranks by validation
-    RMSE (cases where all succeeded), bars joining methods the Nemenyi post-hoc test of the Friedman
-    test does not tell apart at α = 0.05 (scikit-posthocs). A sweep passes its problems as ``case``."""
+def figure_critical_difference(records: pd.DataFrame, title: str = CD_TITLE, verdicts: Verdicts | None = None
+                               ) -> Figure:
+    """Fig. 8: critical-difference diagram of the calibrated methods' average ranks by validation RMSE (cases where
+    all succeeded). With ``verdicts`` (a run's :class:`bench.reporting.verdicts.Verdicts`) the ranks are those of the
+    case medians over the repeats and a bar joins methods that no verdict at the practical margin tells apart (each
+    pair of the group equivalent or undecided): the groups of report.md's verdict section. Without (a sweep, which
+    passes its problems as ``case``), a bar joins methods the Nemenyi post-hoc test of the Friedman test does not
+    tell apart at α = 0.05 (scikit-posthocs)."""
     # deferred: scikit-posthocs (and statsmodels) only for the critical-difference diagram
     import scikit_posthocs as sp
 
@@ -306,24 +359,44 @@ def figure_critical_difference(records: pd.DataFrame, title: str = CD_TITLE) -> 
     methods = [m for m in method_order(records) if m != BEFORE]
     table = successful(records).pivot(index="case", columns="method", values="rmse").reindex(columns=methods)
     table = table.dropna().rename(columns=names)
+    if verdicts is not None:
+        ranks, apart = _verdict_groups(verdicts, [m for m in methods if m in verdicts.ranks.index], names)
+        title = (f"Fig. 8. Average rank by validation RMSE (1 = best; case medians over the repeats);\n"
+                 f"a bar joins methods no verdict at δ = {verdicts.margin.mm * 1000:.1f} µm tells apart "
+                 f"(equivalent or undecided)")
+    else:
+        ranks = table.rank(axis=1).mean()
+        apart = sp.posthoc_nemenyi_friedman(table.to_numpy()) if table.shape[0] >= 2 and table.shape[1] >= 3 else None
+        if apart is not None:
+            apart.index = apart.columns = table.columns
     style, context = _style()
     with style, context:
         fig = Figure(figsize=(9, 3.6), layout="constrained")
         ax = fig.subplots()
-        if table.shape[0] >= 2 and table.shape[1] >= 3:
-            ranks = table.rank(axis=1).mean()
-            p_values = sp.posthoc_nemenyi_friedman(table.to_numpy())
-            p_values.index = p_values.columns = table.columns
+        if apart is not None and len(ranks) >= 3 and table.shape[0] >= 2:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                sp.critical_difference_diagram(ranks, p_values, ax=ax, label_fmt_left="{label} ({rank:.2f})",
+                sp.critical_difference_diagram(ranks, apart, ax=ax, label_fmt_left="{label} ({rank:.2f})",
                                                label_fmt_right="({rank:.2f}) {label}",
-                                               color_palette={label: colors[label] for label in table.columns})
+                                               color_palette={label: colors[label] for label in ranks.index})
         else:
             ax.text(0.5, 0.5, "needs at least three methods and two cases where all succeeded", ha="center")
             ax.set_axis_off()
         ax.set_title(title)
     return fig
+
+
+def _verdict_groups(verdicts: Verdicts, methods: list[str],
+                    names: dict[str, str]) -> tuple[pd.Series, pd.DataFrame | None]:
+    """The average ranks of ``methods`` (labelled) and a matrix in the form of p-values that
+    ``scikit_posthocs.critical_difference_diagram`` joins: 1 for a pair no verdict decides, 0 for a decided one."""
+    ranks = verdicts.ranks["rank"].reindex(methods).rename(index=names)
+    if len(methods) < 3:
+        return ranks, None
+    undecided = [[1.0 if a == b or verdict_of(verdicts.pairs, a, b) in (EQUIVALENT, UNDECIDED) else 0.0
+                  for b in methods] for a in methods]
+    labelled = [names[m] for m in methods]
+    return ranks, pd.DataFrame(undecided, index=labelled, columns=labelled)
 
 
 def figure_correlation(ident, title: str) -> Figure:
@@ -380,29 +453,30 @@ FIGURE_SEED = 0
 """Seeds the jitter of the strip plots (:func:`draw`)."""
 
 
-def draw(run: Run, name: str, log_y: bool = True) -> Figure:
-    """One of :data:`RUN_FIGURES` of ``run``. The strip plots' jitter (seaborn draws it from numpy's global
-    generator) is seeded per figure and the generator restored, so a figure is the same wherever it is drawn."""
+def draw(run: Run, name: str, log_y: bool = True, margin: float | None = None) -> Figure:
+    """One of :data:`RUN_FIGURES` of ``run``; ``margin``: Fig. 8's practical margin in mm (default: the run's, as
+    report.md's verdicts). The strip plots' jitter (seaborn draws it from numpy's global generator) is seeded per
+    figure and the generator restored, so a figure is the same wherever it is drawn."""
     state = np.random.get_state()
     np.random.seed(FIGURE_SEED)
     try:
-        return _builders(run, log_y)[name]()
+        return _builders(run, log_y, margin)[name]()
     finally:
         np.random.set_state(state)
 
 
-def _builders(run: Run, log_y: bool) -> dict:
+def _builders(run: Run, log_y: bool, margin: float | None) -> dict:
     return {"fig3": lambda: figure3(run.records),
             "fig4": lambda: figure4(run.traces, run.records, log_y),
             "fig5": lambda: figure5(run.residuals, run.records),
-            "fig6": lambda: figure_work(run.traces, run.records),
-            "fig7": lambda: figure_gap_ecdf(run.records),
-            "fig8": lambda: figure_critical_difference(run.records)}
+            "fig6": lambda: figure_work(run.traces, run.records, best_known(run.all_records, run.optimum)),
+            "fig7": lambda: figure_runtime_ecdf(run.traces, run.records, best_known(run.all_records, run.optimum)),
+            "fig8": lambda: figure_critical_difference(run.records, verdicts=Verdicts.of(run, margin))}
 
 
-def write_figures(run: Run, out_dir: str | Path, log_y: bool = True) -> list[Path]:
-    """Writes Figs. 3–8 as PNG and SVG into ``out_dir``; returns the paths."""
-    return [path for name in RUN_FIGURES for path in save(draw(run, name, log_y), Path(out_dir) / name)]
+def write_figures(run: Run, out_dir: str | Path, log_y: bool = True, margin: float | None = None) -> list[Path]:
+    """Writes Figs. 3–8 as PNG and SVG into ``out_dir`` (``margin``: as for :func:`draw`); returns the paths."""
+    return [path for name in RUN_FIGURES for path in save(draw(run, name, log_y, margin), Path(out_dir) / name)]
 
 
 def write_figure(run_dir: str | Path, name: str, log_y: bool = True) -> list[Path]:

@@ -60,17 +60,24 @@ FIGURES = {  # file stem → (alt text, caption)
              "successful cases (a case that stopped early holds its final value)."),
     "fig5": ("Fig. 5: validation residuals",
              "Fig. 5. Validation residuals ΔL of every successful case, before calibration and after each method."),
-    "fig6": ("Fig. 6: convergence against work",
-             "Fig. 6. Validation RMSE of the best-so-far parameters against (a) the pose evaluations spent (residual "
-             "and Jacobian rows) and (b) the seconds: the work, which an iteration measures differently per method. "
-             "Median over cases."),
-    "fig7": ("Fig. 7: ECDF of the optimality gap",
-             "Fig. 7. Share of cases in which each method stopped within a given optimality gap f / f* − 1 of the "
-             "best known training objective inside the box (COCO-style ECDF)."),
+    "fig6": ("Fig. 6: optimality gap against work",
+             "Fig. 6. Optimality gap f / f* − 1 of the best-so-far training objective (f*: the case's best known) "
+             "against (a) the evaluations spent, a Jacobian row counted as its p columns (the budget rule's unit), "
+             "and (b) the CPU seconds: the work, which an iteration measures differently per method. Median over "
+             "cases. It profiles the optimizer on its objective; the accuracy on the validation rows is Fig. 4's."),
+    "fig7": ("Fig. 7: runtime ECDF",
+             "Fig. 7. COCO's runtime ECDF: the share of (case, target) pairs, targets f / f* − 1 = 1, 0.1, …, 1e-6, "
+             "that each method's best-so-far training objective has reached against the evaluations spent (a "
+             "Jacobian row as its p columns)."),
     "fig8": ("Fig. 8: critical-difference diagram",
-             "Fig. 8. Average rank by validation RMSE (cases where every method succeeded); a bar joins methods the "
-             "Nemenyi post-hoc test of the Friedman test does not tell apart at α = 0.05 (scikit-posthocs)."),
+             "Fig. 8. Average rank by validation RMSE (case medians over the repeats, cases where every method "
+             "succeeded); a bar joins methods that no verdict at the practical margin δ tells apart (every pair "
+             "equivalent or undecided: the groups of the verdict section)."),
 }
+
+
+MARGIN_FIGURE = "fig8"
+"""The figure that draws the verdicts' groups at the practical margin (redrawn here when ``margin`` is given)."""
 
 
 def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_method: str | None = None,
@@ -93,15 +100,18 @@ def build_report(run_dir: str | Path, reference: str = "amlm-bipso", table5_meth
         # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
         from bench.reporting.figures import write_figures
 
-        write_figures(run, run.path, log_y)
+        write_figures(run, run.path, log_y, margin)
     for name, future in drawing.items():
         try:
             future.result()
+            if name != MARGIN_FIGURE or margin is None:
+                continue
         except Exception:  # a worker that died or failed: the figure is drawn here, where its error shows
-            # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
-            from bench.reporting.figures import draw, save
+            pass
+        # deferred: matplotlib and seaborn only when a figure is drawn (a figure worker draws them otherwise)
+        from bench.reporting.figures import draw, save
 
-            save(draw(run, name, log_y), run.path / name)
+        save(draw(run, name, log_y, margin), run.path / name)  # a worker draws Fig. 8 at the run's own margin
     return path
 
 

@@ -307,7 +307,7 @@ class Verdicts:
             basis = ("Each case's value is a method's validation RMSE; this run has one seed per case "
                      "(`--repeats` gives the stochastic methods more, and their seed spread).")
         counts = self.pairs["verdict"].value_counts()
-        tally = ", ".join(f"{int(counts.get(v, 0))} {v}" for v in (BETTER, EQUIVALENT, UNDECIDED))
+        tally = ", ".join(f"{int(counts.get(v, 0))} {v}" for v in (BETTER, WORSE, EQUIVALENT, UNDECIDED))
         undecided = self.pairs[self.pairs["verdict"] == UNDECIDED]
         best = label(self.top[0]) if self.top else ""
         return "\n\n".join([

@@ -231,3 +231,27 @@ if __name__ == "__main__":  # writes TRF_REFERENCE again
     data = load_table(Path(__file__).resolve().parents[2] / "shared" / "data" / "robotcali" / "RobotCali-new.xlsx")
     TRF_REFERENCE.write_text(json.dumps(trf_reference(setup_case(data, make_cases(len(data), Protocol())[7]).problem),
                                         indent=1) + "\n")
+
+
+def test_on_the_tuning_set_the_box_step_fits_at_least_as_well_as_projecting_eq_9(monkeypatch):
+    """The step was chosen on the RobotCali-new evaluation cases (module docstring); on the synthetic tuning set
+    (:mod:`bench.experiment.tuning`, 20 cases) the choice stands: under the paper's rule LM's training RMSE over the
+    noise, geometric mean over the cases, is no higher with the box step than with eq. 9's step projected onto the
+    box, and the projection is worse by more than 1 % in some case."""
+    import optimizers.bounded as bounded
+    from bench.experiment.tuning import TUNING_PROTOCOL, tuning_cases
+    from optimizers.run import run_one
+
+    def train_scores() -> np.ndarray:
+        scores = []
+        for case in tuning_cases():
+            result = run_one(make("lm"), case.setup.problem, TUNING_PROTOCOL.stop, case.seed).result
+            residuals = case.setup.train.residuals(case.setup.full(result.x)[None])[0]
+            scores.append(float(residuals.square().mean().sqrt()) / case.noise_mm)
+        return np.array(scores)
+
+    box = train_scores()
+    monkeypatch.setattr(bounded, "bounded_step", lambda jac, r, x, lower, upper, mu: damped_step(jac, r, mu))
+    projected = train_scores()  # lm_trial clips x + Δx onto the box: the projection
+    assert np.exp(np.log(box).mean()) <= np.exp(np.log(projected).mean())
+    assert (projected > 1.01 * box).any()

@@ -7,10 +7,11 @@ set has its own seeds:
 
 * data sets ``synthetic_dataset(seed=s)`` for ``s`` in :data:`TUNING_SEEDS` (1000–1004:
   generator seeds 11 000–11 004, so other true deviations, joint angles and noise draws),
-  each at the noise levels :data:`TUNING_NOISE_MM`: 0.05 mm (the embedded default's
-  Gaussian cable noise) and 1 mm (the order of RobotCali's unmodelled misfit, ~2 mm RMS, so
-  that settings which depend on the noise level, such as a filter's measurement noise, are
-  chosen for both regimes);
+  each at the noise levels :data:`TUNING_NOISE_MM`, fixed before any evaluation run was looked at: 0.05 mm (the
+  embedded default's Gaussian cable noise, a cable encoder's resolution) and 1 mm (the order of the misfit the
+  paper itself publishes for its data, 2.177 mm RMS before calibration and 0.33–0.60 mm after, Table 6; not a
+  number of our runs), so that settings which depend on the noise level, such as a filter's measurement noise,
+  are chosen for both regimes;
 * on each, the cases of :func:`bench.experiment.protocol.make_cases` under :data:`TUNING_PROTOCOL`
   (120 samples, 96 train / 24 validation, protocol seed 1000, two cases), each method run
   with the harness's per-case generator seed (:func:`bench.experiment.protocol.case_seed`).

@@ -16,6 +16,7 @@ def test_calibrated_table_is_the_identified_model(tmp_path, capsys):
     assert main(["calibrate", "--method", "lm", "--out", str(out)]) == 0
     summary = json.loads((out / "calibration.json").read_text())
     assert summary["holdout_rows"] == round(0.2 * 1042) and summary["evaluated_on"] == "holdout"
+    assert summary["holdout_protocol"] == f"{summary['holdout_rows']} rows held out at random"  # no sessions
     data = synthetic_dataset()
     assert summary["after"]["rmse"] < 1.5 * data.noise_mm < summary["before"]["rmse"]
     robot = DHTable.from_toml(out / "calibrated.toml")  # the file --robot reads
@@ -42,6 +43,20 @@ def test_calibrated_table_is_the_identified_model(tmp_path, capsys):
     pk_chain = pk.build_serial_chain_from_urdf((out / "calibrated.urdf").read_bytes(), end_link_name="flange")
     pk_positions = pk_chain.forward_kinematics(data.q[:50].float()).get_matrix()[:, :3, 3].double() * 1000
     assert (pk_positions - nominal_plus_deviation).norm(dim=1).max() < 5e-3  # its reader parses in float32
+
+
+def test_calibrate_says_which_protocol_its_holdout_rmse_comes_from(tmp_path, capsys, robotcali_new):
+    """On RobotCali-new (51 detected sessions) the random held-out rows mostly share a session with training rows:
+    calibrate says how many, in calibration.json and on its output line, so the RMSE reads as what it is."""
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--data", str(robotcali_new), "--method", "lm", "--max-iter", "3", "--out",
+                 str(out)]) == 0
+    summary = json.loads((out / "calibration.json").read_text())
+    inside = summary["holdout_rows"] - summary["unseen_session_rows"]
+    assert inside > summary["unseen_session_rows"]  # a random draw leaves few sessions unseen
+    words = (f"{summary['holdout_rows']} rows held out at random, {inside} of them in sessions with training rows "
+             f"(accuracy inside known sessions) and {summary['unseen_session_rows']} in sessions the fit has not seen")
+    assert summary["holdout_protocol"] == words and words in capsys.readouterr().out
 
 
 def test_calibrate_rejects_bad_settings(tmp_path, capsys):

@@ -43,6 +43,7 @@ class Calibration:
     layout: ParameterLayout
     model: str
     unseen_session_rows: int
+    sessions: int  # the data's measurement sessions (0 without)
     train_rows: int
     holdout_rows: int
     before: dict  # holdout (or training, without a holdout) metrics of the nominal model
@@ -59,7 +60,21 @@ class Calibration:
                 "warnings": [{"kind": f.kind, "parameters": list(f.parameters), "text": f.text}
                              for f in self.findings],
                 "model": self.model, "unseen_session_rows": self.unseen_session_rows,
+                "holdout_protocol": self.holdout_protocol(),
                 "identifiability": self.identifiability.describe()}
+
+
+    def holdout_protocol(self) -> str:
+        """Which protocol the held-out RMSE comes from, in words (calibration.json and the command's output): rows
+        drawn at random, and how many of them lie in sessions the fit has not seen (``sessions``: the data's)."""
+        if not self.holdout_rows:
+            return "no rows held out: the RMSE is on the training rows"
+        words = f"{self.holdout_rows} rows held out at random"
+        if self.sessions < 2:
+            return words
+        inside = self.holdout_rows - self.unseen_session_rows
+        return (f"{words}, {inside} of them in sessions with training rows (accuracy inside known sessions) and "
+                f"{self.unseen_session_rows} in sessions the fit has not seen")
 
 
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
@@ -100,6 +115,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
         anchor=tuple(x[n_kinematic:n_kinematic + 3].tolist()) if train.layout.with_anchor else (),
         result=result, problem=problem, mask=mask, x=x,
         layout=train.layout, model=model, unseen_session_rows=unseen_sessions(dataset, train_rows, holdout_rows),
+        sessions=len(set(dataset.groups)) if dataset.groups else 0,
         identifiability=ident, findings=tuple(solution_warnings(ident, x[free], x0[free], full.lower[free],
                                                                 full.upper[free])),
         train_rows=len(train_rows), holdout_rows=n_holdout,

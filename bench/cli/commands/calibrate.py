@@ -73,7 +73,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     where = summary["evaluated_on"]
     print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
-          f"({summary['iterations']} iterations, {summary['status']})")
+          f"({summary['iterations']} iterations, {summary['status']}; {summary['holdout_protocol']})")
     print(f"calibrated robot: {' and '.join(map(str, written))} (use with --robot); "
           f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
     for finding in result.findings:

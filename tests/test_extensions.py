@@ -17,7 +17,8 @@ import torch
 from bench.cli.main import main
 from bench.data.datasets import Dataset, detect_sessions, load_dataset
 from bench.experiment.case_models import case_models
-from bench.tasks.diagnose import diagnose, fit
+from bench.reporting.report import diagnosis_lines
+from bench.tasks.diagnose import ONLY_INSIDE, choose, diagnose, fit
 from kinematics import IRB120, DHTable, PoseSet
 from kinematics.extensions import ExtendedCableModel, RowContext, parse_model
 from kinematics.fk import CandidateTerms, point_kernel
@@ -189,6 +190,87 @@ def test_diagnose_finds_a_planted_session_offset_without_a_session_column(tmp_pa
     assert found.chosen == "cable+group" and found.chosen_for_protocol == "cable+group"
     by_model = {c.model: c for c in found.candidates}
     assert by_model["cable+group"].cv_rmse < 0.1 < by_model["cable"].cv_rmse
+    # chosen by the session protocol: each session holds the wrist still, so the plain model's geometry soaks up
+    # the offsets and transfers worse to a new session than the geometry fitted beside them
+    basis = found.describe()["chosen_by"]
+    assert (basis["chosen"]["score"], basis["chosen_for_protocol"]["score"]) == ("cv_rmse_grouped",
+                                                                                  "session_protocol_rmse")
+    assert by_model["cable+group"].cv_rmse_grouped < 0.95 * by_model["cable"].cv_rmse_grouped
+    assert not by_model["cable+group"].helps_only_inside_sessions
+    assert f"No candidate {ONLY_INSIDE}." in found.markdown("s")
+
+
+def repeated_programme(poses: int = 15, sessions: int = 10) -> Dataset:
+    """The same ``poses`` (random, wide) measured in each of ``sessions`` sessions, each with its own encoder
+    offset (N(0, 0.3) mm), noise-free. The offsets minus their mean are orthogonal to the plain model's Jacobian
+    (every session has the same rows), so they leave its geometry alone: a per-session offset fits the rows of
+    known sessions exactly and predicts a new session no better than the plain model."""
+    generator = torch.Generator().manual_seed(5)
+    truth = random_truth(IRB120, generator)
+    q = random_joint_angles(poses, WIDE_RANGES_DEG, generator).repeat(sessions, 1)
+    n = poses * sessions
+    labels = tuple(f"s{i // poses}" for i in range(n))
+    data = Dataset("programme", q, torch.ones(n, dtype=torch.float64), IRB120, groups=labels, group_source="column")
+    model = ExtendedCableModel(data.poses(), data.lengths, ("group",), RowContext.of(data.poses(), labels,
+                                                                                     torch.arange(n), n))
+    x = torch.cat([truth.x, 0.3 * torch.randn(sessions, generator=generator, dtype=torch.float64)])
+    return dataclasses.replace(data, lengths=model.predicted(x[None])[0])
+
+
+@pytest.fixture(scope="module")
+def programme_diagnosis():
+    return diagnose(repeated_programme(), folds=3, candidates=("cable", "cable+group"))
+
+
+def test_an_offset_that_only_helps_inside_known_sessions_is_not_chosen(programme_diagnosis):
+    found = programme_diagnosis
+    plain, group = found.candidates
+    assert group.cv_rmse < 0.05 * plain.cv_rmse  # random folds: the known sessions' offsets
+    assert choose(list(found.candidates), "cv_rmse") == "cable+group"  # what random folds alone would choose
+    assert group.cv_rmse_grouped > 0.95 * plain.cv_rmse_grouped  # a new session: no gain
+    assert group.helps_only_inside_sessions and not plain.helps_only_inside_sessions
+    assert found.chosen == "cable" and found.chosen_for_protocol == "cable"
+    assert found.session_folds == 3 and found.session_case_size == 120
+    assert all(math.isfinite(c.session_protocol_rmse) and c.cv_rmse_grouped_se > 0 for c in found.candidates)
+    text = found.markdown("programme")
+    assert "Only helps inside known sessions: `cable+group` (CV RMSE -100.0 % on random folds, " in text
+    assert "(by the CV RMSE on 3 session folds, whole sessions held out;" in text
+    assert "(by the mean validation RMSE on 10 leave-sessions-out cases of 120 rows" in text
+    doc = found.describe()
+    assert doc["helps_only_inside_sessions"] == ["cable+group"]
+    assert doc["session_protocol"] == {"cases": 10, "case_size": 120, "split": "sessions"}
+    assert [c["helps_only_inside_sessions"] for c in doc["candidates"]] == [False, True]
+    assert "is among them" not in text  # and where the leave-sessions-out cases chose it after all, it says so:
+    assert "`cable+group`, the experiment's choice, is among them" in dataclasses.replace(
+        found, chosen_for_protocol="cable+group").markdown("programme")
+
+
+def test_the_run_report_names_each_choice_s_protocol(programme_diagnosis):
+    """table --diagnosis: a new diagnose.json's paragraph names the protocols and the group model's words; one
+    written before them (no ``chosen_by``, its choices by random folds and random cases) reads as it did."""
+    doc = programme_diagnosis.describe()
+    paragraph, table = diagnosis_lines(doc)
+    assert "for the paper's experiment (by the mean validation RMSE on 10 leave-sessions-out cases" in paragraph
+    assert "for a calibration on all rows (by the CV RMSE on 3 session folds" in paragraph
+    assert "`cable+group` only help inside known sessions" in paragraph
+    assert "leave-sessions-out (mm)" in table.splitlines()[0]
+    old = {k: v for k, v in doc.items() if k not in ("chosen_by", "session_protocol", "helps_only_inside_sessions")}
+    paragraph, table = diagnosis_lines(old)
+    assert "(the lowest mean validation RMSE on 10 cases of the protocol)" in paragraph
+    assert "only help" not in paragraph and "leave-sessions-out" not in table
+
+
+def test_diagnose_without_sessions_chooses_by_random_folds_and_the_paper_s_cases():
+    data, _ = planted(("drift",), EFFECTS["drift"], sessions=False)
+    found = diagnose(data, folds=3, candidates=("cable", "cable+drift"))
+    assert found.chosen == "cable+drift" and found.chosen_for_protocol == "cable+drift"
+    basis = found.describe()["chosen_by"]
+    assert (basis["chosen"]["score"], basis["chosen_for_protocol"]["score"]) == ("cv_rmse", "protocol_rmse")
+    assert found.session_folds == 0 and found.session_case_size is None
+    assert all(math.isnan(c.session_protocol_rmse) and not c.helps_only_inside_sessions for c in found.candidates)
+    text = found.markdown("planted")
+    assert "session folds" not in text and "leave-sessions-out" not in text and "only helps" not in text
+    assert "(by the CV RMSE on 3 random folds;" in text
 
 
 def test_diagnose_command_writes_its_report(tmp_path, capsys):

@@ -15,29 +15,48 @@ bounded LM to tight convergence) and tests its residuals for structure:
 A test *finds structure* at ``p < ALPHA`` (0.01; about 0.002 after Bonferroni over the ~10 tests,
 which the reported p-values clear by far where they matter).
 
-It then ranks the measurement-model extensions (:mod:`kinematics.extensions`) by ``k``-fold
-cross-validated RMSE (each fold's rows predicted by the model fitted on the others): on random
-folds (seeded), the case of the paper's protocol, whose random draws put most sessions in
-training and validation alike; and on grouped folds (whole sessions held out, whose offsets are
-then the mean: how the model transfers to a new session). AIC and BIC of the fit on all rows
-(``n·ln(RSS/n) + 2k`` and ``+ k·ln n``, with ``k`` the rank of the model's Jacobian at that fit:
-the parameters the data can separate) are shown beside. Because a model with many parameters
-that pays on all rows may not on the paper's small cases, each candidate is also scored on the
-paper's protocol itself: the mean validation RMSE over ``PROTOCOL_CASES`` seeded cases of 120
-rows (96 train, 24 validate), each fitted by the same solver.
+It then scores the measurement-model extensions (:mod:`kinematics.extensions`) four ways, each
+held-out row predicted by the model fitted without it:
+
+* ``k``-fold cross-validated RMSE on **random folds** (seeded): every session in training and
+  validation alike, so a per-session term is fitted on rows of the very sessions it predicts;
+* ``k``-fold CV RMSE on **session folds** (whole sessions held out, at most one fold per session;
+  a held-out session's offset is the mean of the fitted ones): how the model does in a new session;
+* the **paper's protocol**: the mean validation RMSE over ``PROTOCOL_CASES`` seeded cases of 120
+  rows (96 train, 24 validate) drawn at random (``calbench table``, :func:`make_cases`), which put
+  most validation rows in sessions that training rows share;
+* the **leave-sessions-out protocol** (``calbench table --split sessions``): the same number of
+  cases from :func:`make_cases` with ``split = "sessions"``, no session holding rows of both kinds.
+  Its case size is the paper's 120 rows (at most all rows) or, where these sessions cannot make
+  cases that large (one of them too big to leave the other sessions 96 training rows), the largest
+  size at which they can (the case must still train on more rows than the plain model has
+  parameters); the report names it (``--case-size``).
+
+AIC and BIC of the fit on all rows (``n·ln(RSS/n) + 2k`` and ``+ k·ln n``, with ``k`` the rank of
+the model's Jacobian at that fit: the parameters the data can separate) are shown beside.
 
 Two choices, each by the one-standard-error rule (Hastie, Tibshirani & Friedman, *The Elements of
 Statistical Learning*, §7.10): the candidate with the fewest parameters whose score is within one
 standard error (over the folds or cases) of the best score, provided it improves on the plain
 model's by at least ``MIN_GAIN`` (5 %), else the plain model; "parameters" counts the rank, as
-for AIC. For a calibration on the file's rows
-(``calbench calibrate --model``) the score is the random-fold CV RMSE, for the paper's experiment
-(``calbench table --model``) the protocol score.
+for AIC. For a calibration on the file's rows (``calbench calibrate --model``) the score is the CV
+RMSE, for the paper's experiment (``calbench table --model``) the protocol score. With at least two
+sessions both choices use the **session** protocol (session folds; leave-sessions-out cases), since
+a calibration is used in sessions it has not seen; the random-row scores stay in the table as
+information. Without sessions (fewer than two) they use the random folds and the paper's cases.
+(Where the sessions admit no leave-sessions-out case of any size the experiment's choice falls back
+on the paper's cases, and the report says so.)
+
+A candidate that beats the plain model by the ``MIN_GAIN`` rule on random folds but not on session
+folds **only helps inside known sessions** (:attr:`CandidateScore.helps_only_inside_sessions`): its
+random-fold gain measures interpolation inside sessions the fit has seen, not accuracy in a new one.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +66,7 @@ from scipy import stats
 
 from bench.data.datasets import Dataset
 from bench.experiment.case_models import case_models
-from bench.experiment.protocol import Protocol, make_cases
+from bench.experiment.protocol import SESSION_SPLIT, Case, Protocol, make_cases
 from bench.reporting.tables import markdown_table
 from kinematics import DHTable
 from kinematics.extensions import BASE_MODEL
@@ -57,11 +76,14 @@ from optimizers.bounded import solve_bounded
 
 ALPHA = 0.01
 PROTOCOL_CASES = 10
+PAPER_CASE_SIZE = 120
 MIN_GAIN = 0.05
 LJUNG_BOX_LAGS = 10
 CANDIDATES = ("cable", "cable+tool", "cable+group", "cable+drift", "cable+scale", "cable+compliance",
               "cable+tool+group", "cable+tool+group+scale+compliance")
 FTOL, MAX_ITER = 1e-10, 200
+ONLY_INSIDE = "only helps inside known sessions"
+"""The report's words for :attr:`CandidateScore.helps_only_inside_sessions`."""
 
 
 @dataclass(frozen=True)
@@ -83,7 +105,10 @@ class StructureTest:
 class CandidateScore:
     """One model: parameters (all, and ``effective``: the rank of its Jacobian at the fit on all rows,
     which AIC, BIC and the one-standard-error rule count), RMSE on all rows (fitted on all), CV RMSE
-    on random and on grouped folds, the paper's protocol score."""
+    on random and on session folds (± the standard error over the folds), the mean validation RMSE on
+    the paper's cases and on the leave-sessions-out cases (± over the cases), and whether it
+    :data:`ONLY_INSIDE` (module docstring). Session scores are NaN without sessions. The fields after
+    ``bic`` came later: a reader of an older ``diagnose.json`` finds them missing."""
 
     model: str
     parameters: int
@@ -96,10 +121,31 @@ class CandidateScore:
     protocol_rmse_se: float
     aic: float
     bic: float
+    cv_rmse_grouped_se: float = math.nan
+    session_protocol_rmse: float = math.nan
+    session_protocol_rmse_se: float = math.nan
+    helps_only_inside_sessions: bool = False
+
+
+def gains(score: float, plain: float) -> bool:
+    """Whether ``score`` improves on the plain model's ``plain`` by at least :data:`MIN_GAIN`."""
+    return score <= (1 - MIN_GAIN) * plain
+
+
+def only_inside_sessions(candidate: CandidateScore, plain: CandidateScore) -> bool:
+    """Beats the plain model by :func:`gains` on random folds but not on session folds (False without them)."""
+    if math.isnan(candidate.cv_rmse_grouped):
+        return False
+    return gains(candidate.cv_rmse, plain.cv_rmse) and not gains(candidate.cv_rmse_grouped, plain.cv_rmse_grouped)
 
 
 @dataclass(frozen=True)
 class Diagnosis:
+    """The residual tests and the candidates' scores of :func:`diagnose`, and its two choices.
+
+    ``session_folds``: how many session folds the CV had (0 without sessions); ``session_case_size``: the rows of
+    a leave-sessions-out case (None where there are none)."""
+
     rows: int
     sessions: int
     session_source: str
@@ -111,31 +157,117 @@ class Diagnosis:
     chosen_for_protocol: str
     folds: int
     seed: int
+    session_folds: int = 0
+    session_case_size: int | None = None
+
+    @property
+    def by_sessions(self) -> bool:
+        """Whether the choices use the session protocol: at least two sessions (module docstring)."""
+        return self.session_folds >= 2
+
+    def basis(self) -> dict[str, tuple[str, str]]:
+        """Each choice's score (a :class:`CandidateScore` field) and the protocol it comes from, in words."""
+        random_cv = ("cv_rmse", f"the CV RMSE on {self.folds} random folds")
+        paper = ("protocol_rmse", f"the mean validation RMSE on {PROTOCOL_CASES} cases of the paper's protocol, "
+                                  f"{min(PAPER_CASE_SIZE, self.rows)} rows drawn at random")
+        if not self.by_sessions:
+            return {"chosen": random_cv, "chosen_for_protocol": paper}
+        grouped = ("cv_rmse_grouped", f"the CV RMSE on {self.session_folds} session folds, whole sessions held out")
+        if self.session_case_size is None:
+            return {"chosen": grouped, "chosen_for_protocol": paper}
+        size = "" if self.session_case_size == PAPER_CASE_SIZE else \
+            f" --case-size {self.session_case_size}"
+        held = (f"the mean validation RMSE on {PROTOCOL_CASES} leave-sessions-out cases of {self.session_case_size} "
+                f"rows, those of `calbench table --split sessions{size}`")
+        return {"chosen": grouped, "chosen_for_protocol": ("session_protocol_rmse", held)}
 
     def describe(self) -> dict:
+        """diagnose.json's body. ``chosen_by`` names each choice's score and protocol; ``session_protocol`` the
+        leave-sessions-out cases (null without); the keys of older files keep their meaning, except that with
+        sessions ``chosen`` and ``chosen_for_protocol`` are now chosen by the session protocol."""
+        session_protocol = None if self.session_case_size is None else {
+            "cases": PROTOCOL_CASES, "case_size": self.session_case_size, "split": SESSION_SPLIT}
         return {"rows": self.rows, "sessions": {"count": self.sessions, "source": self.session_source},
                 "alpha": ALPHA, "folds": self.folds, "seed": self.seed, "chosen": self.chosen,
                 "chosen_for_protocol": self.chosen_for_protocol, "protocol_cases": PROTOCOL_CASES,
+                "chosen_by": {key: {"score": score, "protocol": words} for key, (score, words) in self.basis().items()},
+                "session_folds": self.session_folds, "session_protocol": session_protocol,
+                "helps_only_inside_sessions": [c.model for c in self.candidates if c.helps_only_inside_sessions],
                 "baseline_rmse": self.candidates[0].rmse,
                 "tests": [{**t.__dict__, "finds_structure": t.finds_structure} for t in self.tests],
                 "candidates": [c.__dict__ for c in self.candidates]}
+
+    def scores_table(self) -> str:
+        """The candidates, best first by the experiment's score; the session columns only with sessions."""
+        base = self.candidates[0]
+        key = self.basis()["chosen_for_protocol"][0]
+        rows = []
+        for c in sorted(self.candidates, key=lambda c: getattr(c, key)):
+            row = {"model": c.model, "parameters (effective)": f"{c.parameters} ({c.effective})",
+                   "RMSE, all rows (mm)": f"{c.rmse:.3f}",
+                   f"CV RMSE, {self.folds} random folds (mm)": f"{c.cv_rmse:.3f} ± {c.cv_rmse_se:.3f}",
+                   "change (random folds)": f"{100 * (c.cv_rmse / base.cv_rmse - 1):+.1f} %"}
+            if self.by_sessions:
+                row[f"CV RMSE, {self.session_folds} session folds (mm)"] = \
+                    f"{c.cv_rmse_grouped:.3f} ± {c.cv_rmse_grouped_se:.3f}"
+                row["change (session folds)"] = f"{100 * (c.cv_rmse_grouped / base.cv_rmse_grouped - 1):+.1f} %"
+            row[f"paper's protocol, {PROTOCOL_CASES} random cases (mm)"] = \
+                f"{c.protocol_rmse:.3f} ± {c.protocol_rmse_se:.3f}"
+            if self.session_case_size is not None:
+                row[f"leave-sessions-out, {PROTOCOL_CASES} cases of {self.session_case_size} rows (mm)"] = \
+                    f"{c.session_protocol_rmse:.3f} ± {c.session_protocol_rmse_se:.3f}"
+            row |= {"AIC": f"{c.aic:.1f}", "BIC": f"{c.bic:.1f}"}
+            if self.by_sessions:
+                row["note"] = ONLY_INSIDE if c.helps_only_inside_sessions else ""
+            rows.append(row)
+        return markdown_table(pd.DataFrame(rows))
+
+    def choice_text(self) -> str:
+        """The two choices, the protocol each comes from, and the candidates that only help inside sessions."""
+        basis = self.basis()
+        text = (f"**Chosen for a calibration on these rows: `{self.chosen}`** (by {basis['chosen'][1]}; "
+                f"`calbench calibrate --model {self.chosen}`). **Chosen for the paper's experiment: "
+                f"`{self.chosen_for_protocol}`** (by {basis['chosen_for_protocol'][1]}; `calbench table --model "
+                f"{self.chosen_for_protocol}`). Each choice is the model with the fewest parameters within one "
+                f"standard error (±) of the best score, if it beats the plain model by at least "
+                f"{100 * MIN_GAIN:.0f} %; else the plain model.")
+        if not self.by_sessions:
+            return text
+        text += (" With sessions in the data both choices are by the session protocol, since a calibration is used "
+                 "in sessions it has not seen; the random-row scores (random folds, the paper's random cases) are "
+                 "information: they validate inside sessions that training rows share.")
+        if self.session_case_size is None:
+            text += (" These sessions make no leave-sessions-out case of any size, so the experiment's choice is by "
+                     "the paper's random cases.")
+        base = self.candidates[0]
+        inside = [f"`{c.model}` (CV RMSE {100 * (c.cv_rmse / base.cv_rmse - 1):+.1f} % on random folds, "
+                  f"{100 * (c.cv_rmse_grouped / base.cv_rmse_grouped - 1):+.1f} % on session folds)"
+                  for c in self.candidates if c.helps_only_inside_sessions]
+        if inside:
+            text += (f"\n\n{ONLY_INSIDE.capitalize()}: " + ", ".join(inside) + ". A gain on random folds that "
+                     "session folds do not confirm measures interpolation inside sessions the fit has seen, not "
+                     "accuracy in a new session.")
+            flagged = {c.model for c in self.candidates if c.helps_only_inside_sessions}
+            if self.chosen_for_protocol in flagged and self.session_case_size is not None:
+                validating = self.session_case_size - Protocol(case_size=self.session_case_size).n_train
+                text += (f" `{self.chosen_for_protocol}`, the experiment's choice, is among them: the "
+                         f"leave-sessions-out cases (each validating {validating} rows of a few sessions) and the "
+                         f"session folds disagree on it.")
+        else:
+            text += f"\n\nNo candidate {ONLY_INSIDE}."
+        return text
 
     def markdown(self, name: str) -> str:
         found = [t for t in self.tests if t.finds_structure]
         tests = pd.DataFrame([{"against": t.against, "test": t.test, "statistic": f"{t.statistic:.4g}",
                                "p": f"{t.p_value:.3g}", "structure": "yes" if t.finds_structure else "no",
                                "reading": t.detail} for t in self.tests])
-        ranked = sorted(self.candidates, key=lambda c: c.protocol_rmse)
         base = self.candidates[0]
-        scores = pd.DataFrame([{"model": c.model, "parameters (effective)": f"{c.parameters} ({c.effective})",
-                                "RMSE, all rows (mm)": f"{c.rmse:.3f}",
-                                f"CV RMSE, {self.folds} random folds (mm)": f"{c.cv_rmse:.3f} ± {c.cv_rmse_se:.3f}",
-                                "change": f"{100 * (c.cv_rmse / base.cv_rmse - 1):+.1f} %",
-                                f"CV RMSE, {self.folds} session folds (mm)": f"{c.cv_rmse_grouped:.3f}",
-                                f"paper's protocol, {PROTOCOL_CASES} cases (mm)":
-                                    f"{c.protocol_rmse:.3f} ± {c.protocol_rmse_se:.3f}",
-                                "AIC": f"{c.aic:.1f}", "BIC": f"{c.bic:.1f}"} for c in ranked])
-
+        folds = ("random folds: every session in training and validation alike; session folds: whole sessions held "
+                 "out, predicted with the mean session offset" if self.by_sessions else "random folds")
+        cases = "the paper's protocol (random rows)" + (
+            " and the leave-sessions-out protocol (no session in training and validation alike)"
+            if self.session_case_size is not None else "")
         lines = [f"# Model adequacy: {name}", "",
                  f"The paper's cable model (24 DH deviations and the port) fitted on all {self.rows} rows inside the "
                  f"default box leaves {base.rmse:.3f} mm RMS. Sessions: {self.sessions} "
@@ -143,16 +275,11 @@ class Diagnosis:
                  markdown_table(tests), "",
                  "Structure found: " + ("; ".join(f"{t.against} ({t.test}, p = {t.p_value:.2g})" for t in found)
                                         if found else "none") + ".", "",
-                 "Candidate models, best first on the paper's protocol (the mean validation RMSE ± its standard "
-                 "error over its cases), with the cross-validated RMSE (random folds: every session in training "
-                 "and validation alike; session folds: whole sessions held out, predicted with the mean session "
-                 "offset) and AIC and BIC of the fit on all rows:", "", markdown_table(scores), "",
-                 f"**Chosen for a calibration on these rows: `{self.chosen}`** (by the random-fold CV RMSE; "
-                 f"`calbench calibrate --model {self.chosen}`). **Chosen for the paper's experiment: "
-                 f"`{self.chosen_for_protocol}`** (by the mean validation RMSE on {PROTOCOL_CASES} cases of the "
-                 f"paper's protocol; `calbench table --model {self.chosen_for_protocol}`). Each choice is the model "
-                 f"with the fewest parameters within one standard error (±) of the best score, if it beats the plain "
-                 f"model by at least {100 * MIN_GAIN:.0f} %; else the plain model.", "",
+                 f"Candidate models, best first by {self.basis()['chosen_for_protocol'][1]}. Each score ± its "
+                 f"standard error over its folds or cases: the cross-validated RMSE ({folds}), the mean validation "
+                 f"RMSE on {PROTOCOL_CASES} cases of {cases}, and AIC and BIC of the fit on all rows; changes are "
+                 f"against the plain model on the same folds:", "", self.scores_table(), "",
+                 self.choice_text(), "",
                  "![residuals against sample order](diagnose-order.png)", "",
                  "![residuals against each joint and the length](diagnose-joints.png)", ""]
         return "\n".join(lines)
@@ -262,16 +389,66 @@ def standard_error(values: list[float]) -> float:
     return float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
 
 
-def protocol_rmse(dataset: Dataset, spec: str, seed: int) -> tuple[float, float]:
-    """Mean validation RMSE over :data:`PROTOCOL_CASES` cases of the paper's protocol, and its standard
-    error (on a data set smaller than a case, each case draws all its rows)."""
-
-    size = min(120, len(dataset))
-    protocol = Protocol(cases=PROTOCOL_CASES, case_size=size, seed=seed)
-    values = []
-    for case in make_cases(len(dataset), protocol):
-        values.append(float(held_out_squares(dataset, spec, case.train, case.validation).mean().sqrt()))
+def cases_rmse(dataset: Dataset, spec: str, cases: list[Case]) -> tuple[float, float]:
+    """Mean validation RMSE of ``spec`` over ``cases`` (each fitted on its training rows), and its standard error;
+    NaN for no cases."""
+    if not cases:
+        return math.nan, math.nan
+    values = [float(held_out_squares(dataset, spec, case.train, case.validation).mean().sqrt()) for case in cases]
     return float(np.mean(values)), standard_error(values)
+
+
+def paper_cases(dataset: Dataset, seed: int) -> list[Case]:
+    """:data:`PROTOCOL_CASES` cases of the paper's protocol (random rows; on a data set smaller than a case, each
+    case draws all its rows)."""
+    protocol = Protocol(cases=PROTOCOL_CASES, case_size=min(PAPER_CASE_SIZE, len(dataset)), seed=seed)
+    return make_cases(len(dataset), protocol)
+
+
+def session_cases(dataset: Dataset, seed: int, parameters: int) -> list[Case]:
+    """:data:`PROTOCOL_CASES` leave-sessions-out cases (``calbench table --split sessions``, :func:`make_cases`) of
+    the paper's size, or of the largest size these sessions allow whose training rows outnumber ``parameters``
+    (module docstring); ``[]`` with fewer than two sessions or where no size serves."""
+    if len(set(dataset.groups)) < 2:
+        return []
+    for size in range(min(PAPER_CASE_SIZE, len(dataset)), 1, -1):
+        protocol = Protocol(cases=PROTOCOL_CASES, case_size=size, seed=seed, split=SESSION_SPLIT)
+        try:
+            protocol.check(len(dataset), parameters=parameters)
+            return make_cases(len(dataset), protocol, dataset.groups)
+        except ValueError:  # too large for these sessions (or, at the bottom, too small to train on)
+            continue
+    return []
+
+
+def score(dataset: Dataset, spec: str, folds: tuple[list[torch.Tensor], list[torch.Tensor]],
+          cases: tuple[list[Case], list[Case]]) -> tuple[CandidateScore, np.ndarray]:
+    """``spec``'s :class:`CandidateScore` on the (random, session) ``folds`` and the (paper's, leave-sessions-out)
+    ``cases``, and its residuals on all rows (fitted on all)."""
+    everything = torch.arange(len(dataset))
+    n = len(dataset)
+    model, _ = case_models(dataset, everything, everything[:1], spec)
+    x, loss = fit(model)
+    k = model_identifiability(model, x).rank  # what the data can separate: a scale or a tool offset that
+    rss = loss * n  # trades with the DH lengths is not a parameter more
+    cv, cv_se = cross_validated_rmse(dataset, spec, folds[0])
+    grouped, grouped_se = cross_validated_rmse(dataset, spec, folds[1])
+    paper, paper_se = cases_rmse(dataset, spec, cases[0])
+    held, held_se = cases_rmse(dataset, spec, cases[1])
+    candidate = CandidateScore(spec, model.layout.size, k, math.sqrt(loss), cv, cv_se, grouped, paper, paper_se,
+                               n * math.log(rss / n) + 2 * k, n * math.log(rss / n) + k * math.log(n),
+                               grouped_se, held, held_se)
+    return candidate, model.residuals(x[None])[0].numpy()
+
+
+def choose(scores: list[CandidateScore], key: str) -> str:
+    """The one-standard-error rule on the field ``key`` (its standard error ``key + "_se"``), module docstring;
+    ``scores[0]`` is the plain model."""
+    value = operator.attrgetter(key)
+    best = min(scores, key=value)
+    near = [c for c in scores if value(c) <= value(best) + getattr(best, f"{key}_se")]
+    simplest = min(near, key=lambda c: (c.effective, value(c)))
+    return simplest.model if gains(value(simplest), value(scores[0])) else BASE_MODEL
 
 
 def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[str, ...] = CANDIDATES,
@@ -285,33 +462,22 @@ def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[
                          f"set {dataset.name!r} has {what}")
     candidates = (BASE_MODEL, *[c for c in candidates if c != BASE_MODEL])
     everything = torch.arange(len(dataset))
-    random_folds = fold_rows(dataset, folds, seed, grouped=False)
-    session_folds = fold_rows(dataset, folds, seed, grouped=True)
+    plain_parameters = case_models(dataset, everything, everything[:1], BASE_MODEL)[0].layout.size
+    both_folds = (fold_rows(dataset, folds, seed, grouped=False), fold_rows(dataset, folds, seed, grouped=True))
+    both_cases = (paper_cases(dataset, seed), session_cases(dataset, seed, plain_parameters))
     scores, residuals = [], np.zeros(0)
-    n = len(dataset)
     for spec in candidates:
-        model, _ = case_models(dataset, everything, everything[:1], spec)
-        x, loss = fit(model)
+        candidate, r = score(dataset, spec, both_folds, both_cases)
+        scores.append(candidate)
         if spec == BASE_MODEL:
-            residuals = model.residuals(x[None])[0].numpy()
-        k = model_identifiability(model, x).rank  # what the data can separate: a scale or a tool offset that
-        rss = loss * n  # trades with the DH lengths is not a parameter more
-        cv, cv_se = cross_validated_rmse(dataset, spec, random_folds)
-        on_protocol, on_protocol_se = protocol_rmse(dataset, spec, seed)
-        scores.append(CandidateScore(spec, model.layout.size, k, math.sqrt(loss), cv, cv_se,
-                                     cross_validated_rmse(dataset, spec, session_folds)[0], on_protocol,
-                                     on_protocol_se, n * math.log(rss / n) + 2 * k,
-                                     n * math.log(rss / n) + k * math.log(n)))
+            residuals = r
         if on_step is not None:
             on_step(spec)
-
-    def choose(score, error) -> str:
-        best = min(scores, key=score)
-        near = [c for c in scores if score(c) <= score(best) + error(best)]
-        simplest = min(near, key=lambda c: (c.effective, score(c)))
-        return simplest.model if score(simplest) <= (1 - MIN_GAIN) * score(scores[0]) else BASE_MODEL
-
-    return Diagnosis(n, len(set(dataset.groups)) if dataset.groups else 0, dataset.group_source, residuals,
-                     dataset.groups, tuple(structure_tests(dataset, residuals)), tuple(scores),
-                     choose(lambda c: c.cv_rmse, lambda c: c.cv_rmse_se),
-                     choose(lambda c: c.protocol_rmse, lambda c: c.protocol_rmse_se), folds, seed)
+    scores = [dataclasses.replace(c, helps_only_inside_sessions=only_inside_sessions(c, scores[0])) for c in scores]
+    found = Diagnosis(len(dataset), len(set(dataset.groups)) if dataset.groups else 0, dataset.group_source,
+                      residuals, dataset.groups, tuple(structure_tests(dataset, residuals)), tuple(scores),
+                      BASE_MODEL, BASE_MODEL, folds, seed, len(both_folds[1]),
+                      len(both_cases[1][0].train) + len(both_cases[1][0].validation) if both_cases[1] else None)
+    basis = found.basis()
+    return dataclasses.replace(found, chosen=choose(scores, basis["chosen"][0]),
+                               chosen_for_protocol=choose(scores, basis["chosen_for_protocol"][0]))

@@ -79,6 +79,28 @@ PLANAR_SPREAD_RATIO = 1e-9
 share of the largest lie in a plane to rounding: the port's sphere fit is singular there."""
 
 
+def sphere_port(p: torch.Tensor, lengths: torch.Tensor, iterations: int = 20) -> torch.Tensor:
+    """The least-squares port ``(3,)`` of cable ``lengths: (N,)`` read at points ``p: (N, 3)`` (mm): a linear sphere
+    fit (``2 P·P_E − c = |P|² − L²``, about the points' centroid) as the start, Gauss–Newton on the true residual
+    ``||P − P_E|| − L`` from there (:meth:`CableModel.fit_anchor`, which checks first that the points span 3-D
+    space)."""
+    centroid = p.mean(dim=0)
+    pc = p - centroid  # (N, 3)
+    design = torch.cat([2 * pc, -torch.ones(len(p), 1, dtype=p.dtype, device=p.device)], dim=1)  # (N, 4)
+    target = (pc * pc).sum(1) - lengths**2
+    anchor = centroid + _normal_solve(design, target)[:3]
+    for _ in range(iterations):
+        diff = p - anchor  # (N, 3)
+        dist = diff.norm(dim=1)
+        r = dist - lengths
+        jac = -diff / dist[:, None]  # ∂r/∂P_E  (N, 3)
+        step = _normal_solve(jac, -r)
+        anchor = anchor + step
+        if step.norm() < 1e-10:
+            break
+    return anchor
+
+
 def _normal_solve(design: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Least squares ``min ||A z − b||`` of a small, full-rank ``A: (N, k)``, ``b: (N,)`` → ``(k,)``."""
     return torch.linalg.solve(design.T @ design, design.T @ target)
@@ -176,22 +198,8 @@ class CableModel:
 
     def _fit_anchor(self, p: torch.Tensor, iterations: int) -> torch.Tensor:
         """:meth:`fit_anchor` from the nominal flange positions ``p: (N, 3)``."""
-        centroid = p.mean(dim=0)
-        pc = p - centroid  # (N, 3)
-        self._check_anchor_identifiable(pc)
-        design = torch.cat([2 * pc, -torch.ones(len(p), 1, dtype=p.dtype)], dim=1)  # (N, 4)
-        target = (pc * pc).sum(1) - self.lengths**2
-        anchor = centroid + _normal_solve(design, target)[:3]
-        for _ in range(iterations):
-            diff = p - anchor  # (N, 3)
-            dist = diff.norm(dim=1)
-            r = dist - self.lengths
-            jac = -diff / dist[:, None]  # ∂r/∂P_E  (N, 3)
-            step = _normal_solve(jac, -r)
-            anchor = anchor + step
-            if step.norm() < 1e-10:
-                break
-        return anchor
+        self._check_anchor_identifiable(p - p.mean(dim=0))
+        return sphere_port(p, self.lengths, iterations)
 
     def start(self) -> torch.Tensor:
         """``(p,)`` the start of a calibration (the paper's "before"): zero DH deviation and the

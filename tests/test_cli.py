@@ -178,13 +178,31 @@ def test_bad_settings_give_one_line_errors(argv, message, capsys, tmp_path):
     (lambda f: pd.concat([f, f]), [], "duplicate"),
     (lambda f: f.drop(columns=["q6"]), [], "q6"),
     (lambda f: f.assign(q7=0.0), [], "q7"),
-], ids=["radians", "metres", "duplicates", "missing-joint", "extra-joint"])
+    # part of a file in another unit (issue 31): the whole-file checks cannot see it, the row check does
+    (lambda f: f.assign(**{f"q{i}": np.where(f.index < 40, np.radians(f[f"q{i}"]), f[f"q{i}"])
+                           for i in range(1, 7)}), [], "of 200 rows further than 50 mm from the nominal model"),
+    (lambda f: f.assign(L=np.where(f.index % 2 == 0, f["L"] / 1000, f["L"])), [], "rows further than 50 mm"),
+    (lambda f: f.assign(L=f["L"] / 10), [], "another unit (radians, metres, centimetres)"),
+    (lambda f: f.assign(L=np.where(f.index == 7, 900_000.0, f["L"])), [], "1 row(s) further from the nominal model "
+                                                                          "than robot 'ABB IRB 120' reaches"),
+], ids=["radians", "metres", "duplicates", "missing-joint", "extra-joint", "half-radians", "half-metres",
+        "centimetres", "one-900-m"])
 def test_bad_data_gives_one_line_errors(transform, extra, message, capsys, tmp_path):
     path = _robotcali_like(tmp_path, transform)
     assert main(["run", "--data", str(path), "--methods", "lm", "--cases", "1", *extra, "--out",
                  str(tmp_path / "r"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert message in err and str(path) in err and "Traceback" not in err
+
+
+def test_a_few_gross_lengths_are_named_and_kept(capsys, tmp_path):
+    """Two rows 100 mm off (a slipped cable) are below the refusal share: a warning names them, the run goes on."""
+    path = _robotcali_like(tmp_path, lambda f: f.assign(L=np.where(f.index.isin([3, 150]), f["L"] + 100, f["L"])))
+    assert main(["run", "--data", str(path), "--methods", "lm", "--cases", "1", "--out", str(tmp_path / "r"),
+                 "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "2 row(s) with a cable length more than 50 mm from the nominal model" in err
+    assert "(data row 3)" in err and "(data row 150)" in err
 
 
 @pytest.mark.parametrize("transform, flag", [

@@ -44,7 +44,7 @@ from bench.data.files import (
     read_rows,
 )
 from kinematics import IRB120, DHTable, PoseSet, nominal_positions
-from kinematics.measurement import CableModel
+from kinematics.measurement import CableModel, sphere_port
 from kinematics.simulate import (
     ROBOTCALI_ANCHOR_MM,
     ROBOTCALI_JOINT_RANGES_DEG,
@@ -72,6 +72,15 @@ SYNTHETIC_NOISE_MM = 0.05
 SYNTHETIC_ROWS = 1042
 
 
+LENGTH_MISFIT_MM = 50.0
+"""A cable length further than this from the nominal model is off by more than an arm's geometric errors make it
+(several mm; the nominal model's error on the real IRB 120 data is below 8 mm in every row): a row in another unit,
+or a reading error."""
+LENGTH_MISFIT_SHARE_LIMIT = 0.1
+"""A cable file in which more than this share of the rows lie beyond ``LENGTH_MISFIT_MM`` is refused: a minority of
+gross errors is a warning (the ``synthetic-outliers`` scenario has 2 % of them, 5–10 mm), a tenth is a broken file."""
+PORT_TRIMS = 4
+"""How often the row check refits the port to the rows within three median residuals of the last fit."""
 UNIT_CHECK_MIN_ROWS = 10
 """Fewer rows than this say too little about units to refuse a file."""
 RADIAN_LIKE_MIN_SPAN = 0.5
@@ -234,16 +243,57 @@ def _duplicate_rows(path: Path, rows: FileRows, options: DataOptions) -> list[st
     return [f"{summary}; a case may put copies in training and validation"]
 
 
-def _position_notes(dataset: Dataset) -> list[str]:
+def _nominal_flange(dataset: Dataset) -> torch.Tensor:
+    """``(N, 3)`` the nominal FK of every row's joint angles, in blocks of ``BLOCK_ROWS`` poses (bounded memory)."""
+    return torch.cat([nominal_positions(PoseSet.from_angles(dataset.robot, dataset.q[start:start + BLOCK_ROWS]))
+                      for start in range(0, len(dataset), BLOCK_ROWS)])
+
+
+def _length_notes(dataset: Dataset, flange: torch.Tensor) -> list[str]:
+    """Refuses cable data whose rows disagree with the nominal model by more than any arm's geometric error, and
+    notes a few such rows (``flange: (N, 3)``, :func:`_nominal_flange`). The port is fitted to the rows that agree
+    (:func:`kinematics.measurement.sphere_port` on the lengths within a factor 10 of the median, refitted
+    :data:`PORT_TRIMS` times to the rows within three median residuals), so a minority of bad rows cannot hide in
+    it. Refused: a row further than the robot's reach (no pose
+    gives it: a reading error or another unit), or more than :data:`LENGTH_MISFIT_SHARE_LIMIT` of the rows further
+    than :data:`LENGTH_MISFIT_MM` (part of the file in another unit, the joints in another order, another robot)."""
+    lengths = dataset.lengths
+    if lengths is None or len(dataset) < UNIT_CHECK_MIN_ROWS:
+        return []
+    typical = float(lengths.median())
+    kept = (lengths >= typical / 10) & (lengths <= 10 * typical)  # a length of another order cannot steer the start
+    for _ in range(PORT_TRIMS):
+        try:
+            port = sphere_port(flange[kept], lengths[kept])
+        except (RuntimeError, ValueError):  # a degenerate set of poses: the port check of the fit says why
+            return []
+        off = ((flange - port).norm(dim=1) - lengths).abs()  # (N,)
+        kept = off <= max(3 * float(off.median()), 1.0)
+    far = torch.nonzero(off > LENGTH_MISFIT_MM).flatten().tolist()
+    if not far:
+        return []
+    examples = _shown([f"{dataset.row_labels[i]} (data row {i}) L = {float(lengths[i]):.6g} mm, "
+                       f"{float(off[i]):.1f} mm off" for i in far[:SHOWN_ROWS]], len(far))
+    reach = dataset.robot.reach
+    impossible = [i for i in far if float(off[i]) > reach]
+    if impossible or len(far) > LENGTH_MISFIT_SHARE_LIMIT * len(dataset):
+        what = (f"{len(impossible)} row(s) further from the nominal model than robot {dataset.robot.name!r} reaches "
+                f"({reach:.0f} mm)" if impossible else
+                f"{len(far)} of {len(dataset)} rows further than {LENGTH_MISFIT_MM:g} mm from the nominal model")
+        raise DataError(f"{dataset.path}: {what} (the cable length against the nominal FK of the row's joint angles, "
+                        f"the port fitted to the rows that agree; median {float(off.median()):.2f} mm): {examples}. "
+                        f"Are some rows in another unit (radians, metres, centimetres), the joint columns in another "
+                        f"order, or the data of another robot (--robot)? Fix or drop those rows")
+    return [f"{dataset.path}: {len(far)} row(s) with a cable length more than {LENGTH_MISFIT_MM:g} mm from the nominal "
+            f"model (typical: a few mm): {examples}; the rows are kept, and they weigh on every fit"]
+
+
+def _position_notes(dataset: Dataset, flange: torch.Tensor) -> list[str]:
     """One note on the rows whose ``x, y, z`` are more than ``SUSPICIOUS_POSITION_MM`` from the
-    nominal FK (computed in blocks of ``BLOCK_ROWS`` poses, so memory stays bounded)."""
+    nominal FK (``flange: (N, 3)``, :func:`_nominal_flange`)."""
     if dataset.xyz is None:
         return []
-    offset = torch.cat([
-        (nominal_positions(PoseSet.from_angles(dataset.robot, dataset.q[start:start + BLOCK_ROWS]))
-         - dataset.xyz[start:start + BLOCK_ROWS]).norm(dim=1)
-        for start in range(0, len(dataset), BLOCK_ROWS)
-    ])  # (N,)
+    offset = (flange - dataset.xyz).norm(dim=1)  # (N,)
     far = torch.nonzero(offset > SUSPICIOUS_POSITION_MM).flatten().tolist()
     if not far:
         return []
@@ -292,7 +342,9 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
     else:
         detected = detect_sessions(rows.q)
         groups, source = (detected, "detected") if detected else ((), "none")
-    return replace(dataset, warnings=tuple(notes + _position_notes(dataset)), groups=groups, group_source=source)
+    flange = _nominal_flange(dataset)
+    notes += _position_notes(dataset, flange) + _length_notes(dataset, flange)
+    return replace(dataset, warnings=tuple(notes), groups=groups, group_source=source)
 
 
 def _rotations(quaternions: np.ndarray | None) -> torch.Tensor | None:

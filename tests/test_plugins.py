@@ -125,3 +125,33 @@ def test_the_package_exports_what_it_lists_and_loads_it_on_first_use(package, to
         module.Nothing  # noqa: B018
     check = f"import sys, {torch_free}; print('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", check], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_a_plugin_that_changes_the_working_directory_moves_no_file(tmp_path, monkeypatch, capsys):
+    """A method that calls ``os.chdir`` (issue 31): the run folder given as a relative path is written where it was
+    meant, and ``--resume`` of it reads its checkpoints back, in one process (``--jobs 1``)."""
+    import dataclasses
+    import os
+
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+
+    @registry.register("test-chdir")
+    @dataclasses.dataclass(frozen=True)
+    class ChangesDirectory:
+        """lm, after moving the process to another folder."""
+
+        def minimize(self, problem, x0, stop, generator):
+            os.chdir(elsewhere)
+            return make("lm").minimize(problem, x0, stop, generator)
+
+    monkeypatch.chdir(tmp_path)
+    try:
+        argv = ["run", "--methods", "lm,test-chdir", "--cases", "2", "--jobs", "1", "--quiet", "--out", "runs/r"]
+        assert main(argv) == 0
+        monkeypatch.chdir(tmp_path)
+        assert (tmp_path / "runs" / "r" / "records.csv").is_file() and not (elsewhere / "runs").exists()
+        assert main([*argv, "--resume"]) == 0  # complete already: read back from where it is
+        assert "holds this run complete already" in capsys.readouterr().err
+    finally:
+        registry._REGISTRY.pop("test-chdir", None)

@@ -15,7 +15,8 @@ from bench.data.scenarios import Scenario, ScenarioError, lookup, register_scena
 
 BUILT_INS = ("robotcali-new", "robotcali-130", "synthetic-low", "synthetic", "synthetic-high", "synthetic-outliers",
              "irb120-tracker", "irb120-pose", "ur5-hayati", "ur5-dh", "arm7-urdf")
-QUICK = ["--cases", "2", "--methods", "lm,amlm,ekf", "--rankings", "", "--quiet"]
+# the sessions companion is test_protocol_splits's; the box study (and its wide-box companion) runs on each
+QUICK = ["--cases", "2", "--methods", "lm,amlm,ekf", "--rankings", "", "--no-sessions", "--quiet"]
 
 
 def test_scenarios_lists_every_built_in_on_one_line(capsys):

@@ -65,7 +65,7 @@ def test_table_params_base_runs_all_nine_methods(data, robotcali_new, tmp_path, 
     out = tmp_path / "base"
     source = "synthetic" if data == "synthetic" else str(robotcali_new)
     argv = ["table", "--data", source, "--params", "base", "--cases", "2", "--rankings", "", "--repeats", "1",
-            "--out", str(out), "--quiet"]
+            "--no-sessions", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     records = pd.read_csv(out / "records.csv")
     assert set(paper_methods()) <= set(records["method"])

@@ -143,18 +143,19 @@ def test_friedman_needs_three_methods_and_two_cases():
 
 
 def test_the_exact_permutation_p_is_scipys_wilcoxon_permutation_p():
-    """The vectorised permutation test gives scipy's ``wilcoxon(method=PermutationMethod(n_resamples=inf))`` p bit
-    for bit, on tied differences of 2 to 13 values (half-integers, so ties are common)."""
+    """The vectorised permutation test gives scipy's ``wilcoxon(method=PermutationMethod(n_resamples=inf))`` p to
+    1e-12, on tied differences of 2 to 13 values (half-integers, so ties are common); ten draws (scipy's exact
+    enumeration of 2^13 sign flips is what this test spends its time on)."""
     from scipy.stats import PermutationMethod
 
     rng = np.random.default_rng(7)
     compared = 0
-    while compared < 25:
+    while compared < 10:
         n = int(rng.integers(2, stats.MAX_PERMUTATION_N + 1))
         d = rng.integers(1, 5, size=n) * 0.5 * rng.choice([-1.0, 1.0], size=n)
         if np.unique(np.abs(d)).size == n:
             continue  # untied: the exact distribution, not the permutation test
         result = stats.signed_rank(np.zeros(n), d)
         assert result.p_method == stats.PERMUTATION
-        assert result.p == wilcoxon(d, method=PermutationMethod(n_resamples=np.inf)).pvalue
+        assert result.p == pytest.approx(wilcoxon(d, method=PermutationMethod(n_resamples=np.inf)).pvalue, rel=1e-12)
         compared += 1

@@ -111,7 +111,7 @@ LIBRARY_RUN = textwrap.dedent('''
     from optimizers import StopRule
 
     torch.set_num_threads(1)  # as the CLI (--threads 1): a reduction over two threads may split differently
-    protocol = Protocol(cases=2, rankings=(StopRule(rule="relative", max_iter=400),))
+    protocol = Protocol(cases=2, rankings=(StopRule(rule="relative", max_iter=40),))  # the order, not the fit
     one = run_experiment(synthetic_dataset(), ["lm", "test-dies", "pso"], protocol)
     os.environ["CALBENCH_TEST_DIES_AT"] = "1:relative"  # before the fork server starts: the workers see it
     two = run_experiment(synthetic_dataset(), ["lm", "test-dies", "pso"], protocol, jobs=2)

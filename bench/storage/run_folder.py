@@ -232,7 +232,7 @@ class RunFolder:
     ``commit(env, derive)``; ``close()`` releases the lock (a context manager does both)."""
 
     def __init__(self, target: Path) -> None:
-        self.target = Path(target)
+        self.target = Path(target).absolute()  # a plug-in that changes the working directory moves nothing
         self.staging = self.target.parent / f".{self.target.name}.partial"
         self.lock_path = self.target.parent / f".{self.target.name}.lock"
         self.store = CellStore(self.staging / CELLS)

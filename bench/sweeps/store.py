@@ -49,7 +49,7 @@ class SweepStore:
     """The checkpoints and the Parquet store of one sweep folder (see the module docstring)."""
 
     def __init__(self, folder: str | Path) -> None:
-        self.folder = Path(folder)
+        self.folder = Path(folder).absolute()  # a plug-in that changes the working directory moves nothing
         self.cells = self.folder / CELLS
         self.store = self.folder / STORE
         self._lock: int | None = None

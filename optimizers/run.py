@@ -85,6 +85,18 @@ class Outcome:
     counts: EvaluationCounts = field(default_factory=EvaluationCounts)
     result: Result | None = None
 
+    def __post_init__(self) -> None:
+        """Counters the method set below zero (they are the problem's, which a plug-in can reach) are no count at all:
+        the outcome fails with zero counts, so its record passes the run folder's checks and the run completes."""
+        tampered = {name: value for name, value in vars(self.counts).items() if value < 0}
+        if tampered:
+            listed = ", ".join(f"{name} {value}" for name, value in tampered.items())
+            object.__setattr__(self, "status", FAILED)
+            object.__setattr__(self, "message", f"the method set the problem's evaluation counters below zero "
+                                                f"({listed}): its evaluations are unknown")
+            object.__setattr__(self, "counts", EvaluationCounts())
+            object.__setattr__(self, "result", None)
+
     @property
     def usable(self) -> bool:
         return self.status in USABLE_STATUSES and self.result is not None

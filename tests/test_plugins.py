@@ -155,3 +155,35 @@ def test_a_plugin_that_changes_the_working_directory_moves_no_file(tmp_path, mon
         assert "holds this run complete already" in capsys.readouterr().err
     finally:
         registry._REGISTRY.pop("test-chdir", None)
+
+
+def test_a_plugin_that_sets_the_counters_below_zero_fails_its_cells_and_the_run_completes(tmp_path):
+    """A method that writes negative evaluation counters into the problem (issue 31): its cells fail with zero
+    counts and a message, the other methods' cells are committed, and the folder validates."""
+    import dataclasses
+
+    import pandas as pd
+
+    from bench.storage.run_folder import validate_run
+
+    @registry.register("test-negative")
+    @dataclasses.dataclass(frozen=True)
+    class NegativeCounts:
+        """lm, then counters set below zero."""
+
+        def minimize(self, problem, x0, stop, generator):
+            result = make("lm").minimize(problem, x0, stop, generator)
+            problem.counts.residuals = -7
+            return result
+
+    try:
+        out = tmp_path / "r"
+        main(["run", "--methods", "lm,test-negative", "--cases", "2", "--jobs", "1", "--quiet", "--out", str(out)])
+        assert validate_run(out) == []
+        records = pd.read_csv(out / "records.csv").set_index("method")
+        mine = records.loc["test-negative"]
+        assert (mine["status"] == "failed").all() and (mine["residual_evals"] == 0).all()
+        assert mine["message"].str.contains("below zero (residuals -7)", regex=False).all()
+        assert (records.loc["lm", "status"] != "failed").all()
+    finally:
+        registry._REGISTRY.pop("test-negative", None)

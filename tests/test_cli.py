@@ -260,3 +260,33 @@ def test_a_baseline_of_other_data_is_refused_before_the_run(tmp_path, robotcali_
     assert "ran on other data" in capsys.readouterr().err and not out.exists()
     assert main(argv) == 0  # the same synthetic cases
     assert (out / "baseline-records.csv").is_file()
+
+
+def test_a_column_map_reads_a_file_named_as_its_instrument_names_it(capsys, tmp_path):
+    """``--columns`` (issue 28): the joints named as a URDF names them and the length as ``dist``, mapped on the
+    command line or by a TOML file, give the same records as the file in the format; a bad map says what is wrong."""
+    names = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
+             "wrist_3_joint"]
+    plain = _robotcali_like(tmp_path)
+    renamed = _robotcali_like(tmp_path, lambda f: f.rename(columns={**{f"q{i + 1}": n for i, n in enumerate(names)},
+                                                                   "L": "dist"}), name="renamed.csv")
+    pairs = ",".join(f"{n}=q{i + 1}" for i, n in enumerate(names)) + ",dist=L"
+    mapping = tmp_path / "columns.toml"
+    mapping.write_text("[columns]\n" + "".join(f'{n} = "q{i + 1}"\n' for i, n in enumerate(names)) + 'dist = "L"\n')
+    argv = ["run", "--methods", "lm", "--cases", "1", "--quiet"]
+    assert main([*argv, "--data", str(plain), "--out", str(tmp_path / "plain")]) == 0
+    for label, given in (("pairs", pairs), ("file", str(mapping))):
+        out = tmp_path / label
+        assert main([*argv, "--data", str(renamed), "--columns", given, "--out", str(out)]) == 0
+        records = [pd.read_csv(folder / "records.csv").set_index("method")["rmse"]
+                   for folder in (out, tmp_path / "plain")]
+        assert (records[0] - records[1]).abs().max() < 1e-12
+    capsys.readouterr()
+    for given, message in ((pairs.replace("dist=L", "distance=L"), "--columns names 'distance', which the file does "
+                                                                   "not have"),
+                           (pairs + ",dist=q1", "--columns maps two file columns to"),
+                           ("dist", "--columns takes file=format pairs"),
+                           ("dist=length", "which the format does not have")):
+        assert main([*argv, "--data", str(renamed), "--columns", given, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err

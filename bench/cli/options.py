@@ -155,6 +155,10 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", type=Path, default=None,
                         help="a truth file (TOML or JSON: the true DH table a, d, alpha, theta_offset and port = "
                              "[x, y, z] mm) beside a data file, to score the calibration against it (README)")
+    parser.add_argument("--columns", default="",
+                        help="the data file's column names for the format's: 'shoulder_pan_joint=q1,...,dist=L' or "
+                             "a TOML file with a [columns] table of the same pairs (default: the file's header says "
+                             "q1..qn, L, x, y, z)")
     parser.add_argument("--allow-duplicates", action="store_true",
                         help="accept a data file in which many rows repeat an earlier row exactly (same q and L), "
                              "e.g. genuine repeated measurements (default: refuse it, since a case would put "
@@ -167,7 +171,31 @@ def data_options(args: argparse.Namespace):
     from bench.data.files import DataOptions
 
     return DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
-                       allow_duplicates=args.allow_duplicates)
+                       allow_duplicates=args.allow_duplicates, columns=column_map(getattr(args, "columns", "")))
+
+
+def column_map(given: str) -> tuple[tuple[str, str], ...]:
+    """``--columns``: ``"a=q1,b=L"``, or the path of a TOML file whose ``[columns]`` table maps ``a = "q1"``, as
+    ``(file name, format name)`` pairs; a usage error names what is wrong."""
+    if not given.strip():
+        return ()
+    if given.strip().endswith(".toml"):
+        # deferred: tomllib only for a mapping file
+        import tomllib
+
+        path = Path(given.strip())
+        try:
+            table = tomllib.loads(path.read_text()).get("columns")
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ValueError(f"--columns {path}: cannot read it ({err})") from None
+        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+            raise ValueError(f"--columns {path}: needs a [columns] table of file name = \"format name\" pairs")
+        return tuple((str(k), v) for k, v in table.items())
+    pairs = [item.strip() for item in given.split(",") if item.strip()]
+    bad = [item for item in pairs if item.count("=") != 1 or not all(part.strip() for part in item.split("="))]
+    if bad:
+        raise ValueError(f"--columns takes file=format pairs separated by commas, got {', '.join(map(repr, bad))}")
+    return tuple((item.split("=")[0].strip(), item.split("=")[1].strip()) for item in pairs)
 
 
 def scenario_of(args: argparse.Namespace):

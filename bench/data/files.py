@@ -51,6 +51,8 @@ UNIT_QUATERNION_TOLERANCE = 1e-3
 
 GROUP_COLUMNS = ("session", "group")
 """An optional column that names each row's measurement session (any text)."""
+FORMAT_COLUMNS = ("L", "x", "y", "z", *QUATERNION_COLUMNS, *GROUP_COLUMNS)
+"""The format's columns besides the joints ``q1..qn`` (the targets of :attr:`DataOptions.columns`)."""
 
 
 _ZIP_SIGNATURE = b"PK\x03\x04"
@@ -81,13 +83,24 @@ class DataOptions:
     either way the :class:`Dataset` holds radians and millimetres.
     ``allow_duplicates``: accept a table of which ``DUPLICATE_SHARE_LIMIT`` or more of the
     rows repeat an earlier row exactly (genuine repeated measurements); still reported.
+    ``columns``: ``(name in the file, name in the format)`` pairs (``--columns``), e.g. a URDF's joint names to
+    ``q1..qn``: the file is read as if its header said the format's names.
     """
 
     angle_unit: Literal["deg", "rad"] = "deg"
     length_unit: Literal["mm", "m"] = "mm"
     allow_duplicates: bool = False
+    columns: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
+        targets = [target for _, target in self.columns]
+        repeated = sorted({t for t in targets if targets.count(t) > 1})
+        if repeated:
+            raise ValueError(f"--columns maps two file columns to {', '.join(repeated)}")
+        unknown = [t for t in targets if not (_JOINT_COLUMN.fullmatch(t) or t in FORMAT_COLUMNS)]
+        if unknown:
+            raise ValueError(f"--columns maps to {', '.join(unknown)}, which the format does not have (its columns: "
+                             f"q1..qn, {', '.join(FORMAT_COLUMNS)})")
         if self.angle_unit not in ANGLE_UNITS:
             raise ValueError(f"angle_unit must be one of {', '.join(ANGLE_UNITS)}, got {self.angle_unit!r}")
         if self.length_unit not in LENGTH_UNITS:
@@ -187,12 +200,18 @@ def _blank(cell: object) -> bool:
     return cell is None or (isinstance(cell, float) and math.isnan(cell)) or str(cell).strip() == ""
 
 
-def _columns(header: list, where: str, robot: DHTable) -> dict[str, int]:
+def _columns(header: list, where: str, robot: DHTable, renamed: tuple[tuple[str, str], ...] = ()) -> dict[str, int]:
     """The 0-based positions of the columns to read, by name: ``q1..qn``, ``L`` and, when all
-    three are present, ``x, y, z``. Names are stripped of surrounding spaces. Raises
-    :class:`DataError` for a name given twice, a missing column and a joint column the robot
-    does not have."""
+    three are present, ``x, y, z``. Names are stripped of surrounding spaces, then renamed by ``renamed``
+    (:attr:`DataOptions.columns`). Raises :class:`DataError` for a name given twice, a missing column, a joint column
+    the robot does not have and a renamed column the file lacks."""
     names = ["" if _blank(cell) else str(cell).strip() for cell in header]
+    absent = [old for old, _ in renamed if old not in names]
+    if absent:
+        raise DataError(f"{where}: --columns names {', '.join(map(repr, absent))}, which the file does not have "
+                        f"(found: {', '.join(n for n in names if n)})")
+    mapping = dict(renamed)
+    names = [mapping.get(name, name) for name in names]
     positions: dict[str, list[int]] = {}
     for position, name in enumerate(names):
         if name:
@@ -320,7 +339,7 @@ def _read_csv(path: Path, robot: DHTable, options: DataOptions) -> list[FileRows
     parts = []
     try:
         header = pd.read_csv(path, header=None, nrows=1, dtype=str, **_CSV_READ).iloc[0].tolist()
-        columns = _columns(header, where, robot)
+        columns = _columns(header, where, robot, options.columns)
         names = sorted(columns, key=columns.__getitem__)  # as usecols returns them: in file order
         with pd.read_csv(path, usecols=sorted(columns.values()), na_values=[""], chunksize=BLOCK_ROWS,
                          **_CSV_READ) as blocks:
@@ -368,7 +387,7 @@ def _read_xlsx(path: Path, robot: DHTable, sheet: str | None, options: DataOptio
             if sheet is not None:
                 raise DataError(f"{where}: the sheet is empty")
             continue
-        columns = _columns(raw.iloc[0].tolist(), where, robot)
+        columns = _columns(raw.iloc[0].tolist(), where, robot, options.columns)
         frame = raw.iloc[1:, list(columns.values())].set_axis(list(columns), axis=1)
         parts.append(_checked_rows(frame, list(columns), name, where, frame.__getitem__, options))  # cells as read
     return parts

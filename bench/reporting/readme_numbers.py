@@ -7,6 +7,9 @@ through :func:`bench.reporting.tables.load_run` and the reporting modules' own f
 ``diagnose.json``, the sweep's Parquet store, the benchmark files) and returns its values unformatted; :func:`render`
 fills the template. ``python -m bench.reporting.readme_numbers`` prints the page, ``--write`` rewrites it, ``--check``
 exits 1 with a unified diff where the committed page differs (``tests/test_readme_numbers.py`` runs the check).
+What the sections share (the committed files, the methods' names, :class:`Span`) is in
+:mod:`bench.reporting.readme_sources`; the sections on the model (``diagnose``, the sessions modelled) are in
+:mod:`bench.reporting.readme_sections`.
 
 A template rather than a page assembled in code, so that the prose stays prose a reviewer reads and edits as the
 page, each number's format sits in the sentence that quotes it, and the code holds only how each number comes from
@@ -22,12 +25,11 @@ from __future__ import annotations
 
 import argparse
 import difflib
-import json
 import math
 import re
 import string
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -37,43 +39,33 @@ import pandas as pd
 
 from bench.experiment.identify import on_a_bound
 from bench.reporting import published, stats
-from bench.reporting.box import boxed_parameters
+from bench.reporting.box import WIDE_BOX_FOLDER, _largest_deviation, box_binds, boxed_parameters
 from bench.reporting.protocols import SESSIONS_FOLDER, successful_records
+from bench.reporting.readme_sections import model_adequacy, modelled_sessions, small_data
+from bench.reporting.readme_sources import (
+    FILTERS,
+    GRADIENT,
+    LABELS,
+    LEAST_SQUARES,
+    REFERENCE,
+    SWARMS,
+    TABLES,
+    Committed,
+    Span,
+    listing,
+    means,
+    ordinal,
+    short_commit,
+)
 from bench.reporting.stop_rule_robustness import average_ranks, best_known, rank_agreement, rankings, second_stages
 from bench.reporting.stop_rule_robustness import verdicts as rule_verdicts
-from bench.reporting.tables import BEFORE, Run, load_run, stop_rules, successful
-from bench.reporting.verdicts import calibrated, case_medians, practical_margin, seed_spread, top_group
+from bench.reporting.tables import BEFORE, Run, stop_rules, successful
+from bench.reporting.verdicts import calibrated, case_medians, practical_margin, rank_intervals, seed_spread, top_group
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"  # of the checkout this module runs from (editable install)
 TEMPLATE, PAGE = "README.in.md", "README.md"
-
-LABELS = {"ekf": "M1 EKF", "lm": "M2 LM", "pso": "M3 PSO", "ukf-vslm": "M4 UKF-VSLM", "ekf-icmaes": "M5 EKF-ICMA-ES",
-          "lm-bas": "M6 LM-BAS", "amlm": "M7 AMLM", "bipso": "M8 BIPSO", "amlm-bipso": "M9 AMLM-BIPSO"}
-"""The paper's methods by the name and id the page gives them (DESIGN.md, "The nine methods")."""
-LEAST_SQUARES = ["ekf", "lm", "ukf-vslm", "ekf-icmaes", "lm-bas"]  # the page's "least-squares methods and filters"
-GRADIENT = [*LEAST_SQUARES, "amlm", "amlm-bipso"]  # "the gradient methods and filters": every method but the swarms
-FILTERS = ["ekf", "ukf-vslm", "ekf-icmaes"]
-SWARMS = ["pso", "bipso"]
-REFERENCE = "amlm-bipso"  # M9, against which the paper's Table 7 tests every other method
-
-TABLES = {"new": "reference/robotcali-new", "r130": "reference/robotcali-130", "synthetic": "reference/synthetic",
-          "base": "reference/robotcali-new-base", "group": "reference/robotcali-new-group",
-          "toolgroup": "reference/robotcali-new-toolgroup"}
 SUITE, SWEEP = "reference/suite", "sweeps/size-noise"
-DIAGNOSIS = "reference/diagnose-robotcali-{}/diagnose.json"  # of RobotCali-new ("new") and RobotCali.xlsx ("130")
 PROBLEM_COLUMNS = ["scenario", "model", "case_size", "train_fraction", "stop_rule", "seed", "case"]  # as sweeps.spec
-
-
-class Span:
-    """The smallest and the largest of ``values``, formatted alike and joined by an en dash."""
-
-    def __init__(self, values: Iterable[float]) -> None:
-        numbers = [float(v) for v in values]
-        self.lo, self.hi = min(numbers), max(numbers)
-
-    def __format__(self, spec: str) -> str:
-        lo, hi = format(self.lo, spec), format(self.hi, spec)
-        return lo if lo == hi else f"{lo}–{hi}"
 
 
 class _Minus(float):
@@ -94,54 +86,22 @@ class _Formatter(string.Formatter):
         return text
 
 
-class Committed:
-    """The committed files under ``root`` (a results/ folder), each read once: ``c(name)`` reads a JSON, CSV or
-    Parquet file by its suffix, ``c.run(name)`` a run folder."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = Path(root)
-        self._read: dict[str, Any] = {}
-
-    def __call__(self, name: str) -> Any:
-        if name not in self._read:
-            path = self.root / name
-            read = {".json": lambda: json.loads(path.read_text()), ".csv": lambda: pd.read_csv(path),
-                    ".parquet": lambda: pd.read_parquet(path)}.get(path.suffix, lambda: load_run(path))
-            self._read[name] = read()
-        return self._read[name]
-
-    def run(self, name: str) -> Run:
-        return self(name)
-
-
-def means(run: Run, column: str = "rmse") -> pd.Series:
-    """Per method, the mean of ``column`` over its successful cases (Table 6's means)."""
-    return successful(run.records).groupby("method")[column].mean()
-
-
-def listing(values: pd.Series, decimals: int = 2, label: Callable[[str], str] = LABELS.__getitem__) -> str:
-    """``"M4 UKF-VSLM 3.13, M5 EKF-ICMA-ES 3.29, …"``: the methods of ``values`` in its order, each with its value."""
-    return ", ".join(f"{label(str(m))} {v:.{decimals}f}" for m, v in values.items())
-
-
-def ordinal(n: int) -> str:
-    return f"{n}{'th' if 10 <= n % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(n % 10, 'th')}"
-
-
-def short_commit(commit: str, dirty: bool = False) -> str:
-    return commit[:7] + ("+dirty" if dirty or commit.endswith("+dirty") else "")
-
-
 # --- the sections of the page ------------------------------------------------------------------------------------
 
 
 def runs(c: Committed) -> dict:
-    """The table of folders: each one's command, wall seconds (``env.json``) and commit."""
+    """The table of folders: each one's command, wall seconds (``env.json``) and commit; a table's companion runs
+    (its subfolders that are run folders: ``sessions/``, ``wide-box/``)."""
     def provenance(env: dict, seconds: float | None = None) -> dict:
         return {"command": env["command"], "seconds": env["seconds"] if seconds is None else seconds,
                 "commit": short_commit(env["commit"])}
 
-    out = {key: provenance(c(f"{path}/env.json")) for key, path in TABLES.items()}
+    def companions(path: str) -> str:
+        found = sorted(d.name for d in (c.root / path).iterdir()
+                       if (d / "run.json").is_file() and not d.name.startswith("."))  # not a staging folder
+        return ", ".join(f"`{name}/`" for name in found) or "–"
+
+    out = {key: {**provenance(c(f"{path}/env.json")), "companions": companions(path)} for key, path in TABLES.items()}
     suite = [c(f"{SUITE}/{name}/env.json") for name in c(f"{SUITE}/suite.json")["scenarios"]]
     out["suite"] = {**provenance(suite[0], sum(env["seconds"] for env in suite)), "runs": len(suite)}
     sweep = c(f"{SWEEP}/env.json")
@@ -179,8 +139,14 @@ def held_out_sessions(c: Committed) -> dict:
 
     plain, plain_held = both("new")
     group, group_held = both("group")
+    loss = group_held - group
+    plain_gain, group_gain = plain.min() - group.min(), plain_held.min() - group_held.min()  # the offsets' advantage
     return {"plain_random": Span(plain), "plain_held": Span(plain_held), "plain_best_held": plain_held.min(),
-            "group_random": group.min(), "group_held": group_held.min(), "group_loss": Span(group_held - group)}
+            "plain_loses": "does not lose" if (plain_held <= plain).all() else "loses",
+            "group_random": group.min(), "group_held": group_held.min(), "group_loss": Span(loss),
+            "advantage": "reversed" if group_gain < 0 else "reduced" if group_gain < plain_gain else "kept",
+            "losers": "every method of the group model loses" if (loss > 0).all()
+            else f"{int((loss > 0).sum())} of the {len(loss)} methods of the group model lose"}
 
 
 def _pair_words(pairs: pd.DataFrame, methods: list[str]) -> dict:
@@ -233,6 +199,42 @@ def synthetic(c: Committed) -> dict:
     return {"noise": run.env["data"]["noise_mm"], "fit_rmse": Span(rmse[LEAST_SQUARES]),
             "fit_free": Span(free[LEAST_SQUARES]), "amlm_rmse": Span(rmse[amlm]), "amlm_free": Span(free[amlm]),
             "pso": rmse["pso"], "bipso": rmse["bipso"]}
+
+
+def _rank_changes(run: Run, wide: Run) -> str:
+    """The methods whose average rank in the box ×10 (``wide``) leaves the bootstrap interval of their rank in the
+    default box, in words, as report.md's "The box" flags them (:mod:`bench.reporting.box`)."""
+    methods = [m for m in calibrated(run.records) if m in set(successful(wide.records)["method"])]
+    intervals = rank_intervals(run.repeats[run.repeats["method"].isin(methods)])
+    ranks = average_ranks(successful(wide.records), methods)
+    left = [m for m in methods if m in intervals.index
+            and not intervals.loc[m, "low"] <= ranks.get(m, np.nan) <= intervals.loc[m, "high"]]
+    if not left:
+        return "no method's average rank there leaves the 95 % bootstrap interval of its rank in the default box"
+    return " and ".join(f"{LABELS[m]}'s average rank there ({ranks[m]:.2f}) leaves its interval "
+                        f"({intervals.loc[m, 'low']:.2f}–{intervals.loc[m, 'high']:.2f})" for m in left) + \
+        " (report.md flags it)"
+
+
+def box_study(c: Committed) -> dict:
+    """The box study (optimum.csv's ``variant`` rows) and the methods again in the box ×10 (``wide-box/``)."""
+    def fall(run: Run) -> float:  # the median fall of the training objective, the box ×10 against the own box
+        wide = run.box_optima[run.box_optima["variant"] == "box-x10"].set_index("case")["loss"]
+        return 100 * (1 - float((wide / run.optimum.set_index("case")["loss"]).median()))
+
+    def binds(run: Run) -> str:
+        return "binds" if box_binds(run.path) else "does not bind"
+
+    new, r130, syn = (c.run(TABLES[key]) for key in ("new", "r130", "synthetic"))
+    wide, r130_wide = (c.run(f"{TABLES[key]}/{WIDE_BOX_FOLDER}") for key in ("new", "r130"))
+    free = new.box_optima[new.box_optima["variant"] == "unbounded"]
+    length, angle = _largest_deviation(new, free)
+    return {"fall": fall(new), "own_rmse": new.optimum["rmse"].mean(),
+            "wide_rmse": new.box_optima.loc[new.box_optima["variant"] == "box-x10", "rmse"].mean(),
+            "free_mm": length, "free_deg": angle, "ratio": Span(means(wide, "objective_ratio")[GRADIENT]),
+            "methods_wide": Span(means(wide)[GRADIENT]), "methods_own": Span(means(new)[GRADIENT]),
+            "ranks": _rank_changes(new, wide), "r130_fall": fall(r130), "r130_binds": binds(r130),
+            "r130_ranks": _rank_changes(r130, r130_wide), "synthetic_fall": fall(syn), "synthetic_binds": binds(syn)}
 
 
 def bounded_lm(c: Committed) -> dict:
@@ -409,83 +411,6 @@ def sweep(c: Committed) -> dict:
             "swarm_pos": at(noises, sizes, SWARMS, "pos_err_aligned_mm")}
 
 
-def _diagnosis(doc: dict) -> tuple[dict, dict]:
-    """diagnose.json's candidates by name (``cable``, ``tool_group`` for ``cable+tool+group``…), each with
-    ``change`` (its CV RMSE against the plain model's, %), and its tests by ``(against, first word of the test)``."""
-    plain = next(m for m in doc["candidates"] if m["model"] == "cable")["cv_rmse"]
-    models = {m["model"].removeprefix("cable+").replace("+", "_"): {**m, "change": 100 * (m["cv_rmse"] / plain - 1)}
-              for m in doc["candidates"]}
-    return models, {(t["against"], t["test"].split(" ")[0]): t for t in doc["tests"]}
-
-
-def _percent_in(text: str) -> float:
-    return float(re.search(r"(\d+(?:\.\d+)?) %", text).group(1))  # type: ignore[union-attr]
-
-
-def model_adequacy(c: Committed) -> dict:
-    """``diagnose`` of RobotCali-new: the residual tests and the candidate models."""
-    doc = c(DIAGNOSIS.format("new"))
-    models, tests = _diagnosis(doc)
-    order = lambda key: pd.Series({name: m[key] for name, m in models.items()})
-    # deferred: scipy.stats (0.5 s) for two rank correlations; the module's other sections do not need it
-    from scipy.stats import kendalltau
-
-    joints = [t for t in doc["tests"] if t["against"].startswith("q") and t["finds_structure"]]
-    ljung, runs_z = tests["sample order", "Ljung–Box"], tests["sample order", "runs"]
-    session_h, session_f = tests["session", "Kruskal–Wallis"], tests["session", "one-way"]
-    with_group = [name for name in models if "group" in name]
-    return {**models, "rows": doc["rows"], "sessions": doc["sessions"]["count"], "folds": doc["folds"],
-            "q10": ljung["statistic"], "lag1": float(re.search(r"[-+]\d\.\d+", ljung["detail"]).group(0)),  # type: ignore[union-attr]
-            "runs_z": runs_z["statistic"], "runs_p": runs_z["p_value"], "anova_f": session_f["statistic"],
-            "kruskal_h": session_h["statistic"], "kruskal_p": session_h["p_value"],
-            "explained": _percent_in(session_h["detail"]),
-            "joints": " and ".join(f"{t['against']} (Spearman ρ {t['statistic']:+.2f})".replace("-", "−") for t in
-                                sorted(joints, key=lambda t: -abs(t["statistic"]))),
-            "small_gain": max(abs(models["scale"]["change"]), abs(models["compliance"]["change"])),
-            "grouped_groups": Span(order("cv_rmse_grouped")[with_group]),
-            "cv_groups": Span(order("cv_rmse")[with_group]),
-            "tau_aic": float(kendalltau(order("cv_rmse"), order("aic")).statistic),
-            "tau_bic": float(kendalltau(order("cv_rmse"), order("bic")).statistic),
-            "chosen": doc["chosen"], "chosen_for_protocol": doc["chosen_for_protocol"],
-            "protocol_cases": doc["protocol_cases"]}
-
-
-def modelled_sessions(c: Committed) -> dict:
-    """The paper's protocol with the sessions modelled (``--model cable+tool+group``, ``cable+group``)."""
-    def words(run: Run) -> str:
-        mean = means(run).drop([BEFORE, "bipso"]).sort_values(kind="stable")
-        return listing(mean, 3, lambda m: LABELS[m].split(" ")[0])
-
-    group, toolgroup = c.run(TABLES["group"]), c.run(TABLES["toolgroup"])
-    cases = group.cases.fillna({"session": ""})
-    unseen = total = 0
-    for _, rows in cases.groupby("case"):
-        validation = rows[rows["role"] == "validation"]
-        unseen += int((~validation["session"].isin(set(rows.loc[rows["role"] == "train", "session"]))).sum())
-        total += len(validation)
-    split = group.env["split"]
-    return {"toolgroup": Span(means(toolgroup).drop([BEFORE, "bipso"])), "toolgroup_words": words(toolgroup),
-            "toolgroup_bipso": means(toolgroup)["bipso"], "group": Span(means(group).drop([BEFORE, "bipso"])),
-            "group_words": words(group), "group_bipso": means(group)["bipso"],
-            "ekf_seconds": Span([means(run, "seconds")["ekf"] for run in (group, toolgroup)]),
-            "per_session": split["train"] / group.env["data"]["sessions"]["count"], "unseen": unseen,
-            "validation_rows": total}
-
-
-def small_data(c: Committed) -> dict:
-    """``diagnose`` of RobotCali.xlsx (130 rows)."""
-    doc = c(DIAGNOSIS.format("130"))
-    models, tests = _diagnosis(doc)
-    best = min(models, key=lambda name: models[name]["cv_rmse"])
-    chosen = doc["chosen"].removeprefix("cable+").replace("+", "_")
-    return {"ljung_p": tests["sample order", "Ljung–Box"]["p_value"],
-            "kruskal_p": tests["session", "Kruskal–Wallis"]["p_value"],
-            "explained": _percent_in(tests["session", "Kruskal–Wallis"]["detail"]),
-            "plain_cv": models["cable"]["cv_rmse"], "best": models[best]["model"], "best_cv": models[best]["cv_rmse"],
-            "best_change": models[best]["change"], "chosen_for_protocol": doc["chosen_for_protocol"],
-            "chosen": doc["chosen"], "chosen_cv": models[chosen]["cv_rmse"]}
-
-
 def identifiability(c: Committed) -> dict:
     """identify.csv of RobotCali-new and the synthetic default; the synthetic default's truth metrics."""
     new, syn = c.run(TABLES["new"]), c.run(TABLES["synthetic"])
@@ -543,7 +468,7 @@ def benchmarks(c: Committed) -> dict:
 
 SECTIONS: dict[str, Callable[[Committed], dict]] = {
     "runs": runs, "paper": paper_protocol, "sessions": held_out_sessions, "verdicts": rankings_resolve,
-    "synthetic": synthetic, "lm": bounded_lm, "rules": stop_rule_costs, "stages": second_stage_words,
+    "synthetic": synthetic, "box": box_study, "lm": bounded_lm, "rules": stop_rule_costs, "stages": second_stage_words,
     "suite": suite, "axes": parallel_axes, "probes": probes, "outliers": outliers, "sweep": sweep,
     "gap": model_adequacy, "modelled": modelled_sessions, "small": small_data, "ident": identifiability,
     "base": base_parameters, "repeated": repeated_rows, "bench": benchmarks,

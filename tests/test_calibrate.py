@@ -17,6 +17,7 @@ def test_calibrated_table_is_the_identified_model(tmp_path, capsys):
     summary = json.loads((out / "calibration.json").read_text())
     assert summary["holdout_rows"] == round(0.2 * 1042) and summary["evaluated_on"] == "holdout"
     assert summary["holdout_protocol"] == f"{summary['holdout_rows']} rows held out at random"  # no sessions
+    assert summary["improved"] is True
     data = synthetic_dataset()
     assert summary["after"]["rmse"] < 1.5 * data.noise_mm < summary["before"]["rmse"]
     robot = DHTable.from_toml(out / "calibrated.toml")  # the file --robot reads
@@ -57,6 +58,24 @@ def test_calibrate_says_which_protocol_its_holdout_rmse_comes_from(tmp_path, cap
     words = (f"{summary['holdout_rows']} rows held out at random, {inside} of them in sessions with training rows "
              f"(accuracy inside known sessions) and {summary['unseen_session_rows']} in sessions the fit has not seen")
     assert summary["holdout_protocol"] == words and words in capsys.readouterr().out
+
+
+def test_a_fit_that_predicts_worse_is_not_called_calibrated():
+    """``improved`` compares the held-out RMSE after and before; a worse fit and a nominal error of tens of mm each
+    get a warning that says what to check (issue 28)."""
+    import dataclasses
+
+    from bench.tasks.calibrate import PLAUSIBLE_NOMINAL_MM, calibrate
+    from optimizers import StopRule
+
+    result = calibrate(synthetic_dataset(rows=150), "lm", StopRule(max_iter=5))
+    assert result.improved and result.cautions() == []
+    worse = dataclasses.replace(result, before={**result.before, "rmse": 30.0}, after={**result.after, "rmse": 31.0})
+    assert not worse.improved and worse.summary()["improved"] is False
+    cautions = worse.cautions()
+    assert len(cautions) == 2 and "worse than the nominal one (RMSE 30.000 -> 31.000 mm)" in cautions[0]
+    assert f"more than an arm's geometric errors make ({PLAUSIBLE_NOMINAL_MM:g} mm)" in cautions[1]
+    assert "--tool-link" in cautions[1] and "joint zeros" in cautions[1]
 
 
 def test_calibrate_rejects_bad_settings(tmp_path, capsys):

@@ -60,8 +60,32 @@ class Calibration:
                 "warnings": [{"kind": f.kind, "parameters": list(f.parameters), "text": f.text}
                              for f in self.findings],
                 "model": self.model, "unseen_session_rows": self.unseen_session_rows,
-                "holdout_protocol": self.holdout_protocol(),
+                "holdout_protocol": self.holdout_protocol(), "improved": self.improved,
                 "identifiability": self.identifiability.describe()}
+
+    @property
+    def improved(self) -> bool:
+        """Whether the calibrated model predicts the held-out rows (the training rows without a hold-out) better than
+        the nominal one: a result that does not is written, but not called calibrated (``"improved": false``)."""
+        return self.after["rmse"] < self.before["rmse"]
+
+    def cautions(self) -> list[str]:
+        """What the command warns of beyond the identifiability findings: a fit that made the prediction worse, and
+        a nominal error too large for geometric errors (:data:`PLAUSIBLE_NOMINAL_MM`)."""
+        out = []
+        if not self.improved:
+            out.append(f"the calibrated model predicts the {self.evaluated_on()} rows worse than the nominal one "
+                       f"(RMSE {self.before['rmse']:.3f} -> {self.after['rmse']:.3f} mm): the files are written with "
+                       f'"improved": false; do not load this table on the controller')
+        if self.before["rmse"] > PLAUSIBLE_NOMINAL_MM:
+            out.append(f"the nominal model misses the measurements by {self.before['rmse']:.1f} mm RMS, more than an "
+                       f"arm's geometric errors make ({PLAUSIBLE_NOMINAL_MM:g} mm): check the units (--angle-unit, "
+                       f"--length-unit), the joint zeros and signs of the robot file against the controller's, the "
+                       f"base and tool frames, and the tool link (--tool-link) before trusting a fit")
+        return out
+
+    def evaluated_on(self) -> str:
+        return "held-out" if self.holdout_rows else "training"
 
 
     def holdout_protocol(self) -> str:
@@ -75,6 +99,12 @@ class Calibration:
         inside = self.holdout_rows - self.unseen_session_rows
         return (f"{words}, {inside} of them in sessions with training rows (accuracy inside known sessions) and "
                 f"{self.unseen_session_rows} in sessions the fit has not seen")
+
+
+PLAUSIBLE_NOMINAL_MM = 20.0
+"""A nominal model that misses the measurements by more than this (RMS) has more than geometric errors against it:
+the IRB 120 data sets miss by 0.6–2.6 mm, an industrial arm's DH deviations make a few mm; tens of mm are a unit, a
+joint zero, a frame or a tool (issue 28's UR example missed by 76 mm)."""
 
 
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,

@@ -74,8 +74,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
           f"({summary['iterations']} iterations, {summary['status']}; {summary['holdout_protocol']})")
-    print(f"calibrated robot: {' and '.join(map(str, written))} (use with --robot); "
+    print(f"{'calibrated' if result.improved else 'fitted (not an improvement)'} robot: "
+          f"{' and '.join(map(str, written))} (use with --robot); "
           f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
+    for caution in result.cautions():
+        print(f"warning: {caution}", file=sys.stderr)
     for finding in result.findings:
         print(f"warning: {finding.text}", file=sys.stderr)
     if result.findings:

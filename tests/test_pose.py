@@ -166,3 +166,35 @@ def test_a_urdf_robot_measured_by_a_tracker_gets_the_tracker_frame(tmp_path, cap
     capsys.readouterr()
     assert main([*argv, "--truth", str(truth), "--out", str(tmp_path / "t")]) == 2
     assert "a truth file holds a DH table, but robot 'arm7' is a urdf chain" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("form", ["rotvec", "rpy", "matrix"])
+def test_every_orientation_form_reads_the_same_rotations(form, tmp_path):
+    """``--orientation rotvec|rpy|matrix`` (issue 28): the same orientations written as a rotation vector (degrees),
+    roll-pitch-yaw about the fixed axes x, y, z (degrees, as ROS) or the matrix by rows read back to the quaternion
+    file's rotations; the quaternion columns under another form's flag, and a matrix that is no rotation, are
+    refused naming the flag and the row."""
+    from bench.data.files import ORIENTATION_COLUMNS, DataOptions
+
+    path, data = pose_file(tmp_path, rows=20)
+    table = pd.read_csv(path)
+    rotation = Rotation.from_matrix(data.orientations.numpy())
+    values = {"rotvec": rotation.as_rotvec(degrees=True), "rpy": rotation.as_euler("xyz", degrees=True),
+              "matrix": rotation.as_matrix().reshape(-1, 9)}[form]
+    other = table.drop(columns=["qw", "qx", "qy", "qz"])
+    other[list(ORIENTATION_COLUMNS[form])] = values
+    written = tmp_path / f"{form}.csv"
+    other.to_csv(written, index=False)
+    dataset = load_table(written, robot=AD_HOC, options=DataOptions(orientation=form))
+    torch.testing.assert_close(dataset.orientations, data.orientations, atol=1e-9, rtol=0)
+    if form == "rpy":  # ROS: R = Rz(yaw) Ry(pitch) Rx(roll)
+        roll, pitch, yaw = (math.radians(v) for v in values[0])
+        by_hand = (Rotation.from_euler("z", yaw) * Rotation.from_euler("y", pitch) * Rotation.from_euler("x", roll))
+        torch.testing.assert_close(dataset.orientations[0], torch.from_numpy(by_hand.as_matrix()), atol=1e-9, rtol=0)
+    with pytest.raises(DataError, match="for a quat orientation give --orientation quat"):
+        load_table(path, robot=AD_HOC, options=DataOptions(orientation=form))
+    if form == "matrix":
+        other.loc[3, "r11"] += 0.1
+        other.to_csv(written, index=False)
+        with pytest.raises(DataError, match=r"matrix.csv, row 5, columns r11, .*no rotation matrix"):
+            load_table(written, robot=AD_HOC, options=DataOptions(orientation=form))

@@ -159,6 +159,10 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the data file's column names for the format's: 'shoulder_pan_joint=q1,...,dist=L' or "
                              "a TOML file with a [columns] table of the same pairs (default: the file's header says "
                              "q1..qn, L, x, y, z)")
+    parser.add_argument("--orientation", choices=("quat", "rotvec", "rpy", "matrix"), default="quat",
+                        help="form of a tracker file's orientation columns: quat (qw, qx, qy, qz), rotvec (rx, ry, "
+                             "rz: axis times angle), rpy (roll, pitch, yaw: fixed axes x, y, z, as ROS) or matrix "
+                             "(r11..r33 by rows); angles in --angle-unit (default: quat)")
     parser.add_argument("--allow-duplicates", action="store_true",
                         help="accept a data file in which many rows repeat an earlier row exactly (same q and L), "
                              "e.g. genuine repeated measurements (default: refuse it, since a case would put "
@@ -171,7 +175,8 @@ def data_options(args: argparse.Namespace):
     from bench.data.files import DataOptions
 
     return DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
-                       allow_duplicates=args.allow_duplicates, columns=column_map(getattr(args, "columns", "")))
+                       allow_duplicates=args.allow_duplicates, columns=column_map(getattr(args, "columns", "")),
+                       orientation=getattr(args, "orientation", "quat"))
 
 
 def column_map(given: str) -> tuple[tuple[str, str], ...]:

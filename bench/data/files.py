@@ -43,6 +43,14 @@ _JOINT_COLUMN = re.compile(r"q(\d+)")
 
 QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
 """A tracker file's optional orientation of the tool frame (a 6-DoF probe), a unit quaternion, scalar first."""
+ORIENTATION_COLUMNS = {"quat": QUATERNION_COLUMNS, "rotvec": ("rx", "ry", "rz"), "rpy": ("roll", "pitch", "yaw"),
+                       "matrix": tuple(f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3))}
+"""A tracker file's orientation in each form ``--orientation`` names: a unit quaternion (w first), a rotation vector
+(axis × angle, in the file's angle unit), roll-pitch-yaw (ROS's fixed axes: roll about x, then pitch about y, then
+yaw about z, ``R = Rz(yaw) Ry(pitch) Rx(roll)``, in the angle unit) or the rotation matrix by rows."""
+ROTATION_MATRIX_TOLERANCE = 1e-3
+"""A rotation matrix whose ``RᵀR`` is off the identity by more than this in some entry, or whose determinant is not
+positive, is refused."""
 
 
 UNIT_QUATERNION_TOLERANCE = 1e-3
@@ -51,7 +59,7 @@ UNIT_QUATERNION_TOLERANCE = 1e-3
 
 GROUP_COLUMNS = ("session", "group")
 """An optional column that names each row's measurement session (any text)."""
-FORMAT_COLUMNS = ("L", "x", "y", "z", *QUATERNION_COLUMNS, *GROUP_COLUMNS)
+FORMAT_COLUMNS = ("L", "x", "y", "z", *(c for form in ORIENTATION_COLUMNS.values() for c in form), *GROUP_COLUMNS)
 """The format's columns besides the joints ``q1..qn`` (the targets of :attr:`DataOptions.columns`)."""
 
 
@@ -84,15 +92,19 @@ class DataOptions:
     ``allow_duplicates``: accept a table of which ``DUPLICATE_SHARE_LIMIT`` or more of the
     rows repeat an earlier row exactly (genuine repeated measurements); still reported.
     ``columns``: ``(name in the file, name in the format)`` pairs (``--columns``), e.g. a URDF's joint names to
-    ``q1..qn``: the file is read as if its header said the format's names.
+    ``q1..qn``: the file is read as if its header said the format's names. ``orientation``: the form of a tracker
+    file's orientation columns (:data:`ORIENTATION_COLUMNS`).
     """
 
     angle_unit: Literal["deg", "rad"] = "deg"
     length_unit: Literal["mm", "m"] = "mm"
     allow_duplicates: bool = False
     columns: tuple[tuple[str, str], ...] = ()
+    orientation: Literal["quat", "rotvec", "rpy", "matrix"] = "quat"
 
     def __post_init__(self) -> None:
+        if self.orientation not in ORIENTATION_COLUMNS:
+            raise ValueError(f"--orientation must be one of {', '.join(ORIENTATION_COLUMNS)}, got {self.orientation!r}")
         targets = [target for _, target in self.columns]
         repeated = sorted({t for t in targets if targets.count(t) > 1})
         if repeated:
@@ -200,7 +212,28 @@ def _blank(cell: object) -> bool:
     return cell is None or (isinstance(cell, float) and math.isnan(cell)) or str(cell).strip() == ""
 
 
-def _columns(header: list, where: str, robot: DHTable, renamed: tuple[tuple[str, str], ...] = ()) -> dict[str, int]:
+def _orientation_columns(positions: dict, where: str, tracker: bool, orientation: str) -> list[str]:
+    """The orientation columns of a header (``positions``: name → positions) in the form ``orientation`` names, all
+    of them or none; ``[]`` without. Columns of another form, or some of the form, or any beside a cable file's ``L``
+    are a :class:`DataError` that says which form the flag names."""
+    form = ORIENTATION_COLUMNS[orientation]
+    others = {name: [c for c in cols if c in positions]
+              for name, cols in ORIENTATION_COLUMNS.items() if name != orientation}
+    stray = next(((name, cols) for name, cols in others.items() if cols), None)
+    if stray is not None:
+        raise DataError(f"{where}: orientation column(s) {', '.join(stray[1])}, but --orientation is {orientation} "
+                        f"({', '.join(form)}); for a {stray[0]} orientation give --orientation {stray[0]}")
+    present = [c for c in form if c in positions]
+    if present and (len(present) < len(form) or not tracker):
+        missing = [c for c in form if c not in positions]
+        why = f"missing {', '.join(missing)}" if missing else "a cable file (it has L) takes no orientations"
+        raise DataError(f"{where}: orientation column(s) {', '.join(present)}, but {why} (a {orientation} "
+                        f"orientation is {', '.join(form)} beside a tracker's x, y, z)")
+    return list(form) if present else []
+
+
+def _columns(header: list, where: str, robot: DHTable, renamed: tuple[tuple[str, str], ...] = (),
+             orientation: str = "quat") -> dict[str, int]:
     """The 0-based positions of the columns to read, by name: ``q1..qn``, ``L`` and, when all
     three are present, ``x, y, z``. Names are stripped of surrounding spaces, then renamed by ``renamed``
     (:attr:`DataOptions.columns`). Raises :class:`DataError` for a name given twice, a missing column, a joint column
@@ -233,14 +266,7 @@ def _columns(header: list, where: str, robot: DHTable, renamed: tuple[tuple[str,
         raise DataError(f"{where}: joint column(s) {', '.join(foreign)}, but robot {robot.name!r} has {robot.n_joints} "
                         f"joints (q1..q{robot.n_joints}); give the robot the data was measured on (--robot)")
     used = needed + (["x", "y", "z"] if all(c in positions for c in ("x", "y", "z")) else [])
-    quaternion = [c for c in QUATERNION_COLUMNS if c in positions]
-    if quaternion and (len(quaternion) < len(QUATERNION_COLUMNS) or not tracker):
-        missing = [c for c in QUATERNION_COLUMNS if c not in positions]
-        why = f"missing {', '.join(missing)}" if missing else "a cable file (it has L) takes no orientations"
-        raise DataError(f"{where}: orientation column(s) {', '.join(quaternion)}, but {why} (an orientation is the "
-                        f"unit quaternion qw, qx, qy, qz beside a tracker's x, y, z)")
-    if quaternion:
-        used += list(QUATERNION_COLUMNS)
+    used += _orientation_columns(positions, where, tracker, orientation)
     group = [c for c in GROUP_COLUMNS if c in positions]
     if len(group) > 1:
         raise DataError(f"{where}: both a 'session' and a 'group' column; keep the one that names the sessions")
@@ -300,18 +326,42 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
             row = frame.index[int(np.argmax(empty))]
             raise DataError(f"{where}, row {row}, column {group!r}: an empty cell (every row needs its {group})")
         groups = [_group_text(cell) for cell in cells.tolist()]
-    quaternions = None
-    if "qw" in columns:
-        quaternions = _numeric(frame, list(QUATERNION_COLUMNS), where, raw_column)
-        norm = np.linalg.norm(quaternions, axis=1)
+    form = ORIENTATION_COLUMNS[options.orientation]
+    quaternions = (_quaternions(_numeric(frame, list(form), where, raw_column), rows, where, options)
+                   if form[0] in columns else None)
+    return FileRows([prefix + str(row) for row in rows.tolist()], q, lengths if "L" in columns else None, xyz, groups,
+                 quaternions)
+
+
+def _quaternions(values: np.ndarray, rows: np.ndarray, where: str, options: DataOptions) -> np.ndarray:
+    """``(N, 4)`` unit quaternions (w, x, y, z) of orientation columns ``values: (N, k)`` in the form of
+    ``options.orientation``; a quaternion off unit norm or a matrix that is no rotation is refused, naming its row."""
+    # deferred: scipy.spatial only for a file with orientations
+    from scipy.spatial.transform import Rotation
+
+    form = options.orientation
+    columns = ", ".join(ORIENTATION_COLUMNS[form])
+    if form == "quat":
+        norm = np.linalg.norm(values, axis=1)
         off = np.abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE
         if off.any():
             i = int(np.argmax(off))
-            raise DataError(f"{where}, row {rows[i]}, columns qw, qx, qy, qz: the orientation is no unit quaternion "
+            raise DataError(f"{where}, row {rows[i]}, columns {columns}: the orientation is no unit quaternion "
                             f"(norm {norm[i]:.6g})")
-        quaternions = quaternions / norm[:, None]
-    return FileRows([prefix + str(row) for row in rows.tolist()], q, lengths if "L" in columns else None, xyz, groups,
-                 quaternions)
+        return values / norm[:, None]
+    if form == "matrix":
+        matrices = values.reshape(-1, 3, 3)
+        error = np.abs(matrices.transpose(0, 2, 1) @ matrices - np.eye(3)).max(axis=(1, 2))
+        bad = (error > ROTATION_MATRIX_TOLERANCE) | (np.linalg.det(matrices) <= 0)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise DataError(f"{where}, row {rows[i]}, columns {columns}: the orientation is no rotation matrix "
+                            f"(|RᵀR − I| up to {error[i]:.3g}, det {np.linalg.det(matrices[i]):.6g})")
+        rotation = Rotation.from_matrix(matrices)
+    else:
+        radians = values * ANGLE_UNITS[options.angle_unit]
+        rotation = Rotation.from_rotvec(radians) if form == "rotvec" else Rotation.from_euler("xyz", radians)
+    return rotation.as_quat()[:, [3, 0, 1, 2]]  # scipy's x, y, z, w → w first
 
 
 def _group_text(cell: object) -> str:
@@ -339,7 +389,7 @@ def _read_csv(path: Path, robot: DHTable, options: DataOptions) -> list[FileRows
     parts = []
     try:
         header = pd.read_csv(path, header=None, nrows=1, dtype=str, **_CSV_READ).iloc[0].tolist()
-        columns = _columns(header, where, robot, options.columns)
+        columns = _columns(header, where, robot, options.columns, options.orientation)
         names = sorted(columns, key=columns.__getitem__)  # as usecols returns them: in file order
         with pd.read_csv(path, usecols=sorted(columns.values()), na_values=[""], chunksize=BLOCK_ROWS,
                          **_CSV_READ) as blocks:
@@ -387,7 +437,7 @@ def _read_xlsx(path: Path, robot: DHTable, sheet: str | None, options: DataOptio
             if sheet is not None:
                 raise DataError(f"{where}: the sheet is empty")
             continue
-        columns = _columns(raw.iloc[0].tolist(), where, robot, options.columns)
+        columns = _columns(raw.iloc[0].tolist(), where, robot, options.columns, options.orientation)
         frame = raw.iloc[1:, list(columns.values())].set_axis(list(columns), axis=1)
         parts.append(_checked_rows(frame, list(columns), name, where, frame.__getitem__, options))  # cells as read
     return parts

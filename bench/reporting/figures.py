@@ -1,9 +1,10 @@
 """The paper's Figs. 3–5 and Figs. 6–8 beyond it, from a run folder's raw records, drawn by
 seaborn into PNG and SVG.
 
-- Fig. 3: bars of validation RMSE, MAE (the paper's "Std", eq. 32), Max and time per
-  method (four panels); bar = mean over the successful cases, error bar = their
-  sample sd (seaborn's ``errorbar="sd"``, ddof = 1, as in Table 6), dots = the cases.
+- Fig. 3: validation RMSE, MAE (the paper's "Std", eq. 32), Max and time per method (four
+  panels); diamond = mean over the successful cases, bar = their sample sd (seaborn's
+  ``errorbar="sd"``, ddof = 1, as in Table 6), dots = the cases, on axes that span the data.
+  Figs. 4, 6 and 7 give each method its own dash as well as its colour, so no line hides another.
 - Fig. 4: validation RMSE of the best-so-far parameters against the iteration, mean
   over the successful cases, one line per method. A case that stopped early holds
   its final value afterwards (its best-so-far does not change), so the mean does not
@@ -108,7 +109,9 @@ def top_title(ax, title: str) -> None:
 
 
 def figure3(records: pd.DataFrame) -> Figure:
-    """Four panels of bars (mean ± sd over cases) of RMSE, MAE, Max and time per calibrated method."""
+    """Four panels of RMSE, MAE, Max and time per calibrated method: a diamond at the mean over the cases, a bar of
+    ± 1 sd (ddof = 1) and the cases as dots, on an axis that spans the data rather than starting at 0 (bars from 0
+    hid differences of hundredths of a mm between methods of about 2 mm)."""
     names, colors = labels(records), palette(records)
     ok = successful(records[records["method"] != BEFORE]).assign(label=lambda f: f["method"].map(names))
     order = [names[m] for m in method_order(records) if m != BEFORE]
@@ -117,15 +120,15 @@ def figure3(records: pd.DataFrame) -> Figure:
         fig = Figure(figsize=(11, 1.6 + 0.75 * len(order)), layout="constrained")
         axes = fig.subplots(2, 2, sharey=True)
         for ax, (metric, title) in zip(axes.flat, FIG3_PANELS):
-            sns.barplot(data=ok, y="label", x=metric, hue="label", order=order, hue_order=order, palette=colors,
-                        errorbar="sd", capsize=0.3, err_kws={"linewidth": 1.2}, legend=False, ax=ax)
-            sns.stripplot(data=ok, y="label", x=metric, order=order, color="black", size=3, alpha=0.6,
+            sns.stripplot(data=ok, y="label", x=metric, order=order, color="black", size=3, alpha=0.45,
                           jitter=0.15, ax=ax)
+            sns.pointplot(data=ok, y="label", x=metric, hue="label", order=order, hue_order=order, palette=colors,
+                          errorbar="sd", capsize=0.3, markers="D", markersize=7, linestyle="none",
+                          err_kws={"linewidth": 1.6}, legend=False, ax=ax)
             ax.set(xlabel="", ylabel="")
             top_title(ax, title)
-            ax.set_xlim(left=0)
         fig.suptitle("Fig. 3. Validation accuracy and time per method "
-                     "(bar: mean over cases, error bar: sd, dots: cases)")
+                     "(diamond: mean over cases, bar: ± sd, dots: cases; axes span the data)")
     return fig
 
 
@@ -166,7 +169,7 @@ def figure4(traces: pd.DataFrame, records: pd.DataFrame, log_y: bool = True) -> 
         fig = Figure(figsize=(9, 5.2), layout="constrained")
         ax = fig.subplots()
         sns.lineplot(data=curves, x="iteration", y="val_rmse", hue="label", hue_order=order, palette=colors,
-                     linewidth=1.8, ax=ax)
+                     style="label", style_order=order, linewidth=1.8, ax=ax)  # dashes: no line hides another
         if log_y and len(curves):
             ax.set_yscale("log")
             decades = np.log10(curves["val_rmse"].max() / curves["val_rmse"].min())
@@ -265,7 +268,7 @@ def figure_work(traces: pd.DataFrame, records: pd.DataFrame, best: pd.Series) ->
             order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
             if len(curves):
                 sns.lineplot(data=curves, x=work, y="gap", hue="label", hue_order=order, palette=colors,
-                             linewidth=1.8, ax=ax, legend=work == "seconds")
+                             style="label", style_order=order, linewidth=1.8, ax=ax, legend=work == "seconds")
                 ax.set_xscale("log")
                 ax.set_yscale("log")
                 plain_log_labels(ax.xaxis, ax.yaxis)
@@ -329,7 +332,7 @@ def figure_runtime_ecdf(traces: pd.DataFrame, records: pd.DataFrame, best: pd.Se
                                 for m, one in runtimes.groupby("method", sort=False)], ignore_index=True)
             order = [names[m] for m in method_order(records) if m != BEFORE and names[m] in set(curves["label"])]
             sns.lineplot(data=curves, x="cost", y="share", hue="label", hue_order=order, palette=colors,
-                         linewidth=1.8, drawstyle="steps-post", ax=ax)
+                         style="label", style_order=order, linewidth=1.8, drawstyle="steps-post", ax=ax)
             ax.set_xscale("log")
             plain_log_labels(ax.xaxis)
             method_legend_outside(ax)

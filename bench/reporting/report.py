@@ -53,8 +53,8 @@ from optimizers.stop import BUDGET, BUDGET_EVALS
 
 FIGURES = {  # file stem → (alt text, caption)
     "fig3": ("Fig. 3: accuracy and time per method",
-             "Fig. 3. Validation RMSE, MAE (the paper's \"Std\"), Max and time per method: mean over the successful "
-             "cases, error bar = sd over cases, dots = cases."),
+             "Fig. 3. Validation RMSE, MAE (the paper's \"Std\"), Max and time per method: diamond = mean over the "
+             "successful cases, bar = ± sd over cases, dots = cases; the axes span the data, not from 0."),
     "fig4": ("Fig. 4: training progress",
              "Fig. 4. Training progress: validation RMSE of the best-so-far parameters per iteration, mean over the "
              "successful cases (a case that stopped early holds its final value)."),

@@ -139,10 +139,18 @@ def box_section(run) -> str:
                  f"{100 * fall:.1f} % (median over the cases) and the validation RMSE goes from "
                  f"{own['rmse'].mean():.3f} to {wide['rmse'].mean():.3f} mm (mean): the default box, not the data, "
                  f"decides where the fit ends, and every method's result in this report is measured against that "
-                 f"box.{_unbounded_words(run)} The identifiable subset's row is the fit of only the parameters the "
-                 f"data determine at the start.")
+                 f"box. {_validation_words(own, wide)}{_unbounded_words(run)} The identifiable subset's row is the "
+                 f"fit of only the parameters the data determine at the start.")
     lines += _wide_box_words(run)
     return "\n\n".join(lines)
+
+
+def _validation_words(own: pd.DataFrame, wide: pd.DataFrame) -> str:
+    """Whether the wider fit predicts the validation rows better (the box costs accuracy) or worse (it regularises)."""
+    if wide["rmse"].mean() < own["rmse"].mean():
+        return "The wider fit also predicts the validation rows better: the box costs accuracy here."
+    return ("The wider fit predicts the validation rows worse: the box also acts as a regulariser, holding directions "
+            "the training rows would overfit.")
 
 
 def _unbounded_words(run) -> str:
@@ -184,10 +192,10 @@ def _wide_box_words(run) -> list[str]:
         f"box ×{WIDE_BOX_SCALE:g}: rank": [number(wide_rank.get(m, np.nan), 2) if m != BEFORE else "" for m in methods],
         "rank changes": ["**yes**" if m in flagged else "" for m in methods],
     })
-    verb = "changes" if len(flagged) == 1 else "change"
+    verb, its = ("changes", "its") if len(flagged) == 1 else ("change", "their")
     words = (f"**{len(flagged)} of {len(calibrated)} methods {verb} rank with the box** "
-             f"({', '.join(names[m] for m in flagged)}): their average rank in the box ×{WIDE_BOX_SCALE:g} lies "
-             f"outside the 95 % bootstrap interval of their rank in the default box, so their place in this report's "
+             f"({', '.join(names[m] for m in flagged)}): {its} average rank in the box ×{WIDE_BOX_SCALE:g} lies "
+             f"outside the 95 % bootstrap interval of {its} rank in the default box, so {its} place in this report's "
              f"rankings is the box's." if flagged else
              f"No method's average rank in the box ×{WIDE_BOX_SCALE:g} leaves the 95 % bootstrap interval of its rank "
              f"in the default box: the ranking does not hang on the box.")

@@ -22,6 +22,7 @@ from bench.data.datasets import synthetic_dataset
 from bench.experiment.harness import run_experiment
 from bench.experiment.protocol import Protocol
 from bench.records import RECORD_KINDS
+from bench.storage.run_folder import RunFolderError
 from bench.sweeps.report import cross_ranking, performance_profiles, performance_ratios
 from bench.sweeps.runner import robot_of, run_sweep
 from bench.sweeps.spec import SweepError, load_sweep, plan_cells
@@ -504,3 +505,21 @@ def test_the_committed_sweep_report_is_rebuilt_from_its_store():
     assert report_markdown(folder, tables, plan, figures=False) == (folder / "report.md").read_text()
     for stem in ("sample-size", "noise", "profiles", "critical-difference"):
         assert (folder / "figures" / f"{stem}.png").is_file()
+
+
+def test_an_edited_store_is_refused_not_read(small_sweep, tmp_path, capsys):
+    """The compaction writes each Parquet file's sha256 beside it (issue 31): a store whose records were edited
+    afterwards is refused by the report and by the next sweep, naming the file; the untouched store reads."""
+    copy = tmp_path / "copy"
+    shutil.copytree(small_sweep, copy)
+    checksums = json.loads((copy / "store" / "checksums.json").read_text())
+    assert set(checksums) == {f"{name}.parquet" for name in RECORD_KINDS}
+    records = pd.read_parquet(copy / "store" / "records.parquet")
+    records.loc[records["method"] == "lm", "rmse"] *= 0.5  # a better LM, by hand
+    records.to_parquet(copy / "store" / "records.parquet", index=False)
+    assert main(["report", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert "records.parquet differs from the checksum the sweep wrote" in err and "Traceback" not in err
+    with pytest.raises(RunFolderError, match="records.parquet differs"):
+        SweepStore(copy).tables()
+    assert len(SweepStore(small_sweep).tables()["records"]) == len(records)

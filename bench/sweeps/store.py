@@ -13,6 +13,7 @@ Layout of a sweep folder ``DIR``:
   columns (:data:`bench.sweeps.spec.KEY_COLUMNS`: the content id ``cell``, scenario, data, noise, model,
   method, case size, train fraction, stop rule, seed, case). pandas (``pd.read_parquet``) and
   DuckDB (``SELECT * FROM 'DIR/store/records.parquet'``) read it as it is.
+* ``store/checksums.json`` — the sha256 of each Parquet file, checked whenever the store is read.
 * ``env.json`` — where and how each invocation ran (backend, workers, versions, seconds).
 
 :meth:`SweepStore.compact` merges the checkpoints into the store: the new store is written beside
@@ -34,7 +35,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.records import RECORD_KINDS, Cell, cell_rows, frame_of
-from bench.storage.run_folder import RunFolderError, _exchange, write_atomically, writer_lock
+from bench.storage.run_folder import RunFolderError, _exchange, sha256, write_atomically, writer_lock
 from bench.sweeps.spec import KEY_COLUMNS, CellKey
 
 CELLS = "cells"
@@ -43,6 +44,8 @@ PLAN = "plan.parquet"
 SWEEP_FILE = "sweep.toml"
 SWEEP_JSON = "sweep.json"
 ENV = "env.json"
+CHECKSUMS = "checksums.json"
+"""The sha256 of each of the store's Parquet files, written into the store by the compaction that wrote them."""
 
 
 class SweepStore:
@@ -109,12 +112,30 @@ class SweepStore:
     # --- the store ---------------------------------------------------------------------------
 
     def tables(self) -> dict[str, pd.DataFrame]:
-        """The store's tables (empty ones for a store not written yet)."""
+        """The store's tables (empty ones for a store not written yet), each file checked against the checksum the
+        compaction wrote beside it (:data:`CHECKSUMS`): an edited or truncated store is a :class:`RunFolderError`,
+        never read as data. A store written before the checksums has none and is read as it is."""
+        self._check_checksums()
         out = {}
         for name, kind in RECORD_KINDS.items():
             path = self.store / f"{name}.parquet"
             out[name] = pd.read_parquet(path) if path.is_file() else frame_of(kind, [], KEY_COLUMNS)
         return out
+
+    def _check_checksums(self) -> None:
+        path = self.store / CHECKSUMS
+        if not path.is_file():
+            return
+        try:
+            expected = json.loads(path.read_text())
+        except ValueError as err:
+            raise RunFolderError(f"{path}: not valid JSON ({err}); the store cannot be checked") from None
+        for name, digest in expected.items():
+            file = self.store / name
+            if not file.is_file() or sha256(file) != digest:
+                state = "is missing" if not file.is_file() else "differs from the checksum the sweep wrote"
+                raise RunFolderError(f"{file} {state} (changed after the sweep wrote it): its records cannot be "
+                                     f"trusted; delete {self.store} and run the sweep again to compute them")
 
     def compact(self) -> int:
         """Merges the checkpoints into the store (a cell already there is not added twice) and removes
@@ -150,6 +171,8 @@ class SweepStore:
                 merged = pd.concat([old[name], frame], ignore_index=True)
             merged = merged.reindex(columns=list(dict.fromkeys([*old[name].columns, *frame.columns])))
             merged.to_parquet(new / f"{name}.parquet", index=False, engine="pyarrow")
+        checksums = {path.name: sha256(path) for path in sorted(new.glob("*.parquet"))}
+        (new / CHECKSUMS).write_text(json.dumps(checksums, indent=2) + "\n")
         for path in new.iterdir():
             with open(path, "rb") as handle:
                 os.fsync(handle.fileno())

@@ -198,3 +198,19 @@ def test_every_orientation_form_reads_the_same_rotations(form, tmp_path):
         other.to_csv(written, index=False)
         with pytest.raises(DataError, match=r"matrix.csv, row 5, columns r11, .*no rotation matrix"):
             load_table(written, robot=AD_HOC, options=DataOptions(orientation=form))
+
+
+def test_a_tracker_file_in_another_length_unit_is_refused(tmp_path):
+    """x, y, z in metres read as millimetres (issue 31): the measured points move a thousandth as far as the robot's
+    flange between the same rows, whatever the tracker's frame; refused with the flag to give, read with it."""
+    from bench.data.files import DataOptions
+
+    path, data = pose_file(tmp_path, rows=60)
+    table = pd.read_csv(path)
+    table[["x", "y", "z"]] /= 1000
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError, match=r"move 0.00\d+ × as far as the robot's flange .* look like metres: read them "
+                                        r"with --length-unit m"):
+        load_table(path, robot=AD_HOC)
+    dataset = load_table(path, robot=AD_HOC, options=DataOptions(length_unit="m"))
+    torch.testing.assert_close(dataset.measured, data.measured, atol=1e-9, rtol=0)

@@ -79,6 +79,9 @@ or a reading error."""
 LENGTH_MISFIT_SHARE_LIMIT = 0.1
 """A cable file in which more than this share of the rows lie beyond ``LENGTH_MISFIT_MM`` is refused: a minority of
 gross errors is a warning (the ``synthetic-outliers`` scenario has 2 % of them, 5–10 mm), a tenth is a broken file."""
+SCALE_PAIRS, SCALE_LIMIT = 2000, 2.0
+"""The tracker scale check's pairs of rows, and the ratio of moved distances (measured over nominal) outside
+``(1 / SCALE_LIMIT, SCALE_LIMIT)`` that it refuses: a tool offset or a frame changes it by far less."""
 PORT_TRIMS = 4
 """How often the row check refits the port to the rows within three median residuals of the last fit."""
 UNIT_CHECK_MIN_ROWS = 10
@@ -288,6 +291,31 @@ def _length_notes(dataset: Dataset, flange: torch.Tensor) -> list[str]:
             f"model (typical: a few mm): {examples}; the rows are kept, and they weigh on every fit"]
 
 
+def _check_tracker_scale(dataset: Dataset, flange: torch.Tensor) -> None:
+    """Refuses a tracker file whose positions are on another scale than the robot's motion: the distances between
+    measured points against those between the nominal flange positions of the same rows (a ratio no frame, tracker
+    placement or tool offset of a decimetre moves far from 1), median over up to :data:`SCALE_PAIRS` seeded pairs.
+    ``flange: (N, 3)``, :func:`_nominal_flange`."""
+    measured = dataset.measured
+    if measured is None or len(dataset) < UNIT_CHECK_MIN_ROWS:
+        return
+    generator = torch.Generator().manual_seed(0)
+    pairs = torch.randint(0, len(dataset), (2, SCALE_PAIRS), generator=generator)
+    robot_moves = (flange[pairs[0]] - flange[pairs[1]]).norm(dim=1)
+    kept = robot_moves > 1.0  # pairs of (nearly) the same pose say nothing of scale
+    if int(kept.sum()) < UNIT_CHECK_MIN_ROWS:
+        return
+    ratio = float(((measured[pairs[0]] - measured[pairs[1]]).norm(dim=1)[kept] / robot_moves[kept]).median())
+    if not 1 / SCALE_LIMIT < ratio < SCALE_LIMIT:
+        unit = dataset.options.length_unit if dataset.options is not None else "mm"
+        hint = ("they look like metres: read them with --length-unit m" if ratio < 0.01 and unit == "mm" else
+                "they look like millimetres: drop --length-unit m" if ratio > 100 and unit == "m" else
+                "another length unit (cm, inches), or another robot (--robot)?")
+        raise DataError(f"{dataset.path}: the tracker's x, y, z move {ratio:.4g} × as far as the robot's flange "
+                        f"between the same rows (median over {int(kept.sum())} pairs of rows, read as "
+                        f"{unit}): {hint}")
+
+
 def _position_notes(dataset: Dataset, flange: torch.Tensor) -> list[str]:
     """One note on the rows whose ``x, y, z`` are more than ``SUSPICIOUS_POSITION_MM`` from the
     nominal FK (``flange: (N, 3)``, :func:`_nominal_flange`)."""
@@ -343,6 +371,7 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
         detected = detect_sessions(rows.q)
         groups, source = (detected, "detected") if detected else ((), "none")
     flange = _nominal_flange(dataset)
+    _check_tracker_scale(dataset, flange)
     notes += _position_notes(dataset, flange) + _length_notes(dataset, flange)
     return replace(dataset, warnings=tuple(notes), groups=groups, group_source=source)
 

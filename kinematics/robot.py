@@ -149,6 +149,7 @@ class DHTable:
             raise ValueError(f"{path}: key 'name' must be a string")
         for key in columns:
             finite_list(doc[key], path, key)
+        check_table_units(doc, path)
         try:
             return cls.from_degrees(doc.get("name", path.stem), *(doc[k] for k in columns))
         except ValueError as err:
@@ -228,6 +229,29 @@ UR5 = DHTable.from_degrees(
 """Universal Robots' published DH table of the UR5: joint axes 2, 3 and 4 are parallel (α2 = α3 = 0)."""
 
 PRESETS = {"irb120": IRB120, "abbirb120": IRB120, "ur5": UR5}
+RADIAN_LIKE = (math.pi / 2, math.pi)
+"""α or θ-offset values that a table in radians holds where one in degrees holds 90 and 180."""
+METRE_LIKE_REACH_MM = 50.0
+"""A robot file whose Σ|a| + Σ|d| is below this many millimetres is an arm of metres written in metres."""
+
+
+def check_table_units(doc: dict, path: Path) -> None:
+    """Refuses a robot file whose angles look like radians (some α or θ offset within 1e-3 of ±π/2 or ±π: no arm is
+    built with a twist of 1.571° or 3.142°) or whose lengths look like metres (Σ|a| + Σ|d| below
+    :data:`METRE_LIKE_REACH_MM`), naming the key: the format is degrees and millimetres, and a table in other units
+    gave a held-out RMSE of 1e16 mm or a linear-algebra traceback."""
+    angles = {key: [float(v) for v in doc[key]] for key in ("alpha", "theta_offset")}
+    for key, values in angles.items():
+        radian_like = [v for v in values if any(abs(abs(v) - r) < 1e-3 for r in RADIAN_LIKE)]
+        if radian_like:
+            raise ValueError(f"{path}: key {key!r} holds {', '.join(f'{v:g}' for v in radian_like)}, which look like "
+                             f"radians (π/2, π); the format is degrees (write 90, 180)")
+    reach = sum(abs(float(v)) for v in doc["a"]) + sum(abs(float(v)) for v in doc["d"])
+    if 0 < reach < METRE_LIKE_REACH_MM:
+        raise ValueError(f"{path}: keys 'a' and 'd' add up to {reach:g}, which looks like metres (an arm that "
+                         f"reaches {reach * 1000:g} mm); the format is millimetres")
+
+
 @dataclass(frozen=True)
 class ParameterLayout:
     """Names, kinds and default bounds of the identified parameter vector.

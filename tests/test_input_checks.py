@@ -230,6 +230,36 @@ def test_options_do_not_apply_to_the_synthetic_set():
 
 # --------------------------------------------------------------------------- robot files
 
+IRB120_TABLE = {"a": [0, 270, 70, 0, 0, 0], "d": [290, 0, 0, 302, 0, 72], "alpha": [-90, 0, -90, 90, -90, 0],
+                "theta_offset": [0, -90, 0, 0, 0, 0]}
+
+
+def _robot_file(path, **table) -> None:
+    path.write_text("".join(f"{key} = {value}\n" for key, value in table.items()))
+
+
+def test_a_robot_file_in_radians_or_metres_is_refused_naming_the_key(tmp_path, capsys):
+    """Issue 31: α in radians made calibrate report 2.8e16 mm and write a table; lengths in metres 4.8e40 mm, and
+    run and table a LinAlgError traceback. Refused on reading, naming the key; the table in the format reads."""
+    import math
+
+    arm = tmp_path / "arm.toml"
+    _robot_file(arm, **IRB120_TABLE)
+    assert DHTable.from_toml(arm).a[1] == 270
+    _robot_file(arm, **{**IRB120_TABLE, "alpha": [round(math.radians(v), 6) for v in IRB120_TABLE["alpha"]]})
+    with pytest.raises(ValueError, match=r"arm.toml: key 'alpha' holds -1.5708, -1.5708, 1.5708, -1.5708, which look "
+                                         r"like radians"):
+        DHTable.from_toml(arm)
+    _robot_file(arm, **{**IRB120_TABLE, "a": [v / 1000 for v in IRB120_TABLE["a"]],
+                        "d": [v / 1000 for v in IRB120_TABLE["d"]]})
+    with pytest.raises(ValueError, match=r"keys 'a' and 'd' add up to 1.004, which looks like metres"):
+        DHTable.from_toml(arm)
+    from bench.cli.main import main
+
+    assert main(["run", "--robot", str(arm), "--methods", "lm", "--cases", "1", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "looks like metres" in err and "Traceback" not in err
+
 def test_robot_file_errors_are_one_line(tmp_path):
     (tmp_path / "arm.toml").mkdir()
     with pytest.raises(ValueError, match=r"arm.toml: is a directory, not a robot file"):

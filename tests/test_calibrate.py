@@ -78,6 +78,23 @@ def test_a_fit_that_predicts_worse_is_not_called_calibrated():
     assert "--tool-link" in cautions[1] and "joint zeros" in cautions[1]
 
 
+def test_a_wider_box_lets_a_deviation_beyond_the_default_one_be_found():
+    """``--box-scale`` (issue 30's box study, for an engineer): a true da2 of 12 mm lies outside the ±5 mm box; in
+    the box ×10 the fit finds it and predicts the held-out rows at the noise, in the default box it cannot."""
+    from bench.data.datasets import Simulator
+    from bench.tasks.calibrate import calibrate
+    from optimizers import StopRule
+
+    data = synthetic_dataset(seed=3, rows=200, simulator=Simulator(frame=(("da2", 12.0),)))
+    stop = StopRule(rule="relative", max_iter=200)
+    boxed, wide = (calibrate(data, "lm", stop, box_scale=scale) for scale in (1.0, 10.0))
+    assert boxed.summary()["parameters"]["da2"] == pytest.approx(5.0) and boxed.after["rmse"] > 0.5
+    assert wide.summary()["parameters"]["da2"] == pytest.approx(12.0, abs=0.5) and wide.after["rmse"] < 0.1
+    assert wide.summary()["box_scale"] == 10.0
+    with pytest.raises(ValueError, match="--box-scale must be a positive finite number"):
+        calibrate(data, "lm", stop, box_scale=0.0)
+
+
 def test_calibrate_rejects_bad_settings(tmp_path, capsys):
     assert main(["calibrate", "--holdout", "1.5", "--out", str(tmp_path)]) == 2
     assert "--holdout must be in [0, 1)" in capsys.readouterr().err

@@ -48,6 +48,7 @@ class Calibration:
     holdout_rows: int
     before: dict  # holdout (or training, without a holdout) metrics of the nominal model
     after: dict  # the same for the calibrated model
+    box_scale: float = 1.0  # the default box's scale (--box-scale)
 
     def summary(self) -> dict:
         layout = self.layout
@@ -60,7 +61,7 @@ class Calibration:
                 "warnings": [{"kind": f.kind, "parameters": list(f.parameters), "text": f.text}
                              for f in self.findings],
                 "model": self.model, "unseen_session_rows": self.unseen_session_rows,
-                "holdout_protocol": self.holdout_protocol(), "improved": self.improved,
+                "holdout_protocol": self.holdout_protocol(), "improved": self.improved, "box_scale": self.box_scale,
                 "identifiability": self.identifiability.describe()}
 
     @property
@@ -109,13 +110,14 @@ joint zero, a frame or a tool (issue 28's UR example missed by 76 mm)."""
 
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
               limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection(),
-              model: str = BASE_MODEL) -> Calibration:
+              model: str = BASE_MODEL, box_scale: float = 1.0) -> Calibration:
     """Fits ``spec`` on ``1 − holdout`` of the rows (seeded draw) and reports on the rest; the fit
     runs as every cell of a run does (:func:`optimizers.run.run_one`, within ``limits``), over the
     parameters ``params`` selects (:mod:`bench.experiment.parameters`). The identifiability at the solution and
     :func:`bench.experiment.identify.solution_warnings` say what the table is worth on a controller. ``model``
     is the measurement model (:mod:`bench.experiment.case_models`); its extra parameters are in ``parameters`` and
-    calibration.json, and the port and the DH table are the calibrated robot's."""
+    calibration.json, and the port and the DH table are the calibrated robot's. ``box_scale`` scales the default box
+    around the start (:meth:`optimizers.Problem.widened`; ``--box-scale``)."""
     if not math.isfinite(holdout) or not 0.0 <= holdout < 1.0:
         raise ValueError(f"--holdout must be in [0, 1), got {holdout}")
     optimizer = make(spec)
@@ -128,7 +130,10 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
         raise ValueError(f"{len(train_rows)} training rows are too few for {parameters} parameters "
                          f"(at least {2 * parameters}); lower --holdout or measure more poses")
     x0 = train.start()
+    if not (math.isfinite(box_scale) and box_scale > 0):
+        raise ValueError(f"--box-scale must be a positive finite number, got {box_scale}")
     full = Problem.from_model(train, x0)
+    full = full if box_scale == 1.0 else full.widened(box_scale)
     params.check(train.layout.names)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
     problem = full if mask.is_full else full.masked(mask)
@@ -150,5 +155,5 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
                                                                 full.upper[free])),
         train_rows=len(train_rows), holdout_rows=n_holdout,
         before=residual_metrics(check.residuals(x0[None])[0]),
-        after=residual_metrics(check.residuals(x[None])[0]),
+        after=residual_metrics(check.residuals(x[None])[0]), box_scale=box_scale,
     )

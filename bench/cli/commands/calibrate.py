@@ -47,7 +47,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     stop = stop_rule(args)
     selection = parameter_selection(args)
     result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=cell_limits(args),
-                       params=selection, model=args.model)
+                       params=selection, model=args.model, box_scale=args.box_scale)
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from kinematics import DHTable
     from kinematics.urdf import write_urdf
@@ -99,6 +99,10 @@ def add_parsers(sub) -> None:
     calibrate.add_argument("--holdout", type=float, default=0.2,
                            help="share of rows held out to report on (default: 0.2; 0 fits every row)")
     calibrate.add_argument("--seed", type=int, default=0, help="seed of the hold-out draw and the method (default: 0)")
+    calibrate.add_argument("--box-scale", type=float, default=1.0,
+                           help="scale the default box (±5 mm, ±8°, the port ±5 mm) by this factor; where the fit ends "
+                                "on the box (calibration.json's warnings say so), a wider box lets the data decide "
+                                "(default: 1)")
     add_stop_arguments(calibrate, default="relative")
     add_model_argument(calibrate)
     add_selection_arguments(calibrate)

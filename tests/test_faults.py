@@ -206,6 +206,9 @@ def test_a_second_writer_is_refused(tmp_path, capsys):
         holder.close()
     assert "another calbench process is writing" in capsys.readouterr().err
     assert not out.exists()
+    assert not list(tmp_path.glob(".*.lock"))  # the holder removed its lock file as it let go
+    assert main(["run", *SMALL, "--out", str(out)]) == 0  # and the next writer takes the path afresh
+    assert not list(tmp_path.glob(".*.lock"))
 
 
 def test_a_second_process_cannot_write_into_a_running_run(tmp_path, capsys):

@@ -35,7 +35,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.records import RECORD_KINDS, Cell, cell_rows, frame_of
-from bench.storage.run_folder import RunFolderError, _exchange, sha256, write_atomically, writer_lock
+from bench.storage.run_folder import RunFolderError, _exchange, release_lock, sha256, write_atomically, writer_lock
 from bench.sweeps.spec import KEY_COLUMNS, CellKey
 
 CELLS = "cells"
@@ -44,6 +44,7 @@ PLAN = "plan.parquet"
 SWEEP_FILE = "sweep.toml"
 SWEEP_JSON = "sweep.json"
 ENV = "env.json"
+LOCK = ".sweep.lock"
 CHECKSUMS = "checksums.json"
 """The sha256 of each of the store's Parquet files, written into the store by the compaction that wrote them."""
 
@@ -61,11 +62,11 @@ class SweepStore:
 
     def lock(self) -> None:
         """Takes the folder's writer lock (``flock``), so two sweeps cannot write one folder."""
-        self._lock = writer_lock(self.folder / ".sweep.lock", self.folder)
+        self._lock = writer_lock(self.folder / LOCK, self.folder)
 
     def close(self) -> None:
         if self._lock is not None:
-            os.close(self._lock)
+            release_lock(self._lock, self.folder / LOCK)
             self._lock = None
 
     def __enter__(self) -> SweepStore:

@@ -95,6 +95,26 @@ def test_a_wider_box_lets_a_deviation_beyond_the_default_one_be_found():
         calibrate(data, "lm", stop, box_scale=0.0)
 
 
+def test_a_calibration_is_replaced_whole_and_only_with_force(tmp_path, capsys):
+    """Issue 31: calibrate wrote its files one by one over a previous calibration without --force. Now a folder that
+    holds one is refused without --force, one with other files always, and the new files are swapped in whole."""
+    out = tmp_path / "cal"
+    argv = ["calibrate", "--method", "lm", "--max-iter", "3", "--out", str(out)]
+    assert main(argv) == 0
+    first = (out / "calibration.json").read_text()
+    assert main(argv + ["--seed", "1"]) == 2
+    assert "holds a calibration already; give --force to replace it" in capsys.readouterr().err
+    assert (out / "calibration.json").read_text() == first  # untouched
+    assert main(argv + ["--seed", "1", "--force"]) == 0
+    assert (out / "calibration.json").read_text() != first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal"]  # no staging folder, no lock file
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    assert main(["calibrate", "--method", "lm", "--max-iter", "3", "--out", str(other), "--force"]) == 2
+    assert "holds other files" in capsys.readouterr().err and (other / "notes.txt").is_file()
+
+
 def test_calibrate_rejects_bad_settings(tmp_path, capsys):
     assert main(["calibrate", "--holdout", "1.5", "--out", str(tmp_path)]) == 2
     assert "--holdout must be in [0, 1)" in capsys.readouterr().err

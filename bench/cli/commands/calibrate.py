@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -28,54 +29,31 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     import torch
 
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from bench.reporting.figures import figure_correlation, save
-    from bench.storage.run_folder import RunFolderError, write_atomically
+    from bench.storage.run_folder import RunFolder
     from bench.tasks.calibrate import calibrate
-    from kinematics.robot import robot_toml
 
     check_threads(args)
-    if args.out.exists() and not args.out.is_dir():
-        raise RunFolderError(f"--out {args.out} is a file, not a folder")
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise RunFolderError(f"cannot create --out {args.out}: {err.strerror or err}") from None
-    if not os.access(args.out, os.W_OK):
-        raise RunFolderError(f"--out {args.out} is not writable")
+    _check_target(args.out, args.force)
     torch.set_num_threads(args.threads)
     dataset = load_data(args)
-    stop = stop_rule(args)
-    selection = parameter_selection(args)
-    result = calibrate(dataset, args.method, stop, holdout=args.holdout, seed=args.seed, limits=cell_limits(args),
-                       params=selection, model=args.model, box_scale=args.box_scale)
-    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from kinematics import DHTable
-    from kinematics.urdf import write_urdf
-
+    result = calibrate(dataset, args.method, stop_rule(args), holdout=args.holdout, seed=args.seed,
+                       limits=cell_limits(args), params=parameter_selection(args), model=args.model,
+                       box_scale=args.box_scale)
+    folder = RunFolder(args.out)
+    folder.lock()
+    try:  # every file into the staging folder, then one swap: a kill leaves the old calibration or the new one
+        shutil.rmtree(folder.staging, ignore_errors=True)
+        folder.staging.mkdir(parents=True)
+        written = _write_calibration(args, dataset, result, folder.staging)
+        folder.swap_in()
+    finally:
+        folder.close()
     summary = result.summary()
-    written = [args.out / "calibrated.urdf"]
-    if isinstance(result.robot, DHTable):  # a chain (MDH, Hayati, URDF) has no DH table: its URDF says it all
-        anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
-        comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
-                   f"cable-encoder port P_E = ({anchor}) mm")
-        if args.model != "cable":
-            extra = [n for n in result.layout.names[result.layout.n_base:]]
-            comment += (f"\nmeasurement model {args.model}: its {len(extra)} further parameters ({', '.join(extra[:6])}"
-                        f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
-        write_atomically(args.out / "calibrated.toml", robot_toml(result.robot, comment).encode())
-        written.insert(0, args.out / "calibrated.toml")
-
-    temp = write_urdf(result.robot, args.out / ".calibrated.urdf.tmp", tool_link="flange")
-    os.replace(temp, args.out / "calibrated.urdf")
-    write_atomically(args.out / "calibration.json", (json.dumps(summary, indent=2) + "\n").encode())
-    save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
-         args.out / "correlation")
-    where = summary["evaluated_on"]
-    print(f"{args.method} on {dataset.name}: {where} RMSE {summary['before']['rmse']:.3f} -> "
+    print(f"{args.method} on {dataset.name}: {summary['evaluated_on']} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
           f"({summary['iterations']} iterations, {summary['status']}; {summary['holdout_protocol']})")
     print(f"{'calibrated' if result.improved else 'fitted (not an improvement)'} robot: "
-          f"{' and '.join(map(str, written))} (use with --robot); "
+          f"{' and '.join(str(args.out / name) for name in written)} (use with --robot); "
           f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
     for caution in result.cautions():
         print(f"warning: {caution}", file=sys.stderr)
@@ -85,6 +63,60 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print("warning: see 'calbench identify' for the full analysis; '--params base' estimates the "
               "identifiable set only", file=sys.stderr)
     return 0
+
+
+def _check_target(out: Path, force: bool) -> None:
+    """Refuses an ``--out`` that is a file, that holds a calibration without ``--force``, or that holds other files
+    (the swap would replace them), and one whose parent cannot be written."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.storage.run_folder import RunFolderError
+
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / CALIBRATION_FILE).is_file():
+            raise RunFolderError(f"--out {out} holds other files; give a new or empty folder for the calibration")
+        if not force:
+            raise RunFolderError(f"--out {out} holds a calibration already; give --force to replace it")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunFolderError(f"cannot create --out {out}: {err.strerror or err}") from None
+    if not os.access(out.parent, os.W_OK):
+        raise RunFolderError(f"--out {out}: its folder {out.parent} is not writable")
+
+
+def _write_calibration(args: argparse.Namespace, dataset, result, folder: Path) -> list[str]:
+    """calibrated.toml (a DH table only), calibrated.urdf, calibration.json and the correlation figure into
+    ``folder``; returns the names of the robot files."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.reporting.figures import figure_correlation, save
+    from bench.storage.run_folder import write_atomically
+    from kinematics import DHTable
+    from kinematics.robot import robot_toml
+    from kinematics.urdf import write_urdf
+
+    summary = result.summary()
+    written = ["calibrated.urdf"]
+    if isinstance(result.robot, DHTable):  # a chain (MDH, Hayati, URDF) has no DH table: its URDF says it all
+        anchor = ", ".join(f"{v:.6f}" for v in result.anchor)
+        comment = (f"{args.method} on {dataset.name} ({summary['train_rows']} rows); "
+                   f"cable-encoder port P_E = ({anchor}) mm")
+        if args.model != "cable":
+            extra = [n for n in result.layout.names[result.layout.n_base:]]
+            comment += (f"\nmeasurement model {args.model}: its {len(extra)} further parameters ({', '.join(extra[:6])}"
+                        f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
+        write_atomically(folder / "calibrated.toml", robot_toml(result.robot, comment).encode())
+        written.insert(0, "calibrated.toml")
+    temp = write_urdf(result.robot, folder / ".calibrated.urdf.tmp", tool_link="flange")
+    os.replace(temp, folder / "calibrated.urdf")
+    write_atomically(folder / CALIBRATION_FILE, (json.dumps(summary, indent=2) + "\n").encode())
+    save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
+         folder / "correlation")
+    return written
+
+
+CALIBRATION_FILE = "calibration.json"
 
 
 def add_parsers(sub) -> None:
@@ -110,4 +142,7 @@ def add_parsers(sub) -> None:
     add_limit_arguments(calibrate, "the fit may take", "the fit may allocate")
     calibrate.add_argument("--out", type=Path, default=Path("results") / "calibration",
                            help="output folder (default: results/calibration)")
+    calibrate.add_argument("--force", action="store_true",
+                           help="replace the calibration --out holds (default: refuse; the new one is written beside "
+                                "it and swapped in whole, so a kill leaves either)")
     calibrate.set_defaults(handler=cmd_calibrate)

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import ctypes
 import errno
-import fcntl
 import hashlib
 import json
 import os
@@ -49,6 +48,8 @@ from bench.records import (
     frames,
     read_raw,
 )
+from bench.storage.errors import RunFolderError
+from bench.storage.locks import release_lock, writer_lock
 
 MANIFEST = "run.json"
 FORMAT = 1
@@ -58,10 +59,6 @@ MIN_FREE_BYTES = 64 * 2**20  # refuse to start a run with less free space than t
 NON_NEGATIVE = ("seconds", "iterations", "residual_evals", "jacobian_evals", "pose_evals",
                 "rmse", "mae", "std", "max", "train_rmse")
 METRICS = ("rmse", "mae", "std", "max", "train_rmse")
-
-
-class RunFolderError(ValueError):
-    """A run folder that cannot be written or read as asked, with where and why."""
 
 
 def sha256(path: Path) -> str:
@@ -404,49 +401,6 @@ class RunFolder:
         if self._lock is not None:
             release_lock(self._lock, self.lock_path)
             self._lock = None
-
-
-def writer_lock(lock_path: Path, target: Path) -> int:
-    """Takes the exclusive ``flock`` at ``lock_path`` (created with its folders) for writing ``target`` and
-    returns its handle; a :class:`RunFolderError` when ``target`` is a file, the lock cannot be created or
-    another process holds it."""
-    if target.exists() and not target.is_dir():
-        raise RunFolderError(f"--out {target} is a file, not a folder; choose another --out")
-    while True:
-        try:
-            lock_path.parent.mkdir(parents=True, exist_ok=True)
-            handle = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            raise RunFolderError(f"cannot write beside --out {target}: {err.strerror or err}") from None
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(handle)
-            raise RunFolderError(f"another calbench process is writing {target} (lock {lock_path}); "
-                                 f"wait for it or choose another --out") from None
-        if _is_the_file_at(handle, lock_path):
-            return handle
-        os.close(handle)  # the holder removed it as it let go (release_lock): lock the path's file afresh
-
-
-def _is_the_file_at(handle: int, path: Path) -> bool:
-    """Whether the open file ``handle`` is still the file at ``path`` (not unlinked or replaced since it was opened)."""
-    try:
-        return os.fstat(handle).st_ino == os.stat(path).st_ino
-    except FileNotFoundError:
-        return False
-
-
-def release_lock(handle: int, lock_path: Path) -> None:
-    """Lets go of :func:`writer_lock`'s lock and removes its file, so no ``.NAME.lock`` stays beside a folder. The
-    file is unlinked while the lock is held, and a process that opened it meanwhile finds, once it holds the lock,
-    that the path is no longer its file and opens the path again (:func:`writer_lock`), so two writers never hold
-    locks on two files of one path."""
-    try:
-        if _is_the_file_at(handle, lock_path):
-            lock_path.unlink(missing_ok=True)
-    finally:
-        os.close(handle)
 
 
 def _json(doc: dict) -> bytes:

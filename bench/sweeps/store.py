@@ -35,7 +35,8 @@ from pathlib import Path
 import pandas as pd
 
 from bench.records import RECORD_KINDS, Cell, cell_rows, frame_of
-from bench.storage.run_folder import RunFolderError, _exchange, release_lock, sha256, write_atomically, writer_lock
+from bench.storage.locks import release_lock, writer_lock
+from bench.storage.run_folder import RunFolderError, _exchange, sha256, write_atomically
 from bench.sweeps.spec import KEY_COLUMNS, CellKey
 
 CELLS = "cells"

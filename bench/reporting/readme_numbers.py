@@ -96,14 +96,19 @@ def runs(c: Committed) -> dict:
         return {"command": env["command"], "seconds": env["seconds"] if seconds is None else seconds,
                 "commit": short_commit(env["commit"])}
 
-    def companions(path: str) -> str:
-        found = sorted(d.name for d in (c.root / path).iterdir()
-                       if (d / "run.json").is_file() and not d.name.startswith("."))  # not a staging folder
-        return ", ".join(f"`{name}/`" for name in found) or "–"
+    def companions(path: str) -> list[str]:
+        return sorted(d.name for d in (c.root / path).iterdir()
+                      if (d / "run.json").is_file() and not d.name.startswith("."))  # not a staging folder
 
-    out = {key: {**provenance(c(f"{path}/env.json")), "companions": companions(path)} for key, path in TABLES.items()}
-    suite = [c(f"{SUITE}/{name}/env.json") for name in c(f"{SUITE}/suite.json")["scenarios"]]
-    out["suite"] = {**provenance(suite[0], sum(env["seconds"] for env in suite)), "runs": len(suite)}
+    def timed(path: str) -> str:  # a companion's wall seconds are its own env.json's, not the table's
+        return ", ".join(f"`{n}/` ({c(f'{path}/{n}/env.json')['seconds']:.0f} s)" for n in companions(path)) or "–"
+
+    out = {key: {**provenance(c(f"{path}/env.json")), "companions": timed(path)} for key, path in TABLES.items()}
+    scenarios = c(f"{SUITE}/suite.json")["scenarios"]
+    suite = [c(f"{SUITE}/{name}/env.json") for name in scenarios]
+    found = pd.Series([n for name in scenarios for n in companions(f"{SUITE}/{name}")], dtype=object).value_counts()
+    out["suite"] = {**provenance(suite[0], sum(env["seconds"] for env in suite)), "runs": len(suite),
+                    "companions": ", ".join(f"`{n}/` in {k} of them" for n, k in found.sort_index().items()) or "–"}
     sweep = c(f"{SWEEP}/env.json")
     calls = sweep["invocations"]
     out["sweep"] = {"command": sweep["command"], "seconds": sum(call["seconds"] for call in calls),
@@ -307,7 +312,14 @@ def suite(c: Committed) -> dict:
     per_scenario = ranks.groupby(level="scenario").mean()
     test = stats.friedman(table)
     seconds = pd.Series({n: c(f"{SUITE}/{n}/env.json")["seconds"] for n in names})
-    return {"scenarios": len(names), "problems": len(table), "chi2": test.statistic, "p": test.p,
+    pose = c(f"{SUITE}/irb120-pose/records.csv")  # every repeat: where the CPU seconds of the slowest run go
+    cpu = pose.groupby("method")["seconds"].sum().sort_values(ascending=False)
+    heavy = cpu.index[: int((cpu.cumsum() / cpu.sum() < 0.8).sum()) + 1]  # the fewest methods with 80 % of it
+    words = [LABELS[m] for m in heavy]
+    return {"pose_heavy": " and ".join([", ".join(words[:-1]), words[-1]] if len(words) > 1 else words),
+            "pose_share": 100 * cpu[heavy].sum() / cpu.sum(),
+            "pose_repeats": Span(pose[pose["method"].isin(heavy)].groupby("method")["repeat"].max() + 1),
+            "scenarios": len(names), "problems": len(table), "chi2": test.statistic, "p": test.p,
             "ranking": listing(ranks.mean().sort_values(kind="stable")),
             "m9_first": int((per_scenario.rank(axis=1, method="min")[REFERENCE] == 1).sum()) or "none",
             "m9_best": per_scenario[REFERENCE].min(), "m9_best_on": per_scenario[REFERENCE].idxmin(),
@@ -355,7 +367,7 @@ def probes(c: Committed) -> dict:
     pos, angle = "pos_err_aligned_mm", "param_err_ident_angle_deg"
     counts = arm.identify.groupby(["case", "point"]).size()
     return {"tracker_noise": tracker.env["data"]["noise_mm"], "tracker_rmse": Span(means(tracker)[GRADIENT]),
-            "tracker_filters_pos": Span(means(tracker, pos)[["ekf", "ukf-vslm"]]),
+            "tracker_filters_pos": Span(means(tracker, pos)[FILTERS]),
             "tracker_lm_pos": means(tracker, pos)["lm"], "tracker_pso": means(tracker)["pso"],
             "tracker_bipso": means(tracker)["bipso"], "tracker_lm_angle": means(tracker, angle)["lm"],
             "pose_lm_angle": means(pose, angle)["lm"], "pose_lm_pos": means(pose, pos)["lm"],
@@ -368,8 +380,9 @@ def outliers(c: Committed) -> dict:
     run = c.run(f"{SUITE}/synthetic-outliers")
     pos = means(run, "pos_err_aligned_mm")
     ranks = average_ranks(successful(run.records), calibrated(run.records))
-    return {"fit_pos": Span(pos[GRADIENT]), "before_pos": pos[BEFORE], "pso_pos": pos["pso"],
-            "bipso_pos": pos["bipso"], "pso_rank": ranks["pso"], "bipso_rank": ranks["bipso"],
+    clean = means(c.run(f"{SUITE}/synthetic"), "pos_err_aligned_mm")  # the same arm and noise without outliers
+    return {"clean_pos": Span(clean[GRADIENT]), "fit_pos": Span(pos[GRADIENT]), "before_pos": pos[BEFORE],
+            "pso_pos": pos["pso"], "bipso_pos": pos["bipso"], "pso_rank": ranks["pso"], "bipso_rank": ranks["bipso"],
             "worse": int((pos[GRADIENT] > pos[BEFORE]).sum()),
             "rmse": Span(means(run).drop(BEFORE))}
 
@@ -462,8 +475,7 @@ def benchmarks(c: Committed) -> dict:
             "rate": head["poses_per_second"] / 1e6, "ceiling": head["ceiling_poses_per_second"] / 1e6,
             "fraction": 100 * head["fraction_of_ceiling"], "jacobian_ms": 1000 * head["jacobian_analytic_seconds"],
             "autodiff_ms": 1000 * head["jacobian_autodiff_seconds"],
-            "methods": ", ".join(f"{LABELS[m]} {1000 * s:.1f} ms" for m, s in methods.items()),
-            "removed": sum("native" in n for n in medians)}
+            "methods": ", ".join(f"{LABELS[m]} {1000 * s:.1f} ms" for m, s in methods.items())}
 
 
 SECTIONS: dict[str, Callable[[Committed], dict]] = {

@@ -24,9 +24,10 @@ def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
     committed = REFERENCE / name
     for raw in RAW + tuple(a for a in ADEQUACY if (committed / a).is_file()):
         shutil.copy(committed / raw, tmp_path / raw)
-    if (committed / "sessions").is_dir():  # the leave-sessions-out companion, a run folder of its own
-        shutil.copytree(committed / "sessions", tmp_path / "sessions")
-        assert validate_run(tmp_path / "sessions") == []
+    for companion in ("sessions", "wide-box"):  # leave-sessions-out and the box x10: run folders of their own
+        if (committed / companion).is_dir():
+            shutil.copytree(committed / companion, tmp_path / companion)
+            assert validate_run(tmp_path / companion) == []
     assert validate_run(tmp_path) == []
     build_report(tmp_path)
     for derived in ("report.md", "table5.md", "table6.md", "table7.md", "friedman.md", "table6.csv", "table7.csv"):
@@ -55,7 +56,8 @@ def test_the_suite_report_rebuilds_from_the_scenarios_raw_records(tmp_path):
     rows = []
     for name in manifest["scenarios"]:
         records = pd.read_csv(committed / name / "records.csv")
-        records = records[(records["method"] != "before") & (records["stop_rule"] == "paper")]
+        records = records[(records["method"] != "before") & (records["stop_rule"] == "paper")
+                          & (records["repeat"] == 0)]  # the paper's tables and the suite's ranks read repeat 0
         rows.append(records.assign(scenario=name, label=records["paper_id"] + " " + records["method"]))
     table = pd.concat(rows).pivot_table(index=["scenario", "case"], columns="label", values="rmse")
     assert table.shape == (10 * len(manifest["scenarios"]), 9)  # the nine methods on every scenario x case
@@ -89,7 +91,7 @@ def test_robotcali_new_lm_stops_within_one_percent_of_the_best_known_optimum():
 
     run = REFERENCE / "robotcali-new"
     records = pd.read_csv(run / "records.csv")
-    optimum = pd.read_csv(run / "optimum.csv").set_index("case")
+    optimum = pd.read_csv(run / "optimum.csv").query("variant == 'box'").set_index("case")  # the box study apart
     lm = records[(records["method"] == "lm") & (records["stop_rule"] == "paper")].set_index("case")  # deterministic
     best = pd.concat([optimum["loss"], (records["train_rmse"] ** 2).groupby(records["case"]).min()], axis=1).min(axis=1)
     assert (lm["train_rmse"] ** 2).mean() <= 1.01 * best.mean()
@@ -198,7 +200,7 @@ def test_the_parameters_on_the_box_are_counted_from_the_raw_files():
     from bench.reporting.tables import load_run
 
     run = load_run(REFERENCE / "robotcali-new")
-    optimum = pd.read_csv(REFERENCE / "robotcali-new" / "optimum.csv").set_index("case")
+    optimum = pd.read_csv(REFERENCE / "robotcali-new" / "optimum.csv").query("variant == 'box'").set_index("case")
     starts = run.params[run.params["method"] == "before"].set_index("case")
     names = [c for c in starts.columns if c[:2] in ("da", "dd", "PE") or c.startswith(("dalpha", "dtheta"))]
     half = pd.Series({n: 8.0 if n.startswith(("dalpha", "dtheta")) else 5.0 for n in names})

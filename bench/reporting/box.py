@@ -172,7 +172,7 @@ def _wide_box_words(run) -> list[str]:
     companion = run.path / WIDE_BOX_FOLDER / "records.csv"
     if not companion.is_file():
         return [f"This folder has no `{WIDE_BOX_FOLDER}/` companion (`calbench table` writes one where the box binds, "
-                f"unless `--no-wide-box`): no ranking in the wider box."]
+                f"unless `--no-box-study`): no ranking in the wider box."]
     default, wide = successful(run.records), successful_records(companion)
     methods = [m for m in method_order(default) if m in set(wide["method"])]
     calibrated = [m for m in methods if m != BEFORE]

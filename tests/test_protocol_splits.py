@@ -130,3 +130,13 @@ def test_the_row_check_counts_residuals_and_leaves_the_base_set_to_the_data(tmp_
     assert main(["run", *quick, "--params", "base", "--out", str(tmp_path / "base")]) == 0
     fixed = ["--fix", "dalpha6,dtheta6,da6,dd6"]  # 23 left free: 24 rows suffice
     assert main(["run", *quick, *fixed, "--out", str(tmp_path / "fixed")]) == 0
+
+
+def test_a_companion_the_sessions_cannot_serve_leaves_nothing_behind(tmp_path, capsys):
+    """RobotCali.xlsx's sessions cannot make 120-row leave-sessions-out cases: the table warns, goes on without the
+    companion and leaves no staging folder of it in the run folder."""
+    out = tmp_path / "small"
+    assert main(["table", "--scenario", "robotcali-130", "--methods", "lm", "--cases", "2", "--rankings", "",
+                 "--repeats", "1", "--no-box-study", "--quiet", "--jobs", "1", "--out", str(out)]) == 0
+    assert "warning: no companion run in sessions/" in capsys.readouterr().err
+    assert not (out / "sessions").exists() and not list(out.glob(".*"))

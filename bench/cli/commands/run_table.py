@@ -147,6 +147,7 @@ def _companion(args: argparse.Namespace, folder: Path, name: str, changes: dict,
     that cannot be run (a ``ValueError``: the data or the protocol's checks) is a warning, and the table goes on."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.summary import write_table6
+    from bench.storage.errors import RunFolderError
 
     out = folder / name
     flags = [*flags, "--rankings", "", "--repeats", "1", "--out", str(out), "--resume"]
@@ -158,6 +159,8 @@ def _companion(args: argparse.Namespace, folder: Path, name: str, changes: dict,
         run_methods(companion, method_list(args.methods), derive=write_table6)
     except ValueError as err:
         print(f"warning: no companion run in {name}/: {err}", file=sys.stderr)
+        if not isinstance(err, RunFolderError):  # the data or the protocol refused it before any cell ran
+            shutil.rmtree(folder / f".{name}.partial", ignore_errors=True)
     finally:  # its writer lock, in the table's own staging folder, which no other process writes
         (folder / f".{name}.lock").unlink(missing_ok=True)
 

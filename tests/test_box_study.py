@@ -93,7 +93,8 @@ def test_a_table_where_the_box_binds_runs_the_wide_box_companion_and_flags_ranks
     default = pd.read_csv(out / "records.csv").query("repeat == 0").set_index(["method", "case"])["rmse"]
     assert f"| M2 lm | {default.loc['lm'].mean():.3f} | {wide.loc['lm'].mean():.3f} |" in section
     alone = tmp_path / "alone"
-    assert main([*argv, "--no-box-study", "--out", str(alone)]) == 0
+    assert main(["table", "--data", str(data), "--cases", "2", "--case-size", "100", "--methods", "lm", "--rankings",
+                 "", "--repeats", "1", "--quiet", "--jobs", "1", "--no-box-study", "--out", str(alone)]) == 0
     assert not (alone / "wide-box").exists() and "no box study" in (alone / "report.md").read_text()
     plain = tmp_path / "plain"
     assert main(["run", "--data", str(data), "--cases", "1", "--case-size", "100", "--methods", "lm", "--quiet",

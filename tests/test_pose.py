@@ -214,3 +214,28 @@ def test_a_tracker_file_in_another_length_unit_is_refused(tmp_path):
         load_table(path, robot=AD_HOC)
     dataset = load_table(path, robot=AD_HOC, options=DataOptions(length_unit="m"))
     torch.testing.assert_close(dataset.measured, data.measured, atol=1e-9, rtol=0)
+
+
+def test_a_reflector_a_decimetre_from_the_flange_needs_its_tool_start(tmp_path, capsys):
+    """``--tool x,y,z`` (issue 28): a reflector 120 mm out along the flange's z lies beyond the ±5 mm box around the
+    flange, so a position fit from the flange cannot reach the noise; started at the tool point it does. ``--tool``
+    on a cable model, or not three numbers, is a usage error."""
+    data = Simulator(measurement="position", ranges_deg=ROBOTCALI_JOINT_RANGES_DEG,
+                     frame=(*FRAME, ("tool_z", 120.0))).dataset(AD_HOC, torch.Generator().manual_seed(6), 200, 0.02,
+                                                                 "reflector")
+    table = pd.DataFrame(torch.rad2deg(data.q).numpy(), columns=[f"q{i}" for i in range(1, 7)])
+    table[["x", "y", "z"]] = data.measured.numpy()
+    path = tmp_path / "reflector.csv"
+    table.to_csv(path, index=False)
+    argv = ["run", "--data", str(path), "--model", "position", "--cases", "2", "--case-size", "100", "--methods",
+            "lm", "--stop", "relative", "--quiet"]
+    rmse = {}
+    for label, extra in (("flange", []), ("tool", ["--tool", "0,0,120"])):
+        assert main([*argv, *extra, "--out", str(tmp_path / label)]) == 0
+        records = pd.read_csv(tmp_path / label / "records.csv")
+        rmse[label] = records.loc[records["method"] == "lm", "rmse"].max()
+    assert rmse["tool"] < 0.05 < rmse["flange"]
+    for extra, message in ((["--tool", "0,0"], "--tool takes x,y,z in mm"),
+                           (["--tool", "0,0,120", "--model", "cable"], "--tool gives a tracker's measured point")):
+        assert main([*argv, *extra, "--out", str(tmp_path / "bad")]) == 2
+        assert message in capsys.readouterr().err

@@ -65,6 +65,10 @@ def add_data_source(parser: argparse.ArgumentParser, suite: bool = False) -> Non
     parser.add_argument("--tool-link", default=None,
                         help="URDF robots: the link the chain ends at, where the measured point sits (default: the "
                              "leaf below the base, when there is one)")
+    parser.add_argument("--tool", default=None,
+                        help="tracker data (--model position or pose): the measured point in the flange frame, "
+                             "'x,y,z' mm, the start of the tool parameters, which move within the box around it "
+                             "(default: 0,0,0, the flange centre)")
     add_data_arguments(parser)
 
 
@@ -246,13 +250,29 @@ def load_data(args: argparse.Namespace) -> Dataset:
             print(f"warning: {note}", file=sys.stderr)
         return dataset
     robot = robot_from_spec(args.robot, getattr(args, "base_link", None), getattr(args, "tool_link", None))
+    tool = tool_point(getattr(args, "tool", None))
     if getattr(args, "model", None) in ("position", "pose"):
-        robot = with_frames(robot)  # the tracker's frame and the reflector (nominally at the flange) identified
+        robot = with_frames(robot, tool or (0.0, 0.0, 0.0))  # the tracker's frame and the reflector identified
+    elif tool is not None:
+        raise ValueError("--tool gives a tracker's measured point: it needs --model position or pose")
     dataset = load_dataset(args.data, robot=robot, sheet=args.sheet, seed=args.seed,
                            options=data_options(args), truth=args.truth)
     for note in dataset.warnings:
         print(f"warning: {note}", file=sys.stderr)
     return dataset
+
+
+def tool_point(given: str | None) -> tuple[float, float, float] | None:
+    """``--tool x,y,z``: three finite numbers (mm), else a usage error; ``None`` when not given."""
+    if given is None:
+        return None
+    try:
+        values = tuple(float(v) for v in given.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"--tool takes x,y,z in mm (three finite numbers), got {given!r}")
+    return values[0], values[1], values[2]
 
 
 def check_threads(args: argparse.Namespace) -> None:

@@ -1,0 +1,44 @@
+"""The parsing of the data flags that take a small language of their own: ``--columns`` and ``--tool`` (here, so
+that ``--help`` and :mod:`bench.cli.options` stay free of torch and short)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+
+def column_map(given: str) -> tuple[tuple[str, str], ...]:
+    """``--columns``: ``"a=q1,b=L"``, or the path of a TOML file whose ``[columns]`` table maps ``a = "q1"``, as
+    ``(file name, format name)`` pairs; a usage error names what is wrong."""
+    if not given.strip():
+        return ()
+    if given.strip().endswith(".toml"):
+        # deferred: tomllib only for a mapping file
+        import tomllib
+
+        path = Path(given.strip())
+        try:
+            table = tomllib.loads(path.read_text()).get("columns")
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ValueError(f"--columns {path}: cannot read it ({err})") from None
+        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+            raise ValueError(f"--columns {path}: needs a [columns] table of file name = \"format name\" pairs")
+        return tuple((str(k), v) for k, v in table.items())
+    pairs = [item.strip() for item in given.split(",") if item.strip()]
+    bad = [item for item in pairs if item.count("=") != 1 or not all(part.strip() for part in item.split("="))]
+    if bad:
+        raise ValueError(f"--columns takes file=format pairs separated by commas, got {', '.join(map(repr, bad))}")
+    return tuple((item.split("=")[0].strip(), item.split("=")[1].strip()) for item in pairs)
+
+
+def tool_point(given: str | None) -> tuple[float, float, float] | None:
+    """``--tool x,y,z``: three finite numbers (mm), else a usage error; ``None`` when not given."""
+    if given is None:
+        return None
+    try:
+        values = tuple(float(v) for v in given.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"--tool takes x,y,z in mm (three finite numbers), got {given!r}")
+    return values[0], values[1], values[2]

@@ -154,7 +154,8 @@ def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     cell = _solution_cell(dataset, setup, BEFORE, "", protocol.stop.rule, start, base, cases=split)
     identity = {k: v for k, v in dataset.describe().items() if k not in ("warnings", "path")}
     identity["content"] = dataset.content_sha256  # synthetic sets differ in more than describe() says (outliers)
-    optimum, x_optimum = case_optimum(dataset, setup, protocol, {**identity, "robot": dataset.robot})
+    identity["robot"] = dataset.robot
+    optimum, x_optimum = case_optimum(dataset, setup, protocol, identity)
     identify = (identify_records(case.index, "start", model_identifiability(setup.train, start))
                 + identify_records(case.index, "optimum", model_identifiability(setup.train, setup.full(x_optimum),
                                                                                  with_residuals=True)))
@@ -183,7 +184,7 @@ def _box_optima(dataset: Dataset, setup: CaseSetup, protocol: Protocol, x_optimu
     if protocol.box_scale != 1.0 or not protocol.params.is_all:
         return ()
     subset = setup_case(dataset, setup.case, ParameterSelection(BASE), protocol.model)
-    return box_study(setup, None if subset.mask.is_full else subset, x_optimum, {**identity, "robot": dataset.robot})
+    return box_study(setup, None if subset.mask.is_full else subset, x_optimum, identity)
 
 
 def method_cell(dataset: Dataset, case: Case, spec: str, protocol: Protocol,

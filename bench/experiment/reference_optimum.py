@@ -11,7 +11,7 @@ mm²) over the best known one, ``f / f* ≥ 1``. ``f*`` is the smaller of
 
 The *box study* (:func:`box_study`) solves the same case again in wider problems, where the default box (±5 mm,
 ±8°, the port ±5 mm) binds: the box widened ×10, no box at all, and the identifiable (base) subset of the parameters
-alone inside the default box (:data:`BOX_VARIANTS`), each from the case's start and from the default optimum. Where
+alone inside the default box (:data:`BOX_VARIANTS`), each from the default optimum. Where
 the box binds the default optimum is the box's, not the arm's; the report (:mod:`bench.reporting.box`) sets the three
 beside it.
 
@@ -84,11 +84,16 @@ def _checked(setup, doc: dict, x: torch.Tensor, variant: str) -> OptimumRecord:
     loss = float(problem.residuals(x[None])[0].square().mean())
     if not abs(loss - float(doc["loss"])) <= CACHE_RTOL * max(loss, 1e-300):
         raise ValueError("a cached optimum whose objective its point does not give")
+    return _record_at(setup, x, loss, **{**doc, "cached": True, "variant": variant})
+
+
+def _record_at(setup, x: torch.Tensor, loss: float, **fields) -> OptimumRecord:
+    """The record of ``setup``'s point ``x: (p,)`` whose training objective is ``loss``: its RMSE, the validation
+    RMSE, the point by name, the case and the free parameters, with the other ``fields`` as given."""
     validation = setup.validation.residuals(setup.full(x)[None])[0]
-    return OptimumRecord(**{**doc, "loss": loss, "train_rmse": math.sqrt(loss),
-                            "rmse": float(validation.square().mean().sqrt()), "case": setup.case.index,
-                            "cached": True, "values": display(setup, x), "free": problem.p,
-                            "variant": variant})
+    return OptimumRecord(**{**fields, "case": setup.case.index, "loss": loss, "train_rmse": math.sqrt(loss),
+                            "rmse": float(validation.square().mean().sqrt()), "values": display(setup, x),
+                            "free": setup.problem.p})
 
 
 def reference_optimum(setup, data_identity: dict, seed: int, points: torch.Tensor | None = None,
@@ -122,11 +127,8 @@ def reference_optimum(setup, data_identity: dict, seed: int, points: torch.Tenso
                                                                                 max_iter=MAX_ITER)
         if loss < best_loss:
             best_x, best_loss, best_start = x, loss, k
-    validation = setup.validation.residuals(setup.full(best_x)[None])[0]
-    record = OptimumRecord(case=setup.case.index, loss=best_loss, train_rmse=math.sqrt(best_loss),
-                           rmse=float(validation.square().mean().sqrt()), starts=len(points),
-                           best_start=best_start, seconds=time.perf_counter() - started, cached=False,
-                           values=display(setup, best_x), variant=variant, free=problem.p)
+    record = _record_at(setup, best_x, best_loss, starts=len(points), best_start=best_start,
+                        seconds=time.perf_counter() - started, cached=False, variant=variant)
     if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -157,7 +159,7 @@ def box_study(setup, base_setup, x_box: torch.Tensor, data_identity: dict) -> tu
         else:
             study, start = dataclasses.replace(setup, problem=problem.widened(scale)), x_box
             if not binding:  # no bound holds the default optimum: it is a stationary point of the wider problem too
-                records.append(dataclasses.replace(_inherited(setup, x_box), variant=variant))
+                records.append(_inherited(setup, x_box, variant))
                 continue
         points = study.problem.clip(start)[None]
         records.append(reference_optimum(study, data_identity, 0, points, variant, study=True)[0])
@@ -186,10 +188,7 @@ def trf_solve(problem, x0: torch.Tensor) -> tuple[torch.Tensor, float]:
     return x, float(problem.residuals(x[None])[0].square().mean())
 
 
-def _inherited(setup, x: torch.Tensor) -> OptimumRecord:
-    """The record of ``setup``'s point ``x: (p,)`` taken over unsolved (``starts = 0``)."""
+def _inherited(setup, x: torch.Tensor, variant: str) -> OptimumRecord:
+    """The record of ``setup``'s point ``x: (p,)`` taken over unsolved (``starts = 0``) as ``variant``'s."""
     loss = float(setup.problem.fresh().residuals(x[None])[0].square().mean())
-    validation = setup.validation.residuals(setup.full(x)[None])[0]
-    return OptimumRecord(case=setup.case.index, loss=loss, train_rmse=math.sqrt(loss),
-                         rmse=float(validation.square().mean().sqrt()), starts=0, best_start=0, seconds=0.0,
-                         cached=False, values=display(setup, x), free=setup.problem.p)
+    return _record_at(setup, x, loss, starts=0, best_start=0, seconds=0.0, cached=False, variant=variant)

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -80,10 +81,15 @@ def box_binds(folder: Path) -> bool:
     optimum = read_raw(path, ("case", "loss"), {"variant": str})
     if "variant" not in optimum.columns:
         return False
-    loss = optimum.pivot_table(index="case", columns="variant", values="loss", aggfunc="first")
-    if "box-x10" not in loss.columns or OWN_BOX not in loss.columns:
-        return False
-    return bool(1 - (loss["box-x10"] / loss[OWN_BOX]).median() > BINDING_FALL)
+    return objective_fall(optimum[optimum["variant"] == OWN_BOX], optimum) > BINDING_FALL
+
+
+def objective_fall(own: pd.DataFrame, study: pd.DataFrame) -> float:
+    """The median over the cases of the fall of the training objective from the case's own optimum (``own``: rows
+    of optimum.csv) to the box study's ``box-x10`` one (``study``: rows with a ``variant``); ``nan`` without them."""
+    wide = study[study["variant"] == "box-x10"].set_index("case")["loss"].astype(float)
+    ratio = wide / own.set_index("case")["loss"].astype(float)
+    return float(1 - ratio.dropna().median()) if len(ratio.dropna()) else math.nan
 
 
 def _largest_deviation(run, values: pd.DataFrame) -> tuple[float, float]:
@@ -100,7 +106,7 @@ def _largest_deviation(run, values: pd.DataFrame) -> tuple[float, float]:
 def study_table(run) -> pd.DataFrame:
     """One row per optimum of the box study and the case's own (means over the cases)."""
     own = run.optimum.assign(variant="own")
-    names, half = boxed_parameters(run)
+    names, _ = boxed_parameters(run)
     rows = []
     for variant, frame in pd.concat([own, run.box_optima], ignore_index=True).groupby("variant", sort=False):
         ratio = (frame.set_index("case")["loss"].astype(float) / own.set_index("case")["loss"].astype(float)).dropna()
@@ -121,19 +127,19 @@ def study_table(run) -> pd.DataFrame:
 def box_section(run) -> str:
     """The report's "The box" section of ``run`` (a :class:`bench.reporting.tables.Run`)."""
     if not len(run.box_optima):
-        return ("This folder has no box study (optimum.csv's variants: written by `calbench table` and `run` in the "
-                "default box with every parameter estimated, since this calbench).")
+        return ("This folder has no box study (optimum.csv's variants: written by `calbench table` in the default box "
+                "with every parameter estimated, unless `--no-box-study`).")
     own = run.optimum.set_index("case")
     wide = run.box_optima[run.box_optima["variant"] == "box-x10"].set_index("case")
     lines = [f"The reference optimum of each case again in wider problems (optimum.csv's `variant` rows, "
              f"`bench.experiment.reference_optimum.box_study`: trf from the case's own optimum), means over the "
              f"{len(own)} cases:", markdown_table(study_table(run))]
-    if not box_binds(run.path):
+    fall = objective_fall(run.optimum, run.box_optima)
+    if not fall > BINDING_FALL:
         lines.append(f"Widening the box ×{WIDE_BOX_SCALE:g} lowers the median training objective by less than "
                      f"{100 * BINDING_FALL:g} %: the box does not bind (a parameter the data leave open may sit on a "
                      f"bound without changing the fit), and these results are the arm's, not the box's.")
         return "\n\n".join(lines)
-    fall = 1 - float((wide["loss"] / own["loss"]).median())
     lines.append(f"**The box binds** (the median objective falls by more than {100 * BINDING_FALL:g} %). Widened "
                  f"×{WIDE_BOX_SCALE:g}, the training objective falls by "
                  f"{100 * fall:.1f} % (median over the cases) and the validation RMSE goes from "

@@ -84,7 +84,8 @@ def _checked(setup, doc: dict, x: torch.Tensor, variant: str) -> OptimumRecord:
     loss = float(problem.residuals(x[None])[0].square().mean())
     if not abs(loss - float(doc["loss"])) <= CACHE_RTOL * max(loss, 1e-300):
         raise ValueError("a cached optimum whose objective its point does not give")
-    return _record_at(setup, x, loss, **{**doc, "cached": True, "variant": variant})
+    stored = {k: v for k, v in doc.items() if k not in ("loss", "train_rmse", "rmse")}  # recomputed at x
+    return _record_at(setup, x, loss, **stored, cached=True, variant=variant)
 
 
 def _record_at(setup, x: torch.Tensor, loss: float, **fields) -> OptimumRecord:

@@ -9,12 +9,11 @@ through it, so a plug-in is treated the same everywhere:
   the bounds, fresh counters) and a generator seeded for the cell; what it does to them
   cannot reach the next method. The caller hands a problem built for this cell (the
   harness rebuilds the case's data per cell), so the data are fresh too.
-- **Limits.** A wall-clock ``timeout`` (SIGALRM in the main thread of the process that
-  runs the cell: it interrupts Python code and the gaps between torch calls; a hang
-  inside one C call that never returns is not interrupted) and a ``memory_bytes`` guard
-  (the address-space limit ``RLIMIT_AS`` raised by that many bytes above what the
-  process holds, for the cell only: an allocation beyond it fails at once instead of
-  the kernel's OOM killer ending the whole run).
+- **Limits** (:mod:`optimizers.limits`). A wall-clock ``timeout`` that the method cannot
+  switch off (SIGALRM, and a watchdog thread behind it; a hang inside one C call that
+  never returns is not interrupted), a ``memory_bytes`` guard (an allocation beyond it
+  fails at once instead of the kernel's OOM killer ending the whole run), and every
+  process the method started and left running is ended with the call.
 - **Everything is recorded, nothing is fatal.** Any exception, ``SystemExit`` and a
   ``KeyboardInterrupt`` raised by the plug-in itself become a ``failed`` outcome with the
   reason. Only :class:`RunInterrupted` (raised by the signal handler the CLI installs
@@ -28,8 +27,6 @@ through it, so a plug-in is treated the same everywhere:
 from __future__ import annotations
 
 import math
-import os
-import resource
 import signal
 import threading
 import traceback
@@ -41,6 +38,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from optimizers.cascade import Cascade
+from optimizers.limits import CellTimeout, ending_children, memory_limit, time_limit
 from optimizers.problem import EvaluationCounts, Optimizer, Problem, Result, StopRule
 from optimizers.progress import ANYTIME, clock, sharing, sharing_each
 from optimizers.stack import BATCHED, ProblemStack
@@ -50,11 +48,6 @@ from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_S
 class RunInterrupted(KeyboardInterrupt):
     """The user stopped the run (SIGINT or SIGTERM, through :func:`stop_on_signals`); never recorded
     as a method's failure, unlike a ``KeyboardInterrupt`` that a plug-in raises itself."""
-
-
-class CellTimeout(BaseException):
-    """Raised into a cell that ran past its limit (a BaseException, so ``except Exception`` in a
-    plug-in does not swallow it)."""
 
 
 @dataclass(frozen=True)
@@ -366,7 +359,7 @@ def _minimize(optimizer: Optimizer | _StackCall, isolated: Problem, x0: torch.Te
     try:
         if timeout is not None and timeout <= 0:  # a second stage whose first used up the time
             raise CellTimeout
-        with _time_limit(timeout), _memory_limit(limits.memory_bytes):
+        with ending_children(), time_limit(timeout), memory_limit(limits.memory_bytes):
             return None, optimizer.minimize(isolated, x0, stop, generator)
     except RunInterrupted:
         raise
@@ -456,52 +449,6 @@ def _describe_failure(err: BaseException, limits: CellLimits) -> str:
     if frames:
         text += f" (at {frames[-1].filename}:{frames[-1].lineno})"
     return text
-
-
-@contextmanager
-def _time_limit(seconds: float | None) -> Iterator[None]:
-    """Raises :class:`CellTimeout` into the body after ``seconds`` (main thread only; elsewhere none)."""
-    if seconds is None or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def expire(signum, frame):
-        raise CellTimeout
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
-
-
-def _address_space() -> int:
-    """Bytes of virtual address space this process holds now (Linux ``/proc/self/statm``)."""
-    with open("/proc/self/statm") as statm:
-        return int(statm.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
-
-
-@contextmanager
-def _memory_limit(extra_bytes: int | None) -> Iterator[None]:
-    """Caps the address space at what the process holds plus ``extra_bytes`` for the body."""
-    if extra_bytes is None:
-        yield
-        return
-    try:
-        soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-        cap = _address_space() + extra_bytes
-        if hard != resource.RLIM_INFINITY:
-            cap = min(cap, hard)
-        resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
-    except (OSError, ValueError):  # no /proc or no RLIMIT_AS here: run without the guard
-        yield
-        return
-    try:
-        yield
-    finally:
-        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
 @contextmanager

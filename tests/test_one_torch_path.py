@@ -9,8 +9,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("kinematics", "optimizers", "bench")
 
-SYSTEM_CALLS = {"bench/storage/run_folder.py": {"renameat2"}, "bench/experiment/processes.py": {"prctl"}}
+SYSTEM_CALLS = {"bench/storage/run_folder.py": {"renameat2"}, "bench/experiment/processes.py": {"prctl"},
+                "optimizers/limits.py": {"prctl"}}
 """The modules that may load a C library through ctypes, and the libc functions they may call: system calls."""
+INTERPRETER_CALLS = {"optimizers/limits.py": {"PyThreadState_SetAsyncExc"}}
+"""The modules that may call CPython's own API through ``ctypes.pythonapi`` (no library is loaded), and what: the
+time limit's watchdog raising in the method's thread."""
 MEASURING_STICK = "bench/performance/ceiling.py"
 """The one C source the package holds: ``calbench throughput``'s ceiling, which no result runs through."""
 
@@ -35,6 +39,8 @@ def test_no_c_is_compiled_or_loaded_but_the_measuring_stick_and_system_calls():
             called = set(re.findall(r"libc\.(\w+)|CDLL\([^)]*\)\.(\w+)", text))
             names = {part for pair in called for part in pair if part}
             assert names and names <= SYSTEM_CALLS[name], f"{name} calls {names}"
+            interpreter = set(re.findall(r"pythonapi\.(\w+)", text))
+            assert interpreter <= INTERPRETER_CALLS.get(name, set()), f"{name} calls {interpreter} of CPython"
     assert not (ROOT / "setup.py").exists(), "the install compiles nothing: pyproject.toml alone builds calbench"
 
 

@@ -178,15 +178,7 @@ def test_bad_settings_give_one_line_errors(argv, message, capsys, tmp_path):
     (lambda f: pd.concat([f, f]), [], "duplicate"),
     (lambda f: f.drop(columns=["q6"]), [], "q6"),
     (lambda f: f.assign(q7=0.0), [], "q7"),
-    # part of a file in another unit (issue 31): the whole-file checks cannot see it, the row check does
-    (lambda f: f.assign(**{f"q{i}": np.where(f.index < 40, np.radians(f[f"q{i}"]), f[f"q{i}"])
-                           for i in range(1, 7)}), [], "of 200 rows further than 50 mm from the nominal model"),
-    (lambda f: f.assign(L=np.where(f.index % 2 == 0, f["L"] / 1000, f["L"])), [], "rows further than 50 mm"),
-    (lambda f: f.assign(L=f["L"] / 10), [], "another unit (radians, metres, centimetres)"),
-    (lambda f: f.assign(L=np.where(f.index == 7, 900_000.0, f["L"])), [], "1 row(s) further from the nominal model "
-                                                                          "than robot 'ABB IRB 120' reaches"),
-], ids=["radians", "metres", "duplicates", "missing-joint", "extra-joint", "half-radians", "half-metres",
-        "centimetres", "one-900-m"])
+], ids=["radians", "metres", "duplicates", "missing-joint", "extra-joint"])  # parts of files: test_red_team.py
 def test_bad_data_gives_one_line_errors(transform, extra, message, capsys, tmp_path):
     path = _robotcali_like(tmp_path, transform)
     assert main(["run", "--data", str(path), "--methods", "lm", "--cases", "1", *extra, "--out",

@@ -172,6 +172,10 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
                         help="accept a data file in which many rows repeat an earlier row exactly (same q and L), "
                              "e.g. genuine repeated measurements (default: refuse it, since a case would put "
                              "copies in training and validation)")
+    parser.add_argument("--allow-misfit", action="store_true",
+                        help="accept a data file in which more than a tenth of the rows disagree with the nominal "
+                             "model by over 50 mm (default: refuse it, naming the rows: another unit, joint order "
+                             "or robot is likelier than so large an error)")
 
 
 def data_options(args: argparse.Namespace):
@@ -180,7 +184,8 @@ def data_options(args: argparse.Namespace):
     from bench.data.files import DataOptions
 
     return DataOptions(angle_unit=args.angle_unit, length_unit=args.length_unit,
-                       allow_duplicates=args.allow_duplicates, columns=column_map(getattr(args, "columns", "")),
+                       allow_duplicates=args.allow_duplicates, allow_misfit=args.allow_misfit,
+                       columns=column_map(getattr(args, "columns", "")),
                        orientation=getattr(args, "orientation", "quat"))
 
 
@@ -200,7 +205,8 @@ def scenario_of(args: argparse.Namespace):
                  ("--base-link", getattr(args, "base_link", None), None),
                  ("--tool-link", getattr(args, "tool_link", None), None),
                  ("--truth", args.truth, None), ("--angle-unit", args.angle_unit, "deg"),
-                 ("--length-unit", args.length_unit, "mm"), ("--allow-duplicates", args.allow_duplicates, False))
+                 ("--length-unit", args.length_unit, "mm"), ("--allow-duplicates", args.allow_duplicates, False),
+                 ("--allow-misfit", args.allow_misfit, False))
         given = [flag for flag, value, default in flags if value != default]
         if given:
             raise ValueError(f"--scenario names the data, how they are read and the robot; drop {', '.join(given)} "
@@ -286,6 +292,9 @@ def add_jobs(parser: argparse.ArgumentParser) -> None:
                         help="continue an interrupted run into --out: only the missing method × case cells run")
     parser.add_argument("--force", action="store_true",
                         help="replace the run already in --out (it stays intact until the new one is complete)")
+    parser.add_argument("--force-foreign", action="store_true",
+                        help="--force, and remove as well the files in --out or its interrupted run that calbench did "
+                             "not write (--force alone refuses and names them)")
     add_limit_arguments(parser, "one method may take on one case before it is recorded as 'timeout'",
                          "one method may allocate on one case before it is recorded as failed", " shared by the jobs")
 
@@ -510,7 +519,7 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
                 tuple(rule.rule for rule in protocol.stops), protocol.repeats,
                 tuple(method for method in methods if repeats_of(method, protocol) > 1))
     with RunFolder(session.out) as folder:
-        folder.open(plan, force=args.force, resume=args.resume)
+        folder.open(plan, force=args.force, resume=args.resume, force_foreign=getattr(args, "force_foreign", False))
         if folder.already_complete:
             print(f"{session.out} holds this run complete already; nothing to resume", file=sys.stderr)
             return session.out

@@ -176,7 +176,44 @@ class Dataset:
                 "warnings": list(self.warnings)}
 
 
-def _check_units(path: Path, q: np.ndarray, lengths: np.ndarray | None, robot: DHTable, options: DataOptions) -> None:
+def _check_sheet_units(path: Path, rows: FileRows, robot: DHTable, options: DataOptions) -> None:
+    """:func:`_check_units` on the whole file, then on each sheet of a workbook, so that one sheet in other units
+    than the rest is refused by its name (``rows.sheets``), then :func:`_check_unit_blocks` on its rows."""
+    _check_units(str(path), rows.q, rows.lengths, robot, options)
+    start = 0
+    for where, count in rows.sheets if len(rows.sheets) > 1 else ():
+        part = slice(start, start + count)
+        _check_units(where, rows.q[part], None if rows.lengths is None else rows.lengths[part], robot, options)
+        start += count
+    _check_unit_blocks(path, rows, robot, options)
+
+
+def _check_unit_blocks(path: Path, rows: FileRows, robot: DHTable, options: DataOptions) -> None:
+    """Refuses a run of :data:`UNIT_CHECK_MIN_ROWS` or more consecutive rows that look like another unit than the
+    rest of the file, naming its first and last rows: rows in degrees whose every ``|q|`` is at most 2π (radians:
+    a degree row of a calibration pose has some joint beyond 6.3°), or cable lengths in millimetres shorter than
+    twice the reach in metres (no cable reads a millimetre or two; twice the reach bounds any length in metres),
+    among at least as many rows that look right. A few such rows scattered through a file are the row check's
+    (:func:`_length_notes`)."""
+    odd = {}
+    if options.angle_unit == "deg":
+        odd["the joint angles look like radians (every |q| ≤ 2π)"] = np.abs(rows.q).max(axis=1) <= 2 * math.pi
+    if rows.lengths is not None and options.length_unit == "mm":
+        odd["the cable lengths look like metres"] = rows.lengths < 2 * robot.reach / LENGTH_UNITS["m"]
+    for what, looks_odd in odd.items():
+        if (~looks_odd).sum() < UNIT_CHECK_MIN_ROWS:
+            continue  # the whole file's check (_check_units) speaks of a file all in the other unit
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], looks_odd.astype(np.int8), [0]])))
+        runs = [(start, stop) for start, stop in zip(edges[::2], edges[1::2]) if stop - start >= UNIT_CHECK_MIN_ROWS]
+        if runs:
+            start, stop = runs[0]
+            raise DataError(f"{path}: {rows.labels[start]} to {rows.labels[stop - 1]} ({stop - start} rows): {what}, "
+                            f"unlike the {int((~looks_odd).sum())} other rows"
+                            f"{f' and {len(runs) - 1} more such block(s)' if len(runs) > 1 else ''}; convert those "
+                            f"rows to the file's unit (or read each part with its own --angle-unit/--length-unit)")
+
+
+def _check_units(path: str, q: np.ndarray, lengths: np.ndarray | None, robot: DHTable, options: DataOptions) -> None:
     """Refuses a table whose numbers look like another unit than ``options`` says: angles
     that look like radians (every ``|q| ≤ 2π``, some joint spanning more than
     ``RADIAN_LIKE_MIN_SPAN``), cable lengths that look like metres (all below
@@ -279,14 +316,16 @@ def _length_notes(dataset: Dataset, flange: torch.Tensor) -> list[str]:
                        f"{float(off[i]):.1f} mm off" for i in far[:SHOWN_ROWS]], len(far))
     reach = dataset.robot.reach
     impossible = [i for i in far if float(off[i]) > reach]
-    if impossible or len(far) > LENGTH_MISFIT_SHARE_LIMIT * len(dataset):
+    allowed = dataset.options is not None and dataset.options.allow_misfit
+    if impossible or (len(far) > LENGTH_MISFIT_SHARE_LIMIT * len(dataset) and not allowed):
         what = (f"{len(impossible)} row(s) further from the nominal model than robot {dataset.robot.name!r} reaches "
                 f"({reach:.0f} mm)" if impossible else
                 f"{len(far)} of {len(dataset)} rows further than {LENGTH_MISFIT_MM:g} mm from the nominal model")
         raise DataError(f"{dataset.path}: {what} (the cable length against the nominal FK of the row's joint angles, "
                         f"the port fitted to the rows that agree; median {float(off.median()):.2f} mm): {examples}. "
                         f"Are some rows in another unit (radians, metres, centimetres), the joint columns in another "
-                        f"order, or the data of another robot (--robot)? Fix or drop those rows")
+                        f"order, or the data of another robot (--robot)? Fix or drop those rows"
+                        f"{'' if impossible else ', or pass --allow-misfit to fit them as they are'}")
     return [f"{dataset.path}: {len(far)} row(s) with a cable length more than {LENGTH_MISFIT_MM:g} mm from the nominal "
             f"model (typical: a few mm): {examples}; the rows are kept, and they weigh on every fit"]
 
@@ -325,13 +364,14 @@ def _position_notes(dataset: Dataset, flange: torch.Tensor) -> list[str]:
     far = torch.nonzero(offset > SUSPICIOUS_POSITION_MM).flatten().tolist()
     if not far:
         return []
-    if len(dataset) >= UNIT_CHECK_MIN_ROWS and len(far) > MISFIT_SHARE_LIMIT * len(dataset):
+    allowed = dataset.options is not None and dataset.options.allow_misfit
+    if len(dataset) >= UNIT_CHECK_MIN_ROWS and len(far) > MISFIT_SHARE_LIMIT * len(dataset) and not allowed:
         raise DataError(f"{dataset.path}: {len(far)} of {len(dataset)} rows have x, y, z more than "
                         f"{SUSPICIOUS_POSITION_MM:g} mm from the nominal FK of their joint angles on "
                         f"{dataset.robot.name} (median {float(offset.median()):.1f} mm): the joint angles do not fit "
                         f"this robot. Is it another robot (--robot), are the joint columns in another order, or do "
                         f"the angles count from another zero? If x, y, z are of a tool point rather than the "
-                        f"flange, drop those columns (calibration uses q and L only)")
+                        f"flange, drop those columns (calibration uses q and L only), or pass --allow-misfit")
     examples = _shown([f"{dataset.row_labels[i]} (data row {i}) {float(offset[i]):.1f} mm" for i in far[:SHOWN_ROWS]],
                       len(far))
     return [(f"{dataset.path}: {len(far)} row(s) with x, y, z more than {SUSPICIOUS_POSITION_MM:g} mm from the "
@@ -352,7 +392,7 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
     """
     path = Path(path)
     rows = read_rows(path, robot, sheet, options)
-    _check_units(path, rows.q, rows.lengths, robot, options)
+    _check_sheet_units(path, rows, robot, options)
     if len(rows.q) < min_rows:
         raise DataError(f"{path}: {len(rows.q)} data rows, the experiment needs at least {min_rows}")
     notes = _duplicate_rows(path, rows, options)

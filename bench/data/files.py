@@ -9,7 +9,7 @@ import math
 import re
 import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -91,6 +91,9 @@ class DataOptions:
     either way the :class:`Dataset` holds radians and millimetres.
     ``allow_duplicates``: accept a table of which ``DUPLICATE_SHARE_LIMIT`` or more of the
     rows repeat an earlier row exactly (genuine repeated measurements); still reported.
+    ``allow_misfit``: accept a file in which many rows disagree with the nominal model (the share limits of
+    :mod:`bench.data.datasets`: a nominal table far from the arm, a known bad session); still reported, and a row
+    further off than the robot reaches is still refused.
     ``columns``: ``(name in the file, name in the format)`` pairs (``--columns``), e.g. a URDF's joint names to
     ``q1..qn``: the file is read as if its header said the format's names. ``orientation``: the form of a tracker
     file's orientation columns (:data:`ORIENTATION_COLUMNS`).
@@ -99,6 +102,7 @@ class DataOptions:
     angle_unit: Literal["deg", "rad"] = "deg"
     length_unit: Literal["mm", "m"] = "mm"
     allow_duplicates: bool = False
+    allow_misfit: bool = False
     columns: tuple[tuple[str, str], ...] = ()
     orientation: Literal["quat", "rotvec", "rpy", "matrix"] = "quat"
 
@@ -141,6 +145,7 @@ class FileRows:
     xyz: np.ndarray | None  # (N, 3)
     groups: list[str] | None = None  # the file's session/group column, as text
     quaternions: np.ndarray | None = None  # (N, 4) w, x, y, z of a tracker file's orientations
+    sheets: tuple[tuple[str, int], ...] = ()  # a workbook's: (where, row count) of each sheet read, in row order
 
     @classmethod
     def joined(cls, parts: list[FileRows]) -> FileRows:
@@ -152,7 +157,8 @@ class FileRows:
                    np.concatenate([part.lengths for part in parts]) if parts[0].lengths is not None else None,
                    np.concatenate([part.xyz for part in parts]) if has_xyz else None,
                    [g for part in parts for g in (part.groups or [])] if has_groups else None,
-                   np.concatenate([part.quaternions for part in parts]) if has_quaternions else None)
+                   np.concatenate([part.quaternions for part in parts]) if has_quaternions else None,
+                   tuple(sheet for part in parts for sheet in part.sheets))
 
 
 def _check_file(path: Path, sheet: str | None) -> None:
@@ -439,7 +445,8 @@ def _read_xlsx(path: Path, robot: DHTable, sheet: str | None, options: DataOptio
             continue
         columns = _columns(raw.iloc[0].tolist(), where, robot, options.columns, options.orientation)
         frame = raw.iloc[1:, list(columns.values())].set_axis(list(columns), axis=1)
-        parts.append(_checked_rows(frame, list(columns), name, where, frame.__getitem__, options))  # cells as read
+        part = _checked_rows(frame, list(columns), name, where, frame.__getitem__, options)  # cells as read
+        parts.append(replace(part, sheets=((where, len(part.labels)),)))
     return parts
 
 

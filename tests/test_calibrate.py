@@ -115,6 +115,29 @@ def test_a_calibration_is_replaced_whole_and_only_with_force(tmp_path, capsys):
     assert "holds other files" in capsys.readouterr().err and (other / "notes.txt").is_file()
 
 
+def test_a_full_disk_during_calibrate_keeps_the_previous_calibration_and_says_so(tmp_path, capsys, monkeypatch):
+    """Issue 31: a full disk during calibrate said '--resume continues', which calibrate does not take."""
+    import errno
+
+    import bench.storage.run_folder as run_folder
+
+    out = tmp_path / "cal"
+    argv = ["calibrate", "--method", "lm", "--max-iter", "3", "--out", str(out)]
+    assert main(argv) == 0
+    first = (out / "calibration.json").read_text()
+
+    def full(path, data, **options):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(run_folder, "write_atomically", full)
+    assert main(argv + ["--force", "--seed", "1"]) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("calbench: error")]
+    assert len(errors) == 1 and "calibrated.toml: No space left on device; what --out held before is kept" in errors[0]
+    assert "--resume" not in errors[0]
+    assert (out / "calibration.json").read_text() == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal"]  # no staging folder left to refuse the next try
+
+
 def test_calibrate_rejects_bad_settings(tmp_path, capsys):
     assert main(["calibrate", "--holdout", "1.5", "--out", str(tmp_path)]) == 2
     assert "--holdout must be in [0, 1)" in capsys.readouterr().err

@@ -288,6 +288,18 @@ def test_report_refuses_a_damaged_folder(complete_run, tmp_path, capsys, damage)
     assert "built with `--allow-partial`" in (out / "report.md").read_text()
 
 
+def test_allow_partial_on_records_cut_to_nothing_says_why_there_is_no_report(complete_run, tmp_path, capsys):
+    """Issue 31: it said only "no calibrated method succeeded", as if the methods had failed."""
+    out = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(complete_run), str(out)], check=True)
+    records = out / "records.csv"
+    records.write_bytes(records.read_bytes()[:400])
+    assert main(["report", str(out), "--allow-partial"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "too little is left to report" in err and "records.csv differs from its checksum" in err
+    assert len(err.splitlines()) == 1 and not (out / "report.md").exists()
+
+
 def test_validation_names_what_is_wrong(complete_run, tmp_path):
     out = tmp_path / "run"
     subprocess.run(["cp", "-r", str(complete_run), str(out)], check=True)

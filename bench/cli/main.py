@@ -66,6 +66,11 @@ def show_logs() -> None:
         logger.setLevel(logging.INFO)
 
 
+SWAPPED_IN = ("calibrate", "report")
+"""The commands other than run and table that write into a staging folder and swap it in whole
+(bench.storage.run_folder), so that a failed write leaves --out as it was."""
+
+
 def main(argv: list[str] | None = None) -> int:
     show_logs()
     parser = build_parser()
@@ -79,8 +84,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"calbench: error: {message}", file=sys.stderr)
         return 2
     except OSError as err:  # the disk: full, read-only, gone
-        print(f"calbench: error: {err.filename or ''}: {err.strerror or err}; finished cells are kept, "
-              f"--resume continues", file=sys.stderr)
+        where = f"{err.filename}: " if err.filename else ""
+        kept = ("; finished cells are kept, --resume continues" if hasattr(args, "resume") else
+                "; the stored cells are kept, the same command continues" if args.command == "sweep" else
+                "; what --out held before is kept" if args.command in SWAPPED_IN else "")
+        print(f"calbench: error: {where}{err.strerror or err}{kept}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # also optimizers.run.RunInterrupted, outside the cells
         print("calbench: interrupted", file=sys.stderr)

@@ -1,7 +1,12 @@
-"""The writer's lock beside a folder: an exclusive ``flock`` on ``.NAME.lock``, whose file goes when the lock does."""
+"""The writer's lock beside a folder: an exclusive ``flock`` on ``.NAME.lock``, whose file goes when the lock does.
+
+calbench follows no symbolic link for its lock and staging files: the lock is opened with ``O_NOFOLLOW``, and a
+link where a lock or a staging folder goes is refused (:func:`refuse_link`), so that neither the lock nor a
+discarded staging folder ever reaches a file outside ``--out``'s folder."""
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import os
 from pathlib import Path
@@ -11,15 +16,17 @@ from bench.storage.errors import RunFolderError
 
 def writer_lock(lock_path: Path, target: Path) -> int:
     """Takes the exclusive ``flock`` at ``lock_path`` (created with its folders) for writing ``target`` and
-    returns its handle; a :class:`RunFolderError` when ``target`` is a file, the lock cannot be created or
-    another process holds it."""
+    returns its handle; a :class:`RunFolderError` when ``target`` is a file, the lock cannot be created, is a symbolic
+    link or another process holds it."""
     if target.exists() and not target.is_dir():
         raise RunFolderError(f"--out {target} is a file, not a folder; choose another --out")
     while True:
         try:
             lock_path.parent.mkdir(parents=True, exist_ok=True)
-            handle = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            handle = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
         except OSError as err:
+            if err.errno == errno.ELOOP:
+                refuse_link(lock_path)
             raise RunFolderError(f"cannot write beside --out {target}: {err.strerror or err}") from None
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -35,9 +42,16 @@ def writer_lock(lock_path: Path, target: Path) -> int:
 def _is_the_file_at(handle: int, path: Path) -> bool:
     """Whether the open file ``handle`` is still the file at ``path`` (not unlinked or replaced since it was opened)."""
     try:
-        return os.fstat(handle).st_ino == os.stat(path).st_ino
+        return os.fstat(handle).st_ino == os.lstat(path).st_ino
     except FileNotFoundError:
         return False
+
+
+def refuse_link(path: Path) -> None:
+    """A :class:`RunFolderError` naming ``path`` where it is a symbolic link (a lock or staging file of calbench)."""
+    if path.is_symlink():
+        raise RunFolderError(f"{path} is a symbolic link; calbench does not follow links for its lock and staging "
+                             f"files; remove it")
 
 
 def release_lock(handle: int, lock_path: Path) -> None:

@@ -49,12 +49,11 @@ from bench.records import (
     read_raw,
 )
 from bench.storage.errors import RunFolderError
-from bench.storage.locks import release_lock, writer_lock
+from bench.storage.foreign import CELLS, MANIFEST, is_run_folder, refuse_foreign
+from bench.storage.locks import refuse_link, release_lock, writer_lock
 
-MANIFEST = "run.json"
 FORMAT = 1
 RAW_FILES = tuple(f"{name}.csv" for name in RECORD_KINDS) + ("env.json",)
-CELLS = "cells"
 MIN_FREE_BYTES = 64 * 2**20  # refuse to start a run with less free space than this beside --out
 NON_NEGATIVE = ("seconds", "iterations", "residual_evals", "jacobian_evals", "pose_evals",
                 "rmse", "mae", "std", "max", "train_rmse")
@@ -202,8 +201,16 @@ def _planned(manifest: dict, plan: Plan) -> dict:
     return {key: manifest.get(key) for key in plan.to_json()}
 
 
-def _is_run_folder(path: Path) -> bool:
-    return (path / MANIFEST).is_file() or ((path / "records.csv").is_file() and (path / "env.json").is_file())
+def out_folder(target: Path) -> Path:
+    """``--out`` as an absolute path (not resolved: a linked folder stays where the link is); a
+    :class:`RunFolderError` where it has no name of its own to put ``.NAME.lock`` and ``.NAME.partial`` beside
+    it, inside its parent: a filesystem root, or a path that ends in ``..``."""
+    folder = Path(target).absolute()
+    if folder.name in ("", ".", ".."):
+        what = "a filesystem root" if not folder.name else f"a path that ends in {folder.name!r}"
+        raise RunFolderError(f"--out {target} is {what}; calbench writes .NAME.lock and .NAME.partial beside --out, "
+                             f"in its parent folder, so give a folder with a name of its own, such as results/run")
+    return folder
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -229,14 +236,15 @@ class RunFolder:
     ``commit(env, derive)``; ``close()`` releases the lock (a context manager does both)."""
 
     def __init__(self, target: Path) -> None:
-        self.target = Path(target).absolute()  # a plug-in that changes the working directory moves nothing
-        self.staging = self.target.parent / f".{self.target.name}.partial"
-        self.lock_path = self.target.parent / f".{self.target.name}.lock"
+        self.target = out_folder(target)  # absolute: a plug-in that changes the working directory moves nothing
+        self.staging = self.beside("partial")
+        self.lock_path = self.beside("lock")
         self.store = CellStore(self.staging / CELLS)
         self._lock: int | None = None
         self.resumed: list[Cell] = []  # the cells a resume read back, taken as they are at the commit
         self.discarded: list[Path] = []  # unreadable checkpoints a resume computes again
         self.already_complete = False
+        self.force_foreign = False
 
     @property
     def resumed_cells(self) -> int:
@@ -251,16 +259,31 @@ class RunFolder:
 
     # --- opening ---------------------------------------------------------------------------
 
-    def lock(self) -> None:
-        """Takes the writer's lock (before any other check, so two writers cannot both pass them)."""
-        self._lock = writer_lock(self.lock_path, self.target)
+    def beside(self, suffix: str) -> Path:
+        """``.NAME.<suffix>`` beside the target: the staging folder ``partial``, a rebuild's copy, a swap's ``old``."""
+        return self.target.parent / f".{self.target.name}.{suffix}"
 
-    def open(self, plan: Plan, force: bool = False, resume: bool = False) -> None:
+    def lock(self) -> None:
+        """Takes the writer's lock (before any other check, so two writers cannot both pass them), then refuses a
+        staging folder (or a rebuild's or a swap's) that is a symbolic link: calbench removes them whole."""
+        self._lock = writer_lock(self.lock_path, self.target)
+        try:
+            for path in (self.staging, self.beside("rebuild"), self.beside("old")):
+                refuse_link(path)
+        except RunFolderError:
+            self.close()
+            raise
+
+    def open(self, plan: Plan, force: bool = False, resume: bool = False, force_foreign: bool = False) -> None:
         """Checks and prepares the staging folder for ``plan``; raises :class:`RunFolderError`
-        before any computation if the folder cannot or must not be written."""
+        before any computation if the folder cannot or must not be written. ``force`` replaces a run in the target
+        and discards an interrupted one; either holding files calbench did not write (:mod:`bench.storage.foreign`)
+        is refused unless ``force_foreign`` (which implies ``force``) says to remove them too."""
+        force = force or force_foreign
+        self.force_foreign = force_foreign
         self.lock()
         if self.target.is_dir() and any(self.target.iterdir()):
-            if not _is_run_folder(self.target):
+            if not is_run_folder(self.target):
                 raise RunFolderError(f"--out {self.target} holds files that are not a calbench run; "
                                      f"choose another --out (--force replaces run folders only)")
             if resume and self._holds_complete(self.target, plan):
@@ -269,6 +292,7 @@ class RunFolder:
             if not force:
                 raise RunFolderError(f"--out {self.target} holds a run already; pass --force to replace it "
                                      f"(it stays intact until the new run is complete) or choose another --out")
+            refuse_foreign(self.target, f"--out {self.target}", force_foreign)
         if self.staging.exists():
             if resume and self._holds_complete(self.staging, plan):  # killed between its last write and the swap
                 self.swap_in()
@@ -279,6 +303,7 @@ class RunFolder:
                 if (self.staging / CELLS).is_dir():
                     self.resumed, self.discarded = self.store.read_back(plan)
             elif force:
+                refuse_foreign(self.staging, f"the interrupted run {self.staging}", force_foreign)
                 shutil.rmtree(self.staging)
             else:
                 raise RunFolderError(f"an interrupted run into {self.target} is kept in {self.staging}; continue it "
@@ -305,6 +330,7 @@ class RunFolder:
             manifest = json.loads((self.staging / MANIFEST).read_text())
         except (OSError, ValueError) as err:
             if not any((self.staging / CELLS).glob("*.json")):  # killed while starting: nothing to keep
+                refuse_foreign(self.staging, f"the interrupted run {self.staging}", self.force_foreign)
                 shutil.rmtree(self.staging)
                 return
             raise RunFolderError(f"{self.staging}: no readable {MANIFEST} ({err}); discard it with --force") from None
@@ -362,7 +388,7 @@ class RunFolder:
         source = self.staging if source is None else source
         if self.target.exists():
             if not _exchange(source, self.target):
-                old = self.target.parent / f".{self.target.name}.old"
+                old = self.beside("old")
                 shutil.rmtree(old, ignore_errors=True)
                 os.rename(self.target, old)
                 os.rename(source, self.target)
@@ -379,7 +405,7 @@ class RunFolder:
         ``run.json`` keeps its raw-file checksums as written by the run (a changed raw file is not
         blessed by a rebuild) and gains those of the derived files."""
         self.lock()
-        work = self.target.parent / f".{self.target.name}.rebuild"
+        work = self.beside("rebuild")
         shutil.rmtree(work, ignore_errors=True)
         try:
             shutil.copytree(self.target, work)

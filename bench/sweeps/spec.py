@@ -54,6 +54,7 @@ import hashlib
 import itertools
 import json
 import math
+import re
 import sys
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, fields
@@ -76,6 +77,7 @@ CELL_FORMAT = 1
 BEFORE = "before"
 DEFAULT_NOISE_MM = 0.05  # bench.data.datasets.SYNTHETIC_NOISE_MM (named here so that --help imports no torch)
 SYNTHETIC = "synthetic"
+PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._ -]{0,99}")  # the default folder's name: no path, nothing to hide
 STOP_DEFAULTS: dict[str, dict[str, Any]] = {
     rule.rule: {k: v for k, v in rule.describe().items() if k not in ("rule", "unit")} for rule in default_rules()}
 """The stop rules a sweep file names, with the CLI's defaults (:func:`optimizers.stop.default_rules`)."""
@@ -350,8 +352,9 @@ def load_sweep(path: str | Path) -> SweepSpec:
         raise SweepError(f"{_where(path, 'data')} names a data set twice, or two files of one name (the "
                          f"scenario labels of the records would mix them)")
     name = doc.get("name", path.stem)
-    if not isinstance(name, str) or not name.strip():
-        raise SweepError(f"{_where(path, 'name')} takes a text label, got {name!r}")
+    if not isinstance(name, str) or not PLAIN_NAME.fullmatch(name.strip()) or ".." in name:
+        raise SweepError(f"{_where(path, 'name')} takes a plain folder name (a letter or digit, then letters, digits, "
+                         f"'.', '_', '-' or spaces, no '..', at most 100 characters), got {name!r}")
     spec = SweepSpec(
         name=name.strip(), robot=robot.name, robot_path=robot_path, data=data,
         methods=_methods(_list(doc, "methods", ["paper"], path), path), seeds=_seeds(doc, path),

@@ -33,7 +33,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from bench.tasks.calibrate import calibrate
 
     check_threads(args)
-    _check_target(args.out, args.force)
+    _check_target(args.out, args.force or args.force_foreign, args.force_foreign)
     torch.set_num_threads(args.threads)
     dataset = load_data(args)
     result = calibrate(dataset, args.method, stop_rule(args), holdout=args.holdout, seed=args.seed,
@@ -46,6 +46,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         folder.staging.mkdir(parents=True)
         written = _write_calibration(args, dataset, result, folder.staging)
         folder.swap_in()
+    except BaseException:  # a full disk, an interrupt: half a calibration is worth nothing, and would refuse the next
+        shutil.rmtree(folder.staging, ignore_errors=True)
+        raise
     finally:
         folder.close()
     summary = result.summary()
@@ -65,19 +68,27 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_target(out: Path, force: bool) -> None:
-    """Refuses an ``--out`` that is a file, that holds a calibration without ``--force``, or that holds other files
-    (the swap would replace them), and one whose parent cannot be written."""
+def _check_target(out: Path, force: bool, force_foreign: bool = False) -> None:
+    """Refuses an ``--out`` that is a file or a filesystem root, that holds a calibration without ``--force``, or
+    that holds other files (the swap would replace them), a calibration or a staging folder (``.NAME.partial``,
+    discarded) with files calbench did not write without ``--force-foreign``, a staging folder that is a symbolic
+    link, and an ``--out`` whose parent cannot be written."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from bench.storage.run_folder import RunFolderError
+    from bench.storage.foreign import refuse_foreign
+    from bench.storage.locks import refuse_link
+    from bench.storage.run_folder import RunFolder, RunFolderError
 
+    staging = RunFolder(out).staging  # (refuses a filesystem root)
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"--out {out} is a file, not a folder")
+    refuse_link(staging)
     if out.is_dir() and any(out.iterdir()):
         if not (out / CALIBRATION_FILE).is_file():
             raise RunFolderError(f"--out {out} holds other files; give a new or empty folder for the calibration")
         if not force:
             raise RunFolderError(f"--out {out} holds a calibration already; give --force to replace it")
+        refuse_foreign(out, f"--out {out}", force_foreign, CALIBRATION_FILES.__contains__)
+    refuse_foreign(staging, f"the staging folder {staging}", force_foreign, CALIBRATION_FILES.__contains__)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -117,6 +128,8 @@ def _write_calibration(args: argparse.Namespace, dataset, result, folder: Path) 
 
 
 CALIBRATION_FILE = "calibration.json"
+CALIBRATION_FILES = frozenset({"calibrated.toml", "calibrated.urdf", CALIBRATION_FILE, "correlation.png",
+                               "correlation.svg"})  # what _write_calibration writes
 
 
 def add_parsers(sub) -> None:
@@ -145,4 +158,7 @@ def add_parsers(sub) -> None:
     calibrate.add_argument("--force", action="store_true",
                            help="replace the calibration --out holds (default: refuse; the new one is written beside "
                                 "it and swapped in whole, so a kill leaves either)")
+    calibrate.add_argument("--force-foreign", action="store_true",
+                           help="--force, and remove as well the files in --out that calbench did not write (--force "
+                                "alone refuses and names them)")
     calibrate.set_defaults(handler=cmd_calibrate)

@@ -27,8 +27,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         return 0
 
     problems = validate_run(args.run_dir)
+    listed = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
     if problems and not args.allow_partial:
-        listed = "; ".join(problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
         raise ValueError(f"{args.run_dir} fails validation: {listed}. Nothing was written; --allow-partial "
                          f"reports what is there and lists what is wrong")
     with RunFolder(args.run_dir) as folder:
@@ -36,7 +36,13 @@ def cmd_report(args: argparse.Namespace) -> int:
             build_report(work, reference=args.reference, table5_method=args.table5_method, log_y=not args.linear_y,
                          problems=problems, margin=args.margin)
 
-        folder.rebuild(derive)
+        try:
+            folder.rebuild(derive)
+        except ValueError as err:
+            if not problems:
+                raise
+            raise ValueError(f"{args.run_dir}: too little is left to report ({err}); it fails validation: "
+                             f"{listed}. Nothing was written") from None
     for problem in problems:
         print(f"warning: {problem}", file=sys.stderr)
     print(f"report: {Path(args.run_dir) / 'report.md'}")

@@ -152,8 +152,9 @@ def _companion(args: argparse.Namespace, folder: Path, name: str, changes: dict,
     out = folder / name
     flags = [*flags, "--rankings", "", "--repeats", "1", "--out", str(out), "--resume"]
     companion = argparse.Namespace(**{**vars(args), **changes, "rankings": "", "repeats": 1, "out": out,
-                                      "force": False, "resume": True, "quiet": True,
-                                      "argv": [*(a for a in args.argv if a != "--force"), *flags]})
+                                      "force": False, "force_foreign": False, "resume": True, "quiet": True,
+                                      "argv": [*(a for a in args.argv if a not in ("--force", "--force-foreign")),
+                                               *flags]})
     print(f"the same methods {what} into {out}", file=sys.stderr)
     try:
         run_methods(companion, method_list(args.methods), derive=write_table6)

@@ -29,7 +29,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.repeats < 1:
             raise ValueError(f"--repeats must be at least 1, got {args.repeats}")
         spec = dataclasses.replace(spec, repeats=args.repeats)
-    out = args.out or Path("results") / "sweeps" / spec.name
+    out = args.out or named_folder(spec.name)
     if args.dry_run:
         done = SweepStore(out).done_ids() if out.is_dir() else set()
         print(dry_run_text(spec, plan_cells(spec, robot_of(spec)), done, args.jobs, probe=not args.no_probe))
@@ -54,6 +54,22 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"report: {report}")
     print(f"sweep folder: {out}")
     return 0
+
+
+SWEEPS = Path("results") / "sweeps"
+
+
+def named_folder(name: str, parent: Path = SWEEPS) -> Path:
+    """The default sweep folder ``parent/name``; a :class:`~bench.sweeps.spec.SweepError` where the name would put
+    it anywhere but directly in ``parent`` (``load_sweep`` already refuses such a name: this holds if it did not)."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.sweeps.spec import SweepError
+
+    folder = parent / name
+    if not name or Path(os.path.abspath(folder)).parent != Path(os.path.abspath(parent)):
+        raise SweepError(f"sweep name {name!r} would put the sweep folder outside {parent}; give the sweep a plain "
+                         f"name, or --out")
+    return folder
 
 
 def add_parsers(sub) -> None:

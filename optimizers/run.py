@@ -61,9 +61,11 @@ class CellLimits:
 
     def __post_init__(self) -> None:
         if self.timeout is not None and not (math.isfinite(self.timeout) and self.timeout > 0):
-            raise ValueError(f"the cell timeout must be a positive number of seconds, got {self.timeout}")
+            raise ValueError(f"the cell timeout (--timeout) must be a positive number of seconds, got "
+                             f"{self.timeout}")
         if self.memory_bytes is not None and self.memory_bytes <= 0:
-            raise ValueError(f"the cell memory limit must be positive, got {self.memory_bytes} bytes")
+            raise ValueError(f"the cell memory limit (--memory-limit) must be positive, got {self.memory_bytes} "
+                             f"bytes")
 
 
 @dataclass(frozen=True)

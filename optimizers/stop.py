@@ -74,16 +74,18 @@ class StopRule:
         if self.rule not in STOP_RULES:
             raise ValueError(f"stop rule must be one of {', '.join(STOP_RULES)}, got {self.rule!r}")
         if self.max_iter < 1:
-            raise ValueError(f"max_iter must be at least 1, got {self.max_iter}")
+            raise ValueError(f"max_iter (--max-iter) must be at least 1, got {self.max_iter}")
         if not math.isfinite(self.tol) or self.tol < 0 or self.patience < 1:
-            raise ValueError("tol must be a finite number ≥ 0 and patience ≥ 1, "
+            raise ValueError("tol (--tol) must be a finite number ≥ 0 and patience (--patience) ≥ 1, "
                              f"got tol={self.tol}, patience={self.patience}")
         if not math.isfinite(self.rtol) or not 0 <= self.rtol < 1 or self.window < 1:
-            raise ValueError(f"rtol must be in [0, 1) and window ≥ 1, got rtol={self.rtol}, window={self.window}")
+            raise ValueError(f"rtol (--rtol) must be in [0, 1) and window (--window) ≥ 1, got rtol={self.rtol}, "
+                             f"window={self.window}")
         if self.is_budget and not (math.isfinite(self.budget) and self.budget > 0):
-            raise ValueError(f"the {self.rule} rule needs a positive, finite budget, got {self.budget}")
+            raise ValueError(f"the {self.rule} rule needs a positive, finite budget (--{self.rule}), got {self.budget}")
         if self.rule in (BUDGET, BUDGET_EVALS) and self.budget != int(self.budget):
-            raise ValueError(f"the {self.rule} rule counts whole evaluations, got a budget of {self.budget}")
+            raise ValueError(f"the {self.rule} rule counts whole evaluations, got a budget of {self.budget} "
+                             f"(--{self.rule})")
 
     @property
     def is_budget(self) -> bool:

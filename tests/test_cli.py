@@ -158,11 +158,16 @@ def _robotcali_like(tmp_path, transform=None, name="data.csv"):
     (["--methods", ""], "names no method"),
     (["--methods", "lm,lm"], "'lm' is given twice"),
     (["--methods", "lm:mu0=inf"], "setting mu0 must be a finite number"),
-    (["--tol", "nan"], "tol must be a finite number"),
+    (["--tol", "nan"], "tol (--tol) must be a finite number"),
     (["--case-size", "5"], "too few for 27 free parameters"),
     (["--threads", "0"], "--threads and --jobs must be at least 1"),
-    (["--timeout", "-1"], "timeout must be a positive number"),
+    (["--timeout", "-1"], "timeout (--timeout) must be a positive number"),
     (["--memory-limit", "lots"], "--memory-limit takes a number of GiB"),
+    # each names its flag (issue 31: "Every message names the file, row, column or flag")
+    (["--train-fraction", "1.5"], "with train fraction 1.5 (--train-fraction) leaves no training"),
+    (["--stop", "budget", "--budget", "0"], "positive, finite budget (--budget), got 0"),
+    (["--stop", "relative", "--rtol", "-1"], "rtol (--rtol) must be in [0, 1)"),
+    (["--stop", "paper", "--max-iter", "0"], "max_iter (--max-iter) must be at least 1"),
 ])
 def test_bad_settings_give_one_line_errors(argv, message, capsys, tmp_path):
     out = tmp_path / "r"

@@ -129,7 +129,7 @@ def test_bad_rules_are_refused():
         StopRule(rule="sometimes")
     with pytest.raises(ValueError, match="needs a positive, finite budget"):
         StopRule(rule=BUDGET)
-    with pytest.raises(ValueError, match="rtol must be in"):
+    with pytest.raises(ValueError, match=r"rtol \(--rtol\) must be in"):
         StopRule.relative(rtol=float("nan"))
     assert dataclasses.replace(StopRule(), tol=0.5).tol == 0.5
 

@@ -70,8 +70,8 @@ class Protocol:
         if self.cases < 1:
             raise ValueError(f"--cases must be at least 1, got {self.cases}")
         if not math.isfinite(self.train_fraction) or not 0 < self.n_train < self.case_size:
-            raise ValueError(f"a case of {self.case_size} samples with train fraction {self.train_fraction} "
-                             f"leaves no training or no validation samples")
+            raise ValueError(f"a case of {self.case_size} samples (--case-size) with train fraction "
+                             f"{self.train_fraction} (--train-fraction) leaves no training or no validation samples")
         if rows < self.case_size:
             raise ValueError(f"the data set has {rows} samples; a case needs {self.case_size} "
                              f"(set --case-size to at most {rows})")

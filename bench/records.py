@@ -28,13 +28,14 @@ from __future__ import annotations
 
 import io
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from optimizers.problem import EvaluationCounts
 from optimizers.status import FAILED, OUTCOME_STATUSES, USABLE_STATUSES
 
 BEFORE = "before"
@@ -318,3 +319,43 @@ __all__ = [
     "frame_of", "frames", "CellKey", "cell_key", "first_repeat", "read_raw",
     "failed_record", "is_reported", "reported_mask",
 ]
+
+
+NON_NEGATIVE = ("seconds", "iterations", "residual_evals", "jacobian_evals", "pose_evals",
+                "rmse", "mae", "std", "max", "train_rmse")
+"""The record fields that are finite and ≥ 0 in every reported record (the run folder's validation)."""
+
+
+def cell_problems(cell: Cell) -> list[str]:
+    """What the run folder's validation (:func:`bench.storage.run_folder.validate_run`) would refuse in the rows of
+    this one cell: an unknown status, and in a reported record a field of :data:`NON_NEGATIVE` that is no finite
+    number ≥ 0, no parameters, or a trace without ``iterations + 1`` rows."""
+    record = cell.record
+    if record.status not in RECORD_STATUSES:
+        return [f"status {record.status!r} is none of {', '.join(RECORD_STATUSES)}"]
+    if record.status not in REPORTED_STATUSES:
+        return []
+    problems = [f"{name} = {getattr(record, name)!r} is no finite number ≥ 0" for name in NON_NEGATIVE
+                if not (math.isfinite(getattr(record, name)) and getattr(record, name) >= 0)]
+    if cell.params is None:
+        problems.append("it has no parameters")
+    if record.method != BEFORE and len(cell.traces) != record.iterations + 1:
+        problems.append(f"its trace has {len(cell.traces)} rows for {record.iterations} iterations")
+    return problems
+
+
+def checked_cell(cell: Cell) -> Cell:
+    """``cell``, or where :func:`cell_problems` finds something, the cell failed with what was found (its record
+    ``failed``, without parameters, trace or residuals; a ``before`` cell keeps its case's split and optimum), so that
+    one bad cell fails alone and the run's other cells are committed."""
+    problems = cell_problems(cell)
+    if not problems:
+        return cell
+    record = cell.record
+    counts = EvaluationCounts(*(max(0, value) if math.isfinite(value) else 0
+                                for value in (record.residual_evals, record.jacobian_evals, record.pose_evals)))
+    seconds = record.seconds if math.isfinite(record.seconds) and record.seconds >= 0 else 0.0
+    failed = failed_record(record.method, record.paper_id, record.case, record.stop_rule, FAILED,
+                           f"its record fails the run folder's checks: {'; '.join(problems[:3])}", seconds, counts,
+                           record.repeat)
+    return replace(cell, record=failed, params=None, traces=(), residuals=())

@@ -231,3 +231,29 @@ def test_repeats_run_each_stochastic_method_under_seeds_of_their_own():
     assert len(seeds) == 6 and case_seed(protocol, cases[1]) == case_seed(protocol, cases[1], 0)
     with pytest.raises(ValueError, match="--repeats must be at least 1"):
         Protocol(repeats=0)
+
+
+def test_a_cell_whose_record_fails_the_folder_checks_fails_alone(tmp_path, monkeypatch):
+    """Issue 31: one cell that the commit's validation refuses (here pso's negative RMSE on case 1) used to refuse
+    the whole commit on every try, --resume included. Now it is recorded as failed, with what was wrong, and the
+    run's other cells are committed."""
+    import bench.experiment.harness as harness
+    from bench.cli.main import main
+    from bench.storage.run_folder import validate_run
+
+    honest = harness.run_cells
+
+    def corrupting(*args, **kwargs):
+        cells = honest(*args, **kwargs)
+        return [dataclasses.replace(cell, record=dataclasses.replace(cell.record, rmse=-1.0))
+                if (cell.record.method, cell.record.case) == ("pso", 1) else cell for cell in cells]
+
+    monkeypatch.setattr(harness, "run_cells", corrupting)
+    out = tmp_path / "run"
+    assert main(["run", "--methods", "lm,pso", "--cases", "2", "--jobs", "1", "--quiet", "--out", str(out)]) == 0
+    records = pd.read_csv(out / "records.csv").set_index(["method", "case"])
+    assert records.loc[("pso", 1), "status"] == "failed"
+    assert "its record fails the run folder's checks: rmse = -1.0 is no finite number ≥ 0" in \
+        records.loc[("pso", 1), "message"]
+    assert records.loc[("pso", 0), "rmse"] > 0 and (records.loc["lm", "rmse"] > 0).all()
+    assert validate_run(out) == []

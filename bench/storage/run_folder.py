@@ -39,12 +39,14 @@ import pandas as pd
 
 from bench.records import (
     BEFORE,
+    NON_NEGATIVE,
     RECORD_KINDS,
     RECORD_STATUSES,
     REPORTED_STATUSES,
     Cell,
     CellKey,
     cell_key,
+    checked_cell,
     frames,
     read_raw,
 )
@@ -55,8 +57,6 @@ from bench.storage.locks import refuse_link, release_lock, writer_lock
 FORMAT = 1
 RAW_FILES = tuple(f"{name}.csv" for name in RECORD_KINDS) + ("env.json",)
 MIN_FREE_BYTES = 64 * 2**20  # refuse to start a run with less free space than this beside --out
-NON_NEGATIVE = ("seconds", "iterations", "residual_evals", "jacobian_evals", "pose_evals",
-                "rmse", "mae", "std", "max", "train_rmse")
 METRICS = ("rmse", "mae", "std", "max", "train_rmse")
 
 
@@ -366,7 +366,7 @@ class RunFolder:
                                  f"{missing[0][0]}); --resume computes them")
         known = {cell_key(cell.record): cell
                  for cell in (*self.resumed, *computed)}
-        cells = [known[cell] if cell in known else self.store.get(*cell) for cell in plan.cells]
+        cells = [checked_cell(known[cell] if cell in known else self.store.get(*cell)) for cell in plan.cells]
         write_raw(self.staging, cells, env)
         if on_raw is not None:
             on_raw(self.staging)

@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from optimizers.problem import EvaluationCounts
 from optimizers.status import FAILED, OUTCOME_STATUSES, USABLE_STATUSES
 
 BEFORE = "before"
@@ -352,10 +351,10 @@ def checked_cell(cell: Cell) -> Cell:
     if not problems:
         return cell
     record = cell.record
-    counts = EvaluationCounts(*(max(0, value) if math.isfinite(value) else 0
-                                for value in (record.residual_evals, record.jacobian_evals, record.pose_evals)))
+    residuals, jacobians, poses = (max(0, value) if math.isfinite(value) else 0
+                                   for value in (record.residual_evals, record.jacobian_evals, record.pose_evals))
     seconds = record.seconds if math.isfinite(record.seconds) and record.seconds >= 0 else 0.0
-    failed = failed_record(record.method, record.paper_id, record.case, record.stop_rule, FAILED,
-                           f"its record fails the run folder's checks: {'; '.join(problems[:3])}", seconds, counts,
-                           record.repeat)
+    failed = MethodRecord(record.method, record.paper_id, record.case, record.stop_rule, FAILED,
+                          f"its record fails the run folder's checks: {'; '.join(problems[:3])}", seconds, 0, residuals,
+                          jacobians, poses, repeat=record.repeat)
     return replace(cell, record=failed, params=None, traces=(), residuals=())

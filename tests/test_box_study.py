@@ -70,6 +70,7 @@ def test_where_no_bound_holds_the_optimum_the_wider_problems_take_it_over():
     assert all(o.starts == 0 and o.loss == pytest.approx(loss, rel=1e-12) for o in study)
 
 
+@pytest.mark.slow
 def test_a_table_where_the_box_binds_runs_the_wide_box_companion_and_flags_ranks(tmp_path):
     """``calbench table`` on data whose truth lies outside the box: the box binds, the methods run again in the box
     ×10 (a run folder that validates), report.md's "The box" puts both side by side; ``--no-box-study`` leaves the

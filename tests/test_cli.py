@@ -60,6 +60,7 @@ def test_python_dash_m_bench_and_help():
     assert done.returncode == 0 and "--methods" in done.stdout and "--data" in done.stdout
 
 
+@pytest.mark.slow
 def test_table_then_report_rebuilds_the_same(tmp_path, capsys):
     out = tmp_path / "table"
     assert main(["table", "--methods", "lm,lm:mu0=1", "--cases", "3", "--reference", "lm",

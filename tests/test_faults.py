@@ -74,7 +74,8 @@ KILL_AT_WRITE = textwrap.dedent('''
 ''')
 
 
-@pytest.mark.parametrize("kill_at", [1, 4, 11, 16, 17, 0], ids=lambda k: f"write{k}" if k else "swap")
+@pytest.mark.parametrize("kill_at", [pytest.param(k, marks=pytest.mark.slow) for k in (1, 4, 11, 16, 17)] + [0],
+                         ids=lambda k: f"write{k}" if k else "swap")
 def test_sigkill_while_writing_leaves_the_previous_run_intact(complete_run, tmp_path, kill_at):
     """The writes of a 3-case run of two methods: 1 the staging run.json, 2-10 the cell checkpoints,
     11-15 the raw CSV files, 16 env.json, 17-18 run.json; 0 kills just before the swap. Killed at
@@ -480,6 +481,7 @@ PEAK_MEMORY = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
 def test_a_million_rows_warn_once_and_stay_under_a_gigabyte(tmp_path):
     """1,000,000 rows with 1,000 suspicious x, y, z: one warning line, a small env.json, < 1 GiB peak."""
     import numpy as np

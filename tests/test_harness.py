@@ -138,6 +138,7 @@ def test_robotcali_paper_protocol(robotcali_new):
     assert (paired["lm"] < paired["before"]).sum() >= 8
 
 
+@pytest.mark.slow
 def test_the_raw_files_of_the_cells_computed_are_those_of_their_checkpoints(tmp_path):
     """A run's commit takes the cells computed in its process as they are and reads only a resumed run's cells
     back from their checkpoints: both give the raw files byte for byte (JSON keeps every double), so a resumed
@@ -157,6 +158,7 @@ def test_the_raw_files_of_the_cells_computed_are_those_of_their_checkpoints(tmp_
         assert memory.read_bytes() == checkpoints.read_bytes(), name
 
 
+@pytest.mark.slow
 def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
     """With jobs, each run is a task (the before cell, a method under one rule, an anytime method under every
     rule at once, a stacked method on every case at once, first), handed out case by case so that the last ones are

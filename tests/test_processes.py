@@ -90,6 +90,7 @@ event.set()
 """
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="cell workers are forked only on Linux")
 def test_cell_workers_are_forked_only_from_a_single_threaded_process():
     """With :data:`QUIET_LIBRARIES` set, importing calbench, torch, pandas and pyarrow starts no thread, so the CLI

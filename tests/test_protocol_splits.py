@@ -91,6 +91,7 @@ def test_run_and_table_take_the_split_and_the_method_seed(tmp_path):
     assert (records[0].loc["pso", "rmse"] != records[1].loc["pso", "rmse"]).any()
 
 
+@pytest.mark.slow
 def test_a_table_on_data_with_sessions_reports_both_protocols(tmp_path):
     """``calbench table`` on RobotCali-new (51 detected sessions) also runs the methods with whole sessions held out,
     into ``sessions/`` (a run folder of its own that validates), and report.md puts both side by side, its numbers

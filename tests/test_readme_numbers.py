@@ -37,6 +37,7 @@ def results_copy(tmp_path):
     return root, editable
 
 
+@pytest.mark.slow
 def test_a_changed_run_changes_the_page_and_the_check_fails(results_copy, capsys):
     """The nominal model's validation RMSE in one run folder's records, and a wall time in its env.json: the page
     quotes what the files hold, and ``--check`` names the difference."""

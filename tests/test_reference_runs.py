@@ -18,8 +18,9 @@ RAW = ("records.csv", "params.csv", "traces.csv", "residuals.csv", "cases.csv", 
 ADEQUACY = ("diagnose.json", "baseline-records.csv", "baseline-sessions-records.csv")  # `table --diagnosis/--baseline`
 
 
-@pytest.mark.parametrize("name", ["robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base",
-                                  "robotcali-new-group", "robotcali-new-toolgroup"])
+@pytest.mark.parametrize("name", [name if name == "robotcali-130" else pytest.param(name, marks=pytest.mark.slow)
+                                  for name in ("robotcali-new", "robotcali-130", "synthetic", "robotcali-new-base",
+                                               "robotcali-new-group", "robotcali-new-toolgroup")])
 def test_reference_report_rebuilds_from_raw_records(name, tmp_path):
     committed = REFERENCE / name
     for raw in RAW + tuple(a for a in ADEQUACY if (committed / a).is_file()):
@@ -123,6 +124,7 @@ mm for BIPSO (5.3 %), 2.089–2.112 mm for PSO and 2.016–2.039 mm for EKF-ICMA
 0.032 and 0.022 mm); twice BIPSO's span."""
 
 
+@pytest.mark.slow
 def test_robotcali_new_conclusions_hold_on_this_machine(robotcali_new):
     """The committed RobotCali-new reference, recomputed here under the paper's rule. For the methods that draw no
     random number, each case's RMSE is within :data:`CONCLUSION_RTOL` of the committed one, so the per-method

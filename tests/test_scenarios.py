@@ -28,7 +28,8 @@ def test_scenarios_lists_every_built_in_on_one_line(capsys):
     assert set(BUILT_INS) <= set(scenarios())
 
 
-@pytest.mark.parametrize("name", BUILT_INS)
+@pytest.mark.parametrize("name", [name if name == "synthetic" else pytest.param(name, marks=pytest.mark.slow)
+                                  for name in BUILT_INS])  # one in the README's quick test command
 def test_table_completes_on_each_built_in(name, tmp_path):
     out = tmp_path / name
     assert main(["table", "--scenario", name, *QUICK, "--out", str(out)]) == 0
@@ -227,6 +228,7 @@ def suite(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_the_suite_ranks_the_methods_across_scenarios(suite):
     manifest = json.loads((suite / "suite.json").read_text())
     assert manifest["scenarios"] == ["synthetic", "synthetic-high", "robotcali-130"]
@@ -245,6 +247,7 @@ def test_the_suite_ranks_the_methods_across_scenarios(suite):
         assert (suite / "figures" / f"{figure}.png").is_file()
 
 
+@pytest.mark.slow
 def test_report_rebuilds_the_suite_page(suite):
     before = (suite / "report.md").read_text()
     (suite / "report.md").unlink()

@@ -60,6 +60,7 @@ def test_fix_and_free_exclude_each_other_and_a_mask_must_leave_something():
         ParameterMask((False, False), torch.zeros(2))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("data", ["synthetic", "robotcali-new"])
 def test_table_params_base_runs_all_nine_methods(data, robotcali_new, tmp_path, capsys):
     out = tmp_path / "base"

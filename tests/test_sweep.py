@@ -351,6 +351,7 @@ stop = [{rule = "paper", tol = 0.0, max_iter = 200}]
 """
 
 
+@pytest.mark.slow
 def test_a_sweep_killed_with_sigkill_resumes_with_every_cell_exactly_once(tmp_path):
     path = sweep_file(tmp_path, KILLABLE)
     out = tmp_path / "out"
@@ -377,6 +378,7 @@ def test_a_sweep_killed_with_sigkill_resumes_with_every_cell_exactly_once(tmp_pa
         pd.testing.assert_frame_equal(comparable(SweepStore(out).tables()[name]), comparable(frame), obj=name)
 
 
+@pytest.mark.slow
 def test_sigint_stops_the_workers_keeps_the_finished_cells_and_says_how_to_resume(tmp_path):
     path = sweep_file(tmp_path, KILLABLE)
     out = tmp_path / "out"
@@ -423,6 +425,7 @@ def test_a_failing_method_is_recorded_and_the_sweep_completes(tmp_path):
     assert (records.loc[records["method"] == "lm", "status"] != "failed").all()
 
 
+@pytest.mark.slow
 def test_ray_and_local_processes_store_identical_records(small_sweep, tmp_path):
     pytest.importorskip("ray")  # the [ray] extra; CI installs it
     spec = load_sweep(small_sweep / "sweep.toml")
@@ -440,6 +443,7 @@ def test_ray_and_local_processes_store_identical_records(small_sweep, tmp_path):
 # --- the report ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_report_writes_the_sample_size_and_noise_figures_from_the_store(small_sweep):
     assert main(["report", str(small_sweep)]) == 0
     text = (small_sweep / "report.md").read_text()
@@ -458,6 +462,7 @@ def test_report_writes_the_sample_size_and_noise_figures_from_the_store(small_sw
     assert f"{median:.3f} [" in text
 
 
+@pytest.mark.slow
 def test_report_refuses_an_unfinished_sweep(tmp_path, capsys):
     out = tmp_path / "out"
     spec = load_sweep(sweep_file(tmp_path, SMALL))

@@ -98,6 +98,7 @@ def test_the_margin_is_the_noise_floors_share_or_ten_micrometres_or_given():
         v.practical_margin({}, optimum, records, given=-1.0)
 
 
+@pytest.mark.slow
 def test_a_run_with_repeats_reports_verdicts_recomputable_from_its_records(tmp_path):
     out = tmp_path / "run"
     argv = ["table", "--methods", "lm,pso:swarm_size=8,amlm", "--cases", "4", "--repeats", "3", "--max-iter", "6",

@@ -85,6 +85,7 @@ def without_the_dead_cell(frame: pd.DataFrame) -> pd.DataFrame:
     return frame.drop(columns=["seconds"], errors="ignore").reset_index(drop=True)
 
 
+@pytest.mark.slow
 def test_a_method_that_kills_its_worker_fails_that_cell_and_the_run_completes(plugin_path, tmp_path):
     argv = ["run", "--methods", f"lm,{DIES},pso", "--cases", "3", "--quiet"]
     one = calbench(plugin_path, None, *argv, "--out", str(tmp_path / "one"))
@@ -120,6 +121,7 @@ LIBRARY_RUN = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
 def test_without_a_sink_the_cells_come_back_in_the_order_of_one_job(plugin_path, tmp_path):
     """``run_experiment(jobs=2)`` without a sink: the cells of a task whose worker died are in the list, the dead
     one failed, and the list is in the order of one job (here the second stop rule's task of case 1 dies)."""
@@ -157,6 +159,7 @@ noise_mm = [0.2]
 """
 
 
+@pytest.mark.slow
 def test_a_sweep_cell_that_kills_its_worker_is_recorded_as_failed(plugin_path, tmp_path):
     """The same recovery in a local sweep (:func:`bench.sweeps.executors.run_local`): the cell of seed 1 fails."""
     (tmp_path / "sweep.toml").write_text(SWEEP)
@@ -171,6 +174,7 @@ def test_a_sweep_cell_that_kills_its_worker_is_recorded_as_failed(plugin_path, t
     assert (records.drop(index=(DIES, 1))["status"] != "failed").all()
 
 
+@pytest.mark.slow
 def test_a_sweep_stack_that_kills_its_worker_runs_as_its_cells_and_fails_only_the_culprit(plugin_path, tmp_path):
     """A batched method's stack of three seeds kills its worker, in the pool and alone: its cells then run one by
     one, and only the cell of seed 1 is recorded as failed; the other two have the records of a sweep without it."""

@@ -315,6 +315,12 @@ def _frame_steps(base: bool, tool: tuple[float, float, float] | None) -> tuple[l
     return head, tail, [s.parameter for s in (*head, *tail) if s.parameter is not None]
 
 
+def parallel_joints(table: DHTable) -> list[tuple[int, int]]:
+    """The 1-based pairs ``(i, i + 1)`` of consecutive joints whose axes are (near) parallel (nominal
+    ``|sin α_i| <`` :data:`PARALLEL_SIN`): the links whose ``d`` Hayati's ``β`` replaces."""
+    return [(i + 1, i + 2) for i in range(table.n_joints - 1) if abs(math.sin(table.alpha[i])) < PARALLEL_SIN]
+
+
 def dh_chain(table: DHTable, hayati: bool = False, prismatic: tuple[int, ...] = (), base: bool = False,
              tool: tuple[float, float, float] | None = None, name: str | None = None) -> Chain:
     """Standard DH as a chain (module docstring): with Hayati's ``β`` on the parallel links if ``hayati``,
@@ -323,7 +329,8 @@ def dh_chain(table: DHTable, hayati: bool = False, prismatic: tuple[int, ...] = 
     n = table.n_joints
     if any(not 0 <= j < n for j in prismatic):
         raise ValueError(f"robot {table.name!r}: prismatic joint(s) {prismatic} out of 1..{n} (0-based given)")
-    parallel = [hayati and i < n - 1 and abs(math.sin(table.alpha[i])) < PARALLEL_SIN for i in range(n)]
+    pairs = parallel_joints(table)
+    parallel = [hayati and (i + 1, i + 2) in pairs for i in range(n)]
     head, tail, frame_names = _frame_steps(base, tool)
     steps = list(head)
     for i in range(n):

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from bench.cli.flag_values import column_map, tool_point
+from bench.cli.robot_flags import add_parameterisation_arguments, parameterised
 from optimizers.stop import (
     BUDGET,
     BUDGET_EVALS,
@@ -70,6 +71,7 @@ def add_data_source(parser: argparse.ArgumentParser, suite: bool = False) -> Non
                         help="tracker data (--model position or pose): the measured point in the flange frame, "
                              "'x,y,z' mm, the start of the tool parameters, which move within the box around it "
                              "(default: 0,0,0, the flange centre)")
+    add_parameterisation_arguments(parser)
     add_data_arguments(parser)
 
 
@@ -206,7 +208,9 @@ def scenario_of(args: argparse.Namespace):
                  ("--tool-link", getattr(args, "tool_link", None), None),
                  ("--truth", args.truth, None), ("--angle-unit", args.angle_unit, "deg"),
                  ("--length-unit", args.length_unit, "mm"), ("--allow-duplicates", args.allow_duplicates, False),
-                 ("--allow-misfit", args.allow_misfit, False))
+                 ("--allow-misfit", args.allow_misfit, False),
+                 ("--parameterisation", getattr(args, "parameterisation", "dh"), "dh"),
+                 ("--base-frame", getattr(args, "base_frame", False), False))
         given = [flag for flag, value, default in flags if value != default]
         if given:
             raise ValueError(f"--scenario names the data, how they are read and the robot; drop {', '.join(given)} "
@@ -232,7 +236,8 @@ def load_data(args: argparse.Namespace) -> Dataset:
         for note in dataset.warnings:
             print(f"warning: {note}", file=sys.stderr)
         return dataset
-    robot = robot_from_spec(args.robot, getattr(args, "base_link", None), getattr(args, "tool_link", None))
+    robot = parameterised(robot_from_spec(args.robot, getattr(args, "base_link", None),
+                                          getattr(args, "tool_link", None)), args)
     tool = tool_point(getattr(args, "tool", None))
     if getattr(args, "model", None) in ("position", "pose"):
         robot = with_frames(robot, tool or (0.0, 0.0, 0.0))  # the tracker's frame and the reflector identified

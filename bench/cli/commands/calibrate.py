@@ -21,6 +21,7 @@ from bench.cli.options import (
     parameter_selection,
     stop_rule,
 )
+from bench.cli.robot_flags import hayati_hint
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -62,6 +63,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"warning: {caution}", file=sys.stderr)
     for finding in result.findings:
         print(f"warning: {finding.text}", file=sys.stderr)
+    if (hint := hayati_hint(dataset.robot)) is not None:
+        print(f"warning: {hint}", file=sys.stderr)
     if result.findings:
         print("warning: see 'calbench identify' for the full analysis; '--params base' estimates the "
               "identifiable set only", file=sys.stderr)

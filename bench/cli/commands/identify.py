@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from bench.cli.options import (
@@ -16,6 +17,7 @@ from bench.cli.options import (
     load_data,
     stop_rule,
 )
+from bench.cli.robot_flags import hayati_hint
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
@@ -42,7 +44,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
         where = f"{dataset.name}, training rows of case {args.case} ({len(rows)} of {len(dataset)}, seed {args.seed})"
     model, _ = case_models(dataset, rows, rows[:1], args.model)
     analysis = analyse_poses(model, args.method, stop_rule(args), args.seed, cell_limits(args))
-    doc = {"data": dataset.describe(), "robot": dataset.robot.name, "rows": where, **analysis.describe()}
+    hint = hayati_hint(dataset.robot)
+    doc = {"data": dataset.describe(), "robot": dataset.robot.name, "rows": where, **analysis.describe(),
+           "parameterisation_hint": hint}
     if args.out is not None:
         # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
         from bench.reporting.figures import figure_correlation, save
@@ -53,6 +57,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
         save(figure_correlation(analysis.solution, f"Correlation of the estimates at the {args.method} solution\n"
                                                    f"({where})"), args.out / "correlation")
     print(json.dumps(doc, indent=2) if args.json else analysis.text(where))
+    if hint is not None:
+        print(f"warning: {hint}", file=sys.stderr)
     if args.out is not None and not args.json:
         print(f"\nwritten: {args.out / 'identify.json'}, {args.out / 'correlation.png'} (and .svg)")
     return 0

@@ -61,7 +61,8 @@ def test_calibrate_a_users_table_in_hayatis_parameterisation(ur5_files, tmp_path
         assert (out / "calibrated.urdf").is_file()
     err = capsys.readouterr().err
     assert err.count("the axes of joints 2–4 are parallel") == 1  # said of the dh fit only
-    assert after["hayati"] < 0.5 * after["dh"], after
+    # 0.052 against 0.112 mm here; the noise is 0.05 mm: Hayati's fit reaches it, standard DH's does not
+    assert after["hayati"] < 1.3 * 0.05 and after["hayati"] < 0.7 * after["dh"], after
 
 
 @pytest.mark.parametrize("kind", ["mdh", "hayati"])

@@ -429,6 +429,21 @@ def urdf_chain(urdf, name: str | None = None) -> Chain:
     return Chain(name or urdf.name, tuple(steps), order, "urdf", tuple(urdf.joint_names))
 
 
+def urdf_joint_origins(chain: Chain) -> list[torch.Tensor]:
+    """The joint origins ``(4, 4)`` (translation mm) of a chain of :func:`urdf_chain`, calibrated or not: for each
+    joint the product of its origin steps ``dx{j} … droll{j}`` (the origin read from the file, the fixed joints
+    before it folded in), in the joint frames of the file (before an axis is rotated onto ``z``)."""
+    steps = {s.parameter: s for s in chain.steps if s.parameter is not None}
+    origins = []
+    for j in range(1, chain.n_joints + 1):
+        matrix = torch.eye(4, dtype=torch.float64)
+        for symbol in ("x", "y", "z", "yaw", "pitch", "roll"):
+            step = steps[f"d{symbol}{j}"]
+            matrix = matrix @ _elementary(step.op, step.value)
+        origins.append(matrix)
+    return origins
+
+
 def chain_origins(chain: Chain) -> tuple[list[torch.Tensor], list[Step], torch.Tensor]:
     """The chain as URDF joints: each joint's origin ``(4, 4)`` (translation mm; the fixed steps since the
     previous joint), its step (axis and sign), and the fixed transform after the last joint."""

@@ -26,13 +26,19 @@ def is_preset(spec: str) -> bool:
     return _preset_key(spec) in PRESETS or _preset_key(spec) in URDF_PRESETS
 
 
+def urdf_source(spec: str) -> Path | None:
+    """The URDF file a robot spec names (a preset's or the path given), ``None`` for any other robot."""
+    urdf = Path(URDF_PRESETS.get(_preset_key(spec), spec))
+    return urdf if urdf.suffix.lower() == ".urdf" else None
+
+
 def robot_from_spec(spec: str, base_link: str | None = None, tool_link: str | None = None):
     """A preset (``"irb120"``, ``"ur5"``, the URDF ``"arm7"``), a URDF file (``.urdf``: its serial chain with
     the joint origins as the parameters, :func:`kinematics.chain.urdf_chain`, from ``base_link`` to ``tool_link``
     where given, :func:`kinematics.urdf.read_urdf`) or a robot TOML file (:meth:`DHTable.from_toml`). The links
     name the chain of a URDF only: with any other robot they are an error."""
-    urdf = str(URDF_PRESETS.get(_preset_key(spec), spec))
-    if urdf.lower().endswith(".urdf"):
+    urdf = urdf_source(spec)
+    if urdf is not None:
         return urdf_chain(read_urdf(urdf, base_link, tool_link))
     if base_link is not None or tool_link is not None:
         raise ValueError(f"--base-link and --tool-link name the chain of a URDF robot; {spec!r} is not one")

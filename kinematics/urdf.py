@@ -16,8 +16,9 @@ re-extracted from a matrix. At ``q = 0`` the child link of joint ``i`` is DH fra
 and the tool link is the flange frame ``n``. Lengths are converted mm → m, and every number
 is written with ``repr(float)``, which reads back to the same float64.
 
-URDF requires ``<limit>`` on revolute joints; :func:`write_urdf` writes placeholders, not the
-robot's: ``±2π`` rad (:data:`LIMIT_ANGLE`), :data:`LIMIT_EFFORT` and :data:`LIMIT_VELOCITY`.
+A URDF robot calibrated goes back into its own file (:func:`calibrated_copy`: only the calibrated joints'
+``<origin>`` change). Otherwise URDF requires ``<limit>`` on revolute joints; :func:`write_urdf` writes
+placeholders, not the robot's: ``±2π`` rad (:data:`LIMIT_ANGLE`), :data:`LIMIT_EFFORT` and :data:`LIMIT_VELOCITY`.
 Links carry no inertia or geometry.
 
 :func:`read_urdf` reads the serial chain of a URDF from a base link to a tool link into a
@@ -41,6 +42,7 @@ rotation (scipy, float64: 1e-16 relative).
 from __future__ import annotations
 
 import math
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,7 +50,7 @@ from typing import NamedTuple
 
 import torch
 
-from kinematics.chain import chain_origins, rpy
+from kinematics.chain import chain_origins, rpy, urdf_joint_origins
 from kinematics.robot import DHTable
 
 MM_PER_M = 1000.0
@@ -105,6 +107,52 @@ def write_urdf(robot, path: str | Path, name: str | None = None, base_link: str 
     ET.indent(root)
     ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)
     return path
+
+
+def calibrated_copy(source: str | Path, chain, base_link: str | None = None, tool_link: str | None = None) -> str:
+    """The text of the URDF at ``source`` with the ``<origin>`` of each moving joint of its chain from
+    ``base_link`` to ``tool_link`` set to ``chain``'s (the :func:`kinematics.chain.urdf_chain` of that chain,
+    calibrated), and every other byte as it was: links, limits, meshes, comments and unknown tags. The chain's
+    origin of joint ``j`` is ``F_j O_j`` (``F_j``: the fixed joints folded in before it, ``O_j`` the file's
+    origin); the new file origin is ``O_j N_j⁻¹ C_j``, with ``N_j`` the nominal and ``C_j`` the calibrated
+    product, so the fixed joints stay as they are. Numbers are written with ``repr(float)`` (metres, radians)."""
+    path = Path(source)
+    nominal = read_urdf(path, base_link, tool_link)
+    if tuple(chain.joint_names) != nominal.joint_names:
+        raise ValueError(f"{path}: the calibrated chain's joints {', '.join(chain.joint_names)} are not the file's "
+                         f"chain {', '.join(nominal.joint_names)}")
+    text = path.read_text(encoding="utf-8")
+    elements = {element.get("name"): element for element in ET.fromstring(text).findall("joint")}
+    for name, combined, calibrated in zip(nominal.joint_names, nominal.origins, urdf_joint_origins(chain)):
+        element = elements[name]
+        own = _origin(path, _Joint(name, "", "", element))
+        new = own @ torch.linalg.inv(combined) @ calibrated
+        roll, pitch, yaw = rpy(new[:3, :3])
+        text = _with_origin(text, name, _numbers(tuple((new[:3, 3] / MM_PER_M).tolist())),
+                            _numbers((roll, pitch, yaw)))
+    return text
+
+
+def _with_origin(text: str, joint: str, xyz: str, rpy_text: str) -> str:
+    """``text`` with the ``<origin>`` of the ``<joint name="joint">`` element holding ``xyz`` and ``rpy`` (its
+    other attributes, quotes and form kept; one inserted after the joint's start tag where it has none)."""
+    start = re.search(rf"<joint\b[^>]*\bname\s*=\s*([\"']){re.escape(joint)}\1[^>]*>", text)
+    assert start is not None, joint  # the joint was read from this text
+    end = text.index("</joint>", start.end())
+    block = text[start.end():end]
+    origin = re.search(r"<origin\b[^>]*?(/?)>", block)
+    if origin is None:
+        indent = re.match(r"\s*", block)
+        lead = indent.group(0) if indent is not None else "\n"
+        block = f'{lead}<origin xyz="{xyz}" rpy="{rpy_text}"/>' + block
+    else:
+        tag = origin.group(0)
+        for attribute, value in (("xyz", xyz), ("rpy", rpy_text)):
+            found = re.search(rf"\b{attribute}\s*=\s*([\"']).*?\1", tag)
+            tag = (tag[:found.start()] + f"{attribute}={found.group(1)}{value}{found.group(1)}" + tag[found.end():]
+                   if found else tag.replace("<origin", f'<origin {attribute}="{value}"', 1))
+        block = block[:origin.start()] + tag + block[origin.end():]
+    return text[:start.end()] + block + text[end:]
 
 
 def _link_transform(robot: DHTable, i: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:

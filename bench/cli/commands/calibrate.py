@@ -107,8 +107,9 @@ def _write_calibration(args: argparse.Namespace, dataset, result, folder: Path) 
     from bench.reporting.figures import figure_correlation, save
     from bench.storage.run_folder import write_atomically
     from kinematics import DHTable
+    from kinematics.loaders import urdf_source
     from kinematics.robot import robot_toml
-    from kinematics.urdf import write_urdf
+    from kinematics.urdf import calibrated_copy, write_urdf
 
     summary = result.summary()
     written = ["calibrated.urdf"]
@@ -122,8 +123,13 @@ def _write_calibration(args: argparse.Namespace, dataset, result, folder: Path) 
                         f"{', ...' if len(extra) > 6 else ''}) are in calibration.json")
         write_atomically(folder / "calibrated.toml", robot_toml(result.robot, comment).encode())
         written.insert(0, "calibrated.toml")
-    temp = write_urdf(result.robot, folder / ".calibrated.urdf.tmp", tool_link="flange")
-    os.replace(temp, folder / "calibrated.urdf")
+    source = urdf_source(args.robot)
+    if source is not None and getattr(result.robot, "parameterisation", None) == "urdf":  # the user's file, its
+        text = calibrated_copy(source, result.robot, args.base_link, args.tool_link)  # origins calibrated
+        write_atomically(folder / "calibrated.urdf", text.encode("utf-8"))
+    else:
+        temp = write_urdf(result.robot, folder / ".calibrated.urdf.tmp", tool_link="flange")
+        os.replace(temp, folder / "calibrated.urdf")
     write_atomically(folder / CALIBRATION_FILE, (json.dumps(summary, indent=2) + "\n").encode())
     save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
          folder / "correlation")

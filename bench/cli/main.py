@@ -10,6 +10,7 @@ import sys
 from importlib import metadata
 
 from bench.cli.commands import calibrate, catalogue, diagnose, identify, peers, report, run_table, sweep, throughput
+from bench.cli.commands import plan as plan_command
 from bench.cli.options import INTERRUPTED
 
 
@@ -34,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     throughput.add_parsers(sub)
     calibrate.add_parsers(sub)
     identify.add_parsers(sub)
+    plan_command.add_parsers(sub)
     diagnose.add_parsers(sub)
     sweep.add_parsers(sub)
     catalogue.add_parsers(sub)

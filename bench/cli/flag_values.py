@@ -42,3 +42,17 @@ def tool_point(given: str | None) -> tuple[float, float, float] | None:
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise ValueError(f"--tool takes x,y,z in mm (three finite numbers), got {given!r}")
     return values[0], values[1], values[2]
+
+
+def add_loss_arguments(parser) -> None:
+    """``--loss`` and ``--loss-scale`` (:mod:`optimizers.robust`; the protocol checks the values, so that ``--help``
+    loads no torch)."""
+    parser.add_argument("--loss", default="linear",
+                        help="the fit's loss, scipy.optimize.least_squares's: linear (least squares, the paper's), "
+                             "soft_l1, huber or cauchy; each method minimises the mean robust cost s^2*rho((r/s)^2) "
+                             "instead of the mean squared residual (the validation RMSE and the truth metrics stay on "
+                             "plain residuals) (default: linear)")
+    parser.add_argument("--loss-scale", type=float, default=1.0,
+                        help="the robust loss's scale s in mm (scipy's f_scale): residuals well inside it count as in "
+                             "least squares, larger ones less; of the order of the inlier noise, e.g. 3 sigma "
+                             "(default: 1)")

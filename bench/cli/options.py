@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bench.cli.flag_values import column_map, tool_point
+from bench.cli.flag_values import add_loss_arguments, column_map, tool_point
 from bench.cli.robot_flags import add_parameterisation_arguments, parameterised
 from optimizers.stop import (
     BUDGET,
@@ -102,6 +102,7 @@ def add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: 
                         help="scale the default box (±5 mm, ±8°, the port ±5 mm around the start) by this factor: "
                              "where the fit ends on the box, 10 shows what the arm's optimum is (default: 1, the "
                              "paper's box)")
+    add_loss_arguments(parser)
     add_stop_arguments(parser)
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default: 1; the tensors of one case are small, so more "
@@ -371,6 +372,7 @@ class Session:
                       "validation": protocol.case_size - protocol.n_train, "rows": protocol.split},
             **({"method_seed": protocol.method_seed} if protocol.method_seed is not None else {}),
             **({"box_scale": protocol.box_scale} if protocol.box_scale != 1.0 else {}),
+            **({} if protocol.robust.is_linear else protocol.robust.describe()),
             **extra,
         }
 
@@ -400,7 +402,8 @@ def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
                         model=getattr(args, "model", None) or (scenario.model if scenario is not None else "cable"),
                         repeats=getattr(args, "repeats", 1), split=getattr(args, "split", "random"),
                         method_seed=getattr(args, "method_seed", None), box_scale=getattr(args, "box_scale", 1.0),
-                        box_study=getattr(args, "box_study", False))
+                        box_study=getattr(args, "box_study", False), loss=getattr(args, "loss", "linear"),
+                        loss_scale=getattr(args, "loss_scale", 1.0))
     dataset = load_data(args)
     everything = torch.arange(len(dataset))
     model = case_models(dataset, everything, everything[:1], protocol.model)[0]  # the model on every row

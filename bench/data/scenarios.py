@@ -35,6 +35,10 @@ SYNTHETIC = "synthetic"
 ALL = "all"
 
 
+ROBUST_SCALE_NOISES = 3.0
+"""The scale of a scenario's robust companion fit in units of its inlier noise (:attr:`Scenario.robust_loss`)."""
+
+
 class ScenarioError(ValueError):
     """An unknown scenario, or one whose data cannot be had, with what to do about it."""
 
@@ -71,6 +75,17 @@ class Scenario:
     @property
     def is_synthetic(self) -> bool:
         return self.data == SYNTHETIC
+
+    @property
+    def robust_loss(self) -> tuple[str, float] | None:
+        """The loss and scale (mm) of the robust companion fit of a scenario with gross errors (``outlier_share >
+        0``; ``calbench table`` reports both losses), ``None`` for the others: ``soft_l1`` with the scale
+        :data:`ROBUST_SCALE_NOISES` times the inlier noise ``noise_mm``. A rule set beforehand, not a value tuned on
+        the cases: ``3σ`` bounds all but 0.3 % of Gaussian inliers, which then cost about ``r²``, while a gross
+        error of 5–10 mm (30–70 ``σ``) costs about ``2·s·|r|``."""
+        if self.outlier_share <= 0:
+            return None
+        return "soft_l1", round(ROBUST_SCALE_NOISES * self.noise_mm, 12)
 
     @property
     def is_simulated(self) -> bool:

@@ -35,6 +35,7 @@ from kinematics.identifiability import model_identifiability
 from kinematics.measurement import BASE_FRAME, StackedCableModel
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
+from optimizers.robust import RobustLoss
 from optimizers.run import CellLimits, Outcome, run_one, run_rules, run_stack, runs_stacked, shares_runs
 
 
@@ -42,13 +43,16 @@ from optimizers.run import CellLimits, Outcome, run_one, run_rules, run_stack, r
 class CaseSetup:
     """What every method of one case shares. ``problem`` is over the free parameters of ``mask``
     (all of them unless ``--params``, ``--fix`` or ``--free`` say otherwise); :meth:`full` maps
-    its points back to the whole vector, which the models and the records use."""
+    its points back to the whole vector, which the models and the records use. ``robust``: the loss the problem's
+    residuals carry (``--loss``, :mod:`optimizers.robust`); ``train`` and ``validation`` are the plain models, so the
+    records' RMSEs and truth metrics are of plain residuals whatever the fit minimised."""
 
     case: Case
     problem: Problem
     train: Model
     validation: Model
     mask: ParameterMask
+    robust: RobustLoss = RobustLoss()
 
     def full(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (..., k)`` of the problem → ``(..., p)`` of the models."""
@@ -60,16 +64,18 @@ class CaseSetup:
 
 
 def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = ParameterSelection(),
-               model: str = BASE_MODEL, box_scale: float = 1.0) -> CaseSetup:
+               model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss()) -> CaseSetup:
     """The case's training and validation models (``model``, :mod:`bench.experiment.case_models`) and its problem,
     built from the data afresh, in the default box scaled by ``box_scale`` around the start (``--box-scale``,
-    :meth:`optimizers.Problem.widened`)."""
+    :meth:`optimizers.Problem.widened`), its residuals robust under ``robust`` (``--loss``,
+    :func:`optimizers.robust.robust_problem`; the identity for ``linear``)."""
     train, validation = case_models(dataset, case.train, case.validation, model)
     x0 = train.start()
     problem = Problem.from_model(train, x0)
     problem = problem if box_scale == 1.0 else problem.widened(box_scale)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
-    return CaseSetup(case, problem if mask.is_full else problem.masked(mask), train, validation, mask)
+    problem = robust.problem(problem if mask.is_full else problem.masked(mask))
+    return CaseSetup(case, problem, train, validation, mask, robust)
 
 
 def residual_metrics(r: torch.Tensor) -> dict:
@@ -145,7 +151,7 @@ def before_cell(dataset: Dataset, case: Case, protocol: Protocol) -> Cell:
     labelled with the primary stop rule; with the protocol's ``box_study`` (``calbench table``) the box study's optima
     too (:func:`bench.experiment.reference_optimum.box_study`), where the run's box is the default one and it
     estimates every parameter."""
-    setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale)
+    setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale, protocol.robust)
     split = tuple(CaseRecord(case.index, int(s), role, dataset.groups[int(s)] if dataset.groups else "")
                   for role, rows in (("train", case.train), ("validation", case.validation)) for s in rows.tolist())
     base = {"status": REFERENCE, "message": start_message(dataset, setup), "seconds": 0.0,
@@ -172,7 +178,7 @@ def case_optimum(dataset: Dataset, setup: CaseSetup, protocol: Protocol,
     seed = case_seed(protocol, setup.case)
     if protocol.box_scale == 1.0:
         return reference_optimum(setup, data_identity, seed)
-    default = setup_case(dataset, setup.case, protocol.params, protocol.model)
+    default = setup_case(dataset, setup.case, protocol.params, protocol.model, robust=protocol.robust)
     x_default = reference_optimum(default, data_identity, seed)[1]
     return reference_optimum(setup, data_identity, 0, setup.problem.clip(x_default)[None], study=True)
 
@@ -183,7 +189,7 @@ def _box_optima(dataset: Dataset, setup: CaseSetup, protocol: Protocol, x_optimu
     run's box is the default one and it estimates every parameter; ``()`` elsewhere."""
     if protocol.box_scale != 1.0 or not protocol.params.is_all:
         return ()
-    subset = setup_case(dataset, setup.case, ParameterSelection(BASE), protocol.model)
+    subset = setup_case(dataset, setup.case, ParameterSelection(BASE), protocol.model, robust=protocol.robust)
     return box_study(setup, None if subset.mask.is_full else subset, x_optimum, identity)
 
 
@@ -211,13 +217,13 @@ def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, li
                                    EvaluationCounts(), repeat)) for stop in stops]
     paper_id = _paper_id(method, optimizer)
     if len(stops) > 1 and shares_runs(optimizer):
-        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale)
+        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale, protocol.robust)
         outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case, repeat), limits)
         return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat)
                 for stop, outcome in zip(stops, outcomes)]
     cells = []
     for stop in stops:
-        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale)
+        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale, protocol.robust)
         outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case, repeat), limits)
         cells.append(outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat))
     return cells
@@ -236,7 +242,8 @@ def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec
     if optimizer is None or not runs_stacked(optimizer):
         return [cell for case, repeat in instances
                 for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
-    members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale),
+    members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale,
+                                               protocol.robust),
                            case_seed(protocol, case, repeat), repeat) for case, repeat in instances]
     return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
 
@@ -280,10 +287,10 @@ def stacked_model(setups: list[CaseSetup]):
     """The training models of ``setups`` as one stacked model (:class:`kinematics.measurement.StackedCableModel`),
     or ``None`` where they do not stack (an extension, a chain, another measurement model, or parameters held
     fixed, whose problems see another vector than the model): the stack then loops over the problems' own
-    functions."""
-    if not all(setup.mask.is_full for setup in setups):
+    functions. Robust residuals (``--loss``) are the stacked model's made robust (where the setups share a loss)."""
+    if not all(setup.mask.is_full for setup in setups) or len({setup.robust for setup in setups}) != 1:
         return None
-    return StackedCableModel.of([setup.train for setup in setups])
+    return setups[0].robust.stacked(StackedCableModel.of([setup.train for setup in setups]))
 
 
 def _paper_id(method: str, optimizer: object) -> str:

@@ -14,6 +14,7 @@ from bench.experiment.parameters import ParameterSelection
 from bench.records import BEFORE
 from kinematics.extensions import BASE_MODEL, parse_model
 from optimizers import StopRule, make
+from optimizers.robust import RobustLoss
 
 RANDOM_SPLIT = "random"
 SESSION_SPLIT = "sessions"
@@ -41,9 +42,12 @@ class Protocol:
     method_seed: int | None = None  # the methods' generators' seed (--method-seed); None: ``seed``, as before
     box_scale: float = 1.0  # the default box (±5 mm, ±8°, port ±5 mm) scaled around the start (--box-scale)
     box_study: bool = False  # the before cells solve the box study too (table; --no-box-study)
+    loss: str = "linear"  # the fit's loss (--loss; optimizers.robust): validation and truth stay on plain residuals
+    loss_scale: float = 1.0  # its scale s, mm (--loss-scale): residuals well inside s cost r², beyond it less
 
     def __post_init__(self) -> None:
         parse_model(self.model)
+        RobustLoss(self.loss, self.loss_scale)  # one-line errors naming --loss and --loss-scale
         if self.repeats < 1:
             raise ValueError(f"--repeats must be at least 1, got {self.repeats}")
         if not (math.isfinite(self.box_scale) and self.box_scale > 0):
@@ -92,7 +96,13 @@ class Protocol:
                 **({"split": self.split} if self.split != RANDOM_SPLIT else {}),
                 **({"method_seed": self.method_seed} if self.method_seed is not None else {}),
                 **({"box_scale": self.box_scale} if self.box_scale != 1.0 else {}),
-                **({"box_study": True} if self.box_study else {})}
+                **({"box_study": True} if self.box_study else {}),
+                **({} if self.robust.is_linear else self.robust.describe())}
+
+    @property
+    def robust(self) -> RobustLoss:
+        """The fit's loss (:mod:`optimizers.robust`): each case's problem minimises it (:func:`setup_case`)."""
+        return RobustLoss(self.loss, self.loss_scale)
 
     @property
     def generator_seed(self) -> int:

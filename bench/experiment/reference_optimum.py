@@ -17,8 +17,14 @@ beside it.
 
 Solving costs about a second per case, so results are cached on disk under
 ``$CALBENCH_CACHE`` (default ``~/.cache/calbench``; ``CALBENCH_CACHE=off`` disables it),
-keyed by the data checksum, the case's training rows, the robot, the bounds and the
+keyed by the data checksum, the case's training rows, the robot, the bounds, the fit's loss and the
 solver's settings: a rerun of the same table does not pay again.
+
+A robust fit (``--loss``, :mod:`optimizers.robust`): the case's problem has the robust residuals ``r̃`` already,
+so both solvers minimise the mean robust cost the methods minimise (trf on ``r̃`` with ``loss="linear"`` has the
+minimiser of scipy's ``loss=..., f_scale=s`` on ``r``; passing the loss to scipy again would apply it twice), and the
+optimality gaps compare like with like. The records' ``loss`` is that robust objective; ``train_rmse`` and ``rmse``
+stay the plain training and validation RMSEs.
 """
 
 from __future__ import annotations
@@ -90,9 +96,13 @@ def _checked(setup, doc: dict, x: torch.Tensor, variant: str) -> OptimumRecord:
 
 def _record_at(setup, x: torch.Tensor, loss: float, **fields) -> OptimumRecord:
     """The record of ``setup``'s point ``x: (p,)`` whose training objective is ``loss``: its RMSE, the validation
-    RMSE, the point by name, the case and the free parameters, with the other ``fields`` as given."""
+    RMSE, the point by name, the case and the free parameters, with the other ``fields`` as given. The RMSEs are of
+    plain residuals: with a robust loss (``--loss``) ``loss`` is the mean robust cost, not the square of either."""
     validation = setup.validation.residuals(setup.full(x)[None])[0]
-    return OptimumRecord(**{**fields, "case": setup.case.index, "loss": loss, "train_rmse": math.sqrt(loss),
+    robust = getattr(setup, "robust", None)
+    train_rmse = (math.sqrt(loss) if robust is None or robust.is_linear
+                  else float(setup.train.residuals(setup.full(x)[None])[0].square().mean().sqrt()))
+    return OptimumRecord(**{**fields, "case": setup.case.index, "loss": loss, "train_rmse": train_rmse,
                             "rmse": float(validation.square().mean().sqrt()), "values": display(setup, x),
                             "free": setup.problem.p})
 
@@ -109,6 +119,9 @@ def reference_optimum(setup, data_identity: dict, seed: int, points: torch.Tenso
                 "fixed": setup.full(problem.x0).tolist(), "x0": problem.x0.tolist(),
                 "lower": problem.lower.tolist(), "upper": problem.upper.tolist(),
                 "solver": STUDY_SOLVER if study else SOLVER, "seed": seed if points is None else points.tolist()}
+    robust = getattr(setup, "robust", None)
+    if robust is not None and not robust.is_linear:  # a plain fit keeps the keys it had
+        identity["loss"] = robust.describe()
     directory = cache_directory()
     path = None if directory is None else directory / "optimum" / f"{_key(identity)}.json"
     if path is not None and path.is_file():

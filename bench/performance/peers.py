@@ -389,12 +389,14 @@ def run_peers(dataset: Dataset, protocol: Protocol, pairs: list[str | Pair] | No
             rows.append(_skipped(pair, f"{pair.library} is not installed ({err}); pip install 'calbench[peers]'"))
     cases = make_cases(len(dataset), protocol, dataset.groups)
     if runnable:
-        warm_up = setup_case(dataset, cases[0], model=protocol.model, box_scale=protocol.box_scale)
+        warm_up = setup_case(dataset, cases[0], model=protocol.model, box_scale=protocol.box_scale,
+                             robust=protocol.robust)
         warm_runs = OursRuns()
         for pair, library in runnable:
             _compare(pair, library, warm_up, case_seed(protocol, cases[0]), protocol.stop.with_max_iter(1), warm_runs)
     for case in cases:
-        setup, ours_runs = setup_case(dataset, case, model=protocol.model, box_scale=protocol.box_scale), OursRuns()
+        setup = setup_case(dataset, case, model=protocol.model, box_scale=protocol.box_scale, robust=protocol.robust)
+        ours_runs = OursRuns()
         for pair, library in runnable:
             rows.append(_compare(pair, library, setup, case_seed(protocol, case), protocol.stop, ours_runs))
             if on_step is not None:

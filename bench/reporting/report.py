@@ -29,6 +29,7 @@ from bench.reporting.against_paper import disagreements, table5_beside_paper, ta
 from bench.reporting.box import bound_counts, box_section, boxed_parameters
 from bench.reporting.consistency import consistency
 from bench.reporting.protocols import primary_records, sessions_section
+from bench.reporting.robust import loss_sentence, robust_section
 from bench.reporting.stop_rule_robustness import rank_agreement, rankings, second_stages, verdicts
 from bench.reporting.tables import (
     BEFORE,
@@ -203,12 +204,13 @@ def report_markdown(run: Run, tables: Tables, problems: list[str] | tuple[str, .
 
 def beyond_the_paper(run: Run, tables: Tables) -> list[str]:
     """The headings and sections of report.md on what the paper does not measure: optimality, the box, the stop
-    rules, the second stages and the held-out sessions."""
+    rules, the second stages, the held-out sessions and, beside a robust companion, the robust fit."""
+    robust = robust_section(run)
     return ["## Optimality gap", optimality_section(run),
             "## The box", box_section(run),
             "## Stop rules: does the ranking survive?", stop_rule_section(run, tables),
             "## Second stages of the two-stage methods", second_stage_section(run),
-            "## Held-out sessions", sessions_section(run)]
+            "## Held-out sessions", sessions_section(run), *(("## Robust fit", robust) if robust else ())]
 
 
 def optimality_section(run: Run) -> str:
@@ -540,6 +542,7 @@ def protocol(run: Run) -> str:
         f"without replacement, {split.get('train', '?')} for training and {split.get('validation', '?')} for "
         f"validation (`cases.csv`)" + split_sentence(split.get("rows", "random")),
         f"Stop rule (Tables 5–7): {_rule_sentence(stop)}",
+        *((f"Loss: {loss_sentence(env)}",) if "loss" in env else ()),
         f"Parameters: {selection.sentence()}" + ("" if selection.is_all else
                                                  " (the `fixed` column of params.csv lists them per case)"),
         f"Methods: {', '.join(methods)}; baseline \"Before\": {baseline(records)}",

@@ -23,6 +23,7 @@ from kinematics import DHTable, ParameterLayout
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import Identifiability, model_identifiability
 from optimizers import ParameterMask, Problem, Result, StopRule, make
+from optimizers.robust import RobustLoss
 from optimizers.run import CellLimits, run_one
 
 
@@ -49,6 +50,7 @@ class Calibration:
     before: dict  # holdout (or training, without a holdout) metrics of the nominal model
     after: dict  # the same for the calibrated model
     box_scale: float = 1.0  # the default box's scale (--box-scale)
+    robust: RobustLoss = RobustLoss()  # the fit's loss (--loss, --loss-scale); before/after stay plain RMSEs
 
     def summary(self) -> dict:
         layout = self.layout
@@ -62,6 +64,7 @@ class Calibration:
                              for f in self.findings],
                 "model": self.model, "unseen_session_rows": self.unseen_session_rows,
                 "holdout_protocol": self.holdout_protocol(), "improved": self.improved, "box_scale": self.box_scale,
+                **({} if self.robust.is_linear else self.robust.describe()),
                 "identifiability": self.identifiability.describe()}
 
     @property
@@ -110,14 +113,15 @@ joint zero, a frame or a tool (issue 28's UR example missed by 76 mm)."""
 
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
               limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection(),
-              model: str = BASE_MODEL, box_scale: float = 1.0) -> Calibration:
+              model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss()) -> Calibration:
     """Fits ``spec`` on ``1 − holdout`` of the rows (seeded draw) and reports on the rest; the fit
     runs as every cell of a run does (:func:`optimizers.run.run_one`, within ``limits``), over the
     parameters ``params`` selects (:mod:`bench.experiment.parameters`). The identifiability at the solution and
     :func:`bench.experiment.identify.solution_warnings` say what the table is worth on a controller. ``model``
     is the measurement model (:mod:`bench.experiment.case_models`); its extra parameters are in ``parameters`` and
     calibration.json, and the port and the DH table are the calibrated robot's. ``box_scale`` scales the default box
-    around the start (:meth:`optimizers.Problem.widened`; ``--box-scale``)."""
+    around the start (:meth:`optimizers.Problem.widened`; ``--box-scale``). ``robust``: the loss the fit minimises
+    (``--loss``, :func:`optimizers.robust.robust_problem`); the metrics are of plain residuals."""
     if not math.isfinite(holdout) or not 0.0 <= holdout < 1.0:
         raise ValueError(f"--holdout must be in [0, 1), got {holdout}")
     optimizer = make(spec)
@@ -136,7 +140,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     full = full if box_scale == 1.0 else full.widened(box_scale)
     params.check(train.layout.names)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
-    problem = full if mask.is_full else full.masked(mask)
+    problem = robust.problem(full if mask.is_full else full.masked(mask))
     outcome = run_one(optimizer, problem, stop, seed, limits)
     if not outcome.usable or outcome.result is None:
         raise ValueError(f"{spec} {outcome.status}: {outcome.message}")
@@ -155,5 +159,5 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
                                                                 full.upper[free])),
         train_rows=len(train_rows), holdout_rows=n_holdout,
         before=residual_metrics(check.residuals(x0[None])[0]),
-        after=residual_metrics(check.residuals(x[None])[0]), box_scale=box_scale,
+        after=residual_metrics(check.residuals(x[None])[0]), box_scale=box_scale, robust=robust,
     )

@@ -69,6 +69,9 @@ class AdaptiveMomentumLM:
     * One **iteration** = one accepted step (with its retries), then the Jacobian at the new point.
     * The message ends with the projected gradient ``‖P(x − Jᵀr) − x‖∞`` at the returned point
       (first-order stationarity inside the box) and the number of parameters on a bound.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): as for :class:`~optimizers.methods.lm.LevenbergMarquardt`:
+      the steps are the reweighted Gauss–Newton steps on the robust residuals, the momentum combines them, and the
+      gain ratio, ``γ_k`` and the stop rule see the mean robust cost.
     """
 
     mu0: float = 5.0

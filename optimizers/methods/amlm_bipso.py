@@ -35,6 +35,10 @@ class AMLMBIPSO(Cascade):
     (:meth:`optimizers.scale.Frame.axis_steps`), which the stage measures itself (the plug-in
     contract hands over only the point). Eq. 14 with the paper's ±1 mm / ±1° remains what the
     stand-alone ``bipso`` does and what the spec ``amlm>bipso`` runs.
+
+    Robust loss (``--loss``, :mod:`optimizers.robust`): each stage minimises it as it does alone
+    (:class:`~optimizers.methods.amlm.AdaptiveMomentumLM`, :class:`~optimizers.methods.bipso.BSplinePSO`); the
+    swarm's spread is the robust fit's.
     """
 
     first: Optimizer = field(default_factory=AdaptiveMomentumLM)

@@ -53,6 +53,8 @@ class BeetleAntennaeSearch:
       point ever evaluated (antennae and moves included); every point is projected onto the
       box first.
     * One **iteration** = one antennae probe and move (``4·directions`` evaluations).
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): the antennae compare the mean robust cost; nothing else
+      changes.
     """
 
     step_length: float = 0.5

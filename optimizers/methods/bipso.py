@@ -99,6 +99,8 @@ class BSplinePSO(ParticleSwarm):
     * One **iteration** = one PSO move, one interpolation and ONE ``loss`` call on the
       ``(M, p)`` candidates (on the ``(K, M, p)`` candidates of a stack of problems). The initial swarm's
       evaluation (Table 3 line 15) comes before.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): as for :class:`~optimizers.methods.pso.ParticleSwarm`: the
+      bests and the candidates kept by eq. 30 are by the mean robust cost.
     """
 
     interpolated_points: int = 100

@@ -210,6 +210,8 @@ class ImprovedCMAES:
     * Positive recombination weights only (no active CMA), as in ``purecmaes.m``.
     * No restarts: with a budget of 30–60 generations there is no room for one.
     * ``population`` overrides λ (``None``: Hansen's default); μ stays ``⌊λ/2⌋``.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): the candidates are ranked by the mean robust cost; CMA-ES
+      uses ranks only, so the loss changes which candidates are selected and nothing else.
     """
 
     sigma_length: float = 0.03

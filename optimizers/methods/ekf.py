@@ -117,6 +117,11 @@ class ExtendedKalmanFilter:
       RMSE, the paper's stop rule); the grids and scores: ``docs/methods/ekf.md``.
     * Bounds: after each update the state is projected onto the box (the covariance is
       left as it is, the usual practice for a projected Kalman filter).
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): each row's measurement is its robust residual ``r̃`` with
+      the Jacobian ``g·J`` (:func:`~optimizers.robust.robust_linearized`), so a gross error's innovation shrinks by
+      ``q`` and its measurement Jacobian by ``g`` (for ``soft_l1`` about ``√(2s/|r|)`` and ``√(s/(2|r|))``): an
+      M-estimator's Kalman update, while an inlier's is the plain one; the covariance matching (``R`` from the
+      mean square of the residuals) and the stop rule use the mean robust cost.
     """
 
     prior_fraction: float = 1.0 / 6.0

@@ -36,6 +36,9 @@ class EKFICMAES(Cascade):
       the filter's inflated ``R`` and process noise make a poor error estimate). With the
       former fixed ``σ0`` of 0.1 mm / 0.01° every sample was worse than the EKF estimate
       and M5 returned the EKF's parameters bit for bit in 10 of 10 synthetic cases.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): each stage minimises it as it does alone
+      (:class:`~optimizers.methods.ekf.ExtendedKalmanFilter`, :class:`~optimizers.methods.cmaes.ImprovedCMAES`); the
+      covariance of the start is the robust residuals' linearisation's.
     """
 
     first: Optimizer = field(default_factory=ExtendedKalmanFilter)

@@ -34,6 +34,13 @@ class LevenbergMarquardt:
     * The message ends with the first-order stationarity measure at the returned point, the
       projected gradient ``‖P(x − Jᵀr) − x‖∞`` (0 at a KKT point of the box-constrained problem),
       and the number of parameters on a bound.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): the problem's residuals are then the robust ``r̃``, so eq.
+      9 is Gauss–Newton on ``r̃``: iteratively reweighted least squares, the weights ``ρ'²z/ρ`` recomputed at each
+      Jacobian, with the exact robust gradient; the gain ratio and the stop rule see the mean robust cost (mm²). Far
+      beyond the scale (the L1-like part of ``soft_l1``) the step overshoots, up to twice the IRLS step, and the
+      damping takes it back, so a robust fit needs more iterations (about 24 against 7 on ``synthetic-outliers`` at
+      3σ, run to convergence) and the paper's absolute ``tol`` can stop it short of the robust optimum (``--stop
+      relative`` does not).
     """
 
     mu0: float = 5.0

@@ -32,6 +32,9 @@ class LMBAS(Cascade):
     BAS only returns a point it evaluated below the LM solution, so M6 is never worse than its
     LM stage; hence "exact" is declared here (a cascade otherwise takes it from its second stage
     only).
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): the LM stage as
+      :class:`~optimizers.methods.lm.LevenbergMarquardt` fits it; BAS compares the mean robust cost of its antennae,
+      and its covariance scale is that of the robust residuals' linearisation.
     """
 
     first: Optimizer = field(default_factory=LevenbergMarquardt)

@@ -112,6 +112,8 @@ class ParticleSwarm:
       (``tol = 1e-3`` mm², patience 1) would end the run at once; Table 3 runs its
       swarm for a fixed ``K2`` iterations, and the mean personal best keeps falling
       until the swarm has gathered.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): personal and global bests, and the stop rule's mean
+      personal best, are by the mean robust cost; the moves are unchanged.
     """
 
     swarm_size: int = 100

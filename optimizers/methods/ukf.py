@@ -153,6 +153,10 @@ class UnscentedKalmanFilter:
       the posterior covariance (:func:`project_in_metric`), so a parameter stopped at a
       bound does not leave the correlated ones where its unconstrained value wanted them.
     * No acceptance test (a filter); the result is the best mean evaluated.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): the measurements the filter drives to zero are the robust
+      residuals ``r̃`` predicted at the sigma points, so a gross error enters with ``|r̃| = s√ρ`` instead of ``|r|``
+      (about ``√(2s|r|)`` for ``soft_l1``): an M-estimator's update; covariance matching measures the spread of
+      ``r̃``, and the best mean is the one of lowest mean robust cost.
     """
 
     alpha: float = 1e-3

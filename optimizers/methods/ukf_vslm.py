@@ -20,6 +20,9 @@ class UKFVSLM(Cascade):
     forms documented in :class:`~optimizers.methods.ukf.UnscentedKalmanFilter` (batch updates,
     scaled sigma points α=1e-3, β=2, κ=0) and :class:`~optimizers.methods.vslm.VariableStepLM`
     (a batched step-size search along the LM step). The budget split is the paper's 30 + 30.
+
+    Robust loss (``--loss``, :mod:`optimizers.robust`): each stage minimises it as it does alone
+    (:class:`~optimizers.methods.ukf.UnscentedKalmanFilter`, :class:`~optimizers.methods.vslm.VariableStepLM`).
     """
 
     first: Optimizer = field(default_factory=UnscentedKalmanFilter)

@@ -40,6 +40,9 @@ class VariableStepLM:
       residual evaluations), then the Jacobian at the new point.
     * The message ends with the projected gradient ``‖P(x − Jᵀr) − x‖∞`` at the returned point
       (first-order stationarity inside the box) and the number of parameters on a bound.
+    * Robust loss (``--loss``, :mod:`optimizers.robust`): the direction is the reweighted Gauss–Newton step on the
+      robust residuals (as in :class:`~optimizers.methods.lm.LevenbergMarquardt`) and the step sizes are judged by
+      the mean robust cost.
     """
 
     mu0: float = 5.0

@@ -9,6 +9,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from bench.cli.flag_values import add_loss_arguments
 from bench.cli.options import (
     add_data_source,
     add_limit_arguments,
@@ -32,6 +33,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.storage.run_folder import RunFolder
     from bench.tasks.calibrate import calibrate
+    from optimizers.robust import RobustLoss
 
     check_threads(args)
     _check_target(args.out, args.force or args.force_foreign, args.force_foreign)
@@ -39,7 +41,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     dataset = load_data(args)
     result = calibrate(dataset, args.method, stop_rule(args), holdout=args.holdout, seed=args.seed,
                        limits=cell_limits(args), params=parameter_selection(args), model=args.model,
-                       box_scale=args.box_scale)
+                       box_scale=args.box_scale, robust=RobustLoss(args.loss, args.loss_scale))
     folder = RunFolder(args.out)
     folder.lock()
     try:  # every file into the staging folder, then one swap: a kill leaves the old calibration or the new one
@@ -157,6 +159,7 @@ def add_parsers(sub) -> None:
                            help="scale the default box (±5 mm, ±8°, the port ±5 mm) by this factor; where the fit ends "
                                 "on the box (calibration.json's warnings say so), a wider box lets the data decide "
                                 "(default: 1)")
+    add_loss_arguments(calibrate)
     add_stop_arguments(calibrate, default="relative")
     add_model_argument(calibrate)
     add_selection_arguments(calibrate)

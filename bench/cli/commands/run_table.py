@@ -194,6 +194,24 @@ def _wide_box_companion(args: argparse.Namespace, folder: Path) -> None:
                f"in the box widened ×{WIDE_BOX_SCALE:g}, where the default box binds,")
 
 
+def _robust_companion(args: argparse.Namespace, folder: Path) -> None:
+    """On a scenario with gross errors (:attr:`bench.data.scenarios.Scenario.robust_loss`), a least-squares table's
+    methods again with the scenario's robust loss (``--loss soft_l1 --loss-scale 3σ``) into ``folder/robust``, without
+    the box study: report.md's "Robust fit" sets both losses side by side."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.data.scenarios import lookup
+    from bench.reporting.robust import ROBUST_FOLDER
+
+    name = getattr(args, "scenario", None)
+    rule = None if name is None or args.loss != "linear" else lookup(name.strip()).robust_loss
+    if rule is None:
+        return
+    loss, scale = rule
+    _companion(args, folder, ROBUST_FOLDER, {"loss": loss, "loss_scale": scale, "box_study": False},
+               ["--loss", loss, "--loss-scale", f"{scale:g}", "--no-box-study"],
+               f"with the robust loss {loss} (scale {scale:g} mm, 3σ of the scenario's noise)")
+
+
 def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
 
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
@@ -209,6 +227,7 @@ def _table_one(args: argparse.Namespace, quiet_summary: bool = False) -> int:
             shutil.copyfile(source, folder / name)
         _sessions_companion(args, folder)  # before the report, which puts them beside the table's own cases
         _wide_box_companion(args, folder)
+        _robust_companion(args, folder)
         workers.submit(folder, log_y, report=(args.reference, args.table5_method))
 
     def derive(folder: Path) -> None:

@@ -4,7 +4,10 @@ For the engineer who wants the parameters of their own arm rather than a compari
 :func:`calibrate` holds out a seeded share of the rows (to say how well the result
 predicts measurements it did not see), fits the method on the rest from the nominal
 model with the anchor pre-fitted, and returns the calibrated :class:`DHTable`, which
-``calibrated.toml`` stores in the format ``--robot`` reads.
+``calibrated.toml`` stores in the format ``--robot`` reads. On few rows, k-fold or
+leave-one-out cross-validation (:mod:`bench.tasks.validation`) says the same without
+losing rows to the hold-out: the folds' fits estimate the error, the written
+parameters are the fit on all rows.
 """
 
 from __future__ import annotations
@@ -15,10 +18,11 @@ from dataclasses import dataclass
 import torch
 
 from bench.data.datasets import Dataset
-from bench.experiment.case_models import case_models, unseen_sessions
+from bench.experiment.case_models import Model, case_models, unseen_sessions
 from bench.experiment.cells import residual_metrics
 from bench.experiment.identify import Finding, solution_warnings
 from bench.experiment.parameters import ParameterSelection, fixed_names
+from bench.tasks.validation import HOLDOUT, CrossValidation, Fold, Validation, cross_validate
 from kinematics import DHTable, ParameterLayout
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import Identifiability, model_identifiability
@@ -51,12 +55,14 @@ class Calibration:
     after: dict  # the same for the calibrated model
     box_scale: float = 1.0  # the default box's scale (--box-scale)
     robust: RobustLoss = RobustLoss()  # the fit's loss (--loss, --loss-scale); before/after stay plain RMSEs
+    validation: Validation = Validation()  # --validation (before/after: the hold-out's, or the folds' pooled)
+    cross_validation: CrossValidation | None = None  # kfold/loo: the folds' held-out predictions
 
     def summary(self) -> dict:
         layout = self.layout
         params = dict(zip(layout.names, layout.to_display(self.x).tolist()))
         return {"robot": self.robot.name, "anchor_mm": list(self.anchor), "train_rows": self.train_rows,
-                "holdout_rows": self.holdout_rows, "evaluated_on": "holdout" if self.holdout_rows else "training",
+                "holdout_rows": self.holdout_rows, "evaluated_on": self._evaluated_on_key(),
                 "before": self.before, "after": self.after, "status": self.result.status,
                 "message": self.result.message, "iterations": self.result.iterations, "parameters": params,
                 "fixed": fixed_names(layout.names, self.mask).split(),
@@ -65,7 +71,20 @@ class Calibration:
                 "model": self.model, "unseen_session_rows": self.unseen_session_rows,
                 "holdout_protocol": self.holdout_protocol(), "improved": self.improved, "box_scale": self.box_scale,
                 **({} if self.robust.is_linear else self.robust.describe()),
-                "identifiability": self.identifiability.describe()}
+                "validation": self.validation_block(), "identifiability": self.identifiability.describe()}
+
+    def validation_block(self) -> dict:
+        """calibration.json's ``validation``: the protocol, and for kfold/loo the folds' RMSEs, the pooled RMSE and
+        MAX and the RMSE's standard error over folds (:meth:`bench.tasks.validation.CrossValidation.describe`)."""
+        if self.cross_validation is not None:
+            return self.cross_validation.describe()
+        return {"protocol": HOLDOUT, "spec": self.validation.spelled(), "share": self.validation.share,
+                "rows": self.holdout_rows}
+
+    def _evaluated_on_key(self) -> str:
+        if self.cross_validation is not None:
+            return "cross-validation"
+        return "holdout" if self.holdout_rows else "training"
 
     @property
     def improved(self) -> bool:
@@ -89,12 +108,17 @@ class Calibration:
         return out
 
     def evaluated_on(self) -> str:
+        if self.cross_validation is not None:
+            return "cross-validated held-out"
         return "held-out" if self.holdout_rows else "training"
 
 
     def holdout_protocol(self) -> str:
         """Which protocol the held-out RMSE comes from, in words (calibration.json and the command's output): rows
-        drawn at random, and how many of them lie in sessions the fit has not seen (``sessions``: the data's)."""
+        drawn at random, and how many of them lie in sessions the fit has not seen (``sessions``: the data's); for
+        kfold/loo, the folds (:meth:`bench.tasks.validation.CrossValidation.words`)."""
+        if self.cross_validation is not None:
+            return self.cross_validation.words()
         if not self.holdout_rows:
             return "no rows held out: the RMSE is on the training rows"
         words = f"{self.holdout_rows} rows held out at random"
@@ -111,53 +135,124 @@ the IRB 120 data sets miss by 0.6–2.6 mm, an industrial arm's DH deviations ma
 joint zero, a frame or a tool (issue 28's UR example missed by 76 mm)."""
 
 
+
+@dataclass(frozen=True)
+class _Settings:
+    """What every fit of one calibration shares (the final fit and each fold's)."""
+
+    spec: str
+    stop: StopRule
+    seed: int
+    limits: CellLimits
+    params: ParameterSelection
+    model: str
+    box_scale: float
+    robust: RobustLoss
+    validation: Validation
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """One fit: the models of its training and checked rows, the start, the box, the mask and the result."""
+
+    train: Model
+    check: Model
+    x0: torch.Tensor
+    full: Problem
+    mask: ParameterMask
+    problem: Problem
+    result: Result
+    x: torch.Tensor
+
+
+def _check_rows(rows: int, residuals: int, parameters: int, validation: Validation) -> None:
+    """Refuses fewer training residuals than twice the parameters (a cable row gives one residual, a tracker's three,
+    a 6-DoF probe's six), with what to change for ``validation``."""
+    if residuals >= 2 * parameters:
+        return
+    if not validation.is_holdout:
+        hint = "each fold trains on the rows of the others: use more folds (--validation kfold:K) or measure more poses"
+    elif validation.flag == "--holdout":
+        hint = "lower --holdout or measure more poses"
+    else:
+        hint = "lower the share of --validation holdout:F, use --validation kfold:K, or measure more poses"
+    counted = "" if residuals == rows else f" ({residuals} residuals)"
+    unit = "" if residuals == rows else " residuals"
+    raise ValueError(f"{rows} training rows{counted} are too few for {parameters} parameters "
+                     f"(at least {2 * parameters}{unit}); {hint}")
+
+
+def _fit(dataset: Dataset, settings: _Settings, train_rows: torch.Tensor, check_rows: torch.Tensor) -> _Fit:
+    """Fits ``settings.spec`` on ``train_rows`` from the nominal model (the anchor or tracker frame pre-fitted),
+    as every cell of a run does (:func:`optimizers.run.run_one`); ``check_rows`` are the rows it is scored on."""
+    optimizer = make(settings.spec)
+    train, check = case_models(dataset, train_rows, check_rows, settings.model)
+    layout = train.layout
+    residuals = train.residuals(torch.zeros(1, layout.size, dtype=torch.float64)).shape[-1]
+    _check_rows(len(train_rows), residuals, layout.size, settings.validation)
+    x0 = train.start()
+    full = Problem.from_model(train, x0)
+    full = full if settings.box_scale == 1.0 else full.widened(settings.box_scale)
+    settings.params.check(layout.names)
+    mask = ParameterMask.everything(x0) if settings.params.is_all else settings.params.mask(train, x0)
+    problem = settings.robust.problem(full if mask.is_full else full.masked(mask))
+    outcome = run_one(optimizer, problem, settings.stop, settings.seed, settings.limits)
+    if not outcome.usable or outcome.result is None:
+        raise ValueError(f"{settings.spec} {outcome.status}: {outcome.message}")
+    return _Fit(train, check, x0, full, mask, problem, outcome.result, mask.embed(outcome.result.x))
+
+
+def _fold(dataset: Dataset, settings: _Settings, train_rows: torch.Tensor, check_rows: torch.Tensor) -> Fold:
+    """One fold of a cross-validation: the nominal's and the fit's residuals on the held-out rows."""
+    fit = _fit(dataset, settings, train_rows, check_rows)
+    return Fold(len(check_rows), fit.check.residuals(fit.x0[None])[0].detach(),
+                fit.check.residuals(fit.x[None])[0].detach(), unseen_sessions(dataset, train_rows, check_rows))
+
+
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
               limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection(),
-              model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss()) -> Calibration:
-    """Fits ``spec`` on ``1 − holdout`` of the rows (seeded draw) and reports on the rest; the fit
-    runs as every cell of a run does (:func:`optimizers.run.run_one`, within ``limits``), over the
-    parameters ``params`` selects (:mod:`bench.experiment.parameters`). The identifiability at the solution and
+              model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss(),
+              validation: Validation | None = None) -> Calibration:
+    """Fits ``spec`` and says how well the result predicts rows it did not see, by ``validation``
+    (:mod:`bench.tasks.validation`; ``None``: a hold-out of ``holdout``, the older ``--holdout``).
+
+    A hold-out fits ``1 − share`` of the rows (seeded draw) and reports on the rest. ``kfold:K`` and ``loo`` fit
+    the method once per fold on the other folds and report the pooled held-out predictions (``before``/``after``
+    and calibration.json's ``validation`` block), while the calibrated parameters are the fit on **all** rows:
+    cross-validation estimates the error of the procedure, the deliverable uses all the data. Every fit runs as a
+    cell of a run does (:func:`optimizers.run.run_one`, within ``limits``, each), over the parameters ``params``
+    selects (:mod:`bench.experiment.parameters`). The identifiability at the solution and
     :func:`bench.experiment.identify.solution_warnings` say what the table is worth on a controller. ``model``
     is the measurement model (:mod:`bench.experiment.case_models`); its extra parameters are in ``parameters`` and
     calibration.json, and the port and the DH table are the calibrated robot's. ``box_scale`` scales the default box
     around the start (:meth:`optimizers.Problem.widened`; ``--box-scale``). ``robust``: the loss the fit minimises
     (``--loss``, :func:`optimizers.robust.robust_problem`); the metrics are of plain residuals."""
-    if not math.isfinite(holdout) or not 0.0 <= holdout < 1.0:
-        raise ValueError(f"--holdout must be in [0, 1), got {holdout}")
-    optimizer = make(spec)
-    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))
-    n_holdout = round(holdout * len(dataset))
-    train_rows, holdout_rows = order[n_holdout:], order[:n_holdout]
-    train, check = case_models(dataset, train_rows, holdout_rows if n_holdout else train_rows, model)
-    parameters = train.layout.size
-    if len(train_rows) < 2 * parameters:
-        raise ValueError(f"{len(train_rows)} training rows are too few for {parameters} parameters "
-                         f"(at least {2 * parameters}); lower --holdout or measure more poses")
-    x0 = train.start()
+    validation = validation or Validation(HOLDOUT, share=holdout, flag="--holdout")
+    validation.fold_count(len(dataset))  # refuses what the rows cannot serve, before any fit
     if not (math.isfinite(box_scale) and box_scale > 0):
         raise ValueError(f"--box-scale must be a positive finite number, got {box_scale}")
-    full = Problem.from_model(train, x0)
-    full = full if box_scale == 1.0 else full.widened(box_scale)
-    params.check(train.layout.names)
-    mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
-    problem = robust.problem(full if mask.is_full else full.masked(mask))
-    outcome = run_one(optimizer, problem, stop, seed, limits)
-    if not outcome.usable or outcome.result is None:
-        raise ValueError(f"{spec} {outcome.status}: {outcome.message}")
-    result = outcome.result
-    x = mask.embed(result.x)
-    free = list(mask.free_indices)
-    ident = model_identifiability(train, x, with_residuals=True, free=mask.free)  # the estimated parameters
-    n_kinematic = train.layout.n_kinematic
+    settings = _Settings(spec, stop, seed, limits, params, model, box_scale, robust, validation)
+    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))
+    n_holdout = round(validation.share * len(dataset)) if validation.is_holdout else 0
+    train_rows, holdout_rows = order[n_holdout:], order[:n_holdout]
+    fit = _fit(dataset, settings, train_rows, holdout_rows if n_holdout else train_rows)
+    sessions = len(set(dataset.groups)) if dataset.groups else 0
+    folds = None if validation.is_holdout else cross_validate(
+        validation, len(dataset), seed, lambda train, check: _fold(dataset, settings, train, check), sessions)
+    x, x0, mask, free = fit.x, fit.x0, fit.mask, list(fit.mask.free_indices)
+    ident = model_identifiability(fit.train, x, with_residuals=True, free=mask.free)  # the estimated parameters
+    layout = fit.train.layout
+    n_kinematic = layout.n_kinematic
+    before, after = ((folds.pooled("before"), folds.pooled("after")) if folds is not None else
+                     (residual_metrics(fit.check.residuals(x0[None])[0]), residual_metrics(fit.check.residuals(
+                         x[None])[0])))
     return Calibration(
         robot=dataset.robot.calibrated(x, name=f"{dataset.robot.name} calibrated by {spec}"),
-        anchor=tuple(x[n_kinematic:n_kinematic + 3].tolist()) if train.layout.with_anchor else (),
-        result=result, problem=problem, mask=mask, x=x,
-        layout=train.layout, model=model, unseen_session_rows=unseen_sessions(dataset, train_rows, holdout_rows),
-        sessions=len(set(dataset.groups)) if dataset.groups else 0,
-        identifiability=ident, findings=tuple(solution_warnings(ident, x[free], x0[free], full.lower[free],
-                                                                full.upper[free])),
-        train_rows=len(train_rows), holdout_rows=n_holdout,
-        before=residual_metrics(check.residuals(x0[None])[0]),
-        after=residual_metrics(check.residuals(x[None])[0]), box_scale=box_scale, robust=robust,
+        anchor=tuple(x[n_kinematic:n_kinematic + 3].tolist()) if layout.with_anchor else (),
+        result=fit.result, problem=fit.problem, mask=mask, x=x,
+        layout=layout, model=model, unseen_session_rows=unseen_sessions(dataset, train_rows, holdout_rows),
+        sessions=sessions, identifiability=ident,
+        findings=tuple(solution_warnings(ident, x[free], x0[free], fit.full.lower[free], fit.full.upper[free])),
+        train_rows=len(train_rows), holdout_rows=n_holdout, before=before, after=after, box_scale=box_scale,
+        robust=robust, validation=validation, cross_validation=folds,
     )

@@ -36,12 +36,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from optimizers.robust import RobustLoss
 
     check_threads(args)
+    validation = _validation(args)
     _check_target(args.out, args.force or args.force_foreign, args.force_foreign)
     torch.set_num_threads(args.threads)
     dataset = load_data(args)
-    result = calibrate(dataset, args.method, stop_rule(args), holdout=args.holdout, seed=args.seed,
-                       limits=cell_limits(args), params=parameter_selection(args), model=args.model,
-                       box_scale=args.box_scale, robust=RobustLoss(args.loss, args.loss_scale))
+    result = calibrate(dataset, args.method, stop_rule(args), seed=args.seed, limits=cell_limits(args),
+                       params=parameter_selection(args), model=args.model, box_scale=args.box_scale,
+                       robust=RobustLoss(args.loss, args.loss_scale), validation=validation)
     folder = RunFolder(args.out)
     folder.lock()
     try:  # every file into the staging folder, then one swap: a kill leaves the old calibration or the new one
@@ -60,6 +61,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
           f"({summary['iterations']} iterations, {summary['status']}; {summary['holdout_protocol']})")
     print(f"{'calibrated' if result.improved else 'fitted (not an improvement)'} robot: "
           f"{' and '.join(str(args.out / name) for name in written)} (use with --robot); "
+          f"ROS kinematics calibration: {args.out / KINEMATICS_FILE}; "
           f"details: {args.out / 'calibration.json'}, correlations: {args.out / 'correlation.png'}")
     for caution in result.cautions():
         print(f"warning: {caution}", file=sys.stderr)
@@ -71,6 +73,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print("warning: see 'calbench identify' for the full analysis; '--params base' estimates the "
               "identifiable set only", file=sys.stderr)
     return 0
+
+
+def _validation(args: argparse.Namespace):
+    """``--validation`` (default :data:`bench.tasks.validation.DEFAULT_VALIDATION`), or ``--holdout F``, its older
+    spelling of ``--validation holdout:F``; both at once are refused."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.tasks.validation import DEFAULT_VALIDATION, HOLDOUT, Validation, parse_validation
+
+    if args.holdout is not None and args.validation is not None:
+        raise ValueError("give --validation or --holdout (the same as --validation holdout:F), not both")
+    if args.holdout is not None:
+        return Validation(HOLDOUT, share=args.holdout, flag="--holdout")
+    return parse_validation(args.validation or DEFAULT_VALIDATION)
 
 
 def _check_target(out: Path, force: bool, force_foreign: bool = False) -> None:
@@ -103,14 +118,17 @@ def _check_target(out: Path, force: bool, force_foreign: bool = False) -> None:
 
 
 def _write_calibration(args: argparse.Namespace, dataset, result, folder: Path) -> list[str]:
-    """calibrated.toml (a DH table only), calibrated.urdf, calibration.json and the correlation figure into
-    ``folder``; returns the names of the robot files."""
+    """calibrated.toml (a DH table only; ``--robot`` of calbench), calibrated.urdf (the robot description),
+    calibrated-kinematics.yaml (its chain's joint origins as a ROS driver's kinematics calibration,
+    :mod:`kinematics.ros_yaml`), calibration.json and the correlation figure into ``folder``; returns the names of
+    the robot files."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.figures import figure_correlation, save
     from bench.storage.run_folder import write_atomically
     from kinematics import DHTable
     from kinematics.loaders import urdf_source
     from kinematics.robot import robot_toml
+    from kinematics.ros_yaml import kinematics_yaml
     from kinematics.urdf import calibrated_copy, write_urdf
 
     summary = result.summary()
@@ -129,9 +147,14 @@ def _write_calibration(args: argparse.Namespace, dataset, result, folder: Path) 
     if source is not None and getattr(result.robot, "parameterisation", None) == "urdf":  # the user's file, its
         text = calibrated_copy(source, result.robot, args.base_link, args.tool_link)  # origins calibrated
         write_atomically(folder / "calibrated.urdf", text.encode("utf-8"))
+        base, tool = args.base_link, args.tool_link
     else:
         temp = write_urdf(result.robot, folder / ".calibrated.urdf.tmp", tool_link="flange")
         os.replace(temp, folder / "calibrated.urdf")
+        base, tool = "base_link", "flange"
+    yaml = kinematics_yaml(folder / "calibrated.urdf", base, tool,
+                           comment=f"Written by calbench calibrate: {args.method} on {dataset.name}.")
+    write_atomically(folder / KINEMATICS_FILE, yaml.encode("utf-8"))
     write_atomically(folder / CALIBRATION_FILE, (json.dumps(summary, indent=2) + "\n").encode())
     save(figure_correlation(result.identifiability, f"Correlation of the estimates, {args.method} on {dataset.name}"),
          folder / "correlation")
@@ -139,22 +162,33 @@ def _write_calibration(args: argparse.Namespace, dataset, result, folder: Path) 
 
 
 CALIBRATION_FILE = "calibration.json"
-CALIBRATION_FILES = frozenset({"calibrated.toml", "calibrated.urdf", CALIBRATION_FILE, "correlation.png",
-                               "correlation.svg"})  # what _write_calibration writes
+KINEMATICS_FILE = "calibrated-kinematics.yaml"
+CALIBRATION_FILES = frozenset({"calibrated.toml", "calibrated.urdf", KINEMATICS_FILE, CALIBRATION_FILE,
+                               "correlation.png", "correlation.svg"})  # what _write_calibration writes
 
 
 def add_parsers(sub) -> None:
     """The subcommand parsers of this module on ``sub`` (``build_parser``'s subparsers)."""
     calibrate = sub.add_parser("calibrate", help="calibrate one robot: fit a method, write the calibrated DH table",
-                               description="Fit one method on a data set (a seeded share held out to check it) and "
+                               description="Fit one method on a data set (a seeded share held out to check it, or "
+                                           "k-fold cross-validation: --validation) and "
                                            "write calibrated.toml (the DH table, readable by --robot), calibrated.urdf "
-                                           "(the same chain as a URDF) and calibration.json (parameters, anchor, "
-                                           "metrics).")
+                                           "(the same chain as a URDF), calibrated-kinematics.yaml (each joint's "
+                                           "origin as x y z roll pitch yaw, a ROS driver's kinematics calibration) "
+                                           "and calibration.json (parameters, anchor, metrics).")
     add_data_source(calibrate)
     calibrate.add_argument("--method", default="ukf-vslm", help="a method name or spec (default: ukf-vslm)")
-    calibrate.add_argument("--holdout", type=float, default=0.2,
-                           help="share of rows held out to report on (default: 0.2; 0 fits every row)")
-    calibrate.add_argument("--seed", type=int, default=0, help="seed of the hold-out draw and the method (default: 0)")
+    calibrate.add_argument("--validation", default=None, metavar="holdout:F|kfold:K|loo",
+                           help="how the result is checked on rows its fit did not see: holdout:F holds out a seeded "
+                                "share F of the rows and fits the rest (0 fits every row); kfold:K fits K times, each "
+                                "on K-1 of K seeded folds of random rows, and reports the pooled held-out RMSE, its "
+                                "standard error over the folds and the nominal's on the same folds, while the written "
+                                "parameters are the fit on all rows; loo is K = the rows (at most 200). For a few "
+                                "dozen poses kfold:5 says more than a hold-out of a handful (default: holdout:0.2)")
+    calibrate.add_argument("--holdout", type=float, default=None, metavar="F",
+                           help="the same as --validation holdout:F (the older spelling, still accepted)")
+    calibrate.add_argument("--seed", type=int, default=0,
+                           help="seed of the hold-out draw or the folds, and of the method (default: 0)")
     calibrate.add_argument("--box-scale", type=float, default=1.0,
                            help="scale the default box (±5 mm, ±8°, the port ±5 mm) by this factor; where the fit ends "
                                 "on the box (calibration.json's warnings say so), a wider box lets the data decide "

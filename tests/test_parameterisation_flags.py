@@ -81,3 +81,12 @@ def test_a_chain_refuses_the_flags_in_one_line(tmp_path, capsys):
     assert main(["identify", "--robot", "arm7", "--parameterisation", "mdh"]) == 2
     err = capsys.readouterr().err.strip()
     assert "robot 'arm7' is a chain" in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_a_data_file_without_robot_says_which_robot_is_assumed(robotcali_new, tmp_path, capsys):
+    """Issue 32, "No silent default robot": data of another arm were fitted to the IRB 120 without a word."""
+    argv = ["identify", "--data", str(robotcali_new), "--json"]
+    assert main(argv) == 0
+    assert "warning: no --robot given: RobotCali-new is read as measured on the ABB IRB 120" in capsys.readouterr().err
+    assert main([*argv, "--robot", "irb120"]) == 0
+    assert "no --robot given" not in capsys.readouterr().err

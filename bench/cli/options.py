@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from bench.cli.flag_values import add_loss_arguments, column_map, tool_point
-from bench.cli.robot_flags import add_parameterisation_arguments, parameterised
+from bench.cli.robot_flags import add_parameterisation_arguments, assumed_robot, parameterised
 from optimizers.stop import (
     BUDGET,
     BUDGET_EVALS,
@@ -246,7 +246,7 @@ def load_data(args: argparse.Namespace) -> Dataset:
         raise ValueError("--tool gives a tracker's measured point: it needs --model position or pose")
     dataset = load_dataset(args.data, robot=robot, sheet=args.sheet, seed=args.seed,
                            options=data_options(args), truth=args.truth)
-    for note in dataset.warnings:
+    for note in (*dataset.warnings, *assumed_robot(args, dataset.name, dataset.robot.name)):
         print(f"warning: {note}", file=sys.stderr)
     return dataset
 

@@ -57,3 +57,14 @@ def hayati_hint(robot) -> str | None:
     return (f"robot {robot.name!r}: the axes of joints {named} are parallel; standard DH tilts such an axis only by "
             f"moving its common normal far along it (the d of those links is ill-conditioned: large σ, "
             f"correlations near ±1), so --parameterisation hayati identifies the tilt β instead")
+
+
+def assumed_robot(args: argparse.Namespace, data: str, robot: str) -> tuple[str, ...]:
+    """A note for a data file read without ``--robot`` (the default, the paper's IRB 120, is assumed), else none:
+    data of another arm then fit a wrong nominal model, which calibrate would make look improved."""
+    given = getattr(args, "argv", None) or []
+    if getattr(args, "data", None) == "synthetic" or any(item == "--robot" or item.startswith("--robot=")
+                                                         for item in given):
+        return ()
+    return (f"no --robot given: {data} is read as measured on the {robot}, the default (the paper's arm); give "
+            f"--robot (a preset, a DH table TOML file or a URDF) if it was another",)

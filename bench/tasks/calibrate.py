@@ -104,7 +104,8 @@ class Calibration:
             out.append(f"the nominal model misses the measurements by {self.before['rmse']:.1f} mm RMS, more than an "
                        f"arm's geometric errors make ({PLAUSIBLE_NOMINAL_MM:g} mm): check the units (--angle-unit, "
                        f"--length-unit), the joint zeros and signs of the robot file against the controller's, the "
-                       f"base and tool frames, and the tool link (--tool-link) before trusting a fit")
+                       f"base and tool frames, the tool link (--tool-link) and that --robot is the arm that was "
+                       f"measured before trusting a fit")
         return out
 
     def evaluated_on(self) -> str:

@@ -506,8 +506,9 @@ def test_a_million_rows_warn_once_and_stay_under_a_gigabyte(tmp_path):
     frame.to_csv(data, index=False)
     del frame, q, lengths, xyz
     out = tmp_path / "run"
-    done = subprocess.run([sys.executable, "-c", PEAK_MEMORY, "run", "--data", str(data), "--methods", "lm",
-                           "--cases", "2", "--quiet", "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", PEAK_MEMORY, "run", "--data", str(data), "--robot", "irb120",
+                           "--methods", "lm", "--cases", "2", "--quiet", "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     warnings = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 1 and "1000 row(s)" in warnings[0]

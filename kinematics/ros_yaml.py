@@ -10,12 +10,13 @@ top-level ``kinematics:`` mapping with one entry per joint, each the joint's URD
         x: 0.0
         ...
 
-:func:`kinematics_yaml` reads the numbers off a URDF file, the ``calibrated.urdf`` ``calbench calibrate`` writes,
-so the YAML mirrors that file exactly: every joint of its chain from the base link to the tool link, in order,
-fixed joints included (a DH table's last link sits on the fixed joint to the flange), each ``<origin>`` as written
-(a missing one is zero). The keys are the file's joint names (``joint_1 … joint_n`` and ``flange_joint`` for a DH
-table; a URDF's own names otherwise); a driver that expects other keys (UR's ``shoulder``, ``upper_arm``, …)
-needs them renamed, and one that checks a hash of its factory calibration needs that too.
+:func:`kinematics_yaml` reads the numbers off a URDF file (:func:`kinematics.urdf.written_origins`), the
+``calibrated.urdf`` ``calbench calibrate`` writes, so the YAML mirrors that file exactly: every joint of its chain
+from the base link to the tool link, in order, fixed joints included (a DH table's last link sits on the fixed joint
+to the flange), each ``<origin>`` as written (a missing one is zero). The keys are the file's joint names (``joint_1
+… joint_n`` and ``flange_joint`` for a DH table; a URDF's own names otherwise); a driver that expects other keys
+(UR's ``shoulder``, ``upper_arm``, …) needs them renamed, and one that checks a hash of its factory calibration
+needs that too.
 
 The structure is small and fixed, so it is written by hand (no YAML library needed): keys as JSON strings (valid
 YAML), numbers with ``repr(float)`` (which reads back to the same float64) and, where ``repr`` has an exponent but
@@ -26,10 +27,9 @@ from __future__ import annotations
 
 import json
 import re
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from kinematics.urdf import read_urdf
+from kinematics.urdf import written_origins
 
 KEYS = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -44,38 +44,12 @@ def yaml_float(value: float) -> str:
     return text
 
 
-def chain_origins(path: str | Path, base_link: str | None = None,
-                  tool_link: str | None = None) -> list[tuple[str, str, tuple[float, ...]]]:
-    """Every joint of the URDF's chain from ``base_link`` to ``tool_link`` (defaults as
-    :func:`kinematics.urdf.read_urdf`'s, which checks the chain): its name, type and ``<origin>`` as
-    ``(x, y, z, roll, pitch, yaw)``, metres and radians, as the file writes them."""
-    chain = read_urdf(path, base_link, tool_link)
-    above = {}
-    for element in ET.parse(path).getroot().findall("joint"):
-        child = element.find("child")
-        if child is not None:
-            above[child.get("link")] = element
-    joints, link = [], chain.tool_link
-    while link != chain.base_link:
-        element = above[link]
-        origin = element.find("origin")
-        values = [0.0] * 6
-        if origin is not None:
-            values = [float(v) for v in origin.get("xyz", "0 0 0").split()]
-            values += [float(v) for v in origin.get("rpy", "0 0 0").split()]
-        joints.append((element.get("name", ""), element.get("type", ""), tuple(values)))
-        parent = element.find("parent")
-        assert parent is not None  # read_urdf checked the chain
-        link = parent.get("link", "")
-    return joints[::-1]
-
-
 def kinematics_yaml(path: str | Path, base_link: str | None = None, tool_link: str | None = None,
                     comment: str = "") -> str:
     """The ``kinematics:`` YAML of the URDF at ``path`` (its chain from ``base_link`` to ``tool_link``): one
     entry per joint with its origin's ``x y z roll pitch yaw`` (module docstring). ``comment``: lines for the
     header."""
-    joints = chain_origins(path, base_link, tool_link)
+    joints = written_origins(path, base_link, tool_link)
     head = [f"# {line}" if line else "#" for line in comment.splitlines()]
     head += [f"# The chain of {Path(path).name}: each joint's <origin> as x y z (m) and roll pitch yaw (rad, "
              "R = Rz(yaw) Ry(pitch) Rx(roll)),",

@@ -122,11 +122,9 @@ def calibrated_copy(source: str | Path, chain, base_link: str | None = None, too
         raise ValueError(f"{path}: the calibrated chain's joints {', '.join(chain.joint_names)} are not the file's "
                          f"chain {', '.join(nominal.joint_names)}")
     text = path.read_text(encoding="utf-8")
-    elements = {element.get("name"): element for element in ET.fromstring(text).findall("joint")}
+    joints = {joint.name: joint for joint in _chain_joints(path, base_link, tool_link)[1]}
     for name, combined, calibrated in zip(nominal.joint_names, nominal.origins, urdf_joint_origins(chain)):
-        element = elements[name]
-        own = _origin(path, _Joint(name, "", "", element))
-        new = own @ torch.linalg.inv(combined) @ calibrated
+        new = _origin(path, joints[name]) @ torch.linalg.inv(combined) @ calibrated
         roll, pitch, yaw = rpy(new[:3, :3])
         text = _with_origin(text, name, _numbers(tuple((new[:3, 3] / MM_PER_M).tolist())),
                             _numbers((roll, pitch, yaw)))
@@ -245,21 +243,7 @@ def read_urdf(path: str | Path, base_link: str | None = None, tool_link: str | N
     tool not below the base, an unsupported joint type, a missing attribute or a malformed number.
     """
     path = Path(path)
-    try:
-        root = ET.parse(path).getroot()
-    except FileNotFoundError:
-        raise ValueError(f"{path}: URDF file not found") from None
-    except OSError as err:
-        raise ValueError(f"{path}: cannot read the URDF file ({err.strerror})") from None
-    except ET.ParseError as err:
-        raise ValueError(f"{path}: not well-formed XML ({err})") from None
-    if root.tag != "robot":
-        raise ValueError(f"{path}: the root element is <{root.tag}>, a URDF's is <robot>")
-    links = [_required(path, element, "name", f"link #{k + 1}") for k, element in enumerate(root.findall("link"))]
-    _unique(path, "link", links)
-    joints = [_tree_joint(path, element, k, set(links)) for k, element in enumerate(root.findall("joint"))]
-    _unique(path, "joint", [joint.name for joint in joints])
-    chain = _path(path, links, joints, base_link, tool_link)
+    root, chain = _chain_joints(path, base_link, tool_link)
     names, origins, axes = [], [], []
     pending = torch.eye(4, dtype=torch.float64)  # the fixed joints since the last moving one
     for joint in chain:
@@ -283,6 +267,38 @@ def read_urdf(path: str | Path, base_link: str | None = None, tool_link: str | N
                          f"and {chain[-1].child!r}")
     return UrdfChain(root.get("name", path.stem), chain[0].parent, chain[-1].child, tuple(names),
                      torch.stack(origins), torch.stack(axes), pending)
+
+
+def _chain_joints(path: Path, base_link: str | None, tool_link: str | None) -> tuple[ET.Element, list[_Joint]]:
+    """The parsed file's root and the joints of its chain from ``base_link`` to ``tool_link``, in order (the checks
+    of :func:`read_urdf` on the tree)."""
+    try:
+        root = ET.parse(path).getroot()
+    except FileNotFoundError:
+        raise ValueError(f"{path}: URDF file not found") from None
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read the URDF file ({err.strerror})") from None
+    except ET.ParseError as err:
+        raise ValueError(f"{path}: not well-formed XML ({err})") from None
+    if root.tag != "robot":
+        raise ValueError(f"{path}: the root element is <{root.tag}>, a URDF's is <robot>")
+    links = [_required(path, element, "name", f"link #{k + 1}") for k, element in enumerate(root.findall("link"))]
+    _unique(path, "link", links)
+    joints = [_tree_joint(path, element, k, set(links)) for k, element in enumerate(root.findall("joint"))]
+    _unique(path, "joint", [joint.name for joint in joints])
+    return root, _path(path, links, joints, base_link, tool_link)
+
+
+def written_origins(path: str | Path, base_link: str | None = None,
+                    tool_link: str | None = None) -> list[tuple[str, str, tuple[float, ...]]]:
+    """Every joint of the URDF's chain from ``base_link`` to ``tool_link`` (defaults as :func:`read_urdf`'s), fixed
+    ones included: its name, type and ``<origin>`` as the file writes it, ``(x, y, z, roll, pitch, yaw)`` in metres
+    and radians (a missing one is zero)."""
+    path = Path(path)
+    read_urdf(path, base_link, tool_link)  # the chain's joint types and numbers checked
+    return [(joint.name, joint.element.get("type", ""),
+             (*_vector(path, joint, "origin", "xyz", "0 0 0"), *_vector(path, joint, "origin", "rpy", "0 0 0")))
+            for joint in _chain_joints(path, base_link, tool_link)[1]]
 
 
 def _required(path: Path, element: ET.Element, attribute: str, where: str) -> str:

@@ -8,7 +8,8 @@ import xml.etree.ElementTree as ET
 import pytest
 
 from bench.cli.main import main
-from kinematics.ros_yaml import KEYS, chain_origins, kinematics_yaml, read_kinematics_yaml, yaml_float
+from kinematics.ros_yaml import KEYS, kinematics_yaml, read_kinematics_yaml, yaml_float
+from kinematics.urdf import written_origins
 
 BRANCHED = """<?xml version="1.0"?>
 <robot name="branched">
@@ -64,9 +65,9 @@ def test_a_urdfs_own_chain_from_base_to_tool_with_its_fixed_joints(tmp_path):
     quoted."""
     path = tmp_path / "branched.urdf"
     path.write_text(BRANCHED)
-    assert [name for name, _, _ in chain_origins(path, tool_link="tool0")] == [
+    assert [name for name, _, _ in written_origins(path, tool_link="tool0")] == [
         "world_joint", "shoulder", "elbow", "tool #0"]
-    assert chain_origins(path, base_link="base_link", tool_link="tool0")[0][:2] == ("shoulder", "revolute")
+    assert written_origins(path, base_link="base_link", tool_link="tool0")[0][:2] == ("shoulder", "revolute")
     text = kinematics_yaml(path, tool_link="tool0", comment="line one\nline two")
     assert text.startswith("# line one\n# line two\n") and '  "tool #0":  # fixed' in text
     joints = read_kinematics_yaml(text)

@@ -22,7 +22,7 @@ from bench.experiment.case_models import Model, case_models, unseen_sessions
 from bench.experiment.cells import residual_metrics
 from bench.experiment.identify import Finding, solution_warnings
 from bench.experiment.parameters import ParameterSelection, fixed_names
-from bench.tasks.validation import HOLDOUT, CrossValidation, Fold, Validation, cross_validate
+from bench.tasks.validation import HOLDOUT, CrossValidation, Fold, Validation, cross_validate, seeded_order
 from kinematics import DHTable, ParameterLayout
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import Identifiability, model_identifiability
@@ -233,7 +233,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     if not (math.isfinite(box_scale) and box_scale > 0):
         raise ValueError(f"--box-scale must be a positive finite number, got {box_scale}")
     settings = _Settings(spec, stop, seed, limits, params, model, box_scale, robust, validation)
-    order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))
+    order = seeded_order(len(dataset), seed)
     n_holdout = round(validation.share * len(dataset)) if validation.is_holdout else 0
     train_rows, holdout_rows = order[n_holdout:], order[:n_holdout]
     fit = _fit(dataset, settings, train_rows, holdout_rows if n_holdout else train_rows)

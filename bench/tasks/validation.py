@@ -74,10 +74,14 @@ class Validation:
         return self.folds
 
     def fold_rows(self, rows: int, seed: int) -> list[torch.Tensor]:
-        """The held-out rows of each fold: the seeded permutation of the hold-out draw, cut in :meth:`fold_count`
-        near-equal parts (so a ``kfold:5`` fold 0 is about the rows ``holdout:0.2`` holds out)."""
-        order = torch.randperm(rows, generator=torch.Generator().manual_seed(seed))
-        return list(torch.tensor_split(order, self.fold_count(rows)))
+        """The held-out rows of each fold: the seeded permutation of the hold-out draw (:func:`seeded_order`), cut in
+        :meth:`fold_count` near-equal parts (so a ``kfold:5`` fold 0 is about the rows ``holdout:0.2`` holds out)."""
+        return list(torch.tensor_split(seeded_order(rows, seed), self.fold_count(rows)))
+
+
+def seeded_order(rows: int, seed: int) -> torch.Tensor:
+    """``(rows,)`` the rows in the seeded random order a hold-out takes its first rows from and k-fold cuts."""
+    return torch.randperm(rows, generator=torch.Generator().manual_seed(seed))
 
 
 def parse_validation(text: str) -> Validation:

@@ -441,6 +441,18 @@ def detect_sessions(q: np.ndarray) -> tuple[str, ...]:
     return tuple(f"run {k}" for k in run.tolist())
 
 
+def simulated_joint_ranges(n_joints: int, ranges_deg: tuple[tuple[float, float], ...] = (),
+                           simulator: bool = False) -> tuple[tuple[float, float], ...]:
+    """The joint ranges (degrees, one ``(low, high)`` per joint) simulated poses are drawn from: ``ranges_deg`` where
+    given, else RobotCali's for the six-joint synthetic default (not for a :class:`Simulator`'s other arms), else
+    ±90°."""
+    if ranges_deg:
+        return tuple(ranges_deg)
+    if not simulator and n_joints == 6:
+        return ROBOTCALI_JOINT_RANGES_DEG
+    return ((-90.0, 90.0),) * n_joints
+
+
 def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float = SYNTHETIC_NOISE_MM,
                       robot: DHTable = IRB120, outlier_share: float = 0.0, outlier_mm: float = 5.0,
                       name: str = "synthetic", simulator: Simulator | None = None) -> Dataset:
@@ -461,8 +473,7 @@ def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float
     if simulator is not None:
         return simulator.dataset(robot, generator, rows, noise_mm, name)
     truth = random_truth(robot, generator)
-    ranges = ROBOTCALI_JOINT_RANGES_DEG if robot.n_joints == 6 else [(-90, 90)] * robot.n_joints
-    q = random_joint_angles(rows, ranges, generator)
+    q = random_joint_angles(rows, simulated_joint_ranges(robot.n_joints), generator)
     lengths = simulate_cable_lengths(robot, q, truth, noise_mm, generator)
     labels = [f"row {i}" for i in range(rows)]
     outliers = round(outlier_share * rows)
@@ -501,7 +512,7 @@ class Simulator:
         true_robot = robot if self.truth_robot is None else self.truth_robot
         cable = self.measurement == CABLE
         truth = random_truth(true_robot, generator, anchor=self.anchor if cable else None, frame=dict(self.frame))
-        ranges = self.ranges_deg or [(-90, 90)] * robot.n_joints
+        ranges = simulated_joint_ranges(robot.n_joints, self.ranges_deg, simulator=True)
         q = random_joint_angles(rows, ranges, generator)
         simulate = simulate_cable_lengths if cable else simulate_positions
         readings = simulate(true_robot, q, truth, noise_mm, generator)

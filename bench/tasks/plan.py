@@ -33,7 +33,7 @@ from typing import Any
 import pandas as pd
 import torch
 
-from bench.data.datasets import CABLE, POSITION, Dataset
+from bench.data.datasets import CABLE, POSITION, Dataset, simulated_joint_ranges
 from bench.data.scenarios import Scenario
 from bench.experiment.case_models import case_models
 from bench.storage.run_folder import write_atomically
@@ -50,7 +50,7 @@ from kinematics.planning import (
     random_design,
 )
 from kinematics.robot import ParameterLayout
-from kinematics.simulate import ROBOTCALI_ANCHOR_MM, ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles
+from kinematics.simulate import ROBOTCALI_ANCHOR_MM, random_joint_angles
 
 DEFAULT_LIMIT_DEG = 170.0
 """Random candidates lie within ±this on every joint when no limits are given (robot files hold none)."""
@@ -126,13 +126,9 @@ def file_candidates(dataset: Dataset, spec: str) -> Candidates:
 
 
 def scenario_ranges(scenario: Scenario, n_joints: int) -> tuple[tuple[float, float], ...]:
-    """The joint ranges a synthetic scenario's simulator draws from (:mod:`bench.data.datasets`): its own, else
-    RobotCali's for the six-joint IRB 120 default, else ±90°."""
-    if scenario.joint_ranges_deg:
-        return tuple(scenario.joint_ranges_deg)
-    if not scenario.is_simulated and n_joints == 6:
-        return ROBOTCALI_JOINT_RANGES_DEG
-    return ((-90.0, 90.0),) * n_joints
+    """The joint ranges a synthetic scenario's simulator draws from (:func:`bench.data.datasets.simulated_joint_ranges`:
+    its own, else RobotCali's for the six-joint IRB 120 default, else ±90°)."""
+    return simulated_joint_ranges(n_joints, tuple(scenario.joint_ranges_deg or ()), simulator=scenario.is_simulated)
 
 
 def scenario_candidates(scenario: Scenario, count: int, seed: int, ranges_deg=None) -> Candidates:

@@ -280,11 +280,11 @@ def _forward(chain: Chain, poses, x: torch.Tensor, record: bool):
     ``record``, per parameter step ``(column, the step's axis before it, the origin before it or None for a
     translation)``."""
     values, _, cos_r, sin_r, cos_d, sin_d = _static_terms(chain, x)
-    batch, n_poses, dtype = x.shape[0], len(poses), x.dtype
-    columns = [torch.zeros(batch, n_poses, 3, dtype=dtype) for _ in range(3)]  # R's columns  (B, N, 3)
+    batch, n_poses = x.shape[0], len(poses)
+    columns = [x.new_zeros(batch, n_poses, 3) for _ in range(3)]  # R's columns  (B, N, 3)
     for k in range(3):
         columns[k][..., k] = 1.0
-    origin = torch.zeros(batch, n_poses, 3, dtype=dtype)  # (B, N, 3)
+    origin = x.new_zeros(batch, n_poses, 3)  # (B, N, 3)
     recorded: list[tuple[int, torch.Tensor, torch.Tensor | None]] = []
     for i, (axis, k, j, slot, rotation) in enumerate(chain.plan):
         step = chain.steps[i]

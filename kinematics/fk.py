@@ -56,7 +56,8 @@ class PoseSet:
     @classmethod
     def from_angles(cls, robot: DHTable, q: torch.Tensor) -> PoseSet:
         """``q: (N, n)`` radians."""
-        q = torch.as_tensor(q, dtype=torch.float64)
+        q = (q.to(torch.float64) if isinstance(q, torch.Tensor)  # a tensor stays on its device, an array is on the CPU
+             else torch.as_tensor(q, dtype=torch.float64, device="cpu"))
         if q.ndim != 2 or q.shape[1] != robot.n_joints:
             raise ValueError(
                 f"joint angles must have shape (N, {robot.n_joints}) for {robot.name}, got {tuple(q.shape)}"
@@ -94,7 +95,7 @@ class CandidateTerms(NamedTuple):
         """``x: (..., B, ≥4n)``, DH deviations ``δa, δd, δα, δθ`` first (extra columns ignored) → terms of shape
         ``(n, ..., B, 1)``: leading dimensions (a stack of problems, :class:`StackedPoses`) are kept."""
         n = robot.n_joints
-        actual = x[..., : 4 * n] + deviation_base(robot, x.dtype).to(x.device)  # (..., B, 4n): a, d, α, δθ
+        actual = x[..., : 4 * n] + deviation_base(robot, x.dtype, x.device)  # (..., B, 4n): a, d, α, δθ
         columns = actual.movedim(-1, 0).unflatten(0, (4, n))[..., None]  # (4, n, ..., B, 1)
         angles = columns[2:]  # α and δθ
         cos, sin = torch.cos(angles), torch.sin(angles)  # (2, n, ..., B, 1)
@@ -102,10 +103,11 @@ class CandidateTerms(NamedTuple):
 
 
 @functools.lru_cache(maxsize=32)
-def deviation_base(robot: DHTable, dtype: torch.dtype) -> torch.Tensor:
+def deviation_base(robot: DHTable, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """``(4n,)`` what the deviations are added to: nominal ``a, d, α`` and 0 for ``δθ``
-    (the θ offset is in :class:`PoseSet`). Cached: read only."""
-    base = robot.nominal(dtype)
+    (the θ offset is in :class:`PoseSet`), on ``device``. Cached per robot, dtype and device (no copy to a GPU per
+    kinematics call): read only."""
+    base = robot.nominal(dtype, device)
     base[3] = 0.0
     return base.flatten()
 
@@ -214,7 +216,7 @@ def positions(poses: PoseSet, x: torch.Tensor) -> torch.Tensor:
 
 def nominal_positions(poses: PoseSet) -> torch.Tensor:
     """Flange positions of the nominal robot, ``(N, 3)`` mm."""
-    zero = torch.zeros(1, kinematic_size(poses.robot), dtype=poses.cos_theta.dtype)
+    zero = poses.cos_theta.new_zeros(1, kinematic_size(poses.robot))
     return positions(poses, zero)[0]
 
 

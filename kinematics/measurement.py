@@ -365,7 +365,7 @@ class PositionModel:
         rotation, _ = Rotation.align_vectors(target_c, source_c)  # target ≈ R · source
         translation = target.mean(axis=0) - rotation.apply(source.mean(axis=0))
         roll, pitch, yaw = rotation.as_euler("xyz")
-        return torch.tensor([*translation, yaw, pitch, roll], dtype=torch.float64)
+        return torch.tensor([*translation, yaw, pitch, roll], dtype=torch.float64, device="cpu")  # fitted on the CPU
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, 3N)`` mm, ordered pose-major (x, y, z of pose 0 first)."""
@@ -405,13 +405,13 @@ class ResidualRows:
     @classmethod
     def of(cls, model: PositionModel | PoseModel, rows: torch.Tensor, per_pose: int) -> ResidualRows:
         """Rows ``rows: (k,)`` into the model's ``per_pose·N`` (pose-major)."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        rows = torch.as_tensor(rows, dtype=torch.long, device=model.measured.device).reshape(-1)
         return cls(model.subset(rows // per_pose), rows % per_pose, per_pose)
 
     def _pick(self, values: torch.Tensor) -> torch.Tensor:
         """``(B, per_pose·k[, p])`` → ``(B, k[, p])``: each pose's chosen component."""
         grouped = values.reshape(values.shape[0], -1, self.per_pose, *values.shape[2:])  # (B, k, per_pose[, p])
-        return grouped[:, torch.arange(len(self.components)), self.components]
+        return grouped[:, torch.arange(len(self.components), device=values.device), self.components]
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, k)`` mm."""

@@ -76,14 +76,16 @@ class DHTable:
 
     def joint_angles(self, q: torch.Tensor) -> torch.Tensor:
         """``q: (N, n)`` joint angles → ``(n, N)`` the DH ``θ = q + offset``, joint-major."""
-        return (q + self.nominal(q.dtype)[3]).T
+        return (q + self.nominal(q.dtype, q.device)[3]).T
 
-    def nominal(self, dtype: torch.dtype | None = None) -> torch.Tensor:
-        """Returns the nominal table as a ``(4, n)`` tensor (float64 unless ``dtype``), rows ``a, d, α, θ-offset``."""
+    def nominal(self, dtype: torch.dtype | None = None, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Returns the nominal table as a ``(4, n)`` tensor (float64 unless ``dtype``, on ``device``), rows
+        ``a, d, α, θ-offset``."""
         # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
-        return torch.tensor([self.a, self.d, self.alpha, self.theta_offset], dtype=dtype or torch.float64)
+        return torch.tensor([self.a, self.d, self.alpha, self.theta_offset], dtype=dtype or torch.float64,
+                            device=device)
 
     @classmethod
     def from_degrees(cls, name: str, a, d, alpha_deg, theta_offset_deg) -> DHTable:
@@ -313,23 +315,24 @@ class ParameterLayout:
         """The DH deviations and the anchor: the entries before the extensions'."""
         return self.size - len(self.extra)
 
-    def kind_mask(self, kind: str) -> torch.Tensor:
-        """``(p,)`` bool mask of the parameters of one kind."""
+    def kind_mask(self, kind: str, device: torch.device | str = "cpu") -> torch.Tensor:
+        """``(p,)`` bool mask of the parameters of one kind, on ``device``."""
         # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
-        return torch.tensor([k == kind for k in self.kinds])
+        return torch.tensor([k == kind for k in self.kinds], device=device)
 
     def x0(self, anchor: torch.Tensor | None = None) -> torch.Tensor:
-        """``(p,)`` start: zero DH deviation and the given (pre-fitted) anchor."""
+        """``(p,)`` start: zero DH deviation and the given (pre-fitted) anchor, on the anchor's device."""
         # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
-        x = torch.zeros(self.size, dtype=torch.float64)
+        x = torch.zeros(self.size, dtype=torch.float64,
+                        device=anchor.device if isinstance(anchor, torch.Tensor) else "cpu")
         if self.with_anchor:
             if anchor is None:
                 raise ValueError("the cable model needs an anchor (encoder port) to start from")
-            x[self.n_kinematic : self.n_kinematic + 3] = torch.as_tensor(anchor, dtype=torch.float64)
+            x[self.n_kinematic : self.n_kinematic + 3] = torch.as_tensor(anchor, dtype=torch.float64, device=x.device)
         return x
 
     def bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -339,22 +342,19 @@ class ParameterLayout:
 
         by_kind = {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}
         half = torch.tensor([by_kind[k] for k in self.kinds[: self.n_base]] + [w for _, _, w in self.extra],
-                            dtype=torch.float64)
+                            dtype=torch.float64, device=center.device)
         return center - half, center + half
 
     def to_display(self, x: torch.Tensor) -> torch.Tensor:
         """Converts angles to degrees for files and reports; ``x: (..., p)``."""
-        return x * self._angle_scale(180.0 / math.pi, x.dtype)
+        return x * self._angle_scale(180.0 / math.pi, x)
 
     def from_display(self, x: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`to_display`."""
-        return x * self._angle_scale(math.pi / 180.0, x.dtype)
+        return x * self._angle_scale(math.pi / 180.0, x)
 
-    def _angle_scale(self, factor: float, dtype: torch.dtype) -> torch.Tensor:
-        """``(p,)``: ``factor`` on angles, 1 elsewhere, in ``dtype`` (a float32 factor would
+    def _angle_scale(self, factor: float, like: torch.Tensor) -> torch.Tensor:
+        """``(p,)``: ``factor`` on angles, 1 elsewhere, in ``like``'s dtype and on its device (a float32 factor would
         cost 1e-8 relative on every angle)."""
-        # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
-        import torch
-
-        one = torch.ones(self.size, dtype=dtype)
-        return torch.where(self.kind_mask(ANGLE), torch.tensor(factor, dtype=dtype), one)
+        one = like.new_ones(self.size)
+        return (one * factor).where(self.kind_mask(ANGLE, like.device), one)

@@ -82,7 +82,7 @@ class TruthReference:
         (radians). ``truth.robot`` (when set) gives the true kinematics."""
         low, high = q.min(dim=0).values, q.max(dim=0).values
         u = torch.rand(WORKSPACE_POSES, q.shape[1], generator=torch.Generator().manual_seed(WORKSPACE_SEED),
-                       dtype=torch.float64)
+                       dtype=torch.float64, device="cpu").to(q.device)  # the same poses on every device
         angles = low + u * (high - low)
         poses = PoseSet.from_angles(robot, angles)
         true_robot = robot if truth.robot is None else truth.robot

@@ -155,7 +155,7 @@ class Problem:
         """``(p,)`` per-parameter value by kind: mm for lengths and the anchor, degrees for angles
         (converted to radians here). ``anchor`` defaults to ``length``."""
         per_kind = {"length": length, "angle": math.radians(angle_deg), "anchor": length if anchor is None else anchor}
-        return torch.tensor([per_kind[k] for k in self.kinds], dtype=self.x0.dtype)
+        return torch.tensor([per_kind[k] for k in self.kinds], dtype=self.x0.dtype, device=self.x0.device)
 
     def restricted(self, rows: Tensor) -> Problem:
         """The same problem on a subset of the residual rows, ``rows: (k,)``; shares the counters."""
@@ -304,6 +304,11 @@ class Result:
     stages: tuple[int, ...] = ()
     costs: tuple[int, ...] = ()
     times: tuple[float, ...] = ()
+
+    def to(self, device: torch.device | str) -> Result:
+        """The result with its tensors on ``device`` (the bench brings a GPU run's result to the CPU, where its
+        records are computed)."""
+        return replace(self, x=self.x.to(device), trace=self.trace.to(device), loss_trace=self.loss_trace.to(device))
 
 
 @runtime_checkable

@@ -254,7 +254,7 @@ class Progress:
         result = Result(
             x=self.best_x,
             trace=torch.stack(self.xs),
-            loss_trace=torch.tensor(self.losses, dtype=torch.float64),
+            loss_trace=torch.tensor(self.losses, dtype=torch.float64, device=self.best_x.device),
             iterations=self.iteration,
             residual_evals=counts.residuals - self._start_counts.residuals,
             jacobian_evals=counts.jacobians - self._start_counts.jacobians,

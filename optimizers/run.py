@@ -97,8 +97,11 @@ class Outcome:
         return self.status in USABLE_STATUSES and self.result is not None
 
 
-def seeded_generator(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
+def seeded_generator(seed: int, device: torch.device | str = "cpu") -> torch.Generator:
+    """A generator on ``device`` (a problem's, ``problem.x0.device``: a method draws on the device of its data)
+    seeded by ``seed``. The streams of a CPU and a CUDA generator differ, so a stochastic method's records on a GPU
+    are other draws of the same distribution, not the CPU's records to rounding."""
+    return torch.Generator(device=device).manual_seed(seed)
 
 
 def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
@@ -107,7 +110,8 @@ def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
     seeded by ``seed``; never raises, except :class:`RunInterrupted`."""
     isolated = problem.fresh()
     start = clock()
-    ended, result = _minimize(optimizer, isolated, isolated.x0, stop, seeded_generator(seed), limits, start)
+    ended, result = _minimize(optimizer, isolated, isolated.x0, stop, seeded_generator(seed, problem.x0.device), limits,
+                              start)
     if ended is not None:
         return ended
     return _checked(result, problem, stop, clock() - start, isolated.counts)
@@ -163,7 +167,7 @@ def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRu
     cascade = optimizer if isinstance(optimizer, Cascade) else None
     stage_rules = [cascade.stage_rules(stop) for stop in stops] if cascade is not None else []
     stacked_rules = tuple(first for first, _ in stage_rules) if cascade is not None else stops
-    generators = [seeded_generator(seed) for seed in seeds]
+    generators = [seeded_generator(seed, problem.x0.device) for problem, seed in zip(problems, seeds)]
     untouched = [generator.get_state() for generator in generators]
     stopped = _stacked_run(optimizer if cascade is None else cascade.first, problems, stacked_rules, generators,
                            limits, model)
@@ -253,7 +257,7 @@ def one_run_for_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopR
     the whole run."""
     if ANYTIME not in getattr(optimizer, "capabilities", frozenset()):
         return None
-    stopped = _shared_run(optimizer, problem.fresh(), stops, seeded_generator(seed), limits)
+    stopped = _shared_run(optimizer, problem.fresh(), stops, seeded_generator(seed, problem.x0.device), limits)
     if stopped is None:
         return None
     return [rule.ended if rule.ended is not None else _checked(rule.result, problem, stop, rule.seconds, rule.counts)
@@ -275,7 +279,7 @@ def one_first_stage_for_rules(optimizer: Optimizer, problem: Problem, stops: tup
     if not isinstance(optimizer, Cascade) or ANYTIME not in getattr(optimizer.first, "capabilities", frozenset()):
         return None
     stage_rules = [optimizer.stage_rules(stop) for stop in stops]
-    generator = seeded_generator(seed)
+    generator = seeded_generator(seed, problem.x0.device)
     untouched = generator.get_state()
     stopped = _shared_run(optimizer.first, problem.fresh(), tuple(first for first, _ in stage_rules), generator,
                           limits)
@@ -300,7 +304,7 @@ def _second_stages(optimizer: Cascade, problem: Problem, stops: tuple[StopRule, 
             outcomes.append(_checked(first.result, problem, stop, first.seconds, first.counts))
             continue
         isolated = replace(problem.fresh(), counts=replace(first.counts))
-        second_generator = torch.Generator().set_state(untouched)
+        second_generator = torch.Generator(device=problem.x0.device).set_state(untouched)
         start = clock() - first.seconds  # the clock of a run whose first stage just ended
         ended, second = _minimize(optimizer.second, isolated, first.result.x, second_rule, second_generator, limits,
                                   start)

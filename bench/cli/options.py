@@ -17,6 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from bench.cli.device_flags import CPU, checked_device, jobs_on
 from bench.cli.flag_values import add_loss_arguments, column_map, tool_point
 from bench.cli.robot_flags import add_parameterisation_arguments, assumed_robot, parameterised
 from optimizers.stop import (
@@ -403,7 +404,8 @@ def session_of(args: argparse.Namespace, folder_prefix: str = "") -> Session:
                         repeats=getattr(args, "repeats", 1), split=getattr(args, "split", "random"),
                         method_seed=getattr(args, "method_seed", None), box_scale=getattr(args, "box_scale", 1.0),
                         box_study=getattr(args, "box_study", False), loss=getattr(args, "loss", "linear"),
-                        loss_scale=getattr(args, "loss_scale", 1.0))
+                        loss_scale=getattr(args, "loss_scale", 1.0),
+                        device=checked_device(getattr(args, "device", CPU)))
     dataset = load_data(args)
     everything = torch.arange(len(dataset))
     model = case_models(dataset, everything, everything[:1], protocol.model)[0]  # the model on every row
@@ -520,7 +522,7 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
     from optimizers.run import RunInterrupted, stop_on_signals
 
     session = session_of(args)
-    jobs = resolved_jobs(args.jobs, args.threads)
+    jobs = jobs_on(session.protocol.device, resolved_jobs(args.jobs, args.threads))
     limits = cell_limits(args, jobs)
     protocol = session.protocol
     plan = Plan(tuple(methods), tuple(range(protocol.cases)), session.fingerprint(),

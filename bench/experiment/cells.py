@@ -30,6 +30,7 @@ from bench.records import (
     failed_record,
 )
 from kinematics import DHTable, PoseSet, positions
+from kinematics.devices import moved
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import model_identifiability
 from kinematics.measurement import BASE_FRAME, StackedCableModel
@@ -64,17 +65,22 @@ class CaseSetup:
 
 
 def setup_case(dataset: Dataset, case: Case, params: ParameterSelection = ParameterSelection(),
-               model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss()) -> CaseSetup:
+               model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss(),
+               device: str = "cpu") -> CaseSetup:
     """The case's training and validation models (``model``, :mod:`bench.experiment.case_models`) and its problem,
     built from the data afresh, in the default box scaled by ``box_scale`` around the start (``--box-scale``,
     :meth:`optimizers.Problem.widened`), its residuals robust under ``robust`` (``--loss``,
-    :func:`optimizers.robust.robust_problem`; the identity for ``linear``)."""
+    :func:`optimizers.robust.robust_problem`; the identity for ``linear``), on ``device`` (``--device``).
+
+    The models, the start and the mask are built on the CPU, where the data are; only the problem (a copy of the
+    training model, :func:`kinematics.devices.moved`) is on ``device``, so that the methods run there and the
+    records, which :func:`outcome_cell` computes from ``train`` and ``validation``, are the CPU's."""
     train, validation = case_models(dataset, case.train, case.validation, model)
     x0 = train.start()
-    problem = Problem.from_model(train, x0)
-    problem = problem if box_scale == 1.0 else problem.widened(box_scale)
     mask = ParameterMask.everything(x0) if params.is_all else params.mask(train, x0)
-    problem = robust.problem(problem if mask.is_full else problem.masked(mask))
+    problem = Problem.from_model(moved(train, device), moved(x0, device))
+    problem = problem if box_scale == 1.0 else problem.widened(box_scale)
+    problem = robust.problem(problem if mask.is_full else problem.masked(moved(mask, device)))
     return CaseSetup(case, problem, train, validation, mask, robust)
 
 
@@ -217,13 +223,15 @@ def method_cells(dataset: Dataset, case: Case, spec: str, protocol: Protocol, li
                                    EvaluationCounts(), repeat)) for stop in stops]
     paper_id = _paper_id(method, optimizer)
     if len(stops) > 1 and shares_runs(optimizer):
-        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale, protocol.robust)
+        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale, protocol.robust,
+                           protocol.device)
         outcomes = run_rules(optimizer, setup.problem, stops, case_seed(protocol, case, repeat), limits)
         return [outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat)
                 for stop, outcome in zip(stops, outcomes)]
     cells = []
     for stop in stops:
-        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale, protocol.robust)
+        setup = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale, protocol.robust,
+                           protocol.device)
         outcome = run_one(optimizer, setup.problem, stop, case_seed(protocol, case, repeat), limits)
         cells.append(outcome_cell(dataset, setup, method, paper_id, stop.rule, outcome, repeat))
     return cells
@@ -243,7 +251,7 @@ def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec
         return [cell for case, repeat in instances
                 for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
     members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale,
-                                               protocol.robust),
+                                               protocol.robust, protocol.device),
                            case_seed(protocol, case, repeat), repeat) for case, repeat in instances]
     return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
 
@@ -290,7 +298,8 @@ def stacked_model(setups: list[CaseSetup]):
     functions. Robust residuals (``--loss``) are the stacked model's made robust (where the setups share a loss)."""
     if not all(setup.mask.is_full for setup in setups) or len({setup.robust for setup in setups}) != 1:
         return None
-    return setups[0].robust.stacked(StackedCableModel.of([setup.train for setup in setups]))
+    stacked = StackedCableModel.of([setup.train for setup in setups])
+    return setups[0].robust.stacked(moved(stacked, setups[0].problem.x0.device))
 
 
 def _paper_id(method: str, optimizer: object) -> str:
@@ -331,7 +340,7 @@ def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str,
     if outcome.result is None:
         return Cell(failed_record(method, paper_id, index, rule, outcome.status, outcome.message,
                                   outcome.seconds, counts, repeat))
-    result = outcome.result
+    result = outcome.result.to("cpu")  # a GPU run's result: the records are computed on the CPU (setup_case)
     base = {"status": outcome.status, "message": outcome.message, "seconds": outcome.seconds,
             # the evaluations the bench counted through the problem, not those the method reports (a plug-in's
             # claims are not taken on trust; a paper method's own count leaves out its set-up's one or two)

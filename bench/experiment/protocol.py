@@ -44,6 +44,7 @@ class Protocol:
     box_study: bool = False  # the before cells solve the box study too (table; --no-box-study)
     loss: str = "linear"  # the fit's loss (--loss; optimizers.robust): validation and truth stay on plain residuals
     loss_scale: float = 1.0  # its scale s, mm (--loss-scale): residuals well inside s cost r², beyond it less
+    device: str = "cpu"  # where the methods run (--device; setup_case): the records are computed on the CPU
 
     def __post_init__(self) -> None:
         parse_model(self.model)
@@ -97,7 +98,8 @@ class Protocol:
                 **({"method_seed": self.method_seed} if self.method_seed is not None else {}),
                 **({"box_scale": self.box_scale} if self.box_scale != 1.0 else {}),
                 **({"box_study": True} if self.box_study else {}),
-                **({} if self.robust.is_linear else self.robust.describe())}
+                **({} if self.robust.is_linear else self.robust.describe()),
+                **({"device": self.device} if self.device != "cpu" else {})}
 
     @property
     def robust(self) -> RobustLoss:
@@ -132,7 +134,7 @@ def make_cases(rows: int, protocol: Protocol, sessions: tuple[str, ...] = ()) ->
         return _session_cases(rows, protocol, sessions, generator)
     cases = []
     for k in range(protocol.cases):
-        draw = torch.randperm(rows, generator=generator)[: protocol.case_size]
+        draw = torch.randperm(rows, generator=generator, device="cpu")[: protocol.case_size]
         cases.append(Case(k, draw[: protocol.n_train], draw[protocol.n_train :]))
     return cases
 

@@ -66,7 +66,8 @@ def _key(identity: dict) -> str:
 def starts(problem, seed: int) -> torch.Tensor:
     """``(1 + EXTRA_STARTS, p)``: the case's ``x0`` and uniform points in the box (seeded)."""
     generator = torch.Generator().manual_seed(seed)
-    u = torch.rand(EXTRA_STARTS, problem.p, generator=generator, dtype=problem.x0.dtype)
+    u = torch.rand(EXTRA_STARTS, problem.p, generator=generator, dtype=problem.x0.dtype, device="cpu")
+    u = u.to(problem.x0.device)  # the same starts on every device
     return torch.cat([problem.x0[None], problem.lower + u * (problem.upper - problem.lower)])
 
 
@@ -127,7 +128,7 @@ def reference_optimum(setup, data_identity: dict, seed: int, points: torch.Tenso
     if path is not None and path.is_file():
         try:
             doc = json.loads(path.read_text())
-            x = torch.tensor(doc.pop("x"), dtype=problem.x0.dtype)
+            x = torch.tensor(doc.pop("x"), dtype=problem.x0.dtype, device=problem.x0.device)
             if x.shape != problem.x0.shape:
                 raise ValueError("a cached optimum of another size")
             return _checked(setup, doc, x, variant), x

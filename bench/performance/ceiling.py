@@ -147,7 +147,7 @@ def reference_kernel(poses: PoseSet, lengths: torch.Tensor):
     if library is None:
         return None, reason
     robot = poses.robot
-    base = deviation_base(robot, torch.float64)
+    base = deviation_base(robot, torch.float64, torch.device("cpu"))
     cq, sq, measured = poses.cos_theta.contiguous(), poses.sin_theta.contiguous(), lengths.contiguous()
 
     def run(x: torch.Tensor) -> torch.Tensor:

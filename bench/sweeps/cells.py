@@ -18,7 +18,7 @@ def _protocol(task: CellTask):
     """The protocol of a cell: its case is the last of ``key.case + 1`` cases drawn with its seed."""
     key = task.key
     return Protocol(cases=key.case + 1, case_size=key.case_size, train_fraction=key.train_fraction, seed=key.seed,
-                    stop=stop_rule(task.stop), model=key.model)
+                    stop=stop_rule(task.stop), model=key.model, device=task.device)
 
 
 def _set_up_failure(key: CellKey, err: Exception):
@@ -61,7 +61,7 @@ def work_units(tasks: list[CellTask]) -> list[WorkUnit]:
         key = task.key
         if key.method != BEFORE and stacked.setdefault(key.method, spec_runs_stacked(key.method)):
             groups.setdefault((key.method, key.data, key.model, key.case_size, key.train_fraction, key.stop_rule,
-                               task.timeout, task.memory_bytes), []).append(task)
+                               task.timeout, task.memory_bytes, task.device), []).append(task)
         else:
             alone.append((task,))
     units: list[WorkUnit] = []
@@ -88,7 +88,8 @@ def run_unit(unit: WorkUnit, dataset=None) -> list:
             data = dataset if dataset is not None else cell_dataset(task.source, task.robot, key.seed, key.noise_mm)
             protocol = _protocol(task)
             case = make_cases(len(data), protocol)[key.case]
-            members.append(StackMember(data, setup_case(data, case, protocol.params, protocol.model),
+            members.append(StackMember(data, setup_case(data, case, protocol.params, protocol.model,
+                                                        device=protocol.device),
                                        case_seed(protocol, case, key.repeat), key.repeat))
             ready.append(task)
         except Exception as err:  # noqa: BLE001 - as in run_cell

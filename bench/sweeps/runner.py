@@ -169,14 +169,16 @@ def _environment(folder: Path, argv: list[str], invocation: dict) -> dict:
 
 def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local", workers: int = 1,
               threads: int = 1, address: str | None = None, quiet: bool = False, timeout: float | None = 600.0,
-              memory_bytes: int | None = None) -> SweepOutcome:
-    """Runs every cell of ``spec`` not done yet into the sweep folder ``out``; see the module docstring."""
+              memory_bytes: int | None = None, device: str = "cpu") -> SweepOutcome:
+    """Runs every cell of ``spec`` not done yet into the sweep folder ``out`` (the methods on ``device``, the
+    records on the CPU: :func:`bench.experiment.cells.setup_case`); see the module docstring."""
 
 
     started = time.perf_counter()
     if out.is_dir() and any(p for p in out.iterdir() if not p.name.startswith(".")) and not is_sweep_folder(out):
         raise RunFolderError(f"--out {out} holds files that are not a calbench sweep; choose another --out")
-    tasks = [replace(t, timeout=timeout, memory_bytes=memory_bytes) for t in plan_cells(spec, robot_of(spec))]
+    tasks = [replace(t, timeout=timeout, memory_bytes=memory_bytes, device=device)
+             for t in plan_cells(spec, robot_of(spec))]
     with SweepStore(out) as store:
         _write_plan(store.folder, spec, tasks)
         done = store.done_ids()
@@ -205,7 +207,8 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
             interrupted = True
         bar.close()
         invocation = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "backend": backend,
-                      "workers": workers, "threads": threads, "address": address, "planned": len(tasks),
+                      "workers": workers, "threads": threads, "address": address, "device": device,
+                      "planned": len(tasks),
                       "done_before": done_before, "computed": computed, "failed": failed,
                       "seconds": time.perf_counter() - started, "interrupted": interrupted}
         write_json(store.folder / ENV, _environment(store.folder, argv, invocation))

@@ -142,9 +142,8 @@ class DataSource:
 
 @dataclass(frozen=True)
 class CellTask:
-    """What a worker needs to compute a cell: its key, the robot, where the data come from, the stop
-    rule's settings, and the per-cell limits (``--timeout`` seconds and ``--memory-limit`` bytes, ``None`` for
-    none; not part of the cell's id)."""
+    """What a worker needs to compute a cell: its key, the robot, where the data come from, the stop rule's settings,
+    the per-cell limits (``--timeout`` s, ``--memory-limit`` bytes, ``None``: none) and ``--device``; not in the id."""
 
     key: CellKey
     robot: Any  # kinematics.DHTable (not imported here, so that --help imports no torch)
@@ -152,6 +151,7 @@ class CellTask:
     stop: dict
     timeout: float | None = None
     memory_bytes: int | None = None
+    device: str = "cpu"
 
 
 @dataclass(frozen=True)

@@ -82,7 +82,7 @@ def local_basis(knots: torch.Tensor, u: torch.Tensor, degree: int) -> tuple[torc
     span = torch.searchsorted(knots, u.contiguous(), right=True) - 1  # (P, Q)
     span = span.clamp(degree, n_basis - 1)
     # left[j] = u − t_{span+1−j}, right[j] = t_{span+j} − u, j = 1..degree
-    unused = torch.empty(0, dtype=u.dtype)  # index 0 is never read (j runs from 1)
+    unused = u.new_empty(0)  # index 0 is never read (j runs from 1)
     left = [unused] + [u - knots.gather(1, span + 1 - j) for j in range(1, degree + 1)]  # (P, Q) each
     right = [unused] + [knots.gather(1, span + j) - u for j in range(1, degree + 1)]  # (P, Q) each
     values = [torch.ones_like(u)]  # order 0: the span's indicator
@@ -197,5 +197,6 @@ def resample(values: torch.Tensor, count: int, degree: int, uniform_share: float
     """
     params = chord_parameters(values, uniform_share, chord)  # (P, N)
     knots = not_a_knot_knots(params, degree)  # (P, N+k+1)
-    u = torch.linspace(0.0, 1.0, count, dtype=values.dtype).expand(values.shape[0], -1)  # (P, count)
+    u = torch.linspace(0.0, 1.0, count, dtype=values.dtype, device=values.device)
+    u = u.expand(values.shape[0], -1)  # (P, count)
     return evaluate_spline(knots, _control_points(knots, params, values, degree), u, degree)  # (P, count)

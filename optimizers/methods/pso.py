@@ -19,7 +19,7 @@ def initial_swarm(problem: Problem, center: torch.Tensor, size: int, radius: tor
 
     ``center, radius: (p,)`` → ``(size, p)``, one uniform draw per particle and dimension.
     """
-    u = torch.rand(size, problem.p, generator=generator, dtype=center.dtype)  # (S, p)
+    u = torch.rand(size, problem.p, generator=generator, dtype=center.dtype, device=center.device)  # (S, p)
     return problem.clip(center + radius * (2.0 * u - 1.0))
 
 

@@ -10,6 +10,7 @@ import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
+from bench.cli.device_flags import add_device_argument
 from bench.cli.options import (
     DEFAULT_RESULTS,
     INTERRUPTED,
@@ -264,6 +265,7 @@ def add_parsers(sub) -> None:
     add_model_argument(run)
     add_selection_arguments(run)
     add_jobs(run)
+    add_device_argument(run)
     run.add_argument("--methods", default="paper",
                      help="'paper' (M1-M9, default), 'all' (every registered method), or a comma list of "
                           "names/specs such as lm,amlm,lm>bipso,pso:swarm_size=50")
@@ -275,6 +277,7 @@ def add_parsers(sub) -> None:
     add_model_argument(table)
     add_selection_arguments(table)
     add_jobs(table)
+    add_device_argument(table)
     table.add_argument("--methods", default="paper", help="as for 'run' (default: paper, M1-M9)")
     table.add_argument("--rankings", default="relative,budget,budget-evals",
                        help="further stop rules every method also runs under, for the rankings beside the "

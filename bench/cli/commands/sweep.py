@@ -9,6 +9,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from bench.cli.device_flags import CPU, add_device_argument, checked_device, jobs_on
 from bench.cli.options import (
     INTERRUPTED,
     add_limit_arguments,
@@ -34,17 +35,22 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         done = SweepStore(out).done_ids() if out.is_dir() else set()
         print(dry_run_text(spec, plan_cells(spec, robot_of(spec)), done, args.jobs, probe=not args.no_probe))
         return 0
-    limits = cell_limits(args, args.jobs)
-    outcome = run_sweep(spec, out, args.argv, backend=args.backend, workers=args.jobs, threads=args.threads,
+    device = checked_device(args.device)
+    if device != CPU and args.backend != "local":
+        raise ValueError(f"--device {device} runs on the local backend: Ray's tasks would each need a GPU resource "
+                         f"(not done); use --backend local")
+    workers = jobs_on(device, args.jobs)
+    limits = cell_limits(args, workers)
+    outcome = run_sweep(spec, out, args.argv, backend=args.backend, workers=workers, threads=args.threads,
                         address=args.address, quiet=args.quiet, timeout=limits.timeout, memory_bytes=limits.memory_bytes
-                        if args.backend == "local" else None)
+                        if args.backend == "local" else None, device=device)
     if outcome.interrupted:
 
         print(f"calbench: interrupted; {outcome.done_before + outcome.computed} of {outcome.planned} cells are kept "
               f"in {out}; continue with:\n  {shlex.join(['calbench', *args.argv])}", file=sys.stderr)
         return INTERRUPTED
     print(f"sweep {spec.name}: {outcome.planned} cells, {outcome.done_before} done before, {outcome.computed} "
-          f"computed ({outcome.failed} failed) in {outcome.seconds:.1f} s on {args.backend} with {args.jobs} "
+          f"computed ({outcome.failed} failed) in {outcome.seconds:.1f} s on {args.backend} with {workers} "
           f"worker(s)")
     if not args.no_report:
         # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
@@ -100,6 +106,7 @@ def add_parsers(sub) -> None:
     sweep.add_argument("--no-probe", action="store_true", help="with --dry-run: the cell count alone, no timing")
     sweep.add_argument("--no-report", action="store_true", help="do not build report.md and the figures at the end")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_device_argument(sweep)
     add_limit_arguments(sweep, "one cell may take before it is recorded as 'timeout'",
                          "one cell may allocate before it is recorded as failed (local backend)", " shared by the jobs")
     sweep.set_defaults(handler=cmd_sweep)

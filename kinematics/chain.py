@@ -94,7 +94,8 @@ class Chain:
 
     ``order``: the parameter names in the order of the parameter vector (each named step's exactly
     once); ``parameterisation``: what built it (``mdh``, ``hayati``, ``dh`` for a DH chain with prismatic
-    joints or frames, ``urdf``). Every joint is carried by exactly one step.
+    joints or frames, ``urdf``). Every joint is carried by exactly one step. ``joint_limits``: the joints' range of
+    motion (:mod:`kinematics.limits`: radians, ``()`` when unknown), not compared: it is not kinematics.
     """
 
     name: str
@@ -102,6 +103,7 @@ class Chain:
     order: tuple[str, ...]
     parameterisation: str
     joint_names: tuple[str, ...] = ()
+    joint_limits: tuple[tuple[float, float], ...] = field(default=(), compare=False)
     index: dict = field(init=False, repr=False, compare=False, hash=False)
     plan: tuple = field(init=False, repr=False, compare=False, hash=False)
     _constants: dict = field(init=False, repr=False, compare=False, hash=False)
@@ -117,6 +119,8 @@ class Chain:
                              f"got {joints}")
         if self.joint_names and len(self.joint_names) != len(joints):
             raise ValueError(f"chain {self.name!r}: {len(self.joint_names)} joint names for {len(joints)} joints")
+        if self.joint_limits and len(self.joint_limits) != len(joints):
+            raise ValueError(f"chain {self.name!r}: {len(self.joint_limits)} joint limits for {len(joints)} joints")
         object.__setattr__(self, "index", {name: k for k, name in enumerate(self.order)})
         object.__setattr__(self, "plan", _plan(self))
         object.__setattr__(self, "_constants", {})
@@ -346,7 +350,7 @@ def dh_chain(table: DHTable, hayati: bool = False, prismatic: tuple[int, ...] = 
     named = {s.parameter for s in steps if s.parameter}
     order = [f"d{sym}{i + 1}" for sym in symbols for i in range(n) if f"d{sym}{i + 1}" in named] + frame_names
     kind = "hayati" if any(parallel) else "dh"
-    return Chain(name or table.name, tuple(steps), tuple(order), kind)
+    return Chain(name or table.name, tuple(steps), tuple(order), kind, joint_limits=table.joint_limits)
 
 
 def mdh_chain(table: DHTable, base: bool = False, tool: tuple[float, float, float] | None = None,
@@ -362,7 +366,7 @@ def mdh_chain(table: DHTable, base: bool = False, tool: tuple[float, float, floa
     steps += [Step("tx", table.a[n - 1], f"da{n}"), Step("rx", table.alpha[n - 1], f"dalpha{n}")] + tail
     order = ([f"da{i}" for i in range(1, n + 1)] + [f"dd{i}" for i in range(1, n + 1)]
              + [f"dalpha{i}" for i in range(1, n + 1)] + [f"dtheta{i}" for i in range(1, n + 1)] + frame_names)
-    return Chain(name or table.name, tuple(steps), tuple(order), "mdh")
+    return Chain(name or table.name, tuple(steps), tuple(order), "mdh", joint_limits=table.joint_limits)
 
 
 def with_frames(robot: DHTable | Chain, tool: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Chain:
@@ -426,7 +430,8 @@ def urdf_chain(urdf, name: str | None = None) -> Chain:
     roll, pitch, yaw = rpy(tip[:3, :3])
     steps += [Step(op, v) for op, v in zip(ORIGIN_OPS, [*tip[:3, 3].tolist(), yaw, pitch, roll])]
     order = tuple(f"d{sym}{j + 1}" for sym in symbols for j in range(urdf.n_joints))
-    return Chain(name or urdf.name, tuple(steps), order, "urdf", tuple(urdf.joint_names))
+    return Chain(name or urdf.name, tuple(steps), order, "urdf", tuple(urdf.joint_names),
+                 tuple(getattr(urdf, "joint_limits", ())))
 
 
 def urdf_joint_origins(chain: Chain) -> list[torch.Tensor]:

@@ -18,11 +18,13 @@ from __future__ import annotations
 import json
 import math
 import unicodedata
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import tomli_w
+
+from kinematics.limits import check_limits, limits_from_degrees, limits_in_degrees
 
 if TYPE_CHECKING:
     import torch
@@ -41,6 +43,8 @@ class DHTable:
 
     ``T_i = Rz(θ_i) Tz(d_i) Tx(a_i) Rx(α_i)`` with ``θ_i = q_i + theta_offset_i``.
     Lengths in mm; angles stored in radians (the TOML file and reports use degrees).
+    ``joint_limits``: each joint's ``(lower, upper)`` range of motion in radians, ``()`` when unknown
+    (:mod:`kinematics.limits`); not compared and not in :meth:`describe`: it is not kinematics.
     """
 
     name: str
@@ -48,6 +52,7 @@ class DHTable:
     d: tuple[float, ...]
     alpha: tuple[float, ...]
     theta_offset: tuple[float, ...]
+    joint_limits: tuple[tuple[float, float], ...] = field(default=(), compare=False)
 
     def __post_init__(self) -> None:
         n = len(self.a)
@@ -59,6 +64,7 @@ class DHTable:
                     f"robot {self.name!r}: column {column!r} has {len(getattr(self, column))} "
                     f"entries, column 'a' has {n}"
                 )
+        object.__setattr__(self, "joint_limits", check_limits(self.joint_limits, n, f"robot {self.name!r}"))
 
     @property
     def n_joints(self) -> int:
@@ -104,15 +110,17 @@ class DHTable:
         dev = [float(v) for v in deviations[: 4 * n]]
         column = lambda base, k: tuple(b + v for b, v in zip(base, dev[k * n : (k + 1) * n]))
         return DHTable(name or f"{self.name} (calibrated)", column(self.a, 0), column(self.d, 1),
-                       column(self.alpha, 2), column(self.theta_offset, 3))
+                       column(self.alpha, 2), column(self.theta_offset, 3), self.joint_limits)
 
     def to_toml(self) -> str:
         """The table in the format :meth:`from_toml` reads (lengths mm, angles degrees, full
         precision), written by a TOML writer: any name reads back as it was."""
+        lower, upper = limits_in_degrees(self.joint_limits)
         return tomli_w.dumps({
             "name": self.name, "a": [float(v) for v in self.a], "d": [float(v) for v in self.d],
             "alpha": [math.degrees(v) for v in self.alpha],
             "theta_offset": [math.degrees(v) for v in self.theta_offset],
+            **({"lower": lower, "upper": upper} if self.joint_limits else {}),
         })
 
     @classmethod
@@ -126,11 +134,15 @@ class DHTable:
             d = [290, 0, 0, 302, 0, 72]
             alpha = [-90, 0, -90, 90, -90, 0]
             theta_offset = [0, -90, 0, 0, 0, 0]
+            lower = [-165, -110, -110, -160, -120, -400]   # optional: joint limits, degrees
+            upper = [165, 110, 70, 160, 120, 400]
 
-        ``name`` is optional (the file's stem). Every error is a ``ValueError`` naming the
-        file and, where there is one, the key: a directory, a file that is not UTF-8 text or
-        not TOML, a missing or unknown key (a typo is not silently ignored), a value that is
-        not a list of finite numbers, columns of different lengths.
+        ``name`` is optional (the file's stem); ``lower`` and ``upper`` (both or neither) are the joint
+        limits (:mod:`kinematics.limits`; ``-inf`` and ``inf`` for a joint without limits). Every error
+        is a ``ValueError`` naming the file and, where there is one, the key: a directory, a file
+        that is not UTF-8 text or not TOML, a missing or unknown key (a typo is not silently
+        ignored), a value that is not a list of finite numbers, columns of different lengths, limits
+        that are no range.
         """
         path = Path(path)
         return cls.from_document(read_document(path, "robot file"), path)
@@ -143,9 +155,9 @@ class DHTable:
         missing = [k for k in columns if k not in doc]
         if missing:
             raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
-        unknown = sorted(set(doc) - set(columns) - {"name", *extra})
+        unknown = sorted(set(doc) - set(columns) - {"name", *LIMIT_KEYS, *extra})
         if unknown:
-            expected = ", ".join(("name", *columns, *extra))
+            expected = ", ".join(("name", *columns, *LIMIT_KEYS, *extra))
             raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)} (expected {expected})")
         if not isinstance(doc.get("name", ""), str):
             raise ValueError(f"{path}: key 'name' must be a string")
@@ -153,9 +165,34 @@ class DHTable:
             finite_list(doc[key], path, key)
         check_table_units(doc, path)
         try:
-            return cls.from_degrees(doc.get("name", path.stem), *(doc[k] for k in columns))
+            table = cls.from_degrees(doc.get("name", path.stem), *(doc[k] for k in columns))
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
+        return replace(table, joint_limits=_file_limits(doc, path, table.n_joints))
+
+
+LIMIT_KEYS = ("lower", "upper")
+"""A robot file's optional joint limits: one lower and one upper bound per joint, degrees."""
+
+
+def _file_limits(doc: dict, path: Path, joints: int) -> tuple[tuple[float, float], ...]:
+    """The joint limits (radians) of a robot file's ``lower`` and ``upper`` keys, ``()`` without them; a
+    ``ValueError`` naming the file and key for one key without the other, a value that is not a list of numbers
+    (``±inf`` allowed), the wrong count or a bound pair that is no range."""
+    given = [key for key in LIMIT_KEYS if key in doc]
+    if not given:
+        return ()
+    if len(given) == 1:
+        raise ValueError(f"{path}: key {given[0]!r} without {'upper' if given[0] == 'lower' else 'lower'}: joint "
+                         f"limits need both (degrees, one per joint)")
+    for key in LIMIT_KEYS:
+        values = doc[key]
+        if not isinstance(values, list) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and not math.isnan(v) for v in values):
+            raise ValueError(f"{path}: key {key!r} must be a list of numbers (degrees; -inf or inf for no limit)")
+        if len(values) != joints:
+            raise ValueError(f"{path}: key {key!r} must hold {joints} numbers, got {len(values)}")
+    return limits_from_degrees(doc["lower"], doc["upper"], joints, str(path))
 
 
 def read_document(path: Path, what: str) -> dict:

@@ -17,8 +17,10 @@ and the tool link is the flange frame ``n``. Lengths are converted mm → m, and
 is written with ``repr(float)``, which reads back to the same float64.
 
 A URDF robot calibrated goes back into its own file (:func:`calibrated_copy`: only the calibrated joints'
-``<origin>`` change). Otherwise URDF requires ``<limit>`` on revolute joints; :func:`write_urdf` writes
-placeholders, not the robot's: ``±2π`` rad (:data:`LIMIT_ANGLE`), :data:`LIMIT_EFFORT` and :data:`LIMIT_VELOCITY`.
+``<origin>`` change). Otherwise URDF requires ``<limit>`` on revolute joints; :func:`write_urdf` writes the
+robot's joint limits where it has them (:mod:`kinematics.limits`; an unbounded joint as ``continuous``), else
+placeholders: ``±2π`` rad (:data:`LIMIT_ANGLE`); effort and velocity are always placeholders, :data:`LIMIT_EFFORT`
+and :data:`LIMIT_VELOCITY`.
 Links carry no inertia or geometry.
 
 :func:`read_urdf` reads the serial chain of a URDF from a base link to a tool link into a
@@ -26,8 +28,12 @@ Links carry no inertia or geometry.
 origins in float32). URDF conventions: ``rpy`` are fixed-axis roll, pitch, yaw,
 ``R = Rz(yaw) Ry(pitch) Rx(roll)``; a missing ``<origin>`` (or attribute) is the identity
 (zero), a missing ``<axis>`` is ``1 0 0``; axes are normalised. ``continuous`` joints are
-read as ``revolute`` (the same motion without limits; limits are not read), ``fixed`` joints
-are folded into the neighbouring transforms, every other type is refused. Only the joints
+read as ``revolute`` (the same motion without limits), ``fixed`` joints are folded into the
+neighbouring transforms, every other type is refused. A revolute joint's ``<limit lower upper>``
+(radians) are its :attr:`UrdfChain.joint_limits` (:mod:`kinematics.limits`); URDF's default of a
+missing ``lower`` or ``upper`` is 0, and a revolute joint with no ``<limit>``, or one with neither
+bound (effort and velocity only), is read as unbounded, like a ``continuous`` joint, whose limits
+are ignored. ``<safety_controller>`` soft limits are not read. Only the joints
 between base and tool are interpreted: the rest of the tree (other branches) needs only
 names, parents and children. Every error is a ``ValueError`` naming the file and the joint or
 link. The chain's lengths are mm, like calbench's; angles are radians.
@@ -69,7 +75,7 @@ def write_urdf(robot, path: str | Path, name: str | None = None, base_link: str 
     mapping is in the module docstring) and returns the path.
 
     Links ``base_link, link_1 … link_n, tool_link``; revolute joints ``joint_1 … joint_n`` (about
-    ``z``, placeholder limits), then the fixed joint ``{tool_link}_joint``. ``name``: the robot's
+    ``z``, the robot's limits or placeholders), then the fixed joint ``{tool_link}_joint``. ``name``: the robot's
     name in the file (default ``robot.name``). A ``ValueError`` if the link names repeat.
     """
     path = Path(path)
@@ -87,23 +93,27 @@ def write_urdf(robot, path: str | Path, name: str | None = None, base_link: str 
         axes = [_numbers(tuple(step.sign if k == step.axis else 0.0 for k in range(3))) for step in steps]
         source = f"a {robot.parameterisation} chain"
     joint_names = list(getattr(robot, "joint_names", ()) or (f"joint_{i}" for i in range(1, n + 1)))
+    limits = tuple(getattr(robot, "joint_limits", ()) or ())
     root = ET.Element("robot", name=robot.name if name is None else name)
     root.append(ET.Comment(f" Written by calbench (kinematics.urdf.write_urdf) from {source}; "
-                           "joint limits, effort and velocity are placeholders. "))
+                           f"{'effort and velocity limits' if limits else 'joint limits, effort and velocity'} "
+                           "are placeholders. "))
     for link in links:
         ET.SubElement(root, "link", name=link)
     for i in range(n + 1):
         moving = i < n
+        bounded = moving and (not limits or all(math.isfinite(v) for v in limits[i]))
         joint = ET.SubElement(root, "joint", name=joint_names[i] if moving else f"{tool_link}_joint",
-                              type="revolute" if moving else "fixed")
+                              type="revolute" if bounded else "continuous" if moving else "fixed")
         ET.SubElement(joint, "parent", link=links[i])
         ET.SubElement(joint, "child", link=links[i + 1])
         xyz, rpy = origins[i]
         ET.SubElement(joint, "origin", xyz=_numbers(xyz), rpy=_numbers(rpy))
         if moving:
             ET.SubElement(joint, "axis", xyz=axes[i])
-            ET.SubElement(joint, "limit", lower=repr(-LIMIT_ANGLE), upper=repr(LIMIT_ANGLE),
-                          effort=repr(LIMIT_EFFORT), velocity=repr(LIMIT_VELOCITY))
+            lower, upper = limits[i] if limits and bounded else (-LIMIT_ANGLE, LIMIT_ANGLE)
+            bounds = {"lower": repr(lower), "upper": repr(upper)} if bounded else {}
+            ET.SubElement(joint, "limit", {**bounds, "effort": repr(LIMIT_EFFORT), "velocity": repr(LIMIT_VELOCITY)})
     ET.indent(root)
     ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)
     return path
@@ -180,6 +190,8 @@ class UrdfChain:
     (the transform from its parent link, translation mm), the fixed joints before it folded in;
     ``axes: (n, 3)`` unit rotation axes in the joint frames; ``tip: (4, 4)`` the fixed joints after
     the last moving joint (the tool link in its child link). ``name`` is the URDF's robot name.
+    ``joint_limits``: each moving joint's ``(lower, upper)`` in radians, ``(-inf, inf)`` for a
+    ``continuous`` joint or one without bounds (module docstring).
     """
 
     name: str
@@ -189,6 +201,7 @@ class UrdfChain:
     origins: torch.Tensor
     axes: torch.Tensor
     tip: torch.Tensor
+    joint_limits: tuple[tuple[float, float], ...] = ()
 
     @property
     def n_joints(self) -> int:
@@ -244,7 +257,7 @@ def read_urdf(path: str | Path, base_link: str | None = None, tool_link: str | N
     """
     path = Path(path)
     root, chain = _chain_joints(path, base_link, tool_link)
-    names, origins, axes = [], [], []
+    names, origins, axes, limits = [], [], [], []
     pending = torch.eye(4, dtype=torch.float64)  # the fixed joints since the last moving one
     for joint in chain:
         kind = _required(path, joint.element, "type", f"joint {joint.name!r}")
@@ -261,12 +274,13 @@ def read_urdf(path: str | Path, base_link: str | None = None, tool_link: str | N
             names.append(joint.name)
             origins.append(pending)
             axes.append(_axis(path, joint))
+            limits.append(_limits(path, joint, kind))
             pending = torch.eye(4, dtype=torch.float64)
     if not names:
         raise ValueError(f"{path}: no revolute or continuous joint between links {chain[0].parent!r} "
                          f"and {chain[-1].child!r}")
     return UrdfChain(root.get("name", path.stem), chain[0].parent, chain[-1].child, tuple(names),
-                     torch.stack(origins), torch.stack(axes), pending)
+                     torch.stack(origins), torch.stack(axes), pending, tuple(limits))
 
 
 def _chain_joints(path: Path, base_link: str | None, tool_link: str | None) -> tuple[ET.Element, list[_Joint]]:
@@ -398,6 +412,30 @@ def _origin(path: Path, joint: _Joint) -> torch.Tensor:
         [-sp, cp * sr, cp * cr, z * MM_PER_M],
         [0.0, 0.0, 0.0, 1.0],
     ], dtype=torch.float64)
+
+
+def _limits(path: Path, joint: _Joint, kind: str) -> tuple[float, float]:
+    """A moving joint's ``(lower, upper)`` in radians (module docstring): a revolute joint's ``<limit>``, a missing
+    bound 0 as URDF says, ``(-inf, inf)`` for a ``continuous`` joint or a ``<limit>`` with neither bound; a
+    ``ValueError`` naming the file and joint for a bound that is not a finite number or ``lower > upper``."""
+    element = joint.element.find("limit")
+    if kind != "revolute" or element is None or (element.get("lower") is None and element.get("upper") is None):
+        return -math.inf, math.inf
+    bounds = []
+    for attribute in ("lower", "upper"):
+        text = element.get(attribute, "0")
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value):
+            raise ValueError(f"{path}: joint {joint.name!r}: <limit {attribute}={text!r}> is not a finite number "
+                             f"(radians)")
+        bounds.append(value)
+    if bounds[0] > bounds[1]:
+        raise ValueError(f"{path}: joint {joint.name!r}: <limit lower={bounds[0]!r} upper={bounds[1]!r}> has lower "
+                         f"above upper")
+    return bounds[0], bounds[1]
 
 
 def _axis(path: Path, joint: _Joint) -> torch.Tensor:

@@ -56,3 +56,16 @@ def add_loss_arguments(parser) -> None:
                         help="the robust loss's scale s in mm (scipy's f_scale): residuals well inside it count as in "
                              "least squares, larger ones less; of the order of the inlier noise, e.g. 3 sigma "
                              "(default: 1)")
+
+
+def add_regularize_argument(parser) -> None:
+    """``--regularize λ`` (:mod:`optimizers.regularize`; :class:`optimizers.regularize.Tikhonov` checks the value, so
+    that ``--help`` loads no torch)."""
+    parser.add_argument("--regularize", type=float, default=0.0, metavar="LAMBDA",
+                        help="Tikhonov regularisation toward the nominal: the fit minimises the sum of squared "
+                             "residuals plus LAMBDA * sum(((x - nominal) / s)^2) over the robot's geometric parameters "
+                             "(s = 1 mm for lengths, 1 mrad for angles; not the port, the tracker's frame, the tool "
+                             "point or model extensions), for few or poorly exciting poses. LAMBDA = (noise in mm)^2 / "
+                             "(prior spread in mm)^2, e.g. 0.0025 for 0.05 mm noise and 1 mm spread. The same fit "
+                             "without it is reported beside it (held-out RMSE, distance from the nominal, condition "
+                             "number) (default: 0, none)")

@@ -16,8 +16,9 @@ does not have, cells that are not finite numbers or not plausible (``|q| > 720°
 ``L ≤ 0`` or ``L > 1 km``), angles that look like radians or lengths that look like
 metres (:class:`DataOptions` reads such files), and a table of which a tenth or more
 of the rows are exact copies. What is worth knowing but not wrong (a few copied rows,
-rows whose ``x, y, z`` disagree with the nominal FK) is one summarised note per kind in
-``Dataset.warnings``, bounded in size whatever the number of rows.
+rows whose ``x, y, z`` disagree with the nominal FK, rows outside the robot's joint limits:
+:mod:`bench.data.limits`) is one summarised note per kind in ``Dataset.warnings``, bounded in
+size whatever the number of rows.
 """
 
 from __future__ import annotations
@@ -43,7 +44,9 @@ from bench.data.files import (
     file_sha256,
     read_rows,
 )
+from bench.data.limits import limit_notes
 from kinematics import IRB120, DHTable, PoseSet, nominal_positions
+from kinematics.limits import ranges_within_limits
 from kinematics.measurement import CableModel, sphere_port
 from kinematics.simulate import (
     ROBOTCALI_ANCHOR_MM,
@@ -412,7 +415,7 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
         groups, source = (detected, "detected") if detected else ((), "none")
     flange = _nominal_flange(dataset)
     _check_tracker_scale(dataset, flange)
-    notes += _position_notes(dataset, flange) + _length_notes(dataset, flange)
+    notes += limit_notes(dataset) + _position_notes(dataset, flange) + _length_notes(dataset, flange)
     return replace(dataset, warnings=tuple(notes), groups=groups, group_source=source)
 
 
@@ -441,16 +444,18 @@ def detect_sessions(q: np.ndarray) -> tuple[str, ...]:
     return tuple(f"run {k}" for k in run.tolist())
 
 
-def simulated_joint_ranges(n_joints: int, ranges_deg: tuple[tuple[float, float], ...] = (),
+def simulated_joint_ranges(robot, ranges_deg: tuple[tuple[float, float], ...] = (),
                            simulator: bool = False) -> tuple[tuple[float, float], ...]:
-    """The joint ranges (degrees, one ``(low, high)`` per joint) simulated poses are drawn from: ``ranges_deg`` where
-    given, else RobotCali's for the six-joint synthetic default (not for a :class:`Simulator`'s other arms), else
-    ±90°."""
+    """The joint ranges (degrees, one ``(low, high)`` per joint) simulated poses of ``robot`` are drawn from:
+    ``ranges_deg`` where given; else each joint's limits where the robot has them
+    (:func:`kinematics.limits.ranges_within_limits`), and for the other joints RobotCali's for the six-joint synthetic
+    default (not for a :class:`Simulator`'s other arms), else ±90°. A robot without limits (the presets, every
+    built-in scenario's) draws what it drew before limits were read."""
     if ranges_deg:
         return tuple(ranges_deg)
-    if not simulator and n_joints == 6:
-        return ROBOTCALI_JOINT_RANGES_DEG
-    return ((-90.0, 90.0),) * n_joints
+    n_joints = robot.n_joints
+    default = ROBOTCALI_JOINT_RANGES_DEG if not simulator and n_joints == 6 else ((-90.0, 90.0),) * n_joints
+    return ranges_within_limits(robot, default)
 
 
 def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float = SYNTHETIC_NOISE_MM,
@@ -473,7 +478,7 @@ def synthetic_dataset(seed: int = 0, rows: int = SYNTHETIC_ROWS, noise_mm: float
     if simulator is not None:
         return simulator.dataset(robot, generator, rows, noise_mm, name)
     truth = random_truth(robot, generator)
-    q = random_joint_angles(rows, simulated_joint_ranges(robot.n_joints), generator)
+    q = random_joint_angles(rows, simulated_joint_ranges(robot), generator)
     lengths = simulate_cable_lengths(robot, q, truth, noise_mm, generator)
     labels = [f"row {i}" for i in range(rows)]
     outliers = round(outlier_share * rows)
@@ -498,7 +503,8 @@ class Simulator:
     ``truth_robot``: the kinematics the truth is drawn in and the data made with (``None``: the robot
     calibrated); ``measurement``: ``"cable"`` (port ``anchor``, mm), ``"position"`` (a tracker reading the
     tool point, noise per coordinate) or ``"pose"`` (a 6-DoF probe: the point and the tool frame's rotation,
-    ``orientation_noise_deg`` per axis); ``ranges_deg``: each joint's range of motion; ``frame``: truth
+    ``orientation_noise_deg`` per axis); ``ranges_deg``: each joint's range of motion (``()``: the robot's joint
+    limits where it has them, else ±90°: :func:`simulated_joint_ranges`); ``frame``: truth
     parameters set outright (mm, rad; e.g. where the tracker stands)."""
 
     truth_robot: Any = None
@@ -512,7 +518,7 @@ class Simulator:
         true_robot = robot if self.truth_robot is None else self.truth_robot
         cable = self.measurement == CABLE
         truth = random_truth(true_robot, generator, anchor=self.anchor if cable else None, frame=dict(self.frame))
-        ranges = simulated_joint_ranges(robot.n_joints, self.ranges_deg, simulator=True)
+        ranges = simulated_joint_ranges(robot, self.ranges_deg, simulator=True)
         q = random_joint_angles(rows, ranges, generator)
         simulate = simulate_cable_lengths if cable else simulate_positions
         readings = simulate(true_robot, q, truth, noise_mm, generator)

@@ -13,7 +13,7 @@ parameters are the fit on all rows.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -22,11 +22,19 @@ from bench.experiment.case_models import Model, case_models, unseen_sessions
 from bench.experiment.cells import residual_metrics
 from bench.experiment.identify import Finding, solution_warnings
 from bench.experiment.parameters import ParameterSelection, fixed_names
+from bench.tasks.regularized import (
+    RegularizationEffect,
+    condition,
+    distance_from_nominal,
+    fit_summary,
+    regularized_parameters,
+)
 from bench.tasks.validation import HOLDOUT, CrossValidation, Fold, Validation, cross_validate, seeded_order
 from kinematics import DHTable, ParameterLayout
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import Identifiability, model_identifiability
 from optimizers import ParameterMask, Problem, Result, StopRule, make
+from optimizers.regularize import Tikhonov
 from optimizers.robust import RobustLoss
 from optimizers.run import CellLimits, run_one
 
@@ -57,6 +65,8 @@ class Calibration:
     robust: RobustLoss = RobustLoss()  # the fit's loss (--loss, --loss-scale); before/after stay plain RMSEs
     validation: Validation = Validation()  # --validation (before/after: the hold-out's, or the folds' pooled)
     cross_validation: CrossValidation | None = None  # kfold/loo: the folds' held-out predictions
+    regularize: Tikhonov = Tikhonov()  # --regularize λ: the prior toward the nominal the fit minimised with
+    regularization: RegularizationEffect | None = None  # λ > 0: the fit beside the same fit without the prior
 
     def summary(self) -> dict:
         layout = self.layout
@@ -71,7 +81,8 @@ class Calibration:
                 "model": self.model, "unseen_session_rows": self.unseen_session_rows,
                 "holdout_protocol": self.holdout_protocol(), "improved": self.improved, "box_scale": self.box_scale,
                 **({} if self.robust.is_linear else self.robust.describe()),
-                "validation": self.validation_block(), "identifiability": self.identifiability.describe()}
+                "validation": self.validation_block(), "identifiability": self.identifiability.describe(),
+                **({} if self.regularization is None else {"regularization": self.regularization.describe()})}
 
     def validation_block(self) -> dict:
         """calibration.json's ``validation``: the protocol, and for kfold/loo the folds' RMSEs, the pooled RMSE and
@@ -150,6 +161,7 @@ class _Settings:
     box_scale: float
     robust: RobustLoss
     validation: Validation
+    regularize: Tikhonov = Tikhonov()
 
 
 @dataclass(frozen=True)
@@ -196,7 +208,8 @@ def _fit(dataset: Dataset, settings: _Settings, train_rows: torch.Tensor, check_
     full = full if settings.box_scale == 1.0 else full.widened(settings.box_scale)
     settings.params.check(layout.names)
     mask = ParameterMask.everything(x0) if settings.params.is_all else settings.params.mask(train, x0)
-    problem = settings.robust.problem(full if mask.is_full else full.masked(mask))
+    problem = settings.regularize.problem(settings.robust.problem(full if mask.is_full else full.masked(mask)),
+                                          regularized_parameters(layout, mask))
     outcome = run_one(optimizer, problem, settings.stop, settings.seed, settings.limits)
     if not outcome.usable or outcome.result is None:
         raise ValueError(f"{settings.spec} {outcome.status}: {outcome.message}")
@@ -213,7 +226,7 @@ def _fold(dataset: Dataset, settings: _Settings, train_rows: torch.Tensor, check
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
               limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection(),
               model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss(),
-              validation: Validation | None = None) -> Calibration:
+              validation: Validation | None = None, regularize: Tikhonov = Tikhonov()) -> Calibration:
     """Fits ``spec`` and says how well the result predicts rows it did not see, by ``validation``
     (:mod:`bench.tasks.validation`; ``None``: a hold-out of ``holdout``, the older ``--holdout``).
 
@@ -227,12 +240,15 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     is the measurement model (:mod:`bench.experiment.case_models`); its extra parameters are in ``parameters`` and
     calibration.json, and the port and the DH table are the calibrated robot's. ``box_scale`` scales the default box
     around the start (:meth:`optimizers.Problem.widened`; ``--box-scale``). ``robust``: the loss the fit minimises
-    (``--loss``, :func:`optimizers.robust.robust_problem`); the metrics are of plain residuals."""
+    (``--loss``, :func:`optimizers.robust.robust_problem`); the metrics are of plain residuals. ``regularize``: the
+    prior toward the nominal (``--regularize λ``, :mod:`bench.tasks.regularized`); with ``λ > 0`` the same
+    calibration is fitted without it as well, on the same rows and folds, and ``regularization`` sets the two
+    side by side (the written parameters are the regularised fit's)."""
     validation = validation or Validation(HOLDOUT, share=holdout, flag="--holdout")
     validation.fold_count(len(dataset))  # refuses what the rows cannot serve, before any fit
     if not (math.isfinite(box_scale) and box_scale > 0):
         raise ValueError(f"--box-scale must be a positive finite number, got {box_scale}")
-    settings = _Settings(spec, stop, seed, limits, params, model, box_scale, robust, validation)
+    settings = _Settings(spec, stop, seed, limits, params, model, box_scale, robust, validation, regularize)
     order = seeded_order(len(dataset), seed)
     n_holdout = round(validation.share * len(dataset)) if validation.is_holdout else 0
     train_rows, holdout_rows = order[n_holdout:], order[:n_holdout]
@@ -247,6 +263,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     before, after = ((folds.pooled("before"), folds.pooled("after")) if folds is not None else
                      (residual_metrics(fit.check.residuals(x0[None])[0]), residual_metrics(fit.check.residuals(
                          x[None])[0])))
+    effect = None if regularize.is_off else _effect(dataset, settings, fit, after, train_rows, holdout_rows, sessions)
     return Calibration(
         robot=dataset.robot.calibrated(x, name=f"{dataset.robot.name} calibrated by {spec}"),
         anchor=tuple(x[n_kinematic:n_kinematic + 3].tolist()) if layout.with_anchor else (),
@@ -255,5 +272,27 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
         sessions=sessions, identifiability=ident,
         findings=tuple(solution_warnings(ident, x[free], x0[free], fit.full.lower[free], fit.full.upper[free])),
         train_rows=len(train_rows), holdout_rows=n_holdout, before=before, after=after, box_scale=box_scale,
-        robust=robust, validation=validation, cross_validation=folds,
+        robust=robust, validation=validation, cross_validation=folds, regularize=regularize, regularization=effect,
     )
+
+
+def _effect(dataset: Dataset, settings: _Settings, fit: _Fit, after: dict, train_rows: torch.Tensor,
+            holdout_rows: torch.Tensor, sessions: int) -> RegularizationEffect:
+    """The regularised ``fit`` (its held-out metrics ``after``) beside the same calibration without the prior: the
+    final fit on ``train_rows`` scored on ``holdout_rows`` (the training rows without a hold-out), or for kfold/loo
+    the same folds' pooled predictions (:mod:`bench.tasks.regularized`)."""
+    plain_settings = replace(settings, regularize=Tikhonov())
+    checked = holdout_rows if len(holdout_rows) else train_rows
+    plain = _fit(dataset, plain_settings, train_rows, checked)
+    if settings.validation.is_holdout:
+        plain_after = residual_metrics(plain.check.residuals(plain.x[None])[0])
+    else:
+        folds = cross_validate(settings.validation, len(dataset), settings.seed,
+                               lambda train, check: _fold(dataset, plain_settings, train, check), sessions)
+        plain_after = folds.pooled("after")
+    sides = []
+    for one, metrics in ((fit, after), (plain, plain_after)):
+        x_free = one.x[list(one.mask.free_indices)]
+        sides.append(fit_summary(metrics, distance_from_nominal(one.x, one.x0, one.train.layout, one.mask),
+                                 condition(one.problem, x_free)))
+    return RegularizationEffect(settings.regularize.weight, sides[0], sides[1])

@@ -3,10 +3,11 @@ identification of the base parameters best conditioned, written as a CSV for the
 
 * **Candidates.** Random poses drawn uniformly within joint limits (:func:`random_candidates`), or the rows of a
   data file (:func:`file_candidates`: any file ``--data`` reads, through :mod:`bench.data.datasets`, so the unit and
-  column flags apply; its readings serve only to pre-fit the port or the tracker's frame). Robot files and URDFs
-  carry no joint limits here (:mod:`kinematics.urdf` does not read ``<limit>``), so random candidates lie within
-  ±170° on every joint (:data:`DEFAULT_LIMIT_DEG`, the range of most industrial axes 1, 4 and 6) unless the joint
-  limits are given; a simulated scenario's candidates lie within the joint ranges its simulator draws from
+  column flags apply; its readings serve only to pre-fit the port or the tracker's frame). Random candidates lie
+  within the joint limits given (``--limits``), else within the robot's own (a URDF's ``<limit>``, a robot file's
+  ``lower``/``upper``: :mod:`kinematics.limits`) and within ±170° on every joint without limits
+  (:data:`DEFAULT_LIMIT_DEG`, the range of most industrial axes 1, 4 and 6; the presets have none):
+  :func:`candidate_ranges`. A simulated scenario's candidates lie within the joint ranges its simulator draws from
   (:func:`scenario_ranges`).
 * **The nominal point.** The design is judged at the nominal parameters, which is all that is known before
   measuring: for the cable model with the port where it was mounted (:data:`DEFAULT_PORT_MM`, RobotCali's, unless
@@ -38,6 +39,7 @@ from bench.data.scenarios import Scenario
 from bench.experiment.case_models import case_models
 from bench.storage.run_folder import write_atomically
 from kinematics import CableModel, PoseSet, PositionModel, positions
+from kinematics.limits import ranges_within_limits
 from kinematics.planning import (
     CRITERIA,
     D_OPTIMAL,
@@ -53,7 +55,7 @@ from kinematics.robot import ParameterLayout
 from kinematics.simulate import ROBOTCALI_ANCHOR_MM, random_joint_angles
 
 DEFAULT_LIMIT_DEG = 170.0
-"""Random candidates lie within ±this on every joint when no limits are given (robot files hold none)."""
+"""Random candidates lie within ±this on every joint without limits (none given, none in the robot's file)."""
 DEFAULT_PORT_MM = ROBOTCALI_ANCHOR_MM
 """The cable-encoder port of random candidates when none is given: RobotCali's (the synthetic default's)."""
 PLAN_MODELS = (CABLE, POSITION)
@@ -125,10 +127,20 @@ def file_candidates(dataset: Dataset, spec: str) -> Candidates:
                       f"the {len(dataset)} rows of {where}", labels=dataset.row_labels)
 
 
-def scenario_ranges(scenario: Scenario, n_joints: int) -> tuple[tuple[float, float], ...]:
-    """The joint ranges a synthetic scenario's simulator draws from (:func:`bench.data.datasets.simulated_joint_ranges`:
-    its own, else RobotCali's for the six-joint IRB 120 default, else ±90°)."""
-    return simulated_joint_ranges(n_joints, tuple(scenario.joint_ranges_deg or ()), simulator=scenario.is_simulated)
+def scenario_ranges(scenario: Scenario, robot) -> tuple[tuple[float, float], ...]:
+    """The joint ranges a synthetic scenario's simulator draws from for ``robot`` (its kinematics;
+    :func:`bench.data.datasets.simulated_joint_ranges`: its own, else the robot's joint limits where it has them and
+    RobotCali's for the six-joint IRB 120 default, else ±90°)."""
+    return simulated_joint_ranges(robot, tuple(scenario.joint_ranges_deg or ()), simulator=scenario.is_simulated)
+
+
+def candidate_ranges(robot, given: tuple[tuple[float, float], ...] | None = None) -> tuple[tuple[float, float], ...]:
+    """The joint ranges (degrees) random candidates of ``robot`` are drawn in: ``given`` (``--limits``) where given,
+    else the robot's joint limits where it has them (a URDF's ``<limit>``, a robot file's ``lower``/``upper``) and
+    ±:data:`DEFAULT_LIMIT_DEG` on every other joint (:func:`kinematics.limits.ranges_within_limits`)."""
+    if given:
+        return tuple(given)
+    return ranges_within_limits(robot, ((-DEFAULT_LIMIT_DEG, DEFAULT_LIMIT_DEG),) * robot.n_joints)
 
 
 def scenario_candidates(scenario: Scenario, count: int, seed: int, ranges_deg=None) -> Candidates:
@@ -137,7 +149,7 @@ def scenario_candidates(scenario: Scenario, count: int, seed: int, ranges_deg=No
     if not scenario.is_synthetic:
         return file_candidates(scenario.dataset(seed), scenario.model)
     robot = scenario.kinematics()
-    ranges = ranges_deg or scenario_ranges(scenario, robot.n_joints)
+    ranges = ranges_deg or scenario_ranges(scenario, robot)
     return random_candidates(robot, count, ranges, seed, scenario.model, scenario.anchor_mm, scenario.true_frame)
 
 

@@ -87,7 +87,7 @@ def study_rows(name: str, seed: int, poses=STUDY_POSES, candidates: int = STUDY_
     generator = torch.Generator().manual_seed(STUDY_SEED + seed)
     truth = random_truth(true_robot, generator, anchor=scenario.anchor_mm if cable else None,
                          frame=dict(scenario.true_frame))
-    ranges = scenario_ranges(scenario, robot.n_joints)
+    ranges = scenario_ranges(scenario, robot)
     q_candidates = random_joint_angles(candidates, ranges, generator)  # (C, n)
     q_held = random_joint_angles(held_out, ranges, generator)  # (H, n)
     true_held = positions(PoseSet.from_angles(true_robot, q_held), truth.x[None])[0].numpy()  # (H, 3)

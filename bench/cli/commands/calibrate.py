@@ -9,7 +9,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from bench.cli.flag_values import add_loss_arguments
+from bench.cli.flag_values import add_loss_arguments, add_regularize_argument
 from bench.cli.options import (
     add_data_source,
     add_limit_arguments,
@@ -33,16 +33,18 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.storage.run_folder import RunFolder
     from bench.tasks.calibrate import calibrate
+    from optimizers.regularize import Tikhonov
     from optimizers.robust import RobustLoss
 
     check_threads(args)
     validation = _validation(args)
+    regularize = Tikhonov(args.regularize)
     _check_target(args.out, args.force or args.force_foreign, args.force_foreign)
     torch.set_num_threads(args.threads)
     dataset = load_data(args)
     result = calibrate(dataset, args.method, stop_rule(args), seed=args.seed, limits=cell_limits(args),
                        params=parameter_selection(args), model=args.model, box_scale=args.box_scale,
-                       robust=RobustLoss(args.loss, args.loss_scale), validation=validation)
+                       robust=RobustLoss(args.loss, args.loss_scale), validation=validation, regularize=regularize)
     folder = RunFolder(args.out)
     folder.lock()
     try:  # every file into the staging folder, then one swap: a kill leaves the old calibration or the new one
@@ -59,6 +61,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(f"{args.method} on {dataset.name}: {summary['evaluated_on']} RMSE {summary['before']['rmse']:.3f} -> "
           f"{summary['after']['rmse']:.3f} mm, MAX {summary['before']['max']:.3f} -> {summary['after']['max']:.3f} mm "
           f"({summary['iterations']} iterations, {summary['status']}; {summary['holdout_protocol']})")
+    if result.regularization is not None:
+        print(result.regularization.words(result.evaluated_on()))
     print(f"{'calibrated' if result.improved else 'fitted (not an improvement)'} robot: "
           f"{' and '.join(str(args.out / name) for name in written)} (use with --robot); "
           f"ROS kinematics calibration: {args.out / KINEMATICS_FILE}; "
@@ -194,6 +198,7 @@ def add_parsers(sub) -> None:
                                 "on the box (calibration.json's warnings say so), a wider box lets the data decide "
                                 "(default: 1)")
     add_loss_arguments(calibrate)
+    add_regularize_argument(calibrate)
     add_stop_arguments(calibrate, default="relative")
     add_model_argument(calibrate)
     add_selection_arguments(calibrate)

@@ -44,8 +44,8 @@ def _candidates(args: argparse.Namespace):
     from bench.cli.flag_values import tool_point
     from bench.cli.robot_flags import parameterised
     from bench.tasks.plan import (
-        DEFAULT_LIMIT_DEG,
         DEFAULT_PORT_MM,
+        candidate_ranges,
         file_candidates,
         random_candidates,
         scenario_candidates,
@@ -74,7 +74,7 @@ def _candidates(args: argparse.Namespace):
         robot = with_frames(robot, tool or (0.0, 0.0, 0.0))
     elif tool is not None:
         raise ValueError("--tool gives a tracker's measured point: it needs --model position")
-    limits = joint_limits(args.limits, robot.n_joints) or ((-DEFAULT_LIMIT_DEG, DEFAULT_LIMIT_DEG),) * robot.n_joints
+    limits = candidate_ranges(robot, joint_limits(args.limits, robot.n_joints))
     port = DEFAULT_PORT_MM if args.port is None else three_numbers(args.port, "--port")
     return random_candidates(robot, count, limits, args.seed, args.model, port)
 
@@ -164,8 +164,8 @@ def add_parsers(sub) -> None:
     plan.add_argument("--limits", default=None,
                       help="joint limits of random candidates, degrees: L (±L on every joint), low:high, or one "
                            "low:high per joint, comma separated (write --limits=-165:165,... when it starts with "
-                           "a minus); default: ±170 on every joint (robot files hold no limits), or a scenario's "
-                           "joint ranges")
+                           "a minus); default: the robot's own limits (a URDF's <limit>, a robot file's lower and "
+                           "upper) and ±170 on every joint without, or a scenario's joint ranges")
     plan.add_argument("--port", default=None,
                       help="cable model, random candidates: the cable-encoder port x,y,z in the base frame, mm "
                            "(default: RobotCali's, 242.8,-454.5,9.1; a data file's is fitted to its lengths)")

@@ -31,6 +31,7 @@ from bench.tasks.regularized import (
 )
 from bench.tasks.validation import HOLDOUT, CrossValidation, Fold, Validation, cross_validate, seeded_order
 from kinematics import DHTable, ParameterLayout
+from kinematics.devices import moved
 from kinematics.extensions import BASE_MODEL
 from kinematics.identifiability import Identifiability, model_identifiability
 from optimizers import ParameterMask, Problem, Result, StopRule, make
@@ -162,6 +163,7 @@ class _Settings:
     robust: RobustLoss
     validation: Validation
     regularize: Tikhonov = Tikhonov()
+    device: str = "cpu"  # where the method runs (--device): the problem it fits; the records stay on the CPU
 
 
 @dataclass(frozen=True)
@@ -204,16 +206,26 @@ def _fit(dataset: Dataset, settings: _Settings, train_rows: torch.Tensor, check_
     residuals = train.residuals(torch.zeros(1, layout.size, dtype=torch.float64)).shape[-1]
     _check_rows(len(train_rows), residuals, layout.size, settings.validation)
     x0 = train.start()
-    full = Problem.from_model(train, x0)
-    full = full if settings.box_scale == 1.0 else full.widened(settings.box_scale)
     settings.params.check(layout.names)
     mask = ParameterMask.everything(x0) if settings.params.is_all else settings.params.mask(train, x0)
-    problem = settings.regularize.problem(settings.robust.problem(full if mask.is_full else full.masked(mask)),
-                                          regularized_parameters(layout, mask))
-    outcome = run_one(optimizer, problem, settings.stop, settings.seed, settings.limits)
+    full, problem = _problem(train, x0, mask, settings, "cpu")
+    fitted = problem if settings.device == "cpu" else _problem(train, x0, mask, settings, settings.device)[1]
+    outcome = run_one(optimizer, fitted, settings.stop, settings.seed, settings.limits)
     if not outcome.usable or outcome.result is None:
         raise ValueError(f"{settings.spec} {outcome.status}: {outcome.message}")
-    return _Fit(train, check, x0, full, mask, problem, outcome.result, mask.embed(outcome.result.x))
+    result = outcome.result.to("cpu")
+    return _Fit(train, check, x0, full, mask, problem, result, mask.embed(result.x))
+
+
+def _problem(train: Model, x0: torch.Tensor, mask: ParameterMask, settings: _Settings,
+             device: str) -> tuple[Problem, Problem]:
+    """The problem of every parameter in the box and the one the method fits (``mask``'s free parameters, the
+    robust loss, the prior), on ``device``: the CPU's for the records, a copy of the model
+    (:func:`kinematics.devices.moved`) for a method on a GPU."""
+    full = Problem.from_model(moved(train, device), moved(x0, device))
+    full = full if settings.box_scale == 1.0 else full.widened(settings.box_scale)
+    problem = settings.robust.problem(full if mask.is_full else full.masked(moved(mask, device)))
+    return full, settings.regularize.problem(problem, regularized_parameters(train.layout, mask))
 
 
 def _fold(dataset: Dataset, settings: _Settings, train_rows: torch.Tensor, check_rows: torch.Tensor) -> Fold:
@@ -226,7 +238,8 @@ def _fold(dataset: Dataset, settings: _Settings, train_rows: torch.Tensor, check
 def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2, seed: int = 0,
               limits: CellLimits = CellLimits(), params: ParameterSelection = ParameterSelection(),
               model: str = BASE_MODEL, box_scale: float = 1.0, robust: RobustLoss = RobustLoss(),
-              validation: Validation | None = None, regularize: Tikhonov = Tikhonov()) -> Calibration:
+              validation: Validation | None = None, regularize: Tikhonov = Tikhonov(),
+              device: str = "cpu") -> Calibration:
     """Fits ``spec`` and says how well the result predicts rows it did not see, by ``validation``
     (:mod:`bench.tasks.validation`; ``None``: a hold-out of ``holdout``, the older ``--holdout``).
 
@@ -248,7 +261,7 @@ def calibrate(dataset: Dataset, spec: str, stop: StopRule, holdout: float = 0.2,
     validation.fold_count(len(dataset))  # refuses what the rows cannot serve, before any fit
     if not (math.isfinite(box_scale) and box_scale > 0):
         raise ValueError(f"--box-scale must be a positive finite number, got {box_scale}")
-    settings = _Settings(spec, stop, seed, limits, params, model, box_scale, robust, validation, regularize)
+    settings = _Settings(spec, stop, seed, limits, params, model, box_scale, robust, validation, regularize, device)
     order = seeded_order(len(dataset), seed)
     n_holdout = round(validation.share * len(dataset)) if validation.is_holdout else 0
     train_rows, holdout_rows = order[n_holdout:], order[:n_holdout]

@@ -9,6 +9,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from bench.cli.device_flags import add_device_argument, checked_device
 from bench.cli.flag_values import add_loss_arguments, add_regularize_argument
 from bench.cli.options import (
     add_data_source,
@@ -39,12 +40,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     check_threads(args)
     validation = _validation(args)
     regularize = Tikhonov(args.regularize)
+    device = checked_device(args.device)
     _check_target(args.out, args.force or args.force_foreign, args.force_foreign)
     torch.set_num_threads(args.threads)
     dataset = load_data(args)
     result = calibrate(dataset, args.method, stop_rule(args), seed=args.seed, limits=cell_limits(args),
                        params=parameter_selection(args), model=args.model, box_scale=args.box_scale,
-                       robust=RobustLoss(args.loss, args.loss_scale), validation=validation, regularize=regularize)
+                       robust=RobustLoss(args.loss, args.loss_scale), validation=validation, regularize=regularize,
+                       device=device)
     folder = RunFolder(args.out)
     folder.lock()
     try:  # every file into the staging folder, then one swap: a kill leaves the old calibration or the new one
@@ -198,6 +201,7 @@ def add_parsers(sub) -> None:
                                 "on the box (calibration.json's warnings say so), a wider box lets the data decide "
                                 "(default: 1)")
     add_loss_arguments(calibrate)
+    add_device_argument(calibrate)
     add_regularize_argument(calibrate)
     add_stop_arguments(calibrate, default="relative")
     add_model_argument(calibrate)

@@ -176,6 +176,20 @@ class ProblemStack:
                 problem.counts.add_linearisations(x.shape[1], r.shape[1] * r.shape[2])
         return r, jac
 
+    def jacobian(self, x: Tensor, active: Sequence[bool] | None = None) -> Tensor:
+        """The Jacobian at ``x: (K, B, p)``: ``(K, B, m, p)``, counted as a Jacobian alone (as
+        :meth:`Problem.jacobian`; the stacked model's :meth:`~StackedModel.linearize`, its residuals dropped)."""
+        self._check(x)
+        mask = self._active(active)
+        if self.model is None:
+            return self._looped(x, mask, lambda problem, xk: (problem.jacobian(xk),))[0]
+        jac = self._stacked(x, mask, lambda model, xs: (model.linearize(xs)[1],))[0]
+        for problem, on in zip(self.problems, mask):
+            if on:
+                problem.counts.jacobians += x.shape[1]
+                problem.counts.jacobian_rows += jac.shape[1] * jac.shape[2]
+        return jac
+
     def _stacked(self, x: Tensor, mask: list[bool],
                  evaluate: Callable[[StackedModel, Tensor], tuple[Tensor, ...]]) -> tuple[Tensor, ...]:
         """``evaluate(model, x)`` of the stacked model, on the sub-stack of the active problems when some are not
@@ -188,7 +202,8 @@ class ProblemStack:
             raise ValueError("no active problem in the stack")
         index = torch.tensor(chosen, device=x.device)
         if chosen not in self._subset:
-            self._subset.clear()  # the active set only shrinks: the former one is not asked for again
+            self._subset.clear()  # one set is kept: a method's active set shrinks (an LM's retries ask for a
+            # part of it in between: a few index operations to build again)
             self._subset[chosen] = self.model.problems(index)
         parts = evaluate(self._subset[chosen], x[index])
         outs = []
@@ -232,3 +247,22 @@ def own_draws(generators: Sequence[torch.Generator], shape: tuple[int, ...], act
     whole stack would tie each cell's stream to its neighbours)."""
     return torch.stack([torch.rand(shape, generator=generator, dtype=like.dtype, device=like.device) if on
                         else like.new_zeros(shape) for generator, on in zip(generators, active)])
+
+
+def own_normal_draws(generators: Sequence[torch.Generator], shapes: Sequence[tuple[int, ...]], active: Sequence[bool],
+                     like: Tensor) -> Tensor:
+    """``N(0, 1)`` draws for every problem of a stack from its own generator, under :func:`own_draws`' rule (each
+    problem draws exactly what it would draw alone, the same calls in the same order; the generators of the inactive
+    problems are not drawn from): problem ``k`` draws ``shapes[k]``, and the draws are stacked into ``(K, *largest)``
+    (``largest`` the largest size of each dimension over the shapes), zero past each problem's own shape (problems
+    whose searches have different sizes, e.g. search frames of different ranks) and for the inactive problems."""
+    largest = tuple(max(sizes) for sizes in zip(*shapes))
+    return torch.stack([
+        pad(torch.randn(shape, generator=generator, dtype=like.dtype, device=like.device), largest) if on
+        else like.new_zeros(largest) for generator, shape, on in zip(generators, shapes, active)])
+
+
+def pad(x: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """``x`` zero-padded at the end of each dimension to ``shape`` (each size at least ``x``'s)."""
+    widths = [width for have, want in zip(reversed(x.shape), reversed(shape)) for width in (0, want - have)]
+    return torch.nn.functional.pad(x, widths)

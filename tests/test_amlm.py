@@ -25,13 +25,14 @@ def linear_problem(m: int = 12, p: int = 4, seed: int = 3) -> Problem:
 
 @pytest.mark.parametrize("rho, expected", [(1.0, 0.95), (0.0, 0.95 * math.exp(-0.6)), (0.5, 0.95 * math.exp(-0.3))])
 def test_momentum_coefficient_follows_eq_11(rho, expected):
-    assert momentum_coefficient(rho, alpha=0.6, gamma_max=0.95) == pytest.approx(expected, rel=1e-15)
+    rho_k = torch.tensor(rho, dtype=torch.float64)
+    assert float(momentum_coefficient(rho_k, alpha=0.6, gamma_max=0.95)) == pytest.approx(expected, rel=1e-15)
 
 
 def test_error_reduction_ratio_is_the_relative_fall_of_eq_12():
-    assert error_reduction_ratio(4.0, 1.0) == 0.75
-    assert error_reduction_ratio(4.0, 4.0) == 0.0
-    assert error_reduction_ratio(0.0, 0.0) == 0.0
+    previous = torch.tensor([4.0, 4.0, 0.0], dtype=torch.float64)
+    loss = torch.tensor([1.0, 4.0, 0.0], dtype=torch.float64)
+    assert error_reduction_ratio(previous, loss).tolist() == [0.75, 0.0, 0.0]
 
 
 def test_applied_steps_combine_previous_and_current_lm_step_as_eq_10():

@@ -1,14 +1,17 @@
 """The conformance kit on the LM-family methods and their stages (M4, M6, M7)."""
 
+from optimizers.problem import StopRule
 from optimizers.testing import ConformanceChecks
 
 
 class TestAMLM(ConformanceChecks):
     spec = "amlm"
+    stack_stop = StopRule(tol=1e-6, max_iter=30)  # the stack problems stop after 9-19 iterations (1e-4: all 8-9)
 
 
 class TestVSLM(ConformanceChecks):
     spec = "vslm"
+    stack_stop = StopRule(tol=1e-6, max_iter=30)  # the stack problems stop after 6-11 iterations (1e-4: all 5)
 
 
 class TestUKF(ConformanceChecks):

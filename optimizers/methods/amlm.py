@@ -2,37 +2,36 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 
-from optimizers.bounded import bounded_step, gain_ratio, nielsen_damping, with_stationarity
-from optimizers.problem import STALLED, Problem, Result, StopRule
-from optimizers.progress import Progress
+from optimizers.bounded import Trial, Tried, descend, gain_ratio, nielsen_damping
+from optimizers.problem import Problem, Result, StopRule
 from optimizers.registry import register
+from optimizers.stack import BATCHED, ProblemStack
 
 
-def error_reduction_ratio(previous_loss: float, loss: float) -> float:
-    """Paper eq. 12: ``ρ_k = (f(x_{k−1}) − f(x_k)) / f(x_{k−1})``, ``f`` the objective of eq. 8.
+def error_reduction_ratio(previous_loss: torch.Tensor, loss: torch.Tensor) -> torch.Tensor:
+    """Paper eq. 12: ``ρ_k = (f(x_{k−1}) − f(x_k)) / f(x_{k−1})``, ``f`` the objective of eq. 8; ``(...)`` each.
 
     The relative fall of the objective over the last accepted step (not LM's gain ratio):
     1 when the error vanished, 0 when it did not move. 0 for a zero previous objective.
     """
-    return (previous_loss - loss) / previous_loss if previous_loss > 0 else 0.0
+    return torch.where(previous_loss > 0, (previous_loss - loss) / previous_loss, 0.0)
 
 
-def momentum_coefficient(rho: float, alpha: float, gamma_max: float) -> float:
-    """Paper eq. 11: ``γ_k = γmax · exp(−α |ρ_k − 1|)`` (Table 3 line 8 drops the bars: a typo)."""
-    return gamma_max * math.exp(-alpha * abs(rho - 1.0))
+def momentum_coefficient(rho: torch.Tensor, alpha: float, gamma_max: float) -> torch.Tensor:
+    """Paper eq. 11: ``γ_k = γmax · exp(−α |ρ_k − 1|)``, ``(...)`` (Table 3 line 8 drops the bars: a typo)."""
+    return gamma_max * torch.exp(-alpha * (rho - 1.0).abs())
 
 
-def momentum_step(gamma: float, previous_step: torch.Tensor, lm_step: torch.Tensor) -> torch.Tensor:
-    """Paper eq. 10: ``Δx'_k = γ_k Δx_{k−1} + (1 − γ_k) Δx_k``; steps ``(p,)``."""
-    return gamma * previous_step + (1.0 - gamma) * lm_step
+def momentum_step(gamma: torch.Tensor, previous_step: torch.Tensor, lm_step: torch.Tensor) -> torch.Tensor:
+    """Paper eq. 10: ``Δx'_k = γ_k Δx_{k−1} + (1 − γ_k) Δx_k``; ``gamma: (...)``, steps ``(..., p)``."""
+    return gamma[..., None] * previous_step + (1.0 - gamma[..., None]) * lm_step
 
 
-@register("amlm", paper_id="M7", capabilities={"exact", "anytime"})
+@register("amlm", paper_id="M7", capabilities={"exact", "anytime", BATCHED})
 @dataclass(frozen=True)
 class AdaptiveMomentumLM:
     """Levenberg–Marquardt with adaptive momentum (AMLM), paper eq. 9–13, μ=5, α=0.6, γmax=0.95.
@@ -72,6 +71,9 @@ class AdaptiveMomentumLM:
     * Robust loss (``--loss``, :mod:`optimizers.robust`): as for :class:`~optimizers.methods.lm.LevenbergMarquardt`:
       the steps are the reweighted Gauss–Newton steps on the robust residuals, the momentum combines them, and the
       gain ratio, ``γ_k`` and the stop rule see the mean robust cost.
+    * A stack of problems (:meth:`minimize_stack`, how the bench runs the cases of a table): each problem iterates
+      as it would alone, with its own damping, momentum, retries and stop rule, every trial one evaluation of the
+      problems still trying (:func:`~optimizers.bounded.descend`); ``minimize`` is the stack of one.
     """
 
     mu0: float = 5.0
@@ -80,34 +82,25 @@ class AdaptiveMomentumLM:
     max_retries: int = 12
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        x = problem.clip(x0)
-        r = problem.residuals(x[None])[0]  # (m,)
-        loss = float(r.square().mean())
-        progress = Progress(problem, stop, x, loss)
-        jac = problem.jacobian(x[None])[0]  # (m, p)
-        progress.annotate = lambda result: with_stationarity(result, problem, jac, r)  # at the current jac, r
-        mu, nu = self.mu0, 2.0
-        previous_step, previous_loss = torch.zeros_like(x), loss  # Δx_0 = 0, x_{−1} = x_0
-        while True:
-            gamma = momentum_coefficient(error_reduction_ratio(previous_loss, loss), self.alpha, self.gamma_max)
-            momentum = previous_step
-            for _ in range(self.max_retries):
-                lm_step = bounded_step(jac, r, x, problem.lower, problem.upper, mu)
-                x_new = problem.clip(x + momentum_step(gamma, momentum, lm_step))
-                r_new = problem.residuals(x_new[None])[0]  # (m,)
-                if r_new.square().sum() < r.square().sum():  # accepted: damped by its gain ratio
-                    gain = gain_ratio(r, r_new, jac, x_new - x)
-                    # a fall the linear model did not predict counts as gain 0: μ doubles
-                    mu, nu = nielsen_damping(mu, nu, gain) if gain > 0 else (2.0 * mu, 2.0)
-                    break
-                momentum = torch.zeros_like(x)
-                mu, nu = nielsen_damping(mu, nu, -1.0)
-            else:
-                progress.finish(STALLED, f"no descent after {self.max_retries} damping increases (μ = {mu:.3g})")
-                break
-            previous_step, previous_loss = x_new - x, loss
-            x, r, loss = x_new, r_new, float(r_new.square().mean())
-            jac = problem.jacobian(x[None])[0]
-            if progress.record(x, loss):
-                break
-        return progress.result()
+        """AMLM on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """AMLM on every problem of ``stack`` at once, ``x0: (K, p)`` (:func:`~optimizers.bounded.descend`): each
+        problem with its own damping, momentum, retries and stop rule; the generators are not drawn from."""
+        return descend(stack, x0, stop, self.mu0, self.max_retries, self.attempt, "no descent")
+
+    def attempt(self, at: Trial) -> Tried:
+        """One trial of the problems that try (:class:`~optimizers.bounded.Trial`): eq. 10's step from the LM step
+        and the momentum (dropped on a retry, which follows a rejection), accepted where it lowers the objective;
+        ``(x_new, r_new, accepted, μ, ν)``, all ``(K, ...)``."""
+        gamma = momentum_coefficient(error_reduction_ratio(at.loss_prev, at.loss), self.alpha, self.gamma_max)  # (K,)
+        momentum = at.x - at.x_prev if at.retry == 0 else torch.zeros_like(at.x)  # Δx_{k−1}, (K, p)
+        x_new = at.stack.clip(at.x + momentum_step(gamma, momentum, at.step()))
+        r_new = at.residuals(x_new[:, None])[:, 0]  # (K, m)
+        accepted = r_new.square().sum(dim=-1) < at.r.square().sum(dim=-1)  # damped by its gain ratio
+        gain = gain_ratio(at.r, r_new, at.jac, x_new - at.x)
+        mu, nu = nielsen_damping(at.mu, at.nu, torch.where(accepted, gain, -1.0))
+        unpredicted = accepted & ~(gain > 0)  # a fall the linear model did not predict counts as gain 0: μ doubles
+        return x_new, r_new, accepted, torch.where(unpredicted, 2.0 * at.mu, mu), torch.where(unpredicted, 2.0, nu)

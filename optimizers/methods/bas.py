@@ -6,13 +6,15 @@ from dataclasses import dataclass
 
 import torch
 
+from optimizers.methods.pso import kept_where, update_global_best
 from optimizers.problem import Problem, Result, StopRule
 from optimizers.progress import Progress
 from optimizers.registry import register
 from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
+from optimizers.stack import BATCHED, ProblemStack, own_normal_draws, pad
 
 
-@register("bas", capabilities={"stochastic", "anytime"})
+@register("bas", capabilities={"stochastic", "anytime", BATCHED})
 @dataclass(frozen=True)
 class BeetleAntennaeSearch:
     """Beetle antennae search of Jiang & Li (2017), elitist, optionally several directions at once.
@@ -45,7 +47,10 @@ class BeetleAntennaeSearch:
         linearisation costs one counted Jacobian and ``2k + 1`` residual evaluations.
     * Batched: both antennae and both possible moves ``x ∓ δ·b`` are evaluated in one
       ``problem.loss`` call (4 rows per direction; the sequential form needs 3 in two calls),
-      then the BAS rule picks the move; ``sign = 0`` (equal antennae) leaves the beetle in place.
+      then the BAS rule picks the move; ``sign = 0`` (equal antennae) leaves the beetle in place. On a stack of
+      problems (:meth:`minimize_stack`) the beetles of all problems probe in one ``loss`` call on
+      ``(K, 4·directions, p)``; each draws its directions from its own generator as it would alone, so that its
+      run is the run alone to rounding, and stops under its own rule.
     * ``directions = 1`` (the default) is the plain BAS. With ``directions = k > 1`` the beetle
       draws ``k`` directions per iteration, applies the BAS rule to each in the same batch
       and takes the move with the lowest objective (a multi-direction "improved" BAS).
@@ -82,31 +87,58 @@ class BeetleAntennaeSearch:
         return Frame.diagonal(x, problem.by_kind(self.step_length, self.step_angle_deg))
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        x = problem.clip(x0)
-        progress = Progress(problem, stop, x)
-        loss = best_loss = progress.best_loss
+        """The beetle on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """One beetle per problem of ``stack``, ``x0: (K, p)``: the ``K`` beetles probe together (one ``loss`` call
+        on ``(K, 4·directions, p)`` per iteration), each in its own frame (measured per problem at its start, the
+        bases stacked ``(K, p, k)``, zero past a frame's own ``k``), drawing from its own generator
+        (:func:`optimizers.stack.own_normal_draws`) and stopped by its own :class:`Progress`, frozen from then on."""
+        x = stack.clip(x0)  # (K, p)
+        progress = [Progress(problem, stop, x[k]) for k, problem in enumerate(stack.problems)]  # counts the start
+        frames = [self.frame(problem, x[k]) for k, problem in enumerate(stack.problems)]
+        shapes = [(self.directions, frame.k) for frame in frames]
+        widest = max(frame.k for frame in frames)
+        basis = torch.stack([pad(frame.basis, (stack.p, widest)) for frame in frames])  # (K, p, k)
+        loss = best_loss = x.new_tensor([own.best_loss for own in progress])  # (K,)
         best_x = x
-        frame = self.frame(problem, x)
-        n = self.directions
         delta = 1.0
-        while True:
-            b = torch.randn(n, frame.k, generator=generator, dtype=x.dtype)
-            b = b / b.norm(dim=1, keepdim=True)  # (n, k) unit directions in the frame's coordinates
-            move = delta * b @ frame.basis.T  # (n, p)
-            antenna = self.antenna_ratio * move  # (n, p)
-            points = problem.clip(torch.cat([x + antenna, x - antenna, x - move, x + move]))  # (4n, p)
-            losses = problem.loss(points)  # (4n,)
-            right, left, minus, plus = losses.reshape(4, n)  # (n,) each
-            go_minus = (right > left)[:, None]  # (n, 1): the right antenna smells worse, go along −b
-            go_plus = (right < left)[:, None]  # (n, 1)
-            moved = torch.where(go_minus, points[2 * n : 3 * n], torch.where(go_plus, points[3 * n :], x))  # (n, p)
-            moved_loss = torch.where(go_minus[:, 0], minus, torch.where(go_plus[:, 0], plus, loss))  # (n,)
-            choice = int(moved_loss.argmin())
-            x, loss = moved[choice], float(moved_loss[choice])
-            lowest = int(losses.argmin())
-            if float(losses[lowest]) < best_loss:
-                best_x, best_loss = points[lowest], float(losses[lowest])
+        active = [True] * stack.size
+        while any(active):
+            on = torch.tensor(active, device=x.device)
+            b = own_normal_draws(generators, shapes, active, x)  # (K, n, k)
+            norm = b.norm(dim=-1, keepdim=True)  # (K, n, 1); 0 for the stopped problems
+            b = b / torch.where(norm > 0, norm, 1.0)  # unit directions in each frame's coordinates
+            moved, moved_loss, points, losses = self.probe(stack, x, loss, (delta * b) @ basis.mT, active)
+            x, loss = kept_where(on, moved, x), kept_where(on, moved_loss, loss)
+            lowest, lowest_loss = update_global_best(points, losses, best_x, best_loss)  # elitist
+            best_x, best_loss = kept_where(on, lowest, best_x), kept_where(on, lowest_loss, best_loss)
             delta *= self.decay
-            if progress.record(best_x, best_loss):
-                break
-        return progress.result()
+            bests = best_loss.tolist()
+            for k, own in enumerate(progress):
+                if active[k] and own.record(best_x[k], bests[k]):
+                    active[k] = False
+        return [own.result() for own in progress]
+
+    def probe(self, stack: ProblemStack, x: torch.Tensor, loss: torch.Tensor, move: torch.Tensor,
+              active: list[bool]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One antennae probe of every beetle at ``x: (K, p)`` (its objective ``loss: (K,)``) along the moves
+        ``move: (K, n, p)``: the antennae ``x ± antenna_ratio·move`` and the moves ``x ∓ move`` of all are one
+        ``loss`` call on ``(K, 4n, p)``. Returns where the BAS rule takes each beetle and its objective
+        (``(K, p)``, ``(K,)``: the best of its ``n`` moves), and the points evaluated with their objectives
+        (``(K, 4n, p)``, ``(K, 4n)``)."""
+        n = move.shape[1]
+        here = x[:, None]  # (K, 1, p)
+        antenna = self.antenna_ratio * move  # (K, n, p)
+        points = stack.clip(torch.cat([here + antenna, here - antenna, here - move, here + move], dim=1))  # (K, 4n, p)
+        losses = stack.loss(points, active)  # (K, 4n)
+        right, left, minus, plus = losses.reshape(-1, 4, n).unbind(dim=1)  # (K, n) each
+        go_minus, go_plus = right > left, right < left  # (K, n): the right antenna smells worse, go along −b
+        moved = torch.where(go_minus[..., None], points[:, 2 * n : 3 * n],
+                            torch.where(go_plus[..., None], points[:, 3 * n :], here))  # (K, n, p)
+        moved_loss = torch.where(go_minus, minus, torch.where(go_plus, plus, loss[:, None]))  # (K, n)
+        choice = moved_loss.argmin(dim=-1, keepdim=True)  # (K, 1)
+        beetle = moved.gather(1, choice[..., None].expand(-1, 1, x.shape[-1]))[:, 0]  # (K, p)
+        return beetle, moved_loss.gather(1, choice)[:, 0], points, losses

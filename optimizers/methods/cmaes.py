@@ -12,6 +12,7 @@ from optimizers.problem import Problem, Result, StopRule
 from optimizers.progress import Progress
 from optimizers.registry import register
 from optimizers.scale import COVARIANCE, FIXED, Frame, check_start_scale
+from optimizers.stack import BATCHED, ProblemStack, own_normal_draws, pad
 
 
 @dataclass(frozen=True)
@@ -43,12 +44,14 @@ class CMAConstants:
     chi_n: float
 
     @classmethod
-    def default(cls, n: int, population: int | None = None) -> CMAConstants:
+    def default(cls, n: int, population: int | None = None, device: torch.device | str = "cpu") -> CMAConstants:
+        """The constants for dimension ``n``, ``weights`` on ``device`` (the search's)."""
         lam = population if population is not None else 4 + math.floor(3 * math.log(n))
         mu = lam // 2
-        raw = math.log((lam + 1) / 2) - torch.log(torch.arange(1, mu + 1, dtype=torch.float64))  # (μ,)
+        raw = math.log((lam + 1) / 2) - torch.log(torch.arange(1, mu + 1, dtype=torch.float64, device="cpu"))  # (μ,)
         weights = raw / raw.sum()
         mu_eff = float(1.0 / weights.square().sum())
+        weights = weights.to(device)
         c_sigma = (mu_eff + 2) / (n + mu_eff + 5)
         c_1 = 2 / ((n + 1.3) ** 2 + mu_eff)
         return cls(
@@ -93,9 +96,8 @@ class CMAState:
     @classmethod
     def start(cls, mean: torch.Tensor, sigma: float) -> CMAState:
         n = mean.shape[0]
-        eye = torch.eye(n, dtype=mean.dtype)
-        zeros = torch.zeros(n, dtype=mean.dtype)
-        return cls(mean, sigma, eye, eye, torch.ones(n, dtype=mean.dtype), zeros, zeros.clone())
+        eye = torch.eye(n, dtype=mean.dtype, device=mean.device)
+        return cls(mean, sigma, eye, eye, mean.new_ones(n), mean.new_zeros(n), mean.new_zeros(n))
 
     def steps(self, z: torch.Tensor) -> torch.Tensor:
         """``y = B D z ~ N(0, C)`` from ``z: (k, n)`` standard normal → ``(k, n)``."""
@@ -145,7 +147,7 @@ def cma_update(state: CMAState, constants: CMAConstants, selected: torch.Tensor)
     return CMAState(mean, sigma, cov, basis, eigenvalues.sqrt(), path_sigma, path_c, generation)
 
 
-@register("icmaes", capabilities={"stochastic", "anytime"})
+@register("icmaes", capabilities={"stochastic", "anytime", BATCHED})
 @dataclass(frozen=True)
 class ImprovedCMAES:
     """Improved CMA-ES: Hansen's default CMA-ES, scaled coordinates, elitist by injection, bounded by repair.
@@ -193,7 +195,8 @@ class ImprovedCMAES:
     Interpretations:
 
     * One **iteration** = one generation: one :meth:`Problem.loss` call on the
-      ``(λ − 1, p)`` new samples (``(λ, p)`` when not elitist), then the update;
+      ``(λ − 1, p)`` new samples (``(λ, p)`` when not elitist; on a stack of problems, one call on the
+      ``(K, λ − 1, p)`` samples of all, :meth:`minimize_stack`), then the update;
       :class:`Progress` records the best of the generation (it keeps the best so far)
       and the stop rule applies to that best-so-far loss, its fall measured over
       ``stop_patience = 10`` generations (or the rule's own patience if longer). The
@@ -232,29 +235,74 @@ class ImprovedCMAES:
         return Frame.diagonal(x, problem.by_kind(self.sigma_length, self.sigma_angle_deg))
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        x = problem.clip(x0)
-        progress = Progress(problem, stop, x, patience=self.stop_patience)
-        frame = self.frame(problem, x)
-        constants = CMAConstants.default(frame.k, self.population)
-        state = CMAState.start(torch.zeros(frame.k, dtype=x.dtype), sigma=1.0)
-        drawn = constants.population - 1 if self.elitist else constants.population
-        while True:
-            z = torch.randn(drawn, frame.k, generator=generator, dtype=torch.float64)  # (d, k)
-            y = state.steps(z)  # (d, k)
-            wanted = frame.to_x(state.mean + state.sigma * y)  # (d, p)
-            candidates = problem.clip(wanted)  # (d, p)
-            losses = problem.loss(candidates)  # (d,)
-            best = int(torch.argmin(losses))
-            best_x, best_loss = candidates[best], float(losses[best])
-            repaired = (candidates != wanted).any(dim=1)  # (d,)
-            repaired_steps = (frame.to_u(candidates) - state.mean) / state.sigma  # (d, k)
-            y = torch.where(repaired[:, None], limit_length(state, repaired_steps, constants.injection_limit), y)
-            if self.elitist:
-                elite_step = (frame.to_u(progress.best_x) - state.mean) / state.sigma  # (k,)
-                y = torch.cat([y, limit_length(state, elite_step[None], constants.injection_limit)])  # (λ, k)
-                losses = torch.cat([losses, losses.new_tensor([progress.best_loss])])  # (λ,)
-            order = torch.argsort(losses, stable=True)[: constants.parents]
-            state = cma_update(state, constants, y[order])
-            if progress.record(best_x, best_loss):
-                break
-        return progress.result()
+        """The search on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """One search per problem of ``stack``, ``x0: (K, p)``: the samples of all problems are evaluated together
+        (one ``loss`` call on ``(K, d, p)`` per generation, one per sample count ``d`` where the frames' ranks give
+        the problems different populations), each problem drawing from its own generator
+        (:func:`optimizers.stack.own_normal_draws`) and stopped by its own :class:`Progress`, frozen from then on.
+        Each problem's frame, distribution and update are its own and computed as alone, one problem after the
+        other: after a rank-μ update ``C`` has a many-fold eigenvalue, and the eigenvectors LAPACK returns for it
+        (the ``B`` of the samples ``B D z``) turn under a change of the last bit of ``C``, which batched arithmetic
+        would make; the run is then the run alone but for the rounding of the stacked evaluation."""
+        x = stack.clip(x0)  # (K, p)
+        progress = [Progress(problem, stop, x[k], patience=self.stop_patience) for k, problem in
+                    enumerate(stack.problems)]  # counts the start
+        frames = [self.frame(problem, x[k]) for k, problem in enumerate(stack.problems)]
+        constants = [CMAConstants.default(frame.k, self.population, device=x.device) for frame in frames]
+        states = [CMAState.start(x.new_zeros(frame.k), sigma=1.0) for frame in frames]
+        shapes = [(c.population - 1 if self.elitist else c.population, frame.k) for c, frame in zip(constants, frames)]
+        active = [True] * stack.size
+        while any(active):
+            z = own_normal_draws(generators, shapes, active, x)  # (K, d, k)
+            drawn = {k: sample(frames[k], states[k], z[k, :d, :n]) for k, (d, n) in enumerate(shapes) if active[k]}
+            wanted = torch.stack([pad(drawn[k][1], (z.shape[1], stack.p)) if k in drawn else
+                                  x.new_zeros(z.shape[1], stack.p) for k in range(stack.size)])  # (K, d, p)
+            candidates = stack.clip(wanted)  # (K, d, p)
+            losses = sample_losses(stack, candidates, [d for d, _ in shapes], active)  # (K, d)
+            for k, (y, own_wanted) in drawn.items():
+                own_candidates, own_losses = candidates[k, : y.shape[0]], losses[k, : y.shape[0]]  # (d, p), (d,)
+                states[k] = self.update(frames[k], constants[k], states[k], progress[k], y, own_wanted,
+                                        own_candidates, own_losses)
+                best = int(torch.argmin(own_losses))
+                if progress[k].record(own_candidates[best], float(own_losses[best])):
+                    active[k] = False
+        return [own.result() for own in progress]
+
+    def update(self, frame: Frame, constants: CMAConstants, state: CMAState, progress: Progress, y: torch.Tensor,
+               wanted: torch.Tensor, candidates: torch.Tensor, losses: torch.Tensor) -> CMAState:
+        """One problem's generation after its evaluation: ``y: (d, k)`` the steps drawn, ``wanted, candidates:
+        (d, p)`` the samples before and after the projection onto the bounds, ``losses: (d,)`` theirs. The steps of
+        the repaired samples and, when elitist, the best point so far are injected under the length rule, then the
+        ``μ`` best update the distribution."""
+        repaired = (candidates != wanted).any(dim=1)  # (d,)
+        repaired_steps = (frame.to_u(candidates) - state.mean) / state.sigma  # (d, k)
+        y = torch.where(repaired[:, None], limit_length(state, repaired_steps, constants.injection_limit), y)
+        if self.elitist:
+            elite_step = (frame.to_u(progress.best_x) - state.mean) / state.sigma  # (k,)
+            y = torch.cat([y, limit_length(state, elite_step[None], constants.injection_limit)])  # (λ, k)
+            losses = torch.cat([losses, losses.new_tensor([progress.best_loss])])  # (λ,)
+        order = torch.argsort(losses, stable=True)[: constants.parents]
+        return cma_update(state, constants, y[order])
+
+
+def sample(frame: Frame, state: CMAState, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One problem's samples from ``z: (d, k)`` standard normal: the steps ``y = B D z: (d, k)`` and the points
+    ``x = frame.to_x(mean + σ y): (d, p)`` (before the projection onto the bounds)."""
+    y = state.steps(z)  # (d, k)
+    return y, frame.to_x(state.mean + state.sigma * y)
+
+
+def sample_losses(stack: ProblemStack, candidates: torch.Tensor, counts: list[int], active: list[bool]) -> torch.Tensor:
+    """The objectives of each problem's first ``counts[k]`` candidates, ``candidates: (K, d, p)`` → ``(K, d)`` (zero
+    past a problem's count and for the stopped problems): one ``loss`` call for all the active problems whose count
+    is the same, so that each evaluates, and counts, its own samples only."""
+    losses = candidates.new_zeros(candidates.shape[:2])  # (K, d)
+    for count in sorted({count for count, on in zip(counts, active) if on}):
+        members = [on and own == count for own, on in zip(counts, active)]
+        chosen = torch.tensor(members, device=candidates.device)  # (K,)
+        losses[chosen, :count] = stack.loss(candidates[:, :count], members)[chosen]
+    return losses

@@ -6,13 +6,13 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.bounded import lm_trial, nielsen_damping, with_stationarity
-from optimizers.problem import STALLED, Problem, Result, StopRule
-from optimizers.progress import Progress
+from optimizers.bounded import Trial, Tried, descend, lm_trial, nielsen_damping
+from optimizers.problem import Problem, Result, StopRule
 from optimizers.registry import register
+from optimizers.stack import BATCHED, ProblemStack
 
 
-@register("lm", paper_id="M2", capabilities={"exact", "anytime"})
+@register("lm", paper_id="M2", capabilities={"exact", "anytime", BATCHED})
 @dataclass(frozen=True)
 class LevenbergMarquardt:
     """Levenberg–Marquardt, paper eq. 9, damping adapted by the gain ratio (Nielsen).
@@ -41,6 +41,9 @@ class LevenbergMarquardt:
       damping takes it back, so a robust fit needs more iterations (about 24 against 7 on ``synthetic-outliers`` at
       3σ, run to convergence) and the paper's absolute ``tol`` can stop it short of the robust optimum (``--stop
       relative`` does not).
+    * A stack of problems (:meth:`minimize_stack`, how the bench runs the cases of a table): each problem iterates
+      as it would alone, with its own damping, retries and stop rule, every trial one evaluation of the problems
+      still trying (:func:`~optimizers.bounded.descend`); ``minimize`` is the stack of one.
     """
 
     mu0: float = 5.0
@@ -52,23 +55,18 @@ class LevenbergMarquardt:
                              f"got mu0={self.mu0}, max_retries={self.max_retries}")
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        x = problem.clip(x0)
-        r = problem.residuals(x[None])[0]  # (m,)
-        progress = Progress(problem, stop, x, float(r.square().mean()))
-        jac = problem.jacobian(x[None])[0]  # (m, p)
-        progress.annotate = lambda result: with_stationarity(result, problem, jac, r)  # at the current jac, r
-        mu, nu = self.mu0, 2.0
-        while True:
-            for _ in range(self.max_retries):
-                x_new, r_new, gain = lm_trial(problem, x, r, jac, mu)
-                mu, nu = nielsen_damping(mu, nu, gain)
-                if gain > 0:
-                    x, r = x_new, r_new
-                    break
-            else:
-                progress.finish(STALLED, f"no descent after {self.max_retries} damping increases (μ = {mu:.3g})")
-                break
-            jac = problem.jacobian(x[None])[0]
-            if progress.record(x, float(r.square().mean())):
-                break
-        return progress.result()
+        """LM on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """LM on every problem of ``stack`` at once, ``x0: (K, p)`` (:func:`~optimizers.bounded.descend`): each
+        problem with its own damping, retries and stop rule; the generators are not drawn from."""
+        return descend(stack, x0, stop, self.mu0, self.max_retries, self.attempt, "no descent")
+
+    def attempt(self, at: Trial) -> Tried:
+        """One trial of the problems that try (:class:`~optimizers.bounded.Trial`): the bounded step at their
+        damping, accepted where its gain ratio is positive; ``(x_new, r_new, accepted, μ, ν)``, all ``(K, ...)``."""
+        x_new, r_new, gain = lm_trial(at.stack, at.x, at.r, at.jac, at.mu, at.trying)
+        mu, nu = nielsen_damping(at.mu, at.nu, gain)
+        return x_new, r_new, gain > 0, mu, nu

@@ -6,13 +6,13 @@ from dataclasses import dataclass
 
 import torch
 
-from optimizers.bounded import bounded_step, gain_ratio, nielsen_damping, with_stationarity
-from optimizers.problem import STALLED, Problem, Result, StopRule
-from optimizers.progress import Progress
+from optimizers.bounded import Trial, Tried, descend, gain_ratio, nielsen_damping
+from optimizers.problem import Problem, Result, StopRule
 from optimizers.registry import register
+from optimizers.stack import BATCHED, ProblemStack
 
 
-@register("vslm", capabilities={"exact", "anytime"})
+@register("vslm", capabilities={"exact", "anytime", BATCHED})
 @dataclass(frozen=True)
 class VariableStepLM:
     """Levenberg–Marquardt with a variable step size: a batched line search along the LM step.
@@ -43,6 +43,9 @@ class VariableStepLM:
     * Robust loss (``--loss``, :mod:`optimizers.robust`): the direction is the reweighted Gauss–Newton step on the
       robust residuals (as in :class:`~optimizers.methods.lm.LevenbergMarquardt`) and the step sizes are judged by
       the mean robust cost.
+    * A stack of problems (:meth:`minimize_stack`): each problem iterates as it would alone, with its own damping,
+      retries and stop rule, every try one evaluation of the ``(K, 2·step_extent + 1)`` candidates of the problems
+      still trying (:func:`~optimizers.bounded.descend`); ``minimize`` is the stack of one.
     """
 
     mu0: float = 5.0
@@ -57,40 +60,35 @@ class VariableStepLM:
                 f"step_factor={self.step_factor}, step_extent={self.step_extent}, max_retries={self.max_retries}"
             )
 
-    def step_sizes(self) -> torch.Tensor:
-        """``(2·step_extent + 1,)`` the grid of step sizes, ascending; the middle one is 1."""
-        powers = torch.arange(-self.step_extent, self.step_extent + 1, dtype=torch.float64)
+    def step_sizes(self, like: torch.Tensor | None = None) -> torch.Tensor:
+        """``(2·step_extent + 1,)`` the grid of step sizes, ascending; the middle one is 1. In the dtype and on the
+        device of ``like`` (default: float64 on the CPU)."""
+        dtype, device = (torch.float64, None) if like is None else (like.dtype, like.device)
+        powers = torch.arange(-self.step_extent, self.step_extent + 1, dtype=dtype, device=device)
         return self.step_factor**powers
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        sizes = self.step_sizes()[:, None]  # (k, 1)
+        """VSLM on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """VSLM on every problem of ``stack`` at once, ``x0: (K, p)`` (:func:`~optimizers.bounded.descend`): each
+        problem with its own damping, retries and stop rule; the generators are not drawn from."""
+        return descend(stack, x0, stop, self.mu0, self.max_retries, self.attempt, "no step size lowers the objective")
+
+    def attempt(self, at: Trial) -> Tried:
+        """One try of the problems that try (:class:`~optimizers.bounded.Trial`): the grid of step sizes along the
+        bounded step, the best taken where it lowers the objective, the damping by the unit step's gain ratio;
+        ``(x_new, r_new, accepted, μ, ν)``, all ``(K, ...)``."""
         unit = self.step_extent  # index of s = 1
-        x = problem.clip(x0)
-        r = problem.residuals(x[None])[0]  # (m,)
-        progress = Progress(problem, stop, x, float(r.square().mean()))
-        jac = problem.jacobian(x[None])[0]  # (m, p)
-        progress.annotate = lambda result: with_stationarity(result, problem, jac, r)  # at the current jac, r
-        mu, nu = self.mu0, 2.0
-        while True:
-            sq = r.square().sum()
-            for _ in range(self.max_retries):
-                step = bounded_step(jac, r, x, problem.lower, problem.upper, mu)  # (p,)
-                candidates = problem.clip(x + sizes * step)  # (k, p)
-                r_candidates = problem.residuals(candidates)  # (k, m)
-                sq_candidates = r_candidates.square().sum(dim=1)  # (k,)
-                gain = gain_ratio(r, r_candidates[unit], jac, candidates[unit] - x)
-                mu, nu = nielsen_damping(mu, nu, gain)
-                best = int(sq_candidates.argmin())
-                if sq_candidates[best] < sq:
-                    x, r = candidates[best], r_candidates[best]
-                    break
-            else:
-                progress.finish(
-                    STALLED,
-                    f"no step size lowers the objective after {self.max_retries} damping increases (μ = {mu:.3g})"
-                )
-                break
-            jac = problem.jacobian(x[None])[0]
-            if progress.record(x, float(r.square().mean())):
-                break
-        return progress.result()
+        sizes = self.step_sizes(at.x)[:, None]  # (k, 1)
+        candidates = at.stack.clip(at.x[:, None] + sizes * at.step()[:, None])  # (K, k, p)
+        r_candidates = at.residuals(candidates)  # (K, k, m)
+        gain = gain_ratio(at.r, r_candidates[:, unit], at.jac, candidates[:, unit] - at.x)
+        mu, nu = nielsen_damping(at.mu, at.nu, gain)
+        sq_candidates = r_candidates.square().sum(dim=-1)  # (K, k)
+        best = sq_candidates.argmin(dim=-1)  # (K,)
+        rows = torch.arange(best.shape[0], device=best.device)
+        accepted = sq_candidates[rows, best] < at.r.square().sum(dim=-1)
+        return candidates[rows, best], r_candidates[rows, best], accepted, mu, nu

@@ -31,17 +31,17 @@ import signal
 import threading
 import traceback
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import torch
 
-from optimizers.cascade import Cascade
+from optimizers.cascade import Cascade, batched, sub_stack
 from optimizers.limits import CellTimeout, ending_children, memory_limit, time_limit
 from optimizers.problem import EvaluationCounts, Optimizer, Problem, Result, StopRule
 from optimizers.progress import ANYTIME, clock, sharing, sharing_each
-from optimizers.stack import BATCHED, ProblemStack
+from optimizers.stack import ProblemStack
 from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
 
 
@@ -130,16 +130,13 @@ def run_rules(optimizer: Optimizer, problem: Problem, stops: tuple[StopRule, ...
 
 
 def runs_stacked(optimizer: Optimizer) -> bool:
-    """Whether :func:`run_stack` runs ``optimizer`` on a stack of problems at once: it declares
-    :data:`~optimizers.stack.BATCHED` (with a ``minimize_stack``), or it is a two-stage method whose first stage
-    does and is :data:`~optimizers.progress.ANYTIME` and deterministic (the stack then runs that stage, and each
-    problem its second; a stochastic first stage would leave the generator where the second stage must go on from
-    it, so such a cascade is looped)."""
+    """Whether :func:`run_stack` runs ``optimizer`` on a stack of problems at once: it is
+    :func:`~optimizers.cascade.batched` (it declares :data:`~optimizers.stack.BATCHED`, with a ``minimize_stack``), or
+    it is a two-stage method either of whose stages is (the stack then runs that stage, or both, and the other stage
+    problem by problem: :func:`run_stack`)."""
     if isinstance(optimizer, Cascade):
-        first = optimizer.first
-        capabilities: frozenset[str] = getattr(first, "capabilities", frozenset())
-        return runs_stacked(first) and ANYTIME in capabilities and "stochastic" not in capabilities
-    return BATCHED in getattr(optimizer, "capabilities", frozenset()) and hasattr(optimizer, "minimize_stack")
+        return batched(optimizer.first) or batched(optimizer.second)
+    return batched(optimizer)
 
 
 def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...], seeds: list[int],
@@ -148,72 +145,151 @@ def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRu
     :func:`run_rules` gives each problem alone, from one ``minimize_stack`` call on their stack where
     :func:`runs_stacked` (``model``: their stacked measurement model, :meth:`ProblemStack.of`). Every problem has
     its own copy (:meth:`Problem.fresh`), its own generator seeded by its seed and, for several rules, its own
-    :class:`~optimizers.progress.SharedRun`. A two-stage method whose first stage runs stacked runs that stage on
-    the stack for every rule's share of the budget, then each problem's second stage from where its share stopped
-    (as :func:`one_first_stage_for_rules` does for one problem).
+    :class:`~optimizers.progress.SharedRun`. A two-stage method runs each stage on the stack where that stage is
+    batched, else problem by problem: its first stage once for every rule's share of the budget where it is
+    anytime and deterministic (as :func:`one_first_stage_for_rules` does for one problem), else once per rule; then,
+    rule by rule, the second stages of all the problems from where their share stopped, each with its generator as
+    its first stage left it (:func:`_stacked_cascade`).
 
     The seconds of a stacked run are the stack's CPU time (:func:`optimizers.progress.clock`) up to the moment a
     rule stopped the problem, divided by the number of problems (each problem's share of a run they made together);
-    a second stage adds its own.
-    ``limits.timeout`` applies to the stack times its size. Where the stack call raises, runs out of time or
-    returns something other than one result per problem, or a problem's run could not serve its rules (another
-    Progress, none, a result other than its Progress's, a first stage that drew from the generator), the problems
-    concerned run alone through :func:`run_rules`, so that one failing problem is recorded as failed and the others
-    are not."""
+    a second stage adds its own, or its share of its own stack's.
+    ``limits.timeout`` applies to the stack times its size (to a stack of second stages, the time its problems have
+    left, together). Where a stack call raises, runs out of time or returns something other than one result per
+    problem, or a problem's run could not serve its rules (another Progress, none, a result other than its
+    Progress's, a first stage shared by several rules that drew from the generator), the problems concerned run
+    alone through :func:`run_rules` (a second stage: its problems' second stages alone, from the same hand-over), so
+    that one failing problem is recorded as failed and the others are not."""
     alone = [lambda problem=problem, seed=seed: run_rules(optimizer, problem, stops, seed, limits)
              for problem, seed in zip(problems, seeds)]
     if not runs_stacked(optimizer) or len(problems) == 1:  # a stack of one is its problem alone
         return [run() for run in alone]
-    cascade = optimizer if isinstance(optimizer, Cascade) else None
-    stage_rules = [cascade.stage_rules(stop) for stop in stops] if cascade is not None else []
-    stacked_rules = tuple(first for first, _ in stage_rules) if cascade is not None else stops
     generators = [seeded_generator(seed, problem.x0.device) for problem, seed in zip(problems, seeds)]
-    untouched = [generator.get_state() for generator in generators]
-    stopped = _stacked_run(optimizer if cascade is None else cascade.first, problems, stacked_rules, generators,
-                           limits, model)
-    outcomes = []
-    for k, problem in enumerate(problems):
-        own = None if stopped is None else stopped[k]
-        if own is None or (cascade is not None and not torch.equal(generators[k].get_state(), untouched[k])):
-            outcomes.append(alone[k]())
-        elif cascade is None:
-            outcomes.append([rule.ended if rule.ended is not None else
-                             _checked(rule.result, problem, stop, rule.seconds, rule.counts)
-                             for stop, rule in zip(stops, own)])
-        else:
-            outcomes.append(_second_stages(cascade, problem, stops, stage_rules, own, untouched[k], limits))
-    return outcomes
+    if isinstance(optimizer, Cascade):
+        return _stacked_cascade(optimizer, problems, stops, generators, limits, model, alone)
+    stack = ProblemStack.of([problem.fresh() for problem in problems], model)
+    stopped = _stacked_run(optimizer, stack, stack.x0, stops, generators, _stack_limits(limits, [0.0] * len(problems)))
+    return [alone[k]() if own is None else
+            [_checked(rule.result, problem, stop, rule.seconds, rule.counts) for stop, rule in zip(stops, own)]
+            for k, (problem, own) in enumerate(zip(problems, stopped))]
 
 
-def _stacked_run(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...],
-                 generators: list[torch.Generator], limits: CellLimits, model) -> list[list[_Stopped] | None] | None:
-    """One ``minimize_stack`` call of ``optimizer`` on the stack of fresh copies of ``problems`` for every rule of
-    ``stops`` (:func:`run_stack`): per problem where each rule left it, ``None`` for a problem whose run could not
-    serve its rules; ``None`` where the call itself raised, ran out of time or returned no result per problem."""
-    isolated = [problem.fresh() for problem in problems]
-    stack = ProblemStack.of(isolated, model)
-    stacked = replace(limits, timeout=None if limits.timeout is None else limits.timeout * len(problems))
+def _stacked_run(optimizer: Optimizer, stack: ProblemStack, x0: torch.Tensor, stops: tuple[StopRule, ...],
+                 generators: list[torch.Generator], limits: CellLimits) -> list[list[_Stopped] | None]:
+    """One ``minimize_stack`` call of ``optimizer`` on ``stack`` (copies of the problems: fresh ones, or ones holding
+    the counters a first stage left) from ``x0: (K, p)`` for every rule of ``stops``, within ``limits`` (the
+    stack's, :func:`_stack_limits`): per problem where each rule left it, its seconds its share of the stack's since
+    the call (:func:`run_stack`); ``None`` for a problem whose run could not serve its rules, and for every problem
+    where the call itself raised, ran out of time or returned no result per problem."""
     with sharing_each(stack.problems, stops) as shared:
         start = clock()
-        ended, results = _minimize(_StackCall(optimizer, stack, generators), isolated[0], stack.x0, stops[0],
-                                   generators[0], stacked, start)
-    if ended is not None or not isinstance(results, list) or len(results) != len(problems):
+        ended, results = _minimize(_StackCall(optimizer, stack, generators), stack.problems[0], x0, stops[0],
+                                   generators[0], limits, start)
+    if ended is not None or not isinstance(results, list) or len(results) != stack.size:
         why = (f"{ended.status}: {ended.message}" if ended is not None
                else f"returned {type(results).__name__}, not one result per problem")
-        warnings.warn(f"{getattr(optimizer, 'name', type(optimizer).__name__)} on a stack of {len(problems)} "
+        warnings.warn(f"{getattr(optimizer, 'name', type(optimizer).__name__)} on a stack of {stack.size} "
                       f"problems {why}; each problem runs alone", StackFallback, stacklevel=2)
-        return None
+        return [None] * stack.size
     runs: list[list[_Stopped] | None] = []
-    for k, (run, result) in enumerate(zip(shared, results)):
+    for problem, run, result in zip(stack.problems, shared, results):
         progress = run.progress
         if run.spoiled or progress is None or result is not progress.results.get(0):
             runs.append(None)
             continue
         runs.append([_Stopped(progress.results[index],
-                              (progress.started + progress.results[index].times[-1] - start) / len(problems),
-                              run.early[index][1] if index in run.early else isolated[k].counts)
+                              (progress.started + progress.results[index].times[-1] - start) / stack.size,
+                              run.early[index][1] if index in run.early else problem.counts)
                      for index in range(len(stops))])
     return runs
+
+
+def _stack_limits(limits: CellLimits, spent: list[float]) -> CellLimits:
+    """``limits`` of one stack of problems that have used ``spent`` seconds each (a first stage's): its time limit is
+    what they have left, together."""
+    return replace(limits, timeout=None if limits.timeout is None else sum(limits.timeout - used for used in spent))
+
+
+def _stacked_cascade(cascade: Cascade, problems: list[Problem], stops: tuple[StopRule, ...],
+                     generators: list[torch.Generator], limits: CellLimits, model,
+                     alone: list[Callable[..., list[Outcome]]]) -> list[list[Outcome]]:
+    """:func:`run_stack` of a two-stage method, ``generators`` seeded for each of ``problems``: where each rule's
+    share of the first stage left each problem (:func:`_first_stages`; a problem it could not serve runs alone,
+    ``alone[k]``), then rule by rule the second stages from there, on their stack where the second stage is batched
+    (:func:`_second_stack`), else (and for a problem that stack could not serve) alone (:func:`_second_stage`)."""
+    stage_rules = [cascade.stage_rules(stop) for stop in stops]
+    handed = _first_stages(cascade.first, problems, tuple(first for first, _ in stage_rules), generators, limits,
+                           model)
+    outcomes = [alone[k]() if own is None else [] for k, own in enumerate(handed)]
+    for j, (stop, (_, second_rule)) in enumerate(zip(stops, stage_rules)):
+        ready = {k: own[j] for k, own in enumerate(handed) if own is not None}
+        stacked = _second_stack(cascade, problems, stop, second_rule, ready, limits, model) if batched(
+            cascade.second) else {}
+        for k, (first, generator) in ready.items():
+            outcomes[k].append(stacked[k] if k in stacked else
+                               _second_stage(cascade, problems[k], stop, second_rule, first, _copied(generator),
+                                             limits))
+    return outcomes
+
+
+def _first_stages(first: Optimizer, problems: list[Problem], rules: tuple[StopRule, ...],
+                  generators: list[torch.Generator],
+                  limits: CellLimits, model) -> list[list[tuple[_Stopped, torch.Generator]] | None]:
+    """Per problem of ``problems``, where each of ``rules`` (the first stage's shares) left the first stage ``first``,
+    with the generator as that run left it; ``None`` for a problem whose runs could not serve its rules. One run
+    serves every rule where ``first`` is anytime and deterministic (its generator must come out of it untouched),
+    else one run per rule; each run on copies of ``generators`` (the seeded ones), on the stack of the problems where
+    ``first`` is batched, else problem by problem."""
+    capabilities: frozenset[str] = getattr(first, "capabilities", frozenset())
+    shared = ANYTIME in capabilities and "stochastic" not in capabilities
+    groups = [tuple(range(len(rules)))] if shared else [(j,) for j in range(len(rules))]
+    handed: list[list[tuple[_Stopped, torch.Generator]] | None] = [[] for _ in problems]
+    for group in groups:
+        own = [_copied(generator) for generator in generators]
+        untouched = [generator.get_state() for generator in own]
+        group_rules = tuple(rules[j] for j in group)
+        if batched(first):
+            stack = ProblemStack.of([problem.fresh() for problem in problems], model)
+            runs = _stacked_run(first, stack, stack.x0, group_rules, own, _stack_limits(limits, [0.0] * stack.size))
+        else:
+            runs = [None if handed[k] is None else _shared_run(first, problem.fresh(), group_rules, own[k], limits)
+                    for k, problem in enumerate(problems)]
+        for k, run in enumerate(runs):
+            hands = handed[k]
+            if run is None or (len(group) > 1 and not torch.equal(own[k].get_state(), untouched[k])):
+                handed[k] = None
+            elif hands is not None:
+                hands += [(stopped, own[k]) for stopped in run]
+    return handed
+
+
+def _second_stack(cascade: Cascade, problems: list[Problem], stop: StopRule, second_rule: StopRule,
+                  ready: dict[int, tuple[_Stopped, torch.Generator]], limits: CellLimits, model) -> dict[int, Outcome]:
+    """The outcomes under ``stop`` (the second stage's share: ``second_rule``) of the problems ``k`` of ``ready``
+    (where their first stage stopped and the generator it left) that it hands a point over, from one
+    ``minimize_stack`` call of the second stage on the stack of those problems: each a copy holding the counters of
+    its hand-over, with a copy of its generator, within the time they have left. None where fewer than two hand
+    over, and none for a problem that stack could not serve (:func:`_stacked_run`)."""
+    going: dict[int, tuple[Result, _Stopped, torch.Generator]] = {}
+    for k, (first, generator) in ready.items():
+        in_time = limits.timeout is None or first.seconds < limits.timeout
+        if first.ended is None and first.result is not None and first.result.status != FAILED and in_time:
+            going[k] = (first.result, first, generator)
+    if len(going) < 2:
+        return {}
+    members = [replace(problems[k].fresh(), counts=replace(first.counts)) for k, (_, first, _) in going.items()]
+    stack = sub_stack(ProblemStack.of(problems, model), list(going), members)
+    runs = _stacked_run(cascade.second, stack, torch.stack([result.x for result, _, _ in going.values()]),
+                        (second_rule,), [_copied(generator) for _, _, generator in going.values()],
+                        _stack_limits(limits, [first.seconds for _, first, _ in going.values()]))
+    return {k: _joined(cascade, result, run[0].result, problems[k], stop, first.seconds + run[0].seconds,
+                       run[0].counts, limits)
+            for (k, (result, first, _)), run in zip(going.items(), runs) if run is not None}
+
+
+def _copied(generator: torch.Generator) -> torch.Generator:
+    """A copy of ``generator`` on its device, in its state (each rule's second stage draws from its own)."""
+    return torch.Generator(device=generator.device).set_state(generator.get_state())
 
 
 class StackFallback(UserWarning):
@@ -292,33 +368,42 @@ def _second_stages(optimizer: Cascade, problem: Problem, stops: tuple[StopRule, 
                    stage_rules: list[tuple[StopRule, StopRule]], stopped: list[_Stopped], untouched: torch.Tensor,
                    limits: CellLimits) -> list[Outcome]:
     """Each rule's outcome of a two-stage method whose first stage one run served (``stopped``, per rule): its
-    second stage from where that rule's share of the first stopped, on a copy of ``problem`` holding the counters
-    of that moment, with a generator in the state ``untouched``, within what is left of ``limits.timeout``."""
+    second stage from where that rule's share of the first stopped (:func:`_second_stage`), with a generator in the
+    state ``untouched``."""
     outcomes = []
     for stop, (_, second_rule), first in zip(stops, stage_rules, stopped):
-        if first.ended is not None:
-            outcomes.append(first.ended)
-            continue
-        assert first.result is not None  # a rule's result, when the run did not end in a failure
-        if first.result.status == FAILED:  # the cascade hands over no failed first stage
-            outcomes.append(_checked(first.result, problem, stop, first.seconds, first.counts))
-            continue
-        isolated = replace(problem.fresh(), counts=replace(first.counts))
         second_generator = torch.Generator(device=problem.x0.device).set_state(untouched)
-        start = clock() - first.seconds  # the clock of a run whose first stage just ended
-        ended, second = _minimize(optimizer.second, isolated, first.result.x, second_rule, second_generator, limits,
-                                  start)
-        if ended is not None:
-            outcomes.append(ended)
-            continue
-        try:
-            joined: object = optimizer.join(first.result, second)  # type: ignore[arg-type]  # checked below
-        except Exception as err:  # noqa: BLE001 - a second stage's malformed result, as the cascade would raise
-            outcomes.append(Outcome(FAILED, _describe_failure(err, limits), clock() - start,
-                                    isolated.counts))
-            continue
-        outcomes.append(_checked(joined, problem, stop, clock() - start, isolated.counts))
+        outcomes.append(_second_stage(optimizer, problem, stop, second_rule, first, second_generator, limits))
     return outcomes
+
+
+def _second_stage(optimizer: Cascade, problem: Problem, stop: StopRule, second_rule: StopRule, first: _Stopped,
+                  generator: torch.Generator, limits: CellLimits) -> Outcome:
+    """The outcome under ``stop`` of a two-stage method whose first stage stopped at ``first`` (under its share of
+    ``stop``): the first stage's failure, or its second stage alone from there under ``second_rule``, on a copy of
+    ``problem`` holding the counters of that moment, with ``generator``, within what is left of
+    ``limits.timeout``."""
+    if first.ended is not None:
+        return first.ended
+    assert first.result is not None  # a rule's result, when the run did not end in a failure
+    if first.result.status == FAILED:  # the cascade hands over no failed first stage
+        return _checked(first.result, problem, stop, first.seconds, first.counts)
+    isolated = replace(problem.fresh(), counts=replace(first.counts))
+    start = clock() - first.seconds  # the clock of a run whose first stage just ended
+    ended, second = _minimize(optimizer.second, isolated, first.result.x, second_rule, generator, limits, start)
+    if ended is not None:
+        return ended
+    return _joined(optimizer, first.result, second, problem, stop, clock() - start, isolated.counts, limits)
+
+
+def _joined(optimizer: Cascade, first: Result, second: object, problem: Problem, stop: StopRule, seconds: float,
+            counts: EvaluationCounts, limits: CellLimits) -> Outcome:
+    """The checked outcome under ``stop`` of the two-stage result of ``first`` and the second stage's ``second``."""
+    try:
+        joined: object = optimizer.join(first, second)  # type: ignore[arg-type]  # checked below
+    except Exception as err:  # noqa: BLE001 - a second stage's malformed result, as the cascade would raise
+        return Outcome(FAILED, _describe_failure(err, limits), seconds, counts)
+    return _checked(joined, problem, stop, seconds, counts)
 
 
 @dataclass(frozen=True)

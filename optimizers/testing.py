@@ -325,6 +325,24 @@ class ConformanceChecks:
         assert bool(((res.x >= reduced.lower) & (res.x <= reduced.upper)).all())
         assert rmse(val, mask.embed(res.x)) < rmse(val, problem.x0)
 
+    def test_tensors_follow_their_inputs(self, optimizer, case):
+        """Every tensor a method makes follows its inputs (``x.new_zeros``, ``device=x.device``; a generator's
+        draws on the generator's device, which is the problem's), so that one path runs on CPU and GPU. Checked
+        without a GPU: under a default device of ``meta`` a tensor made without a device is a meta tensor, and the
+        first operation that meets the CPU inputs with it fails. A ``batched`` method is checked on a stack as well.
+        (tests/test_device.py runs the table's methods on CUDA where a GPU is present.)"""
+        problem = case[0].fresh()
+        with torch.device("meta"):
+            result = optimizer.minimize(problem, problem.x0, StopRule(max_iter=3), torch.Generator().manual_seed(0))
+        assert result.x.device == problem.x0.device
+        if runs_stacked(optimizer) and hasattr(optimizer, "minimize_stack"):
+            problems, model = synthetic_stack((11, 12))
+            stack = ProblemStack.of([member.fresh() for member in problems], model)
+            with torch.device("meta"):
+                stacked = optimizer.minimize_stack(stack, stack.x0, StopRule(max_iter=3),
+                                                   [torch.Generator().manual_seed(0) for _ in problems])
+            assert all(one.x.device == problem.x0.device for one in stacked)
+
     def test_the_stack_is_the_loop(self, optimizer):
         """A ``batched`` method on a stack of problems gives each what it gives that problem alone: to
         :data:`STACK_RTOL` for a deterministic method, whatever the stack's size (1 or 4) and whether the model

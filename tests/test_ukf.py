@@ -15,7 +15,8 @@ from optimizers.methods.ukf import (
 )
 from optimizers.methods.vslm import VariableStepLM
 from optimizers.problem import Problem, StopRule
-from optimizers.testing import synthetic_problem
+from optimizers.stack import ProblemStack
+from optimizers.testing import synthetic_problem, synthetic_stack
 
 
 def random_spd(n: int, seed: int) -> torch.Tensor:
@@ -33,6 +34,14 @@ def linear_problem(m: int = 10, p: int = 4, seed: int = 11) -> Problem:
     wide = torch.full((p,), 1e3, dtype=torch.float64)
     return Problem(tuple(f"da{i + 1}" for i in range(p)), ("length",) * p, -wide, wide,
                    torch.zeros(p, dtype=torch.float64), lambda x: x @ a.T - b, lambda x: a.expand(x.shape[0], m, p))
+
+
+def update_one(problem: Problem, x: torch.Tensor, cov: torch.Tensor, weights: SigmaWeights, noise: float):
+    """:func:`unscented_update` of one problem (a stack of one) from ``x: (p,)``, ``cov: (p, p)``; it must not fail."""
+    x_new, cov_new, failures = unscented_update(ProblemStack.of([problem]), x[None], cov[None], weights,
+                                                x.new_tensor([noise]), [True])
+    assert failures == [""]
+    return x_new[0], cov_new[0]
 
 
 @pytest.mark.parametrize("n, alpha, kappa", [(27, 1e-3, 0.0), (5, 0.5, 1.0), (3, 1.0, 0.0)])
@@ -55,7 +64,7 @@ def test_sigma_points_reproduce_mean_and_covariance(alpha):
     x = torch.linspace(-1.0, 1.0, n, dtype=torch.float64)  # DH deviations (scales 1e-3 … 1) …
     x[-3:] = torch.tensor([242.8, -454.5, 9.1], dtype=torch.float64)  # … and an anchor in mm (scale 1)
     w = SigmaWeights.scaled(n, alpha)
-    points = sigma_points(x, cov, w.spread)  # (2n+1, n)
+    points = sigma_points(x, torch.linalg.cholesky(cov), w.spread)  # (2n+1, n)
     assert points.shape == (2 * n + 1, n)
     textbook_mean = (w.mean[:, None] * points).sum(0)
     textbook_cov = ((w.cov[:, None] * (points - x)).T @ (points - x))
@@ -69,7 +78,8 @@ def test_sigma_points_reproduce_mean_and_covariance(alpha):
 def test_central_moments_equal_the_textbook_sums_for_a_nonlinear_map():
     n, alpha = 4, 0.7  # an α where the textbook sums are well conditioned
     w = SigmaWeights.scaled(n, alpha)
-    points = sigma_points(torch.tensor([0.3, -0.2, 0.5, 1.0], dtype=torch.float64), random_spd(n, seed=2), w.spread)
+    factor = torch.linalg.cholesky(random_spd(n, seed=2))
+    points = sigma_points(torch.tensor([0.3, -0.2, 0.5, 1.0], dtype=torch.float64), factor, w.spread)
     y = torch.stack([torch.sin(points).sum(1), points.square().sum(1), torch.exp(points[:, 0])], dim=1)  # (2n+1, 3)
     x_bar, y_bar = (w.mean[:, None] * points).sum(0), (w.mean[:, None] * y).sum(0)
     textbook = (w.cov[:, None] * (points - x_bar)).T @ (y - y_bar)
@@ -83,7 +93,7 @@ def test_update_of_a_linear_measurement_is_the_kalman_update():
     problem = linear_problem()
     a = problem.jacobian(problem.x0[None])[0]
     x, cov, noise = torch.tensor([0.5, -1.0, 2.0, 0.0], dtype=torch.float64), random_spd(4, seed=3), 0.3
-    x_new, cov_new = unscented_update(problem, x, cov, SigmaWeights.scaled(4), noise)
+    x_new, cov_new = update_one(problem, x, cov, SigmaWeights.scaled(4), noise)
     innovation_cov = a @ cov @ a.T + noise * torch.eye(a.shape[0], dtype=torch.float64)
     gain = cov @ a.T @ torch.linalg.inv(innovation_cov)
     r = problem.residuals(x[None])[0]
@@ -103,7 +113,7 @@ def test_covariance_stays_symmetric_positive_definite(tight):
     x, cov = problem.x0, torch.diag(prior)
     for _ in range(12):
         noise = max(float(problem.loss(x[None])[0]), ukf.noise_floor**2)
-        x, cov = unscented_update(problem, x, cov + torch.diag(ukf.process_fraction**2 * prior), weights, noise)
+        x, cov = update_one(problem, x, cov + torch.diag(ukf.process_fraction**2 * prior), weights, noise)
         assert torch.equal(cov, cov.T)
         assert float(torch.linalg.eigvalsh(cov).min()) > 0
         assert bool(((x >= problem.lower) & (x <= problem.upper)).all())
@@ -133,3 +143,24 @@ def test_vslm_takes_the_best_step_size_along_the_lm_step():
     torch.testing.assert_close(result.x, x0 + sizes[best] * step)
 
 
+
+
+def test_a_stacked_update_fails_or_freezes_a_problem_alone():
+    """:func:`unscented_update` on a stack: a problem whose covariance is not positive definite fails with the reason
+    and is not evaluated, a stopped one is neither evaluated nor updated, and the others get their update alone."""
+    problems, model = synthetic_stack((11, 12, 13))
+    ukf = UnscentedKalmanFilter()
+    weights = SigmaWeights.scaled(problems[0].p)
+    prior = problems[0].by_kind(ukf.prior_length, ukf.prior_angle_deg).square()
+    stack = ProblemStack.of([problem.fresh() for problem in problems], model)
+    x, cov = stack.x0, torch.diag(prior).repeat(3, 1, 1)
+    cov[1] = -cov[1]
+    x_new, cov_new, failures = unscented_update(stack, x, cov, weights, torch.full((3,), 0.01, dtype=torch.float64),
+                                                [True, True, False])
+    assert failures[0] == failures[2] == "" and "not positive definite" in failures[1]
+    for k in (1, 2):
+        assert torch.equal(x_new[k], x[k]) and torch.equal(cov_new[k], cov[k])
+        assert stack.problems[k].counts.residuals == 0
+    alone_x, alone_cov = update_one(problems[0].fresh(), x[0], cov[0], weights, 0.01)
+    torch.testing.assert_close(x_new[0], alone_x, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(cov_new[0], alone_cov, rtol=1e-9, atol=1e-15)

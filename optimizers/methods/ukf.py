@@ -9,6 +9,7 @@ import torch
 from optimizers.problem import FAILED, Problem, Result, StopRule
 from optimizers.progress import Progress
 from optimizers.registry import register
+from optimizers.stack import BATCHED, ProblemStack
 
 
 @dataclass(frozen=True)
@@ -27,17 +28,20 @@ class SigmaWeights:
     cov: torch.Tensor
 
     @classmethod
-    def scaled(cls, n: int, alpha: float = 1e-3, beta: float = 2.0, kappa: float = 0.0) -> SigmaWeights:
+    def scaled(cls, n: int, alpha: float = 1e-3, beta: float = 2.0, kappa: float = 0.0,
+               device: torch.device | str = "cpu") -> SigmaWeights:
+        """The weights of ``n`` dimensions, float64 on ``device`` (the problems')."""
         spread = alpha**2 * (n + kappa)  # n + λ, computed without the cancellation of λ = α²(n+κ) − n
         lam = spread - n
-        mean = torch.full((2 * n + 1,), 0.5 / spread, dtype=torch.float64)
+        mean = torch.full((2 * n + 1,), 0.5 / spread, dtype=torch.float64, device=device)
         mean[0] = lam / spread
         cov = mean.clone()
         cov[0] = mean[0] + 1.0 - alpha**2 + beta
         return cls(alpha, beta, spread, mean, cov)
 
     def moments(self, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Weighted means of ``a: (2n+1, u)``, ``b: (2n+1, v)`` and their weighted cross-covariance ``(u, v)``.
+        """Weighted means of ``a: (..., 2n+1, u)``, ``b: (..., 2n+1, v)`` and their weighted cross-covariance
+        ``(..., u, v)`` (the leading dimensions: problems of a stack).
 
         Algebraically ``Σ W^(m)_i a_i`` and ``Σ W^(c)_i (a_i − ā)(b_i − b̄)ᵀ``, evaluated about the
         central point (``a'_i = a_i − a_0``, so that ``ā = a_0 + Σ_{i>0} W_i a'_i`` and the
@@ -45,16 +49,19 @@ class SigmaWeights:
         textbook sums add terms of size ``|W_0| ≈ 1e6`` that cancel; this form has none.
         """
         w = self.mean[1:, None]  # (2n, 1)
-        da, db = a[1:] - a[0], b[1:] - b[0]  # (2n, u), (2n, v)
-        shift_a, shift_b = (w * da).sum(0), (w * db).sum(0)  # (u,), (v,)
-        cov = (w * da).T @ db + (self.beta - self.alpha**2) * torch.outer(shift_a, shift_b)  # (u, v)
-        return a[0] + shift_a, b[0] + shift_b, cov
+        da, db = a[..., 1:, :] - a[..., :1, :], b[..., 1:, :] - b[..., :1, :]  # (..., 2n, u), (..., 2n, v)
+        shift_a, shift_b = (w * da).sum(-2), (w * db).sum(-2)  # (..., u), (..., v)
+        outer = shift_a[..., :, None] * shift_b[..., None, :]  # (..., u, v)
+        cov = (w * da).mT @ db + (self.beta - self.alpha**2) * outer  # (..., u, v)
+        return a[..., 0, :] + shift_a, b[..., 0, :] + shift_b, cov
 
 
-def sigma_points(x: torch.Tensor, cov: torch.Tensor, spread: float) -> torch.Tensor:
-    """``x: (n,)``, ``cov: (n, n)`` → ``(2n+1, n)``: ``x``, then ``x ± √(n+λ)·L_j`` with ``cov = L Lᵀ``."""
-    offsets = (spread**0.5) * torch.linalg.cholesky(cov).T  # (n, n), row j = √(n+λ)·L[:, j]
-    return torch.cat([x[None], x + offsets, x - offsets])
+def sigma_points(x: torch.Tensor, factor: torch.Tensor, spread: float) -> torch.Tensor:
+    """``x: (..., n)`` and the Cholesky factor ``factor: (..., n, n)`` of its covariance ``L Lᵀ`` → ``(..., 2n+1, n)``:
+    ``x``, then ``x ± √(n+λ)·L_j``."""
+    offsets = (spread**0.5) * factor.mT  # (..., n, n), row j = √(n+λ)·L[:, j]
+    centre = x[..., None, :]  # (..., 1, n)
+    return torch.cat([centre, centre + offsets, centre - offsets], dim=-2)
 
 
 def project_in_metric(x: torch.Tensor, cov: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
@@ -78,40 +85,62 @@ def project_in_metric(x: torch.Tensor, cov: torch.Tensor, lower: torch.Tensor, u
     return torch.clamp(projected, lower, upper)
 
 
-def unscented_update(
-    problem: Problem, x: torch.Tensor, cov: torch.Tensor, weights: SigmaWeights, noise_variance: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """One batch measurement update: every residual of the training set at once.
+def unscented_update(stack: ProblemStack, x: torch.Tensor, cov: torch.Tensor, weights: SigmaWeights,
+                     noise_variance: torch.Tensor, active: list[bool]) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """One batch measurement update of every active problem of ``stack``: all its training residuals at once.
 
     The measurement is ``z = 0`` (the residual of a perfect model), predicted by the unscented
-    transform of ``problem.residuals``. ``x: (p,)``, ``cov: (p, p)`` the predicted state and
-    covariance, ``noise_variance`` that of each residual (mm²); returns ``(x⁺ (p,), cov⁺ (p, p))``.
-    The sigma points (one ``(2p+1, p)`` batch) are projected onto the box and their own mean and
-    covariance serve as the prior (equal to ``x, cov`` when no point was projected, so the joint
-    statistics stay consistent and ``cov⁺`` positive semi-definite); the updated mean is projected
-    in the metric of ``cov⁺``.
+    transform of the residuals. ``x: (K, p)``, ``cov: (K, p, p)`` the predicted states and
+    covariances, ``noise_variance: (K,)`` that of each residual (mm²). The sigma points (one ``(K, 2p+1, p)`` batch,
+    evaluated for the problems still ``active``) are projected onto each box and their own mean and covariance serve
+    as the prior (equal to ``x, cov`` when no point was projected, so the joint statistics stay consistent and
+    ``cov⁺`` positive semi-definite); the updated mean is projected in the metric of ``cov⁺``
+    (:func:`project_in_metric`). Returns ``(x⁺ (K, p), cov⁺ (K, p, p), failures)``: ``failures[k]`` why problem
+    ``k``'s update failed (a covariance that is not positive definite, whose sigma points are then not evaluated, or
+    a singular innovation or projection; ``""`` where it did not); the rows of the problems not updated (stopped or
+    failed) are ``x, cov`` as given.
     """
-    points = problem.clip(sigma_points(x, cov, weights.spread))  # (2p+1, p)
-    predicted = problem.residuals(points)  # (2p+1, m)
-    return posterior(points, predicted, weights, noise_variance, problem.lower, problem.upper)
+    factor, info = torch.linalg.cholesky_ex(cov)  # (K, p, p), (K,)
+    failures = [f"the covariance is not positive definite (its leading minor of order {order} is not)" if on and order
+                else "" for on, order in zip(active, info.tolist())]
+    evaluated = [on and not why for on, why in zip(active, failures)]
+    if not any(evaluated):
+        return x, cov, failures
+    points = stack.clip(sigma_points(x, factor, weights.spread))  # (K, 2p+1, p)
+    predicted = stack.residuals(points, evaluated)  # (K, 2p+1, m)
+    chosen = [k for k, on in enumerate(evaluated) if on]
+    index = torch.tensor(chosen, device=x.device)  # (k,)
+    points, predicted = points[index], predicted[index]  # (k, 2p+1, p), (k, 2p+1, m): the evaluated problems'
+    mean, z_mean, cross = weights.moments(points, predicted)  # (k, p), (k, m), (k, p, m)
+    _, _, prior_cov = weights.moments(points, points)  # (k, p, p)
+    _, _, z_cov = weights.moments(predicted, predicted)  # (k, m, m)
+    eye = torch.eye(z_cov.shape[-1], dtype=z_cov.dtype, device=z_cov.device)
+    innovation_cov = z_cov + noise_variance[index, None, None] * eye  # (k, m, m)
+    gain_t, singular = torch.linalg.solve_ex(innovation_cov, cross.mT)  # (k, m, p)  Kᵀ = P_zz⁻¹ P_xzᵀ
+    gain = gain_t.mT  # (k, p, m)  K = P_xz P_zz⁻¹
+    cov_new = prior_cov - gain @ cross.mT  # P − K P_zz Kᵀ = P − K P_xzᵀ
+    # z = 0; a matrix-vector product per problem: a batched one rounds otherwise than one alone (bmm, gemv), which the
+    # filter's ill-conditioned gain amplifies (to 1e-7 of x over 60 iterations), so a problem's update is the same in
+    # any stack
+    x_new = mean - torch.stack([row_gain @ row_z for row_gain, row_z in zip(gain, z_mean)])  # (k, p)
+    lower, upper = stack.lower[index], stack.upper[index]  # (k, p)
+    outside = ((x_new < lower) | (x_new > upper)).any(dim=-1)  # (k,)
+    x_out, cov_out = x.clone(), cov.clone()
+    x_out[index] = torch.clamp(x_new, lower, upper)  # the projection of a mean inside its box
+    cov_out[index] = 0.5 * (cov_new + cov_new.mT)
+    for row, (k, bad, out) in enumerate(zip(chosen, singular.tolist(), outside.tolist())):
+        try:
+            if bad:
+                raise torch.linalg.LinAlgError("the innovation covariance is singular")
+            if out:
+                x_out[k] = project_in_metric(x_new[row], cov_new[row], lower[row], upper[row])
+        except torch.linalg.LinAlgError as err:
+            failures[k] = str(err)
+            x_out[k], cov_out[k] = x[k], cov[k]
+    return x_out, cov_out, failures
 
 
-def posterior(points: torch.Tensor, predicted: torch.Tensor, weights: SigmaWeights, noise_variance: float,
-              lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The measurement update of :func:`unscented_update` from its sigma points ``points: (2p+1, p)`` (projected
-    onto the box ``lower, upper: (p,)``) and their residuals ``predicted: (2p+1, m)``; returns
-    ``(x⁺ (p,), cov⁺ (p, p))``."""
-    mean, z_mean, cross = weights.moments(points, predicted)  # (p,), (m,), (p, m)
-    _, _, prior_cov = weights.moments(points, points)  # (p, p)
-    _, _, z_cov = weights.moments(predicted, predicted)  # (m, m)
-    innovation_cov = z_cov + noise_variance * torch.eye(len(z_mean), dtype=z_cov.dtype)  # (m, m)
-    gain = torch.linalg.solve(innovation_cov, cross.T).T  # (p, m)  K = P_xz P_zz⁻¹
-    cov_new = prior_cov - gain @ cross.T  # P − K P_zz Kᵀ = P − K P_xzᵀ
-    x_new = project_in_metric(mean - gain @ z_mean, cov_new, lower, upper)  # z = 0
-    return x_new, 0.5 * (cov_new + cov_new.T)
-
-
-@register("ukf", capabilities={"exact", "anytime"})
+@register("ukf", capabilities={"exact", "anytime", BATCHED})
 @dataclass(frozen=True)
 class UnscentedKalmanFilter:
     """Unscented Kalman filter over the parameter vector (scaled sigma points, α=1e-3, β=2, κ=0).
@@ -125,7 +154,8 @@ class UnscentedKalmanFilter:
       ``problem.residuals`` and each update relinearises (statistically) the whole data
       set at the current estimate. For a linear model, ``m`` scalar updates with no
       process noise in between give the same posterior as one batch update; the batch
-      pays one residual evaluation of the sigma points instead of ``m``.
+      pays one residual evaluation of the sigma points instead of ``m``. On a stack of problems
+      (:meth:`minimize_stack`) the sigma points of every problem are one ``(K, 2p+1, p)`` batch.
     * One **iteration** = one prediction (``P ← P + Q``) and one batch update of the same
       training set (an iterated filter: each pass relinearises and tightens the posterior),
       then one evaluation of the new mean for the record.
@@ -177,21 +207,37 @@ class UnscentedKalmanFilter:
             )
 
     def minimize(self, problem: Problem, x0: torch.Tensor, stop: StopRule, generator: torch.Generator) -> Result:
-        x = problem.clip(x0)
-        progress = Progress(problem, stop, x)
-        loss = progress.best_loss
-        weights = SigmaWeights.scaled(problem.p, self.alpha, self.beta, self.kappa)
-        prior = problem.by_kind(self.prior_length, self.prior_angle_deg).square()  # (p,) σ_0²
-        cov = torch.diag(prior)  # (p, p)
+        """The filter on one problem: :meth:`minimize_stack` on a stack of one."""
+        return self.minimize_stack(ProblemStack.of([problem]), x0[None], stop, [generator])[0]
+
+    def minimize_stack(self, stack: ProblemStack, x0: torch.Tensor, stop: StopRule,
+                       generators: list[torch.Generator]) -> list[Result]:
+        """The filter on every problem of ``stack`` at once, ``x0: (K, p)``: one batch update of all the problems per
+        iteration (their ``(K, 2p+1, p)`` sigma points in one evaluation), each problem stopped by its own
+        :class:`Progress` and frozen from then on, or by the failure of its update."""
+        x = stack.clip(x0)  # (K, p)
+        progress = [Progress(problem, stop, x[k]) for k, problem in enumerate(stack.problems)]
+        loss = x.new_tensor([own.best_loss for own in progress])  # (K,)
+        weights = SigmaWeights.scaled(stack.p, self.alpha, self.beta, self.kappa, device=x.device)
+        prior = stack.problems[0].by_kind(self.prior_length, self.prior_angle_deg).square()  # (p,) σ_0²
+        cov = torch.diag(prior).expand(stack.size, -1, -1)  # (K, p, p)
         process = torch.diag(self.process_fraction**2 * prior)  # (p, p)
-        while True:
-            noise_variance = max(loss, self.noise_floor**2)
-            try:
-                x, cov = unscented_update(problem, x, cov + process, weights, noise_variance)
-            except torch.linalg.LinAlgError as err:
-                progress.finish(FAILED, f"covariance update failed at iteration {progress.iteration + 1}: {err}")
+        active = [True] * stack.size
+        while any(active):
+            noise_variance = torch.clamp(loss, min=self.noise_floor**2)  # (K,)
+            x_new, cov_new, failures = unscented_update(stack, x, cov + process, weights, noise_variance, active)
+            for k, why in enumerate(failures):
+                if why:
+                    progress[k].finish(FAILED, f"covariance update failed at iteration {progress[k].iteration + 1}: "
+                                               f"{why}")
+                    active[k] = False
+            running = torch.tensor(active, device=x.device)  # (K,)
+            x = torch.where(running[:, None], x_new, x)
+            cov = torch.where(running[:, None, None], cov_new, cov)
+            if not any(active):
                 break
-            loss = float(problem.loss(x[None])[0])
-            if progress.record(x, loss):
-                break
-        return progress.result()
+            loss = stack.loss(x[:, None], active)[:, 0]  # (K,), zeros for the stopped problems
+            for k, value in enumerate(loss.tolist()):
+                if active[k] and progress[k].record(x[k], value):
+                    active[k] = False
+        return [own.result() for own in progress]

@@ -10,6 +10,12 @@ The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs,
 ``CALBENCH_COMPILE``'s choice (``auto``: compiled for batches of at least
 :data:`kinematics.torch_compile.AUTO_MIN_POSE_EVALUATIONS` pose evaluations, eager below); ``eager`` is eager torch
 alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
+
+Every timing is ``torch.utils.benchmark.Timer(...).blocked_autorange`` (:func:`time_call`): blocks of calls, each
+block long enough for the timer's own overhead to vanish, for a budget of seconds and at least :data:`MIN_BLOCKS`
+blocks. A figure is the median per-call time over the blocks, and its spread the interquartile range (IQR) of those
+per-call times; ``*_relative_iqr`` is that IQR over the median (0.05: the middle half of the blocks lie within a
+band 5 % of the median wide). A speed (poses per second) has the same relative spread as its time.
 """
 
 from __future__ import annotations
@@ -17,7 +23,6 @@ from __future__ import annotations
 import math
 import os
 import resource
-import statistics
 import tempfile
 import time
 from collections.abc import Callable
@@ -25,6 +30,7 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+from torch.utils import benchmark
 
 from bench.performance.ceiling import reference_kernel
 from kinematics import chain
@@ -36,21 +42,33 @@ from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles,
 from kinematics.torch_compile import compile_mode
 from kinematics.urdf import read_urdf, write_urdf
 
+MIN_BLOCKS = 5
+"""The fewest timed blocks a figure rests on (:func:`time_call`), so that its IQR is a spread, not zero."""
 
-def _timings(fn: Callable[[], object], repeats: int, min_seconds: float) -> tuple[list[float], int]:
-    """Seconds per call of ``fn`` over ``repeats`` timed rounds, each round calling it
-    as many times as fit in about ``min_seconds`` (timer resolution); and calls per round."""
-    start = time.perf_counter()
-    fn()
-    once = max(time.perf_counter() - start, 1e-7)
-    calls = max(1, int(min_seconds / once))
-    per_call = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        per_call.append((time.perf_counter() - start) / calls)
-    return per_call, calls
+
+def time_call(fn: Callable[[], object], min_run_time: float, threads: int = 1) -> benchmark.Measurement:
+    """``fn()`` timed by ``torch.utils.benchmark.Timer(...).blocked_autorange(min_run_time=...)`` on ``threads``
+    torch threads: a ``Measurement`` whose ``times`` are the seconds per call of each timed block (``median``,
+    ``iqr`` over them). Where the budget gave fewer than :data:`MIN_BLOCKS` blocks (``blocked_autorange`` makes a
+    block at least ten thousand times the timer's overhead, a few ms, or one call), blocks of the same size are
+    added (``Timer.timeit``) and merged (``Measurement.merge``), so every figure has a spread."""
+    timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, num_threads=threads)
+    measurement = timer.blocked_autorange(min_run_time=min_run_time)
+    missing = MIN_BLOCKS - len(measurement.times)
+    if missing > 0:
+        more = [timer.timeit(measurement.number_per_run) for _ in range(missing)]
+        measurement = benchmark.Measurement.merge([measurement, *more])[0]
+    return measurement
+
+
+def timing_figures(measurement: benchmark.Measurement, name: str) -> dict:
+    """``{name}_seconds`` (the median per call), ``{name}_seconds_best`` (the fastest block: the speed on an idle
+    machine), ``{name}_seconds_iqr``, ``{name}_relative_iqr`` (IQR over median) and ``{name}_blocks`` of
+    :func:`time_call`'s ``measurement``."""
+    median = measurement.median
+    return {f"{name}_seconds": median, f"{name}_seconds_best": min(measurement.times),
+            f"{name}_seconds_iqr": measurement.iqr, f"{name}_relative_iqr": measurement.iqr / median,
+            f"{name}_blocks": len(measurement.times)}
 
 
 KERNELS = ("default", "eager", "compiled")
@@ -83,17 +101,16 @@ def measure_throughput(
 
     ``kernel``: the path of :data:`KERNELS` (module docstring), whatever ``CALBENCH_COMPILE`` says.
     ``threads``: torch intra-op threads for the measurement (restored afterwards; ``None`` keeps the current setting).
-    Figures are medians over ``repeats`` timed rounds (``*_best``: the fastest round,
-    an estimate of the speed on an idle machine).
+    Each timing is :func:`time_call` with a budget of ``repeats × min_seconds`` seconds (the autodiff Jacobian's:
+    ``max(3, repeats // 3) × min_seconds``), its figures those of :func:`timing_figures`.
 
     Returns a dict: ``batch, poses, threads, kernel`` (its :func:`kernel_label`), ``compiled,
-    first_call_seconds`` (includes the compilation when compiled), ``residual_seconds, residual_seconds_best,
-    poses_per_second, poses_per_second_best`` and, with ``jacobian``,
-    ``jacobian_analytic_seconds, jacobian_autodiff_seconds, jacobian_speedup``
-    (``B = 1``, the same poses), ``max_abs_jacobian_difference`` and ``torch``. With ``ceiling``,
-    the C reference of :mod:`bench.performance.ceiling` timed on the same data in the same way:
-    ``ceiling_poses_per_second``, ``fraction_of_ceiling`` (the kernel's median speed over the
-    reference's) and ``ceiling_max_difference_mm``, or NaN and ``ceiling_note`` saying why not.
+    first_call_seconds`` (the first call, untimed before: with the compilation when compiled), ``residual_seconds,
+    residual_seconds_best, residual_seconds_iqr, residual_relative_iqr, residual_blocks, poses_per_second,
+    poses_per_second_best`` and, with ``jacobian``, ``jacobian_analytic_seconds, jacobian_autodiff_seconds`` (with
+    their ``*_relative_iqr``), ``jacobian_speedup`` (``B = 1``, the same poses), ``max_abs_jacobian_difference`` and
+    ``torch``. With ``ceiling``, the C reference of :mod:`bench.performance.ceiling` timed on the same data in the
+    same way (:func:`ceiling_figures`), or NaN and ``ceiling_note`` saying why not.
     """
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
@@ -108,9 +125,8 @@ def measure_throughput(
                "threads": torch.get_num_threads(), "kernel": kernel_label(kernel),
                "compiled": parameterisation == "dh" and CABLE_RESIDUALS.wants_compiled(batch, poses, mode),
                **_residual_timings(model, x, repeats, min_seconds), "torch": torch.__version__}
-        median = out["residual_seconds"]
         if ceiling and parameterisation == "dh":
-            out.update(_ceiling(model, x, median, repeats, min_seconds))
+            out.update(ceiling_figures(model, x, out, repeats * min_seconds))
         if jacobian:
             out.update(_jacobian_timings(model, x[:1], repeats, min_seconds))
         return out
@@ -119,16 +135,17 @@ def measure_throughput(
 
 
 def _residual_timings(model: CableModel, x: torch.Tensor, repeats: int, min_seconds: float) -> dict:
-    """The first call (a compilation included) and the median and best of ``repeats`` timed rounds of
-    ``model.residuals(x)``, ``x: (B, N)``, with the poses per second they give."""
+    """The first call (a compilation included) and :func:`timing_figures` of ``model.residuals(x)``, ``x: (B, N)``,
+    timed for ``repeats × min_seconds`` seconds on the current torch threads, with the poses per second they give."""
     start = time.perf_counter()
     model.residuals(x)
     first_call = time.perf_counter() - start
-    seconds, _ = _timings(lambda: model.residuals(x), repeats, min_seconds)
-    median, best = statistics.median(seconds), min(seconds)
+    figures = timing_figures(time_call(lambda: model.residuals(x), repeats * min_seconds, torch.get_num_threads()),
+                             "residual")
     evaluations = x.shape[0] * len(model.lengths)
-    return {"first_call_seconds": first_call, "residual_seconds": median, "residual_seconds_best": best,
-            "poses_per_second": evaluations / median, "poses_per_second_best": evaluations / best}
+    return {"first_call_seconds": first_call, **figures,
+            "poses_per_second": evaluations / figures["residual_seconds"],
+            "poses_per_second_best": evaluations / figures["residual_seconds_best"]}
 
 
 def _timed_problem(parameterisation: str, kernel: str, batch: int, poses: int, seed: int):
@@ -148,12 +165,15 @@ def _timed_problem(parameterisation: str, kernel: str, batch: int, poses: int, s
 def _jacobian_timings(model: CableModel, x1: torch.Tensor, repeats: int, min_seconds: float) -> dict:
     """The analytic and the autodiff Jacobian of ``model`` at ``x1: (1, p)``, timed as :func:`measure_throughput`
     times the residuals, and their largest difference."""
-    analytic, _ = _timings(lambda: model.jacobian(x1), repeats, min_seconds)
-    autodiff, _ = _timings(lambda: batched_jacobian(model.residuals, x1), max(3, repeats // 3), min_seconds)
+    threads = torch.get_num_threads()
+    analytic = time_call(lambda: model.jacobian(x1), repeats * min_seconds, threads)
+    autodiff = time_call(lambda: batched_jacobian(model.residuals, x1), max(3, repeats // 3) * min_seconds, threads)
     difference = (model.jacobian(x1) - batched_jacobian(model.residuals, x1)).abs().max()
-    return {"jacobian_analytic_seconds": statistics.median(analytic),
-            "jacobian_autodiff_seconds": statistics.median(autodiff),
-            "jacobian_speedup": statistics.median(autodiff) / statistics.median(analytic),
+    return {"jacobian_analytic_seconds": analytic.median,
+            "jacobian_analytic_relative_iqr": analytic.iqr / analytic.median,
+            "jacobian_autodiff_seconds": autodiff.median,
+            "jacobian_autodiff_relative_iqr": autodiff.iqr / autodiff.median,
+            "jacobian_speedup": autodiff.median / analytic.median,
             "max_abs_jacobian_difference": float(difference)}
 
 
@@ -170,19 +190,41 @@ def parameterised_irb120(parameterisation: str):
     return chain.parameterise(IRB120, parameterisation)  # refuses an unknown one
 
 
-def _ceiling(model: CableModel, x: torch.Tensor, kernel_seconds: float, repeats: int, min_seconds: float) -> dict:
-    """The C reference's speed on ``model`` and ``x`` and the kernel's fraction of it."""
+CEILING_NOTE = "C, one thread, -O3 -march=native -ffast-math"
 
+
+def ceiling_figures(model: CableModel, x: torch.Tensor, kernel: dict, min_run_time: float) -> dict:
+    """The C reference (:func:`bench.performance.ceiling.reference_kernel`) timed on ``model`` and ``x`` as the
+    kernel was (:func:`time_call`, ``min_run_time`` seconds), and the kernel's fraction of it; ``kernel``: the
+    kernel's figures (``residual_seconds``, ``residual_relative_iqr``).
+
+    ``fraction_of_ceiling`` is the reference's median time per call over the kernel's (the kernel's speed over the
+    reference's) on the same ``B × N`` data in the same run. It is a ratio of two speeds, not an efficiency bounded by
+    1: the reference is one thread and does no more than the arithmetic, while the kernel runs on ``threads`` torch
+    threads (compiled or not). So below 1 the kernel loses to plain C; a fraction of a few per cent or less at ``B = 1``
+    measures torch's fixed cost per call (tens of microseconds of dispatch against a few microseconds of arithmetic),
+    not its arithmetic; above 1 (large batches on two threads) the kernel's threads outrun the one-thread reference.
+    ``fraction_of_ceiling_relative_iqr`` is its spread, the two timings' relative IQRs combined in quadrature
+    (first-order propagation for a ratio of independent timings).
+
+    Returns ``ceiling_seconds, ceiling_seconds_best, ceiling_seconds_iqr, ceiling_relative_iqr, ceiling_blocks,
+    ceiling_poses_per_second, fraction_of_ceiling, fraction_of_ceiling_relative_iqr, ceiling_max_difference_mm`` (the
+    largest residual difference, mm) and ``ceiling_note``; NaN for each figure, and ``ceiling_note`` saying why, where
+    the reference cannot be built."""
     reference, note = reference_kernel(model.poses, model.lengths)
     if reference is None:
-        return {"ceiling_poses_per_second": math.nan, "fraction_of_ceiling": math.nan,
-                "ceiling_max_difference_mm": math.nan, "ceiling_note": note}
-    seconds, _ = _timings(lambda: reference(x), repeats, min_seconds)
-    median = statistics.median(seconds)
+        return {**{key: math.nan for key in ("ceiling_seconds", "ceiling_seconds_best", "ceiling_seconds_iqr",
+                                              "ceiling_relative_iqr", "ceiling_poses_per_second",
+                                              "fraction_of_ceiling", "fraction_of_ceiling_relative_iqr",
+                                              "ceiling_max_difference_mm")},
+                "ceiling_blocks": 0, "ceiling_note": note}
+    figures = timing_figures(time_call(lambda: reference(x), min_run_time), "ceiling")
     difference = float((reference(x) - model.residuals(x)).abs().max())
-    return {"ceiling_poses_per_second": x.shape[0] * len(model.poses) / median,
-            "fraction_of_ceiling": median / kernel_seconds, "ceiling_max_difference_mm": difference,
-            "ceiling_note": "C, one thread, -O3 -march=native -ffast-math"}
+    return {**figures, "ceiling_poses_per_second": x.shape[0] * len(model.poses) / figures["ceiling_seconds"],
+            "fraction_of_ceiling": figures["ceiling_seconds"] / kernel["residual_seconds"],
+            "fraction_of_ceiling_relative_iqr": math.hypot(figures["ceiling_relative_iqr"],
+                                                           kernel["residual_relative_iqr"]),
+            "ceiling_max_difference_mm": difference, "ceiling_note": CEILING_NOTE}
 
 
 MEMORY_SHARE = 0.5
@@ -229,9 +271,9 @@ def check_memory(batches: list[int], poses: list[int]) -> None:
 def scaling_table(batches: list[int], poses: list[int], threads: list[int], kernel: str = "default",
                   repeats: int = 7) -> list[dict]:
     """:func:`measure_throughput` over a grid, one row per ``batch × poses × threads``:
-    the residual time (ms, median), poses per second, the C reference's (one thread) and the
-    kernel's fraction of it, and the process's peak resident memory so far (MiB; it only grows,
-    so read it along the grid in increasing size)."""
+    the residual time (ms, median) and its relative IQR, poses per second, the C reference's (one thread) and its
+    relative IQR, the kernel's fraction of it (:func:`ceiling_figures`) and that fraction's relative IQR, and the
+    process's peak resident memory so far (MiB; it only grows, so read it along the grid in increasing size)."""
 
     rows = []
     for n_threads in threads:
@@ -241,9 +283,12 @@ def scaling_table(batches: list[int], poses: list[int], threads: list[int], kern
                                        jacobian=False)
                 rows.append({
                     "batch": n_batch, "poses": n_poses, "threads": m["threads"], "kernel": m["kernel"],
-                    "residual_ms": 1e3 * m["residual_seconds"], "poses_per_second": m["poses_per_second"],
+                    "residual_ms": 1e3 * m["residual_seconds"], "residual_relative_iqr": m["residual_relative_iqr"],
+                    "poses_per_second": m["poses_per_second"],
                     "ceiling_poses_per_second": m["ceiling_poses_per_second"],
+                    "ceiling_relative_iqr": m["ceiling_relative_iqr"],
                     "fraction_of_ceiling": m["fraction_of_ceiling"],
+                    "fraction_of_ceiling_relative_iqr": m["fraction_of_ceiling_relative_iqr"],
                     "first_call_seconds": m["first_call_seconds"],
                     "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 })
@@ -251,14 +296,22 @@ def scaling_table(batches: list[int], poses: list[int], threads: list[int], kern
 
 
 def parameterisation_table(rows: list[dict]):
-    """One line per :func:`measure_throughput` result of a parameterisation: a ``pandas.DataFrame`` for the report."""
+    """One line per :func:`measure_throughput` result of a parameterisation: a ``pandas.DataFrame`` for the report,
+    each time with its relative IQR (:func:`with_spread`)."""
 
     return pd.DataFrame({
         "parameterisation": [r["parameterisation"] for r in rows],
         "parameters": [r["parameters"] for r in rows],
-        "residuals (ms)": [f"{1e3 * r['residual_seconds']:.3f}" for r in rows],
+        "residuals (ms)": [with_spread(1e3 * r["residual_seconds"], r["residual_relative_iqr"]) for r in rows],
         "M poses/s": [f"{r['poses_per_second'] / 1e6:.2f}" for r in rows],
-        "Jacobian closed form (ms)": [f"{1e3 * r['jacobian_analytic_seconds']:.3f}" for r in rows],
-        "torch.func (ms)": [f"{1e3 * r['jacobian_autodiff_seconds']:.3f}" for r in rows],
+        "Jacobian closed form (ms)": [with_spread(1e3 * r["jacobian_analytic_seconds"],
+                                                 r["jacobian_analytic_relative_iqr"]) for r in rows],
+        "torch.func (ms)": [with_spread(1e3 * r["jacobian_autodiff_seconds"], r["jacobian_autodiff_relative_iqr"])
+                            for r in rows],
         "closed form vs torch.func, max |diff|": [f"{r['max_abs_jacobian_difference']:.1e}" for r in rows],
     })
+
+
+def with_spread(value: float, relative_iqr: float, digits: int = 3) -> str:
+    """``value`` with its relative IQR, for a table: ``"0.935 (IQR 2.1 %)"`` (the IQR is 2.1 % of the value)."""
+    return f"{value:.{digits}f} (IQR {100 * relative_iqr:.1f} %)"

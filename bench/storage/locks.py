@@ -2,7 +2,26 @@
 
 calbench follows no symbolic link for its lock and staging files: the lock is opened with ``O_NOFOLLOW``, and a
 link where a lock or a staging folder goes is refused (:func:`refuse_link`), so that neither the lock nor a
-discarded staging folder ever reaches a file outside ``--out``'s folder."""
+discarded staging folder ever reaches a file outside ``--out``'s folder.
+
+Why this is not ``filelock`` (issue 32 asked; checked on filelock 4.7.0, the version torch installs here). The lock
+must (1) refuse a symbolic link at the lock path, (2) fail at once, with calbench's one-line message, when another
+process writes, (3) leave no ``.NAME.lock`` once the writer ends and (4) be released by the kernel when a writer is
+killed. ``filelock.UnixFileLock`` (``timeout=0``) keeps (1) (it opens with ``O_NOFOLLOW``: ``OSError`` ELOOP on an
+existing or a dangling link, the target untouched), (2) (``filelock.Timeout``, also for a second holder in one
+process) and (4), but not (3): its file stays after ``release()`` by design ("the file stays in place on release so
+waiters share the same inode"; ``preserve_lock_file`` only governs Windows' unlink). Removing the file ourselves
+while holding, as :func:`release_lock` does, breaks (2) in the race :func:`writer_lock` handles: a writer that
+opened the file just before the holder removed it then locks the removed inode, which filelock rightly does not
+count as held (``st_nlink == 0``), and with ``timeout=0`` gives up with ``Timeout``, i.e. "another calbench process
+is writing" about a writer that has finished (reproduced by forcing that interleaving; ``timeout=0.2`` retries and
+succeeds, so avoiding it means a blocking acquisition), and checking that the path is still the held file needs the
+descriptor filelock keeps private. ``filelock.SoftFileLock`` keeps (3) (its marker is the lock) but reports a link at
+the path as ``Timeout`` (contention, not a refusal) and replaces (4) with a heuristic: a killed holder's marker is
+broken by checking its process id and start time, which cannot be decided for a holder on another host or in
+another PID namespace sharing the folder. So the lock stays these ~40 lines of ``fcntl``;
+``tests/test_locks.py`` checks the four properties and that filelock's native lock still leaves its file (when it
+stops, replace this module by it)."""
 
 from __future__ import annotations
 

@@ -25,7 +25,8 @@ seaborn into PNG and SVG.
 
 ``calbench identify`` and ``calbench calibrate`` draw the correlation matrix of the estimates as a
 heat map (:func:`figure_correlation`); ``calbench diagnose`` the residuals against the sample order
-and against each joint (:func:`figure_residual_order`, :func:`figure_residual_joints`).
+and against each joint (:func:`figure_residual_order`, :func:`figure_residual_joints`, drawn in
+:mod:`bench.reporting.diagnose_figures` and named here too).
 
 Figures are built on :class:`matplotlib.figure.Figure` objects (no pyplot state, the
 Agg renderer for PNG), styled inside seaborn context managers so nothing global changes.
@@ -38,19 +39,21 @@ import math
 import warnings
 from pathlib import Path
 
-import matplotlib
 import numpy as np
 import pandas as pd
 import seaborn as sns
 from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter, LogFormatter, LogLocator, NullFormatter
 
+from bench.reporting.diagnose_figures import figure_residual_joints as figure_residual_joints
+from bench.reporting.diagnose_figures import figure_residual_order as figure_residual_order
+from bench.reporting.figure_files import DPI as DPI
+from bench.reporting.figure_files import save as save
 from bench.reporting.stop_rule_robustness import best_known
 from bench.reporting.tables import BEFORE, RUN_FILES, Run, labels, load_run, method_order, successful
 from bench.reporting.verdicts import EQUIVALENT, UNDECIDED, Verdicts, verdict_of
 
 BASELINE_COLOR = (0.85, 0.85, 0.85)  # lighter than tab10's grey
-DPI = 150
 FIG3_PANELS = (("rmse", "(a) RMSE (mm)"), ("mae", '(b) MAE = paper "Std" (mm)'),
                ("max", "(c) Max (mm)"), ("seconds", "(d) Time per case (s)"))
 
@@ -65,17 +68,6 @@ def palette(records: pd.DataFrame) -> dict[str, tuple]:
 
 def _style():
     return sns.axes_style("whitegrid"), sns.plotting_context("notebook", font_scale=0.85)
-
-
-def save(fig: Figure, stem: Path) -> list[Path]:
-    """Writes ``stem.png`` and ``stem.svg`` (the SVG's element ids from a fixed salt, so the same figure gives the
-    same bytes in any process)."""
-    png, svg = stem.with_suffix(".png"), stem.with_suffix(".svg")
-    fig.savefig(png, dpi=DPI)
-    fig.set_layout_engine("none")  # the SVG keeps the PNG's layout rather than computing it again
-    with matplotlib.rc_context({"svg.hashsalt": "calbench"}):
-        fig.savefig(svg, metadata={"Date": None})
-    return [png, svg]
 
 
 SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
@@ -416,37 +408,6 @@ def figure_correlation(ident, title: str) -> Figure:
             sns.heatmap(corr, ax=ax, vmin=-1.0, vmax=1.0, center=0.0, cmap="vlag", square=True, mask=corr.isna(),
                         cbar_kws={"label": "correlation", "shrink": 0.7}, xticklabels=True, yticklabels=True)
         ax.set_title(title)
-    return fig
-
-
-def figure_residual_order(residuals: np.ndarray, sessions: tuple[str, ...], title: str) -> Figure:
-    """``calbench diagnose``: residuals against the sample order, coloured by session."""
-    frame = pd.DataFrame({"row": np.arange(len(residuals)), "residual (mm)": residuals,
-                          "session": list(sessions) if sessions else "all"})
-    style, context = _style()
-    with style, context:
-        fig = Figure(figsize=(10, 3.8), layout="constrained")
-        ax = fig.subplots()
-        count = frame["session"].nunique()
-        sns.scatterplot(frame, x="row", y="residual (mm)", hue="session", ax=ax, s=10, linewidth=0, legend=False,
-                        palette=sns.color_palette("husl", count))
-        ax.axhline(0.0, color="0.3", linewidth=0.8)
-        ax.set_title(title)
-    return fig
-
-
-def figure_residual_joints(residuals: np.ndarray, angles_deg: np.ndarray, lengths: np.ndarray, title: str) -> Figure:
-    """``calbench diagnose``: residuals against each joint angle and the measured length."""
-    columns = [(f"q{j + 1} (°)", angles_deg[:, j]) for j in range(angles_deg.shape[1])] + [("L (mm)", lengths)]
-    style, context = _style()
-    with style, context:
-        fig = Figure(figsize=(3.0 * len(columns), 3.0), layout="constrained")
-        axes = fig.subplots(1, len(columns), sharey=True)
-        for ax, (label, values) in zip(axes, columns):
-            sns.scatterplot(x=values, y=residuals, ax=ax, s=6, linewidth=0, color="tab:blue", alpha=0.6)
-            ax.set_xlabel(label)
-        axes[0].set_ylabel("residual (mm)")
-        fig.suptitle(title)
     return fig
 
 

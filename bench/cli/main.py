@@ -98,8 +98,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console() -> None:
-    """The ``calbench`` command: :func:`main`, then the exit functions (``atexit``: worker pools, Ray) and an exit
-    that skips the interpreter's teardown of its modules. Everything a command writes is written and flushed
+    """The ``calbench`` command: :func:`main`, then the interpreter's exit (threads joined, the ``atexit`` functions:
+    worker pools, Ray) up to the teardown of its modules, which is skipped: the first exit function registered,
+    so the last to run, ends the process (:func:`_exit_now`). Everything a command writes is written and flushed
     by then; tearing torch, pandas, scipy and matplotlib down object by object takes another 0.4–0.7 s that
     nothing needs. Before anything is imported, the process is kept from starting library threads
     (:func:`bench.experiment.processes.keep_single_threaded`), so that ``--jobs`` workers are forked from it."""
@@ -107,11 +108,21 @@ def console() -> None:
     from bench.experiment.processes import keep_single_threaded
 
     keep_single_threaded()
-    code = main()
+    code = [1]  # an exception out of main() exits 1, as Python does
+    atexit.register(_exit_now, code)
+    try:
+        code[0] = main()
+    except SystemExit as stop:  # argparse's --help, --version and usage errors
+        code[0] = stop.code if isinstance(stop.code, int) else int(stop.code is not None)
+        raise
+    sys.exit(code[0])
+
+
+def _exit_now(code: list[int]) -> None:
+    """Ends the process with ``code[0]`` once the other exit functions have run, skipping the modules' teardown."""
     sys.stdout.flush()
     sys.stderr.flush()
-    atexit._run_exitfuncs()
-    os._exit(code)
+    os._exit(code[0])
 
 
 if __name__ == "__main__":

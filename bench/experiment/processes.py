@@ -314,6 +314,7 @@ def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], worker
     calling ``on_started()`` once the first are handed out; returns the tasks in flight when it broke (the
     suspects) and those not started (both ``[]`` when all finished)."""
     queue = list(reversed(tasks))  # popped from the end: the tasks' order
+    others = set(multiprocessing.active_children())  # the children that are not this pool's workers
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context(), initializer=initializer, initargs=initargs)
     running: dict[Future, Task] = {}
     suspects: list[Task] = []
@@ -343,7 +344,7 @@ def _until_broken(function: Callable[[Task], Outcome], tasks: list[Task], worker
                     continue
                 on_done(task, outcome)
     except BaseException:  # an interrupt: end the workers now (ProcessPoolExecutor has no terminate of its own)
-        processes = list((getattr(pool, "_processes", None) or {}).values())
+        processes = [process for process in multiprocessing.active_children() if process not in others]
         pool.shutdown(wait=False, cancel_futures=True)
         for process in processes:
             process.terminate()

@@ -96,6 +96,8 @@ class Chain:
     once); ``parameterisation``: what built it (``mdh``, ``hayati``, ``dh`` for a DH chain with prismatic
     joints or frames, ``urdf``). Every joint is carried by exactly one step. ``joint_limits``: the joints' range of
     motion (:mod:`kinematics.limits`: radians, ``()`` when unknown), not compared: it is not kinematics.
+    ``tool_points``: a tracker's several reflectors' start offsets in the flange frame (mm; ``--tool x,y,z;x,y,z``,
+    :func:`with_frames`; the first is the tool point's nominal), ``()`` for one; not compared either.
     """
 
     name: str
@@ -104,6 +106,7 @@ class Chain:
     parameterisation: str
     joint_names: tuple[str, ...] = ()
     joint_limits: tuple[tuple[float, float], ...] = field(default=(), compare=False)
+    tool_points: tuple[tuple[float, float, float], ...] = field(default=(), compare=False)
     index: dict = field(init=False, repr=False, compare=False, hash=False)
     plan: tuple = field(init=False, repr=False, compare=False, hash=False)
     _constants: dict = field(init=False, repr=False, compare=False, hash=False)
@@ -369,9 +372,20 @@ def mdh_chain(table: DHTable, base: bool = False, tool: tuple[float, float, floa
     return Chain(name or table.name, tuple(steps), tuple(order), "mdh", joint_limits=table.joint_limits)
 
 
-def with_frames(robot: DHTable | Chain, tool: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Chain:
+def with_frames(robot: DHTable | Chain,
+                tool: tuple[float, float, float] | tuple[tuple[float, float, float], ...] = (0.0, 0.0, 0.0)) -> Chain:
     """``robot`` measured by a tracker: its chain with the base group (the tracker's frame, zero nominal) before
-    the first step and a tool point (``tool``, mm in the flange frame) after the last, unless it has them."""
+    the first step and a tool point (``tool``, mm in the flange frame) after the last, unless it has them. Several
+    points (one per reflector, :mod:`kinematics.reflectors`): the first is the tool point, all are ``tool_points``."""
+    points = tuple((float(p[0]), float(p[1]), float(p[2])) for p in tool if isinstance(p, tuple))
+    if not points:
+        return _with_frame_point(robot, (float(tool[0]), float(tool[1]), float(tool[2])))  # type: ignore[arg-type]
+    chain = _with_frame_point(robot, points[0])
+    return replace(chain, tool_points=points) if len(points) > 1 else chain
+
+
+def _with_frame_point(robot: DHTable | Chain, tool: tuple[float, float, float]) -> Chain:
+    """:func:`with_frames` of one tool point."""
     if isinstance(robot, DHTable):
         return dh_chain(robot, base=True, tool=tool)
     names = set(robot.order)

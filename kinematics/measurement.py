@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import torch
 
@@ -392,18 +393,31 @@ class PositionModel:
         return ResidualRows.of(self, rows, 3)
 
 
+class PointModel(Protocol):
+    """A model with several residuals per pose (the position, pose and reflector models): what
+    :class:`ResidualRows` needs of it."""
+
+    @property
+    def measured(self) -> torch.Tensor: ...
+    def subset(self, rows) -> PointModel: ...
+    def residuals(self, x: torch.Tensor) -> torch.Tensor: ...
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor: ...
+    def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
 @dataclass(frozen=True)
 class ResidualRows:
     """Some residual rows of a model with ``per_pose`` residuals per pose (:class:`PositionModel`: x, y, z;
-    :class:`PoseModel`: and the weighted rotation vector): component ``components[j]`` of pose ``j`` of ``model``
-    (``components: (k,)``, one per pose of ``model``)."""
+    :class:`PoseModel`: and the weighted rotation vector; :class:`kinematics.reflectors.ReflectorsModel`: x, y, z of
+    each reflector): component ``components[j]`` of pose ``j`` of ``model`` (``components: (k,)``, one per pose of
+    ``model``)."""
 
-    model: PositionModel | PoseModel
+    model: PointModel
     components: torch.Tensor
     per_pose: int
 
     @classmethod
-    def of(cls, model: PositionModel | PoseModel, rows: torch.Tensor, per_pose: int) -> ResidualRows:
+    def of(cls, model: PointModel, rows: torch.Tensor, per_pose: int) -> ResidualRows:
         """Rows ``rows: (k,)`` into the model's ``per_pose·N`` (pose-major)."""
         rows = torch.as_tensor(rows, dtype=torch.long, device=model.measured.device).reshape(-1)
         return cls(model.subset(rows // per_pose), rows % per_pose, per_pose)

@@ -10,6 +10,7 @@ import torch
 
 from kinematics.chain import chain_frame
 from kinematics.fk import PoseSet, positions
+from kinematics.reflectors import flange_chain
 from kinematics.robot import ANCHOR, ANGLE, LENGTH, DHTable, ParameterLayout
 
 # Joint ranges (degrees) of the RobotCali IRB 120 data set (min/max of its 1042 rows,
@@ -97,3 +98,15 @@ def simulate_positions(
     Gaussian noise of ``noise_sigma`` per coordinate."""
     p = positions(PoseSet.from_angles(robot, q), truth.x[None])[0]  # (N, 3)
     return p + noise_sigma * torch.randn(p.shape, generator=generator, dtype=torch.float64)
+
+
+def simulate_reflectors(robot, q: torch.Tensor, truth: Truth, offsets: torch.Tensor, noise_sigma: float,
+                        generator: torch.Generator) -> torch.Tensor:
+    """Tracker readings ``(N, K, 3)`` mm of ``K`` reflectors at ``offsets: (K, 3)`` mm in the true flange frame
+    (``robot`` a tracker chain, :func:`kinematics.chain.with_frames`; its tool point, the truth's ``tool_*``, is not
+    used: the offsets are the true ones), at ``q: (N, n)``, with isotropic Gaussian noise of ``noise_sigma``."""
+    flange = flange_chain(robot)
+    poses = PoseSet.from_angles(robot, q)
+    origin, rotation = chain_frame(flange, poses, truth.x[None, : len(flange.order)])  # (1, N, 3), (1, N, 3, 3)
+    points = origin[0, :, None, :] + (rotation[0, :, None] * offsets[None, :, None, :]).sum(-1)  # (N, K, 3)
+    return points + noise_sigma * torch.randn(points.shape, generator=generator, dtype=torch.float64)

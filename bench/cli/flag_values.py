@@ -31,17 +31,26 @@ def column_map(given: str) -> tuple[tuple[str, str], ...]:
     return tuple((item.split("=")[0].strip(), item.split("=")[1].strip()) for item in pairs)
 
 
-def tool_point(given: str | None) -> tuple[float, float, float] | None:
-    """``--tool x,y,z``: three finite numbers (mm), else a usage error; ``None`` when not given."""
+Point = tuple[float, float, float]
+
+
+def tool_point(given: str | None) -> Point | tuple[Point, ...] | None:
+    """``--tool x,y,z`` (mm): three finite numbers; ``x,y,z;x,y,z;...``: one point per reflector of a tracker file
+    with several (:mod:`kinematics.reflectors`), as a tuple of points; else a usage error; ``None`` when not
+    given."""
     if given is None:
         return None
-    try:
-        values = tuple(float(v) for v in given.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"--tool takes x,y,z in mm (three finite numbers), got {given!r}")
-    return values[0], values[1], values[2]
+    points = []
+    for part in given.split(";"):
+        try:
+            values = tuple(float(v) for v in part.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != 3 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"--tool takes x,y,z in mm (three finite numbers), or one x,y,z per reflector separated "
+                             f"by ';', got {given!r}")
+        points.append((values[0], values[1], values[2]))
+    return points[0] if len(points) == 1 else tuple(points)
 
 
 def add_loss_arguments(parser) -> None:

@@ -48,6 +48,7 @@ from bench.data.limits import limit_notes
 from kinematics import IRB120, DHTable, PoseSet, nominal_positions
 from kinematics.limits import ranges_within_limits
 from kinematics.measurement import CableModel, sphere_port
+from kinematics.reflectors import flange_chain
 from kinematics.simulate import (
     ROBOTCALI_ANCHOR_MM,
     ROBOTCALI_JOINT_RANGES_DEG,
@@ -56,6 +57,7 @@ from kinematics.simulate import (
     random_truth,
     simulate_cable_lengths,
     simulate_positions,
+    simulate_reflectors,
     simulate_rotations,
 )
 from kinematics.truth import load_truth
@@ -133,12 +135,15 @@ class Dataset:
     group_source: str = "none"  # where the sessions come from: a column name, "detected" or "none"
     measured: torch.Tensor | None = None  # (N, 3) mm, laser-tracker readings of the tool point
     orientations: torch.Tensor | None = None  # (N, 3, 3), a 6-DoF probe's readings of the tool frame's rotation
+    reflectors: torch.Tensor | None = None  # (N, K, 3) mm, K ≥ 2 reflectors per pose (measured: reflector 1's)
 
     def __post_init__(self) -> None:
         if (self.lengths is None) == (self.measured is None):
             raise ValueError(f"data set {self.name!r}: give cable lengths or tracker positions, one of the two")
         if self.orientations is not None and self.measured is None:
             raise ValueError(f"data set {self.name!r}: orientations come with tracker positions")
+        if self.reflectors is not None and (self.measured is None or self.reflectors.shape[0] != len(self.q)):
+            raise ValueError(f"data set {self.name!r}: reflectors (N, K, 3) come with tracker positions, one per row")
 
     def __len__(self) -> int:
         return len(self.q)
@@ -153,6 +158,8 @@ class Dataset:
         """The measurement models the data support: ``cable``; ``position``; or ``pose`` and ``position``."""
         if self.lengths is not None:
             return (CABLE,)
+        if self.reflectors is not None:  # K points: their own residuals; three: also a frame (kinematics.reflectors)
+            return (POSITION, POSE) if self.reflectors.shape[1] == 3 else (POSITION,)
         return (POSE, POSITION) if self.orientations is not None else (POSITION,)
 
     def poses(self, rows: torch.Tensor | None = None) -> PoseSet:
@@ -164,7 +171,7 @@ class Dataset:
     def content_sha256(self) -> str:
         """The sha256 of the joint angles and lengths as float64 (what the fits see), computed once."""
         digest = hashlib.sha256(self.q.double().contiguous().numpy().data)  # the buffer itself, no copy
-        for readings in (self.lengths, self.measured, self.orientations):
+        for readings in (self.lengths, self.measured, self.orientations, self.reflectors):
             if readings is not None:
                 digest.update(readings.double().contiguous().numpy().data)
         return digest.hexdigest()
@@ -173,6 +180,7 @@ class Dataset:
         """What a run folder records of the data (bounded in size: the warnings are summaries)."""
         return {"name": self.name, "path": self.path, "sha256": self.sha256, "rows": len(self),
                 **({"measurement": self.measurement} if self.measured is not None else {}),
+                **({"reflectors": self.reflectors.shape[1]} if self.reflectors is not None else {}),
                 "noise_mm": self.noise_mm, "options": asdict(self.options) if self.options else None,
                 "truth": None if self.truth is None else self.truth.x.tolist(),
                 "sessions": {"source": self.group_source, "count": len(set(self.groups))},
@@ -407,6 +415,8 @@ def load_table(path: str | Path, robot: DHTable = IRB120, sheet: str | None = No
         lengths=torch.from_numpy(rows.lengths * to_mm) if rows.lengths is not None else None, robot=robot,
         xyz=xyz if cable else None, measured=None if cable else xyz, orientations=_rotations(rows.quaternions),
         path=str(path), sha256=file_sha256(path), row_labels=tuple(rows.labels), options=options,
+        reflectors=(torch.from_numpy(rows.reflectors * to_mm)  # x1, y1, z1 alone: one reflector, as x, y, z
+                    if rows.reflectors is not None and rows.reflectors.shape[1] > 1 else None),
     )
     if rows.groups is not None:
         groups, source = tuple(rows.groups), "column"
@@ -505,7 +515,9 @@ class Simulator:
     tool point, noise per coordinate) or ``"pose"`` (a 6-DoF probe: the point and the tool frame's rotation,
     ``orientation_noise_deg`` per axis); ``ranges_deg``: each joint's range of motion (``()``: the robot's joint
     limits where it has them, else ±90°: :func:`simulated_joint_ranges`); ``frame``: truth
-    parameters set outright (mm, rad; e.g. where the tracker stands)."""
+    parameters set outright (mm, rad; e.g. where the tracker stands); ``reflectors``: ``K ≥ 2`` reflectors' true
+    offsets in the flange frame (mm; ``position`` on a tracker chain, :mod:`kinematics.reflectors`), the truth's tool
+    point being reflector 1's."""
 
     truth_robot: Any = None
     measurement: str = CABLE
@@ -513,21 +525,29 @@ class Simulator:
     anchor: tuple[float, float, float] = ROBOTCALI_ANCHOR_MM
     frame: tuple[tuple[str, float], ...] = ()
     orientation_noise_deg: float = 0.01  # a 6-DoF probe's orientation noise per axis (the pose model)
+    reflectors: tuple[tuple[float, float, float], ...] = ()
 
     def dataset(self, robot: DHTable, generator: torch.Generator, rows: int, noise_mm: float, name: str) -> Dataset:
         true_robot = robot if self.truth_robot is None else self.truth_robot
         cable = self.measurement == CABLE
-        truth = random_truth(true_robot, generator, anchor=self.anchor if cable else None, frame=dict(self.frame))
+        frame = dict(self.frame)
+        if self.reflectors:  # the truth's tool point is reflector 1's offset
+            flange_chain(true_robot)  # refuses a robot without the tracker chain's tool point
+            nominal = {s.parameter: s.value for s in getattr(true_robot, "steps", ())}
+            frame.update({f"tool_{a}": v - nominal[f"tool_{a}"] for a, v in zip("xyz", self.reflectors[0])})
+        truth = random_truth(true_robot, generator, anchor=self.anchor if cable else None, frame=frame)
         ranges = simulated_joint_ranges(robot, self.ranges_deg, simulator=True)
         q = random_joint_angles(rows, ranges, generator)
+        points = (simulate_reflectors(true_robot, q, truth, torch.tensor(self.reflectors, dtype=torch.float64),
+                                      noise_mm, generator) if self.reflectors else None)
         simulate = simulate_cable_lengths if cable else simulate_positions
-        readings = simulate(true_robot, q, truth, noise_mm, generator)
+        readings = points[:, 0] if points is not None else simulate(true_robot, q, truth, noise_mm, generator)
         rotations = (simulate_rotations(true_robot, q, truth, math.radians(self.orientation_noise_deg), generator)
                      if self.measurement == POSE else None)
         if self.truth_robot is not None:
             truth = replace(truth, robot=true_robot)
         return Dataset(name=name, q=q, lengths=readings if cable else None, robot=robot,
-                       measured=None if cable else readings, orientations=rotations,
+                       measured=None if cable else readings, orientations=rotations, reflectors=points,
                        row_labels=tuple(f"row {i}" for i in range(rows)), truth=truth, noise_mm=noise_mm)
 
 

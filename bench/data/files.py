@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
+from bench.data.reflectors import file_spelling, is_reflector_column, reflector_problem
 from kinematics import DHTable
 
 ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
@@ -113,10 +114,11 @@ class DataOptions:
         repeated = sorted({t for t in targets if targets.count(t) > 1})
         if repeated:
             raise ValueError(f"--columns maps two file columns to {', '.join(repeated)}")
-        unknown = [t for t in targets if not (_JOINT_COLUMN.fullmatch(t) or t in FORMAT_COLUMNS)]
+        unknown = [t for t in targets if not (_JOINT_COLUMN.fullmatch(t) or t in FORMAT_COLUMNS
+                                              or is_reflector_column(t))]
         if unknown:
             raise ValueError(f"--columns maps to {', '.join(unknown)}, which the format does not have (its columns: "
-                             f"q1..qn, {', '.join(FORMAT_COLUMNS)})")
+                             f"q1..qn, {', '.join(FORMAT_COLUMNS)}, x1, y1, z1, ... of several reflectors)")
         if self.angle_unit not in ANGLE_UNITS:
             raise ValueError(f"angle_unit must be one of {', '.join(ANGLE_UNITS)}, got {self.angle_unit!r}")
         if self.length_unit not in LENGTH_UNITS:
@@ -146,6 +148,7 @@ class FileRows:
     groups: list[str] | None = None  # the file's session/group column, as text
     quaternions: np.ndarray | None = None  # (N, 4) w, x, y, z of a tracker file's orientations
     sheets: tuple[tuple[str, int], ...] = ()  # a workbook's: (where, row count) of each sheet read, in row order
+    reflectors: np.ndarray | None = None  # (N, K, 3) the x1, y1, z1, ... of a tracker file with K reflectors
 
     @classmethod
     def joined(cls, parts: list[FileRows]) -> FileRows:
@@ -158,7 +161,8 @@ class FileRows:
                    np.concatenate([part.xyz for part in parts]) if has_xyz else None,
                    [g for part in parts for g in (part.groups or [])] if has_groups else None,
                    np.concatenate([part.quaternions for part in parts]) if has_quaternions else None,
-                   tuple(sheet for part in parts for sheet in part.sheets))
+                   tuple(sheet for part in parts for sheet in part.sheets),
+                   np.concatenate([part.reflectors for part in parts]) if parts[0].reflectors is not None else None)
 
 
 def _check_file(path: Path, sheet: str | None) -> None:
@@ -260,7 +264,11 @@ def _columns(header: list, where: str, robot: DHTable, renamed: tuple[tuple[str,
             spelled = ", ".join(f"{i + 1} ({str(header[i])!r})" if str(header[i]) != name else str(i + 1) for i in at)
             raise DataError(f"{where}: column {name!r} appears {len(at)} times (columns {spelled}); "
                             f"rename or delete the copies so that it is clear which one holds the data")
-    tracker = "L" not in positions and all(c in positions for c in ("x", "y", "z"))  # x, y, z are the readings
+    orientation_found = [c for c in ORIENTATION_COLUMNS[orientation] if c in positions]
+    reflectors, problem = reflector_problem(list(positions), "L" in positions, orientation_found)
+    if problem is not None:
+        raise DataError(f"{where}: {problem}")
+    tracker = "L" not in positions and (bool(reflectors) or all(c in positions for c in ("x", "y", "z")))
     needed = joint_columns(robot) + ([] if tracker else ["L"])
     missing = [c for c in needed if c not in positions]
     if missing:
@@ -271,7 +279,7 @@ def _columns(header: list, where: str, robot: DHTable, renamed: tuple[tuple[str,
     if foreign:
         raise DataError(f"{where}: joint column(s) {', '.join(foreign)}, but robot {robot.name!r} has {robot.n_joints} "
                         f"joints (q1..q{robot.n_joints}); give the robot the data was measured on (--robot)")
-    used = needed + (["x", "y", "z"] if all(c in positions for c in ("x", "y", "z")) else [])
+    used = needed + (["x", "y", "z"] if all(c in positions for c in ("x", "y", "z")) else []) + reflectors
     used += _orientation_columns(positions, where, tracker, orientation)
     group = [c for c in GROUP_COLUMNS if c in positions]
     if len(group) > 1:
@@ -283,11 +291,13 @@ def _cell_text(cell: object) -> str:
     return "an empty cell" if _blank(cell) else f"{cell!r}, not a finite number"
 
 
-def _numeric(frame: pd.DataFrame, columns: list[str], where: str, raw_column: Callable[[str], pd.Series]) -> np.ndarray:
+def _numeric(frame: pd.DataFrame, columns: list[str], where: str, raw_column: Callable[[str], pd.Series],
+             renamed: tuple[tuple[str, str], ...] = ()) -> np.ndarray:
     """``(N, k)``: the columns as float64, or an error naming the first bad cell.
 
     ``frame`` is indexed by file row; ``raw_column(name)`` gives a column's cells as the file
-    spells them, indexed alike (read only on the error path, to quote the bad cell)."""
+    spells them, indexed alike (read only on the error path, to quote the bad cell); ``renamed``
+    (:attr:`DataOptions.columns`) adds the file's name of a renamed column to the error."""
     out = np.empty((len(frame), len(columns)))
     for j, column in enumerate(columns):
         cells = frame[column]
@@ -296,7 +306,8 @@ def _numeric(frame: pd.DataFrame, columns: list[str], where: str, raw_column: Ca
         bad = ~np.isfinite(values)
         if bad.any():
             row = frame.index[int(np.argmax(bad))]
-            raise DataError(f"{where}, row {row}, column {column!r}: {_cell_text(raw_column(column).loc[row])}")
+            raise DataError(f"{where}, row {row}, column {file_spelling(column, renamed)}: "
+                            f"{_cell_text(raw_column(column).loc[row])}")
         out[:, j] = values
     return out
 
@@ -305,8 +316,9 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
                   raw_column: Callable[[str], pd.Series], options: DataOptions) -> FileRows:
     """The rows of one sheet as numbers, each cell checked: finite, ``|q| ≤ 720°``, ``0 < L ≤ 1 km``."""
     joints = [c for c in columns if _JOINT_COLUMN.fullmatch(c)]
-    q = _numeric(frame, joints, where, raw_column)
-    lengths = _numeric(frame, ["L"], where, raw_column)[:, 0] if "L" in columns else np.ones(len(frame))
+    q = _numeric(frame, joints, where, raw_column, options.columns)
+    lengths = (_numeric(frame, ["L"], where, raw_column, options.columns)[:, 0] if "L" in columns
+               else np.ones(len(frame)))
     rows = frame.index.to_numpy()
     if (lengths <= 0).any():
         i = int(np.argmax(lengths <= 0))
@@ -321,7 +333,12 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
         i = int(np.argmax(lengths > length_limit))
         raise DataError(f"{where}, row {rows[i]}, column 'L': {lengths[i]:g} {options.length_unit} is not a "
                         f"plausible cable length (L > 1e6 mm)")
-    xyz = _numeric(frame, ["x", "y", "z"], where, raw_column) if "x" in columns else None
+    xyz = _numeric(frame, ["x", "y", "z"], where, raw_column, options.columns) if "x" in columns else None
+    reflector_columns = [c for c in columns if is_reflector_column(c)]
+    reflectors = None
+    if reflector_columns:
+        reflectors = _numeric(frame, reflector_columns, where, raw_column, options.columns).reshape(len(frame), -1, 3)
+        xyz = reflectors[:, 0]
     prefix = f"{sheet} row " if sheet else "row "
     group = next((c for c in GROUP_COLUMNS if c in columns), None)
     groups = None
@@ -336,7 +353,7 @@ def _checked_rows(frame: pd.DataFrame, columns: list[str], sheet: str, where: st
     quaternions = (_quaternions(_numeric(frame, list(form), where, raw_column), rows, where, options)
                    if form[0] in columns else None)
     return FileRows([prefix + str(row) for row in rows.tolist()], q, lengths if "L" in columns else None, xyz, groups,
-                 quaternions)
+                    quaternions, reflectors=reflectors)
 
 
 def _quaternions(values: np.ndarray, rows: np.ndarray, where: str, options: DataOptions) -> np.ndarray:

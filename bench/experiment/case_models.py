@@ -17,8 +17,9 @@ from bench.data.datasets import Dataset
 from kinematics import CableModel, DHTable, PositionModel
 from kinematics.extensions import BASE_MODEL, POSE_MODEL, POSITION_MODEL, ExtendedCableModel, RowContext, parse_model
 from kinematics.measurement import PoseModel
+from kinematics.reflectors import ReflectorsModel, frame_model
 
-Model = CableModel | ExtendedCableModel | PositionModel | PoseModel
+Model = CableModel | ExtendedCableModel | PositionModel | PoseModel | ReflectorsModel
 
 
 def session_labels(dataset: Dataset, rows: torch.Tensor) -> tuple[str, ...]:
@@ -34,8 +35,12 @@ def case_models(dataset: Dataset, train_rows: torch.Tensor, check_rows: torch.Te
     names = parse_model(spec)
     wanted = spec.strip() if spec.strip() in (POSITION_MODEL, POSE_MODEL) else BASE_MODEL
     if wanted not in dataset.models:
+        frame = (f" (a frame needs 3 reflectors per pose, it has {dataset.reflectors.shape[1]})"
+                 if dataset.reflectors is not None and wanted == POSE_MODEL else "")
         raise ValueError(f"data set {dataset.name!r} holds {dataset.measurement} readings: it supports the "
-                         f"{' and the '.join(dataset.models)} model, not --model {spec}")
+                         f"{' and the '.join(dataset.models)} model, not --model {spec}{frame}")
+    if dataset.reflectors is not None:
+        return _reflector_models(dataset, train_rows, check_rows, wanted)
     if wanted == POSE_MODEL:
         assert dataset.measured is not None and dataset.orientations is not None
         return (PoseModel(dataset.poses(train_rows), dataset.measured[train_rows], dataset.orientations[train_rows]),
@@ -66,3 +71,18 @@ def unseen_sessions(dataset: Dataset, train_rows: torch.Tensor, check_rows: torc
     """How many of ``check_rows`` belong to a session without training rows."""
     seen = set(session_labels(dataset, train_rows))
     return sum(label not in seen for label in session_labels(dataset, check_rows))
+
+
+def _reflector_models(dataset: Dataset, train_rows: torch.Tensor, check_rows: torch.Tensor,
+                      wanted: str) -> tuple[Model, Model]:
+    """The models of a tracker file with several reflectors (:mod:`kinematics.reflectors`): each point its own
+    residuals (``position``), or for three the frame they make (``pose``; the check rows weighted as the training
+    rows)."""
+    points = dataset.reflectors
+    assert points is not None
+    if wanted == POSE_MODEL:
+        robot = dataset.robot  # a tracker chain (kinematics.chain.with_frames), else frame_model says so
+        train = frame_model(robot, dataset.q[train_rows], points[train_rows])
+        return train, frame_model(robot, dataset.q[check_rows], points[check_rows], train.mm_per_rad)
+    return (ReflectorsModel(dataset.poses(train_rows), points[train_rows]),
+            ReflectorsModel(dataset.poses(check_rows), points[check_rows]))

@@ -268,7 +268,7 @@ noise_mm = [0.01, 0.2]
 
 def test_a_stacked_method_runs_its_cells_as_stacks_whose_records_are_the_cells_alone(tmp_path):
     """The cells of a batched method that share a shape (here: 3 seeds × 2 noise levels, six synthetic instances)
-    are one work unit, every other cell its own; each stacked cell's record is what the cell gives alone, to 1e-9
+    are one work unit (LM, EKF and PSO are batched), every other cell (the ``before`` cells) its own; each stacked cell's record is what the cell gives alone, to 1e-9
     relative on the deterministic EKF (the kit checks the stochastic ones in distribution)."""
     from bench.sweeps.cells import run_cell, run_unit, work_units
 
@@ -276,7 +276,7 @@ def test_a_stacked_method_runs_its_cells_as_stacks_whose_records_are_the_cells_a
     tasks = plan_cells(spec, robot_of(spec))
     units = work_units(tasks)
     stacks = [unit for unit in units if len(unit) > 1]
-    assert sorted(unit[0].key.method for unit in stacks) == ["ekf", "pso"] and all(len(u) == 6 for u in stacks)
+    assert sorted(unit[0].key.method for unit in stacks) == ["ekf", "lm", "pso"] and all(len(u) == 6 for u in stacks)
     assert sum(len(unit) for unit in units) == len(tasks) == 24
     assert {t.key.cell for unit in units for t in unit} == {t.key.cell for t in tasks}
     ekf = next(unit for unit in stacks if unit[0].key.method == "ekf")
@@ -303,11 +303,11 @@ def test_stacks_are_split_evenly_within_the_capacity(tmp_path, monkeypatch):
     monkeypatch.setattr(stack, "STACK_PROBLEMS", 4)
     spec = load_sweep(sweep_file(tmp_path, STACKED))
     sizes = sorted(len(unit) for unit in work_units(plan_cells(spec, robot_of(spec))) if len(unit) > 1)
-    assert sizes == [3, 3, 3, 3]  # 6 cells of a method in two stacks of 3, not 4 + 2
+    assert sizes == [3] * 6  # 6 cells of each of the 3 methods in two stacks of 3, not 4 + 2
     protocol = Protocol(cases=10, repeats=1)
     runs = experiment_runs(make_cases(1042, protocol), ["ekf", "lm"], protocol, protocol.stops, capacity=4)
-    assert sorted(len(instances) for instances, method, _ in runs if method == "ekf") == [3, 3, 4]
-    assert sum(method == "lm" for _, method, _ in runs) == 10
+    for name in ("ekf", "lm"):
+        assert sorted(len(instances) for instances, method, _ in runs if method == name) == [3, 3, 4]
 
 
 def test_repeats_add_the_stochastic_methods_seeds_and_keep_repeat_0(tmp_path):

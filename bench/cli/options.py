@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 
 from bench.cli.device_flags import CPU, checked_device, jobs_on
 from bench.cli.flag_values import add_loss_arguments, column_map, tool_point
+from bench.cli.progress import progress_bar
 from bench.cli.robot_flags import add_parameterisation_arguments, assumed_robot, parameterised
 from optimizers.stop import (
     BUDGET,
@@ -109,7 +110,7 @@ def add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: 
                         help="torch intra-op threads (default: 1; the tensors of one case are small, so more "
                              "threads mostly add contention)")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: results/runs/<data>-<time>)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar and no estimate")
 
 
 def add_stop_arguments(parser: argparse.ArgumentParser, default: str = "paper") -> None:
@@ -452,22 +453,6 @@ def parameter_selection(args: argparse.Namespace):
                                     getattr(args, "free", ""))
 
 
-def progress_bar(args: argparse.Namespace, total: int, desc: str, initial: int = 0):
-    """A progress bar on stderr and the ``on_step(name, case)`` callback that advances it."""
-    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from tqdm import tqdm
-
-    tqdm.monitor_interval = 0  # no monitor thread: the bar redraws at each step, and cell workers are forked from
-    # this process only while it runs a single thread (bench.experiment.processes.cell_context)
-    bar = tqdm(total=total, initial=initial, unit="run", disable=args.quiet, file=sys.stderr, desc=desc)
-
-    def step(name: str, case: int) -> None:
-        bar.set_postfix_str(f"{name} case {case}")
-        bar.update()
-
-    return bar, step
-
-
 def cell_limits(args: argparse.Namespace, jobs: int = 1):
     """The per-cell limits of ``--timeout`` and ``--memory-limit`` (``auto``: 80 % of the memory
     available now, shared by the ``jobs`` worker processes)."""
@@ -516,6 +501,7 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
     derived files before the folder is swapped into place; ``on_plan(cells)`` hears the number of method ×
     case cells to run before they start. ``None`` when interrupted."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.cli.estimates import announce_table
     from bench.experiment.harness import run_experiment
     from bench.experiment.protocol import repeats_of
     from bench.storage.run_folder import Plan, RunFolder
@@ -539,9 +525,10 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
                   f"again", file=sys.stderr)
         if folder.resumed_cells:
             print(f"resuming: {folder.resumed_cells} of {len(plan.cells)} cells are done", file=sys.stderr)
-        total = session.protocol.cases * len(methods) * len(session.protocol.stops)
+        total = sum(1 for cell in plan.cells if cell[1] != "before")  # repeats included
         if on_plan is not None:
             on_plan(total - done_before)
+        announce_table(args, session, plan, [cell for cell in plan.cells if not folder.store.done(*cell)], jobs, limits)
         bar, step = progress_bar(args, total, session.dataset.name, done_before)
         try:
             with stop_on_signals():

@@ -69,6 +69,9 @@ class Estimate:
     probe_rows: int  # training rows of the probe case
 
 
+BAR_FORMAT = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed} elapsed, {remaining} left, {rate_fmt}{postfix}]"
+"""The bar's format, the remaining time (ETA) always in view (as :data:`bench.cli.progress.BAR_FORMAT`)."""
+
 PROBE_STACK = 8
 """The cells of the stack :func:`estimate` times for a method that runs on stacks (per cell: a stack of the
 sweep's, often larger, costs less per cell, so the estimate errs long)."""
@@ -109,6 +112,74 @@ def estimate(tasks: list[CellTask], workers: int) -> Estimate:
     return Estimate(total / max(workers, 1), seconds, rows)
 
 
+@dataclass(frozen=True)
+class StoredEstimate:
+    """The cost of a sweep from its folder's finished cells' own ``seconds`` (what each cell took as it ran: better
+    than a probe, which times other cells in another process)."""
+
+    stored: int  # planned cells with a stored time
+    cell_seconds: float  # the sum of those cells' stored seconds
+    grid_cell_seconds: float  # every planned cell: stored, or its method's mean per training row where not
+    remaining_cell_seconds: float  # the cells not done
+    wall_factor: float  # wall seconds × workers per cell second, of the invocations that computed them (env.json)
+
+    def wall(self, cell_seconds: float, workers: int) -> float:
+        return cell_seconds * self.wall_factor / max(workers, 1)
+
+
+def _stored_times(folder: Path) -> pd.DataFrame:
+    """``cell, method, seconds`` of every finished cell of the sweep folder (the store and the checkpoints)."""
+    frames = []
+    path = folder / "store" / "records.parquet"
+    if path.is_file():
+        frames.append(pd.read_parquet(path, columns=["cell", "method", "seconds"]))
+    rows = []
+    for checkpoint in sorted((folder / "cells").glob("*.json")) if (folder / "cells").is_dir() else []:
+        try:
+            record = json.loads(checkpoint.read_text())["cell"]["record"]
+            rows.append({"cell": checkpoint.stem, "method": record["method"], "seconds": record["seconds"]})
+        except (OSError, ValueError, KeyError):
+            continue
+    frames.append(pd.DataFrame(rows, columns=["cell", "method", "seconds"]))
+    return pd.concat(frames, ignore_index=True).drop_duplicates("cell")
+
+
+def stored_estimate(folder: Path, tasks: list[CellTask]) -> StoredEstimate | None:
+    """:class:`StoredEstimate` of ``tasks`` from ``folder``; ``None`` where it holds no finished cell of them."""
+    times = _stored_times(folder) if folder.is_dir() else pd.DataFrame(columns=["cell", "method", "seconds"])
+    seconds = dict(zip(times["cell"], times["seconds"].astype(float), strict=True))
+    known = [t for t in tasks if t.key.cell in seconds]
+    if not known:
+        return None
+    per_row: dict[str, list[float]] = {}
+    for t in known:
+        per_row.setdefault(t.key.method, []).append(seconds[t.key.cell] / max(n_train(t), 1))
+    overall = statistics.mean(v for values in per_row.values() for v in values)
+    guess = {t.key.cell: seconds.get(t.key.cell, statistics.mean(per_row.get(t.key.method, [overall])) * n_train(t))
+             for t in tasks}
+    stored = sum(seconds[t.key.cell] for t in known)
+    try:
+        runs = [i for i in json.loads((folder / ENV).read_text()).get("invocations", []) if i.get("computed")]
+    except (OSError, ValueError):
+        runs = []
+    wall = sum(float(i["seconds"]) * int(i.get("workers", 1)) for i in runs)
+    computed = sum(int(i["computed"]) for i in runs)
+    factor = wall / (stored * computed / len(known)) if wall > 0 and stored > 0 else 1.0
+    remaining = sum(guess[t.key.cell] for t in tasks if t.key.cell not in seconds)
+    return StoredEstimate(len(known), stored, sum(guess.values()), remaining, factor)
+
+
+def stored_text(guess: StoredEstimate, tasks: int, workers: int) -> str:
+    """The dry run's lines of a sweep folder with finished cells."""
+    return (f"estimate from the stored cells' own seconds (better than a probe: these very cells, timed as they ran): "
+            f"a fresh run of all {tasks} cells about {_duration(guess.wall(guess.grid_cell_seconds, workers))} on "
+            f"{workers} worker(s); the {tasks - guess.stored} remaining cells about "
+            f"{_duration(guess.wall(guess.remaining_cell_seconds, workers))}\n"
+            f"  (cell time {guess.cell_seconds:.1f} s stored for {guess.stored} cells, "
+            f"{guess.grid_cell_seconds:.1f} s for the grid; × {guess.wall_factor:.2f} wall seconds × workers per cell "
+            f"second, from this folder's env.json invocations)")
+
+
 def _duration(seconds: float) -> str:
     if seconds < 90:
         return f"{seconds:.0f} s"
@@ -117,9 +188,11 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers: int, probe: bool = True) -> str:
-    """What ``--dry-run`` prints: the grid, the cell count (done and remaining) and, with ``probe``,
-    the time estimate."""
+def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers: int, probe: bool = True,
+                 folder: Path | None = None) -> str:
+    """What ``--dry-run`` prints: the grid, the cell count (done and remaining) and the time estimate: from the
+    stored cells' own seconds where ``folder`` holds finished cells (:func:`stored_estimate`: a fresh run of the
+    grid, and the remaining cells), else, with ``probe``, from a probe (:func:`estimate`)."""
     remaining = [t for t in tasks if t.key.cell not in done]
     methods = counts_by(tasks, "method")
     cases = methods.get(BEFORE, 0)
@@ -134,7 +207,10 @@ def dry_run_text(spec: SweepSpec, tasks: list[CellTask], done: set[str], workers
              f"{', '.join(f'{n:g} mm' for n in spec.noise_levels)}; stop: {', '.join(s['rule'] for s in spec.stops)}",
              f"  seeds: {len(spec.seeds)} ({spec.seeds[0]}..{spec.seeds[-1]}), {spec.cases} case(s) each; methods: "
              f"{', '.join(m for m in methods if m != BEFORE)}"]
-    if probe and remaining:
+    stored = stored_estimate(folder, tasks) if folder is not None and len(remaining) < len(tasks) else None
+    if stored is not None:
+        lines.append(stored_text(stored, len(tasks), workers))
+    elif probe and remaining:
         guess = estimate(remaining, workers)
         timed = ", ".join(f"{m} {s:.2f} s" for m, s in guess.probe_seconds.items())
         lines.append(f"estimate: about {_duration(guess.seconds)} on {workers} worker(s) (one case of each method, "
@@ -187,7 +263,8 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
         if done_before and not quiet:
             LOG.info("resuming: %d of %d cells are done", done_before, len(tasks))
         bar = tqdm(total=len(tasks), initial=done_before, unit="cell", desc=spec.name, disable=quiet,
-                   file=sys.stderr, smoothing=0.05)
+                   smoothing=0.05, file=sys.stderr, bar_format=BAR_FORMAT,
+                   dynamic_ncols=True)
         failed = computed = 0
 
         def on_done(key, cell) -> None:

@@ -451,15 +451,20 @@ def choose(scores: list[CandidateScore], key: str) -> str:
     return simplest.model if gains(value(simplest), value(scores[0])) else BASE_MODEL
 
 
+def check_diagnosable(dataset: Dataset) -> None:
+    """Refuses a data set the diagnosis cannot compare models on: tracker readings, or a chain (MDH, Hayati, URDF)."""
+    if dataset.measurement != BASE_MODEL or not isinstance(dataset.robot, DHTable):
+        what = "tracker positions" if dataset.measurement != BASE_MODEL else "a kinematic chain (MDH, Hayati, URDF)"
+        raise ValueError(f"'calbench diagnose' compares extensions of the cable model on a standard DH table; data "
+                         f"set {dataset.name!r} has {what}")
+
+
 def diagnose(dataset: Dataset, folds: int = 5, seed: int = 0, candidates: tuple[str, ...] = CANDIDATES,
              on_step=None) -> Diagnosis:
     """The diagnosis of ``dataset`` (module docstring); ``on_step(model)`` after each candidate."""
     if folds < 2:
         raise ValueError(f"--folds must be at least 2, got {folds}")
-    if dataset.measurement != BASE_MODEL or not isinstance(dataset.robot, DHTable):
-        what = "tracker positions" if dataset.measurement != BASE_MODEL else "a kinematic chain (MDH, Hayati, URDF)"
-        raise ValueError(f"'calbench diagnose' compares extensions of the cable model on a standard DH table; data "
-                         f"set {dataset.name!r} has {what}")
+    check_diagnosable(dataset)
     candidates = (BASE_MODEL, *[c for c in candidates if c != BASE_MODEL])
     everything = torch.arange(len(dataset))
     plain_parameters = case_models(dataset, everything, everything[:1], BASE_MODEL)[0].layout.size

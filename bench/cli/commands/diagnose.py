@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from bench.cli.estimates import add_estimate_flag
 from bench.cli.options import (
     add_data_source,
     check_threads,
@@ -20,9 +21,10 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     import torch
 
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.cli.estimates import announce_diagnose
     from bench.reporting.figures import figure_residual_joints, figure_residual_order, save
     from bench.storage.run_folder import write_atomically
-    from bench.tasks.diagnose import CANDIDATES, diagnose
+    from bench.tasks.diagnose import CANDIDATES, check_diagnosable, diagnose
 
     check_threads(args)
     torch.set_num_threads(args.threads)
@@ -37,6 +39,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
             parse_model(candidate)
         except ValueError as err:
             raise ValueError(f"--candidates: {err}".replace("--model must", "a model must")) from None
+    check_diagnosable(dataset)  # before the estimate's probe fits a model the data cannot take
+    announce_diagnose(args, dataset, candidates)
     bar, step = progress_bar(args, len(candidates), f"diagnose {dataset.name}")
     found = diagnose(dataset, folds=args.folds, seed=args.seed, candidates=candidates,
                      on_step=lambda model: step(model, 0))
@@ -74,7 +78,8 @@ def add_parsers(sub) -> None:
                           help="comma list of models to rank (default: cable and each extension, cable+tool+group "
                                "and all together)")
     diagnose.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
-    diagnose.add_argument("--quiet", action="store_true", help="no progress bar")
+    diagnose.add_argument("--quiet", action="store_true", help="no progress bar and no estimate")
+    add_estimate_flag(diagnose)
     diagnose.add_argument("--out", type=Path, default=Path("results") / "diagnose",
                           help="output folder (default: results/diagnose)")
     diagnose.set_defaults(handler=cmd_diagnose)

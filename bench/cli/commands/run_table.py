@@ -7,10 +7,12 @@ import argparse
 import json
 import shutil
 import sys
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 from bench.cli.device_flags import add_device_argument
+from bench.cli.estimates import add_estimate_flag
 from bench.cli.options import (
     DEFAULT_RESULTS,
     INTERRUPTED,
@@ -106,6 +108,8 @@ def _table_suite(args: argparse.Namespace) -> int:
     """``--scenario all`` or a list: one ``calbench table`` per scenario into ``OUT/<scenario>``, then the suite
     report across them (:mod:`bench.sweeps.suite`). A scenario that fails is left out and named; the others complete."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.cli.estimates import suite_note
+    from bench.cli.suite_estimate import announce_suite
     from bench.data.files import DataError
     from bench.data.scenarios import ScenarioError, scenarios, select
     from bench.sweeps.suite import build_suite_report, write_suite_manifest
@@ -122,10 +126,14 @@ def _table_suite(args: argparse.Namespace) -> int:
                if args.scenario.strip() == "all" and not s.available()}
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = Path(args.out or DEFAULT_RESULTS / f"suite-{stamp}")
+    estimates = announce_suite(args, chosen)  # the suite's line; none per scenario
+    names, started = [s.name for s in chosen], time.perf_counter()
     done = []
-    for scenario in chosen:
+    for index, scenario in enumerate(chosen):
         print(f"scenario {scenario.name}", file=sys.stderr)
-        one = argparse.Namespace(**{**vars(args), "scenario": scenario.name, "out": out / scenario.name})
+        one = argparse.Namespace(**{**vars(args), "scenario": scenario.name, "out": out / scenario.name,
+                                    "no_estimate": True, "progress_note": suite_note(
+                                        estimates, names, index, time.perf_counter() - started)})
         try:
             code = _table_one(one, quiet_summary=True)
         except (ScenarioError, DataError) as err:  # this scenario's data; anything else stops the suite
@@ -283,6 +291,7 @@ def add_parsers(sub) -> None:
                        help="further stop rules every method also runs under, for the rankings beside the "
                             "main table (default: relative,budget,budget-evals; '' for none)")
     add_report_options(table)
+    add_estimate_flag(table)
     table.add_argument("--no-sessions", dest="sessions", action="store_false",
                        help="on data with measurement sessions, do not also run the methods with whole sessions held "
                             "out (by default a random-row table does, into <out>/sessions, and report.md puts both "

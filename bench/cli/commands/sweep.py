@@ -33,13 +33,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = args.out or named_folder(spec.name)
     if args.dry_run:
         done = SweepStore(out).done_ids() if out.is_dir() else set()
-        print(dry_run_text(spec, plan_cells(spec, robot_of(spec)), done, args.jobs, probe=not args.no_probe))
+        print(dry_run_text(spec, plan_cells(spec, robot_of(spec)), done, args.jobs, probe=not args.no_probe,
+                           folder=out))
         return 0
     device = checked_device(args.device)
     if device != CPU and args.backend != "local":
         raise ValueError(f"--device {device} runs on the local backend: Ray's tasks would each need a GPU resource "
                          f"(not done); use --backend local")
     workers = jobs_on(device, args.jobs)
+    announce_sweep(args, spec, out, workers)
     limits = cell_limits(args, workers)
     outcome = run_sweep(spec, out, args.argv, backend=args.backend, workers=workers, threads=args.threads,
                         address=args.address, quiet=args.quiet, timeout=limits.timeout, memory_bytes=limits.memory_bytes
@@ -60,6 +62,32 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"report: {report}")
     print(f"sweep folder: {out}")
     return 0
+
+
+def announce_sweep(args: argparse.Namespace, spec, out: Path, workers: int) -> None:
+    """The ``estimate:`` line before a sweep runs its remaining cells: from the stored cells' own seconds where the
+    folder holds finished cells, else from a probe (``--no-probe`` or ``--quiet``: none)."""
+    if args.quiet:
+        return
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.cli.estimates import announce
+    from bench.sweeps.runner import PROBE_STACK, estimate, robot_of, stored_estimate
+    from bench.sweeps.spec import plan_cells
+    from bench.sweeps.store import SweepStore
+
+    tasks = plan_cells(spec, robot_of(spec))
+    done = SweepStore(out).done_ids() if out.is_dir() else set()
+    remaining = [t for t in tasks if t.key.cell not in done]
+    stored = stored_estimate(out, tasks) if done and remaining else None
+    if stored is not None:
+        announce(stored.wall(stored.remaining_cell_seconds, workers), workers,
+                 f"the {len(remaining)} remaining cells, from the stored cells' own seconds: {stored.stored} cells, "
+                 f"{stored.cell_seconds:.1f} s of cell time, × {stored.wall_factor:.2f} wall per cell second")
+    elif remaining and not args.no_probe:
+        guess = estimate(remaining, workers)
+        timed = ", ".join(f"{m} {s:.2f} s" for m, s in guess.probe_seconds.items())
+        announce(guess.seconds, workers, f"from a probe of one case of each method, a stack of up to {PROBE_STACK} "
+                                         f"where it runs on stacks, {guess.probe_rows} training rows: {timed}")
 
 
 SWEEPS = Path("results") / "sweeps"
@@ -101,11 +129,15 @@ def add_parsers(sub) -> None:
                             "ones; the others run once), a 'repeat' column in the store; the report reads repeat 0 "
                             "(default: the sweep file's 'repeats', else 1)")
     sweep.add_argument("--dry-run", action="store_true",
-                       help="print the cell count and an estimate of the time (times one case of each method here); "
-                            "runs nothing")
-    sweep.add_argument("--no-probe", action="store_true", help="with --dry-run: the cell count alone, no timing")
+                       help="print the cell count and an estimate of the time, of the remaining cells and of a fresh "
+                            "run of the grid: from the folder's stored cells' own seconds where it holds finished "
+                            "cells, else from a probe (times one case of each method here); runs nothing")
+    sweep.add_argument("--no-probe", action="store_true",
+                       help="time nothing before the work: with --dry-run the cell count alone; on a run no "
+                            "'estimate:' line from a probe (one from the folder's stored cells is still printed, "
+                            "where it is a minute or more)")
     sweep.add_argument("--no-report", action="store_true", help="do not build report.md and the figures at the end")
-    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar and no estimate")
     add_device_argument(sweep)
     add_limit_arguments(sweep, "one cell may take before it is recorded as 'timeout'",
                          "one cell may allocate before it is recorded as failed (local backend)", " shared by the jobs")

@@ -34,7 +34,6 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Iterable
-from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
@@ -83,27 +82,11 @@ def announce(seconds: float, workers: int, source: str) -> None:
         print(f"estimate: about {duration(seconds)} on {workers} worker(s) ({source})", file=sys.stderr)
 
 
-@contextmanager
-def probing():
-    """What a probe runs under: one torch thread (as a worker runs) and no optimum cache (nothing written)."""
-    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    import torch
-
-    cache, threads = os.environ.get("CALBENCH_CACHE"), torch.get_num_threads()
-    os.environ["CALBENCH_CACHE"] = "off"
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
-        if cache is None:
-            os.environ.pop("CALBENCH_CACHE", None)
-        else:
-            os.environ["CALBENCH_CACHE"] = cache
-
-
 def timed(items: Iterable[str], run: Callable[[str], object], budget: float = PROBE_BUDGET_S) -> dict[str, float]:
     """Seconds of ``run(item)`` for each item in turn until ``budget`` is spent (at least one item is timed)."""
+    # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
+    from bench.storage.environment import probing
+
     seconds: dict[str, float] = {}
     started = time.perf_counter()
     with probing():

@@ -6,6 +6,8 @@ import os
 import platform
 import shlex
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -23,6 +25,23 @@ def cache_directory() -> Path | None:
     if setting.lower() in ("off", "0", "none"):
         return None
     return Path(setting) if setting else Path.home() / ".cache" / "calbench"
+
+
+@contextmanager
+def probing() -> Iterator[None]:
+    """What a timing probe runs under (the estimates of ``calbench``'s long commands, ``sweep --dry-run``): one torch
+    thread, as a worker runs, and no optimum cache (:func:`cache_directory`), so that a probe writes nothing."""
+    cache, threads = os.environ.get("CALBENCH_CACHE"), torch.get_num_threads()
+    os.environ["CALBENCH_CACHE"] = "off"
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        if cache is None:
+            os.environ.pop("CALBENCH_CACHE", None)
+        else:
+            os.environ["CALBENCH_CACHE"] = cache
 
 
 def package_versions() -> dict[str, str]:

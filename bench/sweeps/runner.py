@@ -25,11 +25,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import pandas as pd
-import torch
 from tqdm import tqdm
 
 from bench.records import is_reported
-from bench.storage.environment import environment
+from bench.storage.environment import environment, probing
 from bench.storage.run_folder import RunFolderError, write_atomically
 from bench.sweeps.cells import WorkUnit, run_unit, work_units
 from bench.sweeps.executors import run_cells
@@ -89,23 +88,13 @@ def estimate(tasks: list[CellTask], workers: int) -> Estimate:
     for unit in sorted(work_units(tasks), key=lambda u: u[0].key.case_size != middle):  # the middle size first
         probes.setdefault(unit[0].key.method, unit[:PROBE_STACK])
 
-    cache = os.environ.get("CALBENCH_CACHE")
-    os.environ["CALBENCH_CACHE"] = "off"
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the workers run
-    try:
+    with probing():  # one thread, as the workers run; no optimum cache
         seconds = {}
         for method, unit in probes.items():
             started = time.perf_counter()
             run_unit(unit)
             per_cell = (time.perf_counter() - started) / len(unit)
             seconds[method] = per_cell * middle / unit[0].key.case_size  # per middle-size case
-    finally:
-        torch.set_num_threads(threads)
-        if cache is None:
-            os.environ.pop("CALBENCH_CACHE", None)
-        else:
-            os.environ["CALBENCH_CACHE"] = cache
     rows = round(tasks[0].key.train_fraction * middle)
     fallback = statistics.median(seconds.values())
     total = sum(seconds.get(t.key.method, fallback) * n_train(t) / rows for t in tasks)

@@ -268,8 +268,9 @@ noise_mm = [0.01, 0.2]
 
 def test_a_stacked_method_runs_its_cells_as_stacks_whose_records_are_the_cells_alone(tmp_path):
     """The cells of a batched method that share a shape (here: 3 seeds × 2 noise levels, six synthetic instances)
-    are one work unit (LM, EKF and PSO are batched), every other cell (the ``before`` cells) its own; each stacked cell's record is what the cell gives alone, to 1e-9
-    relative on the deterministic EKF (the kit checks the stochastic ones in distribution)."""
+    are one work unit (LM, EKF and PSO are batched), every other cell (the ``before`` cells) its own; each stacked
+    cell's record is what the cell gives alone, to 1e-9 relative on the deterministic EKF (the kit checks the
+    stochastic ones in distribution)."""
     from bench.sweeps.cells import run_cell, run_unit, work_units
 
     spec = load_sweep(sweep_file(tmp_path, STACKED))

@@ -89,7 +89,11 @@ def test_a_cascade_runs_stacked_where_either_stage_is_batched():
     assert BATCHED not in make("ekf>pso").capabilities  # the cascade itself declares no stack form
 
 
-@pytest.mark.parametrize("name", list(CASCADES))
+SLOW_CASCADES = ("pso>ekf", "looped ekf>pso")  # 5-9 s each here: the slow set (the quick set keeps the others)
+
+
+@pytest.mark.parametrize("name", [pytest.param(name, marks=pytest.mark.slow) if name in SLOW_CASCADES else name
+                                  for name in CASCADES])
 @pytest.mark.parametrize("stacked_model", [True, pytest.param(False, marks=pytest.mark.slow)],
                          ids=["stacked model", "looped model"])  # the looped members: the slow set
 def test_the_stacked_cascade_is_its_loop(name, stacked_model, stack):
@@ -106,6 +110,7 @@ def test_the_stacked_cascade_is_its_loop(name, stacked_model, stack):
             assert stage.stacks == [3] * len(STOPS), stage.stacks  # stochastic stages: one stack per rule
 
 
+@pytest.mark.slow
 def test_a_robust_stacked_cascade_is_its_loop(stack):
     """The robust loss (``--loss soft_l1``): the problems' robust residuals and the stacked model's agree, and so do
     the stacked outcomes and the looped ones."""

@@ -34,7 +34,8 @@ def _cells(dataset, methods, protocol):
     return {(cell.record.method, cell.record.case): cell.record for cell in run_experiment(dataset, methods, protocol)}
 
 
-@pytest.mark.parametrize("scenario", ["synthetic", "irb120-pose", "ur5-hayati", "arm7-urdf"])
+@pytest.mark.parametrize("scenario", ["synthetic", pytest.param("irb120-pose", marks=pytest.mark.slow), "ur5-hayati",
+                                      "arm7-urdf"])
 def test_every_paper_method_makes_its_tensors_on_its_inputs_device(scenario):
     """The nine methods, the cascades, the kinematics of DH tables and chains, the pose model and the bench's case
     set-up, run under a default device of ``meta``: no cell fails, so no tensor on their path was made without a

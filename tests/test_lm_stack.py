@@ -16,10 +16,15 @@ from optimizers.robust import RobustLoss
 from optimizers.stack import ProblemStack
 from optimizers.testing import stack_differences, synthetic_stack
 
+SAME_RTOL = 1e-12
+"""How far a problem's answer in a batch may lie from its answer alone: the same arithmetic (the dense kernels run
+per problem, :func:`optimizers.bounded.each`), so on one machine they agree to the bit, but a tolerance states the
+claim without tying it to the rounding of a CPU's vector units."""
 
-def test_box_qp_of_a_batch_is_each_problem_s_alone_bit_for_bit():
+
+def test_box_qp_of_a_batch_is_each_problem_s_alone():
     """Each problem of the batch runs its own active-set passes (4 to 10 here), and its answer does not
-    depend on the others in the batch."""
+    depend on the others in the batch (to :data:`SAME_RTOL`)."""
     gen = torch.Generator().manual_seed(3)
     k, p = 6, 9
     root = torch.randn(k, p, p + 4, generator=gen, dtype=torch.float64)
@@ -32,12 +37,13 @@ def test_box_qp_of_a_batch_is_each_problem_s_alone_bit_for_bit():
     batch = box_qp(hessian, g, lo, hi)
     assert batch.shape == (k, p) and bool(((batch >= lo) & (batch <= hi)).all())
     for i in range(k):
-        assert torch.equal(batch[i], box_qp(hessian[i], g[i], lo[i], hi[i]))
-    assert torch.equal(box_qp(hessian[2:4], g[2:4], lo[2:4], hi[2:4]), batch[2:4])
+        torch.testing.assert_close(batch[i], box_qp(hessian[i], g[i], lo[i], hi[i]), rtol=SAME_RTOL, atol=1e-15)
+    torch.testing.assert_close(box_qp(hessian[2:4], g[2:4], lo[2:4], hi[2:4]), batch[2:4], rtol=SAME_RTOL, atol=1e-15)
 
 
-def test_bounded_step_of_a_stack_is_each_problem_s_alone_bit_for_bit():
-    """Problems whose eq. 9 step stays inside their box and problems whose step the box cuts, in one batch."""
+def test_bounded_step_of_a_stack_is_each_problem_s_alone():
+    """Problems whose eq. 9 step stays inside their box and problems whose step the box cuts, in one batch: each
+    step is the problem's alone (to :data:`SAME_RTOL`)."""
     problems, model = synthetic_stack((1, 2, 3, 4))
     half = problems[0].by_kind(0.05, 0.005)
     boxes = [(p.x0 - half, p.x0 + half) if k % 2 else (p.lower, p.upper) for k, p in enumerate(problems)]
@@ -47,7 +53,8 @@ def test_bounded_step_of_a_stack_is_each_problem_s_alone_bit_for_bit():
     mu = torch.tensor([5.0, 0.1, 1e-3, 20.0], dtype=torch.float64)
     step = bounded_step(jac, r, x, lower, upper, mu)
     for k in range(len(problems)):
-        assert torch.equal(step[k], bounded_step(jac[k], r[k], x[k], lower[k], upper[k], float(mu[k])))
+        alone = bounded_step(jac[k], r[k], x[k], lower[k], upper[k], float(mu[k]))
+        torch.testing.assert_close(step[k], alone, rtol=SAME_RTOL, atol=1e-15)
     inside = ((x + step >= lower - 1e-12) & (x + step <= upper + 1e-12)).all(dim=-1)
     assert bool(inside.all())
 

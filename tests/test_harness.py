@@ -176,9 +176,9 @@ def test_tasks_are_the_runs_of_each_case_in_turn(monkeypatch):
     monkeypatch.setattr(bench.experiment.harness, "run_pooled", spy)  # the name the harness calls
     protocol = Protocol(cases=2, seed=1, rankings=(StopRule.relative(max_iter=40),))  # the tasks, not the fit
     cells = run_experiment(synthetic_dataset(), ["lm", "test-nan", "ekf"], protocol, jobs=2)
-    assert handed_out == [((0, 1), "ekf", ("paper", "relative"))] + [((case,), method, rules) for case in (0, 1)
-                                                                      for method, rules in (
-        ("before", ("paper",)), ("lm", ("paper", "relative")), ("test-nan", ("paper",)), ("test-nan", ("relative",)))]
+    stacked = [((0, 1), method, ("paper", "relative")) for method in ("lm", "ekf")]  # both batched
+    assert handed_out == stacked + [((case,), method, rules) for case in (0, 1) for method, rules in (
+        ("before", ("paper",)), ("test-nan", ("paper",)), ("test-nan", ("relative",)))]
     order = [(cell.record.case, cell.record.method, cell.record.stop_rule) for cell in cells]
     assert order == [(case, method, rule) for case in (0, 1) for method, rule in (
         ("before", "paper"), ("lm", "paper"), ("test-nan", "paper"), ("ekf", "paper"), ("lm", "relative"),

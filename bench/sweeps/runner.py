@@ -271,6 +271,8 @@ def run_sweep(spec: SweepSpec, out: Path, argv: list[str], backend: str = "local
                 run_cells(todo, on_done, backend, workers, threads, address)
         except RunInterrupted:
             interrupted = True
+            # what the folder holds: the signal may land in on_done after the cell's file, before its count
+            computed = len(store.done_ids() & {t.key.cell for t in todo})
         bar.close()
         invocation = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "backend": backend,
                       "workers": workers, "threads": threads, "address": address, "device": device,

@@ -239,9 +239,17 @@ def _first_stages(first: Optimizer, problems: list[Problem], rules: tuple[StopRu
     with the generator as that run left it; ``None`` for a problem whose runs could not serve its rules. One run
     serves every rule where ``first`` is anytime and deterministic (its generator must come out of it untouched),
     else one run per rule; each run on copies of ``generators`` (the seeded ones), on the stack of the problems where
-    ``first`` is batched, else problem by problem."""
+    ``first`` is batched, else problem by problem.
+
+    A deterministic ``first`` also runs once for the problems that are one object (the repeats of a case,
+    ``--repeats``: one problem, each repeat its own generator): the first of them runs, and each of the others takes
+    its hand-over with its own generator, untouched (``None`` where the run drew from its generator). The
+    hand-over's seconds are those of that run, so each repeat's record counts the first stage it would have paid
+    alone (:func:`_distinct_runs`)."""
     capabilities: frozenset[str] = getattr(first, "capabilities", frozenset())
     shared = ANYTIME in capabilities and "stochastic" not in capabilities
+    owners = _distinct_runs(problems, "stochastic" not in capabilities)
+    running = sorted(set(owners))  # the problems that run; owners[k]: the one whose run serves problem k
     groups = [tuple(range(len(rules)))] if shared else [(j,) for j in range(len(rules))]
     handed: list[list[tuple[_Stopped, torch.Generator]] | None] = [[] for _ in problems]
     for group in groups:
@@ -249,18 +257,29 @@ def _first_stages(first: Optimizer, problems: list[Problem], rules: tuple[StopRu
         untouched = [generator.get_state() for generator in own]
         group_rules = tuple(rules[j] for j in group)
         if batched(first):
-            stack = ProblemStack.of([problem.fresh() for problem in problems], model)
-            runs = _stacked_run(first, stack, stack.x0, group_rules, own, _stack_limits(limits, [0.0] * stack.size))
+            stack = sub_stack(ProblemStack.of(problems, model), running, [problems[k].fresh() for k in running])
+            ran = _stacked_run(first, stack, stack.x0, group_rules, [own[k] for k in running],
+                               _stack_limits(limits, [0.0] * stack.size))
         else:
-            runs = [None if handed[k] is None else _shared_run(first, problem.fresh(), group_rules, own[k], limits)
-                    for k, problem in enumerate(problems)]
-        for k, run in enumerate(runs):
-            hands = handed[k]
-            if run is None or (len(group) > 1 and not torch.equal(own[k].get_state(), untouched[k])):
+            ran = [None if handed[k] is None else _shared_run(first, problems[k].fresh(), group_rules, own[k], limits)
+                   for k in running]
+        runs = dict(zip(running, ran))
+        for k, owner in enumerate(owners):
+            run, hands = runs[owner], handed[k]
+            drew = not torch.equal(own[owner].get_state(), untouched[owner])
+            if run is None or (drew and (len(group) > 1 or owner != k)):
                 handed[k] = None
             elif hands is not None:
                 hands += [(stopped, own[k]) for stopped in run]
     return handed
+
+
+def _distinct_runs(problems: list[Problem], deterministic: bool) -> list[int]:
+    """Per problem, the index of the problem whose first-stage run serves it: the first problem that is the same
+    object where the stage is ``deterministic`` (the repeats of a case share their problem, :func:`run_stack`), else
+    its own."""
+    first_of: dict[int, int] = {}
+    return [first_of.setdefault(id(problem), k) if deterministic else k for k, problem in enumerate(problems)]
 
 
 def _second_stack(cascade: Cascade, problems: list[Problem], stop: StopRule, second_rule: StopRule,

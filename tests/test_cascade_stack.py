@@ -56,6 +56,26 @@ class Spied:
         return self.method.minimize_stack(stack, x0, stop, generators)
 
 
+@dataclass(frozen=True)
+class Seeded:
+    """A batched ``method`` that notes the seeds of the generators of every stack it is given."""
+
+    method: object
+    seeds: list = field(default_factory=list, compare=False)
+    name = "seeded"
+
+    @property
+    def capabilities(self) -> frozenset[str]:
+        return self.method.capabilities
+
+    def minimize(self, problem, x0, stop, generator):
+        return self.method.minimize(problem, x0, stop, generator)
+
+    def minimize_stack(self, stack, x0, stop, generators):
+        self.seeds.append([generator.initial_seed() for generator in generators])
+        return self.method.minimize_stack(stack, x0, stop, generators)
+
+
 SWARM = "pso:swarm_size=16"
 CASCADES = {
     "ekf>pso": lambda: Cascade(make("ekf"), Spied(make(SWARM))),
@@ -108,6 +128,24 @@ def test_the_stacked_cascade_is_its_loop(name, stacked_model, stack):
     for stage in (cascade.first, cascade.second):
         if isinstance(stage, Spied):
             assert stage.stacks == [3] * len(STOPS), stage.stacks  # stochastic stages: one stack per rule
+
+
+def test_the_repeats_of_a_case_share_a_deterministic_first_stage(stack):
+    """Repeats (``--repeats``: one problem object, a seed each) of a cascade whose first stage is deterministic: the
+    first stage runs once per problem (a stack of 2 for 2 problems × 3 repeats), a stochastic first stage once per
+    repeat (6), and every repeat's outcomes are its own alone, its seconds counting the first stage it would pay
+    alone."""
+    problems, model = stack
+    repeated = [problems[0]] * 3 + [problems[1]] * 3
+    seeds = [0, 1, 2, 3, 4, 5]
+    index = torch.tensor([0, 0, 0, 1, 1, 1])
+    for first, runs in ((Spied(make("ekf")), [2]), (Spied(make(SWARM)), [6] * len(STOPS))):
+        second = Seeded(make(SWARM))
+        cascade = Cascade(first, second)
+        outcomes = run_stack(cascade, repeated, STOPS, seeds, model=model.problems(index))
+        assert first.stacks == runs, first.stacks
+        assert second.seeds == [seeds] * len(STOPS)  # each repeat's second stage draws from its own generator
+        assert_outcomes_are_alone(cascade, repeated, outcomes, seeds, type(first.method).__name__)
 
 
 @pytest.mark.slow

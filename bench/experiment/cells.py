@@ -250,9 +250,13 @@ def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec
     if optimizer is None or not runs_stacked(optimizer):
         return [cell for case, repeat in instances
                 for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
-    members = [StackMember(dataset, setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale,
-                                               protocol.robust, protocol.device),
-                           case_seed(protocol, case, repeat), repeat) for case, repeat in instances]
+    setups: dict[int, CaseSetup] = {}  # a case's repeats share its setup: one problem, each repeat its own seed
+    for case, _ in instances:
+        if case.index not in setups:
+            setups[case.index] = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale,
+                                            protocol.robust, protocol.device)
+    members = [StackMember(dataset, setups[case.index], case_seed(protocol, case, repeat), repeat)
+               for case, repeat in instances]
     return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
 
 

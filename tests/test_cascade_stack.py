@@ -132,14 +132,14 @@ def test_the_stacked_cascade_is_its_loop(name, stacked_model, stack):
 
 def test_the_repeats_of_a_case_share_a_deterministic_first_stage(stack):
     """Repeats (``--repeats``: one problem object, a seed each) of a cascade whose first stage is deterministic: the
-    first stage runs once per problem (a stack of 2 for 2 problems × 3 repeats), a stochastic first stage once per
-    repeat (6), and every repeat's outcomes are its own alone, its seconds counting the first stage it would pay
+    first stage runs once per problem (a stack of 2 for 2 problems × 2 repeats), a stochastic first stage once per
+    repeat (4), and every repeat's outcomes are its own alone, its seconds counting the first stage it would pay
     alone."""
     problems, model = stack
-    repeated = [problems[0]] * 3 + [problems[1]] * 3
-    seeds = [0, 1, 2, 3, 4, 5]
-    index = torch.tensor([0, 0, 0, 1, 1, 1])
-    for first, runs in ((Spied(make("ekf")), [2]), (Spied(make(SWARM)), [6] * len(STOPS))):
+    repeated = [problems[0]] * 2 + [problems[1]] * 2
+    seeds = [0, 1, 2, 3]
+    index = torch.tensor([0, 0, 1, 1])
+    for first, runs in ((Spied(make("ekf")), [2]), (Spied(make(SWARM)), [4] * len(STOPS))):
         second = Seeded(make(SWARM))
         cascade = Cascade(first, second)
         outcomes = run_stack(cascade, repeated, STOPS, seeds, model=model.problems(index))

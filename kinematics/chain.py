@@ -25,7 +25,10 @@ fixed. The builders:
 * ``base``: six steps ``Tx Ty Tz Rz Ry Rx`` before joint 1 (``base_x, base_y, base_z`` mm,
   ``base_rz, base_ry, base_rx`` rad, yaw-pitch-roll about the moving axes: URDF's fixed-axis ``rpy``),
   e.g. the laser tracker's frame in the robot's base frame; ``tool``: a point ``Tx Ty Tz`` fixed in
-  the flange frame (``tool_x, tool_y, tool_z``), e.g. a tracker's reflector.
+  the flange frame (``tool_x, tool_y, tool_z``), e.g. a tracker's reflector. The two groups have bounds of
+  their own (:class:`kinematics.robot.ParameterLayout`, by the names' prefixes ``base_`` and ``tool_``): the
+  frame ±200 mm and ±180° around its pre-fit, the tool point ±200 mm around its start (``--tool`` or a pre-fit),
+  not the arm's ±5 mm, ±8°, which stays their search box (the scale of the swarms and filters).
 * :func:`urdf_chain`: a URDF's serial chain (:class:`kinematics.urdf.UrdfChain`) with each moving
   joint's origin as six parameters (``dx{j} dy{j} dz{j}`` mm, ``dyaw{j} dpitch{j} droll{j}`` rad,
   ``origin = T(xyz) Rz(yaw) Ry(pitch) Rx(roll)``) followed by the joint's rotation about its axis

@@ -5,8 +5,10 @@ uncertainty.
 (the nominal, or a solution) and returns an :class:`Identifiability`:
 
 * **Scaling.** Lengths are in mm and angles in radians, so ``J``'s columns are first scaled by
-  each parameter's expected range (``scale: (p,)``, by default the half-widths of the bounds,
-  ±5 mm / ±8° / ±5 mm): ``J_s = J·diag(scale)``. This is the parameter-range scaling of
+  each parameter's expected range (``scale: (p,)``, by default the half-widths of the search box,
+  :meth:`kinematics.robot.ParameterLayout.search_bounds`: those of the bounds, ±5 mm / ±8° / ±5 mm, but
+  on a tracker's frame and tool, whose bounds are ±200 mm, ±180° and which are scaled as the arm's):
+  ``J_s = J·diag(scale)``. This is the parameter-range scaling of
   Hollerbach & Wampler (1996); the singular values of ``J_s`` are then mm of residual (in the
   ``√m``-summed sense) per full-range move, and the condition number compares like with like.
 * **Rank and base parameters**, by QR with column pivoting of ``J_s`` (LAPACK ``geqp3`` through
@@ -245,11 +247,11 @@ def analyse(jacobian: torch.Tensor, names: tuple[str, ...], kinds: tuple[str, ..
 def model_identifiability(model, x: torch.Tensor, scale: torch.Tensor | None = None,
                           with_residuals: bool = False, free: tuple[bool, ...] | None = None) -> Identifiability:
     """:func:`analyse` of a measurement model (``layout``, ``jacobian``, ``residuals``) at ``x: (p,)``;
-    ``scale`` defaults to the half-widths of the layout's bounds; ``with_residuals`` estimates the
-    noise from the residuals at ``x`` (do so at a solution, not at the nominal); ``free: (p,)``
+    ``scale`` defaults to the half-widths of the layout's search box (module docstring); ``with_residuals``
+    estimates the noise from the residuals at ``x`` (do so at a solution, not at the nominal); ``free: (p,)``
     analyses only those columns (the parameters a masked problem estimates)."""
     if scale is None:
-        lower, upper = model.layout.bounds(x)
+        lower, upper = model.layout.search_bounds(x)
         scale = (upper - lower) / 2
     jac = model.jacobian(x[None])[0]  # (m, p)
     residuals = model.residuals(x[None])[0] if with_residuals else None

@@ -23,7 +23,7 @@ from typing import Protocol
 
 import torch
 
-from kinematics.chain import chain_frame, chain_pose_jacobian
+from kinematics.chain import TOOL_STEPS, chain_frame, chain_pose_jacobian
 from kinematics.fk import (
     CHUNK_ELEMENTS,
     JACOBIAN_CHUNK_ELEMENTS,
@@ -36,6 +36,7 @@ from kinematics.fk import (
     map_chunks,
     nominal_positions,
 )
+from kinematics.frame_fit import base_deviations, flange_chain, prefit
 from kinematics.robot import DHTable, ParameterLayout
 from kinematics.torch_compile import COMPILE_MODES, LazyCompiled
 
@@ -336,12 +337,37 @@ class PositionModel:
 
     def start(self) -> torch.Tensor:
         """``(p,)`` the start of a calibration: zero deviation but for the base frame, fitted rigidly
-        (:meth:`fit_frame`) when the robot has one."""
+        (:meth:`fit_frame`) when the robot has one, and the tool point, fitted with it (:meth:`fit_frame_and_tool`)
+        where its nominal is the flange (no ``--tool``)."""
         x = self.layout.x0()
         names = self.layout.names
         if all(name in names for name in BASE_FRAME):
-            x[[names.index(name) for name in BASE_FRAME]] = self.fit_frame()
+            base = [names.index(name) for name in BASE_FRAME]
+            x[base] = self.fit_frame()  # also refuses poses too few or on a line for a frame
+            if self._tool_unset():
+                x[base], x[[names.index(name) for _, name in TOOL_STEPS]] = self.fit_frame_and_tool()
         return x
+
+    def _tool_unset(self) -> bool:
+        """Whether the robot is a tracker chain (:func:`kinematics.chain.with_frames`) whose tool point is the
+        flange: the three tool steps last, at a zero nominal."""
+        robot, tool = self.poses.robot, tuple(name for _, name in TOOL_STEPS)
+        return (not isinstance(robot, DHTable) and tuple(s.parameter for s in robot.steps[-3:]) == tool
+                and robot.order[-3:] == tool and all(s.value == 0.0 for s in robot.steps[-3:]))
+
+    def fit_frame_and_tool(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The base group's deviations ``(6,)`` and the tool point ``(3,)`` mm in the flange frame fitted together
+        on the nominal arm: :func:`kinematics.frame_fit.prefit` with one reflector (Kabsch for the frame, linear
+        least squares for the point, alternately). A reflector a decimetre off the flange, given no start, then
+        starts within millimetres of it, so that the fit does not spend the arm's ±5 mm box on it (the first steps
+        from the flange load it onto ``dd6``, ``da4``, ``da5``, ``dθ6``, which end on their bounds)."""
+        robot = self.poses.robot
+        assert not isinstance(robot, DHTable)  # _tool_unset
+        flange = flange_chain(robot)
+        origin, rotation = chain_frame(flange, self.poses, self.measured.new_zeros(1, len(flange.order)))
+        base_rotation, base, offsets = prefit(origin[0], rotation[0], self.measured[:, None, :],
+                                              self.measured.new_zeros(1, 3), fit_offsets=True)
+        return base_deviations(base_rotation, base), offsets[0]
 
     def fit_frame(self) -> torch.Tensor:
         """The rigid motion that best carries the nominal tool points onto the measured ones (Kabsch, through

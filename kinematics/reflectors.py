@@ -2,7 +2,8 @@
 
 * :class:`ReflectorsModel`, each point its own residuals (``--model position``): reflector ``k`` sits at ``t_k``
   in the flange frame (three parameters each, ``tool_x{k}, tool_y{k}, tool_z{k}``, mm, bounded as the one tool
-  point of :class:`kinematics.measurement.PositionModel`: the layout's length box around the start), the tracker's
+  point of :class:`kinematics.measurement.PositionModel`: the tool group's ±200 mm around the start,
+  :class:`kinematics.robot.ParameterLayout`), the tracker's
   frame (the base group) is shared, and every pose gives ``3K`` residuals ``T_base·F(q)·t_k − p_k`` (``F`` the
   flange frame), pose-major then reflector then x, y, z.
 * :func:`frame_model`, three positions → a frame (``--model pose`` with ``K = 3``): each pose's measured frame is
@@ -34,11 +35,10 @@ import torch
 
 from kinematics.chain import TOOL_STEPS, Chain, Step, chain_frame, chain_pose_jacobian
 from kinematics.fk import JACOBIAN_CHUNK_ELEMENTS, PoseSet, map_chunks
+from kinematics.frame_fit import PREFIT_ITERATIONS, base_deviations, flange_chain, prefit  # noqa: F401 (their API)
 from kinematics.measurement import BASE_FRAME, PoseModel, ResidualRows
 from kinematics.robot import LENGTH, DHTable, ParameterLayout
 
-PREFIT_ITERATIONS = 50
-"""Rounds of the alternating pre-fit of the tracker's frame and the reflector offsets (:func:`prefit`)."""
 TOOL_ROTATION = (("rz", "tool_rz"), ("ry", "tool_ry"), ("rx", "tool_rx"))
 """The frame form's layout rotation in the flange frame, after reflector 1's point: yaw, pitch, roll (rad)."""
 
@@ -47,17 +47,6 @@ def reflector_parameters(count: int) -> tuple[str, ...]:
     """``tool_x1, tool_y1, tool_z1, …, tool_z{count}``: reflector ``k``'s offset in the flange frame, mm (the names
     follow the file's ``x1, y1, z1`` columns)."""
     return tuple(f"tool_{axis}{k}" for k in range(1, count + 1) for axis in "xyz")
-
-
-def flange_chain(chain: DHTable | Chain) -> Chain:
-    """The tracker chain (:func:`kinematics.chain.with_frames`) without its tool point: its last three steps, which
-    must be ``tool_x, tool_y, tool_z`` (translations, last in the parameter order too)."""
-    tool = tuple(name for _, name in TOOL_STEPS)
-    if (isinstance(chain, DHTable) or tuple(s.parameter for s in chain.steps[-3:]) != tool
-            or chain.order[-3:] != tool):
-        raise ValueError(f"robot {chain.name!r}: several reflectors need the tracker chain, ending in the tool point "
-                         f"{', '.join(tool)} (kinematics.chain.with_frames)")
-    return replace(chain, steps=chain.steps[:-3], order=chain.order[:-3])
 
 
 def tool_starts(chain: Chain, count: int) -> tuple[torch.Tensor, bool]:
@@ -72,50 +61,6 @@ def tool_starts(chain: Chain, count: int) -> tuple[torch.Tensor, bool]:
         raise ValueError(f"--tool gives one point, the data have {count} reflectors: give one x,y,z per reflector, "
                          f"separated by ';' (x1,y1,z1;x2,y2,z2;...), or none (the offsets are then pre-fitted)")
     return torch.tensor(given or [(0.0, 0.0, 0.0)] * count, dtype=torch.float64), bool(given)
-
-
-def _kabsch(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The rigid motion ``target ≈ R·source + b`` of points ``(M, 3)`` (scipy's ``align_vectors``): ``R (3, 3)``,
-    ``b (3,)``, on the CPU."""
-    # deferred: scipy.spatial only where rotations are used; the cells start without it (test_processes)
-    from scipy.spatial.transform import Rotation
-
-    s, t = source.detach().cpu().numpy(), target.detach().cpu().numpy()
-    rotation, _ = Rotation.align_vectors(t - t.mean(axis=0), s - s.mean(axis=0))
-    matrix = torch.from_numpy(rotation.as_matrix())
-    return matrix, torch.from_numpy(t.mean(axis=0)) - matrix @ torch.from_numpy(s.mean(axis=0))
-
-
-def prefit(origin: torch.Tensor, rotation: torch.Tensor, measured: torch.Tensor, offsets: torch.Tensor,
-           fit_offsets: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The tracker's frame ``R_b (3, 3), b (3,)`` and the offsets ``(K, 3)`` that best carry the nominal flange
-    frames (``origin: (N, 3)``, ``rotation: (N, 3, 3)``) with reflectors at ``offsets (K, 3)`` onto the measured
-    points ``(N, K, 3)``: the frame by Kabsch on all ``N·K`` points; with ``fit_offsets``, alternately the offsets
-    by least squares (``t_k = mean_i R_iᵀ (R_bᵀ(p_ik − b) − o_i)``) until they move by less than 1 nm. CPU."""
-    origin, rotation, measured = origin.cpu(), rotation.cpu(), measured.cpu()
-    offsets = offsets.cpu().clone()
-    for _ in range(PREFIT_ITERATIONS if fit_offsets else 1):
-        points = origin[:, None, :] + (rotation[:, None] * offsets[None, :, None, :]).sum(-1)  # (N, K, 3)
-        base_rotation, base = _kabsch(points.reshape(-1, 3), measured.reshape(-1, 3))
-        if not fit_offsets:
-            break
-        local = ((measured - base)[..., :, None] * base_rotation).sum(-2) - origin[:, None, :]  # R_bᵀ(p − b) − o
-        new = (rotation.transpose(-1, -2)[:, None] * local[..., None, :]).sum(-1).mean(dim=0)  # (K, 3)
-        moved = float((new - offsets).abs().max())
-        offsets = new
-        if moved < 1e-6:
-            break
-    return base_rotation, base, offsets
-
-
-def base_deviations(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
-    """The base group's deviations ``(6,)`` of a frame: translation (mm), then yaw, pitch, roll (rad) of
-    ``R = Rz Ry Rx`` (the order of :data:`kinematics.measurement.BASE_FRAME`)."""
-    # deferred: scipy.spatial only where rotations are used; the cells start without it (test_processes)
-    from scipy.spatial.transform import Rotation
-
-    roll, pitch, yaw = Rotation.from_matrix(rotation.numpy()).as_euler("xyz")
-    return torch.tensor([*translation.tolist(), yaw, pitch, roll], dtype=torch.float64)
 
 
 def _nominal_frames(flange: Chain, poses: PoseSet) -> tuple[torch.Tensor, torch.Tensor]:

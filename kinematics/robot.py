@@ -35,6 +35,10 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 LENGTH, ANGLE, ANCHOR = "length", "angle", "anchor"
+BASE_PREFIX, TOOL_PREFIX = "base_", "tool_"
+"""The kinematic parameters of the base group (``base_x .. base_rx``, :data:`kinematics.chain.BASE_STEPS`) and of
+the tool group (``tool_x, tool_y, tool_z``, :data:`kinematics.chain.TOOL_STEPS`, and the reflectors' ``tool_x{k}``,
+``tool_rz ..``) begin so; their bounds are their own (:class:`ParameterLayout`)."""
 
 
 @dataclass(frozen=True)
@@ -295,14 +299,33 @@ def check_table_units(doc: dict, path: Path) -> None:
 class ParameterLayout:
     """Names, kinds and default bounds of the identified parameter vector.
 
-    Bounds (paper, "Experimental verifications"; DESIGN.md): ±``length_bound`` mm on
-    length deviations, ±``angle_bound_deg`` on angle deviations and, when the anchor
-    is part of the vector, ±``anchor_bound`` mm around its pre-fitted value.
+    Bounds, per group, around the start (``center`` of :meth:`bounds`, usually x0):
+
+    * the arm's deviations (DH, MDH, Hayati or URDF joint origins; paper, "Experimental verifications";
+      DESIGN.md): ±``length_bound`` mm on lengths, ±``angle_bound_deg`` on angles;
+    * the anchor (cable port), when it is part of the vector: ±``anchor_bound`` mm around its pre-fit;
+    * the base group (:data:`BASE_PREFIX`: ``base_x .. base_rx``, a tracker's frame in the robot's base, pre-fitted
+      from the data): ±``base_length_bound`` mm (200) and ±``base_angle_bound_deg`` (180°) around the pre-fit. The
+      group is a rigid motion the data determine (with the joint-1 deviations it combines with, which keep their
+      box), not a machining tolerance: the box only fences off a divergent fit (a frame metres away), so translations
+      may move two decimetres and rotations all the way round; ±180° on yaw-pitch-roll covers every rotation;
+    * the tool group (:data:`TOOL_PREFIX`: ``tool_x, tool_y, tool_z``, a tracker's reflector or probe in the
+      flange frame; ``tool_x{k}..`` of several reflectors; ``tool_rz .. tool_rx`` of an SMR nest's frame):
+      ±``tool_length_bound`` mm (200) and ±``tool_angle_bound_deg`` (180°) around its start (``--tool``, a
+      pre-fit, or the flange): a reflector or a probe tip sits within two decimetres of the flange on a tracker
+      setup, so one given no start is still inside the box.
+
+    The frame groups' boxes are not a search scale: a population method that spread its swarm or clamped its
+    velocity by a ±200 mm, ±180° box would search nine directions 20–40 times wider than the arm's. The *search box*
+    (:meth:`search_bounds`, :attr:`optimizers.Problem.search_lower`) is the arm's box on every kinematic parameter,
+    frames included (the pre-fitted frame's and a given tool's error is of the order of the arm's deviations), the
+    port's on the anchor and an extension's own: the swarms' spread and moves, the filters' priors, the
+    identifiability's column scaling and the reference optimum's starts use it, the bounds only bound.
 
     ``kinematic``: the ``(name, kind)`` of the kinematic parameters of a :class:`kinematics.chain.Chain`
     (``()``: the ``4n`` DH deviations). ``extra``: named parameters appended after the anchor
     (measurement-model extensions, :mod:`kinematics.extensions`), each ``(name, kind, half_width)`` with
-    the half-width of its bounds around the start in internal units (mm, rad) and a start of zero.
+    the half-width of its bounds (and search box) around the start in internal units (mm, rad) and a start of zero.
     """
 
     n_joints: int
@@ -310,6 +333,10 @@ class ParameterLayout:
     length_bound: float = 5.0
     angle_bound_deg: float = 8.0
     anchor_bound: float = 5.0
+    base_length_bound: float = 200.0
+    base_angle_bound_deg: float = 180.0
+    tool_length_bound: float = 200.0
+    tool_angle_bound_deg: float = 180.0
     extra: tuple[tuple[str, str, float], ...] = ()
     kinematic: tuple[tuple[str, str], ...] = ()
     names: tuple[str, ...] = field(init=False)
@@ -372,15 +399,38 @@ class ParameterLayout:
             x[self.n_kinematic : self.n_kinematic + 3] = torch.as_tensor(anchor, dtype=torch.float64, device=x.device)
         return x
 
+    def half_width(self, name: str, kind: str) -> float:
+        """The half-width of the bounds of the kinematic parameter or anchor coordinate ``name`` of ``kind``, in
+        internal units (mm, rad): its group's (class docstring)."""
+        lengths, angles = self.length_bound, self.angle_bound_deg
+        if name.startswith(BASE_PREFIX):
+            lengths, angles = self.base_length_bound, self.base_angle_bound_deg
+        elif name.startswith(TOOL_PREFIX):
+            lengths, angles = self.tool_length_bound, self.tool_angle_bound_deg
+        return {LENGTH: lengths, ANGLE: math.radians(angles), ANCHOR: self.anchor_bound}[kind]
+
+    def search_half_width(self, kind: str) -> float:
+        """The half-width of the search box of a kinematic parameter or anchor coordinate of ``kind`` (internal
+        units): the arm's box, the port's for the anchor."""
+        return {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}[kind]
+
     def bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(p,), (p,)`` lower and upper bounds around ``center`` (usually x0)."""
+        """``(p,), (p,)`` lower and upper bounds around ``center`` (usually x0), each group's own (class docstring)."""
+        half = [self.half_width(name, kind) for name, kind in zip(self.names[: self.n_base], self.kinds)]
+        return self._around(center, half)
+
+    def search_bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(p,), (p,)`` the search box around ``center`` (class docstring): the arm's box on every kinematic
+        parameter, the port's on the anchor, an extension's own; the bounds themselves but for the frame groups."""
+        return self._around(center, [self.search_half_width(kind) for kind in self.kinds[: self.n_base]])
+
+    def _around(self, center: torch.Tensor, half: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``center ∓ half`` with the extensions' half-widths appended to ``half`` (the entries before them)."""
         # deferred: kinematics.robot imports without torch (a figure worker reads robot files)
         import torch
 
-        by_kind = {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}
-        half = torch.tensor([by_kind[k] for k in self.kinds[: self.n_base]] + [w for _, _, w in self.extra],
-                            dtype=torch.float64, device=center.device)
-        return center - half, center + half
+        width = torch.tensor(half + [w for _, _, w in self.extra], dtype=torch.float64, device=center.device)
+        return center - width, center + width
 
     def to_display(self, x: torch.Tensor) -> torch.Tensor:
         """Converts angles to degrees for files and reports; ``x: (..., p)``."""

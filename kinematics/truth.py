@@ -16,7 +16,7 @@ An error that lives in those directions is not a calibration error. So wherever 
 * ``dist_err_workspace_mm``: the RMS error of the distances the calibrated model predicts (with
   its own port) against the true distances, over the same poses: what the sensor would read;
 * ``param_err_ident_length_mm`` / ``param_err_ident_angle_deg``: the parameter error projected
-  onto the row space of the true model's Jacobian at those poses (scaled by the bounds, the
+  onto the row space of the true model's Jacobian at those poses (scaled by the search box, the
   rank of :func:`kinematics.identifiability.analyse`), RMS by kind: the part of the error the
   data could have seen at all;
 * ``noise_free_rmse_mm`` (validation poses) and the raw ``param_err_*`` as before.
@@ -92,7 +92,7 @@ class TruthReference:
         flange = positions(true_poses, truth.x[None])[0]  # (W, 3)
         n_kinematic = truth.layout.n_kinematic
         distances = (flange - truth.x[n_kinematic:]).norm(dim=1) if with_anchor else None  # (W,)
-        lower, upper = truth.layout.bounds(truth.x)
+        lower, upper = truth.layout.search_bounds(truth.x)  # the identifiability's scaling
         scale = (upper - lower) / 2
         projector = None
         if layout.names == truth.layout.names:

@@ -67,10 +67,18 @@ class Problem:
     filters that update one measurement at a time); :meth:`restricted` uses it. Only ``counts`` changes: it
     counts the evaluations.
 
+    ``search_lower, search_upper: (p,)``: the *search box*, the scale of a search (``None``: the box itself). The box
+    is where a parameter may go; the search box is where the start's error is expected to lie, and every method
+    that takes a scale from the bounds takes it from here (:attr:`search_width`): the swarms' velocity clamp and
+    chord scaling (PSO, BIPSO), the filters' prior, the covariance frame's cap. A measurement model's problem
+    (:meth:`from_model`) has the layout's (:meth:`kinematics.robot.ParameterLayout.search_bounds`): the box itself
+    but on a tracker's frame and tool, whose bounds are wide (±200 mm, ±180°) and whose search box is the arm's.
+
     Args:
         names, kinds: the parameters' names and kinds (``"length"``, ``"angle"``), ``p`` of each.
         lower, upper, x0: the box and the start, ``(p,)``.
         residual_fn, jacobian_fn, linearize_fn, restrict_fn: the model, as above.
+        search_lower, search_upper: the search box, ``(p,)`` or ``None`` (the box).
 
     Returns (of the methods): :meth:`residuals` ``(B, m)`` mm, :meth:`loss` ``(B,)`` mm², :meth:`jacobian`
     ``(B, m, p)``, each counted in ``counts``.
@@ -97,15 +105,19 @@ class Problem:
     restrict_fn: Callable[[Tensor], tuple[Callable, Callable | None, Callable | None]] | None = None
     linearize_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
     counts: EvaluationCounts = field(default_factory=EvaluationCounts)
+    search_lower: Tensor | None = None
+    search_upper: Tensor | None = None
 
     def __post_init__(self) -> None:
         p = len(self.names)
         if len(self.kinds) != p:
             raise ValueError(f"{p} names but {len(self.kinds)} kinds")
-        for label in ("lower", "upper", "x0"):
+        for label in ("lower", "upper", "x0", "search_lower", "search_upper"):
             value = getattr(self, label)
-            if value.shape != (p,):
+            if value is not None and value.shape != (p,):
                 raise ValueError(f"{label} must have shape ({p},), got {tuple(value.shape)}")
+        if (self.search_lower is None) != (self.search_upper is None):
+            raise ValueError("give both search_lower and search_upper, or neither (the box)")
         if not bool((self.lower <= self.upper).all()):
             bad = [self.names[i] for i in torch.nonzero(self.lower > self.upper).flatten().tolist()]
             raise ValueError(f"lower bound above upper bound for {', '.join(bad)}")
@@ -113,6 +125,19 @@ class Problem:
     @property
     def p(self) -> int:
         return len(self.names)
+
+    @property
+    def search_box(self) -> tuple[Tensor, Tensor]:
+        """``(p,), (p,)``: the search box (class docstring), the box itself unless given."""
+        if self.search_lower is None or self.search_upper is None:
+            return self.lower, self.upper
+        return self.search_lower, self.search_upper
+
+    @property
+    def search_width(self) -> Tensor:
+        """``(p,)`` the width of the search box: what a method scales its search by (the box's width unless given)."""
+        lower, upper = self.search_box
+        return upper - lower
 
     def _check(self, x: Tensor) -> None:
         if x.ndim != 2 or x.shape[1] != self.p:
@@ -171,16 +196,17 @@ class Problem:
     def from_model(cls, model, x0: Tensor) -> Problem:
         """A problem from a measurement model (``layout``, ``residuals``, ``jacobian``, ``subset``, and
         ``residual_rows`` where a data row gives several residuals, as in ``kinematics.measurement``),
-        starting at ``x0: (p,)`` with the layout's default
-        bounds around it (DESIGN.md: ±5 mm, ±8°, anchor ±5 mm)."""
+        starting at ``x0: (p,)`` with the layout's default bounds and search box around it
+        (:meth:`kinematics.robot.ParameterLayout.bounds`: ±5 mm, ±8°, anchor ±5 mm, frames ±200 mm, ±180°)."""
         lower, upper = model.layout.bounds(x0)
+        search_lower, search_upper = model.layout.search_bounds(x0)
 
         def restrict(rows):  # residual rows: the data rows of a model with one residual per row
             sub = model.residual_rows(rows) if hasattr(model, "residual_rows") else model.subset(rows)
             return sub.residuals, sub.jacobian, getattr(sub, "linearize", None)
 
         return cls(model.layout.names, model.layout.kinds, lower, upper, x0, model.residuals, model.jacobian, restrict,
-                   getattr(model, "linearize", None))
+                   getattr(model, "linearize", None), search_lower=search_lower, search_upper=search_upper)
 
     def masked(self, mask: ParameterMask) -> Problem:
         """The problem over the free parameters of ``mask`` alone, the fixed ones held at their
@@ -214,24 +240,36 @@ class Problem:
 
         residual_fn, jacobian_fn, linearize_fn = functions(self.residual_fn, self.jacobian_fn, self.linearize_fn)
         return Problem(tuple(self.names[i] for i in free), tuple(self.kinds[i] for i in free), self.lower[free],
-                       self.upper[free], self.x0[free], residual_fn, jacobian_fn, restrict, linearize_fn, self.counts)
+                       self.upper[free], self.x0[free], residual_fn, jacobian_fn, restrict, linearize_fn, self.counts,
+                       *self._search(lambda bound: bound[free]))
 
     def widened(self, scale: float) -> Problem:
         """The same problem with the box scaled by ``scale`` around ``x0`` (each side's distance from the start
-        times ``scale``; ``math.inf``: no bounds at all). Shares the counters."""
+        times ``scale``; ``math.inf``: no bounds at all), and a given search box with it (by a finite ``scale``: the
+        box study's ``box-x10`` searches as a box ten times the default did; without bounds the search box stays).
+        Shares the counters."""
         if not scale > 0:
             raise ValueError(f"a box scale must be positive, got {scale}")
         if math.isinf(scale):
             infinite = torch.full_like(self.x0, math.inf)
             return replace(self, lower=-infinite, upper=infinite)
+        search_lower, search_upper = self._search(lambda bound: self.x0 + scale * (bound - self.x0))
         return replace(self, lower=self.x0 - scale * (self.x0 - self.lower),
-                       upper=self.x0 + scale * (self.upper - self.x0))
+                       upper=self.x0 + scale * (self.upper - self.x0), search_lower=search_lower,
+                       search_upper=search_upper)
 
     def fresh(self) -> Problem:
-        """The same problem with zeroed counters and its own copies of ``x0`` and the bounds, so
+        """The same problem with zeroed counters and its own copies of ``x0``, the bounds and the search box, so
         a method that edits them in place cannot reach the next one (:func:`optimizers.run.run_one`)."""
+        search_lower, search_upper = self._search(torch.clone)
         return replace(self, x0=self.x0.clone(), lower=self.lower.clone(), upper=self.upper.clone(),
-                       counts=EvaluationCounts())
+                       counts=EvaluationCounts(), search_lower=search_lower, search_upper=search_upper)
+
+    def _search(self, change: Callable[[Tensor], Tensor]) -> tuple[Tensor | None, Tensor | None]:
+        """A given search box with ``change`` applied to each side, ``(None, None)`` where none is given."""
+        if self.search_lower is None or self.search_upper is None:
+            return None, None
+        return change(self.search_lower), change(self.search_upper)
 
 
 @dataclass(frozen=True, eq=False)

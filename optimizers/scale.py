@@ -89,7 +89,8 @@ class Frame:
         one per identifiable direction, then checked against the objective along each direction.
 
         * Capped at the box: a direction whose move of ``factor`` standard deviations takes a
-          parameter farther than half the width of its bounds (a poorly identified direction
+          parameter farther than half the width of its search box (its bounds but on a tracker's
+          frame and tool, :attr:`Problem.search_width`; a poorly identified direction
           can cross the whole box) is shortened until it does not. Shortening a direction as a
           whole keeps it one the data hardly see; shortening parameters one by one would not.
         * Checked: the linear model predicts the loss at ``x ± basis_i`` to rise by
@@ -116,7 +117,7 @@ class Frame:
         sigma = (float(r.square().sum()) / max(jac.shape[0] - len(singular), 1)) ** 0.5  # σ̂
         root = unit[:, None] * directions.T / singular  # (p, k): (JᵀJ)⁺ = root rootᵀ
         move = factor * sigma * root.abs()  # (p, k)
-        half_width = ((problem.upper - problem.lower) / 2)[:, None].expand_as(move)  # (p, k)
+        half_width = (problem.search_width / 2)[:, None].expand_as(move)  # (p, k)  the search box's
         room = torch.where(move > half_width, half_width / torch.where(move > 0, move, 1.0), 1.0)  # (p, k)
         length = factor * sigma * room.min(dim=0).values  # (k,)
         ends = problem.clip(torch.cat([x + (root * length).T, x - (root * length).T]))  # (2k, p)

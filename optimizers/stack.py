@@ -135,6 +135,12 @@ class ProblemStack:
         """``(K, p)``, stacked once; read only."""
         return torch.stack([problem.upper for problem in self.problems])
 
+    @cached_property
+    def search_width(self) -> Tensor:
+        """``(K, p)`` the widths of the problems' search boxes (:attr:`optimizers.Problem.search_width`: what a
+        method scales its search by), stacked once; read only."""
+        return torch.stack([problem.search_width for problem in self.problems])
+
     @property
     def x0(self) -> Tensor:
         return torch.stack([problem.x0 for problem in self.problems])  # (K, p)

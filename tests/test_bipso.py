@@ -186,9 +186,9 @@ def test_more_interpolated_points_than_particles_keeps_n(monkeypatch):
     swarms = []
     original = bipso.interpolated_candidates
 
-    def spy(swarm, lower, upper, count, degree, uniform_share, chord):
+    def spy(swarm, lower, upper, count, degree, uniform_share, chord, width=None):
         swarms.append(swarm.shape)
-        out = original(swarm, lower, upper, count, degree, uniform_share, chord)
+        out = original(swarm, lower, upper, count, degree, uniform_share, chord, width)
         assert bool(((out >= problem.lower) & (out <= problem.upper)).all())
         return out
 

@@ -28,7 +28,7 @@ from kinematics.fk import PoseSet, flange_jacobian, point_jacobian, positions
 from kinematics.loaders import robot_from_spec
 from kinematics.robot import IRB120, UR5, DHTable, ParameterLayout
 from kinematics.urdf import read_urdf, write_urdf
-from optimizers import StopRule
+from optimizers import ParameterMask, StopRule
 
 F64_MM = 1e-9
 """The float64 target: max position error in mm."""
@@ -269,6 +269,39 @@ def test_base_and_tool_groups_against_scipy(mdh):
     assert max_error(ours, expected) <= F64_MM
     wrong = torch.as_tensor(Rotation.from_euler("XYZ", [roll, pitch, yaw]).apply(tip[0].numpy())) + translation
     assert max_error(ours, wrong) > 10.0, "the Euler convention matters: the check tells them apart"
+
+
+@pytest.mark.parametrize("mdh", [False, True])
+def test_base_and_tool_groups_have_bounds_of_their_own(mdh):
+    """Issue 28: the tracker's frame (``base_x .. base_rx``) is bounded ±200 mm, ±180° around its pre-fit and the tool
+    point ±200 mm around its start, while the arm's deviations keep the paper's ±5 mm, ±8°; the search box (the
+    swarms' scale, :meth:`ParameterLayout.search_bounds`) is the arm's box on every kinematic parameter. A problem
+    of the layout carries both, and the box study's ×10 widens them alike."""
+    from kinematics.measurement import PositionModel
+    from optimizers import Problem
+
+    chain = (mdh_chain if mdh else dh_chain)(IRB120, base=True, tool=TOOL_MM)
+    layout = ParameterLayout.of(chain, with_anchor=False)
+    center = torch.linspace(-3.0, 3.0, layout.size, dtype=torch.float64)
+    lower, upper = layout.bounds(center)
+    search_lower, search_upper = layout.search_bounds(center)
+    half, search = dict(zip(layout.names, (upper - center).tolist())), dict(zip(layout.names, (search_upper - center)
+                                                                              .tolist()))
+    torch.testing.assert_close(center - lower, upper - center, atol=1e-12, rtol=0)
+    for name, kind in zip(layout.names, layout.kinds):
+        frame = name.startswith(("base_", "tool_"))
+        arm = 5.0 if kind == "length" else math.radians(8.0)
+        assert half[name] == pytest.approx((200.0 if kind == "length" else math.pi) if frame else arm, abs=1e-12), name
+        assert search[name] == pytest.approx(arm, abs=1e-12), name
+    assert [n for n in layout.names if half[n] > search[n]] == list(chain.order[24:])  # the nine frame parameters
+    q = random_angles(6, count=10, seed=3)
+    model = PositionModel(PoseSet.from_angles(chain, q), fk(chain, q, torch.zeros(layout.size, dtype=torch.float64)))
+    problem = Problem.from_model(model, center)
+    assert torch.equal(problem.upper, upper) and torch.equal(problem.search_width, search_upper - search_lower)
+    wide = problem.widened(10.0)
+    torch.testing.assert_close(wide.search_width, 10 * problem.search_width, atol=1e-9, rtol=0)
+    masked = problem.masked(ParameterMask(tuple(not n.startswith("tool_") for n in layout.names), center))
+    assert torch.equal(masked.search_width, problem.search_width[: layout.size - 3])
 
 
 # --------------------------------------------------------------------------- 6. URDF round trip

@@ -216,10 +216,14 @@ def test_a_tracker_file_in_another_length_unit_is_refused(tmp_path):
     torch.testing.assert_close(dataset.measured, data.measured, atol=1e-9, rtol=0)
 
 
-def test_a_reflector_a_decimetre_from_the_flange_needs_its_tool_start(tmp_path, capsys):
-    """``--tool x,y,z`` (issue 28): a reflector 120 mm out along the flange's z lies beyond the ±5 mm box around the
-    flange, so a position fit from the flange cannot reach the noise; started at the tool point it does. ``--tool``
-    on a cable model, or not three numbers, is a usage error."""
+def test_a_reflector_a_decimetre_from_the_flange_is_reached_without_a_start(tmp_path, capsys):
+    """``--tool x,y,z`` (issue 28): a reflector 120 mm out along the flange's z, given no start, is pre-fitted with the
+    tracker's frame (:meth:`kinematics.measurement.PositionModel.fit_frame_and_tool`) and moves within the tool
+    group's own bounds (±200 mm, not the arm's ±5 mm): the fit reaches the noise floor as one started at the tool
+    point does, with no frame or tool parameter on a bound (``dd6``, which only its sum with ``tool_z`` determines,
+    may rest on its ±5 mm). ``--tool`` on a cable model, or not three numbers, is a usage error."""
+    from bench.experiment.identify import bound_half_width, on_a_bound
+
     data = Simulator(measurement="position", ranges_deg=ROBOTCALI_JOINT_RANGES_DEG,
                      frame=(*FRAME, ("tool_z", 120.0))).dataset(AD_HOC, torch.Generator().manual_seed(6), 200, 0.02,
                                                                  "reflector")
@@ -229,12 +233,21 @@ def test_a_reflector_a_decimetre_from_the_flange_needs_its_tool_start(tmp_path, 
     table.to_csv(path, index=False)
     argv = ["run", "--data", str(path), "--model", "position", "--cases", "2", "--case-size", "100", "--methods",
             "lm", "--stop", "relative", "--quiet"]
-    rmse = {}
+    kinds = dict(zip(AD_HOC.order, (kind for _, kind in AD_HOC.parameters)))
     for label, extra in (("flange", []), ("tool", ["--tool", "0,0,120"])):
         assert main([*argv, *extra, "--out", str(tmp_path / label)]) == 0
         records = pd.read_csv(tmp_path / label / "records.csv")
-        rmse[label] = records.loc[records["method"] == "lm", "rmse"].max()
-    assert rmse["tool"] < 0.05 < rmse["flange"]
+        assert records.loc[records["method"] == "lm", "rmse"].max() < 0.03, label  # noise 0.02 mm per axis
+        params = pd.read_csv(tmp_path / label / "params.csv")
+        start, fit = (params[params["method"] == m].set_index("case")[list(kinds)] for m in ("before", "lm"))
+        half = pd.Series({name: bound_half_width(name, kind) for name, kind in kinds.items()})
+        assert half["tool_z"] == 200.0 and half["base_rz"] == 180.0 and half["dd6"] == 5.0
+        if label == "flange":  # the start is the pre-fit: within millimetres of the reflector and the tracker
+            assert (start["tool_z"] - 120.0).abs().max() < 15.0 and (start["base_x"] - 1200.0).abs().max() < 5.0
+        on_bound = {name for case in fit.index for name, hit in zip(kinds, on_a_bound(
+            fit.loc[case].to_numpy(float), (start.loc[case] - half).to_numpy(float),
+            (start.loc[case] + half).to_numpy(float)).tolist()) if hit}
+        assert on_bound <= {"dd6"}, (label, on_bound)
     for extra, message in ((["--tool", "0,0"], "--tool takes x,y,z in mm"),
                            (["--tool", "0,0,120", "--model", "cable"], "--tool gives a tracker's measured point")):
         assert main([*argv, *extra, "--out", str(tmp_path / "bad")]) == 2

@@ -96,8 +96,8 @@ def test_the_frame_of_three_reflectors_fits_the_pose_model(tmp_path):
 
 def test_each_reflector_has_its_own_offset_and_three_residuals():
     """K tool points: 3 parameters each (``tool_x{k}`` ...), after the flange chain's parameters in the tracker
-    chain's order, bounded like the one tool point; 3K residuals per pose; the closed-form Jacobian is autodiff's;
-    a single reflector's entries are the position model's."""
+    chain's order, bounded like the one tool point (±200 mm, searched at ±5 mm); 3K residuals per pose; the
+    closed-form Jacobian is autodiff's; a single reflector's entries are the position model's."""
     data = simulated(20)
     model = case_models(data, torch.arange(20), torch.arange(2), "position")[0]
     assert isinstance(model, ReflectorsModel)
@@ -108,8 +108,10 @@ def test_each_reflector_has_its_own_offset_and_three_residuals():
     assert names[-9:] == tuple(f"tool_{a}{k}" for k in (1, 2, 3) for a in "xyz")
     x = model.start()
     assert model.residuals(x[None]).shape == (1, 20 * 9)
-    lower, upper = model.layout.bounds(x)
-    assert torch.allclose(upper[-9:] - x[-9:], torch.full((9,), 5.0, dtype=torch.float64))
+    lower, upper = model.layout.bounds(x)  # the tool group's own bounds (±200 mm), the arm's search box (±5 mm)
+    assert torch.allclose(upper[-9:] - x[-9:], torch.full((9,), 200.0, dtype=torch.float64))
+    search_lower, search_upper = model.layout.search_bounds(x)
+    assert torch.allclose(search_upper[-9:] - x[-9:], torch.full((9,), 5.0, dtype=torch.float64))
     probe = x[None] + 1e-3 * torch.randn(2, len(names), generator=torch.Generator().manual_seed(0),
                                          dtype=torch.float64)
     torch.testing.assert_close(model.jacobian(probe), batched_jacobian(model.residuals, probe), atol=1e-8, rtol=1e-8)
@@ -163,8 +165,10 @@ def test_reflector_files_are_refused_naming_row_and_column(tmp_path, edit, messa
 
 def test_three_reflectors_identify_more_than_one_on_the_same_poses():
     """On the same 40 poses, three reflectors determine more of the arm than one (``calbench identify``'s
-    analysis, :mod:`kinematics.identifiability`): a higher rank, and geometry the single point leaves in
-    combinations becomes estimable on its own, with a better-conditioned base set."""
+    analysis, :mod:`kinematics.identifiability`): a higher rank and a better-conditioned base set, and every
+    geometry parameter the single point estimates on its own the three do too. (Both at their starts: the single
+    point's offset pre-fitted with the frame, as the three's, not at the flange, on joint 6's axis, where it
+    would leave more of the wrist in combinations.)"""
     data = simulated(40)
     three = case_models(data, torch.arange(40), torch.arange(2), "position")[0]
     one = PositionModel(data.poses(), data.measured)
@@ -172,6 +176,6 @@ def test_three_reflectors_identify_more_than_one_on_the_same_poses():
     geometry = {name: {n for n, role in zip(a.names, a.roles()) if role == "base"
                        and not n.startswith(("base_", "tool_"))} for name, a in analyses.items()}
     assert analyses["three"].rank > analyses["one"].rank
-    assert geometry["one"] < geometry["three"]
+    assert geometry["one"] <= geometry["three"]
     assert analyses["three"].condition < analyses["one"].condition
     assert not math.isnan(analyses["three"].condition)

@@ -71,8 +71,8 @@ def add_data_source(parser: argparse.ArgumentParser, suite: bool = False) -> Non
                              "leaf below the base, when there is one)")
     parser.add_argument("--tool", default=None,
                         help="tracker data (--model position or pose): the measured point in the flange frame, "
-                             "'x,y,z' mm, the start of the tool parameters, which move within the box around it "
-                             "(default: 0,0,0, the flange centre)")
+                             "'x,y,z' mm, the start of the tool parameters, which move within ±200 mm of it "
+                             "(default: pre-fitted with the tracker's frame on the nominal arm)")
     add_parameterisation_arguments(parser)
     add_data_arguments(parser)
 
@@ -101,7 +101,8 @@ def add_protocol(parser: argparse.ArgumentParser, suite: bool = False, repeats: 
                              "sessions held out for validation: accuracy in a session the fit has not seen; the "
                              "sessions from a session/group column or detected) (default: random)")
     parser.add_argument("--box-scale", type=float, default=1.0,
-                        help="scale the default box (±5 mm, ±8°, the port ±5 mm around the start) by this factor: "
+                        help="scale the default box (±5 mm, ±8°, the port ±5 mm, a tracker's frame and tool ±200 mm, "
+                             "±180°, around the start) by this factor: "
                              "where the fit ends on the box, 10 shows what the arm's optimum is (default: 1, the "
                              "paper's box)")
     add_loss_arguments(parser)

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bench.records import IdentifyRecord
-from kinematics.robot import ANCHOR, ANGLE, LENGTH, ParameterLayout
+from kinematics.robot import ANGLE, ParameterLayout
 from kinematics.roles import COMBINED, DEPENDENT, UNIDENTIFIABLE
 
 if TYPE_CHECKING:  # the module imports without torch: the report's readings of a solution (on_a_bound, ...)
@@ -33,9 +33,16 @@ if TYPE_CHECKING:  # the module imports without torch: the report's readings of 
 SHOWN = 8
 """At most this many names or combinations in one finding's sentence (the JSON lists them all)."""
 _BOX = ParameterLayout(1)
-BOUND_HALF_WIDTH = {LENGTH: _BOX.length_bound, ANGLE: _BOX.angle_bound_deg, ANCHOR: _BOX.anchor_bound}
-"""The default box of :class:`kinematics.ParameterLayout` by kind in display units (mm, degrees),
-for reports that read the parameters from params.csv."""
+
+
+def bound_half_width(name: str, kind: str) -> float:
+    """The half-width of the default bounds of the kinematic parameter or anchor coordinate ``name`` of ``kind``
+    (:meth:`kinematics.ParameterLayout.half_width`: the arm's ±5 mm, ±8°, the port's ±5 mm, a tracker's frame and
+    tool ±200 mm, ±180°) in display units (mm, degrees), for reports that read the parameters from params.csv."""
+    half = _BOX.half_width(name, kind)
+    return math.degrees(half) if kind == ANGLE else half
+
+
 BOUND_SHARE = 1e-3
 """A parameter within this share of its box's width from a bound is on the bound."""
 CORRELATION_LIMIT = 0.95

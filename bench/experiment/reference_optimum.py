@@ -64,11 +64,14 @@ def _key(identity: dict) -> str:
 
 
 def starts(problem, seed: int) -> torch.Tensor:
-    """``(1 + EXTRA_STARTS, p)``: the case's ``x0`` and uniform points in the box (seeded)."""
+    """``(1 + EXTRA_STARTS, p)``: the case's ``x0`` and uniform points in the search box (seeded;
+    :attr:`optimizers.Problem.search_box`: the box but on a tracker's frame and tool, whose ±180° would start a
+    solve with the tracker turned round), projected onto the box."""
     generator = torch.Generator().manual_seed(seed)
     u = torch.rand(EXTRA_STARTS, problem.p, generator=generator, dtype=problem.x0.dtype, device="cpu")
     u = u.to(problem.x0.device)  # the same starts on every device
-    return torch.cat([problem.x0[None], problem.lower + u * (problem.upper - problem.lower)])
+    lower, upper = problem.search_box
+    return problem.clip(torch.cat([problem.x0[None], lower + u * (upper - lower)]))
 
 
 def display(setup, x: torch.Tensor) -> dict[str, float]:

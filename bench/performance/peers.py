@@ -157,7 +157,7 @@ def _solve_pyswarms(pyswarms: ModuleType, problem: Problem, optimizer, ours: Res
     start = problem.clip(problem.x0)
     radius = problem.by_kind(optimizer.init_radius_mm, optimizer.init_radius_deg)  # (p,)
     swarm = initial_swarm(problem, start, optimizer.swarm_size, radius, torch.Generator().manual_seed(seed))  # (S, p)
-    max_speed = (optimizer.max_speed_share * (problem.upper - problem.lower)).numpy()  # (p,)
+    max_speed = (optimizer.max_speed_share * problem.search_width).numpy()  # (p,)  ours: the search box
     iterations = ours.iterations + 1  # pyswarms' first iteration evaluates the initial swarm
     with _pyswarms_logging_left_alone(), _numpy_seed(seed):
         solver = pyswarms.single.GlobalBestPSO(

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.experiment.identify import BOUND_HALF_WIDTH, on_a_bound
+from bench.experiment.identify import bound_half_width, on_a_bound
 from bench.records import OWN_BOX, read_raw
 from bench.reporting.protocols import successful_records
 from bench.reporting.stop_rule_robustness import average_ranks
@@ -37,7 +37,8 @@ VARIANT_WORDS = {"box-x10": "box ×10 (±50 mm, ±80°, port ±50 mm)", "unbound
 
 def boxed_parameters(run) -> tuple[list[str], np.ndarray]:
     """The parameters of ``run`` (a :class:`bench.reporting.tables.Run`) that have the default box (the DH or chain
-    deviations and the port; an extension has a box of its own) and their half-widths in display units, from the
+    deviations, a tracker's frame and tool and the port; an extension has a box of its own) and the half-widths of
+    their bounds in display units (:func:`bench.experiment.identify.bound_half_width`: each group's own), from the
     kinds of ``identify.csv``; ``([], [])`` without it."""
     ident = run.identify
     if not len(ident):
@@ -47,7 +48,7 @@ def boxed_parameters(run) -> tuple[list[str], np.ndarray]:
     nominal = run.env.get("nominal_dh")
     base = set(ParameterLayout(len(nominal["a"])).names if nominal else run.env["nominal_parameters"]) | set(ANCHOR)
     names = [n for n in dict.fromkeys(optimum["parameter"]) if n in base and n in run.params.columns]
-    return names, np.array([BOUND_HALF_WIDTH[kinds[n]] for n in names], dtype=float)
+    return names, np.array([bound_half_width(n, kinds[n]) for n in names], dtype=float)
 
 
 def bound_counts(run, values: pd.DataFrame) -> pd.Series:

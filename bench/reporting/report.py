@@ -49,6 +49,7 @@ from bench.reporting.tables import (
 )
 from bench.reporting.verdicts import Verdicts
 from kinematics import IRB120
+from kinematics.robot import BASE_PREFIX, TOOL_PREFIX
 from optimizers import StopRule
 from optimizers.stop import BUDGET, BUDGET_EVALS
 
@@ -396,7 +397,8 @@ def diagnosis_lines(doc: dict) -> list[str]:
 def solution_flags(run: Run, method: str) -> str:
     """What an engineer must know of ``method``'s solutions (the Table 5 method, paper rule) before
     using them on a controller, from params.csv and identify.csv: DH and port parameters on a bound
-    of the default box (±5 mm, ±8°, the port ±5 mm around its pre-fit, :class:`ParameterLayout`),
+    of the default box (±5 mm, ±8°, the port ±5 mm around its pre-fit, a tracker's frame and tool ±200 mm, ±180°,
+    :class:`ParameterLayout`),
     parameters whose σ at the reference optimum exceeds their estimate (its change from the start),
     and pairs correlated beyond 0.95 there (:mod:`bench.experiment.identify`)."""
     ident = run.identify
@@ -427,7 +429,10 @@ def solution_flags(run: Run, method: str) -> str:
         f"{n} ({k}/{cases})" for n, k in sorted(counts.items(), key=lambda i: -i[1]))
     pair_text = ", ".join(f"{a}~{b}" for a, b in correlated[:12]) + (
         f" and {len(correlated) - 12} more" if len(correlated) > 12 else "")
-    findings = (("on a bound of the box (±5 mm, ±8°, port ±5 mm), in how many cases", listed(on_bound), "bound"),
+    framed = any(n.startswith((BASE_PREFIX, TOOL_PREFIX)) for n in boxed)
+    frames = ", a tracker's frame and tool ±200 mm, ±180°" if framed else ""
+    findings = ((f"on a bound of the box (±5 mm, ±8°, port ±5 mm{frames}), in how many cases", listed(on_bound),
+                 "bound"),
                 ("σ at the reference optimum exceeds the estimate", listed(weak), "insignificant"),
                 (f"correlated beyond {CORRELATION_LIMIT} at the reference optimum (in some case)", pair_text,
                  "correlated"))

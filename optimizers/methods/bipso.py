@@ -15,7 +15,8 @@ CHORDS = ("dimension", "particle")
 
 
 def interpolated_candidates(swarm: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, count: int,
-                            degree: int, uniform_share: float, chord: str = "dimension") -> torch.Tensor:
+                            degree: int, uniform_share: float, chord: str = "dimension",
+                            width: torch.Tensor | None = None) -> torch.Tensor:
     """Paper eq. 19–27 for all dimensions (and swarms) at once: ``swarm: (..., N, p)`` inside the bounds
     ``lower, upper: (..., p)`` → ``(..., count, p)`` inside them.
 
@@ -23,13 +24,14 @@ def interpolated_candidates(swarm: torch.Tensor, lower: torch.Tensor, upper: tor
     order (eq. 19); candidate ``m`` takes every curve at the ``m``-th of ``count`` evenly
     spaced parameters. ``chord``: ``"dimension"``, each curve over its own chord lengths
     ``|x(i+1, j) − x(i, j)|``; ``"particle"``, every curve over the Euclidean distances
-    between consecutive particles, in coordinates scaled by the bound ranges. The curves of every
+    between consecutive particles, in coordinates scaled by ``width: (..., p)`` (the search box's,
+    :attr:`optimizers.Problem.search_width`; ``None``: the bound ranges). The curves of every
     dimension of every swarm are one batch of :func:`optimizers.methods.bspline.resample`.
     """
     *lead, n, p = swarm.shape
     distances = None
     if chord == "particle":
-        scaled = swarm / (upper - lower)[..., None, :]  # (..., N, p)
+        scaled = swarm / (upper - lower if width is None else width)[..., None, :]  # (..., N, p)
         steps = (scaled[..., 1:, :] - scaled[..., :-1, :]).norm(dim=-1)  # (..., N-1)
         distances = steps[..., None, :].expand(*lead, p, n - 1).reshape(-1, n - 1)  # (L·p, N-1)
     curves = resample(swarm.transpose(-1, -2).reshape(-1, n), count, degree, uniform_share, distances)  # (L·p, M)
@@ -128,7 +130,7 @@ class BSplinePSO(ParticleSwarm):
         """Eq. 19–31: each moved swarm ``(K, N, p)`` is interpolated into ``M`` candidates, the best
         ``N`` of each are kept (``x (K, N, p), loss (K, N)``) and, by default, the velocities reset."""
         candidates = interpolated_candidates(moved, stack.lower, stack.upper, self.interpolated_points, self.degree,
-                                             self.uniform_share, self.chord)  # (K, M, p)  eq. 19–27
+                                             self.uniform_share, self.chord, width=stack.search_width)  # (K, M, p)
         candidate_loss = stack.loss(candidates, active)  # (K, M)  eq. 28
         kept = torch.argsort(candidate_loss, dim=-1, stable=True)[..., : self.swarm_size]  # (K, N)  eq. 29
         velocity = velocity if self.keep_velocity else torch.zeros_like(velocity)

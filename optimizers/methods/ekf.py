@@ -97,7 +97,8 @@ class ExtendedKalmanFilter:
       a random one; keeping it fixed makes the filter deterministic (it ignores the
       generator). State and covariance carry over from pass to pass; the training loss
       after each pass (one :meth:`Problem.loss` call) is what :class:`Progress` records.
-    * Prior ``P0 = diag((prior_fraction · half-width)²)`` from the bounds: with the
+    * Prior ``P0 = diag((prior_fraction · half-width)²)`` from the search box (the bounds but on a tracker's
+      frame and tool, whose ±200 mm, ±180° would make a prior of 33 mm and 30°): with the
       default 1/6 the box is the ±6σ region of the prior (σ = 0.83 mm on lengths and the
       anchor, 1.3° on angles). It keeps the rank-deficient directions (``δα6`` does not
       move the flange) finite.
@@ -131,8 +132,9 @@ class ExtendedKalmanFilter:
     process_sigma_angle_deg: float = 1e-5
 
     def initial_covariance(self, stack: ProblemStack) -> torch.Tensor:
-        """``(K, p, p)`` prior covariance of each problem from the half-widths of its bounds."""
-        half_width = (stack.upper - stack.lower) / 2  # (K, p)
+        """``(K, p, p)`` prior covariance of each problem from the half-widths of its search box (its bounds but on
+        a tracker's frame and tool, :attr:`optimizers.Problem.search_width`)."""
+        half_width = stack.search_width / 2  # (K, p)
         return torch.diag_embed((self.prior_fraction * half_width) ** 2)
 
     def process_covariance(self, stack: ProblemStack) -> torch.Tensor:

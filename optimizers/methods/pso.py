@@ -94,7 +94,9 @@ class ParticleSwarm:
       than its start, and the best agrees with the recorded trace.
     * Initial velocity zero (eq. 18 needs a ``V_0``; the paper gives none), so the first
       move is the social pull alone (every personal best is the particle itself).
-    * Velocity clamp ``±max_speed_share·(ub − lb)`` per dimension; the paper names none.
+    * Velocity clamp ``±max_speed_share·(ub − lb)`` per dimension, ``ub − lb`` the width of the search box
+      (:attr:`optimizers.Problem.search_width`: the box but on a tracker's frame and tool, whose ±200 mm, ±180°
+      bounds would let the swarm fly 40 times faster there); the paper names none.
       Without a clamp ``ω = 0.8, c1 + c2 = 2.7`` lets particles fly across the box.
       ``max_speed_share = 0.01`` (±0.1 mm on lengths and the anchor, ±0.16° on angles under
       the default bounds), tuned on the synthetic tuning set for M3 and M8 together (one value, so that they
@@ -157,7 +159,7 @@ class ParticleSwarm:
         progress = [Progress(problem, stop, start[k]) for k, problem in enumerate(stack.problems)]  # counts the start
         start_loss = start.new_tensor([own.best_loss for own in progress])  # (K,)
         radius = [self.radius(problem, start[k]) for k, problem in enumerate(stack.problems)]  # (p,) each
-        max_speed = (self.max_speed_share * (stack.upper - stack.lower))[:, None]  # (K, 1, p)
+        max_speed = (self.max_speed_share * stack.search_width)[:, None]  # (K, 1, p)
         x = torch.stack([initial_swarm(problem, start[k], self.swarm_size, radius[k], generators[k])
                          for k, problem in enumerate(stack.problems)])  # (K, N, p)  eq. 14
         loss = stack.loss(x)  # (K, N)  eq. 15

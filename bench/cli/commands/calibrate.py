@@ -197,7 +197,8 @@ def add_parsers(sub) -> None:
     calibrate.add_argument("--seed", type=int, default=0,
                            help="seed of the hold-out draw or the folds, and of the method (default: 0)")
     calibrate.add_argument("--box-scale", type=float, default=1.0,
-                           help="scale the default box (±5 mm, ±8°, the port ±5 mm) by this factor; where the fit ends "
+                           help="scale the default box (±5 mm, ±8°, the port ±5 mm, a tracker's frame and tool "
+                                "±200 mm, ±180°) by this factor; where the fit ends "
                                 "on the box (calibration.json's warnings say so), a wider box lets the data decide "
                                 "(default: 1)")
     add_loss_arguments(calibrate)

@@ -34,22 +34,26 @@ def column_map(given: str) -> tuple[tuple[str, str], ...]:
 Point = tuple[float, float, float]
 
 
+def three_numbers(text: str, flag: str, form: str = "x,y,z in mm") -> tuple[float, float, float]:
+    """``x,y,z``: three finite numbers, else a usage error that names ``flag`` and what it takes (``form``)."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{flag} takes {form} (three finite numbers; write {flag}=-1,2,3 for a negative first one), "
+                         f"got {text!r}")
+    return values[0], values[1], values[2]
+
+
 def tool_point(given: str | None) -> Point | tuple[Point, ...] | None:
     """``--tool x,y,z`` (mm): three finite numbers; ``x,y,z;x,y,z;...``: one point per reflector of a tracker file
     with several (:mod:`kinematics.reflectors`), as a tuple of points; else a usage error; ``None`` when not
     given."""
     if given is None:
         return None
-    points = []
-    for part in given.split(";"):
-        try:
-            values = tuple(float(v) for v in part.split(","))
-        except ValueError:
-            values = ()
-        if len(values) != 3 or not all(math.isfinite(v) for v in values):
-            raise ValueError(f"--tool takes x,y,z in mm (three finite numbers), or one x,y,z per reflector separated "
-                             f"by ';', got {given!r}")
-        points.append((values[0], values[1], values[2]))
+    form = "x,y,z in mm, or one x,y,z per reflector separated by ';'"
+    points = [three_numbers(part, "--tool", form) for part in given.split(";")]
     return points[0] if len(points) == 1 else tuple(points)
 
 

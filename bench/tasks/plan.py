@@ -15,11 +15,15 @@ identification of the base parameters best conditioned, written as a CSV for the
   where its tracker stands).
 * **Selection.** :mod:`kinematics.planning` over the base parameters at that point, columns scaled as
   ``calbench identify`` scales them: D-optimal (log det), greedy then Fedorov-style exchange, by default (the
-  literature's default design; O1 and O3 on request).
+  literature's default design; O1, O3 and I-optimal on request). The I criterion's reference is the candidates'
+  gauge-free tool-position information (:func:`kinematics.planning.workspace_reference`); every plan reports its
+  I value, ``trace((JᵀJ)⁻¹ M)``, beside the log det, O1 and O3, and the lower bound on the I value of any design
+  of as many poses from the same candidates (:func:`kinematics.planning.i_lower_bound`): the plan's I efficiency
+  is at least their ratio.
 * **Output.** ``poses.csv``: one row per pose, ``pose`` (1..N, the order chosen), ``candidate`` (0-based index into
   the candidate set: a file's row order) and ``q1..qn`` in degrees (the data format's joint columns: add the
   readings, ``L`` or ``x, y, z``, and ``calbench run --data`` reads it); ``poses.json`` beside it: the criteria
-  (log det, O1, O3, condition number) of the plan and of a random plan of the same ``N`` from the same candidates,
+  (log det, O1, O3, condition number, I) of the plan and of a random plan of the same ``N`` from the same candidates,
   the base parameters and the settings.
 """
 
@@ -48,8 +52,10 @@ from kinematics.planning import (
     Design,
     base_design_matrix,
     design_values,
+    i_lower_bound,
     plan,
     random_design,
+    workspace_reference,
 )
 from kinematics.robot import ParameterLayout
 from kinematics.simulate import ROBOTCALI_ANCHOR_MM, random_joint_angles
@@ -165,6 +171,8 @@ class PosePlan:
     base: tuple[str, ...]
     parameters: int
     seed: int
+    i_bound: float = 0.0
+    """No design of as many poses from these candidates has an I value below this (``φ_LB / N``)."""
 
     def table(self) -> pd.DataFrame:
         """The rows of poses.csv: ``pose`` (1..N), ``candidate`` (0-based) and ``q1..qn`` in degrees."""
@@ -182,11 +190,13 @@ class PosePlan:
             "poses": len(design.indices), "criterion": design.criterion, "criterion_words": CRITERIA[design.criterion],
             "selection": design.selection, "seed": self.seed,
             "base_parameters": list(self.base), "parameters": self.parameters,
-            "scaling": "Jacobian columns scaled by the half-widths of the bounds (5 mm, 8 degrees, port 5 mm), as "
-                       "calbench identify; criteria of the stacked base-parameter Jacobian at the nominal point",
+            "scaling": "Jacobian columns scaled by the half-widths of the search box (5 mm, 8 degrees, port 5 mm; "
+                       "the arm's on a tracker's frame and tool), as calbench identify; criteria of the stacked "
+                       "base-parameter Jacobian at the nominal point",
             "plan": _finite(design.values), "random_plan": _finite(self.random_values),
             "random_candidates": self.random.tolist(), "exchange_swaps": design.swaps,
             "exchange_passes": design.passes,
+            "I_lower_bound": self.i_bound, "I_efficiency_at_least": self.i_bound / design.values["I"],
         }
         if c.ranges_deg:
             doc["joint_ranges_deg"] = [list(r) for r in c.ranges_deg]
@@ -204,9 +214,11 @@ class PosePlan:
         return (f"{len(self.design.indices)} poses of {self.candidates.source}\n"
                 f"{self.design.criterion} criterion, {self.design.selection} selection over {len(self.base)} base "
                 f"parameters of {self.parameters} ({self.candidates.measurement} model of {self.candidates.robot.name})"
-                f"\n{'':10}{'log det':>10}{'O1':>10}{'O3':>10}{'condition':>12}\n"
+                f"\n{'':10}{'log det':>10}{'O1':>10}{'O3':>10}{'condition':>12}{'I':>10}\n"
                 + "\n".join(f"{label:10}{v['log_det']:>10.4g}{v['O1']:>10.4g}{v['O3']:>10.4g}{v['condition']:>12.4g}"
-                            for label, v in (("plan", plan), ("random", rand))))
+                            f"{v.get('I', math.nan):>10.4g}" for label, v in (("plan", plan), ("random", rand)))
+                + f"\nno {len(self.design.indices)} of these candidates have an I below {self.i_bound:.4g}: the "
+                  f"plan's I efficiency is at least {self.i_bound / plan['I']:.0%}")
 
 
 def _finite(values: dict[str, float]) -> dict[str, float | None]:
@@ -236,10 +248,11 @@ def plan_poses(candidates: Candidates, poses: int = 30, criterion: str = D_OPTIM
     """The plan of ``poses`` poses over ``candidates`` (module docstring), and a random plan of as many."""
     jac, ident = base_design_matrix(candidates.model, candidates.x0)  # (C, m, p)
     check_request(candidates, poses, criterion, selection, jac.shape[1], jac.shape[2])
-    design = plan(jac, poses, criterion, selection)
+    reference = workspace_reference(candidates.model, candidates.x0, ident.base)  # (p, p), gauge-free
+    design = plan(jac, poses, criterion, selection, reference)
     rand = random_design(len(candidates), poses, torch.Generator().manual_seed(seed + 1))
-    return PosePlan(candidates, design, rand, design_values(jac[rand]), tuple(ident.names[i] for i in ident.base),
-                    ident.p, seed)
+    return PosePlan(candidates, design, rand, design_values(jac[rand], reference),
+                    tuple(ident.names[i] for i in ident.base), ident.p, seed, i_lower_bound(jac, reference) / poses)
 
 
 def write_plan(plan: PosePlan, out: Path) -> tuple[Path, Path]:

@@ -14,6 +14,7 @@ from bench.cli.options import add_data_source, add_model_argument, check_threads
 DEFAULT_CANDIDATES = 2000
 DEFAULT_OUT = Path("results") / "plan" / "poses.csv"
 DEFAULT_STUDY = Path("results") / "plan"
+DEFAULT_TUNING = DEFAULT_STUDY / "tuning"
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -26,7 +27,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     check_threads(args)
     torch.set_num_threads(args.threads)
-    if args.study is not None:
+    if args.study is not None and args.tuning is not None:
+        raise ValueError("--study and --tuning: give one (--tuning is the study on its own, disjoint seeds)")
+    if args.study is not None or args.tuning is not None:
         return _study(args)
     candidates = _candidates(args)
     plan = plan_poses(candidates, args.poses, args.criterion.strip().lower(), args.selection.strip().lower(),
@@ -41,7 +44,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def _candidates(args: argparse.Namespace):
     """The candidate set of the flags: a scenario's, a data file's rows, or random poses within the limits."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from bench.cli.flag_values import tool_point
+    from bench.cli.flag_values import three_numbers, tool_point
     from bench.cli.robot_flags import parameterised
     from bench.tasks.plan import (
         DEFAULT_PORT_MM,
@@ -97,23 +100,11 @@ def joint_limits(text: str | None, joints: int) -> tuple[tuple[float, float], ..
     return tuple(ranges) * (joints if len(ranges) == 1 else 1)
 
 
-def three_numbers(text: str, flag: str) -> tuple[float, float, float]:
-    """``x,y,z``: three finite numbers (mm)."""
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{flag} takes x,y,z in mm (three finite numbers; write {flag}=-1,2,3 for a negative "
-                         f"first one), got {text!r}")
-    return values[0], values[1], values[2]
-
-
 def _study(args: argparse.Namespace) -> int:
-    """``--study``: the planned-against-random study into the folder it names."""
+    """``--study``: the planned-against-random study into the folder it names (``--tuning``: the tuning run)."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
     from bench.reporting.plan_figure import study_summary
-    from bench.tasks.plan_study import STUDY_POSES, STUDY_ROBOTS, study
+    from bench.tasks.plan_study import STUDY_POSES, STUDY_ROBOTS, STUDY_SEEDS, TUNING_SEEDS, study
 
     robots = tuple(r.strip() for r in (args.study_robots or ",".join(STUDY_ROBOTS)).split(",") if r.strip())
     try:
@@ -122,19 +113,25 @@ def _study(args: argparse.Namespace) -> int:
         raise ValueError(f"--study-poses takes a comma list of integers, got {args.study_poses!r}") from None
     if not robots or not poses or min(poses) < 1:
         raise ValueError("--study-robots and --study-poses must name at least one robot and positive pose counts")
+    tuning = args.tuning is not None
+    seeds = args.study_seeds if args.study_seeds is not None else TUNING_SEEDS if tuning else STUDY_SEEDS
     started = time.perf_counter()
 
     def progress(robot: str, seed: int) -> None:
-        if seed + 1 == args.study_seeds:
-            print(f"{robot}: {args.study_seeds} seeds done ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
+        if seed + 1 == seeds:
+            print(f"{robot}: {seeds} seeds done ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
 
     count = DEFAULT_CANDIDATES if args.candidates is None else args.candidates
-    frame, written, seconds = study(args.study, robots, args.study_seeds, poses, count, progress, args.box_scale)
+    folder = args.tuning if tuning else args.study
+    frame, written, seconds = study(folder, robots, seeds, poses, count, progress, args.box_scale, tuning)
     for robot, by_n in study_summary(frame).items():
         for n, at in by_n.items():
-            print(f"{robot:14} N {n:>3}: planned {at['planned_median_mm']:.4g} mm, random "
-                  f"{at['random_median_mm']:.4g} mm, ratio {at['ratio']:.3f} (median of {at['seeds']} seeds)")
-    print(f"study: {seconds:.0f} s wall time; written: {', '.join(str(path) for path in written)}")
+            medians = ", ".join(f"{key[:-len('_median_mm')]} {value:.4g} mm" for key, value in at.items()
+                                if key.endswith("_median_mm"))
+            ratios = ", ".join(f"{key} {value:.3f}" for key, value in at.items() if key.endswith("ratio"))
+            print(f"{robot:14} N {n:>3}: {medians}; {ratios} (median of {at['seeds']} seeds)")
+    print(f"{'tuning' if tuning else 'study'}: {seconds:.0f} s wall time; written: "
+          f"{', '.join(str(path) for path in written)}")
     return 0
 
 
@@ -144,12 +141,13 @@ def add_parsers(sub) -> None:
         "plan", help="which poses to measure: an optimal design over candidate poses, written for the controller",
         description="Choose --poses poses out of a candidate set (random within joint limits, a scenario's "
                     "workspace, or the rows of a data file) that maximise an observability criterion of the base "
-                    "parameters at the nominal point (D-optimal log det by default; columns scaled as 'calbench "
-                    "identify' scales them), by greedy selection then Fedorov-style exchange. Writes --out, a CSV "
+                    "parameters at the nominal point (D-optimal log det by default, or I-optimal: the mean variance "
+                    "of the gauge-free tool position over the candidates; columns scaled as 'calbench identify' "
+                    "scales them), by greedy selection then Fedorov-style exchange. Writes --out, a CSV "
                     "of pose, candidate and q1..qn in degrees (add the readings, L or x, y, z, and 'calbench run "
-                    "--data' reads it), and beside it a JSON with log det, O1, O3 and the condition number of the "
-                    "plan and of a random plan of the same size. --study compares planned and random poses on "
-                    "the simulator instead.")
+                    "--data' reads it), and beside it a JSON with log det, O1, O3, the condition number and the I "
+                    "value of the plan and of a random plan of the same size. --study compares planned and random "
+                    "poses on the simulator instead.")
     add_data_source(plan)
     add_model_argument(plan)
     plan.add_argument("--poses", type=int, default=30, help="how many poses to plan (default: 30)")
@@ -158,7 +156,10 @@ def add_parsers(sub) -> None:
                            f"--data FILE the file's rows are the candidates)")
     plan.add_argument("--criterion", default="d",
                       help="d (D-optimal: log det of the information, the default), o1 (Borm & Menq's O1, which "
-                           "selects the same poses as d) or o3 (the smallest singular value; slower)")
+                           "selects the same poses as d), o3 (the smallest singular value; slower) or i "
+                           "(I-optimal: the smallest mean variance of the tool position over the candidates' "
+                           "workspace, trace((J^T J)^-1 M), rigid motions projected out of M, i.e. the "
+                           "gauge-free position error a calibration is judged on; the study's design)")
     plan.add_argument("--selection", default="exchange",
                       help="greedy, or exchange (greedy then Fedorov-style exchange: the default)")
     plan.add_argument("--limits", default=None,
@@ -174,20 +175,30 @@ def add_parsers(sub) -> None:
     plan.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default: 1)")
     plan.add_argument("--out", type=Path, default=DEFAULT_OUT,
                       help=f"the plan's CSV; its criteria go beside it with .json (default: {DEFAULT_OUT})")
-    plan.add_argument("--study", type=Path, nargs="?", const=DEFAULT_STUDY, default=None, metavar="FOLDER",
-                      help=f"instead of a plan: calibration error against the number of poses, planned against "
-                           f"random, on the simulator (IRB 120 cable and a UR5 with a tracker; LM on the base "
-                           f"parameters; gauge-free error on 500 held-out poses); writes study.csv, study.png/.svg "
-                           f"and study.json into FOLDER (default: {DEFAULT_STUDY})")
-    plan.add_argument("--study-seeds", type=int, default=20, help="--study: seeds (true robots) per robot "
-                                                                  "(default: 20)")
-    plan.add_argument("--study-poses", default=None,
-                      help="--study: the pose counts N, comma list (default: 10,15,20,25,30,40,60; an N with fewer "
-                           "measurements than base parameters is left out)")
-    plan.add_argument("--study-robots", default=None,
-                      help="--study: comma list of irb120-cable, ur5-tracker or synthetic scenarios (default: "
-                           "irb120-cable,ur5-tracker)")
-    plan.add_argument("--box-scale", type=float, default=1.0,
-                      help="--study: the calibrations' box, the default (±5 mm, ±8°, the port ±5 mm around its "
-                           "pre-fit) scaled by this factor (default: 1, as 'calbench calibrate')")
+    add_study_arguments(plan)
     plan.set_defaults(handler=cmd_plan)
+
+
+def add_study_arguments(plan) -> None:
+    """``--study``, ``--tuning`` and their settings, on the plan parser."""
+    plan.add_argument("--study", type=Path, nargs="?", const=DEFAULT_STUDY, default=None, metavar="FOLDER",
+                      help=f"instead of a plan: calibration error against the number of poses, planned "
+                           f"(I-optimal) and D-optimal against random, on the simulator (IRB 120 cable and a UR5 "
+                           f"with a tracker; LM on the base parameters; gauge-free error on 500 held-out poses); "
+                           f"writes study.csv, study.png/.svg "
+                           f"and study.json into FOLDER (default: {DEFAULT_STUDY})")
+    plan.add_argument("--tuning", type=Path, nargs="?", const=DEFAULT_TUNING, default=None, metavar="FOLDER",
+                      help=f"instead of a plan: the study on its tuning seeds (1000..1009, disjoint from the "
+                           f"study's 0..19), D-optimal against I-optimal against random, and the rule that chose "
+                           f"the study's design; writes the study's files into FOLDER (default: {DEFAULT_TUNING})")
+    plan.add_argument("--study-seeds", type=int, default=None,
+                      help="--study, --tuning: seeds (true robots) per robot (default: 20; --tuning: 10)")
+    plan.add_argument("--study-poses", default=None,
+                      help="--study, --tuning: the pose counts N, comma list (default: 10,15,20,25,30,40,60; an N "
+                           "with fewer measurements than base parameters is left out)")
+    plan.add_argument("--study-robots", default=None,
+                      help="--study, --tuning: comma list of irb120-cable, ur5-tracker or synthetic scenarios "
+                           "(default: irb120-cable,ur5-tracker)")
+    plan.add_argument("--box-scale", type=float, default=1.0,
+                      help="--study, --tuning: the calibrations' box, the default (±5 mm, ±8°, the port ±5 mm "
+                           "around its pre-fit) scaled by this factor (default: 1, as 'calbench calibrate')")

@@ -35,11 +35,13 @@ class Looped:
 
 @dataclass(frozen=True)
 class Spied:
-    """A batched ``method`` that notes the size of every stack it is given (``raises``: its stacks fail)."""
+    """A batched ``method`` that notes the size of every stack it is given and its generators' seeds (``raises``: its
+    stacks fail)."""
 
     method: object
     raises: bool = False
     stacks: list = field(default_factory=list, compare=False)
+    seeds: list = field(default_factory=list, compare=False)
     name = "spied"
 
     @property
@@ -51,28 +53,9 @@ class Spied:
 
     def minimize_stack(self, stack, x0, stop, generators):
         self.stacks.append(stack.size)
+        self.seeds.append([generator.initial_seed() for generator in generators])
         if self.raises:
             raise RuntimeError("no stack today")
-        return self.method.minimize_stack(stack, x0, stop, generators)
-
-
-@dataclass(frozen=True)
-class Seeded:
-    """A batched ``method`` that notes the seeds of the generators of every stack it is given."""
-
-    method: object
-    seeds: list = field(default_factory=list, compare=False)
-    name = "seeded"
-
-    @property
-    def capabilities(self) -> frozenset[str]:
-        return self.method.capabilities
-
-    def minimize(self, problem, x0, stop, generator):
-        return self.method.minimize(problem, x0, stop, generator)
-
-    def minimize_stack(self, stack, x0, stop, generators):
-        self.seeds.append([generator.initial_seed() for generator in generators])
         return self.method.minimize_stack(stack, x0, stop, generators)
 
 
@@ -140,7 +123,7 @@ def test_the_repeats_of_a_case_share_a_deterministic_first_stage(stack):
     seeds = [0, 1, 2, 3]
     index = torch.tensor([0, 0, 1, 1])
     for first, runs in ((Spied(make("ekf")), [2]), (Spied(make(SWARM)), [4] * len(STOPS))):
-        second = Seeded(make(SWARM))
+        second = Spied(make(SWARM))
         cascade = Cascade(first, second)
         outcomes = run_stack(cascade, repeated, STOPS, seeds, model=model.problems(index))
         assert first.stacks == runs, first.stacks

@@ -146,8 +146,11 @@ def banded_solve(band: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> torch
 
     ``band: (P, N, 2w + 1)`` the matrices' entries within ``bandwidth = w`` of the diagonal, ``band[:, i, d] =
     A[i, i − w + d]`` (nothing farther from the diagonal may be non-zero), ``rhs: (P, N)`` → ``(P, N)``. Each
-    elimination step updates the ``w`` rows below the pivot for all ``P`` systems at once, and the back
-    substitution runs up the rows: ``O(N·w)`` batched calls, ``O(P·N·w²)`` work.
+    elimination step updates the ``w`` rows below the pivot for all ``P`` systems in one call: in the band's layout
+    row ``j + s``'s entries of columns ``j .. j + w`` lie at ``(j + s, w − s .. 2w − s)``, a constant stride apart
+    over ``s``, so one strided view holds all of them (on a copy padded with ``w`` zero rows, which the last steps
+    update with zeros). The back substitution runs up the rows: ``O(N)`` batched calls forward, ``O(N·w)`` back,
+    ``O(P·N·w²)`` work; each entry gets the operations of the row-by-row elimination in the same order.
 
     Without pivoting because a B-spline collocation matrix at parameters that satisfy the Schoenberg–Whitney
     conditions is totally positive (de Boor, "Total positivity of the spline collocation matrix", 1976), and
@@ -156,23 +159,22 @@ def banded_solve(band: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> torch
     banded collocation system. Elimination without pivoting keeps the band. ``tests/test_bipso.py`` checks it
     against ``torch.linalg.solve``.
     """
-    n = rhs.shape[1]
-    width = 2 * bandwidth + 1
-    rows = list(band.unbind(1))  # row i: (P, 2w+1), entry d is A[i, i − w + d]
-    x = list(rhs.unbind(1))  # (P,) each: b, then L⁻¹ b, then the solution
+    n, w, count = rhs.shape[1], bandwidth, band.shape[0]
+    padded = torch.cat([band, band.new_zeros(count, w, 2 * w + 1)], dim=1)  # (P, N + w, 2w+1)
+    x = torch.cat([rhs, rhs.new_zeros(count, w)], dim=1)  # (P, N + w): b, then L⁻¹ b, then the solution
+    s0, s1, s2 = padded.stride()
+    below = padded.as_strided((count, n - 1, w, w + 1), (s0, s1, s1 - s2, s2),
+                              padded.storage_offset() + s1 + (w - 1) * s2)  # [:, j, s − 1]: A[j + s, j .. j + w]
     for j in range(n - 1):
-        pivot = rows[j]
-        for i in range(j + 1, min(n, j + bandwidth + 1)):
-            shift = i - j  # A[i, j] sits at entry w − shift of row i; row i's columns j … j + w at w − shift …
-            factor = rows[i][:, bandwidth - shift] / pivot[:, bandwidth]  # (P,)
-            updated = rows[i][:, bandwidth - shift : width - shift] - factor[:, None] * pivot[:, bandwidth:]
-            rows[i] = torch.cat([rows[i][:, : bandwidth - shift], updated, rows[i][:, width - shift :]], dim=1)
-            x[i] = x[i] - factor * x[j]
+        rows, pivot = below[:, j], padded[:, j, w:]  # (P, w, w+1), (P, w+1): A[j, j .. j + w]
+        factor = rows[:, :, 0] / pivot[:, :1]  # (P, w): A[j + s, j] / A[j, j]
+        rows.sub_(factor[:, :, None] * pivot[:, None, :])
+        x[:, j + 1 : j + 1 + w].sub_(factor * x[:, j : j + 1])
     for j in range(n - 1, -1, -1):
-        for d in range(1, min(bandwidth, n - 1 - j) + 1):
-            x[j] = x[j] - rows[j][:, bandwidth + d] * x[j + d]
-        x[j] = x[j] / rows[j][:, bandwidth]
-    return torch.stack(x, dim=1)
+        for d in range(1, min(w, n - 1 - j) + 1):
+            x[:, j].sub_(padded[:, j, w + d] * x[:, j + d])
+        x[:, j].div_(padded[:, j, w])
+    return x[:, :n]
 
 
 def evaluate_spline(knots: torch.Tensor, control: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor:

@@ -148,9 +148,10 @@ def banded_solve(band: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> torch
     A[i, i − w + d]`` (nothing farther from the diagonal may be non-zero), ``rhs: (P, N)`` → ``(P, N)``. Each
     elimination step updates the ``w`` rows below the pivot for all ``P`` systems in one call: in the band's layout
     row ``j + s``'s entries of columns ``j .. j + w`` lie at ``(j + s, w − s .. 2w − s)``, a constant stride apart
-    over ``s``, so one strided view holds all of them (on a copy padded with ``w`` zero rows, which the last steps
-    update with zeros). The back substitution runs up the rows: ``O(N)`` batched calls forward, ``O(N·w)`` back,
-    ``O(P·N·w²)`` work; each entry gets the operations of the row-by-row elimination in the same order.
+    over ``s``, so one strided view holds all of them (on a copy, systems innermost, padded with ``w`` zero rows,
+    which the last steps update with zeros). The back substitution runs up the rows: ``O(N)`` batched calls
+    forward, ``O(N·w)`` back, ``O(P·N·w²)`` work; each entry gets the operations of the row-by-row elimination in
+    the same order.
 
     Without pivoting because a B-spline collocation matrix at parameters that satisfy the Schoenberg–Whitney
     conditions is totally positive (de Boor, "Total positivity of the spline collocation matrix", 1976), and
@@ -160,21 +161,21 @@ def banded_solve(band: torch.Tensor, rhs: torch.Tensor, bandwidth: int) -> torch
     against ``torch.linalg.solve``.
     """
     n, w, count = rhs.shape[1], bandwidth, band.shape[0]
-    padded = torch.cat([band, band.new_zeros(count, w, 2 * w + 1)], dim=1)  # (P, N + w, 2w+1)
-    x = torch.cat([rhs, rhs.new_zeros(count, w)], dim=1)  # (P, N + w): b, then L⁻¹ b, then the solution
-    s0, s1, s2 = padded.stride()
-    below = padded.as_strided((count, n - 1, w, w + 1), (s0, s1, s1 - s2, s2),
-                              padded.storage_offset() + s1 + (w - 1) * s2)  # [:, j, s − 1]: A[j + s, j .. j + w]
-    for j in range(n - 1):
-        rows, pivot = below[:, j], padded[:, j, w:]  # (P, w, w+1), (P, w+1): A[j, j .. j + w]
-        factor = rows[:, :, 0] / pivot[:, :1]  # (P, w): A[j + s, j] / A[j, j]
-        rows.sub_(factor[:, :, None] * pivot[:, None, :])
-        x[:, j + 1 : j + 1 + w].sub_(factor * x[:, j : j + 1])
+    # systems innermost: each step's entries of all P systems are contiguous (the (P, N, 2w+1) layout strides them)
+    padded = torch.cat([band.permute(1, 2, 0), band.new_zeros(w, 2 * w + 1, count)])  # (N + w, 2w+1, P)
+    x = torch.cat([rhs.T, rhs.new_zeros(w, count)])  # (N + w, P): b, then L⁻¹ b, then the solution
+    s0, s1, _ = padded.stride()
+    below = padded.as_strided((n - 1, w, w + 1, count), (s0, s0 - s1, s1, 1), s0 + (w - 1) * s1)  # [j, s − 1]:
+    for j in range(n - 1):  # A[j + s, j .. j + w]
+        rows, pivot = below[j], padded[j, w:]  # (w, w+1, P), (w+1, P): A[j, j .. j + w]
+        factor = rows[:, 0] / pivot[0]  # (w, P): A[j + s, j] / A[j, j]
+        rows.sub_(factor[:, None] * pivot[None])
+        x[j + 1 : j + 1 + w].sub_(factor * x[j])
     for j in range(n - 1, -1, -1):
         for d in range(1, min(w, n - 1 - j) + 1):
-            x[:, j].sub_(padded[:, j, w + d] * x[:, j + d])
-        x[:, j].div_(padded[:, j, w])
-    return x[:, :n]
+            x[j].sub_(padded[j, w + d] * x[j + d])
+        x[j].div_(padded[j, w])
+    return x[:n].T
 
 
 def evaluate_spline(knots: torch.Tensor, control: torch.Tensor, u: torch.Tensor, degree: int) -> torch.Tensor:

@@ -20,14 +20,24 @@ PREFIT_ITERATIONS = 50
 """Rounds of the alternating pre-fit of the tracker's frame and the reflector offsets (:func:`prefit`)."""
 
 
+TOOL_POINT = tuple(name for _, name in TOOL_STEPS)
+"""The tool point's parameters, ``tool_x, tool_y, tool_z``."""
+
+
+def ends_in_tool_point(chain: DHTable | Chain) -> bool:
+    """Whether ``chain`` is a tracker chain (:func:`kinematics.chain.with_frames`) ending in the tool point: its last
+    three steps carry ``tool_x, tool_y, tool_z``, last in the parameter order too."""
+    return (not isinstance(chain, DHTable) and tuple(s.parameter for s in chain.steps[-3:]) == TOOL_POINT
+            and chain.order[-3:] == TOOL_POINT)
+
+
 def flange_chain(chain: DHTable | Chain) -> Chain:
-    """The tracker chain (:func:`kinematics.chain.with_frames`) without its tool point: its last three steps, which
-    must be ``tool_x, tool_y, tool_z`` (translations, last in the parameter order too)."""
-    tool = tuple(name for _, name in TOOL_STEPS)
-    if (isinstance(chain, DHTable) or tuple(s.parameter for s in chain.steps[-3:]) != tool
-            or chain.order[-3:] != tool):
+    """The tracker chain (:func:`kinematics.chain.with_frames`) without its tool point (:func:`ends_in_tool_point`:
+    its last three steps, translations)."""
+    if not ends_in_tool_point(chain):
         raise ValueError(f"robot {chain.name!r}: several reflectors need the tracker chain, ending in the tool point "
-                         f"{', '.join(tool)} (kinematics.chain.with_frames)")
+                         f"{', '.join(TOOL_POINT)} (kinematics.chain.with_frames)")
+    assert isinstance(chain, Chain)
     return replace(chain, steps=chain.steps[:-3], order=chain.order[:-3])
 
 

@@ -251,8 +251,7 @@ def model_identifiability(model, x: torch.Tensor, scale: torch.Tensor | None = N
     estimates the noise from the residuals at ``x`` (do so at a solution, not at the nominal); ``free: (p,)``
     analyses only those columns (the parameters a masked problem estimates)."""
     if scale is None:
-        lower, upper = model.layout.search_bounds(x)
-        scale = (upper - lower) / 2
+        scale = model.layout.search_scale(x)
     jac = model.jacobian(x[None])[0]  # (m, p)
     residuals = model.residuals(x[None])[0] if with_residuals else None
     if free is None:

@@ -23,7 +23,7 @@ from typing import Protocol
 
 import torch
 
-from kinematics.chain import TOOL_STEPS, chain_frame, chain_pose_jacobian
+from kinematics.chain import Chain, chain_frame, chain_pose_jacobian
 from kinematics.fk import (
     CHUNK_ELEMENTS,
     JACOBIAN_CHUNK_ELEMENTS,
@@ -36,7 +36,7 @@ from kinematics.fk import (
     map_chunks,
     nominal_positions,
 )
-from kinematics.frame_fit import base_deviations, flange_chain, prefit
+from kinematics.frame_fit import TOOL_POINT, base_deviations, ends_in_tool_point, flange_chain, prefit
 from kinematics.robot import DHTable, ParameterLayout
 from kinematics.torch_compile import COMPILE_MODES, LazyCompiled
 
@@ -345,15 +345,14 @@ class PositionModel:
             base = [names.index(name) for name in BASE_FRAME]
             x[base] = self.fit_frame()  # also refuses poses too few or on a line for a frame
             if self._tool_unset():
-                x[base], x[[names.index(name) for _, name in TOOL_STEPS]] = self.fit_frame_and_tool()
+                x[base], x[[names.index(name) for name in TOOL_POINT]] = self.fit_frame_and_tool()
         return x
 
     def _tool_unset(self) -> bool:
         """Whether the robot is a tracker chain (:func:`kinematics.chain.with_frames`) whose tool point is the
         flange: the three tool steps last, at a zero nominal."""
-        robot, tool = self.poses.robot, tuple(name for _, name in TOOL_STEPS)
-        return (not isinstance(robot, DHTable) and tuple(s.parameter for s in robot.steps[-3:]) == tool
-                and robot.order[-3:] == tool and all(s.value == 0.0 for s in robot.steps[-3:]))
+        robot = self.poses.robot
+        return isinstance(robot, Chain) and ends_in_tool_point(robot) and all(s.value == 0.0 for s in robot.steps[-3:])
 
     def fit_frame_and_tool(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The base group's deviations ``(6,)`` and the tool point ``(3,)`` mm in the flange frame fitted together

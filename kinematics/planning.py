@@ -98,19 +98,12 @@ class Design:
     passes: int = 0
 
 
-def design_scale(model, x0: torch.Tensor) -> torch.Tensor:
-    """The column scale of the design, ``(P,)``: the half-widths of ``model``'s search box at ``x0``
-    (:meth:`kinematics.robot.ParameterLayout.search_bounds`, the scale of
-    :func:`kinematics.identifiability.model_identifiability`)."""
-    lower, upper = model.layout.search_bounds(x0)
-    return (upper - lower) / 2
-
-
 def base_design_matrix(model, x0: torch.Tensor) -> tuple[torch.Tensor, Identifiability]:
     """The scaled Jacobian of the base parameters, ``(C, m, p)``, of ``model`` (a measurement model over ``C``
     candidate poses, pose-major residual rows) at ``x0: (P,)``, and the identifiability analysis it comes from
-    (``analyse``'s base columns, scaled by :func:`design_scale`, as ``calbench identify``)."""
-    scale = design_scale(model, x0)  # (P,)
+    (``analyse``'s base columns, scaled by the half-widths of the search box,
+    :meth:`kinematics.robot.ParameterLayout.search_scale`, as ``calbench identify``)."""
+    scale = model.layout.search_scale(x0)  # (P,)
     jac = model.jacobian(x0[None])[0]  # (C·m, P): every candidate in one call
     ident = analyse(jac, model.layout.names, model.layout.kinds, scale)
     base = list(ident.base)
@@ -125,7 +118,7 @@ def workspace_reference(model, x0: torch.Tensor, base, gauge: bool = True) -> to
     ``gauge``, the rigid motions of the ``C`` points (translations, rotations about their centroid) are projected
     out of the stacked ``(3C, p)`` Jacobian first: what is left is the gauge-free position error's."""
     base = list(base)
-    scale = design_scale(model, x0)
+    scale = model.layout.search_scale(x0)
     point, dp = flange_jacobian(model.poses, x0[None])  # (1, C, 3), (1, C, 3, k), k ≤ P: a port has no column
     full = dp.new_zeros(*dp.shape[1:3], len(scale))
     full[..., :dp.shape[-1]] = dp[0]
@@ -191,8 +184,7 @@ def plan(jac: torch.Tensor, n: int, criterion: str = D_OPTIMAL, selection: str =
     criterion's ``reference: (p, p)`` (:func:`workspace_reference`; default: the candidates' mean information,
     :func:`mean_information`), reported in the values (``I``) whatever the criterion."""
     check_design(jac, n, criterion, selection)
-    if criterion == I_OPTIMAL and reference is None:
-        reference = mean_information(jac)
+    reference = _reference(jac, criterion, reference)
     start = greedy(jac, n, criterion, reference)
     if selection == GREEDY:
         return Design(start, criterion, selection, design_values(jac[start], reference))
@@ -228,6 +220,12 @@ def information(jac: torch.Tensor) -> torch.Tensor:
     """``Σ J_iᵀ J_i`` over the poses of ``jac: (N, m, p)``: ``(p, p)``."""
     flat = jac.reshape(-1, jac.shape[-1])
     return flat.T @ flat
+
+
+def _reference(jac: torch.Tensor, criterion: str, reference: torch.Tensor | None) -> torch.Tensor | None:
+    """The I criterion's reference: ``reference``, else the candidates' mean information (:func:`mean_information`);
+    ``reference`` as given for the other criteria (reported only)."""
+    return mean_information(jac) if criterion == I_OPTIMAL and reference is None else reference
 
 
 def mean_information(jac: torch.Tensor) -> torch.Tensor:
@@ -271,7 +269,8 @@ def _scores(info: torch.Tensor, eps: float, rows: int, jac: torch.Tensor, criter
     if criterion == O3 and rows + m >= p:
         return o3_values(info - eps * torch.eye(p, dtype=info.dtype, device=info.device), jac)
     if criterion == I_OPTIMAL and rows + m >= p:
-        return i_gains(info, jac, mean_information(jac) if reference is None else reference)
+        assert reference is not None  # greedy and exchange resolve it (_reference)
+        return i_gains(info, jac, reference)
     return d_gains(info, jac)
 
 
@@ -291,6 +290,7 @@ def greedy(jac: torch.Tensor, n: int, criterion: str = D_OPTIMAL, reference: tor
     chosen (``reference``: the I criterion's, :func:`plan`). Deterministic: a tie goes to the first candidate. The
     design of ``n`` is the first ``n`` of any larger greedy design."""
     check_design(jac, n, criterion)
+    reference = _reference(jac, criterion, reference)
     candidates, m, p = jac.shape
     eps = ridge(jac)
     info = eps * torch.eye(p, dtype=jac.dtype, device=jac.device)
@@ -311,8 +311,7 @@ def exchange(jac: torch.Tensor, start: torch.Tensor, criterion: str = D_OPTIMAL,
     improved design ``(N,)``, the number of swaps and of passes (``reference``: the I criterion's, :func:`plan`)."""
     check_design(jac, len(start), criterion)
     candidates, m, p = jac.shape
-    if criterion == I_OPTIMAL and reference is None:
-        reference = mean_information(jac)
+    reference = _reference(jac, criterion, reference)
     eps = ridge(jac)
     eye = torch.eye(p, dtype=jac.dtype, device=jac.device)
     chosen = start.clone()

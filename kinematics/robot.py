@@ -402,17 +402,21 @@ class ParameterLayout:
     def half_width(self, name: str, kind: str) -> float:
         """The half-width of the bounds of the kinematic parameter or anchor coordinate ``name`` of ``kind``, in
         internal units (mm, rad): its group's (class docstring)."""
-        lengths, angles = self.length_bound, self.angle_bound_deg
         if name.startswith(BASE_PREFIX):
-            lengths, angles = self.base_length_bound, self.base_angle_bound_deg
-        elif name.startswith(TOOL_PREFIX):
-            lengths, angles = self.tool_length_bound, self.tool_angle_bound_deg
-        return {LENGTH: lengths, ANGLE: math.radians(angles), ANCHOR: self.anchor_bound}[kind]
+            return self._by_kind(kind, self.base_length_bound, self.base_angle_bound_deg)
+        if name.startswith(TOOL_PREFIX):
+            return self._by_kind(kind, self.tool_length_bound, self.tool_angle_bound_deg)
+        return self.search_half_width(kind)
 
     def search_half_width(self, kind: str) -> float:
         """The half-width of the search box of a kinematic parameter or anchor coordinate of ``kind`` (internal
         units): the arm's box, the port's for the anchor."""
-        return {LENGTH: self.length_bound, ANGLE: math.radians(self.angle_bound_deg), ANCHOR: self.anchor_bound}[kind]
+        return self._by_kind(kind, self.length_bound, self.angle_bound_deg)
+
+    def _by_kind(self, kind: str, lengths: float, angles_deg: float) -> float:
+        """``lengths`` mm for a length, ``angles_deg`` in radians for an angle, the port's half-width for the
+        anchor."""
+        return {LENGTH: lengths, ANGLE: math.radians(angles_deg), ANCHOR: self.anchor_bound}[kind]
 
     def bounds(self, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(p,), (p,)`` lower and upper bounds around ``center`` (usually x0), each group's own (class docstring)."""
@@ -423,6 +427,12 @@ class ParameterLayout:
         """``(p,), (p,)`` the search box around ``center`` (class docstring): the arm's box on every kinematic
         parameter, the port's on the anchor, an extension's own; the bounds themselves but for the frame groups."""
         return self._around(center, [self.search_half_width(kind) for kind in self.kinds[: self.n_base]])
+
+    def search_scale(self, center: torch.Tensor) -> torch.Tensor:
+        """``(p,)`` the half-widths of the search box around ``center``: the identifiability's column scale
+        (:func:`kinematics.identifiability.model_identifiability`), also the pose planning's and the truth's."""
+        lower, upper = self.search_bounds(center)
+        return (upper - lower) / 2
 
     def _around(self, center: torch.Tensor, half: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
         """``center ∓ half`` with the extensions' half-widths appended to ``half`` (the entries before them)."""

@@ -92,8 +92,7 @@ class TruthReference:
         flange = positions(true_poses, truth.x[None])[0]  # (W, 3)
         n_kinematic = truth.layout.n_kinematic
         distances = (flange - truth.x[n_kinematic:]).norm(dim=1) if with_anchor else None  # (W,)
-        lower, upper = truth.layout.search_bounds(truth.x)  # the identifiability's scaling
-        scale = (upper - lower) / 2
+        scale = truth.layout.search_scale(truth.x)  # the identifiability's scaling
         projector = None
         if layout.names == truth.layout.names:
             model = CableModel(true_poses, distances) if distances is not None else PositionModel(true_poses, flange)

@@ -55,6 +55,34 @@ class EvaluationCounts:
         return self.poses + self.jacobian_rows
 
 
+class _RowFunctions:
+    """The functions of a subset of a problem's residual rows (:meth:`Problem.restricted`), ``restrict_fn(rows)``
+    called on the first use: ``residuals: (B, p) -> (B, k)``; ``jacobian`` and ``linearize`` the subset's own where
+    it has them, else forward-mode autodiff of its residuals (what :class:`Problem` does without them)."""
+
+    def __init__(self, restrict_fn: Callable[[Tensor], tuple[Callable, Callable | None, Callable | None]],
+                 rows: Tensor) -> None:
+        self._restrict = restrict_fn
+        self._rows = rows
+        self._built: tuple[Callable, Callable | None, Callable | None] | None = None
+
+    def _functions(self) -> tuple[Callable, Callable | None, Callable | None]:
+        if self._built is None:
+            self._built = self._restrict(self._rows)
+        return self._built
+
+    def residuals(self, x: Tensor) -> Tensor:
+        return self._functions()[0](x)
+
+    def jacobian(self, x: Tensor) -> Tensor:
+        residual_fn, jacobian_fn, _ = self._functions()
+        return jacobian_fn(x) if jacobian_fn is not None else batched_jacobian(residual_fn, x)
+
+    def linearize(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        linearize_fn = self._functions()[2]
+        return linearize_fn(x) if linearize_fn is not None else (self.residuals(x), self.jacobian(x))
+
+
 @dataclass(frozen=True, eq=False)
 class Problem:
     """One training set of a calibration case; built by the bench, read by methods.
@@ -183,14 +211,18 @@ class Problem:
         return torch.tensor([per_kind[k] for k in self.kinds], dtype=self.x0.dtype, device=self.x0.device)
 
     def restricted(self, rows: Tensor) -> Problem:
-        """The same problem on a subset of the residual rows, ``rows: (k,)``; shares the counters."""
+        """The same problem on a subset of the residual rows, ``rows: (k,)``; shares the counters.
+
+        The subset's model (``restrict_fn(rows)``) is built on the first evaluation, not here: a filter restricts a
+        stack to each of its rows (:meth:`optimizers.stack.ProblemStack.restricted`, ``K × N`` members), whose
+        stacked model evaluates them all while the members' own functions are never called (building them was a
+        tenth of a sweep's time)."""
         if self.restrict_fn is None:
             full_fn = self.residual_fn
-            residual_fn, jacobian_fn, linearize_fn = (lambda x: full_fn(x)[:, rows]), None, None
-        else:
-            residual_fn, jacobian_fn, linearize_fn = self.restrict_fn(rows)
-        return replace(self, residual_fn=residual_fn, jacobian_fn=jacobian_fn, linearize_fn=linearize_fn,
-                       restrict_fn=None)
+            return replace(self, residual_fn=lambda x: full_fn(x)[:, rows], jacobian_fn=None, linearize_fn=None)
+        functions = _RowFunctions(self.restrict_fn, rows)
+        return replace(self, residual_fn=functions.residuals, jacobian_fn=functions.jacobian,
+                       linearize_fn=functions.linearize, restrict_fn=None)
 
     @classmethod
     def from_model(cls, model, x0: Tensor) -> Problem:

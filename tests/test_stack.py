@@ -74,3 +74,32 @@ def test_a_stack_that_raises_runs_its_problems_alone_and_says_so():
         alone = run_rules(BrokenStack(), problem, (stop,), seed)[0]
         assert outcomes[0].status == alone.status and outcomes[0].result is not None and alone.result is not None
         assert torch.allclose(outcomes[0].result.x, alone.result.x, rtol=1e-12, atol=1e-12)
+
+
+def test_a_restricted_problem_builds_its_rows_model_when_first_evaluated():
+    """``Problem.restricted`` defers ``restrict_fn(rows)`` to the first evaluation (a filter's one-row stacks are
+    evaluated through the stacked model, their members never), and a subset without a Jacobian or a joint
+    linearisation of its own gets forward-mode autodiff of its residuals, counted as the full problem counts them."""
+    from optimizers.problem import Problem
+
+    target = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    built = []
+
+    def restrict(rows):
+        built.append(rows)
+        return (lambda x: (x.square() - target)[:, rows]), None, None
+
+    problem = Problem(names=("a", "b", "c"), kinds=("length",) * 3, lower=-torch.ones(3, dtype=torch.float64),
+                      upper=torch.ones(3, dtype=torch.float64), x0=torch.zeros(3, dtype=torch.float64),
+                      residual_fn=lambda x: x.square() - target, restrict_fn=restrict)
+    sub = problem.restricted(torch.tensor([0, 2]))
+    assert built == []
+    x = torch.tensor([[0.5, -0.25, 0.75]], dtype=torch.float64)
+    r, jac = sub.linearize(x)
+    assert len(built) == 1
+    assert torch.allclose(r, torch.tensor([[0.25 - 1.0, 0.5625 - 3.0]], dtype=torch.float64), rtol=0, atol=1e-15)
+    expected = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, 1.5]]], dtype=torch.float64)  # d(x²)/dx = 2x on rows 0, 2
+    assert torch.allclose(jac, expected, rtol=0, atol=1e-15)
+    assert torch.allclose(sub.jacobian(x), expected, rtol=0, atol=1e-15) and len(built) == 1
+    counts = problem.counts
+    assert (counts.residuals, counts.jacobians, counts.poses, counts.jacobian_rows) == (1, 2, 2, 4)

@@ -152,3 +152,40 @@ def test_bad_truth_files_say_what_is_wrong(tmp_path):
         load_truth(path, IRB120)
     with pytest.raises(ValueError, match="no.toml: truth file not found"):
         load_truth(tmp_path / "no.toml", IRB120)
+
+
+@pytest.mark.parametrize("scenario", [None, "irb120-tracker"])
+def test_the_noise_free_error_from_the_truths_residuals_is_the_true_readings(scenario):
+    """``validation_residuals`` evaluates the truth with the points it is given, and the record's noise-free error
+    ``r − r_truth`` (the measured readings cancel) is what the true readings computed from the truth's own
+    kinematics give (``noise_free_readings``), to rounding: cable lengths, and a tracker's tool positions."""
+    from bench.data.scenarios import lookup
+    from bench.experiment.cells import setup_case, truth_metrics, validation_residuals
+    from bench.experiment.protocol import make_cases
+
+    dataset = synthetic_dataset(5) if scenario is None else lookup(scenario).dataset(seed=5)
+    case = make_cases(len(dataset), Protocol(cases=1, case_size=60))[0]
+    setup = setup_case(dataset, case, model="cable" if scenario is None else lookup(scenario).model)
+    x = setup.full(setup.problem.x0) + 1e-3  # (p,) off the start, so that the error is not the noise alone
+    at_x, at_truth = validation_residuals(dataset, setup, x[None])
+    assert at_truth is not None and at_truth.shape == at_x[0].shape
+    assert at_truth.abs().max() < 10 * at_x[0].abs().max()  # the truth's residuals are the noise: small
+    direct = truth_metrics(dataset, setup, x, at_x[0])["noise_free_rmse_mm"]
+    cancelled = truth_metrics(dataset, setup, x, at_x[0], at_truth)["noise_free_rmse_mm"]
+    assert direct > 1e-3 and math.isclose(cancelled, direct, rel_tol=1e-9)
+
+
+def test_a_pose_models_records_compute_the_true_readings_themselves():
+    """A pose model's residuals hold rotation rows beside the positions: its truth's residuals are not its noise-free
+    readings, so ``validation_residuals`` gives none and the noise-free error is computed from the true positions."""
+    from bench.data.scenarios import lookup
+    from bench.experiment.cells import setup_case, truth_metrics, validation_residuals
+    from bench.experiment.protocol import make_cases
+
+    scenario = lookup("irb120-pose")
+    dataset = scenario.dataset(seed=5)
+    setup = setup_case(dataset, make_cases(len(dataset), Protocol(cases=1, case_size=60))[0], model=scenario.model)
+    x = setup.full(setup.problem.x0)
+    at_x, at_truth = validation_residuals(dataset, setup, x[None])
+    assert at_truth is None and at_x.shape[-1] == 6 * len(setup.case.validation)
+    assert truth_metrics(dataset, setup, x, at_x[0])["noise_free_rmse_mm"] > 0

@@ -95,20 +95,42 @@ def residual_metrics(r: torch.Tensor) -> dict:
     }
 
 
-def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor) -> dict:
+def truth_metrics(dataset: Dataset, setup: CaseSetup, x: torch.Tensor, r: torch.Tensor,
+                  r_truth: torch.Tensor | None = None) -> dict:
     """Errors of ``x: (p,)`` against a known truth (synthetic data, or ``--truth``; ``{}`` otherwise):
     raw and gauge-free (:mod:`kinematics.truth`), and ``noise_free_rmse_mm``, the cable lengths (or, for a
     tracker, the tool positions) the identified model predicts at the validation poses against the true,
-    noise-free ones."""
+    noise-free ones. ``r: (m,)``: the validation residuals at ``x``; ``r_truth: (m,)``: those at the truth, where
+    :func:`validation_residuals` gives them (the measured readings cancel in ``r − r_truth``, which is then the
+    noise-free error), else the true readings are computed here (:func:`noise_free_readings`)."""
     if dataset.truth is None:
         return {}
-    rows = setup.case.validation
-    if dataset.lengths is not None:  # the model's lengths, extensions included
-        predicted = setup.validation.residuals(x[None])[0] + dataset.lengths[rows]  # (m,)
+    if r_truth is not None:
+        noise_free_error = r - r_truth
     else:
-        predicted = positions(PoseSet.from_angles(dataset.robot, dataset.q[rows]), x[None])[0].reshape(-1)  # (3m,)
+        rows = setup.case.validation
+        if dataset.lengths is not None:  # the model's lengths, extensions included
+            predicted = r + dataset.lengths[rows]  # (m,)
+        else:
+            predicted = positions(PoseSet.from_angles(dataset.robot, dataset.q[rows]), x[None])[0].reshape(-1)  # (3m,)
+        noise_free_error = predicted - noise_free_readings(dataset, rows)
     return {**truth_reference(dataset.robot, dataset.truth, dataset.q).metrics(x),
-            "noise_free_rmse_mm": float((predicted - noise_free_readings(dataset, rows)).square().mean().sqrt())}
+            "noise_free_rmse_mm": float(noise_free_error.square().mean().sqrt())}
+
+
+def validation_residuals(dataset: Dataset, setup: CaseSetup,
+                         points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The validation residuals at ``points: (T, p)`` (the whole vector), ``(T, m)``, and, in the same kinematics
+    call, ``(m,)`` those at the truth where the validation model predicts its noise-free readings: a truth of the
+    models' own robot and vector, whose readings are one per residual (a cable length, or a tool position's x, y, z);
+    ``None`` otherwise (a truth of another robot, a model extension, a pose model's rotation rows)."""
+    truth = dataset.truth
+    if truth is None or truth.robot is not None or truth.layout.names != setup.validation.layout.names:
+        return setup.validation.residuals(points), None
+    r = setup.validation.residuals(torch.cat([points, truth.x[None].to(points)]))  # (T + 1, m)
+    rows = len(setup.case.validation)
+    readings = rows if dataset.lengths is not None else 3 * rows
+    return r[:-1], (r[-1] if r.shape[-1] == readings else None)
 
 
 def noise_free_readings(dataset: Dataset, rows: torch.Tensor) -> torch.Tensor:
@@ -125,14 +147,19 @@ def noise_free_readings(dataset: Dataset, rows: torch.Tensor) -> torch.Tensor:
 
 def _solution_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str, rule: str, x: torch.Tensor,
                    base: dict, traces: tuple[TraceRecord, ...] = (), cases: tuple[CaseRecord, ...] = (),
-                   repeat: int = 0) -> Cell:
-    """The cell of parameters ``x: (p,)`` (the whole vector): validation metrics, params and residuals."""
+                   repeat: int = 0, validation: tuple[torch.Tensor, torch.Tensor | None] | None = None) -> Cell:
+    """The cell of parameters ``x: (p,)`` (the whole vector): validation metrics, params and residuals.
+    ``validation: ((m,), (m,) | None)``: the validation residuals at ``x`` and at the truth
+    (:func:`validation_residuals`), where the caller has them."""
     index = setup.case.index
-    r = setup.validation.residuals(x[None])[0]  # (m,)
+    if validation is None:
+        at_x, at_truth = validation_residuals(dataset, setup, x[None])
+        validation = at_x[0], at_truth
+    r, r_truth = validation
     train_rmse = float(setup.train.residuals(x[None])[0].square().mean().sqrt())
     record = MethodRecord(method=method, paper_id=paper_id, case=index, stop_rule=rule, **base,
-                          **residual_metrics(r), train_rmse=train_rmse, **truth_metrics(dataset, setup, x),
-                          repeat=repeat)
+                          **residual_metrics(r), train_rmse=train_rmse,
+                          **truth_metrics(dataset, setup, x, r, r_truth), repeat=repeat)
     layout = setup.train.layout
     params = ParamsRecord(method, index, rule, setup.fixed, dict(zip(layout.names, layout.to_display(x).tolist())),
                           repeat)
@@ -350,12 +377,14 @@ def outcome_cell(dataset: Dataset, setup: CaseSetup, method: str, paper_id: str,
             # claims are not taken on trust; a paper method's own count leaves out its set-up's one or two)
             "iterations": result.iterations, "residual_evals": counts.residuals,
             "jacobian_evals": counts.jacobians, "pose_evals": counts.poses, "stage2_gain": stage2_gain(result)}
-    val_rmse = setup.validation.residuals(setup.full(result.trace)).square().mean(dim=1).sqrt()  # (T,)
+    x = setup.full(result.x)  # (p,)
+    r, r_truth = validation_residuals(dataset, setup, torch.cat([setup.full(result.trace), x[None]]))  # the trace, x
+    val_rmse = r[:-1].square().mean(dim=1).sqrt()  # (T,)
     stage_of = [1] + [s + 1 for s, n in enumerate(result.stages or (result.iterations,)) for _ in range(n)]
     costs = result.costs or (math.nan,) * len(val_rmse)
     times = result.times or (math.nan,) * len(val_rmse)
     traces = tuple(TraceRecord(method, index, rule, k, stage_of[min(k, len(stage_of) - 1)],
                                float(result.loss_trace[k]), float(val_rmse[k]), float(costs[k]), float(times[k]),
                                repeat) for k in range(len(val_rmse)))
-    return _solution_cell(dataset, setup, method, paper_id, rule, setup.full(result.x), base, traces,
-                          repeat=repeat)
+    return _solution_cell(dataset, setup, method, paper_id, rule, x, base, traces, repeat=repeat,
+                          validation=(r[-1], r_truth))

@@ -3,6 +3,7 @@ result or makes a wrong one look right (issue "Nothing lost, nothing silently wr
 
 import dataclasses
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -583,3 +584,28 @@ def test_an_edited_cached_optimum_is_solved_again(tmp_path, monkeypatch):
     assert not edited.cached and edited.loss == pytest.approx(first.loss, rel=1e-9)
     entry.write_text(json.dumps({**doc, "x": (x + 100.0).tolist()}))
     assert not reference_optimum(setup, {"data": "synthetic"}, seed=0)[0].cached
+
+
+def test_a_signal_the_process_ignores_stays_ignored_during_a_run():
+    """A shell starts a background job with SIGINT ignored: ``stop_on_signals`` leaves it ignored (as Python does)
+    and still stops on SIGTERM; a SIGINT it does not ignore becomes the run's interruption. Both handlers are
+    restored after the run."""
+    from optimizers.run import RunInterrupted, stop_on_signals
+
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with stop_on_signals():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGINT)  # ignored: nothing is raised
+            with pytest.raises(RunInterrupted, match="SIGTERM"):
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(1)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        with stop_on_signals():
+            with pytest.raises(RunInterrupted, match="SIGINT"):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)

@@ -16,7 +16,7 @@ through it, so a plug-in is treated the same everywhere:
   process the method started and left running is ended with the call.
 - **Everything is recorded, nothing is fatal.** Any exception, ``SystemExit`` and a
   ``KeyboardInterrupt`` raised by the plug-in itself become a ``failed`` outcome with the
-  reason. Only :class:`RunInterrupted` (raised by the signal handler the CLI installs
+  reason. Only :class:`~optimizers.interrupt.RunInterrupted` (raised by the signal handler the CLI installs
   for a real SIGINT/SIGTERM) passes through, so a user can still stop a run.
 - **Checked results.** A ``Result`` of the right shapes, finite, with a status from
   :data:`~optimizers.problem.STATUSES`, iterations within the budget, counts that agree
@@ -27,27 +27,20 @@ through it, so a plug-in is treated the same everywhere:
 from __future__ import annotations
 
 import math
-import signal
-import threading
 import traceback
 import warnings
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import torch
 
 from optimizers.cascade import Cascade, batched, sub_stack
+from optimizers.interrupt import RunInterrupted
 from optimizers.limits import CellTimeout, ending_children, memory_limit, time_limit
 from optimizers.problem import EvaluationCounts, Optimizer, Problem, Result, StopRule
 from optimizers.progress import ANYTIME, clock, sharing, sharing_each
 from optimizers.stack import ProblemStack
 from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
-
-
-class RunInterrupted(KeyboardInterrupt):
-    """The user stopped the run (SIGINT or SIGTERM, through :func:`stop_on_signals`); never recorded
-    as a method's failure, unlike a ``KeyboardInterrupt`` that a plug-in raises itself."""
 
 
 @dataclass(frozen=True)
@@ -107,7 +100,7 @@ def seeded_generator(seed: int, device: torch.device | str = "cpu") -> torch.Gen
 def run_one(optimizer: Optimizer, problem: Problem, stop: StopRule, seed: int,
             limits: CellLimits = CellLimits()) -> Outcome:
     """Runs ``optimizer`` on an isolated copy of ``problem`` from its ``x0`` with a generator
-    seeded by ``seed``; never raises, except :class:`RunInterrupted`."""
+    seeded by ``seed``; never raises, except :class:`~optimizers.interrupt.RunInterrupted`."""
     isolated = problem.fresh()
     start = clock()
     ended, result = _minimize(optimizer, isolated, isolated.x0, stop, seeded_generator(seed, problem.x0.device), limits,
@@ -559,28 +552,3 @@ def _describe_failure(err: BaseException, limits: CellLimits) -> str:
     if frames:
         text += f" (at {frames[-1].filename}:{frames[-1].lineno})"
     return text
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[None]:
-    """SIGINT and SIGTERM raise :class:`RunInterrupted` in the main thread for the body (a run that
-    the user stops), instead of a ``KeyboardInterrupt`` that a plug-in's own could be taken for.
-
-    A signal the process was started ignoring stays ignored, as Python itself leaves an ignored SIGINT: a shell
-    starts a background job (``calbench table ... &`` in a script) with SIGINT ignored, so that a Ctrl-C meant for
-    the foreground does not stop it. Taking SIGINT over here made such a job ignore it for its first seconds and
-    stop on it from then on; it now ignores it throughout, and SIGTERM stops it."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise RunInterrupted(signal.Signals(signum).name)
-
-    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)
-                if signal.getsignal(sig) is not signal.SIG_IGN}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)

@@ -590,7 +590,7 @@ def test_a_signal_the_process_ignores_stays_ignored_during_a_run():
     """A shell starts a background job with SIGINT ignored: ``stop_on_signals`` leaves it ignored (as Python does)
     and still stops on SIGTERM; a SIGINT it does not ignore becomes the run's interruption. Both handlers are
     restored after the run."""
-    from optimizers.run import RunInterrupted, stop_on_signals
+    from optimizers.interrupt import RunInterrupted, stop_on_signals
 
     before = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:

@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
                 "; what --out held before is kept" if args.command in SWAPPED_IN else "")
         print(f"calbench: error: {where}{err.strerror or err}{kept}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # also optimizers.run.RunInterrupted, outside the cells
+    except KeyboardInterrupt:  # also optimizers.interrupt.RunInterrupted, outside the cells
         print("calbench: interrupted", file=sys.stderr)
         return INTERRUPTED
 

@@ -506,7 +506,7 @@ def run_methods(args: argparse.Namespace, methods: list[str], derive=None, on_pl
     from bench.experiment.harness import run_experiment
     from bench.experiment.protocol import repeats_of
     from bench.storage.run_folder import Plan, RunFolder
-    from optimizers.run import RunInterrupted, stop_on_signals
+    from optimizers.interrupt import RunInterrupted, stop_on_signals
 
     session = session_of(args)
     jobs = jobs_on(session.protocol.device, resolved_jobs(args.jobs, args.threads))

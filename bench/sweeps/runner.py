@@ -36,7 +36,7 @@ from bench.sweeps.report import is_sweep_folder
 from bench.sweeps.spec import BEFORE, KEY_COLUMNS, CellTask, SweepSpec, counts_by, plan_cells
 from bench.sweeps.store import ENV, PLAN, SWEEP_FILE, SWEEP_JSON, SweepStore, write_json
 from kinematics import robot_from_spec
-from optimizers.run import RunInterrupted, stop_on_signals
+from optimizers.interrupt import RunInterrupted, stop_on_signals
 
 LOG = logging.getLogger(__name__)
 

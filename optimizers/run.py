@@ -39,8 +39,9 @@ from optimizers.interrupt import RunInterrupted
 from optimizers.limits import CellTimeout, ending_children, memory_limit, time_limit
 from optimizers.problem import EvaluationCounts, Optimizer, Problem, Result, StopRule
 from optimizers.progress import ANYTIME, clock, sharing, sharing_each
+from optimizers.result_checks import check_result
 from optimizers.stack import ProblemStack
-from optimizers.status import FAILED, OUT_OF_BOUNDS, STATUSES, TIMEOUT, USABLE_STATUSES
+from optimizers.status import FAILED, TIMEOUT, USABLE_STATUSES
 
 
 @dataclass(frozen=True)
@@ -133,7 +134,8 @@ def runs_stacked(optimizer: Optimizer) -> bool:
 
 
 def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...], seeds: list[int],
-              limits: CellLimits = CellLimits(), model=None) -> list[list[Outcome]]:
+              limits: CellLimits = CellLimits(), model=None,
+              first_stages: FirstStages | None = None) -> list[list[Outcome]]:
     """The outcomes ``[k][rule]`` of ``optimizer`` on each of ``problems`` under each of ``stops``: what
     :func:`run_rules` gives each problem alone, from one ``minimize_stack`` call on their stack where
     :func:`runs_stacked` (``model``: their stacked measurement model, :meth:`ProblemStack.of`). Every problem has
@@ -152,19 +154,76 @@ def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRu
     problem, or a problem's run could not serve its rules (another Progress, none, a result other than its
     Progress's, a first stage shared by several rules that drew from the generator), the problems concerned run
     alone through :func:`run_rules` (a second stage: its problems' second stages alone, from the same hand-over), so
-    that one failing problem is recorded as failed and the others are not."""
+    that one failing problem is recorded as failed and the others are not.
+
+    ``first_stages``: a two-stage method's first stages already run (:func:`run_stack_and_first_stages`, the run of
+    the method that is its first stage), used where they hold every problem under every rule's share."""
     alone = [lambda problem=problem, seed=seed: run_rules(optimizer, problem, stops, seed, limits)
              for problem, seed in zip(problems, seeds)]
     if not runs_stacked(optimizer) or len(problems) == 1:  # a stack of one is its problem alone
         return [run() for run in alone]
     generators = [seeded_generator(seed, problem.x0.device) for problem, seed in zip(problems, seeds)]
     if isinstance(optimizer, Cascade):
-        return _stacked_cascade(optimizer, problems, stops, generators, limits, model, alone)
+        return _stacked_cascade(optimizer, problems, stops, generators, limits, model, alone, first_stages)
     stack = ProblemStack.of([problem.fresh() for problem in problems], model)
     stopped = _stacked_run(optimizer, stack, stack.x0, stops, generators, _stack_limits(limits, [0.0] * len(problems)))
     return [alone[k]() if own is None else
             [_checked(rule.result, problem, stop, rule.seconds, rule.counts) for stop, rule in zip(stops, own)]
             for k, (problem, own) in enumerate(zip(problems, stopped))]
+
+
+def shares_first_stage(optimizer: Optimizer, cascade: Optimizer) -> bool:
+    """Whether a run of ``optimizer`` can give ``cascade`` its first stages (:func:`run_stack_and_first_stages`):
+    ``cascade`` is a two-stage method whose first stage is ``optimizer`` (the same class and settings), which is
+    anytime, deterministic and runs on a stack, so that one run serves its own rules and the stage's shares of them."""
+    capabilities: frozenset[str] = getattr(optimizer, "capabilities", frozenset())
+    return (isinstance(cascade, Cascade) and type(cascade.first) is type(optimizer) and cascade.first == optimizer
+            and ANYTIME in capabilities and "stochastic" not in capabilities and batched(optimizer))
+
+
+def run_stack_and_first_stages(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...],
+                               seeds: list[int], first_rules: tuple[StopRule, ...], limits: CellLimits = CellLimits(),
+                               model=None) -> tuple[list[list[Outcome]], FirstStages | None]:
+    """:func:`run_stack` of ``optimizer`` (one that :func:`shares_first_stage`) under ``stops``, whose one run on the
+    stack also stops each problem under each of ``first_rules`` (the shares of ``stops`` of the two-stage methods
+    whose first stage it is): the outcomes ``[k][rule]`` and those first stages, for :func:`run_stack` of the
+    two-stage methods on the same problem objects (the repeats of a case included: the stage ignores the
+    generator). The run is the one of ``optimizer`` alone (an anytime method's search does not depend on its rules),
+    so the outcomes are :func:`run_stack`'s; a first stage is the share the two-stage method would run itself, but
+    for the rounding of a stack whose problems stop later (they run on to ``stops``). No first stages (``None``) for
+    a stack of one, which runs alone, or where the stack could not serve every problem."""
+    if len(problems) == 1:
+        return run_stack(optimizer, problems, stops, seeds, limits, model), None
+    rules = tuple(dict.fromkeys(stops + first_rules))  # stops first, each rule once
+    generators = [seeded_generator(seed, problem.x0.device) for problem, seed in zip(problems, seeds)]
+    stack = ProblemStack.of([problem.fresh() for problem in problems], model)
+    stopped = _stacked_run(optimizer, stack, stack.x0, rules, generators, _stack_limits(limits, [0.0] * len(problems)))
+    outcomes = [run_rules(optimizer, problem, stops, seed, limits) if own is None else
+                [_checked(rule.result, problem, stop, rule.seconds, rule.counts) for stop, rule in zip(stops, own)]
+                for problem, seed, own in zip(problems, seeds, stopped)]
+    if any(own is None for own in stopped):
+        return outcomes, None
+    return outcomes, FirstStages(tuple(problems), tuple(dict(zip(rules, own)) for own in stopped if own is not None))
+
+
+@dataclass(frozen=True, eq=False)
+class FirstStages:
+    """Where one run of a method left each of ``problems`` under each of some rules (``stopped[k][rule]``): the
+    first stages it gives the two-stage methods whose first stage it is (:func:`run_stack_and_first_stages`)."""
+
+    problems: tuple[Problem, ...]
+    stopped: tuple[dict[StopRule, _Stopped], ...]
+
+    def handed(self, problems: list[Problem], rules: tuple[StopRule, ...],
+               generators: list[torch.Generator]) -> list[list[tuple[_Stopped, torch.Generator]] | None] | None:
+        """Per problem of ``problems`` (these objects, each any number of times), where each of ``rules`` left it,
+        with a copy of its generator, as :func:`_first_stages` hands them over; ``None`` unless every problem and
+        rule is held."""
+        held = {id(problem): stopped for problem, stopped in zip(self.problems, self.stopped)}
+        if any(id(problem) not in held or not all(rule in held[id(problem)] for rule in rules) for problem in problems):
+            return None
+        return [[(held[id(problem)][rule], _copied(generator)) for rule in rules]
+                for problem, generator in zip(problems, generators)]
 
 
 def _stacked_run(optimizer: Optimizer, stack: ProblemStack, x0: torch.Tensor, stops: tuple[StopRule, ...],
@@ -205,14 +264,16 @@ def _stack_limits(limits: CellLimits, spent: list[float]) -> CellLimits:
 
 def _stacked_cascade(cascade: Cascade, problems: list[Problem], stops: tuple[StopRule, ...],
                      generators: list[torch.Generator], limits: CellLimits, model,
-                     alone: list[Callable[..., list[Outcome]]]) -> list[list[Outcome]]:
+                     alone: list[Callable[..., list[Outcome]]],
+                     first_stages: FirstStages | None = None) -> list[list[Outcome]]:
     """:func:`run_stack` of a two-stage method, ``generators`` seeded for each of ``problems``: where each rule's
     share of the first stage left each problem (:func:`_first_stages`; a problem it could not serve runs alone,
     ``alone[k]``), then rule by rule the second stages from there, on their stack where the second stage is batched
     (:func:`_second_stack`), else (and for a problem that stack could not serve) alone (:func:`_second_stage`)."""
     stage_rules = [cascade.stage_rules(stop) for stop in stops]
-    handed = _first_stages(cascade.first, problems, tuple(first for first, _ in stage_rules), generators, limits,
-                           model)
+    first_rules = tuple(first for first, _ in stage_rules)
+    given = None if first_stages is None else first_stages.handed(problems, first_rules, generators)
+    handed = given or _first_stages(cascade.first, problems, first_rules, generators, limits, model)
     outcomes = [alone[k]() if own is None else [] for k, own in enumerate(handed)]
     for j, (stop, (_, second_rule)) in enumerate(zip(stops, stage_rules)):
         ready = {k: own[j] for k, own in enumerate(handed) if own is not None}
@@ -480,63 +541,6 @@ def _checked(result: object, problem: Problem, stop: StopRule, seconds: float, c
         return Outcome(FAILED, message, seconds, counts)
     assert isinstance(result, Result)
     return Outcome(status, message, seconds, counts, result)
-
-
-TRACE_TOLERANCE = 1e-6
-"""How far (relative) a result's last loss-trace value may be from the loss the bench computes at its ``x``: a
-stacked or batched evaluation rounds otherwise than one alone, by far less than this; a trace that is not the
-method's own losses is refused (:func:`check_result`)."""
-
-
-def check_result(result: object, problem: Problem, stop: StopRule) -> tuple[str, str]:
-    """``(status, message)``: the result's own when it passes every check, else ``failed`` or
-    ``out_of_bounds`` with the reason. ``problem`` is the unmodified problem of the cell."""
-    if not isinstance(result, Result):
-        return FAILED, f"minimize returned {type(result).__name__}, not an optimizers.Result"
-    if result.status not in STATUSES:
-        return FAILED, f"returned status {result.status!r}, not one of {', '.join(STATUSES)}"
-    if result.status == FAILED:
-        return FAILED, result.message or "the method reported a failure without a message"
-    p = problem.p
-    if not isinstance(result.x, torch.Tensor) or result.x.shape != (p,):
-        shape = tuple(result.x.shape) if isinstance(result.x, torch.Tensor) else type(result.x).__name__
-        return FAILED, f"returned parameters of shape {shape}, expected ({p},)"
-    if not bool(torch.isfinite(result.x).all()):
-        return FAILED, "returned non-finite parameters"
-    if not isinstance(result.iterations, int) or not 0 <= result.iterations <= stop.max_iter:
-        return FAILED, f"reported {result.iterations!r} iterations, outside the budget 0..{stop.max_iter}"
-    rows = result.iterations + 1
-    if tuple(result.trace.shape) != (rows, p) or tuple(result.loss_trace.shape) != (rows,):
-        return FAILED, (f"trace of shape {tuple(result.trace.shape)} and loss trace {tuple(result.loss_trace.shape)} "
-                        f"do not match {result.iterations} iterations of {p} parameters")
-    if not (bool(torch.isfinite(result.trace).all()) and bool(torch.isfinite(result.loss_trace).all())):
-        return FAILED, "returned a non-finite trace"
-    if any(len(trace) not in (0, rows) for trace in (result.costs, result.times)):
-        return FAILED, f"cost or time trace of a length other than {rows} (iterations + 1)"
-    if result.stages and sum(result.stages) != result.iterations:
-        return FAILED, f"stages {result.stages} do not add up to {result.iterations} iterations"
-    if min(result.residual_evals, result.jacobian_evals) < 0:
-        return FAILED, "reported negative evaluation counts"
-    outside = _outside_bounds(result.x, problem)
-    if outside:
-        return OUT_OF_BOUNDS, f"returned parameters outside the bounds: {outside}"
-    claimed, actual = float(result.loss_trace[-1]), float(problem.fresh().loss(result.x[None])[0])
-    if not math.isclose(claimed, actual, rel_tol=TRACE_TOLERANCE, abs_tol=1e-12):
-        return FAILED, (f"the loss trace ends at {claimed:.6g} mm², but the loss at the returned parameters is "
-                        f"{actual:.6g} mm² (the trace is the best-so-far loss at each iteration, the last at x)")
-    return result.status, result.message
-
-
-def _outside_bounds(x: torch.Tensor, problem: Problem) -> str:
-    """The parameters of ``x: (p,)`` outside ``problem``'s box, named with value and bound ("" if none)."""
-    low, high = x < problem.lower, x > problem.upper
-    notes = []
-    for i in torch.nonzero(low | high).flatten().tolist():
-        scale, unit = (180 / math.pi, "°") if problem.kinds[i] == "angle" else (1.0, " mm")
-        bound = float(problem.lower[i] if low[i] else problem.upper[i])
-        side = "below its lower" if low[i] else "above its upper"
-        notes.append(f"{problem.names[i]} = {float(x[i]) * scale:.6g}{unit} {side} bound {bound * scale:.6g}{unit}")
-    return "; ".join(notes[:5]) + (f" and {len(notes) - 5} more" if len(notes) > 5 else "")
 
 
 def _describe_failure(err: BaseException, limits: CellLimits) -> str:

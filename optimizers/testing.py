@@ -30,9 +30,9 @@ from kinematics.truth import truth_reference
 from optimizers import make
 from optimizers.problem import STATUSES, ParameterMask, Problem, Result, StopRule
 from optimizers.progress import ANYTIME
+from optimizers.result_checks import check_result
 from optimizers.run import (
     Outcome,
-    check_result,
     one_first_stage_for_rules,
     one_run_for_rules,
     run_one,

@@ -180,3 +180,33 @@ def test_minimize_stack_of_a_cascade_is_minimize_alone(name, stack):
     for k, problem in enumerate(problems):
         alone = cascade.minimize(problem.fresh(), problem.x0, stop, torch.Generator().manual_seed(k))
         assert stack_differences(stacked[k], alone) == [], (name, k)
+
+
+def test_a_methods_run_gives_the_two_stage_methods_whose_first_stage_it_is_their_first_stages(stack):
+    """``run_stack_and_first_stages``: one run of EKF on the stack gives EKF's own outcomes (those of its run alone,
+    to 1e-9) and every rule's share of the first stage of a cascade that starts with it; the cascade's repeats (one
+    problem object, a seed each) then run their second stages from there, with the outcomes each gets alone (to
+    1e-9), and the filter never runs again. A cascade whose first stage has other settings is not served."""
+    from optimizers.run import run_stack_and_first_stages, shares_first_stage
+
+    problems, model = stack
+    first = Spied(make("ekf"))
+    cascade = Cascade(first, Spied(make(SWARM)))
+    assert shares_first_stage(first, cascade) and shares_first_stage(make("ekf"), make("ekf-icmaes"))
+    assert not shares_first_stage(make("ekf:prior_fraction=0.2"), make("ekf-icmaes"))
+    assert not shares_first_stage(make(SWARM), Cascade(make(SWARM), make("lm")))  # a stochastic first stage
+    first_rules = tuple(cascade.stage_rules(stop)[0] for stop in STOPS)
+    own, first_stages = run_stack_and_first_stages(first, problems, STOPS, [0, 1, 2], first_rules, model=model)
+    assert first.stacks == [3] and first_stages is not None
+    for k, (problem, outcomes) in enumerate(zip(problems, own)):
+        for one, other in zip(outcomes, run_rules(make("ekf"), problem, STOPS, k)):
+            assert (one.status, one.counts) == (other.status, other.counts)
+            assert stack_differences(one.result, other.result) == []
+    repeated = [problems[0]] * 2 + [problems[1], problems[2]]
+    seeds = [0, 1, 2, 3]
+    outcomes = run_stack(cascade, repeated, STOPS, seeds, model=model.problems(torch.tensor([0, 0, 1, 2])),
+                         first_stages=first_stages)
+    assert first.stacks == [3]  # the first stages were handed over: no filter ran
+    assert cascade.second.seeds == [seeds] * len(STOPS)
+    assert_outcomes_are_alone(cascade, repeated, outcomes, seeds, "handed over")
+    assert first_stages.handed([problems[0].fresh()], first_rules, [torch.Generator()]) is None  # another problem

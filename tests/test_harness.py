@@ -259,3 +259,50 @@ def test_a_cell_whose_record_fails_the_folder_checks_fails_alone(tmp_path, monke
         records.loc[("pso", 1), "message"]
     assert records.loc[("pso", 0), "rmse"] > 0 and (records.loc["lm", "rmse"] > 0).all()
     assert validate_run(out) == []
+
+
+def test_a_two_stage_method_takes_its_first_stage_from_the_run_of_that_method(tmp_path, monkeypatch):
+    """EKF-ICMA-ES's first stage is EKF with EKF's settings: in an experiment with both, ``experiment_runs`` joins
+    the cascade's run (its cases and repeats) to EKF's, whose one run on the stack of the cases also stops each case
+    under every rule's share of the first stage, so the filter runs once. The records are each method's run apart,
+    to 1e-9 relative; a resume that finds EKF's cells stored computes the cascade's cells of the uninterrupted run."""
+    from bench.experiment.harness import experiment_runs
+    from bench.storage.run_folder import CellStore
+    from optimizers.methods.ekf import ExtendedKalmanFilter
+
+    dataset = synthetic_dataset()
+    protocol = Protocol(cases=2, seed=4, repeats=2, rankings=(StopRule.relative(max_iter=30),))
+    methods = ["ekf", "lm", "ekf-icmaes"]
+    runs = experiment_runs(make_cases(len(dataset), protocol), methods, protocol, protocol.stops)
+    assert [(run.method, run.cascades) for run in runs if run.cascades] == [
+        ("ekf", (("ekf-icmaes", ((0, 0), (0, 1), (1, 0), (1, 1))),))]
+    assert "ekf-icmaes" not in [run.method for run in runs]
+    stacks = []
+    real = ExtendedKalmanFilter.minimize_stack
+
+    def spied(self, stack, *args):
+        stacks.append(stack.size)
+        return real(self, stack, *args)
+
+    monkeypatch.setattr(ExtendedKalmanFilter, "minimize_stack", spied)
+    cells = run_experiment(dataset, methods, protocol)
+    assert stacks == [2]
+    apart = {(c.record.case, c.record.method, c.record.stop_rule, c.record.repeat): c.record
+             for spec in ("ekf", "ekf-icmaes") for c in run_experiment(dataset, [spec], protocol)}
+    assert stacks == [2, 2, 2]  # apart, the cascade runs its own filter
+    for cell in cells:
+        alone = apart.get((cell.record.case, cell.record.method, cell.record.stop_rule, cell.record.repeat))
+        if alone is not None:
+            assert (cell.record.status, cell.record.iterations) == (alone.status, alone.iterations)
+            assert math.isclose(cell.record.rmse, alone.rmse, rel_tol=1e-9), cell.record
+    store = CellStore(tmp_path / "cells")
+    store.directory.mkdir()
+    for cell in cells:
+        if cell.record.method == "ekf":
+            store.put(cell)
+    resumed = run_experiment(dataset, methods, protocol, sink=store)
+    assert {c.record.method for c in resumed} == {"before", "lm", "ekf-icmaes"}
+    whole = {(c.record.case, c.record.method, c.record.stop_rule, c.record.repeat): c.record for c in cells}
+    assert all(whole[c.record.case, c.record.method, c.record.stop_rule, c.record.repeat] == dataclasses.replace(
+        c.record, seconds=whole[c.record.case, c.record.method, c.record.stop_rule, c.record.repeat].seconds)
+        for c in resumed)

@@ -308,7 +308,7 @@ def test_stacks_are_split_evenly_within_the_capacity(tmp_path, monkeypatch):
     protocol = Protocol(cases=10, repeats=1)
     runs = experiment_runs(make_cases(1042, protocol), ["ekf", "lm"], protocol, protocol.stops, capacity=4)
     for name in ("ekf", "lm"):
-        assert sorted(len(instances) for instances, method, _ in runs if method == name) == [3, 3, 4]
+        assert sorted(len(run.instances) for run in runs if run.method == name) == [3, 3, 4]
 
 
 def test_repeats_add_the_stochastic_methods_seeds_and_keep_repeat_0(tmp_path):

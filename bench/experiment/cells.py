@@ -37,7 +37,16 @@ from kinematics.measurement import BASE_FRAME, StackedCableModel
 from kinematics.truth import truth_reference
 from optimizers import FAILED, EvaluationCounts, ParameterMask, Problem, Result, StopRule, make, spec_name
 from optimizers.robust import RobustLoss
-from optimizers.run import CellLimits, Outcome, run_one, run_rules, run_stack, runs_stacked, shares_runs
+from optimizers.run import (
+    CellLimits,
+    Outcome,
+    run_one,
+    run_rules,
+    run_stack,
+    run_stack_and_first_stages,
+    runs_stacked,
+    shares_runs,
+)
 
 
 @dataclass(frozen=True)
@@ -305,9 +314,7 @@ def stack_member_cells(members: list[StackMember], spec: str, stops: tuple[StopR
     ``members`` under each of ``stops``, labelled as :func:`method_cell` labels them: one
     :func:`optimizers.run.run_stack` per set of free parameters (``--params base`` may choose another set per case),
     with one kinematics call for all of its problems where their measurement models stack (:func:`stacked_model`)."""
-    method = spec.strip()
     optimizer = make(spec)
-    paper_id = _paper_id(method, optimizer)
     groups: dict[tuple[str, ...], list[int]] = {}  # a stack holds problems of one vector
     for k, member in enumerate(members):
         groups.setdefault(member.setup.problem.names, []).append(k)
@@ -316,10 +323,57 @@ def stack_member_cells(members: list[StackMember], spec: str, stops: tuple[StopR
         chosen = [members[k] for k in group]
         outcomes = run_stack(optimizer, [m.setup.problem for m in chosen], stops, [m.seed for m in chosen], limits,
                              stacked_model([m.setup for m in chosen]))
-        for k, member, own in zip(group, chosen, outcomes):
-            cells[k] = [outcome_cell(member.dataset, member.setup, method, paper_id, stop.rule, outcome, member.repeat)
-                        for stop, outcome in zip(stops, own)]
+        for k, own in zip(group, _member_cells(chosen, spec, optimizer, stops, outcomes)):
+            cells[k] = own
     return cells
+
+
+def first_stage_sharing_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec: str,
+                              cascades: list[tuple[str, list[tuple[Case, int]]]], protocol: Protocol,
+                              limits: CellLimits, stops: tuple[StopRule, ...]) -> list[Cell]:
+    """The cells under each of ``stops`` of the method of ``spec`` on ``instances`` and of each two-stage method of
+    ``cascades`` (its spec and instances: the same cases, with the repeats of its seeds) whose first stage that
+    method is (:func:`optimizers.run.shares_first_stage`, which the caller checked): one run of the method on the
+    stack of the cases serves its own cells and every rule's share of the cascades' first stages
+    (:func:`optimizers.run.run_stack_and_first_stages`), and each cascade runs its second stages from there on its
+    own stack. The cases' setups are shared, so that each cascade's problems are the method's objects. Where the
+    cases' problems have other vectors (``--params base``), each method runs on its own
+    (:func:`method_stack_cells`)."""
+    setups: dict[int, CaseSetup] = {}
+    for case, _ in [*instances, *(instance for _, own in cascades for instance in own)]:
+        if case.index not in setups:
+            setups[case.index] = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale,
+                                            protocol.robust, protocol.device)
+    if len({setup.problem.names for setup in setups.values()}) > 1:
+        return [cell for method, own in [(spec, instances), *cascades]
+                for cell in method_stack_cells(dataset, own, method, protocol, limits, stops)]
+    optimizer = make(spec)
+    cascade_optimizers = [make(cascade) for cascade, _ in cascades]
+    first_rules = tuple(dict.fromkeys(cascade.stage_rules(stop)[0] for cascade in cascade_optimizers
+                                      for stop in stops))
+    members = [StackMember(dataset, setups[case.index], case_seed(protocol, case, repeat), repeat)
+               for case, repeat in instances]
+    outcomes, first_stages = run_stack_and_first_stages(
+        optimizer, [m.setup.problem for m in members], stops, [m.seed for m in members], first_rules, limits,
+        stacked_model([m.setup for m in members]))
+    cells = [cell for own in _member_cells(members, spec, optimizer, stops, outcomes) for cell in own]
+    for (cascade_spec, instances_of), cascade in zip(cascades, cascade_optimizers):
+        members = [StackMember(dataset, setups[case.index], case_seed(protocol, case, repeat), repeat)
+                   for case, repeat in instances_of]
+        outcomes = run_stack(cascade, [m.setup.problem for m in members], stops, [m.seed for m in members], limits,
+                             stacked_model([m.setup for m in members]), first_stages)
+        cells += [cell for own in _member_cells(members, cascade_spec, cascade, stops, outcomes) for cell in own]
+    return cells
+
+
+def _member_cells(members: list[StackMember], spec: str, optimizer: object, stops: tuple[StopRule, ...],
+                  outcomes: list[list[Outcome]]) -> list[list[Cell]]:
+    """The cells ``[k][rule]`` of ``outcomes[k][rule]``, the method of ``spec`` on each of ``members`` under each of
+    ``stops``, labelled as :func:`method_cell` labels them."""
+    method = spec.strip()
+    paper_id = _paper_id(method, optimizer)
+    return [[outcome_cell(member.dataset, member.setup, method, paper_id, stop.rule, outcome, member.repeat)
+             for stop, outcome in zip(stops, own)] for member, own in zip(members, outcomes)]
 
 
 def stacked_model(setups: list[CaseSetup]):

@@ -14,11 +14,14 @@ result) and returned as a typed :class:`~bench.records.Cell`. An anytime method 
 not depend on the rule, :data:`~optimizers.progress.ANYTIME`) has its cells of every rule of a case
 from one run and one setup (:func:`optimizers.run.run_rules`), the same records but for the wall
 times; that saves the runs under the rules that stop it earlier. A two-stage method whose first
-stage is anytime shares that stage's run the same way. A :class:`CellSink` may
+stage is anytime shares that stage's run the same way, and where that stage is another method of the
+experiment (EKF for EKF-ICMA-ES, LM for LM-BAS, AMLM for AMLM→BIPSO: deterministic, the same settings) it takes
+its first stages from that method's own run (:func:`_sharing_first_stages`). A :class:`CellSink` may
 store each cell the moment it is finished (the run folder's checkpoints,
 :mod:`bench.storage.run_folder`), and cells already stored are not computed again (``--resume``).
-The records of a cell depend only on the data, the protocol, the case and the spec,
-never on which other cells ran, in which process or in which order.
+The records of a cell depend only on the data, the protocol, the case and the spec (and, for a two-stage method,
+to rounding, on whether its first stage's method is in the experiment), never on which other cells ran, in which
+process or in which order.
 """
 
 from __future__ import annotations
@@ -28,12 +31,19 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 from typing import Protocol as TypingProtocol
 
 import torch
 
 from bench.data.datasets import Dataset
-from bench.experiment.cells import before_cell, method_cells, method_stack_cells, worker_died_cell
+from bench.experiment.cells import (
+    before_cell,
+    first_stage_sharing_cells,
+    method_cells,
+    method_stack_cells,
+    worker_died_cell,
+)
 from bench.experiment.processes import cell_context, run_pooled, worker_setup
 from bench.experiment.protocol import Case, Protocol, make_cases, repeats_of
 from bench.records import (
@@ -42,8 +52,8 @@ from bench.records import (
     CellKey,
 )
 from bench.storage.run_folder import CellStore
-from optimizers import StopRule, make
-from optimizers.run import CellLimits, runs_stacked, shares_runs
+from optimizers import Optimizer, StopRule, make
+from optimizers.run import CellLimits, runs_stacked, shares_first_stage, shares_runs
 from optimizers.stack import STACK_PROBLEMS, even_pieces, stack_capacity
 
 
@@ -95,6 +105,17 @@ Instance = tuple[int, int]
 """One run's case index and the repeat of its seed (``--repeats``; 0 for every deterministic method)."""
 
 
+class ExperimentRun(NamedTuple):
+    """One run of :func:`experiment_runs`: ``method`` under ``rules`` on ``instances`` and, where it is the first
+    stage of two-stage methods of the experiment, those (``cascades``: each spec and its instances, the same cases
+    with the repeats of its seeds), whose first stages the same run gives (:func:`_sharing_first_stages`)."""
+
+    instances: tuple[Instance, ...]
+    method: str
+    rules: tuple[StopRule, ...]
+    cascades: tuple[tuple[str, tuple[Instance, ...]], ...] = ()
+
+
 def parameter_bound(robot) -> int:
     """An upper bound of the free parameters of a case's problem on ``robot`` (a DH table or a chain): six per
     joint, a base and a tool frame and the port; what :func:`optimizers.stack.stack_capacity` sizes stacks by."""
@@ -102,12 +123,14 @@ def parameter_bound(robot) -> int:
 
 
 def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol, stops: tuple[StopRule, ...],
-                    capacity: int = STACK_PROBLEMS) -> list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]]:
-    """The runs that compute the cells of ``cases`` whose rule is one of ``stops``, in the order they are computed:
-    ``(instances, method, rules)``. Each case's runs are :func:`case_runs`'s, one per repeat of a stochastic
+                    capacity: int = STACK_PROBLEMS) -> list[ExperimentRun]:
+    """The runs that compute the cells of ``cases`` whose rule is one of ``stops``, in the order they are computed.
+    Each case's runs are :func:`case_runs`'s, one per repeat of a stochastic
     method (:func:`repeats_of`), except that a method that runs on a stack of problems
     (:func:`optimizers.run.runs_stacked`) has one run for all the cases and repeats, where its first one stood,
-    split evenly into stacks of at most ``capacity`` instances (:func:`optimizers.stack.stack_capacity`)."""
+    split evenly into stacks of at most ``capacity`` instances (:func:`optimizers.stack.stack_capacity`), and that a
+    two-stage method whose first stage is another method of the experiment runs with it
+    (:func:`_sharing_first_stages`)."""
     runs: list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]] = []
     stacked: dict[tuple[str, tuple[StopRule, ...]], int] = {}  # (method, rules) → its run's place in runs
     repeats = {method: repeats_of(method, protocol) for method in methods}
@@ -122,13 +145,47 @@ def experiment_runs(cases: list[Case], methods: list[str], protocol: Protocol, s
             else:
                 stacked[method, rules] = len(runs)
                 runs.append((instances, method, rules))
-    return [piece for run in runs for piece in _split(run, capacity)]
+    shared = _sharing_first_stages([ExperimentRun(*run) for run in runs], capacity)
+    return [piece for run in shared for piece in _split(run, capacity)]
 
 
-def _split(run: tuple[tuple[Instance, ...], str, tuple[StopRule, ...]], capacity: int):
-    """A stacked run of :func:`experiment_runs` in even pieces of at most ``capacity`` instances."""
-    instances, method, rules = run
-    return [(instances[piece], method, rules) for piece in even_pieces(len(instances), capacity)]
+def _split(run: ExperimentRun, capacity: int) -> list[ExperimentRun]:
+    """A stacked run of :func:`experiment_runs` in even pieces of at most ``capacity`` instances (one with its
+    cascades fits in one)."""
+    return [run._replace(instances=run.instances[piece]) for piece in even_pieces(len(run.instances), capacity)]
+
+
+def _sharing_first_stages(runs: list[ExperimentRun], capacity: int) -> list[ExperimentRun]:
+    """``runs`` with each two-stage method's run joined to the run of the method that is its first stage
+    (:func:`optimizers.run.shares_first_stage`: an anytime, deterministic, stacked method of the same settings, EKF
+    for EKF-ICMA-ES) where both are stacks of the same cases under the same rules within ``capacity``: that
+    method's one run then also stops each problem under every rule's share of the first stage, and the two-stage
+    method's second stages start from there (:func:`bench.experiment.cells.first_stage_sharing_cells`), instead of
+    running the same filter again. The method's records are those of its run alone; the two-stage method's, those
+    of its own first stage but for rounding (its problems stay in the stack until the method's rules stop them), so
+    the joining is fixed by the experiment (its methods and cases), never by the jobs or the order."""
+    built = [_built(run.method) for run in runs]
+    joined: list[ExperimentRun | None] = list(runs)
+    for at, (run, cascade) in enumerate(zip(runs, built)):
+        cases = {case for case, _ in run.instances}
+        for host, (first_run, first) in enumerate(zip(runs, built)):
+            current = joined[host]
+            if (current is not None and first is not None and cascade is not None and host != at
+                    and 1 < len(first_run.instances) <= capacity and len(run.instances) <= capacity
+                    and first_run.rules == run.rules and {case for case, _ in first_run.instances} == cases
+                    and shares_first_stage(first, cascade)):
+                joined[host] = current._replace(cascades=(*current.cascades, (run.method, run.instances)))
+                joined[at] = None
+                break
+    return [run for run in joined if run is not None]
+
+
+def _built(spec: str) -> Optimizer | None:
+    """The optimizer of ``spec``, ``None`` for ``before`` and a spec that does not build (its cells fail)."""
+    try:
+        return None if spec == BEFORE else make(spec)
+    except (ValueError, KeyError, TypeError):
+        return None
 
 
 def spec_runs_stacked(spec: str) -> bool:
@@ -148,42 +205,60 @@ def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Proto
     anytime method's cells of every rule come with the primary rule's), and the ``before`` cell only with the
     primary rule."""
     runs = experiment_runs([case], methods, protocol, protocol.stops if stops is None else stops)
-    cells = [cell for instances, method, rules in runs
-             for cell in run_cells(dataset, [(case, repeat) for _, repeat in instances], method, rules, protocol,
-                                   limits, sink, on_step)]
+    cells = [cell for run in runs
+             for cell in run_cells(dataset, [(case, repeat) for _, repeat in run.instances], run.method, run.rules,
+                                   protocol, limits, sink, on_step,
+                                   [(spec, [(case, repeat) for _, repeat in own]) for spec, own in run.cascades])]
     return in_record_order(cells, methods, protocol)
 
 
 def run_cells(dataset: Dataset, instances: list[tuple[Case, int]], method: str, rules: tuple[StopRule, ...],
               protocol: Protocol, limits: CellLimits, sink: CellSink | None = None,
-              on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
+              on_step: Callable[[str, int], None] | None = None,
+              cascades: list[tuple[str, list[tuple[Case, int]]]] | None = None) -> list[Cell]:
     """The cells of one run of :func:`experiment_runs` (``method`` or ``before`` under ``rules`` on each case and
-    repeat of ``instances``) that ``sink`` does not hold yet, each handed to ``sink`` once the run is done. An
+    repeat of ``instances``, and the ``cascades`` whose first stage it is: each spec with its instances) that
+    ``sink`` does not hold yet, each handed to ``sink`` once the run is done. An
     instance whose cells ``sink`` holds under every rule is left out of the run (of the stack, for a stacked
-    method)."""
-    def missing(case: Case, repeat: int) -> tuple[StopRule, ...]:
+    method); a run with cascades runs whole while any of its cells is missing (a resumed run computes what the
+    uninterrupted one did)."""
+    def missing(spec: str, case: Case, repeat: int) -> tuple[StopRule, ...]:
         return tuple(stop for stop in rules
-                     if sink is None or not sink.done(case.index, method.strip(), stop.rule, repeat))
+                     if sink is None or not sink.done(case.index, spec.strip(), stop.rule, repeat))
 
-    todo = [(case, repeat) for case, repeat in instances if missing(case, repeat)]
+    if cascades:
+        missing_cells = {(spec.strip(), case.index, stop.rule, repeat) for spec, own in [(method, instances), *cascades]
+                         for case, repeat in own for stop in missing(spec, case, repeat)}
+        if not missing_cells:
+            return []
+        cells = [cell for cell in first_stage_sharing_cells(dataset, instances, method, cascades, protocol, limits,
+                                                            rules)
+                 if (cell.record.method, cell.record.case, cell.record.stop_rule, cell.record.repeat) in missing_cells]
+        return _handed(cells, sink, on_step)
+    todo = [(case, repeat) for case, repeat in instances if missing(method, case, repeat)]
     if not todo:
         return []
     if method == BEFORE:
         cells = [before_cell(dataset, case, protocol) for case, _ in todo]
     elif len(todo) > 1 or spec_runs_stacked(method):
-        wanted = {(case.index, stop.rule, repeat) for case, repeat in todo for stop in missing(case, repeat)}
-        every = set().union(*(missing(case, repeat) for case, repeat in todo))
+        wanted = {(case.index, stop.rule, repeat) for case, repeat in todo for stop in missing(method, case, repeat)}
+        every = set().union(*(missing(method, case, repeat) for case, repeat in todo))
         cells = [cell for cell in method_stack_cells(dataset, todo, method, protocol, limits,
                                                      tuple(stop for stop in rules if stop in every))
                  if (cell.record.case, cell.record.stop_rule, cell.record.repeat) in wanted]
     else:
         case, repeat = todo[0]
-        cells = method_cells(dataset, case, method, protocol, limits, missing(case, repeat), repeat)
+        cells = method_cells(dataset, case, method, protocol, limits, missing(method, case, repeat), repeat)
+    return _handed(cells, sink, on_step)
+
+
+def _handed(cells: list[Cell], sink: CellSink | None, on_step: Callable[[str, int], None] | None) -> list[Cell]:
+    """``cells``, each handed to ``sink`` and counted by ``on_step`` (but ``before``'s)."""
     for cell in cells:
         if sink is not None:
             sink.put(cell)
-        if on_step is not None and method != BEFORE:
-            on_step(method, cell.record.case)
+        if on_step is not None and cell.record.method != BEFORE:
+            on_step(cell.record.method, cell.record.case)
     return cells
 
 
@@ -221,8 +296,9 @@ class _CaseRun:
     def cells(self, task: _CaseTask) -> list[CellKey]:
         """``(case, method, rule, repeat)`` of a task's cells, in the order they are computed, keyed as the sink
         keys them."""
-        return [(case, task.method.strip(), stop.rule, repeat) for case, repeat in task.instances
-                for stop in task.rules]
+        return [(case, method.strip(), stop.rule, repeat) for method, own in [(task.method, task.instances),
+                                                                               *task.cascades]
+                for case, repeat in own for stop in task.rules]
 
 
 _CASE_RUN: _CaseRun | None = None
@@ -238,6 +314,7 @@ class _CaseTask:
     instances: tuple[Instance, ...]
     method: str
     rules: tuple[StopRule, ...]
+    cascades: tuple[tuple[str, tuple[Instance, ...]], ...] = ()
 
 
 def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
@@ -250,8 +327,13 @@ def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
 def _case_in_worker(task: _CaseTask) -> list[Cell]:
     run = _CASE_RUN
     assert run is not None, "a case task outside a case worker"
-    return run_cells(run.dataset, [(run.cases[case], repeat) for case, repeat in task.instances], task.method,
-                     task.rules, run.protocol, run.limits, run.sink)
+    return run_cells(run.dataset, _instances(run.cases, task.instances), task.method, task.rules, run.protocol,
+                     run.limits, run.sink, cascades=[(spec, _instances(run.cases, own)) for spec, own in task.cascades])
+
+
+def _instances(cases: list[Case], instances: tuple[Instance, ...]) -> list[tuple[Case, int]]:
+    """The cases (and repeats) of a run's ``instances`` (case index, repeat)."""
+    return [(cases[case], repeat) for case, repeat in instances]
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -284,9 +366,10 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     if jobs <= 1:
         if on_started is not None:
             on_started()
-        return in_record_order([cell for instances, method, rules in runs
-                                for cell in run_cells(dataset, [(cases[case], repeat) for case, repeat in instances],
-                                                      method, rules, protocol, limits, sink, on_step)],
+        return in_record_order([cell for run in runs
+                                for cell in run_cells(dataset, _instances(cases, run.instances), run.method,
+                                                      run.rules, protocol, limits, sink, on_step,
+                                                      [(spec, _instances(cases, own)) for spec, own in run.cascades])],
                                methods, protocol)
     if sink is None:
 
@@ -297,7 +380,7 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
     return in_record_order(_pooled_cells(run, runs, jobs, on_step, on_started), methods, protocol)
 
 
-def _pooled_cells(run: _CaseRun, runs: list[tuple[tuple[Instance, ...], str, tuple[StopRule, ...]]], jobs: int,
+def _pooled_cells(run: _CaseRun, runs: list[ExperimentRun], jobs: int,
                   on_step: Callable[[str, int], None] | None, on_started: Callable[[], None] | None) -> list[Cell]:
     """The cells of ``runs`` on ``jobs`` worker processes (:func:`run_experiment`), in the tasks' order."""
 
@@ -305,7 +388,7 @@ def _pooled_cells(run: _CaseRun, runs: list[tuple[tuple[Instance, ...], str, tup
     # one task per run (a method on a case, under one rule or under all that one run serves; a stacked method on
     # all the cases, first): small tasks, handed out case by case, so that the last ones are short and the workers
     # end together
-    tasks = [_CaseTask(instances, method, rules) for instances, method, rules in runs]
+    tasks = [_CaseTask(*experiment_run) for experiment_run in runs]
     tasks.sort(key=lambda task: len(task.instances) == 1)  # the stacks first: the longest tasks
     to_compute = {task: [cell for cell in run.cells(task) if not sink.done(*cell)] for task in tasks}
     computed: dict[_CaseTask, list[Cell]] = {}

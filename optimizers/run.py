@@ -165,11 +165,21 @@ def run_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRu
     generators = [seeded_generator(seed, problem.x0.device) for problem, seed in zip(problems, seeds)]
     if isinstance(optimizer, Cascade):
         return _stacked_cascade(optimizer, problems, stops, generators, limits, model, alone, first_stages)
+    return _plain_stack(optimizer, problems, stops, seeds, generators, limits, model, stops)[0]
+
+
+def _plain_stack(optimizer: Optimizer, problems: list[Problem], stops: tuple[StopRule, ...], seeds: list[int],
+                 generators: list[torch.Generator], limits: CellLimits, model,
+                 rules: tuple[StopRule, ...]) -> tuple[list[list[Outcome]], list[list[_Stopped] | None]]:
+    """One run of a one-stage ``optimizer`` on the stack of ``problems`` under ``rules`` (``stops`` first): the
+    outcomes ``[k][rule]`` under ``stops`` (a problem the stack could not serve: alone, :func:`run_rules`) and where
+    each rule left each problem (:func:`_stacked_run`)."""
     stack = ProblemStack.of([problem.fresh() for problem in problems], model)
-    stopped = _stacked_run(optimizer, stack, stack.x0, stops, generators, _stack_limits(limits, [0.0] * len(problems)))
-    return [alone[k]() if own is None else
-            [_checked(rule.result, problem, stop, rule.seconds, rule.counts) for stop, rule in zip(stops, own)]
-            for k, (problem, own) in enumerate(zip(problems, stopped))]
+    stopped = _stacked_run(optimizer, stack, stack.x0, rules, generators, _stack_limits(limits, [0.0] * len(problems)))
+    outcomes = [run_rules(optimizer, problem, stops, seed, limits) if own is None else
+                [_checked(rule.result, problem, stop, rule.seconds, rule.counts) for stop, rule in zip(stops, own)]
+                for problem, seed, own in zip(problems, seeds, stopped)]
+    return outcomes, stopped
 
 
 def shares_first_stage(optimizer: Optimizer, cascade: Optimizer) -> bool:
@@ -196,11 +206,7 @@ def run_stack_and_first_stages(optimizer: Optimizer, problems: list[Problem], st
         return run_stack(optimizer, problems, stops, seeds, limits, model), None
     rules = tuple(dict.fromkeys(stops + first_rules))  # stops first, each rule once
     generators = [seeded_generator(seed, problem.x0.device) for problem, seed in zip(problems, seeds)]
-    stack = ProblemStack.of([problem.fresh() for problem in problems], model)
-    stopped = _stacked_run(optimizer, stack, stack.x0, rules, generators, _stack_limits(limits, [0.0] * len(problems)))
-    outcomes = [run_rules(optimizer, problem, stops, seed, limits) if own is None else
-                [_checked(rule.result, problem, stop, rule.seconds, rule.counts) for stop, rule in zip(stops, own)]
-                for problem, seed, own in zip(problems, seeds, stopped)]
+    outcomes, stopped = _plain_stack(optimizer, problems, stops, seeds, generators, limits, model, rules)
     if any(own is None for own in stopped):
         return outcomes, None
     return outcomes, FirstStages(tuple(problems), tuple(dict(zip(rules, own)) for own in stopped if own is not None))

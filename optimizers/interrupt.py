@@ -21,8 +21,8 @@ def stop_on_signals() -> Iterator[None]:
 
     A signal the process was started ignoring stays ignored, as Python itself leaves an ignored SIGINT: a shell
     starts a background job (``calbench table ... &`` in a script) with SIGINT ignored, so that a Ctrl-C meant for
-    the foreground does not stop it. Taking SIGINT over here made such a job ignore it for its first seconds and
-    stop on it from then on; it now ignores it throughout, and SIGTERM stops it."""
+    the foreground does not stop it. Such a job ignores SIGINT for the whole run (taken over here, it would ignore
+    it while starting and stop on it later), and SIGTERM stops it."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return

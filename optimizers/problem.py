@@ -215,8 +215,7 @@ class Problem:
 
         The subset's model (``restrict_fn(rows)``) is built on the first evaluation, not here: a filter restricts a
         stack to each of its rows (:meth:`optimizers.stack.ProblemStack.restricted`, ``K × N`` members), whose
-        stacked model evaluates them all while the members' own functions are never called (building them was a
-        tenth of a sweep's time)."""
+        stacked model evaluates them all while the members' own functions are never called."""
         if self.restrict_fn is None:
             full_fn = self.residual_fn
             return replace(self, residual_fn=lambda x: full_fn(x)[:, rows], jacobian_fn=None, linearize_fn=None)

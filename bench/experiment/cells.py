@@ -286,14 +286,21 @@ def method_stack_cells(dataset: Dataset, instances: list[tuple[Case, int]], spec
     if optimizer is None or not runs_stacked(optimizer):
         return [cell for case, repeat in instances
                 for cell in method_cells(dataset, case, spec, protocol, limits, stops, repeat)]
-    setups: dict[int, CaseSetup] = {}  # a case's repeats share its setup: one problem, each repeat its own seed
+    members = stack_members(dataset, instances, protocol, {})
+    return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
+
+
+def stack_members(dataset: Dataset, instances: list[tuple[Case, int]], protocol: Protocol,
+                  setups: dict[int, CaseSetup]) -> list[StackMember]:
+    """The members of a stack of ``instances`` (a case and the repeat of its seed), each with its case's setup from
+    ``setups`` (by case index), built there where it is not yet: a case's repeats, and the methods that share a run
+    (:func:`first_stage_sharing_cells`), share one setup, so one problem object, each repeat its own seed."""
     for case, _ in instances:
         if case.index not in setups:
             setups[case.index] = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale,
                                             protocol.robust, protocol.device)
-    members = [StackMember(dataset, setups[case.index], case_seed(protocol, case, repeat), repeat)
-               for case, repeat in instances]
-    return [cell for own in stack_member_cells(members, spec, stops, limits) for cell in own]
+    return [StackMember(dataset, setups[case.index], case_seed(protocol, case, repeat), repeat)
+            for case, repeat in instances]
 
 
 @dataclass(frozen=True, eq=False)
@@ -340,10 +347,8 @@ def first_stage_sharing_cells(dataset: Dataset, instances: list[tuple[Case, int]
     cases' problems have other vectors (``--params base``), each method runs on its own
     (:func:`method_stack_cells`)."""
     setups: dict[int, CaseSetup] = {}
-    for case, _ in [*instances, *(instance for _, own in cascades for instance in own)]:
-        if case.index not in setups:
-            setups[case.index] = setup_case(dataset, case, protocol.params, protocol.model, protocol.box_scale,
-                                            protocol.robust, protocol.device)
+    members = stack_members(dataset, instances, protocol, setups)
+    cascade_members = [stack_members(dataset, own, protocol, setups) for _, own in cascades]
     if len({setup.problem.names for setup in setups.values()}) > 1:
         return [cell for method, own in [(spec, instances), *cascades]
                 for cell in method_stack_cells(dataset, own, method, protocol, limits, stops)]
@@ -351,18 +356,14 @@ def first_stage_sharing_cells(dataset: Dataset, instances: list[tuple[Case, int]
     cascade_optimizers = [make(cascade) for cascade, _ in cascades]
     first_rules = tuple(dict.fromkeys(cascade.stage_rules(stop)[0] for cascade in cascade_optimizers
                                       for stop in stops))
-    members = [StackMember(dataset, setups[case.index], case_seed(protocol, case, repeat), repeat)
-               for case, repeat in instances]
     outcomes, first_stages = run_stack_and_first_stages(
         optimizer, [m.setup.problem for m in members], stops, [m.seed for m in members], first_rules, limits,
         stacked_model([m.setup for m in members]))
     cells = [cell for own in _member_cells(members, spec, optimizer, stops, outcomes) for cell in own]
-    for (cascade_spec, instances_of), cascade in zip(cascades, cascade_optimizers):
-        members = [StackMember(dataset, setups[case.index], case_seed(protocol, case, repeat), repeat)
-                   for case, repeat in instances_of]
-        outcomes = run_stack(cascade, [m.setup.problem for m in members], stops, [m.seed for m in members], limits,
-                             stacked_model([m.setup for m in members]), first_stages)
-        cells += [cell for own in _member_cells(members, cascade_spec, cascade, stops, outcomes) for cell in own]
+    for (cascade_spec, _), cascade, own_members in zip(cascades, cascade_optimizers, cascade_members):
+        outcomes = run_stack(cascade, [m.setup.problem for m in own_members], stops, [m.seed for m in own_members],
+                             limits, stacked_model([m.setup for m in own_members]), first_stages)
+        cells += [cell for own in _member_cells(own_members, cascade_spec, cascade, stops, outcomes) for cell in own]
     return cells
 
 

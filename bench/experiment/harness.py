@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -206,10 +206,20 @@ def case_cells(dataset: Dataset, case: Case, methods: list[str], protocol: Proto
     primary rule."""
     runs = experiment_runs([case], methods, protocol, protocol.stops if stops is None else stops)
     cells = [cell for run in runs
-             for cell in run_cells(dataset, [(case, repeat) for _, repeat in run.instances], run.method, run.rules,
-                                   protocol, limits, sink, on_step,
-                                   [(spec, [(case, repeat) for _, repeat in own]) for spec, own in run.cascades])]
+             for cell in cells_of_run(dataset, {case.index: case}, run, protocol, limits, sink, on_step)]
     return in_record_order(cells, methods, protocol)
+
+
+def cells_of_run(dataset: Dataset, cases: Mapping[int, Case] | Sequence[Case], run: ExperimentRun | _CaseTask,
+                 protocol: Protocol, limits: CellLimits, sink: CellSink | None = None,
+                 on_step: Callable[[str, int], None] | None = None) -> list[Cell]:
+    """:func:`run_cells` of one run of :func:`experiment_runs` (or its task), its instances and its cascades' read as
+    the ``cases`` of their indices."""
+    def of(instances: tuple[Instance, ...]) -> list[tuple[Case, int]]:
+        return [(cases[case], repeat) for case, repeat in instances]
+
+    return run_cells(dataset, of(run.instances), run.method, run.rules, protocol, limits, sink, on_step,
+                     [(spec, of(own)) for spec, own in run.cascades])
 
 
 def run_cells(dataset: Dataset, instances: list[tuple[Case, int]], method: str, rules: tuple[StopRule, ...],
@@ -327,13 +337,7 @@ def _case_worker_start(threads: int, parent: int, run: _CaseRun) -> None:
 def _case_in_worker(task: _CaseTask) -> list[Cell]:
     run = _CASE_RUN
     assert run is not None, "a case task outside a case worker"
-    return run_cells(run.dataset, _instances(run.cases, task.instances), task.method, task.rules, run.protocol,
-                     run.limits, run.sink, cascades=[(spec, _instances(run.cases, own)) for spec, own in task.cascades])
-
-
-def _instances(cases: list[Case], instances: tuple[Instance, ...]) -> list[tuple[Case, int]]:
-    """The cases (and repeats) of a run's ``instances`` (case index, repeat)."""
-    return [(cases[case], repeat) for case, repeat in instances]
+    return cells_of_run(run.dataset, run.cases, task, run.protocol, run.limits, run.sink)
 
 
 def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
@@ -367,9 +371,7 @@ def run_experiment(dataset: Dataset, methods: list[str], protocol: Protocol,
         if on_started is not None:
             on_started()
         return in_record_order([cell for run in runs
-                                for cell in run_cells(dataset, _instances(cases, run.instances), run.method,
-                                                      run.rules, protocol, limits, sink, on_step,
-                                                      [(spec, _instances(cases, own)) for spec, own in run.cascades])],
+                                for cell in cells_of_run(dataset, cases, run, protocol, limits, sink, on_step)],
                                methods, protocol)
     if sink is None:
 

@@ -11,8 +11,8 @@ The hot loop of every population method. What makes it cheap on a CPU:
 * All the math is element-wise on ``(B, N)`` tensors (no small matmuls), joint-major
   so each joint's pose terms are one contiguous ``(N,)`` row; fused multiply-adds
   (``addcmul_``) cut the number of eager kernels and, in place on the temporaries
-  just made, the allocations; the same code compiles to one fused loop under
-  ``torch.compile`` (:mod:`kinematics.torch_compile`). In-place only on fresh temporaries
+  just made, the allocations; the same code compiles to one fused loop ahead of time
+  (:mod:`kinematics.ahead_of_time`). In-place only on fresh temporaries
   that nothing saves for a backward pass, so autograd and ``torch.func`` still apply.
 * Large batches are cut into chunks of rows (:func:`row_chunks`) so the temporaries
   stay in cache and the memory stays bounded whatever ``B × N``.
@@ -126,7 +126,7 @@ def flange_kernel(
     """The flange position, right to left: ``p = T1(T2(...Tn(0)))``, three ``(B, N)`` tensors.
 
     ``T_i = Rz(θ_i) Tz(d_i) Tx(a_i) Rx(α_i)`` (paper eq. 2); ``cos_q, sin_q: (n, N)`` of
-    ``q + offset`` (:class:`PoseSet`). Written for eager torch and ``torch.compile``
+    ``q + offset`` (:class:`PoseSet`). Written for eager torch and ``torch.export``
     alike: fourteen element-wise ``(B, N)`` kernels per joint eagerly (seven of them in
     place), one fused loop compiled.
     """

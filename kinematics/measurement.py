@@ -12,7 +12,7 @@ and ``jacobian(x: (B, p)) -> (B, m, p)``, the latter in closed form from
 :func:`kinematics.fk.flange_jacobian` (``torch.func`` autodiff,
 :func:`kinematics.jacobian.batched_jacobian`, is the cross-check in the tests).
 The cable residuals of a DH arm, the hot loop of the population methods, run through
-:data:`CABLE_RESIDUALS` (eager or compiled, :mod:`kinematics.torch_compile`).
+:data:`CABLE_RESIDUALS` (compiled ahead of time or eager, :mod:`kinematics.ahead_of_time`).
 """
 
 from __future__ import annotations
@@ -23,12 +23,14 @@ from typing import Protocol
 
 import torch
 
+from kinematics.ahead_of_time import COMPILE_MODES, AheadOfTime
 from kinematics.chain import Chain, chain_frame, chain_pose_jacobian
 from kinematics.fk import (
     CHUNK_ELEMENTS,
     JACOBIAN_CHUNK_ELEMENTS,
     CandidateTerms,
     PoseSet,
+    add_angles,
     flange_components,
     flange_jacobian,
     flange_kernel,
@@ -38,7 +40,6 @@ from kinematics.fk import (
 )
 from kinematics.frame_fit import TOOL_POINT, base_deviations, ends_in_tool_point, flange_chain, prefit
 from kinematics.robot import DHTable, ParameterLayout
-from kinematics.torch_compile import COMPILE_MODES, LazyCompiled
 
 
 def cable_kernel(
@@ -73,8 +74,33 @@ def cable_linearization(flange: torch.Tensor, dp: torch.Tensor, anchor: torch.Te
     return distance[..., 0] - lengths, torch.cat([dh, -direction], dim=-1)
 
 
-CABLE_RESIDUALS = LazyCompiled(cable_kernel)
-"""The cable residual kernel as :class:`CableModel` runs it (``CALBENCH_COMPILE``)."""
+def stacked_cable_kernel(a: torch.Tensor, d: torch.Tensor, cos_alpha: torch.Tensor, sin_alpha: torch.Tensor,
+                         cos_dtheta: torch.Tensor, sin_dtheta: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor,
+                         anchor: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """:func:`cable_kernel` on a stack, of tensors alone (what a package is exported from): the six
+    :class:`CandidateTerms` ``(n, K, B, 1)`` each, ``cos_q, sin_q: (n, K, 1, N)``, ``anchor: (K, B, 3)``,
+    ``lengths: (K, 1, N)`` → ``(K, B, N)``."""
+    terms = CandidateTerms(a, d, cos_alpha, sin_alpha, cos_dtheta, sin_dtheta)
+    return cable_kernel(terms, cos_q, sin_q, anchor, lengths)
+
+
+def _stacked_example(joints: int) -> tuple[tuple[torch.Tensor, ...], tuple]:
+    """Tensors of :func:`stacked_cable_kernel` for ``joints`` joints, and its dynamic sizes: problems, candidates
+    and poses, each from 1 up (exported at 2, 3 and 5, distinct so that none is taken for another)."""
+    problems, candidates, poses = (torch.export.Dim(name, min=1) for name in ("problems", "candidates", "poses"))
+    terms = tuple(torch.ones(joints, 2, 3, 1, dtype=torch.float64) for _ in range(6))
+    trigonometry = tuple(torch.ones(joints, 2, 1, 5, dtype=torch.float64) for _ in range(2))
+    anchor, lengths = torch.ones(2, 3, 3, dtype=torch.float64), torch.ones(2, 1, 5, dtype=torch.float64)
+    tensors = (*terms, *trigonometry, anchor, lengths)
+    dynamic = ((({1: problems, 2: candidates},) * 6) + (({1: problems, 3: poses},) * 2)
+               + ({0: problems, 1: candidates}, {0: problems, 2: poses}))
+    return tensors, dynamic
+
+
+CABLE_RESIDUALS = AheadOfTime(stacked_cable_kernel, _stacked_example,
+                              sources=(stacked_cable_kernel, cable_kernel, flange_kernel, add_angles))
+"""The cable residual kernel as :class:`CableModel` and :class:`StackedCableModel` run it (``CALBENCH_COMPILE``)."""
+
 
 PLANAR_SPREAD_RATIO = 1e-9
 """Flange positions whose smallest spread (singular value about the centroid) is at most this
@@ -113,8 +139,8 @@ class CableModel:
     """Cable-length residuals, paper eq. 1/8.
 
     ``poses``: N joint configurations; ``lengths: (N,)`` measured cable lengths, mm;
-    ``compile_mode``: ``"auto"``, ``"on"`` or ``"off"`` for :data:`CABLE_RESIDUALS`,
-    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.torch_compile`).
+    ``compile_mode``: ``"auto"`` or ``"off"`` for :data:`CABLE_RESIDUALS`,
+    ``None`` to follow ``CALBENCH_COMPILE`` (:mod:`kinematics.ahead_of_time`).
     """
 
     poses: PoseSet
@@ -132,8 +158,8 @@ class CableModel:
         object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=True))
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (B, p)`` → ``(B, N)`` mm: compiled in one call, or eagerly in row blocks of bounded size
-        (:func:`kinematics.fk.map_chunks`)."""
+        """``x: (B, p)`` → ``(B, N)`` mm: compiled in one call (a stack of one), or eagerly in row blocks of bounded
+        size (:func:`kinematics.fk.map_chunks`)."""
         robot, n_kinematic, n_poses = self.poses.robot, self.layout.n_kinematic, len(self.poses)
         if not isinstance(robot, DHTable):  # a chain (kinematics.chain): its own element-wise kernel
             px, py, pz = flange_components(self.poses, x)  # (B, N) each
@@ -145,8 +171,12 @@ class CableModel:
             terms = CandidateTerms.of(robot, xb)  # eager: the kernel's trigonometry is of (B, n) only
             return kernel(terms, self.poses.cos_theta, self.poses.sin_theta, xb[:, n_kinematic:], self.lengths)
 
-        if CABLE_RESIDUALS.wants_compiled(x.shape[0], n_poses, self.compile_mode):
-            return block(x, CABLE_RESIDUALS.compiled)  # one fused loop: no temporaries to bound
+        compiled = CABLE_RESIDUALS.runner_for((x, self.poses.cos_theta, self.lengths), robot.n_joints,
+                                              self.compile_mode)
+        if compiled is not None:  # one fused loop: no temporaries to bound
+            cos, sin = self.poses.cos_theta[:, None, None], self.poses.sin_theta[:, None, None]  # (n, 1, 1, N)
+            terms = CandidateTerms.of(robot, x[None])  # (n, 1, B, 1)
+            return compiled([*terms, cos, sin, x[None, :, n_kinematic:], self.lengths[None, None]])[0]
         return map_chunks(lambda xb: block(xb, cable_kernel), x, n_poses)
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
@@ -246,7 +276,8 @@ class StackedCableModel:
     ``cos_theta, sin_theta: (n, K, 1, N)`` each problem's joint trigonometry (:class:`PoseSet`'s, a problem
     axis and a candidate axis added); ``lengths: (K, 1, N)``. :meth:`residuals` and :meth:`linearize` take
     ``x: (K, B, p)`` (each problem its own ``B`` candidates) and run the kernels of :class:`CableModel` once for
-    all of them, so problem ``k``'s slice is :class:`CableModel`'s result on its own to rounding.
+    all of them, so problem ``k``'s slice is :class:`CableModel`'s result on its own to rounding. ``compile_mode``
+    as :class:`CableModel`'s (the models' own).
     """
 
     robot: DHTable
@@ -254,26 +285,34 @@ class StackedCableModel:
     sin_theta: torch.Tensor
     lengths: torch.Tensor
     layout: ParameterLayout
+    compile_mode: str | None = None
 
     @classmethod
     def of(cls, models: list) -> StackedCableModel | None:
         """The stack of ``models``, or ``None`` unless each is a plain :class:`CableModel` (no extension) of one
-        DH table with the same number of poses."""
+        DH table with the same number of poses and the same ``compile_mode``."""
         if not models or any(type(model) is not CableModel for model in models):
             return None
-        robot, size = models[0].poses.robot, len(models[0].poses)
-        if not isinstance(robot, DHTable) or any(m.poses.robot != robot or len(m.poses) != size for m in models):
+        robot, size, mode = models[0].poses.robot, len(models[0].poses), models[0].compile_mode
+        if not isinstance(robot, DHTable) or any(m.poses.robot != robot or len(m.poses) != size
+                                                 or m.compile_mode != mode for m in models):
             return None
         cos = torch.stack([m.poses.cos_theta for m in models], dim=1)[:, :, None, :]  # (n, K, 1, N)
         sin = torch.stack([m.poses.sin_theta for m in models], dim=1)[:, :, None, :]
         lengths = torch.stack([m.lengths for m in models])[:, None, :]  # (K, 1, N)
-        return cls(robot, cos, sin, lengths, models[0].layout)
+        return cls(robot, cos, sin, lengths, models[0].layout, mode)
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (K, B, p)`` → ``(K, B, N)`` mm (:func:`cable_kernel`, eager), in blocks of whole problems (or of
-        one problem's candidates) of at most :data:`kinematics.fk.CHUNK_ELEMENTS` pose evaluations, as
-        :meth:`CableModel.residuals` bounds its temporaries: a stack of 50 swarms of 100 on 96 poses evaluated in
-        one block runs at a third of the speed per pose (its temporaries leave the cache)."""
+        """``x: (K, B, p)`` → ``(K, B, N)`` mm: compiled in one call (:data:`CABLE_RESIDUALS`), or
+        :func:`cable_kernel` eagerly in blocks of whole problems (or of one problem's candidates) of at most
+        :data:`kinematics.fk.CHUNK_ELEMENTS` pose evaluations, as :meth:`CableModel.residuals` bounds its
+        temporaries: a stack of 50 swarms of 100 on 96 poses evaluated in one block runs at a third of the speed
+        per pose (its temporaries leave the cache)."""
+        compiled = CABLE_RESIDUALS.runner_for((x, self.cos_theta, self.lengths), self.robot.n_joints,
+                                              self.compile_mode)
+        if compiled is not None:
+            terms = CandidateTerms.of(self.robot, x)  # (n, K, B, 1)
+            return compiled([*terms, self.cos_theta, self.sin_theta, x[..., self.layout.n_kinematic :], self.lengths])
         size, batch = x.shape[:2]
         poses = self.lengths.shape[-1]
         problems = max(1, CHUNK_ELEMENTS // max(1, batch * poses))  # whole problems per block
@@ -304,12 +343,12 @@ class StackedCableModel:
     def rows(self, index) -> StackedCableModel:
         """The stack of the poses ``index`` (an index tensor, a list or a slice) of every problem."""
         return StackedCableModel(self.robot, self.cos_theta[..., index], self.sin_theta[..., index],
-                                 self.lengths[..., index], self.layout)
+                                 self.lengths[..., index], self.layout, self.compile_mode)
 
     def problems(self, index: torch.Tensor) -> StackedCableModel:
         """The stack of the problems ``index: (K',)`` (e.g. those still running)."""
         return StackedCableModel(self.robot, self.cos_theta[:, index], self.sin_theta[:, index], self.lengths[index],
-                                 self.layout)
+                                 self.layout, self.compile_mode)
 
 
 BASE_FRAME = ("base_x", "base_y", "base_z", "base_rz", "base_ry", "base_rx")

@@ -2,7 +2,7 @@
 variants agree, so the file is a smoke test under ``--benchmark-disable`` too.
 
 Cable residuals at the population methods' size (B = 200 parameter sets × N = 96
-poses, 2 threads), eager and compiled; the B = 1 Jacobian in closed form and with
+poses, 2 threads), eager and compiled ahead of time; the B = 1 Jacobian in closed form and with
 torch.func. No wall-clock assertions: compare the numbers in the benchmark table.
 """
 
@@ -59,16 +59,16 @@ def test_cable_residuals_eager(benchmark, case):
 @pytest.mark.benchmark(group="cable residuals B=200 N=96")
 def test_cable_residuals_compiled(benchmark, case):
     poses, lengths, x, reference = case
-    model = CableModel(poses, lengths, compile_mode="on")
+    model = CableModel(poses, lengths, compile_mode="auto")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        first = model.residuals(x)  # compiles (once per process), outside the timing
-    fallbacks = [str(w.message) for w in caught if "torch.compile of" in str(w.message)]
-    assert not fallbacks and CABLE_RESIDUALS.wants_compiled(BATCH, POSES, mode="on"), fallbacks
+        first = model.residuals(x)  # loads the package (built first on a new machine), outside the timing
+    fallbacks = [str(w.message) for w in caught if "no compiled" in str(w.message)]
+    assert not fallbacks and CABLE_RESIDUALS.runner_for((x,), IRB120.n_joints, mode="auto"), fallbacks
     r = benchmark.pedantic(model.residuals, args=(x,), **FAST_ROUNDS)
     torch.testing.assert_close(r, first, atol=0, rtol=0)
     torch.testing.assert_close(r, reference, atol=1e-9, rtol=0)
-    # one compiled kernel serves other batch and pose counts (dynamic shapes)
+    # one package serves other batch and pose counts (dynamic shapes)
     sub = model.subset(slice(0, 40))
     torch.testing.assert_close(sub.residuals(x[:7]), reference[:7, :40], atol=1e-9, rtol=0)
 
@@ -118,8 +118,7 @@ def test_throughput_times_each_parameterisation_on_its_own_kernel(parameterisati
 @pytest.mark.parametrize("batch, poses", [(200, 96), (1000, 1042)])
 @pytest.mark.benchmark(group="cable residuals, one thread, against the C ceiling")
 def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, kernel):
-    """The speed issue's two sizes on one thread: the default kernel path (compiled where the batch is worth it)
-    and eager torch
+    """The speed issue's two sizes on one thread: the default kernel path (compiled ahead of time) and eager torch
     (timed), and the C reference of the same formulation (bench.performance.ceiling, timed by ``calbench throughput``),
     which must agree."""
     from bench.performance.ceiling import reference_kernel
@@ -133,7 +132,7 @@ def test_cable_residuals_one_thread_and_the_c_ceiling(benchmark, batch, poses, k
     x = truth.x + 0.01 * torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64)
     r = benchmark.pedantic(model.residuals, args=(x,), **(FAST_ROUNDS if batch * poses < 100_000 else SLOW_ROUNDS))
     eager = CableModel(model.poses, model.lengths, compile_mode="off").residuals(x)
-    torch.testing.assert_close(r, eager, atol=1e-9, rtol=0)  # the default path may run compiled (other roundings)
+    torch.testing.assert_close(r, eager, atol=1e-9, rtol=0)  # the default path runs compiled (other roundings)
     reference, note = reference_kernel(model.poses, model.lengths)
     if reference is not None:
         torch.testing.assert_close(reference(x), r, atol=1e-9, rtol=0)

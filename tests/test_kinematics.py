@@ -5,7 +5,6 @@ autodiff; robots from TOML; the parameter layout; the compile switch."""
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +13,8 @@ import pytest
 import pytorch_kinematics as pk
 import torch
 
+import kinematics.ahead_of_time as compiled
 import kinematics.fk as fk
-import kinematics.torch_compile as compiled
 from kinematics import (
     ANCHOR,
     ANGLE,
@@ -32,7 +31,7 @@ from kinematics import (
     robot_from_spec,
 )
 from kinematics.fk import flange_jacobian
-from kinematics.measurement import cable_kernel
+from kinematics.measurement import CABLE_RESIDUALS
 from kinematics.simulate import (
     ROBOTCALI_ANCHOR_MM,
     ROBOTCALI_JOINT_RANGES_DEG,
@@ -461,7 +460,7 @@ def test_display_units_round_trip():
 
 # --------------------------------------------------------------------------- compile switch (no compiling here)
 
-@pytest.mark.parametrize("value, mode", [("", None), ("auto", "auto"), ("1", "on"), ("ON", "on"), ("0", "off"),
+@pytest.mark.parametrize("value, mode", [("", None), ("auto", "auto"), ("1", "auto"), ("ON", "auto"), ("0", "off"),
                                          ("no", "off")])
 def test_compile_mode_from_environment(monkeypatch, value, mode):
     if value:
@@ -477,37 +476,7 @@ def test_bad_compile_mode(monkeypatch):
     with pytest.raises(ValueError, match=compiled.COMPILE_ENV):
         compiled.compile_mode()
     with pytest.raises(ValueError, match="compile mode"):
-        compiled.LazyCompiled(cable_kernel).wants_compiled(10, 10, mode="fast")
-
-
-def test_auto_compiles_only_large_batches(monkeypatch):
-    monkeypatch.delenv(compiled.COMPILE_ENV, raising=False)
-    kernel = compiled.LazyCompiled(cable_kernel)
-    big = compiled.AUTO_MIN_POSE_EVALUATIONS
-    assert kernel.wants_compiled(big // 96 + 1, 96)
-    assert not kernel.wants_compiled(big // 96 - 1, 96)
-    assert not kernel.wants_compiled(1, 10 * big) and not kernel.wants_compiled(10 * big, 1)
-    assert kernel.wants_compiled(2, 2, mode="on") and not kernel.wants_compiled(10 * big, 96, mode="off")
-
-
-def test_failed_compilation_warns_and_falls_back_to_eager(monkeypatch):
-    def broken(*args, **kwargs):
-        raise RuntimeError("no compiler here")
-
-    monkeypatch.setattr(torch, "compile", broken)
-    kernel = compiled.LazyCompiled(cable_kernel)
-    model = cable_model(IRB120, 8, seed=101)
-    x = start(model, 3, seed=102)
-    terms = fk.CandidateTerms.of(IRB120, x)
-    args = (terms, model.poses.cos_theta, model.poses.sin_theta, x[:, 24:], model.lengths)
-    assert kernel.wants_compiled(3, 8, mode="on")
-    with pytest.warns(RuntimeWarning, match="no compiler here"):
-        r = kernel.compiled(*args)
-    torch.testing.assert_close(r, cable_kernel(*args), atol=0, rtol=0)
-    assert not kernel.wants_compiled(3, 8, mode="on")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        kernel.compiled(*args)  # eager from now on, silently
+        CABLE_RESIDUALS.wants((torch.zeros(2),), mode="fast")
 
 
 def test_model_compile_mode_is_kept_by_subset():

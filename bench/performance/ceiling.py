@@ -22,7 +22,6 @@ import ctypes
 import functools
 import hashlib
 import os
-import platform
 import shutil
 import subprocess
 import tempfile
@@ -31,6 +30,7 @@ from pathlib import Path
 import torch
 
 from bench.storage.environment import cache_directory
+from kinematics.ahead_of_time import machine_key
 from kinematics.fk import PoseSet, deviation_base
 
 FLAGS = ("-O3", "-march=native", "-ffast-math")  # may round as it likes: the formulation's speed is measured
@@ -92,17 +92,6 @@ def compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
 
 
-def _machine_key() -> str:
-    """What ``-march=native`` compiles for (the CPU's model and feature flags where ``/proc/cpuinfo`` tells), so a
-    cache folder shared by several machines never hands one a library built for another's instructions."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        lines = []
-    picked = [line for line in lines if line.startswith(("model name", "flags"))][:2]
-    return " ".join([platform.machine(), platform.processor(), *picked])
-
-
 def _build(cc: str, target: Path) -> str:
     """Compiles :data:`SOURCE` into ``target``: ``""``, or the compiler's complaint. Built in a temporary folder
     beside ``target`` and moved into place, so a concurrent build leaves one complete file."""
@@ -125,7 +114,7 @@ def _library() -> tuple[ctypes.CDLL | None, str]:
     cc = compiler()
     if cc is None:
         return None, "no C compiler (set CC)"
-    key = hashlib.sha256((SOURCE + " ".join(FLAGS) + cc + _machine_key()).encode()).hexdigest()[:16]
+    key = hashlib.sha256((SOURCE + " ".join(FLAGS) + cc + machine_key()).encode()).hexdigest()[:16]
     target = (cache_directory() or Path(tempfile.gettempdir())) / "ceiling" / f"ceiling-{key}.so"
     try:
         reason = "" if target.is_file() else _build(cc, target)

@@ -6,10 +6,10 @@ and, optionally, the ``B = 1`` Jacobian in closed form and with ``torch.func``, 
 returns the figures as a dict (for the CLI and the reports), with the C reference of
 :mod:`bench.performance.ceiling` timed beside it (the machine's ceiling for this formulation).
 
-The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs, torch with
-``CALBENCH_COMPILE``'s choice (``auto``: compiled for batches of at least
-:data:`kinematics.torch_compile.AUTO_MIN_POSE_EVALUATIONS` pose evaluations, eager below); ``eager`` is eager torch
-alone; ``compiled`` is ``torch.compile`` (mode ``"on"``).
+The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs, ``CALBENCH_COMPILE``'s choice
+(``auto``: the kernel compiled ahead of time, :mod:`kinematics.ahead_of_time`); ``eager`` is eager torch alone;
+``compiled`` is the compiled kernel whatever ``CALBENCH_COMPILE`` says. The first call of a compiled path loads the
+package, or builds it where this machine has none yet (``first_call_seconds``).
 
 Every timing is ``torch.utils.benchmark.Timer(...).blocked_autorange`` (:func:`time_call`): blocks of calls, each
 block long enough for the timer's own overhead to vanish, for a budget of seconds and at least :data:`MIN_BLOCKS`
@@ -34,12 +34,12 @@ from torch.utils import benchmark
 
 from bench.performance.ceiling import reference_kernel
 from kinematics import chain
+from kinematics.ahead_of_time import compile_mode
 from kinematics.fk import PoseSet
 from kinematics.jacobian import batched_jacobian
 from kinematics.measurement import CABLE_RESIDUALS, CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
-from kinematics.torch_compile import compile_mode
 from kinematics.urdf import read_urdf, write_urdf
 
 MIN_BLOCKS = 5
@@ -78,7 +78,7 @@ def kernel_label(kernel: str) -> str:
     """What ``kernel`` (:data:`KERNELS`) runs on this machine, for the reports."""
     if kernel == "default":
         return f"default: torch, CALBENCH_COMPILE={compile_mode()}"
-    return {"eager": "eager torch", "compiled": "torch.compile"}[kernel]
+    return {"eager": "eager torch", "compiled": "compiled ahead of time (AOTInductor)"}[kernel]
 
 
 def measure_throughput(
@@ -120,11 +120,11 @@ def measure_throughput(
     try:
         kernel = kernel if parameterisation == "dh" else "eager"
         model, x = _timed_problem(parameterisation, kernel, batch, poses, seed)
-        mode = {"default": None, "eager": "off", "compiled": "on"}[kernel]
         out = {"parameterisation": parameterisation, "parameters": model.layout.size, "batch": batch, "poses": poses,
                "threads": torch.get_num_threads(), "kernel": kernel_label(kernel),
-               "compiled": parameterisation == "dh" and CABLE_RESIDUALS.wants_compiled(batch, poses, mode),
                **_residual_timings(model, x, repeats, min_seconds), "torch": torch.__version__}
+        out["compiled"] = parameterisation == "dh" and CABLE_RESIDUALS.runner_for(
+            (x, model.poses.cos_theta, model.lengths), IRB120.n_joints, model.compile_mode) is not None
         if ceiling and parameterisation == "dh":
             out.update(ceiling_figures(model, x, out, repeats * min_seconds))
         if jacobian:
@@ -156,7 +156,7 @@ def _timed_problem(parameterisation: str, kernel: str, batch: int, poses: int, s
     truth = random_truth(robot, gen)
     q = random_joint_angles(poses, ROBOTCALI_JOINT_RANGES_DEG, gen)
     lengths = simulate_cable_lengths(robot, q, truth, 0.02, gen)
-    mode = {"default": None, "eager": "off", "compiled": "on"}[kernel]
+    mode = {"default": None, "eager": "off", "compiled": "auto"}[kernel]
     model = CableModel(PoseSet.from_angles(robot, q), lengths, compile_mode=mode)
     spread = torch.randn(batch, truth.x.numel(), generator=gen, dtype=torch.float64) * 0.01
     return model, truth.x + spread

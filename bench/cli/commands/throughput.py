@@ -101,8 +101,8 @@ def add_parsers(sub) -> None:
     kernels = ("default", "eager", "compiled")
     throughput.add_argument("--kernel", choices=kernels, default="default",
                             help="the cable kernel path: 'default' (what calbench table runs: CALBENCH_COMPILE's "
-                                 "choice, compiled for large batches), 'eager' (eager torch) or 'compiled' "
-                                 "(torch.compile)")
+                                 "choice, compiled ahead of time unless it says 0), 'eager' (eager torch) or "
+                                 "'compiled' (compiled ahead of time whatever it says)")
     throughput.add_argument("--compiled", action="store_true", help="the same as --kernel compiled")
     throughput.add_argument("--parameterisation", type=parameterisation_list, default=["dh", "mdh", "hayati", "urdf"],
                             help="kinematic parameterisations timed side by side, comma list (default: "

@@ -3,25 +3,25 @@
 A kernel is a plain function of tensors written for eager torch (:func:`kinematics.measurement.cable_kernel`).
 :class:`AheadOfTime` exports it once per machine with ``torch.export`` (every dimension dynamic, from 1 up, but the
 leading one of its first tensor, the joints, which the DH kernels unroll), compiles the program with AOTInductor
-(``torch._inductor.aoti_compile_and_package``: the whole chain fused into one vectorised loop over the poses, no
-``(B, N)`` temporaries) and keeps the package in :func:`package_directory`. Building takes a few tens of seconds, once
-per machine, torch version, kernel source and number of joints; every process after that loads the package in
-milliseconds (:func:`load_runner`).
+(``torch._inductor.aoti_compile_and_package``: the whole chain fused into one vectorised loop over the poses) and
+keeps its shared library in :func:`kernel_directory`. Building takes a few tens of seconds, once per machine, torch
+version, kernel source and number of joints; every process after that loads the library in a millisecond
+(:func:`load_runner`).
 
 The environment variable ``CALBENCH_COMPILE`` chooses:
 
-* ``auto`` (the default): every call on CPU tensors of float64 runs the package, whatever its sizes (a call of one
-  candidate on one pose included); any other call runs eagerly: another device or dtype, tensors that autograd
-  tracks, ``torch.func`` transforms (their wrapped tensors have no storage for the package to read).
+* ``auto`` (the default): every call on CPU tensors of float64 runs the compiled kernel, whatever its sizes (a call
+  of one candidate on one pose included); any other call runs eagerly: another device or dtype, tensors that autograd
+  tracks, ``torch.func`` transforms (their wrapped tensors have no storage for the library to read).
 * ``0`` (or ``off``): eager always.
 
-The choice depends on the mode, device, dtype and autodiff alone, never on the sizes or on whether the package was
+The choice depends on the mode, device, dtype and autodiff alone, never on the sizes or on whether the kernel was
 just built or loaded, so one command on one machine gives the same records from a cold cache and a warm one. The
-package rounds otherwise than eager torch (its fused loop contracts and orders the same operations differently):
-the two agree to about 1e-15 relative, which the tests check (``tests/test_ahead_of_time.py``).
+compiled kernel may round otherwise than eager torch (the same operations, vectorised otherwise): the two agree to
+about 1e-15 relative, which the tests check (``tests/test_ahead_of_time.py``).
 
 If building or loading fails (no C++ compiler, an unsupported platform, a full disk), a warning says so, the kernel
-stays eager in this process, and a ``.failed`` file beside the package's place says why, so that later processes do
+stays eager in this process, and a ``.failed`` file beside the library's place says why, so that later processes do
 not try again (delete it to retry).
 """
 
@@ -33,7 +33,9 @@ import hashlib
 import inspect
 import os
 import platform
+import tempfile
 import warnings
+import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -47,7 +49,7 @@ SWITCHES = {"": "auto", "auto": "auto", "1": "auto", "on": "auto", "true": "auto
 """How ``CALBENCH_COMPILE`` is read (an "on" is ``auto``: compiled wherever a package applies)."""
 
 Runner = Callable[[list[torch.Tensor]], torch.Tensor]
-"""A loaded package: the kernel's tensors in order in (made contiguous), its one output tensor out."""
+"""A loaded kernel: its tensors in order in (made contiguous), its one output tensor out."""
 
 
 def compile_mode() -> str:
@@ -58,10 +60,10 @@ def compile_mode() -> str:
     return SWITCHES[value]
 
 
-def package_directory() -> Path:
-    """``$CALBENCH_KERNEL_CACHE``, else ``~/.cache/calbench/kernels``: where the packages are kept. Apart from
-    ``CALBENCH_CACHE`` (the results' caches, which a timing probe switches off): a package is a compilation cache,
-    the same for every run on the machine, as inductor's own."""
+def kernel_directory() -> Path:
+    """``$CALBENCH_KERNEL_CACHE``, else ``~/.cache/calbench/kernels``: where the compiled kernels are kept. Apart
+    from ``CALBENCH_CACHE`` (the results' caches, which a timing probe switches off): a compiled kernel is a
+    compilation cache, the same for every run on the machine, as inductor's own."""
     setting = os.environ.get(KERNEL_CACHE_ENV, "")
     return Path(setting) if setting else Path.home() / ".cache" / "calbench" / "kernels"
 
@@ -89,13 +91,14 @@ def _plain(tensor: torch.Tensor) -> bool:
 
 
 class AheadOfTime:
-    """``fn`` and its AOTInductor packages, one per number of joints (the leading size of its first tensor).
+    """``fn`` and its libraries compiled by AOTInductor, one per number of joints (the leading size of its first
+    tensor).
 
     ``fn`` takes tensors only and returns one tensor. ``example(joints)`` gives the tensors to export it with (every
     dynamic size at least 2) and their ``dynamic_shapes`` for ``torch.export.export``; ``sources``: the functions
-    ``fn`` runs, whose source text is part of the package key (``tests/test_ahead_of_time.py`` checks that every
+    ``fn`` runs, whose source text is part of the library's key (``tests/test_ahead_of_time.py`` checks that every
     function of calbench that one call runs is among them). A caller asks :meth:`runner_for` its tensors and runs
-    the package it gets, or its eager path (which may bound its temporaries in blocks) on ``None``.
+    the kernel it gets, or its eager path (which may bound its temporaries in blocks) on ``None``.
     """
 
     def __init__(self, fn: Callable[..., torch.Tensor],
@@ -105,7 +108,7 @@ class AheadOfTime:
         self._runners: dict[int, Runner | None] = {}
 
     def wants(self, tensors: tuple[torch.Tensor, ...], mode: str | None = None) -> bool:
-        """Whether a call on ``tensors`` runs the package (the module docstring)."""
+        """Whether a call on ``tensors`` runs the compiled kernel (the module docstring)."""
         mode = mode or compile_mode()
         if mode not in COMPILE_MODES:
             raise ValueError(f"compile mode must be one of {', '.join(COMPILE_MODES)}, got {mode!r}")
@@ -114,26 +117,26 @@ class AheadOfTime:
         return all(map(_plain, tensors))
 
     def runner_for(self, tensors: tuple[torch.Tensor, ...], joints: int, mode: str | None = None) -> Runner | None:
-        """The package for a call on ``tensors`` of a robot of ``joints`` joints (the tensors the call's own are
+        """The compiled kernel for a call on ``tensors`` of a robot of ``joints`` joints (the tensors the call's own are
         made from will do: autodiff and transforms carry over), or ``None`` for the eager path; ``mode``
         overrides :func:`compile_mode`."""
         return self.runner(joints) if self.wants(tensors, mode) else None
 
     def key(self, joints: int) -> str:
-        """The package's name: the kernel, the joints and a hash of what its native code depends on (torch's
+        """The library's name: the kernel, the joints and a hash of what its native code depends on (torch's
         version, the sources, the machine)."""
         text = "\n".join([torch.__version__, machine_key(), *map(inspect.getsource, self.sources)])
         return f"{self.fn.__name__}-{joints}-{hashlib.sha256(text.encode()).hexdigest()[:16]}"
 
     def runner(self, joints: int) -> Runner | None:
-        """The loaded package for ``joints`` (built first if the folder has none), ``None`` if that failed."""
+        """The loaded kernel for ``joints`` (built first if the folder has none), ``None`` if that failed."""
         if joints not in self._runners:
             self._runners[joints] = self._load_or_build(joints)
         return self._runners[joints]
 
     def _load_or_build(self, joints: int) -> Runner | None:
-        folder = package_directory()
-        path, failed = folder / f"{self.key(joints)}.pt2", folder / f"{self.key(joints)}.failed"
+        folder = kernel_directory()
+        path, failed = folder / f"{self.key(joints)}.so", folder / f"{self.key(joints)}.failed"
         try:
             if failed.is_file():
                 raise RuntimeError(f"an earlier build failed ({failed.read_text().strip()}); delete {failed} to retry")
@@ -150,7 +153,7 @@ class AheadOfTime:
 
     def _build_or_record(self, joints: int, path: Path, failed: Path) -> None:
         try:
-            build_package(self.fn, *self.example(joints), path)
+            build_library(self.fn, *self.example(joints), path)
         except Exception as err:
             failed.write_text(f"{type(err).__name__}: {str(err)[:500]}\n")
             raise
@@ -167,36 +170,44 @@ class _Kernel(torch.nn.Module):
         return self.fn(*tensors)
 
 
-def build_package(fn: Callable[..., torch.Tensor], example: tuple[torch.Tensor, ...], dynamic_shapes: tuple,
+def build_library(fn: Callable[..., torch.Tensor], example: tuple[torch.Tensor, ...], dynamic_shapes: tuple,
                   path: Path) -> None:
-    """Exports ``fn`` at ``example`` with ``dynamic_shapes`` and compiles it into the package ``path``, written
-    beside it and moved into place (a concurrent reader sees a whole package or none). Inductor compiles on this
-    process's thread alone (no compile-worker pool inside a worker of calbench's own pool)."""
+    """Exports ``fn`` at ``example`` with ``dynamic_shapes``, compiles it with AOTInductor and writes its shared
+    library to ``path``: built in a temporary folder beside it and moved into place (a concurrent reader sees a
+    whole library or none). The package AOTInductor writes is a zip of that library and its sources; only the
+    library is kept, since a kernel whose every tensor is an input has no weights beside it, and loading it from its
+    own file spares every process the package's extraction into a temporary folder of its own (which a pool worker
+    that exits without its destructors leaves behind). Inductor compiles on this process's thread alone (no
+    compile-worker pool inside a worker of calbench's own pool)."""
     # deferred: inductor takes seconds to import, and only a process that builds a package needs it
     import torch._inductor
 
     program = torch.export.export(_Kernel(fn), example, dynamic_shapes=(dynamic_shapes,))  # forward's *tensors
-    partial = path.with_name(f"{path.stem}.{os.getpid()}.partial.pt2")
-    with warnings.catch_warnings(), torch._inductor.config.patch(compile_threads=1):
-        warnings.simplefilter("ignore", FutureWarning)  # torch's own deprecations inside the packaging
-        torch._inductor.aoti_compile_and_package(program, package_path=str(partial))
-    os.replace(partial, path)
+    with tempfile.TemporaryDirectory(dir=path.parent) as work:
+        package = Path(work) / "kernel.pt2"
+        with warnings.catch_warnings(), torch._inductor.config.patch(compile_threads=1):
+            warnings.simplefilter("ignore", FutureWarning)  # torch's own deprecations inside the packaging
+            torch._inductor.aoti_compile_and_package(program, package_path=str(package))
+        with zipfile.ZipFile(package) as archive:
+            libraries = [name for name in archive.namelist() if name.endswith(".so")]
+            if len(libraries) != 1:
+                raise RuntimeError(f"expected one shared library in the package, found {libraries}")
+            library = Path(work) / path.name
+            library.write_bytes(archive.read(libraries[0]))
+        os.replace(library, path)
 
 
 def load_runner(path: Path) -> Runner:
-    """The package at ``path``, loaded by torch's C++ loader (``torch._C._aoti.AOTIModelPackageLoader``, the class
-    ``torch._inductor.package.load_package`` wraps): a private API, used because the public one imports inductor and
-    dynamo first, which on the 2-core reference machine takes 1.3–1.6 s against the loader's few milliseconds (a
-    warm start must stay within 2 s). Where a torch lacks the class, the public loader."""
-    loader_class = getattr(getattr(torch._C, "_aoti", None), "AOTIModelPackageLoader", None)
-    if loader_class is None:
-        # deferred: the public loader imports inductor (seconds), only where torch lacks the C++ one
-        from torch._inductor.package import load_package
-
-        compiled = load_package(str(path))
-        return lambda tensors: compiled(*[t.contiguous() for t in tensors])
-    loader = loader_class(str(path), "model", False, 1, -1)  # model name, not single-threaded, one runner, CPU
-    return lambda tensors: loader.run([t.contiguous() for t in tensors])[0]
+    """The library at ``path`` (:func:`build_library`), run by torch's C++ runner of AOTInductor models
+    (``torch._C._aoti.AOTIModelContainerRunnerCpu``, which ``torch._inductor.package.load_package`` wraps): a
+    private API, used because the public loader imports inductor and dynamo first, which on the 2-core reference
+    machine takes 1.3–1.6 s against this runner's milliseconds (a warm start must stay within 2 s), and takes
+    a package, which it extracts into a new temporary folder in every process."""
+    runner_class = getattr(getattr(torch._C, "_aoti", None), "AOTIModelContainerRunnerCpu", None)
+    if runner_class is None:
+        raise RuntimeError(f"torch {torch.__version__} has no AOTInductor runner for CPU")
+    runner = runner_class(str(path), 1)  # one model instance: calls come from one thread
+    return lambda tensors: runner.run([t.contiguous() for t in tensors])[0]
 
 
 @contextlib.contextmanager

@@ -23,7 +23,7 @@ from typing import Protocol
 
 import torch
 
-from kinematics.ahead_of_time import COMPILE_MODES, AheadOfTime
+from kinematics.ahead_of_time import COMPILE_MODES, AheadOfTime, Runner
 from kinematics.chain import Chain, chain_frame, chain_pose_jacobian
 from kinematics.fk import (
     CHUNK_ELEMENTS,
@@ -54,8 +54,7 @@ def cable_kernel(
     """
     px, py, pz = flange_kernel(terms, cos_q, sin_q)  # (B, N) each
     dx, dy, dz = px - anchor[..., 0:1], py - anchor[..., 1:2], pz - anchor[..., 2:3]
-    squared = (dx * dx).addcmul_(dy, dy).addcmul_(dz, dz)  # (B, N)
-    return squared.sqrt_() - lengths  # not sub_: sqrt keeps its output for a backward pass
+    return (dx * dx + dy * dy + dz * dz).sqrt() - lengths  # (B, N)
 
 
 def cable_linearization(flange: torch.Tensor, dp: torch.Tensor, anchor: torch.Tensor,
@@ -77,7 +76,7 @@ def cable_linearization(flange: torch.Tensor, dp: torch.Tensor, anchor: torch.Te
 def stacked_cable_kernel(a: torch.Tensor, d: torch.Tensor, cos_alpha: torch.Tensor, sin_alpha: torch.Tensor,
                          cos_dtheta: torch.Tensor, sin_dtheta: torch.Tensor, cos_q: torch.Tensor, sin_q: torch.Tensor,
                          anchor: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-    """:func:`cable_kernel` on a stack, of tensors alone (what a package is exported from): the six
+    """:func:`cable_kernel` on a stack, of tensors alone (what is exported and compiled): the six
     :class:`CandidateTerms` ``(n, K, B, 1)`` each, ``cos_q, sin_q: (n, K, 1, N)``, ``anchor: (K, B, 3)``,
     ``lengths: (K, 1, N)`` → ``(K, B, N)``."""
     terms = CandidateTerms(a, d, cos_alpha, sin_alpha, cos_dtheta, sin_dtheta)
@@ -158,8 +157,10 @@ class CableModel:
         object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=True))
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (B, p)`` → ``(B, N)`` mm: compiled in one call (a stack of one), or eagerly in row blocks of bounded
-        size (:func:`kinematics.fk.map_chunks`)."""
+        """``x: (B, p)`` → ``(B, N)`` mm, in row blocks of bounded size (:func:`kinematics.fk.map_chunks`), each
+        compiled (:data:`CABLE_RESIDUALS` on a stack of one) or eager. Blocks for the compiled loop too: it keeps
+        some of the chain's temporaries in ``(b, N)`` buffers of its own, which bounded blocks keep in cache and
+        which, small, the allocator hands back without asking the system for fresh pages each call."""
         robot, n_kinematic, n_poses = self.poses.robot, self.layout.n_kinematic, len(self.poses)
         if not isinstance(robot, DHTable):  # a chain (kinematics.chain): its own element-wise kernel
             px, py, pz = flange_components(self.poses, x)  # (B, N) each
@@ -167,17 +168,18 @@ class CableModel:
             dx, dy, dz = px - anchor[:, 0:1], py - anchor[:, 1:2], pz - anchor[:, 2:3]
             return (dx * dx + dy * dy + dz * dz).sqrt() - self.lengths
 
-        def block(xb: torch.Tensor, kernel) -> torch.Tensor:
-            terms = CandidateTerms.of(robot, xb)  # eager: the kernel's trigonometry is of (B, n) only
-            return kernel(terms, self.poses.cos_theta, self.poses.sin_theta, xb[:, n_kinematic:], self.lengths)
+        cos, sin = self.poses.cos_theta, self.poses.sin_theta  # (n, N)
+        compiled = CABLE_RESIDUALS.runner_for((x, cos, self.lengths), robot.n_joints, self.compile_mode)
 
-        compiled = CABLE_RESIDUALS.runner_for((x, self.poses.cos_theta, self.lengths), robot.n_joints,
-                                              self.compile_mode)
-        if compiled is not None:  # one fused loop: no temporaries to bound
-            cos, sin = self.poses.cos_theta[:, None, None], self.poses.sin_theta[:, None, None]  # (n, 1, 1, N)
-            terms = CandidateTerms.of(robot, x[None])  # (n, 1, B, 1)
-            return compiled([*terms, cos, sin, x[None, :, n_kinematic:], self.lengths[None, None]])[0]
-        return map_chunks(lambda xb: block(xb, cable_kernel), x, n_poses)
+        def block(xb: torch.Tensor) -> torch.Tensor:
+            if compiled is None:
+                terms = CandidateTerms.of(robot, xb)  # (n, b, 1): the kernel's trigonometry is of (b, n) only
+                return cable_kernel(terms, cos, sin, xb[:, n_kinematic:], self.lengths)
+            terms = CandidateTerms.of(robot, xb[None])  # a stack of one: (n, 1, b, 1)
+            return compiled([*terms, cos[:, None, None], sin[:, None, None], xb[None, :, n_kinematic:],
+                             self.lengths[None, None]])[0]
+
+        return map_chunks(block, x, n_poses)
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, N, p)``, closed form.
@@ -303,37 +305,36 @@ class StackedCableModel:
         return cls(robot, cos, sin, lengths, models[0].layout, mode)
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (K, B, p)`` → ``(K, B, N)`` mm: compiled in one call (:data:`CABLE_RESIDUALS`), or
-        :func:`cable_kernel` eagerly in blocks of whole problems (or of one problem's candidates) of at most
+        """``x: (K, B, p)`` → ``(K, B, N)`` mm, compiled (:data:`CABLE_RESIDUALS`) or :func:`cable_kernel` eagerly,
+        in blocks of whole problems (or of one problem's candidates) of at most
         :data:`kinematics.fk.CHUNK_ELEMENTS` pose evaluations, as :meth:`CableModel.residuals` bounds its
         temporaries: a stack of 50 swarms of 100 on 96 poses evaluated in one block runs at a third of the speed
-        per pose (its temporaries leave the cache)."""
+        per pose eagerly (its temporaries leave the cache)."""
         compiled = CABLE_RESIDUALS.runner_for((x, self.cos_theta, self.lengths), self.robot.n_joints,
                                               self.compile_mode)
-        if compiled is not None:
-            terms = CandidateTerms.of(self.robot, x)  # (n, K, B, 1)
-            return compiled([*terms, self.cos_theta, self.sin_theta, x[..., self.layout.n_kinematic :], self.lengths])
         size, batch = x.shape[:2]
         poses = self.lengths.shape[-1]
         problems = max(1, CHUNK_ELEMENTS // max(1, batch * poses))  # whole problems per block
         candidates = max(1, CHUNK_ELEMENTS // max(1, poses))  # one problem's candidates per block
         if problems >= size and batch <= candidates:
-            return self._block(x, slice(None))
+            return self._block(x, slice(None), compiled)
         blocks = []
         for first in range(0, size, problems):
             members = slice(first, first + problems)
             if batch <= candidates:
-                blocks.append(self._block(x[members], members))
+                blocks.append(self._block(x[members], members, compiled))
             else:
-                blocks.append(torch.cat([self._block(x[members, start : start + candidates], members)
+                blocks.append(torch.cat([self._block(x[members, start : start + candidates], members, compiled)
                                          for start in range(0, batch, candidates)], dim=1))
         return torch.cat(blocks)
 
-    def _block(self, x: torch.Tensor, members: slice) -> torch.Tensor:
-        """:meth:`residuals` of ``x: (k, b, p)``, the candidates of the problems ``members``."""
+    def _block(self, x: torch.Tensor, members: slice, compiled: Runner | None) -> torch.Tensor:
+        """:meth:`residuals` of ``x: (k, b, p)``, the candidates of the problems ``members``, through ``compiled``
+        (``None``: eagerly)."""
         terms = CandidateTerms.of(self.robot, x)  # (n, k, b, 1)
-        return cable_kernel(terms, self.cos_theta[:, members], self.sin_theta[:, members],
-                            x[..., self.layout.n_kinematic :], self.lengths[members])
+        tensors = (self.cos_theta[:, members], self.sin_theta[:, members], x[..., self.layout.n_kinematic :],
+                   self.lengths[members])
+        return cable_kernel(terms, *tensors) if compiled is None else compiled([*terms, *tensors])
 
     def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x: (K, B, p)`` → residuals ``(K, B, N)`` and Jacobian ``(K, B, N, p)`` (:meth:`CableModel.linearize`)."""

@@ -1,5 +1,5 @@
 """The cable kernel compiled ahead of time (kinematics.ahead_of_time): it agrees with eager torch at every size the
-stacks and the one-problem model call it with, steps aside for autodiff and torch.func, keys its package by every
+stacks and the one-problem model call it with, steps aside for autodiff and torch.func, keys its library by every
 function it runs, and a failed build leaves the run eager, with a warning, once per machine."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from kinematics.measurement import CABLE_RESIDUALS, StackedCableModel, cable_ker
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
 
 RTOL = 1e-14
-"""The package against eager torch, relative to the distances (the same operations, fused and ordered otherwise)."""
+"""The compiled kernel against eager torch, relative to the distances (the same operations, vectorised otherwise)."""
 
 
 def models(cases: int, poses: int, seed: int, compile_mode: str | None) -> list[CableModel]:
@@ -52,14 +52,14 @@ def test_the_compiled_stack_agrees_with_eager_torch_at_every_size(cases, batch, 
     compiled = StackedCableModel.of(cable)
     eager = StackedCableModel.of(models(cases, poses, seed=cases * 100 + batch, compile_mode="off"))
     x = candidates(cable[0], (cases, batch), seed=batch)
-    assert CABLE_RESIDUALS.runner_for((x,), IRB120.n_joints) is not None, "the package must build on this machine"
+    assert CABLE_RESIDUALS.runner_for((x,), IRB120.n_joints) is not None, "the kernel must compile on this machine"
     r, reference = compiled.residuals(x), eager.residuals(x)
     assert r.shape == (cases, batch, poses)
     scale = (reference + eager.lengths).abs().max()  # the distances: what the kernel rounds
     torch.testing.assert_close(r, reference, atol=RTOL * float(scale), rtol=0)
 
 
-def test_the_one_problem_model_runs_the_same_package():
+def test_the_one_problem_model_runs_the_same_compiled_kernel():
     compiled, eager = models(1, 50, seed=5, compile_mode=None)[0], models(1, 50, seed=5, compile_mode="off")[0]
     x = candidates(compiled, (30,), seed=6)
     r = compiled.residuals(x)
@@ -87,9 +87,9 @@ def test_off_is_eager_torch():
     assert CABLE_RESIDUALS.runner_for((x,), IRB120.n_joints, mode="off") is None
 
 
-def test_the_package_key_covers_every_function_the_kernel_runs():
+def test_the_library_key_covers_every_function_the_kernel_runs():
     """The key hashes the sources of ``CABLE_RESIDUALS.sources``: an edit anywhere else that the kernel runs would
-    leave a stale package in use. Every function of the kinematics package that an eager call runs must be listed."""
+    leave a stale library in use. Every function of the kinematics package that an eager call runs must be listed."""
     model = models(1, 4, seed=11, compile_mode="off")[0]
     x = candidates(model, (2, 3), seed=12)
     stack = StackedCableModel.of([model, model])
@@ -119,7 +119,7 @@ def test_a_failed_build_warns_stays_eager_and_is_not_tried_again(monkeypatch, tm
         builds.append(args)
         raise RuntimeError("no C++ compiler here")
 
-    monkeypatch.setattr(ahead_of_time, "build_package", broken)
+    monkeypatch.setattr(ahead_of_time, "build_library", broken)
     model = models(1, 8, seed=13, compile_mode=None)[0]
     x = candidates(model, (3,), seed=14)
     kernel = ahead_of_time.AheadOfTime(stacked_cable_kernel, CABLE_RESIDUALS.example, CABLE_RESIDUALS.sources)
@@ -135,8 +135,8 @@ def test_a_failed_build_warns_stays_eager_and_is_not_tried_again(monkeypatch, tm
     assert len(builds) == 1
 
 
-def test_a_package_in_the_folder_is_loaded_not_built(monkeypatch):
+def test_a_compiled_kernel_in_the_folder_is_loaded_not_built(monkeypatch):
     CABLE_RESIDUALS.runner(IRB120.n_joints)  # built in the default folder if it was not there
-    monkeypatch.setattr(ahead_of_time, "build_package", lambda *args: pytest.fail("built again"))
+    monkeypatch.setattr(ahead_of_time, "build_library", lambda *args: pytest.fail("built again"))
     fresh = ahead_of_time.AheadOfTime(stacked_cable_kernel, CABLE_RESIDUALS.example, CABLE_RESIDUALS.sources)
     assert fresh.runner(IRB120.n_joints) is not None

@@ -62,13 +62,13 @@ def test_cable_residuals_compiled(benchmark, case):
     model = CableModel(poses, lengths, compile_mode="auto")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        first = model.residuals(x)  # loads the package (built first on a new machine), outside the timing
+        first = model.residuals(x)  # loads the compiled kernel (built first on a new machine), outside the timing
     fallbacks = [str(w.message) for w in caught if "no compiled" in str(w.message)]
     assert not fallbacks and CABLE_RESIDUALS.runner_for((x,), IRB120.n_joints, mode="auto"), fallbacks
     r = benchmark.pedantic(model.residuals, args=(x,), **FAST_ROUNDS)
     torch.testing.assert_close(r, first, atol=0, rtol=0)
     torch.testing.assert_close(r, reference, atol=1e-9, rtol=0)
-    # one package serves other batch and pose counts (dynamic shapes)
+    # one compiled kernel serves other batch and pose counts (dynamic shapes)
     sub = model.subset(slice(0, 40))
     torch.testing.assert_close(sub.residuals(x[:7]), reference[:7, :40], atol=1e-9, rtol=0)
 

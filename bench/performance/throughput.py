@@ -9,7 +9,7 @@ returns the figures as a dict (for the CLI and the reports), with the C referenc
 The kernel paths (:data:`KERNELS`): ``default`` is what ``calbench table`` runs, ``CALBENCH_COMPILE``'s choice
 (``auto``: the kernel compiled ahead of time, :mod:`kinematics.ahead_of_time`); ``eager`` is eager torch alone;
 ``compiled`` is the compiled kernel whatever ``CALBENCH_COMPILE`` says. The first call of a compiled path loads the
-package, or builds it where this machine has none yet (``first_call_seconds``).
+kernel, or builds it where this machine has none yet (``first_call_seconds``).
 
 Every timing is ``torch.utils.benchmark.Timer(...).blocked_autorange`` (:func:`time_call`): blocks of calls, each
 block long enough for the timer's own overhead to vanish, for a budget of seconds and at least :data:`MIN_BLOCKS`

@@ -9,11 +9,11 @@ The hot loop of every population method. What makes it cheap on a CPU:
   trigonometry is computed once per pose set (:class:`PoseSet`) and each
   candidate only pays for the trigonometry of its own ``(B, n)`` deviations.
 * All the math is element-wise on ``(B, N)`` tensors (no small matmuls), joint-major
-  so each joint's pose terms are one contiguous ``(N,)`` row. The same code compiles
-  to one fused loop ahead of time (:mod:`kinematics.ahead_of_time`), which is what a
-  CPU runs: out of place throughout, because an in-place operation (``addcmul_``,
-  fewer eager kernels) makes the compiled loop write every mutated temporary to a
-  buffer of its own, ``(B, N)`` each, where the pure expression keeps them in registers.
+  so each joint's pose terms are one contiguous ``(N,)`` row; fused multiply-adds
+  (``addcmul_``) cut the number of eager kernels and, in place on the temporaries
+  just made, the allocations; the same code compiles to one fused loop ahead of time
+  (:mod:`kinematics.ahead_of_time`). In-place only on fresh temporaries
+  that nothing saves for a backward pass, so autograd and ``torch.func`` still apply.
 * Large batches are cut into chunks of rows (:func:`row_chunks`) so the temporaries
   stay in cache and the memory stays bounded whatever ``B × N``.
 
@@ -117,7 +117,7 @@ def add_angles(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``cos(q + d), sin(q + d)`` from the cosines and sines of ``q`` and ``d`` (shapes that
     broadcast to the result's): the pose's joint angle plus the candidate's deviation."""
-    return cos_q * cos_d - sin_q * sin_d, sin_q * cos_d + cos_q * sin_d
+    return (cos_q * cos_d).addcmul_(sin_q, sin_d, value=-1.0), (sin_q * cos_d).addcmul_(cos_q, sin_d)
 
 
 def flange_kernel(
@@ -127,7 +127,8 @@ def flange_kernel(
 
     ``T_i = Rz(θ_i) Tz(d_i) Tx(a_i) Rx(α_i)`` (paper eq. 2); ``cos_q, sin_q: (n, N)`` of
     ``q + offset`` (:class:`PoseSet`). Written for eager torch and ``torch.export``
-    alike: twenty element-wise ``(B, N)`` kernels per joint eagerly, one fused loop compiled.
+    alike: fourteen element-wise ``(B, N)`` kernels per joint eagerly (seven of them in
+    place), one fused loop compiled.
     """
     a, d, ca, sa = terms.a, terms.d, terms.cos_alpha, terms.sin_alpha  # (n, B, 1)
     cd, sd = terms.cos_dtheta, terms.sin_dtheta  # (n, B, 1)
@@ -137,12 +138,12 @@ def flange_kernel(
     pz = d[last].expand_as(px)
     for i in reversed(range(last)):
         ct, st = add_angles(cos_q[i], sin_q[i], cd[i], sd[i])  # (B, N)
-        u_y = py * ca[i] - pz * sa[i]  # Rx(α)  (B, N)
-        u_z = py * sa[i] + pz * ca[i]
+        u_y = (py * ca[i]).addcmul_(pz, sa[i], value=-1.0)  # Rx(α)  (B, N)
+        u_z = (py * sa[i]).addcmul_(pz, ca[i])
         w_x = px + a[i]  # Tx(a)
-        px = ct * w_x - st * u_y  # Rz(θ)
-        py = st * w_x + ct * u_y
-        pz = u_z + d[i]  # Tz(d)
+        px = (ct * w_x).addcmul_(st, u_y, value=-1.0)  # Rz(θ)
+        py = (st * w_x).addcmul_(ct, u_y)
+        pz = u_z.add_(d[i])  # Tz(d)
     return px, py, pz
 
 

@@ -54,7 +54,8 @@ def cable_kernel(
     """
     px, py, pz = flange_kernel(terms, cos_q, sin_q)  # (B, N) each
     dx, dy, dz = px - anchor[..., 0:1], py - anchor[..., 1:2], pz - anchor[..., 2:3]
-    return (dx * dx + dy * dy + dz * dz).sqrt() - lengths  # (B, N)
+    squared = (dx * dx).addcmul_(dy, dy).addcmul_(dz, dz)  # (B, N)
+    return squared.sqrt_() - lengths  # not sub_: sqrt keeps its output for a backward pass
 
 
 def cable_linearization(flange: torch.Tensor, dp: torch.Tensor, anchor: torch.Tensor,

@@ -177,17 +177,23 @@ def build_library(fn: Callable[..., torch.Tensor], example: tuple[torch.Tensor, 
     whole library or none). The package AOTInductor writes is a zip of that library and its sources; only the
     library is kept, since a kernel whose every tensor is an input has no weights beside it, and loading it from its
     own file spares every process the package's extraction into a temporary folder of its own (which a pool worker
-    that exits without its destructors leaves behind). Inductor compiles on this process's thread alone (no
-    compile-worker pool inside a worker of calbench's own pool)."""
+    that exits without its destructors leaves behind). Built for one thread, whatever this process runs on
+    (inductor bakes the thread count in; calbench's workers run one thread each), and compiled on this process's
+    thread alone (no compile-worker pool inside a worker of calbench's own pool)."""
     # deferred: inductor takes seconds to import, and only a process that builds a package needs it
     import torch._inductor
 
     program = torch.export.export(_Kernel(fn), example, dynamic_shapes=(dynamic_shapes,))  # forward's *tensors
+    threads = torch.get_num_threads()
     with tempfile.TemporaryDirectory(dir=path.parent) as work:
         package = Path(work) / "kernel.pt2"
-        with warnings.catch_warnings(), torch._inductor.config.patch(compile_threads=1):
-            warnings.simplefilter("ignore", FutureWarning)  # torch's own deprecations inside the packaging
-            torch._inductor.aoti_compile_and_package(program, package_path=str(package))
+        torch.set_num_threads(1)
+        try:
+            with warnings.catch_warnings(), torch._inductor.config.patch(compile_threads=1):
+                warnings.simplefilter("ignore", FutureWarning)  # torch's own deprecations inside the packaging
+                torch._inductor.aoti_compile_and_package(program, package_path=str(package))
+        finally:
+            torch.set_num_threads(threads)
         with zipfile.ZipFile(package) as archive:
             libraries = [name for name in archive.namelist() if name.endswith(".so")]
             if len(libraries) != 1:

@@ -9,9 +9,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("kinematics", "optimizers", "bench")
 
-SYSTEM_CALLS = {"bench/storage/run_folder.py": {"renameat2"}, "bench/experiment/processes.py": {"prctl"},
+SYSTEM_CALLS = {"bench/storage/run_folder.py": {"renameat2"}, "bench/experiment/processes.py": {"prctl", "mallopt"},
                 "optimizers/limits.py": {"prctl"}}
-"""The modules that may load a C library through ctypes, and the libc functions they may call: system calls."""
+"""The modules that may load a C library through ctypes, and the libc functions they may call: system calls, and
+glibc's allocator settings (``mallopt``, :func:`bench.experiment.processes.tune_allocator`)."""
 INTERPRETER_CALLS = {"optimizers/limits.py": {"PyThreadState_SetAsyncExc"}}
 """The modules that may call CPython's own API through ``ctypes.pythonapi`` (no library is loaded), and what: the
 time limit's watchdog raising in the method's thread."""

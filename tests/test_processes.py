@@ -155,3 +155,36 @@ def test_a_pool_that_breaks_between_two_outcomes_loses_and_repeats_no_task(monke
     run_pooled(abs, list(range(6)), 1, worker_context, lambda task, outcome: done.append(outcome),
                lambda task: pytest.fail("no task killed its worker"))
     assert sorted(done) == list(range(6)) and BreaksOnItsThirdSubmit.made == 2
+
+
+def test_the_allocator_is_told_to_keep_what_it_frees_under_glibc_and_left_alone_elsewhere(monkeypatch):
+    import bench.experiment.processes as processes
+
+    calls = []
+
+    class FakeLibc:
+        def mallopt(self, parameter, value):
+            calls.append((parameter, value))
+            return 1
+
+    monkeypatch.setattr(processes.ctypes, "CDLL", lambda name: FakeLibc())
+    monkeypatch.setattr(processes.platform, "libc_ver", lambda: ("glibc", "2.36"))
+    processes.tune_allocator()
+    assert calls == [(-1, 256 << 20), (-3, 32 << 20)]  # M_TRIM_THRESHOLD, M_MMAP_THRESHOLD of malloc.h
+    calls.clear()
+    monkeypatch.setattr(processes.platform, "libc_ver", lambda: ("", ""))
+    processes.tune_allocator()
+    assert calls == []
+
+
+def test_glibc_accepts_the_allocator_settings():
+    """mallopt returns 1 on success and 0 for a value it refuses."""
+    import ctypes
+    import platform
+
+    from bench.experiment.processes import ALLOCATOR_SETTINGS
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("glibc's mallopt only")
+    libc = ctypes.CDLL(None)
+    assert [libc.mallopt(parameter, value) for parameter, value in ALLOCATOR_SETTINGS.values()] == [1, 1]

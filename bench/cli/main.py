@@ -103,11 +103,13 @@ def console() -> None:
     so the last to run, ends the process (:func:`_exit_now`). Everything a command writes is written and flushed
     by then; tearing torch, pandas, scipy and matplotlib down object by object takes another 0.4–0.7 s that
     nothing needs. Before anything is imported, the process is kept from starting library threads
-    (:func:`bench.experiment.processes.keep_single_threaded`), so that ``--jobs`` workers are forked from it."""
+    (:func:`bench.experiment.processes.keep_single_threaded`), so that ``--jobs`` workers are forked from it, and
+    its allocator keeps what it frees (:func:`bench.experiment.processes.tune_allocator`)."""
     # deferred: the parser and --help load none of the bench (no torch); a command loads what it runs
-    from bench.experiment.processes import keep_single_threaded
+    from bench.experiment.processes import keep_single_threaded, tune_allocator
 
     keep_single_threaded()
+    tune_allocator()
     code = [1]  # an exception out of main() exits 1, as Python does
     atexit.register(_exit_now, code)
     try:

@@ -29,6 +29,7 @@ import ctypes
 import importlib
 import multiprocessing
 import os
+import platform
 import select
 import signal
 import sys
@@ -72,6 +73,27 @@ def keep_single_threaded() -> None:
     first imported (the ``calbench`` command calls it first)."""
     for name, value in QUIET_LIBRARIES.items():
         os.environ.setdefault(name, value)
+
+
+ALLOCATOR_SETTINGS = {"M_TRIM_THRESHOLD": (-1, 256 << 20), "M_MMAP_THRESHOLD": (-3, 32 << 20)}
+"""glibc ``mallopt`` parameters (their numbers in ``malloc.h``) and the values :func:`tune_allocator` gives them."""
+
+
+def tune_allocator() -> None:
+    """Tells glibc's ``malloc`` to keep the memory a process frees for its next allocations: blocks below 32 MiB
+    from the heap (not each its own fresh ``mmap``), and the heap's free top handed back to the system only beyond
+    256 MiB; where the C library is not glibc, nothing. Every kinematics call allocates its ``(K, B, N)`` outputs and
+    the compiled loop's buffers anew; under glibc's defaults each block above its threshold is a fresh mapping and
+    each freed heap top is returned, so the next call faults its pages in again (measured on the 2-core machine:
+    ``calbench table --repeats 5`` 8.7 s of system time and 64.3 s of CPU in all, 1.6 s and 55.9 s with these
+    settings; ``results/README.md``). The cost is a heap that stays at its peak, which calbench's bounded blocks
+    keep small. The ``calbench`` command calls it first, and every worker process (:func:`worker_setup`, a Ray
+    task)."""
+    if platform.libc_ver()[0] != "glibc":
+        return
+    libc = ctypes.CDLL(None)
+    for parameter, value in ALLOCATOR_SETTINGS.values():
+        libc.mallopt(parameter, value)
 
 
 def cell_context() -> BaseContext:
@@ -138,7 +160,9 @@ class ByName:
 
 def worker_setup(parent: int) -> None:
     """What every worker process does first: the parent decides on SIGINT (the workers ignore it, the parent ends
-    them), SIGTERM ends the worker, and the worker ends with the process ``parent`` (:func:`end_with`)."""
+    them), SIGTERM ends the worker, the worker ends with the process ``parent`` (:func:`end_with`), and its
+    allocator keeps what it frees (:func:`tune_allocator`)."""
+    tune_allocator()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     end_with(parent)

@@ -35,7 +35,7 @@ import torch
 
 from bench.experiment.cells import worker_died_cell
 from bench.experiment.harness import _worker_start
-from bench.experiment.processes import run_pooled
+from bench.experiment.processes import run_pooled, tune_allocator
 from bench.records import Cell
 from bench.sweeps.cells import WorkUnit, run_unit, work_units
 from bench.sweeps.spec import CellKey, CellTask, cell_dataset
@@ -93,6 +93,7 @@ def run_local(tasks: list[CellTask], on_done: OnDone, workers: int, threads: int
 
 
 def _ray_unit(unit: WorkUnit, dataset, threads: int) -> list[tuple[CellKey, Cell]]:
+    tune_allocator()
     _set_threads(threads)
     return run_unit(unit, dataset)
 

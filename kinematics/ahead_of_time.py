@@ -46,7 +46,7 @@ KERNEL_CACHE_ENV = "CALBENCH_KERNEL_CACHE"
 COMPILE_MODES = ("auto", "off")
 SWITCHES = {"": "auto", "auto": "auto", "1": "auto", "on": "auto", "true": "auto", "yes": "auto",
             "0": "off", "off": "off", "false": "off", "no": "off", "none": "off"}
-"""How ``CALBENCH_COMPILE`` is read (an "on" is ``auto``: compiled wherever a package applies)."""
+"""How ``CALBENCH_COMPILE`` is read (an "on" is ``auto``: compiled wherever a compiled kernel applies)."""
 
 Runner = Callable[[list[torch.Tensor]], torch.Tensor]
 """A loaded kernel: its tensors in order in (made contiguous), its one output tensor out."""

@@ -8,10 +8,13 @@ always.
 
 from __future__ import annotations
 
+import logging
 from typing import TYPE_CHECKING
 
 from kinematics._distribution import check_distribution
 from kinematics._lazy import lazy_exports
+
+logging.getLogger(__name__).addHandler(logging.NullHandler())  # the library logs; bench.cli.main shows it
 
 if TYPE_CHECKING:
     from kinematics.fk import PoseSet, flange_components, flange_jacobian, nominal_positions, positions

@@ -31,6 +31,7 @@ import contextlib
 import fcntl
 import hashlib
 import inspect
+import logging
 import os
 import platform
 import tempfile
@@ -40,6 +41,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
+
+LOG = logging.getLogger(__name__)
+"""Says when a kernel is being built (the ``calbench`` command shows it, :func:`bench.cli.main.show_logs`)."""
 
 COMPILE_ENV = "CALBENCH_COMPILE"
 KERNEL_CACHE_ENV = "CALBENCH_KERNEL_CACHE"
@@ -144,6 +148,8 @@ class AheadOfTime:
                 folder.mkdir(parents=True, exist_ok=True)
                 with _locked(folder / f"{self.key(joints)}.lock"):
                     if not path.is_file() and not failed.is_file():
+                        LOG.info("compiling the kernel %s for %d joints with AOTInductor, once for this machine "
+                                 "(about half a minute), into %s", self.fn.__name__, joints, folder)
                         self._build_or_record(joints, path, failed)
             return load_runner(path)
         except Exception as err:  # no compiler, unsupported platform, unwritable folder: eager from now on

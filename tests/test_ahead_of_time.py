@@ -111,7 +111,8 @@ def test_the_library_key_covers_every_function_the_kernel_runs():
     assert other.key(6) != CABLE_RESIDUALS.key(6) and CABLE_RESIDUALS.key(6) != CABLE_RESIDUALS.key(7)
 
 
-def test_a_failed_build_warns_stays_eager_and_is_not_tried_again(monkeypatch, tmp_path):
+def test_a_failed_build_warns_stays_eager_and_is_not_tried_again(monkeypatch, tmp_path, caplog):
+    caplog.set_level("INFO", logger="kinematics.ahead_of_time")
     monkeypatch.setenv(ahead_of_time.KERNEL_CACHE_ENV, str(tmp_path))
     builds = []
 
@@ -126,6 +127,7 @@ def test_a_failed_build_warns_stays_eager_and_is_not_tried_again(monkeypatch, tm
     with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler here"):
         assert kernel.runner_for((x,), 6) is None
     assert len(builds) == 1 and "no C++ compiler here" in next(tmp_path.glob("*.failed")).read_text()
+    assert "compiling the kernel stacked_cable_kernel for 6 joints" in caplog.text  # the pause is announced
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert kernel.runner_for((x,), 6) is None  # this process: eager from now on, silently

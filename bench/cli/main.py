@@ -58,14 +58,16 @@ class _CurrentStderr(logging.StreamHandler):
 
 
 def show_logs() -> None:
-    """Shows the library's log (``bench.*`` loggers, INFO and up) on stderr, as bare lines: the library itself only
-    logs (a NullHandler, :mod:`bench`), the command decides where it goes. Once per process."""
-    logger = logging.getLogger("bench")
-    if not any(getattr(handler, "calbench_cli", False) for handler in logger.handlers):
-        handler = _CurrentStderr()
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        logger.addHandler(handler)
-        logger.setLevel(logging.INFO)
+    """Shows the library's log (``bench.*`` and ``kinematics.*`` loggers, INFO and up: a kernel being compiled) on
+    stderr, as bare lines: the library itself only logs (a NullHandler, :mod:`bench`, :mod:`kinematics`), the command
+    decides where it goes. Once per process."""
+    for name in ("bench", "kinematics"):
+        logger = logging.getLogger(name)
+        if not any(getattr(handler, "calbench_cli", False) for handler in logger.handlers):
+            handler = _CurrentStderr()
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            logger.addHandler(handler)
+            logger.setLevel(logging.INFO)
 
 
 SWAPPED_IN = ("calibrate", "report")

@@ -52,8 +52,8 @@ SWITCHES = {"": "auto", "auto": "auto", "1": "auto", "on": "auto", "true": "auto
             "0": "off", "off": "off", "false": "off", "no": "off", "none": "off"}
 """How ``CALBENCH_COMPILE`` is read (an "on" is ``auto``: compiled wherever a compiled kernel applies)."""
 
-Runner = Callable[[list[torch.Tensor]], torch.Tensor]
-"""A loaded kernel: its tensors in order in (made contiguous), its one output tensor out."""
+Runner = Callable[[list[torch.Tensor]], list[torch.Tensor]]
+"""A loaded kernel: its tensors in order in (made contiguous), its output tensors out, in order."""
 
 
 def compile_mode() -> str:
@@ -98,14 +98,15 @@ class AheadOfTime:
     """``fn`` and its libraries compiled by AOTInductor, one per number of joints (the leading size of its first
     tensor).
 
-    ``fn`` takes tensors only and returns one tensor. ``example(joints)`` gives the tensors to export it with (every
-    dynamic size at least 2) and their ``dynamic_shapes`` for ``torch.export.export``; ``sources``: the functions
-    ``fn`` runs, whose source text is part of the library's key (``tests/test_ahead_of_time.py`` checks that every
-    function of calbench that one call runs is among them). A caller asks :meth:`runner_for` its tensors and runs
-    the kernel it gets, or its eager path (which may bound its temporaries in blocks) on ``None``.
+    ``fn`` takes tensors only and returns a tensor or a tuple of them. ``example(joints)`` gives the tensors to
+    export it with (every dynamic size at least 2) and their ``dynamic_shapes`` for ``torch.export.export``;
+    ``sources``: the functions ``fn`` runs, whose source text is part of the library's key
+    (``tests/test_ahead_of_time.py`` checks that every function of calbench that one call runs is among them). A
+    caller asks :meth:`runner_for` its tensors and runs the kernel it gets, or its eager path (which may bound its
+    temporaries in blocks) on ``None``.
     """
 
-    def __init__(self, fn: Callable[..., torch.Tensor],
+    def __init__(self, fn: Callable[..., torch.Tensor | tuple[torch.Tensor, ...]],
                  example: Callable[[int], tuple[tuple[torch.Tensor, ...], tuple]],
                  sources: tuple[Callable, ...]) -> None:
         self.fn, self.example, self.sources = fn, example, sources
@@ -168,16 +169,16 @@ class AheadOfTime:
 class _Kernel(torch.nn.Module):
     """``fn`` as the module ``torch.export`` exports."""
 
-    def __init__(self, fn: Callable[..., torch.Tensor]) -> None:
+    def __init__(self, fn: Callable[..., torch.Tensor | tuple[torch.Tensor, ...]]) -> None:
         super().__init__()
         self.fn = fn
 
-    def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+    def forward(self, *tensors: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
         return self.fn(*tensors)
 
 
-def build_library(fn: Callable[..., torch.Tensor], example: tuple[torch.Tensor, ...], dynamic_shapes: tuple,
-                  path: Path) -> None:
+def build_library(fn: Callable[..., torch.Tensor | tuple[torch.Tensor, ...]], example: tuple[torch.Tensor, ...],
+                  dynamic_shapes: tuple, path: Path) -> None:
     """Exports ``fn`` at ``example`` with ``dynamic_shapes``, compiles it with AOTInductor and writes its shared
     library to ``path``: built in a temporary folder beside it and moved into place (a concurrent reader sees a
     whole library or none). The package AOTInductor writes is a zip of that library and its sources; only the
@@ -219,7 +220,7 @@ def load_runner(path: Path) -> Runner:
     if runner_class is None:
         raise RuntimeError(f"torch {torch.__version__} has no AOTInductor runner for CPU")
     runner = runner_class(str(path), 1)  # one model instance: calls come from one thread
-    return lambda tensors: runner.run([t.contiguous() for t in tensors])[0]
+    return lambda tensors: runner.run([t.contiguous() for t in tensors])
 
 
 @contextlib.contextmanager

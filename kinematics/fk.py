@@ -234,7 +234,8 @@ def point_jacobian(poses: PoseSet, x: torch.Tensor,
 
 def _point_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor,
                           point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    origins, steps, frames, previous = _chain_frames(robot, poses.cos_theta[:, None, :], poses.sin_theta[:, None, :], x)
+    terms = CandidateTerms.of(robot, x)
+    origins, steps, frames, previous = chain_frames(terms, poses.cos_theta[:, None, :], poses.sin_theta[:, None, :])
     tip = origins[-1] + (frames[-1] @ point[:, None, :, None])[..., 0]  # (B, N, 3)
     x_axes, z_prev = frames[..., 0], previous[..., 2]  # (n, B, N, 3)
     d_alpha = torch.linalg.cross(x_axes, tip - origins, dim=-1)
@@ -243,32 +244,38 @@ def _point_jacobian_block(robot: DHTable, poses: PoseSet, x: torch.Tensor,
     return tip, dp, frames[-1]
 
 
-def _chain_frames(robot: DHTable, cq: torch.Tensor, sq: torch.Tensor, x: torch.Tensor):
+def chain_frames(terms: CandidateTerms, cq: torch.Tensor, sq: torch.Tensor):
     """The origins ``o_1..o_n``, the steps ``o_i − o_{i−1}``, the rotations ``R_1..R_n`` and
-    ``R_0..R_{n−1}`` of the chain, each ``(n, ..., B, N, 3[, 3])``, for ``x: (..., B, p)`` and the joint
-    trigonometry ``cq, sq: (n, ..., 1, N)``."""
-    terms = CandidateTerms.of(robot, x)
+    ``R_0..R_{n−1}`` of the chain, each ``(n, ..., B, N, 3[, 3])``, for the :class:`CandidateTerms` of
+    ``x: (..., B, p)`` and the joint trigonometry ``cq, sq: (n, ..., 1, N)``. Element-wise throughout
+    (:func:`matrix_product`, the origins summed joint by joint), so that compiled
+    (:data:`kinematics.measurement.CABLE_LINEARIZATION`) every entry rounds alike whatever the batch around it."""
     ct, st = add_angles(cq, sq, terms.cos_dtheta, terms.sin_dtheta)  # (n, ..., B, N)
     ca, sa = terms.cos_alpha.expand_as(ct), terms.sin_alpha.expand_as(ct)
     n, shape = ct.shape[0], ct.shape[1:]
     rz_rx = torch.stack(  # Rz(θ) Rx(α), row-major, every (..., B, N) point in one batch  (n, M, 3, 3)
         [ct, -st * ca, st * sa, st, ct * ca, -ct * sa, torch.zeros_like(ct), sa, ca], dim=-1
     ).reshape(n, -1, 3, 3)
-    chain = [rz_rx[0]]  # R_1 .. R_n  (M, 3, 3); bmm: no broadcasting to resolve per product
+    chain = [rz_rx[0]]  # R_1 .. R_n  (M, 3, 3)
     for i in range(1, n):
-        chain.append(torch.bmm(chain[-1], rz_rx[i]))
+        chain.append(matrix_product(chain[-1], rz_rx[i]))
     frames = torch.stack(chain)  # (n, M, 3, 3)
-    previous = torch.cat([_identity(x.dtype, x.device).expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
+    identity = torch.eye(3, dtype=ct.dtype, device=ct.device)  # made here: no constant for torch.export to capture
+    previous = torch.cat([identity.expand_as(frames[:1]), frames[:-1]])  # R_0 .. R_{n-1}
     link = torch.stack([terms.a * ct, terms.a * st, terms.d.expand_as(ct)], dim=-1)  # in frame i-1  (n, ..., B, N, 3)
-    steps = torch.bmm(previous.reshape(-1, 3, 3), link.reshape(-1, 3, 1)).reshape(link.shape)  # o_i − o_{i−1}
+    steps = matrix_product(previous, link.reshape(n, -1, 3, 1)).reshape(link.shape)  # o_i − o_{i−1}
     frames, previous = frames.reshape(n, *shape, 3, 3), previous.reshape(n, *shape, 3, 3)
-    return steps.cumsum(0), steps, frames, previous
+    origins = [steps[0]]
+    for i in range(1, n):
+        origins.append(origins[-1] + steps[i])
+    return torch.stack(origins), steps, frames, previous
 
 
-@functools.lru_cache(maxsize=8)
-def _identity(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """The 3 × 3 identity (cached: read only)."""
-    return torch.eye(3, dtype=dtype, device=device)
+def matrix_product(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """``left @ right`` of stacks of ``(3, 3)`` by ``(3, k)`` matrices as three element-wise products summed in a
+    fixed order (a batched matmul rounds by its batch's size and memory alignment)."""
+    return (left[..., :, 0:1] * right[..., 0:1, :] + left[..., :, 1:2] * right[..., 1:2, :]
+            + left[..., :, 2:3] * right[..., 2:3, :])
 
 
 def flange_jacobian(poses: PoseSet, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -301,7 +308,12 @@ def frames_jacobian(robot: DHTable, cq: torch.Tensor, sq: torch.Tensor,
     """:func:`flange_jacobian` of ``x: (..., B, p)`` at the poses of the joint trigonometry ``cq, sq: (n, ..., 1,
     N)``: ``(..., B, N, 3)`` and ``(..., B, N, 3, 4n)`` (a view of a parameter-major tensor). Leading dimensions
     are a stack of problems (:class:`kinematics.measurement.StackedCableModel`), each with its own poses."""
-    origins, steps, frames, previous = _chain_frames(robot, cq, sq, x)  # o_1 .. o_n, ...
+    return terms_jacobian(CandidateTerms.of(robot, x), cq, sq)
+
+
+def terms_jacobian(terms: CandidateTerms, cq: torch.Tensor, sq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`frames_jacobian` from the candidates' :class:`CandidateTerms` (what a compiled kernel takes)."""
+    origins, steps, frames, previous = chain_frames(terms, cq, sq)  # o_1 .. o_n, ...
     flange = origins[-1]  # (..., B, N, 3)
     x_axes, z_prev = frames[..., 0], previous[..., 2]  # x_i, z_{i−1}  (n, ..., B, N, 3)
     d_alpha = torch.linalg.cross(x_axes, flange - origins, dim=-1)

@@ -12,7 +12,8 @@ and ``jacobian(x: (B, p)) -> (B, m, p)``, the latter in closed form from
 :func:`kinematics.fk.flange_jacobian` (``torch.func`` autodiff,
 :func:`kinematics.jacobian.batched_jacobian`, is the cross-check in the tests).
 The cable residuals of a DH arm, the hot loop of the population methods, run through
-:data:`CABLE_RESIDUALS` (compiled ahead of time or eager, :mod:`kinematics.ahead_of_time`).
+:data:`CABLE_RESIDUALS`, and its linearisation, the filters' and the LM family's, through
+:data:`CABLE_LINEARIZATION` (compiled ahead of time or eager, :mod:`kinematics.ahead_of_time`).
 """
 
 from __future__ import annotations
@@ -31,12 +32,15 @@ from kinematics.fk import (
     CandidateTerms,
     PoseSet,
     add_angles,
+    chain_frames,
     flange_components,
     flange_jacobian,
     flange_kernel,
     frames_jacobian,
     map_chunks,
+    matrix_product,
     nominal_positions,
+    terms_jacobian,
 )
 from kinematics.frame_fit import TOOL_POINT, base_deviations, ends_in_tool_point, flange_chain, prefit
 from kinematics.robot import DHTable, ParameterLayout
@@ -65,7 +69,8 @@ def cable_linearization(flange: torch.Tensor, dp: torch.Tensor, anchor: torch.Te
     (broadcast): ``(..., B, N)`` and ``(..., B, N, n_kinematic + 3)``. With ``u = (P − P_E)/||P − P_E||``:
     ``∂r/∂x_DH = uᵀ ∂P/∂x_DH`` and ``∂r/∂P_E = −u``."""
     offset = flange - anchor[..., None, :]  # (..., B, N, 3)
-    distance = torch.linalg.vector_norm(offset, dim=-1, keepdim=True)  # (..., B, N, 1)
+    squares = offset * offset  # summed in a fixed order, element-wise (no reduction whose rounding a batch could move)
+    distance = (squares[..., 0:1] + squares[..., 1:2] + squares[..., 2:3]).sqrt()  # (..., B, N, 1)
     direction = offset / distance  # (..., B, N, 3)
     # uᵀ ∂P/∂x summed over the 3 components element-wise (a batched matmul's rounding
     # may depend on memory alignment, i.e. differ from one process to the next)
@@ -100,6 +105,24 @@ def _stacked_example(joints: int) -> tuple[tuple[torch.Tensor, ...], tuple]:
 CABLE_RESIDUALS = AheadOfTime(stacked_cable_kernel, _stacked_example,
                               sources=(stacked_cable_kernel, cable_kernel, flange_kernel, add_angles))
 """The cable residual kernel as :class:`CableModel` and :class:`StackedCableModel` run it (``CALBENCH_COMPILE``)."""
+
+
+def stacked_cable_linearization(a: torch.Tensor, d: torch.Tensor, cos_alpha: torch.Tensor, sin_alpha: torch.Tensor,
+                                cos_dtheta: torch.Tensor, sin_dtheta: torch.Tensor, cos_q: torch.Tensor,
+                                sin_q: torch.Tensor, anchor: torch.Tensor,
+                                lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:meth:`StackedCableModel.linearize` of tensors alone (what is exported and compiled), the tensors of
+    :func:`stacked_cable_kernel`: residuals ``(K, B, N)`` and Jacobian ``(K, B, N, 4n + 3)``."""
+    terms = CandidateTerms(a, d, cos_alpha, sin_alpha, cos_dtheta, sin_dtheta)
+    flange, dp = terms_jacobian(terms, cos_q, sin_q)
+    return cable_linearization(flange, dp, anchor, lengths)
+
+
+CABLE_LINEARIZATION = AheadOfTime(stacked_cable_linearization, _stacked_example,
+                                  sources=(stacked_cable_linearization, terms_jacobian, chain_frames, add_angles,
+                                           matrix_product, cable_linearization))
+"""The cable residuals and Jacobian as :class:`CableModel` and :class:`StackedCableModel` linearise
+(``CALBENCH_COMPILE``)."""
 
 
 PLANAR_SPREAD_RATIO = 1e-9
@@ -178,7 +201,7 @@ class CableModel:
                 return cable_kernel(terms, cos, sin, xb[:, n_kinematic:], self.lengths)
             terms = CandidateTerms.of(robot, xb[None])  # a stack of one: (n, 1, b, 1)
             return compiled([*terms, cos[:, None, None], sin[:, None, None], xb[None, :, n_kinematic:],
-                             self.lengths[None, None]])[0]
+                             self.lengths[None, None]])[0][0]
 
         return map_chunks(block, x, n_poses)
 
@@ -194,10 +217,19 @@ class CableModel:
 
         For row-wise filters, which need both at a new point for every measurement; the
         residuals come from the Jacobian's own flange positions (equal to :meth:`residuals`
-        to rounding).
+        to rounding). Compiled (:data:`CABLE_LINEARIZATION` on a stack of one, as a stack of these models runs it)
+        or eagerly.
         """
+        robot, anchor = self.poses.robot, x[..., self.layout.n_kinematic :]
+        if isinstance(robot, DHTable):
+            cos, sin = self.poses.cos_theta, self.poses.sin_theta  # (n, N)
+            compiled = CABLE_LINEARIZATION.runner_for((x, cos, self.lengths), robot.n_joints, self.compile_mode)
+            if compiled is not None:
+                r, jac = compiled([*CandidateTerms.of(robot, x[None]), cos[:, None, None], sin[:, None, None],
+                                   anchor[None], self.lengths[None, None]])
+                return r[0], jac[0]
         flange, dp = flange_jacobian(self.poses, x)  # (B, N, 3), (B, N, 3, n_kinematic)
-        return cable_linearization(flange, dp, x[..., self.layout.n_kinematic :], self.lengths)
+        return cable_linearization(flange, dp, anchor, self.lengths)
 
     def subset(self, rows) -> CableModel:
         """The model of a subset of the poses (``rows``: index or slice)."""
@@ -335,12 +367,19 @@ class StackedCableModel:
         terms = CandidateTerms.of(self.robot, x)  # (n, k, b, 1)
         tensors = (self.cos_theta[:, members], self.sin_theta[:, members], x[..., self.layout.n_kinematic :],
                    self.lengths[members])
-        return cable_kernel(terms, *tensors) if compiled is None else compiled([*terms, *tensors])
+        return cable_kernel(terms, *tensors) if compiled is None else compiled([*terms, *tensors])[0]
 
     def linearize(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x: (K, B, p)`` → residuals ``(K, B, N)`` and Jacobian ``(K, B, N, p)`` (:meth:`CableModel.linearize`)."""
+        """``x: (K, B, p)`` → residuals ``(K, B, N)`` and Jacobian ``(K, B, N, p)`` (:meth:`CableModel.linearize`),
+        compiled (:data:`CABLE_LINEARIZATION`) or eagerly."""
+        compiled = CABLE_LINEARIZATION.runner_for((x, self.cos_theta, self.lengths), self.robot.n_joints,
+                                                  self.compile_mode)
+        anchor = x[..., self.layout.n_kinematic :]
+        if compiled is not None:
+            r, jac = compiled([*CandidateTerms.of(self.robot, x), self.cos_theta, self.sin_theta, anchor, self.lengths])
+            return r, jac
         flange, dp = frames_jacobian(self.robot, self.cos_theta, self.sin_theta, x)
-        return cable_linearization(flange, dp, x[..., self.layout.n_kinematic :], self.lengths)
+        return cable_linearization(flange, dp, anchor, self.lengths)
 
     def rows(self, index) -> StackedCableModel:
         """The stack of the poses ``index`` (an index tensor, a list or a slice) of every problem."""

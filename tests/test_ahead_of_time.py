@@ -15,7 +15,13 @@ import kinematics
 import kinematics.ahead_of_time as ahead_of_time
 from kinematics import IRB120, CableModel, PoseSet, batched_jacobian
 from kinematics.fk import CandidateTerms
-from kinematics.measurement import CABLE_RESIDUALS, StackedCableModel, cable_kernel, stacked_cable_kernel
+from kinematics.measurement import (
+    CABLE_LINEARIZATION,
+    CABLE_RESIDUALS,
+    StackedCableModel,
+    cable_kernel,
+    stacked_cable_kernel,
+)
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
 
 RTOL = 1e-14
@@ -59,6 +65,35 @@ def test_the_compiled_stack_agrees_with_eager_torch_at_every_size(cases, batch, 
     torch.testing.assert_close(r, reference, atol=RTOL * float(scale), rtol=0)
 
 
+@pytest.mark.parametrize("cases, batch, poses", [(1, 1, 1), (10, 1, 1), (10, 1, 96), (3, 4, 7)])
+def test_the_compiled_linearisation_agrees_with_eager_torch(cases, batch, poses):
+    cable = models(cases, poses, seed=cases + batch, compile_mode=None)
+    compiled = StackedCableModel.of(cable)
+    eager = StackedCableModel.of(models(cases, poses, seed=cases + batch, compile_mode="off"))
+    x = candidates(cable[0], (cases, batch), seed=poses)
+    assert CABLE_LINEARIZATION.runner_for((x,), IRB120.n_joints) is not None, "the kernel must compile here"
+    (r, jac), (r_eager, jac_eager) = compiled.linearize(x), eager.linearize(x)
+    assert jac.shape == (cases, batch, poses, 27)
+    scale = float((r_eager + eager.lengths).abs().max())
+    torch.testing.assert_close(r, r_eager, atol=RTOL * scale, rtol=0)
+    torch.testing.assert_close(jac, jac_eager, atol=RTOL * scale, rtol=0)  # ∂r/∂x: distances over mm or radians
+
+
+def test_a_problem_linearises_alike_alone_and_in_any_stack():
+    """Each entry of the compiled linearisation is computed element-wise, so a problem's residuals and Jacobian do
+    not depend on the stack around it (a batched matmul's would), and the one-problem model is a stack of one: a
+    cell's records are the same whichever cells share its stack."""
+    cable = models(20, 48, seed=21, compile_mode=None)
+    x = candidates(cable[0], (20, 1), seed=22)
+    r, jac = StackedCableModel.of(cable).linearize(x)
+    for k in (0, 7, 19):
+        alone_r, alone_jac = cable[k].linearize(x[k])
+        torch.testing.assert_close(alone_r, r[k], atol=0, rtol=0)
+        torch.testing.assert_close(alone_jac, jac[k], atol=0, rtol=0)
+        part_r, part_jac = StackedCableModel.of(cable[k : k + 3]).linearize(x[k : k + 3])
+        torch.testing.assert_close(part_jac[0], jac[k], atol=0, rtol=0)
+
+
 def test_the_one_problem_model_runs_the_same_compiled_kernel():
     compiled, eager = models(1, 50, seed=5, compile_mode=None)[0], models(1, 50, seed=5, compile_mode="off")[0]
     x = candidates(compiled, (30,), seed=6)
@@ -87,9 +122,10 @@ def test_off_is_eager_torch():
     assert CABLE_RESIDUALS.runner_for((x,), IRB120.n_joints, mode="off") is None
 
 
-def test_the_library_key_covers_every_function_the_kernel_runs():
-    """The key hashes the sources of ``CABLE_RESIDUALS.sources``: an edit anywhere else that the kernel runs would
-    leave a stale library in use. Every function of the kinematics package that an eager call runs must be listed."""
+@pytest.mark.parametrize("kernel", [CABLE_RESIDUALS, CABLE_LINEARIZATION], ids=["residuals", "linearization"])
+def test_the_library_key_covers_every_function_the_kernel_runs(kernel):
+    """The key hashes the sources of ``kernel.sources``: an edit anywhere else that the kernel runs would leave a
+    stale library in use. Every function of the kinematics package that an eager call runs must be listed."""
     model = models(1, 4, seed=11, compile_mode="off")[0]
     x = candidates(model, (2, 3), seed=12)
     stack = StackedCableModel.of([model, model])
@@ -103,12 +139,12 @@ def test_the_library_key_covers_every_function_the_kernel_runs():
 
     sys.setprofile(profile)
     try:
-        stacked_cable_kernel(*tensors)
+        kernel.fn(*tensors)
     finally:
         sys.setprofile(None)
-    assert ran and ran <= {fn.__name__ for fn in CABLE_RESIDUALS.sources}, ran
-    other = ahead_of_time.AheadOfTime(stacked_cable_kernel, CABLE_RESIDUALS.example, CABLE_RESIDUALS.sources[:-1])
-    assert other.key(6) != CABLE_RESIDUALS.key(6) and CABLE_RESIDUALS.key(6) != CABLE_RESIDUALS.key(7)
+    assert ran and ran <= {fn.__name__ for fn in kernel.sources}, ran
+    other = ahead_of_time.AheadOfTime(kernel.fn, kernel.example, kernel.sources[:-1])
+    assert other.key(6) != kernel.key(6) and kernel.key(6) != kernel.key(7)
 
 
 def test_a_failed_build_warns_stays_eager_and_is_not_tried_again(monkeypatch, tmp_path, caplog):

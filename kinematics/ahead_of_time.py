@@ -1,6 +1,6 @@
 """Kernels compiled ahead of time with AOTInductor, eager torch as the reference and the fallback.
 
-A kernel is a plain function of tensors written for eager torch (:func:`kinematics.measurement.cable_kernel`).
+A kernel is a plain function of tensors written for eager torch (:func:`kinematics.cable_kernels.cable_kernel`).
 :class:`AheadOfTime` exports it once per machine with ``torch.export`` (every dimension dynamic, from 1 up, but the
 leading one of its first tensor, the joints, which the DH kernels unroll), compiles the program with AOTInductor
 (``torch._inductor.aoti_compile_and_package``: the whole chain fused into one vectorised loop over the poses) and

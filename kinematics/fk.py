@@ -249,7 +249,7 @@ def chain_frames(terms: CandidateTerms, cq: torch.Tensor, sq: torch.Tensor):
     ``R_0..R_{n−1}`` of the chain, each ``(n, ..., B, N, 3[, 3])``, for the :class:`CandidateTerms` of
     ``x: (..., B, p)`` and the joint trigonometry ``cq, sq: (n, ..., 1, N)``. Element-wise throughout
     (:func:`matrix_product`, the origins summed joint by joint), so that compiled
-    (:data:`kinematics.measurement.CABLE_LINEARIZATION`) every entry rounds alike whatever the batch around it."""
+    (:data:`kinematics.cable_kernels.CABLE_LINEARIZATION`) every entry rounds alike whatever the batch around it."""
     ct, st = add_angles(cq, sq, terms.cos_dtheta, terms.sin_dtheta)  # (n, ..., B, N)
     ca, sa = terms.cos_alpha.expand_as(ct), terms.sin_alpha.expand_as(ct)
     n, shape = ct.shape[0], ct.shape[1:]

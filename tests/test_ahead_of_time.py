@@ -14,14 +14,9 @@ import torch
 import kinematics
 import kinematics.ahead_of_time as ahead_of_time
 from kinematics import IRB120, CableModel, PoseSet, batched_jacobian
+from kinematics.cable_kernels import CABLE_LINEARIZATION, CABLE_RESIDUALS, cable_kernel, stacked_cable_kernel
 from kinematics.fk import CandidateTerms
-from kinematics.measurement import (
-    CABLE_LINEARIZATION,
-    CABLE_RESIDUALS,
-    StackedCableModel,
-    cable_kernel,
-    stacked_cable_kernel,
-)
+from kinematics.measurement import StackedCableModel
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
 
 RTOL = 1e-14

@@ -15,7 +15,7 @@ import torch
 
 from bench.performance.throughput import measure_throughput
 from kinematics import IRB120, CableModel, PoseSet, batched_jacobian, positions
-from kinematics.measurement import CABLE_RESIDUALS
+from kinematics.cable_kernels import CABLE_RESIDUALS
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
 
 BATCH, POSES = 200, 96

@@ -30,8 +30,8 @@ from kinematics import (
     positions,
     robot_from_spec,
 )
+from kinematics.cable_kernels import CABLE_RESIDUALS
 from kinematics.fk import flange_jacobian
-from kinematics.measurement import CABLE_RESIDUALS
 from kinematics.simulate import (
     ROBOTCALI_ANCHOR_MM,
     ROBOTCALI_JOINT_RANGES_DEG,

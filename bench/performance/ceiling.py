@@ -1,6 +1,6 @@
 """The machine's ceiling for the cable kernel: a hand-written C kernel of the same formulation.
 
-``calbench throughput`` times :func:`kinematics.measurement.cable_kernel` against this reference
+``calbench throughput`` times :func:`kinematics.cable_kernels.cable_kernel` against this reference
 on the same data in the same run, and prints the kernel's fraction of it (the speed issue measures
 its goal that way). The C kernel does what the torch kernel does, in one loop: the candidate's
 terms (``a, d, cos α, sin α, cos δθ, sin δθ``, from the parameter row) and the poses' joint trigonometry

@@ -35,9 +35,10 @@ from torch.utils import benchmark
 from bench.performance.ceiling import reference_kernel
 from kinematics import chain
 from kinematics.ahead_of_time import compile_mode
+from kinematics.cable_kernels import CABLE_RESIDUALS
 from kinematics.fk import PoseSet
 from kinematics.jacobian import batched_jacobian
-from kinematics.measurement import CABLE_RESIDUALS, CableModel
+from kinematics.measurement import CableModel
 from kinematics.robot import IRB120
 from kinematics.simulate import ROBOTCALI_JOINT_RANGES_DEG, random_joint_angles, random_truth, simulate_cable_lengths
 from kinematics.urdf import read_urdf, write_urdf

@@ -140,14 +140,14 @@ class AheadOfTime:
         return self._runners[joints]
 
     def _load_or_build(self, joints: int) -> Runner | None:
-        folder = kernel_directory()
-        path, failed = folder / f"{self.key(joints)}.so", folder / f"{self.key(joints)}.failed"
+        folder, key = kernel_directory(), self.key(joints)
+        path, failed = folder / f"{key}.so", folder / f"{key}.failed"
         try:
             if failed.is_file():
                 raise RuntimeError(f"an earlier build failed ({failed.read_text().strip()}); delete {failed} to retry")
             if not path.is_file():
                 folder.mkdir(parents=True, exist_ok=True)
-                with _locked(folder / f"{self.key(joints)}.lock"):
+                with _locked(folder / f"{key}.lock"):
                     if not path.is_file() and not failed.is_file():
                         LOG.info("compiling the kernel %s for %d joints with AOTInductor, once for this machine "
                                  "(about half a minute), into %s", self.fn.__name__, joints, folder)

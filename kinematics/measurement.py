@@ -98,29 +98,31 @@ class CableModel:
         object.__setattr__(self, "layout", ParameterLayout.of(self.poses.robot, with_anchor=True))
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        """``x: (B, p)`` → ``(B, N)`` mm, in row blocks of bounded size (:func:`kinematics.fk.map_chunks`), each
-        compiled (:data:`CABLE_RESIDUALS` on a stack of one) or eager. Blocks for the compiled loop too: it keeps
-        some of the chain's temporaries in ``(b, N)`` buffers of its own, which bounded blocks keep in cache and
-        which, small, the allocator hands back without asking the system for fresh pages each call."""
+        """``x: (B, p)`` → ``(B, N)`` mm: compiled, as a stack of one (:meth:`as_stack`, so that a lone problem
+        rounds as it does in a stack), or eagerly in row blocks of bounded size (:func:`kinematics.fk.map_chunks`)."""
         robot, n_kinematic, n_poses = self.poses.robot, self.layout.n_kinematic, len(self.poses)
         if not isinstance(robot, DHTable):  # a chain (kinematics.chain): its own element-wise kernel
             px, py, pz = flange_components(self.poses, x)  # (B, N) each
             anchor = x[:, n_kinematic:]
             dx, dy, dz = px - anchor[:, 0:1], py - anchor[:, 1:2], pz - anchor[:, 2:3]
             return (dx * dx + dy * dy + dz * dz).sqrt() - self.lengths
-
-        cos, sin = self.poses.cos_theta, self.poses.sin_theta  # (n, N)
-        compiled = CABLE_RESIDUALS.runner_for((x, cos, self.lengths), robot.n_joints, self.compile_mode)
+        if CABLE_RESIDUALS.runner_for((x, self.poses.cos_theta, self.lengths), robot.n_joints,
+                                      self.compile_mode) is not None:
+            return self.as_stack().residuals(x[None])[0]
 
         def block(xb: torch.Tensor) -> torch.Tensor:
-            if compiled is None:
-                terms = CandidateTerms.of(robot, xb)  # (n, b, 1): the kernel's trigonometry is of (b, n) only
-                return cable_kernel(terms, cos, sin, xb[:, n_kinematic:], self.lengths)
-            terms = CandidateTerms.of(robot, xb[None])  # a stack of one: (n, 1, b, 1)
-            return compiled([*terms, cos[:, None, None], sin[:, None, None], xb[None, :, n_kinematic:],
-                             self.lengths[None, None]])[0][0]
+            terms = CandidateTerms.of(robot, xb)  # (n, b, 1): the kernel's trigonometry is of (b, n) only
+            return cable_kernel(terms, self.poses.cos_theta, self.poses.sin_theta, xb[:, n_kinematic:], self.lengths)
 
         return map_chunks(block, x, n_poses)
+
+    def as_stack(self) -> StackedCableModel:
+        """This model (of a DH arm) as a :class:`StackedCableModel` of one problem: what its compiled paths run."""
+        if not isinstance(self.poses.robot, DHTable):
+            raise ValueError(f"a stack of cable models needs a DH arm, not a {type(self.poses.robot).__name__}")
+        return StackedCableModel(self.poses.robot, self.poses.cos_theta[:, None, None],
+                                 self.poses.sin_theta[:, None, None], self.lengths[None, None], self.layout,
+                                 self.compile_mode)
 
     def jacobian(self, x: torch.Tensor) -> torch.Tensor:
         """``x: (B, p)`` → ``(B, N, p)``, closed form.
@@ -134,19 +136,15 @@ class CableModel:
 
         For row-wise filters, which need both at a new point for every measurement; the
         residuals come from the Jacobian's own flange positions (equal to :meth:`residuals`
-        to rounding). Compiled (:data:`CABLE_LINEARIZATION` on a stack of one, as a stack of these models runs it)
-        or eagerly.
+        to rounding). Compiled as a stack of one (:meth:`as_stack`), or eagerly.
         """
-        robot, anchor = self.poses.robot, x[..., self.layout.n_kinematic :]
-        if isinstance(robot, DHTable):
-            cos, sin = self.poses.cos_theta, self.poses.sin_theta  # (n, N)
-            compiled = CABLE_LINEARIZATION.runner_for((x, cos, self.lengths), robot.n_joints, self.compile_mode)
-            if compiled is not None:
-                r, jac = compiled([*CandidateTerms.of(robot, x[None]), cos[:, None, None], sin[:, None, None],
-                                   anchor[None], self.lengths[None, None]])
-                return r[0], jac[0]
+        robot = self.poses.robot
+        if isinstance(robot, DHTable) and CABLE_LINEARIZATION.runner_for(
+                (x, self.poses.cos_theta, self.lengths), robot.n_joints, self.compile_mode) is not None:
+            r, jac = self.as_stack().linearize(x[None])
+            return r[0], jac[0]
         flange, dp = flange_jacobian(self.poses, x)  # (B, N, 3), (B, N, 3, n_kinematic)
-        return cable_linearization(flange, dp, anchor, self.lengths)
+        return cable_linearization(flange, dp, x[..., self.layout.n_kinematic :], self.lengths)
 
     def subset(self, rows) -> CableModel:
         """The model of a subset of the poses (``rows``: index or slice)."""

@@ -154,8 +154,9 @@ class AheadOfTime:
                         self._build_or_record(joints, path, failed)
             return load_runner(path)
         except Exception as err:  # no compiler, unsupported platform, unwritable folder: eager from now on
-            warnings.warn(f"no compiled {self.fn.__name__} for {joints} joints ({type(err).__name__}: {err}); "
-                          f"using eager torch (set {COMPILE_ENV}=0 to skip compiling)", RuntimeWarning, stacklevel=3)
+            warnings.warn(f"no compiled {self.fn.__name__} for {joints} joints in the kernel folder {folder} "
+                          f"({KERNEL_CACHE_ENV}): {type(err).__name__}: {err}; using eager torch (set {COMPILE_ENV}=0 "
+                          f"to skip compiling)", RuntimeWarning, stacklevel=4)
             return None
 
     def _build_or_record(self, joints: int, path: Path, failed: Path) -> None:
